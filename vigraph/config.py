@@ -1,0 +1,229 @@
+"""Configuration: one dataclass per module, nested in a run configuration; YAML round trip.
+
+YAML keys equal field names; enums are strings; unknown keys raise :class:`ConfigError`.
+``--set a.b=value`` overrides on the command line use the same dotted names; values are
+parsed as YAML scalars (``true``, ``0.5``, ``[0.1, 0, 0]``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import yaml
+
+from .errors import ConfigError
+
+
+# --- simulator ----------------------------------------------------------------------------
+
+@dataclass
+class ImuSimConfig:
+    """Simulated IMU. Densities are continuous-time (sensor.yaml units); defaults are EuRoC's
+    ADIS16448. ``gyro_sigma`` / ``accel_sigma`` [rad/s, m/s^2], when set, give the per-sample
+    sigma instead (density = sigma / sqrt(rate)), as in Martinelli's Monte Carlo."""
+
+    rate_hz: float = 200.0
+    gyro_noise_density: float = 1.6968e-4
+    accel_noise_density: float = 2.0e-3
+    gyro_random_walk: float = 1.9393e-5
+    accel_random_walk: float = 3.0e-3
+    gyro_sigma: Optional[float] = None
+    accel_sigma: Optional[float] = None
+    gyro_bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    gravity: float = 9.81
+
+
+@dataclass
+class CameraSimConfig:
+    """Simulated camera and tracker. ``model``: 'euroc' (EuRoC cam0, radial-tangential),
+    'tumvi' (TUM-VI cam0, equidistant) or 'pinhole' (EuRoC intrinsics, no distortion).
+    ``pixel_noise`` [px] None = the scenario's default; ``track_max_length`` [frames] 0 =
+    unlimited; ``dropout_prob`` = per-frame chance that a track is lost; ``outlier_rate`` =
+    fraction of new tracks that are outliers (pixels drifting off the landmark)."""
+
+    rate_hz: Optional[float] = None
+    model: str = "euroc"
+    pixel_noise: Optional[float] = None
+    max_features: int = 150
+    min_depth: float = 0.2
+    max_range: Optional[float] = None
+    border_px: float = 2.0
+    track_max_length: int = 0
+    dropout_prob: float = 0.0
+    outlier_rate: float = 0.0
+    outlier_step_px: float = 3.0
+    occlusion: bool = True
+
+
+@dataclass
+class SeedRandomConfig:
+    """Martinelli RR-7530 section 8.1: random acceleration (world frame, per axis
+    N(mu_a, sigma_a^2)) and angular speed (body, N(0, sigma_w^2)) drawn at ``motion_rate_hz``;
+    initial velocity ``v0`` per axis; features uniform in a ``box_size`` cube in front of the
+    camera, seen within ``range`` metres; a frame every 1/camera rate (default 0.3 s) with
+    ``bearing_noise_deg`` of bearing noise."""
+
+    mu_a: float = 0.3
+    sigma_a: float = 1.0
+    sigma_w_deg: float = 1.0
+    v0: float = 0.3
+    motion_rate_hz: float = 100.0
+    box_size: float = 5.0
+    range: float = 5.0
+    n_landmarks: int = 200
+    camera_rate_hz: float = 1.0 / 0.3
+    bearing_noise_deg: float = 1.0
+    random_attitude: bool = True
+
+
+@dataclass
+class CircleConfig:
+    """The MSCKF paper's simulation (section 4.1): a circle of ``radius`` in a square room of
+    ``room_size`` with ``n_landmarks`` features on the walls; speed [m/s]; the camera looks
+    outwards; a small vertical oscillation and attitude wobble keep the motion exciting."""
+
+    radius: float = 3.0
+    room_size: float = 12.0
+    room_height: float = 5.0
+    height: float = 1.5
+    speed: float = 1.0
+    vertical_amplitude: float = 0.2
+    wobble_deg: float = 5.0
+    n_landmarks: int = 1000
+    pillar_size: float = 0.0
+
+
+@dataclass
+class ReplayConfig:
+    """Replay of a real trajectory through a smooth spline. ``t0`` [s] from the start of the
+    ground truth; ``knot_spacing`` [s] of the least-squares quintic spline (it smooths the
+    motion-capture noise); landmarks on the walls, floor and ceiling of a room ``room_margin``
+    metres around the trajectory, ``landmark_density`` per square metre."""
+
+    t0: float = 0.0
+    knot_spacing: float = 0.1
+    degree: int = 5
+    room_margin: float = 2.5
+    landmark_density: float = 4.0
+
+
+@dataclass
+class SimConfig:
+    """Everything the simulator needs; ``noise: false`` makes a noise-free dataset (no IMU
+    noise or bias walk, no pixel noise, no outliers) with the nominal noise in sensor.yaml."""
+
+    duration: float = 30.0
+    noise: bool = True
+    imu: ImuSimConfig = field(default_factory=ImuSimConfig)
+    camera: CameraSimConfig = field(default_factory=CameraSimConfig)
+    seed_random: SeedRandomConfig = field(default_factory=SeedRandomConfig)
+    circle: CircleConfig = field(default_factory=CircleConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+
+# --- generic dataclass <-> dict ---------------------------------------------------------
+
+def to_dict(cfg: Any) -> dict:
+    """Plain dict (YAML-ready) of a config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union:
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], where)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return from_dict(tp, value, where)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp is list or origin is list:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return list(value)
+    return value
+
+
+def from_dict(cls, data: dict, where: str = "") -> Any:
+    """Build config dataclass ``cls`` from a (partial) dict; unknown keys raise ConfigError."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or cls.__name__}: expected a mapping")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"unknown key{'s' if len(unknown) > 1 else ''} "
+                          f"{', '.join(repr((where + '.' if where else '') + str(k)) for k in unknown)}"
+                          f" (known: {', '.join(sorted(names))})")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+    return cls(**kwargs)
+
+
+def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
+    """Apply ``key.sub=value`` strings to a config (a new object is returned)."""
+    data = to_dict(cfg)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        node = data
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ConfigError(f"unknown key {key!r}")
+            node = node[p]
+        if parts[-1] not in node:
+            raise ConfigError(f"unknown key {key!r} (known here: {', '.join(sorted(node))})")
+        node[parts[-1]] = value
+    return from_dict(type(cfg), data)
+
+
+def load_yaml_config(cls, path: str | Path) -> Any:
+    """Read a config dataclass from YAML (missing keys keep their defaults)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+    try:
+        return from_dict(cls, data or {})
+    except ConfigError as e:
+        raise ConfigError(f"{path}: {e}") from None
+
+
+def dump_yaml(cfg: Any) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

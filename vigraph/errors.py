@@ -1,0 +1,52 @@
+"""Typed failures and warnings.
+
+Every error a user can cause derives from :class:`VigraphError`; the CLI turns it into one
+line ``vigraph: error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class VigraphError(Exception):
+    """Base class of user-facing errors (bad input, undeterminable state)."""
+
+
+class DatasetError(VigraphError):
+    """A dataset file or folder is missing or malformed.
+
+    Parameters
+    ----------
+    message : what is wrong.
+    path : the offending file or folder, if known.
+    line : 1-based line number inside ``path``, if known.
+    """
+
+    def __init__(self, message: str, path: str | Path | None = None, line: int | None = None):
+        self.path = None if path is None else Path(path)
+        self.line = line
+        self.reason = message
+        where = ""
+        if self.path is not None:
+            where = f"{self.path}:{line}: " if line is not None else f"{self.path}: "
+        super().__init__(where + message)
+
+
+class ConfigError(VigraphError):
+    """A configuration key or value is invalid."""
+
+
+class InitError(VigraphError):
+    """The initialiser cannot determine the state from a window.
+
+    ``reason`` is one of the short codes in :data:`INIT_REASONS`; ``message`` explains.
+    """
+
+    def __init__(self, reason: str, message: str):
+        self.reason = reason
+        super().__init__(f"{reason}: {message}")
+
+
+class VigraphWarning(UserWarning):
+    """Something suspicious in the input that does not stop processing (e.g. IMU gaps)."""

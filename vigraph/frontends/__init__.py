@@ -1,0 +1,1 @@
+"""Frontends: where feature tracks come from (simulator, KLT tracker, tracks.csv)."""

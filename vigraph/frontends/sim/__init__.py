@@ -1,0 +1,118 @@
+"""Simulator: deterministic per seed, producing datasets in exactly the ASL layout.
+
+``simulate(scenario, config, seed)`` returns a :class:`SimResult` in memory;
+``write_dataset(result, out)`` writes it as an ASL folder that :func:`vigraph.io.euroc.read_dataset`
+loads like real data (with true velocity and biases in state_groundtruth_estimate0).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ...config import SimConfig
+from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from .camera import SimTracks, simulate_tracks
+from .imu import simulate_imu
+from .motion import SplineMotion
+from .scenarios import SCENARIOS, Scenario, build_scenario
+from .world import World
+
+__all__ = ["SCENARIOS", "SimResult", "simulate", "write_dataset", "imu_noise_of"]
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """A simulated dataset with its full truth."""
+
+    scenario: str
+    seed: int
+    config: SimConfig
+    imu: ImuSamples
+    imu_noise: ImuNoise
+    camera: CameraModel
+    frame_t_ns: np.ndarray
+    tracks: FeatureTracks
+    ground_truth: Trajectory
+    world: World
+    track_landmark: np.ndarray
+    track_outlier: np.ndarray
+    motion: SplineMotion
+    pixel_noise: float
+    gravity: float
+    notes: tuple = field(default_factory=tuple)
+    wall_time_s: float = 0.0
+
+    def summary(self) -> dict:
+        """Numbers worth printing about the dataset."""
+        tr = self.tracks
+        lengths = tr.track_lengths()
+        fpf = tr.features_per_frame()
+        dur = (self.imu.t_ns[-1] - self.imu.t_ns[0]) * 1e-9
+        return {
+            "scenario": self.scenario,
+            "seed": self.seed,
+            "duration_s": round(float(dur), 3),
+            "distance_m": round(self.ground_truth.path_length(), 3),
+            "imu_samples": len(self.imu),
+            "imu_rate_hz": self.imu_noise.rate_hz,
+            "frames": int(len(self.frame_t_ns)),
+            "landmarks": int(len(self.world.landmarks)),
+            "tracks": int(len(lengths)),
+            "outlier_tracks": int(self.track_outlier.sum()),
+            "features_per_frame_mean": round(float(fpf.mean()), 1) if len(fpf) else 0.0,
+            "features_per_frame_min": int(fpf.min()) if len(fpf) else 0,
+            "track_length_median": float(np.median(lengths)) if len(lengths) else 0.0,
+            "pixel_noise_px": self.pixel_noise,
+            "max_speed_mps": round(float(np.linalg.norm(self.ground_truth.v_W, axis=1).max()), 3),
+            "wall_time_s": round(self.wall_time_s, 3),
+        }
+
+
+def imu_noise_of(cfg: SimConfig) -> ImuNoise:
+    """The continuous-time noise the simulated IMU uses (per-sample sigmas converted)."""
+    ic = cfg.imu
+    sq = np.sqrt(ic.rate_hz)
+    return ImuNoise(
+        gyro_noise_density=ic.gyro_sigma / sq if ic.gyro_sigma is not None else ic.gyro_noise_density,
+        accel_noise_density=ic.accel_sigma / sq if ic.accel_sigma is not None else ic.accel_noise_density,
+        gyro_random_walk=ic.gyro_random_walk, accel_random_walk=ic.accel_random_walk,
+        rate_hz=ic.rate_hz)
+
+
+def _grid(t_start_ns: int, duration: float, rate_hz: float) -> np.ndarray:
+    period = int(round(1e9 / rate_hz))
+    n = int(np.floor(duration * 1e9 / period + 1e-9)) + 1
+    return t_start_ns + period * np.arange(n, dtype=np.int64)
+
+
+def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimResult:
+    """Simulate a scenario (see SCENARIOS). Same seed and config, same output."""
+    cfg = cfg or SimConfig()
+    started = time.perf_counter()
+    # independent streams, so e.g. changing the IMU noise does not move the landmarks
+    rng_world, rng_imu, rng_cam = (np.random.default_rng(s)
+                                   for s in np.random.SeedSequence(seed).spawn(3))
+    sc: Scenario = build_scenario(scenario, cfg, rng_world)
+    noise = imu_noise_of(cfg)
+    imu_t = _grid(sc.t_start_ns, sc.duration, noise.rate_hz)
+    imu, b_g, b_a = simulate_imu(sc.motion, imu_t, noise, cfg.imu.gyro_bias, cfg.imu.accel_bias,
+                                 cfg.imu.gravity, rng_imu, noisy=cfg.noise)
+    frame_t = _grid(sc.t_start_ns, sc.duration, sc.camera.rate_hz)
+    st: SimTracks = simulate_tracks(sc.motion, sc.camera, sc.world, frame_t, cfg.camera,
+                                    sc.pixel_noise, sc.max_range, rng_cam, noisy=cfg.noise)
+    t = sc.motion.t_rel(imu_t)
+    gt = Trajectory(imu_t, sc.motion.position(t), sc.motion.rotation(t), sc.motion.velocity(t),
+                    b_g, b_a)
+    return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, st.tracks, gt, sc.world,
+                     st.track_landmark, st.track_outlier, sc.motion,
+                     sc.pixel_noise if cfg.noise else 0.0, cfg.imu.gravity, sc.notes,
+                     time.perf_counter() - started)
+
+
+def write_dataset(result: SimResult, out, overwrite: bool = False):
+    """Write the ASL layout (see writer.py)."""
+    from .writer import write_dataset as _write
+    return _write(result, out, overwrite)

@@ -1,0 +1,137 @@
+"""Simulated feature tracking: which landmarks a camera sees, and tracks as a KLT tracker
+would report them.
+
+A landmark is visible in a frame when it is in front of the camera (depth > min_depth), within
+range, projects inside the image (minus a border) by a projection that round-trips (radial
+distortion folds far-off rays back into the image; those are refused), and the ray to it is
+not blocked by a surface. Tracks continue while their landmark stays visible, up to a maximum
+length, and end at random with ``dropout_prob`` per frame; free slots up to ``max_features``
+are filled with new tracks on randomly chosen visible landmarks. A landmark that lost its
+track is re-detected under a NEW id (ids are never reused). Outlier tracks drift away from
+their landmark by a random walk of ``outlier_step_px`` per frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...camera import in_image, project, unproject
+from ...config import CameraSimConfig
+from ...types import CameraModel, FeatureTracks
+from .motion import SplineMotion
+from .world import Occluder, World
+
+# A projection whose un-projection differs from the true ray by more than this [rad] is a
+# fold of the distortion polynomial, not a real image point.
+FOLD_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class SimTracks:
+    """Tracks plus their truth: track_landmark (T,) landmark index of each track id
+    0..T-1, track_outlier (T,) bool. (An id whose first observation left the image has no
+    rows in the tracks; ids stay unique.)"""
+
+    tracks: FeatureTracks
+    track_landmark: np.ndarray
+    track_outlier: np.ndarray
+
+
+def camera_poses(motion: SplineMotion, cam: CameraModel, t_ns: np.ndarray):
+    """(R_W_C (F, 3, 3), p_W_C (F, 3)) of the camera at t_ns."""
+    t = motion.t_rel(t_ns)
+    R_W_B = motion.rotation(t)
+    p_W_B = motion.position(t)
+    R_W_C = R_W_B @ cam.T_B_C[:3, :3]
+    p_W_C = p_W_B + R_W_B @ cam.T_B_C[:3, 3]
+    return R_W_C, p_W_C
+
+
+def visible_landmarks(cam: CameraModel, R_W_C, p_W_C, landmarks, occluder: Occluder,
+                      min_depth: float, max_range: float, border: float,
+                      use_occlusion: bool = True):
+    """(indices (k,), true pixels (k, 2)) of the landmarks visible from one camera pose."""
+    d_W = landmarks - p_W_C
+    dist = np.linalg.norm(d_W, axis=1)
+    p_C = d_W @ R_W_C
+    ok = (dist <= max_range) & (dist > 0)
+    if cam.distortion != "equidistant":
+        ok &= p_C[:, 2] > min_depth
+    else:
+        ok &= np.linalg.norm(p_C, axis=1) > min_depth
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return idx, np.zeros((0, 2))
+    uv = project(cam, p_C[idx])
+    good = in_image(cam, uv, border)
+    if good.any():
+        ray = p_C[idx[good]] / dist[idx[good], None]
+        back = unproject(cam, uv[good])
+        sin_err = np.linalg.norm(np.cross(ray, back), axis=1)
+        good[np.flatnonzero(good)] = (sin_err < FOLD_TOL) & (np.sum(ray * back, axis=1) > 0)
+    idx, uv = idx[good], uv[good]
+    if use_occlusion and idx.size:
+        vis = occluder.visible(p_W_C, landmarks[idx])
+        idx, uv = idx[vis], uv[vis]
+    return idx, uv
+
+
+def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
+                    cfg: CameraSimConfig, pixel_noise: float, max_range: float,
+                    rng: np.random.Generator, noisy: bool = True) -> SimTracks:
+    """Feature tracks over the frames (see the module docstring for the rules)."""
+    occluder = Occluder(world) if cfg.occlusion else None
+    R_W_C, p_W_C = camera_poses(motion, cam, frame_t_ns)
+    active: dict[int, list] = {}  # landmark -> [track id, length, outlier offset or None]
+    track_landmark: list[int] = []
+    track_outlier: list[bool] = []
+    obs_f, obs_id, obs_uv = [], [], []
+    outlier_rate = cfg.outlier_rate if noisy else 0.0
+    sigma = pixel_noise if noisy else 0.0
+    for f in range(len(frame_t_ns)):
+        idx, uv = visible_landmarks(cam, R_W_C[f], p_W_C[f], world.landmarks, occluder,
+                                    cfg.min_depth, max_range, cfg.border_px,
+                                    use_occlusion=occluder is not None)
+        true_uv = dict(zip(idx.tolist(), uv))
+        ended = set()
+        for lm in list(active):
+            state = active[lm]
+            if (lm not in true_uv
+                    or (cfg.track_max_length and state[1] >= cfg.track_max_length)
+                    or (noisy and cfg.dropout_prob > 0 and rng.random() < cfg.dropout_prob)):
+                del active[lm]
+                ended.add(lm)
+        free = cfg.max_features - len(active)
+        if free > 0:
+            cand = np.array([lm for lm in idx.tolist() if lm not in active and lm not in ended],
+                            dtype=int)
+            if cand.size > free:
+                cand = rng.choice(cand, size=free, replace=False)
+            for lm in cand.tolist():
+                is_out = bool(outlier_rate > 0 and rng.random() < outlier_rate)
+                active[lm] = [len(track_landmark), 0, np.zeros(2) if is_out else None]
+                track_landmark.append(lm)
+                track_outlier.append(is_out)
+        for lm in sorted(active, key=lambda k: active[k][0]):
+            state = active[lm]
+            z = true_uv[lm].copy()
+            if state[2] is not None:
+                if state[1] > 0:
+                    state[2] = state[2] + rng.normal(0.0, cfg.outlier_step_px, 2)
+                z = z + state[2]
+            if sigma > 0:
+                z = z + rng.normal(0.0, sigma, 2)
+            if not in_image(cam, z[None])[0]:
+                del active[lm]  # the tracker loses a feature that leaves the image
+                continue
+            state[1] += 1
+            obs_f.append(f)
+            obs_id.append(state[0])
+            obs_uv.append(z)
+    tracks = FeatureTracks(frame_t_ns, np.array(obs_f, dtype=np.int64),
+                           np.array(obs_id, dtype=np.int64),
+                           np.array(obs_uv, dtype=float).reshape(-1, 2))
+    return SimTracks(tracks, np.array(track_landmark, dtype=np.int64),
+                     np.array(track_outlier, dtype=bool))

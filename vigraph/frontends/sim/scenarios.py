@@ -1,0 +1,198 @@
+"""The simulator's scenarios: a motion, a world of landmarks and a camera.
+
+- ``seed-random``: Martinelli RR-7530 section 8.1 Monte Carlo motion.
+- ``msckf-circle``: Mourikis & Roumeliotis ICRA 2007 section 4.1 (a circle in a room).
+- ``replay:<file>``: a real ground-truth trajectory (EuRoC csv/TUM/ASL folder) through a
+  smoothing spline, with landmarks on the walls of a room around it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ...config import SimConfig
+from ...errors import ConfigError, DatasetError
+from ...geometry import so3_exp
+from ...types import CameraModel
+from .calibrations import camera_model
+from .motion import SplineMotion, rotations_to_quats
+from .world import World, sample_on_box
+
+# Synthetic scenarios start at this epoch (2020-09-13T12:26:40Z), as real logs would.
+SYNTHETIC_T0_NS = 1_600_000_000_000_000_000
+# Extra motion before/after the simulated interval so spline ends do not shape the data [s].
+MOTION_MARGIN_S = 1.0
+SCENARIOS = ("seed-random", "msckf-circle", "replay:<ground-truth file>")
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    name: str
+    motion: SplineMotion
+    world: World
+    camera: CameraModel
+    pixel_noise: float
+    max_range: float
+    t_start_ns: int
+    duration: float
+    notes: tuple = field(default_factory=tuple)
+
+
+def _camera(cfg: SimConfig, default_model: str, default_rate: float) -> CameraModel:
+    return camera_model(cfg.camera.model or default_model, cfg.camera.rate_hz or default_rate)
+
+
+def _sampled_motion(t0_ns: int, t: np.ndarray, p: np.ndarray, R: np.ndarray) -> SplineMotion:
+    return SplineMotion.interpolate(t0_ns, t, p, rotations_to_quats(R), degree=5)
+
+
+def seed_random(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """Random acceleration / angular speed drawn at 100 Hz (RR-7530 section 8.1).
+
+    a_W(t) is piecewise linear through N(mu_a, sigma_a^2) draws per axis and integrated
+    exactly from v0 = (v0, v0, v0); omega_B(t) is piecewise linear through N(0, sigma_w^2)
+    draws, integrated with RK4; a quintic spline through the samples is the truth.
+    """
+    sc = cfg.seed_random
+    dt = 1.0 / sc.motion_rate_hz
+    n = int(np.ceil((cfg.duration + 2 * MOTION_MARGIN_S) / dt)) + 1
+    t = np.arange(n) * dt - MOTION_MARGIN_S
+    a = rng.normal(sc.mu_a, sc.sigma_a, (n, 3))
+    w = rng.normal(0.0, np.deg2rad(sc.sigma_w_deg), (n, 3))
+    v = np.empty((n, 3))
+    p = np.empty((n, 3))
+    v[0] = sc.v0
+    p[0] = 0.0
+    for k in range(n - 1):  # exact for piecewise-linear acceleration
+        v[k + 1] = v[k] + dt * (a[k] + a[k + 1]) / 2
+        p[k + 1] = p[k] + v[k] * dt + dt * dt * (2 * a[k] + a[k + 1]) / 6
+    R0 = _random_rotation(rng) if sc.random_attitude else np.eye(3)
+    R = np.empty((n, 3, 3))
+    R[0] = R0
+    sub = 10
+    h = dt / sub
+    for k in range(n - 1):
+        Rk = R[k]
+        for j in range(sub):  # midpoint-exponential steps on the linear omega
+            s = (j + 0.5) / sub
+            Rk = Rk @ so3_exp(((1 - s) * w[k] + s * w[k + 1]) * h)
+        R[k + 1] = Rk
+    # re-anchor so t = 0 is the start of the simulated interval
+    i0 = int(round(MOTION_MARGIN_S / dt))
+    p = p - p[i0]
+    motion = _sampled_motion(SYNTHETIC_T0_NS, t, p, R)
+    camera = _camera(cfg, "ideal", sc.camera_rate_hz)
+    # features uniform in a box in front of the camera at t = 0
+    R_W_C0 = motion.rotation(0.0) @ camera.T_B_C[:3, :3]
+    p_W_C0 = motion.position(0.0) + motion.rotation(0.0) @ camera.T_B_C[:3, 3]
+    centre = p_W_C0 + R_W_C0 @ np.array([0.0, 0.0, 0.5 + sc.box_size / 2])
+    landmarks = centre + rng.uniform(-sc.box_size / 2, sc.box_size / 2, (sc.n_landmarks, 3))
+    noise = cfg.camera.pixel_noise
+    if noise is None:
+        noise = camera.fx * np.tan(np.deg2rad(sc.bearing_noise_deg))
+    return Scenario("seed-random", motion, World(landmarks), camera, float(noise),
+                    cfg.camera.max_range or sc.range, SYNTHETIC_T0_NS, cfg.duration)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    from ...geometry import quat_wxyz_to_rot
+    return quat_wxyz_to_rot(q)
+
+
+def msckf_circle(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """A circle of radius r at speed s in a square room, the camera looking outwards at the
+    walls (optical axis radial, image rows vertical), with a vertical oscillation
+    z = h + A sin(2 theta) and a small attitude wobble."""
+    cc = cfg.circle
+    camera = _camera(cfg, "euroc", 20.0)
+    omega = cc.speed / cc.radius
+    dt = 0.01
+    t = np.arange(-MOTION_MARGIN_S, cfg.duration + MOTION_MARGIN_S + dt / 2, dt)
+    th = omega * t
+    p = np.stack([cc.radius * np.cos(th), cc.radius * np.sin(th),
+                  cc.height + cc.vertical_amplitude * np.sin(2 * th)], 1)
+    # camera axes in W: z outward, y down, x = y cross z
+    cz = np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], 1)
+    cy = np.broadcast_to([0.0, 0.0, -1.0], cz.shape)
+    cx = np.cross(cy, cz)
+    R_W_C = np.stack([cx, cy, cz], axis=2)
+    wob = np.deg2rad(cc.wobble_deg) * np.stack(
+        [np.sin(2.3 * th), np.sin(1.7 * th + 1.0), np.sin(3.1 * th + 2.0)], 1)
+    R_W_C = R_W_C @ so3_exp(wob)
+    R_W_B = R_W_C @ camera.T_B_C[:3, :3].T
+    # body position such that the camera centre follows the circle
+    p_B = p - np.einsum("nij,j->ni", R_W_B, camera.T_B_C[:3, 3])
+    motion = _sampled_motion(SYNTHETIC_T0_NS, t, p_B, R_W_B)
+    half = cc.room_size / 2
+    lo, hi = np.array([-half, -half, 0.0]), np.array([half, half, cc.room_height])
+    boxes = [(lo, hi)]
+    pts = [sample_on_box(rng, cc.n_landmarks, lo, hi, floor=False, ceiling=False)]
+    if cc.pillar_size > 0:
+        a = cc.pillar_size / 2
+        plo, phi = np.array([-a, -a, 0.0]), np.array([a, a, cc.room_height])
+        boxes.append((plo, phi))
+        n_p = max(1, int(cc.n_landmarks * (4 * cc.pillar_size) / (4 * cc.room_size)))
+        pts.append(sample_on_box(rng, n_p, plo, phi, floor=False, ceiling=False))
+    noise = 0.5 if cfg.camera.pixel_noise is None else cfg.camera.pixel_noise
+    return Scenario("msckf-circle", motion, World(np.vstack(pts), tuple(boxes)), camera,
+                    float(noise), cfg.camera.max_range or 2.0 * cc.room_size,
+                    SYNTHETIC_T0_NS, cfg.duration)
+
+
+def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """A real trajectory through a least-squares quintic spline (knots every
+    ``replay.knot_spacing`` s), which removes the motion-capture jitter that would otherwise
+    be differentiated twice into the accelerometer."""
+    from ...io.euroc import read_ground_truth
+
+    rc = cfg.replay
+    gt = read_ground_truth(Path(path))
+    if gt.R_W_B is None:
+        raise DatasetError("replay needs orientations; this ground truth is position-only", path)
+    t_all = (gt.t_ns - gt.t_ns[0]).astype(float) * 1e-9
+    notes = []
+    if rc.t0 < 0 or rc.t0 >= t_all[-1]:
+        raise ConfigError(f"replay.t0 = {rc.t0} s is outside the ground truth (0 to {t_all[-1]:.1f} s)")
+    t_start = rc.t0
+    duration = cfg.duration
+    if t_start + duration > t_all[-1]:
+        duration = float(t_all[-1] - t_start)
+        notes.append(f"the ground truth ends after {duration:.2f} s of replay; duration shortened")
+    sel = (t_all >= t_start - MOTION_MARGIN_S) & (t_all <= t_start + duration + MOTION_MARGIN_S)
+    motion = SplineMotion.fit(int(gt.t_ns[0]), t_all[sel], gt.p_W[sel],
+                              rotations_to_quats(gt.R_W_B[sel]), rc.knot_spacing, rc.degree)
+    duration = min(duration, motion.t_end - t_start)
+    camera = _camera(cfg, "euroc", 20.0)
+    p = gt.p_W[sel]
+    lo = p.min(0) - rc.room_margin
+    hi = p.max(0) + rc.room_margin
+    size = hi - lo
+    area = 2 * (size[0] * size[1] + size[1] * size[2] + size[0] * size[2])
+    n = max(100, int(rc.landmark_density * area))
+    landmarks = sample_on_box(rng, n, lo, hi)
+    noise = 0.5 if cfg.camera.pixel_noise is None else cfg.camera.pixel_noise
+    t_start_ns = int(gt.t_ns[0]) + int(round(t_start * 1e9))
+    return Scenario(f"replay:{path}", motion, World(landmarks, ((lo, hi),)), camera, float(noise),
+                    cfg.camera.max_range or float(np.linalg.norm(size)), t_start_ns, duration,
+                    tuple(notes))
+
+
+def build_scenario(name: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """Dispatch on the scenario name (see SCENARIOS)."""
+    if cfg.duration <= 0:
+        raise ConfigError(f"duration must be > 0, got {cfg.duration}")
+    if name == "seed-random":
+        return seed_random(cfg, rng)
+    if name == "msckf-circle":
+        return msckf_circle(cfg, rng)
+    if name.startswith("replay:"):
+        path = name[len("replay:"):]
+        if not path:
+            raise ConfigError("replay: needs a ground-truth file, e.g. replay:groundtruth/V2_01_easy.txt")
+        return replay(path, cfg, rng)
+    raise ConfigError(f"unknown scenario {name!r} (one of {', '.join(SCENARIOS)})")

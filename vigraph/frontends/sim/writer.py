@@ -1,0 +1,74 @@
+"""Write a SimResult in the ASL layout (DESIGN.md), atomically as a whole directory::
+
+    mav0/imu0/data.csv, sensor.yaml
+    mav0/cam0/data.csv, sensor.yaml, tracks.csv, track_landmarks.csv (truth: track -> landmark)
+    mav0/state_groundtruth_estimate0/data.csv   (17 columns, true velocity and biases)
+    mav0/landmarks.csv                          (#id, x, y, z in W)
+    mav0/sim.yaml                               (scenario, seed, configuration, version)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ... import __version__
+from ...config import to_dict
+from ...geometry import rot_to_quat_wxyz
+from ...io.atomic import atomic_directory
+from ...io.sensor_yaml import camera_yaml_text, imu_yaml_text
+from ...io.tracks import write_tracks
+
+IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+GT_HEADER = ("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], "
+             "q_RS_y [], q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], "
+             "b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], "
+             "b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]")
+
+
+def _write_rows(path: Path, header: str, t_ns: np.ndarray, values: np.ndarray, fmt: str) -> None:
+    with open(path, "w", encoding="utf-8", newline="\n") as fh:
+        fh.write(header + "\n")
+        row = "%d," + ",".join([fmt] * values.shape[1]) + "\n"
+        fh.writelines(row % ((int(t),) + tuple(v)) for t, v in zip(t_ns, values))
+
+
+def write_dataset(result, out: str | Path, overwrite: bool = False) -> Path:
+    """Write the dataset; returns the folder. The directory appears only when complete."""
+    out = Path(out)
+    with atomic_directory(out, overwrite=overwrite) as tmp:
+        mav0 = tmp / "mav0"
+        for sub in ("imu0", "cam0", "state_groundtruth_estimate0"):
+            (mav0 / sub).mkdir(parents=True)
+        imu = result.imu
+        _write_rows(mav0 / "imu0" / "data.csv", IMU_HEADER, imu.t_ns,
+                    np.hstack([imu.gyro, imu.accel]), "%.15g")
+        (mav0 / "imu0" / "sensor.yaml").write_text(
+            imu_yaml_text(result.imu_noise, comment=f"vigraph simulator ({result.scenario})"))
+        (mav0 / "cam0" / "sensor.yaml").write_text(
+            camera_yaml_text(result.camera, comment=f"vigraph simulator ({result.scenario})"))
+        with open(mav0 / "cam0" / "data.csv", "w", encoding="utf-8", newline="\n") as fh:
+            fh.write("#timestamp [ns],filename\n")
+            fh.writelines(f"{t},{t}.png\n" for t in result.frame_t_ns)
+        write_tracks(mav0 / "cam0" / "tracks.csv", result.tracks)
+        with open(mav0 / "cam0" / "track_landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
+            fh.write("#track_id,landmark_id,outlier\n")
+            fh.writelines(f"{i},{lm},{int(o)}\n" for i, (lm, o) in
+                          enumerate(zip(result.track_landmark, result.track_outlier)))
+        gt = result.ground_truth
+        q = rot_to_quat_wxyz(gt.R_W_B)
+        _write_rows(mav0 / "state_groundtruth_estimate0" / "data.csv", GT_HEADER, gt.t_ns,
+                    np.hstack([gt.p_W, q, gt.v_W, gt.b_g, gt.b_a]), "%.15g")
+        with open(mav0 / "landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
+            fh.write("#landmark_id,x [m],y [m],z [m]\n")
+            fh.writelines(f"{i},{p[0]:.12g},{p[1]:.12g},{p[2]:.12g}\n"
+                          for i, p in enumerate(result.world.landmarks))
+        meta = {"generator": f"vigraph {__version__}", "scenario": result.scenario,
+                "seed": int(result.seed), "gravity": float(result.gravity),
+                "pixel_noise_px": float(result.pixel_noise), "notes": list(result.notes),
+                "config": to_dict(result.config)}
+        (mav0 / "sim.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+    return out

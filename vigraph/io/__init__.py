@@ -1,0 +1,1 @@
+"""Readers and writers: EuRoC/ASL and TUM-VI datasets, TUM trajectories, tracks.csv."""

@@ -1,0 +1,286 @@
+"""EuRoC / ASL dataset folders (also TUM-VI, which uses the same layout).
+
+Layout read::
+
+    <root>/mav0/imu0/data.csv          #timestamp [ns], w_x w_y w_z [rad/s], a_x a_y a_z [m/s^2]
+    <root>/mav0/imu0/sensor.yaml       noise densities, random walks, rate_hz, T_BS
+    <root>/mav0/cam0/data.csv          #timestamp [ns], filename
+    <root>/mav0/cam0/sensor.yaml       T_BS, resolution, intrinsics, distortion
+    <root>/mav0/cam0/data/*.png        images (optional when tracks.csv exists)
+    <root>/mav0/cam0/tracks.csv        optional pre-tracked features
+    <root>/mav0/state_groundtruth_estimate0/data.csv  (17 columns), or vicon0/ or mocap0/
+                                       (pose, 8 columns), or leica0/ (position, 4 columns)
+
+``root`` may be the folder holding ``mav0`` or ``mav0`` itself. Ground-truth poses of a
+vicon0 / mocap0 marker are moved into the IMU frame with their sensor.yaml's T_BS.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..errors import DatasetError, VigraphWarning
+from ..geometry import quat_wxyz_to_rot, quat_xyzw_to_rot
+from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from .sensor_yaml import load_yaml, parse_transform, read_camera_yaml, read_imu_yaml
+from .table import read_table, read_text
+from .tracks import read_tracks
+
+# A gap longer than this many nominal sample periods is reported.
+IMU_GAP_PERIODS = 3.0
+# Quaternions in ground truth files are normalised; further off than this means wrong columns.
+_QUAT_NORM_TOL = 1e-2
+GT_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "mocap0", "leica0")
+
+
+@dataclass(frozen=True, eq=False)
+class Dataset:
+    """A loaded ASL dataset. Images are not read until :meth:`image` is called.
+
+    frame_t_ns : (F,) cam0 frame times; image_paths : per frame, the image file or None when
+    it is listed but missing; tracks : cam0/tracks.csv if present; ground_truth : the body
+    (IMU) trajectory in the ground-truth world frame, if any; gt_source : the folder it came
+    from; warnings : what the reader noticed but accepted.
+    """
+
+    root: Path
+    imu: ImuSamples
+    imu_noise: ImuNoise
+    camera: CameraModel
+    frame_t_ns: np.ndarray
+    image_paths: tuple
+    tracks: Optional[FeatureTracks] = None
+    ground_truth: Optional[Trajectory] = None
+    gt_source: str = ""
+    warnings: tuple = ()
+
+    @property
+    def n_missing_images(self) -> int:
+        """Frames listed in cam0/data.csv whose image file does not exist."""
+        return sum(p is None for p in self.image_paths)
+
+    @property
+    def has_images(self) -> bool:
+        return any(p is not None for p in self.image_paths)
+
+    def image(self, i: int) -> np.ndarray:
+        """Grayscale image of frame i (uint8, H x W)."""
+        from .images import load_gray
+        p = self.image_paths[i]
+        if p is None:
+            raise DatasetError(f"image of frame {i} (t={self.frame_t_ns[i]}) is missing")
+        return load_gray(p, (self.camera.width, self.camera.height))
+
+
+def _mav0(root: Path) -> Path:
+    root = Path(root)
+    if not root.exists():
+        raise DatasetError("dataset folder not found", root)
+    if not root.is_dir():
+        raise DatasetError("dataset path is not a folder", root)
+    if (root / "mav0").is_dir():
+        return root / "mav0"
+    if root.name == "mav0" or (root / "imu0").is_dir():
+        return root
+    raise DatasetError("not an ASL dataset: no mav0/ folder inside", root)
+
+
+def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSamples, list[str]]:
+    """IMU samples from imu0/data.csv and warnings about gaps (> 3 sample periods)."""
+    path = Path(path)
+    table = read_table(path, 7, what="IMU data file")
+    t = table.ints[:, 0]
+    gaps = []
+    if len(t) > 2:
+        dt = np.diff(t)
+        period = 1e9 / rate_hz if rate_hz else float(np.median(dt))
+        big = np.flatnonzero(dt > IMU_GAP_PERIODS * period)
+        if big.size:
+            listed = ", ".join(f"line {table.line_of(int(i) + 1)}: {dt[i] * 1e-6:.1f} ms"
+                               for i in big[:10])
+            more = f" and {big.size - 10} more" if big.size > 10 else ""
+            gaps.append(f"{path}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample "
+                        f"periods ({period * 1e-6:.2f} ms): {listed}{more}")
+    return ImuSamples(t, table.floats[:, :3], table.floats[:, 3:6]), gaps
+
+
+def read_frames_csv(path: str | Path) -> tuple[np.ndarray, list[str]]:
+    """(frame times (F,), file names) from cam0/data.csv (``timestamp,filename``)."""
+    path = Path(path)
+    text = read_text(path, "camera data file")
+    from .table import parse_ns
+    ts, names = [], []
+    for i, raw in enumerate(text.splitlines(), 1):
+        s = raw.strip()
+        if not s or s.startswith("#"):
+            continue
+        fields = [f.strip() for f in s.split(",")]
+        if len(fields) != 2:
+            raise DatasetError(f"expected 2 columns (timestamp, filename), got {len(fields)}", path, i)
+        t = parse_ns(fields[0], path, i)
+        name = fields[1]
+        if not name or "/" in name or "\\" in name or name in (".", ".."):
+            raise DatasetError(f"'{name}' is not a plain file name", path, i)
+        if ts and t <= ts[-1]:
+            what = "duplicate timestamp" if t == ts[-1] else f"timestamp {t} is earlier than {ts[-1]}"
+            raise DatasetError(f"{what} (timestamps must increase)", path, i)
+        ts.append(t)
+        names.append(name)
+    if not ts:
+        raise DatasetError("camera data file has no rows", path)
+    return np.array(ts, dtype=np.int64), names
+
+
+def _header_names(path: Path) -> list[str]:
+    for raw in read_text(path, "file").splitlines():
+        s = raw.strip()
+        if not s:
+            continue
+        if s.startswith("#") or s[0].isalpha():
+            return [c.strip().lower() for c in s.lstrip("#").split(",")]
+        return []
+    return []
+
+
+def _check_quats(table, q: np.ndarray) -> None:
+    norms = np.linalg.norm(q, axis=1)
+    bad = np.abs(norms - 1) > _QUAT_NORM_TOL
+    if np.any(bad):
+        row = int(np.argmax(bad))
+        raise table.error(row, f"quaternion has norm {norms[row]:.4f}, not 1")
+
+
+def _quat_order(path: Path, first_q_col: int) -> str:
+    """'wxyz' (EuRoC) unless the header names x first (Kimera csv writes qx qy qz qw)."""
+    names = _header_names(path)
+    if len(names) > first_q_col and names[first_q_col].startswith("qx"):
+        return "xyzw"
+    return "wxyz"
+
+
+def read_state_csv(path: str | Path) -> Trajectory:
+    """EuRoC state ground truth: t, p(3), q_wxyz(4), v(3), b_g(3), b_a(3) (17 columns)."""
+    path = Path(path)
+    table = read_table(path, 17, what="ground-truth file", allow_header=True)
+    f = table.floats
+    q = f[:, 3:7]
+    _check_quats(table, q)
+    R = quat_xyzw_to_rot(q) if _quat_order(path, 4) == "xyzw" else quat_wxyz_to_rot(q)
+    return Trajectory(table.ints[:, 0], f[:, :3], R, f[:, 7:10], f[:, 10:13], f[:, 13:16])
+
+
+def read_pose_csv(path: str | Path) -> Trajectory:
+    """Pose ground truth (vicon0 / mocap0): t, p(3), q_wxyz(4) (8 columns)."""
+    path = Path(path)
+    table = read_table(path, 8, what="ground-truth file", allow_header=True)
+    q = table.floats[:, 3:7]
+    _check_quats(table, q)
+    R = quat_xyzw_to_rot(q) if _quat_order(path, 4) == "xyzw" else quat_wxyz_to_rot(q)
+    return Trajectory(table.ints[:, 0], table.floats[:, :3], R)
+
+
+def read_position_csv(path: str | Path) -> Trajectory:
+    """Position-only ground truth (leica0): t, p(3) (4 columns)."""
+    path = Path(path)
+    table = read_table(path, 4, what="ground-truth file", allow_header=True)
+    return Trajectory(table.ints[:, 0], table.floats[:, :3])
+
+
+def _gt_to_imu(traj: Trajectory, T_body_sensor: np.ndarray, T_body_imu: np.ndarray) -> Trajectory:
+    """Move a marker trajectory T_W_S into the IMU frame: T_W_B = T_W_S inv(T_body_S) T_body_B."""
+    T_S_B = np.linalg.inv(T_body_sensor) @ T_body_imu
+    if np.allclose(T_S_B, np.eye(4)) or traj.R_W_B is None:
+        return traj
+    R = traj.R_W_B @ T_S_B[:3, :3]
+    p = traj.p_W + traj.R_W_B @ T_S_B[:3, 3]
+    return Trajectory(traj.t_ns, p, R, traj.v_W, traj.b_g, traj.b_a, traj.cov)
+
+
+def read_groundtruth_folder(mav0: Path, T_body_imu: np.ndarray) -> tuple[Optional[Trajectory], str]:
+    """The first ground truth found under mav0 (see GT_FOLDERS), in the IMU frame."""
+    for name in GT_FOLDERS:
+        csv = mav0 / name / "data.csv"
+        if not csv.exists():
+            continue
+        if name == "state_groundtruth_estimate0":
+            return read_state_csv(csv), name
+        traj = read_position_csv(csv) if name == "leica0" else read_pose_csv(csv)
+        yml = mav0 / name / "sensor.yaml"
+        if yml.exists():
+            traj = _gt_to_imu(traj, parse_transform(load_yaml(yml, "sensor.yaml"), "T_BS", yml),
+                              T_body_imu)
+        return traj, name
+    return None, ""
+
+
+def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True) -> Dataset:
+    """Load an ASL dataset folder (EuRoC or TUM-VI).
+
+    Raises DatasetError naming the file (and line) for anything missing or malformed; IMU
+    gaps are warned about (VigraphWarning) and recorded in ``Dataset.warnings``.
+    """
+    mav0 = _mav0(Path(root))
+    for sub in ("imu0", "cam0"):
+        if not (mav0 / sub).is_dir():
+            raise DatasetError(f"folder '{sub}' not found", mav0 / sub)
+    noise, T_body_imu = read_imu_yaml(mav0 / "imu0" / "sensor.yaml")
+    imu, notes = read_imu_csv(mav0 / "imu0" / "data.csv", noise.rate_hz)
+    camera = read_camera_yaml(mav0 / "cam0" / "sensor.yaml", T_body_imu)
+    frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
+    img_dir = mav0 / "cam0" / "data"
+    if img_dir.is_dir():
+        present = {p.name for p in img_dir.iterdir()}
+        paths = tuple(img_dir / n if n in present else None for n in names)
+        missing = sum(p is None for p in paths)
+        if missing:
+            notes.append(f"{img_dir}: {missing} of {len(paths)} images listed in cam0/data.csv "
+                         f"are missing; those frames are skipped by the image tracker")
+    else:
+        paths = tuple(None for _ in names)
+    tracks = None
+    tracks_csv = mav0 / "cam0" / "tracks.csv"
+    if load_tracks and tracks_csv.exists():
+        tracks = read_tracks(tracks_csv, frame_t)
+    if not img_dir.is_dir() and tracks is None:
+        notes.append(f"{mav0 / 'cam0'}: neither images (data/) nor tracks.csv")
+    gt, source = read_groundtruth_folder(mav0, T_body_imu)
+    if warn:
+        for n in notes:
+            warnings.warn(n, VigraphWarning, stacklevel=2)
+    return Dataset(mav0.parent, imu, noise, camera, frame_t, paths, tracks, gt, source, tuple(notes))
+
+
+def read_ground_truth(path: str | Path) -> Trajectory:
+    """Ground truth from any supported source: an ASL dataset folder, an EuRoC csv (17, 8 or 4
+    columns) or a TUM file (8 whitespace-separated columns, seconds)."""
+    path = Path(path)
+    if path.is_dir():
+        mav0 = _mav0(path)
+        T_body_imu = np.eye(4)
+        yml = mav0 / "imu0" / "sensor.yaml"
+        if yml.exists():
+            T_body_imu = read_imu_yaml(yml)[1]
+        traj, _ = read_groundtruth_folder(mav0, T_body_imu)
+        if traj is None:
+            raise DatasetError(f"no ground truth folder ({', '.join(GT_FOLDERS)})", mav0)
+        return traj
+    text = read_text(path, "ground-truth file")
+    first = next((ln.strip() for ln in text.splitlines()
+                  if ln.strip() and not ln.lstrip().startswith("#") and not ln.lstrip()[0].isalpha()), "")
+    if "," not in first:
+        from .tum import read_tum
+        return read_tum(path, what="ground-truth file")
+    n = len(first.split(","))
+    if n == 17:
+        return read_state_csv(path)
+    if n == 8:
+        return read_pose_csv(path)
+    if n == 4:
+        return read_position_csv(path)
+    raise DatasetError(f"unrecognised ground-truth csv: {n} columns (expected 17 state, 8 pose "
+                       f"or 4 position columns)", path)
