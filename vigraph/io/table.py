@@ -8,7 +8,9 @@ like ``1.40363657975856E+018`` (what Excel writes) has lost its last digits and 
 
 from __future__ import annotations
 
+import io
 import re
+import warnings
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
@@ -186,15 +188,16 @@ def _fast_parse(path, text, allowed, int_set, delimiter, header_line) -> Table |
     if len(allowed) != 1:
         return None
     n = allowed[0]
-    import io
     body = text
     if header_line is not None:
         lines = text.splitlines()
         body = "\n".join(lines[header_line:])
     dtype = np.dtype([(f"c{k}", np.int64 if k in int_set else np.float64) for k in range(n)])
     try:
-        arr = np.loadtxt(io.StringIO(body), delimiter=delimiter, comments=("#", "%"),
-                         dtype=dtype, ndmin=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": reported below
+            arr = np.loadtxt(io.StringIO(body), delimiter=delimiter, comments=("#", "%"),
+                             dtype=dtype, ndmin=1)
     except Exception:  # any refusal: the line-by-line pass names the line
         return None
     ints = np.column_stack([arr[f"c{k}"] for k in sorted(int_set)]).astype(np.int64) \

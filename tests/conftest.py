@@ -1,0 +1,41 @@
+"""Shared fixtures: a seeded rng, the shared real data folder, small simulated datasets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def shared_path(*parts: str) -> Path:
+    """A path under ../shared/data, or skip the test with a reason when it is absent."""
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"real data not available: {p} (../shared/data is absent on a user's clone)")
+    return p
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def circle_noise_free():
+    from vigraph.config import SimConfig
+    from vigraph.frontends.sim import simulate
+    return simulate("msckf-circle", SimConfig(duration=10.0, noise=False), seed=3)
+
+
+@pytest.fixture(scope="session")
+def circle_dataset_dir(tmp_path_factory):
+    """A small noisy msckf-circle dataset written to disk (ASL layout)."""
+    from vigraph.config import SimConfig
+    from vigraph.frontends.sim import simulate, write_dataset
+    out = tmp_path_factory.mktemp("sim") / "circle"
+    res = simulate("msckf-circle", SimConfig(duration=5.0), seed=7)
+    write_dataset(res, out)
+    return out, res

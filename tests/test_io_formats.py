@@ -1,0 +1,147 @@
+"""TUM and tracks.csv round trips, atomic writes, and property-based tests that throw random
+rows at every CSV reader: the only outcomes allowed are valid data or a DatasetError."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from vigraph.errors import DatasetError
+from vigraph.geometry import so3_exp
+from vigraph.io.atomic import atomic_directory, atomic_write
+from vigraph.io.euroc import (read_frames_csv, read_ground_truth, read_imu_csv, read_pose_csv,
+                              read_position_csv, read_state_csv)
+from vigraph.io.tracks import read_tracks, write_tracks
+from vigraph.io.tum import read_tum, write_tum
+from vigraph.types import FeatureTracks, Trajectory
+
+
+def test_tum_round_trip_keeps_nanoseconds(tmp_path, rng):
+    n = 50
+    t = 1_403_715_273_262_142_976 + np.cumsum(rng.integers(1, 10**8, n))
+    R = so3_exp(rng.normal(size=(n, 3)))
+    traj = Trajectory(t, rng.normal(size=(n, 3)), R)
+    path = tmp_path / "a.tum"
+    write_tum(path, traj)
+    back = read_tum(path)
+    np.testing.assert_array_equal(back.t_ns, t)
+    np.testing.assert_allclose(back.p_W, traj.p_W, atol=1e-9)
+    np.testing.assert_allclose(back.R_W_B, R, atol=1e-11)
+    assert not list(tmp_path.glob(".*tmp"))  # no temporary left behind
+
+
+def test_tum_errors(tmp_path):
+    p = tmp_path / "bad.tum"
+    p.write_text("# t x y z qx qy qz qw\n1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 2\n")
+    with pytest.raises(DatasetError, match="norm") as e:
+        read_tum(p)
+    assert e.value.line == 3
+    p.write_text("1.0 0 0 0 0 0 0 1\n1.0 0 0 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match="duplicate") as e:
+        read_tum(p)
+    assert e.value.line == 2
+
+
+def test_tracks_round_trip_and_errors(tmp_path):
+    frames = np.array([100, 200, 300], dtype=np.int64)
+    tr = FeatureTracks(frames, [0, 0, 1, 2], [3, 4, 3, 4], [[1.5, 2.5], [3, 4], [5, 6], [7, 8.125]])
+    path = tmp_path / "tracks.csv"
+    write_tracks(path, tr)
+    assert path.read_text().splitlines()[0] == "#timestamp [ns],track_id,u [px],v [px]"
+    back = read_tracks(path, frames)
+    np.testing.assert_array_equal(back.track_id, tr.track_id)
+    np.testing.assert_allclose(back.uv, tr.uv)
+    path.write_text("#h\n100,1,1,1\n150,1,1,1\n")
+    with pytest.raises(DatasetError, match="not a cam0 frame time") as e:
+        read_tracks(path, frames)
+    assert e.value.line == 3
+    path.write_text("#h\n100,1,1,1\n100,1,2,2\n")
+    with pytest.raises(DatasetError, match="twice") as e:
+        read_tracks(path, frames)
+    assert e.value.line == 3
+    path.write_text("#h\n200,1,1,1\n100,2,2,2\n")
+    with pytest.raises(DatasetError, match="earlier") as e:
+        read_tracks(path, frames)
+    assert e.value.line == 3
+
+
+def test_atomic_write_keeps_old_file_on_failure(tmp_path):
+    p = tmp_path / "out.txt"
+    p.write_text("precious")
+    with pytest.raises(RuntimeError):
+        with atomic_write(p) as fh:
+            fh.write("half")
+            raise RuntimeError("crash mid-write")
+    assert p.read_text() == "precious"
+    assert os.listdir(tmp_path) == ["out.txt"]
+    with atomic_write(p) as fh:
+        fh.write("new")
+    assert p.read_text() == "new"
+
+
+def test_atomic_directory_refuses_to_clobber(tmp_path):
+    target = tmp_path / "ds"
+    target.mkdir()
+    (target / "mine.txt").write_text("user data")
+    from vigraph.errors import VigraphError
+    with pytest.raises(VigraphError, match="already exists"):
+        with atomic_directory(target):
+            pass
+    with pytest.raises(RuntimeError):
+        with atomic_directory(target, overwrite=True) as tmp:
+            (tmp / "x").write_text("partial")
+            raise RuntimeError
+    assert (target / "mine.txt").read_text() == "user data"
+    with atomic_directory(target, overwrite=True) as tmp:
+        (tmp / "x").write_text("complete")
+    assert sorted(os.listdir(target)) == ["x"]
+    assert sorted(os.listdir(tmp_path)) == ["ds"]
+
+
+# --- property-based: random rows -------------------------------------------------------
+
+_token = st.one_of(
+    st.integers(min_value=-10**20, max_value=10**20).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.floats(min_value=1e17, max_value=2e18).map(lambda x: f"{x:.14E}"),
+    st.sampled_from(["", " ", "nan", "abc", "1e5", "0x1F", "1,5", "#", "-0", "+3", "1_000", "\t"]),
+    st.text(alphabet="0123456789.-eE+ ", max_size=12),
+)
+_row = st.lists(_token, min_size=0, max_size=18).map(lambda toks: ",".join(toks))
+_file = st.lists(st.one_of(_row, st.just("#comment"), st.just("")), min_size=0, max_size=8)
+
+READERS = {
+    "imu": lambda p: read_imu_csv(p, 200.0),
+    "frames": read_frames_csv,
+    "tracks": read_tracks,
+    "state": read_state_csv,
+    "pose": read_pose_csv,
+    "position": read_position_csv,
+    "tum": read_tum,
+    "ground_truth": read_ground_truth,
+}
+
+
+@pytest.mark.parametrize("reader", sorted(READERS))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=_file, valid_prefix=st.integers(0, 3))
+def test_random_rows_give_dataset_error_or_data(tmp_path, reader, lines, valid_prefix):
+    valid = {
+        "imu": "{t},0.1,0.2,0.3,0.4,0.5,9.8", "frames": "{t},{t}.png", "tracks": "{t},1,10.5,20.5",
+        "state": "{t},1,2,3,1,0,0,0,0,0,0,0,0,0,0,0,0", "pose": "{t},1,2,3,1,0,0,0",
+        "position": "{t},1,2,3", "tum": "{s} 1 2 3 0 0 0 1", "ground_truth": "{t},1,2,3,1,0,0,0",
+    }[reader]
+    rows = [valid.format(t=1000 + i, s=f"{1 + i}.5") for i in range(valid_prefix)]
+    if reader == "tum":
+        lines = [ln.replace(",", " ") for ln in lines]
+    path = Path(tmp_path) / f"{reader}.csv"
+    path.write_text("\n".join(rows + lines) + "\n")
+    try:
+        out = READERS[reader](path)
+    except DatasetError as e:
+        assert str(path) in str(e)
+        return
+    assert out is not None  # valid data: it parsed into a validated type
