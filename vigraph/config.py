@@ -85,7 +85,8 @@ class SeedRandomConfig:
 class CircleConfig:
     """The MSCKF paper's simulation (section 4.1): a circle of ``radius`` in a square room of
     ``room_size`` with ``n_landmarks`` features on the walls; speed [m/s]; the camera looks
-    outwards; a small vertical oscillation and attitude wobble keep the motion exciting."""
+    outwards; a small vertical oscillation and attitude wobble keep the motion exciting.
+    An optional square pillar (``pillar_size`` > 0, centred at pillar_x, pillar_y) occludes."""
 
     radius: float = 3.0
     room_size: float = 12.0
@@ -96,6 +97,8 @@ class CircleConfig:
     wobble_deg: float = 5.0
     n_landmarks: int = 1000
     pillar_size: float = 0.0
+    pillar_x: float = 4.5
+    pillar_y: float = 0.0
 
 
 @dataclass

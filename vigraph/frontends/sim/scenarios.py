@@ -80,9 +80,9 @@ def seed_random(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
             s = (j + 0.5) / sub
             Rk = Rk @ so3_exp(((1 - s) * w[k] + s * w[k + 1]) * h)
         R[k + 1] = Rk
-    # re-anchor so t = 0 is the start of the simulated interval
+    # re-anchor so that at t = 0 (the start of the simulated interval) p = 0 and v = v0
     i0 = int(round(MOTION_MARGIN_S / dt))
-    p = p - p[i0]
+    p = p - p[i0] + np.outer(t - t[i0], sc.v0 - v[i0])
     motion = _sampled_motion(SYNTHETIC_T0_NS, t, p, R)
     camera = _camera(cfg, "ideal", sc.camera_rate_hz)
     # features uniform in a box in front of the camera at t = 0
@@ -134,7 +134,9 @@ def msckf_circle(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
     pts = [sample_on_box(rng, cc.n_landmarks, lo, hi, floor=False, ceiling=False)]
     if cc.pillar_size > 0:
         a = cc.pillar_size / 2
-        plo, phi = np.array([-a, -a, 0.0]), np.array([a, a, cc.room_height])
+        cxy = np.array([cc.pillar_x, cc.pillar_y])
+        plo = np.r_[cxy - a, 0.0]
+        phi = np.r_[cxy + a, cc.room_height]
         boxes.append((plo, phi))
         n_p = max(1, int(cc.n_landmarks * (4 * cc.pillar_size) / (4 * cc.room_size)))
         pts.append(sample_on_box(rng, n_p, plo, phi, floor=False, ceiling=False))

@@ -1,0 +1,84 @@
+"""The console script: subcommands, one-line errors with exit code 2, atomic outputs."""
+
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import shared_path
+from vigraph import __version__
+from vigraph.cli import main
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "vigraph.cli", *args], capture_output=True, text=True)
+
+
+def test_version():
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"vigraph {__version__}"
+
+
+def test_simulate_writes_loadable_dataset(tmp_path):
+    out = tmp_path / "sim"
+    r = run("simulate", "--scenario", "msckf-circle", "--duration", "2", "--seed", "3",
+            "--out", str(out), "--set", "camera.pixel_noise=1.0")
+    assert r.returncode == 0, r.stderr
+    from vigraph.io.euroc import read_dataset
+    ds = read_dataset(out)
+    assert len(ds.imu) == 401 and ds.tracks is not None
+    assert "pixel_noise: 1.0" in (out / "mav0" / "sim.yaml").read_text()
+
+
+def test_simulate_refuses_to_overwrite(tmp_path):
+    out = tmp_path / "sim"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    r = run("simulate", "--scenario", "msckf-circle", "--duration", "1", "--out", str(out))
+    assert r.returncode == 2 and "already exists" in r.stderr
+    assert (out / "keep.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("args, message", [
+    (["simulate", "--scenario", "nope", "--out", "x"], "unknown scenario 'nope'"),
+    (["simulate", "--scenario", "msckf-circle", "--out", "x", "--set", "camera.fov=3"], "unknown key"),
+    (["simulate", "--scenario", "replay:/no/such/file.txt", "--out", "x"], "not found"),
+    (["simulate", "--scenario", "msckf-circle", "--out", "x", "--duration", "-1"], "duration"),
+    (["simulate", "--out", "x"], "required"),
+    (["frobnicate"], "invalid choice"),
+])
+def test_user_errors_are_one_line_exit_2(tmp_path, args, message):
+    r = subprocess.run([sys.executable, "-m", "vigraph.cli", *args], capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vigraph: error: ") and message in lines[0]
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_dataset_file_error_names_file_and_line(tmp_path, capsys):
+    gt = tmp_path / "gt.txt"
+    gt.write_text("1.0 0 0 0 0 0 0 1\n1.40363657975856E+018 0 0 0 0 0 0\n")
+    code = main(["simulate", "--scenario", f"replay:{gt}", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2 and f"{gt}:2:" in err and "expected 8 columns" in err
+
+
+def test_replay_v2_01_done_criterion(tmp_path):
+    """The issue's 'done when': a 30 s replay of V2_01 loads back with its true states."""
+    gt_file = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
+    out = tmp_path / "v201"
+    assert main(["simulate", "--scenario", f"replay:{gt_file}", "--duration", "30",
+                 "--out", str(out)]) == 0
+    from vigraph.io.euroc import read_dataset
+    ds = read_dataset(out)
+    gt = ds.ground_truth
+    assert (gt.t_ns[-1] - gt.t_ns[0]) == 30_000_000_000
+    assert gt.v_W is not None and gt.b_g is not None and gt.b_a is not None
+    assert len(ds.frame_t_ns) == 601 and ds.tracks.features_per_frame().mean() > 100
+
+
+def test_demo_runs(tmp_path):
+    r = run("demo", "--duration", "3", "--out", str(tmp_path / "demo"))
+    assert r.returncode == 0, r.stderr
+    assert "msckf-circle" in r.stdout and "features_per_frame_mean" in r.stdout
