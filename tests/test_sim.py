@@ -193,7 +193,10 @@ def test_seed_random_follows_martinelli_settings():
     np.testing.assert_allclose(gt.v_W[0], [0.3, 0.3, 0.3], atol=0.02)
     a = np.diff(gt.v_W, axis=0) / 0.005
     assert np.allclose(a.mean(0), 0.3, atol=0.15)
-    assert 0.7 < a.std(0).mean() < 1.1
+    # same spectral density as N(mu_a, 1) drawn at 100 Hz: 1 s velocity increments have
+    # std sigma_a sqrt(0.01 s * 1 s) = 0.1 m/s (90 samples x 3 axes: within ~25%)
+    dv = gt.v_W[200::200] - gt.v_W[:-200:200]
+    assert 0.075 < (dv - 0.3).std() < 0.125
     assert res.camera.rate_hz == pytest.approx(1 / 0.3)
     assert res.pixel_noise == pytest.approx(res.camera.fx * np.tan(np.deg2rad(1.0)))
     # every observed feature is within 5 m
@@ -220,3 +223,10 @@ def test_tumvi_camera_model_replay():
     res = simulate(f"replay:{path}", cfg, seed=0)
     assert res.camera.distortion == "equidistant"
     assert np.abs(reprojection_residuals(res)).max() < REPROJ_EXACT_PX
+
+
+def test_noise_free_imu_integrates_onto_trajectory_seed_random():
+    for seed in range(3):
+        res = simulate("seed-random", SimConfig(duration=10.0, noise=False), seed=seed)
+        pos, rot = integration_error(res)
+        assert pos < INTEGRATION_TOL_M and rot < 1e-6

@@ -62,17 +62,18 @@ class CameraSimConfig:
 
 @dataclass
 class SeedRandomConfig:
-    """Martinelli RR-7530 section 8.1: random acceleration (world frame, per axis
-    N(mu_a, sigma_a^2)) and angular speed (body, N(0, sigma_w^2)) drawn at ``motion_rate_hz``;
-    initial velocity ``v0`` per axis; features uniform in a ``box_size`` cube in front of the
-    camera, seen within ``range`` metres; a frame every 1/camera rate (default 0.3 s) with
+    """Martinelli RR-7530 section 8.1: random acceleration (world frame, mean mu_a per axis,
+    sigma_a) and angular speed (sigma_w) as drawn at 100 Hz, band-limited to knots at
+    ``motion_rate_hz`` with the same spectral density (see scenarios.seed_random); initial
+    velocity ``v0`` per axis; features uniform in a ``box_size`` cube in front of the camera,
+    seen within ``range`` metres; a frame every 1/camera_rate_hz (0.3 s) with
     ``bearing_noise_deg`` of bearing noise."""
 
     mu_a: float = 0.3
     sigma_a: float = 1.0
     sigma_w_deg: float = 1.0
     v0: float = 0.3
-    motion_rate_hz: float = 100.0
+    motion_rate_hz: float = 10.0
     box_size: float = 5.0
     range: float = 5.0
     n_landmarks: int = 200

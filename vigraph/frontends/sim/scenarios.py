@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.interpolate import BSpline, make_interp_spline
 
 from ...config import SimConfig
 from ...errors import ConfigError, DatasetError
@@ -25,6 +26,8 @@ from .world import World, sample_on_box
 SYNTHETIC_T0_NS = 1_600_000_000_000_000_000
 # Extra motion before/after the simulated interval so spline ends do not shape the data [s].
 MOTION_MARGIN_S = 1.0
+# Martinelli's draws are made at 100 Hz; the band-limited process keeps their spectral density.
+PAPER_DRAW_RATE_HZ = 100.0
 SCENARIOS = ("seed-random", "msckf-circle", "replay:<ground-truth file>")
 
 
@@ -49,41 +52,56 @@ def _sampled_motion(t0_ns: int, t: np.ndarray, p: np.ndarray, R: np.ndarray) -> 
     return SplineMotion.interpolate(t0_ns, t, p, rotations_to_quats(R), degree=5)
 
 
-def seed_random(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
-    """Random acceleration / angular speed drawn at 100 Hz (RR-7530 section 8.1).
+def _white_bspline(rng, t_lo: float, t_hi: float, rate_hz: float, mean: float,
+                   psd_sigma: float, psd_rate_hz: float, antiderivatives: int) -> BSpline:
+    """A smooth random vector process: a cubic B-spline with knots at ``rate_hz`` whose
+    control points are Gaussian, scaled so that its low-frequency power spectral density equals
+    that of N(mean, psd_sigma^2) drawn at ``psd_rate_hz`` (sigma_c = sigma sqrt(rate/psd_rate);
+    a B-spline of unit-sum basis functions has low-frequency PSD sigma_c^2 / rate); then
+    integrated ``antiderivatives`` times (each integral is 0 at the first knot)."""
+    dt = 1.0 / rate_hz
+    n_int = int(np.ceil((t_hi - t_lo) / dt))
+    knots = t_lo + dt * np.arange(-3, n_int + 4)
+    sigma_c = psd_sigma * np.sqrt(rate_hz / psd_rate_hz)
+    c = rng.normal(mean, sigma_c, (len(knots) - 4, 3))
+    spline = BSpline(knots, c, 3)
+    return spline.antiderivative(antiderivatives) if antiderivatives else spline
 
-    a_W(t) is piecewise linear through N(mu_a, sigma_a^2) draws per axis and integrated
-    exactly from v0 = (v0, v0, v0); omega_B(t) is piecewise linear through N(0, sigma_w^2)
-    draws, integrated with RK4; a quintic spline through the samples is the truth.
+
+def _add_linear(spline: BSpline, offset: np.ndarray, slope: np.ndarray, t_ref: float) -> BSpline:
+    """spline(t) + offset + slope (t - t_ref), exactly (a linear function's B-spline
+    coefficients are its values at the Greville abscissae)."""
+    k = spline.k
+    n = len(spline.t) - k - 1  # scipy may carry unused trailing coefficients
+    g = np.array([spline.t[i + 1:i + k + 1].mean() for i in range(n)])
+    c = spline.c[:n] + offset + np.outer(g - t_ref, slope)
+    return BSpline(spline.t, c, k)
+
+
+def seed_random(cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """Martinelli RR-7530 section 8.1: random linear acceleration (world frame, mean mu_a per
+    axis, sigma_a) and angular speed (body, sigma_w) "at 100 Hz", initial velocity v0 per axis.
+
+    White draws at 100 Hz cannot be sampled faithfully by a 200 Hz IMU (their power reaches the
+    IMU's Nyquist band), so the processes are band-limited: cubic B-splines with knots at
+    ``motion_rate_hz`` (10 Hz) with the SAME low-frequency power spectral density as the
+    paper's 100 Hz draws (which is what shapes the trajectory over a window of seconds).
+    Position is the exact double integral (a quintic B-spline) from p = 0, v = v0 at t = 0;
+    orientation is R0 Exp(phi(t)) with phi the integral of the angular-speed process.
     """
     sc = cfg.seed_random
-    dt = 1.0 / sc.motion_rate_hz
-    n = int(np.ceil((cfg.duration + 2 * MOTION_MARGIN_S) / dt)) + 1
-    t = np.arange(n) * dt - MOTION_MARGIN_S
-    a = rng.normal(sc.mu_a, sc.sigma_a, (n, 3))
-    w = rng.normal(0.0, np.deg2rad(sc.sigma_w_deg), (n, 3))
-    v = np.empty((n, 3))
-    p = np.empty((n, 3))
-    v[0] = sc.v0
-    p[0] = 0.0
-    for k in range(n - 1):  # exact for piecewise-linear acceleration
-        v[k + 1] = v[k] + dt * (a[k] + a[k + 1]) / 2
-        p[k + 1] = p[k] + v[k] * dt + dt * dt * (2 * a[k] + a[k + 1]) / 6
+    t_lo, t_hi = -MOTION_MARGIN_S, cfg.duration + MOTION_MARGIN_S
+    acc = _white_bspline(rng, t_lo, t_hi, sc.motion_rate_hz, sc.mu_a, sc.sigma_a,
+                         PAPER_DRAW_RATE_HZ, antiderivatives=2)
+    pos = _add_linear(acc, -acc(0.0), np.full(3, sc.v0) - acc(0.0, 1), 0.0)
+    phi = _white_bspline(rng, t_lo, t_hi, sc.motion_rate_hz, 0.0, np.deg2rad(sc.sigma_w_deg),
+                         PAPER_DRAW_RATE_HZ, antiderivatives=1)
     R0 = _random_rotation(rng) if sc.random_attitude else np.eye(3)
-    R = np.empty((n, 3, 3))
-    R[0] = R0
-    sub = 10
-    h = dt / sub
-    for k in range(n - 1):
-        Rk = R[k]
-        for j in range(sub):  # midpoint-exponential steps on the linear omega
-            s = (j + 0.5) / sub
-            Rk = Rk @ so3_exp(((1 - s) * w[k] + s * w[k + 1]) * h)
-        R[k + 1] = Rk
-    # re-anchor so that at t = 0 (the start of the simulated interval) p = 0 and v = v0
-    i0 = int(round(MOTION_MARGIN_S / dt))
-    p = p - p[i0] + np.outer(t - t[i0], sc.v0 - v[i0])
-    motion = _sampled_motion(SYNTHETIC_T0_NS, t, p, R)
+    dt = 0.005
+    t = np.arange(t_lo, t_hi + dt / 2, dt)
+    R = R0 @ so3_exp(phi(t) - phi(0.0))
+    quat = make_interp_spline(t, rotations_to_quats(R), k=5)
+    motion = SplineMotion(SYNTHETIC_T0_NS, float(t[-1]), pos, quat)
     camera = _camera(cfg, "ideal", sc.camera_rate_hz)
     # features uniform in a box in front of the camera at t = 0
     R_W_C0 = motion.rotation(0.0) @ camera.T_B_C[:3, :3]
