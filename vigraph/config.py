@@ -130,6 +130,52 @@ class SimConfig:
     replay: ReplayConfig = field(default_factory=ReplayConfig)
 
 
+# --- closed-form initialisation -------------------------------------------------------
+
+@dataclass
+class InitConfig:
+    """Closed-form initialisation (vigraph.init). Windows: ``frames`` camera frames taken every
+    ``frame_step``-th frame; the sliding driver starts a window every ``stride`` frames.
+
+    gravity [m/s^2] and ``gravity_known`` (true: |g_B0| = gravity is imposed, branches b/c;
+    false: g_B0 is a free 3-vector, branch a). ``pixel_noise`` [px] of the tracks sets the
+    weights (1 / (sigma_angle * distance) per equation) and the covariance. Guards:
+    ``min_accel_excitation`` [m/s^2] (RMS variation of the B0-frame specific force, 0.1 s
+    averages), ``min_rotation_deg`` (below it b_a is held at its prior), ``max_gravity_sigma_deg``
+    and ``max_depth_rel_sigma`` (weakly determined windows are refused), ``rank_tol``
+    (relative eigenvalue of the scaled reduced system counted as zero),
+    ``max_cheirality_violations`` (fraction of observations allowed behind the camera),
+    ``max_residual`` (weighted RMS residual; ~1 when the noise model holds). Bias priors
+    (mean, sigma) are the values (and uncertainty) of held biases and, with
+    ``use_bias_priors``, regularise the estimated ones (a MAP estimate; off = the pure closed
+    form, exact on noise-free data)."""
+
+    frames: int = 10
+    frame_step: int = 4
+    stride: int = 10
+    min_track_length: int = 3
+    max_features: int = 100
+    gravity: float = 9.81
+    gravity_known: bool = True
+    estimate_accel_bias: bool = True
+    estimate_gyro_bias: bool = True
+    accel_bias_prior: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    gyro_bias_prior: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_bias_prior_sigma: float = 0.2
+    gyro_bias_prior_sigma: float = 0.1
+    use_bias_priors: bool = True
+    pixel_noise: float = 1.0
+    min_accel_excitation: float = 0.1
+    min_rotation_deg: float = 5.0
+    max_gravity_sigma_deg: float = 3.0
+    max_depth_rel_sigma: float = 0.5
+    max_residual: float = 3.0
+    rank_tol: float = 1e-10
+    max_cheirality_violations: float = 0.02
+    max_iterations: int = 10
+    weight_by_distance: bool = True
+
+
 # --- generic dataclass <-> dict ---------------------------------------------------------
 
 def to_dict(cfg: Any) -> dict:

@@ -37,6 +37,21 @@ class ConfigError(VigraphError):
     """A configuration key or value is invalid."""
 
 
+# Why a window cannot determine the state (InitError.reason, InitResult.status).
+INIT_REASONS = {
+    "too_few_frames": "fewer frames than Theorem 1 of RR-7530 requires",
+    "too_few_features": "not enough features with two or more observations",
+    "no_imu": "the IMU data does not cover the window",
+    "no_excitation": "(nearly) constant acceleration: the scale is unobservable",
+    "rank_deficient": "the linear system does not determine the unknowns",
+    "degenerate_geometry": "features and camera poses are (nearly) coplanar",
+    "cheirality": "the solution puts features behind the camera",
+    "ill_conditioned": "the estimate is too uncertain to be used",
+    "no_fit": "the solution does not explain the measurements",
+    "ambiguous": "two solutions satisfy every constraint",
+}
+
+
 class InitError(VigraphError):
     """The initialiser cannot determine the state from a window.
 

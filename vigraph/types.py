@@ -347,3 +347,71 @@ class NavState:
         _set(self, "R_W_B", R)
         for name in ("p_W", "v_W", "b_g", "b_a"):
             _set(self, name, _frozen_array(getattr(self, name), f"NavState.{name}", shape=(3,)))
+
+
+# Order of InitResult.cov: velocity v_B0 (3), roll, pitch (2), accel bias (3), gyro bias (3).
+INIT_COV_LABELS = ("vx", "vy", "vz", "roll", "pitch", "bax", "bay", "baz", "bgx", "bgy", "bgz")
+
+
+@dataclass(frozen=True, eq=False)
+class InitResult:
+    """What the closed-form initialiser found over one window.
+
+    status : 'ok' or an InitError reason (see vigraph.errors.INIT_REASONS).
+    frame_t_ns : (n,) the window's frames; t0_ns = frame_t_ns[0] defines B0 (body at t0).
+    v_B0 [m/s], g_B0 [m/s^2] : velocity and gravity in B0; roll, pitch [rad] of B0 with
+    respect to gravity (ZYX convention: g_B0 = |g| [sin p, -sin r cos p, -cos r cos p]);
+    b_a [m/s^2], b_g [rad/s] : IMU biases; g_norm : |g_B0| (estimated in branch a).
+    feature_ids (N_f,), F0 (N_f, 3) feature positions in B0 [m], depth (N_f,) [m] along the
+    first camera's optical axis (NaN if not seen in the first frame), depth_sigma (N_f,).
+    cov (11, 11) over INIT_COV_LABELS (pixel and IMU noise; held parameters get their prior
+    sigma); cov_g (3, 3) of g_B0. branch : 'a' (g unknown), 'b' (rank deficient, null-space
+    quadratic), 'c' (|g| constrained least squares), with '+d' when refined on the gravity
+    manifold (and the gyro bias). residual : weighted RMS of the bearing equations (about 1
+    when the noise model holds); rank, condition : of the scaled reduced system.
+    notes : what was held or noticed; alternatives : other solutions (v_B0, g_B0) that also
+    satisfy all constraints; timings_ms : preintegration, solve, refine, covariance, total.
+    """
+
+    status: str
+    frame_t_ns: np.ndarray
+    v_B0: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    g_B0: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    roll: float = float("nan")
+    pitch: float = float("nan")
+    b_a: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    b_g: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    g_norm: float = float("nan")
+    feature_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    F0: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    depth: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    depth_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cov: np.ndarray = field(default_factory=lambda: np.full((11, 11), np.nan))
+    cov_g: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    branch: str = ""
+    residual: float = float("nan")
+    rank: int = 0
+    condition: float = float("nan")
+    message: str = ""
+    notes: tuple = ()
+    alternatives: tuple = ()
+    timings_ms: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        _set(self, "frame_t_ns", _time_array(self.frame_t_ns, "InitResult.frame_t_ns"))
+        for name in ("v_B0", "g_B0", "b_a", "b_g", "F0", "depth", "depth_sigma", "cov", "cov_g"):
+            _set(self, name, _frozen_array(getattr(self, name), f"InitResult.{name}", finite=False))
+        _set(self, "feature_ids", _frozen_array(self.feature_ids, "InitResult.feature_ids",
+                                                dtype=np.int64, finite=False))
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def t0_ns(self) -> int:
+        return int(self.frame_t_ns[0])
+
+    @property
+    def window_s(self) -> float:
+        return float(self.frame_t_ns[-1] - self.frame_t_ns[0]) * 1e-9

@@ -1,0 +1,457 @@
+"""The initialiser of one window: guards, the closed form, refinement, covariance.
+
+Order of work (each step can end the window with a typed InitError):
+
+1. Counting guards (Theorem 1 of RR-7530): with gravity known n_obs >= 3 (N_f >= 2) or 4
+   (N_f = 1), unknown n_obs >= 4 / 5; estimating b_A needs one frame more (else it is held).
+2. Excitation (Properties 7-9): the B0-frame specific force R(t) a_m(t), averaged over 0.1 s,
+   must vary by at least ``min_accel_excitation`` (constant velocity or constant acceleration:
+   the scale is unobservable). Rotation below ``min_rotation_deg``: b_A is unobservable and is
+   held at its prior (said in ``notes``).
+3. Geometry: all rays (in B0) in one plane = features and poses coplanar -> degenerate.
+4. The closed form (closed_form.py) with unit weights, then again with 1/(sigma |p_C|).
+5. The gyro bias by variable projection (refine.py), then the closed form at that bias.
+6. Cheirality picks among the candidates; two survivors of the refinement -> 'ambiguous'.
+7. Gauss-Newton refinement on the gravity sphere with both biases (refine.py).
+8. Covariance: the sandwich N^-1 + N^-1 G C G^T N^-1 of the weighted estimator, with the
+   pixel noise (and bias priors) in N, and in C the IMU white noise entering through the
+   preintegration errors nu (preintegration.error_covariance) and the prior uncertainty of
+   any held bias; G = sum_i H_i^T P_i B_i is the reduced sensitivity to them. Then guards on
+   the fit (weighted RMS residual) and on the gravity-direction and depth sigmas.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from ..config import InitConfig
+from ..errors import InitError
+from ..types import ImuNoise, ImuSamples, InitResult
+from . import closed_form as cf
+from .gyro_bias import gyro_bias_from_rotations
+from .linear_system import (build_rows, camera_points, degenerate_features, nuisance_rows,
+                            reduce, row_starts)
+from .preintegration import Preintegrated, error_covariance, preintegrate
+from .refine import (Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
+                     through_L)
+from .window import Window
+
+# Averaging interval for the excitation measure [s] (removes accelerometer white noise).
+EXCITATION_BIN_S = 0.1
+# Rays whose smallest/largest singular value is below this are coplanar.
+COPLANAR_TOL = 1e-3
+# Two refined solutions whose costs differ by less than this (the 95% chi-square of one
+# degree of freedom) fit equally well: the window is ambiguous.
+AMBIGUITY_CHI2 = 3.84
+
+
+def min_frames(n_features: int, gravity_known: bool, accel_bias: bool) -> int:
+    """Theorem 1 of RR-7530 (plus one frame for the three bias unknowns)."""
+    base = (3 if n_features >= 2 else 4) if gravity_known else (4 if n_features >= 2 else 5)
+    return base + (1 if accel_bias else 0)
+
+
+def roll_pitch(g: np.ndarray) -> tuple[float, float]:
+    """Roll and pitch of B0 from gravity in B0 (ZYX: g_B0 = |g| [sp, -sr cp, -cr cp])."""
+    return float(np.arctan2(-g[1], -g[2])), float(np.arctan2(g[0], np.hypot(g[1], g[2])))
+
+
+def _roll_pitch_jacobian(g: np.ndarray) -> np.ndarray:
+    J = np.zeros((2, 3))
+    h = 1e-7 * max(np.linalg.norm(g), 1.0)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        J[:, k] = (np.array(roll_pitch(g + d)) - np.array(roll_pitch(g - d))) / (2 * h)
+    return J
+
+
+def excitation(pre: Preintegrated) -> float:
+    """RMS variation [m/s^2] of the B0-frame specific force, averaged over 0.1 s bins."""
+    t = (pre.grid_t_ns - pre.grid_t_ns[0]).astype(float) * 1e-9
+    bins = np.floor(t / EXCITATION_BIN_S).astype(int)
+    nb = bins.max() + 1
+    if nb < 2:
+        return 0.0
+    counts = np.bincount(bins, minlength=nb)
+    means = np.stack([np.bincount(bins, pre.grid_f[:, k], minlength=nb) for k in range(3)], 1)
+    means = means[counts > 0] / counts[counts > 0, None]
+    return float(np.sqrt(np.mean(np.sum((means - means.mean(0)) ** 2, axis=1))))
+
+
+def rotation_span_deg(pre: Preintegrated) -> float:
+    """Largest rotation of any frame relative to B0 [deg]."""
+    tr = np.clip((np.trace(pre.R, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return float(np.degrees(np.arccos(tr).max()))
+
+
+def rays_coplanar(win: Window, pre: Preintegrated) -> bool:
+    d = np.einsum("mij,mj->mi", pre.R[win.obs_frame] @ win.T_B_C[:3, :3], win.bearing)
+    s = np.linalg.svd(d, compute_uv=False)
+    return len(s) < 3 or s[2] < COPLANAR_TOL * s[0]
+
+
+def cheirality_violations(win: Window, pre: Preintegrated, theta: np.ndarray, F0: np.ndarray) -> float:
+    """Fraction of observations whose point lies behind the camera along its ray."""
+    p_C = camera_points(win, pre, F0, theta)
+    return float(np.mean(np.sum(p_C * win.bearing, axis=1) <= 0))
+
+
+def _distance_weights(win: Window, pre: Preintegrated, cand) -> np.ndarray:
+    """1 / (sigma |p_C|) per row for a candidate (candidate, theta, F0)."""
+    d = np.linalg.norm(camera_points(win, pre, cand[2], cand[1]), axis=1)
+    return np.repeat(1.0 / (win.pixel_sigma_rad * np.maximum(d, 1e-3)), 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Model:
+    """What the linear solve treats as unknown: gravity known or not, b_A free (with prior)."""
+
+    gravity_known: bool
+    G: float
+    accel_bias: bool
+    b_a_prior: np.ndarray
+    b_a_sigma: float
+    rank_tol: float
+
+
+def _linear(win: Window, pre: Preintegrated, rows, w: np.ndarray, m: _Model):
+    """Closed-form candidates [(Candidate, theta (9,), F0)] and the spectrum."""
+    p = 9 if m.accel_bias else 6
+    rhs = rows.rhs if m.accel_bias else rows.rhs - rows.H[:, 6:9] @ m.b_a_prior
+    red = reduce(rows.J, rows.H[:, :p], rhs, w, row_starts(win))
+    N, n = red.N, red.n
+    if m.accel_bias and m.b_a_sigma > 0:
+        N = N.copy()
+        n = n.copy()
+        N[6:9, 6:9] += np.eye(3) / m.b_a_sigma ** 2
+        n[6:9] += m.b_a_prior / m.b_a_sigma ** 2
+    sp = cf.spectrum(N, m.rank_tol)
+    if not m.gravity_known:
+        if sp.rank < p:
+            raise InitError("rank_deficient", f"the system has rank {sp.rank} of {p} (condition "
+                            f"{sp.condition:.1e}); with unknown gravity more frames are needed")
+        cands = [cf.solve_unknown_gravity(N, n)]
+    elif sp.rank == p:
+        cands = cf.solve_constrained(N, n, m.G)
+    elif sp.rank == p - 1:
+        cands = cf.solve_null_space(N, n, sp, m.G)
+        if not cands:
+            raise InitError("rank_deficient", "the null space of the system does not involve "
+                            "gravity: |g| cannot resolve it")
+    else:
+        raise InitError("rank_deficient", f"the system has rank {sp.rank} of {p} "
+                        f"(condition {sp.condition:.1e})")
+    out = []
+    for c in cands:
+        theta = c.theta if p == 9 else np.concatenate([c.theta, m.b_a_prior])
+        out.append((c, theta, red.features(c.theta[:p])))
+    return out, sp
+
+
+def _rows_residual(rows, win: Window, theta: np.ndarray, F0: np.ndarray) -> np.ndarray:
+    J = rows.J.reshape(-1, 2, 3)
+    return (np.einsum("mci,mi->mc", J, F0[win.obs_feature]).reshape(-1) + rows.H @ theta
+            - rows.rhs)
+
+
+def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -> InitResult:
+    """Solve one window; raises InitError when the window cannot determine the state."""
+    t_start = time.perf_counter()
+    timings: dict = {}
+    notes: list[str] = []
+    n, nf = win.n_frames, win.n_features
+    b_a_prior = np.asarray(cfg.accel_bias_prior, float)
+    b_g_prior = np.asarray(cfg.gyro_bias_prior, float)
+    if nf == 0:
+        raise InitError("too_few_features", "no feature is observed in enough frames of the window")
+    need = min_frames(nf, cfg.gravity_known, False)
+    if n < need:
+        raise InitError("too_few_frames", f"{n} frames with {nf} feature(s): at least {need} needed "
+                        f"(gravity {'known' if cfg.gravity_known else 'unknown'}, Theorem 1)")
+    estimate_ba = cfg.estimate_accel_bias
+    if estimate_ba and n < min_frames(nf, cfg.gravity_known, True):
+        estimate_ba = False
+        notes.append(f"accel bias held at its prior: {n} frames are too few to estimate it")
+
+    t = time.perf_counter()
+    pre = preintegrate(imu, win.frame_t_ns, b_g_prior)
+    timings["preintegration"] = (time.perf_counter() - t) * 1e3
+    _check_excitation(pre, cfg, "")
+    rot = rotation_span_deg(pre)
+    if estimate_ba and rot < cfg.min_rotation_deg:
+        estimate_ba = False
+        notes.append(f"accel bias held at its prior: the window rotates only {rot:.1f} deg "
+                     f"(< {cfg.min_rotation_deg} deg), b_a is unobservable")
+    if rays_coplanar(win, pre):
+        raise InitError("degenerate_geometry", "all rays lie in one plane: features and camera "
+                        "poses are coplanar")
+
+    t = time.perf_counter()
+    rows = build_rows(win, pre)
+    w_unit = np.full(len(rows.rhs), 1.0 / win.pixel_sigma_rad)
+    bad = degenerate_features(rows.J, w_unit, row_starts(win))
+    if bad.any():
+        notes.append(f"{int(bad.sum())} feature(s) without parallax dropped")
+        win = win.subset(~bad)
+        nf = win.n_features
+        if nf == 0:
+            raise InitError("too_few_features", "no feature has parallax in the window")
+        rows = build_rows(win, pre)
+        w_unit = w_unit[: len(rows.rhs)]
+    n_unknowns = 3 * nf + 6 + 3 * estimate_ba - int(cfg.gravity_known)
+    if len(rows.rhs) < n_unknowns:
+        raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
+    model = _Model(cfg.gravity_known, cfg.gravity, estimate_ba, b_a_prior,
+                   cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol)
+    cands, sp = _linear(win, pre, rows, w_unit, model)
+    w = w_unit
+    if cfg.weight_by_distance:
+        w = _distance_weights(win, pre, _best(win, pre, cands))
+        cands, sp = _linear(win, pre, rows, w, model)
+    timings["solve"] = (time.perf_counter() - t) * 1e3
+
+    b_g = b_g_prior
+    if cfg.estimate_gyro_bias:
+        t = time.perf_counter()
+        b_g, iters = _gyro_bias(imu, win, w, model, n, nf, b_g_prior, cfg)
+        timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
+        timings["gyro_bias_iterations"] = iters
+        pre = preintegrate(imu, win.frame_t_ns, b_g)
+        _check_excitation(pre, cfg, " once the gyro bias is removed")
+        rows = build_rows(win, pre)
+        cands, sp = _linear(win, pre, rows, w, model)
+
+    if estimate_ba:
+        # the closed form with b_A free is ill-conditioned over a short window; the one with
+        # b_A at its prior is a second start for the refinement (the lower final cost wins)
+        try:
+            held, _ = _linear(win, pre, rows, w, dataclasses.replace(model, accel_bias=False))
+            cands = cands + held
+        except InitError:
+            pass
+    scored = sorted(((c, th, F0, cheirality_violations(win, pre, th, F0)) for c, th, F0 in cands),
+                    key=lambda s: s[3])
+    notes += [c.note for c, *_ in scored if c.note]
+    ok = [s for s in scored if s[3] <= cfg.max_cheirality_violations]
+    if not ok:
+        raise InitError("cheirality", f"every solution puts {100 * scored[0][3]:.0f}% of the "
+                        f"observations behind the camera")
+    branch = ok[0][0].branch
+
+    t = time.perf_counter()
+    use = cfg.use_bias_priors
+    lay = Layout("sphere" if cfg.gravity_known else "free", estimate_ba, cfg.estimate_gyro_bias,
+                 (b_a_prior, cfg.accel_bias_prior_sigma if use else 0.0),
+                 (b_g_prior, cfg.gyro_bias_prior_sigma if use else 0.0))
+    refined = []
+    for c, th, F0, _ in ok:
+        st = State(th[0:3].copy(), th[3:6].copy(), th[6:9].copy(), b_g.copy(), F0.copy())
+        if estimate_ba:
+            # b_A is weakly observable over a short window and the closed form's b_A carries
+            # its algebraic-error bias: start it at its prior
+            st.b_a = b_a_prior.copy()
+        st, lin, iters = _refine_progressively(win, imu, st, lay, cfg)
+        refined.append((st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0)))
+    timings["refine"] = (time.perf_counter() - t) * 1e3
+    refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
+    st, lin, iters, viol = refined[0]
+    if viol > cfg.max_cheirality_violations:
+        raise InitError("cheirality", f"the refined solution puts {100 * viol:.0f}% of the "
+                        f"observations behind the camera")
+    # another solution that fits as well (within the 95% chi-square of one degree of freedom)
+    # but differs makes the window ambiguous; worse local minima are discarded
+    alternatives = tuple(
+        (r[0].V0.copy(), r[0].g.copy()) for r in refined[1:]
+        if r[3] <= cfg.max_cheirality_violations and r[1].cost - lin.cost < AMBIGUITY_CHI2
+        and (np.linalg.norm(r[0].g - st.g) > 1e-3 * cfg.gravity
+             or np.linalg.norm(r[0].V0 - st.V0) > 1e-3 * (0.1 + np.linalg.norm(st.V0))))
+
+    t = time.perf_counter()
+    held = []
+    m = len(lin.L)
+    if not estimate_ba:
+        held.append((through_L(lin.L, lin.rows3.H.reshape(m, 3, 9)[:, :, 6:9]),
+                     cfg.accel_bias_prior_sigma))
+    if not cfg.estimate_gyro_bias:
+        held.append((gyro_columns(win, imu, st, lin.e), cfg.gyro_bias_prior_sigma))
+    cov_psi, cov_F0 = _covariance(win, lin, st, noise, held)
+    timings["covariance"] = (time.perf_counter() - t) * 1e3
+
+    result = _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch + "+d", sp, notes,
+                       alternatives, timings, t_start, iters)
+    _quality_guards(result, cfg)
+    return result
+
+
+def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig):
+    """Release the unknowns in stages: velocity, gravity and features with both biases at
+    their current values; then the gyro bias; then the accel bias. Each stage starts where the
+    last ended, so the weak, curved directions (gyro bias, b_A / tilt) are entered from a
+    consistent point instead of from the closed form's algebraic-error solution."""
+    stages = [dataclasses.replace(lay, accel_bias=False, gyro_bias=False)]
+    if lay.gyro_bias:
+        stages.append(dataclasses.replace(lay, accel_bias=False))
+    if lay.accel_bias:
+        stages.append(lay)
+    total = 0
+    for stage in stages:
+        st, lin, it = gauss_newton(win, imu, st, stage, cfg.gravity, cfg.max_iterations)
+        total += it
+    return st, lin, total
+
+
+def _best(win, pre, cands):
+    return min(cands, key=lambda c: cheirality_violations(win, pre, c[1], c[2]))
+
+
+def _check_excitation(pre: Preintegrated, cfg: InitConfig, when: str) -> None:
+    exc = excitation(pre)
+    if exc < cfg.min_accel_excitation:
+        raise InitError("no_excitation", f"acceleration varies by {exc:.3f} m/s^2 over the window"
+                        f"{when} (< {cfg.min_accel_excitation} m/s^2): (nearly) constant "
+                        f"velocity, the scale is unobservable")
+
+
+def _gyro_bias(imu, win, w, model: _Model, n, nf, b_g_prior, cfg: InitConfig):
+    """A first gyro bias for the refinement: from the camera rotations (gyro_bias.py) when
+    enough features are shared with the first frame; else by variable projection over b_g
+    (whose algebraic residual is biased under noise, hence only the fallback). Its inner model is the smoothest one the window supports:
+    gravity a free 3-vector (branch a: no |g| branch switching) and b_A held; with b_A free
+    the residual over b_g has spurious minima (b_A absorbs the tilt of a wrong rotation)."""
+    inner = dataclasses.replace(model, accel_bias=False,
+                                gravity_known=model.gravity_known and n < min_frames(nf, False, False))
+
+    def solve_at(bg):
+        pre_b = preintegrate(imu, win.frame_t_ns, bg)
+        rows_b = build_rows(win, pre_b)
+        try:
+            cands, _ = _linear(win, pre_b, rows_b, w, inner)
+        except (InitError, np.linalg.LinAlgError):
+            return np.full(len(rows_b.rhs), 1e6)
+        _, th, F0 = _best(win, pre_b, cands)
+        return _rows_residual(rows_b, win, th, F0) * w
+
+    start = gyro_bias_from_rotations(imu, win, b_g_prior)
+    if start is not None and np.all(np.isfinite(start)):
+        return start, 0
+    prior = (b_g_prior, cfg.gyro_bias_prior_sigma if cfg.use_bias_priors else 0.0)
+    return gyro_bias_variable_projection(b_g_prior, solve_at, prior)
+
+
+def _covariance(win: Window, lin, st: State, noise: ImuNoise, held):
+    """Cov(psi) and Cov(F0_i) (N_f, 3, 3) of the weighted estimator under pixel and IMU noise
+    and the prior uncertainty of held biases (``held``: [(d rows / d param (2m, 3), sigma)])."""
+    red = lin.red
+    Ninv = np.linalg.inv(red.N)
+    cols = [through_L(lin.L, nuisance_rows(win, lin.pre, lin.rows3, st.F0, st.theta()))]
+    C_blocks = [error_covariance(lin.pre, noise)]
+    for D, sigma in held:
+        cols.append(D)
+        C_blocks.append(np.eye(3) * sigma ** 2)
+    Bn = np.hstack(cols)
+    C = _block_diag(C_blocks)
+    E = np.add.reduceat(np.einsum("ri,rc->ric", red.Jw, Bn), row_starts(win), axis=0)
+    AinvB = red.Ainv @ red.B
+    G = red.Hw.T @ Bn - np.einsum("fip,fic->pc", AinvB, E)
+    NG = Ninv @ G
+    cov = Ninv + NG @ C @ NG.T
+    # features: Cov(F0_i) = Ainv + Ainv [B Ninv B^T + K C K^T] Ainv, K = E - B Ninv G
+    K = E - red.B @ NG
+    inner = np.einsum("fip,pq,fjq->fij", red.B, Ninv, red.B) + K @ C @ np.swapaxes(K, 1, 2)
+    cov_F0 = red.Ainv + red.Ainv @ inner @ red.Ainv
+    return 0.5 * (cov + cov.T), cov_F0
+
+
+def _block_diag(blocks) -> np.ndarray:
+    size = sum(b.shape[0] for b in blocks)
+    out = np.zeros((size, size))
+    i = 0
+    for b in blocks:
+        out[i:i + len(b), i:i + len(b)] = b
+        i += len(b)
+    return out
+
+
+def _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch, sp, notes, alternatives,
+              timings, t_start, iters) -> InitResult:
+    g = st.g
+    G = np.linalg.norm(g)
+    roll, pitch = roll_pitch(g)
+    # map Cov(psi) to [v (3), roll/pitch (2), b_a (3), b_g (3)] and to g_B0 (3)
+    p = lay.size
+    Kg = np.zeros((3, p))
+    K = np.zeros((11, p))
+    K[0:3, 0:3] = np.eye(3)
+    if lay.gravity == "sphere":
+        Kg[:, 3:5] = G * lin.T
+    else:
+        Kg[:, 3:6] = np.eye(3)
+    K[3:5] = _roll_pitch_jacobian(g) @ Kg
+    held = []
+    if lay.accel_bias:
+        K[5:8, lay.accel_index] = np.eye(3)
+    else:
+        held.append((slice(5, 8), cfg.accel_bias_prior_sigma))
+    if lay.gyro_bias:
+        K[8:11, lay.gyro_index] = np.eye(3)
+    else:
+        held.append((slice(8, 11), cfg.gyro_bias_prior_sigma))
+    cov = K @ cov_psi @ K.T
+    for sl, sig in held:
+        cov[sl, sl] = np.eye(3) * sig ** 2
+    cov_g = Kg @ cov_psi @ Kg.T
+    # depth along the first camera's optical axis, where the feature is seen in frame 0
+    R_CB = win.T_B_C[:3, :3].T
+    p_C0 = (st.F0 - win.T_B_C[:3, 3]) @ R_CB.T
+    seen0 = np.zeros(win.n_features, bool)
+    seen0[win.obs_feature[win.obs_frame == 0]] = True
+    depth = np.where(seen0, p_C0[:, 2], np.nan)
+    rz = R_CB[2]
+    depth_sigma = np.sqrt(np.einsum("i,fij,j->f", rz, cov_F0, rz))
+    res = lin.e
+    timings["total"] = (time.perf_counter() - t_start) * 1e3
+    timings["iterations"] = iters
+    return InitResult(
+        status="ambiguous" if alternatives else "ok", frame_t_ns=win.frame_t_ns,
+        v_B0=st.V0, g_B0=g, roll=roll, pitch=pitch, b_a=st.b_a, b_g=st.b_g, g_norm=float(G),
+        feature_ids=win.feature_ids, F0=st.F0, depth=depth, depth_sigma=depth_sigma, cov=cov,
+        cov_g=cov_g, branch=branch, residual=float(np.sqrt(np.mean(res ** 2))), rank=sp.rank,
+        condition=sp.condition,
+        message="two solutions satisfy every constraint" if alternatives else "",
+        notes=tuple(notes), alternatives=alternatives, timings_ms=timings)
+
+
+def _quality_guards(res: InitResult, cfg: InitConfig) -> None:
+    """Refuse estimates that do not fit or are too uncertain (never a silently wrong one)."""
+    if res.residual > cfg.max_residual:
+        raise InitError("no_fit", f"weighted RMS residual {res.residual:.2f} > {cfg.max_residual} "
+                        f"(pixel_noise {cfg.pixel_noise} px): the solution does not explain the "
+                        f"tracks (outliers, a wrong bias or a local minimum)")
+    G = np.linalg.norm(res.g_B0)
+    P = np.eye(3) - np.outer(res.g_B0, res.g_B0) / G ** 2
+    sig_dir = np.degrees(np.sqrt(max(np.trace(P @ res.cov_g @ P), 0.0) / 2) / G)
+    if sig_dir > cfg.max_gravity_sigma_deg:
+        raise InitError("ill_conditioned", f"gravity direction sigma {sig_dir:.2f} deg > "
+                        f"{cfg.max_gravity_sigma_deg} deg: too little excitation or parallax")
+    rel = res.depth_sigma / np.maximum(np.linalg.norm(res.F0, axis=1), 1e-9)
+    if np.median(rel) > cfg.max_depth_rel_sigma:
+        raise InitError("ill_conditioned", f"median relative depth sigma {np.median(rel):.2f} > "
+                        f"{cfg.max_depth_rel_sigma}: the scale is weakly determined")
+
+
+def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -> InitResult:
+    """Like :func:`initialize`, but a window that cannot determine the state comes back as an
+    InitResult whose ``status`` is the reason (and ``message`` says why) instead of raising."""
+    t0 = time.perf_counter()
+    try:
+        return initialize(imu, win, noise, cfg)
+    except InitError as e:
+        reason, message = e.reason, str(e)
+    except np.linalg.LinAlgError as e:  # a singular system the guards did not foresee
+        reason, message = "rank_deficient", f"rank_deficient: singular system ({e})"
+    return InitResult(status=reason, frame_t_ns=win.frame_t_ns, feature_ids=win.feature_ids,
+                      message=message, timings_ms={"total": (time.perf_counter() - t0) * 1e3})

@@ -1,0 +1,165 @@
+"""The linear system Gamma x = beta of Martinelli's closed form (RR-7530 section 7, IROS 2011
+eq. 12-17), extended to a camera offset from the IMU, and its per-feature elimination.
+
+Unknowns: the feature positions F0^i in B0 and theta = [V0, g_B0, b_A] (b_A optional). A
+feature seen from frame k at unit bearing b (camera frame) satisfies
+
+    p_C = R_C_B (R_k^T (F0 - P_k) - p_B_C),   P_k = dt_k V0 + dt_k^2/2 g + S_k - M_k b_A,
+
+and p_C parallel to b. With u1, u2 two unit vectors orthogonal to b, the two equations
+u^T p_C = 0 are LINEAR in the unknowns (the form F_x = y1 F_z, F_y = y2 F_z of the paper,
+written so that it also holds for fisheye rays beyond 90 degrees). With Q_k = R_C_B R_k^T and
+a = Q_k^T u:
+
+    a^T F0 - dt a^T V0 - dt^2/2 a^T g + (M_k^T a)^T b_A = a^T S_k + u^T R_C_B p_B_C.
+
+The raw residual u^T p_C is a distance (it grows with depth); each row is weighted by
+1 / (sigma_angle |p_C|), which makes it the angular error over its sigma, so near and far
+features count by their information.
+
+Elimination (the efficiency item): each feature's unknowns F0^i appear only in its own rows,
+J_i F0^i + H_i theta = r_i. With A_i = J_i^T W J_i, B_i = J_i^T W H_i, c_i = J_i^T W r_i the
+reduced normal equations are the Schur complement
+
+    (sum_rows H^T W H - sum_i B_i^T A_i^-1 B_i) theta = sum_rows H^T W r - sum_i B_i^T A_i^-1 c_i
+
+and F0^i = A_i^-1 (c_i - B_i theta). Everything is batched over features (3x3 blocks), so a
+solve costs O(N_f n_obs) and the dense Gamma is never formed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import skew
+from .preintegration import Preintegrated
+from .window import Window
+
+# A feature whose normal block has (min / max eigenvalue) below this has (nearly) parallel
+# rays: its depth is not determined, it is dropped.
+FEATURE_BLOCK_TOL = 1e-10
+
+
+@dataclass(frozen=True, eq=False)
+class Rows:
+    """Two equations per observation: J (2m, 3) on F0 of the row's feature, H (2m, 9) on
+    [V0, g, b_A], rhs (2m,); U (m, 2, 3) the tangent vectors; Q (n, 3, 3) = R_C_B R_k^T."""
+
+    J: np.ndarray
+    H: np.ndarray
+    rhs: np.ndarray
+    U: np.ndarray
+    Q: np.ndarray
+
+
+def tangent_basis(b: np.ndarray) -> np.ndarray:
+    """(m, 2, 3): two unit vectors orthogonal to each unit vector b (m, 3), and to each other."""
+    e = np.zeros_like(b)
+    e[np.arange(len(b)), np.argmin(np.abs(b), axis=1)] = 1.0
+    u1 = np.cross(b, e)
+    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+    u2 = np.cross(b, u1)
+    return np.stack([u1, u2], axis=1)
+
+
+def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> Rows:
+    """The bearing equations of the window for the preintegration ``pre``: u^T p_C = 0 for
+    each direction u in U (m, c, 3) (default: the two tangents of each bearing); row r of
+    observation i is row c * i + j."""
+    R_BC = win.T_B_C[:3, :3]
+    p_BC = win.T_B_C[:3, 3]
+    R_CB = R_BC.T
+    Q = R_CB @ np.swapaxes(pre.R, 1, 2)  # (n, 3, 3)
+    U = tangent_basis(win.bearing) if U is None else U  # (m, c, 3)
+    k = win.obs_frame
+    a = np.einsum("mji,mcj->mci", Q[k], U)  # a = Q_k^T u, (m, c, 3)
+    dt = pre.dt[k][:, None, None]
+    Ma = np.einsum("mji,mcj->mci", pre.M[k], a)  # M_k^T a
+    H = np.concatenate([-dt * a, -0.5 * dt * dt * a, Ma], axis=2)
+    rhs = np.einsum("mci,mi->mc", a, pre.S[k]) + U @ (R_CB @ p_BC)
+    return Rows(a.reshape(-1, 3), H.reshape(-1, 9), rhs.reshape(-1), U, Q)
+
+
+def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A])."""
+    k = win.obs_frame
+    P = (pre.dt[:, None] * theta[0:3] + 0.5 * pre.dt[:, None] ** 2 * theta[3:6] + pre.S
+         - pre.M @ theta[6:9])
+    R_CB = win.T_B_C[:3, :3].T
+    d = F0[win.obs_feature] - P[k]
+    return np.einsum("mji,mj->mi", pre.R[k], d) @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
+
+
+@dataclass(frozen=True, eq=False)
+class Reduced:
+    """Reduced normal equations N theta = n (over the chosen columns) and what back-substitution
+    needs: Ainv (N_f, 3, 3), B (N_f, 3, p), c (N_f, 3); Jw, Hw, rw the weighted rows."""
+
+    N: np.ndarray
+    n: np.ndarray
+    Ainv: np.ndarray
+    B: np.ndarray
+    c: np.ndarray
+    Jw: np.ndarray
+    Hw: np.ndarray
+    rw: np.ndarray
+
+    def features(self, theta: np.ndarray) -> np.ndarray:
+        """F0 (N_f, 3) = A^-1 (c - B theta)."""
+        return np.einsum("fij,fj->fi", self.Ainv, self.c - self.B @ theta)
+
+
+def row_starts(win: Window) -> np.ndarray:
+    return 2 * win.feature_starts
+
+
+def feature_blocks(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    Jw = J * w[:, None]
+    return np.add.reduceat(np.einsum("ri,rj->rij", Jw, Jw), starts, axis=0)
+
+
+def degenerate_features(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Boolean (N_f,): features whose depth is not determined (parallel rays)."""
+    ev = np.linalg.eigvalsh(feature_blocks(J, w, starts))
+    return ev[:, 0] <= FEATURE_BLOCK_TOL * np.maximum(ev[:, -1], 1e-300)
+
+
+def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: np.ndarray) -> Reduced:
+    """Eliminate the per-feature unknowns from the weighted rows (see module docstring)."""
+    Jw = J * w[:, None]
+    Hw = H * w[:, None]
+    rw = r * w
+    A = np.add.reduceat(np.einsum("ri,rj->rij", Jw, Jw), starts, axis=0)
+    B = np.add.reduceat(np.einsum("ri,rp->rip", Jw, Hw), starts, axis=0)
+    c = np.add.reduceat(Jw * rw[:, None], starts, axis=0)
+    # a tiny relative ridge keeps a feature that lost its parallax mid-iteration invertible
+    A = A + (FEATURE_BLOCK_TOL * np.trace(A, axis1=1, axis2=2) / 3 + 1e-300)[:, None, None] * np.eye(3)
+    Ainv = np.linalg.inv(A)
+    AinvB = Ainv @ B
+    N = Hw.T @ Hw - np.einsum("fip,fiq->pq", B, AinvB)
+    n = Hw.T @ rw - np.einsum("fip,fi->p", AinvB, c)
+    return Reduced(0.5 * (N + N.T), n, Ainv, B, c, Jw, Hw, rw)
+
+
+def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,
+                  theta: np.ndarray) -> np.ndarray:
+    """d(row)/d(nu) (m, c, 6 (n-1)): the rows' sensitivity to preintegration errors
+    nu_k = [dtheta_k, dp_k] (left perturbation in B0) of frame k >= 1.
+
+    p_C = Q_k ([F0 - P_k]x dtheta - dp) to first order, so the row u^T p_C gets
+    [u^T Q_k [F0 - P_k]x, -u^T Q_k]."""
+    k = win.obs_frame
+    n = win.n_frames
+    P = (pre.dt[:, None] * theta[0:3] + 0.5 * pre.dt[:, None] ** 2 * theta[3:6] + pre.S
+         - pre.M @ theta[6:9])
+    X = skew(F0[win.obs_feature] - P[k])  # (m, 3, 3)
+    a = rows.J.reshape(len(k), -1, 3)  # u^T Q_k, (m, c, 3)
+    c = a.shape[1]
+    d_theta = np.einsum("mci,mij->mcj", a, X)
+    Bn = np.zeros((len(k), c, max(n - 1, 0), 6))
+    m_idx = np.flatnonzero(k > 0)
+    Bn[m_idx, :, k[m_idx] - 1, 0:3] = d_theta[m_idx]
+    Bn[m_idx, :, k[m_idx] - 1, 3:6] = -a[m_idx]
+    return Bn.reshape(len(k), c, -1)

@@ -1,0 +1,177 @@
+"""IMU preintegration over an initialisation window (Martinelli RR-7530 eq. 18, 42-43).
+
+With B0 the body frame at the window's first frame (a fixed frame in which gravity is the
+unknown chi_g = g_B0) and R(t) = R_B0_B(t) the gyro-integrated rotation (Martinelli's
+Xi(t) = R(t)^T), the body position in B0 is
+
+    P(t) = V0 dt + 1/2 g_B0 dt^2 + S(t) - M(t) b_A                              (eq. 42-43)
+    S(t) = int_0^t int_0^tau R(s) a_m(s) ds dtau = int_0^t (t - s) R(s) a_m(s) ds
+    M(t) = int_0^t int_0^tau R(s) ds dtau                                        (3x3)
+
+R is integrated exactly on SO(3) (eq. 18; not I + [omega]x dt): per sample interval of length
+h, the 4th-order Magnus step
+
+    R_(k+1) = R_k Exp(h/6 (w_0 + 4 w_m + w_1) + h^2/12 w_0 x w_1),
+
+and the integrals by Simpson's rule on each interval, v_(k+1) = v_k + h/6 (f_0 + 4 f_m + f_1),
+p_(k+1) = p_k + h v_k + h^2/6 (f_0 + 2 f_m), with f = R a_m (or R for M). Readings between
+samples (midpoints, frame times off the IMU grid) come from the cubic through the four nearest
+samples; errors are O(h^4).
+
+The same module propagates the covariance of the preintegration errors (rotation delta-theta
+in B0, left perturbation R = Exp(dtheta) R_hat, and position) caused by the IMU white noise,
+jointly over the frames: needed for an honest covariance of the closed-form estimate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InitError
+from ..geometry import skew, so3_exp
+from ..types import ImuNoise, ImuSamples
+
+
+def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.ndarray:
+    """Cubic Lagrange interpolation of samples y (N, d) at times tq_ns, from the 4 nearest
+    samples (2 each side where possible). Exact at sample times."""
+    t_ns = np.asarray(t_ns, np.int64)
+    tq_ns = np.asarray(tq_ns, np.int64)
+    n = len(t_ns)
+    if n < 4:
+        raise InitError("no_imu", f"need at least 4 IMU samples in the window, got {n}")
+    j = np.searchsorted(t_ns, tq_ns, side="right") - 1  # t[j] <= tq < t[j+1]
+    start = np.clip(j - 1, 0, n - 4)
+    idx = start[:, None] + np.arange(4)
+    # times relative to the query, in seconds (exact int64 differences first)
+    x = (t_ns[idx] - tq_ns[:, None]).astype(float) * 1e-9
+    L = np.ones((len(tq_ns), 4))
+    for a in range(4):
+        for b in range(4):
+            if a != b:
+                L[:, a] *= (0.0 - x[:, b]) / (x[:, a] - x[:, b])
+    return np.einsum("qa,qad->qd", L, y[idx])
+
+
+def _magnus(w0, wm, w1, h):
+    """4th-order Magnus rotation vector over an interval (body rates, R' = R [w]x)."""
+    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * np.cross(w0, w1)
+
+
+@dataclass(frozen=True, eq=False)
+class Preintegrated:
+    """Preintegrated quantities at the window's frames (index 0 = B0).
+
+    dt : (n,) seconds since the first frame; R : (n, 3, 3) R_B0_Bk; S : (n, 3); M : (n, 3, 3);
+    grid_t_ns / grid_R / grid_f : the integration grid with rotations and B0-frame specific
+    force R a_m (for excitation checks); b_g : the gyro bias removed [rad/s].
+    """
+
+    dt: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
+    M: np.ndarray
+    grid_t_ns: np.ndarray
+    grid_R: np.ndarray
+    grid_f: np.ndarray
+    b_g: np.ndarray
+    frame_grid_index: np.ndarray
+
+
+def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegrated:
+    """Integrate R, S, M from the first to the last frame time (gyro bias b_g removed)."""
+    frame_t_ns = np.asarray(frame_t_ns, np.int64)
+    t0, t1 = int(frame_t_ns[0]), int(frame_t_ns[-1])
+    if imu.t_ns[0] > t0 or imu.t_ns[-1] < t1:
+        raise InitError("no_imu", "the IMU data does not cover the window "
+                        f"({t0} to {t1} ns; IMU {imu.t_ns[0]} to {imu.t_ns[-1]} ns)")
+    b_g = np.zeros(3) if b_g is None else np.asarray(b_g, float)
+    inside = (imu.t_ns > t0) & (imu.t_ns < t1)
+    grid = np.union1d(imu.t_ns[inside], frame_t_ns)
+    # readings on the grid and at the interval midpoints (cubic through nearby samples)
+    lo = max(0, int(np.searchsorted(imu.t_ns, t0)) - 3)
+    hi = min(len(imu), int(np.searchsorted(imu.t_ns, t1, side="right")) + 3)
+    ts, ys = imu.t_ns[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]])
+    mid_ns = grid[:-1] + (np.diff(grid) // 2)
+    # the exact midpoint in seconds (an odd ns interval's half-ns is kept in h below)
+    y_grid = interp_readings(ts, ys, grid)
+    y_mid = interp_readings(ts, ys, mid_ns)
+    h = np.diff(grid).astype(float) * 1e-9
+    w_g, a_g = y_grid[:, :3] - b_g, y_grid[:, 3:]
+    w_m, a_m = y_mid[:, :3] - b_g, y_mid[:, 3:]
+    # rotations at grid points and midpoints
+    steps = so3_exp(_magnus(w_g[:-1], w_m, w_g[1:], h))
+    w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
+    half = so3_exp(_magnus(w_g[:-1], w_q, w_m, h / 2))
+    n = len(grid)
+    R = np.empty((n, 3, 3))
+    R[0] = np.eye(3)
+    for k in range(n - 1):
+        R[k + 1] = R[k] @ steps[k]
+    Rm = R[:-1] @ half
+    # Simpson integration of f = R a (S) and f = R (M) together: 4 right-hand sides
+    def integrate_force(f0, fm, f1):
+        dv = (h / 6.0).reshape((-1,) + (1,) * (f0.ndim - 1)) * (f0 + 4 * fm + f1)
+        v = np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dv, axis=0)])
+        hh = h.reshape((-1,) + (1,) * (f0.ndim - 1))
+        dp = hh * v[:-1] + hh * hh / 6.0 * (f0 + 2 * fm)
+        return np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dp, axis=0)])
+    f_grid = np.einsum("nij,nj->ni", R, a_g)
+    f_mid = np.einsum("nij,nj->ni", Rm, a_m)
+    S_all = integrate_force(f_grid[:-1], f_mid, f_grid[1:])
+    M_all = integrate_force(R[:-1], Rm, R[1:])
+    fi = np.searchsorted(grid, frame_t_ns)
+    dt = (frame_t_ns - t0).astype(float) * 1e-9
+    return Preintegrated(dt, R[fi], S_all[fi], M_all[fi], grid, R, f_grid, b_g, fi)
+
+
+def error_covariance(pre: Preintegrated, noise: ImuNoise) -> np.ndarray:
+    """Joint covariance of the preintegration errors nu_k = [dtheta_k, dp_k] (B0 frame) at
+    frames k = 1..n-1 caused by IMU white noise: (6 (n-1), 6 (n-1)).
+
+    Error dynamics (left perturbation R = Exp(dtheta) R_hat, f = R_hat a_m):
+        dtheta' = -R_hat n_g,   dv' = -[f]x dtheta - R_hat n_a,   dp' = dv,
+    discretised per grid interval; cross-covariances via Cov(e_k, e_j) = Phi(k<-j) P_j.
+    """
+    grid_t = pre.grid_t_ns
+    h = np.diff(grid_t).astype(float) * 1e-9
+    qg = noise.gyro_noise_density ** 2
+    qa = noise.accel_noise_density ** 2
+    n = len(pre.dt)
+    P = np.zeros((9, 9))
+    Phi_acc = np.eye(9)  # transition from the start
+    frames = {int(i): k for k, i in enumerate(pre.frame_grid_index)}
+    P_f = [np.zeros((9, 9))] * n
+    Phi_f = [np.eye(9)] * n
+    I3 = np.eye(3)
+    F = np.eye(9)
+    Q = np.zeros((9, 9))
+    for k in range(len(h)):
+        dt = h[k]
+        fx = skew(pre.grid_f[k])
+        F[3:6, 0:3] = -fx * dt
+        F[6:9, 0:3] = -0.5 * fx * dt * dt
+        F[6:9, 3:6] = I3 * dt
+        # continuous white noise integrated over dt (first-order in dt for each block)
+        Q[0:3, 0:3] = qg * dt * I3
+        Q[3:6, 3:6] = qa * dt * I3
+        Q[6:9, 6:9] = qa * dt ** 3 / 3.0 * I3
+        Q[3:6, 6:9] = Q[6:9, 3:6] = qa * dt ** 2 / 2.0 * I3
+        P = F @ P @ F.T + Q
+        Phi_acc = F @ Phi_acc
+        if k + 1 in frames:
+            P_f[frames[k + 1]] = P.copy()
+            Phi_f[frames[k + 1]] = Phi_acc.copy()
+    sel = np.r_[0:3, 6:9]  # dtheta and dp
+    m = n - 1
+    C = np.zeros((6 * m, 6 * m))
+    for a in range(1, n):
+        for b in range(a, n):
+            # Cov(e_b, e_a) = Phi(b <- a) P_a, Phi(b <- a) = Phi_b Phi_a^-1
+            Phi_ba = Phi_f[b] @ np.linalg.inv(Phi_f[a])
+            block = (Phi_ba @ P_f[a])[np.ix_(sel, sel)]
+            C[6 * (b - 1):6 * b, 6 * (a - 1):6 * a] = block
+            C[6 * (a - 1):6 * a, 6 * (b - 1):6 * b] = block.T
+    return C

@@ -1,0 +1,313 @@
+"""Refinement of the closed-form solution: Gauss-Newton on the gravity manifold, with the gyro
+bias (item (d) and the gyro-bias item of the closed-form issue).
+
+The closed form is exact for a known gyro bias, but a real gyro's bias (EuRoC: 0.02-0.08
+rad/s) rotates the integrated Xi(t) and breaks it (Kaiser, Martinelli, Fontana, Scaramuzza,
+RA-L 2017). Here the closed-form residual is minimised over
+
+    psi = [V0, delta (2: tangent of the gravity sphere), b_A (if estimated), b_g (if estimated)]
+
+with the feature positions eliminated at every step exactly as in the linear solve. Gravity
+stays on the sphere |g| = G: g = G (cos|d| g_hat + sin|d| T d / |d|), T an orthonormal
+basis of the tangent plane at g_hat (this is the roll/pitch refinement of RR-7530 eq. 33,
+parameterised without the gimbal lock of roll/pitch at pitch = +-90 deg, which EuRoC's IMU,
+x axis up, sits at). The b_g columns are the derivative of the rows w.r.t. the bias, by
+re-integrating the gyro (first-order bias correction of the preintegrated rotations) at
+b_g + eps e_j; every iteration re-integrates at the new b_g, so the fixed point is exact.
+The residual is the geometric one (the angle between the predicted and the measured ray, in
+units of its sigma, see angular_residuals), not the algebraic u^T p_C of the linear system:
+with fixed weights the algebraic residual shrinks with the scene, which biases the scale
+under noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..types import ImuSamples
+from .linear_system import Reduced, build_rows, reduce, row_starts, tangent_basis
+from .preintegration import Preintegrated, preintegrate
+from .window import Window
+
+# Finite-difference step of the gyro bias [rad/s]: rotation error eps * window ~ 1e-6 rad.
+EPS_BG = 1e-6
+# A relative cost decrease below this ends the iteration.
+COST_TOL = 1e-8
+
+
+def sphere_tangent(g_hat: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal basis of the plane orthogonal to the unit vector g_hat."""
+    e = np.zeros(3)
+    e[np.argmin(np.abs(g_hat))] = 1.0
+    t1 = np.cross(g_hat, e)
+    t1 /= np.linalg.norm(t1)
+    return np.column_stack([t1, np.cross(g_hat, t1)])
+
+
+def sphere_exp(g_hat: np.ndarray, T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    v = T @ d
+    a = np.linalg.norm(v)
+    if a < 1e-15:
+        return g_hat
+    out = np.cos(a) * g_hat + np.sin(a) * v / a
+    return out / np.linalg.norm(out)
+
+
+@dataclass
+class State:
+    """The unknowns during refinement (mutable working copy)."""
+
+    V0: np.ndarray
+    g: np.ndarray
+    b_a: np.ndarray
+    b_g: np.ndarray
+    F0: np.ndarray
+
+    def theta(self) -> np.ndarray:
+        return np.concatenate([self.V0, self.g, self.b_a])
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which unknowns are free: gravity 'sphere' (2) or 'free' (3); biases estimated or held.
+    Estimated biases may carry a Gaussian prior (mean, sigma; sigma 0 = none), added to the
+    normal equations as a pseudo-measurement."""
+
+    gravity: str
+    accel_bias: bool
+    gyro_bias: bool
+    accel_prior: tuple = (np.zeros(3), 0.0)
+    gyro_prior: tuple = (np.zeros(3), 0.0)
+
+    @property
+    def size(self) -> int:
+        return 3 + (2 if self.gravity == "sphere" else 3) + 3 * self.accel_bias + 3 * self.gyro_bias
+
+    @property
+    def accel_index(self) -> slice:
+        j = 5 if self.gravity == "sphere" else 6
+        return slice(j, j + 3)
+
+    @property
+    def gyro_index(self) -> slice:
+        j = self.accel_index.start + 3 * self.accel_bias
+        return slice(j, j + 3)
+
+    def prior_terms(self, st: "State") -> list[tuple[slice, np.ndarray, float]]:
+        """(psi slice, prior residual (current - mean) / sigma, sigma) of the active priors."""
+        out = []
+        if self.accel_bias and self.accel_prior[1] > 0:
+            out.append((self.accel_index, (st.b_a - self.accel_prior[0]) / self.accel_prior[1],
+                        self.accel_prior[1]))
+        if self.gyro_bias and self.gyro_prior[1] > 0:
+            out.append((self.gyro_index, (st.b_g - self.gyro_prior[0]) / self.gyro_prior[1],
+                        self.gyro_prior[1]))
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class Linearization:
+    """The Gauss-Newton linearisation at a state: reduced system over psi (with priors),
+    the angular residuals e (2m,) in units of sigma, the map L (m, 2, 3) from derivatives of
+    [u1^T p_C, u2^T p_C, b^T p_C] to derivatives of e, and the three-direction rows."""
+
+    red: Reduced
+    pre: Preintegrated
+    rows3: object
+    e: np.ndarray
+    L: np.ndarray
+    Hpsi: np.ndarray
+    T: np.ndarray
+    cost: float
+
+
+def angular_residuals(win: Window, pre: Preintegrated, st: State):
+    """The geometric residual of every observation: with s = [u1^T p_C, u2^T p_C] (u the
+    tangents of the measured bearing b), s_b = b^T p_C, d = |p_C| and D = d + s_b,
+
+        e = 2 s / (sigma D),
+
+    i.e. 2 tan(angle / 2) between the predicted ray and the measured one, split along u1, u2,
+    in units of sigma: = the angle for small errors, and growing without bound as the point
+    moves behind the camera (the algebraic u^T p_C = 0 also holds on the antipodal ray, which
+    would give the iteration a mirrored minimum).
+
+    Returns (rows3, e (m, 2), L (m, 2, 3)) where rows3 hold [u1, u2, b]^T p_C (linear in the
+    unknowns) and L maps their derivatives to those of e:
+    de_c = 2 / (sigma D) (ds_c - (s_c / D) ((s / d) . ds + (1 + s_b / d) ds_b))."""
+    U3 = np.concatenate([tangent_basis(win.bearing), win.bearing[:, None, :]], axis=1)
+    rows3 = build_rows(win, pre, U3)
+    m = len(win.obs_frame)
+    J3 = rows3.J.reshape(m, 3, 3)
+    s3 = (np.einsum("mci,mi->mc", J3, st.F0[win.obs_feature])
+          + rows3.H.reshape(m, 3, 9) @ st.theta() - rows3.rhs.reshape(m, 3))
+    d = np.maximum(np.linalg.norm(s3, axis=1), 1e-12)
+    D = np.maximum(d + s3[:, 2], 1e-12 * d)
+    k = 2.0 / (win.pixel_sigma_rad * D)
+    s = s3[:, :2]
+    gamma = s / D[:, None]
+    L = np.zeros((m, 2, 3))
+    L[:, :, :2] = np.eye(2) - gamma[:, :, None] * (s / d[:, None])[:, None, :]
+    L[:, :, 2] = -gamma * (1 + s3[:, 2] / d)[:, None]
+    L *= k[:, None, None]
+    return rows3, s * k[:, None], L
+
+
+def gyro_columns(win: Window, imu: ImuSamples, st: State, e: np.ndarray) -> np.ndarray:
+    """d e / d b_g (2m, 3) by re-integrating the gyro at b_g + eps e_j."""
+    cols = []
+    for k in range(3):
+        bg = st.b_g.copy()
+        bg[k] += EPS_BG
+        _, e_k, _ = angular_residuals(win, preintegrate(imu, win.frame_t_ns, bg), st)
+        cols.append((e_k.reshape(-1) - e) / EPS_BG)
+    return np.column_stack(cols)
+
+
+def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
+    """Map derivatives of s (m, 3, q) to derivatives of e (2m, q)."""
+    return np.einsum("mck,mkq->mcq", L, X3).reshape(2 * len(L), -1)
+
+
+def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) -> Linearization:
+    """Residuals and the reduced normal equations over psi at the state."""
+    pre = preintegrate(imu, win.frame_t_ns, st.b_g)
+    rows3, e2, L = angular_residuals(win, pre, st)
+    m = len(L)
+    e = e2.reshape(-1)
+    Je = through_L(L, rows3.J.reshape(m, 3, 3))
+    He = through_L(L, rows3.H.reshape(m, 3, 9))
+    cols = [He[:, 0:3]]
+    T = None
+    if lay.gravity == "sphere":
+        T = sphere_tangent(st.g / np.linalg.norm(st.g))
+        cols.append(He[:, 3:6] @ (G * T))
+    else:
+        cols.append(He[:, 3:6])
+    if lay.accel_bias:
+        cols.append(He[:, 6:9])
+    if lay.gyro_bias:
+        cols.append(gyro_columns(win, imu, st, e))
+    Hpsi = np.column_stack(cols)
+    red = reduce(Je, Hpsi, -e, np.ones(len(e)), row_starts(win))
+    cost = float(e @ e)
+    N, n = red.N.copy(), red.n.copy()
+    for sl, r_prior, sigma in lay.prior_terms(st):
+        N[sl, sl] += np.eye(3) / sigma ** 2
+        n[sl] -= r_prior / sigma
+        cost += float(r_prior @ r_prior)
+    red = Reduced(N, n, red.Ainv, red.B, red.c, red.Jw, red.Hw, red.rw)
+    return Linearization(red, pre, rows3, e, L, Hpsi, T, cost)
+
+
+def apply_step(st: State, lay: Layout, step: np.ndarray, dF0: np.ndarray, T, G: float) -> State:
+    j = 3
+    V0 = st.V0 + step[0:3]
+    if lay.gravity == "sphere":
+        g = G * sphere_exp(st.g / np.linalg.norm(st.g), T, step[j:j + 2])
+        j += 2
+    else:
+        g = st.g + step[j:j + 3]
+        j += 3
+    b_a = st.b_a.copy()
+    if lay.accel_bias:
+        b_a = b_a + step[j:j + 3]
+        j += 3
+    b_g = st.b_g.copy()
+    if lay.gyro_bias:
+        b_g = b_g + step[j:j + 3]
+    return State(V0, g, b_a, b_g, st.F0 + dF0)
+
+
+def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
+                 max_iterations: int) -> tuple[State, Linearization, int]:
+    """Levenberg-Marquardt (Gauss-Newton with Marquardt damping) on the angular residuals.
+    The weak direction b_A / gravity tilt / velocity is curved (the gravity sphere, the gyro
+    bias), where plain Gauss-Newton steps overshoot; damping keeps the iteration count low.
+    Returns the state, its linearisation and the number of iterations."""
+    lin = linearize(win, imu, st, lay, G)
+    cost = lin.cost
+    lam = 1e-6
+    it = 0
+    for it in range(1, max_iterations + 1):
+        red = lin.red
+        D = np.diag(np.diag(red.N))
+        accepted = False
+        for _ in range(12):
+            try:
+                step = np.linalg.solve(red.N + lam * D, red.n)
+            except np.linalg.LinAlgError:
+                step = np.linalg.lstsq(red.N + lam * D, red.n, rcond=None)[0]
+            new = apply_step(st, lay, step, red.features(step), lin.T, G)
+            try:
+                new_lin = linearize(win, imu, new, lay, G)
+            except (np.linalg.LinAlgError, ValueError):
+                lam *= 8
+                continue
+            if np.isfinite(new_lin.cost) and new_lin.cost <= cost * (1 + 1e-12) + 1e-30:
+                accepted = True
+                break
+            lam *= 8
+        if not accepted:
+            break  # no step decreases the cost: at the minimum to working precision
+        st, lin = new, new_lin
+        done = cost - new_lin.cost <= COST_TOL * cost + 1e-30
+        cost = new_lin.cost
+        lam = max(lam / 8, 1e-12)
+        if done:
+            break
+    return st, lin, it
+
+
+def gyro_bias_variable_projection(b_g0: np.ndarray, solve_at, prior=(np.zeros(3), 0.0),
+                                  max_iterations: int = 12, eps: float = 1e-5,
+                                  radius: float = 0.02) -> tuple[np.ndarray, int]:
+    """Minimise the closed-form residual over the gyro bias alone, the linear unknowns solved
+    in closed form at every b_g (variable projection, Golub-Pereyra; as Kaiser et al. 2017).
+
+    ``solve_at(b_g) -> weighted residual vector`` runs the closed form at b_g. A trust-region
+    Gauss-Newton (Levenberg-Marquardt) on the 3 parameters with a forward-difference Jacobian;
+    the radius starts at ``radius`` rad/s so the first steps follow the descent from the prior
+    instead of jumping into a far, spurious basin. ``prior`` (mean, sigma > 0) appends
+    (b_g - mean) / sigma to the residual. Returns (b_g, iterations)."""
+    mean, sigma = np.asarray(prior[0], float), float(prior[1])
+    inner = solve_at
+
+    def solve_at(b):  # noqa: F811 - the residual with the prior appended
+        r = inner(b)
+        return np.concatenate([r, (b - mean) / sigma]) if sigma > 0 else r
+
+    b = np.asarray(b_g0, float).copy()
+    r = solve_at(b)
+    cost = r @ r
+    delta = radius
+    it = 0
+    for it in range(1, max_iterations + 1):
+        J = np.column_stack([(solve_at(b + eps * e) - r) / eps for e in np.eye(3)])
+        JtJ = J.T @ J
+        g = J.T @ r
+        D = np.diag(np.diag(JtJ)) + 1e-30 * np.eye(3)
+        lam = 0.0
+        for _ in range(60):  # smallest damping whose step fits the trust region
+            step = -np.linalg.solve(JtJ + lam * D, g)
+            if np.linalg.norm(step) <= delta:
+                break
+            lam = 1e-6 if lam == 0 else lam * 4
+        r_new = solve_at(b + step)
+        c_new = r_new @ r_new
+        predicted = -(2 * g @ step + step @ JtJ @ step)
+        rho = (cost - c_new) / predicted if predicted > 0 else -1.0
+        if rho > 0.75 and np.linalg.norm(step) > 0.9 * delta:
+            delta *= 2
+        elif rho < 0.25:
+            delta /= 4
+        if c_new < cost:
+            done = cost - c_new <= 1e-8 * cost or np.linalg.norm(step) < 1e-9
+            b, r, cost = b + step, r_new, c_new
+            if done:
+                break
+        elif delta < 1e-9:
+            break
+    return b, it

@@ -1,0 +1,80 @@
+"""The observations of one initialisation window: bearings of the features seen in it.
+
+A window is a list of camera frames (indices into FeatureTracks.frame_t_ns). A feature takes
+part when it is observed in at least ``min_track_length`` of them (two views give its depth;
+more make it useful); the ``max_features`` longest such tracks are kept. Pixels are
+un-projected to unit bearings in the camera frame, so every camera model enters the same way.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera import unproject
+from ..types import CameraModel, FeatureTracks
+
+
+@dataclass(frozen=True, eq=False)
+class Window:
+    """frame_t_ns (n,); feature_ids (N_f,); per observation (sorted by feature, then frame):
+    obs_feature (m,) index into feature_ids, obs_frame (m,) index into frame_t_ns,
+    bearing (m, 3) unit vectors in the camera frame; T_B_C (4, 4); pixel_sigma_rad: the
+    angular sigma of one observation."""
+
+    frame_t_ns: np.ndarray
+    feature_ids: np.ndarray
+    obs_feature: np.ndarray
+    obs_frame: np.ndarray
+    bearing: np.ndarray
+    T_B_C: np.ndarray
+    pixel_sigma_rad: float
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_t_ns)
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_ids)
+
+    @property
+    def feature_starts(self) -> np.ndarray:
+        """Start index of each feature's observations (for np.add.reduceat)."""
+        return np.searchsorted(self.obs_feature, np.arange(self.n_features))
+
+    def subset(self, keep: np.ndarray) -> "Window":
+        """The window restricted to the features where ``keep`` (N_f,) is true."""
+        new_index = np.cumsum(keep) - 1
+        m = keep[self.obs_feature]
+        return Window(self.frame_t_ns, self.feature_ids[keep], new_index[self.obs_feature[m]],
+                      self.obs_frame[m], self.bearing[m], self.T_B_C, self.pixel_sigma_rad)
+
+
+def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
+                pixel_noise_px: float, min_track_length: int = 3,
+                max_features: int | None = None) -> Window:
+    """Collect the observations of ``frames`` (indices into tracks.frame_t_ns)."""
+    frames = np.asarray(frames, dtype=np.int64)
+    pos = np.full(tracks.n_frames, -1, np.int64)
+    pos[frames] = np.arange(len(frames))
+    sel = pos[tracks.frame_idx] >= 0
+    tid = tracks.track_id[sel]
+    fr = pos[tracks.frame_idx[sel]]
+    uv = tracks.uv[sel]
+    ids, counts = np.unique(tid, return_counts=True)
+    good = counts >= max(2, min_track_length)
+    ids, counts = ids[good], counts[good]
+    if max_features is not None and len(ids) > max_features:
+        order = np.lexsort((ids, -counts))[:max_features]
+        ids = np.sort(ids[order])
+    keep = np.isin(tid, ids)
+    tid, fr, uv = tid[keep], fr[keep], uv[keep]
+    order = np.lexsort((fr, tid))
+    tid, fr, uv = tid[order], fr[order], uv[order]
+    feat = np.searchsorted(ids, tid)
+    bearing = unproject(camera, uv) if len(uv) else np.zeros((0, 3))
+    f = 0.5 * (camera.fx + camera.fy)
+    return Window(tracks.frame_t_ns[frames], ids, feat, fr, bearing, camera.T_B_C,
+                  float(pixel_noise_px) / f)
