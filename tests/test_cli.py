@@ -82,3 +82,35 @@ def test_demo_runs(tmp_path):
     r = run("demo", "--duration", "3", "--out", str(tmp_path / "demo"))
     assert r.returncode == 0, r.stderr
     assert "msckf-circle" in r.stdout and "features_per_frame_mean" in r.stdout
+
+
+def test_init_writes_csv_and_plots(circle_dataset_dir, tmp_path):
+    root, _ = circle_dataset_dir
+    out = tmp_path / "init.csv"
+    code = main(["init", str(root), "--out", str(out), "--frames", "6", "--frame-step", "3",
+                 "--stride", "20", "--plot", str(tmp_path / "plots"), "--set", "pixel_noise=0.5"])
+    assert code == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == ("t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,bgy,bgz,"
+                        "g_norm,n_frames,n_features,window_s,solve_ms")
+    rows = [ln.split(",") for ln in lines[1:]]
+    assert len(rows) >= 3 and all(len(r) == 21 for r in rows)
+    from vigraph.errors import INIT_REASONS
+    assert all(r[1] == "ok" or r[1] in INIT_REASONS for r in rows)
+    assert all(r[17] == "6" for r in rows)
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["pitch.png", "roll.png", "speed.png"]
+
+
+def test_init_without_tracks_is_a_clear_error(tmp_path, capsys):
+    src = shared_path("euroc", "V1_01_easy")
+    code = main(["init", str(src), "--out", str(tmp_path / "i.csv")])
+    err = capsys.readouterr().err
+    assert code == 2 and "tracks.csv" in err and not (tmp_path / "i.csv").exists()
+
+
+def test_init_bad_option_values(circle_dataset_dir, tmp_path):
+    root, _ = circle_dataset_dir
+    r = run("init", str(root), "--out", str(tmp_path / "i.csv"), "--frames", "1")
+    assert r.returncode == 2 and "frames >= 2" in r.stderr
+    r = run("init", str(root), "--out", str(tmp_path / "i.csv"), "--set", "pixel_nosie=1")
+    assert r.returncode == 2 and "unknown key" in r.stderr

@@ -66,6 +66,44 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _init_config(args):
+    from .config import InitConfig, apply_overrides, load_yaml_config
+    cfg = load_yaml_config(InitConfig, args.config) if args.config else InitConfig()
+    for name in ("frames", "frame_step", "stride"):
+        if getattr(args, name) is not None:
+            setattr(cfg, name, getattr(args, name))
+    return apply_overrides(cfg, args.set or [])
+
+
+def cmd_init(args) -> int:
+    from .errors import DatasetError
+    from .init import run_windows, write_init_csv
+    from .io.euroc import read_dataset
+    cfg = _init_config(args)
+    ds = read_dataset(args.dataset)
+    if ds.tracks is None:
+        raise DatasetError("no cam0/tracks.csv: vigraph init needs feature tracks "
+                           "(run `vigraph track` first)", ds.root)
+    results = list(run_windows(ds.imu, ds.tracks, ds.camera, ds.imu_noise, cfg, progress=True))
+    if not results:
+        raise DatasetError(f"the sequence has {ds.tracks.n_frames} frames: too few for one "
+                           f"window of {cfg.frames} frames every {cfg.frame_step}", ds.root)
+    write_init_csv(args.out, results)
+    n_ok = sum(r.ok for r in results)
+    print(f"wrote {args.out}: {len(results)} windows, {n_ok} ok")
+    counts = {}
+    for r in results:
+        if not r.ok:
+            counts[r.status] = counts.get(r.status, 0) + 1
+    for k, v in sorted(counts.items()):
+        print(f"  {k}: {v}")
+    if args.plot:
+        from .init.plots import plot_windows
+        for p in plot_windows(results, ds.ground_truth, args.plot, cfg.gravity):
+            print(f"  plot {p}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
@@ -82,6 +120,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config key, e.g. camera.pixel_noise=1.0 (repeatable)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     s.set_defaults(func=cmd_simulate)
+
+    i = sub.add_parser("init", help="closed-form initialisation on successive windows")
+    i.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")
+    i.add_argument("--out", required=True, help="init.csv to write")
+    i.add_argument("--frames", type=int, help="frames per window (default 10)")
+    i.add_argument("--frame-step", dest="frame_step", type=int,
+                   help="use every K-th camera frame (default 4)")
+    i.add_argument("--stride", type=int, help="frames between window starts (default 10)")
+    i.add_argument("--plot", metavar="DIR", help="write speed/roll/pitch plots against ground truth")
+    i.add_argument("--config", help="YAML file with InitConfig keys")
+    i.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
+    i.set_defaults(func=cmd_init)
 
     d = sub.add_parser("demo", help="run the built-in simulated scenario end to end")
     d.add_argument("--duration", type=float, default=30.0)

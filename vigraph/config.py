@@ -143,7 +143,8 @@ class InitConfig:
     ``min_accel_excitation`` [m/s^2] (RMS variation of the B0-frame specific force, 0.1 s
     averages), ``min_rotation_deg`` (below it b_a is held at its prior), ``max_gravity_sigma_deg``
     and ``max_depth_rel_sigma`` (weakly determined windows are refused), ``rank_tol``
-    (relative eigenvalue of the scaled reduced system counted as zero),
+    (relative eigenvalue of the scaled reduced system counted as zero: the structural zero
+    of branch b sits at ~1e-8 from integration round-off, a weak real one at >= 1e-4),
     ``max_cheirality_violations`` (fraction of observations allowed behind the camera),
     ``max_residual`` (weighted RMS residual; ~1 when the noise model holds). Bias priors
     (mean, sigma) are the values (and uncertainty) of held biases and, with
@@ -170,7 +171,7 @@ class InitConfig:
     max_gravity_sigma_deg: float = 3.0
     max_depth_rel_sigma: float = 0.5
     max_residual: float = 3.0
-    rank_tol: float = 1e-10
+    rank_tol: float = 1e-6
     max_cheirality_violations: float = 0.02
     max_iterations: int = 10
     weight_by_distance: bool = True

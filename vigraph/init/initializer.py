@@ -152,6 +152,20 @@ def _linear(win: Window, pre: Preintegrated, rows, w: np.ndarray, m: _Model):
     return out, sp
 
 
+def _linear_with_fallback(win, pre, rows, w, m: _Model, notes: list):
+    """The closed form; when b_A free makes it rank deficient (b_A weakly observable), the
+    closed form with b_A at its prior instead (the refinement still estimates b_A)."""
+    try:
+        return _linear(win, pre, rows, w, m)
+    except InitError as e:
+        if not m.accel_bias or e.reason != "rank_deficient":
+            raise
+        note = "closed form with b_a free is rank deficient: started from b_a at its prior"
+        if note not in notes:
+            notes.append(note)
+        return _linear(win, pre, rows, w, dataclasses.replace(m, accel_bias=False))
+
+
 def _rows_residual(rows, win: Window, theta: np.ndarray, F0: np.ndarray) -> np.ndarray:
     J = rows.J.reshape(-1, 2, 3)
     return (np.einsum("mci,mi->mc", J, F0[win.obs_feature]).reshape(-1) + rows.H @ theta
@@ -207,11 +221,11 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
         raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
     model = _Model(cfg.gravity_known, cfg.gravity, estimate_ba, b_a_prior,
                    cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol)
-    cands, sp = _linear(win, pre, rows, w_unit, model)
+    cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
     w = w_unit
     if cfg.weight_by_distance:
         w = _distance_weights(win, pre, _best(win, pre, cands))
-        cands, sp = _linear(win, pre, rows, w, model)
+        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
     timings["solve"] = (time.perf_counter() - t) * 1e3
 
     b_g = b_g_prior
@@ -223,7 +237,7 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
         pre = preintegrate(imu, win.frame_t_ns, b_g)
         _check_excitation(pre, cfg, " once the gyro bias is removed")
         rows = build_rows(win, pre)
-        cands, sp = _linear(win, pre, rows, w, model)
+        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
 
     if estimate_ba:
         # the closed form with b_A free is ill-conditioned over a short window; the one with

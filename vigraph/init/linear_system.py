@@ -40,6 +40,8 @@ from .window import Window
 # A feature whose normal block has (min / max eigenvalue) below this has (nearly) parallel
 # rays: its depth is not determined, it is dropped.
 FEATURE_BLOCK_TOL = 1e-10
+# Relative ridge on the 3x3 feature blocks: only keeps an exactly singular block invertible.
+RIDGE = 1e-15
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +137,7 @@ def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: n
     B = np.add.reduceat(np.einsum("ri,rp->rip", Jw, Hw), starts, axis=0)
     c = np.add.reduceat(Jw * rw[:, None], starts, axis=0)
     # a tiny relative ridge keeps a feature that lost its parallax mid-iteration invertible
-    A = A + (FEATURE_BLOCK_TOL * np.trace(A, axis1=1, axis2=2) / 3 + 1e-300)[:, None, None] * np.eye(3)
+    A = A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
     Ainv = np.linalg.inv(A)
     AinvB = Ainv @ B
     N = Hw.T @ Hw - np.einsum("fip,fiq->pq", B, AinvB)
