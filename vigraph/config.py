@@ -149,7 +149,8 @@ class InitConfig:
     ``max_residual`` (weighted RMS residual; ~1 when the noise model holds). Bias priors
     (mean, sigma) are the values (and uncertainty) of held biases and, with
     ``use_bias_priors``, regularise the estimated ones (a MAP estimate; off = the pure closed
-    form, exact on noise-free data)."""
+    form, exact on noise-free data). ``refine: false`` returns the closed form itself (no
+    Gauss-Newton on the gravity sphere, no gyro bias), as evaluated in RR-7530 section 8."""
 
     frames: int = 10
     frame_step: int = 4
@@ -175,6 +176,8 @@ class InitConfig:
     max_cheirality_violations: float = 0.02
     max_iterations: int = 10
     weight_by_distance: bool = True
+    reweight_passes: int = 3
+    refine: bool = True
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

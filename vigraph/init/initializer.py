@@ -36,7 +36,7 @@ from .linear_system import (build_rows, camera_points, degenerate_features, nuis
                             reduce, row_starts)
 from .preintegration import Preintegrated, error_covariance, preintegrate
 from .refine import (Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
-                     through_L)
+                     linearize, through_L)
 from .window import Window
 
 # Averaging interval for the excitation measure [s] (removes accelerometer white noise).
@@ -46,6 +46,8 @@ COPLANAR_TOL = 1e-3
 # Two refined solutions whose costs differ by less than this (the 95% chi-square of one
 # degree of freedom) fit equally well: the window is ambiguous.
 AMBIGUITY_CHI2 = 3.84
+# ... and differ by more than this many sigmas (else they are one solution).
+AMBIGUITY_SIGMA = 3.0
 
 
 def min_frames(n_features: int, gravity_known: bool, accel_bias: bool) -> int:
@@ -223,13 +225,15 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
                    cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol)
     cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
     w = w_unit
-    if cfg.weight_by_distance:
+    for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):
+        # iteratively re-weighted: 1 / (sigma |p_C|) from the last solution makes each row an
+        # angle, removing the pull of the algebraic residual towards a smaller scene
         w = _distance_weights(win, pre, _best(win, pre, cands))
         cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
     timings["solve"] = (time.perf_counter() - t) * 1e3
 
     b_g = b_g_prior
-    if cfg.estimate_gyro_bias:
+    if cfg.estimate_gyro_bias and cfg.refine:
         t = time.perf_counter()
         b_g, iters = _gyro_bias(imu, win, w, model, n, nf, b_g_prior, cfg)
         timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
@@ -258,7 +262,8 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
 
     t = time.perf_counter()
     use = cfg.use_bias_priors
-    lay = Layout("sphere" if cfg.gravity_known else "free", estimate_ba, cfg.estimate_gyro_bias,
+    lay = Layout("sphere" if cfg.gravity_known else "free", estimate_ba,
+                 cfg.estimate_gyro_bias and cfg.refine,
                  (b_a_prior, cfg.accel_bias_prior_sigma if use else 0.0),
                  (b_g_prior, cfg.gyro_bias_prior_sigma if use else 0.0))
     refined = []
@@ -268,7 +273,11 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
             # b_A is weakly observable over a short window and the closed form's b_A carries
             # its algebraic-error bias: start it at its prior
             st.b_a = b_a_prior.copy()
-        st, lin, iters = _refine_progressively(win, imu, st, lay, cfg)
+        if cfg.refine:
+            st, lin, iters = _refine_progressively(win, imu, st, lay, cfg)
+        else:  # the closed form as it is: only linearised, for its covariance
+            st.b_a = th[6:9].copy()
+            lin, iters = linearize(win, imu, st, lay, cfg.gravity), 0
         refined.append((st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0)))
     timings["refine"] = (time.perf_counter() - t) * 1e3
     refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
@@ -277,12 +286,9 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
         raise InitError("cheirality", f"the refined solution puts {100 * viol:.0f}% of the "
                         f"observations behind the camera")
     # another solution that fits as well (within the 95% chi-square of one degree of freedom)
-    # but differs makes the window ambiguous; worse local minima are discarded
-    alternatives = tuple(
-        (r[0].V0.copy(), r[0].g.copy()) for r in refined[1:]
-        if r[3] <= cfg.max_cheirality_violations and r[1].cost - lin.cost < AMBIGUITY_CHI2
-        and (np.linalg.norm(r[0].g - st.g) > 1e-3 * cfg.gravity
-             or np.linalg.norm(r[0].V0 - st.V0) > 1e-3 * (0.1 + np.linalg.norm(st.V0))))
+    # makes the window ambiguous; worse local minima are discarded
+    rivals = [r for r in refined[1:] if r[3] <= cfg.max_cheirality_violations
+              and r[1].cost - lin.cost < AMBIGUITY_CHI2]
 
     t = time.perf_counter()
     held = []
@@ -290,15 +296,36 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
     if not estimate_ba:
         held.append((through_L(lin.L, lin.rows3.H.reshape(m, 3, 9)[:, :, 6:9]),
                      cfg.accel_bias_prior_sigma))
-    if not cfg.estimate_gyro_bias:
+    if not lay.gyro_bias:
         held.append((gyro_columns(win, imu, st, lin.e), cfg.gyro_bias_prior_sigma))
     cov_psi, cov_F0 = _covariance(win, lin, st, noise, held)
     timings["covariance"] = (time.perf_counter() - t) * 1e3
 
-    result = _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch + "+d", sp, notes,
-                       alternatives, timings, t_start, iters)
+    alternatives = _distinct(st, rivals, cov_psi, lay.gravity == "sphere")
+    result = _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch + ("+d" if cfg.refine else ""),
+                       sp, notes, alternatives, timings, t_start, iters)
     _quality_guards(result, cfg)
     return result
+
+
+def _distinct(st: State, rivals, cov_psi: np.ndarray, sphere: bool) -> tuple:
+    """The rival solutions that differ from ``st`` beyond its uncertainty (velocity more than
+    AMBIGUITY_SIGMA sigma away in the velocity covariance, or gravity more than that many
+    direction sigmas): two starts ending at slightly different points of a flat valley are one
+    solution, not two."""
+    Cv = cov_psi[:3, :3]
+    G = np.linalg.norm(st.g)
+    if sphere:  # tangent coordinates of the gravity sphere [rad]
+        sig_dir = np.sqrt(max(np.trace(cov_psi[3:5, 3:5]), 1e-30) / 2)
+    else:
+        sig_dir = np.sqrt(max(np.trace(cov_psi[3:6, 3:6]), 1e-30) / 3) / G
+    out = []
+    for r in rivals:
+        dv = r[0].V0 - st.V0
+        ang = np.arccos(np.clip(r[0].g @ st.g / (G * np.linalg.norm(r[0].g)), -1, 1))
+        if dv @ np.linalg.solve(Cv, dv) > AMBIGUITY_SIGMA ** 2 or ang > AMBIGUITY_SIGMA * sig_dir:
+            out.append((r[0].V0.copy(), r[0].g.copy()))
+    return tuple(out)
 
 
 def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig):
@@ -425,7 +452,7 @@ def _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch, sp, notes, altern
     seen0[win.obs_feature[win.obs_frame == 0]] = True
     depth = np.where(seen0, p_C0[:, 2], np.nan)
     rz = R_CB[2]
-    depth_sigma = np.sqrt(np.einsum("i,fij,j->f", rz, cov_F0, rz))
+    depth_sigma = np.sqrt(np.clip(np.einsum("i,fij,j->f", rz, cov_F0, rz), 0, None))
     res = lin.e
     timings["total"] = (time.perf_counter() - t_start) * 1e3
     timings["iterations"] = iters

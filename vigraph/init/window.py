@@ -56,6 +56,9 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
                 pixel_noise_px: float, min_track_length: int = 3,
                 max_features: int | None = None) -> Window:
     """Collect the observations of ``frames`` (indices into tracks.frame_t_ns)."""
+    if not pixel_noise_px > 0:
+        from ..errors import ConfigError
+        raise ConfigError(f"pixel_noise must be > 0 px (it weights the equations), got {pixel_noise_px}")
     frames = np.asarray(frames, dtype=np.int64)
     pos = np.full(tracks.n_frames, -1, np.int64)
     pos[frames] = np.arange(len(frames))
