@@ -104,6 +104,82 @@ def cmd_init(args) -> int:
     return 0
 
 
+def _rpe_lengths(args):
+    if args.rpe_lengths == "euroc":
+        from .eval.metrics import EUROC_LENGTHS
+        return list(EUROC_LENGTHS)
+    if args.rpe_lengths in (None, "rpg"):
+        return None
+    try:
+        return [float(x) for x in args.rpe_lengths.split(",")]
+    except ValueError:
+        from .errors import ConfigError
+        raise ConfigError(f"--rpe-lengths: 'rpg', 'euroc' or comma-separated metres, got "
+                          f"{args.rpe_lengths!r}") from None
+
+
+def _run_name(path: Path) -> str:
+    return path.name if path.is_dir() else path.stem
+
+
+def cmd_eval(args) -> int:
+    from .eval import evaluate, load_estimate, load_gt
+    from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
+    from .eval.plots import all_plots
+    from .eval.report import _jsonable
+    from .io.atomic import write_text_atomic
+    src = Path(args.estimate)
+    gt = load_gt(args.gt)
+    out = Path(args.out)
+    if src.is_file() and is_init_csv(src):
+        m = init_metrics(read_init_csv(src), gt)
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "metrics.json", json.dumps(_jsonable(m), indent=2))
+        g = m["gravity_direction_error_deg"]
+        v = m["velocity_error_pct_of_speed"]
+        print(f"{src}: {m['ok']}/{m['windows']} windows ok; gravity direction error median "
+              f"{g['median']:.3f} deg, velocity error median {v['median']:.2f}% of speed")
+        return 0
+    est = load_estimate(src)
+    ev = evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=_run_name(src))
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "metrics.json", json.dumps(_jsonable(ev.metrics), indent=2))
+    all_plots([ev], out)
+    a = ev.metrics["ate"]["translation"]
+    print(f"{ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}% of "
+          f"{ev.metrics['path_length_m']:.1f} m) over {ev.metrics['poses_matched']} poses, "
+          f"{args.align} alignment; wrote {out}/metrics.json and plots")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .eval import evaluate, load_estimate, load_gt
+    from .eval.report import write_report
+    gt = load_gt(args.gt)
+    paths = [Path(r) for r in args.runs]
+    names = [_run_name(p) for p in paths]
+    if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
+        names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
+    evals = [evaluate(load_estimate(p), gt, args.align, args.first, _rpe_lengths(args), name=n)
+             for p, n in zip(paths, names)]
+    md, html_path = write_report(evals, Path(args.out), gt_name=str(args.gt))
+    for ev in evals:
+        a = ev.metrics["ate"]["translation"]
+        print(f"  {ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}%)")
+    print(f"wrote {md} and {html_path}")
+    return 0
+
+
+def _eval_options(p):
+    p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file or ASL dataset folder")
+    p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"])
+    p.add_argument("--first", type=int, default=None,
+                   help="align on the first N poses only (1 = first frame)")
+    p.add_argument("--rpe-lengths", dest="rpe_lengths", default=None,
+                   help="'rpg' (10-50%% of the path, default), 'euroc' (7-35 m) or metres a,b,c")
+    p.add_argument("--out", required=True, help="output folder")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
@@ -133,6 +209,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
     i.set_defaults(func=cmd_init)
+
+    e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
+    e.add_argument("estimate", help="run directory, trajectory file (TUM/EuRoC csv) or init.csv")
+    _eval_options(e)
+    e.set_defaults(func=cmd_eval)
+
+    c = sub.add_parser("compare", help="compare runs against ground truth: Markdown + HTML report")
+    c.add_argument("runs", nargs="+", help="run directories or trajectory files")
+    _eval_options(c)
+    c.set_defaults(func=cmd_compare)
 
     d = sub.add_parser("demo", help="run the built-in simulated scenario end to end")
     d.add_argument("--duration", type=float, default=30.0)

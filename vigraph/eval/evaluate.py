@@ -1,0 +1,79 @@
+"""Evaluate one estimate against ground truth: load, associate, align, every metric.
+
+An estimate is a run directory (trajectory.tum, with states.csv for covariances, velocity and
+biases when present) or a trajectory file (TUM, EuRoC state csv, Kimera csv). Ground truth is an
+EuRoC csv, a TUM file or an ASL dataset folder.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..io.euroc import read_ground_truth
+from ..types import Trajectory
+from . import metrics as M
+from .align import Alignment, align, associate
+
+
+@dataclass(frozen=True, eq=False)
+class Evaluation:
+    name: str
+    metrics: dict
+    est: Trajectory      # associated and aligned
+    gt: Trajectory       # associated
+    alignment: Alignment
+
+
+def load_estimate(path: str | Path) -> Trajectory:
+    """A run directory or a trajectory file."""
+    path = Path(path)
+    if path.is_dir():
+        states = path / "states.csv"
+        if states.exists():
+            from ..io.states import read_states
+            return read_states(states)
+        tum = path / "trajectory.tum"
+        if not tum.exists():
+            raise DatasetError("not a run directory: no trajectory.tum or states.csv", path)
+        from ..io.tum import read_tum
+        return read_tum(tum, what="trajectory")
+    return read_ground_truth(path)  # the same readers: TUM / EuRoC csv / Kimera csv
+
+
+def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: int | None = None,
+             rpe_lengths=None, name: str = "estimate", max_gap_ns: int = 20_000_000) -> Evaluation:
+    """All metrics of one estimate (JSON-ready dict in Evaluation.metrics)."""
+    e, g = associate(est, gt, max_gap_ns)
+    al = align(e, g, method, n_first)
+    ea = al.apply(e)
+    out = {"name": name, "alignment": method, "aligned_on": n_first or "all",
+           "poses_matched": len(e), "poses_estimated": len(est),
+           "path_length_m": float(M.path_distances(g.p_W)[-1]),
+           "duration_s": float((g.t_ns[-1] - g.t_ns[0]) * 1e-9),
+           "ate": M.ate(ea, g)}
+    out["ate_pct_of_distance"] = (100 * out["ate"]["translation"]["rmse"] / out["path_length_m"]
+                                  if out["path_length_m"] > 0 else float("nan"))
+    if len(e) >= 3:
+        s = align(e, g, "sim3", n_first if (n_first or 0) > 1 else None).s
+        out["sim3_scale"] = s
+        out["scale_error_pct"] = M.scale_error_pct(s)
+    if ea.R_W_B is not None and g.R_W_B is not None:
+        out["rpe_frames"] = M.rpe_frames(ea, g, 1)
+        out["rpe"] = M.rpe_lengths(ea, g, rpe_lengths)
+        out.update(M.drift_and_tilt(ea, g))
+        nees = M.nees(ea, g)
+        if nees is not None:
+            lo, hi = M.nees_bounds(3)
+            out["nees"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)),
+                               "bounds_95_single_pose": [lo, hi],
+                               "fraction_inside": float(np.mean((v >= lo) & (v <= hi)))}
+                           for k, v in nees.items()}
+    return Evaluation(name, out, ea, g, al)
+
+
+def load_gt(path: str | Path) -> Trajectory:
+    return read_ground_truth(Path(path))

@@ -1,0 +1,125 @@
+"""Evaluation plots (matplotlib, Agg): trajectory top view, errors over time, RPE boxplots,
+NEES with chi-square bounds. Every function draws one or more Evaluations (overlaid), writes a
+PNG atomically and returns its path."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics as M
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path: Path) -> Path:
+    from ..io.atomic import atomic_write
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=100)
+    _plt().close(fig)
+    return path
+
+
+def trajectory_top(evals, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6.5, 6))
+    g = evals[0].gt
+    ax.plot(g.p_W[:, 0], g.p_W[:, 1], "k-", lw=2, alpha=0.6, label="ground truth")
+    for k, ev in enumerate(evals):
+        ax.plot(ev.est.p_W[:, 0], ev.est.p_W[:, 1], "-", lw=1, color=f"C{k}", label=ev.name)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"top view ({evals[0].alignment.method} alignment)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def errors_over_time(evals, path: Path) -> Path:
+    plt = _plt()
+    has_rot = all(ev.est.R_W_B is not None and ev.gt.R_W_B is not None for ev in evals)
+    fig, axes = plt.subplots(2 if has_rot else 1, 1, figsize=(8, 5 if has_rot else 3), sharex=True,
+                             squeeze=False)
+    for k, ev in enumerate(evals):
+        t = (ev.gt.t_ns - ev.gt.t_ns[0]) * 1e-9
+        axes[0, 0].plot(t, np.linalg.norm(ev.est.p_W - ev.gt.p_W, axis=1), color=f"C{k}", lw=1, label=ev.name)
+        if has_rot:
+            axes[1, 0].plot(t, M.rotation_angles_deg(ev.gt.R_W_B, ev.est.R_W_B), color=f"C{k}", lw=1)
+    axes[0, 0].set_ylabel("translation error [m]")
+    axes[0, 0].legend(fontsize=8)
+    if has_rot:
+        axes[1, 0].set_ylabel("rotation error [deg]")
+    axes[-1, 0].set_xlabel("time [s]")
+    for ax in axes[:, 0]:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def rpe_boxplots(evals, path: Path) -> Path | None:
+    plt = _plt()
+    if not all("rpe" in ev.metrics for ev in evals):
+        return None
+    lengths = [r["length_m"] for r in evals[0].metrics["rpe"]]
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    width = 0.8 / len(evals)
+    for k, ev in enumerate(evals):
+        data = [np.array(r["errors_m"]) for r in ev.metrics["rpe"]]
+        pos = np.arange(len(data)) + (k - (len(evals) - 1) / 2) * width
+        bp = ax.boxplot([d if len(d) else [np.nan] for d in data], positions=pos, widths=width * 0.9,
+                        patch_artist=True, showfliers=False)
+        for b in bp["boxes"]:
+            b.set_facecolor(f"C{k}")
+            b.set_alpha(0.6)
+        ax.plot([], [], "s", color=f"C{k}", label=ev.name)
+    ax.set_xticks(np.arange(len(lengths)))
+    ax.set_xticklabels([f"{L:.1f}" for L in lengths])
+    ax.set_xlabel("sub-trajectory length [m]")
+    ax.set_ylabel("relative translation error [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def nees_plot(evals, path: Path) -> Path | None:
+    plt = _plt()
+    with_cov = [ev for ev in evals if "nees" in ev.metrics]
+    if not with_cov:
+        return None
+    fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    lo, hi = M.nees_bounds(3)
+    for k, ev in enumerate(with_cov):
+        n = M.nees(ev.est, ev.gt)
+        t = (ev.gt.t_ns - ev.gt.t_ns[0]) * 1e-9
+        for ax, key in zip(axes, ("position", "orientation")):
+            if key in n:
+                ax.semilogy(t, n[key], color=f"C{k}", lw=0.8, label=ev.name)
+    for ax, key in zip(axes, ("position", "orientation")):
+        ax.axhline(3, color="k", lw=0.8)
+        ax.axhline(lo, color="k", ls="--", lw=0.8)
+        ax.axhline(hi, color="k", ls="--", lw=0.8, label="95% bounds (3 dof)")
+        ax.set_ylabel(f"NEES {key}")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].legend(fontsize=8)
+    axes[1].set_xlabel("time [s]")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def all_plots(evals, out_dir: Path, prefix: str = "") -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    made = [trajectory_top(evals, out_dir / f"{prefix}trajectory_top.png"),
+            errors_over_time(evals, out_dir / f"{prefix}errors.png"),
+            rpe_boxplots(evals, out_dir / f"{prefix}rpe.png"),
+            nees_plot(evals, out_dir / f"{prefix}nees.png")]
+    return [p for p in made if p is not None]
