@@ -147,8 +147,9 @@ def _html(title, md_lines, pngs) -> str:
 
 
 def _jsonable(x):
+    """JSON-ready copy (per-segment RPE error lists are left out: they belong in plots)."""
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: _jsonable(v) for k, v in x.items() if k != "errors_m"}
     if isinstance(x, (list, tuple)):
         return [_jsonable(v) for v in x]
     if isinstance(x, (np.floating, float)):
