@@ -51,18 +51,34 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from .config import SimConfig
+    from .config import RunConfig, SimConfig
+    from .eval import evaluate
     from .frontends.sim import simulate, write_dataset
+    from .pipeline import run
     cfg = SimConfig(duration=args.duration)
     result = simulate("msckf-circle", cfg, seed=args.seed)
-    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-")) / "dataset"
-    write_dataset(result, out, overwrite=args.overwrite)
+    base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
+    if base.exists() and any(base.iterdir()) and not args.overwrite:
+        raise VigraphError(f"{base} already exists and is not empty (pass --overwrite)")
+    dataset = base / "dataset"
+    write_dataset(result, dataset, overwrite=True)
     s = result.summary()
     print("vigraph demo: simulated scenario 'msckf-circle' (MSCKF paper, section 4.1)")
     width = max(len(k) for k in s)
     for k, v in s.items():
         print(f"  {k:<{width}}  {v}")
-    print(f"  {'dataset':<{width}}  {out}")
+    print(f"  {'dataset':<{width}}  {dataset}")
+    rcfg = RunConfig()
+    rcfg.init.pixel_noise = rcfg.smoother.pixel_noise = result.pixel_noise
+    res = run(dataset, rcfg, base / "smoother", overwrite=True, progress=True)
+    ev = evaluate(res.trajectory, result.ground_truth, "posyaw")
+    a = ev.metrics["ate"]["translation"]
+    print(f"closed-form init at t = {(res.init.t0_ns - result.frame_t_ns[0]) * 1e-9:.2f} s "
+          f"(branch {res.init.branch}, {len(res.init.feature_ids)} features)")
+    print(f"smoother (iSAM2): ATE rmse {a['rmse'] * 1000:.1f} mm over {ev.metrics['path_length_m']:.1f} m "
+          f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
+          f"{res.summary['realtime_factor']:.1f}x real time")
+    print(f"run directory: {base / 'smoother'}")
     return 0
 
 
@@ -180,6 +196,30 @@ def _eval_options(p):
     p.add_argument("--out", required=True, help="output folder")
 
 
+def _run_config(args):
+    from .config import RunConfig, apply_overrides, load_yaml_config
+    cfg = load_yaml_config(RunConfig, args.config) if args.config else RunConfig()
+    cfg.backend = args.backend
+    if args.mode:
+        cfg.smoother.mode = args.mode
+    if args.t0 is not None:
+        cfg.t0 = args.t0
+    if args.duration is not None:
+        cfg.duration = args.duration
+    return apply_overrides(cfg, args.set or [])
+
+
+def cmd_run(args) -> int:
+    from .pipeline import run
+    cfg = _run_config(args)
+    res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True)
+    s = res.summary
+    print(f"wrote {args.out}: {s['frames_processed']} frames, {s['sequence_s']:.1f} s of data in "
+          f"{s['wall_time_s']['backend_s']:.1f} s ({s['realtime_factor']:.1f}x real time), "
+          f"init at {res.init.t0_ns} ({res.init.branch}), {s['failures_recovered']} failures recovered")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
@@ -209,6 +249,19 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
     i.set_defaults(func=cmd_init)
+
+    r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
+    r.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")
+    r.add_argument("--backend", default="smoother", choices=["smoother", "msckf", "graph-msckf"])
+    r.add_argument("--mode", choices=["isam2", "fixed-lag", "batch"], help="smoother mode (default isam2)")
+    r.add_argument("--out", required=True, help="run directory to write")
+    r.add_argument("--config", help="YAML file with RunConfig keys")
+    r.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a RunConfig key, e.g. smoother.pixel_noise=0.5 (repeatable)")
+    r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
+    r.add_argument("--duration", type=float, help="seconds to process (default: all)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    r.set_defaults(func=cmd_run, gt_report=False)
 
     e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
     e.add_argument("estimate", help="run directory, trajectory file (TUM/EuRoC csv) or init.csv")

@@ -93,9 +93,9 @@ class CircleConfig:
     room_size: float = 12.0
     room_height: float = 5.0
     height: float = 1.5
-    speed: float = 1.0
-    vertical_amplitude: float = 0.2
-    wobble_deg: float = 5.0
+    speed: float = 2.0
+    vertical_amplitude: float = 0.3
+    wobble_deg: float = 10.0
     n_landmarks: int = 1000
     pillar_size: float = 0.0
     pillar_x: float = 4.5
@@ -178,6 +178,60 @@ class InitConfig:
     weight_by_distance: bool = True
     reweight_passes: int = 3
     refine: bool = True
+
+
+# --- back-ends and the run ---------------------------------------------------------------
+
+@dataclass
+class SmootherConfig:
+    """GTSAM smoother (vigraph.backends.smoother). ``mode``: isam2 | fixed-lag | batch.
+    Keyframes: ``keyframe`` 'every' (each frame), 'time' (at least ``keyframe_interval_s``
+    apart) or 'parallax' (median track motion >= ``keyframe_parallax_px`` px since the last
+    keyframe, or ``keyframe_interval_s`` at the latest). ``pixel_noise`` [px] of the
+    projection factors; smart-factor settings: ``landmark_distance_threshold`` [m],
+    ``outlier_threshold`` [px] (dynamic outlier rejection), ``rank_tolerance``.
+    ``min_observations``: keyframes a track needs before its factor enters the graph;
+    ``max_factor_keyframes``: a longer track continues in a new smart factor (overlapping by one
+    keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
+    ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
+    (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
+    ``covariances``: marginal covariances of the final states into states.csv."""
+
+    mode: str = "isam2"
+    keyframe: str = "time"
+    keyframe_interval_s: float = 0.1
+    keyframe_parallax_px: float = 10.0
+    pixel_noise: float = 1.0
+    landmark_distance_threshold: float = 50.0
+    outlier_threshold: float = 10.0
+    rank_tolerance: float = 1.0
+    min_observations: int = 3
+    max_factor_keyframes: int = 15
+    batch_max_factor_keyframes: int = 60
+    lag_s: float = 3.0
+    integration_sigma: float = 1e-4
+    imu_substeps: int = 4
+    isam2_iterations: int = 1
+    relinearize_threshold: float = 0.01
+    relinearize_skip: int = 1
+    batch_max_iterations: int = 50
+    covariances: bool = True
+    use_init_priors: bool = True
+
+
+@dataclass
+class RunConfig:
+    """One run of the pipeline: ``backend`` smoother | msckf | graph-msckf; the time range
+    [t0, t0 + duration] (seconds from the dataset's start; duration 0 = to the end);
+    ``init_search_s``: how long to look for a window that initialises."""
+
+    backend: str = "smoother"
+    t0: float = 0.0
+    duration: float = 0.0
+    init_search_s: float = 30.0
+    init: InitConfig = field(default_factory=InitConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

@@ -1,0 +1,1 @@
+"""Back-ends: the GTSAM smoother (backends.smoother, the only gtsam user) and the MSCKF."""

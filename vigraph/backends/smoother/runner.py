@@ -1,0 +1,320 @@
+"""The smoother's loop: keyframes, IMU factors, smart factors, iSAM2 / fixed-lag / batch.
+
+Per keyframe j (state X(j) pose, V(j) velocity, B(j) bias):
+  CombinedImuFactor(X(j-1), V(j-1), X(j), V(j), B(j-1), B(j)) with the preintegrated readings,
+  the new state predicted from the last estimate; every track seen at j either grows its smart
+  factor IN PLACE (iSAM2 is told through ISAM2UpdateParams.newAffectedKeys, keeping a
+  track-id -> factor-slot map) or, once seen in ``min_observations`` keyframes, enters the graph.
+Fixed-lag: IncrementalFixedLagSmoother with the keyframe times; a smart factor about to
+  reference a marginalised keyframe is removed and re-added with its observations inside the
+  window (their older information is dropped, which bounds memory).
+Batch: Levenberg-Marquardt over all keyframes (including those before the initialisation
+  window, seeded by integrating the IMU backwards), warm-started from the iSAM2 solution.
+Failures (IndeterminantLinearSystemException and other GTSAM errors) restart iSAM2 from the last
+  good state with priors, and are counted.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+import gtsam
+from gtsam.symbol_shorthand import B, V, X
+
+from ...config import SmootherConfig
+from ...errors import VigraphError
+from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from ..seed import Seed
+from .factors import ImuStream, Projection, bias, gaussian, imu_params, pose
+
+# Priors of a restart after a failure (relative to the last good state).
+RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
+
+
+@dataclass
+class Track:
+    obs: list = field(default_factory=list)     # [(keyframe index, pixel)]
+    factor: object = None
+    slot: int = -1
+
+
+@dataclass
+class SmootherOutput:
+    trajectory: Trajectory            # one row per camera frame from the first keyframe
+    keyframe_frames: np.ndarray       # frame index of every keyframe
+    stats: dict
+
+
+def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
+    """Frame indices of the keyframes in [first, last] by the configured policy."""
+    t = tracks.frame_t_ns
+    if cfg.keyframe == "every":
+        return np.arange(first, last + 1)
+    if cfg.keyframe not in ("time", "parallax"):
+        raise VigraphError(f"smoother.keyframe {cfg.keyframe!r} is not one of every, time, parallax")
+    out = [first]
+    last_uv = dict(zip(*tracks.at_frame(first)))
+    for f in range(first + 1, last + 1):
+        dt = (t[f] - t[out[-1]]) * 1e-9
+        if cfg.keyframe == "time":
+            if dt >= cfg.keyframe_interval_s - 1e-6:
+                out.append(f)
+            continue
+        ids, uv = tracks.at_frame(f)
+        common = [np.linalg.norm(u - last_uv[i]) for i, u in zip(ids.tolist(), uv) if i in last_uv]
+        moved = np.median(common) if common else np.inf
+        if moved >= cfg.keyframe_parallax_px or dt >= cfg.keyframe_interval_s:
+            out.append(f)
+            last_uv = dict(zip(ids.tolist(), uv))
+    if out[-1] != last:
+        out.append(last)
+    return np.array(out)
+
+
+class Smoother:
+    def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
+                 gravity: float, cfg: SmootherConfig):
+        self.cfg = cfg
+        self.tracks = tracks
+        self.params = imu_params(noise, gravity, cfg.integration_sigma)
+        self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
+        self.proj = Projection(camera, cfg)
+        self.stats = {"failures_recovered": 0, "failure_messages": [], "update_ms": []}
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _new_solver(self):
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        if self.cfg.mode == "fixed-lag":
+            return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, p)
+        return gtsam.ISAM2(p)
+
+    def _priors(self, graph, j, seed: Seed, state, b):
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = seed.cov_rot
+        R = state.pose().rotation().matrix()
+        cov[3:, 3:] = R.T @ seed.cov_pos @ R  # GTSAM's translation perturbation is body-frame
+        graph.add(gtsam.PriorFactorPose3(X(j), state.pose(), gaussian(cov)))
+        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(seed.cov_vel)))
+        bc = np.zeros((6, 6))
+        bc[:3, :3] = seed.cov_ba
+        bc[3:, 3:] = seed.cov_bg
+        graph.add(gtsam.PriorFactorConstantBias(B(j), b, gaussian(bc)))
+
+    # -- the incremental run --------------------------------------------------------------
+    def run(self, seed: Seed, keyframes: np.ndarray, progress=None) -> dict:
+        """iSAM2 or fixed-lag over the keyframes; returns the estimates per keyframe."""
+        cfg = self.cfg
+        t = self.tracks.frame_t_ns
+        solver = self._new_solver()
+        fixed_lag = cfg.mode == "fixed-lag"
+        tracks: dict[int, Track] = {}
+        nav = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
+        b = bias(seed.state.b_a, seed.state.b_g)
+        est = {}  # keyframe index -> (NavState, bias)
+        covs = {}
+        first_j = 0
+        peak_rss = []
+        it = range(len(keyframes)) if progress is None else progress(range(len(keyframes)))
+        for j in it:
+            started = time.perf_counter()
+            f = int(keyframes[j])
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            if j == first_j:
+                self._priors(graph, j, seed, nav, b)
+            else:
+                pim = self.stream.preintegrate(int(t[keyframes[j - 1]]), int(t[f]), b)
+                graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+                nav = pim.predict(nav, b)
+            values.insert(X(j), nav.pose())
+            values.insert(V(j), nav.velocity())
+            values.insert(B(j), b)
+            affected = {}
+            remove = []
+            new_tracks = []
+            window_start = (t[f] - cfg.lag_s * 1e9) if fixed_lag else None
+            ids, uv = self.tracks.at_frame(f)
+            z = self.proj.pixels(uv) if len(uv) else uv
+            for tid, zz in zip(ids.tolist(), z):
+                tr = tracks.setdefault(tid, Track())
+                if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
+                    # freeze this segment; the track continues in a new factor from its last keyframe
+                    tr = tracks[tid] = Track(obs=[tr.obs[-1]])
+                tr.obs.append((j, zz))
+                if tr.factor is not None and not fixed_lag:
+                    tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
+                    affected[tr.slot] = {X(j)}
+                elif len(tr.obs) >= cfg.min_observations:
+                    if tr.factor is not None:
+                        remove.append(tr.slot)
+                    obs = tr.obs
+                    if fixed_lag:  # only keyframes still inside the window
+                        obs = [(k, p) for k, p in obs if k >= first_j and t[keyframes[k]] > window_start + 1e6]
+                        tr.obs = obs
+                    if len(obs) >= 2:
+                        tr.factor = self.proj.factor([(X(k), p) for k, p in obs])
+                        new_tracks.append(tid)
+                    else:
+                        tr.factor, tr.slot = None, -1
+            n_before = graph.size()
+            for tid in new_tracks:
+                graph.add(tracks[tid].factor)
+            try:
+                if fixed_lag:
+                    stamps = {X(j): t[f] * 1e-9, V(j): t[f] * 1e-9, B(j): t[f] * 1e-9}
+                    solver.update(graph, values, stamps, remove)
+                    slots = list(solver.getISAM2Result().getNewFactorsIndices())
+                    for _ in range(cfg.isam2_iterations):
+                        solver.update()
+                    current = solver.calculateEstimate()
+                else:
+                    up = gtsam.ISAM2UpdateParams()
+                    up.newAffectedKeys = affected
+                    up.removeFactorIndices = remove
+                    res = solver.update(graph, values, up)
+                    slots = list(res.getNewFactorsIndices())
+                    for _ in range(cfg.isam2_iterations):
+                        solver.update()
+                    current = None
+                for k, tid in enumerate(new_tracks):
+                    tracks[tid].slot = slots[n_before + k]
+                nav, b = self._read(solver, current, j)
+            except RuntimeError as e:  # IndeterminantLinearSystemException and friends
+                self._fail(e)
+                solver = self._new_solver()
+                tracks = {}
+                first_j = j
+                restart = Seed(seed.state, np.eye(3) * RESTART_SIGMAS["rot"] ** 2,
+                               np.eye(3) * RESTART_SIGMAS["pos"] ** 2, np.eye(3) * RESTART_SIGMAS["vel"] ** 2,
+                               np.eye(3) * RESTART_SIGMAS["ba"] ** 2, np.eye(3) * RESTART_SIGMAS["bg"] ** 2)
+                g2 = gtsam.NonlinearFactorGraph()
+                v2 = gtsam.Values()
+                self._priors(g2, j, restart, nav, b)
+                v2.insert(X(j), nav.pose())
+                v2.insert(V(j), nav.velocity())
+                v2.insert(B(j), b)
+                if fixed_lag:
+                    solver.update(g2, v2, {X(j): t[f] * 1e-9, V(j): t[f] * 1e-9, B(j): t[f] * 1e-9}, [])
+                else:
+                    solver.update(g2, v2)
+            est[j] = (nav, b)
+            if fixed_lag and cfg.covariances:
+                covs[j] = self._cov(solver, j, nav)
+            self.stats["update_ms"].append((time.perf_counter() - started) * 1e3)
+            peak_rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        self.stats["peak_rss_mb"] = max(peak_rss) / 1024 if peak_rss else 0.0
+        self.stats["rss_mb_by_keyframe"] = [r / 1024 for r in peak_rss[:: max(1, len(peak_rss) // 50)]]
+        if not fixed_lag:
+            final = solver.calculateEstimate()
+            for j in list(est):
+                if final.exists(X(j)):
+                    est[j] = (gtsam.NavState(final.atPose3(X(j)), final.atVector(V(j))),
+                              final.atConstantBias(B(j)))
+            if cfg.covariances:
+                for j in est:
+                    try:
+                        covs[j] = self._cov(solver, j, est[j][0])
+                    except RuntimeError:
+                        pass
+        return {"est": est, "covs": covs, "solver": solver}
+
+    def _read(self, solver, current, j):
+        if current is not None:
+            return (gtsam.NavState(current.atPose3(X(j)), current.atVector(V(j))),
+                    current.atConstantBias(B(j)))
+        return (gtsam.NavState(solver.calculateEstimatePose3(X(j)), solver.calculateEstimateVector(V(j))),
+                solver.calculateEstimateConstantBias(B(j)))
+
+    def _cov(self, solver, j, nav) -> np.ndarray:
+        """9x9 [rotation (body), position (world), velocity (world)] marginal covariance."""
+        Cp = solver.marginalCovariance(X(j))
+        Cv = solver.marginalCovariance(V(j))
+        R = nav.pose().rotation().matrix()
+        T = np.eye(6)
+        T[3:, 3:] = R  # body-frame translation perturbation -> world frame
+        P = T @ Cp @ T.T
+        out = np.zeros((9, 9))
+        out[:6, :6] = P
+        out[6:, 6:] = Cv
+        return out
+
+    def _fail(self, e):
+        self.stats["failures_recovered"] += 1
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if len(self.stats["failure_messages"]) < 10:
+            self.stats["failure_messages"].append(msg[:200])
+
+    # -- batch --------------------------------------------------------------------------
+    def batch(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict) -> dict:
+        """LM over all keyframes; ``j0`` is the index of the seed's keyframe, ``warm`` the
+        incremental estimates for keyframes j0.. (keyframes before j0 are integrated back)."""
+        t = self.tracks.frame_t_ns
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        n = len(keyframes)
+        init = {j: warm[j - j0] for j in range(j0, n) if (j - j0) in warm}
+        # keyframes before the initialisation window: integrate backwards from j0
+        nav0, b0 = init[j0]
+        for j in range(j0 - 1, -1, -1):
+            nav1, b1 = init[j + 1]
+            pim = self.stream.preintegrate(int(t[keyframes[j]]), int(t[keyframes[j + 1]]), b1)
+            init[j] = (_backward(nav1, pim, np.asarray(self.params.n_gravity)), b1)
+        for j in range(n):
+            values.insert(X(j), init[j][0].pose())
+            values.insert(V(j), init[j][0].velocity())
+            values.insert(B(j), init[j][1])
+            if j > 0:
+                pim = self.stream.preintegrate(int(t[keyframes[j - 1]]), int(t[keyframes[j]]), init[j - 1][1])
+                graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+        nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
+        self._priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
+        kf_of = {int(f): j for j, f in enumerate(keyframes)}
+        obs = {}
+        for f, j in kf_of.items():
+            ids, uv = self.tracks.at_frame(f)
+            z = self.proj.pixels(uv) if len(uv) else uv
+            for tid, zz in zip(ids.tolist(), z):
+                obs.setdefault(tid, []).append((X(j), zz))
+        L = self.cfg.batch_max_factor_keyframes
+        for tid, o in obs.items():
+            # the same segmentation as the incremental run: segments of L keyframes, overlapping by one
+            segments = [o] if not L or len(o) <= L else [o[i:i + L] for i in range(0, len(o) - 1, L - 1)]
+            for seg in segments:
+                if len(seg) >= min(self.cfg.min_observations, len(o)) and len(seg) >= 2:
+                    graph.add(self.proj.factor(seg))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.cfg.batch_max_iterations)
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        except RuntimeError as e:
+            self._fail(e)
+            result = values
+        est = {j: (gtsam.NavState(result.atPose3(X(j)), result.atVector(V(j))), result.atConstantBias(B(j)))
+               for j in range(n)}
+        covs = {}
+        if self.cfg.covariances:
+            try:
+                marg = gtsam.Marginals(graph, result)
+                for j in range(n):
+                    covs[j] = self._cov(marg, j, est[j][0])
+            except RuntimeError as e:
+                self._fail(e)
+        return {"est": est, "covs": covs, "error_before": graph.error(values),
+                "error_after": graph.error(result)}
+
+
+def _backward(nav1, pim, g_W):
+    """The state at the start of a preintegration interval from the state at its end."""
+    dt = pim.deltaTij()
+    R1 = nav1.pose().rotation().matrix()
+    dR = pim.deltaRij().matrix()
+    R0 = R1 @ dR.T
+    v0 = nav1.velocity() - np.asarray(g_W) * dt - R0 @ pim.deltaVij()
+    p0 = nav1.pose().translation() - v0 * dt - 0.5 * np.asarray(g_W) * dt * dt - R0 @ pim.deltaPij()
+    return gtsam.NavState(pose(R0, p0), v0)
