@@ -196,7 +196,9 @@ class SmootherConfig:
     ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
     (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
-    ``covariances``: marginal covariances of the final states into states.csv."""
+    ``covariances``: marginal covariances of the final states into states.csv.
+    ``use_init_priors``: false replaces the closed-form seed by GTSAM's examples' priors
+    (identity rotation, zero velocity and biases), to measure what the seeding buys."""
 
     mode: str = "isam2"
     keyframe: str = "time"
@@ -211,7 +213,7 @@ class SmootherConfig:
     batch_max_factor_keyframes: int = 60
     lag_s: float = 3.0
     integration_sigma: float = 1e-4
-    imu_substeps: int = 4
+    imu_substeps: int = 2
     isam2_iterations: int = 1
     relinearize_threshold: float = 0.01
     relinearize_skip: int = 1

@@ -72,7 +72,9 @@ def find_init(ds: Dataset, tracks: FeatureTracks, first: int, last: int, cfg: Ru
             return r, s, tried, reasons
         reasons[r.status] += 1
         s += icfg.stride
-    why = ", ".join(f"{k} x{v}" for k, v in reasons.most_common()) or "no complete window"
+    why = ", ".join(f"{k} x{v}" for k, v in reasons.most_common()) or (
+        f"no complete window: {last - first + 1} frames in range, a window spans {span + 1} "
+        f"(init.frames {icfg.frames} every {icfg.frame_step})")
     hint = ""
     if reasons and reasons.most_common(1)[0][0] == "no_excitation":
         hint = ": no window with enough acceleration"
@@ -101,8 +103,10 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     init, init_frame, tried, reasons = find_init(ds, tracks, first, last, cfg)
     timings["init_s"] = time.perf_counter() - t
 
-    from .backends.seed import seed_from_init
+    from .backends.seed import naive_seed, seed_from_init
     seed = seed_from_init(init)
+    if cfg.backend == "smoother" and not cfg.smoother.use_init_priors:
+        seed = naive_seed(init.t0_ns)  # GTSAM's examples: identity rotation, zero velocity
     t = time.perf_counter()
     bar = None
     if progress:

@@ -19,6 +19,7 @@ import numpy as np
 import gtsam
 
 from ...camera import undistort_points
+from ...geometry import so3_exp
 from ...config import SmootherConfig
 from ...init.preintegration import interp_readings
 from ...types import CameraModel, ImuNoise, ImuSamples
@@ -38,7 +39,8 @@ def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
 class ImuStream:
     """Preintegration between arbitrary times from the IMU samples: each sample interval is
     split into ``substeps`` equal steps, each integrated with the reading at its midpoint (the
-    cubic through the nearby samples), so GTSAM's constant-reading step is a midpoint rule."""
+    cubic through the nearby samples) and the acceleration turned to the step's midpoint
+    attitude, so GTSAM's constant-reading step becomes a midpoint rule."""
 
     def __init__(self, imu: ImuSamples, params, substeps: int = 2):
         self.imu = imu
@@ -57,10 +59,16 @@ class ImuStream:
         mid = (grid[:-1, None] + np.round(np.diff(grid)[:, None] * frac).astype(np.int64)).reshape(-1)
         y = interp_readings(imu.t_ns[lo:hi], self._y[lo:hi], mid)
         dt = np.repeat(np.diff(grid) * 1e-9 / m, m)
+        # GTSAM rotates a step's acceleration with the rotation at the START of the step (first
+        # order); turning the reading by half the step's (bias-corrected) rotation makes it the
+        # midpoint rotation, i.e. a second-order step
+        w = y[:, :3] - bias.gyroscope()
+        a = y[:, 3:] - bias.accelerometer()
+        a_mid = np.einsum("nij,nj->ni", so3_exp(0.5 * w * dt[:, None]), a) + bias.accelerometer()
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
         for k in range(len(dt)):
             if dt[k] > 0:
-                pim.integrateMeasurement(y[k, 3:], y[k, :3], dt[k])
+                pim.integrateMeasurement(a_mid[k], y[k, :3], dt[k])
         return pim
 
 

@@ -5,9 +5,9 @@ Per keyframe j (state X(j) pose, V(j) velocity, B(j) bias):
   the new state predicted from the last estimate; every track seen at j either grows its smart
   factor IN PLACE (iSAM2 is told through ISAM2UpdateParams.newAffectedKeys, keeping a
   track-id -> factor-slot map) or, once seen in ``min_observations`` keyframes, enters the graph.
-Fixed-lag: IncrementalFixedLagSmoother with the keyframe times; a smart factor about to
-  reference a marginalised keyframe is removed and re-added with its observations inside the
-  window (their older information is dropped, which bounds memory).
+Fixed-lag: IncrementalFixedLagSmoother with the keyframe times; a track's smart factor enters
+  once, complete (when the track ends, is full, or its first keyframe is about to leave the
+  window), so the smoother marginalises it with the poses and no factor is ever removed.
 Batch: Levenberg-Marquardt over all keyframes (including those before the initialisation
   window, seeded by integrating the IMU backwards), warm-started from the iSAM2 solution.
 Failures (IndeterminantLinearSystemException and other GTSAM errors) restart iSAM2 from the last
@@ -138,33 +138,28 @@ class Smoother:
             affected = {}
             remove = []
             new_tracks = []
-            window_start = (t[f] - cfg.lag_s * 1e9) if fixed_lag else None
             ids, uv = self.tracks.at_frame(f)
             z = self.proj.pixels(uv) if len(uv) else uv
-            for tid, zz in zip(ids.tolist(), z):
+            if fixed_lag:
+                committed = self._fixed_lag_tracks(tracks, ids, z, j, keyframes, first_j)
+            for tid, zz in zip(ids.tolist(), z) if not fixed_lag else ():
                 tr = tracks.setdefault(tid, Track())
                 if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
                     # freeze this segment; the track continues in a new factor from its last keyframe
                     tr = tracks[tid] = Track(obs=[tr.obs[-1]])
                 tr.obs.append((j, zz))
-                if tr.factor is not None and not fixed_lag:
+                if tr.factor is not None:
                     tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
                     affected[tr.slot] = {X(j)}
                 elif len(tr.obs) >= cfg.min_observations:
-                    if tr.factor is not None:
-                        remove.append(tr.slot)
-                    obs = tr.obs
-                    if fixed_lag:  # only keyframes still inside the window
-                        obs = [(k, p) for k, p in obs if k >= first_j and t[keyframes[k]] > window_start + 1e6]
-                        tr.obs = obs
-                    if len(obs) >= 2:
-                        tr.factor = self.proj.factor([(X(k), p) for k, p in obs])
-                        new_tracks.append(tid)
-                    else:
-                        tr.factor, tr.slot = None, -1
+                    tr.factor = self.proj.factor([(X(k), p) for k, p in tr.obs])
+                    new_tracks.append(tid)
             n_before = graph.size()
             for tid in new_tracks:
                 graph.add(tracks[tid].factor)
+            if fixed_lag:
+                for fac in committed:
+                    graph.add(fac)
             try:
                 if fixed_lag:
                     stamps = {X(j): t[f] * 1e-9, V(j): t[f] * 1e-9, B(j): t[f] * 1e-9}
@@ -204,10 +199,29 @@ class Smoother:
                 else:
                     solver.update(g2, v2)
             est[j] = (nav, b)
-            if fixed_lag and cfg.covariances:
-                covs[j] = self._cov(solver, j, nav)
+            if fixed_lag:
+                # fixed-lag smoothing: a keyframe's estimate keeps improving while it is in the
+                # window; keep the latest, and its covariance just before it leaves
+                leaving = t[f] - (cfg.lag_s - 1.5 * cfg.keyframe_interval_s) * 1e9
+                lo = j - 2 * int(cfg.lag_s / max(cfg.keyframe_interval_s, 1e-3)) - 5
+                for k in range(max(first_j, lo), j):
+                    if k in est and current is not None and current.exists(X(k)):
+                        est[k] = (gtsam.NavState(current.atPose3(X(k)), current.atVector(V(k))),
+                                  current.atConstantBias(B(k)))
+                        if cfg.covariances and k not in covs and t[keyframes[k]] <= leaving:
+                            try:
+                                covs[k] = self._cov(solver, k, est[k][0])
+                            except Exception:
+                                pass
             self.stats["update_ms"].append((time.perf_counter() - started) * 1e3)
             peak_rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        if fixed_lag and cfg.covariances:  # the keyframes still in the window at the end
+            for k in est:
+                if k not in covs:
+                    try:
+                        covs[k] = self._cov(solver, k, est[k][0])
+                    except Exception:
+                        pass
         self.stats["peak_rss_mb"] = max(peak_rss) / 1024 if peak_rss else 0.0
         self.stats["rss_mb_by_keyframe"] = [r / 1024 for r in peak_rss[:: max(1, len(peak_rss) // 50)]]
         if not fixed_lag:
@@ -220,9 +234,36 @@ class Smoother:
                 for j in est:
                     try:
                         covs[j] = self._cov(solver, j, est[j][0])
-                    except RuntimeError:
+                    except Exception:  # a keyframe of a solver lost to a failure restart
                         pass
         return {"est": est, "covs": covs, "solver": solver}
+
+    def _fixed_lag_tracks(self, tracks, ids, z, j, keyframes, first_j) -> list:
+        """Fixed-lag: a track's factor enters the graph ONCE, complete - when the track ends,
+        reaches ``max_factor_keyframes``, or its first keyframe is about to leave the window -
+        so the smoother marginalises it properly and no factor ever needs removing."""
+        cfg = self.cfg
+        t = self.tracks.frame_t_ns
+        t_now = t[keyframes[j]]
+        horizon = t_now - (cfg.lag_s - 2 * cfg.keyframe_interval_s) * 1e9
+        seen = set(ids.tolist())
+        out = []
+        for tid, zz in zip(ids.tolist(), z):
+            tracks.setdefault(tid, Track()).obs.append((j, zz))
+        for tid in list(tracks):
+            tr = tracks[tid]
+            tr.obs = [(k, p) for k, p in tr.obs if k >= first_j]
+            ended = tid not in seen
+            full = cfg.max_factor_keyframes and len(tr.obs) >= cfg.max_factor_keyframes
+            leaving = bool(tr.obs) and t[keyframes[tr.obs[0][0]]] <= horizon
+            if ended or full or leaving:
+                if len(tr.obs) >= cfg.min_observations:
+                    out.append(self.proj.factor([(X(k), p) for k, p in tr.obs]))
+                if ended:
+                    del tracks[tid]
+                else:  # continues in a new factor from its last keyframe
+                    tr.obs = tr.obs[-1:]
+        return out
 
     def _read(self, solver, current, j):
         if current is not None:

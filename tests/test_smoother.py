@@ -1,0 +1,149 @@
+"""The GTSAM smoother and the pipeline: noise-free exactness, every mode end to end with the run
+directory, outliers, failure recovery, a clear error when initialisation never succeeds."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import shared_path
+from vigraph.cli import main
+from vigraph.config import RunConfig, SimConfig, apply_overrides
+from vigraph.errors import VigraphError
+from vigraph.eval import evaluate
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.io.states import read_states
+from vigraph.io.tum import read_tum
+from vigraph.pipeline import run
+
+# The issue's bar for noise-free replay: the trajectory equals the truth to 1 mm.
+NOISE_FREE_ATE_M = 1e-3
+
+
+def dataset(tmp_path, scenario, sets=(), duration=8.0, noise=True, seed=2, name="ds"):
+    res = simulate(scenario, apply_overrides(SimConfig(duration=duration, noise=noise), list(sets)), seed=seed)
+    out = tmp_path / name
+    write_dataset(res, out)
+    return out, res
+
+
+def run_cfg(pixel=0.5, **smoother):
+    cfg = RunConfig()
+    cfg.init.pixel_noise = cfg.smoother.pixel_noise = pixel
+    for k, v in smoother.items():
+        setattr(cfg.smoother, k, v)
+    return cfg
+
+
+def test_noise_free_replay_equals_truth(tmp_path):
+    gt = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
+    ds, res = dataset(tmp_path, f"replay:{gt}", duration=25.0, noise=False)
+    r = run(ds, run_cfg(covariances=False))
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate"]["translation"]["rmse"] < NOISE_FREE_ATE_M
+    assert ev.metrics["ate"]["translation"]["max"] < 3 * NOISE_FREE_ATE_M
+
+
+def test_noise_free_circle_equals_truth(tmp_path):
+    ds, res = dataset(tmp_path, "msckf-circle", duration=10.0, noise=False)
+    r = run(ds, run_cfg(covariances=False))
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate"]["translation"]["rmse"] < NOISE_FREE_ATE_M
+
+
+@pytest.mark.parametrize("mode", ["isam2", "fixed-lag", "batch"])
+def test_modes_write_the_run_directory(tmp_path, mode):
+    ds, res = dataset(tmp_path, "msckf-circle", duration=8.0)
+    out = tmp_path / "run"
+    r = run(ds, run_cfg(mode=mode, lag_s=2.0), out)
+    for name in ("trajectory.tum", "states.csv", "init.json", "summary.json", "config.yaml"):
+        assert (out / name).exists(), name
+    tum = read_tum(out / "trajectory.tum")
+    states = read_states(out / "states.csv")
+    assert len(tum) == len(states) == r.summary["frames_processed"]
+    np.testing.assert_array_equal(tum.t_ns, res.frame_t_ns[-len(tum):])  # one row per camera frame
+    assert states.cov is not None and np.all(np.isfinite(states.cov))  # marginal covariances
+    s = json.loads((out / "summary.json").read_text())
+    assert s["backend"] == "smoother" and s["mode"] == mode and "failures_recovered" in s
+    init = json.loads((out / "init.json").read_text())
+    assert init["status"] == "ok" and len(init["v_B0"]) == 3
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate_pct_of_distance"] < 0.2
+    if mode == "batch":  # the frames before the initialisation window are kept
+        assert r.trajectory.t_ns[0] == res.frame_t_ns[0]
+
+
+def test_outlier_tracks_still_converge(tmp_path):
+    ds, res = dataset(tmp_path, "msckf-circle", ["camera.outlier_rate=0.05"], duration=10.0)
+    r = run(ds, run_cfg())
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate_pct_of_distance"] < 0.2
+
+
+def test_failure_is_recovered_and_counted(tmp_path, monkeypatch):
+    """A GTSAM failure mid-run restarts from the last good state and is counted."""
+    from vigraph.backends.smoother import runner
+    ds, res = dataset(tmp_path, "msckf-circle", duration=6.0)
+    real = runner.Smoother._read
+    calls = {"n": 0}
+
+    def flaky(self, solver, current, j):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise RuntimeError("Indeterminant linear system detected while working near variable x20")
+        return real(self, solver, current, j)
+    monkeypatch.setattr(runner.Smoother, "_read", flaky)
+    r = run(ds, run_cfg(covariances=False))
+    assert r.summary["failures_recovered"] == 1
+    assert "Indeterminant" in r.summary["backend_stats"]["failure_messages"][0]
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate_pct_of_distance"] < 1.0
+
+
+def test_initialisation_that_never_succeeds_says_why(tmp_path, capsys):
+    ds, _ = dataset(tmp_path, "seed-random", ["seed_random.mu_a=0", "seed_random.sigma_a=0"], duration=6.0)
+    cfg = run_cfg()
+    cfg.init.frame_step = 1
+    with pytest.raises(VigraphError, match="no window with enough acceleration"):
+        run(ds, cfg, None)
+    with pytest.raises(VigraphError, match="no complete window"):
+        run(ds, run_cfg(), None)  # 10 frames every 4th at 0.3 s do not fit in 6 s
+    code = main(["run", str(ds), "--out", str(tmp_path / "r"), "--set", "init.frame_step=1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "initialisation failed" in err and not (tmp_path / "r").exists()
+
+
+def test_run_cli_and_refusing_to_overwrite(tmp_path):
+    ds, _ = dataset(tmp_path, "msckf-circle", duration=5.0)
+    out = tmp_path / "r"
+    assert main(["run", str(ds), "--backend", "smoother", "--mode", "isam2", "--out", str(out),
+                 "--set", "smoother.pixel_noise=0.5", "--set", "init.pixel_noise=0.5", "--duration", "4"]) == 0
+    assert (out / "trajectory.tum").exists()
+    r = subprocess.run([sys.executable, "-m", "vigraph.cli", "run", str(ds), "--out", str(out)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "already exists" in r.stderr
+
+
+def test_keyframe_policies(tmp_path):
+    from vigraph.backends.smoother.runner import select_keyframes
+    from vigraph.config import SmootherConfig
+    _, res = dataset(tmp_path, "msckf-circle", duration=3.0)
+    n = res.tracks.n_frames
+    assert len(select_keyframes(res.tracks, 0, n - 1, SmootherConfig(keyframe="every"))) == n
+    kt = select_keyframes(res.tracks, 0, n - 1, SmootherConfig(keyframe="time", keyframe_interval_s=0.2))
+    assert np.all(np.diff(res.tracks.frame_t_ns[kt][:-1]) >= 0.2e9 - 1e6) and kt[-1] == n - 1
+    kp = select_keyframes(res.tracks, 0, n - 1, SmootherConfig(keyframe="parallax", keyframe_parallax_px=40,
+                                                               keyframe_interval_s=1.0))
+    assert 2 < len(kp) < n
+
+
+def test_init_msckf_eval_do_not_import_gtsam():
+    code = ("import sys, vigraph.init, vigraph.eval, vigraph.pipeline, vigraph.backends.seed; "
+            "import importlib.util as u; "
+            "m = u.find_spec('vigraph.backends.msckf') and __import__('vigraph.backends.msckf'); "
+            "print('gtsam' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
