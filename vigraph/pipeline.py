@@ -120,7 +120,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     else:
         raise VigraphError(f"backend {cfg.backend!r} is not available yet")
     timings["backend_s"] = time.perf_counter() - t
-    stats = {k: v for k, v in stats.items() if k not in ("update_ms", "rss_mb_by_keyframe")} | {
+    stats = {k: v for k, v in stats.items() if k != "update_ms"} | {
         "update_ms_median": float(np.median(stats["update_ms"])) if stats.get("update_ms") else None,
         "update_ms_p95": float(np.percentile(stats["update_ms"], 95)) if stats.get("update_ms") else None,
     }

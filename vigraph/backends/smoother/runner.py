@@ -214,7 +214,7 @@ class Smoother:
                             except Exception:
                                 pass
             self.stats["update_ms"].append((time.perf_counter() - started) * 1e3)
-            peak_rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+            peak_rss.append(_rss_kb())
         if fixed_lag and cfg.covariances:  # the keyframes still in the window at the end
             for k in est:
                 if k not in covs:
@@ -222,7 +222,7 @@ class Smoother:
                         covs[k] = self._cov(solver, k, est[k][0])
                     except Exception:
                         pass
-        self.stats["peak_rss_mb"] = max(peak_rss) / 1024 if peak_rss else 0.0
+        self.stats["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         self.stats["rss_mb_by_keyframe"] = [r / 1024 for r in peak_rss[:: max(1, len(peak_rss) // 50)]]
         if not fixed_lag:
             final = solver.calculateEstimate()
@@ -348,6 +348,15 @@ class Smoother:
                 self._fail(e)
         return {"est": est, "covs": covs, "error_before": graph.error(values),
                 "error_after": graph.error(result)}
+
+
+def _rss_kb() -> float:
+    """Current resident set size [kB] (Linux /proc; the peak where unavailable)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * (resource.getpagesize() / 1024)
+    except OSError:
+        return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def _backward(nav1, pim, g_W):
