@@ -223,6 +223,21 @@ class SmootherConfig:
 
 
 @dataclass
+class MsckfRunConfig:
+    """The MSCKF (vigraph.backends.msckf): ``n_max`` clones, ``pixel_noise`` [px],
+    ``min_track_length``, the per-feature chi-square gate probability, first-estimates
+    Jacobians (``fej``), and triangulated features beyond ``max_range`` [m] rejected."""
+
+    n_max: int = 30
+    pixel_noise: float = 1.0
+    min_track_length: int = 3
+    chi2_prob: float = 0.95
+    fej: bool = False
+    max_range: float = 60.0
+    max_features_per_update: int = 60
+
+
+@dataclass
 class RunConfig:
     """One run of the pipeline: ``backend`` smoother | msckf | graph-msckf; the time range
     [t0, t0 + duration] (seconds from the dataset's start; duration 0 = to the end);
@@ -234,6 +249,7 @@ class RunConfig:
     init_search_s: float = 30.0
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    msckf: MsckfRunConfig = field(default_factory=MsckfRunConfig)
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

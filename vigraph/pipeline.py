@@ -117,17 +117,23 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         res = run_smoother(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame, last,
                            cfg.init.gravity, cfg.smoother, bar)
         traj, stats = res.trajectory, res.stats
+    elif cfg.backend == "msckf":
+        from .backends.msckf import MsckfConfig, run_msckf
+        mc = MsckfConfig(**to_dict(cfg.msckf))
+        traj, stats = run_msckf(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame, last,
+                                cfg.init.gravity, mc, bar)
     else:
         raise VigraphError(f"backend {cfg.backend!r} is not available yet")
     timings["backend_s"] = time.perf_counter() - t
-    stats = {k: v for k, v in stats.items() if k != "update_ms"} | {
-        "update_ms_median": float(np.median(stats["update_ms"])) if stats.get("update_ms") else None,
-        "update_ms_p95": float(np.percentile(stats["update_ms"], 95)) if stats.get("update_ms") else None,
-    }
+    if "update_ms" in stats:
+        ms = stats.pop("update_ms")
+        stats["update_ms_median"] = float(np.median(ms)) if ms else None
+        stats["update_ms_p95"] = float(np.percentile(ms, 95)) if ms else None
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
     summary = {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend,
         "mode": cfg.smoother.mode if cfg.backend == "smoother" else None,
+        "fej": cfg.msckf.fej if cfg.backend == "msckf" else None,
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
         "init_windows_tried": tried, "init_failures": dict(reasons),

@@ -1,0 +1,301 @@
+"""The multi-state-constraint Kalman filter (Mourikis & Roumeliotis, ICRA 2007), numpy/scipy.
+
+State (eq. 1-5): the IMU state and up to N_max camera-pose clones; error state
+[dtheta, db_g, dv, db_a, dp] (15) + [dtheta_Ci, dp_Ci] (6 each), rotations as body-frame
+(right) perturbations (the paper's quaternion error as a rotation vector).
+
+Per camera frame:
+1. propagation to the frame time (propagation.py, eq. 10-13), P_II <- Phi P_II Phi^T + Q_d,
+   P_IC <- Phi P_IC;
+2. augmentation (eq. 14-16) with the camera pose R_W_C = R_W_B R_B_C, p_W_C = p_W_B + R_W_B p_B_C
+   and J = d(clone)/d(IMU error) = [[R_C_B, 0, 0, 0, 0], [-R_W_B [p_B_C]x, 0, 0, 0, I]];
+3. update triggers (section 3.5): every track that ended (not seen in this frame) with >= 3
+   observations; and when the clones exceed N_max, the N_max/3 clones evenly spaced (every
+   other one) from the second-oldest are removed after an update with every feature they
+   observed - the oldest clone stays;
+4. the update (measurement.py): batched inverse-depth triangulation, residuals and Jacobians
+   (eq. 20-23), left-null-space projection (eq. 25-26), a chi-square gate per feature at 95%,
+   QR compression of the stacked H_X (eq. 28-30) and the Joseph form
+   P <- (I - K H) P (I - K H)^T + K R K^T (eq. 31-33).
+First-estimates Jacobians (``fej``): the measurement Jacobians of a clone are evaluated at the
+clone's first estimate (its value when it was cloned) and the propagation is linearised at the
+propagated (pre-update) attitude, so the filter does not gain spurious information along the
+unobservable yaw and position directions from relinearisation (as OpenVINS does).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+from ...camera import undistort_points
+from ...geometry import skew, so3_exp
+from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from ..seed import Seed
+from .measurement import compress, feature_jacobians, project_to_state, triangulate
+from .propagation import BA, BG, N_IMU, POS, TH, VEL, ImuPropagator
+
+
+@dataclass
+class MsckfConfig:
+    """N_max clones; ``pixel_noise`` [px]; ``min_track_length`` observations to use a track;
+    ``chi2_prob`` of the per-feature gate; ``fej``; ``max_features_per_update`` (0 = all)."""
+
+    n_max: int = 30
+    pixel_noise: float = 1.0
+    min_track_length: int = 3
+    chi2_prob: float = 0.95
+    fej: bool = False
+    max_range: float = 60.0
+    max_features_per_update: int = 60
+
+
+@dataclass
+class Clone:
+    cid: int
+    frame: int
+    R: np.ndarray
+    p: np.ndarray
+    R_fe: np.ndarray
+    p_fe: np.ndarray
+
+
+@dataclass
+class FilterStats:
+    updates: int = 0
+    features_used: int = 0
+    features_rejected_chi2: int = 0
+    features_rejected_triangulation: int = 0
+    update_ms: list = field(default_factory=list)
+
+
+class Msckf:
+    def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
+                 cfg: MsckfConfig):
+        self.cfg = cfg
+        self.cam = camera
+        self.R_BC = camera.T_B_C[:3, :3]
+        self.p_BC = camera.T_B_C[:3, 3]
+        self.prop = ImuPropagator(imu.t_ns, imu.gyro, imu.accel, noise, gravity)
+        self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
+        self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
+        self.stats = FilterStats()
+        self.clones: list[Clone] = []
+        self.tracks: dict[int, list] = {}  # track id -> [(clone id, z (2,))]
+        self._next_cid = 0
+
+    # -- state ------------------------------------------------------------------------------
+    def start(self, seed: Seed):
+        s = seed.state
+        self.t = s.t_ns
+        self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
+        self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
+        self.R_fe = self.R.copy()
+        P = np.zeros((N_IMU, N_IMU))
+        P[TH, TH], P[BG, BG], P[VEL, VEL] = seed.cov_rot, seed.cov_bg, seed.cov_vel
+        P[BA, BA], P[POS, POS] = seed.cov_ba, seed.cov_pos
+        self.P = P
+
+    @property
+    def dim(self) -> int:
+        return N_IMU + 6 * len(self.clones)
+
+    def propagate(self, t1: int):
+        R, v, p, Phi, Qd = self.prop.step(self.R, self.v, self.p, self.b_g, self.b_a, self.t, t1,
+                                          fej_R=self.R_fe if self.cfg.fej else None)
+        P = self.P
+        P[:N_IMU, :N_IMU] = Phi @ P[:N_IMU, :N_IMU] @ Phi.T + Qd
+        P[:N_IMU, N_IMU:] = Phi @ P[:N_IMU, N_IMU:]
+        P[N_IMU:, :N_IMU] = P[:N_IMU, N_IMU:].T
+        self.P = 0.5 * (P + P.T)
+        self.R, self.v, self.p, self.t = R, v, p, t1
+        self.R_fe = R.copy()  # the propagated (pre-update) attitude: FEJ's linearisation point
+
+    def augment(self, frame: int):
+        R_WC = self.R @ self.R_BC
+        p_WC = self.p + self.R @ self.p_BC
+        J = np.zeros((6, self.dim))
+        J[0:3, TH] = self.R_BC.T
+        J[3:6, TH] = -self.R @ skew(self.p_BC)
+        J[3:6, POS] = np.eye(3)
+        P = self.P
+        PJ = P @ J.T
+        self.P = np.block([[P, PJ], [PJ.T, J @ PJ]])
+        self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
+        self._next_cid += 1
+
+    def observe(self, ids: np.ndarray, uv: np.ndarray):
+        """Record (clone, normalised coordinates for triangulation, raw pixel) per track."""
+        cid = self.clones[-1].cid
+        if len(ids) == 0:
+            return
+        z = undistort_points(self.cam, uv)
+        for tid, zz, pix in zip(ids.tolist(), z, uv):
+            if np.all(np.isfinite(zz)):
+                self.tracks.setdefault(tid, []).append((cid, zz, pix))
+
+    # -- the update -------------------------------------------------------------------------
+    def _clone_index(self) -> dict[int, int]:
+        return {c.cid: k for k, c in enumerate(self.clones)}
+
+    def update(self, track_ids: list[int]):
+        """EKF update with the given tracks (their observations in the current clones)."""
+        started = time.perf_counter()
+        idx = self._clone_index()
+        feats = []
+        for tid in track_ids:
+            obs = [(idx[c], z, pix) for c, z, pix in self.tracks.get(tid, []) if c in idx]
+            if len(obs) >= self.cfg.min_track_length:
+                feats.append(obs)
+        if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
+            feats = sorted(feats, key=len, reverse=True)[: self.cfg.max_features_per_update]
+        if not feats:
+            return
+        T, M = len(feats), max(len(f) for f in feats)
+        mask = np.zeros((T, M), bool)
+        cl = np.zeros((T, M), int)
+        z = np.zeros((T, M, 2))
+        uv = np.zeros((T, M, 2))
+        for t_i, f in enumerate(feats):
+            n = len(f)
+            mask[t_i, :n] = True
+            cl[t_i, :n] = [k for k, _, _ in f]
+            z[t_i, :n] = [zz for _, zz, _ in f]
+            uv[t_i, :n] = [pix for _, _, pix in f]
+        Rs = np.array([c.R for c in self.clones])
+        ps = np.array([c.p for c in self.clones])
+        R_WC, p_WC = Rs[cl], ps[cl]
+        p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
+        dist = np.linalg.norm(p_f - p_WC[:, 0], axis=1)
+        ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
+        self.stats.features_rejected_triangulation += int((~ok).sum())
+        if not ok.any():
+            return
+        sel = np.flatnonzero(ok)
+        mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
+        if self.cfg.fej:
+            R_lin = np.array([c.R_fe for c in self.clones])[cl]
+            p_lin = np.array([c.p_fe for c in self.clones])[cl]
+        else:
+            R_lin, p_lin = R_WC[sel], p_WC[sel]
+        # residuals at the current estimate, Jacobians at the linearisation point
+        r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
+        if self.cfg.fej:
+            _, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f, self.cam)
+        Tn = len(sel)
+        r0, H0 = project_to_state(r, Hc, Hf, cl, self.dim)
+        # chi-square gate per feature (its 2 m - 3 rows; padded rows are zero)
+        dof = 2 * mask.sum(1) - 3
+        S = H0 @ self.P @ np.swapaxes(H0, 1, 2) + self.sigma ** 2 * np.eye(H0.shape[1])
+        valid_rows = np.arange(H0.shape[1])[None, :] < dof[:, None]
+        S = np.where(valid_rows[:, :, None] & valid_rows[:, None, :], S,
+                     np.eye(H0.shape[1])[None] * (self.sigma ** 2))
+        r0 = np.where(valid_rows, r0, 0.0)
+        maha = np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
+        gate = maha < chi2.ppf(self.cfg.chi2_prob, dof)
+        self.stats.features_rejected_chi2 += int((~gate).sum())
+        if not gate.any():
+            return
+        rows = [H0[t_i, :dof[t_i]] for t_i in np.flatnonzero(gate)]
+        res = [r0[t_i, :dof[t_i]] for t_i in np.flatnonzero(gate)]
+        H, rr = compress(np.vstack(rows), np.concatenate(res))
+        self._kalman(H, rr)
+        self.stats.updates += 1
+        self.stats.features_used += int(gate.sum())
+        self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
+
+    def _kalman(self, H: np.ndarray, r: np.ndarray):
+        P = self.P
+        Rn = self.sigma ** 2 * np.eye(len(r))
+        PHt = P @ H.T
+        S = H @ PHt + Rn
+        K = np.linalg.solve(S, PHt.T).T
+        dx = K @ r
+        IKH = np.eye(len(P)) - K @ H
+        P = IKH @ P @ IKH.T + K @ Rn @ K.T  # Joseph form
+        self.P = 0.5 * (P + P.T)
+        self._correct(dx)
+
+    def _correct(self, dx: np.ndarray):
+        self.R = self.R @ so3_exp(dx[TH])
+        self.b_g = self.b_g + dx[BG]
+        self.v = self.v + dx[VEL]
+        self.b_a = self.b_a + dx[BA]
+        self.p = self.p + dx[POS]
+        for k, c in enumerate(self.clones):
+            o = N_IMU + 6 * k
+            c.R = c.R @ so3_exp(dx[o:o + 3])
+            c.p = c.p + dx[o + 3:o + 6]
+
+    def remove_clones(self, positions: list[int]):
+        keep = np.ones(self.dim, bool)
+        for k in positions:
+            keep[N_IMU + 6 * k:N_IMU + 6 * k + 6] = False
+        self.P = self.P[np.ix_(keep, keep)]
+        gone = {self.clones[k].cid for k in positions}
+        self.clones = [c for k, c in enumerate(self.clones) if k not in set(positions)]
+        for tid in list(self.tracks):
+            obs = [o for o in self.tracks[tid] if o[0] not in gone]
+            if obs:
+                self.tracks[tid] = obs
+            else:
+                del self.tracks[tid]
+
+    # -- one camera frame ---------------------------------------------------------------------
+    def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray):
+        self.propagate(t_ns)
+        self.augment(frame)
+        self.observe(ids, uv)
+        seen = set(ids.tolist())
+        ended = [tid for tid in self.tracks if tid not in seen]
+        if ended:
+            self.update(ended)
+            for tid in ended:
+                self.tracks.pop(tid, None)
+        if len(self.clones) > self.cfg.n_max:
+            n_rm = max(1, self.cfg.n_max // 3)
+            positions = list(range(1, 1 + 2 * n_rm, 2))[:n_rm]  # evenly spaced from the second-oldest
+            cids = {self.clones[k].cid for k in positions}
+            users = [tid for tid, obs in self.tracks.items() if any(o[0] in cids for o in obs)]
+            self.update(users)
+            for tid in users:  # their measurements are used: they must not be used again
+                self.tracks.pop(tid, None)
+            self.remove_clones(positions)
+
+    def state_row(self):
+        P = self.P
+        idx = np.r_[0:3, 12:15, 6:9]  # [rotation, position, velocity]
+        return (self.t, self.R.copy(), self.p.copy(), self.v.copy(), self.b_g.copy(), self.b_a.copy(),
+                P[np.ix_(idx, idx)].copy())
+
+
+def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
+              seed: Seed, start_frame: int, last_frame: int, gravity: float, cfg: MsckfConfig,
+              progress=None) -> tuple[Trajectory, dict]:
+    """Filter from ``start_frame`` (the seed's time) to ``last_frame``; one state per frame."""
+    f = Msckf(imu, noise, camera, gravity, cfg)
+    f.start(seed)
+    rows = []
+    frames = range(start_frame, last_frame + 1)
+    it = frames if progress is None else progress(frames)
+    started = time.perf_counter()
+    for fr in it:
+        ids, uv = tracks.at_frame(fr)
+        if fr == start_frame:
+            f.augment(fr)
+            f.observe(ids, uv)
+        else:
+            f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv)
+        rows.append(f.state_row())
+    t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
+    s = f.stats
+    stats = {"updates": s.updates, "features_used": s.features_used,
+             "features_rejected_chi2": s.features_rejected_chi2,
+             "features_rejected_triangulation": s.features_rejected_triangulation,
+             "update_ms_median": float(np.median(s.update_ms)) if s.update_ms else None,
+             "update_ms_p95": float(np.percentile(s.update_ms, 95)) if s.update_ms else None,
+             "filter_s": time.perf_counter() - started, "failures_recovered": 0}
+    return Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), stats
