@@ -1,0 +1,200 @@
+"""The MSCKF: Jacobians against numerical derivatives, the null-space projection, triangulation,
+the clone bookkeeping, noise-free exactness, covariance hygiene, consistency (slow)."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from vigraph.backends.msckf.measurement import (compress, feature_jacobians, project_to_state,
+                                                 triangulate)
+from vigraph.backends.msckf.propagation import error_jacobians
+from vigraph.config import RunConfig, SimConfig, apply_overrides
+from vigraph.eval import evaluate
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.frontends.sim.calibrations import camera_model
+from vigraph.geometry import skew, so3_exp, so3_log
+from vigraph.pipeline import run
+
+# Central differences with h = 1e-6 on O(1) functions.
+NUMERIC = 1e-6
+# The issue's bar: noise-free simulation error <= 1 mm.
+NOISE_FREE_M = 1e-3
+
+
+def msckf_cfg(**kw):
+    cfg = RunConfig(backend="msckf")
+    cfg.init.pixel_noise = cfg.msckf.pixel_noise = 0.5
+    for k, v in kw.items():
+        setattr(cfg.msckf, k, v)
+    return cfg
+
+
+def test_error_state_jacobian_numeric(rng):
+    """d/dt of the error (right perturbation) against the nominal dynamics, numerically."""
+    R = so3_exp(rng.normal(size=3))
+    w, a = rng.normal(size=3), rng.normal(size=3) + [0, 0, 9.81]
+    g = np.array([0, 0, -9.81])
+    F, _ = error_jacobians(R, w, a)
+    h = 1e-6
+
+    def f(x):  # nominal derivative of (theta, v) at R Exp(dth), biases b_g, b_a perturbed
+        dth, dbg, dv, dba = x[0:3], x[3:6], x[6:9], x[9:12]
+        Rt = R @ so3_exp(dth)
+        wt, at = w - dbg, a - dba
+        return Rt, Rt @ at + g
+    for col in list(range(0, 6)) + list(range(9, 12)):
+        x = np.zeros(15)
+        x[col] = h
+        Rp, vdp = f(np.r_[x[0:3], x[3:6], x[6:9], x[9:12]])
+        xm = -x
+        Rm, vdm = f(np.r_[xm[0:3], xm[3:6], xm[6:9], xm[9:12]])
+        num_v = (vdp - vdm) / (2 * h)
+        np.testing.assert_allclose(F[6:9, col], num_v, atol=NUMERIC * 10)
+    # attitude error dynamics: dth' = -[w]x dth - dbg, from R_true = R Exp(dth)
+    dt = 1e-5
+    dth = rng.normal(size=3) * 1e-3
+    dbg = rng.normal(size=3) * 1e-3
+    R_true = R @ so3_exp(dth)
+    R_hat1 = R @ so3_exp(w * dt)
+    R_true1 = R_true @ so3_exp((w - dbg) * dt)  # true rate = measured - true bias error
+    dth1 = so3_log(R_hat1.T @ R_true1)
+    pred = dth + (F[0:3, 0:3] @ dth + F[0:3, 3:6] @ dbg) * dt
+    np.testing.assert_allclose(dth1, pred, atol=1e-9)
+
+
+def test_measurement_jacobians_numeric(rng):
+    cam = camera_model("euroc", 20.0)
+    R = so3_exp(rng.normal(size=3) * 0.3)
+    p = rng.normal(size=3)
+    pf = p + R @ np.array([0.3, -0.2, 4.0])
+    uv = np.zeros((1, 1, 2))
+    mask = np.ones((1, 1), bool)
+    r0, Hc, Hf = feature_jacobians(R[None, None], p[None, None], uv, mask, pf[None], cam)
+    h = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        Rp, pp = R @ so3_exp(d[:3]), p + d[3:]
+        Rm, pm = R @ so3_exp(-d[:3]), p - d[3:]
+        rp = feature_jacobians(Rp[None, None], pp[None, None], uv, mask, pf[None], cam)[0]
+        rm = feature_jacobians(Rm[None, None], pm[None, None], uv, mask, pf[None], cam)[0]
+        # r = z - h: dr/dx = -H
+        np.testing.assert_allclose(-(rp - rm)[0, 0] / (2 * h), Hc[0, 0, :, k], rtol=1e-5, atol=1e-3)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        rp = feature_jacobians(R[None, None], p[None, None], uv, mask, (pf + d)[None], cam)[0]
+        rm = feature_jacobians(R[None, None], p[None, None], uv, mask, (pf - d)[None], cam)[0]
+        np.testing.assert_allclose(-(rp - rm)[0, 0] / (2 * h), Hf[0, 0, :, k], rtol=1e-5, atol=1e-3)
+
+
+def test_null_space_projection(rng):
+    T, M, dim = 4, 6, 15 + 6 * 8
+    Hc = rng.normal(size=(T, M, 2, 6))
+    Hf = rng.normal(size=(T, M, 2, 3))
+    r = rng.normal(size=(T, M, 2))
+    cl = np.array([rng.choice(8, M, replace=False) for _ in range(T)])
+    r0, H0 = project_to_state(r, Hc, Hf, cl, dim)
+    for t in range(T):
+        Hx = np.zeros((2 * M, dim))
+        for m in range(M):
+            Hx[2 * m:2 * m + 2, 15 + 6 * cl[t, m]:15 + 6 * cl[t, m] + 6] = Hc[t, m]
+        Q, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
+        A = Q[:, 3:]
+        np.testing.assert_allclose(A.T @ Hf[t].reshape(2 * M, 3), 0, atol=1e-12)
+        np.testing.assert_allclose(A.T @ A, np.eye(2 * M - 3), atol=1e-12)
+        np.testing.assert_allclose(H0[t], A.T @ Hx, atol=1e-12)
+        np.testing.assert_allclose(r0[t], A.T @ r[t].reshape(-1), atol=1e-12)
+    H = rng.normal(size=(50, 10))
+    rr = rng.normal(size=50)
+    TH, rc = compress(H, rr)
+    np.testing.assert_allclose(TH.T @ TH, H.T @ H, atol=1e-10)  # same information
+    np.testing.assert_allclose(TH.T @ rc, H.T @ rr, atol=1e-10)
+
+
+def test_triangulation_exact_noise_free(rng):
+    pf = np.array([1.0, 2.0, 6.0])
+    M = 5
+    R = so3_exp(rng.normal(size=(M, 3)) * 0.1)
+    p = rng.normal(size=(M, 3)) * 0.5
+    pc = np.einsum("mji,mj->mi", R, pf - p)
+    z = pc[:, :2] / pc[:, 2:]
+    out, ok, rms = triangulate(R[None], p[None], z[None], np.ones((1, M), bool), 1e-3)
+    assert ok[0] and rms[0] < 1e-12
+    np.testing.assert_allclose(out[0], pf, atol=1e-9)
+
+
+def test_noise_free_circle_within_a_millimetre(tmp_path):
+    res = simulate("msckf-circle", SimConfig(duration=10.0, noise=False), seed=2)
+    write_dataset(res, tmp_path / "ds")
+    r = run(tmp_path / "ds", msckf_cfg())
+    ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
+    assert ev.metrics["ate"]["translation"]["max"] < NOISE_FREE_M
+    assert r.summary["backend_stats"]["features_used"] > 100  # the updates really happened
+
+
+def test_filter_runs_on_noisy_data_and_covariance_stays_psd(tmp_path):
+    from vigraph.backends.msckf import Msckf, MsckfConfig
+    from vigraph.backends.seed import seed_from_init
+    from vigraph.io.euroc import read_dataset
+    from vigraph.pipeline import find_init
+    res = simulate("msckf-circle", SimConfig(duration=6.0), seed=3)
+    write_dataset(res, tmp_path / "ds")
+    ds = read_dataset(tmp_path / "ds")
+    init, f0, *_ = find_init(ds, ds.tracks, 0, ds.tracks.n_frames - 1, msckf_cfg())
+    f = Msckf(ds.imu, ds.imu_noise, ds.camera, 9.81, MsckfConfig(n_max=12, pixel_noise=0.5))
+    f.start(seed_from_init(init))
+    ids, uv = ds.tracks.at_frame(f0)
+    f.augment(f0)
+    f.observe(ids, uv)
+    first_clone = f.clones[0].cid
+    for fr in range(f0 + 1, ds.tracks.n_frames):
+        ids, uv = ds.tracks.at_frame(fr)
+        f.process_frame(fr, int(ds.tracks.frame_t_ns[fr]), ids, uv)
+        assert len(f.clones) <= 12
+        np.testing.assert_allclose(f.P, f.P.T, atol=1e-12)
+        assert np.linalg.eigvalsh(f.P).min() > -1e-12
+    assert f.clones[0].cid == first_clone  # the oldest clone stays (section 3.5)
+    assert f.stats.features_used > 50
+
+
+def test_msckf_run_directory(tmp_path):
+    res = simulate("msckf-circle", SimConfig(duration=5.0), seed=1)
+    write_dataset(res, tmp_path / "ds")
+    from vigraph.cli import main
+    assert main(["run", str(tmp_path / "ds"), "--backend", "msckf", "--out", str(tmp_path / "r"),
+                 "--set", "msckf.pixel_noise=0.5", "--set", "init.pixel_noise=0.5"]) == 0
+    from vigraph.io.states import read_states
+    st = read_states(tmp_path / "r" / "states.csv")
+    assert st.cov is not None and st.cov.shape[1] == 9 and np.all(np.isfinite(st.cov))
+
+
+def _nees_runs(fej: bool, n_runs: int, duration: float):
+    nees_p, nees_o = [], []
+    for seed in range(n_runs):
+        res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
+        from vigraph.types import Trajectory
+        import tempfile
+        from pathlib import Path
+        with tempfile.TemporaryDirectory() as d:
+            write_dataset(res, Path(d) / "ds")
+            r = run(Path(d) / "ds", msckf_cfg(fej=fej))
+        # the filter's gauge is its first pose: align on it (position and yaw)
+        ev = evaluate(r.trajectory, res.ground_truth, "posyaw", n_first=1)
+        from vigraph.eval import metrics as M
+        n = M.nees(ev.est, ev.gt)
+        nees_p.append(n["position"])
+        nees_o.append(n["orientation"])
+    L = min(len(x) for x in nees_p)
+    return np.mean([x[:L] for x in nees_p], axis=0), np.mean([x[:L] for x in nees_o], axis=0)
+
+
+@pytest.mark.slow
+def test_consistency_monte_carlo():
+    """Average NEES over 20 runs inside the two-sided 95% chi-square bounds (3 dof), as the
+    seed claims for the MSCKF on its circle (section 4.1, Fig. 1) - time-averaged."""
+    n_runs = 20
+    p, o = _nees_runs(fej=True, n_runs=n_runs, duration=20.0)
+    lo, hi = chi2.ppf(0.025, 3 * n_runs) / n_runs, chi2.ppf(0.975, 3 * n_runs) / n_runs
+    assert lo <= np.mean(p) <= hi, (np.mean(p), lo, hi)
+    assert lo <= np.mean(o) <= hi, (np.mean(o), lo, hi)
