@@ -100,11 +100,16 @@ def test_null_space_projection(rng):
         for m in range(M):
             Hx[2 * m:2 * m + 2, 15 + 6 * cl[t, m]:15 + 6 * cl[t, m] + 6] = Hc[t, m]
         Q, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
-        A = Q[:, 3:]
+        A = Q[:, 3:]  # the left null space of eq. 25-26
         np.testing.assert_allclose(A.T @ Hf[t].reshape(2 * M, 3), 0, atol=1e-12)
         np.testing.assert_allclose(A.T @ A, np.eye(2 * M - 3), atol=1e-12)
-        np.testing.assert_allclose(H0[t], A.T @ Hx, atol=1e-12)
-        np.testing.assert_allclose(r0[t], A.T @ r[t].reshape(-1), atol=1e-12)
+        # the projector rows carry exactly A^T's information and residual term
+        np.testing.assert_allclose(H0[t].T @ H0[t], Hx.T @ A @ A.T @ Hx, atol=1e-10)
+        np.testing.assert_allclose(H0[t].T @ r0[t], Hx.T @ A @ A.T @ r[t].reshape(-1), atol=1e-10)
+        S_proj = H0[t] @ H0[t].T + np.eye(2 * M)
+        S_A = A.T @ Hx @ Hx.T @ A + np.eye(2 * M - 3)
+        ra = A.T @ r[t].reshape(-1)
+        assert r0[t] @ np.linalg.solve(S_proj, r0[t]) == pytest.approx(ra @ np.linalg.solve(S_A, ra), rel=1e-9)
     H = rng.normal(size=(50, 10))
     rr = rng.normal(size=50)
     TH, rc = compress(H, rr)

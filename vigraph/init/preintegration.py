@@ -66,7 +66,9 @@ class Preintegrated:
 
     dt : (n,) seconds since the first frame; R : (n, 3, 3) R_B0_Bk; S : (n, 3); M : (n, 3, 3);
     grid_t_ns / grid_R / grid_f : the integration grid with rotations and B0-frame specific
-    force R a_m (for excitation checks); b_g : the gyro bias removed [rad/s].
+    force R a_m (for excitation checks); b_g : the gyro bias removed [rad/s]; V, VM : the
+    single integrals (velocity increments); mid_* and h: the grid's midpoint values (used by
+    the MSCKF's propagation).
     """
 
     dt: np.ndarray
@@ -78,6 +80,13 @@ class Preintegrated:
     grid_f: np.ndarray
     b_g: np.ndarray
     frame_grid_index: np.ndarray
+    V: np.ndarray = None          # (n, 3) int_0^t R a_m
+    VM: np.ndarray = None         # (n, 3, 3) int_0^t R
+    mid_R: np.ndarray = None      # (G-1, 3, 3) rotations at the interval midpoints
+    mid_a: np.ndarray = None      # (G-1, 3) accelerometer at the midpoints
+    grid_w: np.ndarray = None     # (G, 3) bias-corrected gyro on the grid
+    mid_w: np.ndarray = None      # (G-1, 3) bias-corrected gyro at the midpoints
+    h: np.ndarray = None          # (G-1,) interval lengths [s]
 
 
 def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegrated:
@@ -112,19 +121,20 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
         R[k + 1] = R[k] @ steps[k]
     Rm = R[:-1] @ half
     # Simpson integration of f = R a (S) and f = R (M) together: 4 right-hand sides
-    def integrate_force(f0, fm, f1):
+    def integrate_force(f0, fm, f1):  # (single integral, double integral) on the grid
         dv = (h / 6.0).reshape((-1,) + (1,) * (f0.ndim - 1)) * (f0 + 4 * fm + f1)
         v = np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dv, axis=0)])
         hh = h.reshape((-1,) + (1,) * (f0.ndim - 1))
         dp = hh * v[:-1] + hh * hh / 6.0 * (f0 + 2 * fm)
-        return np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dp, axis=0)])
+        return v, np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dp, axis=0)])
     f_grid = np.einsum("nij,nj->ni", R, a_g)
     f_mid = np.einsum("nij,nj->ni", Rm, a_m)
-    S_all = integrate_force(f_grid[:-1], f_mid, f_grid[1:])
-    M_all = integrate_force(R[:-1], Rm, R[1:])
+    V_all, S_all = integrate_force(f_grid[:-1], f_mid, f_grid[1:])
+    VM_all, M_all = integrate_force(R[:-1], Rm, R[1:])
     fi = np.searchsorted(grid, frame_t_ns)
     dt = (frame_t_ns - t0).astype(float) * 1e-9
-    return Preintegrated(dt, R[fi], S_all[fi], M_all[fi], grid, R, f_grid, b_g, fi)
+    return Preintegrated(dt, R[fi], S_all[fi], M_all[fi], grid, R, f_grid, b_g, fi,
+                         V_all[fi], VM_all[fi], Rm, a_m, w_g, w_m, h)
 
 
 def error_covariance(pre: Preintegrated, noise: ImuNoise) -> np.ndarray:

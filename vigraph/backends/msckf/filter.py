@@ -79,7 +79,7 @@ class Msckf:
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
         self.p_BC = camera.T_B_C[:3, 3]
-        self.prop = ImuPropagator(imu.t_ns, imu.gyro, imu.accel, noise, gravity)
+        self.prop = ImuPropagator(imu, noise, gravity)
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
         self.stats = FilterStats()
@@ -187,20 +187,20 @@ class Msckf:
             _, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f, self.cam)
         Tn = len(sel)
         r0, H0 = project_to_state(r, Hc, Hf, cl, self.dim)
-        # chi-square gate per feature (its 2 m - 3 rows; padded rows are zero)
-        dof = 2 * mask.sum(1) - 3
-        S = H0 @ self.P @ np.swapaxes(H0, 1, 2) + self.sigma ** 2 * np.eye(H0.shape[1])
-        valid_rows = np.arange(H0.shape[1])[None, :] < dof[:, None]
-        S = np.where(valid_rows[:, :, None] & valid_rows[:, None, :], S,
-                     np.eye(H0.shape[1])[None] * (self.sigma ** 2))
-        r0 = np.where(valid_rows, r0, 0.0)
+        # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
+        # the projector's 3 redundant directions carry no residual)
+        nobs = mask.sum(1)
+        dof = 2 * nobs - 3
+        n2 = H0.shape[1]
+        HP = (H0.reshape(-1, H0.shape[2]) @ self.P).reshape(H0.shape)
+        S = np.einsum("tid,tjd->tij", HP, H0) + self.sigma ** 2 * np.eye(n2)
         maha = np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
         gate = maha < chi2.ppf(self.cfg.chi2_prob, dof)
         self.stats.features_rejected_chi2 += int((~gate).sum())
         if not gate.any():
             return
-        rows = [H0[t_i, :dof[t_i]] for t_i in np.flatnonzero(gate)]
-        res = [r0[t_i, :dof[t_i]] for t_i in np.flatnonzero(gate)]
+        rows = [H0[t_i, :2 * nobs[t_i]] for t_i in np.flatnonzero(gate)]
+        res = [r0[t_i, :2 * nobs[t_i]] for t_i in np.flatnonzero(gate)]
         H, rr = compress(np.vstack(rows), np.concatenate(res))
         self._kalman(H, rr)
         self.stats.updates += 1
@@ -208,14 +208,17 @@ class Msckf:
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
 
     def _kalman(self, H: np.ndarray, r: np.ndarray):
+        """Joseph form (eq. 31-33), P <- (I - K H) P (I - K H)^T + K R K^T, expanded as
+        P - K H P - (K H P)^T + K S K^T (the same expression, without the d x d products with
+        I - K H)."""
         P = self.P
-        Rn = self.sigma ** 2 * np.eye(len(r))
+        s2 = self.sigma ** 2
         PHt = P @ H.T
-        S = H @ PHt + Rn
+        S = H @ PHt + s2 * np.eye(len(r))
         K = np.linalg.solve(S, PHt.T).T
         dx = K @ r
-        IKH = np.eye(len(P)) - K @ H
-        P = IKH @ P @ IKH.T + K @ Rn @ K.T  # Joseph form
+        KHP = K @ PHt.T
+        P = P - KHP - KHP.T + K @ S @ K.T
         self.P = 0.5 * (P + P.T)
         self._correct(dx)
 

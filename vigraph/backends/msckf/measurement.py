@@ -111,30 +111,64 @@ def nullspace_project(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
 
 
 def compress(H: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """QR compression of a tall stacked H_X (eq. 28-30): H = [Q1 Q2] [T_H; 0] -> (T_H, Q1^T r)."""
-    if H.shape[0] <= H.shape[1]:
+    """QR compression of a tall stacked H_X (eq. 28-30): H = [Q1 Q2] [T_H; 0] -> (T_H, Q1^T r).
+
+    T_H is the triangular factor of H, which is also the Cholesky factor of H^T H
+    (T_H^T T_H = H^T H), and Q1^T r = T_H^-T H^T r: computed that way (a symmetric rank-k
+    product and a <= 180 x 180 Cholesky of the clone columns instead of Householder on
+    thousands of rows), with the Householder QR of [H | r] as the fallback."""
+    d = H.shape[1]
+    if H.shape[0] <= d:
         return H, r
-    Q1, TH = np.linalg.qr(H, mode="reduced")
-    return TH, Q1.T @ r
+    used = np.flatnonzero(np.any(H != 0, axis=0))  # the IMU columns are zero: camera rows only
+    Hu = H[:, used]
+    k = len(used)
+    HtH = Hu.T @ Hu
+    # vision alone leaves the clones' common rigid motion unobservable (H^T H is singular);
+    # a relative jitter of 1e-12 (fake information 1e-12 of the real) makes the factor exist
+    HtH[np.diag_indices(k)] += 1e-12 * np.trace(HtH) / k
+    try:
+        L = np.linalg.cholesky(HtH)  # lower: L L^T = Hu^T Hu, so T_H = L^T
+        from scipy.linalg import solve_triangular
+        T, rc = L.T, solve_triangular(L, Hu.T @ r, lower=True)
+    except np.linalg.LinAlgError:
+        Ra = np.linalg.qr(np.column_stack([Hu, r]), mode="r")
+        k = min(k, Ra.shape[0])
+        T, rc = Ra[:k, :len(used)], Ra[:k, len(used)]
+    TH = np.zeros((len(T), d))
+    TH[:, used] = T
+    return TH, rc
 
 
 def project_to_state(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray, clone_pos: np.ndarray,
                      dim: int, n_imu: int = 15):
-    """Left-null-space projection straight into the state's columns.
+    """Projection of each feature's stacked residual onto the left null space of its H_f.
+
+    With Q1 (2M, 3) an orthonormal basis of range(H_f) (modified Gram-Schmidt, batched), the
+    projector I - Q1 Q1^T = A A^T. Its rows span the same space as A^T (eq. 25-26) and, being
+    idempotent and symmetric, give exactly A^T's information (H^T A A^T H), residual term and
+    chi-square statistic under noise s^2 I; the QR compression that follows removes the 3
+    redundant rows. So neither A nor a complete QR of every H_f is formed.
 
     r (T, M, 2), Hc (T, M, 2, 6) per-observation clone blocks, Hf (T, M, 2, 3), clone_pos
-    (T, M) the clone of each observation. A^T H_X = sum_m A_m^T Hc_m placed in clone m's six
-    columns, so the dense per-feature H_X (2M x dim) is never formed.
-    Returns r0 (T, 2M - 3), H0 (T, 2M - 3, dim)."""
+    (T, M) the clone of each observation (padded observations all zero).
+    Returns r0 (T, 2M), H0 (T, 2M, dim)."""
     T, M = clone_pos.shape
-    Q, _ = np.linalg.qr(Hf.reshape(T, 2 * M, 3), mode="complete")
-    A = Q[:, :, 3:].reshape(T, M, 2, 2 * M - 3)                   # rows grouped by observation
-    r0 = np.einsum("tmcn,tmc->tn", A, r)
-    blocks = np.einsum("tmcn,tmck->tnmk", A, Hc)                  # (T, 2M - 3, M, 6)
-    N = 2 * M - 3
-    H0 = np.zeros((T, N, dim))
-    cols = (n_imu + 6 * clone_pos[:, :, None] + np.arange(6))[:, None, :, :]   # (T, 1, M, 6)
-    t_idx = np.arange(T)[:, None, None, None]
-    n_idx = np.arange(N)[None, :, None, None]
-    np.add.at(H0, (t_idx, n_idx, cols), blocks)
+    F = Hf.reshape(T, 2 * M, 3)
+    Q = np.zeros_like(F)
+    for k in range(3):  # modified Gram-Schmidt on the 3 columns
+        q = F[:, :, k].copy()
+        for j in range(k):
+            q -= np.sum(Q[:, :, j] * q, axis=1, keepdims=True) * Q[:, :, j]
+        n = np.linalg.norm(q, axis=1, keepdims=True)
+        Q[:, :, k] = q / np.where(n > 1e-300, n, 1.0)
+    Hx = np.zeros((T, M, 2, dim))
+    cols = n_imu + 6 * clone_pos[:, :, None] + np.arange(6)          # (T, M, 6)
+    t_idx = np.arange(T)[:, None, None]
+    m_idx = np.arange(M)[None, :, None]
+    Hx[t_idx, m_idx, :, cols] = np.swapaxes(Hc, 2, 3)               # (T, M, 6, 2) -> rows 2
+    Hx = Hx.reshape(T, 2 * M, dim)
+    rr = r.reshape(T, 2 * M)
+    r0 = rr - np.einsum("tmk,tk->tm", Q, np.einsum("tmk,tm->tk", Q, rr))
+    H0 = Hx - Q @ (np.swapaxes(Q, 1, 2) @ Hx)
     return r0, H0

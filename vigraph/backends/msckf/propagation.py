@@ -5,8 +5,9 @@ p_W. Error state (eq. 3, 15 dof) [dtheta, db_g, dv, db_a, dp] with the rotation 
 body-frame (right) perturbation R = R_hat Exp(dtheta) - the paper's quaternion error expressed
 as a rotation vector. Earth rotation (omega_G of eq. 7-9) is neglected (off; EuRoC-scale runs).
 
-Nominal state: RK4 on (q, v, p) per IMU interval with the readings at the interval's start,
-midpoint (cubic through the neighbours, vigraph.inertial) and end, biases constant.
+Nominal state: the exact-on-SO(3) preintegration of vigraph.init between camera frames
+(4th-order Magnus rotation steps, Simpson's rule for the integrals, midpoint readings from the
+cubic through the neighbouring samples: 4th-order like RK4), biases constant.
 
 Error state (eq. 10): dx' = F dx + G n, n = [n_g, n_wg, n_a, n_wa] with
     F[th, th] = -[w]x, F[th, bg] = -I, F[v, th] = -R [a]x, F[v, ba] = -R, F[p, v] = I,
@@ -22,9 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...geometry import quat_wxyz_to_rot, rot_to_quat_wxyz, skew
-from ...inertial import rk4_step
-from ...types import ImuNoise
+from ...geometry import skew
+from ...init.preintegration import preintegrate
+from ...types import ImuNoise, ImuSamples
 
 TH, BG, VEL, BA, POS = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
 N_IMU = 15
@@ -64,49 +65,31 @@ def transition(R_mid: np.ndarray, w: np.ndarray, a: np.ndarray, dt: float,
 
 
 class ImuPropagator:
-    """Propagates the nominal IMU state sample by sample with precomputed midpoint readings."""
+    """Propagates the nominal IMU state between camera frames with the window preintegration
+    of vigraph.init (4th-order Magnus rotation steps, Simpson integrals), and the error
+    covariance through the product of the per-sample transitions."""
 
-    def __init__(self, t_ns: np.ndarray, gyro: np.ndarray, accel: np.ndarray, noise: ImuNoise,
-                 gravity: float):
-        from ...inertial import midpoint_readings
-        self.t = np.asarray(t_ns, np.int64)
-        self.gyro, self.accel = np.asarray(gyro, float), np.asarray(accel, float)
-        self.gm = midpoint_readings(self.gyro)
-        self.am = midpoint_readings(self.accel)
+    def __init__(self, imu: ImuSamples, noise: ImuNoise, gravity: float):
+        self.imu = imu
         self.Qc = noise_matrix(noise)
         self.g = np.array([0.0, 0.0, -gravity])
 
-    def readings_at(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Linearly interpolated gyro and accel at t_ns (for intervals that end off-grid)."""
-        i = int(np.clip(np.searchsorted(self.t, t_ns) - 1, 0, len(self.t) - 2))
-        s = (t_ns - self.t[i]) / (self.t[i + 1] - self.t[i])
-        return (1 - s) * self.gyro[i] + s * self.gyro[i + 1], (1 - s) * self.accel[i] + s * self.accel[i + 1]
-
     def step(self, R, v, p, b_g, b_a, t0: int, t1: int, fej_R=None):
-        """Propagate from t0 to t1 (within one sample interval or across several):
-        returns (R, v, p, Phi (15, 15), Q_d (15, 15))."""
+        """Propagate from t0 to t1: returns (R, v, p, Phi (15, 15), Q_d (15, 15)).
+
+        With b_a removed: R1 = R0 dR, v1 = v0 + g dt + R0 (V - VM b_a),
+        p1 = p0 + v0 dt + g dt^2 / 2 + R0 (S - M b_a); Phi and Q_d per sample interval at its
+        midpoint attitude (from ``fej_R`` instead of R0 with first-estimates Jacobians)."""
+        pre = preintegrate(self.imu, np.array([t0, t1], dtype=np.int64), b_g)
+        dt = pre.dt[1]
+        R1 = R @ pre.R[1]
+        v1 = v + self.g * dt + R @ (pre.V[1] - pre.VM[1] @ b_a)
+        p1 = p + v * dt + 0.5 * self.g * dt * dt + R @ (pre.S[1] - pre.M[1] @ b_a)
+        R_lin = R if fej_R is None else fej_R
         Phi_tot = np.eye(15)
         Q_tot = np.zeros((15, 15))
-        q = rot_to_quat_wxyz(R)
-        cuts = np.concatenate([[t0], self.t[(self.t > t0) & (self.t < t1)], [t1]])
-        for a_t, b_t in zip(cuts[:-1], cuts[1:]):
-            dt = (b_t - a_t) * 1e-9
-            if dt <= 0:
-                continue
-            i = int(np.searchsorted(self.t, a_t, side="right") - 1)
-            on_grid = self.t[i] == a_t and i + 1 < len(self.t) and self.t[i + 1] == b_t
-            if on_grid:
-                w0, w1, wm = self.gyro[i], self.gyro[i + 1], self.gm[i]
-                a0, a1, am = self.accel[i], self.accel[i + 1], self.am[i]
-            else:
-                w0, a0 = self.readings_at(a_t)
-                w1, a1 = self.readings_at(b_t)
-                wm, am = 0.5 * (w0 + w1), 0.5 * (a0 + a1)
-            R_before = quat_wxyz_to_rot(q)
-            q, v, p = rk4_step(q, v, p, w0 - b_g, wm - b_g, w1 - b_g, a0 - b_a, am - b_a, a1 - b_a, dt, self.g)
-            R_after = quat_wxyz_to_rot(q)
-            R_lin = 0.5 * (R_before + R_after) if fej_R is None else fej_R
-            Phi, Qd = transition(R_lin, wm - b_g, am - b_a, dt, self.Qc)
+        for k in range(len(pre.h)):
+            Phi, Qd = transition(R_lin @ pre.mid_R[k], pre.mid_w[k], pre.mid_a[k] - b_a, pre.h[k], self.Qc)
             Phi_tot = Phi @ Phi_tot
             Q_tot = Phi @ Q_tot @ Phi.T + Qd
-        return quat_wxyz_to_rot(q), v, p, Phi_tot, 0.5 * (Q_tot + Q_tot.T)
+        return R1, v1, p1, Phi_tot, 0.5 * (Q_tot + Q_tot.T)
