@@ -1,4 +1,4 @@
-"""Smoother on replayed EuRoC trajectories: ATE after position+yaw alignment per sequence and
+"""Smoother (and MSCKF: --modes msckf msckf-fej) on replayed EuRoC trajectories: ATE after position+yaw alignment per sequence and
 mode, real-time factor, and the effect of the closed-form seeding.
 
 For each EuRoC ground truth (../shared/data/euroc/groundtruth): a replay simulation (EuRoC
@@ -23,13 +23,18 @@ from vigraph.pipeline import run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 MODES = ["isam2", "fixed-lag", "batch", "isam2-naive-seed"]
+FILTERS = ["msckf", "msckf-fej"]  # --modes msckf msckf-fej: the MSCKF on the same data
 
 
 def one(ds, gt, mode):
     cfg = RunConfig()
-    cfg.init.pixel_noise = cfg.smoother.pixel_noise = 0.5
-    cfg.smoother.mode = "isam2" if mode == "isam2-naive-seed" else mode
-    cfg.smoother.use_init_priors = mode != "isam2-naive-seed"
+    cfg.init.pixel_noise = cfg.smoother.pixel_noise = cfg.msckf.pixel_noise = 0.5
+    if mode in FILTERS:
+        cfg.backend = "msckf"
+        cfg.msckf.fej = mode == "msckf-fej"
+    else:
+        cfg.smoother.mode = "isam2" if mode == "isam2-naive-seed" else mode
+        cfg.smoother.use_init_priors = mode != "isam2-naive-seed"
     try:
         r = run(ds, cfg)
     except Exception as e:  # report, do not stop the table
@@ -64,10 +69,10 @@ def main():
                 r, ev = out
                 m, s = ev.metrics, r.summary
                 bs = s["backend_stats"]
+                med, p95 = bs.get("update_ms_median") or float("nan"), bs.get("update_ms_p95") or float("nan")
                 print(f"| {f.stem} | {mode} | {m['path_length_m']:.1f} | {m['ate']['translation']['rmse']:.4f} | "
-                      f"{m['ate_pct_of_distance']:.4f} | {bs.get('keyframes')} | {s['wall_time_s']['backend_s']:.1f} | "
-                      f"{s['realtime_factor']:.1f} | {bs['update_ms_median']:.1f} / {bs['update_ms_p95']:.1f} | "
-                      f"{s['failures_recovered']} |", flush=True)
+                      f"{m['ate_pct_of_distance']:.4f} | {bs.get('keyframes', '-')} | {s['wall_time_s']['backend_s']:.1f} | "
+                      f"{s['realtime_factor']:.1f} | {med:.1f} / {p95:.1f} | {s['failures_recovered']} |", flush=True)
 
 
 if __name__ == "__main__":
