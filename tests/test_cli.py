@@ -101,9 +101,12 @@ def test_init_writes_csv_and_plots(circle_dataset_dir, tmp_path):
     assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["pitch.png", "roll.png", "speed.png"]
 
 
-def test_init_without_tracks_is_a_clear_error(tmp_path, capsys):
-    src = shared_path("euroc", "V1_01_easy")
-    code = main(["init", str(src), "--out", str(tmp_path / "i.csv")])
+def test_init_without_tracks_or_images_is_a_clear_error(circle_dataset_dir, tmp_path, capsys):
+    import shutil
+    root, _ = circle_dataset_dir
+    shutil.copytree(root, tmp_path / "ds")
+    (tmp_path / "ds" / "mav0" / "cam0" / "tracks.csv").unlink()
+    code = main(["init", str(tmp_path / "ds"), "--out", str(tmp_path / "i.csv")])
     err = capsys.readouterr().err
     assert code == 2 and "tracks.csv" in err and not (tmp_path / "i.csv").exists()
 

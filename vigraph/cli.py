@@ -97,12 +97,15 @@ def cmd_init(args) -> int:
     from .io.euroc import read_dataset
     cfg = _init_config(args)
     ds = read_dataset(args.dataset)
-    if ds.tracks is None:
-        raise DatasetError("no cam0/tracks.csv: vigraph init needs feature tracks "
-                           "(run `vigraph track` first)", ds.root)
-    results = list(run_windows(ds.imu, ds.tracks, ds.camera, ds.imu_noise, cfg, progress=True))
+    tracks = ds.tracks
+    if tracks is None:  # no tracks.csv: track the images
+        if not ds.has_images:
+            raise DatasetError("no cam0/tracks.csv and no images to track", ds.root)
+        from .frontends.klt import track_dataset
+        tracks, _ = track_dataset(ds, progress=True)
+    results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True))
     if not results:
-        raise DatasetError(f"the sequence has {ds.tracks.n_frames} frames: too few for one "
+        raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "
                            f"window of {cfg.frames} frames every {cfg.frame_step}", ds.root)
     write_init_csv(args.out, results)
     n_ok = sum(r.ok for r in results)
@@ -136,6 +139,44 @@ def _rpe_lengths(args):
 
 def _run_name(path: Path) -> str:
     return path.name if path.is_dir() else path.stem
+
+
+def cmd_track(args) -> int:
+    from .frontends.klt import KltConfig, draw_tracks, track_dataset
+    from .io.euroc import read_dataset
+    from .io.tracks import write_tracks
+    cfg = KltConfig()
+    if args.max_features:
+        cfg.max_features = args.max_features
+    cfg.clahe = args.clahe
+    ds = read_dataset(args.dataset, load_tracks=False)
+    tracks, st = track_dataset(ds, cfg, progress=True)
+    write_tracks(args.out, tracks)
+    import numpy as np
+    lengths = tracks.track_lengths()
+    fps = st.frames / max(sum(st.ms_per_frame) * 1e-3, 1e-9)
+    print(f"wrote {args.out}: {len(lengths)} tracks over {st.frames} frames, "
+          f"{np.mean(st.features_per_frame) if st.features_per_frame else 0:.0f} features/frame, "
+          f"median track length {np.median(lengths) if len(lengths) else 0:.0f}, "
+          f"RANSAC inliers {100 * np.mean(st.ransac_inlier_ratios) if st.ransac_inlier_ratios else 100:.1f}%, "
+          f"{fps:.0f} frames/s; skipped {st.missing_images} missing and {st.bad_images} unreadable images")
+    if args.viz:
+        import cv2
+        from .io.atomic import atomic_write
+        out = Path(args.viz)
+        out.mkdir(parents=True, exist_ok=True)
+        for f in range(0, tracks.n_frames, max(1, args.viz_every)):
+            if ds.image_paths[f] is None:
+                continue
+            try:
+                img = ds.image(f)
+            except VigraphError:
+                continue
+            ok, png = cv2.imencode(".png", draw_tracks(img, tracks, f))
+            with atomic_write(out / f"{ds.frame_t_ns[f]}.png", "wb") as fh:
+                fh.write(png.tobytes())
+        print(f"  drew tracks into {out}")
+    return 0
 
 
 def cmd_eval(args) -> int:
@@ -249,6 +290,15 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
     i.set_defaults(func=cmd_init)
+
+    k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
+    k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png")
+    k.add_argument("--out", required=True, help="tracks.csv to write")
+    k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
+    k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
+    k.add_argument("--max-features", dest="max_features", type=int, default=None)
+    k.add_argument("--clahe", action="store_true", help="equalise exposure (CLAHE) before tracking")
+    k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
     r.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")

@@ -94,8 +94,10 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
         raise VigraphError(f"{out} already exists and is not empty (choose another --out or pass --overwrite)")
     tracks = ds.tracks
-    if tracks is None:
-        raise DatasetError("no cam0/tracks.csv and no image tracker yet: the run needs feature tracks", ds.root)
+    klt_stats = None
+    if tracks is None:  # no tracks.csv: track the images
+        from .frontends.klt import track_dataset
+        tracks, klt_stats = track_dataset(ds, progress=progress)
     timings["load_s"] = time.perf_counter() - t
     first, last = _time_range(ds, tracks, cfg)
 
@@ -141,6 +143,10 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(stats.get("failures_recovered", 0)),
         "backend_stats": stats, "dataset_warnings": list(ds.warnings),
+        "features": "cam0/tracks.csv" if klt_stats is None else {
+            "source": "KLT tracker", "missing_images": klt_stats.missing_images,
+            "bad_images": klt_stats.bad_images,
+            "features_per_frame": float(np.mean(klt_stats.features_per_frame)) if klt_stats.features_per_frame else 0.0},
     }
     result = RunResult(traj, init, summary, out)
     if out is not None:

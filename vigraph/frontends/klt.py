@@ -1,0 +1,262 @@
+"""KLT feature tracker: camera images -> FeatureTracks (the cam0/tracks.csv contract).
+
+Per frame:
+1. optional CLAHE (exposure changes);
+2. prediction of every feature from the gyro (rotation-only: the ray turned by R_C2_C1 from
+   the integrated, bias-free gyro between the frames, re-projected with the camera model), which
+   keeps tracks through fast rotation;
+3. pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK, the prediction as the initial flow) and a
+   forward-backward check (tracking back must land within ``fb_threshold_px``);
+4. RANSAC on undistorted normalised points (essential matrix, threshold ``ransac_threshold_px``
+   over the focal length) removes tracks inconsistent with a rigid motion;
+5. track lifetime: a track longer than ``max_track_length`` frames ends (a new id starts there);
+6. detection (Shi-Tomasi, cv2.goodFeaturesToTrack) in the cells of a grid that hold fewer
+   than their share of ``max_features``, away (``min_distance_px``) from existing tracks.
+Track ids are never reused. Missing images are skipped (the frame gets no observations and
+tracking resumes from the last image); a corrupt or wrong-size image is skipped the same way and
+counted (decided: one bad image should not stop a long sequence; the counts are reported).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..camera import in_image, project, undistort_points, unproject
+from ..errors import DatasetError
+from ..geometry import so3_exp
+from ..types import CameraModel, FeatureTracks, ImuSamples
+
+
+@dataclass
+class KltConfig:
+    """Tracker settings (see the module docstring)."""
+
+    max_features: int = 150
+    grid_rows: int = 4
+    grid_cols: int = 5
+    min_distance_px: float = 15.0
+    quality_level: float = 0.01
+    win_size: int = 15
+    pyramid_levels: int = 3
+    fb_threshold_px: float = 0.5
+    ransac_threshold_px: float = 1.0
+    max_track_length: int = 200
+    clahe: bool = False
+    border_px: int = 8
+    gyro_prediction: bool = True
+
+
+@dataclass
+class KltStats:
+    frames: int = 0
+    frames_skipped: int = 0
+    missing_images: int = 0
+    bad_images: int = 0
+    tracked: int = 0
+    lost_lk: int = 0
+    lost_fb: int = 0
+    lost_ransac: int = 0
+    ransac_inlier_ratios: list = field(default_factory=list)
+    features_per_frame: list = field(default_factory=list)
+    ms_per_frame: list = field(default_factory=list)
+
+
+def gyro_rotation(imu: ImuSamples, t0: int, t1: int, b_g=None) -> np.ndarray:
+    """R_B0_B1 by integrating the gyro (midpoint, exact on SO(3) per step) from t0 to t1."""
+    b = np.zeros(3) if b_g is None else np.asarray(b_g, float)
+    m = (imu.t_ns >= t0) & (imu.t_ns <= t1)
+    t = np.concatenate([[t0], imu.t_ns[m], [t1]])
+    w = np.stack([np.interp(t.astype(float), imu.t_ns.astype(float), imu.gyro[:, k]) for k in range(3)], 1) - b
+    R = np.eye(3)
+    for k in range(len(t) - 1):
+        dt = (t[k + 1] - t[k]) * 1e-9
+        if dt > 0:
+            R = R @ so3_exp(0.5 * (w[k] + w[k + 1]) * dt)
+    return R
+
+
+class KltTracker:
+    def __init__(self, camera: CameraModel, cfg: KltConfig | None = None, imu: ImuSamples | None = None):
+        import cv2
+        self.cv2 = cv2
+        self.cam = camera
+        self.cfg = cfg or KltConfig()
+        self.imu = imu
+        self.stats = KltStats()
+        self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if self.cfg.clahe else None
+        self._prev = None       # previous image
+        self._prev_t = None
+        self._ids = np.zeros(0, np.int64)
+        self._pts = np.zeros((0, 2), np.float32)
+        self._age = np.zeros(0, int)
+        self._next_id = 0
+
+    def _prepare(self, img: np.ndarray) -> np.ndarray:
+        return self._clahe.apply(img) if self._clahe is not None else img
+
+    def _predict(self, t0: int, t1: int, pts: np.ndarray) -> np.ndarray:
+        if not (self.cfg.gyro_prediction and self.imu is not None and len(pts)):
+            return pts.copy()
+        if t0 < self.imu.t_ns[0] or t1 > self.imu.t_ns[-1]:
+            return pts.copy()
+        R_B = gyro_rotation(self.imu, t0, t1)
+        R_BC = self.cam.T_B_C[:3, :3]
+        R_C1_C0 = R_BC.T @ R_B.T @ R_BC  # maps rays of the old camera into the new one
+        rays = unproject(self.cam, pts.astype(float)) @ R_C1_C0.T
+        pred = project(self.cam, rays)
+        ok = in_image(self.cam, pred) & np.all(np.isfinite(pred), axis=1)
+        out = pts.astype(float).copy()
+        out[ok] = pred[ok]
+        return out.astype(np.float32)
+
+    def _ransac(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+        cv2 = self.cv2
+        if len(p0) < 8:
+            return np.ones(len(p0), bool)
+        n0 = undistort_points(self.cam, p0.astype(float))
+        n1 = undistort_points(self.cam, p1.astype(float))
+        good = np.all(np.isfinite(n0), 1) & np.all(np.isfinite(n1), 1)
+        keep = np.zeros(len(p0), bool)
+        if good.sum() < 8:
+            return good
+        f = 0.5 * (self.cam.fx + self.cam.fy)
+        # nearly no motion: every point is an inlier of a pure rotation; skip the E estimate
+        if np.median(np.linalg.norm(n1[good] - n0[good], axis=1)) * f < 0.5:
+            return good
+        E, mask = cv2.findEssentialMat(n0[good], n1[good], focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC,
+                                       prob=0.999, threshold=self.cfg.ransac_threshold_px / f)
+        if E is None or mask is None:
+            return good
+        keep[np.flatnonzero(good)] = mask.ravel().astype(bool)
+        return keep
+
+    def _detect(self, img: np.ndarray, n_wanted: int) -> np.ndarray:
+        cv2 = self.cv2
+        cfg = self.cfg
+        h, w = img.shape
+        mask = np.zeros_like(img)
+        b = cfg.border_px
+        mask[b:h - b, b:w - b] = 255
+        for x, y in self._pts:
+            cv2.circle(mask, (int(round(x)), int(round(y))), int(cfg.min_distance_px), 0, -1)
+        per_cell = max(1, int(np.ceil(cfg.max_features / (cfg.grid_rows * cfg.grid_cols))))
+        counts = np.zeros((cfg.grid_rows, cfg.grid_cols), int)
+        if len(self._pts):
+            r = np.clip((self._pts[:, 1] * cfg.grid_rows / h).astype(int), 0, cfg.grid_rows - 1)
+            c = np.clip((self._pts[:, 0] * cfg.grid_cols / w).astype(int), 0, cfg.grid_cols - 1)
+            np.add.at(counts, (r, c), 1)
+        new = []
+        for i in range(cfg.grid_rows):
+            for j in range(cfg.grid_cols):
+                need = per_cell - counts[i, j]
+                if need <= 0:
+                    continue
+                y0, y1 = i * h // cfg.grid_rows, (i + 1) * h // cfg.grid_rows
+                x0, x1 = j * w // cfg.grid_cols, (j + 1) * w // cfg.grid_cols
+                cell_mask = np.zeros_like(mask)
+                cell_mask[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
+                pts = cv2.goodFeaturesToTrack(img, maxCorners=int(need), qualityLevel=cfg.quality_level,
+                                              minDistance=cfg.min_distance_px, mask=cell_mask, blockSize=7)
+                if pts is not None:
+                    new.append(pts.reshape(-1, 2))
+        if not new:
+            return np.zeros((0, 2), np.float32)
+        pts = np.vstack(new).astype(np.float32)
+        return pts[:max(0, n_wanted)]
+
+    def step(self, t_ns: int, img: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Process one frame; returns (track ids, raw pixels) observed in it."""
+        cv2 = self.cv2
+        cfg = self.cfg
+        started = time.perf_counter()
+        self.stats.frames += 1
+        if img is None:
+            self.stats.frames_skipped += 1
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        img = self._prepare(img)
+        if self._prev is not None and len(self._pts):
+            pred = self._predict(self._prev_t, t_ns, self._pts)
+            crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+            lk = dict(winSize=(cfg.win_size, cfg.win_size), maxLevel=cfg.pyramid_levels, criteria=crit)
+            # the backward pass starts at the forward result: no coarse pyramid levels needed
+            lk_back = dict(winSize=(cfg.win_size, cfg.win_size), maxLevel=1, criteria=crit)
+            p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, img, self._pts.reshape(-1, 1, 2),
+                                                 pred.reshape(-1, 1, 2).copy(),
+                                                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+            p1 = p1.reshape(-1, 2)
+            ok = st.ravel().astype(bool) & in_image(self.cam, p1, cfg.border_px / 2)
+            self.stats.lost_lk += int((~ok).sum())
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev, p1.reshape(-1, 1, 2),
+                                                    self._pts.reshape(-1, 1, 2).copy(),
+                                                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk_back)
+            fb = np.linalg.norm(back.reshape(-1, 2) - self._pts, axis=1)
+            fb_ok = st2.ravel().astype(bool) & (fb < cfg.fb_threshold_px)
+            self.stats.lost_fb += int((ok & ~fb_ok).sum())
+            ok &= fb_ok
+            inl = np.zeros(len(ok), bool)
+            if ok.any():
+                inl[np.flatnonzero(ok)] = self._ransac(self._pts[ok], p1[ok])
+                self.stats.ransac_inlier_ratios.append(float(inl.sum() / max(ok.sum(), 1)))
+            self.stats.lost_ransac += int((ok & ~inl).sum())
+            ok = inl & (self._age + 1 < cfg.max_track_length)
+            self._ids, self._pts, self._age = self._ids[ok], p1[ok].astype(np.float32), self._age[ok] + 1
+            self.stats.tracked += int(ok.sum())
+        if len(self._pts) < cfg.max_features:
+            new = self._detect(img, cfg.max_features - len(self._pts))
+            if len(new):
+                ids = np.arange(self._next_id, self._next_id + len(new), dtype=np.int64)
+                self._next_id += len(new)
+                self._ids = np.concatenate([self._ids, ids])
+                self._pts = np.vstack([self._pts, new]).astype(np.float32)
+                self._age = np.concatenate([self._age, np.zeros(len(new), int)])
+        self._prev, self._prev_t = img, t_ns
+        self.stats.features_per_frame.append(len(self._ids))
+        self.stats.ms_per_frame.append((time.perf_counter() - started) * 1e3)
+        return self._ids.copy(), self._pts.astype(float).copy()
+
+
+def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> tuple[FeatureTracks, KltStats]:
+    """Track every frame of a loaded Dataset (vigraph.io.euroc.Dataset) with its images."""
+    if not ds.has_images:
+        raise DatasetError("no images to track (cam0/data/ is missing or empty)", ds.root)
+    tr = KltTracker(ds.camera, cfg, ds.imu)
+    fi, tid, uv = [], [], []
+    frames = range(len(ds.frame_t_ns))
+    if progress:
+        from ..progress import bar
+        frames = bar(frames, desc="tracking")
+    for f in frames:
+        img = None
+        if ds.image_paths[f] is None:
+            tr.stats.missing_images += 1
+        else:
+            try:
+                img = ds.image(f)
+            except DatasetError:
+                tr.stats.bad_images += 1
+        ids, pts = tr.step(int(ds.frame_t_ns[f]), img)
+        fi.append(np.full(len(ids), f))
+        tid.append(ids)
+        uv.append(pts)
+    tracks = FeatureTracks(ds.frame_t_ns, np.concatenate(fi), np.concatenate(tid), np.vstack(uv))
+    return tracks, tr.stats
+
+
+def draw_tracks(img: np.ndarray, tracks: FeatureTracks, frame: int, trail: int = 10) -> np.ndarray:
+    """A BGR image with each track's last ``trail`` positions drawn (colour by track id)."""
+    import cv2
+    out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    ids, uv = tracks.at_frame(frame)
+    for tid, p in zip(ids.tolist(), uv):
+        f, pts = tracks.track(tid)
+        pts = pts[(f <= frame) & (f > frame - trail)]
+        color = tuple(int(c) for c in np.random.default_rng(tid).integers(64, 256, 3))
+        for a, b in zip(pts[:-1], pts[1:]):
+            cv2.line(out, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), color, 1, cv2.LINE_AA)
+        cv2.circle(out, tuple(np.round(p).astype(int)), 3, color, 1, cv2.LINE_AA)
+    cv2.putText(out, f"frame {frame}: {len(ids)} tracks", (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (0, 255, 255), 1, cv2.LINE_AA)
+    return out
