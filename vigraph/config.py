@@ -226,7 +226,9 @@ class SmootherConfig:
 class MsckfRunConfig:
     """The MSCKF (vigraph.backends.msckf): ``n_max`` clones, ``pixel_noise`` [px],
     ``min_track_length``, the per-feature chi-square gate probability, first-estimates
-    Jacobians (``fej``), and triangulated features beyond ``max_range`` [m] rejected."""
+    Jacobians (``fej``), triangulated features beyond ``max_range`` [m] rejected, at most
+    ``max_features_per_update`` tracks per update (the longest), and a zero-velocity update
+    (``zupt``) when the tracks move less than ``zupt_disparity_px`` between frames."""
 
     n_max: int = 30
     pixel_noise: float = 1.0

@@ -17,6 +17,8 @@ Per camera frame:
    (eq. 20-23), left-null-space projection (eq. 25-26), a chi-square gate per feature at 95%,
    QR compression of the stacked H_X (eq. 28-30) and the Joseph form
    P <- (I - K H) P (I - K H)^T + K R K^T (eq. 31-33).
+At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
+measurement is applied: the features then have no parallax and would leave the IMU alone.
 First-estimates Jacobians (``fej``): the measurement Jacobians of a clone are evaluated at the
 clone's first estimate (its value when it was cloned) and the propagation is linearised at the
 propagated (pre-update) attitude, so the filter does not gain spurious information along the
@@ -51,6 +53,9 @@ class MsckfConfig:
     fej: bool = False
     max_range: float = 60.0
     max_features_per_update: int = 60
+    zupt: bool = True
+    zupt_disparity_px: float = 1.5
+    zupt_sigma: float = 0.01
 
 
 @dataclass
@@ -69,6 +74,7 @@ class FilterStats:
     features_used: int = 0
     features_rejected_chi2: int = 0
     features_rejected_triangulation: int = 0
+    zupts: int = 0
     update_ms: list = field(default_factory=list)
 
 
@@ -247,9 +253,40 @@ class Msckf:
             else:
                 del self.tracks[tid]
 
+    # -- zero-velocity update ---------------------------------------------------------------
+    def _standstill(self, ids: np.ndarray, uv: np.ndarray) -> bool:
+        """The tracks did not move since the last frame (median disparity below
+        ``zupt_disparity_px``): without parallax the features give no update, so the vehicle's
+        rest is measured directly (as OpenVINS' zero-velocity update)."""
+        if not self.clones or len(ids) < 10:
+            return False
+        last = self.clones[-1].cid
+        prev = {tid: obs[-1][2] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
+        d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
+        return len(d) >= 10 and float(np.median(d)) < self.cfg.zupt_disparity_px
+
+    def _zero_velocity_update(self):
+        H = np.zeros((3, self.dim))
+        H[:, VEL] = np.eye(3)
+        r = -self.v
+        Rn = self.cfg.zupt_sigma ** 2 * np.eye(3)
+        S = H @ self.P @ H.T + Rn
+        if r @ np.linalg.solve(S, r) > chi2.ppf(0.99, 3):
+            return  # the IMU says it moves: not at rest
+        PHt = self.P @ H.T
+        K = np.linalg.solve(S, PHt.T).T
+        KHP = K @ PHt.T
+        self.P = self.P - KHP - KHP.T + K @ S @ K.T
+        self.P = 0.5 * (self.P + self.P.T)
+        self._correct(K @ r)
+        self.stats.zupts += 1
+
     # -- one camera frame ---------------------------------------------------------------------
     def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray):
+        still = self.cfg.zupt and self._standstill(ids, uv)
         self.propagate(t_ns)
+        if still:
+            self._zero_velocity_update()
         self.augment(frame)
         self.observe(ids, uv)
         seen = set(ids.tolist())
@@ -298,6 +335,7 @@ def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: Fea
     stats = {"updates": s.updates, "features_used": s.features_used,
              "features_rejected_chi2": s.features_rejected_chi2,
              "features_rejected_triangulation": s.features_rejected_triangulation,
+             "zero_velocity_updates": s.zupts,
              "update_ms_median": float(np.median(s.update_ms)) if s.update_ms else None,
              "update_ms_p95": float(np.percentile(s.update_ms, 95)) if s.update_ms else None,
              "filter_s": time.perf_counter() - started, "failures_recovered": 0}
