@@ -227,6 +227,20 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_batch(args) -> int:
+    from .batch import run_batch
+    res = run_batch(args.matrix, args.out, workers=args.workers, dask_address=args.dask, progress=True)
+    runs = res["runs"]
+    ok = sum(1 for v in runs.values() if v in ("ok", "skipped (finished)"))
+    print(f"batch: {ok}/{len(runs)} runs finished")
+    for name, status in sorted(runs.items()):
+        if status not in ("ok", "skipped (finished)"):
+            print(f"  {name}: {status}")
+    for r in res["reports"]:
+        print(f"  report {r}")
+    return 0 if ok == len(runs) else 1
+
+
 def _eval_options(p):
     p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file or ASL dataset folder")
     p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"])
@@ -322,6 +336,13 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("runs", nargs="+", help="run directories or trajectory files")
     _eval_options(c)
     c.set_defaults(func=cmd_compare)
+
+    b = sub.add_parser("batch", help="datasets x back-ends x seeds from a MATRIX.yaml, then reports")
+    b.add_argument("matrix", help="MATRIX.yaml (see vigraph/batch.py)")
+    b.add_argument("--out", required=True, help="output folder (re-running skips finished runs)")
+    b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    b.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
+    b.set_defaults(func=cmd_batch)
 
     d = sub.add_parser("demo", help="run the built-in simulated scenario end to end")
     d.add_argument("--duration", type=float, default=30.0)

@@ -1,0 +1,73 @@
+"""vigraph batch: datasets x back-ends x seeds, resumable, local pool and a Dask LocalCluster."""
+
+import json
+
+import pytest
+
+from vigraph.batch import jobs_of, load_matrix, run_batch
+from vigraph.cli import main
+from vigraph.errors import ConfigError
+
+MATRIX = """
+datasets:
+  - name: circle
+    simulate: {scenario: msckf-circle, duration: 4, set: [camera.pixel_noise=0.5]}
+backends:
+  - {name: isam2, backend: smoother, set: [smoother.mode=isam2, smoother.covariances=false]}
+  - {name: msckf, backend: msckf}
+seeds: [0, 1]
+set: [init.pixel_noise=0.5, smoother.pixel_noise=0.5, msckf.pixel_noise=0.5]
+"""
+
+
+def test_batch_local_pool_resumes_and_reports(tmp_path, capsys):
+    m = tmp_path / "matrix.yaml"
+    m.write_text(MATRIX)
+    out = tmp_path / "out"
+    assert main(["batch", str(m), "--out", str(out), "--workers", "2"]) == 0
+    runs = sorted(p.name for p in (out / "runs").iterdir())
+    assert runs == ["circle_isam2_seed0", "circle_isam2_seed1", "circle_msckf_seed0", "circle_msckf_seed1"]
+    assert all((out / "runs" / r / "summary.json").exists() for r in runs)
+    md = (out / "reports" / "circle" / "report.md").read_text()
+    assert "Monte Carlo seeds" in md and "| isam2 | 2 |" in md and "| msckf | 2 |" in md
+    stamp = (out / "runs" / "circle_msckf_seed0" / "summary.json").stat().st_mtime
+    capsys.readouterr()
+    res = run_batch(m, out, workers=1, progress=False)  # restarted: everything is skipped
+    assert set(res["runs"].values()) == {"skipped (finished)"}
+    assert (out / "runs" / "circle_msckf_seed0" / "summary.json").stat().st_mtime == stamp
+
+
+def test_batch_on_a_dask_local_cluster(tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    m = tmp_path / "matrix.yaml"
+    m.write_text(MATRIX.replace("seeds: [0, 1]", "seeds: [3]").replace(
+        "  - {name: msckf, backend: msckf}\n", ""))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        res = run_batch(m, tmp_path / "out", dask_address=cluster.scheduler_address, progress=False)
+    assert res["runs"] == {"circle_isam2_seed3": "ok"}
+    s = json.loads((tmp_path / "out" / "runs" / "circle_isam2_seed3" / "summary.json").read_text())
+    assert s["backend"] == "smoother"
+
+
+def test_matrix_errors(tmp_path):
+    m = tmp_path / "m.yaml"
+    m.write_text("datasets: []\nbackends: [{name: a}]\n")
+    with pytest.raises(ConfigError, match="datasets"):
+        load_matrix(m)
+    m.write_text("datasets: [{name: x, path: a, simulate: {}}]\nbackends: [{name: a}]\n")
+    with pytest.raises(ConfigError, match="exactly one"):
+        load_matrix(m)
+    m.write_text("datasets: [{name: x, path: a}]\nbackends: [{name: a}]\nseedz: [1]\n")
+    with pytest.raises(ConfigError, match="unknown"):
+        load_matrix(m)
+
+
+def test_failed_run_is_recorded_not_fatal(tmp_path):
+    m = tmp_path / "m.yaml"
+    m.write_text("datasets: [{name: nope, path: does/not/exist}]\nbackends: [{name: a, backend: smoother}]\n")
+    res = run_batch(m, tmp_path / "out", workers=1, progress=False)
+    assert res["runs"]["nope_a_seed0"].startswith("failed")
+    assert (tmp_path / "out" / "runs" / "nope_a_seed0" / "error.txt").exists()
+    jobs = jobs_of(load_matrix(m), tmp_path / "out")
+    assert len(jobs) == 1

@@ -1,0 +1,201 @@
+"""Many runs: datasets x back-ends x seeds from a MATRIX.yaml, on a local process pool or an
+existing Dask cluster, resumable, ending with one comparison report per dataset.
+
+MATRIX.yaml::
+
+    datasets:
+      - name: circle                      # simulated once per seed
+        simulate: {scenario: msckf-circle, duration: 20, set: [camera.pixel_noise=0.5]}
+      - name: v101                        # a dataset on disk (seeds do not apply)
+        path: ../shared/data/euroc/V1_01_easy
+    backends:
+      - {name: isam2, backend: smoother, set: [smoother.mode=isam2]}
+      - {name: msckf, backend: msckf}
+    seeds: [0, 1, 2]
+    set: [init.pixel_noise=0.5, smoother.pixel_noise=0.5, msckf.pixel_noise=0.5]
+    align: posyaw
+
+Layout of --out: datasets/<name>_seed<N>/ (simulated), runs/<dataset>_<backend>_seed<N>/ (run
+directories; one with summary.json is finished and skipped when the batch is restarted; a failed
+one holds error.txt), reports/<dataset>/report.md and .html (every back-end and seed; runs of a
+back-end over seeds are summarised as mean / std / median).
+"""
+
+from __future__ import annotations
+
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from .errors import ConfigError, VigraphError
+
+
+@dataclass(frozen=True)
+class Job:
+    dataset: str
+    backend_name: str
+    seed: int
+    dataset_path: str        # existing folder, or where the simulation goes
+    simulate: dict | None    # {scenario, duration, set}
+    backend: str
+    sets: tuple
+    out: str
+
+    @property
+    def name(self) -> str:
+        return Path(self.out).name
+
+
+def load_matrix(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: matrix file not found")
+    try:
+        m = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+    unknown = set(m) - {"datasets", "backends", "seeds", "set", "align"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown key(s) {', '.join(sorted(unknown))}")
+    for key in ("datasets", "backends"):
+        if not m.get(key):
+            raise ConfigError(f"{path}: '{key}' must list at least one entry")
+    for d in m["datasets"]:
+        if not isinstance(d, dict) or "name" not in d or (("path" in d) == ("simulate" in d)):
+            raise ConfigError(f"{path}: each dataset needs a name and exactly one of path / simulate")
+    for b in m["backends"]:
+        if not isinstance(b, dict) or "name" not in b:
+            raise ConfigError(f"{path}: each backend needs a name")
+    m.setdefault("seeds", [0])
+    m.setdefault("set", [])
+    m.setdefault("align", "posyaw")
+    m["_root"] = str(path.parent.resolve())
+    return m
+
+
+def jobs_of(matrix: dict, out: Path) -> list[Job]:
+    root = Path(matrix["_root"])
+    jobs = []
+    for d in matrix["datasets"]:
+        seeds = matrix["seeds"] if "simulate" in d else [0]
+        for seed in seeds:
+            if "simulate" in d:
+                dpath = out / "datasets" / f"{d['name']}_seed{seed}"
+            else:
+                p = Path(d["path"])
+                dpath = p if p.is_absolute() else (root / p)
+            for b in matrix["backends"]:
+                sets = tuple(matrix["set"]) + tuple(b.get("set", []))
+                jobs.append(Job(d["name"], b["name"], int(seed), str(dpath), d.get("simulate"),
+                                b.get("backend", "smoother"), sets,
+                                str(out / "runs" / f"{d['name']}_{b['name']}_seed{seed}")))
+    return jobs
+
+
+def run_job(job: Job) -> tuple[str, str]:
+    """Simulate (if needed, once per dataset and seed) and run; returns (run name, status)."""
+    from .config import RunConfig, SimConfig, apply_overrides
+    from .io.atomic import write_text_atomic
+    out = Path(job.out)
+    if (out / "summary.json").exists():
+        return job.name, "skipped (finished)"
+    try:
+        dpath = Path(job.dataset_path)
+        if job.simulate is not None and not (dpath / "mav0" / "sim.yaml").exists():
+            from .frontends.sim import simulate, write_dataset
+            spec = dict(job.simulate)
+            cfg = SimConfig(duration=float(spec.get("duration", 30.0)))
+            cfg = apply_overrides(cfg, list(spec.get("set", [])))
+            try:
+                write_dataset(simulate(spec["scenario"], cfg, seed=job.seed), dpath)
+            except VigraphError as e:
+                if "already exists" not in str(e):  # another worker simulated it first
+                    raise
+        from .pipeline import run
+        rcfg = apply_overrides(RunConfig(backend=job.backend), list(job.sets))
+        run(dpath, rcfg, out, overwrite=True)
+        return job.name, "ok"
+    except Exception as e:  # one failed run must not stop the batch
+        out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(out / "error.txt", f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
+        return job.name, f"failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
+
+
+def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_address: str | None = None,
+              progress: bool = True) -> dict:
+    matrix = load_matrix(matrix_path)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = jobs_of(matrix, out)
+    # simulate each (dataset, seed) once before fanning out the back-ends over it
+    first_per_dataset = {}
+    for j in jobs:
+        first_per_dataset.setdefault(j.dataset_path, j)
+    results = {}
+    for phase in (list(first_per_dataset.values()), [j for j in jobs if j not in first_per_dataset.values()]):
+        results.update(_execute(phase, workers, dask_address, progress))
+    reports = _reports(matrix, jobs, out)
+    return {"runs": results, "reports": reports}
+
+
+def _execute(jobs, workers, dask_address, progress) -> dict:
+    if not jobs:
+        return {}
+    if dask_address:
+        try:
+            from dask.distributed import Client, as_completed
+        except ImportError:
+            raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
+        client = Client(dask_address)
+        try:
+            futures = client.map(run_job, jobs, pure=False)
+            done = as_completed(futures)
+            it = done
+            if progress:
+                from .progress import bar
+                it = bar(done, desc="batch runs", total=len(futures))
+            return dict(f.result() for f in it)
+        finally:
+            client.close()
+    if workers <= 1:
+        it = jobs
+        if progress:
+            from .progress import bar
+            it = bar(jobs, desc="batch runs")
+        return dict(run_job(j) for j in it)
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    with ProcessPoolExecutor(max_workers=workers) as ex:
+        futs = [ex.submit(run_job, j) for j in jobs]
+        it = as_completed(futs)
+        if progress:
+            from .progress import bar
+            it = bar(it, desc="batch runs", total=len(futs))
+        return dict(f.result() for f in it)
+
+
+def _reports(matrix, jobs, out: Path) -> list[str]:
+    from .eval import evaluate, load_estimate, load_gt
+    from .eval.report import write_report
+    made = []
+    by_dataset: dict[str, list[Job]] = {}
+    for j in jobs:
+        by_dataset.setdefault(j.dataset, []).append(j)
+    for name, js in by_dataset.items():
+        evals = []
+        for j in js:
+            run_dir = Path(j.out)
+            if not (run_dir / "summary.json").exists():
+                continue
+            try:
+                gt = load_gt(j.dataset_path)
+                evals.append(evaluate(load_estimate(run_dir), gt, matrix["align"],
+                                      name=f"{j.backend_name}_seed{j.seed}"))
+            except VigraphError:
+                continue
+        if evals:
+            md, _ = write_report(evals, out / "reports" / name, title=f"vigraph batch: {name}",
+                                 gt_name=str(js[0].dataset_path))
+            made.append(str(md))
+    return made
