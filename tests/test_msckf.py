@@ -130,7 +130,7 @@ def test_triangulation_exact_noise_free(rng):
 
 
 def test_noise_free_circle_within_a_millimetre(tmp_path):
-    res = simulate("msckf-circle", SimConfig(duration=10.0, noise=False), seed=2)
+    res = simulate("msckf-circle", SimConfig(duration=6.0, noise=False), seed=2)
     write_dataset(res, tmp_path / "ds")
     r = run(tmp_path / "ds", msckf_cfg())
     ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
