@@ -56,6 +56,7 @@ class MsckfConfig:
     zupt: bool = True
     zupt_disparity_px: float = 1.5
     zupt_sigma: float = 0.01
+    no_reuse: bool = False
 
 
 @dataclass
@@ -92,6 +93,7 @@ class Msckf:
         self.clones: list[Clone] = []
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, z (2,))]
         self._next_cid = 0
+        self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
@@ -140,7 +142,7 @@ class Msckf:
             return
         z = undistort_points(self.cam, uv)
         for tid, zz, pix in zip(ids.tolist(), z, uv):
-            if np.all(np.isfinite(zz)):
+            if np.all(np.isfinite(zz)) and tid not in self._consumed:
                 self.tracks.setdefault(tid, []).append((cid, zz, pix))
 
     # -- the update -------------------------------------------------------------------------
@@ -303,6 +305,8 @@ class Msckf:
             self.update(users)
             for tid in users:  # their measurements are used: they must not be used again
                 self.tracks.pop(tid, None)
+                if self.cfg.no_reuse:
+                    self._consumed.add(tid)
             self.remove_clones(positions)
 
     def state_row(self):
