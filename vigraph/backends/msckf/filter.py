@@ -256,11 +256,20 @@ class Msckf:
                 del self.tracks[tid]
 
     # -- zero-velocity update ---------------------------------------------------------------
-    def _standstill(self, ids: np.ndarray, uv: np.ndarray) -> bool:
-        """The tracks did not move since the last frame (median disparity below
-        ``zupt_disparity_px``): without parallax the features give no update, so the vehicle's
-        rest is measured directly (as OpenVINS' zero-velocity update)."""
+    def _standstill(self, t_ns: int, ids: np.ndarray, uv: np.ndarray) -> bool:
+        """At rest: the tracks did not move since the last frame (median disparity below
+        ``zupt_disparity_px``) AND the IMU reads no rotation and only gravity (means over the
+        interval within 0.01 rad/s and 0.05 m/s^2). Without parallax the features give no
+        update, so the vehicle's rest is measured directly (as OpenVINS' zero-velocity update)."""
         if not self.clones or len(ids) < 10:
+            return False
+        imu = self.prop.imu
+        m = (imu.t_ns > self.t) & (imu.t_ns <= t_ns)
+        if m.sum() < 2:
+            return False
+        w = np.mean(imu.gyro[m], axis=0) - self.b_g
+        a = np.mean(imu.accel[m], axis=0) - self.b_a
+        if np.linalg.norm(w) > 0.01 or abs(np.linalg.norm(a) - np.linalg.norm(self.prop.g)) > 0.05:
             return False
         last = self.clones[-1].cid
         prev = {tid: obs[-1][2] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
@@ -285,7 +294,7 @@ class Msckf:
 
     # -- one camera frame ---------------------------------------------------------------------
     def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray):
-        still = self.cfg.zupt and self._standstill(ids, uv)
+        still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
             self._zero_velocity_update()
