@@ -223,12 +223,14 @@ class SmootherConfig:
 
 
 @dataclass
-class MsckfRunConfig:
+class MsckfConfig:
     """The MSCKF (vigraph.backends.msckf): ``n_max`` clones, ``pixel_noise`` [px],
     ``min_track_length``, the per-feature chi-square gate probability, first-estimates
     Jacobians (``fej``), triangulated features beyond ``max_range`` [m] rejected, at most
-    ``max_features_per_update`` tracks per update (the longest), and a zero-velocity update
-    (``zupt``) when the tracks move less than ``zupt_disparity_px`` between frames."""
+    ``max_features_per_update`` tracks per update (the longest; 0 = all), a zero-velocity update
+    (``zupt``, sigma ``zupt_sigma`` m/s) when the tracks move less than ``zupt_disparity_px``
+    between frames and the IMU reads rest, and ``no_reuse``: a track used at a clone removal
+    is not used again."""
 
     n_max: int = 30
     pixel_noise: float = 1.0
@@ -237,6 +239,10 @@ class MsckfRunConfig:
     fej: bool = False
     max_range: float = 60.0
     max_features_per_update: int = 60
+    zupt: bool = True
+    zupt_disparity_px: float = 1.5
+    zupt_sigma: float = 0.01
+    no_reuse: bool = False
 
 
 @dataclass
@@ -251,7 +257,7 @@ class RunConfig:
     init_search_s: float = 30.0
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
-    msckf: MsckfRunConfig = field(default_factory=MsckfRunConfig)
+    msckf: MsckfConfig = field(default_factory=MsckfConfig)
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

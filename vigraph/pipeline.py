@@ -120,10 +120,9 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
                            cfg.init.gravity, cfg.smoother, bar)
         traj, stats = res.trajectory, res.stats
     elif cfg.backend == "msckf":
-        from .backends.msckf import MsckfConfig, run_msckf
-        mc = MsckfConfig(**to_dict(cfg.msckf))
+        from .backends.msckf import run_msckf
         traj, stats = run_msckf(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame, last,
-                                cfg.init.gravity, mc, bar)
+                                cfg.init.gravity, cfg.msckf, bar)
     else:
         raise VigraphError(f"backend {cfg.backend!r} is not available yet")
     timings["backend_s"] = time.perf_counter() - t

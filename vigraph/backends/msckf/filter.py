@@ -34,29 +34,12 @@ import numpy as np
 from scipy.stats import chi2
 
 from ...camera import undistort_points
+from ...config import MsckfConfig
 from ...geometry import skew, so3_exp
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
 from .measurement import compress, feature_jacobians, project_to_state, triangulate
 from .propagation import BA, BG, N_IMU, POS, TH, VEL, ImuPropagator
-
-
-@dataclass
-class MsckfConfig:
-    """N_max clones; ``pixel_noise`` [px]; ``min_track_length`` observations to use a track;
-    ``chi2_prob`` of the per-feature gate; ``fej``; ``max_features_per_update`` (0 = all)."""
-
-    n_max: int = 30
-    pixel_noise: float = 1.0
-    min_track_length: int = 3
-    chi2_prob: float = 0.95
-    fej: bool = False
-    max_range: float = 60.0
-    max_features_per_update: int = 60
-    zupt: bool = True
-    zupt_disparity_px: float = 1.5
-    zupt_sigma: float = 0.01
-    no_reuse: bool = False
 
 
 @dataclass
