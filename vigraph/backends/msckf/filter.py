@@ -35,7 +35,7 @@ from scipy.stats import chi2
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
-from ...geometry import skew, so3_exp
+from ...geometry import skew, so3_exp, so3_log
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
 from .measurement import compress, feature_jacobians, project_to_state, triangulate
@@ -167,15 +167,21 @@ class Msckf:
             return
         sel = np.flatnonzero(ok)
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
-        if self.cfg.fej:
+        if not self.cfg.fej:  # linearised at the current estimate
+            r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
+        else:
+            # linearised at the clones' first estimates x_fe (and the feature triangulated from
+            # them): r(x) ~ r_fe - H_fe (x - x_fe), so the residual for the correction of the
+            # current estimate is r_fe - H_fe (x_hat - x_fe). The unobservable yaw and
+            # translation then stay in H's null space along the whole run.
             R_lin = np.array([c.R_fe for c in self.clones])[cl]
             p_lin = np.array([c.p_fe for c in self.clones])[cl]
-        else:
-            R_lin, p_lin = R_WC[sel], p_WC[sel]
-        # residuals at the current estimate, Jacobians at the linearisation point
-        r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
-        if self.cfg.fej:
-            _, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f, self.cam)
+            p_f_lin, ok_lin, _ = triangulate(R_lin, p_lin, z[sel], mask, self.sigma_norm)
+            p_f_lin = np.where(ok_lin[:, None], p_f_lin, p_f)
+            r, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f_lin, self.cam)
+            d_th = so3_log(np.swapaxes(R_lin, -1, -2) @ R_WC[sel])
+            d_p = p_WC[sel] - p_lin
+            r = r - np.einsum("tmck,tmk->tmc", Hc, np.concatenate([d_th, d_p], axis=-1))
         Tn = len(sel)
         r0, H0 = project_to_state(r, Hc, Hf, cl, self.dim)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
