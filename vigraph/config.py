@@ -214,9 +214,9 @@ class SmootherConfig:
     lag_s: float = 3.0
     integration_sigma: float = 1e-4
     imu_substeps: int = 2
-    isam2_iterations: int = 1
+    isam2_iterations: int = 0
     relinearize_threshold: float = 0.01
-    relinearize_skip: int = 1
+    relinearize_skip: int = 10
     batch_max_iterations: int = 50
     covariances: bool = True
     use_init_priors: bool = True
