@@ -12,7 +12,7 @@ from vigraph.config import RunConfig, SimConfig, apply_overrides
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.calibrations import camera_model
-from vigraph.geometry import skew, so3_exp, so3_log
+from vigraph.geometry import so3_exp, so3_log
 from vigraph.pipeline import run
 
 # Central differences with h = 1e-6 on O(1) functions.
@@ -30,36 +30,23 @@ def msckf_cfg(**kw):
 
 
 def test_error_state_jacobian_numeric(rng):
-    """d/dt of the error (right perturbation) against the nominal dynamics, numerically."""
+    """The error dynamics (world-frame attitude error R = Exp(dth) R_hat) against the nominal
+    dynamics, numerically: one small step of the true and the estimated state."""
     R = so3_exp(rng.normal(size=3))
     w, a = rng.normal(size=3), rng.normal(size=3) + [0, 0, 9.81]
     g = np.array([0, 0, -9.81])
     F, _ = error_jacobians(R, w, a)
-    h = 1e-6
-
-    def f(x):  # nominal derivative of (theta, v) at R Exp(dth), biases b_g, b_a perturbed
-        dth, dbg, dv, dba = x[0:3], x[3:6], x[6:9], x[9:12]
-        Rt = R @ so3_exp(dth)
-        wt, at = w - dbg, a - dba
-        return Rt, Rt @ at + g
-    for col in list(range(0, 6)) + list(range(9, 12)):
-        x = np.zeros(15)
-        x[col] = h
-        Rp, vdp = f(np.r_[x[0:3], x[3:6], x[6:9], x[9:12]])
-        xm = -x
-        Rm, vdm = f(np.r_[xm[0:3], xm[3:6], xm[6:9], xm[9:12]])
-        num_v = (vdp - vdm) / (2 * h)
-        np.testing.assert_allclose(F[6:9, col], num_v, atol=NUMERIC * 10)
-    # attitude error dynamics: dth' = -[w]x dth - dbg, from R_true = R Exp(dth)
     dt = 1e-5
-    dth = rng.normal(size=3) * 1e-3
-    dbg = rng.normal(size=3) * 1e-3
-    R_true = R @ so3_exp(dth)
-    R_hat1 = R @ so3_exp(w * dt)
-    R_true1 = R_true @ so3_exp((w - dbg) * dt)  # true rate = measured - true bias error
-    dth1 = so3_log(R_hat1.T @ R_true1)
+    dth, dbg, dba = (rng.normal(size=3) * 1e-4 for _ in range(3))
+    # the truth: estimate perturbed; the true biases differ by dbg, dba from the estimated ones
+    R_true = so3_exp(dth) @ R
+    R1_hat = R @ so3_exp(w * dt)
+    R1_true = R_true @ so3_exp((w - dbg) * dt)
+    dth1 = so3_log(R1_true @ R1_hat.T)
     pred = dth + (F[0:3, 0:3] @ dth + F[0:3, 3:6] @ dbg) * dt
-    np.testing.assert_allclose(dth1, pred, atol=1e-9)
+    np.testing.assert_allclose(dth1, pred, atol=1e-11)
+    dv_rate = (R_true @ (a - dba) + g) - (R @ a + g)
+    np.testing.assert_allclose(dv_rate, F[6:9, 0:3] @ dth + F[6:9, 9:12] @ dba, atol=1e-6)
 
 
 def test_measurement_jacobians_numeric(rng):
@@ -74,8 +61,8 @@ def test_measurement_jacobians_numeric(rng):
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
-        Rp, pp = R @ so3_exp(d[:3]), p + d[3:]
-        Rm, pm = R @ so3_exp(-d[:3]), p - d[3:]
+        Rp, pp = so3_exp(d[:3]) @ R, p + d[3:]  # world-frame attitude error
+        Rm, pm = so3_exp(-d[:3]) @ R, p - d[3:]
         rp = feature_jacobians(Rp[None, None], pp[None, None], uv, mask, pf[None], cam)[0]
         rm = feature_jacobians(Rm[None, None], pm[None, None], uv, mask, pf[None], cam)[0]
         # r = z - h: dr/dx = -H

@@ -1,14 +1,14 @@
 """The multi-state-constraint Kalman filter (Mourikis & Roumeliotis, ICRA 2007), numpy/scipy.
 
 State (eq. 1-5): the IMU state and up to N_max camera-pose clones; error state
-[dtheta, db_g, dv, db_a, dp] (15) + [dtheta_Ci, dp_Ci] (6 each), rotations as body-frame
-(right) perturbations (the paper's quaternion error as a rotation vector).
+[dtheta, db_g, dv, db_a, dp] (15) + [dtheta_Ci, dp_Ci] (6 each), rotations as world-frame
+(left) perturbations R = Exp(dtheta) R_hat (the paper's quaternion error in the global frame).
 
 Per camera frame:
 1. propagation to the frame time (propagation.py, eq. 10-13), P_II <- Phi P_II Phi^T + Q_d,
    P_IC <- Phi P_IC;
 2. augmentation (eq. 14-16) with the camera pose R_W_C = R_W_B R_B_C, p_W_C = p_W_B + R_W_B p_B_C
-   and J = d(clone)/d(IMU error) = [[R_C_B, 0, 0, 0, 0], [-R_W_B [p_B_C]x, 0, 0, 0, I]];
+   and J = d(clone)/d(IMU error) = [[I, 0, 0, 0, 0], [-[R_W_B p_B_C]x, 0, 0, 0, I]];
 3. update triggers (section 3.5): every track that ended (not seen in this frame) with >= 3
    observations; and when the clones exceed N_max, the N_max/3 clones evenly spaced (every
    other one) from the second-oldest are removed after an update with every feature they
@@ -19,10 +19,10 @@ Per camera frame:
    P <- (I - K H) P (I - K H)^T + K R K^T (eq. 31-33).
 At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
 measurement is applied: the features then have no parallax and would leave the IMU alone.
-First-estimates Jacobians (``fej``): the measurement Jacobians of a clone are evaluated at the
-clone's first estimate (its value when it was cloned) and the propagation is linearised at the
-propagated (pre-update) attitude, so the filter does not gain spurious information along the
-unobservable yaw and position directions from relinearisation (as OpenVINS does).
+First-estimates Jacobians (``fej``, Li & Mourikis 2012): the propagation's attitude couplings
+are evaluated at the propagated (pre-update) velocity and position, so the filter does not gain
+spurious information along the unobservable yaw from relinearisation. (First estimates in the
+measurement Jacobians, also implemented, made the NEES worse here: see FEJ_MEASUREMENT.)
 """
 
 from __future__ import annotations
@@ -40,6 +40,11 @@ from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajector
 from ..seed import Seed
 from .measurement import compress, feature_jacobians, project_to_state, triangulate
 from .propagation import BA, BG, N_IMU, POS, TH, VEL, ImuPropagator
+
+# First estimates in the measurement Jacobians too (MSCKF 2.0). Measured on msckf-circle (4-6 Monte
+# Carlo runs): position NEES 21-30 with it against 5.2 without, so ``fej`` applies to the
+# propagation only until the cause is found; the code path is kept for that investigation.
+FEJ_MEASUREMENT = False
 
 
 @dataclass
@@ -84,9 +89,11 @@ class Msckf:
         self.t = s.t_ns
         self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
-        self.R_fe = self.R.copy()
+        self.fe = (self.v.copy(), self.p.copy())
         P = np.zeros((N_IMU, N_IMU))
-        P[TH, TH], P[BG, BG], P[VEL, VEL] = seed.cov_rot, seed.cov_bg, seed.cov_vel
+        # the seed's rotation covariance is body-frame; the filter's attitude error is world-frame
+        P[TH, TH] = self.R @ seed.cov_rot @ self.R.T
+        P[BG, BG], P[VEL, VEL] = seed.cov_bg, seed.cov_vel
         P[BA, BA], P[POS, POS] = seed.cov_ba, seed.cov_pos
         self.P = P
 
@@ -96,21 +103,21 @@ class Msckf:
 
     def propagate(self, t1: int):
         R, v, p, Phi, Qd = self.prop.step(self.R, self.v, self.p, self.b_g, self.b_a, self.t, t1,
-                                          fej_R=self.R_fe if self.cfg.fej else None)
+                                          fe=self.fe if self.cfg.fej else None)
         P = self.P
         P[:N_IMU, :N_IMU] = Phi @ P[:N_IMU, :N_IMU] @ Phi.T + Qd
         P[:N_IMU, N_IMU:] = Phi @ P[:N_IMU, N_IMU:]
         P[N_IMU:, :N_IMU] = P[:N_IMU, N_IMU:].T
         self.P = 0.5 * (P + P.T)
         self.R, self.v, self.p, self.t = R, v, p, t1
-        self.R_fe = R.copy()  # the propagated (pre-update) attitude: FEJ's linearisation point
+        self.fe = (v.copy(), p.copy())  # the propagated (pre-update) state: FEJ's first estimates
 
     def augment(self, frame: int):
         R_WC = self.R @ self.R_BC
         p_WC = self.p + self.R @ self.p_BC
         J = np.zeros((6, self.dim))
-        J[0:3, TH] = self.R_BC.T
-        J[3:6, TH] = -self.R @ skew(self.p_BC)
+        J[0:3, TH] = np.eye(3)  # world-frame attitude errors: the camera turns with the body
+        J[3:6, TH] = -skew(self.R @ self.p_BC)
         J[3:6, POS] = np.eye(3)
         P = self.P
         PJ = P @ J.T
@@ -167,7 +174,7 @@ class Msckf:
             return
         sel = np.flatnonzero(ok)
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
-        if not self.cfg.fej:  # linearised at the current estimate
+        if not FEJ_MEASUREMENT:  # linearised at the current estimate
             r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
         else:
             # linearised at the clones' first estimates x_fe (and the feature triangulated from
@@ -179,7 +186,7 @@ class Msckf:
             p_f_lin, ok_lin, _ = triangulate(R_lin, p_lin, z[sel], mask, self.sigma_norm)
             p_f_lin = np.where(ok_lin[:, None], p_f_lin, p_f)
             r, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f_lin, self.cam)
-            d_th = so3_log(np.swapaxes(R_lin, -1, -2) @ R_WC[sel])
+            d_th = so3_log(R_WC[sel] @ np.swapaxes(R_lin, -1, -2))  # R_hat = Exp(d) R_fe
             d_p = p_WC[sel] - p_lin
             r = r - np.einsum("tmck,tmk->tmc", Hc, np.concatenate([d_th, d_p], axis=-1))
         Tn = len(sel)
@@ -220,14 +227,14 @@ class Msckf:
         self._correct(dx)
 
     def _correct(self, dx: np.ndarray):
-        self.R = self.R @ so3_exp(dx[TH])
+        self.R = so3_exp(dx[TH]) @ self.R
         self.b_g = self.b_g + dx[BG]
         self.v = self.v + dx[VEL]
         self.b_a = self.b_a + dx[BA]
         self.p = self.p + dx[POS]
         for k, c in enumerate(self.clones):
             o = N_IMU + 6 * k
-            c.R = c.R @ so3_exp(dx[o:o + 3])
+            c.R = so3_exp(dx[o:o + 3]) @ c.R
             c.p = c.p + dx[o + 3:o + 6]
 
     def remove_clones(self, positions: list[int]):
@@ -308,10 +315,14 @@ class Msckf:
             self.remove_clones(positions)
 
     def state_row(self):
-        P = self.P
-        idx = np.r_[0:3, 12:15, 6:9]  # [rotation, position, velocity]
+        """The state with the covariance of [rotation, position, velocity], the rotation as the
+        body-frame perturbation the outputs use (dtheta_B = R^T dtheta_W)."""
+        idx = np.r_[0:3, 12:15, 6:9]
+        C = self.P[np.ix_(idx, idx)]
+        T = np.eye(9)
+        T[0:3, 0:3] = self.R.T
         return (self.t, self.R.copy(), self.p.copy(), self.v.copy(), self.b_g.copy(), self.b_a.copy(),
-                P[np.ix_(idx, idx)].copy())
+                T @ C @ T.T)
 
 
 def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,

@@ -9,9 +9,10 @@ p_W_C1; in clone i, p_Ci / r = R_i1 [a, b, 1] + r t_i1 (R_i1 = R_W_Ci^T R_W_C1,
 t_i1 = R_W_Ci^T (p_W_C1 - p_W_Ci)); Gauss-Newton on (a, b, r) over all its observations,
 batched over features (padded to the longest track).
 
-Residual and Jacobians (eq. 20-23), the clone error being [dtheta_Ci (body-frame of the
-camera), dp_Ci]: with J_h = d uv / d p_C (for a plain pinhole f/Z [[1, 0, -X/Z], [0, 1, -Y/Z]]),
-    H_theta = J_h [p_Ci]x,  H_p = -J_h R_W_Ci^T,  H_f = J_h R_W_Ci^T.
+Residual and Jacobians (eq. 20-23), the clone error being [dtheta_Ci (world frame: R_W_Ci =
+Exp(dtheta) R_hat), dp_Ci]: with J_h = d uv / d p_C (for a plain pinhole
+f/Z [[1, 0, -X/Z], [0, 1, -Y/Z]]),
+    H_theta = J_h R_W_Ci^T [p_f - p_W_Ci]x,  H_p = -J_h R_W_Ci^T,  H_f = J_h R_W_Ci^T.
 Left null space (eq. 25-26): the feature's stacked r = H_X dx + H_f dp_f + n is multiplied
 by A^T, the 2M-3 columns of the complete QR of H_f beyond the first three (Householder, never
 forming A itself otherwise), giving r0 = H0 dx + n0 with Cov(n0) = s^2 I.
@@ -93,7 +94,7 @@ def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
     Jh = Jh.reshape(pC.shape[:2] + (2, 3))
     r = (uv - pred.reshape(pC.shape[:2] + (2,))) * m
     RT = np.swapaxes(R_WC, -1, -2)
-    Hth = Jh @ skew(pC)
+    Hth = Jh @ RT @ skew(p_f[:, None, :] - p_WC)  # world-frame attitude error
     Hp = -Jh @ RT
     Hf = Jh @ RT
     Hc = np.concatenate([Hth, Hp], axis=-1) * m[..., None]
