@@ -126,14 +126,11 @@ class Msckf:
         self._next_cid += 1
 
     def observe(self, ids: np.ndarray, uv: np.ndarray):
-        """Record (clone, normalised coordinates for triangulation, raw pixel) per track."""
+        """Record (clone, raw pixel) per track (undistorted only when used, in one batch)."""
         cid = self.clones[-1].cid
-        if len(ids) == 0:
-            return
-        z = undistort_points(self.cam, uv)
-        for tid, zz, pix in zip(ids.tolist(), z, uv):
-            if np.all(np.isfinite(zz)) and tid not in self._consumed:
-                self.tracks.setdefault(tid, []).append((cid, zz, pix))
+        for tid, pix in zip(ids.tolist(), uv):
+            if tid not in self._consumed:
+                self.tracks.setdefault(tid, []).append((cid, pix))
 
     # -- the update -------------------------------------------------------------------------
     def _clone_index(self) -> dict[int, int]:
@@ -145,7 +142,7 @@ class Msckf:
         idx = self._clone_index()
         feats = []
         for tid in track_ids:
-            obs = [(idx[c], z, pix) for c, z, pix in self.tracks.get(tid, []) if c in idx]
+            obs = [(idx[c], pix) for c, pix in self.tracks.get(tid, []) if c in idx]
             if len(obs) >= self.cfg.min_track_length:
                 feats.append(obs)
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
@@ -160,9 +157,12 @@ class Msckf:
         for t_i, f in enumerate(feats):
             n = len(f)
             mask[t_i, :n] = True
-            cl[t_i, :n] = [k for k, _, _ in f]
-            z[t_i, :n] = [zz for _, zz, _ in f]
-            uv[t_i, :n] = [pix for _, _, pix in f]
+            cl[t_i, :n] = [k for k, _ in f]
+            uv[t_i, :n] = [pix for _, pix in f]
+        z[mask] = undistort_points(self.cam, uv[mask])  # normalised coordinates to triangulate
+        bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
+        mask &= ~bad
+        z[~mask] = 0.0
         Rs = np.array([c.R for c in self.clones])
         ps = np.array([c.p for c in self.clones])
         R_WC, p_WC = Rs[cl], ps[cl]
@@ -268,7 +268,7 @@ class Msckf:
         if np.linalg.norm(w) > 0.01 or abs(np.linalg.norm(a) - np.linalg.norm(self.prop.g)) > 0.05:
             return False
         last = self.clones[-1].cid
-        prev = {tid: obs[-1][2] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
+        prev = {tid: obs[-1][1] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
         d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
         return len(d) >= 10 and float(np.median(d)) < self.cfg.zupt_disparity_px
 
@@ -329,6 +329,17 @@ def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: Fea
               seed: Seed, start_frame: int, last_frame: int, gravity: float, cfg: MsckfConfig,
               progress=None) -> tuple[Trajectory, dict]:
     """Filter from ``start_frame`` (the seed's time) to ``last_frame``; one state per frame."""
+    from contextlib import nullcontext
+    try:
+        from threadpoolctl import threadpool_limits
+        single_blas = threadpool_limits(1, user_api="blas")
+    except ImportError:  # optional: only speed depends on it
+        single_blas = nullcontext()
+    with single_blas:
+        return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress)
+
+
+def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress):
     f = Msckf(imu, noise, camera, gravity, cfg)
     f.start(seed)
     rows = []
