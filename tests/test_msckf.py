@@ -190,3 +190,40 @@ def test_consistency_monte_carlo():
     lo, hi = chi2.ppf(0.025, 3 * n_runs) / n_runs, chi2.ppf(0.975, 3 * n_runs) / n_runs
     assert lo <= np.mean(p) <= hi, (np.mean(p), lo, hi)
     assert lo <= np.mean(o) <= hi, (np.mean(o), lo, hi)
+
+
+def test_seed_joint_covariance_maps_gravity_to_world_tilt(rng):
+    """The seed's joint prior: a gravity error dg in B0 is the world tilt dtheta with
+    [g_W]x dtheta = R0 dg (yaw held), and dv_W = R0 dv_B0 - [v_W]x dtheta. Checked by pushing
+    a correlated (v_B0, g_B0) sample through the exact maps."""
+    from vigraph.backends.seed import _joint_covariance, world_from_gravity
+    from vigraph.types import InitResult
+    g = np.array([-9.5, 1.2, 2.1])
+    g *= 9.81 / np.linalg.norm(g)
+    v = np.array([0.8, -0.3, 0.5])
+    R0 = world_from_gravity(g)
+    T = np.linalg.svd(np.eye(3) - np.outer(g, g) / 81.0)[0][:, :2]  # tangent of the sphere
+    A = rng.normal(size=(5, 5)) * 1e-2
+    C5 = A @ A.T  # joint over [dv (3), dg tangent (2)]
+    cov = np.zeros((12, 12))
+    E = np.zeros((6, 5))
+    E[0:3, 0:3] = np.eye(3)
+    E[3:6, 3:5] = T
+    cov[0:6, 0:6] = E @ C5 @ E.T
+    init = InitResult("ok", np.array([0, 1], dtype=np.int64), v_B0=v, g_B0=g, b_a=np.zeros(3),
+                      b_g=np.zeros(3), cov_state=cov)
+    C = _joint_covariance(init, R0)
+    samples = rng.multivariate_normal(np.zeros(5), C5 * 1e-4, 20000)  # small: linear regime
+    out = []
+    for s in samples:
+        gp = g + T @ s[3:5]
+        gp *= 9.81 / np.linalg.norm(gp)
+        Rp = world_from_gravity(gp)
+        d = so3_log(Rp @ R0.T)
+        d[2] = 0.0  # the yaw is the gauge: the world frame keeps its yaw
+        out.append(np.r_[d, so3_exp(d) @ R0 @ (v + s[0:3]) - R0 @ v])
+    emp = np.cov(np.array(out).T) / 1e-4
+    mapped = C[np.ix_(np.r_[0:3, 6:9], np.r_[0:3, 6:9])]
+    mapped[2, 2] = emp[2, 2] = 0.0
+    # includes the sign of the tilt map through the tilt-velocity correlation
+    np.testing.assert_allclose(emp, mapped, atol=0.05 * np.abs(mapped).max())

@@ -365,7 +365,8 @@ class InitResult:
     feature_ids (N_f,), F0 (N_f, 3) feature positions in B0 [m], depth (N_f,) [m] along the
     first camera's optical axis (NaN if not seen in the first frame), depth_sigma (N_f,).
     cov (11, 11) over INIT_COV_LABELS (pixel and IMU noise; held parameters get their prior
-    sigma); cov_g (3, 3) of g_B0. branch : 'a' (g unknown), 'b' (rank deficient, null-space
+    sigma); cov_g (3, 3) of g_B0; cov_state (12, 12) the joint covariance over
+    [v_B0, g_B0, b_a, b_g] (with their correlations; g_B0's has rank 2). branch : 'a' (g unknown), 'b' (rank deficient, null-space
     quadratic), 'c' (|g| constrained least squares), with '+d' when refined on the gravity
     manifold (and the gyro bias). residual : weighted RMS of the bearing equations (about 1
     when the noise model holds); rank, condition : of the scaled reduced system.
@@ -388,6 +389,7 @@ class InitResult:
     depth_sigma: np.ndarray = field(default_factory=lambda: np.zeros(0))
     cov: np.ndarray = field(default_factory=lambda: np.full((11, 11), np.nan))
     cov_g: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan))
+    cov_state: np.ndarray = field(default_factory=lambda: np.full((12, 12), np.nan))
     branch: str = ""
     residual: float = float("nan")
     rank: int = 0
@@ -399,7 +401,8 @@ class InitResult:
 
     def __post_init__(self):
         _set(self, "frame_t_ns", _time_array(self.frame_t_ns, "InitResult.frame_t_ns"))
-        for name in ("v_B0", "g_B0", "b_a", "b_g", "F0", "depth", "depth_sigma", "cov", "cov_g"):
+        for name in ("v_B0", "g_B0", "b_a", "b_g", "F0", "depth", "depth_sigma", "cov", "cov_g",
+                     "cov_state"):
             _set(self, name, _frozen_array(getattr(self, name), f"InitResult.{name}", finite=False))
         _set(self, "feature_ids", _frozen_array(self.feature_ids, "InitResult.feature_ids",
                                                 dtype=np.int64, finite=False))

@@ -26,7 +26,10 @@ GAUGE_POSITION_SIGMA = 1e-4  # m
 @dataclass(frozen=True, eq=False)
 class Seed:
     """The start state and its prior: cov_rot (3, 3) body-frame, cov_pos (3, 3) world,
-    cov_vel (3, 3) world, cov_ba (3, 3), cov_bg (3, 3)."""
+    cov_vel (3, 3) world, cov_ba (3, 3), cov_bg (3, 3); and ``cov_joint`` (15, 15) the full
+    covariance over [dtheta_W (world-frame attitude), b_g, v_W, b_a, p_W] with the closed form's
+    correlations (velocity, tilt and accelerometer bias are strongly correlated over a short
+    window: dropping the correlations makes the prior overconfident along the weak direction)."""
 
     state: NavState
     cov_rot: np.ndarray
@@ -34,6 +37,7 @@ class Seed:
     cov_vel: np.ndarray
     cov_ba: np.ndarray
     cov_bg: np.ndarray
+    cov_joint: np.ndarray | None = None
 
 
 def world_from_gravity(g_B0: np.ndarray) -> np.ndarray:
@@ -44,6 +48,30 @@ def world_from_gravity(g_B0: np.ndarray) -> np.ndarray:
     return so3_exp([0.0, pitch, 0.0]) @ so3_exp([roll, 0.0, 0.0])
 
 
+def _joint_covariance(init: InitResult, R0: np.ndarray) -> np.ndarray:
+    """Cov over [dtheta_W, b_g, v_W, b_a, p_W] from the closed form's joint covariance over
+    [v_B0, g_B0, b_a, b_g]. With yaw held (the gauge), a gravity error dg in B0 is the world
+    tilt [g_W]x dtheta = R0 dg, i.e. dtheta = (-(R0 dg)_y, (R0 dg)_x, 0) / |g|; and
+    v_W = Exp(dtheta) R0 v_B0 gives dv_W = R0 dv_B0 - [v_W]x dtheta."""
+    from ..geometry import skew
+    G = np.linalg.norm(init.g_B0)
+    Tg = np.zeros((3, 3))
+    Tg[0] = -R0[1] / G
+    Tg[1] = R0[0] / G
+    v_W = R0 @ init.v_B0
+    J = np.zeros((12, 12))  # rows [th, bg, v, ba]; columns [v_B0, g_B0, b_a, b_g]
+    J[0:3, 3:6] = Tg
+    J[3:6, 9:12] = np.eye(3)
+    J[6:9, 0:3] = R0
+    J[6:9, 3:6] = -skew(v_W) @ Tg
+    J[9:12, 6:9] = np.eye(3)
+    out = np.zeros((15, 15))
+    out[:12, :12] = J @ init.cov_state @ J.T
+    out[2, 2] += GAUGE_YAW_SIGMA ** 2
+    out[12:15, 12:15] = np.eye(3) * GAUGE_POSITION_SIGMA ** 2
+    return 0.5 * (out + out.T)
+
+
 def seed_from_init(init: InitResult) -> Seed:
     R = world_from_gravity(init.g_B0)
     G = np.linalg.norm(init.g_B0)
@@ -51,8 +79,9 @@ def seed_from_init(init: InitResult) -> Seed:
     sig_tilt2 = max(np.trace(P @ init.cov_g @ P) / 2, 1e-12) / G ** 2
     cov_rot_W = np.diag([sig_tilt2, sig_tilt2, GAUGE_YAW_SIGMA ** 2])
     state = NavState(init.t0_ns, R, np.zeros(3), R @ init.v_B0, init.b_g, init.b_a)
+    joint = _joint_covariance(init, R) if np.all(np.isfinite(init.cov_state)) else None
     return Seed(state, R.T @ cov_rot_W @ R, np.eye(3) * GAUGE_POSITION_SIGMA ** 2,
-                R @ init.cov[0:3, 0:3] @ R.T, init.cov[5:8, 5:8], init.cov[8:11, 8:11])
+                R @ init.cov[0:3, 0:3] @ R.T, init.cov[5:8, 5:8], init.cov[8:11, 8:11], joint)
 
 
 def naive_seed(t0_ns: int, R_W_B: np.ndarray | None = None) -> Seed:

@@ -445,6 +445,17 @@ def _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch, sp, notes, altern
     for sl, sig in held:
         cov[sl, sl] = np.eye(3) * sig ** 2
     cov_g = Kg @ cov_psi @ Kg.T
+    # the joint covariance over [v_B0, g_B0, b_a, b_g] (no roll/pitch: singular at pitch +-90)
+    K12 = np.zeros((12, p))
+    K12[0:3] = K[0:3]
+    K12[3:6] = Kg
+    K12[6:12] = K[5:11]
+    cov_state = K12 @ cov_psi @ K12.T
+    for sl, sig in held:
+        s12 = slice(sl.start + 1, sl.stop + 1)  # b_a 5:8 -> 6:9, b_g 8:11 -> 9:12
+        cov_state[s12, :] = 0.0
+        cov_state[:, s12] = 0.0
+        cov_state[s12, s12] = np.eye(3) * sig ** 2
     # depth along the first camera's optical axis, where the feature is seen in frame 0
     R_CB = win.T_B_C[:3, :3].T
     p_C0 = (st.F0 - win.T_B_C[:3, 3]) @ R_CB.T
@@ -460,7 +471,7 @@ def _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch, sp, notes, altern
         status="ambiguous" if alternatives else "ok", frame_t_ns=win.frame_t_ns,
         v_B0=st.V0, g_B0=g, roll=roll, pitch=pitch, b_a=st.b_a, b_g=st.b_g, g_norm=float(G),
         feature_ids=win.feature_ids, F0=st.F0, depth=depth, depth_sigma=depth_sigma, cov=cov,
-        cov_g=cov_g, branch=branch, residual=float(np.sqrt(np.mean(res ** 2))), rank=sp.rank,
+        cov_g=cov_g, cov_state=0.5 * (cov_state + cov_state.T), branch=branch, residual=float(np.sqrt(np.mean(res ** 2))), rank=sp.rank,
         condition=sp.condition,
         message="two solutions satisfy every constraint" if alternatives else "",
         notes=tuple(notes), alternatives=alternatives, timings_ms=timings)

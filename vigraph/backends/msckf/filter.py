@@ -95,6 +95,8 @@ class Msckf:
         P[TH, TH] = self.R @ seed.cov_rot @ self.R.T
         P[BG, BG], P[VEL, VEL] = seed.cov_bg, seed.cov_vel
         P[BA, BA], P[POS, POS] = seed.cov_ba, seed.cov_pos
+        if seed.cov_joint is not None:  # the closed form's correlations kept
+            P = seed.cov_joint.copy()
         self.P = P
 
     @property
