@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from vigraph.backends.msckf.measurement import (compress, feature_jacobians, project_to_state,
-                                                 triangulate)
+from vigraph.backends.msckf.measurement import (compress_information, feature_jacobians,
+                                                 gate_statistics, information, project_features,
+                                                 projected_jacobian, triangulate)
 from vigraph.backends.msckf.propagation import error_jacobians
 from vigraph.config import RunConfig, SimConfig, apply_overrides
 from vigraph.eval import evaluate
@@ -76,32 +77,40 @@ def test_measurement_jacobians_numeric(rng):
 
 
 def test_null_space_projection(rng):
-    T, M, dim = 4, 6, 15 + 6 * 8
+    T, M, n = 4, 6, 8
     Hc = rng.normal(size=(T, M, 2, 6))
     Hf = rng.normal(size=(T, M, 2, 3))
     r = rng.normal(size=(T, M, 2))
-    cl = np.array([rng.choice(8, M, replace=False) for _ in range(T)])
-    r0, H0 = project_to_state(r, Hc, Hf, cl, dim)
+    cl = np.array([rng.choice(n, M, replace=False) for _ in range(T)])
+    r0, Q, W = project_features(r, Hc, Hf)
+    H0 = projected_jacobian(Hc, Q, W, cl, n)
+    A_stack, r_stack = [], []
     for t in range(T):
-        Hx = np.zeros((2 * M, dim))
+        Hx = np.zeros((2 * M, 6 * n))
         for m in range(M):
-            Hx[2 * m:2 * m + 2, 15 + 6 * cl[t, m]:15 + 6 * cl[t, m] + 6] = Hc[t, m]
-        Q, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
-        A = Q[:, 3:]  # the left null space of eq. 25-26
+            Hx[2 * m:2 * m + 2, 6 * cl[t, m]:6 * cl[t, m] + 6] = Hc[t, m]
+        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
+        A = Qc[:, 3:]  # the left null space of eq. 25-26
         np.testing.assert_allclose(A.T @ Hf[t].reshape(2 * M, 3), 0, atol=1e-12)
         np.testing.assert_allclose(A.T @ A, np.eye(2 * M - 3), atol=1e-12)
         # the projector rows carry exactly A^T's information and residual term
         np.testing.assert_allclose(H0[t].T @ H0[t], Hx.T @ A @ A.T @ Hx, atol=1e-10)
         np.testing.assert_allclose(H0[t].T @ r0[t], Hx.T @ A @ A.T @ r[t].reshape(-1), atol=1e-10)
-        S_proj = H0[t] @ H0[t].T + np.eye(2 * M)
-        S_A = A.T @ Hx @ Hx.T @ A + np.eye(2 * M - 3)
+        # and the same chi-square statistic (with P = I and unit noise)
         ra = A.T @ r[t].reshape(-1)
-        assert r0[t] @ np.linalg.solve(S_proj, r0[t]) == pytest.approx(ra @ np.linalg.solve(S_A, ra), rel=1e-9)
-    H = rng.normal(size=(50, 10))
-    rr = rng.normal(size=50)
-    TH, rc = compress(H, rr)
-    np.testing.assert_allclose(TH.T @ TH, H.T @ H, atol=1e-10)  # same information
-    np.testing.assert_allclose(TH.T @ rc, H.T @ rr, atol=1e-10)
+        maha = gate_statistics(H0[t:t + 1], r0[t:t + 1], np.eye(6 * n), 1.0)[0]
+        assert maha == pytest.approx(ra @ np.linalg.solve(A.T @ Hx @ Hx.T @ A + np.eye(2 * M - 3), ra), rel=1e-9)
+        A_stack.append(A.T @ Hx)
+        r_stack.append(ra)
+    # the summed information equals the stacked A^T H_X's; its compression keeps it (eq. 28-30)
+    Hs, rs = np.vstack(A_stack), np.concatenate(r_stack)
+    Lam, eta = information(Hc, W, r0, cl, np.ones((T, M), bool), n)
+    np.testing.assert_allclose(Lam, Hs.T @ Hs, atol=1e-10)
+    np.testing.assert_allclose(eta, Hs.T @ rs, atol=1e-10)
+    TH, rc = compress_information(Lam, eta)
+    assert TH.shape[0] <= 6 * n
+    np.testing.assert_allclose(TH.T @ TH, Hs.T @ Hs, atol=1e-8)  # same information
+    np.testing.assert_allclose(TH.T @ rc, Hs.T @ rs, atol=1e-8)
 
 
 def test_triangulation_exact_noise_free(rng):

@@ -11,6 +11,8 @@ Exp/log follow the usual Rodrigues formulas; the log goes through the quaternion
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -33,23 +35,57 @@ def skew(v: np.ndarray) -> np.ndarray:
 
 def _rodrigues_coeffs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """a = sin t / t, b = (1 - cos t) / t^2, c = (t - sin t) / t^3, Taylor-safe at 0."""
+    theta = np.asarray(theta, dtype=float)
     small = theta < _SMALL_ANGLE
     t = np.where(small, 1.0, theta)
-    t2 = theta * theta
-    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / (t * t))
-    c = np.where(small, 1.0 / 6.0 - t2 / 120.0, (t - np.sin(t)) / (t * t * t))
+    s, co, t2 = np.sin(t), np.cos(t), t * t
+    a, b, c = s / t, (1.0 - co) / t2, (t - s) / (t2 * t)
+    if np.any(small):  # the series (only where needed: the common case skips three wheres)
+        th2 = theta * theta
+        a = np.where(small, 1.0 - th2 / 6.0, a)
+        b = np.where(small, 0.5 - th2 / 24.0, b)
+        c = np.where(small, 1.0 / 6.0 - th2 / 120.0, c)
     return a, b, c
 
 
+def _so3_exp_one(phi: np.ndarray) -> np.ndarray:
+    """so3_exp of one vector with scalar arithmetic (numpy's per-call cost dominates at 3x3)."""
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    th2 = x * x + y * y + z * z
+    th = math.sqrt(th2)
+    if th < _SMALL_ANGLE:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    d = 1.0 - b * th2
+    return np.array([[d + b * x * x, b * x * y - a * z, b * x * z + a * y],
+                     [b * x * y + a * z, d + b * y * y, b * y * z - a * x],
+                     [b * x * z - a * y, b * y * z + a * x, d + b * z * z]])
+
+
 def so3_exp(phi: np.ndarray) -> np.ndarray:
-    """Exponential map so(3) -> SO(3). (..., 3) -> (..., 3, 3)."""
+    """Exponential map so(3) -> SO(3). (..., 3) -> (..., 3, 3).
+
+    Rodrigues: I + a [phi]x + b [phi]x^2 with [phi]x^2 = phi phi^T - |phi|^2 I."""
     phi = np.asarray(phi, dtype=float)
-    theta = np.linalg.norm(phi, axis=-1)
-    a, b, _ = _rodrigues_coeffs(theta)
-    K = skew(phi)
-    eye = np.broadcast_to(np.eye(3), K.shape)
-    return eye + a[..., None, None] * K + b[..., None, None] * (K @ K)
+    if phi.shape == (3,):
+        return _so3_exp_one(phi)
+    th2 = np.einsum("...i,...i->...", phi, phi)
+    a, b, _ = _rodrigues_coeffs(np.sqrt(th2))
+    a, b = a[..., None, None], b[..., None, None]
+    out = (b * phi[..., :, None]) * phi[..., None, :]
+    diag = 1.0 - b[..., 0, 0] * th2
+    out[..., 0, 0] += diag
+    out[..., 1, 1] += diag
+    out[..., 2, 2] += diag
+    ap = a[..., 0, 0, None] * phi
+    out[..., 0, 1] -= ap[..., 2]
+    out[..., 0, 2] += ap[..., 1]
+    out[..., 1, 0] += ap[..., 2]
+    out[..., 1, 2] -= ap[..., 0]
+    out[..., 2, 0] -= ap[..., 1]
+    out[..., 2, 1] += ap[..., 0]
+    return out
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:

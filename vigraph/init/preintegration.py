@@ -43,7 +43,7 @@ def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.nd
     if n < 4:
         raise InitError("no_imu", f"need at least 4 IMU samples in the window, got {n}")
     j = np.searchsorted(t_ns, tq_ns, side="right") - 1  # t[j] <= tq < t[j+1]
-    start = np.clip(j - 1, 0, n - 4)
+    start = np.minimum(np.maximum(j - 1, 0), n - 4)  # (np.clip's overhead is large here)
     idx = start[:, None] + np.arange(4)
     # times relative to the query, in seconds (exact int64 differences first)
     x = (t_ns[idx] - tq_ns[:, None]).astype(float) * 1e-9
@@ -55,7 +55,7 @@ def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.nd
     return np.einsum("qa,qad->qd", L, y[idx])
 
 
-def _magnus(w0, wm, w1, h):
+def magnus(w0, wm, w1, h):
     """4th-order Magnus rotation vector over an interval (body rates, R' = R [w]x)."""
     return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * np.cross(w0, w1)
 
@@ -111,9 +111,9 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     w_g, a_g = y_grid[:, :3] - b_g, y_grid[:, 3:]
     w_m, a_m = y_mid[:, :3] - b_g, y_mid[:, 3:]
     # rotations at grid points and midpoints
-    steps = so3_exp(_magnus(w_g[:-1], w_m, w_g[1:], h))
+    steps = so3_exp(magnus(w_g[:-1], w_m, w_g[1:], h))
     w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
-    half = so3_exp(_magnus(w_g[:-1], w_q, w_m, h / 2))
+    half = so3_exp(magnus(w_g[:-1], w_q, w_m, h / 2))
     n = len(grid)
     R = np.empty((n, 3, 3))
     R[0] = np.eye(3)

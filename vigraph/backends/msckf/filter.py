@@ -15,7 +15,7 @@ Per camera frame:
    observed - the oldest clone stays;
 4. the update (measurement.py): batched inverse-depth triangulation, residuals and Jacobians
    (eq. 20-23), left-null-space projection (eq. 25-26), a chi-square gate per feature at 95%,
-   QR compression of the stacked H_X (eq. 28-30) and the Joseph form
+   the QR compression of the stacked H_X (eq. 28-30) from its information and the Joseph form
    P <- (I - K H) P (I - K H)^T + K R K^T (eq. 31-33).
 At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
 measurement is applied: the features then have no parallax and would leave the IMU alone.
@@ -31,6 +31,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
 from ...camera import undistort_points
@@ -38,7 +39,9 @@ from ...config import MsckfConfig
 from ...geometry import skew, so3_exp, so3_log
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
-from .measurement import compress, feature_jacobians, project_to_state, triangulate
+from .measurement import (compress_information, feature_jacobians, gate_statistics,
+                          information, project_features, projected_jacobian,
+                          triangulate)
 from .propagation import BA, BG, N_IMU, POS, TH, VEL, ImuPropagator
 
 # First estimates in the measurement Jacobians too (MSCKF 2.0). Measured on msckf-circle (4-6 Monte
@@ -67,6 +70,12 @@ class FilterStats:
     update_ms: list = field(default_factory=list)
 
 
+def _length_groups(n: np.ndarray) -> list[np.ndarray]:
+    """Indices of features grouped by their (padded) length: <= 8, 9-16, > 16 observations."""
+    groups = [np.flatnonzero(n <= 8), np.flatnonzero((n > 8) & (n <= 16)), np.flatnonzero(n > 16)]
+    return [g for g in groups if len(g)]
+
+
 class Msckf:
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
                  cfg: MsckfConfig):
@@ -82,6 +91,8 @@ class Msckf:
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, z (2,))]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
+        self._chi2 = chi2.ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))  # gate by dof
+        self._chi2 = np.r_[np.inf, self._chi2]
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
@@ -127,12 +138,15 @@ class Msckf:
         self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
         self._next_cid += 1
 
-    def observe(self, ids: np.ndarray, uv: np.ndarray):
-        """Record (clone, raw pixel) per track (undistorted only when used, in one batch)."""
+    def observe(self, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+        """Record (clone, raw pixel, undistorted normalised coordinates) per track (``z``
+        computed here unless given: run_msckf undistorts all observations in one batch)."""
+        if z is None:
+            z = undistort_points(self.cam, uv)
         cid = self.clones[-1].cid
-        for tid, pix in zip(ids.tolist(), uv):
+        for tid, pix, zz in zip(ids.tolist(), uv, z):
             if tid not in self._consumed:
-                self.tracks.setdefault(tid, []).append((cid, pix))
+                self.tracks.setdefault(tid, []).append((cid, pix, zz))
 
     # -- the update -------------------------------------------------------------------------
     def _clone_index(self) -> dict[int, int]:
@@ -144,7 +158,7 @@ class Msckf:
         idx = self._clone_index()
         feats = []
         for tid in track_ids:
-            obs = [(idx[c], pix) for c, pix in self.tracks.get(tid, []) if c in idx]
+            obs = [(idx[c], pix, zz) for c, pix, zz in self.tracks.get(tid, []) if c in idx]
             if len(obs) >= self.cfg.min_track_length:
                 feats.append(obs)
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
@@ -159,9 +173,9 @@ class Msckf:
         for t_i, f in enumerate(feats):
             n = len(f)
             mask[t_i, :n] = True
-            cl[t_i, :n] = [k for k, _ in f]
-            uv[t_i, :n] = [pix for _, pix in f]
-        z[mask] = undistort_points(self.cam, uv[mask])  # normalised coordinates to triangulate
+            cl[t_i, :n] = [o[0] for o in f]
+            uv[t_i, :n] = [o[1] for o in f]
+            z[t_i, :n] = [o[2] for o in f]  # normalised coordinates to triangulate
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
         mask &= ~bad
         z[~mask] = 0.0
@@ -191,40 +205,44 @@ class Msckf:
             d_th = so3_log(R_WC[sel] @ np.swapaxes(R_lin, -1, -2))  # R_hat = Exp(d) R_fe
             d_p = p_WC[sel] - p_lin
             r = r - np.einsum("tmck,tmk->tmc", Hc, np.concatenate([d_th, d_p], axis=-1))
-        Tn = len(sel)
-        r0, H0 = project_to_state(r, Hc, Hf, cl, self.dim)
+        r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
-        # the projector's 3 redundant directions carry no residual)
+        # the projector's 3 redundant directions carry no residual); S on each feature's own
+        # clones, features grouped by length so that short tracks are not padded to long ones
         nobs = mask.sum(1)
-        dof = 2 * nobs - 3
-        n2 = H0.shape[1]
-        HP = (H0.reshape(-1, H0.shape[2]) @ self.P).reshape(H0.shape)
-        S = np.einsum("tid,tjd->tij", HP, H0) + self.sigma ** 2 * np.eye(n2)
-        maha = np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
-        gate = maha < chi2.ppf(self.cfg.chi2_prob, dof)
+        last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
+        maha = np.empty(len(sel))
+        P_cc = self.P[N_IMU:, N_IMU:]
+        for group in _length_groups(last):
+            Mb = int(last[group].max())
+            H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
+                                    len(self.clones))
+            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], P_cc, self.sigma)
+        gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         if not gate.any():
             return
-        rows = [H0[t_i, :2 * nobs[t_i]] for t_i in np.flatnonzero(gate)]
-        res = [r0[t_i, :2 * nobs[t_i]] for t_i in np.flatnonzero(gate)]
-        H, rr = compress(np.vstack(rows), np.concatenate(res))
-        self._kalman(H, rr)
+        g = np.flatnonzero(gate)
+        Lam, eta = information(Hc[g], W[g], r0[g], cl[g], mask[g], len(self.clones))
+        Hs, rr = compress_information(Lam, eta)
+        used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
+        self._kalman(Hs[:, used], rr, N_IMU + used)
         self.stats.updates += 1
         self.stats.features_used += int(gate.sum())
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
 
-    def _kalman(self, H: np.ndarray, r: np.ndarray):
+    def _kalman(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None = None):
         """Joseph form (eq. 31-33), P <- (I - K H) P (I - K H)^T + K R K^T, expanded as
         P - K H P - (K H P)^T + K S K^T (the same expression, without the d x d products with
-        I - K H)."""
+        I - K H). ``cols``: the state columns H covers (the rest of H is zero)."""
         P = self.P
         s2 = self.sigma ** 2
-        PHt = P @ H.T
-        S = H @ PHt + s2 * np.eye(len(r))
-        K = np.linalg.solve(S, PHt.T).T
+        PHt = P @ H.T if cols is None else P[:, cols] @ H.T
+        S = (H @ PHt if cols is None else H @ PHt[cols]) + s2 * np.eye(len(r))
+        K = cho_solve(cho_factor(S, check_finite=False), PHt.T, check_finite=False).T  # S is SPD
         dx = K @ r
         KHP = K @ PHt.T
-        P = P - KHP - KHP.T + K @ S @ K.T
+        P = P - KHP - KHP.T + (K @ S) @ K.T
         self.P = 0.5 * (P + P.T)
         self._correct(dx)
 
@@ -234,10 +252,12 @@ class Msckf:
         self.v = self.v + dx[VEL]
         self.b_a = self.b_a + dx[BA]
         self.p = self.p + dx[POS]
-        for k, c in enumerate(self.clones):
-            o = N_IMU + 6 * k
-            c.R = so3_exp(dx[o:o + 3]) @ c.R
-            c.p = c.p + dx[o + 3:o + 6]
+        if self.clones:
+            dc = dx[N_IMU:].reshape(-1, 6)
+            dR = so3_exp(dc[:, :3])  # all clones in one batch
+            for k, c in enumerate(self.clones):
+                c.R = dR[k] @ c.R
+                c.p = c.p + dc[k, 3:]
 
     def remove_clones(self, positions: list[int]):
         keep = np.ones(self.dim, bool)
@@ -291,13 +311,13 @@ class Msckf:
         self.stats.zupts += 1
 
     # -- one camera frame ---------------------------------------------------------------------
-    def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray):
+    def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
         still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
             self._zero_velocity_update()
         self.augment(frame)
-        self.observe(ids, uv)
+        self.observe(ids, uv, z)
         seen = set(ids.tolist())
         ended = [tid for tid in self.tracks if tid not in seen]
         if ended:
@@ -348,13 +368,18 @@ def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg
     frames = range(start_frame, last_frame + 1)
     it = frames if progress is None else progress(frames)
     started = time.perf_counter()
+    # every observation undistorted once, in one batch (the triangulation's input)
+    bounds = np.searchsorted(tracks.frame_idx, [start_frame, last_frame + 1])
+    z_all = undistort_points(camera, tracks.uv[bounds[0]:bounds[1]])
     for fr in it:
         ids, uv = tracks.at_frame(fr)
+        a = int(np.searchsorted(tracks.frame_idx, fr)) - bounds[0]
+        z = z_all[a:a + len(ids)]
         if fr == start_frame:
             f.augment(fr)
-            f.observe(ids, uv)
+            f.observe(ids, uv, z)
         else:
-            f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv)
+            f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
     s = f.stats

@@ -14,8 +14,11 @@ Exp(dtheta) R_hat), dp_Ci]: with J_h = d uv / d p_C (for a plain pinhole
 f/Z [[1, 0, -X/Z], [0, 1, -Y/Z]]),
     H_theta = J_h R_W_Ci^T [p_f - p_W_Ci]x,  H_p = -J_h R_W_Ci^T,  H_f = J_h R_W_Ci^T.
 Left null space (eq. 25-26): the feature's stacked r = H_X dx + H_f dp_f + n is multiplied
-by A^T, the 2M-3 columns of the complete QR of H_f beyond the first three (Householder, never
-forming A itself otherwise), giving r0 = H0 dx + n0 with Cov(n0) = s^2 I.
+by the projector I - Q Q^T = A A^T (Q an orthonormal basis of range(H_f), Gram-Schmidt; A is
+never formed), giving r0 = H0 dx + n0 with A^T's information and chi-square statistic.
+Compression (eq. 28-30): T_H^T T_H = sum of H0^T H0 over the features, accumulated from the
+per-observation blocks (H_X^T H_X is block diagonal, minus a rank-3 term per feature), so
+the tall stacked H_X is never formed either; T_H from its Cholesky factor.
 """
 
 from __future__ import annotations
@@ -38,35 +41,35 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
     T, M = mask.shape
     R1 = R_WC[:, 0]
     p1 = p_WC[:, 0]
-    Ri1 = np.einsum("tmji,tjk->tmik", R_WC, R1)                     # R_W_Ci^T R_W_C1
-    ti1 = np.einsum("tmji,tmj->tmi", R_WC, p1[:, None, :] - p_WC)   # R_W_Ci^T (p1 - p_i)
-    # initial guess: anchor bearing, depth from the observation with the widest angle to it
-    ab = z[:, 0].copy()
-    rho = np.full(T, 0.2)
+    Ri1 = np.swapaxes(R_WC, -1, -2) @ R1[:, None]                   # R_W_Ci^T R_W_C1 (T, M, 3, 3)
+    ti1 = (np.swapaxes(R_WC, -1, -2) @ (p1[:, None, :] - p_WC)[..., None])[..., 0]  # (T, M, 3)
+    # h(a, b, rho) = c0 a + c1 b + c2 + rho t (T, M, 3); its derivatives are c0, c1, t
+    c0, c1, c2 = Ri1[..., 0], Ri1[..., 1], Ri1[..., 2]
+    D = np.stack([c0, c1, ti1], axis=-1)                             # (T, M, 3 [xyz], 3 [a b rho])
     m = mask.astype(float)
-    for _ in range(iterations):
-        f = np.concatenate([ab, np.ones((T, 1))], axis=1)               # (T, 3)
-        h = np.einsum("tmij,tj->tmi", Ri1, f) + rho[:, None, None] * ti1  # (T, M, 3)
-        hz = np.where(np.abs(h[..., 2:3]) > 1e-9, h[..., 2:3], 1e-9)
-        res = (z - h[..., :2] / hz) * m[..., None]                     # (T, M, 2)
-        # d(h_xy / h_z) / d(a, b, rho)
-        dh = np.concatenate([Ri1[..., :, 0:1], Ri1[..., :, 1:2], ti1[..., None]], axis=-1)  # (T, M, 3, 3)
-        Jp = np.zeros((T, M, 2, 3))
-        Jp[..., 0, 0] = 1 / hz[..., 0]
-        Jp[..., 1, 1] = 1 / hz[..., 0]
-        Jp[..., 0, 2] = -h[..., 0] / hz[..., 0] ** 2
-        Jp[..., 1, 2] = -h[..., 1] / hz[..., 0] ** 2
-        J = (Jp @ dh) * m[..., None, None]                             # (T, M, 2, 3)
-        JtJ = np.einsum("tmci,tmcj->tij", J, J) + 1e-9 * np.eye(3)
-        Jtr = np.einsum("tmci,tmc->ti", J, res)
-        d = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
-        ab = ab + d[:, :2]
-        rho = rho + d[:, 2]
-    f = np.concatenate([ab, np.ones((T, 1))], axis=1)
-    h = np.einsum("tmij,tj->tmi", Ri1, f) + rho[:, None, None] * ti1
+    a, b = z[:, 0, 0].copy(), z[:, 0, 1].copy()                      # the anchor's bearing
+    rho = np.full(T, 0.2)                                            # 5 m
+
+    def linearise(a, b, rho):
+        h = c0 * a[:, None, None] + c1 * b[:, None, None] + c2 + rho[:, None, None] * ti1
+        hz = np.where(np.abs(h[..., 2]) > 1e-9, h[..., 2], 1e-9)
+        u, w = h[..., 0] / hz, h[..., 1] / hz
+        res = (z - np.stack([u, w], axis=-1)) * m[..., None]          # (T, M, 2)
+        # d(h_x / h_z, h_y / h_z) / d(a, b, rho) = (D_xy - [u, w] D_z) / h_z
+        J = (D[..., :2, :] - np.stack([u, w], axis=-1)[..., None] * D[..., 2:3, :])
+        J = J * (m / hz)[..., None, None]                            # (T, M, 2, 3)
+        return h, res, J.reshape(T, 2 * M, 3)
+
+    for it in range(iterations):
+        h, res, J = linearise(a, b, rho)
+        Jt = np.swapaxes(J, 1, 2)
+        JtJ = Jt @ J + 1e-9 * np.eye(3)
+        d = np.linalg.solve(JtJ, Jt @ res.reshape(T, 2 * M, 1))[..., 0]
+        a, b, rho = a + d[:, 0], b + d[:, 1], rho + d[:, 2]
+        if np.max(np.abs(d[:, :2]), initial=0.0) < 1e-12 and np.max(np.abs(d[:, 2]) / np.maximum(np.abs(rho), 1e-9), initial=0.0) < 1e-10:
+            break  # converged everywhere (GN is quadratic here: typically 4-5 steps)
+    h, res, _ = linearise(a, b, rho)
     depth_ok = np.all((h[..., 2] > 0) | (m == 0), axis=1)
-    hz = np.where(np.abs(h[..., 2:3]) > 1e-9, h[..., 2:3], 1e-9)
-    res = (z - h[..., :2] / hz) * m[..., None]
     rms = np.sqrt(np.sum(res ** 2, axis=(1, 2)) / np.maximum(m.sum(1), 1))
     # conditioning: the information on rho relative to its value
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -74,6 +77,7 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
     rho_rel = sigma * np.sqrt(np.abs(cov[:, 2, 2])) / np.maximum(np.abs(rho), 1e-12)
     ok = depth_ok & (rho > 1e-3) & np.isfinite(rho) & (rho_rel < max_rho_rel) & (m.sum(1) >= 2)
     safe = np.where(np.abs(rho) > 1e-9, rho, 1e-9)
+    f = np.stack([a, b, np.ones(T)], axis=1)
     p_W = np.einsum("tij,tj->ti", R1, f / safe[:, None]) + p1
     return p_W, ok, rms
 
@@ -101,75 +105,110 @@ def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
     return r, Hc, Hf * m[..., None]
 
 
-def nullspace_project(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
-    """Project each feature's stacked residual on the left null space of its H_f (eq. 25-26).
-
-    r (T, 2M), Hc (T, 2M, K), Hf (T, 2M, 3) -> r0 (T, 2M - 3), H0 (T, 2M - 3, K). Padded rows
-    are zero, so they stay zero and are harmless."""
-    Q, _ = np.linalg.qr(Hf, mode="complete")        # Householder; Q (T, 2M, 2M)
-    A = Q[:, :, 3:]                                  # the left null space
-    return np.einsum("tmn,tm->tn", A, r), np.einsum("tmn,tmk->tnk", A, Hc)
-
-
-def compress(H: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """QR compression of a tall stacked H_X (eq. 28-30): H = [Q1 Q2] [T_H; 0] -> (T_H, Q1^T r).
-
-    T_H is the triangular factor of H, which is also the Cholesky factor of H^T H
-    (T_H^T T_H = H^T H), and Q1^T r = T_H^-T H^T r: computed that way (a symmetric rank-k
-    product and a <= 180 x 180 Cholesky of the clone columns instead of Householder on
-    thousands of rows), with the Householder QR of [H | r] as the fallback."""
-    d = H.shape[1]
-    if H.shape[0] <= d:
-        return H, r
-    used = np.flatnonzero(np.any(H != 0, axis=0))  # the IMU columns are zero: camera rows only
-    Hu = H[:, used]
-    k = len(used)
-    HtH = Hu.T @ Hu
-    # vision alone leaves the clones' common rigid motion unobservable (H^T H is singular);
-    # a relative jitter of 1e-12 (fake information 1e-12 of the real) makes the factor exist
-    HtH[np.diag_indices(k)] += 1e-12 * np.trace(HtH) / k
-    try:
-        L = np.linalg.cholesky(HtH)  # lower: L L^T = Hu^T Hu, so T_H = L^T
-        from scipy.linalg import solve_triangular
-        T, rc = L.T, solve_triangular(L, Hu.T @ r, lower=True)
-    except np.linalg.LinAlgError:
-        Ra = np.linalg.qr(np.column_stack([Hu, r]), mode="r")
-        k = min(k, Ra.shape[0])
-        T, rc = Ra[:k, :len(used)], Ra[:k, len(used)]
-    TH = np.zeros((len(T), d))
-    TH[:, used] = T
-    return TH, rc
-
-
-def project_to_state(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray, clone_pos: np.ndarray,
-                     dim: int, n_imu: int = 15):
-    """Projection of each feature's stacked residual onto the left null space of its H_f.
-
-    With Q1 (2M, 3) an orthonormal basis of range(H_f) (modified Gram-Schmidt, batched), the
-    projector I - Q1 Q1^T = A A^T. Its rows span the same space as A^T (eq. 25-26) and, being
-    idempotent and symmetric, give exactly A^T's information (H^T A A^T H), residual term and
-    chi-square statistic under noise s^2 I; the QR compression that follows removes the 3
-    redundant rows. So neither A nor a complete QR of every H_f is formed.
-
-    r (T, M, 2), Hc (T, M, 2, 6) per-observation clone blocks, Hf (T, M, 2, 3), clone_pos
-    (T, M) the clone of each observation (padded observations all zero).
-    Returns r0 (T, 2M), H0 (T, 2M, dim)."""
-    T, M = clone_pos.shape
-    F = Hf.reshape(T, 2 * M, 3)
-    Q = np.zeros_like(F)
-    for k in range(3):  # modified Gram-Schmidt on the 3 columns
-        q = F[:, :, k].copy()
+def range_basis(Hf: np.ndarray) -> np.ndarray:
+    """Orthonormal basis Q (T, 2M, 3) of each feature's range(H_f) (T, 2M, 3), by modified
+    Gram-Schmidt, batched; then I - Q Q^T = A A^T is the projector on the left null space."""
+    Q = np.zeros_like(Hf)
+    for k in range(3):
+        q = Hf[:, :, k].copy()
         for j in range(k):
             q -= np.sum(Q[:, :, j] * q, axis=1, keepdims=True) * Q[:, :, j]
         n = np.linalg.norm(q, axis=1, keepdims=True)
         Q[:, :, k] = q / np.where(n > 1e-300, n, 1.0)
-    Hx = np.zeros((T, M, 2, dim))
-    cols = n_imu + 6 * clone_pos[:, :, None] + np.arange(6)          # (T, M, 6)
-    t_idx = np.arange(T)[:, None, None]
-    m_idx = np.arange(M)[None, :, None]
-    Hx[t_idx, m_idx, :, cols] = np.swapaxes(Hc, 2, 3)               # (T, M, 6, 2) -> rows 2
-    Hx = Hx.reshape(T, 2 * M, dim)
+    return Q
+
+
+def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
+    """Left-null-space projection of each feature (eq. 25-26) in its own clone columns.
+
+    With Q (2M, 3) an orthonormal basis of range(H_f), the projector I - Q Q^T = A A^T. Its
+    rows span the same space as A^T and, being idempotent and symmetric, give exactly A^T's
+    information (H^T A A^T H), residual term and chi-square statistic under noise s^2 I; the
+    QR compression that follows removes the 3 redundant rows. So neither A nor a complete QR
+    of every H_f is formed.
+
+    r (T, M, 2), Hc (T, M, 2, 6) the per-observation clone blocks, Hf (T, M, 2, 3) (padded
+    observations all zero). Returns r0 = (I - Q Q^T) r (T, 2M), Q (T, 2M, 3) and
+    W = Q^T H_X (T, 3, M, 6) on the feature's clones (observation i -> columns 6i..6i+5):
+    the projected Jacobian is H0 = H_X - Q W."""
+    T, M = r.shape[:2]
+    Q = range_basis(Hf.reshape(T, 2 * M, 3))
     rr = r.reshape(T, 2 * M)
-    r0 = rr - np.einsum("tmk,tk->tm", Q, np.einsum("tmk,tm->tk", Q, rr))
-    H0 = Hx - Q @ (np.swapaxes(Q, 1, 2) @ Hx)
-    return r0, H0
+    r0 = rr - (Q @ (np.swapaxes(Q, 1, 2) @ rr[..., None]))[..., 0]
+    W = np.einsum("tmak,tmaj->tkmj", Q.reshape(T, M, 2, 3), Hc)
+    return r0, Q, W
+
+
+def projected_jacobian(Hc: np.ndarray, Q: np.ndarray, W: np.ndarray, clone_pos: np.ndarray,
+                       n_clones: int) -> np.ndarray:
+    """H0 = H_X - Q W of each feature on the clone columns (T, 2M, 6 n): H_X scattered from the
+    per-observation blocks, W = Q^T H_X from its compact form (padded observations are zero)."""
+    T, M = clone_pos.shape
+    t_idx = np.arange(T)[:, None]
+    Hx = np.zeros((T, M, n_clones, 2, 6))
+    Hx[t_idx, np.arange(M), clone_pos] = Hc                      # (T, M) blocks of (2, 6)
+    Hx = np.swapaxes(Hx, 2, 3).reshape(T, 2 * M, 6 * n_clones)
+    Wd = np.zeros((T, n_clones, 3, 6))
+    np.add.at(Wd, (np.broadcast_to(t_idx, clone_pos.shape), clone_pos), np.swapaxes(W, 1, 2))
+    return Hx - Q @ np.swapaxes(Wd, 1, 2).reshape(T, 3, 6 * n_clones)
+
+
+def gate_statistics(H0: np.ndarray, r0: np.ndarray, P_cc: np.ndarray, sigma: float) -> np.ndarray:
+    """Mahalanobis distance r0^T (H0 P H0^T + s^2 I)^-1 r0 of each feature, H0 (T, 2M, 6 n) on
+    the clone columns and P_cc the clones' covariance (6 n, 6 n). (Gathering each feature's
+    blocks of P and multiplying block-wise was measured slower than this dense BLAS product.)"""
+    T, R, d = H0.shape
+    HP = (H0.reshape(-1, d) @ P_cc).reshape(T, R, d)
+    S = HP @ np.swapaxes(H0, 1, 2)
+    S[:, np.arange(R), np.arange(R)] += sigma ** 2
+    return np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
+
+
+def information(Hc: np.ndarray, W: np.ndarray, r0: np.ndarray, clone_pos: np.ndarray,
+                mask: np.ndarray, n_clones: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sum over features of H0^T H0 and H0^T r0 on the clone block (6 n, 6 n), (6 n,):
+    H0^T H0 = H_X^T H_X - W^T W (block-diagonal part per observation plus a rank-3 term per
+    feature) and H0^T r0 = H_X^T r0 (r0 is already projected); no tall stacked H is formed."""
+    T, M = clone_pos.shape
+    n6 = 6 * n_clones
+    valid = mask.ravel()
+    c = clone_pos.ravel()[valid]
+    Hv = Hc.reshape(T * M, 2, 6)[valid]
+    D = np.zeros((n_clones, 6, 6))
+    np.add.at(D, c, np.swapaxes(Hv, 1, 2) @ Hv)
+    eta = np.zeros((n_clones, 6))
+    np.add.at(eta, c, np.einsum("oak,oa->ok", Hv, r0.reshape(T * M, 2)[valid]))
+    Wf = np.zeros((T, 3, n_clones, 6))
+    t_idx = np.repeat(np.arange(T), M)[valid]
+    Wf[t_idx, :, c, :] = np.swapaxes(W, 1, 2).reshape(T * M, 3, 6)[valid]
+    Wf = Wf.reshape(3 * T, n6)
+    Lam = -(Wf.T @ Wf)
+    for k in range(n_clones):
+        Lam[6 * k:6 * k + 6, 6 * k:6 * k + 6] += D[k]
+    return Lam, eta.ravel()
+
+
+def compress_information(Lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The QR compression (eq. 28-30) from the information: T_H with T_H^T T_H = H^T H = Lam
+    (T_H = L^T, L the Cholesky factor) and Q1^T r = T_H^-T H^T r = L^-1 eta, over the columns
+    that carry information."""
+    from scipy.linalg import cholesky, solve_triangular
+    d = len(eta)
+    used = np.flatnonzero(np.diag(Lam) > 0)
+    k = len(used)
+    L_u = Lam[np.ix_(used, used)].copy()
+    # vision alone leaves the clones' common rigid motion unobservable (Lam is singular);
+    # a relative jitter of 1e-12 (fake information 1e-12 of the real) makes the factor exist
+    L_u[np.diag_indices(k)] += 1e-12 * np.trace(L_u) / max(k, 1)
+    TH = np.zeros((k, d))
+    try:
+        L = cholesky(L_u, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:  # numerically indefinite: the square root by eigenvectors
+        e, V = np.linalg.eigh(L_u)
+        keep = e > 1e-12 * max(e.max(), 1e-300)
+        Vk, sq = V[:, keep], np.sqrt(e[keep])
+        TH = np.zeros((int(keep.sum()), d))
+        TH[:, used] = sq[:, None] * Vk.T
+        return TH, (Vk.T @ eta[used]) / sq
+    TH[:, used] = L.T
+    return TH, solve_triangular(L, eta[used], lower=True, check_finite=False)

@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...geometry import skew
-from ...init.preintegration import preintegrate
+from ...errors import InitError
+from ...geometry import skew, so3_exp
+from ...init.preintegration import interp_readings, magnus
 from ...types import ImuNoise, ImuSamples
 
 TH, BG, VEL, BA, POS = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
@@ -40,29 +41,34 @@ def noise_matrix(noise: ImuNoise) -> np.ndarray:
 
 
 def error_jacobians(R: np.ndarray, w: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """F (15, 15) and G (15, 12) of the error state."""
-    F = np.zeros((15, 15))
-    F[TH, BG] = -R
-    F[VEL, TH] = -skew(R @ a)
-    F[VEL, BA] = -R
-    F[POS, VEL] = np.eye(3)
-    G = np.zeros((15, 12))
-    G[TH, 0:3] = -R
-    G[BG, 3:6] = np.eye(3)
-    G[VEL, 6:9] = -R
-    G[BA, 9:12] = np.eye(3)
+    """F (..., 15, 15) and G (..., 15, 12) of the error state; R (..., 3, 3), a (..., 3)
+    batched over leading axes."""
+    lead = np.shape(R)[:-2]
+    I3 = np.eye(3)
+    F = np.zeros(lead + (15, 15))
+    F[..., TH, BG] = -R
+    F[..., VEL, TH] = -skew(np.einsum("...ij,...j->...i", R, a))
+    F[..., VEL, BA] = -R
+    F[..., POS, VEL] = I3
+    G = np.zeros(lead + (15, 12))
+    G[..., TH, 0:3] = -R
+    G[..., BG, 3:6] = I3
+    G[..., VEL, 6:9] = -R
+    G[..., BA, 9:12] = I3
     return F, G
 
 
-def transition(R_mid: np.ndarray, w: np.ndarray, a: np.ndarray, dt: float,
-               Qc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(Phi, Q_d) over one interval (module docstring)."""
-    F, G = error_jacobians(R_mid, w, a)
-    Fdt = F * dt
-    Phi = np.eye(15) + Fdt + 0.5 * Fdt @ Fdt
-    GQG = G @ Qc @ G.T
-    Qd = 0.5 * dt * (Phi @ GQG @ Phi.T + GQG)
-    return Phi, 0.5 * (Qd + Qd.T)
+def transitions(R_mid: np.ndarray, a: np.ndarray, h: np.ndarray,
+                Qc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Phi, Q_d) of each interval (module docstring), batched: R_mid (K, 3, 3), a (K, 3)
+    bias-corrected accelerometer, h (K,) -> (K, 15, 15) each. The noise enters through
+    G Q_c G^T = diag(s_g^2, s_wg^2, s_a^2, s_wa^2, 0) (R s^2 I R^T = s^2 I: isotropic)."""
+    F, G = error_jacobians(R_mid, None, a)
+    Fdt = F * h[:, None, None]
+    Phi = np.eye(15) + Fdt + 0.5 * (Fdt @ Fdt)
+    GQG = G @ Qc @ np.swapaxes(G, 1, 2)
+    Qd = 0.5 * h[:, None, None] * (Phi @ GQG @ np.swapaxes(Phi, 1, 2) + GQG)
+    return Phi, 0.5 * (Qd + np.swapaxes(Qd, 1, 2))
 
 
 class ImuPropagator:
@@ -72,31 +78,62 @@ class ImuPropagator:
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, gravity: float):
         self.imu = imu
+        self._readings = np.hstack([imu.gyro, imu.accel])
         self.Qc = noise_matrix(noise)
         self.g = np.array([0.0, 0.0, -gravity])
 
     def step(self, R, v, p, b_g, b_a, t0: int, t1: int, fe=None):
         """Propagate from t0 to t1: returns (R, v, p, Phi (15, 15), Q_d (15, 15)).
 
-        With b_a removed: R1 = R0 dR, v1 = v0 + g dt + R0 (V - VM b_a),
-        p1 = p0 + v0 dt + g dt^2 / 2 + R0 (S - M b_a); Phi and Q_d per sample interval at its
-        midpoint attitude. First-estimates Jacobians (``fe`` = (v, p) propagated, before any
-        update, at t0; Li & Mourikis 2012): the attitude couplings become
-        Phi[v, th] = -[v1 - v_fe - g dt]x, Phi[p, th] = -[p1 - p_fe - v_fe dt - g dt^2 / 2]x,
+        On the grid of the IMU samples between t0 and t1 (readings at t0, t1 and the interval
+        midpoints from the cubic through the neighbouring samples), with f = R (a_m - b_a):
+        R_(k+1) = R_k Exp(Magnus_4), v_(k+1) = v_k + g h + h/6 (f_0 + 4 f_m + f_1),
+        p_(k+1) = p_k + h v_k + g h^2 / 2 + h^2/6 (f_0 + 2 f_m) (the window preintegration of
+        vigraph.init, in the world frame with the biases removed); Phi and Q_d per sample
+        interval at its midpoint attitude, multiplied up. First-estimates Jacobians (``fe`` =
+        (v, p) propagated, before any update, at t0; Li & Mourikis 2012): the attitude couplings
+        become Phi[v, th] = -[v1 - v_fe - g dt]x, Phi[p, th] = -[p1 - p_fe - v_fe dt - g dt^2 / 2]x,
         so that Phi maps the unobservable directions at the first estimates onto the next."""
-        pre = preintegrate(self.imu, np.array([t0, t1], dtype=np.int64), b_g)
-        dt = pre.dt[1]
-        R1 = R @ pre.R[1]
-        v1 = v + self.g * dt + R @ (pre.V[1] - pre.VM[1] @ b_a)
-        p1 = p + v * dt + 0.5 * self.g * dt * dt + R @ (pre.S[1] - pre.M[1] @ b_a)
-        Phi_tot = np.eye(15)
-        Q_tot = np.zeros((15, 15))
-        for k in range(len(pre.h)):
-            Phi, Qd = transition(R @ pre.mid_R[k], pre.mid_w[k], pre.mid_a[k] - b_a, pre.h[k], self.Qc)
-            Phi_tot = Phi @ Phi_tot
-            Q_tot = Phi @ Q_tot @ Phi.T + Qd
+        t_imu = self.imu.t_ns
+        if t1 <= t0:
+            return R, v, p, np.eye(15), np.zeros((15, 15))
+        if t_imu[0] > t0 or t_imu[-1] < t1:
+            raise InitError("no_imu", f"the IMU data does not cover {t0} to {t1} ns "
+                            f"(IMU {t_imu[0]} to {t_imu[-1]} ns)")
+        i0 = int(np.searchsorted(t_imu, t0, side="right"))
+        i1 = int(np.searchsorted(t_imu, t1, side="left"))
+        grid = np.concatenate([[t0], t_imu[i0:i1], [t1]]).astype(np.int64)
+        lo, hi = max(0, i0 - 3), min(len(t_imu), i1 + 3)
+        y = interp_readings(t_imu[lo:hi], self._readings[lo:hi],
+                            np.concatenate([grid, grid[:-1] + np.diff(grid) // 2]))
+        G = len(grid)
+        h = np.diff(grid).astype(float) * 1e-9
+        w_g, a_g = y[:G, :3] - b_g, y[:G, 3:] - b_a
+        w_m, a_m = y[G:, :3] - b_g, y[G:, 3:] - b_a
+        w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
+        ex = so3_exp(np.concatenate([magnus(w_g[:-1], w_m, w_g[1:], h), magnus(w_g[:-1], w_q, w_m, h / 2)]))
+        steps, half = ex[:G - 1], ex[G - 1:]
+        Rg = np.empty((G, 3, 3))
+        Rg[0] = R
+        for k in range(G - 1):
+            Rg[k + 1] = Rg[k] @ steps[k]
+        Rm = Rg[:-1] @ half
+        f_g = np.einsum("kij,kj->ki", Rg, a_g)
+        f_m = np.einsum("kij,kj->ki", Rm, a_m)
+        hc = h[:, None]
+        dv = self.g * hc + hc / 6.0 * (f_g[:-1] + 4 * f_m + f_g[1:])
+        v_k = v + np.concatenate([np.zeros((1, 3)), np.cumsum(dv, axis=0)])
+        p1 = p + np.sum(hc * v_k[:-1] + 0.5 * self.g * hc * hc + hc * hc / 6.0 * (f_g[:-1] + 2 * f_m), axis=0)
+        v1 = v_k[-1]
+        Phis, Qds = transitions(Rm, a_m, h, self.Qc)
+        Phi_tot, Q_tot = Phis[0], Qds[0]
+        for k in range(1, G - 1):
+            Phi_tot = Phis[k] @ Phi_tot
+            Q_tot = Phis[k] @ Q_tot @ Phis[k].T + Qds[k]
+        Phi_tot = Phi_tot.copy()
         if fe is not None:
             v_fe, p_fe = fe
+            dt = (t1 - t0) * 1e-9
             Phi_tot[VEL, TH] = -skew(v1 - v_fe - self.g * dt)
             Phi_tot[POS, TH] = -skew(p1 - p_fe - v_fe * dt - 0.5 * self.g * dt * dt)
-        return R1, v1, p1, Phi_tot, 0.5 * (Q_tot + Q_tot.T)
+        return Rg[-1], v1, p1, Phi_tot, 0.5 * (Q_tot + Q_tot.T)
