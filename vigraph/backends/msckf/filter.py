@@ -12,7 +12,7 @@ Per camera frame:
 3. update triggers (section 3.5): every track that ended (not seen in this frame) with >= 3
    observations; and when the clones exceed N_max, the N_max/3 clones evenly spaced (every
    other one) from the second-oldest are removed after an update with every feature they
-   observed - the oldest clone stays;
+   observed - the oldest clone stays (when both happen in one frame, one update with both sets);
 4. the update (measurement.py): batched inverse-depth triangulation, residuals and Jacobians
    (eq. 20-23), left-null-space projection (eq. 25-26), a chi-square gate per feature at 95%,
    the QR compression of the stacked H_X (eq. 28-30) from its information and the Joseph form
@@ -320,20 +320,22 @@ class Msckf:
         self.observe(ids, uv, z)
         seen = set(ids.tolist())
         ended = [tid for tid in self.tracks if tid not in seen]
-        if ended:
-            self.update(ended)
-            for tid in ended:
-                self.tracks.pop(tid, None)
+        users, positions = [], []
         if len(self.clones) > self.cfg.n_max:
             n_rm = max(1, self.cfg.n_max // 3)
             positions = list(range(1, 1 + 2 * n_rm, 2))[:n_rm]  # evenly spaced from the second-oldest
             cids = {self.clones[k].cid for k in positions}
-            users = [tid for tid, obs in self.tracks.items() if any(o[0] in cids for o in obs)]
-            self.update(users)
-            for tid in users:  # their measurements are used: they must not be used again
-                self.tracks.pop(tid, None)
-                if self.cfg.no_reuse:
-                    self._consumed.add(tid)
+            users = [tid for tid, obs in self.tracks.items()
+                     if tid in seen and any(o[0] in cids for o in obs)]
+        if ended or users:  # both triggers of this frame in one update
+            self.update(ended + users)
+        for tid in ended:
+            self.tracks.pop(tid, None)
+        for tid in users:  # their measurements are used: they must not be used again
+            self.tracks.pop(tid, None)
+            if self.cfg.no_reuse:
+                self._consumed.add(tid)
+        if positions:
             self.remove_clones(positions)
 
     def state_row(self):

@@ -48,7 +48,14 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
     D = np.stack([c0, c1, ti1], axis=-1)                             # (T, M, 3 [xyz], 3 [a b rho])
     m = mask.astype(float)
     a, b = z[:, 0, 0].copy(), z[:, 0, 1].copy()                      # the anchor's bearing
-    rho = np.full(T, 0.2)                                            # 5 m
+    # initial inverse depth along the anchor's bearing: z_i = (c_xy + rho t_xy) / (c_z + rho t_z)
+    # is linear in rho once multiplied out, (z_i c_z - c_xy) + rho (z_i t_z - t_xy) = 0
+    c = c0 * a[:, None, None] + c1 * b[:, None, None] + c2
+    A_ = (z * c[..., 2:3] - c[..., :2]) * m[..., None]
+    B_ = (z * ti1[..., 2:3] - ti1[..., :2]) * m[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = -np.sum(A_ * B_, axis=(1, 2)) / np.sum(B_ * B_, axis=(1, 2))
+    rho = np.where(np.isfinite(rho) & (rho > 1e-3) & (rho < 10.0), rho, 0.2)  # else 5 m
 
     def linearise(a, b, rho):
         h = c0 * a[:, None, None] + c1 * b[:, None, None] + c2 + rho[:, None, None] * ti1
