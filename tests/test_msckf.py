@@ -236,3 +236,23 @@ def test_seed_joint_covariance_maps_gravity_to_world_tilt(rng):
     mapped[2, 2] = emp[2, 2] = 0.0
     # includes the sign of the tilt map through the tilt-velocity correlation
     np.testing.assert_allclose(emp, mapped, atol=0.05 * np.abs(mapped).max())
+
+
+def test_transitions_equal_the_series_of_F(rng):
+    """Phi written out equals I + F h + (F h)^2 / 2 with F from error_jacobians, and Q_d the
+    trapezoid of Phi G Q_c G^T Phi^T."""
+    from vigraph.backends.msckf.propagation import noise_matrix, transitions
+    from vigraph.types import ImuNoise
+    K = 6
+    R = so3_exp(rng.normal(size=(K, 3)))
+    a = rng.normal(size=(K, 3)) * 3
+    h = rng.uniform(0.001, 0.01, K)
+    Qc = noise_matrix(ImuNoise(1.7e-4, 2e-3, 1.9e-5, 3e-3, 200.0))
+    Phi, Qd = transitions(R, a, h, Qc)
+    for k in range(K):
+        F, G = error_jacobians(R[k], None, a[k])
+        Fh = F * h[k]
+        Phi_ref = np.eye(15) + Fh + 0.5 * Fh @ Fh
+        GQG = G @ Qc @ G.T
+        np.testing.assert_allclose(Phi[k], Phi_ref, atol=1e-15)
+        np.testing.assert_allclose(Qd[k], 0.5 * h[k] * (Phi_ref @ GQG @ Phi_ref.T + GQG), atol=1e-18)

@@ -216,7 +216,7 @@ class Msckf:
         for group in _length_groups(last):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
-                                    len(self.clones))
+                                    len(self.clones), mask[group, :Mb])
             maha[group] = gate_statistics(H0, r0[group, :2 * Mb], P_cc, self.sigma)
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())

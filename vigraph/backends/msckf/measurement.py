@@ -147,17 +147,20 @@ def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
 
 
 def projected_jacobian(Hc: np.ndarray, Q: np.ndarray, W: np.ndarray, clone_pos: np.ndarray,
-                       n_clones: int) -> np.ndarray:
+                       n_clones: int, mask: np.ndarray | None = None) -> np.ndarray:
     """H0 = H_X - Q W of each feature on the clone columns (T, 2M, 6 n): H_X scattered from the
-    per-observation blocks, W = Q^T H_X from its compact form (padded observations are zero)."""
+    per-observation blocks, W = Q^T H_X from its compact form (padded observations, ``mask``
+    False, are zero; they go to a scratch block so they cannot overwrite a real one)."""
     T, M = clone_pos.shape
-    t_idx = np.arange(T)[:, None]
-    Hx = np.zeros((T, M, n_clones, 2, 6))
-    Hx[t_idx, np.arange(M), clone_pos] = Hc                      # (T, M) blocks of (2, 6)
-    Hx = np.swapaxes(Hx, 2, 3).reshape(T, 2 * M, 6 * n_clones)
-    Wd = np.zeros((T, n_clones, 3, 6))
-    np.add.at(Wd, (np.broadcast_to(t_idx, clone_pos.shape), clone_pos), np.swapaxes(W, 1, 2))
-    return Hx - Q @ np.swapaxes(Wd, 1, 2).reshape(T, 3, 6 * n_clones)
+    n6 = 6 * n_clones
+    c = clone_pos if mask is None else np.where(mask, clone_pos, n_clones)
+    cols = (6 * c[:, :, None] + np.arange(6))[:, :, None, :]          # (T, M, 1, 6)
+    t_i, m_i = np.arange(T)[:, None, None, None], np.arange(M)[None, :, None, None]
+    Hx = np.zeros((T, M, 2, n6 + 6))
+    Hx[t_i, m_i, np.arange(2)[:, None], cols] = Hc
+    Wd = np.zeros((T, 3, n6 + 6))
+    Wd[t_i, np.arange(3)[:, None], cols] = np.swapaxes(W, 1, 2)      # (T, M, 3, 6)
+    return Hx.reshape(T, 2 * M, n6 + 6)[:, :, :n6] - Q @ Wd[:, :, :n6]
 
 
 def gate_statistics(H0: np.ndarray, r0: np.ndarray, P_cc: np.ndarray, sigma: float) -> np.ndarray:

@@ -63,12 +63,24 @@ def transitions(R_mid: np.ndarray, a: np.ndarray, h: np.ndarray,
     """(Phi, Q_d) of each interval (module docstring), batched: R_mid (K, 3, 3), a (K, 3)
     bias-corrected accelerometer, h (K,) -> (K, 15, 15) each. The noise enters through
     G Q_c G^T = diag(s_g^2, s_wg^2, s_a^2, s_wa^2, 0) (R s^2 I R^T = s^2 I: isotropic)."""
-    F, G = error_jacobians(R_mid, None, a)
-    Fdt = F * h[:, None, None]
-    Phi = np.eye(15) + Fdt + 0.5 * (Fdt @ Fdt)
-    GQG = G @ Qc @ np.swapaxes(G, 1, 2)
-    Qd = 0.5 * h[:, None, None] * (Phi @ GQG @ np.swapaxes(Phi, 1, 2) + GQG)
-    return Phi, 0.5 * (Qd + np.swapaxes(Qd, 1, 2))
+    # Phi = I + F h + (F h)^2 / 2 written out: F^2 has [v, bg] = [R a]x R, [p, th] = -[R a]x,
+    # [p, ba] = -R (the same as through error_jacobians, a test checks it)
+    K = len(h)
+    hh = h[:, None, None]
+    Ra = skew(np.einsum("kij,kj->ki", R_mid, a))
+    Phi = np.zeros((K, 15, 15))
+    Phi[:, np.arange(15), np.arange(15)] = 1.0
+    Phi[:, TH, BG] = -hh * R_mid
+    Phi[:, VEL, TH] = -hh * Ra
+    Phi[:, VEL, BA] = -hh * R_mid
+    Phi[:, VEL, BG] = 0.5 * hh * hh * (Ra @ R_mid)
+    Phi[:, POS, TH] = -0.5 * hh * hh * Ra
+    Phi[:, POS, VEL] = hh * np.eye(3)
+    Phi[:, POS, BA] = -0.5 * hh * hh * R_mid
+    d = np.diag(Qc)
+    GQG = np.concatenate([d, np.zeros(3)])  # the diagonal of G Q_c G^T
+    Qd = 0.5 * hh * ((Phi * GQG) @ np.swapaxes(Phi, 1, 2) + np.diag(GQG))
+    return Phi, Qd
 
 
 class ImuPropagator:
@@ -79,6 +91,10 @@ class ImuPropagator:
     def __init__(self, imu: ImuSamples, noise: ImuNoise, gravity: float):
         self.imu = imu
         self._readings = np.hstack([imu.gyro, imu.accel])
+        # the cubic's readings at every sample interval's midpoint (the same 4-sample stencils
+        # as a window's interpolation)
+        t = imu.t_ns
+        self._mid = interp_readings(t, self._readings, t[:-1] + np.diff(t) // 2) if len(t) >= 4 else None
         self.Qc = noise_matrix(noise)
         self.g = np.array([0.0, 0.0, -gravity])
 
@@ -102,10 +118,15 @@ class ImuPropagator:
                             f"(IMU {t_imu[0]} to {t_imu[-1]} ns)")
         i0 = int(np.searchsorted(t_imu, t0, side="right"))
         i1 = int(np.searchsorted(t_imu, t1, side="left"))
-        grid = np.concatenate([[t0], t_imu[i0:i1], [t1]]).astype(np.int64)
-        lo, hi = max(0, i0 - 3), min(len(t_imu), i1 + 3)
-        y = interp_readings(t_imu[lo:hi], self._readings[lo:hi],
-                            np.concatenate([grid, grid[:-1] + np.diff(grid) // 2]))
+        if t_imu[i0 - 1] == t0 and i1 < len(t_imu) and t_imu[i1] == t1:
+            # frame times on IMU samples (the usual case): readings and midpoints precomputed
+            grid = t_imu[i0 - 1:i1 + 1]
+            y = np.concatenate([self._readings[i0 - 1:i1 + 1], self._mid[i0 - 1:i1]])
+        else:
+            grid = np.concatenate([[t0], t_imu[i0:i1], [t1]]).astype(np.int64)
+            lo, hi = max(0, i0 - 3), min(len(t_imu), i1 + 3)
+            y = interp_readings(t_imu[lo:hi], self._readings[lo:hi],
+                                np.concatenate([grid, grid[:-1] + np.diff(grid) // 2]))
         G = len(grid)
         h = np.diff(grid).astype(float) * 1e-9
         w_g, a_g = y[:G, :3] - b_g, y[:G, 3:] - b_a
