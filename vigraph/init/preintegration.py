@@ -57,7 +57,8 @@ def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.nd
 
 def magnus(w0, wm, w1, h):
     """4th-order Magnus rotation vector over an interval (body rates, R' = R [w]x)."""
-    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * np.cross(w0, w1)
+    cross = w0[:, [1, 2, 0]] * w1[:, [2, 0, 1]] - w0[:, [2, 0, 1]] * w1[:, [1, 2, 0]]  # (np.cross is slow)
+    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * cross
 
 
 @dataclass(frozen=True, eq=False)

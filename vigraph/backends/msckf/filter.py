@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
@@ -70,6 +70,12 @@ class FilterStats:
     update_ms: list = field(default_factory=list)
 
 
+def chi2_ppf(p: float, dof) -> np.ndarray:
+    """Chi-square quantile, 2 P^-1(dof / 2, p) (scipy.special: importing scipy.stats for it
+    costs a second at start-up)."""
+    return 2.0 * gammaincinv(np.asarray(dof, float) / 2.0, p)
+
+
 def _length_groups(n: np.ndarray) -> list[np.ndarray]:
     """Indices of features grouped by their (padded) length: <= 8, 9-16, > 16 observations."""
     groups = [np.flatnonzero(n <= 8), np.flatnonzero((n > 8) & (n <= 16)), np.flatnonzero(n > 16)]
@@ -91,8 +97,7 @@ class Msckf:
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, z (2,))]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
-        self._chi2 = chi2.ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))  # gate by dof
-        self._chi2 = np.r_[np.inf, self._chi2]
+        self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
@@ -300,7 +305,7 @@ class Msckf:
         r = -self.v
         Rn = self.cfg.zupt_sigma ** 2 * np.eye(3)
         S = H @ self.P @ H.T + Rn
-        if r @ np.linalg.solve(S, r) > chi2.ppf(0.99, 3):
+        if r @ np.linalg.solve(S, r) > chi2_ppf(0.99, 3):
             return  # the IMU says it moves: not at rest
         PHt = self.P @ H.T
         K = np.linalg.solve(S, PHt.T).T

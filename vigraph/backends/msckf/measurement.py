@@ -73,8 +73,9 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
         JtJ = Jt @ J + 1e-9 * np.eye(3)
         d = np.linalg.solve(JtJ, Jt @ res.reshape(T, 2 * M, 1))[..., 0]
         a, b, rho = a + d[:, 0], b + d[:, 1], rho + d[:, 2]
-        if np.max(np.abs(d[:, :2]), initial=0.0) < 1e-12 and np.max(np.abs(d[:, 2]) / np.maximum(np.abs(rho), 1e-9), initial=0.0) < 1e-10:
-            break  # converged everywhere (GN is quadratic here: typically 4-5 steps)
+        step = np.maximum(np.abs(d[:, 0]) + np.abs(d[:, 1]), np.abs(d[:, 2]) / np.maximum(np.abs(rho), 1e-9))
+        if np.max(step, initial=0.0) < 1e-9:
+            break  # converged everywhere, far below the noise (GN is quadratic: typically 3-4 steps)
     h, res, _ = linearise(a, b, rho)
     depth_ok = np.all((h[..., 2] > 0) | (m == 0), axis=1)
     rms = np.sqrt(np.sum(res ** 2, axis=(1, 2)) / np.maximum(m.sum(1), 1))

@@ -132,7 +132,8 @@ class ImuPropagator:
         w_g, a_g = y[:G, :3] - b_g, y[:G, 3:] - b_a
         w_m, a_m = y[G:, :3] - b_g, y[G:, 3:] - b_a
         w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
-        ex = so3_exp(np.concatenate([magnus(w_g[:-1], w_m, w_g[1:], h), magnus(w_g[:-1], w_q, w_m, h / 2)]))
+        ex = so3_exp(magnus(np.concatenate([w_g[:-1], w_g[:-1]]), np.concatenate([w_m, w_q]),
+                            np.concatenate([w_g[1:], w_m]), np.concatenate([h, h / 2])))
         steps, half = ex[:G - 1], ex[G - 1:]
         Rg = np.empty((G, 3, 3))
         Rg[0] = R
