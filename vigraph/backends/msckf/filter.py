@@ -287,8 +287,9 @@ class Msckf:
         if not self.clones or len(ids) < 10:
             return False
         imu = self.prop.imu
-        m = (imu.t_ns > self.t) & (imu.t_ns <= t_ns)
-        if m.sum() < 2:
+        m = slice(int(np.searchsorted(imu.t_ns, self.t, side="right")),
+                  int(np.searchsorted(imu.t_ns, t_ns, side="right")))  # samples in (t, t_ns]
+        if m.stop - m.start < 2:
             return False
         w = np.mean(imu.gyro[m], axis=0) - self.b_g
         a = np.mean(imu.accel[m], axis=0) - self.b_a
