@@ -246,6 +246,20 @@ class MsckfConfig:
 
 
 @dataclass
+class GraphMsckfConfig:
+    """The smoother's graph used as a filter (``backend: graph-msckf``,
+    vigraph.backends.smoother.graph_msckf): linear factors, landmarks and old states
+    marginalised, nothing relinearised. ``factors``: 'smoother' (the smoother's keyframes,
+    priors, CombinedImuFactor and smart projection factors, settings from ``smoother``) or
+    'msckf' (the MSCKF's propagation and measurement models on every frame with its triggers,
+    settings from ``msckf``: the information form of the EKF). ``window``: keyframe poses kept in
+    'smoother' mode (the oldest is marginalised, after its tracks are used, when exceeded)."""
+
+    factors: str = "smoother"
+    window: int = 30
+
+
+@dataclass
 class RunConfig:
     """One run of the pipeline: ``backend`` smoother | msckf | graph-msckf; the time range
     [t0, t0 + duration] (seconds from the dataset's start; duration 0 = to the end);
@@ -258,6 +272,7 @@ class RunConfig:
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
+    graph_msckf: GraphMsckfConfig = field(default_factory=GraphMsckfConfig)
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

@@ -106,14 +106,19 @@ class Msckf:
         self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
         self.fe = (self.v.copy(), self.p.copy())
+        self.P = self.initial_covariance(seed)
+
+    def initial_covariance(self, seed: Seed) -> np.ndarray:
+        """The IMU error state's covariance from the seed (15 x 15)."""
+        if seed.cov_joint is not None:  # the closed form's correlations kept
+            return seed.cov_joint.copy()
         P = np.zeros((N_IMU, N_IMU))
         # the seed's rotation covariance is body-frame; the filter's attitude error is world-frame
-        P[TH, TH] = self.R @ seed.cov_rot @ self.R.T
+        R = seed.state.R_W_B
+        P[TH, TH] = R @ seed.cov_rot @ R.T
         P[BG, BG], P[VEL, VEL] = seed.cov_bg, seed.cov_vel
         P[BA, BA], P[POS, POS] = seed.cov_ba, seed.cov_pos
-        if seed.cov_joint is not None:  # the closed form's correlations kept
-            P = seed.cov_joint.copy()
-        self.P = P
+        return P
 
     @property
     def dim(self) -> int:
@@ -228,20 +233,26 @@ class Msckf:
         if not gate.any():
             return
         g = np.flatnonzero(gate)
-        Lam, eta = information(Hc[g], W[g], r0[g], cl[g], mask[g], len(self.clones))
-        Hs, rr = compress_information(Lam, eta)
-        used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
-        self._kalman(Hs[:, used], rr, N_IMU + used)
+        self._vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g])
         self.stats.updates += 1
         self.stats.features_used += int(gate.sum())
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
 
-    def _kalman(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None = None):
+    def _vision_update(self, r, Hc, Hf, r0, W, cl, mask):
+        """The update with the gated features: their projected information (eq. 25-30) and
+        the Joseph-form Kalman update on the clones seen."""
+        Lam, eta = information(Hc, W, r0, cl, mask, len(self.clones))
+        Hs, rr = compress_information(Lam, eta)
+        used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
+        self._kalman(Hs[:, used], rr, N_IMU + used)
+
+    def _kalman(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None = None,
+                sigma: float | None = None):
         """Joseph form (eq. 31-33), P <- (I - K H) P (I - K H)^T + K R K^T, expanded as
         P - K H P - (K H P)^T + K S K^T (the same expression, without the d x d products with
         I - K H). ``cols``: the state columns H covers (the rest of H is zero)."""
         P = self.P
-        s2 = self.sigma ** 2
+        s2 = (self.sigma if sigma is None else sigma) ** 2
         PHt = P @ H.T if cols is None else P[:, cols] @ H.T
         S = (H @ PHt if cols is None else H @ PHt[cols]) + s2 * np.eye(len(r))
         K = cho_solve(cho_factor(S, check_finite=False), PHt.T, check_finite=False).T  # S is SPD
@@ -264,11 +275,14 @@ class Msckf:
                 c.R = dR[k] @ c.R
                 c.p = c.p + dc[k, 3:]
 
-    def remove_clones(self, positions: list[int]):
+    def _drop_clone_states(self, positions: list[int]):
         keep = np.ones(self.dim, bool)
         for k in positions:
             keep[N_IMU + 6 * k:N_IMU + 6 * k + 6] = False
         self.P = self.P[np.ix_(keep, keep)]
+
+    def remove_clones(self, positions: list[int]):
+        self._drop_clone_states(positions)
         gone = {self.clones[k].cid for k in positions}
         self.clones = [c for k, c in enumerate(self.clones) if k not in set(positions)]
         for tid in list(self.tracks):
@@ -308,12 +322,7 @@ class Msckf:
         S = H @ self.P @ H.T + Rn
         if r @ np.linalg.solve(S, r) > chi2_ppf(0.99, 3):
             return  # the IMU says it moves: not at rest
-        PHt = self.P @ H.T
-        K = np.linalg.solve(S, PHt.T).T
-        KHP = K @ PHt.T
-        self.P = self.P - KHP - KHP.T + K @ S @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
-        self._correct(K @ r)
+        self._kalman(np.eye(3), r, np.arange(VEL.start, VEL.stop), self.cfg.zupt_sigma)
         self.stats.zupts += 1
 
     # -- one camera frame ---------------------------------------------------------------------
@@ -369,8 +378,8 @@ def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: Fea
         return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress)
 
 
-def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress):
-    f = Msckf(imu, noise, camera, gravity, cfg)
+def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress, cls=None):
+    f = (cls or Msckf)(imu, noise, camera, gravity, cfg)
     f.start(seed)
     rows = []
     frames = range(start_frame, last_frame + 1)

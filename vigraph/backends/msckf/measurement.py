@@ -201,25 +201,22 @@ def information(Hc: np.ndarray, W: np.ndarray, r0: np.ndarray, clone_pos: np.nda
 
 def compress_information(Lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The QR compression (eq. 28-30) from the information: T_H with T_H^T T_H = H^T H = Lam
-    (T_H = L^T, L the Cholesky factor) and Q1^T r = T_H^-T H^T r = L^-1 eta, over the columns
-    that carry information."""
-    from scipy.linalg import cholesky, solve_triangular
+    and Q1^T r with T_H^T (Q1^T r) = H^T r = eta, over the columns that carry information.
+
+    Vision alone leaves the clones' common rigid motion unobservable, so Lam is singular: T_H is
+    its rank-revealing (pivoted) Cholesky factor, P^T Lam P = U^T U with U (rank x k) upper
+    trapezoidal (LAPACK dpstrf) - exact, without the fake information a jitter would add."""
+    from scipy.linalg import solve_triangular
+    from scipy.linalg.lapack import dpstrf
     d = len(eta)
     used = np.flatnonzero(np.diag(Lam) > 0)
-    k = len(used)
-    L_u = Lam[np.ix_(used, used)].copy()
-    # vision alone leaves the clones' common rigid motion unobservable (Lam is singular);
-    # a relative jitter of 1e-12 (fake information 1e-12 of the real) makes the factor exist
-    L_u[np.diag_indices(k)] += 1e-12 * np.trace(L_u) / max(k, 1)
-    TH = np.zeros((k, d))
-    try:
-        L = cholesky(L_u, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:  # numerically indefinite: the square root by eigenvectors
-        e, V = np.linalg.eigh(L_u)
-        keep = e > 1e-12 * max(e.max(), 1e-300)
-        Vk, sq = V[:, keep], np.sqrt(e[keep])
-        TH = np.zeros((int(keep.sum()), d))
-        TH[:, used] = sq[:, None] * Vk.T
-        return TH, (Vk.T @ eta[used]) / sq
-    TH[:, used] = L.T
-    return TH, solve_triangular(L, eta[used], lower=True, check_finite=False)
+    L_u = Lam[np.ix_(used, used)]
+    c, piv, rank, info = dpstrf(L_u, lower=0, tol=-1.0)
+    if info < 0:
+        raise np.linalg.LinAlgError(f"dpstrf failed ({info})")
+    piv = piv - 1
+    U = np.triu(c)[:rank]                                   # U^T U = L_u[piv][:, piv]
+    TH = np.zeros((rank, d))
+    TH[:, used[piv]] = U
+    rc = solve_triangular(U[:, :rank].T, eta[used][piv][:rank], lower=True, check_finite=False)
+    return TH, rc

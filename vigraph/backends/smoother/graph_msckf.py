@@ -1,0 +1,197 @@
+"""The MSCKF as a factor graph: linear factors, landmarks and old states marginalised, nothing
+ever relinearised (docs/graph_msckf.md has the derivation).
+
+Two factor sources, one window (info_window.InfoWindow, the information form):
+
+* ``factors: msckf`` - the EKF's own models on every frame (GraphMsckfModel): the
+  propagation factor ||dx_k+1 - Phi dx_k||^2_(Q_d^-1), the seed as a prior, and per feature the
+  stacked observations ||H_X dx + H_f dp_f - r||^2 / s^2 with the landmark eliminated by the Schur
+  complement. Started from the same InitResult and linearised at the same points as
+  vigraph.backends.msckf, it gives the EKF's estimates and covariances (tests/test_graph_msckf.py).
+* ``factors: smoother`` - the smoother's graph used as a filter (run_graph_msckf): the same
+  keyframes, priors, CombinedImuFactor and smart projection factors as vigraph's iSAM2 and
+  fixed-lag smoothers, each linearised once at the current estimate; a smart factor's
+  linearisation IS the Schur complement of its landmark; a keyframe's velocity and bias are
+  marginalised when the next keyframe's IMU factor is in, its pose when it leaves the window.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ...config import GraphMsckfConfig, MsckfConfig, SmootherConfig
+from ...geometry import skew
+from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from ..msckf.filter import Msckf
+from ..msckf.propagation import BA, BG, N_IMU, POS, TH, VEL
+from ..seed import Seed
+from .info_window import InfoWindow
+
+POSE_ROWS = np.r_[0:3, 12:15]     # [dtheta, dp] in the IMU error state
+REST_ROWS = np.r_[3:12]           # [db_g, dv, db_a]
+
+
+def schur_feature_information(Hx: np.ndarray, Hf: np.ndarray, r: np.ndarray):
+    """Information of one feature's observations on the poses with its landmark eliminated:
+    for ||Hx dx + Hf dp_f - r||^2 (unit noise), minimising over dp_f leaves
+        L = Hx^T Hx - Hx^T Hf (Hf^T Hf)^-1 Hf^T Hx,   eta = Hx^T r - Hx^T Hf (Hf^T Hf)^-1 Hf^T r,
+    i.e. Hx^T (I - Pi_f) Hx and Hx^T (I - Pi_f) r with Pi_f the projector on range(Hf): the
+    MSCKF's left-null-space projection A A^T = I - Pi_f (eq. 25-26)."""
+    F = Hf.T @ Hf
+    G = np.linalg.solve(F, Hf.T @ np.column_stack([Hx, r]))  # (Hf^T Hf)^-1 Hf^T [Hx r]
+    HxF = Hx.T @ Hf
+    L = Hx.T @ Hx - HxF @ G[:, :-1]
+    eta = Hx.T @ r - HxF @ G[:, -1]
+    return 0.5 * (L + L.T), eta
+
+
+class GraphMsckfModel(Msckf):
+    """The MSCKF's schedule and models (propagation, augmentation, triggers, gate, ZUPT) on a
+    factor-graph window in information form instead of the covariance matrix.
+
+    Variables: ("x", k) the IMU error state at the newest frame (15), ("c", cid) each older
+    camera clone (6). The newest clone is the EKF's deterministic copy c = J x_pose of the IMU
+    pose: it is no variable of its own until the next propagation, when the change of variables
+    dx_pose = J^-1 dc turns the IMU pose into it; until then a factor on it acts on the IMU state
+    through J. The covariance the EKF's gate and outputs read (``P``) is the window's L^-1 mapped
+    to the EKF's layout.
+    """
+
+    def start(self, seed: Seed):
+        s = seed.state
+        self.t = s.t_ns
+        self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
+        self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
+        self.fe = (self.v.copy(), self.p.copy())
+        self.win = InfoWindow()
+        self._k = 0
+        self.win.add_variable(("x", 0), N_IMU)
+        P0 = self.initial_covariance(seed)
+        Lp = np.linalg.cholesky(0.5 * (P0 + P0.T))  # the seed as a prior ||Lp^-1 dx||^2
+        self.win.add_jacobian([("x", 0)], np.linalg.inv(Lp), np.zeros(N_IMU))
+        self._tied = None       # cid of the clone that is still a function of the IMU pose
+        self._J = None          # its d(clone)/d(IMU error) (6, 15)
+
+    # -- the EKF-layout covariance ------------------------------------------------------------
+    def _map(self) -> np.ndarray:
+        """M with dx_EKF = M dx_window (EKF layout: IMU 15, then 6 per clone)."""
+        n_w = self.win.n
+        M = np.zeros((self.dim, n_w))
+        M[:N_IMU] = self._rows(("x", self._k), n_w)
+        for k, c in enumerate(self.clones):
+            o = N_IMU + 6 * k
+            if c.cid == self._tied:
+                M[o:o + 6] = self._J @ M[:N_IMU]
+            else:
+                M[o:o + 6] = self._rows(("c", c.cid), n_w)
+        return M
+
+    def _rows(self, key, n_w) -> np.ndarray:
+        idx = self.win.index([key])
+        E = np.zeros((len(idx), n_w))
+        E[np.arange(len(idx)), idx] = 1.0
+        return E
+
+    @property
+    def P(self) -> np.ndarray:
+        M = self._map()
+        return M @ self.win.covariance() @ M.T
+
+    # -- propagation and augmentation ----------------------------------------------------------
+    def propagate(self, t1: int):
+        R, v, p, Phi, Qd = self.prop.step(self.R, self.v, self.p, self.b_g, self.b_a, self.t, t1,
+                                          fe=self.fe if self.cfg.fej else None)
+        k, w = self._k, self.win
+        xk, xn = ("x", k), ("x", k + 1)
+        T = np.eye(N_IMU)
+        prev = [xk]
+        if self._tied is not None:
+            # the tied clone becomes a variable: dx_k = T [dc; d(b_g, v, b_a)]
+            Jp = self._J[:, POSE_ROWS]
+            T = np.zeros((N_IMU, N_IMU))
+            T[np.ix_(POSE_ROWS, np.arange(6))] = np.linalg.inv(Jp)
+            T[np.ix_(REST_ROWS, np.arange(6, 15))] = np.eye(9)
+            w.substitute(xk, T, [("c", self._tied), ("r", k)], [6, 9])
+            prev = [("c", self._tied), ("r", k)]
+            self._tied = None
+        w.add_variable(xn, N_IMU)
+        # ||dx_n - Phi dx_k||^2 over Q_d: whitened by Q_d's Cholesky factor
+        Lq = np.linalg.cholesky(0.5 * (Qd + Qd.T))
+        w.add_jacobian(prev + [xn], np.linalg.solve(Lq, np.hstack([-Phi @ T, np.eye(N_IMU)])),
+                       np.zeros(N_IMU))
+        w.marginalize([key for key in prev if key[0] != "c"])
+        self._k = k + 1
+        self.R, self.v, self.p, self.t = R, v, p, t1
+        self.fe = (v.copy(), p.copy())
+
+    def augment(self, frame: int):
+        from ..msckf.filter import Clone
+        R_WC = self.R @ self.R_BC
+        p_WC = self.p + self.R @ self.p_BC
+        J = np.zeros((6, N_IMU))
+        J[0:3, TH] = np.eye(3)
+        J[3:6, TH] = -skew(self.R @ self.p_BC)
+        J[3:6, POS] = np.eye(3)
+        if self._tied is not None:
+            raise RuntimeError("two clones tied to one IMU state")
+        self._tied, self._J = self._next_cid, J
+        self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
+        self._next_cid += 1
+
+    def _drop_clone_states(self, positions: list[int]):
+        gone = [self.clones[k].cid for k in positions]
+        if self._tied in gone:  # a function of the IMU state: nothing to marginalise
+            self._tied = None
+        self.win.marginalize([("c", cid) for cid in gone])
+
+    # -- updates: add the linear factor, solve, move the estimate -------------------------------
+    def _kalman(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None = None,
+                sigma: float | None = None):
+        """A linear measurement H dx_EKF = r (noise sigma) as a factor on the window, then the
+        window's solution applied to the state (the EKF's correction)."""
+        He = np.zeros((len(r), self.dim))
+        if cols is None:
+            He[:] = H
+        else:
+            He[:, cols] = H
+        self._factor_and_solve(He @ self._map(), r, self.sigma if sigma is None else sigma)
+
+    def _vision_update(self, r, Hc, Hf, r0, W, cl, mask):
+        """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
+        eliminated: QR with the landmark's 3 columns first (GTSAM's elimination of a landmark;
+        the rows left are the Schur complement's square root - and the MSCKF's A^T [H_X r],
+        eq. 25-26, since A spans the left null space of H_f)."""
+        M = self._map()
+        rows, rhs = [], []
+        s = self.sigma
+        for t_i in range(len(cl)):
+            obs = np.flatnonzero(mask[t_i])
+            Hx = np.zeros((2 * len(obs), self.dim))
+            for j, m in enumerate(obs):
+                o = N_IMU + 6 * cl[t_i, m]
+                Hx[2 * j:2 * j + 2, o:o + 6] = Hc[t_i, m]
+            Rq = np.linalg.qr(np.column_stack([Hf[t_i, obs].reshape(-1, 3), Hx @ M,
+                                               r[t_i, obs].reshape(-1)]) / s, mode="r")
+            rows.append(Rq[3:, 3:-1])
+            rhs.append(Rq[3:, -1])
+        self.win.add_jacobian(list(self.win.keys), np.vstack(rows), np.concatenate(rhs))
+        self._apply(self.win.solve(), M)
+
+    def _factor_and_solve(self, Hw: np.ndarray, r: np.ndarray, sigma: float):
+        self.win.add_jacobian(list(self.win.keys), Hw, r, sigma)
+        self._apply(self.win.solve(), self._map())
+
+    def _apply(self, delta: dict, M: np.ndarray):
+        d = np.concatenate([delta[k] for k in self.win.keys])
+        self._correct(M @ d)
+
+
+def run_graph_msckf_model(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
+                          seed: Seed, start_frame: int, last_frame: int, gravity: float,
+                          cfg: MsckfConfig, progress=None) -> tuple[Trajectory, dict]:
+    """``factors: msckf``: the EKF's run loop with the factor-graph window."""
+    from ..msckf.filter import _run
+    return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress,
+                cls=GraphMsckfModel)

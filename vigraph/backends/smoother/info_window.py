@@ -1,0 +1,140 @@
+"""A sliding window of linear(ised) factors: the filter form of a factor graph, square-root
+information (as GTSAM's QR elimination).
+
+The window holds the variables' error states delta (ordered blocks, one per key) and the sum of
+the linear factors added so far, ||A delta - b||^2, each linearised ONCE, at the estimate of the
+time it was added, and never again, kept as the upper-triangular square root
+
+    ||R delta - d||^2 + const,   R^T R = L (the information),  R^T d = eta.
+
+Adding a factor re-triangularises [R d; A b] by QR. Solving gives delta* = R^-1 d (the
+Gauss-Newton step of the linearised graph = the Kalman update); the estimate moves by delta*
+and the window is re-centred there (d <- d - R delta* = 0), R unchanged (the EKF's reset, with
+an identity Jacobian). Marginalising variables m is QR with their columns first,
+
+    [R_m | R_r | d] -> [[T_mm, T_mr, d_m], [0, T_rr, d_r]]  ->  keep (T_rr, d_r),
+
+the square-root form of the Schur complement L_rr - L_rm L_mm^-1 L_mr (and of dropping rows and
+columns of the covariance). The window's covariance is R^-1 R^-T. Square roots keep the
+condition number at sqrt(cond(L)): propagation factors weighted by Q_d^-1 (up to 1e11) would
+lose six digits in the normal equations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.linalg import solve_triangular
+
+
+class InfoWindow:
+    def __init__(self):
+        self.keys: list = []
+        self.dims: dict = {}
+        self.R = np.zeros((0, 0))
+        self.d = np.zeros(0)
+
+    # -- layout ---------------------------------------------------------------------------
+    def _offsets(self) -> dict:
+        out, o = {}, 0
+        for k in self.keys:
+            out[k] = o
+            o += self.dims[k]
+        return out
+
+    def index(self, keys) -> np.ndarray:
+        off = self._offsets()
+        if not keys:
+            return np.zeros(0, int)
+        return np.concatenate([np.arange(off[k], off[k] + self.dims[k]) for k in keys])
+
+    @property
+    def n(self) -> int:
+        return len(self.d)
+
+    def __contains__(self, key) -> bool:
+        return key in self.dims
+
+    def add_variable(self, key, dim: int):
+        """A new variable without information (a factor must constrain it before a solve)."""
+        if key in self.dims:
+            raise KeyError(f"variable {key} is already in the window")
+        self.keys.append(key)
+        self.dims[key] = dim
+        n = self.n
+        R = np.zeros((n + dim, n + dim))
+        R[:n, :n] = self.R
+        self.R = R
+        self.d = np.concatenate([self.d, np.zeros(dim)])
+
+    # -- factors ----------------------------------------------------------------------------
+    def add_jacobian(self, keys, A: np.ndarray, b: np.ndarray, sigma: float = 1.0):
+        """||A delta_keys - b||^2 / sigma^2 (A's columns in the keys' order)."""
+        Af = np.zeros((len(b), self.n))
+        Af[:, self.index(keys)] = A / sigma
+        self._triangularise(np.vstack([np.column_stack([self.R, self.d]),
+                                       np.column_stack([Af, b / sigma])]))
+
+    def add_information(self, keys, info: np.ndarray, vec: np.ndarray):
+        """A factor given as information (PSD) and vector: its square root by eigenvectors."""
+        e, V = np.linalg.eigh(0.5 * (info + info.T))
+        keep = e > 1e-14 * max(e.max(initial=0.0), 1e-300)
+        sq = np.sqrt(e[keep])
+        A = sq[:, None] * V[:, keep].T              # A^T A = info
+        b = (V[:, keep].T @ vec) / sq               # A^T b = vec
+        self.add_jacobian(keys, A, b)
+
+    def _triangularise(self, Ab: np.ndarray):
+        n = self.n
+        r = np.linalg.qr(Ab, mode="r")
+        out = np.zeros((n, n + 1))
+        out[:min(n, r.shape[0])] = r[:n]
+        self.R, self.d = out[:, :n], out[:, n]
+
+    # -- solve, covariance, marginalise -------------------------------------------------------
+    def solve(self) -> dict:
+        """delta* = R^-1 d per key; the window is re-centred there."""
+        delta = solve_triangular(self.R, self.d, check_finite=False)
+        self.d = np.zeros_like(self.d)
+        off = self._offsets()
+        return {k: delta[off[k]:off[k] + self.dims[k]] for k in self.keys}
+
+    def covariance(self, keys=None) -> np.ndarray:
+        Ri = solve_triangular(self.R, np.eye(self.n), check_finite=False)
+        C = Ri @ Ri.T
+        if keys is None:
+            return C
+        idx = self.index(keys)
+        return C[np.ix_(idx, idx)]
+
+    def marginalize(self, keys):
+        """Eliminate ``keys`` (QR with their columns first) and keep the rest's square root."""
+        keys = [k for k in keys if k in self.dims]
+        if not keys:
+            return
+        m = self.index(keys)
+        keep = np.setdiff1d(np.arange(self.n), m)
+        Ab = np.column_stack([self.R[:, m], self.R[:, keep], self.d])
+        r = np.linalg.qr(Ab, mode="r")
+        k = len(m)
+        n_r = len(keep)
+        out = np.zeros((n_r, n_r + 1))
+        rows = r[k:k + n_r, k:]
+        out[:len(rows)] = rows
+        self.R, self.d = out[:, :n_r], out[:, n_r]
+        for key in keys:
+            self.keys.remove(key)
+            del self.dims[key]
+
+    def substitute(self, key, T: np.ndarray, new_keys=None, new_dims=None):
+        """Change of variables delta_key = T delta_new (T square, invertible), the new vector
+        optionally split into ``new_keys`` of ``new_dims``; re-triangularised."""
+        idx = self.index([key])
+        R = self.R.copy()
+        R[:, idx] = R[:, idx] @ T
+        if new_keys is not None:
+            i = self.keys.index(key)
+            self.keys[i:i + 1] = list(new_keys)
+            del self.dims[key]
+            for nk, dm in zip(new_keys, new_dims):
+                self.dims[nk] = dm
+        self._triangularise(np.column_stack([R, self.d]))
