@@ -253,10 +253,16 @@ class GraphMsckfConfig:
     priors, CombinedImuFactor and smart projection factors, settings from ``smoother``) or
     'msckf' (the MSCKF's propagation and measurement models on every frame with its triggers,
     settings from ``msckf``: the information form of the EKF). ``window``: keyframe poses kept in
-    'smoother' mode (the oldest is marginalised, after its tracks are used, when exceeded)."""
+    'smoother' mode (the oldest is marginalised, after its tracks are used, when exceeded).
+    ``zupt``: at rest (the MSCKF's test: tracks moving less than ``zupt_disparity_px`` between
+    keyframes, the IMU reading rest) a zero-velocity factor (sigma ``zupt_sigma`` m/s) - a filter
+    without it drifts on the IMU alone while the vehicle stands, as the MSCKF did."""
 
     factors: str = "smoother"
     window: int = 30
+    zupt: bool = True
+    zupt_disparity_px: float = 1.5
+    zupt_sigma: float = 0.01
 
 
 @dataclass

@@ -123,8 +123,18 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         from .backends.msckf import run_msckf
         traj, stats = run_msckf(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame, last,
                                 cfg.init.gravity, cfg.msckf, bar)
+    elif cfg.backend == "graph-msckf":
+        from .backends.smoother.graph_msckf import run_graph_msckf, run_graph_msckf_model
+        if cfg.graph_msckf.factors == "msckf":
+            traj, stats = run_graph_msckf_model(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame,
+                                                last, cfg.init.gravity, cfg.msckf, bar)
+        elif cfg.graph_msckf.factors == "smoother":
+            traj, stats = run_graph_msckf(ds.imu, ds.imu_noise, ds.camera, tracks, seed, init_frame, last,
+                                          cfg.init.gravity, cfg.smoother, cfg.graph_msckf, bar)
+        else:
+            raise VigraphError(f"graph_msckf.factors {cfg.graph_msckf.factors!r} is not one of smoother, msckf")
     else:
-        raise VigraphError(f"backend {cfg.backend!r} is not available yet")
+        raise VigraphError(f"backend {cfg.backend!r} is not one of smoother, msckf, graph-msckf")
     timings["backend_s"] = time.perf_counter() - t
     if "update_ms" in stats:
         ms = stats.pop("update_ms")

@@ -76,6 +76,24 @@ def chi2_ppf(p: float, dof) -> np.ndarray:
     return 2.0 * gammaincinv(np.asarray(dof, float) / 2.0, p)
 
 
+def imu_at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float) -> bool:
+    """The IMU reads no rotation and only gravity over (t0, t1]: bias-corrected means within
+    0.01 rad/s and 0.05 m/s^2 of rest."""
+    m = slice(int(np.searchsorted(imu.t_ns, t0, side="right")), int(np.searchsorted(imu.t_ns, t1, side="right")))
+    if m.stop - m.start < 2:
+        return False
+    w = np.mean(imu.gyro[m], axis=0) - b_g
+    a = np.mean(imu.accel[m], axis=0) - b_a
+    return bool(np.linalg.norm(w) <= 0.01 and abs(np.linalg.norm(a) - g) <= 0.05)
+
+
+def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: float) -> bool:
+    """The tracks did not move: median displacement from ``prev`` (track id -> pixel) below
+    ``disparity_px``, over at least 10 tracks."""
+    d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
+    return len(d) >= 10 and float(np.median(d)) < disparity_px
+
+
 def _length_groups(n: np.ndarray) -> list[np.ndarray]:
     """Indices of features grouped by their (padded) length: <= 8, 9-16, > 16 observations."""
     groups = [np.flatnonzero(n <= 8), np.flatnonzero((n > 8) & (n <= 16)), np.flatnonzero(n > 16)]
@@ -294,25 +312,15 @@ class Msckf:
 
     # -- zero-velocity update ---------------------------------------------------------------
     def _standstill(self, t_ns: int, ids: np.ndarray, uv: np.ndarray) -> bool:
-        """At rest: the tracks did not move since the last frame (median disparity below
-        ``zupt_disparity_px``) AND the IMU reads no rotation and only gravity (means over the
-        interval within 0.01 rad/s and 0.05 m/s^2). Without parallax the features give no
-        update, so the vehicle's rest is measured directly (as OpenVINS' zero-velocity update)."""
+        """At rest (``imu_at_rest`` and ``tracks_at_rest``): without parallax the features give
+        no update, so the vehicle's rest is measured directly (as OpenVINS' zero-velocity update)."""
         if not self.clones or len(ids) < 10:
             return False
-        imu = self.prop.imu
-        m = slice(int(np.searchsorted(imu.t_ns, self.t, side="right")),
-                  int(np.searchsorted(imu.t_ns, t_ns, side="right")))  # samples in (t, t_ns]
-        if m.stop - m.start < 2:
-            return False
-        w = np.mean(imu.gyro[m], axis=0) - self.b_g
-        a = np.mean(imu.accel[m], axis=0) - self.b_a
-        if np.linalg.norm(w) > 0.01 or abs(np.linalg.norm(a) - np.linalg.norm(self.prop.g)) > 0.05:
+        if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
         last = self.clones[-1].cid
         prev = {tid: obs[-1][1] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
-        d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
-        return len(d) >= 10 and float(np.median(d)) < self.cfg.zupt_disparity_px
+        return tracks_at_rest(prev, ids, uv, self.cfg.zupt_disparity_px)
 
     def _zero_velocity_update(self):
         H = np.zeros((3, self.dim))

@@ -24,7 +24,7 @@ import numpy as np
 from ...config import GraphMsckfConfig, MsckfConfig, SmootherConfig
 from ...geometry import skew
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
-from ..msckf.filter import Msckf
+from ..msckf.filter import Msckf, imu_at_rest, tracks_at_rest
 from ..msckf.propagation import BA, BG, N_IMU, POS, TH, VEL
 from ..seed import Seed
 from .info_window import InfoWindow
@@ -195,3 +195,107 @@ def run_graph_msckf_model(imu: ImuSamples, noise: ImuNoise, camera: CameraModel,
     from ..msckf.filter import _run
     return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress,
                 cls=GraphMsckfModel)
+
+
+# -- the smoother's factors used as a filter ------------------------------------------------------
+
+def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
+                    seed: Seed, start_frame: int, last_frame: int, gravity: float,
+                    cfg: SmootherConfig, gcfg: GraphMsckfConfig, progress=None):
+    """``factors: smoother``: per keyframe j (the smoother's keyframes), the CombinedImuFactor
+    from j-1 (the seed's priors at the first), linearised at the prediction; velocity and bias of
+    j-1 marginalised; tracks that ended, and those seen by the oldest pose when the window of
+    ``gcfg.window`` poses is full, as smart factors linearised at the current estimate (their
+    landmark eliminated by the Schur complement); the window solved once (one Gauss-Newton step of
+    the linear factors = the Kalman update); the oldest pose marginalised when the window is
+    exceeded. Returns (SmootherOutput-like trajectory, stats)."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V, X
+
+    from . import _per_frame
+    from .factors import bias as make_bias, pose as make_pose
+    from .runner import Smoother, select_keyframes
+
+    sm = Smoother(imu, noise, camera, tracks, gravity, cfg)
+    t = tracks.frame_t_ns
+    kfs = select_keyframes(tracks, start_frame, last_frame, cfg)
+    win = InfoWindow()
+    values = gtsam.Values()
+    nav = gtsam.NavState(make_pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
+    b = make_bias(seed.state.b_a, seed.state.b_g)
+    obs: dict[int, list] = {}
+    poses: list[int] = []          # keyframes whose pose is in the window, oldest first
+    est, covs, update_ms = {}, {}, []
+    n_smart = n_degenerate = n_zupt = 0
+    it = range(len(kfs)) if progress is None else progress(range(len(kfs)))
+
+    def add_linearised(factor):
+        gf = factor.linearize(values)
+        keys = [k for k in gf.keys()]
+        Ab = gf.augmentedInformation()
+        if not np.any(Ab[:-1, :-1]):
+            return False  # a degenerate smart factor (ZERO_ON_DEGENERACY)
+        win.add_information(keys, Ab[:-1, :-1], Ab[:-1, -1])
+        return True
+
+    for j in it:
+        started = time.perf_counter()
+        f = int(kfs[j])
+        graph = gtsam.NonlinearFactorGraph()
+        if j == 0:
+            sm._priors(graph, 0, seed, nav, b)
+        else:
+            pim = sm.stream.preintegrate(int(t[kfs[j - 1]]), int(t[f]), b)
+            graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+            nav = pim.predict(nav, b)
+        values.insert(X(j), nav.pose())
+        values.insert(V(j), nav.velocity())
+        values.insert(B(j), b)
+        for key, dim in ((X(j), 6), (V(j), 3), (B(j), 6)):
+            win.add_variable(key, dim)
+        ids, uv = tracks.at_frame(f)
+        z = sm.proj.pixels(uv) if len(uv) else uv
+        if gcfg.zupt and j > 0 and len(ids) >= 10 and imu_at_rest(
+                imu, int(t[kfs[j - 1]]), int(t[f]), b.gyroscope(), b.accelerometer(), gravity) and \
+                tracks_at_rest({tid: o[-1][1] for tid, o in obs.items() if o[-1][0] == j - 1}, ids, z,
+                               gcfg.zupt_disparity_px):
+            graph.add(gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, gcfg.zupt_sigma)))
+            n_zupt += 1
+        for k in range(graph.size()):
+            add_linearised(graph.at(k))
+        if j > 0:
+            win.marginalize([V(j - 1), B(j - 1)])
+        poses.append(j)
+        for tid, zz in zip(ids.tolist(), z):
+            obs.setdefault(tid, []).append((j, zz))
+        seen = set(ids.tolist())
+        leaving = poses[0] if len(poses) > gcfg.window else None
+        use = [tid for tid, o in obs.items() if tid not in seen or (leaving is not None and o[0][0] == leaving)]
+        for tid in use:
+            o = obs.pop(tid)
+            if len(o) >= cfg.min_observations:
+                n_smart += 1
+                if not add_linearised(sm.proj.factor([(X(k), p) for k, p in o])):
+                    n_degenerate += 1
+
+        delta = win.solve()
+        vv = gtsam.VectorValues()
+        for key, d in delta.items():
+            vv.insert(key, d)
+        values = values.retract(vv)
+        nav = gtsam.NavState(values.atPose3(X(j)), values.atVector(V(j)))
+        b = values.atConstantBias(B(j))
+        est[j] = (nav, b)
+        if cfg.covariances:
+            C = win.covariance([X(j), V(j)])
+            T = np.eye(9)
+            T[3:6, 3:6] = nav.pose().rotation().matrix()  # body-frame translation -> world
+            covs[j] = T @ C @ T.T
+        if leaving is not None:
+            win.marginalize([X(leaving)])
+            poses.pop(0)
+        update_ms.append((time.perf_counter() - started) * 1e3)
+    traj = _per_frame(sm, tracks, kfs, est, covs)
+    stats = {"keyframes": int(len(kfs)), "smart_factors": n_smart, "degenerate_factors": n_degenerate,
+             "window": gcfg.window, "factors": "smoother", "zero_velocity_updates": n_zupt, "update_ms": update_ms, "failures_recovered": 0}
+    return traj, stats
