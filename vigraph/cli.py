@@ -51,15 +51,18 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    """The whole story on the built-in scenario: simulate, closed-form initialisation, the
+    smoother (iSAM2) and the MSCKF from the same InitResult, a comparison report with plots."""
     from .config import RunConfig, SimConfig
     from .eval import evaluate
+    from .eval.init_metrics import init_result_errors
+    from .eval.report import write_report
     from .frontends.sim import simulate, write_dataset
     from .pipeline import run
-    cfg = SimConfig(duration=args.duration)
-    result = simulate("msckf-circle", cfg, seed=args.seed)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
     if base.exists() and any(base.iterdir()) and not args.overwrite:
         raise VigraphError(f"{base} already exists and is not empty (pass --overwrite)")
+    result = simulate("msckf-circle", SimConfig(duration=args.duration), seed=args.seed)
     dataset = base / "dataset"
     write_dataset(result, dataset, overwrite=True)
     s = result.summary()
@@ -68,17 +71,27 @@ def cmd_demo(args) -> int:
     for k, v in s.items():
         print(f"  {k:<{width}}  {v}")
     print(f"  {'dataset':<{width}}  {dataset}")
-    rcfg = RunConfig()
-    rcfg.init.pixel_noise = rcfg.smoother.pixel_noise = result.pixel_noise
-    res = run(dataset, rcfg, base / "smoother", overwrite=True, progress=True)
-    ev = evaluate(res.trajectory, result.ground_truth, "posyaw")
-    a = ev.metrics["ate"]["translation"]
-    print(f"closed-form init at t = {(res.init.t0_ns - result.frame_t_ns[0]) * 1e-9:.2f} s "
-          f"(branch {res.init.branch}, {len(res.init.feature_ids)} features)")
-    print(f"smoother (iSAM2): ATE rmse {a['rmse'] * 1000:.1f} mm over {ev.metrics['path_length_m']:.1f} m "
-          f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
-          f"{res.summary['realtime_factor']:.1f}x real time")
-    print(f"run directory: {base / 'smoother'}")
+    evals = []
+    for label, backend in (("smoother-isam2", "smoother"), ("msckf", "msckf")):
+        rcfg = RunConfig(backend=backend)
+        rcfg.init.pixel_noise = rcfg.smoother.pixel_noise = rcfg.msckf.pixel_noise = result.pixel_noise
+        res = run(dataset, rcfg, base / label, overwrite=True, progress=True)
+        if not evals:  # both start from this InitResult
+            e = init_result_errors(res.init, result.ground_truth, rcfg.init.gravity)
+            print(f"closed-form init at t = {(res.init.t0_ns - result.frame_t_ns[0]) * 1e-9:.2f} s "
+                  f"(branch {res.init.branch}, {len(res.init.feature_ids)} features, "
+                  f"{res.init.window_s:.1f} s window): gravity direction error "
+                  f"{e['gravity_direction_error_deg']['median']:.2f} deg, velocity error "
+                  f"{e['velocity_error_pct_of_speed']['median']:.1f}% of the speed")
+        ev = evaluate(res.trajectory, result.ground_truth, "posyaw", name=label)
+        evals.append(ev)
+        a = ev.metrics["ate"]["translation"]
+        print(f"{label}: ATE rmse {a['rmse'] * 1000:.1f} mm over {ev.metrics['path_length_m']:.1f} m "
+              f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
+              f"{res.summary['realtime_factor']:.1f}x real time -> {base / label}")
+    md, html_path = write_report(evals, base / "report", title="vigraph demo: smoother versus MSCKF",
+                                 gt_name=str(dataset))
+    print(f"comparison report: {html_path} (and {md.name}, plots, metrics.json)")
     return 0
 
 

@@ -78,3 +78,11 @@ def init_metrics(rows: list[dict], gt: Trajectory, gravity: float = 9.81) -> dic
             "gravity_direction_error_deg": _stats(g_err), "velocity_error_mps": _stats(v_err),
             "velocity_error_pct_of_speed": _stats(v_rel), "accel_bias_error": _stats(ba_err),
             "gyro_bias_error": _stats(bg_err)}
+
+
+def init_result_errors(init, gt: Trajectory, gravity: float = 9.81) -> dict:
+    """init_metrics of one InitResult (gravity-direction, velocity and bias errors)."""
+    row = {"status": init.status, "t0_ns": int(init.t0_ns)}
+    for name, v in (("g", init.g_B0), ("v", init.v_B0), ("ba", init.b_a), ("bg", init.b_g)):
+        row.update({f"{name}{c}": float(x) for c, x in zip("xyz", v)})
+    return init_metrics([row], gt, gravity)

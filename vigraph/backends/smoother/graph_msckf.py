@@ -27,7 +27,7 @@ from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajector
 from ..msckf.filter import Msckf, imu_at_rest, tracks_at_rest
 from ..msckf.propagation import BA, BG, N_IMU, POS, TH, VEL
 from ..seed import Seed
-from .info_window import InfoWindow
+from .info_window import InfoWindow, information_sqrt
 
 POSE_ROWS = np.r_[0:3, 12:15]     # [dtheta, dp] in the IMU error state
 REST_ROWS = np.r_[3:12]           # [db_g, dv, db_a]
@@ -229,14 +229,19 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
     n_smart = n_degenerate = n_zupt = 0
     it = range(len(kfs)) if progress is None else progress(range(len(kfs)))
 
-    def add_linearised(factor):
+    def linearised(factor):
+        """(keys, A, b) of the factor linearised at the current values (whitened), None if
+        degenerate. IMU factors and priors linearise to Jacobian factors; smart factors to
+        Hessian factors (the Schur complement of the landmark), square-rooted here."""
         gf = factor.linearize(values)
         keys = [k for k in gf.keys()]
+        if isinstance(gf, gtsam.JacobianFactor):
+            Ab = gf.augmentedJacobian()
+            return keys, Ab[:, :-1], Ab[:, -1]
         Ab = gf.augmentedInformation()
         if not np.any(Ab[:-1, :-1]):
-            return False  # a degenerate smart factor (ZERO_ON_DEGENERACY)
-        win.add_information(keys, Ab[:-1, :-1], Ab[:-1, -1])
-        return True
+            return None  # a degenerate smart factor (ZERO_ON_DEGENERACY)
+        return (keys, *information_sqrt(Ab[:-1, :-1], Ab[:-1, -1]))
 
     for j in it:
         started = time.perf_counter()
@@ -261,10 +266,7 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
                                gcfg.zupt_disparity_px):
             graph.add(gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, gcfg.zupt_sigma)))
             n_zupt += 1
-        for k in range(graph.size()):
-            add_linearised(graph.at(k))
-        if j > 0:
-            win.marginalize([V(j - 1), B(j - 1)])
+        factors = [linearised(graph.at(k)) for k in range(graph.size())]
         poses.append(j)
         for tid, zz in zip(ids.tolist(), z):
             obs.setdefault(tid, []).append((j, zz))
@@ -275,8 +277,12 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
             o = obs.pop(tid)
             if len(o) >= cfg.min_observations:
                 n_smart += 1
-                if not add_linearised(sm.proj.factor([(X(k), p) for k, p in o])):
+                lin = linearised(sm.proj.factor([(X(k), p) for k, p in o]))
+                if lin is None:
                     n_degenerate += 1
+                else:
+                    factors.append(lin)
+        win.add_jacobians(factors)  # one re-triangularisation per keyframe
 
         delta = win.solve()
         vv = gtsam.VectorValues()
@@ -287,13 +293,17 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
         b = values.atConstantBias(B(j))
         est[j] = (nav, b)
         if cfg.covariances:
-            C = win.covariance([X(j), V(j)])
+            C = win.covariance([X(j), V(j), B(j)])[:9, :9]  # the trailing block: cheap
             T = np.eye(9)
             T[3:6, 3:6] = nav.pose().rotation().matrix()  # body-frame translation -> world
             covs[j] = T @ C @ T.T
+        # the previous keyframe's velocity and bias, and the pose leaving the window, go
+        # (marginalising after the solve is the same: no factor added here involves them)
+        gone = [V(j - 1), B(j - 1)] if j > 0 else []
         if leaving is not None:
-            win.marginalize([X(leaving)])
+            gone.append(X(leaving))
             poses.pop(0)
+        win.marginalize(gone)
         update_ms.append((time.perf_counter() - started) * 1e3)
     traj = _per_frame(sm, tracks, kfs, est, covs)
     stats = {"keyframes": int(len(kfs)), "smart_factors": n_smart, "degenerate_factors": n_degenerate,

@@ -26,6 +26,22 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 
+def information_sqrt(info: np.ndarray, vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(A, b) with A^T A = info and A^T b = vec for a PSD information (a smart factor's Schur
+    complement has rank 2 m - 3 on 6 m columns): the rank-revealing (pivoted) Cholesky factor
+    P^T info P = U^T U (LAPACK dpstrf), null directions dropped."""
+    from scipy.linalg.lapack import dpstrf
+    c, piv, rank, info_ = dpstrf(0.5 * (info + info.T), lower=0, tol=-1.0)
+    if info_ < 0:
+        raise np.linalg.LinAlgError(f"dpstrf failed ({info_})")
+    piv = piv - 1
+    U = np.triu(c)[:rank]
+    A = np.zeros((rank, len(vec)))
+    A[:, piv] = U
+    b = solve_triangular(U[:, :rank].T, vec[piv][:rank], lower=True, check_finite=False)
+    return A, b
+
+
 class InfoWindow:
     def __init__(self):
         self.keys: list = []
@@ -74,14 +90,21 @@ class InfoWindow:
         self._triangularise(np.vstack([np.column_stack([self.R, self.d]),
                                        np.column_stack([Af, b / sigma])]))
 
+    def add_jacobians(self, factors):
+        """Several factors [(keys, A, b)] (whitened) in one re-triangularisation."""
+        if not factors:
+            return
+        blocks = []
+        for keys, A, b in factors:
+            Af = np.zeros((len(b), self.n + 1))
+            Af[:, self.index(keys)] = A
+            Af[:, -1] = b
+            blocks.append(Af)
+        self._triangularise(np.vstack([np.column_stack([self.R, self.d])] + blocks))
+
     def add_information(self, keys, info: np.ndarray, vec: np.ndarray):
         """A factor given as information (PSD) and vector: its square root by eigenvectors."""
-        e, V = np.linalg.eigh(0.5 * (info + info.T))
-        keep = e > 1e-14 * max(e.max(initial=0.0), 1e-300)
-        sq = np.sqrt(e[keep])
-        A = sq[:, None] * V[:, keep].T              # A^T A = info
-        b = (V[:, keep].T @ vec) / sq               # A^T b = vec
-        self.add_jacobian(keys, A, b)
+        self.add_jacobians([(keys, *information_sqrt(info, vec))])
 
     def _triangularise(self, Ab: np.ndarray):
         n = self.n
@@ -99,6 +122,15 @@ class InfoWindow:
         return {k: delta[off[k]:off[k] + self.dims[k]] for k in self.keys}
 
     def covariance(self, keys=None) -> np.ndarray:
+        """The window's covariance (or its block for ``keys``): R^-1 R^-T; for the trailing
+        variables only their own block of R is needed, (R_22^T R_22)^-1."""
+        if keys is not None and list(keys) == self.keys[len(self.keys) - len(keys):]:
+            k = sum(self.dims[key] for key in keys)
+            Ri = solve_triangular(self.R[-k:, -k:], np.eye(k), check_finite=False)
+            return Ri @ Ri.T
+        return self._covariance(keys)
+
+    def _covariance(self, keys=None) -> np.ndarray:
         Ri = solve_triangular(self.R, np.eye(self.n), check_finite=False)
         C = Ri @ Ri.T
         if keys is None:
