@@ -199,6 +199,24 @@ def run_graph_msckf_model(imu: ImuSamples, noise: ImuNoise, camera: CameraModel,
 
 # -- the smoother's factors used as a filter ------------------------------------------------------
 
+def joint_prior(seed: Seed, keys) -> tuple:
+    """The seed's JOINT covariance (the closed form's correlations of velocity, tilt and
+    biases, as the MSCKF starts from) as a linear prior on (pose, velocity, bias) in GTSAM's
+    tangent spaces: Pose3 [body rotation, body translation], world velocity, bias [b_a, b_g].
+    Separate priors (the smoother's) drop the correlations and made this filter overconfident:
+    linearised once, it never recovered (V2_01's replay: 0.7% of the distance, NEES 333)."""
+    R = seed.state.R_W_B
+    T = np.zeros((15, 15))            # EKF error [th_W, b_g, v, b_a, p_W] -> GTSAM tangent
+    T[0:3, TH] = R.T
+    T[3:6, POS] = R.T
+    T[6:9, VEL] = np.eye(3)
+    T[9:12, BA] = np.eye(3)
+    T[12:15, BG] = np.eye(3)
+    C = T @ seed.cov_joint @ T.T
+    L = np.linalg.cholesky(0.5 * (C + C.T))
+    return list(keys), np.linalg.inv(L), np.zeros(15)
+
+
 def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
                     seed: Seed, start_frame: int, last_frame: int, gravity: float,
                     cfg: SmootherConfig, gcfg: GraphMsckfConfig, progress=None):
@@ -247,9 +265,9 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
         started = time.perf_counter()
         f = int(kfs[j])
         graph = gtsam.NonlinearFactorGraph()
-        if j == 0:
+        if j == 0 and seed.cov_joint is None:
             sm._priors(graph, 0, seed, nav, b)
-        else:
+        elif j > 0:
             pim = sm.stream.preintegrate(int(t[kfs[j - 1]]), int(t[f]), b)
             graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
             nav = pim.predict(nav, b)
@@ -267,6 +285,8 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
             graph.add(gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, gcfg.zupt_sigma)))
             n_zupt += 1
         factors = [linearised(graph.at(k)) for k in range(graph.size())]
+        if j == 0 and seed.cov_joint is not None:
+            factors.append(joint_prior(seed, [X(0), V(0), B(0)]))
         poses.append(j)
         for tid, zz in zip(ids.tolist(), z):
             obs.setdefault(tid, []).append((j, zz))
