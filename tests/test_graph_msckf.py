@@ -123,3 +123,26 @@ def test_graph_msckf_unknown_factor_source_is_a_clear_error(tmp_path):
     from vigraph.errors import VigraphError
     with pytest.raises(VigraphError, match="graph_msckf.factors"):
         run(tmp_path / "ds", cfg)
+
+
+def test_graph_msckf_msckf_factors_through_the_pipeline_equal_the_ekf(tmp_path):
+    """`vigraph run --backend graph-msckf --set graph_msckf.factors=msckf` = `--backend msckf`."""
+    sim = simulate("msckf-circle", SimConfig(duration=4.0), seed=5)
+    write_dataset(sim, tmp_path / "ds")
+    out = {}
+    for backend in ("msckf", "graph-msckf"):
+        cfg = RunConfig(backend=backend)
+        cfg.init.pixel_noise = cfg.msckf.pixel_noise = 0.5
+        cfg.graph_msckf.factors = "msckf"
+        out[backend] = run(tmp_path / "ds", cfg).trajectory
+    np.testing.assert_allclose(out["graph-msckf"].p_W, out["msckf"].p_W, atol=1e-8)
+    np.testing.assert_allclose(out["graph-msckf"].cov, out["msckf"].cov, rtol=1e-6, atol=1e-14)
+
+
+def test_graph_msckf_window_too_small_is_a_clear_error(tmp_path):
+    sim = simulate("msckf-circle", SimConfig(duration=4.0), seed=2)
+    write_dataset(sim, tmp_path / "ds")
+    from vigraph.cli import main
+    assert main(["run", str(tmp_path / "ds"), "--backend", "graph-msckf", "--out", str(tmp_path / "r"),
+                 "--set", "graph_msckf.window=1"]) == 2
+    assert not (tmp_path / "r" / "states.csv").exists()

@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from ...config import GraphMsckfConfig, MsckfConfig, SmootherConfig
+from ...errors import VigraphError
 from ...geometry import skew
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..msckf.filter import Msckf, imu_at_rest, tracks_at_rest
@@ -234,6 +235,9 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
     from .factors import bias as make_bias, pose as make_pose
     from .runner import Smoother, select_keyframes
 
+    if gcfg.window < max(2, cfg.min_observations):
+        raise VigraphError(f"graph_msckf.window {gcfg.window} must be at least smoother.min_observations "
+                           f"({cfg.min_observations}): a track needs that many poses in the window")
     sm = Smoother(imu, noise, camera, tracks, gravity, cfg)
     t = tracks.frame_t_ns
     kfs = select_keyframes(tracks, start_frame, last_frame, cfg)
