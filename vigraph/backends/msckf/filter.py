@@ -112,7 +112,7 @@ class Msckf:
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
         self.stats = FilterStats()
         self.clones: list[Clone] = []
-        self.tracks: dict[int, list] = {}  # track id -> [(clone id, z (2,))]
+        self.tracks: dict[int, list] = {}  # track id -> [(clone id, raw pixel, normalised z)]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
@@ -124,7 +124,10 @@ class Msckf:
         self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
         self.fe = (self.v.copy(), self.p.copy())
-        self.P = self.initial_covariance(seed)
+        self._start_covariance(self.initial_covariance(seed))
+
+    def _start_covariance(self, P0: np.ndarray):
+        self.P = P0
 
     def initial_covariance(self, seed: Seed) -> np.ndarray:
         """The IMU error state's covariance from the seed (15 x 15)."""

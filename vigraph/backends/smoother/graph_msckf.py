@@ -1,12 +1,12 @@
 """The MSCKF as a factor graph: linear factors, landmarks and old states marginalised, nothing
 ever relinearised (docs/graph_msckf.md has the derivation).
 
-Two factor sources, one window (info_window.InfoWindow, the information form):
+Two factor sources, one window (info_window.InfoWindow, square-root information):
 
 * ``factors: msckf`` - the EKF's own models on every frame (GraphMsckfModel): the
   propagation factor ||dx_k+1 - Phi dx_k||^2_(Q_d^-1), the seed as a prior, and per feature the
-  stacked observations ||H_X dx + H_f dp_f - r||^2 / s^2 with the landmark eliminated by the Schur
-  complement. Started from the same InitResult and linearised at the same points as
+  stacked observations ||H_X dx + H_f dp_f - r||^2 / s^2 with the landmark eliminated (QR: the
+  square root of the Schur complement). Started from the same InitResult and linearised at the same points as
   vigraph.backends.msckf, it gives the EKF's estimates and covariances (tests/test_graph_msckf.py).
 * ``factors: smoother`` - the smoother's graph used as a filter (run_graph_msckf): the same
   keyframes, priors, CombinedImuFactor and smart projection factors as vigraph's iSAM2 and
@@ -25,7 +25,7 @@ from ...config import GraphMsckfConfig, MsckfConfig, SmootherConfig
 from ...errors import VigraphError
 from ...geometry import skew
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
-from ..msckf.filter import Msckf, imu_at_rest, tracks_at_rest
+from ..msckf.filter import Clone, Msckf, imu_at_rest, tracks_at_rest
 from ..msckf.propagation import BA, BG, N_IMU, POS, TH, VEL
 from ..seed import Seed
 from .info_window import InfoWindow, information_sqrt
@@ -50,7 +50,7 @@ def schur_feature_information(Hx: np.ndarray, Hf: np.ndarray, r: np.ndarray):
 
 class GraphMsckfModel(Msckf):
     """The MSCKF's schedule and models (propagation, augmentation, triggers, gate, ZUPT) on a
-    factor-graph window in information form instead of the covariance matrix.
+    factor-graph window (square-root information) instead of the covariance matrix.
 
     Variables: ("x", k) the IMU error state at the newest frame (15), ("c", cid) each older
     camera clone (6). The newest clone is the EKF's deterministic copy c = J x_pose of the IMU
@@ -60,16 +60,10 @@ class GraphMsckfModel(Msckf):
     to the EKF's layout.
     """
 
-    def start(self, seed: Seed):
-        s = seed.state
-        self.t = s.t_ns
-        self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
-        self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
-        self.fe = (self.v.copy(), self.p.copy())
+    def _start_covariance(self, P0: np.ndarray):
         self.win = InfoWindow()
         self._k = 0
         self.win.add_variable(("x", 0), N_IMU)
-        P0 = self.initial_covariance(seed)
         Lp = np.linalg.cholesky(0.5 * (P0 + P0.T))  # the seed as a prior ||Lp^-1 dx||^2
         self.win.add_jacobian([("x", 0)], np.linalg.inv(Lp), np.zeros(N_IMU))
         self._tied = None       # cid of the clone that is still a function of the IMU pose
@@ -128,7 +122,6 @@ class GraphMsckfModel(Msckf):
         self.fe = (v.copy(), p.copy())
 
     def augment(self, frame: int):
-        from ..msckf.filter import Clone
         R_WC = self.R @ self.R_BC
         p_WC = self.p + self.R @ self.p_BC
         J = np.zeros((6, N_IMU))
