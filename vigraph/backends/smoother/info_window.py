@@ -85,10 +85,7 @@ class InfoWindow:
     # -- factors ----------------------------------------------------------------------------
     def add_jacobian(self, keys, A: np.ndarray, b: np.ndarray, sigma: float = 1.0):
         """||A delta_keys - b||^2 / sigma^2 (A's columns in the keys' order)."""
-        Af = np.zeros((len(b), self.n))
-        Af[:, self.index(keys)] = A / sigma
-        self._triangularise(np.vstack([np.column_stack([self.R, self.d]),
-                                       np.column_stack([Af, b / sigma])]))
+        self.add_jacobians([(keys, A / sigma, b / sigma)])
 
     def add_jacobians(self, factors):
         """Several factors [(keys, A, b)] (whitened) in one re-triangularisation."""
