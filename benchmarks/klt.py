@@ -15,7 +15,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.test_klt import SWAP_PX, textured_plane_sequence  # noqa: E402
+from tests.test_klt import plane_tracking_errors, textured_plane_sequence  # noqa: E402
 from vigraph.frontends.klt import KltConfig, KltTracker, track_dataset  # noqa: E402
 from vigraph.io.euroc import read_dataset  # noqa: E402
 
@@ -43,20 +43,7 @@ def main():
     print(f"| track displacement over the slice, median / p90 / max [px] (tracks >= 10 frames) | "
           f"{np.median(d):.2f} / {np.percentile(d, 90):.2f} / {np.max(d):.2f} |")
     rng = np.random.default_rng(12345)
-    cam, sim_imgs, Hs = textured_plane_sequence(rng)
-    tr = KltTracker(cam, KltConfig(max_features=120))
-    first, errs, swaps = {}, [], 0
-    for k, img in enumerate(sim_imgs):
-        ids, uv = tr.step(k * 50_000_000, img)
-        for tid, p in zip(ids.tolist(), uv):
-            if tid not in first:
-                q = np.linalg.solve(Hs[k], np.r_[p, 1.0])
-                first[tid] = q / q[2]
-                continue
-            tru = Hs[k] @ first[tid]
-            e = np.linalg.norm(p - tru[:2] / tru[2])
-            errs.append(e)
-            swaps += e > SWAP_PX
+    errs, swaps = plane_tracking_errors(*textured_plane_sequence(rng))
     print(f"| synthetic plane: median / p95 error [px], identity swaps | "
           f"{np.median(errs):.3f} / {np.percentile(errs, 95):.3f}, {swaps} |")
 

@@ -4,16 +4,23 @@ marginalised, nothing relinearised) - docs/graph_msckf.md."""
 import numpy as np
 import pytest
 
-from vigraph.backends.msckf.filter import _run
+from vigraph.backends.msckf.filter import run_msckf
 from vigraph.backends.msckf.measurement import information, project_features
 from vigraph.backends.seed import seed_from_init
-from vigraph.backends.smoother.graph_msckf import GraphMsckfModel, schur_feature_information
+from vigraph.backends.smoother.graph_msckf import GraphMsckfModel
 from vigraph.backends.smoother.info_window import InfoWindow
 from vigraph.config import RunConfig, SimConfig
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.io.euroc import read_dataset
 from vigraph.pipeline import find_init, run
+
+
+def schur_feature_information(Hx, Hf, r):
+    """The landmark eliminated from ||Hx dx + Hf dp_f - r||^2 (docs/graph_msckf.md section 2):
+    L = Hx^T Hx - Hx^T Hf (Hf^T Hf)^-1 Hf^T Hx, eta = Hx^T r - Hx^T Hf (Hf^T Hf)^-1 Hf^T r."""
+    G = np.linalg.solve(Hf.T @ Hf, Hf.T @ np.column_stack([Hx, r]))
+    return Hx.T @ Hx - Hx.T @ Hf @ G[:, :-1], Hx.T @ r - Hx.T @ Hf @ G[:, -1]
 
 
 @pytest.fixture
@@ -89,8 +96,8 @@ def test_graph_msckf_equals_the_ekf(tmp_path, fej):
     init, f0, *_ = find_init(ds, ds.tracks, 0, ds.tracks.n_frames - 1, cfg)
     seed = seed_from_init(init)
     last = ds.tracks.n_frames - 1
-    a, sa = _run(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None)
-    b, sb = _run(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None,
+    a, sa = run_msckf(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None)
+    b, sb = run_msckf(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None,
                  cls=GraphMsckfModel)
     assert sa["features_used"] == sb["features_used"] > 500
     assert sa["features_rejected_chi2"] == sb["features_rejected_chi2"]

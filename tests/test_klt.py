@@ -39,16 +39,15 @@ def textured_plane_sequence(rng, n=40):
     return cam, imgs, poses
 
 
-def test_synthetic_plane_tracks_follow_the_truth(rng):
-    cam, imgs, Hs = textured_plane_sequence(rng)
+def plane_tracking_errors(cam, imgs, Hs):
+    """Per-observation pixel error of the tracker against the plane's homographies (each track
+    mapped back to texture coordinates through its first frame), and the identity swaps."""
     tr = KltTracker(cam, KltConfig(max_features=120))
-    first = {}
-    errs, swaps = [], 0
+    first, errs, swaps = {}, [], 0
     for k, img in enumerate(imgs):
         ids, uv = tr.step(k * 50_000_000, img)
         for tid, p in zip(ids.tolist(), uv):
             if tid not in first:
-                # back to texture coordinates through the frame where the track started
                 q = np.linalg.solve(Hs[k], np.r_[p, 1.0])
                 first[tid] = q / q[2]
                 continue
@@ -56,6 +55,11 @@ def test_synthetic_plane_tracks_follow_the_truth(rng):
             e = np.linalg.norm(p - truth[:2] / truth[2])
             errs.append(e)
             swaps += e > SWAP_PX
+    return np.array(errs), int(swaps)
+
+
+def test_synthetic_plane_tracks_follow_the_truth(rng):
+    errs, swaps = plane_tracking_errors(*textured_plane_sequence(rng))
     assert len(errs) > 2000
     assert np.median(errs) < MEDIAN_ERR_PX, np.median(errs)
     assert swaps == 0

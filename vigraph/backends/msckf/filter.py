@@ -377,7 +377,7 @@ class Msckf:
 
 def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
               seed: Seed, start_frame: int, last_frame: int, gravity: float, cfg: MsckfConfig,
-              progress=None) -> tuple[Trajectory, dict]:
+              progress=None, cls=None) -> tuple[Trajectory, dict]:
     """Filter from ``start_frame`` (the seed's time) to ``last_frame``; one state per frame."""
     from contextlib import nullcontext
     try:
@@ -386,7 +386,7 @@ def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: Fea
     except ImportError:  # optional: only speed depends on it
         single_blas = nullcontext()
     with single_blas:
-        return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress)
+        return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress, cls)
 
 
 def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress, cls=None):

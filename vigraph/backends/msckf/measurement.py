@@ -154,14 +154,26 @@ def projected_jacobian(Hc: np.ndarray, Q: np.ndarray, W: np.ndarray, clone_pos: 
     False, are zero; they go to a scratch block so they cannot overwrite a real one)."""
     T, M = clone_pos.shape
     n6 = 6 * n_clones
-    c = clone_pos if mask is None else np.where(mask, clone_pos, n_clones)
-    cols = (6 * c[:, :, None] + np.arange(6))[:, :, None, :]          # (T, M, 1, 6)
-    t_i, m_i = np.arange(T)[:, None, None, None], np.arange(M)[None, :, None, None]
+    cols = _clone_columns(clone_pos, mask, n_clones)
     Hx = np.zeros((T, M, 2, n6 + 6))
-    Hx[t_i, m_i, np.arange(2)[:, None], cols] = Hc
-    Wd = np.zeros((T, 3, n6 + 6))
-    Wd[t_i, np.arange(3)[:, None], cols] = np.swapaxes(W, 1, 2)      # (T, M, 3, 6)
-    return Hx.reshape(T, 2 * M, n6 + 6)[:, :, :n6] - Q @ Wd[:, :, :n6]
+    Hx[np.arange(T)[:, None, None, None], np.arange(M)[None, :, None, None], np.arange(2)[:, None], cols] = Hc
+    return Hx.reshape(T, 2 * M, n6 + 6)[:, :, :n6] - Q @ dense_w(W, clone_pos, mask, n_clones)
+
+
+def _clone_columns(clone_pos, mask, n_clones) -> np.ndarray:
+    """(T, M, 1, 6) state columns of each observation's clone; padded observations (``mask``
+    False) point at a scratch block after the last clone, so they never overwrite a real one."""
+    c = clone_pos if mask is None else np.where(mask, clone_pos, n_clones)
+    return (6 * c[:, :, None] + np.arange(6))[:, :, None, :]
+
+
+def dense_w(W: np.ndarray, clone_pos: np.ndarray, mask: np.ndarray | None, n_clones: int) -> np.ndarray:
+    """W = Q^T H_X (T, 3, M, 6) of each feature scattered onto the clone columns (T, 3, 6 n)."""
+    T = len(clone_pos)
+    Wd = np.zeros((T, 3, 6 * n_clones + 6))
+    Wd[np.arange(T)[:, None, None, None], np.arange(3)[:, None], _clone_columns(clone_pos, mask, n_clones)] = \
+        np.swapaxes(W, 1, 2)                                         # (T, M, 3, 6)
+    return Wd[:, :, :6 * n_clones]
 
 
 def gate_statistics(H0: np.ndarray, r0: np.ndarray, P_cc: np.ndarray, sigma: float) -> np.ndarray:
@@ -189,10 +201,7 @@ def information(Hc: np.ndarray, W: np.ndarray, r0: np.ndarray, clone_pos: np.nda
     np.add.at(D, c, np.swapaxes(Hv, 1, 2) @ Hv)
     eta = np.zeros((n_clones, 6))
     np.add.at(eta, c, np.einsum("oak,oa->ok", Hv, r0.reshape(T * M, 2)[valid]))
-    Wf = np.zeros((T, 3, n_clones, 6))
-    t_idx = np.repeat(np.arange(T), M)[valid]
-    Wf[t_idx, :, c, :] = np.swapaxes(W, 1, 2).reshape(T * M, 3, 6)[valid]
-    Wf = Wf.reshape(3 * T, n6)
+    Wf = dense_w(W, clone_pos, mask, n_clones).reshape(3 * T, n6)
     Lam = -(Wf.T @ Wf)
     for k in range(n_clones):
         Lam[6 * k:6 * k + 6, 6 * k:6 * k + 6] += D[k]

@@ -34,20 +34,6 @@ POSE_ROWS = np.r_[0:3, 12:15]     # [dtheta, dp] in the IMU error state
 REST_ROWS = np.r_[3:12]           # [db_g, dv, db_a]
 
 
-def schur_feature_information(Hx: np.ndarray, Hf: np.ndarray, r: np.ndarray):
-    """Information of one feature's observations on the poses with its landmark eliminated:
-    for ||Hx dx + Hf dp_f - r||^2 (unit noise), minimising over dp_f leaves
-        L = Hx^T Hx - Hx^T Hf (Hf^T Hf)^-1 Hf^T Hx,   eta = Hx^T r - Hx^T Hf (Hf^T Hf)^-1 Hf^T r,
-    i.e. Hx^T (I - Pi_f) Hx and Hx^T (I - Pi_f) r with Pi_f the projector on range(Hf): the
-    MSCKF's left-null-space projection A A^T = I - Pi_f (eq. 25-26)."""
-    F = Hf.T @ Hf
-    G = np.linalg.solve(F, Hf.T @ np.column_stack([Hx, r]))  # (Hf^T Hf)^-1 Hf^T [Hx r]
-    HxF = Hx.T @ Hf
-    L = Hx.T @ Hx - HxF @ G[:, :-1]
-    eta = Hx.T @ r - HxF @ G[:, -1]
-    return 0.5 * (L + L.T), eta
-
-
 class GraphMsckfModel(Msckf):
     """The MSCKF's schedule and models (propagation, augmentation, triggers, gate, ZUPT) on a
     factor-graph window (square-root information) instead of the covariance matrix.
@@ -150,7 +136,9 @@ class GraphMsckfModel(Msckf):
             He[:] = H
         else:
             He[:, cols] = H
-        self._factor_and_solve(He @ self._map(), r, self.sigma if sigma is None else sigma)
+        M = self._map()
+        self.win.add_jacobian(list(self.win.keys), He @ M, r, self.sigma if sigma is None else sigma)
+        self._apply(self.win.solve(), M)
 
     def _vision_update(self, r, Hc, Hf, r0, W, cl, mask):
         """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
@@ -173,10 +161,6 @@ class GraphMsckfModel(Msckf):
         self.win.add_jacobian(list(self.win.keys), np.vstack(rows), np.concatenate(rhs))
         self._apply(self.win.solve(), M)
 
-    def _factor_and_solve(self, Hw: np.ndarray, r: np.ndarray, sigma: float):
-        self.win.add_jacobian(list(self.win.keys), Hw, r, sigma)
-        self._apply(self.win.solve(), self._map())
-
     def _apply(self, delta: dict, M: np.ndarray):
         d = np.concatenate([delta[k] for k in self.win.keys])
         self._correct(M @ d)
@@ -186,9 +170,9 @@ def run_graph_msckf_model(imu: ImuSamples, noise: ImuNoise, camera: CameraModel,
                           seed: Seed, start_frame: int, last_frame: int, gravity: float,
                           cfg: MsckfConfig, progress=None) -> tuple[Trajectory, dict]:
     """``factors: msckf``: the EKF's run loop with the factor-graph window."""
-    from ..msckf.filter import _run
-    return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress,
-                cls=GraphMsckfModel)
+    from ..msckf.filter import run_msckf
+    return run_msckf(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress,
+                     cls=GraphMsckfModel)
 
 
 # -- the smoother's factors used as a filter ------------------------------------------------------
@@ -215,7 +199,7 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
                     seed: Seed, start_frame: int, last_frame: int, gravity: float,
                     cfg: SmootherConfig, gcfg: GraphMsckfConfig, progress=None):
     """``factors: smoother``: per keyframe j (the smoother's keyframes), the CombinedImuFactor
-    from j-1 (the seed's priors at the first), linearised at the prediction; velocity and bias of
+    from j-1 (at the first, the seed's joint prior), linearised at the prediction; velocity and bias of
     j-1 marginalised; tracks that ended, and those seen by the oldest pose when the window of
     ``gcfg.window`` poses is full, as smart factors linearised at the current estimate (their
     landmark eliminated by the Schur complement); the window solved once (one Gauss-Newton step of
@@ -226,7 +210,7 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
 
     from . import _per_frame
     from .factors import bias as make_bias, pose as make_pose
-    from .runner import Smoother, select_keyframes
+    from .runner import Smoother, select_keyframes, world_covariance
 
     if gcfg.window < max(2, cfg.min_observations):
         raise VigraphError(f"graph_msckf.window {gcfg.window} must be at least smoother.min_observations "
@@ -311,11 +295,9 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
         est[j] = (nav, b)
         if cfg.covariances:
             C = win.covariance([X(j), V(j), B(j)])[:9, :9]  # the trailing block: cheap
-            T = np.eye(9)
-            T[3:6, 3:6] = nav.pose().rotation().matrix()  # body-frame translation -> world
-            covs[j] = T @ C @ T.T
-        # the previous keyframe's velocity and bias, and the pose leaving the window, go
-        # (marginalising after the solve is the same: no factor added here involves them)
+            covs[j] = world_covariance(C, nav.pose().rotation().matrix())
+        # the previous keyframe's velocity and bias, and the pose leaving the window, go now
+        # that this keyframe's factors (the IMU factor involves them) are in and solved
         gone = [V(j - 1), B(j - 1)] if j > 0 else []
         if leaving is not None:
             gone.append(X(leaving))
@@ -324,5 +306,6 @@ def run_graph_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, track
         update_ms.append((time.perf_counter() - started) * 1e3)
     traj = _per_frame(sm, tracks, kfs, est, covs)
     stats = {"keyframes": int(len(kfs)), "smart_factors": n_smart, "degenerate_factors": n_degenerate,
-             "window": gcfg.window, "factors": "smoother", "zero_velocity_updates": n_zupt, "update_ms": update_ms, "failures_recovered": 0}
+             "window": gcfg.window, "factors": "smoother", "zero_velocity_updates": n_zupt,
+             "update_ms": update_ms, "failures_recovered": 0}
     return traj, stats

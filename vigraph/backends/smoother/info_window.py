@@ -67,9 +67,6 @@ class InfoWindow:
     def n(self) -> int:
         return len(self.d)
 
-    def __contains__(self, key) -> bool:
-        return key in self.dims
-
     def add_variable(self, key, dim: int):
         """A new variable without information (a factor must constrain it before a solve)."""
         if key in self.dims:
@@ -98,10 +95,6 @@ class InfoWindow:
             Af[:, -1] = b
             blocks.append(Af)
         self._triangularise(np.vstack([np.column_stack([self.R, self.d])] + blocks))
-
-    def add_information(self, keys, info: np.ndarray, vec: np.ndarray):
-        """A factor given as information (PSD) and vector: its square root by eigenvectors."""
-        self.add_jacobians([(keys, *information_sqrt(info, vec))])
 
     def _triangularise(self, Ab: np.ndarray):
         n = self.n

@@ -274,16 +274,10 @@ class Smoother:
 
     def _cov(self, solver, j, nav) -> np.ndarray:
         """9x9 [rotation (body), position (world), velocity (world)] marginal covariance."""
-        Cp = solver.marginalCovariance(X(j))
-        Cv = solver.marginalCovariance(V(j))
-        R = nav.pose().rotation().matrix()
-        T = np.eye(6)
-        T[3:, 3:] = R  # body-frame translation perturbation -> world frame
-        P = T @ Cp @ T.T
-        out = np.zeros((9, 9))
-        out[:6, :6] = P
-        out[6:, 6:] = Cv
-        return out
+        C = np.zeros((9, 9))
+        C[:6, :6] = solver.marginalCovariance(X(j))
+        C[6:, 6:] = solver.marginalCovariance(V(j))
+        return world_covariance(C, nav.pose().rotation().matrix())
 
     def _fail(self, e):
         self.stats["failures_recovered"] += 1
@@ -348,6 +342,14 @@ class Smoother:
                 self._fail(e)
         return {"est": est, "covs": covs, "error_before": graph.error(values),
                 "error_after": graph.error(result)}
+
+
+def world_covariance(C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A 9x9 covariance in GTSAM's tangents [rotation (body), translation (body), velocity] ->
+    the outputs' [rotation (body), position (world), velocity (world)]: p = t + R dt."""
+    T = np.eye(9)
+    T[3:6, 3:6] = R
+    return T @ C @ T.T
 
 
 def _rss_kb() -> float:
