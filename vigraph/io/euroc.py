@@ -148,7 +148,8 @@ def _header_names(path: Path) -> list[str]:
 
 
 def _check_quats(table, q: np.ndarray) -> None:
-    norms = np.linalg.norm(q, axis=1)
+    with np.errstate(over="ignore"):  # a huge entry gives an infinite norm: reported below
+        norms = np.linalg.norm(q, axis=1)
     bad = np.abs(norms - 1) > _QUAT_NORM_TOL
     if np.any(bad):
         row = int(np.argmax(bad))
