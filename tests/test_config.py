@@ -1,6 +1,10 @@
-import pytest
+import dataclasses
 
-from vigraph.config import SimConfig, apply_overrides, dump_yaml, from_dict, load_yaml_config
+import pytest
+import yaml
+
+from vigraph.config import (RunConfig, SimConfig, SmootherConfig, apply_overrides, dump_yaml, from_dict,
+                            load_yaml_config, to_dict, with_values)
 from vigraph.errors import ConfigError
 
 
@@ -11,7 +15,10 @@ def test_yaml_round_trip(tmp_path):
     p.write_text(dump_yaml(cfg))
     back = load_yaml_config(SimConfig, p)
     assert back == cfg
-    assert back.camera.pixel_noise == 1.5 and back.imu.gyro_bias == [0.1, 0, 0] and not back.noise
+    assert back.camera.pixel_noise == 1.5 and back.imu.gyro_bias == (0.1, 0.0, 0.0) and not back.noise
+    run = with_values(RunConfig(), {"backend": "msckf", "klt.max_features": 200, "gravity": 9.80665})
+    p.write_text(dump_yaml(run))
+    assert load_yaml_config(RunConfig, p) == run
 
 
 def test_unknown_and_badly_typed_keys_raise(tmp_path):
@@ -25,7 +32,45 @@ def test_unknown_and_badly_typed_keys_raise(tmp_path):
         apply_overrides(SimConfig(), ["noise=3"])
     with pytest.raises(ConfigError, match="key=value"):
         apply_overrides(SimConfig(), ["duration"])
+    with pytest.raises(ConfigError, match="list of 3 numbers"):
+        apply_overrides(SimConfig(), ["imu.gyro_bias=[1, 2]"])
     p = tmp_path / "bad.yaml"
     p.write_text("duration: [1\n")
     with pytest.raises(ConfigError, match="invalid YAML"):
         load_yaml_config(SimConfig, p)
+
+
+@pytest.mark.parametrize("key, value, allowed", [
+    ("backend", "smoothr", "smoother, msckf, graph-msckf, imu-only"),
+    ("smoother.mode", "isam3", "isam2, fixed-lag, batch"),
+    ("smoother.keyframe", "often", "every, time, parallax"),
+    ("graph_msckf.factors", "ekf", "smoother, msckf"),
+])
+def test_enumerations_are_checked_when_read(tmp_path, key, value, allowed):
+    """A typo is one error naming the key and the allowed values, from --set and from YAML."""
+    with pytest.raises(ConfigError, match=f"^{key}: '{value}' is not one of {allowed}$"):
+        apply_overrides(RunConfig(), [f"{key}={value}"])
+    section, _, leaf = key.rpartition(".")
+    data = {section: {leaf: value}} if section else {leaf: value}
+    p = tmp_path / "run.yaml"
+    p.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=f"run.yaml: {key}: '{value}' is not one of"):
+        load_yaml_config(RunConfig, p)
+
+
+def test_sections_are_frozen_and_checked_on_construction():
+    cfg = RunConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.backend = "msckf"  # type: ignore[misc]
+    with pytest.raises(ConfigError, match="SmootherConfig.mode: 'isam3'"):
+        SmootherConfig(mode="isam3")
+    with pytest.raises(ConfigError, match="RunConfig.backend"):
+        dataclasses.replace(cfg, backend="nope")
+    changed = with_values(cfg, {"init.pixel_noise": 0.5})
+    assert changed.init.pixel_noise == 0.5 and cfg.init.pixel_noise == 1.0  # a copy
+
+
+def test_gravity_and_klt_belong_to_the_run():
+    d = to_dict(RunConfig())
+    assert d["gravity"] == 9.81 and "gravity" not in d["init"]
+    assert apply_overrides(RunConfig(), ["klt.max_features=200"]).klt.max_features == 200

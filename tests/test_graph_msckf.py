@@ -4,16 +4,16 @@ marginalised, nothing relinearised) - docs/graph_msckf.md."""
 import numpy as np
 import pytest
 
-from vigraph.backends.msckf.filter import run_msckf
+from vigraph.backends.graph_msckf.info_window import InfoWindow
+from vigraph.backends.graph_msckf.model import InformationState
+from vigraph.backends.msckf.filter import run_filter
 from vigraph.backends.msckf.measurement import information, project_features
-from vigraph.backends.seed import seed_from_init
-from vigraph.backends.smoother.graph_msckf import GraphMsckfModel
-from vigraph.backends.smoother.info_window import InfoWindow
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
+from vigraph.errors import ConfigError
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.io.euroc import read_dataset
-from vigraph.pipeline import find_init, run
+from vigraph.pipeline import backend_input, run
 
 
 def schur_feature_information(Hx, Hf, r):
@@ -89,18 +89,14 @@ def test_graph_msckf_equals_the_ekf(tmp_path, fej):
     sim = simulate("msckf-circle", SimConfig(duration=5.0), seed=3)
     write_dataset(sim, tmp_path / "ds")
     ds = read_dataset(tmp_path / "ds")
-    cfg = RunConfig(backend="msckf")
-    cfg.init.pixel_noise = cfg.msckf.pixel_noise = 0.5
-    cfg.msckf.n_max = 12
-    cfg.msckf.fej = fej
-    init, f0, *_ = find_init(ds, ds.tracks, 0, ds.tracks.n_frames - 1, cfg)
-    seed = seed_from_init(init)
-    last = ds.tracks.n_frames - 1
-    a, sa = run_msckf(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None)
-    b, sb = run_msckf(ds.imu, ds.imu_noise, ds.camera, ds.tracks, seed, f0, last, 9.81, cfg.msckf, None,
-                 cls=GraphMsckfModel)
-    assert sa["features_used"] == sb["features_used"] > 500
-    assert sa["features_rejected_chi2"] == sb["features_rejected_chi2"]
+    cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": 0.5, "msckf.pixel_noise": 0.5,
+                                    "msckf.n_max": 12, "msckf.fej": fej})
+    inp, _ = backend_input(ds, cfg, first=0, last=ds.tracks.n_frames - 1)
+    ekf = run_filter(inp, cfg.msckf)
+    graph = run_filter(inp, cfg.msckf, InformationState())
+    a, sa, b, sb = ekf.trajectory, ekf.stats, graph.trajectory, graph.stats
+    assert sa.features_used == sb.features_used > 500
+    assert sa.features_rejected_chi2 == sb.features_rejected_chi2
     np.testing.assert_allclose(b.p_W, a.p_W, atol=1e-8)
     np.testing.assert_allclose(b.R_W_B, a.R_W_B, atol=1e-9)
     np.testing.assert_allclose(b.v_W, a.v_W, atol=1e-8)
@@ -125,11 +121,12 @@ def test_graph_msckf_run_with_the_smoothers_factors(tmp_path):
 def test_graph_msckf_unknown_factor_source_is_a_clear_error(tmp_path):
     sim = simulate("msckf-circle", SimConfig(duration=4.0), seed=2)
     write_dataset(sim, tmp_path / "ds")
-    cfg = RunConfig(backend="graph-msckf")
-    cfg.graph_msckf.factors = "ekf"
-    from vigraph.errors import VigraphError
-    with pytest.raises(VigraphError, match="graph_msckf.factors"):
-        run(tmp_path / "ds", cfg)
+    with pytest.raises(ConfigError, match="graph_msckf.factors: 'ekf' is not one of smoother, msckf"):
+        with_values(RunConfig(backend="graph-msckf"), {"graph_msckf.factors": "ekf"})
+    from vigraph.cli import main
+    assert main(["run", str(tmp_path / "ds"), "--backend", "graph-msckf", "--out", str(tmp_path / "r"),
+                 "--set", "graph_msckf.factors=ekf"]) == 2
+    assert not (tmp_path / "r").exists()  # refused before any work
 
 
 def test_graph_msckf_msckf_factors_through_the_pipeline_equal_the_ekf(tmp_path):
@@ -138,9 +135,8 @@ def test_graph_msckf_msckf_factors_through_the_pipeline_equal_the_ekf(tmp_path):
     write_dataset(sim, tmp_path / "ds")
     out = {}
     for backend in ("msckf", "graph-msckf"):
-        cfg = RunConfig(backend=backend)
-        cfg.init.pixel_noise = cfg.msckf.pixel_noise = 0.5
-        cfg.graph_msckf.factors = "msckf"
+        cfg = with_values(RunConfig(), {"backend": backend, "init.pixel_noise": 0.5, "msckf.pixel_noise": 0.5,
+                                        "graph_msckf.factors": "msckf"})
         out[backend] = run(tmp_path / "ds", cfg).trajectory
     np.testing.assert_allclose(out["graph-msckf"].p_W, out["msckf"].p_W, atol=1e-8)
     np.testing.assert_allclose(out["graph-msckf"].cov, out["msckf"].cov, rtol=1e-6, atol=1e-14)

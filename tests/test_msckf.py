@@ -9,7 +9,7 @@ from vigraph.backends.msckf.measurement import (compress_information, feature_ja
                                                  gate_statistics, information, project_features,
                                                  projected_jacobian, triangulate)
 from vigraph.backends.msckf.propagation import error_jacobians
-from vigraph.config import RunConfig, SimConfig, apply_overrides
+from vigraph.config import RunConfig, SimConfig, apply_overrides, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.calibrations import camera_model
@@ -23,11 +23,8 @@ NOISE_FREE_M = 1e-3
 
 
 def msckf_cfg(**kw):
-    cfg = RunConfig(backend="msckf")
-    cfg.init.pixel_noise = cfg.msckf.pixel_noise = 0.5
-    for k, v in kw.items():
-        setattr(cfg.msckf, k, v)
-    return cfg
+    return with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": 0.5, "msckf.pixel_noise": 0.5,
+                                     **{f"msckf.{k}": v for k, v in kw.items()}})
 
 
 def test_error_state_jacobian_numeric(rng):
@@ -135,16 +132,17 @@ def test_noise_free_circle_within_a_millimetre(tmp_path):
 
 
 def test_filter_runs_on_noisy_data_and_covariance_stays_psd(tmp_path):
-    from vigraph.backends.msckf import Msckf, MsckfConfig
-    from vigraph.backends.seed import seed_from_init
+    from vigraph.backends.msckf.filter import Msckf
+    from vigraph.config import MsckfConfig
     from vigraph.io.euroc import read_dataset
-    from vigraph.pipeline import find_init
+    from vigraph.pipeline import backend_input
     res = simulate("msckf-circle", SimConfig(duration=6.0), seed=3)
     write_dataset(res, tmp_path / "ds")
     ds = read_dataset(tmp_path / "ds")
-    init, f0, *_ = find_init(ds, ds.tracks, 0, ds.tracks.n_frames - 1, msckf_cfg())
+    inp, search = backend_input(ds, msckf_cfg(), first=0, last=ds.tracks.n_frames - 1)
+    f0 = search.frame
     f = Msckf(ds.imu, ds.imu_noise, ds.camera, 9.81, MsckfConfig(n_max=12, pixel_noise=0.5))
-    f.start(seed_from_init(init))
+    f.start(inp.seed)
     ids, uv = ds.tracks.at_frame(f0)
     f.augment(f0)
     f.observe(ids, uv)

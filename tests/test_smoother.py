@@ -10,7 +10,7 @@ import pytest
 
 from tests.conftest import shared_path
 from vigraph.cli import main
-from vigraph.config import RunConfig, SimConfig, apply_overrides
+from vigraph.config import RunConfig, SimConfig, apply_overrides, with_values
 from vigraph.errors import VigraphError
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
@@ -30,11 +30,8 @@ def dataset(tmp_path, scenario, sets=(), duration=8.0, noise=True, seed=2, name=
 
 
 def run_cfg(pixel=0.5, **smoother):
-    cfg = RunConfig()
-    cfg.init.pixel_noise = cfg.smoother.pixel_noise = pixel
-    for k, v in smoother.items():
-        setattr(cfg.smoother, k, v)
-    return cfg
+    return with_values(RunConfig(), {"init.pixel_noise": pixel, "smoother.pixel_noise": pixel,
+                                     **{f"smoother.{k}": v for k, v in smoother.items()}})
 
 
 def test_noise_free_replay_equals_truth(tmp_path):
@@ -87,15 +84,15 @@ def test_failure_is_recovered_and_counted(tmp_path, monkeypatch):
     """A GTSAM failure mid-run restarts from the last good state and is counted."""
     from vigraph.backends.smoother import runner
     ds, res = dataset(tmp_path, "msckf-circle", duration=6.0)
-    real = runner.Smoother._read
+    real = runner.Isam2Smoother._estimate
     calls = {"n": 0}
 
-    def flaky(self, solver, current, j):
+    def flaky(self, j):
         calls["n"] += 1
         if calls["n"] == 20:
             raise RuntimeError("Indeterminant linear system detected while working near variable x20")
-        return real(self, solver, current, j)
-    monkeypatch.setattr(runner.Smoother, "_read", flaky)
+        return real(self, j)
+    monkeypatch.setattr(runner.Isam2Smoother, "_estimate", flaky)
     r = run(ds, run_cfg(covariances=False))
     assert r.summary["failures_recovered"] == 1
     assert "Indeterminant" in r.summary["backend_stats"]["failure_messages"][0]
@@ -105,8 +102,7 @@ def test_failure_is_recovered_and_counted(tmp_path, monkeypatch):
 
 def test_initialisation_that_never_succeeds_says_why(tmp_path, capsys):
     ds, _ = dataset(tmp_path, "seed-random", ["seed_random.mu_a=0", "seed_random.sigma_a=0"], duration=6.0)
-    cfg = run_cfg()
-    cfg.init.frame_step = 1
+    cfg = with_values(run_cfg(), {"init.frame_step": 1})
     with pytest.raises(VigraphError, match="no window with enough acceleration"):
         run(ds, cfg, None)
     with pytest.raises(VigraphError, match="no complete window"):

@@ -8,13 +8,14 @@ A user error (bad input, bad option, an undeterminable state) prints one line
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import warnings
 from pathlib import Path
 
 from . import __version__
+from .backends import backend_names, get_backend
+from .config import STANDARD_GRAVITY, SmootherConfig, allowed_values
 from .errors import VigraphError, VigraphWarning
 
 EXIT_USAGE = 2
@@ -28,12 +29,19 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
+def _config(cls, args, flags: dict):
+    """The config of a command: defaults, then the --config YAML file, then the flags that were
+    given (a flag overrides the file only when given: ``flags`` maps a config key to the
+    flag's value, None = not given), then --set overrides."""
+    from .config import apply_overrides, load_yaml_config, with_values
+    cfg = load_yaml_config(cls, args.config) if getattr(args, "config", None) else cls()
+    cfg = with_values(cfg, {k: v for k, v in flags.items() if v is not None})
+    return apply_overrides(cfg, getattr(args, "set", None) or [])
+
+
 def _sim_config(args):
-    from .config import SimConfig, apply_overrides, load_yaml_config
-    cfg = load_yaml_config(SimConfig, args.config) if getattr(args, "config", None) else SimConfig()
-    if args.duration is not None:
-        cfg.duration = args.duration
-    return apply_overrides(cfg, args.set or [])
+    from .config import SimConfig
+    return _config(SimConfig, args, {"duration": args.duration})
 
 
 def cmd_simulate(args) -> int:
@@ -53,7 +61,7 @@ def cmd_simulate(args) -> int:
 def cmd_demo(args) -> int:
     """The whole story on the built-in scenario: simulate, closed-form initialisation, the
     smoother (iSAM2) and the MSCKF from the same InitResult, a comparison report with plots."""
-    from .config import RunConfig, SimConfig
+    from .config import RunConfig, SimConfig, with_values
     from .eval import evaluate
     from .eval.init_metrics import init_result_errors
     from .eval.report import write_report
@@ -73,11 +81,12 @@ def cmd_demo(args) -> int:
     print(f"  {'dataset':<{width}}  {dataset}")
     evals = []
     for label, backend in (("smoother-isam2", "smoother"), ("msckf", "msckf")):
-        rcfg = RunConfig(backend=backend)
-        rcfg.init.pixel_noise = rcfg.smoother.pixel_noise = rcfg.msckf.pixel_noise = result.pixel_noise
+        px = result.pixel_noise
+        rcfg = with_values(RunConfig(), {"backend": backend, "init.pixel_noise": px,
+                                         "smoother.pixel_noise": px, "msckf.pixel_noise": px})
         res = run(dataset, rcfg, base / label, overwrite=True, progress=True)
         if not evals:  # both start from this InitResult
-            e = init_result_errors(res.init, result.ground_truth, rcfg.init.gravity)
+            e = init_result_errors(res.init, result.ground_truth, rcfg.gravity)
             print(f"closed-form init at t = {(res.init.t0_ns - result.frame_t_ns[0]) * 1e-9:.2f} s "
                   f"(branch {res.init.branch}, {len(res.init.feature_ids)} features, "
                   f"{res.init.window_s:.1f} s window): gravity direction error "
@@ -96,12 +105,8 @@ def cmd_demo(args) -> int:
 
 
 def _init_config(args):
-    from .config import InitConfig, apply_overrides, load_yaml_config
-    cfg = load_yaml_config(InitConfig, args.config) if args.config else InitConfig()
-    for name in ("frames", "frame_step", "stride"):
-        if getattr(args, name) is not None:
-            setattr(cfg, name, getattr(args, name))
-    return apply_overrides(cfg, args.set or [])
+    from .config import InitConfig
+    return _config(InitConfig, args, {name: getattr(args, name) for name in ("frames", "frame_step", "stride")})
 
 
 def cmd_init(args) -> int:
@@ -116,7 +121,7 @@ def cmd_init(args) -> int:
             raise DatasetError("no cam0/tracks.csv and no images to track", ds.root)
         from .frontends.klt import track_dataset
         tracks, _ = track_dataset(ds, progress=True)
-    results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True))
+    results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True, gravity=args.gravity))
     if not results:
         raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "
                            f"window of {cfg.frames} frames every {cfg.frame_step}", ds.root)
@@ -131,7 +136,7 @@ def cmd_init(args) -> int:
         print(f"  {k}: {v}")
     if args.plot:
         from .init.plots import plot_windows
-        for p in plot_windows(results, ds.ground_truth, args.plot, cfg.gravity):
+        for p in plot_windows(results, ds.ground_truth, args.plot, args.gravity):
             print(f"  plot {p}")
     return 0
 
@@ -155,13 +160,11 @@ def _run_name(path: Path) -> str:
 
 
 def cmd_track(args) -> int:
-    from .frontends.klt import KltConfig, draw_tracks, track_dataset
+    from .config import KltConfig
+    from .frontends.klt import draw_tracks, track_dataset
     from .io.euroc import read_dataset
     from .io.tracks import write_tracks
-    cfg = KltConfig()
-    if args.max_features:
-        cfg.max_features = args.max_features
-    cfg.clahe = args.clahe
+    cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
     ds = read_dataset(args.dataset, load_tracks=False)
     tracks, st = track_dataset(ds, cfg, progress=True)
     write_tracks(args.out, tracks)
@@ -196,15 +199,15 @@ def cmd_eval(args) -> int:
     from .eval import evaluate, load_estimate, load_gt
     from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
     from .eval.plots import all_plots
-    from .eval.report import _jsonable
-    from .io.atomic import write_text_atomic
+    from .eval.report import METRICS_DROP
+    from .io.atomic import write_json_atomic
     src = Path(args.estimate)
     gt = load_gt(args.gt)
     out = Path(args.out)
     if src.is_file() and is_init_csv(src):
         m = init_metrics(read_init_csv(src), gt)
         out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "metrics.json", json.dumps(_jsonable(m), indent=2))
+        write_json_atomic(out / "metrics.json", m, drop=METRICS_DROP)
         g = m["gravity_direction_error_deg"]
         v = m["velocity_error_pct_of_speed"]
         print(f"{src}: {m['ok']}/{m['windows']} windows ok; gravity direction error median "
@@ -213,7 +216,7 @@ def cmd_eval(args) -> int:
     est = load_estimate(src)
     ev = evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=_run_name(src))
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "metrics.json", json.dumps(_jsonable(ev.metrics), indent=2))
+    write_json_atomic(out / "metrics.json", ev.metrics, drop=METRICS_DROP)
     all_plots([ev], out)
     a = ev.metrics["ate"]["translation"]
     print(f"{ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}% of "
@@ -265,16 +268,9 @@ def _eval_options(p):
 
 
 def _run_config(args):
-    from .config import RunConfig, apply_overrides, load_yaml_config
-    cfg = load_yaml_config(RunConfig, args.config) if args.config else RunConfig()
-    cfg.backend = args.backend
-    if args.mode:
-        cfg.smoother.mode = args.mode
-    if args.t0 is not None:
-        cfg.t0 = args.t0
-    if args.duration is not None:
-        cfg.duration = args.duration
-    return apply_overrides(cfg, args.set or [])
+    from .config import RunConfig
+    return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode, "t0": args.t0,
+                                     "duration": args.duration})
 
 
 def cmd_run(args) -> int:
@@ -313,6 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="use every K-th camera frame (default 4)")
     i.add_argument("--stride", type=int, help="frames between window starts (default 10)")
     i.add_argument("--plot", metavar="DIR", help="write speed/roll/pitch plots against ground truth")
+    i.add_argument("--gravity", type=float, default=STANDARD_GRAVITY, help="|g| [m/s^2] (default 9.81)")
     i.add_argument("--config", help="YAML file with InitConfig keys")
     i.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
@@ -324,13 +321,19 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
     k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
     k.add_argument("--max-features", dest="max_features", type=int, default=None)
-    k.add_argument("--clahe", action="store_true", help="equalise exposure (CLAHE) before tracking")
+    k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
+    k.add_argument("--config", help="YAML file with KltConfig keys")
+    k.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a KltConfig key, e.g. fb_threshold_px=1.0 (repeatable)")
     k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
     r.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")
-    r.add_argument("--backend", default="smoother", choices=["smoother", "msckf", "graph-msckf"])
-    r.add_argument("--mode", choices=["isam2", "fixed-lag", "batch"], help="smoother mode (default isam2)")
+    r.add_argument("--backend", choices=backend_names(),
+                   help="the back-end (default smoother): " + "; ".join(
+                       f"{n}: {get_backend(n).help}" for n in backend_names()))
+    r.add_argument("--mode", choices=allowed_values(SmootherConfig, "mode"),
+                   help="smoother mode (default isam2)")
     r.add_argument("--out", required=True, help="run directory to write")
     r.add_argument("--config", help="YAML file with RunConfig keys")
     r.add_argument("--set", action="append", metavar="KEY=VALUE",
@@ -338,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
-    r.set_defaults(func=cmd_run, gt_report=False)
+    r.set_defaults(func=cmd_run)
 
     e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
     e.add_argument("estimate", help="run directory, trajectory file (TUM/EuRoC csv) or init.csv")

@@ -1,8 +1,12 @@
-"""Configuration: one dataclass per module, nested in a run configuration; YAML round trip.
+"""Configuration: one frozen dataclass per module, nested in a run configuration; YAML round trip.
 
-YAML keys equal field names; enums are strings; unknown keys raise :class:`ConfigError`.
+YAML keys equal field names; unknown keys raise :class:`ConfigError`. Enumerations are
+``Literal`` fields (and ``RunConfig.backend`` is checked against the back-end registry): a
+value outside them is one error naming the key and the allowed values, raised when the YAML
+or ``--set`` is read (and when a section is constructed in code), before any work starts.
 ``--set a.b=value`` overrides on the command line use the same dotted names; values are
-parsed as YAML scalars (``true``, ``0.5``, ``[0.1, 0, 0]``).
+parsed as YAML scalars (``true``, ``0.5``, ``[0.1, 0, 0]``). The sections are frozen: derive
+a changed copy with :func:`with_values` (dotted keys) or ``dataclasses.replace``.
 """
 
 from __future__ import annotations
@@ -11,17 +15,52 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 import yaml
 
 from .errors import ConfigError
 
+# A 3-vector in a config file (a list of three numbers in YAML).
+Vector3 = tuple[float, float, float]
+# Standard gravity [m/s^2]: the default magnitude of g in the world frame (z up).
+STANDARD_GRAVITY = 9.81
+
+
+def _allowed(f: dataclasses.Field, tp: Any) -> tuple | None:
+    """The values a field may take: its Literal members, or the ``choices`` callable in its
+    metadata (e.g. the registered back-ends), else None (any value of its type)."""
+    if typing.get_origin(tp) is Literal:
+        return typing.get_args(tp)
+    choices = f.metadata.get("choices")
+    return tuple(choices()) if choices is not None else None
+
+
+def allowed_values(cls, name: str) -> tuple | None:
+    """The values field ``name`` of config class ``cls`` may take (None: any of its type)."""
+    f = {f.name: f for f in dataclasses.fields(cls)}[name]
+    return _allowed(f, typing.get_type_hints(cls)[name])
+
+
+def _check_choice(value: Any, allowed: tuple | None, where: str) -> None:
+    if allowed is not None and value not in allowed:
+        raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(str, allowed))}")
+
+
+class _Section:
+    """Base of the config dataclasses: enumerated fields are checked on construction."""
+
+    def __post_init__(self):
+        hints = typing.get_type_hints(type(self))
+        for f in dataclasses.fields(self):
+            _check_choice(getattr(self, f.name), _allowed(f, hints[f.name]),
+                          f"{type(self).__name__}.{f.name}")
+
 
 # --- simulator ----------------------------------------------------------------------------
 
-@dataclass
-class ImuSimConfig:
+@dataclass(frozen=True)
+class ImuSimConfig(_Section):
     """Simulated IMU. Densities are continuous-time (sensor.yaml units); defaults are EuRoC's
     ADIS16448. ``gyro_sigma`` / ``accel_sigma`` [rad/s, m/s^2], when set, give the per-sample
     sigma instead (density = sigma / sqrt(rate)), as in Martinelli's Monte Carlo."""
@@ -33,13 +72,13 @@ class ImuSimConfig:
     accel_random_walk: float = 3.0e-3
     gyro_sigma: Optional[float] = None
     accel_sigma: Optional[float] = None
-    gyro_bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    accel_bias: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    gyro_bias: Vector3 = (0.0, 0.0, 0.0)
+    accel_bias: Vector3 = (0.0, 0.0, 0.0)
     gravity: float = 9.81
 
 
-@dataclass
-class CameraSimConfig:
+@dataclass(frozen=True)
+class CameraSimConfig(_Section):
     """Simulated camera and tracker. ``model``: 'euroc' (EuRoC cam0, radial-tangential),
     'tumvi' (TUM-VI cam0, equidistant) or 'pinhole' (EuRoC intrinsics, no distortion).
     ``pixel_noise`` [px] None = the scenario's default; ``track_max_length`` [frames] 0 =
@@ -47,7 +86,7 @@ class CameraSimConfig:
     fraction of new tracks that are outliers (pixels drifting off the landmark)."""
 
     rate_hz: Optional[float] = None
-    model: str = "euroc"
+    model: Literal["euroc", "tumvi", "pinhole"] = "euroc"
     pixel_noise: Optional[float] = None
     max_features: int = 150
     min_depth: float = 0.2
@@ -60,8 +99,8 @@ class CameraSimConfig:
     occlusion: bool = True
 
 
-@dataclass
-class SeedRandomConfig:
+@dataclass(frozen=True)
+class SeedRandomConfig(_Section):
     """Martinelli RR-7530 section 8.1: random acceleration (world frame, mean mu_a per axis,
     sigma_a) and angular speed (sigma_w) as drawn at 100 Hz, band-limited to knots at
     ``motion_rate_hz`` with the same spectral density (see scenarios.seed_random); initial
@@ -82,8 +121,8 @@ class SeedRandomConfig:
     random_attitude: bool = True
 
 
-@dataclass
-class CircleConfig:
+@dataclass(frozen=True)
+class CircleConfig(_Section):
     """The MSCKF paper's simulation (section 4.1): a circle of ``radius`` in a square room of
     ``room_size`` with ``n_landmarks`` features on the walls; speed [m/s]; the camera looks
     outwards; a small vertical oscillation and attitude wobble keep the motion exciting.
@@ -102,8 +141,8 @@ class CircleConfig:
     pillar_y: float = 0.0
 
 
-@dataclass
-class ReplayConfig:
+@dataclass(frozen=True)
+class ReplayConfig(_Section):
     """Replay of a real trajectory through a smooth spline. ``t0`` [s] from the start of the
     ground truth; ``knot_spacing`` [s] of the least-squares quintic spline (it smooths the
     motion-capture noise); landmarks on the walls, floor and ceiling of a room ``room_margin``
@@ -116,8 +155,8 @@ class ReplayConfig:
     landmark_density: float = 4.0
 
 
-@dataclass
-class SimConfig:
+@dataclass(frozen=True)
+class SimConfig(_Section):
     """Everything the simulator needs; ``noise: false`` makes a noise-free dataset (no IMU
     noise or bias walk, no pixel noise, no outliers) with the nominal noise in sensor.yaml."""
 
@@ -132,13 +171,14 @@ class SimConfig:
 
 # --- closed-form initialisation -------------------------------------------------------
 
-@dataclass
-class InitConfig:
+@dataclass(frozen=True)
+class InitConfig(_Section):
     """Closed-form initialisation (vigraph.init). Windows: ``frames`` camera frames taken every
     ``frame_step``-th frame; the sliding driver starts a window every ``stride`` frames.
 
-    gravity [m/s^2] and ``gravity_known`` (true: |g_B0| = gravity is imposed, branches b/c;
-    false: g_B0 is a free 3-vector, branch a). ``pixel_noise`` [px] of the tracks sets the
+    ``gravity_known`` (true: |g_B0| = the run's gravity magnitude is imposed, branches b/c;
+    false: g_B0 is a free 3-vector, branch a; the magnitude itself is an argument of the
+    initialiser, ``RunConfig.gravity`` in a run). ``pixel_noise`` [px] of the tracks sets the
     weights (1 / (sigma_angle * distance) per equation) and the covariance. Guards:
     ``min_accel_excitation`` [m/s^2] (RMS variation of the B0-frame specific force, 0.1 s
     averages), ``min_rotation_deg`` (below it b_a is held at its prior), ``max_gravity_sigma_deg``
@@ -157,12 +197,11 @@ class InitConfig:
     stride: int = 10
     min_track_length: int = 3
     max_features: int = 100
-    gravity: float = 9.81
     gravity_known: bool = True
     estimate_accel_bias: bool = True
     estimate_gyro_bias: bool = True
-    accel_bias_prior: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    gyro_bias_prior: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    accel_bias_prior: Vector3 = (0.0, 0.0, 0.0)
+    gyro_bias_prior: Vector3 = (0.0, 0.0, 0.0)
     accel_bias_prior_sigma: float = 0.2
     gyro_bias_prior_sigma: float = 0.1
     use_bias_priors: bool = True
@@ -182,8 +221,8 @@ class InitConfig:
 
 # --- back-ends and the run ---------------------------------------------------------------
 
-@dataclass
-class SmootherConfig:
+@dataclass(frozen=True)
+class SmootherConfig(_Section):
     """GTSAM smoother (vigraph.backends.smoother). ``mode``: isam2 | fixed-lag | batch.
     Keyframes: ``keyframe`` 'every' (each frame), 'time' (at least ``keyframe_interval_s``
     apart) or 'parallax' (median track motion >= ``keyframe_parallax_px`` px since the last
@@ -200,8 +239,8 @@ class SmootherConfig:
     ``use_init_priors``: false replaces the closed-form seed by GTSAM's examples' priors
     (identity rotation, zero velocity and biases), to measure what the seeding buys."""
 
-    mode: str = "isam2"
-    keyframe: str = "time"
+    mode: Literal["isam2", "fixed-lag", "batch"] = "isam2"
+    keyframe: Literal["every", "time", "parallax"] = "time"
     keyframe_interval_s: float = 0.1
     keyframe_parallax_px: float = 10.0
     pixel_noise: float = 1.0
@@ -222,8 +261,8 @@ class SmootherConfig:
     use_init_priors: bool = True
 
 
-@dataclass
-class MsckfConfig:
+@dataclass(frozen=True)
+class MsckfConfig(_Section):
     """The MSCKF (vigraph.backends.msckf): ``n_max`` clones, ``pixel_noise`` [px],
     ``min_track_length``, the per-feature chi-square gate probability, first-estimates
     Jacobians (``fej``), triangulated features beyond ``max_range`` [m] rejected, at most
@@ -245,8 +284,8 @@ class MsckfConfig:
     no_reuse: bool = False
 
 
-@dataclass
-class GraphMsckfConfig:
+@dataclass(frozen=True)
+class GraphMsckfConfig(_Section):
     """The smoother's graph used as a filter (``backend: graph-msckf``,
     vigraph.backends.smoother.graph_msckf): linear factors, landmarks and old states
     marginalised, nothing relinearised. ``factors``: 'smoother' (the smoother's keyframes,
@@ -258,23 +297,60 @@ class GraphMsckfConfig:
     keyframes, the IMU reading rest) a zero-velocity factor (sigma ``zupt_sigma`` m/s) - a filter
     without it drifts on the IMU alone while the vehicle stands, as the MSCKF did."""
 
-    factors: str = "smoother"
+    factors: Literal["smoother", "msckf"] = "smoother"
     window: int = 30
     zupt: bool = True
     zupt_disparity_px: float = 1.5
     zupt_sigma: float = 0.01
 
 
-@dataclass
-class RunConfig:
-    """One run of the pipeline: ``backend`` smoother | msckf | graph-msckf; the time range
-    [t0, t0 + duration] (seconds from the dataset's start; duration 0 = to the end);
-    ``init_search_s``: how long to look for a window that initialises."""
+def _backend_names() -> tuple[str, ...]:
+    from .backends import backend_names  # the registry (light: no back-end is loaded)
+    return backend_names()
 
-    backend: str = "smoother"
+
+# --- frontend ----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class KltConfig(_Section):
+    """The KLT tracker (vigraph.frontends.klt): at most ``max_features`` tracks, detected in a
+    ``grid_rows`` x ``grid_cols`` grid at least ``min_distance_px`` apart (Shi-Tomasi
+    ``quality_level``, ``border_px`` from the edge); pyramidal Lucas-Kanade with a
+    ``win_size`` window over ``pyramid_levels`` levels, a forward-backward check of
+    ``fb_threshold_px``, essential-matrix RANSAC at ``ransac_threshold_px``; tracks end after
+    ``max_track_length`` frames; ``clahe`` equalises exposure; ``gyro_prediction`` predicts
+    each feature from the integrated gyro."""
+
+    max_features: int = 150
+    grid_rows: int = 4
+    grid_cols: int = 5
+    min_distance_px: float = 15.0
+    quality_level: float = 0.01
+    win_size: int = 15
+    pyramid_levels: int = 3
+    fb_threshold_px: float = 0.5
+    ransac_threshold_px: float = 1.0
+    max_track_length: int = 200
+    clahe: bool = False
+    border_px: int = 8
+    gyro_prediction: bool = True
+
+
+@dataclass(frozen=True)
+class RunConfig(_Section):
+    """One run of the pipeline: ``backend`` (a registered back-end: smoother, msckf,
+    graph-msckf, imu-only, ...); the time range [t0, t0 + duration] (seconds from the
+    dataset's start; duration 0 = to the end); ``init_search_s``: how long to look for a
+    window that initialises; ``gravity`` [m/s^2]: |g| of the world (z up), used by the
+    initialisation and every back-end. One section per stage: ``klt`` (the image tracker, when
+    the dataset has no tracks.csv), ``init``, and one per back-end."""
+
+    backend: str = field(default="smoother", metadata={"choices": _backend_names})
     t0: float = 0.0
     duration: float = 0.0
     init_search_s: float = 30.0
+    gravity: float = STANDARD_GRAVITY
+    klt: KltConfig = field(default_factory=KltConfig)
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
@@ -284,11 +360,18 @@ class RunConfig:
 # --- generic dataclass <-> dict ---------------------------------------------------------
 
 def to_dict(cfg: Any) -> dict:
-    """Plain dict (YAML-ready) of a config dataclass."""
-    return dataclasses.asdict(cfg)
+    """Plain dict (YAML-ready: tuples become lists) of a config dataclass."""
+    def plain(x):
+        if isinstance(x, dict):
+            return {k: plain(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [plain(v) for v in x]
+        return x
+    return plain(dataclasses.asdict(cfg))
 
 
-def _coerce(value: Any, tp: Any, where: str) -> Any:
+def _coerce(value: Any, tp: Any, where: str, f: dataclasses.Field | None = None) -> Any:
+    """``value`` (from YAML) as type ``tp``, or a ConfigError naming ``where``."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
     if origin is typing.Union:
@@ -296,6 +379,9 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
             return None
         inner = [a for a in args if a is not type(None)]
         return _coerce(value, inner[0], where)
+    if origin is Literal:
+        _check_choice(value, args, where)
+        return value
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a mapping, got {value!r}")
@@ -317,42 +403,40 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{where}: expected a string, got {value!r}")
+        if f is not None:
+            _check_choice(value, _allowed(f, tp), where)
         return value
-    if tp is list or origin is list:
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return list(value)
+    if origin is tuple:
+        n = len(args)
+        if not isinstance(value, (list, tuple)) or len(value) != n:
+            raise ConfigError(f"{where}: expected a list of {n} numbers, got {value!r}")
+        return tuple(_coerce(v, a, where) for v, a in zip(value, args))
     return value
 
 
 def from_dict(cls, data: dict, where: str = "") -> Any:
-    """Build config dataclass ``cls`` from a (partial) dict; unknown keys raise ConfigError."""
+    """Build config dataclass ``cls`` from a (partial) dict; unknown keys and values outside a
+    field's allowed set raise ConfigError naming the dotted key."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a mapping")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(f"unknown key{'s' if len(unknown) > 1 else ''} "
                           f"{', '.join(repr((where + '.' if where else '') + str(k)) for k in unknown)}"
-                          f" (known: {', '.join(sorted(names))})")
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k) for k, v in data.items()}
+                          f" (known: {', '.join(sorted(fields))})")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k, fields[k]) for k, v in data.items()}
     return cls(**kwargs)
 
 
-def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
-    """Apply ``key.sub=value`` strings to a config (a new object is returned)."""
+def with_values(cfg: Any, values: dict[str, Any]) -> Any:
+    """A copy of ``cfg`` with dotted keys set, e.g. ``{"init.pixel_noise": 0.5}``; every value
+    is coerced and checked as if read from YAML."""
     data = to_dict(cfg)
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got {item!r}")
-        key, raw = item.split("=", 1)
-        try:
-            value = yaml.safe_load(raw) if raw.strip() else ""
-        except yaml.YAMLError:
-            value = raw
+    for key, value in values.items():
         node = data
         parts = key.strip().split(".")
         for p in parts[:-1]:
@@ -363,6 +447,22 @@ def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
             raise ConfigError(f"unknown key {key!r} (known here: {', '.join(sorted(node))})")
         node[parts[-1]] = value
     return from_dict(type(cfg), data)
+
+
+def apply_overrides(cfg: Any, overrides: list[str]) -> Any:
+    """Apply ``key.sub=value`` strings (values parsed as YAML scalars) to a config: a new
+    object is returned."""
+    values = {}
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        values[key.strip()] = value
+    return with_values(cfg, values)
 
 
 def load_yaml_config(cls, path: str | Path) -> Any:
@@ -381,4 +481,5 @@ def load_yaml_config(cls, path: str | Path) -> Any:
 
 
 def dump_yaml(cfg: Any) -> str:
+    """The YAML text of a config (``load_yaml_config`` reads it back to an equal object)."""
     return yaml.safe_dump(to_dict(cfg), sort_keys=False)

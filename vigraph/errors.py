@@ -1,7 +1,9 @@
-"""Typed failures and warnings.
+"""Typed failures and warnings: the one exception tree of vigraph.
 
 Every error a user can cause derives from :class:`VigraphError`; the CLI turns it into one
-line ``vigraph: error: ...`` and exit code 2.
+line ``vigraph: error: ...`` and exit code 2. ``DatasetError`` names the file and line,
+``ConfigError`` the key, ``InitError`` the reason a window cannot determine the state,
+``EvalError`` why two trajectories cannot be compared, ``ImuError`` the IMU span missing.
 """
 
 from __future__ import annotations
@@ -35,6 +37,15 @@ class DatasetError(VigraphError):
 
 class ConfigError(VigraphError):
     """A configuration key or value is invalid."""
+
+
+class EvalError(VigraphError):
+    """Evaluation inputs that cannot be compared (no overlap in time, too few poses, ...)."""
+
+
+class ImuError(VigraphError):
+    """The IMU data does not cover the time span a computation needs (or has too few samples
+    to interpolate there)."""
 
 
 # Why a window cannot determine the state (InitError.reason, InitResult.status).

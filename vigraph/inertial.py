@@ -1,33 +1,129 @@
-"""Strapdown integration of IMU samples (numpy only).
+"""The IMU layer (numpy only): reading interpolation, exact-on-SO(3) rotation steps and
+strapdown integration, shared by the initialisation, the filters, the smoother's
+preintegration, the KLT's gyro prediction and the simulator's checks.
 
-Continuous model, body = IMU, world W with gravity g_W:
+Readings between samples (interval midpoints, camera times off the IMU grid) come from the
+cubic Lagrange polynomial through the four nearest samples (:func:`interp_readings`, error
+O(h^4)). Rotations R' = R [w]x are stepped per interval of length h with the 4th-order Magnus
+expansion (:func:`magnus`)
+
+    R_(k+1) = R_k Exp(h/6 (w_0 + 4 w_m + w_1) + h^2/12 w_0 x w_1),
+
+and to the interval's midpoint with the same formula over h/2, the rate at h/4 taken from the
+quadratic through (w_0, w_m, w_1) (:func:`integrate_rotations`). Martinelli (RR-7530 eq. 18)
+asks for exactly this: the rotation integrated on SO(3), not I + [w]x dt.
+
+The full strapdown model, body = IMU, world W with gravity g_W,
 
     R_dot = R [omega_B - b_g]x,   v_dot = R (f_B - b_a) + g_W,   p_dot = v
 
-integrated with classical 4th-order Runge-Kutta over each sample interval. RK4 needs the
-readings at the interval's midpoint: by default the cubic through the four nearest samples,
-y_mid = (-y_(k-1) + 9 y_k + 9 y_(k+1) - y_(k+2)) / 16, and the one-sided cubics
-(5 y_0 + 15 y_1 - 5 y_2 + y_3) / 16 in the first and last intervals (error O(dt^4); uniform
-sampling assumed), or the mean of the two samples with ``midpoint="linear"``. The
-rotation is carried as a unit quaternion and re-normalised after every step.
+is integrated by :func:`integrate` with classical 4th-order Runge-Kutta (an independent check
+of the simulator). RK4 needs the readings at the interval's midpoint: the cubic through the
+four nearest samples, y_mid = (-y_(k-1) + 9 y_k + 9 y_(k+1) - y_(k+2)) / 16, and the one-sided
+cubics (5 y_0 + 15 y_1 - 5 y_2 + y_3) / 16 in the first and last intervals
+(:func:`midpoint_readings`; uniform sampling assumed), or the mean of the two samples with
+``midpoint="linear"``. The rotation is carried as a unit quaternion and re-normalised after
+every step.
+
+Times are int64 nanoseconds, rates rad/s, specific force m/s^2 (docs/architecture.md).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import quat_multiply_wxyz, quat_wxyz_to_rot, rot_to_quat_wxyz
+from .errors import ImuError
+from .geometry import quat_multiply_wxyz, quat_wxyz_to_rot, rot_to_quat_wxyz, so3_exp
 from .types import ImuSamples, NavState
 
 
+def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.ndarray:
+    """Readings y (N, d) sampled at t_ns (N,) [ns], interpolated at tq_ns (Q,) [ns] by the cubic
+    Lagrange polynomial through the 4 nearest samples (2 each side where possible): (Q, d).
+    Exact at sample times. Raises ImuError with fewer than 4 samples."""
+    t_ns = np.asarray(t_ns, np.int64)
+    tq_ns = np.asarray(tq_ns, np.int64)
+    n = len(t_ns)
+    if n < 4:
+        raise ImuError(f"need at least 4 IMU samples to interpolate, got {n}")
+    j = np.searchsorted(t_ns, tq_ns, side="right") - 1  # t[j] <= tq < t[j+1]
+    start = np.minimum(np.maximum(j - 1, 0), n - 4)  # (np.clip's overhead is large here)
+    idx = start[:, None] + np.arange(4)
+    # times relative to the query, in seconds (exact int64 differences first)
+    x = (t_ns[idx] - tq_ns[:, None]).astype(float) * 1e-9
+    L = np.ones((len(tq_ns), 4))
+    for a in range(4):
+        for b in range(4):
+            if a != b:
+                L[:, a] *= (0.0 - x[:, b]) / (x[:, a] - x[:, b])
+    return np.einsum("qa,qad->qd", L, y[idx])
+
+
+def magnus(w0: np.ndarray, wm: np.ndarray, w1: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """4th-order Magnus rotation vectors (K, 3) [rad] over K intervals of lengths h (K,) [s]
+    from the body rates [rad/s] at their start w0, midpoint wm and end w1 (each (K, 3)):
+    h/6 (w0 + 4 wm + w1) + h^2/12 w0 x w1 (the body-frame increment, R' = R [w]x)."""
+    cross = w0[:, [1, 2, 0]] * w1[:, [2, 0, 1]] - w0[:, [2, 0, 1]] * w1[:, [1, 2, 0]]  # (np.cross is slow)
+    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * cross
+
+
+def integrate_rotations(R0: np.ndarray, w_grid: np.ndarray, w_mid: np.ndarray,
+                        h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotations on a grid of G times from R0 (3, 3), given the (bias-corrected) body rates
+    [rad/s] on the grid w_grid (G, 3) and at the interval midpoints w_mid (G-1, 3), interval
+    lengths h (G-1,) [s]. Returns (R_grid (G, 3, 3) with R_grid[0] = R0, R_mid (G-1, 3, 3) at
+    the midpoints): Magnus steps over each interval and over its first half (the rate at h/4
+    from the quadratic through the three readings)."""
+    G = len(w_grid)
+    w_q = (3 * w_grid[:-1] + 6 * w_mid - w_grid[1:]) / 8.0
+    ex = so3_exp(magnus(np.concatenate([w_grid[:-1], w_grid[:-1]]), np.concatenate([w_mid, w_q]),
+                        np.concatenate([w_grid[1:], w_mid]), np.concatenate([h, h / 2])))
+    steps, half = ex[:G - 1], ex[G - 1:]
+    R = np.empty((G, 3, 3))
+    R[0] = R0
+    for k in range(G - 1):
+        R[k + 1] = R[k] @ steps[k]
+    return R, R[:-1] @ half
+
+
+def sample_grid(t_ns: np.ndarray, t0: int, t1: int) -> np.ndarray:
+    """The integration grid from t0 to t1 [ns]: t0, the sample times strictly inside, t1."""
+    t_ns = np.asarray(t_ns, np.int64)
+    a = int(np.searchsorted(t_ns, t0, side="right"))
+    b = int(np.searchsorted(t_ns, t1, side="left"))
+    return np.concatenate([[t0], t_ns[a:b], [t1]]).astype(np.int64)
+
+
+def gyro_rotation(imu: ImuSamples, t0: int, t1: int, b_g=None) -> np.ndarray:
+    """R_B0_B1 (3, 3): the body rotation from t0 to t1 [ns] integrated from the gyro (bias b_g
+    [rad/s] removed, default 0) with the Magnus steps of :func:`integrate_rotations`. Raises
+    ImuError when the IMU does not cover [t0, t1]."""
+    if t1 <= t0:
+        return np.eye(3)
+    if imu.t_ns[0] > t0 or imu.t_ns[-1] < t1:
+        raise ImuError(f"the IMU data does not cover {t0} to {t1} ns "
+                       f"(IMU {imu.t_ns[0]} to {imu.t_ns[-1]} ns)")
+    grid = sample_grid(imu.t_ns, t0, t1)
+    lo = max(0, int(np.searchsorted(imu.t_ns, t0)) - 3)
+    hi = min(len(imu), int(np.searchsorted(imu.t_ns, t1, side="right")) + 3)
+    b = np.zeros(3) if b_g is None else np.asarray(b_g, float)
+    w = interp_readings(imu.t_ns[lo:hi], imu.gyro[lo:hi],
+                        np.concatenate([grid, grid[:-1] + np.diff(grid) // 2])) - b
+    G = len(grid)
+    R, _ = integrate_rotations(np.eye(3), w[:G], w[G:], np.diff(grid) * 1e-9)
+    return R[-1]
+
+
 def _deriv(q, v, w, f, g):
+    """(q_dot, v_dot, p_dot) of the strapdown model for quaternion q (w,x,y,z)."""
     R = quat_wxyz_to_rot(q)
     dq = 0.5 * quat_multiply_wxyz(q, np.r_[0.0, w])
     return dq, R @ f + g, v
 
 
 def midpoint_readings(y: np.ndarray, cubic: bool = True) -> np.ndarray:
-    """(N-1, ...) readings at the midpoints of the sample intervals of y (N, ...)."""
+    """(N-1, ...) readings at the midpoints of the (uniform) sample intervals of y (N, ...):
+    the cubic stencils of the module docstring, or the two samples' mean (``cubic=False``)."""
     mid = 0.5 * (y[:-1] + y[1:])
     if cubic and len(y) >= 4:
         mid[1:-1] = (-y[:-3] + 9 * y[1:-2] + 9 * y[2:-1] - y[3:]) / 16
@@ -58,7 +154,8 @@ def integrate(imu: ImuSamples, start: NavState, g_W: np.ndarray, midpoint: str =
     ``start`` held constant.
     """
     if start.t_ns != imu.t_ns[0]:
-        raise ValueError("start state must be at the first IMU sample")
+        raise ImuError(f"the start state ({start.t_ns} ns) must be at the first IMU sample "
+                       f"({imu.t_ns[0]} ns)")
     n = len(imu)
     w = imu.gyro - start.b_g
     f = imu.accel - start.b_a

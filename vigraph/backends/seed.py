@@ -17,6 +17,10 @@ import numpy as np
 from ..geometry import so3_exp
 from ..types import InitResult, NavState
 
+# Blocks of Seed.cov_joint, the IMU error state [dtheta_W, b_g, v_W, b_a, p_W] (the MSCKF's).
+JOINT_TH, JOINT_BG, JOINT_VEL, JOINT_BA, JOINT_POS = (slice(0, 3), slice(3, 6), slice(6, 9),
+                                                      slice(9, 12), slice(12, 15))
+
 # The gauge (yaw, position at the first frame) is fixed "tightly", not exactly: GTSAM needs a
 # finite prior, and a rank-deficient information matrix helps no one.
 GAUGE_YAW_SIGMA = 1e-4  # rad
@@ -39,9 +43,22 @@ class Seed:
     cov_bg: np.ndarray
     cov_joint: np.ndarray | None = None
 
+    def error_covariance(self) -> np.ndarray:
+        """The covariance (15, 15) of the IMU error state [dtheta_W, b_g, v_W, b_a, p_W]:
+        ``cov_joint`` where the closed form gave one (its correlations kept), else the separate
+        blocks (the body-frame rotation covariance turned into the world frame)."""
+        if self.cov_joint is not None:
+            return self.cov_joint.copy()
+        P = np.zeros((15, 15))
+        R = self.state.R_W_B
+        P[JOINT_TH, JOINT_TH] = R @ self.cov_rot @ R.T
+        P[JOINT_BG, JOINT_BG], P[JOINT_VEL, JOINT_VEL] = self.cov_bg, self.cov_vel
+        P[JOINT_BA, JOINT_BA], P[JOINT_POS, JOINT_POS] = self.cov_ba, self.cov_pos
+        return P
+
 
 def world_from_gravity(g_B0: np.ndarray) -> np.ndarray:
-    """R_W_B0 with yaw 0 and R_W_B0 g_B0 = [0, 0, -|g|]."""
+    """R_W_B0 (3, 3) with yaw 0 and R_W_B0 g_B0 = [0, 0, -|g|] (g_B0 (3,) in B0 [m/s^2])."""
     g = np.asarray(g_B0, float)
     roll = np.arctan2(-g[1], -g[2])
     pitch = np.arctan2(g[0], np.hypot(g[1], g[2]))
@@ -73,6 +90,8 @@ def _joint_covariance(init: InitResult, R0: np.ndarray) -> np.ndarray:
 
 
 def seed_from_init(init: InitResult) -> Seed:
+    """The start state at the initialisation window's first frame (module docstring: world
+    frame from gravity with yaw 0, position 0) and its prior covariances from the closed form."""
     R = world_from_gravity(init.g_B0)
     G = np.linalg.norm(init.g_B0)
     P = np.eye(3) - np.outer(init.g_B0, init.g_B0) / G ** 2
@@ -85,7 +104,10 @@ def seed_from_init(init: InitResult) -> Seed:
 
 
 def naive_seed(t0_ns: int, R_W_B: np.ndarray | None = None) -> Seed:
-    """What GTSAM's examples do: identity rotation, zero velocity and biases, loose priors."""
+    """A seed that knows nothing of the closed form (to measure what its seeding buys): at
+    ``t0_ns``, rotation ``R_W_B`` (identity by default), zero velocity and biases, loose priors
+    (0.1 rad tilt, 1 m/s, 0.1 m/s^2, 0.01 rad/s). GTSAM's ImuFactor examples put their prior on
+    the TRUE first pose and velocity, which a real run does not have."""
     R = np.eye(3) if R_W_B is None else R_W_B
     state = NavState(t0_ns, R, np.zeros(3), np.zeros(3))
     return Seed(state, np.diag([0.1, 0.1, GAUGE_YAW_SIGMA]) ** 2, np.eye(3) * GAUGE_POSITION_SIGMA ** 2,

@@ -2,7 +2,8 @@
 ATE, RPE, drift, NEES, initialisation metrics, plots and comparison reports. numpy, scipy and
 matplotlib only."""
 
-from .align import ALIGNMENTS, Alignment, EvalError, align, associate, umeyama
+from ..errors import EvalError
+from .align import ALIGNMENTS, Alignment, align, associate, umeyama
 from .evaluate import Evaluation, evaluate, load_estimate, load_gt
 
 __all__ = ["ALIGNMENTS", "Alignment", "EvalError", "Evaluation", "align", "associate", "evaluate",

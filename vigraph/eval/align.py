@@ -21,17 +21,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import VigraphError
+from ..errors import EvalError
 from ..geometry import interpolate_poses, so3_exp
 from ..types import Trajectory
 
 ALIGNMENTS = ("se3", "sim3", "posyaw", "none")
 # Time spans this many orders of magnitude apart mean seconds were read as nanoseconds.
 _UNIT_RATIO = 1e6
-
-
-class EvalError(VigraphError):
-    """Evaluation inputs that cannot be compared."""
 
 
 @dataclass(frozen=True)

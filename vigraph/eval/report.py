@@ -6,13 +6,12 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import re
 from pathlib import Path
 
 import numpy as np
 
-from ..io.atomic import write_text_atomic
+from ..io.atomic import write_json_atomic, write_text_atomic
 from . import plots
 
 # Table columns: (header, function of a metrics dict)
@@ -33,6 +32,8 @@ COLUMNS = [
     ("NEES pos", lambda m: m.get("nees", {}).get("position", {}).get("mean")),
     ("NEES rot", lambda m: m.get("nees", {}).get("orientation", {}).get("mean")),
 ]
+# Per-segment RPE error lists belong in plots, not in metrics.json.
+METRICS_DROP = ("errors_m",)
 SEED_RE = re.compile(r"^(.*?)[_-]?seed[_-]?\d+$")
 
 
@@ -88,8 +89,7 @@ def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_nam
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     pngs = plots.all_plots(evals, out_dir)
-    write_text_atomic(out_dir / "metrics.json",
-                      json.dumps({ev.name: _jsonable(ev.metrics) for ev in evals}, indent=2))
+    write_json_atomic(out_dir / "metrics.json", {ev.name: ev.metrics for ev in evals}, drop=METRICS_DROP)
     align = evals[0].alignment.method
     md = [f"# {title}", "", f"Ground truth: `{gt_name}`; alignment: {align} on "
           f"{evals[0].metrics['aligned_on']} poses; RPE over "
@@ -144,16 +144,3 @@ def _html(title, md_lines, pngs) -> str:
              "th{background:#eee}img{max-width:100%}")
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>" + "\n".join(body) + "</body></html>\n")
-
-
-def _jsonable(x):
-    """JSON-ready copy (per-segment RPE error lists are left out: they belong in plots)."""
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items() if k != "errors_m"}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x

@@ -25,32 +25,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..camera import in_image, project, undistort_points, unproject
+from ..config import KltConfig
 from ..errors import DatasetError
-from ..geometry import so3_exp
+from ..inertial import gyro_rotation
 from ..types import CameraModel, FeatureTracks, ImuSamples
 
 
 @dataclass
-class KltConfig:
-    """Tracker settings (see the module docstring)."""
-
-    max_features: int = 150
-    grid_rows: int = 4
-    grid_cols: int = 5
-    min_distance_px: float = 15.0
-    quality_level: float = 0.01
-    win_size: int = 15
-    pyramid_levels: int = 3
-    fb_threshold_px: float = 0.5
-    ransac_threshold_px: float = 1.0
-    max_track_length: int = 200
-    clahe: bool = False
-    border_px: int = 8
-    gyro_prediction: bool = True
-
-
-@dataclass
 class KltStats:
+    """What the tracker did: frames seen and skipped (missing, unreadable images), tracks kept
+    and lost at each check (Lucas-Kanade, forward-backward, RANSAC), per-frame RANSAC inlier
+    ratios, features per frame and milliseconds per frame."""
+
     frames: int = 0
     frames_skipped: int = 0
     missing_images: int = 0
@@ -64,21 +50,11 @@ class KltStats:
     ms_per_frame: list = field(default_factory=list)
 
 
-def gyro_rotation(imu: ImuSamples, t0: int, t1: int, b_g=None) -> np.ndarray:
-    """R_B0_B1 by integrating the gyro (midpoint, exact on SO(3) per step) from t0 to t1."""
-    b = np.zeros(3) if b_g is None else np.asarray(b_g, float)
-    m = (imu.t_ns >= t0) & (imu.t_ns <= t1)
-    t = np.concatenate([[t0], imu.t_ns[m], [t1]])
-    w = np.stack([np.interp(t.astype(float), imu.t_ns.astype(float), imu.gyro[:, k]) for k in range(3)], 1) - b
-    R = np.eye(3)
-    for k in range(len(t) - 1):
-        dt = (t[k + 1] - t[k]) * 1e-9
-        if dt > 0:
-            R = R @ so3_exp(0.5 * (w[k] + w[k + 1]) * dt)
-    return R
-
-
 class KltTracker:
+    """The tracker's state between frames (the module docstring lists its steps). ``camera``:
+    cam0's model (pixels are raw, distorted); ``cfg``: KltConfig; ``imu``: readings for the
+    gyro prediction (optional). Feed frames in time order to :meth:`step`."""
+
     def __init__(self, camera: CameraModel, cfg: KltConfig | None = None, imu: ImuSamples | None = None):
         import cv2
         self.cv2 = cv2

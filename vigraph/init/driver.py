@@ -1,7 +1,10 @@
 """Sliding-window driver: the closed form on successive windows of a sequence.
 
 Window j uses the camera frames start_j + i * frame_step, i = 0 .. frames - 1, with
-start_j = j * stride. Each window gives one InitResult and one row of init.csv:
+start_j = first + j * stride. :func:`run_windows` solves every window (``vigraph init``);
+:func:`first_initialization` the successive windows from a frame until one passes its guards,
+within a time limit (``vigraph run``, as VINS-Mono and ORB-SLAM3 retry). Each window gives one
+InitResult and one row of init.csv:
 
     t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,bgy,bgz,g_norm,
     n_frames,n_features,window_s,solve_ms
@@ -12,12 +15,14 @@ wall time spent on the window, all stages).
 
 from __future__ import annotations
 
+from collections import Counter
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
-from ..config import InitConfig
+from ..config import STANDARD_GRAVITY, InitConfig
 from ..errors import VigraphError
 from ..io.atomic import atomic_write
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
@@ -28,27 +33,25 @@ INIT_CSV_COLUMNS = ("t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,b
                     "g_norm,n_frames,n_features,window_s,solve_ms")
 
 
-def window_starts(n_frames: int, cfg: InitConfig) -> list[int]:
-    """First frame of every window that fits in the sequence."""
+def window_starts(n_frames: int, cfg: InitConfig, first: int = 0, last: int | None = None) -> list[int]:
+    """First frame of every window that fits in frames [first, last] (default: all n_frames)."""
     if cfg.frames < 2 or cfg.frame_step < 1 or cfg.stride < 1:
         raise VigraphError(f"init: frames >= 2, frame_step >= 1 and stride >= 1 are required "
                            f"(got {cfg.frames}, {cfg.frame_step}, {cfg.stride})")
+    last = n_frames - 1 if last is None else last
     span = (cfg.frames - 1) * cfg.frame_step
-    return list(range(0, max(n_frames - span, 0), cfg.stride))
+    return list(range(first, max(last - span + 1, first), cfg.stride))
 
 
 def window_frames(start: int, cfg: InitConfig) -> np.ndarray:
+    """The frame indices of the window that starts at frame ``start``."""
     return start + cfg.frame_step * np.arange(cfg.frames)
 
 
-def imu_covers(imu: ImuSamples, t0: int, t1: int) -> bool:
-    return imu.t_ns[0] <= t0 and imu.t_ns[-1] >= t1
-
-
 def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
-                cfg: InitConfig, starts: list[int] | None = None,
-                progress: bool = False) -> Iterator[InitResult]:
-    """Yield the InitResult of every window (see the module docstring)."""
+                cfg: InitConfig, starts: list[int] | None = None, progress: bool = False,
+                gravity: float = STANDARD_GRAVITY) -> Iterator[InitResult]:
+    """Yield the InitResult of every window (see the module docstring), |g| = ``gravity``."""
     if starts is None:
         starts = window_starts(tracks.n_frames, cfg)
     it = starts
@@ -59,7 +62,43 @@ def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
         frames = window_frames(s, cfg)
         win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length,
                           cfg.max_features)
-        yield try_initialize(imu, win, noise, cfg)
+        yield try_initialize(imu, win, noise, cfg, gravity)
+
+
+@dataclass(frozen=True, eq=False)
+class InitSearch:
+    """The first window that passed: its ``result``, its first ``frame``, how many windows were
+    ``tried`` and the ``reasons`` (status -> count) of those that failed before it."""
+
+    result: InitResult
+    frame: int
+    tried: int
+    reasons: dict = field(default_factory=dict)
+
+
+def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
+                         cfg: InitConfig, first: int, last: int, search_s: float,
+                         gravity: float = STANDARD_GRAVITY) -> InitSearch:
+    """The closed form on the windows from frame ``first`` (every ``cfg.stride`` frames, inside
+    [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
+    after ``first`` are not tried. None passing is a VigraphError that says why (the reasons
+    of the windows tried)."""
+    t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
+    starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
+    reasons = Counter()
+    for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts,
+                                                           gravity=gravity)), 1):
+        if r.ok:
+            return InitSearch(r, s, tried, dict(reasons))
+        reasons[r.status] += 1
+    span = (cfg.frames - 1) * cfg.frame_step
+    why = ", ".join(f"{k} x{v}" for k, v in reasons.most_common()) or (
+        f"no complete window: {last - first + 1} frames in range, a window spans {span + 1} "
+        f"(init.frames {cfg.frames} every {cfg.frame_step})")
+    hint = ""
+    if reasons and reasons.most_common(1)[0][0] == "no_excitation":
+        hint = ": no window with enough acceleration"
+    raise VigraphError(f"initialisation failed in {search_s:g} s ({len(starts)} windows{hint}; {why})")
 
 
 def _fmt(x: float) -> str:
@@ -67,6 +106,7 @@ def _fmt(x: float) -> str:
 
 
 def init_csv_row(r: InitResult) -> str:
+    """One row of init.csv (the module docstring's columns)."""
     vals = [*r.v_B0, *r.g_B0, r.roll, r.pitch, *r.b_a, *r.b_g, r.g_norm]
     return ",".join([str(r.t0_ns), r.status, *map(_fmt, vals), str(len(r.frame_t_ns)),
                      str(len(r.feature_ids)), f"{r.window_s:.6f}",
@@ -74,6 +114,7 @@ def init_csv_row(r: InitResult) -> str:
 
 
 def write_init_csv(path: str | Path, results: list[InitResult]) -> None:
+    """init.csv with one row per window, written atomically."""
     with atomic_write(path) as fh:
         fh.write(INIT_CSV_COLUMNS + "\n")
         fh.writelines(init_csv_row(r) + "\n" for r in results)

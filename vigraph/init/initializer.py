@@ -27,7 +27,7 @@ import time
 
 import numpy as np
 
-from ..config import InitConfig
+from ..config import STANDARD_GRAVITY, InitConfig
 from ..errors import InitError
 from ..types import ImuNoise, ImuSamples, InitResult
 from . import closed_form as cf
@@ -174,8 +174,11 @@ def _rows_residual(rows, win: Window, theta: np.ndarray, F0: np.ndarray) -> np.n
             - rows.rhs)
 
 
-def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -> InitResult:
-    """Solve one window; raises InitError when the window cannot determine the state."""
+def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
+               gravity: float = STANDARD_GRAVITY) -> InitResult:
+    """Solve one window (module docstring) with |g| = ``gravity`` [m/s^2] when
+    ``cfg.gravity_known``: an InitResult with the state in B0 (the body at the window's first
+    frame); raises InitError when the window cannot determine the state."""
     t_start = time.perf_counter()
     timings: dict = {}
     notes: list[str] = []
@@ -221,7 +224,7 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
     n_unknowns = 3 * nf + 6 + 3 * estimate_ba - int(cfg.gravity_known)
     if len(rows.rhs) < n_unknowns:
         raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
-    model = _Model(cfg.gravity_known, cfg.gravity, estimate_ba, b_a_prior,
+    model = _Model(cfg.gravity_known, gravity, estimate_ba, b_a_prior,
                    cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol)
     cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
     w = w_unit
@@ -274,10 +277,10 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -
             # its algebraic-error bias: start it at its prior
             st.b_a = b_a_prior.copy()
         if cfg.refine:
-            st, lin, iters = _refine_progressively(win, imu, st, lay, cfg)
+            st, lin, iters = _refine_progressively(win, imu, st, lay, cfg, gravity)
         else:  # the closed form as it is: only linearised, for its covariance
             st.b_a = th[6:9].copy()
-            lin, iters = linearize(win, imu, st, lay, cfg.gravity), 0
+            lin, iters = linearize(win, imu, st, lay, gravity), 0
         refined.append((st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0)))
     timings["refine"] = (time.perf_counter() - t) * 1e3
     refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
@@ -328,7 +331,7 @@ def _distinct(st: State, rivals, cov_psi: np.ndarray, sphere: bool) -> tuple:
     return tuple(out)
 
 
-def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig):
+def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig, gravity: float):
     """Release the unknowns in stages: velocity, gravity and features with both biases at
     their current values; then the gyro bias; then the accel bias. Each stage starts where the
     last ended, so the weak, curved directions (gyro bias, b_A / tilt) are entered from a
@@ -340,7 +343,7 @@ def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig):
         stages.append(lay)
     total = 0
     for stage in stages:
-        st, lin, it = gauss_newton(win, imu, st, stage, cfg.gravity, cfg.max_iterations)
+        st, lin, it = gauss_newton(win, imu, st, stage, gravity, cfg.max_iterations)
         total += it
     return st, lin, total
 
@@ -495,12 +498,13 @@ def _quality_guards(res: InitResult, cfg: InitConfig) -> None:
                         f"{cfg.max_depth_rel_sigma}: the scale is weakly determined")
 
 
-def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig) -> InitResult:
+def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
+                   gravity: float = STANDARD_GRAVITY) -> InitResult:
     """Like :func:`initialize`, but a window that cannot determine the state comes back as an
     InitResult whose ``status`` is the reason (and ``message`` says why) instead of raising."""
     t0 = time.perf_counter()
     try:
-        return initialize(imu, win, noise, cfg)
+        return initialize(imu, win, noise, cfg, gravity)
     except InitError as e:
         reason, message = e.reason, str(e)
     except np.linalg.LinAlgError as e:  # a singular system the guards did not foresee

@@ -8,15 +8,13 @@ Xi(t) = R(t)^T), the body position in B0 is
     S(t) = int_0^t int_0^tau R(s) a_m(s) ds dtau = int_0^t (t - s) R(s) a_m(s) ds
     M(t) = int_0^t int_0^tau R(s) ds dtau                                        (3x3)
 
-R is integrated exactly on SO(3) (eq. 18; not I + [omega]x dt): per sample interval of length
-h, the 4th-order Magnus step
-
-    R_(k+1) = R_k Exp(h/6 (w_0 + 4 w_m + w_1) + h^2/12 w_0 x w_1),
-
-and the integrals by Simpson's rule on each interval, v_(k+1) = v_k + h/6 (f_0 + 4 f_m + f_1),
+R is integrated exactly on SO(3) (eq. 18; not I + [omega]x dt) by the 4th-order Magnus steps
+of vigraph.inertial (per sample interval of length h,
+R_(k+1) = R_k Exp(h/6 (w_0 + 4 w_m + w_1) + h^2/12 w_0 x w_1)), and the integrals by Simpson's
+rule on each interval, v_(k+1) = v_k + h/6 (f_0 + 4 f_m + f_1),
 p_(k+1) = p_k + h v_k + h^2/6 (f_0 + 2 f_m), with f = R a_m (or R for M). Readings between
-samples (midpoints, frame times off the IMU grid) come from the cubic through the four nearest
-samples; errors are O(h^4).
+samples (midpoints, frame times off the IMU grid) come from vigraph.inertial's cubic through
+the four nearest samples; errors are O(h^4).
 
 The same module propagates the covariance of the preintegration errors (rotation delta-theta
 in B0, left perturbation R = Exp(dtheta) R_hat, and position) caused by the IMU white noise,
@@ -29,36 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InitError
-from ..geometry import skew, so3_exp
+from ..errors import ImuError, InitError
+from ..geometry import skew
+from ..inertial import integrate_rotations, interp_readings
 from ..types import ImuNoise, ImuSamples
-
-
-def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.ndarray:
-    """Cubic Lagrange interpolation of samples y (N, d) at times tq_ns, from the 4 nearest
-    samples (2 each side where possible). Exact at sample times."""
-    t_ns = np.asarray(t_ns, np.int64)
-    tq_ns = np.asarray(tq_ns, np.int64)
-    n = len(t_ns)
-    if n < 4:
-        raise InitError("no_imu", f"need at least 4 IMU samples in the window, got {n}")
-    j = np.searchsorted(t_ns, tq_ns, side="right") - 1  # t[j] <= tq < t[j+1]
-    start = np.minimum(np.maximum(j - 1, 0), n - 4)  # (np.clip's overhead is large here)
-    idx = start[:, None] + np.arange(4)
-    # times relative to the query, in seconds (exact int64 differences first)
-    x = (t_ns[idx] - tq_ns[:, None]).astype(float) * 1e-9
-    L = np.ones((len(tq_ns), 4))
-    for a in range(4):
-        for b in range(4):
-            if a != b:
-                L[:, a] *= (0.0 - x[:, b]) / (x[:, a] - x[:, b])
-    return np.einsum("qa,qad->qd", L, y[idx])
-
-
-def magnus(w0, wm, w1, h):
-    """4th-order Magnus rotation vector over an interval (body rates, R' = R [w]x)."""
-    cross = w0[:, [1, 2, 0]] * w1[:, [2, 0, 1]] - w0[:, [2, 0, 1]] * w1[:, [1, 2, 0]]  # (np.cross is slow)
-    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * cross
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,21 +78,15 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     ts, ys = imu.t_ns[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]])
     mid_ns = grid[:-1] + (np.diff(grid) // 2)
     # the exact midpoint in seconds (an odd ns interval's half-ns is kept in h below)
-    y_grid = interp_readings(ts, ys, grid)
-    y_mid = interp_readings(ts, ys, mid_ns)
+    try:
+        y_grid = interp_readings(ts, ys, grid)
+        y_mid = interp_readings(ts, ys, mid_ns)
+    except ImuError as e:
+        raise InitError("no_imu", str(e)) from None
     h = np.diff(grid).astype(float) * 1e-9
     w_g, a_g = y_grid[:, :3] - b_g, y_grid[:, 3:]
     w_m, a_m = y_mid[:, :3] - b_g, y_mid[:, 3:]
-    # rotations at grid points and midpoints
-    steps = so3_exp(magnus(w_g[:-1], w_m, w_g[1:], h))
-    w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
-    half = so3_exp(magnus(w_g[:-1], w_q, w_m, h / 2))
-    n = len(grid)
-    R = np.empty((n, 3, 3))
-    R[0] = np.eye(3)
-    for k in range(n - 1):
-        R[k + 1] = R[k] @ steps[k]
-    Rm = R[:-1] @ half
+    R, Rm = integrate_rotations(np.eye(3), w_g, w_m, h)  # at grid points and midpoints
     # Simpson integration of f = R a (S) and f = R (M) together: 4 right-hand sides
     def integrate_force(f0, fm, f1):  # (single integral, double integral) on the grid
         dv = (h / 6.0).reshape((-1,) + (1,) * (f0.ndim - 1)) * (f0 + 4 * fm + f1)

@@ -7,12 +7,15 @@ interrupted run never leaves a half-written file and never destroys what was the
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
+
+import numpy as np
 
 from ..errors import VigraphError
 
@@ -46,8 +49,28 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (UTF-8)."""
     with atomic_write(path) as f:
         f.write(text)
+
+
+def jsonable(x: Any, drop: tuple[str, ...] = ()) -> Any:
+    """A JSON-ready copy: numpy scalars as Python numbers, non-finite floats as null, tuples as
+    lists, dict keys as strings; keys named in ``drop`` left out (at any depth)."""
+    if isinstance(x, dict):
+        return {str(k): jsonable(v, drop) for k, v in x.items() if k not in drop}
+    if isinstance(x, (list, tuple)):
+        return [jsonable(v, drop) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) -> None:
+    """``obj`` (through :func:`jsonable`) as indented JSON, written atomically."""
+    write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
 
 
 @contextmanager

@@ -1,7 +1,15 @@
 """The multi-state-constraint Kalman filter of Mourikis & Roumeliotis (ICRA 2007), numpy/scipy
 only (no gtsam): propagation.py (eq. 7-13), measurement.py (eq. 18-30, appendix 34-40),
-filter.py (augmentation eq. 14-16, update triggers section 3.5, Joseph update eq. 31-33)."""
+state.py (the covariance form of the uncertainty: eq. 12, 14-16, 31-33), filter.py (the loop:
+augmentation, update triggers section 3.5). Registered as the ``msckf`` back-end; importing
+this package loads none of the filter (filter.py is imported when the back-end runs)."""
 
-from .filter import Msckf, MsckfConfig, run_msckf
+from ..base import BackendInput, BackendOutput, register_backend
 
-__all__ = ["Msckf", "MsckfConfig", "run_msckf"]
+
+@register_backend("msckf", section="msckf", describe=lambda c: {"fej": c.fej},
+                  help="the MSCKF (EKF, covariance form)")
+def run(inp: BackendInput) -> BackendOutput:
+    """The ``msckf`` back-end (filter.run_msckf)."""
+    from .filter import run_msckf
+    return run_msckf(inp)

@@ -31,18 +31,18 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
 from ...geometry import skew, so3_exp, so3_log
-from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
+from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed
-from .measurement import (compress_information, feature_jacobians, gate_statistics,
-                          information, project_features, projected_jacobian,
-                          triangulate)
-from .propagation import BA, BG, N_IMU, POS, TH, VEL, ImuPropagator
+from ..standstill import imu_at_rest, tracks_at_rest
+from .measurement import feature_jacobians, gate_statistics, project_features, projected_jacobian, triangulate
+from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
+from .state import CovarianceState
 
 # First estimates in the measurement Jacobians too (MSCKF 2.0). Measured on msckf-circle (4-6 Monte
 # Carlo runs): position NEES 21-30 with it against 5.2 without, so ``fej`` applies to the
@@ -52,6 +52,9 @@ FEJ_MEASUREMENT = False
 
 @dataclass
 class Clone:
+    """A camera-pose clone: id ``cid``, the camera ``frame`` it was taken at, the camera's pose
+    in the world (R = R_W_C, p = p_W_C [m]) and its first estimate (R_fe, p_fe)."""
+
     cid: int
     frame: int
     R: np.ndarray
@@ -62,6 +65,8 @@ class Clone:
 
 @dataclass
 class FilterStats:
+    """Counters of a run (mutable while the filter runs; :class:`MsckfStats` is the result)."""
+
     updates: int = 0
     features_used: int = 0
     features_rejected_chi2: int = 0
@@ -70,28 +75,24 @@ class FilterStats:
     update_ms: list = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class MsckfStats(BackendStats):
+    """The MSCKF's report: vision updates, features used and rejected (chi-square gate,
+    triangulation), zero-velocity updates and the filter's wall time [s]; ``update_ms`` are
+    the vision updates' times."""
+
+    updates: int = 0
+    features_used: int = 0
+    features_rejected_chi2: int = 0
+    features_rejected_triangulation: int = 0
+    zero_velocity_updates: int = 0
+    filter_s: float = 0.0
+
+
 def chi2_ppf(p: float, dof) -> np.ndarray:
     """Chi-square quantile, 2 P^-1(dof / 2, p) (scipy.special: importing scipy.stats for it
     costs a second at start-up)."""
     return 2.0 * gammaincinv(np.asarray(dof, float) / 2.0, p)
-
-
-def imu_at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float) -> bool:
-    """The IMU reads no rotation and only gravity over (t0, t1]: bias-corrected means within
-    0.01 rad/s and 0.05 m/s^2 of rest."""
-    m = slice(int(np.searchsorted(imu.t_ns, t0, side="right")), int(np.searchsorted(imu.t_ns, t1, side="right")))
-    if m.stop - m.start < 2:
-        return False
-    w = np.mean(imu.gyro[m], axis=0) - b_g
-    a = np.mean(imu.accel[m], axis=0) - b_a
-    return bool(np.linalg.norm(w) <= 0.01 and abs(np.linalg.norm(a) - g) <= 0.05)
-
-
-def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: float) -> bool:
-    """The tracks did not move: median displacement from ``prev`` (track id -> pixel) below
-    ``disparity_px``, over at least 10 tracks."""
-    d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
-    return len(d) >= 10 and float(np.median(d)) < disparity_px
 
 
 def _length_groups(n: np.ndarray) -> list[np.ndarray]:
@@ -101,13 +102,20 @@ def _length_groups(n: np.ndarray) -> list[np.ndarray]:
 
 
 class Msckf:
+    """The filter loop (module docstring) on one camera: the nominal IMU state (R = R_W_B,
+    v = v_W, p = p_W, biases), the clones and their tracks, the update triggers; every operation
+    on the uncertainty goes to ``state`` (CovarianceState by default: the EKF; the information
+    form of vigraph.backends.graph_msckf runs the same loop on a factor-graph window).
+    ``gravity`` [m/s^2] is |g| (g_W = [0, 0, -gravity]); ``cfg`` the MsckfConfig."""
+
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
-                 cfg: MsckfConfig):
+                 cfg: MsckfConfig, state=None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
         self.p_BC = camera.T_B_C[:3, 3]
         self.prop = ImuPropagator(imu, noise, gravity)
+        self.state = CovarianceState() if state is None else state
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
         self.stats = FilterStats()
@@ -119,53 +127,45 @@ class Msckf:
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
+        """Start at the seed's time and state with its prior covariance (and no clones)."""
         s = seed.state
         self.t = s.t_ns
         self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
         self.fe = (self.v.copy(), self.p.copy())
-        self._start_covariance(self.initial_covariance(seed))
+        self.state.start(self.initial_covariance(seed))
 
-    def _start_covariance(self, P0: np.ndarray):
-        self.P = P0
+    @property
+    def P(self) -> np.ndarray:
+        """The error-state covariance in the EKF layout (read-only view of the state's)."""
+        return self.state.covariance()
 
     def initial_covariance(self, seed: Seed) -> np.ndarray:
-        """The IMU error state's covariance from the seed (15 x 15)."""
-        if seed.cov_joint is not None:  # the closed form's correlations kept
-            return seed.cov_joint.copy()
-        P = np.zeros((N_IMU, N_IMU))
-        # the seed's rotation covariance is body-frame; the filter's attitude error is world-frame
-        R = seed.state.R_W_B
-        P[TH, TH] = R @ seed.cov_rot @ R.T
-        P[BG, BG], P[VEL, VEL] = seed.cov_bg, seed.cov_vel
-        P[BA, BA], P[POS, POS] = seed.cov_ba, seed.cov_pos
-        return P
+        """The IMU error state's covariance from the seed (15 x 15, Seed.error_covariance)."""
+        return seed.error_covariance()
 
     @property
     def dim(self) -> int:
+        """Size of the error state: 15 + 6 per clone."""
         return N_IMU + 6 * len(self.clones)
 
     def propagate(self, t1: int):
+        """Propagate the nominal state and the uncertainty to t1 [ns] (eq. 10-13)."""
         R, v, p, Phi, Qd = self.prop.step(self.R, self.v, self.p, self.b_g, self.b_a, self.t, t1,
                                           fe=self.fe if self.cfg.fej else None)
-        P = self.P
-        P[:N_IMU, :N_IMU] = Phi @ P[:N_IMU, :N_IMU] @ Phi.T + Qd
-        P[:N_IMU, N_IMU:] = Phi @ P[:N_IMU, N_IMU:]
-        P[N_IMU:, :N_IMU] = P[:N_IMU, N_IMU:].T
-        self.P = 0.5 * (P + P.T)
+        self.state.propagate(Phi, Qd)
         self.R, self.v, self.p, self.t = R, v, p, t1
         self.fe = (v.copy(), p.copy())  # the propagated (pre-update) state: FEJ's first estimates
 
     def augment(self, frame: int):
+        """Clone the camera pose at the current time (eq. 14-16) for camera ``frame``."""
         R_WC = self.R @ self.R_BC
         p_WC = self.p + self.R @ self.p_BC
-        J = np.zeros((6, self.dim))
+        J = np.zeros((6, N_IMU))
         J[0:3, TH] = np.eye(3)  # world-frame attitude errors: the camera turns with the body
         J[3:6, TH] = -skew(self.R @ self.p_BC)
         J[3:6, POS] = np.eye(3)
-        P = self.P
-        PJ = P @ J.T
-        self.P = np.block([[P, PJ], [PJ.T, J @ PJ]])
+        self.state.augment(J)
         self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
         self._next_cid += 1
 
@@ -243,7 +243,7 @@ class Msckf:
         nobs = mask.sum(1)
         last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
         maha = np.empty(len(sel))
-        P_cc = self.P[N_IMU:, N_IMU:]
+        P_cc = self.state.covariance(slice(N_IMU, None))
         for group in _length_groups(last):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
@@ -254,36 +254,13 @@ class Msckf:
         if not gate.any():
             return
         g = np.flatnonzero(gate)
-        self._vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g])
+        self._correct(self.state.vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], self.sigma))
         self.stats.updates += 1
         self.stats.features_used += int(gate.sum())
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
 
-    def _vision_update(self, r, Hc, Hf, r0, W, cl, mask):
-        """The update with the gated features: their projected information (eq. 25-30) and
-        the Joseph-form Kalman update on the clones seen."""
-        Lam, eta = information(Hc, W, r0, cl, mask, len(self.clones))
-        Hs, rr = compress_information(Lam, eta)
-        used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
-        self._kalman(Hs[:, used], rr, N_IMU + used)
-
-    def _kalman(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None = None,
-                sigma: float | None = None):
-        """Joseph form (eq. 31-33), P <- (I - K H) P (I - K H)^T + K R K^T, expanded as
-        P - K H P - (K H P)^T + K S K^T (the same expression, without the d x d products with
-        I - K H). ``cols``: the state columns H covers (the rest of H is zero)."""
-        P = self.P
-        s2 = (self.sigma if sigma is None else sigma) ** 2
-        PHt = P @ H.T if cols is None else P[:, cols] @ H.T
-        S = (H @ PHt if cols is None else H @ PHt[cols]) + s2 * np.eye(len(r))
-        K = cho_solve(cho_factor(S, check_finite=False), PHt.T, check_finite=False).T  # S is SPD
-        dx = K @ r
-        KHP = K @ PHt.T
-        P = P - KHP - KHP.T + (K @ S) @ K.T
-        self.P = 0.5 * (P + P.T)
-        self._correct(dx)
-
     def _correct(self, dx: np.ndarray):
+        """Apply the correction dx (EKF layout) to the nominal state and the clones."""
         self.R = so3_exp(dx[TH]) @ self.R
         self.b_g = self.b_g + dx[BG]
         self.v = self.v + dx[VEL]
@@ -296,14 +273,9 @@ class Msckf:
                 c.R = dR[k] @ c.R
                 c.p = c.p + dc[k, 3:]
 
-    def _drop_clone_states(self, positions: list[int]):
-        keep = np.ones(self.dim, bool)
-        for k in positions:
-            keep[N_IMU + 6 * k:N_IMU + 6 * k + 6] = False
-        self.P = self.P[np.ix_(keep, keep)]
-
     def remove_clones(self, positions: list[int]):
-        self._drop_clone_states(positions)
+        """Drop the clones at ``positions`` (indices into ``clones``) and their observations."""
+        self.state.marginalize_clones(positions)
         gone = {self.clones[k].cid for k in positions}
         self.clones = [c for k, c in enumerate(self.clones) if k not in set(positions)]
         for tid in list(self.tracks):
@@ -326,18 +298,20 @@ class Msckf:
         return tracks_at_rest(prev, ids, uv, self.cfg.zupt_disparity_px)
 
     def _zero_velocity_update(self):
-        H = np.zeros((3, self.dim))
-        H[:, VEL] = np.eye(3)
+        """v_W = 0 as a measurement (sigma ``zupt_sigma``), unless a 99% chi-square test says
+        the velocity is not zero."""
         r = -self.v
-        Rn = self.cfg.zupt_sigma ** 2 * np.eye(3)
-        S = H @ self.P @ H.T + Rn
+        S = self.state.covariance(VEL) + self.cfg.zupt_sigma ** 2 * np.eye(3)
         if r @ np.linalg.solve(S, r) > chi2_ppf(0.99, 3):
             return  # the IMU says it moves: not at rest
-        self._kalman(np.eye(3), r, np.arange(VEL.start, VEL.stop), self.cfg.zupt_sigma)
+        self._correct(self.state.linear_update(np.eye(3), r, np.arange(VEL.start, VEL.stop), self.cfg.zupt_sigma))
         self.stats.zupts += 1
 
     # -- one camera frame ---------------------------------------------------------------------
     def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+        """One camera frame at t_ns [ns] with its tracks (ids, raw pixels uv (k, 2), optionally
+        their undistorted normalised coordinates z): ZUPT check, propagation, augmentation,
+        the update triggers of section 3.5 and the clone removal."""
         still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
@@ -367,39 +341,45 @@ class Msckf:
     def state_row(self):
         """The state with the covariance of [rotation, position, velocity], the rotation as the
         body-frame perturbation the outputs use (dtheta_B = R^T dtheta_W)."""
-        idx = np.r_[0:3, 12:15, 6:9]
-        C = self.P[np.ix_(idx, idx)]
-        T = np.eye(9)
-        T[0:3, 0:3] = self.R.T
         return (self.t, self.R.copy(), self.p.copy(), self.v.copy(), self.b_g.copy(), self.b_a.copy(),
-                T @ C @ T.T)
+                output_covariance(self.state.covariance(OUTPUT_ROWS), self.R))
 
 
-def run_msckf(imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
-              seed: Seed, start_frame: int, last_frame: int, gravity: float, cfg: MsckfConfig,
-              progress=None, cls=None) -> tuple[Trajectory, dict]:
-    """Filter from ``start_frame`` (the seed's time) to ``last_frame``; one state per frame."""
+def single_blas_thread():
+    """A context in which BLAS runs on one thread: the filters' 200 x 200 algebra is faster so
+    than on a contended pool (threadpoolctl; a no-op without it)."""
     from contextlib import nullcontext
     try:
         from threadpoolctl import threadpool_limits
-        single_blas = threadpool_limits(1, user_api="blas")
     except ImportError:  # optional: only speed depends on it
-        single_blas = nullcontext()
-    with single_blas:
-        return _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress, cls)
+        return nullcontext()
+    return threadpool_limits(1, user_api="blas")
 
 
-def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg, progress, cls=None):
-    f = (cls or Msckf)(imu, noise, camera, gravity, cfg)
-    f.start(seed)
+def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None) -> BackendOutput:
+    """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
+    the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
+    given): one state per camera frame, with the covariance of [rotation, position, velocity]."""
+    with single_blas_thread():
+        return _run(inp, cfg, state)
+
+
+def run_msckf(inp: BackendInput) -> BackendOutput:
+    """The ``msckf`` back-end: the EKF (covariance form) with ``inp.config`` (MsckfConfig)."""
+    return run_filter(inp, inp.config)
+
+
+def _run(inp: BackendInput, cfg: MsckfConfig, state) -> BackendOutput:
+    tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
+    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state)
+    f.start(inp.seed)
     rows = []
     frames = range(start_frame, last_frame + 1)
-    it = frames if progress is None else progress(frames)
     started = time.perf_counter()
     # every observation undistorted once, in one batch (the triangulation's input)
     bounds = np.searchsorted(tracks.frame_idx, [start_frame, last_frame + 1])
-    z_all = undistort_points(camera, tracks.uv[bounds[0]:bounds[1]])
-    for fr in it:
+    z_all = undistort_points(inp.camera, tracks.uv[bounds[0]:bounds[1]])
+    for fr in inp.each(frames):
         ids, uv = tracks.at_frame(fr)
         a = int(np.searchsorted(tracks.frame_idx, fr)) - bounds[0]
         z = z_all[a:a + len(ids)]
@@ -411,11 +391,8 @@ def _run(imu, noise, camera, tracks, seed, start_frame, last_frame, gravity, cfg
         rows.append(f.state_row())
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
     s = f.stats
-    stats = {"updates": s.updates, "features_used": s.features_used,
-             "features_rejected_chi2": s.features_rejected_chi2,
-             "features_rejected_triangulation": s.features_rejected_triangulation,
-             "zero_velocity_updates": s.zupts,
-             "update_ms_median": float(np.median(s.update_ms)) if s.update_ms else None,
-             "update_ms_p95": float(np.percentile(s.update_ms, 95)) if s.update_ms else None,
-             "filter_s": time.perf_counter() - started, "failures_recovered": 0}
-    return Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), stats
+    stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
+                       features_rejected_chi2=s.features_rejected_chi2,
+                       features_rejected_triangulation=s.features_rejected_triangulation,
+                       zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started)
+    return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames), stats)

@@ -7,9 +7,10 @@ the global frame as in MSCKF 2.0: the unobservable yaw is then the constant dire
 which first-estimates Jacobians keep unobservable). Earth rotation (omega_G of eq. 7-9) is
 neglected (off; EuRoC-scale runs).
 
-Nominal state: the exact-on-SO(3) preintegration of vigraph.init between camera frames
-(4th-order Magnus rotation steps, Simpson's rule for the integrals, midpoint readings from the
-cubic through the neighbouring samples: 4th-order like RK4), biases constant.
+Nominal state: integrated between camera frames with vigraph.inertial's steps (4th-order
+Magnus rotation steps, midpoint readings from the cubic through the neighbouring samples) and
+Simpson's rule for velocity and position, as the closed form's preintegration: 4th-order like
+RK4, biases constant.
 
 Error state (eq. 10): dx' = F dx + G n, n = [n_g, n_wg, n_a, n_wa] with
     F[th, bg] = -R, F[v, th] = -[R a]x, F[v, ba] = -R, F[p, v] = I,
@@ -25,13 +26,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...errors import InitError
-from ...geometry import skew, so3_exp
-from ...init.preintegration import interp_readings, magnus
+from ...errors import ImuError
+from ...geometry import skew
+from ...inertial import integrate_rotations, interp_readings, sample_grid
 from ...types import ImuNoise, ImuSamples
 
 TH, BG, VEL, BA, POS = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
 N_IMU = 15
+# The outputs' covariance rows: [rotation, position, velocity] of the error state.
+OUTPUT_ROWS = np.r_[0:3, 12:15, 6:9]
+
+
+def output_covariance(C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """The error state's [dtheta_W, dp, dv] covariance C (9, 9, rows OUTPUT_ROWS) as the
+    outputs' [rotation (body-frame perturbation: dtheta_B = R^T dtheta_W), position, velocity]
+    for the attitude R = R_W_B."""
+    T = np.eye(9)
+    T[0:3, 0:3] = R.T
+    return T @ C @ T.T
 
 
 def noise_matrix(noise: ImuNoise) -> np.ndarray:
@@ -84,9 +96,10 @@ def transitions(R_mid: np.ndarray, a: np.ndarray, h: np.ndarray,
 
 
 class ImuPropagator:
-    """Propagates the nominal IMU state between camera frames with the window preintegration
-    of vigraph.init (4th-order Magnus rotation steps, Simpson integrals), and the error
-    covariance through the product of the per-sample transitions."""
+    """Propagates the nominal IMU state between camera frames (vigraph.inertial's Magnus
+    rotation steps, Simpson integrals), and the error covariance through the product of the
+    per-sample transitions. ``imu``: the readings; ``noise``: their continuous-time densities;
+    ``gravity`` [m/s^2]: |g|, along -z of the world."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, gravity: float):
         self.imu = imu
@@ -114,8 +127,8 @@ class ImuPropagator:
         if t1 <= t0:
             return R, v, p, np.eye(15), np.zeros((15, 15))
         if t_imu[0] > t0 or t_imu[-1] < t1:
-            raise InitError("no_imu", f"the IMU data does not cover {t0} to {t1} ns "
-                            f"(IMU {t_imu[0]} to {t_imu[-1]} ns)")
+            raise ImuError(f"the IMU data does not cover {t0} to {t1} ns "
+                           f"(IMU {t_imu[0]} to {t_imu[-1]} ns)")
         i0 = int(np.searchsorted(t_imu, t0, side="right"))
         i1 = int(np.searchsorted(t_imu, t1, side="left"))
         if t_imu[i0 - 1] == t0 and i1 < len(t_imu) and t_imu[i1] == t1:
@@ -123,7 +136,7 @@ class ImuPropagator:
             grid = t_imu[i0 - 1:i1 + 1]
             y = np.concatenate([self._readings[i0 - 1:i1 + 1], self._mid[i0 - 1:i1]])
         else:
-            grid = np.concatenate([[t0], t_imu[i0:i1], [t1]]).astype(np.int64)
+            grid = sample_grid(t_imu, t0, t1)
             lo, hi = max(0, i0 - 3), min(len(t_imu), i1 + 3)
             y = interp_readings(t_imu[lo:hi], self._readings[lo:hi],
                                 np.concatenate([grid, grid[:-1] + np.diff(grid) // 2]))
@@ -131,15 +144,7 @@ class ImuPropagator:
         h = np.diff(grid).astype(float) * 1e-9
         w_g, a_g = y[:G, :3] - b_g, y[:G, 3:] - b_a
         w_m, a_m = y[G:, :3] - b_g, y[G:, 3:] - b_a
-        w_q = (3 * w_g[:-1] + 6 * w_m - w_g[1:]) / 8.0  # quadratic through (w0, wm, w1) at h/4
-        ex = so3_exp(magnus(np.concatenate([w_g[:-1], w_g[:-1]]), np.concatenate([w_m, w_q]),
-                            np.concatenate([w_g[1:], w_m]), np.concatenate([h, h / 2])))
-        steps, half = ex[:G - 1], ex[G - 1:]
-        Rg = np.empty((G, 3, 3))
-        Rg[0] = R
-        for k in range(G - 1):
-            Rg[k + 1] = Rg[k] @ steps[k]
-        Rm = Rg[:-1] @ half
+        Rg, Rm = integrate_rotations(R, w_g, w_m, h)
         f_g = np.einsum("kij,kj->ki", Rg, a_g)
         f_m = np.einsum("kij,kj->ki", Rm, a_m)
         hc = h[:, None]

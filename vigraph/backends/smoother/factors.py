@@ -1,5 +1,6 @@
 """GTSAM factors of the smoother: IMU preintegration (CombinedImuFactor), smart projection
-factors, priors. The only package (with runner.py) that imports gtsam.
+factors, priors, and the per-frame trajectory between keyframes. vigraph.backends.smoother is
+the only package that imports gtsam (docs/architecture.md).
 
 IMU: PreintegrationCombinedParams.MakeSharedU(g) (z up), continuous-time covariances
 density^2 I (DESIGN.md), bias random walks random_walk^2 I. The readings are integrated
@@ -18,14 +19,19 @@ import numpy as np
 
 import gtsam
 
+from gtsam.symbol_shorthand import B, V, X
+
 from ...camera import undistort_points
-from ...geometry import so3_exp
 from ...config import SmootherConfig
-from ...init.preintegration import interp_readings
-from ...types import CameraModel, ImuNoise, ImuSamples
+from ...geometry import skew, so3_exp
+from ...inertial import interp_readings
+from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from ..seed import Seed
 
 
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
+    """PreintegrationCombinedParams (z up, |g| = gravity [m/s^2]) with the continuous-time
+    noise densities and bias random walks of ``noise`` and an integration sigma [per sqrt(s)]."""
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity)
     I3 = np.eye(3)
     p.setGyroscopeCovariance(noise.gyro_noise_density ** 2 * I3)
@@ -49,6 +55,7 @@ class ImuStream:
         self._y = np.hstack([imu.gyro, imu.accel])
 
     def preintegrate(self, t0: int, t1: int, bias) -> "gtsam.PreintegratedCombinedMeasurements":
+        """The readings from t0 to t1 [ns] preintegrated at ``bias`` (a ConstantBias)."""
         imu = self.imu
         inside = (imu.t_ns > t0) & (imu.t_ns < t1)
         grid = np.concatenate([[t0], imu.t_ns[inside], [t1]])
@@ -73,7 +80,8 @@ class ImuStream:
 
 
 class Projection:
-    """Builds smart factors and converts raw pixels for them."""
+    """Builds smart factors and converts raw pixels for them (the camera ``cam``; noise and
+    smart-factor settings from ``cfg``)."""
 
     def __init__(self, cam: CameraModel, cfg: SmootherConfig):
         self.cam = cam
@@ -85,14 +93,12 @@ class Projection:
         self.params.setDynamicOutlierRejectionThreshold(cfg.outlier_threshold)
         self.params.setRankTolerance(cfg.rank_tolerance)
         self.body_P_sensor = gtsam.Pose3(cam.T_B_C)
-        if cam.distortion == "radtan":
-            c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
-            if abs(c[4]) > 0:
-                raise ValueError("Cal3DS2 has no k3: radial-tangential with k3 is not supported")
+        c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
+        if cam.distortion == "radtan" and c[4] == 0.0:
             self.K = gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, c[0], c[1], c[2], c[3])
             self._cls = gtsam.SmartProjectionPoseFactorCal3DS2
             self.raw = True
-        else:
+        else:  # equidistant, pinhole, and radtan with k3 (Cal3DS2 has no k3): undistorted pixels
             self.K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
             self._cls = gtsam.SmartProjectionPoseFactorCal3_S2
             self.raw = False
@@ -113,13 +119,128 @@ class Projection:
 
 
 def bias(b_a, b_g):
+    """gtsam ConstantBias from b_a [m/s^2] and b_g [rad/s]."""
     return gtsam.imuBias.ConstantBias(np.asarray(b_a, float), np.asarray(b_g, float))
 
 
 def pose(R, p):
+    """gtsam Pose3 from R_W_B (3, 3) and p_W (3,) [m]."""
     return gtsam.Pose3(gtsam.Rot3(np.asarray(R, float)), np.asarray(p, float))
 
 
 def gaussian(cov: np.ndarray):
+    """A Gaussian noise model with covariance ``cov`` (symmetrised)."""
     cov = 0.5 * (cov + cov.T)
     return gtsam.noiseModel.Gaussian.Covariance(cov)
+
+
+def world_covariance(C: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """A 9x9 covariance in GTSAM's tangents [rotation (body), translation (body), velocity] ->
+    the outputs' [rotation (body), position (world), velocity (world)]: p = t + R dt."""
+    T = np.eye(9)
+    T[3:6, 3:6] = R
+    return T @ C @ T.T
+
+
+def keyframe_covariance(solver, j: int, nav) -> np.ndarray:
+    """9x9 [rotation (body), position (world), velocity (world)] marginal covariance of
+    keyframe j from an iSAM2, fixed-lag smoother or Marginals ``solver`` (pose and velocity
+    marginals; their cross-covariance is not available from iSAM2 and is left zero)."""
+    C = np.zeros((9, 9))
+    C[:6, :6] = solver.marginalCovariance(X(j))
+    C[6:, 6:] = solver.marginalCovariance(V(j))
+    return world_covariance(C, nav.pose().rotation().matrix())
+
+
+class KeyframeFactors:
+    """The smoother's factors on keyframe states X(j) (Pose3), V(j) (world velocity), B(j)
+    (ConstantBias): preintegration, priors, smart factors, and the trajectory at every camera
+    frame from the keyframe estimates. Shared by the smoothers and graph-msckf."""
+
+    def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
+                 gravity: float, cfg: SmootherConfig):
+        self.imu = imu
+        self.tracks = tracks
+        self.cfg = cfg
+        self.params = imu_params(noise, gravity, cfg.integration_sigma)
+        self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
+        self.proj = Projection(camera, cfg)
+
+    def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
+        ids, uv = self.tracks.at_frame(frame)
+        return ids, self.proj.pixels(uv) if len(uv) else uv
+
+    def imu_factor(self, j: int, frame0: int, frame1: int, b) -> tuple:
+        """(CombinedImuFactor from keyframe j-1 to j, its preintegration at bias b) for the
+        readings between camera frames frame0 and frame1."""
+        t = self.tracks.frame_t_ns
+        pim = self.stream.preintegrate(int(t[frame0]), int(t[frame1]), b)
+        return gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim), pim
+
+    def priors(self, graph, j: int, seed: Seed, state, b) -> None:
+        """Separate priors on X(j), V(j), B(j) at (state: a NavState, b) with the seed's
+        covariances (the position's turned into GTSAM's body-frame translation perturbation)."""
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = seed.cov_rot
+        R = state.pose().rotation().matrix()
+        cov[3:, 3:] = R.T @ seed.cov_pos @ R  # GTSAM's translation perturbation is body-frame
+        graph.add(gtsam.PriorFactorPose3(X(j), state.pose(), gaussian(cov)))
+        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(seed.cov_vel)))
+        bc = np.zeros((6, 6))
+        bc[:3, :3] = seed.cov_ba
+        bc[3:, 3:] = seed.cov_bg
+        graph.add(gtsam.PriorFactorConstantBias(B(j), b, gaussian(bc)))
+
+    def smart_factor(self, obs):
+        """A smart projection factor from [(keyframe index, pixel (2,))]."""
+        return self.proj.factor([(X(k), p) for k, p in obs])
+
+    def trajectory(self, keyframes: np.ndarray, states: dict, covs: dict) -> Trajectory:
+        """One row per camera frame from the first estimated keyframe: the keyframe estimates
+        (states: keyframe index -> (NavState, ConstantBias)), and for the frames between them
+        the IMU prediction from the previous keyframe. Covariances (covs: keyframe index ->
+        9x9, when every keyframe has one) are propagated to those frames with the prediction's
+        Jacobian and the preintegration noise (the bias uncertainty left out):
+        dth_f = dR^T dth_j + n_th, dp_f = dp_j + dt dv_j - R_j [dp]x dth_j + R_j n_p,
+        dv_f = dv_j - R_j [dv]x dth_j + R_j n_v (body-frame rotation errors)."""
+        t = self.tracks.frame_t_ns
+        rows_t, P, R, Vs, bg, ba, C = [], [], [], [], [], [], []
+        have_cov = len(covs) == len(states) and len(covs) > 0
+        js = sorted(states)
+        for a, j in enumerate(js):
+            nav, b = states[j]
+            end = int(keyframes[js[a + 1]]) if a + 1 < len(js) else int(keyframes[j]) + 1
+            for f in range(int(keyframes[j]), end):
+                if f == keyframes[j]:
+                    n, cov = nav, covs.get(j)
+                else:
+                    pim = self.stream.preintegrate(int(t[keyframes[j]]), int(t[f]), b)
+                    n = pim.predict(nav, b)
+                    cov = _predicted_covariance(covs[j], nav, pim) if have_cov else None
+                rows_t.append(t[f])
+                P.append(n.pose().translation())
+                R.append(n.pose().rotation().matrix())
+                Vs.append(n.velocity())
+                ba.append(b.accelerometer())
+                bg.append(b.gyroscope())
+                if have_cov:
+                    C.append(cov)
+        return Trajectory(np.array(rows_t, dtype=np.int64), np.array(P), np.array(R), np.array(Vs),
+                          np.array(bg), np.array(ba), np.array(C) if have_cov else None)
+
+
+def _predicted_covariance(C: np.ndarray, nav, pim) -> np.ndarray:
+    """The 9x9 output covariance of pim.predict(nav) from the keyframe's C (docstring of
+    KeyframeFactors.trajectory); pim.preintMeasCov is ordered [rotation, position, velocity, ...]."""
+    R = nav.pose().rotation().matrix()
+    A = np.eye(9)
+    A[0:3, 0:3] = pim.deltaRij().matrix().T
+    A[3:6, 0:3] = -R @ skew(pim.deltaPij())
+    A[3:6, 6:9] = pim.deltaTij() * np.eye(3)
+    A[6:9, 0:3] = -R @ skew(pim.deltaVij())
+    G = np.eye(9)
+    G[3:6, 3:6] = R
+    G[6:9, 6:9] = R
+    out = A @ C @ A.T + G @ pim.preintMeasCov()[:9, :9] @ G.T
+    return 0.5 * (out + out.T)

@@ -1,17 +1,23 @@
-"""The smoother's loop: keyframes, IMU factors, smart factors, iSAM2 / fixed-lag / batch.
+"""The smoother's strategies: iSAM2, fixed-lag and batch over keyframes (docs/smoother.md).
 
-Per keyframe j (state X(j) pose, V(j) velocity, B(j) bias):
-  CombinedImuFactor(X(j-1), V(j-1), X(j), V(j), B(j-1), B(j)) with the preintegrated readings,
-  the new state predicted from the last estimate; every track seen at j either grows its smart
-  factor IN PLACE (iSAM2 is told through ISAM2UpdateParams.newAffectedKeys, keeping a
-  track-id -> factor-slot map) or, once seen in ``min_observations`` keyframes, enters the graph.
-Fixed-lag: IncrementalFixedLagSmoother with the keyframe times; a track's smart factor enters
-  once, complete (when the track ends, is full, or its first keyframe is about to leave the
-  window), so the smoother marginalises it with the poses and no factor is ever removed.
-Batch: Levenberg-Marquardt over all keyframes (including those before the initialisation
-  window, seeded by integrating the IMU backwards), warm-started from the iSAM2 solution.
-Failures (IndeterminantLinearSystemException and other GTSAM errors) restart iSAM2 from the last
-  good state with priors, and are counted.
+Per keyframe j (state X(j) pose, V(j) velocity, B(j) bias), the shared loop of
+:class:`IncrementalSmoother` adds CombinedImuFactor(X(j-1), V(j-1), X(j), V(j), B(j-1), B(j))
+with the preintegrated readings, the new state predicted from the last estimate, and the
+smart factors the strategy says are due; then the strategy updates its solver and reads the
+estimate. A failure (IndeterminantLinearSystemException and other GTSAM errors) restarts the
+solver from the last good state with priors, and is counted.
+
+- :class:`Isam2Smoother`: every track seen at j either grows its smart factor IN PLACE (iSAM2
+  is told through ISAM2UpdateParams.newAffectedKeys, keeping a track-id -> factor-slot map)
+  or, once seen in ``min_observations`` keyframes, enters the graph.
+- :class:`FixedLagSmoother`: IncrementalFixedLagSmoother with the keyframe times; a track's
+  smart factor enters once, complete (when the track ends, is full, or its first keyframe is
+  about to leave the window), so the smoother marginalises it with the poses and no factor is
+  ever removed.
+- :class:`BatchSmoother`: Levenberg-Marquardt over all keyframes (including those before the
+  initialisation window, seeded by integrating the IMU backwards), warm-started from an iSAM2
+  run without covariances.
+Each returns a :class:`SmootherResult`; :func:`run_smoother` is the ``smoother`` back-end.
 """
 
 from __future__ import annotations
@@ -26,36 +32,89 @@ import gtsam
 from gtsam.symbol_shorthand import B, V, X
 
 from ...config import SmootherConfig
-from ...errors import VigraphError
-from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
-from ..seed import Seed
-from .factors import ImuStream, Projection, bias, gaussian, imu_params, pose
+from ...types import FeatureTracks
+from ..base import BackendInput, BackendOutput, BackendStats
+from ..seed import Seed, naive_seed
+from .factors import KeyframeFactors, bias, keyframe_covariance, pose
 
 # Priors of a restart after a failure (relative to the last good state).
 RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
+# Failure messages kept in the stats (the count is complete).
+MAX_MESSAGES = 10
+# What gtsam raises for an under-constrained system or a key it no longer holds
+# (pybind11's translations of the C++ exceptions).
+GTSAM_ERRORS = (RuntimeError, IndexError, ValueError)
+
+
+@dataclass(frozen=True)
+class SmootherStats(BackendStats):
+    """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
+    computed (``covariance_failures``; then no row gets one), peak and per-keyframe resident
+    memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
+    and its graph error before and after."""
+
+    keyframes: int = 0
+    covariance_failures: int = 0
+    peak_rss_mb: float = 0.0
+    rss_mb_by_keyframe: tuple[float, ...] = ()
+    incremental_s: float = 0.0
+    batch_s: float | None = None
+    batch_error_before: float | None = None
+    batch_error_after: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class SmootherResult:
+    """What a strategy returns: the keyframes (frame indices), the estimate of each
+    (keyframe index -> (gtsam NavState, ConstantBias)), their 9x9 covariances (keyframe index
+    -> [rotation (body), position (world), velocity (world)]) and the stats."""
+
+    keyframes: np.ndarray
+    states: dict
+    covariances: dict
+    stats: SmootherStats
 
 
 @dataclass
 class Track:
-    obs: list = field(default_factory=list)     # [(keyframe index, pixel)]
+    """A track's keyframe observations [(keyframe index, pixel)], its smart factor and slot."""
+
+    obs: list = field(default_factory=list)
     factor: object = None
     slot: int = -1
 
 
 @dataclass
-class SmootherOutput:
-    trajectory: Trajectory            # one row per camera frame from the first keyframe
-    keyframe_frames: np.ndarray       # frame index of every keyframe
-    stats: dict
+class _Record:
+    """Counters filled while a strategy runs."""
+
+    failures: int = 0
+    messages: list = field(default_factory=list)
+    covariance_failures: int = 0
+    update_ms: list = field(default_factory=list)
+    rss_kb: list = field(default_factory=list)
+
+    def fail(self, e: Exception) -> None:
+        self.failures += 1
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        if len(self.messages) < MAX_MESSAGES:
+            self.messages.append(msg[:200])
+
+    def stats(self, keyframes: int, **extra) -> SmootherStats:
+        rss = self.rss_kb[:: max(1, len(self.rss_kb) // 50)]
+        return SmootherStats(update_ms=tuple(self.update_ms), failures_recovered=self.failures,
+                             failure_messages=tuple(self.messages), keyframes=keyframes,
+                             covariance_failures=self.covariance_failures,
+                             peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                             rss_mb_by_keyframe=tuple(r / 1024 for r in rss), **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
-    """Frame indices of the keyframes in [first, last] by the configured policy."""
+    """Frame indices of the keyframes in [first, last] by the configured policy (the last
+    frame is always one)."""
     t = tracks.frame_t_ns
     if cfg.keyframe == "every":
         return np.arange(first, last + 1)
-    if cfg.keyframe not in ("time", "parallax"):
-        raise VigraphError(f"smoother.keyframe {cfg.keyframe!r} is not one of every, time, parallax")
     out = [first]
     last_uv = dict(zip(*tracks.at_frame(first)))
     for f in range(first + 1, last + 1):
@@ -75,260 +134,319 @@ def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: Smoother
     return np.array(out)
 
 
-class Smoother:
-    def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
-                 gravity: float, cfg: SmootherConfig):
+class IncrementalSmoother:
+    """The keyframe loop shared by iSAM2 and the fixed-lag smoother. Subclasses choose the
+    solver (:meth:`_new_solver`), when tracks enter (:meth:`_track_factors`), the update call
+    (:meth:`_update`), how estimates are read (:meth:`_estimate`) and refreshed
+    (:meth:`_after_keyframe`, :meth:`_finish`). ``covariances``: compute marginal covariances
+    (default: the config's)."""
+
+    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig, covariances: bool | None = None,
+                 record: _Record | None = None):
+        self.f = factors
         self.cfg = cfg
-        self.tracks = tracks
-        self.params = imu_params(noise, gravity, cfg.integration_sigma)
-        self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
-        self.proj = Projection(camera, cfg)
-        self.stats = {"failures_recovered": 0, "failure_messages": [], "update_ms": []}
+        self.covariances = cfg.covariances if covariances is None else covariances
+        self.record = record or _Record()
+        self.t = factors.tracks.frame_t_ns
 
-    # -- helpers ---------------------------------------------------------------------------
-    def _new_solver(self):
-        p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
-        p.relinearizeSkip = self.cfg.relinearize_skip
-        if self.cfg.mode == "fixed-lag":
-            return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, p)
-        return gtsam.ISAM2(p)
+    def keyframes(self, first: int, last: int) -> np.ndarray:
+        """The keyframes (frame indices) of the frame range."""
+        return select_keyframes(self.f.tracks, first, last, self.cfg)
 
-    def _priors(self, graph, j, seed: Seed, state, b):
-        cov = np.zeros((6, 6))
-        cov[:3, :3] = seed.cov_rot
-        R = state.pose().rotation().matrix()
-        cov[3:, 3:] = R.T @ seed.cov_pos @ R  # GTSAM's translation perturbation is body-frame
-        graph.add(gtsam.PriorFactorPose3(X(j), state.pose(), gaussian(cov)))
-        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(seed.cov_vel)))
-        bc = np.zeros((6, 6))
-        bc[:3, :3] = seed.cov_ba
-        bc[3:, 3:] = seed.cov_bg
-        graph.add(gtsam.PriorFactorConstantBias(B(j), b, gaussian(bc)))
+    def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
+        """Smooth from frame ``first`` (the seed's) to ``last``; ``each`` wraps the keyframe
+        loop (a progress bar)."""
+        kfs = self.keyframes(first, last)
+        states, covs = self.smooth(seed, kfs, each)
+        return SmootherResult(kfs, states, covs, self.record.stats(len(kfs)))
 
-    # -- the incremental run --------------------------------------------------------------
-    def run(self, seed: Seed, keyframes: np.ndarray, progress=None) -> dict:
-        """iSAM2 or fixed-lag over the keyframes; returns the estimates per keyframe."""
-        cfg = self.cfg
-        t = self.tracks.frame_t_ns
-        solver = self._new_solver()
-        fixed_lag = cfg.mode == "fixed-lag"
-        tracks: dict[int, Track] = {}
+    def smooth(self, seed: Seed, keyframes: np.ndarray, each=lambda x: x) -> tuple[dict, dict]:
+        """The loop over ``keyframes`` (the first at the seed's time): (states, covariances)
+        per keyframe index."""
+        self.kfs = keyframes
+        self.solver = self._new_solver()
+        self.first_j = 0
         nav = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
         b = bias(seed.state.b_a, seed.state.b_g)
-        est = {}  # keyframe index -> (NavState, bias)
-        covs = {}
-        first_j = 0
-        peak_rss = []
-        it = range(len(keyframes)) if progress is None else progress(range(len(keyframes)))
-        for j in it:
+        est, covs = {}, {}
+        for j in each(range(len(keyframes))):
             started = time.perf_counter()
             f = int(keyframes[j])
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
-            if j == first_j:
-                self._priors(graph, j, seed, nav, b)
+            if j == self.first_j:
+                self.f.priors(graph, j, seed, nav, b)
             else:
-                pim = self.stream.preintegrate(int(t[keyframes[j - 1]]), int(t[f]), b)
-                graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+                factor, pim = self.f.imu_factor(j, int(keyframes[j - 1]), f, b)
+                graph.add(factor)
                 nav = pim.predict(nav, b)
             values.insert(X(j), nav.pose())
             values.insert(V(j), nav.velocity())
             values.insert(B(j), b)
-            affected = {}
-            remove = []
-            new_tracks = []
-            ids, uv = self.tracks.at_frame(f)
-            z = self.proj.pixels(uv) if len(uv) else uv
-            if fixed_lag:
-                committed = self._fixed_lag_tracks(tracks, ids, z, j, keyframes, first_j)
-            for tid, zz in zip(ids.tolist(), z) if not fixed_lag else ():
-                tr = tracks.setdefault(tid, Track())
-                if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
-                    # freeze this segment; the track continues in a new factor from its last keyframe
-                    tr = tracks[tid] = Track(obs=[tr.obs[-1]])
-                tr.obs.append((j, zz))
-                if tr.factor is not None:
-                    tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
-                    affected[tr.slot] = {X(j)}
-                elif len(tr.obs) >= cfg.min_observations:
-                    tr.factor = self.proj.factor([(X(k), p) for k, p in tr.obs])
-                    new_tracks.append(tid)
+            ids, z = self.f.observations(f)
             n_before = graph.size()
-            for tid in new_tracks:
-                graph.add(tracks[tid].factor)
-            if fixed_lag:
-                for fac in committed:
-                    graph.add(fac)
+            for factor in self._track_factors(j, ids, z):
+                graph.add(factor)
             try:
-                if fixed_lag:
-                    stamps = {X(j): t[f] * 1e-9, V(j): t[f] * 1e-9, B(j): t[f] * 1e-9}
-                    solver.update(graph, values, stamps, remove)
-                    slots = list(solver.getISAM2Result().getNewFactorsIndices())
-                    for _ in range(cfg.isam2_iterations):
-                        solver.update()
-                    current = solver.calculateEstimate()
-                else:
-                    up = gtsam.ISAM2UpdateParams()
-                    up.newAffectedKeys = affected
-                    up.removeFactorIndices = remove
-                    res = solver.update(graph, values, up)
-                    slots = list(res.getNewFactorsIndices())
-                    for _ in range(cfg.isam2_iterations):
-                        solver.update()
-                    current = None
-                for k, tid in enumerate(new_tracks):
-                    tracks[tid].slot = slots[n_before + k]
-                nav, b = self._read(solver, current, j)
+                self._update(graph, values, j, n_before)
+                nav, b = self._estimate(j)
             except RuntimeError as e:  # IndeterminantLinearSystemException and friends
-                self._fail(e)
-                solver = self._new_solver()
-                tracks = {}
-                first_j = j
-                restart = Seed(seed.state, np.eye(3) * RESTART_SIGMAS["rot"] ** 2,
-                               np.eye(3) * RESTART_SIGMAS["pos"] ** 2, np.eye(3) * RESTART_SIGMAS["vel"] ** 2,
-                               np.eye(3) * RESTART_SIGMAS["ba"] ** 2, np.eye(3) * RESTART_SIGMAS["bg"] ** 2)
-                g2 = gtsam.NonlinearFactorGraph()
-                v2 = gtsam.Values()
-                self._priors(g2, j, restart, nav, b)
-                v2.insert(X(j), nav.pose())
-                v2.insert(V(j), nav.velocity())
-                v2.insert(B(j), b)
-                if fixed_lag:
-                    solver.update(g2, v2, {X(j): t[f] * 1e-9, V(j): t[f] * 1e-9, B(j): t[f] * 1e-9}, [])
-                else:
-                    solver.update(g2, v2)
+                self.record.fail(e)
+                self._restart(j, seed, nav, b)
             est[j] = (nav, b)
-            if fixed_lag:
-                # fixed-lag smoothing: a keyframe's estimate keeps improving while it is in the
-                # window; keep the latest, and its covariance just before it leaves
-                leaving = t[f] - (cfg.lag_s - 1.5 * cfg.keyframe_interval_s) * 1e9
-                lo = j - 2 * int(cfg.lag_s / max(cfg.keyframe_interval_s, 1e-3)) - 5
-                for k in range(max(first_j, lo), j):
-                    if k in est and current is not None and current.exists(X(k)):
-                        est[k] = (gtsam.NavState(current.atPose3(X(k)), current.atVector(V(k))),
-                                  current.atConstantBias(B(k)))
-                        if cfg.covariances and k not in covs and t[keyframes[k]] <= leaving:
-                            try:
-                                covs[k] = self._cov(solver, k, est[k][0])
-                            except Exception:
-                                pass
-            self.stats["update_ms"].append((time.perf_counter() - started) * 1e3)
-            peak_rss.append(_rss_kb())
-        if fixed_lag and cfg.covariances:  # the keyframes still in the window at the end
-            for k in est:
-                if k not in covs:
-                    try:
-                        covs[k] = self._cov(solver, k, est[k][0])
-                    except Exception:
-                        pass
-        self.stats["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        self.stats["rss_mb_by_keyframe"] = [r / 1024 for r in peak_rss[:: max(1, len(peak_rss) // 50)]]
-        if not fixed_lag:
-            final = solver.calculateEstimate()
-            for j in list(est):
-                if final.exists(X(j)):
-                    est[j] = (gtsam.NavState(final.atPose3(X(j)), final.atVector(V(j))),
-                              final.atConstantBias(B(j)))
-            if cfg.covariances:
-                for j in est:
-                    try:
-                        covs[j] = self._cov(solver, j, est[j][0])
-                    except Exception:  # a keyframe of a solver lost to a failure restart
-                        pass
-        return {"est": est, "covs": covs, "solver": solver}
+            self._after_keyframe(j, est, covs)
+            self.record.update_ms.append((time.perf_counter() - started) * 1e3)
+            self.record.rss_kb.append(_rss_kb())
+        self._finish(est, covs)
+        return est, covs
 
-    def _fixed_lag_tracks(self, tracks, ids, z, j, keyframes, first_j) -> list:
-        """Fixed-lag: a track's factor enters the graph ONCE, complete - when the track ends,
-        reaches ``max_factor_keyframes``, or its first keyframe is about to leave the window -
-        so the smoother marginalises it properly and no factor ever needs removing."""
+    def _restart(self, j: int, seed: Seed, nav, b) -> None:
+        """A new solver from the last good state (nav, b) with the restart priors."""
+        self.solver = self._new_solver()
+        self.first_j = j
+        restart = Seed(seed.state, np.eye(3) * RESTART_SIGMAS["rot"] ** 2,
+                       np.eye(3) * RESTART_SIGMAS["pos"] ** 2, np.eye(3) * RESTART_SIGMAS["vel"] ** 2,
+                       np.eye(3) * RESTART_SIGMAS["ba"] ** 2, np.eye(3) * RESTART_SIGMAS["bg"] ** 2)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        self.f.priors(graph, j, restart, nav, b)
+        values.insert(X(j), nav.pose())
+        values.insert(V(j), nav.velocity())
+        values.insert(B(j), b)
+        self._solver_update(graph, values, j)
+
+    def _covariance(self, covs: dict, k: int, nav) -> None:
+        """covs[k] from the solver's marginals (a failure is counted, the keyframe left out)."""
+        try:
+            covs[k] = keyframe_covariance(self.solver, k, nav)
+        except GTSAM_ERRORS:  # a keyframe of a solver lost to a failure restart, or marginalised
+            self.record.covariance_failures += 1
+
+    def _params(self):
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        p.relinearizeSkip = self.cfg.relinearize_skip
+        return p
+
+    # -- the strategy's part -------------------------------------------------------------------
+    def _new_solver(self):
+        """A new solver (and no tracks in it)."""
+        raise NotImplementedError
+
+    def _track_factors(self, j: int, ids: np.ndarray, z: np.ndarray) -> list:
+        raise NotImplementedError
+
+    def _solver_update(self, graph, values, j: int):
+        raise NotImplementedError
+
+    def _update(self, graph, values, j: int, n_before: int) -> None:
+        raise NotImplementedError
+
+    def _estimate(self, j: int) -> tuple:
+        raise NotImplementedError
+
+    def _after_keyframe(self, j: int, est: dict, covs: dict) -> None:
+        pass
+
+    def _finish(self, est: dict, covs: dict) -> None:
+        pass
+
+
+class Isam2Smoother(IncrementalSmoother):
+    """iSAM2 over all keyframes, smart factors grown in place (module docstring)."""
+
+    def _new_solver(self):
+        self.tracks: dict[int, Track] = {}
+        self._new_tracks: list[int] = []
+        self._affected: dict = {}
+        return gtsam.ISAM2(self._params())
+
+    def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
-        t = self.tracks.frame_t_ns
-        t_now = t[keyframes[j]]
+        self._affected, self._new_tracks = {}, []
+        for tid, zz in zip(ids.tolist(), z):
+            tr = self.tracks.setdefault(tid, Track())
+            if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
+                # freeze this segment; the track continues in a new factor from its last keyframe
+                tr = self.tracks[tid] = Track(obs=[tr.obs[-1]])
+            tr.obs.append((j, zz))
+            if tr.factor is not None:
+                tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
+                self._affected[tr.slot] = {X(j)}
+            elif len(tr.obs) >= cfg.min_observations:
+                tr.factor = self.f.smart_factor(tr.obs)
+                self._new_tracks.append(tid)
+        return [self.tracks[tid].factor for tid in self._new_tracks]
+
+    def _solver_update(self, graph, values, j):
+        return self.solver.update(graph, values)
+
+    def _update(self, graph, values, j, n_before) -> None:
+        up = gtsam.ISAM2UpdateParams()
+        up.newAffectedKeys = self._affected
+        res = self.solver.update(graph, values, up)
+        slots = list(res.getNewFactorsIndices())
+        for _ in range(self.cfg.isam2_iterations):
+            self.solver.update()
+        for k, tid in enumerate(self._new_tracks):
+            self.tracks[tid].slot = slots[n_before + k]
+
+    def _estimate(self, j):
+        s = self.solver
+        return (gtsam.NavState(s.calculateEstimatePose3(X(j)), s.calculateEstimateVector(V(j))),
+                s.calculateEstimateConstantBias(B(j)))
+
+    def _finish(self, est, covs) -> None:
+        final = self.solver.calculateEstimate()
+        for j in list(est):
+            if final.exists(X(j)):
+                est[j] = (gtsam.NavState(final.atPose3(X(j)), final.atVector(V(j))),
+                          final.atConstantBias(B(j)))
+        if self.covariances:
+            for j in est:
+                self._covariance(covs, j, est[j][0])
+
+
+class FixedLagSmoother(IncrementalSmoother):
+    """IncrementalFixedLagSmoother over the last ``lag_s`` seconds; complete tracks enter once
+    (module docstring); a keyframe's estimate is the latest one while it is in the window, its
+    covariance taken just before it leaves."""
+
+    def _new_solver(self):
+        self.tracks: dict[int, Track] = {}
+        self.current = getattr(self, "current", None)
+        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, self._params())
+
+    def _stamps(self, j: int) -> dict:
+        s = self.t[self.kfs[j]] * 1e-9
+        return {X(j): s, V(j): s, B(j): s}
+
+    def _track_factors(self, j, ids, z) -> list:
+        """A track's factor enters the graph ONCE, complete - when the track ends, reaches
+        ``max_factor_keyframes``, or its first keyframe is about to leave the window - so the
+        smoother marginalises it properly and no factor ever needs removing."""
+        cfg = self.cfg
+        t_now = self.t[self.kfs[j]]
         horizon = t_now - (cfg.lag_s - 2 * cfg.keyframe_interval_s) * 1e9
         seen = set(ids.tolist())
         out = []
         for tid, zz in zip(ids.tolist(), z):
-            tracks.setdefault(tid, Track()).obs.append((j, zz))
-        for tid in list(tracks):
-            tr = tracks[tid]
-            tr.obs = [(k, p) for k, p in tr.obs if k >= first_j]
+            self.tracks.setdefault(tid, Track()).obs.append((j, zz))
+        for tid in list(self.tracks):
+            tr = self.tracks[tid]
+            tr.obs = [(k, p) for k, p in tr.obs if k >= self.first_j]
             ended = tid not in seen
             full = cfg.max_factor_keyframes and len(tr.obs) >= cfg.max_factor_keyframes
-            leaving = bool(tr.obs) and t[keyframes[tr.obs[0][0]]] <= horizon
+            leaving = bool(tr.obs) and self.t[self.kfs[tr.obs[0][0]]] <= horizon
             if ended or full or leaving:
                 if len(tr.obs) >= cfg.min_observations:
-                    out.append(self.proj.factor([(X(k), p) for k, p in tr.obs]))
+                    out.append(self.f.smart_factor(tr.obs))
                 if ended:
-                    del tracks[tid]
+                    del self.tracks[tid]
                 else:  # continues in a new factor from its last keyframe
                     tr.obs = tr.obs[-1:]
         return out
 
-    def _read(self, solver, current, j):
-        if current is not None:
-            return (gtsam.NavState(current.atPose3(X(j)), current.atVector(V(j))),
-                    current.atConstantBias(B(j)))
-        return (gtsam.NavState(solver.calculateEstimatePose3(X(j)), solver.calculateEstimateVector(V(j))),
-                solver.calculateEstimateConstantBias(B(j)))
+    def _solver_update(self, graph, values, j):
+        return self.solver.update(graph, values, self._stamps(j), [])
 
-    def _cov(self, solver, j, nav) -> np.ndarray:
-        """9x9 [rotation (body), position (world), velocity (world)] marginal covariance."""
-        C = np.zeros((9, 9))
-        C[:6, :6] = solver.marginalCovariance(X(j))
-        C[6:, 6:] = solver.marginalCovariance(V(j))
-        return world_covariance(C, nav.pose().rotation().matrix())
+    def _update(self, graph, values, j, n_before) -> None:
+        self._solver_update(graph, values, j)
+        for _ in range(self.cfg.isam2_iterations):
+            self.solver.update()
+        self.current = self.solver.calculateEstimate()
 
-    def _fail(self, e):
-        self.stats["failures_recovered"] += 1
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        if len(self.stats["failure_messages"]) < 10:
-            self.stats["failure_messages"].append(msg[:200])
+    def _estimate(self, j):
+        c = self.current
+        return gtsam.NavState(c.atPose3(X(j)), c.atVector(V(j))), c.atConstantBias(B(j))
 
-    # -- batch --------------------------------------------------------------------------
-    def batch(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict) -> dict:
+    def _after_keyframe(self, j, est, covs) -> None:
+        # fixed-lag smoothing: a keyframe's estimate keeps improving while it is in the window;
+        # keep the latest, and its covariance just before it leaves
+        cfg, c = self.cfg, self.current
+        leaving = self.t[self.kfs[j]] - (cfg.lag_s - 1.5 * cfg.keyframe_interval_s) * 1e9
+        lo = j - 2 * int(cfg.lag_s / max(cfg.keyframe_interval_s, 1e-3)) - 5
+        for k in range(max(self.first_j, lo), j):
+            if k in est and c is not None and c.exists(X(k)):
+                est[k] = (gtsam.NavState(c.atPose3(X(k)), c.atVector(V(k))), c.atConstantBias(B(k)))
+                if self.covariances and k not in covs and self.t[self.kfs[k]] <= leaving:
+                    self._covariance(covs, k, est[k][0])
+
+    def _finish(self, est, covs) -> None:
+        if self.covariances:  # the keyframes still in the window at the end
+            for k in est:
+                if k not in covs:
+                    self._covariance(covs, k, est[k][0])
+
+
+class BatchSmoother:
+    """Levenberg-Marquardt over all keyframes from the sequence start, warm-started from an
+    iSAM2 run (without covariances) from the seed's frame; the keyframes before it are
+    integrated backwards from the seed's keyframe."""
+
+    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig):
+        self.f = factors
+        self.cfg = cfg
+        self.record = _Record()
+
+    def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
+        """The batch solution from frame 0 to ``last`` (the seed at frame ``first``)."""
+        tracks = self.f.tracks
+        kfs = select_keyframes(tracks, first, last, self.cfg)
+        if first > 0:
+            before = select_keyframes(tracks, 0, first, self.cfg)
+            kfs = np.concatenate([before[:-1], kfs])
+        j0 = int(np.searchsorted(kfs, first))
+        started = time.perf_counter()
+        warm, _ = Isam2Smoother(self.f, self.cfg, covariances=False, record=self.record).smooth(
+            seed, kfs[j0:], each)
+        incremental_s = time.perf_counter() - started
+        t = time.perf_counter()
+        est, covs, before_err, after_err = self.solve(seed, kfs, j0, warm)
+        stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
+                                  batch_error_before=before_err, batch_error_after=after_err)
+        return SmootherResult(kfs, est, covs, stats)
+
+    def solve(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict):
         """LM over all keyframes; ``j0`` is the index of the seed's keyframe, ``warm`` the
-        incremental estimates for keyframes j0.. (keyframes before j0 are integrated back)."""
-        t = self.tracks.frame_t_ns
+        incremental estimates for keyframes j0.. (indexed from 0). Returns (states,
+        covariances, graph error before, after)."""
+        t = self.f.tracks.frame_t_ns
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         n = len(keyframes)
         init = {j: warm[j - j0] for j in range(j0, n) if (j - j0) in warm}
         # keyframes before the initialisation window: integrate backwards from j0
-        nav0, b0 = init[j0]
         for j in range(j0 - 1, -1, -1):
             nav1, b1 = init[j + 1]
-            pim = self.stream.preintegrate(int(t[keyframes[j]]), int(t[keyframes[j + 1]]), b1)
-            init[j] = (_backward(nav1, pim, np.asarray(self.params.n_gravity)), b1)
+            pim = self.f.stream.preintegrate(int(t[keyframes[j]]), int(t[keyframes[j + 1]]), b1)
+            init[j] = (_backward(nav1, pim, np.asarray(self.f.params.n_gravity)), b1)
         for j in range(n):
             values.insert(X(j), init[j][0].pose())
             values.insert(V(j), init[j][0].velocity())
             values.insert(B(j), init[j][1])
             if j > 0:
-                pim = self.stream.preintegrate(int(t[keyframes[j - 1]]), int(t[keyframes[j]]), init[j - 1][1])
-                graph.add(gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim))
+                graph.add(self.f.imu_factor(j, int(keyframes[j - 1]), int(keyframes[j]), init[j - 1][1])[0])
         nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
-        self._priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
-        kf_of = {int(f): j for j, f in enumerate(keyframes)}
+        self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
         obs = {}
-        for f, j in kf_of.items():
-            ids, uv = self.tracks.at_frame(f)
-            z = self.proj.pixels(uv) if len(uv) else uv
+        for j, f in enumerate(keyframes):
+            ids, z = self.f.observations(int(f))
             for tid, zz in zip(ids.tolist(), z):
-                obs.setdefault(tid, []).append((X(j), zz))
+                obs.setdefault(tid, []).append((j, zz))
         L = self.cfg.batch_max_factor_keyframes
         for tid, o in obs.items():
             # the same segmentation as the incremental run: segments of L keyframes, overlapping by one
             segments = [o] if not L or len(o) <= L else [o[i:i + L] for i in range(0, len(o) - 1, L - 1)]
             for seg in segments:
                 if len(seg) >= min(self.cfg.min_observations, len(o)) and len(seg) >= 2:
-                    graph.add(self.proj.factor(seg))
+                    graph.add(self.f.smart_factor(seg))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         except RuntimeError as e:
-            self._fail(e)
+            self.record.fail(e)
             result = values
         est = {j: (gtsam.NavState(result.atPose3(X(j)), result.atVector(V(j))), result.atConstantBias(B(j)))
                for j in range(n)}
@@ -337,19 +455,25 @@ class Smoother:
             try:
                 marg = gtsam.Marginals(graph, result)
                 for j in range(n):
-                    covs[j] = self._cov(marg, j, est[j][0])
+                    covs[j] = keyframe_covariance(marg, j, est[j][0])
             except RuntimeError as e:
-                self._fail(e)
-        return {"est": est, "covs": covs, "error_before": graph.error(values),
-                "error_after": graph.error(result)}
+                self.record.fail(e)
+        return est, covs, graph.error(values), graph.error(result)
 
 
-def world_covariance(C: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """A 9x9 covariance in GTSAM's tangents [rotation (body), translation (body), velocity] ->
-    the outputs' [rotation (body), position (world), velocity (world)]: p = t + R dt."""
-    T = np.eye(9)
-    T[3:6, 3:6] = R
-    return T @ C @ T.T
+STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
+
+
+def run_smoother(inp: BackendInput) -> BackendOutput:
+    """The ``smoother`` back-end: the strategy of ``inp.config.mode`` from ``inp.first_frame``
+    (batch: from frame 0) to ``inp.last_frame``; one state per camera frame. With
+    ``use_init_priors: false`` the closed-form seed is replaced by :func:`naive_seed`."""
+    cfg: SmootherConfig = inp.config
+    seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
+    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg)
+    result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each)
+    traj = factors.trajectory(result.keyframes, result.states, result.covariances)
+    return BackendOutput(traj, result.keyframes, result.stats)
 
 
 def _rss_kb() -> float:

@@ -1,5 +1,6 @@
 """A sliding window of linear(ised) factors: the filter form of a factor graph, square-root
-information (as GTSAM's QR elimination).
+information (as GTSAM's QR elimination), numpy/scipy only. Both graph-msckf variants use it:
+the EKF's models (model.py) and the smoother's factors (smoother_factors.py).
 
 The window holds the variables' error states delta (ordered blocks, one per key) and the sum of
 the linear factors added so far, ||A delta - b||^2, each linearised ONCE, at the estimate of the
@@ -43,6 +44,9 @@ def information_sqrt(info: np.ndarray, vec: np.ndarray) -> tuple[np.ndarray, np.
 
 
 class InfoWindow:
+    """Variables (hashable keys with dimensions, in order) and the square root (R, d) of the
+    information of the linear factors on them (module docstring)."""
+
     def __init__(self):
         self.keys: list = []
         self.dims: dict = {}
@@ -58,6 +62,7 @@ class InfoWindow:
         return out
 
     def index(self, keys) -> np.ndarray:
+        """Positions of the variables ``keys`` in the window's vector (concatenated)."""
         off = self._offsets()
         if not keys:
             return np.zeros(0, int)
@@ -65,6 +70,7 @@ class InfoWindow:
 
     @property
     def n(self) -> int:
+        """Total dimension of the variables."""
         return len(self.d)
 
     def add_variable(self, key, dim: int):

@@ -1,0 +1,37 @@
+"""Standstill detection shared by the back-ends' zero-velocity updates and factors.
+
+At rest the features have no parallax and leave the IMU alone: a filter then drifts on the
+IMU while the vehicle stands (OpenVINS' zero-velocity update answers the same problem). Rest
+is declared when BOTH the IMU reads rest (:func:`imu_at_rest`) and the tracks do not move
+(:func:`tracks_at_rest`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import ImuSamples
+
+# Rest thresholds on the bias-corrected means over an interval.
+REST_GYRO_RAD_S = 0.01
+REST_ACCEL_M_S2 = 0.05
+# Tracks needed to judge image motion.
+REST_MIN_TRACKS = 10
+
+
+def imu_at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float) -> bool:
+    """The IMU reads no rotation and only gravity over (t0, t1] [ns]: the bias-corrected
+    (b_g [rad/s], b_a [m/s^2]) means within 0.01 rad/s of zero and 0.05 m/s^2 of |g|."""
+    m = slice(int(np.searchsorted(imu.t_ns, t0, side="right")), int(np.searchsorted(imu.t_ns, t1, side="right")))
+    if m.stop - m.start < 2:
+        return False
+    w = np.mean(imu.gyro[m], axis=0) - b_g
+    a = np.mean(imu.accel[m], axis=0) - b_a
+    return bool(np.linalg.norm(w) <= REST_GYRO_RAD_S and abs(np.linalg.norm(a) - g) <= REST_ACCEL_M_S2)
+
+
+def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: float) -> bool:
+    """The tracks did not move: the median displacement [px] of the tracks ``ids`` at ``uv``
+    (k, 2) from ``prev`` (track id -> pixel) is below ``disparity_px``, over at least 10 tracks."""
+    d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
+    return len(d) >= REST_MIN_TRACKS and float(np.median(d)) < disparity_px
