@@ -1,5 +1,6 @@
-"""Filter versus smoother: msckf, graph-msckf (both factor sources), fixed-lag, isam2 and batch on
-the same replays, started from the same closed-form InitResult.
+"""Filter versus smoother: imu-only (the dead-reckoning baseline), msckf, graph-msckf (both factor
+sources), fixed-lag, isam2 and batch on the same replays, started from the same closed-form
+InitResult.
 
 1. Every EuRoC ground truth replayed (EuRoC calibration and noise, 0.5 px, 150 features per
    frame, seed 1) for ``--duration`` seconds: ATE (position+yaw on all poses), RPE, NEES
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vigraph.cli import main as vigraph_main
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.eval import metrics as M
 from vigraph.frontends.sim import simulate, write_dataset
@@ -28,21 +29,20 @@ from vigraph.pipeline import run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-BACKENDS = ["msckf", "graph-msckf-ekf", "graph-msckf", "fixed-lag", "isam2", "batch"]
+BACKENDS = ["imu-only", "msckf", "graph-msckf-ekf", "graph-msckf", "fixed-lag", "isam2", "batch"]
 
 
 def config(label: str, pixel_noise: float) -> RunConfig:
-    cfg = RunConfig()
-    cfg.init.pixel_noise = cfg.msckf.pixel_noise = cfg.smoother.pixel_noise = pixel_noise
-    if label == "msckf":
-        cfg.backend = "msckf"
+    values = {"init.pixel_noise": pixel_noise, "msckf.pixel_noise": pixel_noise,
+              "smoother.pixel_noise": pixel_noise}
+    if label in ("msckf", "imu-only"):
+        values["backend"] = label
     elif label.startswith("graph-msckf"):
-        cfg.backend = "graph-msckf"
-        cfg.graph_msckf.factors = "msckf" if label == "graph-msckf-ekf" else "smoother"
+        values.update({"backend": "graph-msckf",
+                       "graph_msckf.factors": "msckf" if label == "graph-msckf-ekf" else "smoother"})
     else:
-        cfg.backend = "smoother"
-        cfg.smoother.mode = label
-    return cfg
+        values.update({"backend": "smoother", "smoother.mode": label})
+    return with_values(RunConfig(), values)
 
 
 def one(ds, gt, label, pixel_noise, out_dir=None):

@@ -16,7 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from tests.test_klt import plane_tracking_errors, textured_plane_sequence  # noqa: E402
-from vigraph.frontends.klt import KltConfig, KltTracker, track_dataset  # noqa: E402
+from vigraph.config import KltConfig  # noqa: E402
+from vigraph.frontends.klt import KltTracker, track_dataset  # noqa: E402
 from vigraph.io.euroc import read_dataset  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.eval import metrics as M
 from vigraph.frontends.sim import simulate, write_dataset
@@ -29,9 +29,8 @@ DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 def one(seed, fej, duration):
     res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
-    cfg = RunConfig(backend="msckf")
-    cfg.init.pixel_noise = cfg.msckf.pixel_noise = res.pixel_noise
-    cfg.msckf.fej = fej
+    cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": res.pixel_noise,
+                                    "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej})
     with tempfile.TemporaryDirectory() as d:
         write_dataset(res, Path(d) / "ds")
         r = run(Path(d) / "ds", cfg)

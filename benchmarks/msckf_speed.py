@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import time
 from pathlib import Path
 
@@ -24,9 +25,9 @@ from threadpoolctl import threadpool_limits
 from vigraph.backends.msckf import filter as F
 from vigraph.backends.seed import seed_from_init
 from vigraph.camera import undistort_points
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.frontends.sim import simulate
-from vigraph.pipeline import find_init
+from vigraph.init import first_initialization
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -56,17 +57,15 @@ def main():
     args = ap.parse_args()
     sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / (args.sequence + '.txt')}",
                    SimConfig(duration=args.duration), seed=1)
-    cfg = RunConfig(backend="msckf")
-    cfg.init.pixel_noise = cfg.msckf.pixel_noise = sim.pixel_noise
-
-    class DS:  # the dataset fields find_init reads
-        imu, imu_noise, camera, tracks = sim.imu, sim.imu_noise, sim.camera, sim.tracks
-    init, f0 = find_init(DS, sim.tracks, 0, sim.tracks.n_frames - 1, cfg)[:2]
-    seed = seed_from_init(init)
+    cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": sim.pixel_noise,
+                                    "msckf.pixel_noise": sim.pixel_noise})
+    search = first_initialization(sim.imu, sim.tracks, sim.camera, sim.imu_noise, cfg.init, 0,
+                                  sim.tracks.n_frames - 1, cfg.init_search_s, cfg.gravity)
+    seed, f0 = seed_from_init(search.result), search.frame
     tr = sim.tracks
     with threadpool_limits(1, user_api="blas"):
         # 1. per-frame split
-        f = Timed(sim.imu, sim.imu_noise, sim.camera, cfg.init.gravity, cfg.msckf)
+        f = Timed(sim.imu, sim.imu_noise, sim.camera, cfg.gravity, cfg.msckf)
         f.start(seed)
         start = time.perf_counter()
         z_all = undistort_points(sim.camera, tr.uv)  # as run_msckf: once, in one batch
@@ -109,8 +108,7 @@ def main():
             best = np.inf
             for _ in range(3):
                 g = copy.deepcopy(full)
-                g.cfg = copy.copy(g.cfg)
-                g.cfg.max_features_per_update = 0
+                g.cfg = dataclasses.replace(g.cfg, max_features_per_update=0)
                 s = time.perf_counter()
                 g.update(live[:T])
                 best = min(best, time.perf_counter() - s)

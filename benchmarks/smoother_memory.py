@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.pipeline import run
 
@@ -32,10 +32,8 @@ def main():
               "update median / p95 [ms] | real-time factor |")
         print("|---|---|---|---|---|---|")
         for mode in args.modes:
-            cfg = RunConfig()
-            cfg.init.pixel_noise = cfg.smoother.pixel_noise = 0.5
-            cfg.smoother.mode = mode
-            cfg.smoother.covariances = False
+            cfg = with_values(RunConfig(), {"init.pixel_noise": 0.5, "smoother.pixel_noise": 0.5,
+                                            "smoother.mode": mode, "smoother.covariances": False})
             r = run(Path(d) / "ds", cfg)
             st = r.summary["backend_stats"]
             rss = np.array(st.get("rss_mb_by_keyframe") or [])

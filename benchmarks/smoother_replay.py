@@ -3,8 +3,8 @@ mode, real-time factor, and the effect of the closed-form seeding.
 
 For each EuRoC ground truth (../shared/data/euroc/groundtruth): a replay simulation (EuRoC
 cam0/imu0 calibration and noise, 0.5 px, 150 features per frame) of ``--duration`` seconds;
-`vigraph run` with the smoother in isam2, fixed-lag and batch mode; and isam2 seeded with GTSAM's
-examples' priors (identity rotation, zero velocity) instead of the closed form.
+`vigraph run` with the smoother in isam2, fixed-lag and batch mode; and isam2 seeded with a
+naive seed (identity rotation, zero velocity and biases, loose priors) instead of the closed form.
 
     python benchmarks/smoother_replay.py [--duration 60] [--sequences V2_01_easy ...] [--modes ...]
 """
@@ -15,7 +15,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.io.euroc import read_dataset
@@ -27,14 +27,13 @@ FILTERS = ["msckf", "msckf-fej"]  # --modes msckf msckf-fej: the MSCKF on the sa
 
 
 def one(ds, gt, mode):
-    cfg = RunConfig()
-    cfg.init.pixel_noise = cfg.smoother.pixel_noise = cfg.msckf.pixel_noise = 0.5
+    values = {"init.pixel_noise": 0.5, "smoother.pixel_noise": 0.5, "msckf.pixel_noise": 0.5}
     if mode in FILTERS:
-        cfg.backend = "msckf"
-        cfg.msckf.fej = mode == "msckf-fej"
+        values.update({"backend": "msckf", "msckf.fej": mode == "msckf-fej"})
     else:
-        cfg.smoother.mode = "isam2" if mode == "isam2-naive-seed" else mode
-        cfg.smoother.use_init_priors = mode != "isam2-naive-seed"
+        values.update({"smoother.mode": "isam2" if mode == "isam2-naive-seed" else mode,
+                       "smoother.use_init_priors": mode != "isam2-naive-seed"})
+    cfg = with_values(RunConfig(), values)
     try:
         r = run(ds, cfg)
     except Exception as e:  # report, do not stop the table

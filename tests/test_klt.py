@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import shared_path
-from vigraph.frontends.klt import KltConfig, KltTracker, track_dataset
+from vigraph.config import KltConfig
+from vigraph.frontends.klt import KltTracker, track_dataset
 from vigraph.geometry import so3_exp
 from vigraph.types import CameraModel
 

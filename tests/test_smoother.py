@@ -136,11 +136,15 @@ def test_keyframe_policies(tmp_path):
     assert 2 < len(kp) < n
 
 
-def test_init_msckf_eval_do_not_import_gtsam():
+def test_init_msckf_eval_do_not_import_gtsam(tmp_path):
+    """The registry, the MSCKF, graph-msckf's information form and imu-only run without gtsam."""
+    out, _ = dataset(tmp_path, "msckf-circle", duration=3.0)
     code = ("import sys, vigraph.init, vigraph.eval, vigraph.pipeline, vigraph.backends.seed; "
-            "import importlib.util as u; "
-            "m = u.find_spec('vigraph.backends.msckf') and __import__('vigraph.backends.msckf'); "
+            "from vigraph.backends import backend_names; backend_names(); "
+            "from vigraph.config import RunConfig, with_values; from vigraph.pipeline import run; "
+            "[run(sys.argv[1], with_values(RunConfig(), {'backend': b, 'graph_msckf.factors': 'msckf', "
+            "'init.pixel_noise': 0.5})) for b in ('msckf', 'graph-msckf', 'imu-only')]; "
             "print('gtsam' in sys.modules)")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"

@@ -1,7 +1,7 @@
 """The one place that imports open3d (lazily).
 
 open3d's Linux wheel links libusb-1.0.so.0, which a bare machine lacks; the pip package
-libusb-package ships it, so it is preloaded globally before the import (DESIGN.md).
+libusb-package ships it, so it is preloaded globally before the import (docs/architecture.md).
 """
 
 from __future__ import annotations

@@ -34,6 +34,9 @@ from .errors import ConfigError, VigraphError
 
 @dataclass(frozen=True)
 class Job:
+    """One run of a batch: the dataset (its name, folder, and how to simulate it when simulated),
+    the back-end entry (its name, RunConfig backend and --set overrides), the seed, and the run
+    directory ``out``."""
     dataset: str
     backend_name: str
     seed: int
@@ -45,10 +48,13 @@ class Job:
 
     @property
     def name(self) -> str:
+        """The run directory's name: <dataset>_<backend>_seed<N>."""
         return Path(self.out).name
 
 
 def load_matrix(path: str | Path) -> dict:
+    """Read and check a MATRIX.yaml (module docstring): datasets, backends, seeds, set, align; a
+    ConfigError names what is wrong."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: matrix file not found")
@@ -76,6 +82,8 @@ def load_matrix(path: str | Path) -> dict:
 
 
 def jobs_of(matrix: dict, out: Path) -> list[Job]:
+    """Every (dataset, back-end, seed) job of a loaded matrix, with its run directory under
+    ``out``."""
     root = Path(matrix["_root"])
     jobs = []
     for d in matrix["datasets"]:
@@ -125,6 +133,9 @@ def run_job(job: Job) -> tuple[str, str]:
 
 def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_address: str | None = None,
               progress: bool = True) -> dict:
+    """Run every job of the matrix at ``matrix_path`` into ``out`` (finished runs are skipped) on
+    ``workers`` local processes or the Dask scheduler at ``dask_address``, then write one
+    comparison report per dataset. Returns {'runs': name -> status, 'reports': [paths]}."""
     matrix = load_matrix(matrix_path)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -45,6 +45,7 @@ def _sim_config(args):
 
 
 def cmd_simulate(args) -> int:
+    """vigraph simulate: a scenario into an ASL dataset folder."""
     from .frontends.sim import simulate, write_dataset
     cfg = _sim_config(args)
     result = simulate(args.scenario, cfg, seed=args.seed)
@@ -110,6 +111,7 @@ def _init_config(args):
 
 
 def cmd_init(args) -> int:
+    """vigraph init: the closed form on every window -> init.csv (and plots)."""
     from .errors import DatasetError
     from .init import run_windows, write_init_csv
     from .io.euroc import read_dataset
@@ -160,6 +162,7 @@ def _run_name(path: Path) -> str:
 
 
 def cmd_track(args) -> int:
+    """vigraph track: KLT on the cam0 images -> tracks.csv (and drawn frames)."""
     from .config import KltConfig
     from .frontends.klt import draw_tracks, track_dataset
     from .io.euroc import read_dataset
@@ -177,8 +180,7 @@ def cmd_track(args) -> int:
           f"RANSAC inliers {100 * np.mean(st.ransac_inlier_ratios) if st.ransac_inlier_ratios else 100:.1f}%, "
           f"{fps:.0f} frames/s; skipped {st.missing_images} missing and {st.bad_images} unreadable images")
     if args.viz:
-        import cv2
-        from .io.atomic import atomic_write
+        from .io.images import write_png
         out = Path(args.viz)
         out.mkdir(parents=True, exist_ok=True)
         for f in range(0, tracks.n_frames, max(1, args.viz_every)):
@@ -188,14 +190,13 @@ def cmd_track(args) -> int:
                 img = ds.image(f)
             except VigraphError:
                 continue
-            ok, png = cv2.imencode(".png", draw_tracks(img, tracks, f))
-            with atomic_write(out / f"{ds.frame_t_ns[f]}.png", "wb") as fh:
-                fh.write(png.tobytes())
+            write_png(out / f"{ds.frame_t_ns[f]}.png", draw_tracks(img, tracks, f))
         print(f"  drew tracks into {out}")
     return 0
 
 
 def cmd_eval(args) -> int:
+    """vigraph eval: one run (or init.csv) against ground truth -> metrics.json and plots."""
     from .eval import evaluate, load_estimate, load_gt
     from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
     from .eval.plots import all_plots
@@ -226,6 +227,7 @@ def cmd_eval(args) -> int:
 
 
 def cmd_compare(args) -> int:
+    """vigraph compare: several runs against one ground truth -> report.md and report.html."""
     from .eval import evaluate, load_estimate, load_gt
     from .eval.report import write_report
     gt = load_gt(args.gt)
@@ -244,6 +246,7 @@ def cmd_compare(args) -> int:
 
 
 def cmd_batch(args) -> int:
+    """vigraph batch: datasets x back-ends x seeds from a MATRIX.yaml."""
     from .batch import run_batch
     res = run_batch(args.matrix, args.out, workers=args.workers, dask_address=args.dask, progress=True)
     runs = res["runs"]
@@ -274,6 +277,7 @@ def _run_config(args):
 
 
 def cmd_run(args) -> int:
+    """vigraph run: closed-form init + back-end -> a run directory."""
     from .pipeline import run
     cfg = _run_config(args)
     res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True)
@@ -285,6 +289,7 @@ def cmd_run(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of every subcommand (back-end choices from the registry)."""
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -370,6 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``vigraph`` command: returns the exit code (2 for a user error, printed
+    on one line)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

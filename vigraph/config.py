@@ -236,8 +236,10 @@ class SmootherConfig(_Section):
     (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
     ``covariances``: marginal covariances of the final states into states.csv.
-    ``use_init_priors``: false replaces the closed-form seed by GTSAM's examples' priors
-    (identity rotation, zero velocity and biases), to measure what the seeding buys."""
+    ``use_init_priors``: false replaces the closed-form seed by a naive one (identity rotation,
+    zero velocity and biases, loose priors: backends.seed.naive_seed), to measure what the
+    seeding buys (GTSAM's ImuFactor examples put their prior on the TRUE first state, which a
+    real run does not have)."""
 
     mode: Literal["isam2", "fixed-lag", "batch"] = "isam2"
     keyframe: Literal["every", "time", "parallax"] = "time"
@@ -287,7 +289,7 @@ class MsckfConfig(_Section):
 @dataclass(frozen=True)
 class GraphMsckfConfig(_Section):
     """The smoother's graph used as a filter (``backend: graph-msckf``,
-    vigraph.backends.smoother.graph_msckf): linear factors, landmarks and old states
+    vigraph.backends.graph_msckf): linear factors, landmarks and old states
     marginalised, nothing relinearised. ``factors``: 'smoother' (the smoother's keyframes,
     priors, CombinedImuFactor and smart projection factors, settings from ``smoother``) or
     'msckf' (the MSCKF's propagation and measurement models on every frame with its triggers,

@@ -1,6 +1,6 @@
 """SO(3) / SE(3) helpers.
 
-Conventions (DESIGN.md): rotation matrices act on column vectors, ``T_A_B`` maps coordinates in
+Conventions (docs/architecture.md): rotation matrices act on column vectors, ``T_A_B`` maps coordinates in
 B into A (``p_A = R_A_B p_B + t_A_B``). Quaternions are Hamilton, unit, and appear only at the
 boundary: ``wxyz`` (EuRoC) or ``xyzw`` (TUM). Every function accepts stacked inputs
 (leading dimensions ``...``).

@@ -2,7 +2,7 @@
 
 numpy only. Every type validates itself on construction (shapes, finite values, strictly
 increasing int64 nanosecond time) and stores read-only arrays, so a stage can never mutate
-what another stage handed it. Frames and units follow DESIGN.md: world W (z up), body B = IMU,
+what another stage handed it. Frames and units follow docs/architecture.md: world W (z up), body B = IMU,
 camera C, ``T_A_B`` maps B coordinates into A, time in int64 ns.
 """
 
@@ -229,10 +229,12 @@ class FeatureTracks:
 
     @property
     def n_frames(self) -> int:
+        """Number of camera frames."""
         return len(self.frame_t_ns)
 
     @property
     def n_observations(self) -> int:
+        """Number of observations (all tracks, all frames)."""
         return len(self.frame_idx)
 
     @cached_property
@@ -315,6 +317,7 @@ class Trajectory:
 
     @property
     def has_orientation(self) -> bool:
+        """True if the trajectory has orientations (leica0 ground truth has none)."""
         return self.R_W_B is not None
 
     def select(self, mask_or_index) -> "Trajectory":
@@ -409,12 +412,15 @@ class InitResult:
 
     @property
     def ok(self) -> bool:
+        """True if the window determined the state."""
         return self.status == "ok"
 
     @property
     def t0_ns(self) -> int:
+        """Time [ns] of the window's first frame (the time of B0)."""
         return int(self.frame_t_ns[0])
 
     @property
     def window_s(self) -> float:
+        """Length of the window [s]."""
         return float(self.frame_t_ns[-1] - self.frame_t_ns[0]) * 1e-9

@@ -40,6 +40,8 @@ class Alignment:
     s: float = 1.0
 
     def apply(self, traj: Trajectory) -> Trajectory:
+        """The trajectory moved by the alignment: positions and velocities rotated (and scaled),
+        orientations rotated, covariances transformed (body-frame rotation errors unchanged)."""
         p = self.s * traj.p_W @ self.R.T + self.t
         R = None if traj.R_W_B is None else self.R @ traj.R_W_B
         v = None if traj.v_W is None else self.s * traj.v_W @ self.R.T

@@ -21,6 +21,9 @@ from .align import Alignment, align, associate
 
 @dataclass(frozen=True, eq=False)
 class Evaluation:
+    """One estimate scored against ground truth: its ``name``, the ``metrics`` (ATE, RPE, drift,
+    NEES, ...), the associated and aligned estimate ``est``, the associated ground truth ``gt``
+    and the ``alignment`` used."""
     name: str
     metrics: dict
     est: Trajectory      # associated and aligned
@@ -76,4 +79,5 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
 
 
 def load_gt(path: str | Path) -> Trajectory:
+    """Ground truth from an EuRoC csv, a TUM file or an ASL dataset folder."""
     return read_ground_truth(Path(path))

@@ -18,6 +18,8 @@ N_COLS = len(INIT_CSV_COLUMNS.split(","))
 
 
 def read_init_csv(path: str | Path) -> list[dict]:
+    """The rows of an init.csv as dicts (columns of vigraph.init.INIT_CSV_COLUMNS); a malformed row
+    is a DatasetError with file and line."""
     path = Path(path)
     rows = []
     names = INIT_CSV_COLUMNS.split(",")
@@ -41,6 +43,7 @@ def read_init_csv(path: str | Path) -> list[dict]:
 
 
 def is_init_csv(path: Path) -> bool:
+    """True if the file starts with init.csv's header."""
     try:
         with open(path, encoding="utf-8") as fh:
             return fh.readline().strip().startswith("t0_ns,status")
@@ -49,6 +52,9 @@ def is_init_csv(path: Path) -> bool:
 
 
 def init_metrics(rows: list[dict], gt: Trajectory, gravity: float = 9.81) -> dict:
+    """Statistics of the initialisation windows that passed against the ground truth: gravity-
+    direction error [deg], velocity error [m/s and % of the speed], bias errors, and the count
+    of windows per status (|g| = ``gravity`` [m/s^2])."""
     if gt.R_W_B is None:
         raise DatasetError("initialisation metrics need ground-truth orientations")
     ok = [r for r in rows if r["status"] == "ok"]

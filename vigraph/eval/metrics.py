@@ -107,6 +107,8 @@ def relative_errors(est: Trajectory, gt: Trajectory, pairs: np.ndarray) -> tuple
 
 
 def rpe_frames(est: Trajectory, gt: Trajectory, delta: int = 1) -> dict:
+    """Relative pose error over pairs ``delta`` frames apart (evo's frame pairs): translation [m]
+    and rotation [deg] statistics."""
     t, r = relative_errors(est, gt, rpe_pairs_frames(len(est), delta))
     return {"delta_frames": delta, "translation": _stats(t), "rotation_deg": _stats(r)}
 
@@ -128,6 +130,7 @@ def rpe_lengths(est: Trajectory, gt: Trajectory, lengths=None) -> list[dict]:
 
 
 def yaw_of(R: np.ndarray) -> np.ndarray:
+    """Yaw [rad] (rotation about world z, ZYX) of rotation matrices (..., 3, 3)."""
     return np.arctan2(R[..., 1, 0], R[..., 0, 0])
 
 

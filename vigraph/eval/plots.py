@@ -27,6 +27,7 @@ def _save(fig, path: Path) -> Path:
 
 
 def trajectory_top(evals, path: Path) -> Path:
+    """Top view (x-y) of the ground truth and every aligned estimate -> PNG at ``path``."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 6))
     g = evals[0].gt
@@ -44,6 +45,7 @@ def trajectory_top(evals, path: Path) -> Path:
 
 
 def errors_over_time(evals, path: Path) -> Path:
+    """Position (and rotation) error of every estimate over time -> PNG at ``path``."""
     plt = _plt()
     has_rot = all(ev.est.R_W_B is not None and ev.gt.R_W_B is not None for ev in evals)
     fig, axes = plt.subplots(2 if has_rot else 1, 1, figsize=(8, 5 if has_rot else 3), sharex=True,
@@ -65,6 +67,8 @@ def errors_over_time(evals, path: Path) -> Path:
 
 
 def rpe_boxplots(evals, path: Path) -> Path | None:
+    """Box plots of the relative translation error per segment length -> PNG at ``path`` (None when
+    no estimate has RPE)."""
     plt = _plt()
     if not all("rpe" in ev.metrics for ev in evals):
         return None
@@ -91,6 +95,8 @@ def rpe_boxplots(evals, path: Path) -> Path | None:
 
 
 def nees_plot(evals, path: Path) -> Path | None:
+    """NEES over time of the estimates with covariances -> PNG at ``path`` (None when none has
+    one)."""
     plt = _plt()
     with_cov = [ev for ev in evals if "nees" in ev.metrics]
     if not with_cov:
@@ -116,6 +122,8 @@ def nees_plot(evals, path: Path) -> Path | None:
 
 
 def all_plots(evals, out_dir: Path, prefix: str = "") -> list[Path]:
+    """Every plot of the evaluations into ``out_dir`` (file names prefixed by ``prefix``): the
+    paths written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     made = [trajectory_top(evals, out_dir / f"{prefix}trajectory_top.png"),

@@ -77,6 +77,7 @@ def seed_statistics(evals) -> list[tuple[str, int, dict]]:
 
 
 def markdown_table(evals) -> list[str]:
+    """The metrics table (one row per evaluation, COLUMNS) as Markdown lines."""
     lines = ["| run | " + " | ".join(h for h, _ in COLUMNS) + " |",
              "|---|" + "---|" * len(COLUMNS)]
     for ev in evals:

@@ -29,6 +29,8 @@ G_SLICE = slice(3, 6)
 
 @dataclass(frozen=True)
 class Candidate:
+    """One solution of the linear system: theta = [V0, g_B0, b_A] (the reduced unknowns), the
+    branch that gave it ('a', 'b', 'c') and a note."""
     theta: np.ndarray
     branch: str
     note: str = ""
@@ -46,6 +48,8 @@ class Spectrum:
 
 
 def spectrum(N: np.ndarray, rank_tol: float) -> Spectrum:
+    """Eigen-analysis of the Jacobi-scaled reduced matrix N (its rank at the relative tolerance
+    ``rank_tol`` and its condition number)."""
     d = np.sqrt(np.clip(np.diag(N), 0, None))
     D = np.where(d > 0, 1.0 / np.where(d > 0, d, 1.0), 0.0)
     s, V = np.linalg.eigh(D[:, None] * N * D[None, :])

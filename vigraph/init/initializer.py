@@ -91,6 +91,8 @@ def rotation_span_deg(pre: Preintegrated) -> float:
 
 
 def rays_coplanar(win: Window, pre: Preintegrated) -> bool:
+    """True when every bearing of the window (turned into B0) lies in one plane: features and
+    camera poses coplanar, the geometry degenerate."""
     d = np.einsum("mij,mj->mi", pre.R[win.obs_frame] @ win.T_B_C[:3, :3], win.bearing)
     s = np.linalg.svd(d, compute_uv=False)
     return len(s) < 3 or s[2] < COPLANAR_TOL * s[0]

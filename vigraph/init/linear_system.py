@@ -114,10 +114,13 @@ class Reduced:
 
 
 def row_starts(win: Window) -> np.ndarray:
+    """First row of each feature's equations (two rows per observation)."""
     return 2 * win.feature_starts
 
 
 def feature_blocks(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Each feature's 3x3 block J_f^T W J_f of the weighted normal equations (rows of J weighted by
+    w, features starting at ``starts``)."""
     Jw = J * w[:, None]
     return np.add.reduceat(np.einsum("ri,rj->rij", Jw, Jw), starts, axis=0)
 

@@ -47,6 +47,8 @@ def sphere_tangent(g_hat: np.ndarray) -> np.ndarray:
 
 
 def sphere_exp(g_hat: np.ndarray, T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The unit vector reached from g_hat along the tangent step T d (T: the sphere's tangent basis
+    at g_hat, d (2,) [rad])."""
     v = T @ d
     a = np.linalg.norm(v)
     if a < 1e-15:
@@ -66,6 +68,7 @@ class State:
     F0: np.ndarray
 
     def theta(self) -> np.ndarray:
+        """[V0, g, b_a] (9,): the closed form's reduced unknowns."""
         return np.concatenate([self.V0, self.g, self.b_a])
 
 
@@ -83,15 +86,19 @@ class Layout:
 
     @property
     def size(self) -> int:
+        """Number of free parameters: V0 (3), gravity (2 on the sphere or 3), b_A (3 if estimated),
+        b_g (3 if estimated)."""
         return 3 + (2 if self.gravity == "sphere" else 3) + 3 * self.accel_bias + 3 * self.gyro_bias
 
     @property
     def accel_index(self) -> slice:
+        """Slice of b_A in the parameter vector (empty if held)."""
         j = 5 if self.gravity == "sphere" else 6
         return slice(j, j + 3)
 
     @property
     def gyro_index(self) -> slice:
+        """Slice of b_g in the parameter vector (empty if held)."""
         j = self.accel_index.start + 3 * self.accel_bias
         return slice(j, j + 3)
 
@@ -203,6 +210,8 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) ->
 
 
 def apply_step(st: State, lay: Layout, step: np.ndarray, dF0: np.ndarray, T, G: float) -> State:
+    """The state moved by a Gauss-Newton step (V0, gravity on its sphere of radius G or free, the
+    estimated biases) and the feature update dF0."""
     j = 3
     V0 = st.V0 + step[0:3]
     if lay.gravity == "sphere":

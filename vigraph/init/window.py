@@ -33,10 +33,12 @@ class Window:
 
     @property
     def n_frames(self) -> int:
+        """Frames in the window."""
         return len(self.frame_t_ns)
 
     @property
     def n_features(self) -> int:
+        """Features in the window."""
         return len(self.feature_ids)
 
     @property

@@ -66,6 +66,7 @@ class Dataset:
 
     @property
     def has_images(self) -> bool:
+        """True if cam0 has at least one image file on disk."""
         return any(p is not None for p in self.image_paths)
 
     def image(self, i: int) -> np.ndarray:

@@ -27,3 +27,15 @@ def load_gray(path: str | Path, expected_size: tuple[int, int] | None = None) ->
         raise DatasetError(f"image is {img.shape[1]}x{img.shape[0]}, but cam0/sensor.yaml says "
                            f"{expected_size[0]}x{expected_size[1]}", path)
     return img
+
+
+def write_png(path: str | Path, img: np.ndarray) -> None:
+    """Write an 8-bit image (H, W) or (H, W, 3 BGR) as PNG, atomically."""
+    import cv2
+
+    from .atomic import atomic_write
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise DatasetError("image cannot be encoded as PNG", path)
+    with atomic_write(path, "wb") as fh:
+        fh.write(png.tobytes())

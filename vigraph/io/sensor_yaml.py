@@ -45,12 +45,14 @@ def load_yaml(path: Path, what: str) -> dict:
 
 
 def require(doc: dict, key: str, path: Path) -> Any:
+    """doc[key], or a DatasetError naming the key and the file."""
     if key not in doc or doc[key] is None:
         raise DatasetError(f"missing key '{key}'", path)
     return doc[key]
 
 
 def as_float(doc: dict, key: str, path: Path, positive: bool = False) -> float:
+    """doc[key] as a finite non-negative (``positive``: > 0) number, or a DatasetError."""
     v = require(doc, key, path)
     try:
         f = float(v)
@@ -63,6 +65,7 @@ def as_float(doc: dict, key: str, path: Path, positive: bool = False) -> float:
 
 
 def as_vector(doc: dict, key: str, path: Path, lengths: tuple[int, ...]) -> np.ndarray:
+    """doc[key] as a vector of one of the ``lengths`` of finite numbers, or a DatasetError."""
     v = require(doc, key, path)
     try:
         arr = np.asarray(v, dtype=float).reshape(-1)

@@ -1,4 +1,4 @@
-"""states.csv of a run directory (DESIGN.md)::
+"""states.csv of a run directory (docs/architecture.md)::
 
     #t_ns,px,py,pz,qw,qx,qy,qz,vx,vy,vz,bgx,bgy,bgz,bax,bay,baz,
      sig_rx,sig_ry,sig_rz,sig_px,sig_py,sig_pz,sig_vx,sig_vy,sig_vz
@@ -23,6 +23,8 @@ STATES_HEADER = ("#t_ns,px,py,pz,qw,qx,qy,qz,vx,vy,vz,bgx,bgy,bgz,bax,bay,baz,"
 
 
 def write_states(path: str | Path, traj: Trajectory) -> None:
+    """states.csv of a trajectory (module docstring), written atomically; rows without covariance
+    get 'nan' sigmas."""
     n = len(traj)
     nan3 = np.full((n, 3), np.nan)
     q = rot_to_quat_wxyz(traj.R_W_B)

@@ -128,6 +128,7 @@ class Table:
         return int(self._lines[row])
 
     def error(self, row: int, message: str) -> DatasetError:
+        """A DatasetError naming the file and the line of data row ``row``."""
         return DatasetError(message, self.path, self.line_of(row))
 
 

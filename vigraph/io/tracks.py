@@ -1,4 +1,4 @@
-"""The pre-tracked features file ``mav0/cam0/tracks.csv`` (DESIGN.md)::
+"""The pre-tracked features file ``mav0/cam0/tracks.csv`` (docs/architecture.md)::
 
     #timestamp [ns],track_id,u [px],v [px]
     1403715524907143168,0,735.2076,37.3847

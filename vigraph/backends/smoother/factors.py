@@ -3,7 +3,7 @@ factors, priors, and the per-frame trajectory between keyframes. vigraph.backend
 the only package that imports gtsam (docs/architecture.md).
 
 IMU: PreintegrationCombinedParams.MakeSharedU(g) (z up), continuous-time covariances
-density^2 I (DESIGN.md), bias random walks random_walk^2 I. The readings are integrated
+density^2 I (docs/architecture.md), bias random walks random_walk^2 I. The readings are integrated
 with midpoint values (the cubic through the neighbouring samples, as in vigraph.init), which
 makes GTSAM's constant-reading step second-order accurate on real, instantaneous samples.
 

@@ -4,7 +4,7 @@
     accel_k = R_W_B(t_k)^T (a_W(t_k) - g_W) + b_a(t_k) + n_a
     b_(k+1) = b_k + sigma_rw sqrt(dt) w_k,  w_k ~ N(0, I)          (bias random walk)
 
-with the continuous-time densities of sensor.yaml (DESIGN.md: discrete sigma =
+with the continuous-time densities of sensor.yaml (docs/architecture.md: discrete sigma =
 density / sqrt(dt)).
 """
 

@@ -84,19 +84,24 @@ class SplineMotion:
         return (np.asarray(t_ns, dtype=np.int64) - self.t0_ns).astype(float) * 1e-9
 
     def position(self, t: np.ndarray) -> np.ndarray:
+        """Body position p_W (N, 3) [m] at t (N,) seconds since t0."""
         return self.pos(t)
 
     def velocity(self, t: np.ndarray) -> np.ndarray:
+        """Body velocity v_W (N, 3) [m/s] at t (N,) seconds since t0."""
         return self.pos(t, 1)
 
     def acceleration(self, t: np.ndarray) -> np.ndarray:
+        """Body acceleration in W (N, 3) [m/s^2] at t (N,) seconds since t0."""
         return self.pos(t, 2)
 
     def quaternion(self, t: np.ndarray) -> np.ndarray:
+        """Body-to-world unit quaternions (w, x, y, z) (N, 4) at t (N,) seconds since t0."""
         s = self.quat(t)
         return s / np.linalg.norm(s, axis=-1, keepdims=True)
 
     def rotation(self, t: np.ndarray) -> np.ndarray:
+        """R_W_B (N, 3, 3) at t (N,) seconds since t0."""
         return quat_wxyz_to_rot(self.quat(t))
 
     def angular_velocity_body(self, t: np.ndarray) -> np.ndarray:
@@ -117,4 +122,6 @@ class SplineMotion:
 
 
 def rotations_to_quats(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) of rotations (N, 3, 3), signs made continuous along N (for
+    spline fitting)."""
     return _sign_continuous(rot_to_quat_wxyz(R))

@@ -33,6 +33,9 @@ SCENARIOS = ("seed-random", "msckf-circle", "replay:<ground-truth file>")
 
 @dataclass(frozen=True, eq=False)
 class Scenario:
+    """A scenario to simulate: its name, the body motion, the world of landmarks, the camera model,
+    the pixel noise [px] and maximum range [m] of the tracks, the start time [ns], the duration
+    [s] and notes for the user."""
     name: str
     motion: SplineMotion
     world: World

@@ -1,4 +1,4 @@
-"""Write a SimResult in the ASL layout (DESIGN.md), atomically as a whole directory::
+"""Write a SimResult in the ASL layout (docs/architecture.md), atomically as a whole directory::
 
     mav0/imu0/data.csv, sensor.yaml
     mav0/cam0/data.csv, sensor.yaml, tracks.csv, track_landmarks.csv (truth: track -> landmark)
