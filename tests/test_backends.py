@@ -22,12 +22,9 @@ from vigraph.pipeline import backend_input, run
 IMU_ONLY_NOISE_FREE_M = 0.01
 
 
-@pytest.fixture(scope="module")
-def circle(tmp_path_factory):
-    out = tmp_path_factory.mktemp("b") / "ds"
-    sim = simulate("msckf-circle", SimConfig(duration=5.0), seed=4)
-    write_dataset(sim, out)
-    return out, sim
+@pytest.fixture
+def circle(circle_dataset_dir):
+    return circle_dataset_dir
 
 
 def px(cfg: RunConfig, value=0.5, **more) -> RunConfig:

@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
 from . import __version__
 from .backends import backend_names, get_backend
-from .config import STANDARD_GRAVITY, SmootherConfig, allowed_values
+from .config import STANDARD_GRAVITY, SimConfig, SmootherConfig, allowed_values
 from .errors import VigraphError, VigraphWarning
 
 EXIT_USAGE = 2
@@ -41,7 +42,8 @@ def _config(cls, args, flags: dict):
 
 def _sim_config(args):
     from .config import SimConfig
-    return _config(SimConfig, args, {"duration": args.duration})
+    return _config(SimConfig, args, {"preset": args.preset, "duration": args.duration,
+                                     "camera.render": True if args.render else None})
 
 
 def cmd_simulate(args) -> int:
@@ -49,13 +51,16 @@ def cmd_simulate(args) -> int:
     from .frontends.sim import simulate, write_dataset
     cfg = _sim_config(args)
     result = simulate(args.scenario, cfg, seed=args.seed)
-    write_dataset(result, args.out, overwrite=args.overwrite)
+    started = time.perf_counter()
+    write_dataset(result, args.out, overwrite=args.overwrite, progress=True)
     for note in result.notes:
         print(f"vigraph: note: {note}", file=sys.stderr)
     s = result.summary()
-    print(f"wrote {args.out}: {s['duration_s']} s, {s['imu_samples']} IMU samples, "
-          f"{s['frames']} frames, {s['tracks']} tracks, {s['features_per_frame_mean']} features/frame "
-          f"({s['wall_time_s']} s)")
+    what = (f"{s['frames']} rendered images ({s['frames'] / max(time.perf_counter() - started, 1e-9):.1f} "
+            f"frames/s)" if cfg.camera.render else
+            f"{s['frames']} frames, {s['tracks']} tracks, {s['features_per_frame_mean']} features/frame")
+    print(f"wrote {args.out}: {s['duration_s']} s, {s['imu_samples']} IMU samples, {what} "
+          f"({s['wall_time_s']} s to simulate)")
     return 0
 
 
@@ -288,6 +293,13 @@ def cmd_run(args) -> int:
     return 0
 
 
+def _config_options(p, cls_name: str, example: str) -> None:
+    """--config FILE and repeatable --set KEY=VALUE for a command whose settings are ``cls_name``."""
+    p.add_argument("--config", help=f"YAML file with {cls_name} keys")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help=f"override a {cls_name} key, e.g. {example} (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of every subcommand (back-end choices from the registry)."""
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
@@ -298,11 +310,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scenario", required=True,
                    help="seed-random | msckf-circle | replay:<ground-truth file>")
     s.add_argument("--duration", type=float, default=None, help="seconds (default 30)")
+    s.add_argument("--render", action="store_true",
+                   help="write rendered cam0 images instead of tracks.csv (camera.render)")
+    s.add_argument("--preset", choices=allowed_values(SimConfig, "preset"),
+                   help="sensor flaws: clean (default) or realistic (noise, blur, jitter, JPEG, ...)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output dataset folder")
-    s.add_argument("--config", help="YAML file with SimConfig keys")
-    s.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a config key, e.g. camera.pixel_noise=1.0 (repeatable)")
+    _config_options(s, "SimConfig", "camera.pixel_noise=1.0")
     s.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     s.set_defaults(func=cmd_simulate)
 
@@ -315,9 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--stride", type=int, help="frames between window starts (default 10)")
     i.add_argument("--plot", metavar="DIR", help="write speed/roll/pitch plots against ground truth")
     i.add_argument("--gravity", type=float, default=STANDARD_GRAVITY, help="|g| [m/s^2] (default 9.81)")
-    i.add_argument("--config", help="YAML file with InitConfig keys")
-    i.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override an InitConfig key, e.g. pixel_noise=0.5 (repeatable)")
+    _config_options(i, "InitConfig", "pixel_noise=0.5")
     i.set_defaults(func=cmd_init)
 
     k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
@@ -327,9 +339,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
     k.add_argument("--max-features", dest="max_features", type=int, default=None)
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
-    k.add_argument("--config", help="YAML file with KltConfig keys")
-    k.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a KltConfig key, e.g. fb_threshold_px=1.0 (repeatable)")
+    _config_options(k, "KltConfig", "fb_threshold_px=1.0")
     k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
@@ -340,9 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=allowed_values(SmootherConfig, "mode"),
                    help="smoother mode (default isam2)")
     r.add_argument("--out", required=True, help="run directory to write")
-    r.add_argument("--config", help="YAML file with RunConfig keys")
-    r.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help="override a RunConfig key, e.g. smoother.pixel_noise=0.5 (repeatable)")
+    _config_options(r, "RunConfig", "smoother.pixel_noise=0.5 or klt.max_features=200")
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")

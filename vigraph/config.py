@@ -63,7 +63,10 @@ class _Section:
 class ImuSimConfig(_Section):
     """Simulated IMU. Densities are continuous-time (sensor.yaml units); defaults are EuRoC's
     ADIS16448. ``gyro_sigma`` / ``accel_sigma`` [rad/s, m/s^2], when set, give the per-sample
-    sigma instead (density = sigma / sqrt(rate)), as in Martinelli's Monte Carlo."""
+    sigma instead (density = sigma / sqrt(rate)), as in Martinelli's Monte Carlo. Flaws of
+    consumer IMUs (frontends/sim/sensor.py): ``rate_jitter`` (relative std of the sample
+    intervals) and ``duplicate_rate`` (fraction of samples followed 1 us later by a
+    near-duplicate, as merged accelerometer/gyro streams)."""
 
     rate_hz: float = 200.0
     gyro_noise_density: float = 1.6968e-4
@@ -75,18 +78,34 @@ class ImuSimConfig(_Section):
     gyro_bias: Vector3 = (0.0, 0.0, 0.0)
     accel_bias: Vector3 = (0.0, 0.0, 0.0)
     gravity: float = 9.81
+    rate_jitter: float = 0.0
+    duplicate_rate: float = 0.0
 
 
 @dataclass(frozen=True)
 class CameraSimConfig(_Section):
     """Simulated camera and tracker. ``model``: 'euroc' (EuRoC cam0, radial-tangential),
-    'tumvi' (TUM-VI cam0, equidistant) or 'pinhole' (EuRoC intrinsics, no distortion).
+    'tumvi' (TUM-VI cam0, equidistant), 'pinhole' (EuRoC intrinsics, no distortion) or 'ideal'
+    (EuRoC intrinsics, no distortion, the camera at the IMU looking along body z).
     ``pixel_noise`` [px] None = the scenario's default; ``track_max_length`` [frames] 0 =
     unlimited; ``dropout_prob`` = per-frame chance that a track is lost; ``outlier_rate`` =
-    fraction of new tracks that are outliers (pixels drifting off the landmark)."""
+    fraction of new tracks that are outliers (pixels drifting off the landmark).
+
+    Rendered images (``render: true``; frontends/sim/render.py): cam0/data/<ns>.png (or .jpg)
+    instead of tracks.csv (``render_tracks`` writes the simulated tracks.csv as well; the
+    scene's triangles go to mav0/scene.ply); textures of ``texture`` kind (natural, noise,
+    checker), every other one a photograph from ``texture_dir`` when given, ``texel_m`` metres
+    per texel, ``supersample`` n x n rays per pixel. The flaws of a real camera
+    (frontends/sim/sensor.py), each off by default: ``exposure_ms`` (motion blur: the mean of
+    up to ``blur_subframes`` sub-frames over the exposure, as many as the image motion needs),
+    ``line_delay_us`` (rolling shutter: row r at t + r * delay), ``time_offset_s`` (the
+    camera-IMU offset timeshift_cam_imu: t_imu = t_cam + shift), ``frame_jitter_ms`` and
+    ``frame_drop_rate`` (irregular and dropped frames), ``full_well_e`` and ``read_noise_e``
+    (shot and read noise, electrons), ``gain_jitter`` (exposure/gain changes: std of the
+    per-frame log-gain walk), ``jpeg_quality`` (0 = PNG)."""
 
     rate_hz: Optional[float] = None
-    model: Literal["euroc", "tumvi", "pinhole"] = "euroc"
+    model: Literal["euroc", "tumvi", "pinhole", "ideal"] = "euroc"
     pixel_noise: Optional[float] = None
     max_features: int = 150
     min_depth: float = 0.2
@@ -97,6 +116,22 @@ class CameraSimConfig(_Section):
     outlier_rate: float = 0.0
     outlier_step_px: float = 3.0
     occlusion: bool = True
+    render: bool = False
+    render_tracks: bool = False
+    texture: Literal["natural", "noise", "checker"] = "natural"
+    texture_dir: Optional[str] = None
+    texel_m: float = 0.006
+    supersample: int = 1
+    exposure_ms: float = 0.0
+    blur_subframes: int = 8
+    line_delay_us: float = 0.0
+    time_offset_s: float = 0.0
+    frame_jitter_ms: float = 0.0
+    frame_drop_rate: float = 0.0
+    full_well_e: float = 0.0
+    read_noise_e: float = 0.0
+    gain_jitter: float = 0.0
+    jpeg_quality: int = 0
 
 
 @dataclass(frozen=True)
@@ -146,20 +181,28 @@ class ReplayConfig(_Section):
     """Replay of a real trajectory through a smooth spline. ``t0`` [s] from the start of the
     ground truth; ``knot_spacing`` [s] of the least-squares quintic spline (it smooths the
     motion-capture noise); landmarks on the walls, floor and ceiling of a room ``room_margin``
-    metres around the trajectory, ``landmark_density`` per square metre."""
+    metres around the trajectory, ``landmark_density`` per square metre. Rendered, the room
+    also holds ``render_boxes`` boxes (furniture, pillars: depth for parallax) standing on the
+    floor at least ``box_clearance`` metres from the trajectory."""
 
     t0: float = 0.0
     knot_spacing: float = 0.1
     degree: int = 5
     room_margin: float = 2.5
     landmark_density: float = 4.0
+    render_boxes: int = 8
+    box_clearance: float = 1.0
 
 
 @dataclass(frozen=True)
 class SimConfig(_Section):
     """Everything the simulator needs; ``noise: false`` makes a noise-free dataset (no IMU
-    noise or bias walk, no pixel noise, no outliers) with the nominal noise in sensor.yaml."""
+    noise or bias walk, no pixel noise, no outliers, no sensor flaws) with the nominal noise in
+    sensor.yaml. ``preset``: 'clean' (the defaults) or 'realistic' (SIM_PRESETS: the flaws of a
+    real global-shutter, hardware-synchronised camera and IMU, as EuRoC's): its values come
+    first, keys given beside it (in the same file, or by --set) override them."""
 
+    preset: Literal["clean", "realistic"] = "clean"
     duration: float = 30.0
     noise: bool = True
     imu: ImuSimConfig = field(default_factory=ImuSimConfig)
@@ -167,6 +210,22 @@ class SimConfig(_Section):
     seed_random: SeedRandomConfig = field(default_factory=SeedRandomConfig)
     circle: CircleConfig = field(default_factory=CircleConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)
+
+
+# The presets' values (dotted SimConfig keys). 'realistic': a global-shutter camera synchronised
+# with its IMU (EuRoC's), with everything else a real one has: shot and read noise, exposure
+# changes, motion blur over a 4 ms exposure, 1 ms frame jitter, 1% dropped frames, JPEG, and
+# 2% IMU interval jitter. Rolling shutter, a clock offset and near-duplicate IMU stamps are
+# the consumer devices' flaws: their own keys.
+SIM_PRESETS = {
+    "clean": {},
+    "realistic": {"camera.render": True, "camera.full_well_e": 6000.0, "camera.read_noise_e": 8.0,
+                  "camera.gain_jitter": 0.02, "camera.exposure_ms": 4.0, "camera.frame_jitter_ms": 1.0,
+                  "camera.frame_drop_rate": 0.01, "camera.jpeg_quality": 92, "imu.rate_jitter": 0.02},
+}
+
+
+_PRESETS = {SimConfig: SIM_PRESETS}
 
 
 # --- closed-form initialisation -------------------------------------------------------
@@ -416,13 +475,42 @@ def _coerce(value: Any, tp: Any, where: str, f: dataclasses.Field | None = None)
     return value
 
 
+def _nest(flat: dict) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        node = out
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = v
+    return out
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _with_preset(cls, data: dict) -> dict:
+    """``data`` over the values of its ``preset`` (for classes that have presets)."""
+    presets = _PRESETS.get(cls)
+    if not presets or "preset" not in data:
+        return data
+    _check_choice(data["preset"], tuple(presets), "preset")
+    return _merge(_nest(presets[data["preset"]]), data)
+
+
 def from_dict(cls, data: dict, where: str = "") -> Any:
     """Build config dataclass ``cls`` from a (partial) dict; unknown keys and values outside a
-    field's allowed set raise ConfigError naming the dotted key."""
+    field's allowed set raise ConfigError naming the dotted key. A ``preset`` (SimConfig)
+    supplies the values the dict does not give."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a mapping")
+    data = _with_preset(cls, data)
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
@@ -436,8 +524,13 @@ def from_dict(cls, data: dict, where: str = "") -> Any:
 
 def with_values(cfg: Any, values: dict[str, Any]) -> Any:
     """A copy of ``cfg`` with dotted keys set, e.g. ``{"init.pixel_noise": 0.5}``; every value
-    is coerced and checked as if read from YAML."""
+    is coerced and checked as if read from YAML. Setting ``preset`` applies the preset's values
+    first (the other keys given override them)."""
     data = to_dict(cfg)
+    if "preset" in values and _PRESETS.get(type(cfg)):
+        presets = _PRESETS[type(cfg)]
+        _check_choice(values["preset"], tuple(presets), "preset")
+        values = {**presets[values["preset"]], **values}
     for key, value in values.items():
         node = data
         parts = key.strip().split(".")
