@@ -62,7 +62,7 @@ def main():
         html.unlink()  # the repository keeps the Markdown and PNGs (the HTML embeds them again)
         lines.append("")
     lines = [ln for ln in lines if ln != ""] + [""] + [
-        f"Per-sequence reports (position+yaw): " + ", ".join(f"[{s}](reference_estimates/{s}/report.md)" for s in per_seq)]
+        "Per-sequence reports (position+yaw): " + ", ".join(f"[{s}](reference_estimates/{s}/report.md)" for s in per_seq)]
     (ROOT / "docs" / "reference_estimates.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -1,7 +1,6 @@
 """Evaluation: alignment round trips, evo cross-checks on real estimates, position+yaw against
 an independent computation, rpg's RPE segment selection, NEES, association errors, CLI."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,10 +8,9 @@ from scipy.optimize import minimize_scalar
 
 from tests.conftest import shared_path
 from vigraph.cli import main
-from vigraph.eval import EvalError, align, associate, evaluate
+from vigraph.eval import EvalError, align, associate
 from vigraph.eval import metrics as M
 from vigraph.geometry import so3_exp
-from vigraph.io.euroc import read_ground_truth
 from vigraph.types import Trajectory
 
 # evo and vigraph compute the same quantities in double precision (the issue's 1e-6).

@@ -2,7 +2,6 @@
 naming the file (and line), never a traceback from numpy."""
 
 import shutil
-import warnings
 
 import numpy as np
 import pytest

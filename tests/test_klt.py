@@ -4,7 +4,6 @@ missing and corrupt images, the track command."""
 import shutil
 
 import numpy as np
-import pytest
 
 from tests.conftest import shared_path
 from vigraph.config import KltConfig

@@ -9,7 +9,7 @@ from vigraph.backends.msckf.measurement import (compress_information, feature_ja
                                                  gate_statistics, information, project_features,
                                                  projected_jacobian, triangulate)
 from vigraph.backends.msckf.propagation import error_jacobians
-from vigraph.config import RunConfig, SimConfig, apply_overrides, with_values
+from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.calibrations import camera_model
@@ -172,7 +172,6 @@ def _nees_runs(fej: bool, n_runs: int, duration: float):
     nees_p, nees_o = [], []
     for seed in range(n_runs):
         res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
-        from vigraph.types import Trajectory
         import tempfile
         from pathlib import Path
         with tempfile.TemporaryDirectory() as d:

@@ -38,7 +38,7 @@ def read_text(path: Path, what: str) -> str:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as e:
         line = data[: e.start].count(b"\n") + 1
-        raise DatasetError(f"not a text file (invalid UTF-8 byte)", path, line) from None
+        raise DatasetError("not a text file (invalid UTF-8 byte)", path, line) from None
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:

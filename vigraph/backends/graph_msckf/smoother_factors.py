@@ -16,7 +16,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import numpy as np
 
 from ...config import GraphMsckfConfig, SmootherConfig
 from ...errors import ConfigError
