@@ -16,7 +16,7 @@ from pathlib import Path
 
 from . import __version__
 from .backends import backend_names, get_backend
-from .config import STANDARD_GRAVITY, SimConfig, SmootherConfig, allowed_values
+from .config import SIM_PRESETS, STANDARD_GRAVITY, SmootherConfig, allowed_values
 from .errors import VigraphError, VigraphWarning
 
 EXIT_USAGE = 2
@@ -312,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=None, help="seconds (default 30)")
     s.add_argument("--render", action="store_true",
                    help="write rendered cam0 images instead of tracks.csv (camera.render)")
-    s.add_argument("--preset", choices=allowed_values(SimConfig, "preset"),
+    s.add_argument("--preset", choices=tuple(SIM_PRESETS),
                    help="sensor flaws: clean (default) or realistic (noise, blur, jitter, JPEG, ...)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output dataset folder")

@@ -198,11 +198,12 @@ class ReplayConfig(_Section):
 class SimConfig(_Section):
     """Everything the simulator needs; ``noise: false`` makes a noise-free dataset (no IMU
     noise or bias walk, no pixel noise, no outliers, no sensor flaws) with the nominal noise in
-    sensor.yaml. ``preset``: 'clean' (the defaults) or 'realistic' (SIM_PRESETS: the flaws of a
-    real global-shutter, hardware-synchronised camera and IMU, as EuRoC's): its values come
-    first, keys given beside it (in the same file, or by --set) override them."""
+    sensor.yaml. A ``preset`` key where the config is read (YAML, ``--preset``, ``--set
+    preset=...``, :func:`with_values`) expands to the values of SIM_PRESETS: 'clean' (the
+    defaults) or 'realistic' (the flaws of a real global-shutter, hardware-synchronised camera
+    and IMU, as EuRoC's); keys given beside it override them. The preset is not kept: the
+    config (and a dataset's sim.yaml) holds the values it expanded to."""
 
-    preset: Literal["clean", "realistic"] = "clean"
     duration: float = 30.0
     noise: bool = True
     imu: ImuSimConfig = field(default_factory=ImuSimConfig)
@@ -295,6 +296,10 @@ class SmootherConfig(_Section):
     (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
     ``covariances``: marginal covariances of the final states into states.csv.
+    ``zupt``: at rest between keyframes (the IMU reads rest and the tracks move less than
+    ``zupt_disparity_px``; backends.standstill) a zero-velocity factor of ``zupt_sigma`` m/s,
+    as the filters have: without parallax the features leave the IMU alone, and after a long
+    standstill iSAM2 met an indeterminate system on rendered MH_03 (docs/images_e2e.md).
     ``use_init_priors``: false replaces the closed-form seed by a naive one (identity rotation,
     zero velocity and biases, loose priors: backends.seed.naive_seed), to measure what the
     seeding buys (GTSAM's ImuFactor examples put their prior on the TRUE first state, which a
@@ -320,6 +325,9 @@ class SmootherConfig(_Section):
     batch_max_iterations: int = 50
     covariances: bool = True
     use_init_priors: bool = True
+    zupt: bool = True
+    zupt_disparity_px: float = 1.5
+    zupt_sigma: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -494,12 +502,14 @@ def _merge(base: dict, top: dict) -> dict:
 
 
 def _with_preset(cls, data: dict) -> dict:
-    """``data`` over the values of its ``preset`` (for classes that have presets)."""
+    """``data`` (without its ``preset`` key) over the values of that preset (for classes that
+    have presets)."""
     presets = _PRESETS.get(cls)
     if not presets or "preset" not in data:
         return data
     _check_choice(data["preset"], tuple(presets), "preset")
-    return _merge(_nest(presets[data["preset"]]), data)
+    rest = {k: v for k, v in data.items() if k != "preset"}
+    return _merge(_nest(presets[data["preset"]]), rest)
 
 
 def from_dict(cls, data: dict, where: str = "") -> Any:
@@ -530,7 +540,7 @@ def with_values(cfg: Any, values: dict[str, Any]) -> Any:
     if "preset" in values and _PRESETS.get(type(cfg)):
         presets = _PRESETS[type(cfg)]
         _check_choice(values["preset"], tuple(presets), "preset")
-        values = {**presets[values["preset"]], **values}
+        values = {**presets[values["preset"]], **{k: v for k, v in values.items() if k != "preset"}}
     for key, value in values.items():
         node = data
         parts = key.strip().split(".")

@@ -30,6 +30,14 @@ def imu_at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float) -> bool:
     return bool(np.linalg.norm(w) <= REST_GYRO_RAD_S and abs(np.linalg.norm(a) - g) <= REST_ACCEL_M_S2)
 
 
+def at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float, prev: dict, ids: np.ndarray,
+            uv: np.ndarray, disparity_px: float) -> bool:
+    """Both tests of the module docstring over (t0, t1]: the IMU reads rest and the tracks
+    (``ids`` at ``uv`` now, ``prev`` track id -> pixel at t0) did not move."""
+    return len(ids) >= REST_MIN_TRACKS and imu_at_rest(imu, t0, t1, b_g, b_a, g) and \
+        tracks_at_rest(prev, ids, uv, disparity_px)
+
+
 def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: float) -> bool:
     """The tracks did not move: the median displacement [px] of the tracks ``ids`` at ``uv``
     (k, 2) from ``prev`` (track id -> pixel) is below ``disparity_px``, over at least 10 tracks."""

@@ -7,11 +7,13 @@ Per frame:
    keeps tracks through fast rotation;
 3. pyramidal Lucas-Kanade (cv2.calcOpticalFlowPyrLK, the prediction as the initial flow) and a
    forward-backward check (tracking back must land within ``fb_threshold_px``);
-4. RANSAC on undistorted normalised points (essential matrix, threshold ``ransac_threshold_px``
-   over the focal length) removes tracks inconsistent with a rigid motion;
+4. RANSAC (essential matrix from the points within 60 deg of the axis, every point judged by
+   its rays' angles to their epipolar planes, threshold ``ransac_threshold_px`` over the focal
+   length) removes tracks inconsistent with a rigid motion;
 5. track lifetime: a track longer than ``max_track_length`` frames ends (a new id starts there);
 6. detection (Shi-Tomasi, cv2.goodFeaturesToTrack) in the cells of a grid that hold fewer
-   than their share of ``max_features``, away (``min_distance_px``) from existing tracks.
+   than their share of ``max_features``, away (``min_distance_px``) from existing tracks, on
+   each cell's own pixels (one image's worth of work per frame, a threshold per cell).
 Track ids are never reused. Missing images are skipped (the frame gets no observations and
 tracking resumes from the last image); a corrupt or wrong-size image is skipped the same way and
 counted (decided: one bad image should not stop a long sequence; the counts are reported).
@@ -24,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..camera import in_image, project, undistort_points, unproject
+from ..camera import in_image, project, unproject
 from ..config import KltConfig
 from ..errors import DatasetError
 from ..inertial import gyro_rotation
@@ -89,25 +91,36 @@ class KltTracker:
         return out.astype(np.float32)
 
     def _ransac(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+        """Inliers of a rigid motion between the two frames. The essential matrix is found by
+        RANSAC (cv2.findEssentialMat) on the normalised coordinates of the points within 60 deg
+        of the optical axis (where the normalised plane is a fair metric), then every point is
+        judged by the angle between its rays and their epipolar planes, ``ransac_threshold_px``
+        over the focal length: rays far off the axis (a fisheye's rim) are judged on the
+        sphere, not on a plane that stretches them without bound."""
         cv2 = self.cv2
         if len(p0) < 8:
             return np.ones(len(p0), bool)
-        n0 = undistort_points(self.cam, p0.astype(float))
-        n1 = undistort_points(self.cam, p1.astype(float))
-        good = np.all(np.isfinite(n0), 1) & np.all(np.isfinite(n1), 1)
-        keep = np.zeros(len(p0), bool)
-        if good.sum() < 8:
-            return good
+        b0 = unproject(self.cam, p0.astype(float))
+        b1 = unproject(self.cam, p1.astype(float))
         f = 0.5 * (self.cam.fx + self.cam.fy)
+        thr = self.cfg.ransac_threshold_px / f
         # nearly no motion: every point is an inlier of a pure rotation; skip the E estimate
-        if np.median(np.linalg.norm(n1[good] - n0[good], axis=1)) * f < 0.5:
-            return good
-        E, mask = cv2.findEssentialMat(n0[good], n1[good], focal=1.0, pp=(0.0, 0.0), method=cv2.RANSAC,
-                                       prob=0.999, threshold=self.cfg.ransac_threshold_px / f)
-        if E is None or mask is None:
-            return good
-        keep[np.flatnonzero(good)] = mask.ravel().astype(bool)
-        return keep
+        if np.median(np.linalg.norm(b1 - b0, axis=1)) * f < 0.5:
+            return np.ones(len(p0), bool)
+        core = (b0[:, 2] > 0.5) & (b1[:, 2] > 0.5)
+        if core.sum() < 8:
+            return np.ones(len(p0), bool)
+        E, _ = cv2.findEssentialMat(b0[core, :2] / b0[core, 2:], b1[core, :2] / b1[core, 2:], focal=1.0,
+                                    pp=(0.0, 0.0), method=cv2.RANSAC, prob=0.999, threshold=thr)
+        if E is None or E.shape[0] < 3:
+            return np.ones(len(p0), bool)
+        E = E[:3]
+        n1 = b0 @ E.T      # the epipolar plane of b0 in frame 1 (its normal)
+        n0 = b1 @ E        # and of b1 in frame 0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            err = np.maximum(np.abs(np.sum(b1 * n1, 1)) / np.linalg.norm(n1, axis=1),
+                             np.abs(np.sum(b0 * n0, 1)) / np.linalg.norm(n0, axis=1))
+        return np.nan_to_num(err, nan=np.inf) < thr
 
     def _detect(self, img: np.ndarray, n_wanted: int) -> np.ndarray:
         cv2 = self.cv2
@@ -132,12 +145,17 @@ class KltTracker:
                     continue
                 y0, y1 = i * h // cfg.grid_rows, (i + 1) * h // cfg.grid_rows
                 x0, x1 = j * w // cfg.grid_cols, (j + 1) * w // cfg.grid_cols
-                cell_mask = np.zeros_like(mask)
-                cell_mask[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
-                pts = cv2.goodFeaturesToTrack(img, maxCorners=int(need), qualityLevel=cfg.quality_level,
-                                              minDistance=cfg.min_distance_px, mask=cell_mask, blockSize=7)
+                # detection on the cell's own pixels: the cost of a frame is one image's worth
+                # whatever the grid, and the quality threshold is relative to the cell's best
+                # corner (a dim cell still gets its share)
+                cell_mask = np.ascontiguousarray(mask[y0:y1, x0:x1])
+                if not cell_mask.any():
+                    continue
+                pts = cv2.goodFeaturesToTrack(np.ascontiguousarray(img[y0:y1, x0:x1]), maxCorners=int(need),
+                                              qualityLevel=cfg.quality_level, minDistance=cfg.min_distance_px,
+                                              mask=cell_mask, blockSize=7)
                 if pts is not None:
-                    new.append(pts.reshape(-1, 2))
+                    new.append(pts.reshape(-1, 2) + np.array([x0, y0], np.float32))
         if not new:
             return np.zeros((0, 2), np.float32)
         pts = np.vstack(new).astype(np.float32)

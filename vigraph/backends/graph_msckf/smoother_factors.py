@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from ...config import GraphMsckfConfig, SmootherConfig
 from ...errors import ConfigError
 from ..base import BackendInput, BackendOutput, BackendStats
-from ..standstill import imu_at_rest, tracks_at_rest
+from ..standstill import at_rest
 from .info_window import InfoWindow
 
 
@@ -56,8 +56,8 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         started = time.perf_counter()
         f = int(kfs[j])
         ids, z = lin.observations(f)
-        zupt = gcfg.zupt and j > 0 and len(ids) >= 10 and imu_at_rest(
-            inp.imu, int(t[kfs[j - 1]]), int(t[f]), *lin.bias(), inp.gravity) and tracks_at_rest(
+        zupt = gcfg.zupt and j > 0 and at_rest(
+            inp.imu, int(t[kfs[j - 1]]), int(t[f]), *lin.bias(), inp.gravity,
             {tid: o[-1][1] for tid, o in obs.items() if o[-1][0] == j - 1}, ids, z, gcfg.zupt_disparity_px)
         n_zupt += int(bool(zupt))
         factors = lin.add_keyframe(j, kfs, inp.seed, gcfg.zupt_sigma if zupt else None)

@@ -27,6 +27,7 @@ from ...geometry import skew, so3_exp
 from ...inertial import interp_readings
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
+from ..standstill import at_rest
 
 
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
@@ -191,6 +192,18 @@ class KeyframeFactors:
         bc[:3, :3] = seed.cov_ba
         bc[3:, 3:] = seed.cov_bg
         graph.add(gtsam.PriorFactorConstantBias(B(j), b, gaussian(bc)))
+
+    def zero_velocity(self, j: int, sigma: float):
+        """v_W(j) = 0 with ``sigma`` [m/s] (a keyframe at rest)."""
+        return gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
+
+    def at_rest(self, frame0: int, frame1: int, b, prev: dict, ids: np.ndarray, z: np.ndarray) -> bool:
+        """The vehicle stood still between camera frames frame0 and frame1 (backends.standstill:
+        the IMU, bias-corrected with b, reads rest and the tracks ``ids`` at ``z`` moved less than
+        ``zupt_disparity_px`` from ``prev`` (track id -> pixel at frame0))."""
+        t = self.tracks.frame_t_ns
+        return at_rest(self.imu, int(t[frame0]), int(t[frame1]), b.gyroscope(), b.accelerometer(),
+                       float(np.linalg.norm(self.params.n_gravity)), prev, ids, z, self.cfg.zupt_disparity_px)
 
     def smart_factor(self, obs):
         """A smart projection factor from [(keyframe index, pixel (2,))]."""

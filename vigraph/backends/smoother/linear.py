@@ -102,7 +102,7 @@ class LinearizedKeyframes:
         self.values.insert(V(j), self._nav.velocity())
         self.values.insert(B(j), self._b)
         if zupt_sigma is not None:
-            graph.add(gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, zupt_sigma)))
+            graph.add(self.factors.zero_velocity(j, zupt_sigma))
         out = [self.linearised(graph.at(k)) for k in range(graph.size())]
         if j == 0 and seed.cov_joint is not None:
             out.append(joint_prior(seed, [X(0), V(0), B(0)]))

@@ -54,6 +54,7 @@ class SmootherStats(BackendStats):
     and its graph error before and after."""
 
     keyframes: int = 0
+    zero_velocity_updates: int = 0
     covariance_failures: int = 0
     peak_rss_mb: float = 0.0
     rss_mb_by_keyframe: tuple[float, ...] = ()
@@ -91,6 +92,7 @@ class _Record:
     failures: int = 0
     messages: list = field(default_factory=list)
     covariance_failures: int = 0
+    zupts: int = 0
     update_ms: list = field(default_factory=list)
     rss_kb: list = field(default_factory=list)
 
@@ -104,6 +106,7 @@ class _Record:
         rss = self.rss_kb[:: max(1, len(self.rss_kb) // 50)]
         return SmootherStats(update_ms=tuple(self.update_ms), failures_recovered=self.failures,
                              failure_messages=tuple(self.messages), keyframes=keyframes,
+                             zero_velocity_updates=self.zupts,
                              covariance_failures=self.covariance_failures,
                              peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                              rss_mb_by_keyframe=tuple(r / 1024 for r in rss), **extra)
@@ -169,6 +172,7 @@ class IncrementalSmoother:
         nav = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
         b = bias(seed.state.b_a, seed.state.b_g)
         est, covs = {}, {}
+        prev = {}  # track id -> pixel at the previous keyframe (the standstill test)
         for j in each(range(len(keyframes))):
             started = time.perf_counter()
             f = int(keyframes[j])
@@ -184,6 +188,10 @@ class IncrementalSmoother:
             values.insert(V(j), nav.velocity())
             values.insert(B(j), b)
             ids, z = self.f.observations(f)
+            if self.cfg.zupt and j > self.first_j and self.f.at_rest(int(keyframes[j - 1]), f, b, prev, ids, z):
+                graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
+                self.record.zupts += 1
+            prev = dict(zip(ids.tolist(), z))
             n_before = graph.size()
             for factor in self._track_factors(j, ids, z):
                 graph.add(factor)
@@ -429,11 +437,14 @@ class BatchSmoother:
                 graph.add(self.f.imu_factor(j, int(keyframes[j - 1]), int(keyframes[j]), init[j - 1][1])[0])
         nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
         self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
-        obs = {}
+        obs, prev = {}, {}
         for j, f in enumerate(keyframes):
             ids, z = self.f.observations(int(f))
             for tid, zz in zip(ids.tolist(), z):
                 obs.setdefault(tid, []).append((j, zz))
+            if self.cfg.zupt and j > 0 and self.f.at_rest(int(keyframes[j - 1]), int(f), init[j - 1][1], prev, ids, z):
+                graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
+            prev = dict(zip(ids.tolist(), z))
         L = self.cfg.batch_max_factor_keyframes
         for tid, o in obs.items():
             # the same segmentation as the incremental run: segments of L keyframes, overlapping by one

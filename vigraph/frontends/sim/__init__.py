@@ -2,7 +2,9 @@
 
 ``simulate(scenario, config, seed)`` returns a :class:`SimResult` in memory;
 ``write_dataset(result, out)`` writes it as an ASL folder that :func:`vigraph.io.euroc.read_dataset`
-loads like real data (with true velocity and biases in state_groundtruth_estimate0).
+loads like real data (with true velocity and biases in state_groundtruth_estimate0): feature
+tracks (cam0/tracks.csv), or with ``camera.render`` rendered images (render.py) through a
+sensor with the flaws of sensor.py.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajector
 from .camera import SimTracks, simulate_tracks
 from .imu import simulate_imu
 from .motion import SplineMotion
-from .scenarios import SCENARIOS, Scenario, build_scenario
+from .scenarios import SCENARIOS, Scenario, build_scenario, with_boxes
+from .sensor import frame_capture_times, imu_sample_times
 from .world import World
 
 __all__ = ["SCENARIOS", "SimResult", "simulate", "write_dataset", "imu_noise_of"]
@@ -25,7 +28,11 @@ __all__ = ["SCENARIOS", "SimResult", "simulate", "write_dataset", "imu_noise_of"
 
 @dataclass(frozen=True, eq=False)
 class SimResult:
-    """A simulated dataset with its full truth."""
+    """A simulated dataset with its full truth: the IMU readings, the camera's frame stamps
+    ``frame_t_ns`` (camera clock: capture time minus ``time_offset_s``) and true capture times
+    ``capture_t_ns`` (IMU clock), the simulated tracks with their landmarks, the ground truth,
+    the world and motion; ``render_seed`` seeds the textures and the image sensor of a
+    rendered dataset (the images are made by write_dataset)."""
 
     scenario: str
     seed: int
@@ -44,6 +51,9 @@ class SimResult:
     gravity: float
     notes: tuple = field(default_factory=tuple)
     wall_time_s: float = 0.0
+    capture_t_ns: np.ndarray | None = None
+    time_offset_s: float = 0.0
+    render_seed: int = 0
 
     def summary(self) -> dict:
         """Numbers worth printing about the dataset."""
@@ -82,37 +92,39 @@ def imu_noise_of(cfg: SimConfig) -> ImuNoise:
         rate_hz=ic.rate_hz)
 
 
-def _grid(t_start_ns: int, duration: float, rate_hz: float) -> np.ndarray:
-    period = int(round(1e9 / rate_hz))
-    n = int(np.floor(duration * 1e9 / period + 1e-9)) + 1
-    return t_start_ns + period * np.arange(n, dtype=np.int64)
-
-
 def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimResult:
     """Simulate a scenario (see SCENARIOS). Same seed and config, same output."""
     cfg = cfg or SimConfig()
     started = time.perf_counter()
     # independent streams, so e.g. changing the IMU noise does not move the landmarks
-    rng_world, rng_imu, rng_cam = (np.random.default_rng(s)
-                                   for s in np.random.SeedSequence(seed).spawn(3))
+    seqs = np.random.SeedSequence(seed).spawn(5)
+    rng_world, rng_imu, rng_cam, rng_clock = (np.random.default_rng(s) for s in seqs[:4])
     sc: Scenario = build_scenario(scenario, cfg, rng_world)
+    render_seed = int(seqs[4].generate_state(1)[0])  # textures, furniture, image sensor
+    if cfg.camera.render:  # furniture in a replayed room: depth for the parallax
+        sc = with_boxes(sc, cfg, np.random.default_rng([render_seed, 0]))
     noise = imu_noise_of(cfg)
-    imu_t = _grid(sc.t_start_ns, sc.duration, noise.rate_hz)
+    imu_t = imu_sample_times(sc.t_start_ns, sc.duration, noise.rate_hz, cfg.imu, rng_clock, cfg.noise)
     imu, b_g, b_a = simulate_imu(sc.motion, imu_t, noise, cfg.imu.gyro_bias, cfg.imu.accel_bias,
                                  cfg.imu.gravity, rng_imu, noisy=cfg.noise)
-    frame_t = _grid(sc.t_start_ns, sc.duration, sc.camera.rate_hz)
-    st: SimTracks = simulate_tracks(sc.motion, sc.camera, sc.world, frame_t, cfg.camera,
+    capture_t = frame_capture_times(sc.t_start_ns, sc.duration, sc.camera.rate_hz, cfg.camera, rng_clock,
+                                    cfg.noise)
+    st: SimTracks = simulate_tracks(sc.motion, sc.camera, sc.world, capture_t, cfg.camera,
                                     sc.pixel_noise, sc.max_range, rng_cam, noisy=cfg.noise)
+    offset = cfg.camera.time_offset_s
+    frame_t = capture_t - int(round(offset * 1e9))  # t_cam = t_imu - timeshift_cam_imu
+    tracks = st.tracks if offset == 0 else FeatureTracks(frame_t, st.tracks.frame_idx, st.tracks.track_id,
+                                                         st.tracks.uv)
     t = sc.motion.t_rel(imu_t)
     gt = Trajectory(imu_t, sc.motion.position(t), sc.motion.rotation(t), sc.motion.velocity(t),
                     b_g, b_a)
-    return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, st.tracks, gt, sc.world,
+    return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, tracks, gt, sc.world,
                      st.track_landmark, st.track_outlier, sc.motion,
                      sc.pixel_noise if cfg.noise else 0.0, cfg.imu.gravity, sc.notes,
-                     time.perf_counter() - started)
+                     time.perf_counter() - started, capture_t, offset, render_seed)
 
 
-def write_dataset(result: SimResult, out, overwrite: bool = False):
-    """Write the ASL layout (see writer.py)."""
+def write_dataset(result: SimResult, out, overwrite: bool = False, progress: bool = False):
+    """Write the ASL layout (see writer.py); ``progress``: a bar while rendering images."""
     from .writer import write_dataset as _write
-    return _write(result, out, overwrite)
+    return _write(result, out, overwrite, progress)

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -203,6 +204,33 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
     return Scenario(f"replay:{path}", motion, World(landmarks, ((lo, hi),)), camera, float(noise),
                     cfg.camera.max_range or float(np.linalg.norm(size)), t_start_ns, duration,
                     tuple(notes))
+
+
+def with_boxes(sc: Scenario, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
+    """A replayed room with ``replay.render_boxes`` boxes on its floor (0.4-1.6 m wide,
+    0.5-2.5 m high), each at least ``replay.box_clearance`` from every point of the trajectory,
+    with landmarks on their faces at the room's density; other scenarios unchanged."""
+    if not sc.name.startswith("replay:") or cfg.replay.render_boxes <= 0 or not sc.world.boxes:
+        return sc
+    rc = cfg.replay
+    lo, hi = (np.asarray(x, float) for x in sc.world.boxes[0])
+    path = sc.motion.position(np.linspace(0.0, sc.duration, max(2, int(sc.duration * 20))))
+    boxes, pts = [], [sc.world.landmarks]
+    for _ in range(50 * rc.render_boxes):
+        if len(boxes) == rc.render_boxes:
+            break
+        size = np.r_[rng.uniform(0.4, 1.6, 2), rng.uniform(0.5, 2.5)]
+        c = rng.uniform(lo[:2] + size[:2] / 2, hi[:2] - size[:2] / 2)
+        blo = np.r_[c - size[:2] / 2, lo[2]]
+        bhi = np.r_[c + size[:2] / 2, min(lo[2] + size[2], hi[2] - 0.1)]
+        gap = np.linalg.norm(np.maximum(np.maximum(blo - path, path - bhi), 0.0), axis=1)
+        if gap.min() < rc.box_clearance or any(np.all(blo < b[1]) and np.all(bhi > b[0]) for b in boxes):
+            continue
+        boxes.append((blo, bhi))
+        area = 2 * ((bhi - blo)[0] + (bhi - blo)[1]) * (bhi - blo)[2] + (bhi - blo)[0] * (bhi - blo)[1]
+        pts.append(sample_on_box(rng, max(4, int(rc.landmark_density * area)), blo, bhi, floor=False))
+    world = World(np.vstack(pts), tuple(sc.world.boxes) + tuple(boxes))
+    return dataclasses.replace(sc, world=world)
 
 
 def build_scenario(name: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:

@@ -95,6 +95,16 @@ class Occluder:
                                 o3d.core.Tensor(tris.astype(np.uint32)))
             self._scene = scene
 
+    def distances(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Distance [m] along each unit ray (origins, directions (N, 3) in W) to the first
+        surface, inf where none is hit (or the world is free space)."""
+        if self._scene is None or len(origins) == 0:
+            return np.full(len(origins), np.inf)
+        from ..._open3d import open3d
+        o3d = open3d()
+        rays = np.hstack([origins, directions]).astype(np.float32)
+        return self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
+
     def visible(self, origin: np.ndarray, points: np.ndarray) -> np.ndarray:
         """Boolean (N,): the segment origin -> point is not blocked by any surface."""
         if self._scene is None or len(points) == 0:

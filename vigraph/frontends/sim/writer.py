@@ -5,6 +5,10 @@
     mav0/state_groundtruth_estimate0/data.csv   (17 columns, true velocity and biases)
     mav0/landmarks.csv                          (#id, x, y, z in W)
     mav0/sim.yaml                               (scenario, seed, configuration, version)
+
+A rendered dataset (camera.render) has cam0/data/<ns>.png (.jpg with JPEG) listed in
+cam0/data.csv instead of tracks.csv (which only ``camera.render_tracks`` adds), and
+mav0/scene.ply, the triangles of the rendered world.
 """
 
 from __future__ import annotations
@@ -36,9 +40,11 @@ def _write_rows(path: Path, header: str, t_ns: np.ndarray, values: np.ndarray, f
         fh.writelines(row % ((int(t),) + tuple(v)) for t, v in zip(t_ns, values))
 
 
-def write_dataset(result, out: str | Path, overwrite: bool = False) -> Path:
-    """Write the dataset; returns the folder. The directory appears only when complete."""
+def write_dataset(result, out: str | Path, overwrite: bool = False, progress: bool = False) -> Path:
+    """Write the dataset; returns the folder. The directory appears only when complete.
+    ``progress``: a bar while rendering."""
     out = Path(out)
+    render = result.config.camera.render
     with atomic_directory(out, overwrite=overwrite) as tmp:
         mav0 = tmp / "mav0"
         for sub in ("imu0", "cam0", "state_groundtruth_estimate0"):
@@ -50,14 +56,23 @@ def write_dataset(result, out: str | Path, overwrite: bool = False) -> Path:
             imu_yaml_text(result.imu_noise, comment=f"vigraph simulator ({result.scenario})"))
         (mav0 / "cam0" / "sensor.yaml").write_text(
             camera_yaml_text(result.camera, comment=f"vigraph simulator ({result.scenario})"))
+        if render:
+            from .images import render_images
+            from .render import box_surfaces, write_ply
+            files = render_images(result, mav0 / "cam0" / "data", progress)
+            surf = box_surfaces(result.world, 1, np.random.default_rng(0))
+            write_ply(mav0 / "scene.ply", surf.vertices, surf.triangles)
+        else:
+            files = [(int(t), f"{t}.png") for t in result.frame_t_ns]
         with open(mav0 / "cam0" / "data.csv", "w", encoding="utf-8", newline="\n") as fh:
             fh.write("#timestamp [ns],filename\n")
-            fh.writelines(f"{t},{t}.png\n" for t in result.frame_t_ns)
-        write_tracks(mav0 / "cam0" / "tracks.csv", result.tracks)
-        with open(mav0 / "cam0" / "track_landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
-            fh.write("#track_id,landmark_id,outlier\n")
-            fh.writelines(f"{i},{lm},{int(o)}\n" for i, (lm, o) in
-                          enumerate(zip(result.track_landmark, result.track_outlier)))
+            fh.writelines(f"{t},{name}\n" for t, name in files)
+        if not render or result.config.camera.render_tracks:
+            write_tracks(mav0 / "cam0" / "tracks.csv", result.tracks)
+            with open(mav0 / "cam0" / "track_landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
+                fh.write("#track_id,landmark_id,outlier\n")
+                fh.writelines(f"{i},{lm},{int(o)}\n" for i, (lm, o) in
+                              enumerate(zip(result.track_landmark, result.track_outlier)))
         gt = result.ground_truth
         q = rot_to_quat_wxyz(gt.R_W_B)
         _write_rows(mav0 / "state_groundtruth_estimate0" / "data.csv", GT_HEADER, gt.t_ns,
@@ -68,6 +83,7 @@ def write_dataset(result, out: str | Path, overwrite: bool = False) -> Path:
                           for i, p in enumerate(result.world.landmarks))
         meta = {"generator": f"vigraph {__version__}", "scenario": result.scenario,
                 "seed": int(result.seed), "gravity": float(result.gravity),
+                "time_offset_s": float(result.time_offset_s),
                 "pixel_noise_px": float(result.pixel_noise), "notes": list(result.notes),
                 "config": to_dict(result.config)}
         (mav0 / "sim.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
