@@ -28,7 +28,7 @@ import numpy as np
 
 from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
-from vigraph.frontends.klt import track_dataset
+from vigraph.frontends.klt import KltTracker, track_dataset
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.truth import tracking_errors
 from vigraph.io.euroc import read_dataset
@@ -61,16 +61,63 @@ FLAWS = {  # each alone on a clean rendered camera
 FLAW_BACKENDS = ("batch", "isam2", "msckf")
 # Beyond this reprojection error [px] an observation is an outlier of its track.
 OUTLIER_PX = 3.0
-# Speed [m/s] or rate [rad/s] above which the vehicle is moving (the first motion).
-MOVING_MPS, MOVING_RADPS = 0.1, 0.2
+# Speed [m/s] above which the vehicle is moving (the first motion: a hand-held camera turns
+# and trembles from the start, but only translation makes the scale observable).
+MOVING_MPS = 0.1
+
+
+class TimedKlt(KltTracker):
+    """The KLT with wall-clock accounting per stage (Lucas-Kanade is the rest of a step)."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.clock = {"gyro prediction": 0.0, "RANSAC (undistortion, E)": 0.0, "detection": 0.0, "step": 0.0}
+
+    def _timed(self, name, fn, *a):
+        s = time.perf_counter()
+        out = fn(*a)
+        self.clock[name] += time.perf_counter() - s
+        return out
+
+    def _predict(self, *a):
+        return self._timed("gyro prediction", super()._predict, *a)
+
+    def _ransac(self, *a):
+        return self._timed("RANSAC (undistortion, E)", super()._ransac, *a)
+
+    def _detect(self, *a):
+        return self._timed("detection", super()._detect, *a)
+
+    def step(self, *a):
+        return self._timed("step", super().step, *a)
+
+
+def klt_profile(ds) -> list[str]:
+    """Where a tracked frame's time goes: image decoding and the tracker's stages."""
+    tr = TimedKlt(ds.camera, None, ds.imu)
+    decode = 0.0
+    n = len(ds.frame_t_ns)
+    for f in range(n):
+        s = time.perf_counter()
+        img = ds.image(f)
+        decode += time.perf_counter() - s
+        tr.step(int(ds.frame_t_ns[f]), img)
+    c = tr.clock
+    lk = c["step"] - c["gyro prediction"] - c["RANSAC (undistortion, E)"] - c["detection"]
+    rows = [("image decoding (JPEG)", decode), ("Lucas-Kanade, forward and backward", lk),
+            ("gyro prediction", c["gyro prediction"]), ("RANSAC (undistortion, E)", c["RANSAC (undistortion, E)"]),
+            ("detection (per cell)", c["detection"])]
+    total = decode + c["step"]
+    out = ["| stage | ms / frame | share |", "|---|---|---|"]
+    out += [f"| {name} | {v / n * 1e3:.2f} | {v / total:.0%} |" for name, v in rows]
+    out.append(f"| **all** | {total / n * 1e3:.2f} | {n / total:.0f} frames/s |")
+    return out
 
 
 def first_motion_ns(sim) -> int:
-    """The first time the true speed or rotation rate exceeds the thresholds."""
+    """The first time the true speed exceeds MOVING_MPS."""
     gt = sim.ground_truth
-    speed = np.linalg.norm(gt.v_W, axis=1)
-    rate = np.linalg.norm(sim.motion.angular_velocity_body(sim.motion.t_rel(gt.t_ns)), axis=1)
-    moving = np.flatnonzero((speed > MOVING_MPS) | (rate > MOVING_RADPS))
+    moving = np.flatnonzero(np.linalg.norm(gt.v_W, axis=1) > MOVING_MPS)
     return int(gt.t_ns[moving[0]]) if len(moving) else int(gt.t_ns[0])
 
 
@@ -83,7 +130,8 @@ def tracking_stats(sim, tracks, klt_s: float) -> dict:
             "outliers": float(np.mean(later > OUTLIER_PX)), "klt_fps": tracks.n_frames / klt_s}
 
 
-def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: float, backends) -> tuple:
+def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: float, backends,
+                 profile: list | None = None) -> tuple:
     cfg = with_values(SimConfig(duration=duration), {"camera.model": model, **sim_values})
     sim = simulate(f"replay:{gt}", cfg, seed=1)
     with tempfile.TemporaryDirectory() as d:
@@ -94,6 +142,8 @@ def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: fl
         t = time.perf_counter()
         tracks, _ = track_dataset(ds)
         klt_s = time.perf_counter() - t
+        if profile is not None:
+            profile.extend(klt_profile(ds))
     track = tracking_stats(sim, tracks, klt_s)
     track["render_fps"] = len(sim.frame_t_ns) / render_s
     ds = dataclasses.replace(ds, tracks=tracks)
@@ -135,7 +185,7 @@ def main():
              "motion blur, 1 ms frame jitter, 1% dropped frames, JPEG quality 92, 2% IMU interval jitter; "
              "global shutter, synchronised), seed 1, default configuration everywhere (1 px pixel noise). "
              "ATE after position+yaw alignment on all poses; init = when the first window that passes "
-             "ends, after the first motion; tracking errors against the rendered truth (the 3-D point "
+             f"ends, after the first motion (speed above {MOVING_MPS:g} m/s); tracking errors against the rendered truth (the 3-D point "
              f"under a track's first observation, reprojected), outliers beyond {OUTLIER_PX:g} px; "
              "real-time factor of the whole pipeline = data seconds / (KLT + init + back-end seconds).", ""]
     ahead = ["| sequence | back-end | distance [m] | ATE rmse [m] | ATE % dist | RPE mean [%] | init after motion [s] "
@@ -157,12 +207,15 @@ def main():
                          f"{x['backend_s']:.1f} | {x['pipeline_rt']:.1f} |")
         print("\n".join(thead + trows[-1:] + ahead + arows[-len(rows):]), flush=True)
 
-    for seq in args.sequences:
+    profile: list[str] = []
+    for i, seq in enumerate(args.sequences):
         gt, model = SEQUENCES[seq]
-        track, rows, _ = one_sequence(seq, SHARED / gt, model, {"preset": "realistic"}, args.duration, BACKENDS)
+        track, rows, _ = one_sequence(seq, SHARED / gt, model, {"preset": "realistic"}, args.duration, BACKENDS,
+                                      profile if i == 0 else None)
         emit(seq, track, rows)
     lines += ["## Tracking against the rendered truth", ""] + thead + trows
     lines += ["", "## Accuracy, initialisation and speed", ""] + ahead + arows
+    lines += ["", f"## Where the tracking time goes ({args.sequences[0]}, 752x480)", ""] + profile
     if not args.no_flaws:
         trows, arows = [], []
         gt, model = SEQUENCES[args.flaw_sequence]

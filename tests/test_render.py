@@ -9,9 +9,9 @@ import pytest
 
 from vigraph.camera import project
 from vigraph.config import SimConfig, with_values
-from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.frontends.sim import simulate
 from vigraph.frontends.sim.calibrations import camera_model
-from vigraph.frontends.sim.render import Renderer, Surfaces, box_surfaces, render_frame, row_poses
+from vigraph.frontends.sim.render import Renderer, Surfaces, box_surfaces, render_frame
 from vigraph.frontends.sim.sensor import expose, frame_capture_times, gain_walk, imu_sample_times
 from vigraph.frontends.sim.textures import checker_texture, make_textures
 from vigraph.frontends.sim.world import World

@@ -67,11 +67,19 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
         J = J * (m / hz)[..., None, None]                            # (T, M, 2, 3)
         return h, res, J.reshape(T, 2 * M, 3)
 
+    failed = np.zeros(T, bool)   # a feature whose normal equations broke down (rays near 90 deg)
     for it in range(iterations):
         h, res, J = linearise(a, b, rho)
         Jt = np.swapaxes(J, 1, 2)
         JtJ = Jt @ J + 1e-9 * np.eye(3)
-        d = np.linalg.solve(JtJ, Jt @ res.reshape(T, 2 * M, 1))[..., 0]
+        rhs = Jt @ res.reshape(T, 2 * M, 1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            scale = np.trace(JtJ, axis1=1, axis2=2) / 3
+            failed |= ~(np.isfinite(JtJ).all((1, 2)) & np.isfinite(rhs).all((1, 2))
+                        & (np.linalg.det(JtJ) > 1e-12 * scale ** 3))
+        if failed.any():  # left out of the batch solve (one singular feature must not stop the rest)
+            JtJ[failed], rhs[failed] = np.eye(3), 0.0
+        d = np.linalg.solve(JtJ, rhs)[..., 0]
         a, b, rho = a + d[:, 0], b + d[:, 1], rho + d[:, 2]
         step = np.maximum(np.abs(d[:, 0]) + np.abs(d[:, 1]), np.abs(d[:, 2]) / np.maximum(np.abs(rho), 1e-9))
         if np.max(step, initial=0.0) < 1e-9:
@@ -83,7 +91,7 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
     with np.errstate(divide="ignore", invalid="ignore"):
         cov = np.linalg.inv(JtJ)
     rho_rel = sigma * np.sqrt(np.abs(cov[:, 2, 2])) / np.maximum(np.abs(rho), 1e-12)
-    ok = depth_ok & (rho > 1e-3) & np.isfinite(rho) & (rho_rel < max_rho_rel) & (m.sum(1) >= 2)
+    ok = depth_ok & (rho > 1e-3) & np.isfinite(rho) & (rho_rel < max_rho_rel) & (m.sum(1) >= 2) & ~failed
     safe = np.where(np.abs(rho) > 1e-9, rho, 1e-9)
     f = np.stack([a, b, np.ones(T)], axis=1)
     p_W = np.einsum("tij,tj->ti", R1, f / safe[:, None]) + p1
