@@ -59,6 +59,8 @@ FLAWS = {  # each alone on a clean rendered camera
     "JPEG (quality 70)": {"camera.jpeg_quality": 70},
 }
 FLAW_BACKENDS = ("batch", "isam2", "msckf")
+# The analysis written under the tables (kept when the tables are regenerated).
+ANALYSIS_MARK = "<!-- analysis: kept by benchmarks/images_e2e.py -->"
 # Beyond this reprojection error [px] an observation is an outlier of its track.
 OUTLIER_PX = 3.0
 # Speed [m/s] above which the vehicle is moving (the first motion: a hand-held camera turns
@@ -225,7 +227,11 @@ def main():
             emit(flaw, track, rows)
         lines += ["", f"## One flaw at a time ({args.flaw_sequence}, otherwise clean)", ""] + thead + trows
         lines += [""] + ahead + arows
-    Path(args.out).write_text("\n".join(lines) + "\n")
+    out = Path(args.out)
+    kept = ""  # the written analysis below the tables survives a rerun
+    if out.exists() and ANALYSIS_MARK in out.read_text():
+        kept = ANALYSIS_MARK + out.read_text().split(ANALYSIS_MARK, 1)[1]
+    out.write_text("\n".join(lines) + "\n\n" + kept)
     print(f"wrote {args.out}")
 
 

@@ -1,7 +1,7 @@
 """Rendering speed: frames per second of the rendering simulator (ray casting, mip-mapped
 textures, the sensor model, PNG/JPEG encoding and writing), per setting. Prints a table.
 
-    python benchmarks/render_speed.py [--frames 200]
+    python benchmarks/render_speed.py [--frames 1200]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ SETTINGS = {
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=1200)
     ap.add_argument("--sequence", default="V1_01_easy")
     args = ap.parse_args()
     duration = args.frames / 20.0

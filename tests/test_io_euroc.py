@@ -225,3 +225,20 @@ def test_vicon_ground_truth_is_moved_into_imu_frame(ds_dir):
     ds = read_dataset(ds_dir)
     assert ds.gt_source == "vicon0"
     np.testing.assert_allclose(ds.ground_truth.p_W, truth.p_W, atol=1e-12)
+
+
+def test_near_duplicate_imu_samples_are_merged_with_one_warning(tmp_path):
+    """Merged accelerometer/gyro streams: a sample 1 us after another is merged into it (the
+    later one kept), one summary line for all of them; irregular sampling is said once."""
+    csv = tmp_path / "data.csv"
+    rng = np.random.default_rng(0)
+    t = np.cumsum(np.r_[0, rng.uniform(3.5e6, 6.5e6, 99)]).astype(np.int64)
+    t = np.sort(np.r_[t, t[10:40:3] + 1000])
+    rows = ["#timestamp [ns],wx,wy,wz,ax,ay,az"] + [f"{x},0,0,{k},0,0,9.81" for k, x in enumerate(t)]
+    csv.write_text("\n".join(rows) + "\n")
+    imu, notes = read_imu_csv(csv, 200.0)
+    assert len(imu) == 100 and np.all(np.diff(imu.t_ns) > 1e6)
+    merged = [n for n in notes if "near-duplicate" in n]
+    assert len(merged) == 1 and "10 near-duplicate" in merged[0] and "line 13" in merged[0]
+    assert imu.gyro[11, 2] == 12  # the later of the pair (row 12, 0-based) is kept
+    assert sum("irregular" in n for n in notes) == 1

@@ -17,6 +17,7 @@ vicon0 / mocap0 marker are moved into the IMU frame with their sensor.yaml's T_B
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,10 @@ from .tracks import read_tracks
 
 # A gap longer than this many nominal sample periods is reported.
 IMU_GAP_PERIODS = 3.0
+# IMU samples closer than this fraction of the median interval are one (merged streams).
+NEAR_DUPLICATE_PERIODS = 0.1
+# Interval std / mean above which the sampling is reported as irregular.
+IRREGULAR_STD = 0.1
 # Quaternions in ground truth files are normalised; further off than this means wrong columns.
 _QUAT_NORM_TOL = 1e-2
 GT_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "mocap0", "leica0")
@@ -45,7 +50,9 @@ class Dataset:
     frame_t_ns : (F,) cam0 frame times; image_paths : per frame, the image file or None when
     it is listed but missing; tracks : cam0/tracks.csv if present; ground_truth : the body
     (IMU) trajectory in the ground-truth world frame, if any; gt_source : the folder it came
-    from; warnings : what the reader noticed but accepted.
+    from; warnings : what the reader noticed but accepted; time_offset_s : the calibration's
+    camera-IMU offset timeshift_cam_imu [s] (t_imu = t_cam + shift; None if it gives none) and
+    calibration : where the camera and IMU calibration came from.
     """
 
     root: Path
@@ -58,6 +65,18 @@ class Dataset:
     ground_truth: Optional[Trajectory] = None
     gt_source: str = ""
     warnings: tuple = ()
+    time_offset_s: Optional[float] = None
+    calibration: tuple = ("sensor.yaml",)
+
+    def shifted(self, offset_s: float) -> "Dataset":
+        """The dataset with its camera times moved onto the IMU clock: t_imu = t_cam +
+        ``offset_s`` (frame times and tracks; images and everything else unchanged)."""
+        if offset_s == 0:
+            return self
+        d = int(round(offset_s * 1e9))
+        tracks = None if self.tracks is None else FeatureTracks(
+            self.tracks.frame_t_ns + d, self.tracks.frame_idx, self.tracks.track_id, self.tracks.uv)
+        return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + d, tracks=tracks)
 
     @property
     def n_missing_images(self) -> int:
@@ -92,22 +111,47 @@ def _mav0(root: Path) -> Path:
 
 
 def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSamples, list[str]]:
-    """IMU samples from imu0/data.csv and warnings about gaps (> 3 sample periods)."""
+    """IMU samples from imu0/data.csv and one warning each about gaps (> 3 sample periods) and
+    merged near-duplicates.
+
+    Consumer devices merge separate accelerometer and gyro streams: a sample is then followed
+    microseconds later by another that repeats one sensor's reading beside the other's new one.
+    Policy: a run of samples closer than NEAR_DUPLICATE_PERIODS of the median interval is
+    merged into its last sample (which carries the newest reading of both sensors); the
+    irregular intervals that remain are integrated as they are (every integrator uses each
+    sample's own time)."""
     path = Path(path)
     table = read_table(path, 7, what="IMU data file")
     t = table.ints[:, 0]
-    gaps = []
+    gyro, accel = table.floats[:, :3], table.floats[:, 3:6]
+    notes = []
+    row = np.arange(len(t))  # each kept sample's row in the file
     if len(t) > 2:
         dt = np.diff(t)
+        median = float(np.median(dt))
+        close = np.flatnonzero(dt < NEAR_DUPLICATE_PERIODS * median)
+        if close.size:
+            keep = np.ones(len(t), bool)
+            keep[close] = False  # the earlier sample of each close pair: the run's last stays
+            notes.append(f"{path}: {close.size} near-duplicate IMU sample(s) (less than "
+                         f"{NEAR_DUPLICATE_PERIODS * median * 1e-6:.2f} ms after the previous one, first at "
+                         f"line {table.line_of(int(close[0]) + 1)}) merged into the later sample "
+                         f"(merged accelerometer/gyro streams)")
+            t, gyro, accel, row = t[keep], gyro[keep], accel[keep], row[keep]
+            dt = np.diff(t)
         period = 1e9 / rate_hz if rate_hz else float(np.median(dt))
         big = np.flatnonzero(dt > IMU_GAP_PERIODS * period)
         if big.size:
-            listed = ", ".join(f"line {table.line_of(int(i) + 1)}: {dt[i] * 1e-6:.1f} ms"
-                               for i in big[:10])
-            more = f" and {big.size - 10} more" if big.size > 10 else ""
-            gaps.append(f"{path}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample "
-                        f"periods ({period * 1e-6:.2f} ms): {listed}{more}")
-    return ImuSamples(t, table.floats[:, :3], table.floats[:, 3:6]), gaps
+            notes.append(f"{path}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample periods "
+                         f"({period * 1e-6:.2f} ms), the first at line {table.line_of(int(row[big[0] + 1]))}: "
+                         f"{dt[big[0]] * 1e-6:.1f} ms, the longest {dt[big].max() * 1e-6:.1f} ms; the "
+                         f"integration spans them")
+        regular = np.delete(dt, big)
+        jitter = float(np.std(regular) / np.mean(regular)) if regular.size > 1 else 0.0
+        if jitter > IRREGULAR_STD:
+            notes.append(f"{path}: irregular IMU sampling (interval std {100 * jitter:.0f}% of its mean "
+                         f"{np.mean(regular) * 1e-6:.2f} ms); every sample is integrated at its own time")
+    return ImuSamples(t, gyro, accel), notes
 
 
 def read_frames_csv(path: str | Path) -> tuple[np.ndarray, list[str]]:
@@ -220,11 +264,15 @@ def read_groundtruth_folder(mav0: Path, T_body_imu: np.ndarray) -> tuple[Optiona
     return None, ""
 
 
-def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True) -> Dataset:
-    """Load an ASL dataset folder (EuRoC or TUM-VI).
+def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, calib: str | Path | None = None,
+                 imu_calib: str | Path | None = None) -> Dataset:
+    """Load an ASL dataset folder (EuRoC or TUM-VI), with the Kalibr calibration ``calib``
+    (camchain.yaml) and ``imu_calib`` (imu.yaml) over its sensor.yaml files when given
+    (vigraph.io.kalibr).
 
     Raises DatasetError naming the file (and line) for anything missing or malformed; IMU
-    gaps are warned about (VigraphWarning) and recorded in ``Dataset.warnings``.
+    gaps, merged near-duplicate IMU samples and irregular sampling are warned about (one
+    VigraphWarning each) and recorded in ``Dataset.warnings``.
     """
     mav0 = _mav0(Path(root))
     for sub in ("imu0", "cam0"):
@@ -233,6 +281,14 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True) 
     noise, T_body_imu = read_imu_yaml(mav0 / "imu0" / "sensor.yaml")
     imu, notes = read_imu_csv(mav0 / "imu0" / "data.csv", noise.rate_hz)
     camera = read_camera_yaml(mav0 / "cam0" / "sensor.yaml", T_body_imu)
+    offset, sources = None, ("sensor.yaml",)
+    if imu_calib is not None and calib is None:
+        raise DatasetError("an IMU calibration (--imu-calib) needs the camchain (--calib) beside it", imu_calib)
+    if calib is not None:
+        from .kalibr import read_calibration
+        cal = read_calibration(calib, camera, noise, imu_calib)
+        camera, noise, offset = cal.camera, cal.noise or noise, cal.time_offset_s
+        sources = (f"{Path(calib).name}: {', '.join(cal.sources) or 'nothing'}; the rest from sensor.yaml",)
     frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
     img_dir = mav0 / "cam0" / "data"
     if img_dir.is_dir():
@@ -254,7 +310,8 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True) 
     if warn:
         for n in notes:
             warnings.warn(n, VigraphWarning, stacklevel=2)
-    return Dataset(mav0.parent, imu, noise, camera, frame_t, paths, tracks, gt, source, tuple(notes))
+    return Dataset(mav0.parent, imu, noise, camera, frame_t, paths, tracks, gt, source, tuple(notes), offset,
+                   sources)
 
 
 def read_ground_truth(path: str | Path) -> Trajectory:

@@ -17,7 +17,7 @@ from ..types import CameraModel, ImuNoise
 from .table import read_text
 
 # distortion_model spellings found in ASL / Kalibr files -> vigraph's names
-_DISTORTION_ALIASES = {
+DISTORTION_ALIASES = {
     "radial-tangential": "radtan", "radtan": "radtan", "plumb_bob": "radtan",
     "equidistant": "equidistant", "fisheye": "equidistant", "kannala-brandt": "equidistant",
     "none": "none", "": "none",
@@ -129,10 +129,10 @@ def read_camera_yaml(path: Path, T_Body_Imu: np.ndarray | None = None) -> Camera
     res = as_vector(doc, "resolution", path, (2,))
     fx, fy, cx, cy = as_vector(doc, "intrinsics", path, (4,))
     dist_name = str(doc.get("distortion_model", "none") or "none").lower()
-    if dist_name not in _DISTORTION_ALIASES:
+    if dist_name not in DISTORTION_ALIASES:
         raise DatasetError(f"distortion_model '{dist_name}' is not supported "
                            f"(radial-tangential, equidistant or none)", path)
-    dist = _DISTORTION_ALIASES[dist_name]
+    dist = DISTORTION_ALIASES[dist_name]
     if dist == "none":
         coeffs = np.zeros(0)
         if "distortion_coefficients" in doc and np.any(np.asarray(doc["distortion_coefficients"] or [], float)):
