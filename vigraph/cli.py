@@ -121,7 +121,8 @@ def cmd_init(args) -> int:
     from .init import run_windows, write_init_csv
     from .io.euroc import read_dataset
     cfg = _init_config(args)
-    ds = read_dataset(args.dataset)
+    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib)
+    ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
     if tracks is None:  # no tracks.csv: track the images
         if not ds.has_images:
@@ -173,8 +174,10 @@ def cmd_track(args) -> int:
     from .io.euroc import read_dataset
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
-    ds = read_dataset(args.dataset, load_tracks=False)
-    tracks, st = track_dataset(ds, cfg, progress=True)
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
+    offset = ds.time_offset_s or 0.0  # the gyro prediction needs the frames on the IMU clock
+    tracks, st = track_dataset(ds.shifted(offset), cfg, progress=True)
+    tracks = tracks.shifted(-offset)  # tracks.csv keeps the camera's stamps
     write_tracks(args.out, tracks)
     import numpy as np
     lengths = tracks.track_lengths()
@@ -278,7 +281,20 @@ def _eval_options(p):
 def _run_config(args):
     from .config import RunConfig
     return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode, "t0": args.t0,
-                                     "duration": args.duration})
+                                     "duration": args.duration, "calib": _path(args.calib),
+                                     "imu_calib": _path(args.imu_calib)})
+
+
+def _path(p: str | None) -> str | None:
+    return None if p is None else str(Path(p).resolve())
+
+
+def _calib_options(p) -> None:
+    """--calib camchain.yaml and --imu-calib imu.yaml (Kalibr) over the dataset's sensor.yaml."""
+    p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, "
+                   "distortion, resolution, timeshift_cam_imu) instead of the ASL sensor.yaml values")
+    p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help="Kalibr imu.yaml (noise densities, "
+                   "random walks, update_rate)")
 
 
 def cmd_run(args) -> int:
@@ -330,6 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--plot", metavar="DIR", help="write speed/roll/pitch plots against ground truth")
     i.add_argument("--gravity", type=float, default=STANDARD_GRAVITY, help="|g| [m/s^2] (default 9.81)")
     _config_options(i, "InitConfig", "pixel_noise=0.5")
+    _calib_options(i)
+    i.add_argument("--time-offset", dest="time_offset", type=float, default=None,
+                   help="camera-IMU time offset timeshift_cam_imu [s] (default: the calibration's, else 0)")
     i.set_defaults(func=cmd_init)
 
     k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
@@ -340,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--max-features", dest="max_features", type=int, default=None)
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
     _config_options(k, "KltConfig", "fb_threshold_px=1.0")
+    _calib_options(k)
     k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
@@ -353,6 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
     _config_options(r, "RunConfig", "smoother.pixel_noise=0.5 or klt.max_features=200")
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
+    _calib_options(r)
     r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
     r.set_defaults(func=cmd_run)
 

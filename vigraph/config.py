@@ -338,7 +338,9 @@ class MsckfConfig(_Section):
     ``max_features_per_update`` tracks per update (the longest; 0 = all), a zero-velocity update
     (``zupt``, sigma ``zupt_sigma`` m/s) when the tracks move less than ``zupt_disparity_px``
     between frames and the IMU reads rest, and ``no_reuse``: a track used at a clone removal
-    is not used again."""
+    is not used again. With the run's ``camera.estimate_time_offset`` the camera-IMU time
+    offset that remains after the initialisation's estimate is a state (prior sigma
+    ``time_offset_sigma`` [s])."""
 
     n_max: int = 30
     pixel_noise: float = 1.0
@@ -351,6 +353,7 @@ class MsckfConfig(_Section):
     zupt_disparity_px: float = 1.5
     zupt_sigma: float = 0.01
     no_reuse: bool = False
+    time_offset_sigma: float = 0.005
 
 
 @dataclass(frozen=True)
@@ -386,18 +389,21 @@ class KltConfig(_Section):
     ``grid_rows`` x ``grid_cols`` grid at least ``min_distance_px`` apart (Shi-Tomasi
     ``quality_level``, ``border_px`` from the edge); pyramidal Lucas-Kanade with a
     ``win_size`` window over ``pyramid_levels`` levels, a forward-backward check of
-    ``fb_threshold_px``, essential-matrix RANSAC at ``ransac_threshold_px``; tracks end after
-    ``max_track_length`` frames; ``clahe`` equalises exposure; ``gyro_prediction`` predicts
-    each feature from the integrated gyro."""
+    ``fb_threshold_px`` plus ``fb_motion_ratio`` of the track's motion in the frame,
+    essential-matrix RANSAC at ``ransac_threshold_px``; tracks end after ``max_track_length``
+    frames; ``clahe`` equalises exposure; ``gyro_prediction`` predicts each feature from the
+    integrated gyro. Pixel sizes are for a 752-pixel-wide image and scale with the image (the
+    window, distances, thresholds; one pyramid level more per doubling)."""
 
     max_features: int = 150
     grid_rows: int = 4
     grid_cols: int = 5
     min_distance_px: float = 15.0
-    quality_level: float = 0.01
+    quality_level: float = 0.005
     win_size: int = 15
     pyramid_levels: int = 3
     fb_threshold_px: float = 0.5
+    fb_motion_ratio: float = 0.02
     ransac_threshold_px: float = 1.0
     max_track_length: int = 200
     clahe: bool = False
@@ -406,19 +412,39 @@ class KltConfig(_Section):
 
 
 @dataclass(frozen=True)
+class CameraRunConfig(_Section):
+    """The camera's clock: ``time_offset_s`` the camera-IMU offset timeshift_cam_imu [s]
+    (Kalibr's sign: t_imu = t_cam + shift; None = the calibration file's, else 0), applied to
+    every frame time before anything else; ``estimate_time_offset``: estimate what remains of
+    it - the initialisation searches +-``time_offset_search_s`` around it on the closed form's
+    residual, the MSCKF keeps it in its state (Li & Mourikis 2014), the smoother preintegrates
+    at the estimate (docs/architecture.md)."""
+
+    time_offset_s: Optional[float] = None
+    estimate_time_offset: bool = False
+    time_offset_search_s: float = 0.05
+
+
+@dataclass(frozen=True)
 class RunConfig(_Section):
     """One run of the pipeline: ``backend`` (a registered back-end: smoother, msckf,
     graph-msckf, imu-only, ...); the time range [t0, t0 + duration] (seconds from the
-    dataset's start; duration 0 = to the end); ``init_search_s``: how long to look for a
-    window that initialises; ``gravity`` [m/s^2]: |g| of the world (z up), used by the
-    initialisation and every back-end. One section per stage: ``klt`` (the image tracker, when
-    the dataset has no tracks.csv), ``init``, and one per back-end."""
+    dataset's start; duration 0 = to the end); ``init_search_s``: how long (of the data) to look
+    for a window that initialises, ``init_search_wall_s`` how long to work at it; ``gravity`` [m/s^2]: |g| of the world (z up), used by the
+    initialisation and every back-end; ``calib`` / ``imu_calib``: Kalibr camchain.yaml and
+    imu.yaml replacing the dataset's sensor.yaml values (vigraph.io.kalibr). One section per
+    stage: ``camera`` (its clock), ``klt`` (the image tracker, when the dataset has no
+    tracks.csv), ``init``, and one per back-end."""
 
     backend: str = field(default="smoother", metadata={"choices": _backend_names})
     t0: float = 0.0
     duration: float = 0.0
     init_search_s: float = 30.0
+    init_search_wall_s: float = 120.0
     gravity: float = STANDARD_GRAVITY
+    calib: Optional[str] = None
+    imu_calib: Optional[str] = None
+    camera: CameraRunConfig = field(default_factory=CameraRunConfig)
     klt: KltConfig = field(default_factory=KltConfig)
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)

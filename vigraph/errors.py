@@ -63,6 +63,28 @@ INIT_REASONS = {
 }
 
 
+# What to do about each reason when no window initialises (the run's error message).
+INIT_HINTS = {
+    "cheirality": "the tracks do not fit the IMU: check the extrinsics (the direction of T_BS / T_cam_imu), "
+                  "the camera-IMU time offset (camera.time_offset_s, or camera.estimate_time_offset=true) and "
+                  "the IMU noise units; `vigraph init DATASET --plot DIR` shows the residuals per window",
+    "no_excitation": "no window with enough acceleration: the sequence starts at rest or moves at constant "
+                     "velocity, and the scale is unobservable until it accelerates (a longer init_search_s "
+                     "lets the search reach the motion)",
+    "ill_conditioned": "too little motion or parallax per window: longer windows (init.frame_step), more features "
+                       "(init.max_features), or a pixel noise (init.pixel_noise) closer to the tracker's",
+    "too_few_features": "too few tracks span a window: look at the tracker's output (`vigraph track DATASET "
+                        "--viz DIR`)",
+    "rank_deficient": "the motion does not excite every unknown (planar or rotation-only motion): longer windows",
+    "degenerate_geometry": "features and camera poses are (nearly) coplanar: a scene with depth",
+    "ambiguous": "two solutions fit every window: longer windows (init.frame_step)",
+    "no_imu": "the IMU does not cover the camera frames: check that both clocks are ns of one epoch and the "
+              "camera-IMU time offset (camera.time_offset_s)",
+    "too_few_frames": "windows shorter than Theorem 1 of RR-7530 allows: more frames (init.frames)",
+}
+INIT_HINTS["no_fit"] = INIT_HINTS["cheirality"]
+
+
 class InitError(VigraphError):
     """The initialiser cannot determine the state from a window.
 

@@ -73,12 +73,35 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     if first is None or last is None:
         first, last = _time_range(ds, tracks, cfg)
     spec = get_backend(cfg.backend)
+    span = cfg.camera.time_offset_search_s if cfg.camera.estimate_time_offset else 0.0
     search = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
-                                  cfg.init_search_s, cfg.gravity)
-    inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks, seed_from_init(search.result), search.frame,
-                       last, cfg.gravity, getattr(cfg, spec.section) if spec.section else None,
+                                  cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
+                                  progress=progress is not None)
+    # the back-end works on the clock the initialisation found (t_imu = t_cam + offset), on the
+    # frames the IMU still covers there
+    tracks = tracks.shifted(search.time_offset_s)
+    last = min(last, int(np.searchsorted(tracks.frame_t_ns, ds.imu.t_ns[-1], side="right")) - 1)
+    inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks,
+                       seed_from_init(search.result), search.frame, last, cfg.gravity,
+                       getattr(cfg, spec.section) if spec.section else None,
                        {name: getattr(cfg, name) for name in spec.reads}, progress)
     return inp, search
+
+
+def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, backend: dict) -> dict:
+    """summary.json's time_offset_s [s] (t_imu = t_cam + offset): the offset applied to the frame
+    times, the initialisation's estimate on top of it, the back-end's correction (the MSCKF's
+    state) and the total."""
+    init = search.time_offset_s if cfg.camera.estimate_time_offset else None
+    total = applied + (init or 0.0) + backend.get("backend_correction", 0.0)
+    return {"applied": applied, "estimated_by_init": init, **backend, "total": total}
+
+
+def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
+    """The camera-IMU offset to apply [s]: the config's, else the calibration's, else 0."""
+    if cfg.camera.time_offset_s is not None:
+        return float(cfg.camera.time_offset_s)
+    return float(ds.time_offset_s or 0.0)
 
 
 def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: str | Path | None = None,
@@ -90,7 +113,10 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     spec = get_backend(cfg.backend)
     timings = {}
     t = time.perf_counter()
-    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset)
+    ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
+                                                                   imu_calib=cfg.imu_calib)
+    offset = camera_time_offset(ds, cfg)
+    ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
         raise VigraphError(f"{out} already exists and is not empty (choose another --out or pass --overwrite)")
@@ -120,6 +146,8 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
+        "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {})),
+        "calibration": list(ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),

@@ -274,6 +274,13 @@ class FeatureTracks:
         """(F,) number of observations in each frame."""
         return np.diff(self._frame_bounds)
 
+    def shifted(self, offset_s: float) -> "FeatureTracks":
+        """The tracks with their frame times moved by ``offset_s`` [s] (onto another clock:
+        t_imu = t_cam + offset)."""
+        if offset_s == 0:
+            return self
+        return FeatureTracks(self.frame_t_ns + int(round(offset_s * 1e9)), self.frame_idx, self.track_id, self.uv)
+
 
 @dataclass(frozen=True, eq=False)
 class Trajectory:

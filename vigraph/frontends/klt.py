@@ -13,7 +13,8 @@ Per frame:
 5. track lifetime: a track longer than ``max_track_length`` frames ends (a new id starts there);
 6. detection (Shi-Tomasi, cv2.goodFeaturesToTrack) in the cells of a grid that hold fewer
    than their share of ``max_features``, away (``min_distance_px``) from existing tracks, on
-   each cell's own pixels (one image's worth of work per frame, a threshold per cell).
+   each cell's own pixels (one image's worth of work per frame), the corners reaching
+   ``quality_level`` of the image's best.
 Track ids are never reused. Missing images are skipped (the frame gets no observations and
 tracking resumes from the last image); a corrupt or wrong-size image is skipped the same way and
 counted (decided: one bad image should not stop a long sequence; the counts are reported).
@@ -31,6 +32,10 @@ from ..config import KltConfig
 from ..errors import DatasetError
 from ..inertial import gyro_rotation
 from ..types import CameraModel, FeatureTracks, ImuSamples
+
+
+# The image width the pixel thresholds of KltConfig are given for (EuRoC's 752).
+REFERENCE_WIDTH_PX = 752.0
 
 
 @dataclass
@@ -52,6 +57,31 @@ class KltStats:
     ms_per_frame: list = field(default_factory=list)
 
 
+class _PointGrid:
+    """Points in a hash grid of cell size d: is a point within d of any? (minimum distance)."""
+
+    def __init__(self, pts: np.ndarray, d: float):
+        self.d2 = d * d
+        self.d = max(d, 1e-6)
+        self.cells: dict = {}
+        for p in pts:
+            self.add((float(p[0]), float(p[1])))
+
+    def add(self, p) -> None:
+        """Insert a point (x, y)."""
+        self.cells.setdefault((int(p[0] // self.d), int(p[1] // self.d)), []).append(p)
+
+    def near(self, p) -> bool:
+        """True if a point closer than d is stored."""
+        cx, cy = int(p[0] // self.d), int(p[1] // self.d)
+        for i in (cx - 1, cx, cx + 1):
+            for j in (cy - 1, cy, cy + 1):
+                for q in self.cells.get((i, j), ()):
+                    if (q[0] - p[0]) ** 2 + (q[1] - p[1]) ** 2 < self.d2:
+                        return True
+        return False
+
+
 class KltTracker:
     """The tracker's state between frames (the module docstring lists its steps). ``camera``:
     cam0's model (pixels are raw, distorted); ``cfg``: KltConfig; ``imu``: readings for the
@@ -71,6 +101,12 @@ class KltTracker:
         self._pts = np.zeros((0, 2), np.float32)
         self._age = np.zeros(0, int)
         self._next_id = 0
+        # the configuration's pixel sizes are for a 752-pixel-wide image: they scale with it
+        self.scale = max(camera.width, camera.height) / REFERENCE_WIDTH_PX
+        odd = int(round(self.cfg.win_size * self.scale)) | 1
+        self.win = (odd, odd)
+        # enough pyramid levels that the coarsest sees ~win/2 of the fastest expected motion
+        self.levels = self.cfg.pyramid_levels + int(np.ceil(np.log2(max(self.scale, 1.0))))
 
     def _prepare(self, img: np.ndarray) -> np.ndarray:
         return self._clahe.apply(img) if self._clahe is not None else img
@@ -103,7 +139,7 @@ class KltTracker:
         b0 = unproject(self.cam, p0.astype(float))
         b1 = unproject(self.cam, p1.astype(float))
         f = 0.5 * (self.cam.fx + self.cam.fy)
-        thr = self.cfg.ransac_threshold_px / f
+        thr = self.cfg.ransac_threshold_px * self.scale / f
         # nearly no motion: every point is an inlier of a pure rotation; skip the E estimate
         if np.median(np.linalg.norm(b1 - b0, axis=1)) * f < 0.5:
             return np.ones(len(p0), bool)
@@ -123,43 +159,69 @@ class KltTracker:
         return np.nan_to_num(err, nan=np.inf) < thr
 
     def _detect(self, img: np.ndarray, n_wanted: int) -> np.ndarray:
+        """New corners (k, 2) where the grid's cells hold fewer than their share, from one
+        Shi-Tomasi response map of the (slightly smoothed) image: local maxima reaching
+        ``quality_level`` of the image's best, the strongest first in each cell, at least
+        ``min_distance_px`` from every track and from each other."""
         cv2 = self.cv2
         cfg = self.cfg
         h, w = img.shape
-        mask = np.zeros_like(img)
-        b = cfg.border_px
-        mask[b:h - b, b:w - b] = 255
-        for x, y in self._pts:
-            cv2.circle(mask, (int(round(x)), int(round(y))), int(cfg.min_distance_px), 0, -1)
+        sc = self.scale
+        # the response on the pyramid level nearest a 752-pixel image (a larger image costs
+        # no more), smoothed: JPEG blocks and sensor noise make "corners" that hold for a frame
+        level = max(0, int(round(np.log2(sc))))
+        small = img
+        for _ in range(level):
+            small = cv2.pyrDown(small)
+        small = cv2.GaussianBlur(small, (0, 0), 1.0)
+        resp = cv2.cornerMinEigenVal(small, 7, 3)
+        peak = resp == cv2.dilate(resp, np.ones((3, 3), np.uint8))
+        floor = cfg.quality_level * float(resp.max())
+        b = max(1, int(round(cfg.border_px * sc / (1 << level))))
+        peak[:b], peak[-b:], peak[:, :b], peak[:, -b:] = False, False, False, False
+        ys, xs = np.nonzero(peak & (resp > floor))
+        if len(xs) == 0:
+            return np.zeros((0, 2), np.float32)
+        strength = resp[ys, xs]
+        if len(xs) > 30 * n_wanted:  # the strongest are enough to fill the cells
+            top = np.argpartition(-strength, 30 * n_wanted)[:30 * n_wanted]
+            ys, xs, strength = ys[top], xs[top], strength[top]
+        f = float(1 << level)  # back to full-resolution pixel coordinates
+        xs, ys = (xs + 0.5) * f - 0.5, (ys + 0.5) * f - 0.5
+        min_d = cfg.min_distance_px * sc
+        taken = [p for p in self._pts]  # existing tracks keep their neighbourhood
         per_cell = max(1, int(np.ceil(cfg.max_features / (cfg.grid_rows * cfg.grid_cols))))
-        counts = np.zeros((cfg.grid_rows, cfg.grid_cols), int)
+        cell = (np.minimum((ys * cfg.grid_rows // h).astype(int), cfg.grid_rows - 1) * cfg.grid_cols
+                + np.minimum((xs * cfg.grid_cols // w).astype(int), cfg.grid_cols - 1))
+        counts = np.zeros(cfg.grid_rows * cfg.grid_cols, int)
         if len(self._pts):
             r = np.clip((self._pts[:, 1] * cfg.grid_rows / h).astype(int), 0, cfg.grid_rows - 1)
             c = np.clip((self._pts[:, 0] * cfg.grid_cols / w).astype(int), 0, cfg.grid_cols - 1)
-            np.add.at(counts, (r, c), 1)
+            np.add.at(counts, r * cfg.grid_cols + c, 1)
+        grid = _PointGrid(np.asarray(taken, float).reshape(-1, 2), min_d)
         new = []
-        for i in range(cfg.grid_rows):
-            for j in range(cfg.grid_cols):
-                need = per_cell - counts[i, j]
-                if need <= 0:
-                    continue
-                y0, y1 = i * h // cfg.grid_rows, (i + 1) * h // cfg.grid_rows
-                x0, x1 = j * w // cfg.grid_cols, (j + 1) * w // cfg.grid_cols
-                # detection on the cell's own pixels: the cost of a frame is one image's worth
-                # whatever the grid, and the quality threshold is relative to the cell's best
-                # corner (a dim cell still gets its share)
-                cell_mask = np.ascontiguousarray(mask[y0:y1, x0:x1])
-                if not cell_mask.any():
-                    continue
-                pts = cv2.goodFeaturesToTrack(np.ascontiguousarray(img[y0:y1, x0:x1]), maxCorners=int(need),
-                                              qualityLevel=cfg.quality_level, minDistance=cfg.min_distance_px,
-                                              mask=cell_mask, blockSize=7)
-                if pts is not None:
-                    new.append(pts.reshape(-1, 2) + np.array([x0, y0], np.float32))
+        for k in np.argsort(-strength):
+            ci = cell[k]
+            if counts[ci] >= per_cell:
+                continue
+            p = (float(xs[k]), float(ys[k]))
+            if grid.near(p):
+                continue
+            grid.add(p)
+            counts[ci] += 1
+            new.append(p)
+            if len(new) >= n_wanted:
+                break
         if not new:
             return np.zeros((0, 2), np.float32)
-        pts = np.vstack(new).astype(np.float32)
-        return pts[:max(0, n_wanted)]
+        # sub-pixel corner positions on the image LK will track
+        pts = np.array(new, np.float32).reshape(-1, 1, 2)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)
+        half = max(2, int(round(2 * sc)))
+        out = cv2.cornerSubPix(img, pts.copy(), (half, half), (-1, -1), crit).reshape(-1, 2)
+        moved = np.linalg.norm(out - pts.reshape(-1, 2), axis=1) > half  # a refinement that ran off
+        out[moved] = pts.reshape(-1, 2)[moved]
+        return out
 
     def step(self, t_ns: int, img: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Process one frame; returns (track ids, raw pixels) observed in it."""
@@ -174,20 +236,22 @@ class KltTracker:
         if self._prev is not None and len(self._pts):
             pred = self._predict(self._prev_t, t_ns, self._pts)
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-            lk = dict(winSize=(cfg.win_size, cfg.win_size), maxLevel=cfg.pyramid_levels, criteria=crit)
+            lk = dict(winSize=self.win, maxLevel=self.levels, criteria=crit)
             # the backward pass starts at the forward result: no coarse pyramid levels needed
-            lk_back = dict(winSize=(cfg.win_size, cfg.win_size), maxLevel=1, criteria=crit)
+            lk_back = dict(winSize=self.win, maxLevel=1, criteria=crit)
             p1, st, _ = cv2.calcOpticalFlowPyrLK(self._prev, img, self._pts.reshape(-1, 1, 2),
                                                  pred.reshape(-1, 1, 2).copy(),
                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
             p1 = p1.reshape(-1, 2)
-            ok = st.ravel().astype(bool) & in_image(self.cam, p1, cfg.border_px / 2)
+            ok = st.ravel().astype(bool) & in_image(self.cam, p1, cfg.border_px * self.scale / 2)
             self.stats.lost_lk += int((~ok).sum())
             back, st2, _ = cv2.calcOpticalFlowPyrLK(img, self._prev, p1.reshape(-1, 1, 2),
                                                     self._pts.reshape(-1, 1, 2).copy(),
                                                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk_back)
             fb = np.linalg.norm(back.reshape(-1, 2) - self._pts, axis=1)
-            fb_ok = st2.ravel().astype(bool) & (fb < cfg.fb_threshold_px)
+            # sized for the image and for the track's own motion (blur grows with it)
+            fb_max = cfg.fb_threshold_px * self.scale + cfg.fb_motion_ratio * np.linalg.norm(p1 - self._pts, axis=1)
+            fb_ok = st2.ravel().astype(bool) & (fb < fb_max)
             self.stats.lost_fb += int((ok & ~fb_ok).sum())
             ok &= fb_ok
             inl = np.zeros(len(ok), bool)

@@ -15,6 +15,7 @@ wall time spent on the window, all stages).
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ from typing import Iterator
 import numpy as np
 
 from ..config import STANDARD_GRAVITY, InitConfig
-from ..errors import VigraphError
+from ..errors import INIT_HINTS, VigraphError
 from ..io.atomic import atomic_write
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
 from .initializer import try_initialize
@@ -68,37 +69,96 @@ def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
 @dataclass(frozen=True, eq=False)
 class InitSearch:
     """The first window that passed: its ``result``, its first ``frame``, how many windows were
-    ``tried`` and the ``reasons`` (status -> count) of those that failed before it."""
+    ``tried``, the ``reasons`` (status -> count) of those that failed before it, and the
+    camera-IMU time offset found on it (``time_offset_s``, relative to the frame times given;
+    0 unless searched; ``offset_curve``: the (offset [s], residual) pairs evaluated)."""
 
     result: InitResult
     frame: int
     tried: int
     reasons: dict = field(default_factory=dict)
+    time_offset_s: float = 0.0
+    offset_curve: tuple = ()
+
+
+def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
+                       cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
+                       at_zero: InitResult | None = None) -> tuple[float, InitResult, tuple]:
+    """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
+    frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
+    shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
+    evaluated at 0, +-span/2, +-span; a parabola through the best and its neighbours gives d1,
+    one through d1 and d1 +- span/8 the answer (8 closed-form solves). Returns (offset, the
+    InitResult there, the (offset, residual) pairs tried); the window must pass at 0."""
+    frames = window_frames(start, cfg)
+    seen: dict[float, InitResult] = {}
+
+    def f(d: float) -> float:
+        d = float(np.clip(d, -span_s, span_s))
+        if d not in seen:
+            if d == 0.0 and at_zero is not None:
+                seen[d] = at_zero
+            else:
+                win = make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length,
+                                  cfg.max_features)
+                seen[d] = try_initialize(imu, win, noise, cfg, gravity)
+        r = seen[d]
+        return r.residual ** 2 if r.ok else np.inf
+
+    def vertex(x: np.ndarray, y: np.ndarray) -> float:
+        """The parabola's minimum through three points (the middle one if it is not convex)."""
+        A = np.vander(x, 3)
+        a, b, _ = np.linalg.solve(A, y)
+        return float(-b / (2 * a)) if a > 0 else float(x[1])
+
+    grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
+    vals = np.array([f(d) for d in grid])
+    k = int(np.clip(np.argmin(vals), 1, 3))
+    x, y = grid[k - 1:k + 2], vals[k - 1:k + 2]
+    d1 = vertex(x, y) if np.all(np.isfinite(y)) else float(grid[np.argmin(vals)])
+    h = span_s / 8
+    x2 = np.clip(np.array([d1 - h, d1, d1 + h]), -span_s, span_s)
+    y2 = np.array([f(d) for d in x2])
+    best = vertex(x2, y2) if np.all(np.isfinite(y2)) and len(set(x2)) == 3 else d1
+    best = float(np.clip(best, -span_s, span_s))
+    if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
+        best = min(seen, key=lambda d: f(d))
+    curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
+    return best, seen[float(np.clip(best, -span_s, span_s))], curve
 
 
 def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                          cfg: InitConfig, first: int, last: int, search_s: float,
-                         gravity: float = STANDARD_GRAVITY) -> InitSearch:
+                         gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
+                         max_wall_s: float = float("inf"), progress: bool = False) -> InitSearch:
     """The closed form on the windows from frame ``first`` (every ``cfg.stride`` frames, inside
     [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
-    after ``first`` are not tried. None passing is a VigraphError that says why (the reasons
-    of the windows tried)."""
+    after ``first`` are not tried, nor any after ``max_wall_s`` seconds of work. With
+    ``offset_span_s`` > 0 the camera-IMU time offset is searched on the window that passed
+    (:func:`search_time_offset`). None passing is a VigraphError that says why (the reasons of
+    the windows tried) and what to do (errors.INIT_HINTS)."""
+    started = time.perf_counter()
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
     reasons = Counter()
-    for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts,
+    tried = 0
+    for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts, progress,
                                                            gravity=gravity)), 1):
         if r.ok:
+            if offset_span_s > 0:
+                d, r, curve = search_time_offset(imu, tracks, camera, noise, cfg, s, offset_span_s, gravity, r)
+                return InitSearch(r, s, tried, dict(reasons), d, curve)
             return InitSearch(r, s, tried, dict(reasons))
         reasons[r.status] += 1
+        if time.perf_counter() - started > max_wall_s:
+            break
     span = (cfg.frames - 1) * cfg.frame_step
     why = ", ".join(f"{k} x{v}" for k, v in reasons.most_common()) or (
         f"no complete window: {last - first + 1} frames in range, a window spans {span + 1} "
         f"(init.frames {cfg.frames} every {cfg.frame_step})")
-    hint = ""
-    if reasons and reasons.most_common(1)[0][0] == "no_excitation":
-        hint = ": no window with enough acceleration"
-    raise VigraphError(f"initialisation failed in {search_s:g} s ({len(starts)} windows{hint}; {why})")
+    what = f"{tried} of {len(starts)} windows in {time.perf_counter() - started:.0f} s of work"
+    hint = f": {INIT_HINTS.get(reasons.most_common(1)[0][0], '')}" if reasons else ""
+    raise VigraphError(f"initialisation failed in the first {search_s:g} s of data ({what}; {why}){hint}")
 
 
 def _fmt(x: float) -> str:

@@ -73,10 +73,8 @@ class Dataset:
         ``offset_s`` (frame times and tracks; images and everything else unchanged)."""
         if offset_s == 0:
             return self
-        d = int(round(offset_s * 1e9))
-        tracks = None if self.tracks is None else FeatureTracks(
-            self.tracks.frame_t_ns + d, self.tracks.frame_idx, self.tracks.track_id, self.tracks.uv)
-        return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + d, tracks=tracks)
+        tracks = None if self.tracks is None else self.tracks.shifted(offset_s)
+        return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + int(round(offset_s * 1e9)), tracks=tracks)
 
     @property
     def n_missing_images(self) -> int:

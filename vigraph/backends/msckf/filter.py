@@ -42,6 +42,9 @@ from ..seed import Seed
 from ..standstill import imu_at_rest, tracks_at_rest
 from .measurement import feature_jacobians, gate_statistics, project_features, projected_jacobian, triangulate
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
+
+# The time offset's place in the error state, after the IMU's 15 (when it is estimated).
+TD = N_IMU
 from .state import CovarianceState
 
 # First estimates in the measurement Jacobians too (MSCKF 2.0). Measured on msckf-circle (4-6 Monte
@@ -87,6 +90,7 @@ class MsckfStats(BackendStats):
     features_rejected_triangulation: int = 0
     zero_velocity_updates: int = 0
     filter_s: float = 0.0
+    time_offset_s: dict = field(default_factory=dict)
 
 
 def chi2_ppf(p: float, dof) -> np.ndarray:
@@ -109,13 +113,20 @@ class Msckf:
     ``gravity`` [m/s^2] is |g| (g_W = [0, 0, -gravity]); ``cfg`` the MsckfConfig."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
-                 cfg: MsckfConfig, state=None):
+                 cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
         self.p_BC = camera.T_B_C[:3, 3]
         self.prop = ImuPropagator(imu, noise, gravity)
-        self.state = CovarianceState() if state is None else state
+        # the camera-IMU time offset t_d in the state (Li & Mourikis 2014): an image stamped t
+        # was taken at t + t_d; t_d is what remains after the offset already applied
+        self.td_sigma0 = time_offset_sigma
+        self.core = N_IMU + (time_offset_sigma is not None)
+        if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.core:
+            raise ValueError("this filter state has no time-offset variable")
+        self.state = CovarianceState(self.core) if state is None else state
+        self.td = 0.0
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
         self.stats = FilterStats()
@@ -133,7 +144,11 @@ class Msckf:
         self.R, self.v, self.p = s.R_W_B.copy(), s.v_W.copy(), s.p_W.copy()
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
         self.fe = (self.v.copy(), self.p.copy())
-        self.state.start(self.initial_covariance(seed))
+        P0 = self.initial_covariance(seed)
+        if self.core > N_IMU:
+            P0 = np.pad(P0, ((0, 1), (0, 1)))
+            P0[TD, TD] = self.td_sigma0 ** 2
+        self.state.start(P0)
 
     @property
     def P(self) -> np.ndarray:
@@ -146,8 +161,8 @@ class Msckf:
 
     @property
     def dim(self) -> int:
-        """Size of the error state: 15 + 6 per clone."""
-        return N_IMU + 6 * len(self.clones)
+        """Size of the error state: 15 (+1 with the time offset) + 6 per clone."""
+        return self.core + 6 * len(self.clones)
 
     def propagate(self, t1: int):
         """Propagate the nominal state and the uncertainty to t1 [ns] (eq. 10-13)."""
@@ -161,10 +176,16 @@ class Msckf:
         """Clone the camera pose at the current time (eq. 14-16) for camera ``frame``."""
         R_WC = self.R @ self.R_BC
         p_WC = self.p + self.R @ self.p_BC
-        J = np.zeros((6, N_IMU))
+        J = np.zeros((6, self.core))
         J[0:3, TH] = np.eye(3)  # world-frame attitude errors: the camera turns with the body
         J[3:6, TH] = -skew(self.R @ self.p_BC)
         J[3:6, POS] = np.eye(3)
+        if self.core > N_IMU:
+            # the clone is the pose at t + t_d: d(clone)/d(t_d) = the camera's angular velocity
+            # and the velocity of its centre (Li & Mourikis 2014, eq. 19)
+            w_W = self.R @ (self.prop.gyro_at(self.t) - self.b_g)
+            J[0:3, TD] = w_W
+            J[3:6, TD] = self.v + np.cross(w_W, self.R @ self.p_BC)
         self.state.augment(J)
         self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
         self._next_cid += 1
@@ -243,7 +264,7 @@ class Msckf:
         nobs = mask.sum(1)
         last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
         maha = np.empty(len(sel))
-        P_cc = self.state.covariance(slice(N_IMU, None))
+        P_cc = self.state.covariance(slice(self.core, None))
         for group in _length_groups(last):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
@@ -266,8 +287,10 @@ class Msckf:
         self.v = self.v + dx[VEL]
         self.b_a = self.b_a + dx[BA]
         self.p = self.p + dx[POS]
+        if self.core > N_IMU:
+            self.td += float(dx[TD])
         if self.clones:
-            dc = dx[N_IMU:].reshape(-1, 6)
+            dc = dx[self.core:].reshape(-1, 6)
             dR = so3_exp(dc[:, :3])  # all clones in one batch
             for k, c in enumerate(self.clones):
                 c.R = dR[k] @ c.R
@@ -312,6 +335,7 @@ class Msckf:
         """One camera frame at t_ns [ns] with its tracks (ids, raw pixels uv (k, 2), optionally
         their undistorted normalised coordinates z): ZUPT check, propagation, augmentation,
         the update triggers of section 3.5 and the clone removal."""
+        t_ns = t_ns + int(round(self.td * 1e9))  # the capture time on the IMU clock
         still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
@@ -356,22 +380,28 @@ def single_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
-def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None) -> BackendOutput:
+def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None
+               ) -> BackendOutput:
     """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
     the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
-    given): one state per camera frame, with the covariance of [rotation, position, velocity]."""
+    given): one state per camera frame at its capture time, with the covariance of [rotation,
+    position, velocity]. ``time_offset_sigma`` [s]: estimate the camera-IMU time offset that
+    remains in the frame times (prior sigma), reported in the stats."""
     with single_blas_thread():
-        return _run(inp, cfg, state)
+        return _run(inp, cfg, state, time_offset_sigma)
 
 
 def run_msckf(inp: BackendInput) -> BackendOutput:
-    """The ``msckf`` back-end: the EKF (covariance form) with ``inp.config`` (MsckfConfig)."""
-    return run_filter(inp, inp.config)
+    """The ``msckf`` back-end: the EKF (covariance form) with ``inp.config`` (MsckfConfig);
+    with the run's ``camera.estimate_time_offset`` the time offset in its state."""
+    camera = inp.sections.get("camera")
+    estimate = camera is not None and camera.estimate_time_offset
+    return run_filter(inp, inp.config, time_offset_sigma=inp.config.time_offset_sigma if estimate else None)
 
 
-def _run(inp: BackendInput, cfg: MsckfConfig, state) -> BackendOutput:
+def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
-    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state)
+    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma)
     f.start(inp.seed)
     rows = []
     frames = range(start_frame, last_frame + 1)
@@ -390,9 +420,15 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state) -> BackendOutput:
             f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
+    t = t.astype(np.int64)
+    for k in range(1, len(t)):  # capture times follow the offset's estimate: keep them increasing
+        t[k] = max(t[k], t[k - 1] + 1)
     s = f.stats
+    td = {}
+    if f.core > N_IMU:
+        td = {"backend_correction": f.td, "backend_sigma": float(np.sqrt(f.state.covariance()[TD, TD]))}
     stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
-                       zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started)
+                       zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td)
     return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames), stats)

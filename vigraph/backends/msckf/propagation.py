@@ -111,6 +111,13 @@ class ImuPropagator:
         self.Qc = noise_matrix(noise)
         self.g = np.array([0.0, 0.0, -gravity])
 
+    def gyro_at(self, t_ns: int) -> np.ndarray:
+        """The gyro reading [rad/s] at t_ns (the cubic through the nearby samples)."""
+        t = self.imu.t_ns
+        i = int(np.searchsorted(t, t_ns))
+        lo, hi = max(0, i - 3), min(len(t), i + 3)
+        return interp_readings(t[lo:hi], self._readings[lo:hi, :3], np.array([t_ns]))[0]
+
     def step(self, R, v, p, b_g, b_a, t0: int, t1: int, fe=None):
         """Propagate from t0 to t1: returns (R, v, p, Phi (15, 15), Q_d (15, 15)).
 

@@ -23,10 +23,12 @@ from .propagation import N_IMU
 
 
 class CovarianceState:
-    """The EKF's covariance P over [IMU error (15), clone errors (6 each)]."""
+    """The EKF's covariance P over [IMU error (15), calibration states (core - 15: the
+    camera-IMU time offset when estimated), clone errors (6 each)]."""
 
-    def __init__(self):
-        self.P = np.zeros((N_IMU, N_IMU))
+    def __init__(self, core: int = N_IMU):
+        self.core = int(core)
+        self.P = np.zeros((self.core, self.core))
 
     @property
     def dim(self) -> int:
@@ -34,7 +36,7 @@ class CovarianceState:
         return len(self.P)
 
     def start(self, P0: np.ndarray) -> None:
-        """Start from the IMU error state's covariance P0 (15, 15) and no clones."""
+        """Start from the core state's covariance P0 (core, core) and no clones."""
         self.P = np.array(P0, float)
 
     def propagate(self, Phi: np.ndarray, Qd: np.ndarray) -> None:
@@ -47,9 +49,10 @@ class CovarianceState:
         self.P = 0.5 * (P + P.T)
 
     def augment(self, J_imu: np.ndarray) -> None:
-        """Eq. 14-16: append a clone c = J_imu x_IMU (J_imu (6, 15))."""
+        """Eq. 14-16: append a clone c = J_imu x_core (J_imu (6, core): the IMU error and, when
+        estimated, the time offset)."""
         J = np.zeros((6, self.dim))
-        J[:, :N_IMU] = J_imu
+        J[:, :J_imu.shape[1]] = J_imu
         P = self.P
         PJ = P @ J.T
         self.P = np.block([[P, PJ], [PJ.T, J @ PJ]])
@@ -58,7 +61,7 @@ class CovarianceState:
         """Drop the clones at ``positions`` (their rows and columns)."""
         keep = np.ones(self.dim, bool)
         for k in positions:
-            keep[N_IMU + 6 * k:N_IMU + 6 * k + 6] = False
+            keep[self.core + 6 * k:self.core + 6 * k + 6] = False
         self.P = self.P[np.ix_(keep, keep)]
 
     def covariance(self, idx=None) -> np.ndarray:
@@ -86,8 +89,8 @@ class CovarianceState:
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected
         information (eq. 25-30), compressed, and the Joseph-form update on the clones seen."""
-        n_clones = (self.dim - N_IMU) // 6
+        n_clones = (self.dim - self.core) // 6
         Lam, eta = information(Hc, W, r0, cl, mask, n_clones)
         Hs, rr = compress_information(Lam, eta)
         used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
-        return self.linear_update(Hs[:, used], rr, N_IMU + used, sigma)
+        return self.linear_update(Hs[:, used], rr, self.core + used, sigma)
