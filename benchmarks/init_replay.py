@@ -6,7 +6,10 @@ every 4th frame (1.8 s) started every second; per window the gravity-direction e
 velocity error relative to the speed. "Real motion": mean true speed >= 0.2 m/s and the true
 acceleration varying by >= 0.25 m/s^2 (2.5 times the guard's threshold) over the window.
 
-Configurations: `default` (biases as simulated: a random walk from zero), and with the
+Configurations: `default` (biases as simulated: a random walk from zero); 1% and 5% of the
+observations gross outliers (each displaced 30 px in a random direction), 5% of the tracks
+drifting off their landmark (a random walk of 0.3 px per frame), and 1% gross outliers with the
+outlier handling off (`init.robust: false`, what the closed form did before); and with the
 real-size biases of EuRoC V1_01 (gyro [-0.0022, 0.0215, 0.0770] rad/s, accel
 [-0.018, 0.066, 0.031] m/s^2), with and without the gyro-bias estimation.
 
@@ -31,8 +34,13 @@ MIN_SPEED = 0.2  # m/s
 MIN_ACCEL_VARIATION = 0.25  # m/s^2, RMS of 0.1 s means over the window
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 EUROC_BIAS = ["imu.gyro_bias=[-0.0022, 0.0215, 0.0770]", "imu.accel_bias=[-0.018, 0.066, 0.031]"]
+GROSS = "camera.gross_outlier_px=30"
 CONFIGS = {
     "default": ([], {}),
+    "1% gross outliers (30 px)": (["camera.gross_outlier_rate=0.01", GROSS], {}),
+    "5% gross outliers (30 px)": (["camera.gross_outlier_rate=0.05", GROSS], {}),
+    "5% drifting tracks (0.3 px/frame)": (["camera.outlier_rate=0.05", "camera.outlier_step_px=0.3"], {}),
+    "1% gross outliers, robust off": (["camera.gross_outlier_rate=0.01", GROSS], {"robust": False}),
     "EuRoC biases, b_g estimated": (EUROC_BIAS, {}),
     "EuRoC biases, b_g held at 0": (EUROC_BIAS, {"estimate_gyro_bias": False}),
 }

@@ -89,7 +89,9 @@ class CameraSimConfig(_Section):
     (EuRoC intrinsics, no distortion, the camera at the IMU looking along body z).
     ``pixel_noise`` [px] None = the scenario's default; ``track_max_length`` [frames] 0 =
     unlimited; ``dropout_prob`` = per-frame chance that a track is lost; ``outlier_rate`` =
-    fraction of new tracks that are outliers (pixels drifting off the landmark).
+    fraction of new tracks that are outliers (pixels drifting off the landmark);
+    ``gross_outlier_rate`` = fraction of observations displaced by ``gross_outlier_px`` in a
+    random direction (a mismatch of one frame: the track goes on at its true pixel after it).
 
     Rendered images (``render: true``; frontends/sim/render.py): cam0/data/<ns>.png (or .jpg)
     instead of tracks.csv (``render_tracks`` writes the simulated tracks.csv as well; the
@@ -115,6 +117,8 @@ class CameraSimConfig(_Section):
     dropout_prob: float = 0.0
     outlier_rate: float = 0.0
     outlier_step_px: float = 3.0
+    gross_outlier_rate: float = 0.0
+    gross_outlier_px: float = 30.0
     occlusion: bool = True
     render: bool = False
     render_tracks: bool = False
@@ -250,7 +254,12 @@ class InitConfig(_Section):
     (mean, sigma) are the values (and uncertainty) of held biases and, with
     ``use_bias_priors``, regularise the estimated ones (a MAP estimate; off = the pure closed
     form, exact on noise-free data). ``refine: false`` returns the closed form itself (no
-    Gauss-Newton on the gravity sphere, no gyro bias), as evaluated in RR-7530 section 8."""
+    Gauss-Newton on the gravity sphere, no gyro bias), as evaluated in RR-7530 section 8.
+    Outliers (``robust``; init/robust.py, docs/closed_form.md): a solution leaving an
+    observation beyond ``outlier_gate_sigma`` (or a feature beyond the ``gate_prob`` chi-square
+    quantile), or a window failing no_fit / cheirality, is solved again from the inliers
+    (within ``outlier_sigma``) of a RANSAC over subsets of ``ransac_features`` features
+    (``ransac_min_iterations`` to ``ransac_iterations`` hypotheses, adaptive)."""
 
     frames: int = 10
     frame_step: int = 4
@@ -277,6 +286,13 @@ class InitConfig(_Section):
     weight_by_distance: bool = True
     reweight_passes: int = 3
     refine: bool = True
+    robust: bool = True
+    outlier_gate_sigma: float = 6.0
+    gate_prob: float = 0.999
+    outlier_sigma: float = 4.0
+    ransac_features: int = 5
+    ransac_iterations: int = 100
+    ransac_min_iterations: int = 5
 
 
 # --- back-ends and the run ---------------------------------------------------------------

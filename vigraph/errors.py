@@ -93,6 +93,7 @@ class InitError(VigraphError):
 
     def __init__(self, reason: str, message: str):
         self.reason = reason
+        self.detail = message
         super().__init__(f"{reason}: {message}")
 
 

@@ -35,6 +35,7 @@ from .gyro_bias import gyro_bias_from_rotations
 from .linear_system import (build_rows, camera_points, degenerate_features, nuisance_rows,
                             reduce, row_starts)
 from .preintegration import Preintegrated, error_covariance, preintegrate
+from .robust import angular_errors, clean_window, inlier_observations, refined_inliers
 from .refine import (Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
                      linearize, through_L)
 from .window import Window
@@ -176,11 +177,106 @@ def _rows_residual(rows, win: Window, theta: np.ndarray, F0: np.ndarray) -> np.n
             - rows.rhs)
 
 
+# Reasons a window may fail because of outliers (then it is solved again from its inliers).
+OUTLIER_REASONS = ("no_fit", "cheirality")
+# Re-classifications of the observations against the refined solution (initialize).
+REFINED_PASSES = 2
+
+
 def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
                gravity: float = STANDARD_GRAVITY) -> InitResult:
     """Solve one window (module docstring) with |g| = ``gravity`` [m/s^2] when
     ``cfg.gravity_known``: an InitResult with the state in B0 (the body at the window's first
-    frame); raises InitError when the window cannot determine the state."""
+    frame); raises InitError when the window cannot determine the state.
+
+    With ``cfg.robust`` (docs/closed_form.md, "Outliers"): a solution whose observations all
+    lie within ``outlier_gate_sigma`` of it stands (clean data is solved exactly as without);
+    a window that failed for a reason outliers cause (no_fit, cheirality) or whose solution
+    leaves an observation beyond the gate is solved again from the inliers of a RANSAC over
+    feature subsets (robust.py), and features whose refined residual still fails the
+    chi-square gate at ``gate_prob`` (drifting tracks) are dropped and it is solved once more."""
+    t_start = time.perf_counter()
+    first_error = None
+    try:
+        res = _solve_window(imu, win, noise, cfg, gravity)
+        if not cfg.robust or _clean(imu, win, res, cfg):
+            return res
+    except InitError as e:
+        if not cfg.robust or e.reason not in OUTLIER_REASONS:
+            raise
+        first_error = e
+    try:
+        res, n_out, n_drift = _solve_inliers(imu, win, noise, cfg, gravity)
+    except InitError as e:
+        if first_error is None:
+            raise
+        # the typed "cannot" of the whole window stands, with what its inliers gave
+        raise InitError(first_error.reason, f"{first_error.detail}; from the RANSAC inliers: {e}") from None
+    note = f"robust: {n_out} outlier observation(s) and {n_drift} drifting feature(s) left out"
+    timings = dict(res.timings_ms, total=(time.perf_counter() - t_start) * 1e3)
+    return dataclasses.replace(res, notes=tuple(res.notes) + (note,), timings_ms=timings)
+
+
+def _solve_inliers(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig, gravity: float):
+    """(the solution from the window's inliers, outlier observations, drifting features left
+    out): RANSAC (robust.inlier_observations), then the observations classified again against
+    the refined solution (robust.refined_inliers), then the chi-square gate per feature."""
+    model = _Model(cfg.gravity_known, gravity, False, np.asarray(cfg.accel_bias_prior, float), 0.0, cfg.rank_tol)
+    rng = np.random.default_rng(int(win.frame_t_ns[0]) % (2 ** 32))  # reproducible per window
+    inl = inlier_observations(imu, win, cfg, model, _linear, rng)
+    cleaned = clean_window(win, inl, cfg.min_track_length)
+    res = _solve_window(imu, cleaned, noise, cfg, gravity)
+    for _ in range(REFINED_PASSES):
+        inl2 = refined_inliers(imu, win, res.v_B0, res.g_B0, res.b_a, res.b_g, cfg.outlier_sigma)
+        if np.array_equal(inl2, inl):
+            break
+        inl, cleaned = inl2, clean_window(win, inl2, cfg.min_track_length)
+        res = _solve_window(imu, cleaned, noise, cfg, gravity)
+    drifting = _failing_features(imu, cleaned, res, cfg)
+    if drifting.any():
+        cleaned = cleaned.subset(~drifting)
+        res = _solve_window(imu, cleaned, noise, cfg, gravity)
+    return res, int((~inl).sum()), int(drifting.sum())
+
+
+def _errors(imu: ImuSamples, win: Window, res: InitResult):
+    """(the window restricted to the result's features, their observations' angular errors
+    [sigma]) at the solution ``res``."""
+    keep = np.isin(win.feature_ids, res.feature_ids)
+    sub = win.subset(keep) if not keep.all() else win
+    pre = preintegrate(imu, sub.frame_t_ns, res.b_g)
+    theta = np.concatenate([res.v_B0, res.g_B0, res.b_a])
+    return sub, angular_errors(sub, pre, theta, res.F0)
+
+
+def _clean(imu: ImuSamples, win: Window, res: InitResult, cfg: InitConfig) -> bool:
+    """No observation beyond the outlier gate (6 sigma by default: never in Gaussian noise,
+    where P(e > 6) = exp(-18) per observation)."""
+    _, e = _errors(imu, win, res)
+    return bool(np.all(e < cfg.outlier_gate_sigma))
+
+
+def _failing_features(imu: ImuSamples, win: Window, res: InitResult, cfg: InitConfig) -> np.ndarray:
+    """(N_f,) over ``win``'s features: those whose refined residual fails the chi-square gate."""
+    sub, e = _errors(imu, win, res)
+    bad = np.zeros(win.n_features, bool)
+    bad[np.isin(win.feature_ids, sub.feature_ids[_feature_chi2_fails(sub, e, cfg)])] = True
+    return bad
+
+
+def _feature_chi2_fails(win: Window, e: np.ndarray, cfg: InitConfig) -> np.ndarray:
+    """Features whose sum of squared angular errors exceeds the ``gate_prob`` quantile of
+    chi-square with 2 m - 3 degrees of freedom (m observations, 3 taken by the point)."""
+    from scipy.special import gammaincinv
+    m = np.bincount(win.obs_feature, minlength=win.n_features)
+    chi2 = np.bincount(win.obs_feature, weights=np.where(np.isfinite(e), e, 1e6) ** 2, minlength=win.n_features)
+    dof = np.maximum(2 * m - 3, 1)
+    return chi2 > 2.0 * gammaincinv(dof / 2.0, cfg.gate_prob)
+
+
+def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
+                  gravity: float = STANDARD_GRAVITY) -> InitResult:
+    """One window, every observation taken as it is (module docstring, steps 1-8)."""
     t_start = time.perf_counter()
     timings: dict = {}
     notes: list[str] = []

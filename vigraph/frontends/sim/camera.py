@@ -8,7 +8,9 @@ not blocked by a surface. Tracks continue while their landmark stays visible, up
 length, and end at random with ``dropout_prob`` per frame; free slots up to ``max_features``
 are filled with new tracks on randomly chosen visible landmarks. A landmark that lost its
 track is re-detected under a NEW id (ids are never reused). Outlier tracks drift away from
-their landmark by a random walk of ``outlier_step_px`` per frame.
+their landmark by a random walk of ``outlier_step_px`` per frame; a gross outlier is one
+observation displaced by ``gross_outlier_px`` in a random direction (the rest of its track is
+unaffected).
 """
 
 from __future__ import annotations
@@ -90,6 +92,10 @@ def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_
     obs_f, obs_id, obs_uv = [], [], []
     outlier_rate = cfg.outlier_rate if noisy else 0.0
     sigma = pixel_noise if noisy else 0.0
+    # gross outliers from their own stream: the same scenario with and without them has the
+    # same pixel noise and the same tracks
+    gross = cfg.gross_outlier_rate if noisy else 0.0
+    gross_rng = rng.spawn(1)[0] if gross > 0 else None
     for f in range(len(frame_t_ns)):
         idx, uv = visible_landmarks(cam, R_W_C[f], p_W_C[f], world.landmarks, occluder,
                                     cfg.min_depth, max_range, cfg.border_px,
@@ -123,6 +129,11 @@ def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_
                 z = z + state[2]
             if sigma > 0:
                 z = z + rng.normal(0.0, sigma, 2)
+            if gross_rng is not None and gross_rng.random() < gross:
+                a = gross_rng.uniform(0.0, 2 * np.pi)
+                z_out = z + cfg.gross_outlier_px * np.array([np.cos(a), np.sin(a)])
+                if in_image(cam, z_out[None])[0]:  # (one that left the image would end the track)
+                    z = z_out
             if not in_image(cam, z[None])[0]:
                 del active[lm]  # the tracker loses a feature that leaves the image
                 continue
