@@ -187,9 +187,13 @@ class ReplayConfig(_Section):
     motion-capture noise); landmarks on the walls, floor and ceiling of a room ``room_margin``
     metres around the trajectory, ``landmark_density`` per square metre. Rendered, the room
     also holds ``render_boxes`` boxes (furniture, pillars: depth for parallax) standing on the
-    floor at least ``box_clearance`` metres from the trajectory."""
+    floor at least ``box_clearance`` metres from the trajectory. ``rest_s`` > 0: the vehicle
+    stands at the first pose for that long, then eases into the trajectory over ``ramp_s``
+    (a C2 time warp: speed and rate grow smoothly from zero), as a real sequence starts."""
 
     t0: float = 0.0
+    rest_s: float = 0.0
+    ramp_s: float = 2.0
     knot_spacing: float = 0.1
     degree: int = 5
     room_margin: float = 2.5
@@ -259,7 +263,13 @@ class InitConfig(_Section):
     observation beyond ``outlier_gate_sigma`` (or a feature beyond the ``gate_prob`` chi-square
     quantile), or a window failing no_fit / cheirality, is solved again from the inliers
     (within ``outlier_sigma``) of a RANSAC over subsets of ``ransac_features`` features
-    (``ransac_min_iterations`` to ``ransac_iterations`` hypotheses, adaptive)."""
+    (``ransac_min_iterations`` to ``ransac_iterations`` hypotheses, adaptive).
+    Starts at rest (``standstill``; init/static.py): when the first ``standstill_s`` seconds
+    are at rest (the 0.1 s means of the accelerometer and gyroscope vary by at most
+    ``standstill_accel`` m/s^2 and ``standstill_gyro`` rad/s, and the tracks move less than
+    ``standstill_disparity_px``, given for a 752 px wide image and scaled with it), the state
+    comes from the IMU at rest (zero velocity with sigma ``standstill_velocity_sigma`` m/s) at
+    the first frame instead of the first closed-form window."""
 
     frames: int = 10
     frame_step: int = 4
@@ -286,6 +296,12 @@ class InitConfig(_Section):
     weight_by_distance: bool = True
     reweight_passes: int = 3
     refine: bool = True
+    standstill: bool = True
+    standstill_s: float = 1.0
+    standstill_accel: float = 0.3
+    standstill_gyro: float = 0.02
+    standstill_disparity_px: float = 2.0
+    standstill_velocity_sigma: float = 0.01
     robust: bool = True
     outlier_gate_sigma: float = 6.0
     gate_prob: float = 0.999
@@ -313,7 +329,7 @@ class SmootherConfig(_Section):
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
     ``covariances``: marginal covariances of the final states into states.csv.
     ``zupt``: at rest between keyframes (the IMU reads rest and the tracks move less than
-    ``zupt_disparity_px``; backends.standstill) a zero-velocity factor of ``zupt_sigma`` m/s,
+    ``zupt_disparity_px``; vigraph.standstill) a zero-velocity factor of ``zupt_sigma`` m/s,
     as the filters have: without parallax the features leave the IMU alone, and after a long
     standstill iSAM2 met an indeterminate system on rendered MH_03 (docs/images_e2e.md).
     ``use_init_priors``: false replaces the closed-form seed by a naive one (identity rotation,

@@ -1,9 +1,10 @@
 """run(dataset, config) -> RunResult: frontend -> closed-form init -> back-end -> outputs.
 
 1. Features: cam0/tracks.csv, or the KLT tracker on the images when there is none.
-2. Initialisation: the closed form on successive windows from t0 (stride ``init.stride``)
-   until one passes its guards (vigraph.init.first_initialization); none within
-   ``init_search_s`` is an error that says why (the reasons of the windows tried).
+2. Initialisation: from the IMU at rest when the sequence starts at rest (``init.standstill``,
+   vigraph.init.static), else the closed form on successive windows from t0 (stride
+   ``init.stride``) until one passes its guards (vigraph.init.first_initialization); none
+   within ``init_search_s`` is an error that says why (the reasons of the windows tried).
 3. The back-end registered as ``config.backend`` (vigraph.backends), from the initialisation
    window's first frame, with its own config section (BackendInput -> BackendOutput).
 4. The run directory (docs/architecture.md): trajectory.tum, states.csv, init.json,
@@ -12,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +25,7 @@ from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import VigraphError
-from .init import InitSearch, first_initialization
+from .init import InitSearch, first_initialization, static_initialization
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.euroc import Dataset, read_dataset
 from .io.states import write_states
@@ -74,9 +76,25 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
         first, last = _time_range(ds, tracks, cfg)
     spec = get_backend(cfg.backend)
     span = cfg.camera.time_offset_search_s if cfg.camera.estimate_time_offset else 0.0
-    search = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
-                                  cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
-                                  progress=progress is not None)
+    search = static_initialization(ds.imu, tracks, ds.camera, cfg.init, first, last, cfg.gravity) \
+        if cfg.init.standstill else None
+    if search is None:
+        search = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
+                                      cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
+                                      progress=progress is not None)
+    elif span > 0:
+        # the time offset needs motion: searched on the first closed-form window after the rest
+        # (none passing leaves it at 0, said in the notes); the state stays the one at rest
+        rest_end = first + len(search.result.frame_t_ns) - 1
+        try:
+            moving = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, rest_end, last,
+                                          cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s)
+            search = dataclasses.replace(search, time_offset_s=moving.time_offset_s,
+                                         offset_curve=moving.offset_curve)
+        except VigraphError as e:
+            note = f"time offset not estimated (no closed-form window after the rest: {e})"
+            search = dataclasses.replace(search, result=dataclasses.replace(
+                search.result, notes=search.result.notes + (note,)))
     # the back-end works on the clock the initialisation found (t_imu = t_cam + offset), on the
     # frames the IMU still covers there
     tracks = tracks.shifted(search.time_offset_s)

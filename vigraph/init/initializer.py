@@ -62,7 +62,8 @@ def roll_pitch(g: np.ndarray) -> tuple[float, float]:
     return float(np.arctan2(-g[1], -g[2])), float(np.arctan2(g[0], np.hypot(g[1], g[2])))
 
 
-def _roll_pitch_jacobian(g: np.ndarray) -> np.ndarray:
+def roll_pitch_jacobian(g: np.ndarray) -> np.ndarray:
+    """d(roll, pitch) / d g_B0 (2, 3) by central differences."""
     J = np.zeros((2, 3))
     h = 1e-7 * max(np.linalg.norm(g), 1.0)
     for k in range(3):
@@ -532,7 +533,7 @@ def _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch, sp, notes, altern
         Kg[:, 3:5] = G * lin.T
     else:
         Kg[:, 3:6] = np.eye(3)
-    K[3:5] = _roll_pitch_jacobian(g) @ Kg
+    K[3:5] = roll_pitch_jacobian(g) @ Kg
     held = []
     if lay.accel_bias:
         K[5:8, lay.accel_index] = np.eye(3)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from ...config import GraphMsckfConfig, SmootherConfig
 from ...errors import ConfigError
 from ..base import BackendInput, BackendOutput, BackendStats
-from ..standstill import at_rest
+from ...standstill import at_rest
 from .info_window import InfoWindow
 
 

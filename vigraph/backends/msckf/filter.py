@@ -39,7 +39,7 @@ from ...geometry import skew, so3_exp, so3_log
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed
-from ..standstill import imu_at_rest, tracks_at_rest
+from ...standstill import imu_at_rest, tracks_at_rest
 from .measurement import feature_jacobians, gate_statistics, project_features, projected_jacobian, triangulate
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 

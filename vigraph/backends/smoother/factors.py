@@ -27,7 +27,7 @@ from ...geometry import skew, so3_exp
 from ...inertial import interp_readings
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
-from ..standstill import at_rest
+from ...standstill import at_rest
 
 
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
@@ -198,7 +198,7 @@ class KeyframeFactors:
         return gtsam.PriorFactorVector(V(j), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, sigma))
 
     def at_rest(self, frame0: int, frame1: int, b, prev: dict, ids: np.ndarray, z: np.ndarray) -> bool:
-        """The vehicle stood still between camera frames frame0 and frame1 (backends.standstill:
+        """The vehicle stood still between camera frames frame0 and frame1 (vigraph.standstill:
         the IMU, bias-corrected with b, reads rest and the tracks ``ids`` at ``z`` moved less than
         ``zupt_disparity_px`` from ``prev`` (track id -> pixel at frame0))."""
         t = self.tracks.frame_t_ns

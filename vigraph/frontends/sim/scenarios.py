@@ -26,6 +26,8 @@ from .world import World, sample_on_box
 # Synthetic scenarios start at this epoch (2020-09-13T12:26:40Z), as real logs would.
 SYNTHETIC_T0_NS = 1_600_000_000_000_000_000
 # Extra motion before/after the simulated interval so spline ends do not shape the data [s].
+# Sampling of a warped (rest-first) trajectory before it is interpolated again [s].
+REST_SAMPLE_S = 0.01
 MOTION_MARGIN_S = 1.0
 # Martinelli's draws are made at 100 Hz; the band-limited process keeps their spectral density.
 PAPER_DRAW_RATE_HZ = 100.0
@@ -191,6 +193,11 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
     motion = SplineMotion.fit(int(gt.t_ns[0]), t_all[sel], gt.p_W[sel],
                               rotations_to_quats(gt.R_W_B[sel]), rc.knot_spacing, rc.degree)
     duration = min(duration, motion.t_end - t_start)
+    t_start_ns = int(gt.t_ns[0]) + int(round(t_start * 1e9))
+    if rc.rest_s > 0:
+        motion = start_at_rest(motion, t_start, duration, rc.rest_s, rc.ramp_s, t_start_ns)
+        duration, t_start_ns = motion.t_end, motion.t0_ns
+        notes.append(f"at rest for the first {rc.rest_s:g} s, easing into the motion over {rc.ramp_s:g} s")
     camera = _camera(cfg, "euroc", 20.0)
     p = gt.p_W[sel]
     lo = p.min(0) - rc.room_margin
@@ -200,10 +207,29 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
     n = max(100, int(rc.landmark_density * area))
     landmarks = sample_on_box(rng, n, lo, hi)
     noise = 0.5 if cfg.camera.pixel_noise is None else cfg.camera.pixel_noise
-    t_start_ns = int(gt.t_ns[0]) + int(round(t_start * 1e9))
     return Scenario(f"replay:{path}", motion, World(landmarks, ((lo, hi),)), camera, float(noise),
                     cfg.camera.max_range or float(np.linalg.norm(size)), t_start_ns, duration,
                     tuple(notes))
+
+
+def rest_warp(u: np.ndarray, rest_s: float, ramp_s: float) -> np.ndarray:
+    """Trajectory time [s] at sim time u [s]: 0 during the rest, then a ramp whose rate
+    tau'(s) = 3 x^2 - 2 x^3 (x = s / ramp_s) rises smoothly from 0 to 1, then tau' = 1."""
+    s = np.asarray(u, float) - rest_s
+    x = np.clip(s / ramp_s, 0.0, 1.0)
+    ramp = ramp_s * (x ** 3 - 0.5 * x ** 4)
+    return np.where(s <= 0, 0.0, np.where(s < ramp_s, ramp, 0.5 * ramp_s + (s - ramp_s)))
+
+
+def start_at_rest(motion: SplineMotion, t_start: float, duration: float, rest_s: float, ramp_s: float,
+                  t_start_ns: int) -> SplineMotion:
+    """``motion`` from ``t_start`` [s] for ``duration`` [s], preceded by ``rest_s`` seconds at
+    its first pose and eased in by :func:`rest_warp`; the new motion starts (t = 0) at
+    ``t_start_ns`` and lasts as long as the warp needs to replay the whole ``duration``."""
+    total = rest_s + ramp_s / 2 + duration
+    u = np.linspace(0.0, total, int(np.ceil(total / REST_SAMPLE_S)) + 1)
+    tau = t_start + np.minimum(rest_warp(u, rest_s, ramp_s), duration)
+    return SplineMotion.interpolate(t_start_ns, u, motion.position(tau), motion.quaternion(tau))
 
 
 def with_boxes(sc: Scenario, cfg: SimConfig, rng: np.random.Generator) -> Scenario:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..types import ImuSamples
+from .types import ImuSamples
 
 # Rest thresholds on the bias-corrected means over an interval.
 REST_GYRO_RAD_S = 0.01
@@ -43,3 +43,28 @@ def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: fl
     (k, 2) from ``prev`` (track id -> pixel) is below ``disparity_px``, over at least 10 tracks."""
     d = [np.linalg.norm(p - prev[t]) for t, p in zip(ids.tolist(), uv) if t in prev]
     return len(d) >= REST_MIN_TRACKS and float(np.median(d)) < disparity_px
+
+
+def mean_variation(t_ns: np.ndarray, x: np.ndarray, bin_s: float = 0.1) -> float:
+    """RMS variation (about their mean) of the ``bin_s`` means of the samples ``x`` (n, 3) at
+    ``t_ns``: white noise and vibration average out, motion does not (0 with fewer than two
+    bins)."""
+    b = ((t_ns - t_ns[0]) // int(bin_s * 1e9)).astype(np.int64)
+    nb = int(b[-1]) + 1 if len(b) else 0
+    if nb < 2:
+        return 0.0
+    counts = np.bincount(b, minlength=nb)
+    sums = np.stack([np.bincount(b, weights=x[:, k], minlength=nb) for k in range(3)], 1)
+    means = sums[counts > 0] / counts[counts > 0, None]
+    return float(np.sqrt(np.mean(np.sum((means - means.mean(0)) ** 2, axis=1))))
+
+
+def imu_still(imu: ImuSamples, t0: int, t1: int, accel_tol: float, gyro_tol: float) -> bool:
+    """The IMU reads no motion over [t0, t1] [ns] without knowing its biases: the 0.1 s means
+    of the accelerometer and the gyroscope vary by at most ``accel_tol`` [m/s^2] and
+    ``gyro_tol`` [rad/s] (RMS), where a moving vehicle's specific force and rate change."""
+    m = slice(int(np.searchsorted(imu.t_ns, t0)), int(np.searchsorted(imu.t_ns, t1, side="right")))
+    if m.stop - m.start < 2:
+        return False
+    t = imu.t_ns[m]
+    return (mean_variation(t, imu.accel[m]) <= accel_tol and mean_variation(t, imu.gyro[m]) <= gyro_tol)

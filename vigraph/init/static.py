@@ -1,0 +1,136 @@
+"""Initialisation from a start at rest (docs/closed_form.md, "Starts at rest").
+
+A sequence that starts standing still gives the closed form nothing (no excitation, no
+parallax) until the vehicle moves; every EuRoC sequence stands for its first seconds. At rest
+the IMU alone determines the state that matters:
+
+    a_m = R_W_B^T (0 - g_W) + b_a + n_a   ->   g_B0 = b_a - mean(a_m), scaled to |g|,
+    w_m = b_g + n_g                        ->   b_g = mean(w_m),
+    v_B0 = 0,
+
+with b_a at its prior (b_a and the tilt enter a_m together: at rest they cannot be told apart,
+so the tilt inherits the prior's sigma, about sigma_ba / |g| rad). Rest is declared over the
+first ``standstill_s`` seconds when the IMU's 0.1 s means do not move (vigraph.standstill.
+imu_still, biases unknown) and, where there are tracks, the image does not either (median track
+displacement below ``standstill_disparity_px``, scaled by the image width / 752); the interval
+then grows while both hold. The covariance over [v_B0, g_B0, b_a, b_g]:
+
+    Cov(v) = sigma_v^2 I,  Cov(b_a) = sigma_ba^2 I,  Cov(g) = P (Sigma_a + sigma_ba^2 I) P,
+    Cov(g, b_a) = sigma_ba^2 P,  Cov(b_g) = Sigma_w,
+
+P = I - g g^T / |g|^2 (the magnitude is known), Sigma_a and Sigma_w the covariances of the mean
+specific force and rate (the spread of their 0.1 s means over the number of bins: vibration
+included). The back-ends start from it at the first frame and hold it with zero-velocity
+updates / factors until the motion begins.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..config import STANDARD_GRAVITY, InitConfig
+from ..standstill import REST_MIN_TRACKS, imu_still
+from ..types import CameraModel, FeatureTracks, ImuSamples, InitResult
+from .driver import InitSearch
+from .initializer import roll_pitch, roll_pitch_jacobian
+
+# The image width the disparity threshold is given for (EuRoC's 752 px).
+REFERENCE_WIDTH_PX = 752.0
+# The rest interval grows in steps of this many seconds.
+GROW_STEP_S = 0.25
+# Bins over which the spread of the means is measured [s] (as in vigraph.standstill).
+BIN_S = 0.1
+
+
+def tracks_still(tracks: FeatureTracks, first: int, last: int, disparity_px: float) -> bool | None:
+    """Whether the image stood still over frames [first, last]: the median displacement of every
+    track from where it was first seen in the interval is below ``disparity_px`` in each frame.
+    None when too few tracks to tell (fewer than REST_MIN_TRACKS in a frame)."""
+    seen: dict[int, np.ndarray] = {}
+    for f in range(first, last + 1):
+        ids, uv = tracks.at_frame(f)
+        if len(ids) < REST_MIN_TRACKS:
+            return None
+        d = []
+        for tid, p in zip(ids.tolist(), uv):
+            q = seen.setdefault(tid, p)
+            d.append(np.hypot(*(p - q)))
+        if np.median(d) >= disparity_px:
+            return False
+    return True
+
+
+def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
+                  first: int, last: int) -> int | None:
+    """The last frame of the rest that starts at frame ``first`` (module docstring), or None if
+    the sequence does not start at rest for ``standstill_s`` seconds."""
+    t = tracks.frame_t_ns
+    disparity = cfg.standstill_disparity_px * max(camera.width, camera.height) / REFERENCE_WIDTH_PX
+
+    def still(k: int) -> bool:
+        if not imu_still(imu, int(t[first]), int(t[k]), cfg.standstill_accel, cfg.standstill_gyro):
+            return False
+        return tracks_still(tracks, first, k, disparity) is not False
+
+    k = int(np.searchsorted(t, t[first] + int(cfg.standstill_s * 1e9)))
+    if k > last or not still(k):
+        return None
+    step = max(1, int(np.searchsorted(t, t[k] + int(GROW_STEP_S * 1e9))) - k)
+    while k + step <= last and still(k + step):
+        k += step
+    while k + 1 <= last and still(k + 1):  # the last frames one by one
+        k += 1
+    return k
+
+
+def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
+                          first: int, last: int, gravity: float = STANDARD_GRAVITY) -> InitSearch | None:
+    """The InitSearch of a start at rest at frame ``first`` (module docstring), or None when the
+    sequence does not start at rest. Its InitResult has branch 'standstill', the rest's frames as
+    its window, no features."""
+    started = time.perf_counter()
+    end = rest_interval(imu, tracks, camera, cfg, first, last)
+    if end is None:
+        return None
+    t = tracks.frame_t_ns
+    m = slice(int(np.searchsorted(imu.t_ns, t[first])), int(np.searchsorted(imu.t_ns, t[end], side="right")))
+    ts, acc, gyr = imu.t_ns[m], imu.accel[m], imu.gyro[m]
+    b_a = np.asarray(cfg.accel_bias_prior, float)
+    f = acc.mean(0) - b_a
+    g = -gravity * f / np.linalg.norm(f)
+    b_g = gyr.mean(0)
+    P = np.eye(3) - np.outer(g, g) / gravity ** 2
+    s_ba2 = cfg.accel_bias_prior_sigma ** 2
+    cov = np.zeros((12, 12))  # [v_B0, g_B0, b_a, b_g]
+    cov[0:3, 0:3] = np.eye(3) * cfg.standstill_velocity_sigma ** 2
+    cov[3:6, 3:6] = P @ (_mean_covariance(ts, acc) * (gravity / np.linalg.norm(f)) ** 2 + s_ba2 * np.eye(3)) @ P
+    cov[3:6, 6:9] = s_ba2 * P
+    cov[6:9, 3:6] = s_ba2 * P
+    cov[6:9, 6:9] = s_ba2 * np.eye(3)
+    cov[9:12, 9:12] = _mean_covariance(ts, gyr)
+    K = np.zeros((11, 12))  # to INIT_COV_LABELS: [v, roll, pitch, b_a, b_g]
+    K[0:3, 0:3] = np.eye(3)
+    K[3:5, 3:6] = roll_pitch_jacobian(g)
+    K[5:11, 6:12] = np.eye(6)
+    roll, pitch = roll_pitch(g)
+    rest_s = (t[end] - t[first]) * 1e-9
+    note = (f"standstill: at rest for {rest_s:.2f} s from the first frame; gravity from the mean "
+            f"specific force, b_g the mean rate, zero velocity, b_a at its prior")
+    res = InitResult("ok", t[first:end + 1], np.zeros(3), g, roll, pitch, b_a, b_g, gravity,
+                     cov=K @ cov @ K.T, cov_g=cov[3:6, 3:6], cov_state=cov, branch="standstill",
+                     notes=(note,), timings_ms={"total": (time.perf_counter() - started) * 1e3})
+    return InitSearch(res, first, 0)
+
+
+def _mean_covariance(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Covariance (3, 3) of the mean of ``x`` (n, 3): the spread of its BIN_S means over their
+    number (correlated vibration included), at least the white-noise value cov(x) / n."""
+    b = (t_ns - t_ns[0]) // int(BIN_S * 1e9)
+    means = np.array([x[b == k].mean(0) for k in np.unique(b)])
+    white = np.cov(x.T) / len(x)
+    if len(means) < 2:
+        return white
+    binned = np.cov(means.T) / len(means)
+    return binned if np.trace(binned) > np.trace(white) else white
