@@ -37,7 +37,9 @@ def run_cfg(pixel=0.5, **smoother):
 def test_noise_free_replay_equals_truth(tmp_path):
     gt = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
     ds, res = dataset(tmp_path, f"replay:{gt}", duration=25.0, noise=False)
-    r = run(ds, run_cfg(covariances=False))
+    # from the (exact) closed form: the static start's zero velocity is an approximation, and the
+    # replay's first seconds creep at a few mm/s
+    r = run(ds, with_values(run_cfg(covariances=False), {"init.standstill": False}))
     ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
     assert ev.metrics["ate"]["translation"]["rmse"] < NOISE_FREE_ATE_M
     assert ev.metrics["ate"]["translation"]["max"] < 3 * NOISE_FREE_ATE_M

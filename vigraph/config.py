@@ -86,7 +86,8 @@ class ImuSimConfig(_Section):
 class CameraSimConfig(_Section):
     """Simulated camera and tracker. ``model``: 'euroc' (EuRoC cam0, radial-tangential),
     'tumvi' (TUM-VI cam0, equidistant), 'pinhole' (EuRoC intrinsics, no distortion) or 'ideal'
-    (EuRoC intrinsics, no distortion, the camera at the IMU looking along body z).
+    (EuRoC intrinsics, no distortion, the camera at the IMU looking along body z) or
+    'handheld' (1280x720 pinhole of a RealSense-class device).
     ``pixel_noise`` [px] None = the scenario's default; ``track_max_length`` [frames] 0 =
     unlimited; ``dropout_prob`` = per-frame chance that a track is lost; ``outlier_rate`` =
     fraction of new tracks that are outliers (pixels drifting off the landmark);
@@ -107,7 +108,7 @@ class CameraSimConfig(_Section):
     per-frame log-gain walk), ``jpeg_quality`` (0 = PNG)."""
 
     rate_hz: Optional[float] = None
-    model: Literal["euroc", "tumvi", "pinhole", "ideal"] = "euroc"
+    model: Literal["euroc", "tumvi", "pinhole", "ideal", "handheld"] = "euroc"
     pixel_noise: Optional[float] = None
     max_features: int = 150
     min_depth: float = 0.2

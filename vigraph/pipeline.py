@@ -48,8 +48,10 @@ class RunResult:
 
 
 def _time_range(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> tuple[int, int]:
-    """(first, last) frame indices of [t0, t0 + duration] that the IMU covers."""
-    t_start = max(int(ds.imu.t_ns[0]), int(tracks.frame_t_ns[0]))
+    """(first, last) frame indices of [t0, t0 + duration] that the IMU covers (with the margin
+    of the time-offset search when the offset is estimated: a frame shifted by it stays covered)."""
+    margin = int(cfg.camera.time_offset_search_s * 1e9) if cfg.camera.estimate_time_offset else 0
+    t_start = max(int(ds.imu.t_ns[0]) + margin, int(tracks.frame_t_ns[0]))
     first = int(np.searchsorted(tracks.frame_t_ns, t_start + int(round(cfg.t0 * 1e9))))
     if first >= tracks.n_frames:
         raise VigraphError(f"--t0 {cfg.t0} s is after the last frame")
@@ -89,7 +91,10 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
         try:
             moving = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, rest_end, last,
                                           cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s)
-            search = dataclasses.replace(search, time_offset_s=moving.time_offset_s,
+            # the rest's frames on the clock the offset gives, as every frame below
+            shift = int(round(moving.time_offset_s * 1e9))
+            rest = dataclasses.replace(search.result, frame_t_ns=search.result.frame_t_ns + shift)
+            search = dataclasses.replace(search, result=rest, time_offset_s=moving.time_offset_s,
                                          offset_curve=moving.offset_curve)
         except VigraphError as e:
             note = f"time offset not estimated (no closed-form window after the rest: {e})"

@@ -30,6 +30,11 @@ from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
 from .initializer import try_initialize
 from .window import make_window
 
+# A time offset beyond this share of the search span is "on the edge" (not determined), and so
+# many passing windows are tried for one that is determined.
+OFFSET_EDGE = 0.95
+OFFSET_EDGE_WINDOWS = 5
+
 INIT_CSV_COLUMNS = ("t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,bgy,bgz,"
                     "g_norm,n_frames,n_features,window_s,solve_ms")
 
@@ -89,7 +94,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
     evaluated at 0, +-span/2, +-span; a parabola through the best and its neighbours gives d1,
     one through d1 and d1 +- span/8 the answer (8 closed-form solves). Returns (offset, the
-    InitResult there, the (offset, residual) pairs tried); the window must pass at 0."""
+    InitResult there, the (offset, residual) pairs tried, whether it is determined: both
+    parabolas convex and the optimum inside the span); the window must pass at 0."""
     frames = window_frames(start, cfg)
     seen: dict[float, InitResult] = {}
 
@@ -105,10 +111,13 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         r = seen[d]
         return r.residual ** 2 if r.ok else np.inf
 
+    convex = []
+
     def vertex(x: np.ndarray, y: np.ndarray) -> float:
         """The parabola's minimum through three points (the middle one if it is not convex)."""
         A = np.vander(x, 3)
         a, b, _ = np.linalg.solve(A, y)
+        convex.append(a > 0)
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
     grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
@@ -124,7 +133,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
         best = min(seen, key=lambda d: f(d))
     curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
-    return best, seen[float(np.clip(best, -span_s, span_s))], curve
+    determined = len(convex) == 2 and all(convex) and abs(best) < OFFSET_EDGE * span_s
+    return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined
 
 
 def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
@@ -135,23 +145,37 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
     after ``first`` are not tried, nor any after ``max_wall_s`` seconds of work. With
     ``offset_span_s`` > 0 the camera-IMU time offset is searched on the window that passed
-    (:func:`search_time_offset`). None passing is a VigraphError that says why (the reasons of
+    (:func:`search_time_offset`); a window whose offset is not determined hands over to the
+    next passing windows (up to OFFSET_EDGE_WINDOWS; the first is kept if none does
+    better). None passing is a VigraphError that says why (the reasons of
     the windows tried) and what to do (errors.INIT_HINTS)."""
     started = time.perf_counter()
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
     reasons = Counter()
     tried = 0
+    edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
     for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts, progress,
                                                            gravity=gravity)), 1):
         if r.ok:
             if offset_span_s > 0:
-                d, r, curve = search_time_offset(imu, tracks, camera, noise, cfg, s, offset_span_s, gravity, r)
-                return InitSearch(r, s, tried, dict(reasons), d, curve)
+                d, r, curve, determined = search_time_offset(imu, tracks, camera, noise, cfg, s, offset_span_s,
+                                                             gravity, r)
+                found = InitSearch(r, s, tried, dict(reasons), d, curve)
+                # a flat or edge optimum is a window with too little image motion to tell the
+                # clocks apart: the next passing windows (up to OFFSET_EDGE_WINDOWS) are tried
+                if determined:
+                    return found
+                edge, edge_windows = edge or found, edge_windows + 1
+                if edge_windows >= OFFSET_EDGE_WINDOWS:
+                    return edge
+                continue
             return InitSearch(r, s, tried, dict(reasons))
         reasons[r.status] += 1
         if time.perf_counter() - started > max_wall_s:
             break
+    if edge is not None:
+        return edge
     span = (cfg.frames - 1) * cfg.frame_step
     why = ", ".join(f"{k} x{v}" for k, v in reasons.most_common()) or (
         f"no complete window: {last - first + 1} frames in range, a window spans {span + 1} "

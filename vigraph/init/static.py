@@ -13,14 +13,16 @@ so the tilt inherits the prior's sigma, about sigma_ba / |g| rad). Rest is decla
 first ``standstill_s`` seconds when the IMU's 0.1 s means do not move (vigraph.standstill.
 imu_still, biases unknown) and, where there are tracks, the image does not either (median track
 displacement below ``standstill_disparity_px``, scaled by the image width / 752); the interval
-then grows while both hold. The covariance over [v_B0, g_B0, b_a, b_g]:
+then grows while both hold and the newest quarter second's mean readings stay where the
+rest's were (the start of a motion moves the means before their spread grows). The covariance over [v_B0, g_B0, b_a, b_g]:
 
     Cov(v) = sigma_v^2 I,  Cov(b_a) = sigma_ba^2 I,  Cov(g) = P (Sigma_a + sigma_ba^2 I) P,
     Cov(g, b_a) = sigma_ba^2 P,  Cov(b_g) = Sigma_w,
 
 P = I - g g^T / |g|^2 (the magnitude is known), Sigma_a and Sigma_w the covariances of the mean
 specific force and rate (the spread of their 0.1 s means over the number of bins: vibration
-included). The back-ends start from it at the first frame and hold it with zero-velocity
+included), and in Cov(b_g) also the slowest turn the rest tests cannot see (the disparity
+threshold over the rest's length, in radians per second): it reads as gyro bias. The back-ends start from it at the first frame and hold it with zero-velocity
 updates / factors until the motion begins.
 """
 
@@ -31,7 +33,7 @@ import time
 import numpy as np
 
 from ..config import STANDARD_GRAVITY, InitConfig
-from ..standstill import REST_MIN_TRACKS, imu_still
+from ..standstill import REST_MIN_TRACKS, imu_still, mean_variation
 from ..types import CameraModel, FeatureTracks, ImuSamples, InitResult
 from .driver import InitSearch
 from .initializer import roll_pitch, roll_pitch_jacobian
@@ -40,6 +42,10 @@ from .initializer import roll_pitch, roll_pitch_jacobian
 REFERENCE_WIDTH_PX = 752.0
 # The rest interval grows in steps of this many seconds.
 GROW_STEP_S = 0.25
+# The rest ends when the last step's mean moves this many of its sigmas, and more than these
+# floors [m/s^2, rad/s], off the rest's mean (_moved_off).
+CHANGE_SIGMAS = 4.0
+CHANGE_FLOOR = (0.02, 0.002)
 # Bins over which the spread of the means is measured [s] (as in vigraph.standstill).
 BIN_S = 0.1
 
@@ -72,6 +78,8 @@ def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, c
     def still(k: int) -> bool:
         if not imu_still(imu, int(t[first]), int(t[k]), cfg.standstill_accel, cfg.standstill_gyro):
             return False
+        if k > first and _moved_off(imu, int(t[first]), int(t[k]) - int(GROW_STEP_S * 1e9), int(t[k])):
+            return False
         return tracks_still(tracks, first, k, disparity) is not False
 
     k = int(np.searchsorted(t, t[first] + int(cfg.standstill_s * 1e9)))
@@ -83,6 +91,23 @@ def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, c
     while k + 1 <= last and still(k + 1):  # the last frames one by one
         k += 1
     return k
+
+
+def _moved_off(imu: ImuSamples, t0: int, t_split: int, t1: int) -> bool:
+    """The mean reading over (t_split, t1] left the rest's mean over [t0, t_split]: by more than
+    CHANGE_SIGMAS of its own sigma (from the spread of the rest's BIN_S means) and more than
+    the floors CHANGE_FLOOR (m/s^2, rad/s). The start of a motion changes the means long before
+    their spread over the whole interval grows (imu_still)."""
+    a = slice(int(np.searchsorted(imu.t_ns, t0)), int(np.searchsorted(imu.t_ns, t_split, side="right")))
+    b = slice(a.stop, int(np.searchsorted(imu.t_ns, t1, side="right")))
+    if b.stop - b.start < 2 or a.stop - a.start < 2:
+        return False
+    n_bins = max((t1 - t_split) / (BIN_S * 1e9), 1.0)
+    for x, floor in ((imu.accel, CHANGE_FLOOR[0]), (imu.gyro, CHANGE_FLOOR[1])):
+        sigma = mean_variation(imu.t_ns[a], x[a]) / np.sqrt(n_bins)
+        if np.linalg.norm(x[b].mean(0) - x[a].mean(0)) > max(CHANGE_SIGMAS * sigma, floor):
+            return True
+    return False
 
 
 def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
@@ -109,13 +134,17 @@ def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: Camera
     cov[3:6, 6:9] = s_ba2 * P
     cov[6:9, 3:6] = s_ba2 * P
     cov[6:9, 6:9] = s_ba2 * np.eye(3)
-    cov[9:12, 9:12] = _mean_covariance(ts, gyr)
+    # a slow turn below what the rest tests resolve reads as gyro bias: the image bounds it by
+    # the disparity threshold over the rest's length (with fewer tracks, the IMU's threshold)
+    rest_s = max((t[end] - t[first]) * 1e-9, 1e-3)
+    disparity_rad = cfg.standstill_disparity_px / REFERENCE_WIDTH_PX * camera.width / camera.fx
+    turn = disparity_rad / rest_s if tracks_still(tracks, first, end, np.inf) is not None else cfg.standstill_gyro
+    cov[9:12, 9:12] = _mean_covariance(ts, gyr) + np.eye(3) * turn ** 2
     K = np.zeros((11, 12))  # to INIT_COV_LABELS: [v, roll, pitch, b_a, b_g]
     K[0:3, 0:3] = np.eye(3)
     K[3:5, 3:6] = roll_pitch_jacobian(g)
     K[5:11, 6:12] = np.eye(6)
     roll, pitch = roll_pitch(g)
-    rest_s = (t[end] - t[first]) * 1e-9
     note = (f"standstill: at rest for {rest_s:.2f} s from the first frame; gravity from the mean "
             f"specific force, b_g the mean rate, zero velocity, b_a at its prior")
     res = InitResult("ok", t[first:end + 1], np.zeros(3), g, roll, pitch, b_a, b_g, gravity,

@@ -115,7 +115,8 @@ class ImuPropagator:
         """The gyro reading [rad/s] at t_ns (the cubic through the nearby samples)."""
         t = self.imu.t_ns
         i = int(np.searchsorted(t, t_ns))
-        lo, hi = max(0, i - 3), min(len(t), i + 3)
+        lo = max(0, min(i - 3, len(t) - 6))  # six samples around t_ns, also at the stream's ends
+        hi = min(len(t), lo + 6)
         return interp_readings(t[lo:hi], self._readings[lo:hi, :3], np.array([t_ns]))[0]
 
     def step(self, R, v, p, b_g, b_a, t0: int, t1: int, fe=None):

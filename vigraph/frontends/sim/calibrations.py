@@ -28,6 +28,11 @@ TUMVI_CAM0 = dict(width=512, height=512, fx=190.97847715128717, fy=190.973307052
                   coeffs=[0.0034823894022493434, 0.0007150348452162257,
                           -0.0020532361418706202, 0.00020293673591811182])
 
+# A hand-held RGB-D device's colour camera (RealSense-class: 1280x720, about 70 deg wide,
+# rolling shutter, no distortion model), mounted as EuRoC's cam0 so replayed rooms stay in view.
+HANDHELD_CAM0 = dict(width=1280, height=720, fx=910.0, fy=910.0, cx=640.0, cy=360.0,
+                     distortion="radtan", coeffs=[0.0, 0.0, 0.0, 0.0])
+
 # EuRoC imu0 (ADIS16448) noise: see config.ImuSimConfig defaults.
 
 
@@ -40,7 +45,8 @@ def _orthonormal(T: np.ndarray) -> np.ndarray:
 
 def camera_model(name: str, rate_hz: float) -> CameraModel:
     """'euroc' | 'tumvi' | 'pinhole' (EuRoC intrinsics and extrinsics, no distortion) |
-    'ideal' (EuRoC intrinsics, no distortion, camera at the IMU with optical axis = body z)."""
+    'ideal' (EuRoC intrinsics, no distortion, camera at the IMU with optical axis = body z) |
+    'handheld' (1280x720 pinhole of a RealSense-class device, EuRoC's extrinsics)."""
     if name == "euroc":
         return CameraModel(**EUROC_CAM0, T_B_C=_orthonormal(EUROC_CAM0_T_B_C), rate_hz=rate_hz)
     if name == "tumvi":
@@ -49,7 +55,9 @@ def camera_model(name: str, rate_hz: float) -> CameraModel:
     base = {k: v for k, v in EUROC_CAM0.items() if k not in ("distortion", "coeffs")}
     if name == "pinhole":
         return CameraModel(**base, T_B_C=_orthonormal(EUROC_CAM0_T_B_C), rate_hz=rate_hz)
+    if name == "handheld":
+        return CameraModel(**HANDHELD_CAM0, T_B_C=_orthonormal(EUROC_CAM0_T_B_C), rate_hz=rate_hz)
     if name == "ideal":
         return CameraModel(**base, T_B_C=np.eye(4), rate_hz=rate_hz)
     from ...errors import ConfigError
-    raise ConfigError(f"camera.model {name!r} is not one of euroc, tumvi, pinhole, ideal")
+    raise ConfigError(f"camera.model {name!r} is not one of euroc, tumvi, pinhole, ideal, handheld")
