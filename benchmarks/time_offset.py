@@ -1,0 +1,71 @@
+"""Unsynchronised clocks: a simulated camera-IMU offset recovered by the initialisation's
+search, the MSCKF's state and the smoother (preintegrated at the initialisation's estimate),
+and the ATE against the synchronised run.
+
+EuRoC replays (``--duration`` s, EuRoC noise, 0.5 px, seed 1) simulated twice: synchronised,
+and with the camera clock ``--offset-ms`` behind the IMU's (t_imu = t_cam + offset). The
+synchronised data run as they are; the offset data with `camera.estimate_time_offset=true`.
+
+    python benchmarks/time_offset.py [--duration 30] [--offset-ms 15] [--sequences ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+from vigraph.config import SimConfig, with_values
+from vigraph.eval import evaluate
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.io.euroc import read_dataset
+from vigraph.pipeline import run
+
+from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared back-end labels)
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--offset-ms", type=float, default=15.0)
+    ap.add_argument("--sequences", nargs="*", default=["V2_02_medium", "MH_03_medium", "V1_01_easy"])
+    ap.add_argument("--backends", nargs="*", default=["msckf", "isam2", "batch"])
+    args = ap.parse_args()
+    print("| sequence | back-end | offset by init [ms] | total [ms] | error [ms] | ATE synchronised [m] "
+          "| ATE with offset [m] | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
+    for seq in args.sequences:
+        gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
+        with tempfile.TemporaryDirectory() as d:
+            data = {}
+            for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
+                sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
+                                                           {"camera.time_offset_s": off}), seed=1)
+                write_dataset(sim, Path(d) / name)
+                data[name] = (sim, read_dataset(Path(d) / name))
+            for label in args.backends:
+                out = {}
+                for name in ("sync", "offset"):
+                    sim, ds = data[name]
+                    rc = with_values(config(label, sim.pixel_noise), {"camera.estimate_time_offset": name == "offset"})
+                    try:
+                        r = run(ds, rc)
+                    except Exception as e:  # report, do not stop the table
+                        out[name] = (str(e).splitlines()[0][:60], None)
+                        continue
+                    ate = evaluate(r.trajectory, sim.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
+                    out[name] = (ate, r.summary["time_offset_s"])
+                (a0, _), (a1, off) = out["sync"], out["offset"]
+                if off is None or not isinstance(a0, float):
+                    print(f"| {seq} | {label} | failed: {a1 if off is None else a0} ||||||")
+                    continue
+                init_ms = 1e3 * (off["estimated_by_init"] or 0.0)
+                total_ms = 1e3 * off["total"]
+                print(f"| {seq} | {label} | {init_ms:.2f} | {total_ms:.2f} | {total_ms - args.offset_ms:+.2f} | "
+                      f"{a0:.4f} | {a1:.4f} | {a1 / a0:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,111 @@
+"""Kalibr calibration input (vigraph.io.kalibr) and unsynchronised clocks: the camera-IMU time
+offset applied from a calibration, estimated by the initialisation's search and by the MSCKF's
+state (docs/architecture.md, docs/closed_form.md)."""
+
+import numpy as np
+import pytest
+
+from vigraph.cli import main
+from vigraph.config import RunConfig, SimConfig, with_values
+from vigraph.errors import DatasetError
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.io.euroc import read_dataset
+from vigraph.pipeline import run
+
+T_CAM_IMU = np.array([[0.0, -1.0, 0.0, 0.02], [1.0, 0.0, 0.0, -0.01], [0.0, 0.0, 1.0, 0.005], [0, 0, 0, 1.0]])
+CAMCHAIN = """cam0:
+  camera_model: pinhole
+  intrinsics: [400.0, 401.0, 320.5, 240.5]
+  distortion_model: {model}
+  distortion_coeffs: [0.01, -0.002, 0.0003, 0.0001]
+  resolution: [640, 480]
+  T_cam_imu:
+{rows}
+  timeshift_cam_imu: 0.0125
+"""
+IMU_YAML = """imu0:
+  accelerometer_noise_density: 0.0031
+  accelerometer_random_walk: 0.0002
+  gyroscope_noise_density: 0.00021
+  gyroscope_random_walk: 0.000011
+  update_rate: 200.0
+"""
+
+
+@pytest.fixture(scope="module")
+def offset_dataset(tmp_path_factory):
+    """A replay-like circle whose camera clock lags the IMU by 15 ms (t_imu = t_cam + 0.015)."""
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=12.0), {"camera.time_offset_s": 0.015}), seed=4)
+    d = tmp_path_factory.mktemp("offset") / "ds"
+    write_dataset(sim, d)
+    return sim, d
+
+
+def camchain(tmp_path, model="radtan", T=T_CAM_IMU):
+    rows = "\n".join(f"  - [{', '.join(f'{x:.6f}' for x in r)}]" for r in T)
+    p = tmp_path / "camchain.yaml"
+    p.write_text(CAMCHAIN.format(model=model, rows=rows))
+    return p
+
+
+@pytest.mark.parametrize("model,expect", [("radtan", "radtan"), ("equidistant", "equidistant")])
+def test_camchain_gives_camera_extrinsics_and_clock(circle_dataset_dir, tmp_path, model, expect):
+    ds = read_dataset(circle_dataset_dir[0], calib=camchain(tmp_path, model))
+    cam = ds.camera
+    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy) == (640, 480, 400.0, 401.0, 320.5, 240.5)
+    assert cam.distortion == expect
+    np.testing.assert_allclose(cam.T_B_C, np.linalg.inv(T_CAM_IMU), atol=1e-6)  # T_B_C = T_cam_imu^-1
+    assert ds.time_offset_s == pytest.approx(0.0125)
+
+
+def test_imu_yaml_gives_the_noise(circle_dataset_dir, tmp_path):
+    (tmp_path / "imu.yaml").write_text(IMU_YAML)
+    ds = read_dataset(circle_dataset_dir[0], calib=camchain(tmp_path), imu_calib=tmp_path / "imu.yaml")
+    n = ds.imu_noise
+    assert (n.accel_noise_density, n.gyro_noise_density, n.accel_random_walk, n.gyro_random_walk) == \
+        (0.0031, 0.00021, 0.0002, 0.000011)
+
+
+def test_bad_calibration_is_one_line_with_the_file(circle_dataset_dir, tmp_path, capsys):
+    bad = camchain(tmp_path, "fov")
+    with pytest.raises(DatasetError, match="distortion_model 'fov'"):
+        read_dataset(circle_dataset_dir[0], calib=bad)
+    code = main(["init", str(circle_dataset_dir[0]), "--calib", str(bad), "--out", str(tmp_path / "i.csv")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "camchain.yaml" in err[0]
+
+
+def test_init_search_recovers_a_15_ms_offset(offset_dataset):
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="imu-only"), {"init.pixel_noise": sim.pixel_noise,
+                                                      "camera.estimate_time_offset": True})
+    r = run(d, cfg)
+    off = r.summary["time_offset_s"]
+    assert abs(off["estimated_by_init"] - 0.015) < 1e-3  # the issue's bar: 1 ms
+    assert off["total"] == pytest.approx(off["estimated_by_init"])
+
+
+def test_msckf_estimates_the_offset_online(offset_dataset):
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="msckf"), {"init.pixel_noise": sim.pixel_noise, "msckf.pixel_noise": sim.pixel_noise,
+                                                   "camera.estimate_time_offset": True})
+    off = run(d, cfg).summary["time_offset_s"]
+    assert abs(off["total"] - 0.015) < 1e-3
+    assert off["backend_sigma"] < 1e-3
+
+
+def test_a_calibrations_offset_is_applied_to_the_frames(offset_dataset, tmp_path):
+    sim, d = offset_dataset
+    cc = tmp_path / "camchain.yaml"
+    rows = "\n".join(f"  - [{', '.join(f'{x:.9f}' for x in r)}]" for r in np.linalg.inv(sim.camera.T_B_C))
+    c = sim.camera
+    cc.write_text(CAMCHAIN.format(model="radtan", rows=rows)
+                  .replace("[400.0, 401.0, 320.5, 240.5]", f"[{c.fx}, {c.fy}, {c.cx}, {c.cy}]")
+                  .replace("[0.01, -0.002, 0.0003, 0.0001]", "[" + ", ".join(map(str, c.coeffs)) + "]")
+                  .replace("[640, 480]", f"[{c.width}, {c.height}]")
+                  .replace("0.0125", "0.015").replace("radtan", c.distortion))
+    cfg = with_values(RunConfig(backend="imu-only", calib=str(cc)), {"init.pixel_noise": sim.pixel_noise})
+    r = run(d, cfg)
+    assert r.summary["time_offset_s"]["applied"] == pytest.approx(0.015)
+    frames = read_dataset(d).tracks.frame_t_ns
+    assert np.all(np.isin(r.trajectory.t_ns - 15_000_000, frames))  # every pose at its frame + 15 ms
