@@ -15,6 +15,7 @@ wall time spent on the window, all stages).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -28,6 +29,7 @@ from ..errors import INIT_HINTS, VigraphError
 from ..io.atomic import atomic_write
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
 from .initializer import try_initialize
+from .robust import clean_window, refined_inliers
 from .window import make_window
 
 # A time offset beyond this share of the search span is "on the edge" (not determined), and so
@@ -93,21 +95,36 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
     evaluated at 0, +-span/2, +-span; a parabola through the best and its neighbours gives d1,
-    one through d1 and d1 +- span/8 the answer (8 closed-form solves). Returns (offset, the
-    InitResult there, the (offset, residual) pairs tried, whether it is determined: both
-    parabolas convex and the optimum inside the span); the window must pass at 0."""
+    one through d1 and d1 +- span/8 the answer (8 closed-form solves), all on the same
+    observations (with ``cfg.robust``: the inliers of the solution at 0, solved plainly). Returns (offset, the
+    InitResult there, the (offset, residual) pairs tried, whether it is determined: the final
+    parabola convex and the optimum inside the span); the window must pass at 0."""
     frames = window_frames(start, cfg)
     seen: dict[float, InitResult] = {}
+
+    def window(d: float):
+        return make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features)
+
+    # one set of observations for every d: the inliers of the solution at 0 (a robust solve per d
+    # would let the outlier test absorb the clock error, and rho(d) would not be one curve)
+    keep, plain = None, cfg
+    if cfg.robust:
+        r0 = at_zero if at_zero is not None else try_initialize(imu, window(0.0), noise, cfg, gravity)
+        if r0.ok:
+            w0 = window(0.0)
+            # the gate, not the inlier threshold: at a wrong clock, fast-moving features fit worse
+            keep = refined_inliers(imu, w0, r0.v_B0, r0.g_B0, r0.b_a, r0.b_g, cfg.outlier_gate_sigma)
+            keep &= np.isin(w0.feature_ids[w0.obs_feature], r0.feature_ids)
+            plain = dataclasses.replace(cfg, robust=False)
 
     def f(d: float) -> float:
         d = float(np.clip(d, -span_s, span_s))
         if d not in seen:
-            if d == 0.0 and at_zero is not None:
+            if d == 0.0 and at_zero is not None and keep is None:
                 seen[d] = at_zero
             else:
-                win = make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length,
-                                  cfg.max_features)
-                seen[d] = try_initialize(imu, win, noise, cfg, gravity)
+                win = window(d) if keep is None else clean_window(window(d), keep, cfg.min_track_length)
+                seen[d] = try_initialize(imu, win, noise, plain, gravity)
         r = seen[d]
         return r.residual ** 2 if r.ok else np.inf
 
@@ -133,7 +150,7 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
         best = min(seen, key=lambda d: f(d))
     curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
-    determined = len(convex) == 2 and all(convex) and abs(best) < OFFSET_EDGE * span_s
+    determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
     return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined
 
 
