@@ -398,11 +398,13 @@ class BatchSmoother:
         self.record = _Record()
 
     def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
-        """The batch solution from frame 0 to ``last`` (the seed at frame ``first``)."""
+        """The batch solution from the first frame the IMU covers to ``last`` (the seed at frame
+        ``first``)."""
         tracks = self.f.tracks
         kfs = select_keyframes(tracks, first, last, self.cfg)
-        if first > 0:
-            before = select_keyframes(tracks, 0, first, self.cfg)
+        covered = int(np.searchsorted(tracks.frame_t_ns, self.f.imu.t_ns[0]))  # the IMU's first frame
+        if first > covered:
+            before = select_keyframes(tracks, covered, first, self.cfg)
             kfs = np.concatenate([before[:-1], kfs])
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
