@@ -17,20 +17,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
-from vigraph.frontends.klt import track_dataset
-from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.frontends.sim import simulate
 from vigraph.pipeline import run
 
-from images_e2e import BACKENDS, tracking_stats  # noqa: E402  (the benchmarks' shared helpers)
+from images_e2e import BACKENDS, render_and_track, tracking_stats  # noqa: E402  (the benchmarks' shared helpers)
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 HANDHELD = {"preset": "realistic", "camera.model": "handheld", "camera.rate_hz": 19.0,
@@ -50,14 +46,7 @@ def main():
     args = ap.parse_args()
     cfg = with_values(SimConfig(duration=args.duration), HANDHELD)
     sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / (args.sequence + '.txt')}", cfg, seed=1)
-    with tempfile.TemporaryDirectory() as d:
-        t = time.perf_counter()
-        write_dataset(sim, Path(d) / "ds")
-        render_s = time.perf_counter() - t
-        ds = read_dataset(Path(d) / "ds")
-        t = time.perf_counter()
-        tracks, _ = track_dataset(ds)
-        klt_s = time.perf_counter() - t
+    ds, tracks, render_s, klt_s = render_and_track(sim)
     tr = tracking_stats(sim, tracks, klt_s)
     dt = np.diff(sim.frame_t_ns) * 1e-9
     speed = np.linalg.norm(sim.ground_truth.v_W, axis=1)

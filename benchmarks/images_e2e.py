@@ -132,10 +132,10 @@ def tracking_stats(sim, tracks, klt_s: float) -> dict:
             "outliers": float(np.mean(later > OUTLIER_PX)), "klt_fps": tracks.n_frames / klt_s}
 
 
-def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: float, backends,
-                 profile: list | None = None) -> tuple:
-    cfg = with_values(SimConfig(duration=duration), {"camera.model": model, **sim_values})
-    sim = simulate(f"replay:{gt}", cfg, seed=1)
+def render_and_track(sim, profile: list | None = None):
+    """Render ``sim`` to a temporary dataset and track it with the KLT: (the dataset with its
+    images read, the tracks, render seconds, KLT seconds); ``profile`` gets the KLT's stage
+    table (klt_profile) appended."""
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         write_dataset(sim, Path(d) / "ds")
@@ -146,6 +146,14 @@ def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: fl
         klt_s = time.perf_counter() - t
         if profile is not None:
             profile.extend(klt_profile(ds))
+    return ds, tracks, render_s, klt_s
+
+
+def one_sequence(name: str, gt: Path, model: str, sim_values: dict, duration: float, backends,
+                 profile: list | None = None) -> tuple:
+    cfg = with_values(SimConfig(duration=duration), {"camera.model": model, **sim_values})
+    sim = simulate(f"replay:{gt}", cfg, seed=1)
+    ds, tracks, render_s, klt_s = render_and_track(sim, profile)
     track = tracking_stats(sim, tracks, klt_s)
     track["render_fps"] = len(sim.frame_t_ns) / render_s
     ds = dataclasses.replace(ds, tracks=tracks)
