@@ -452,7 +452,8 @@ class BatchSmoother:
             # the same segmentation as the incremental run: segments of L keyframes, overlapping by one
             segments = [o] if not L or len(o) <= L else [o[i:i + L] for i in range(0, len(o) - 1, L - 1)]
             for seg in segments:
-                if len(seg) >= min(self.cfg.min_observations, len(o)) and len(seg) >= 2:
+                if len(seg) >= min(self.cfg.min_observations, len(o)) and len(seg) >= 2 \
+                        and _baseline(init, seg) >= BATCH_MIN_BASELINE_M:
                     graph.add(self.f.smart_factor(seg))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
@@ -473,6 +474,11 @@ class BatchSmoother:
                 self.record.fail(e)
         return est, covs, graph.error(values), graph.error(result)
 
+
+# A feature seen only from keyframes closer together than this [m] (at rest) gets no smart
+# factor in the batch solve: its triangulation is degenerate at the start and flips to a
+# garbage point under any step, and Levenberg-Marquardt then finds no step that lowers the error.
+BATCH_MIN_BASELINE_M = 0.01
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 
@@ -496,6 +502,13 @@ def _rss_kb() -> float:
             return int(fh.read().split()[1]) * (resource.getpagesize() / 1024)
     except OSError:
         return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+
+
+def _baseline(init: dict, seg: list) -> float:
+    """The extent [m] of the positions (in ``init``, keyframe -> (NavState, bias)) of the
+    keyframes that observe a feature segment ``seg`` [(keyframe, pixel)]."""
+    P = np.array([init[j][0].pose().translation() for j, _ in seg])
+    return float(np.linalg.norm(P.max(0) - P.min(0)))
 
 
 def _backward(nav1, pim, g_W):
