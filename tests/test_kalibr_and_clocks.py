@@ -109,3 +109,13 @@ def test_a_calibrations_offset_is_applied_to_the_frames(offset_dataset, tmp_path
     assert r.summary["time_offset_s"]["applied"] == pytest.approx(0.015)
     frames = read_dataset(d).tracks.frame_t_ns
     assert np.all(np.isin(r.trajectory.t_ns - 15_000_000, frames))  # every pose at its frame + 15 ms
+
+
+def test_irregular_frame_spacing_is_one_warning(tmp_path):
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=3.0), {"camera.frame_drop_rate": 0.2,
+                                                                         "camera.frame_jitter_ms": 10.0}), seed=2)
+    write_dataset(sim, tmp_path / "ds")
+    with pytest.warns(Warning) as caught:
+        read_dataset(tmp_path / "ds")
+    frames = [str(w.message) for w in caught if "frame spacing" in str(w.message)]
+    assert len(frames) == 1 and "cam0/data.csv" in frames[0] and "its own time" in frames[0]

@@ -152,6 +152,23 @@ def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSam
     return ImuSamples(t, gyro, accel), notes
 
 
+def frame_spacing_notes(path: Path, frame_t: np.ndarray) -> list[str]:
+    """One note when the camera's frame spacing is irregular (interval std above
+    IRREGULAR_STD of the median, or intervals beyond IMU_GAP_PERIODS medians: dropped frames):
+    every frame is used at its own time, nothing is resampled."""
+    if len(frame_t) < 3:
+        return []
+    dt = np.diff(frame_t).astype(float)
+    med = float(np.median(dt))
+    jitter = float(np.std(dt) / med)
+    long = int(np.sum(dt > IMU_GAP_PERIODS * med))
+    if jitter <= IRREGULAR_STD and not long:
+        return []
+    return [f"{path}: irregular frame spacing ({dt.min() * 1e-6:.0f}-{dt.max() * 1e-6:.0f} ms, median "
+            f"{med * 1e-6:.1f} ms, std {100 * jitter:.0f}% of it, {long} interval(s) beyond "
+            f"{IMU_GAP_PERIODS:g} medians); every frame is used at its own time"]
+
+
 def read_frames_csv(path: str | Path) -> tuple[np.ndarray, list[str]]:
     """(frame times (F,), file names) from cam0/data.csv (``timestamp,filename``)."""
     path = Path(path)
@@ -288,6 +305,7 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
         camera, noise, offset = cal.camera, cal.noise or noise, cal.time_offset_s
         sources = (f"{Path(calib).name}: {', '.join(cal.sources) or 'nothing'}; the rest from sensor.yaml",)
     frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
+    notes += frame_spacing_notes(mav0 / "cam0" / "data.csv", frame_t)
     img_dir = mav0 / "cam0" / "data"
     if img_dir.is_dir():
         present = {p.name for p in img_dir.iterdir()}
