@@ -425,10 +425,13 @@ class KltConfig(_Section):
     ``fb_threshold_px`` plus ``fb_motion_ratio`` of the track's motion in the frame,
     essential-matrix RANSAC at ``ransac_threshold_px``; tracks end after ``max_track_length``
     frames; ``clahe`` equalises exposure; ``gyro_prediction`` predicts each feature from the
-    integrated gyro. Pixel sizes are for a 752-pixel-wide image and scale with the image (the
+    integrated gyro; new corners are detected when fewer than ``detect_below`` x
+    ``max_features`` tracks remain (the response map costs as much for one corner as for a
+    hundred). Pixel sizes are for a 752-pixel-wide image and scale with the image (the
     window, distances, thresholds; one pyramid level more per doubling)."""
 
     max_features: int = 150
+    detect_below: float = 0.9
     grid_rows: int = 4
     grid_cols: int = 5
     min_distance_px: float = 15.0

@@ -101,6 +101,7 @@ class KltTracker:
         self._pts = np.zeros((0, 2), np.float32)
         self._age = np.zeros(0, int)
         self._next_id = 0
+        self._after_detect = self.cfg.max_features  # tracks right after the last detection
         # the configuration's pixel sizes are for a 752-pixel-wide image: they scale with it
         self.scale = max(camera.width, camera.height) / REFERENCE_WIDTH_PX
         odd = int(round(self.cfg.win_size * self.scale)) | 1
@@ -262,7 +263,8 @@ class KltTracker:
             ok = inl & (self._age + 1 < cfg.max_track_length)
             self._ids, self._pts, self._age = self._ids[ok], p1[ok].astype(np.float32), self._age[ok] + 1
             self.stats.tracked += int(ok.sum())
-        if len(self._pts) < cfg.max_features:
+        # detect when enough tracks were lost since the last detection filled what the image had
+        if len(self._pts) < cfg.detect_below * min(cfg.max_features, self._after_detect) or not len(self._pts):
             new = self._detect(img, cfg.max_features - len(self._pts))
             if len(new):
                 ids = np.arange(self._next_id, self._next_id + len(new), dtype=np.int64)
@@ -270,6 +272,7 @@ class KltTracker:
                 self._ids = np.concatenate([self._ids, ids])
                 self._pts = np.vstack([self._pts, new]).astype(np.float32)
                 self._age = np.concatenate([self._age, np.zeros(len(new), int)])
+            self._after_detect = len(self._pts)
         self._prev, self._prev_t = img, t_ns
         self.stats.features_per_frame.append(len(self._ids))
         self.stats.ms_per_frame.append((time.perf_counter() - started) * 1e3)
