@@ -25,6 +25,10 @@ from .types import CameraModel
 _NEWTON_ITERS = 30
 _NEWTON_TOL = 1e-15
 
+# The image width [px] the trackers' and rest tests' pixel thresholds are given for (EuRoC's
+# 752): they scale with max(width, height) / REFERENCE_WIDTH_PX.
+REFERENCE_WIDTH_PX = 752.0
+
 
 def _radtan_coeffs(cam: CameraModel) -> tuple[float, float, float, float, float]:
     c = cam.coeffs

@@ -13,7 +13,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import VigraphError
-from .init import InitSearch, first_initialization, static_initialization
+from .init import InitSearch, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.euroc import Dataset, read_dataset
 from .io.states import write_states
@@ -78,28 +77,9 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
         first, last = _time_range(ds, tracks, cfg)
     spec = get_backend(cfg.backend)
     span = cfg.camera.time_offset_search_s if cfg.camera.estimate_time_offset else 0.0
-    search = static_initialization(ds.imu, tracks, ds.camera, cfg.init, first, last, cfg.gravity) \
-        if cfg.init.standstill else None
-    if search is None:
-        search = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
-                                      cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
-                                      progress=progress is not None)
-    elif span > 0:
-        # the time offset needs motion: searched on the first closed-form window after the rest
-        # (none passing leaves it at 0, said in the notes); the state stays the one at rest
-        rest_end = first + len(search.result.frame_t_ns) - 1
-        try:
-            moving = first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, rest_end, last,
-                                          cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s)
-            # the rest's frames on the clock the offset gives, as every frame below
-            shift = int(round(moving.time_offset_s * 1e9))
-            rest = dataclasses.replace(search.result, frame_t_ns=search.result.frame_t_ns + shift)
-            search = dataclasses.replace(search, result=rest, time_offset_s=moving.time_offset_s,
-                                         offset_curve=moving.offset_curve)
-        except VigraphError as e:
-            note = f"time offset not estimated (no closed-form window after the rest: {e})"
-            search = dataclasses.replace(search, result=dataclasses.replace(
-                search.result, notes=search.result.notes + (note,)))
+    search = start_of_sequence(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
+                               cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
+                               progress=progress is not None)
     # the back-end works on the clock the initialisation found (t_imu = t_cam + offset), on the
     # frames the IMU still covers there
     tracks = tracks.shifted(search.time_offset_s)

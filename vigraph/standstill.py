@@ -45,17 +45,23 @@ def tracks_at_rest(prev: dict, ids: np.ndarray, uv: np.ndarray, disparity_px: fl
     return len(d) >= REST_MIN_TRACKS and float(np.median(d)) < disparity_px
 
 
+def bin_means(t_ns: np.ndarray, x: np.ndarray, bin_s: float = 0.1) -> np.ndarray:
+    """The means (k, 3) of the samples ``x`` (n, 3) at ``t_ns`` over consecutive ``bin_s``
+    bins (empty bins left out)."""
+    b = ((t_ns - t_ns[0]) // int(bin_s * 1e9)).astype(np.int64)
+    nb = int(b[-1]) + 1 if len(b) else 0
+    counts = np.bincount(b, minlength=nb)
+    sums = np.stack([np.bincount(b, weights=x[:, k], minlength=nb) for k in range(3)], 1)
+    return sums[counts > 0] / counts[counts > 0, None]
+
+
 def mean_variation(t_ns: np.ndarray, x: np.ndarray, bin_s: float = 0.1) -> float:
     """RMS variation (about their mean) of the ``bin_s`` means of the samples ``x`` (n, 3) at
     ``t_ns``: white noise and vibration average out, motion does not (0 with fewer than two
     bins)."""
-    b = ((t_ns - t_ns[0]) // int(bin_s * 1e9)).astype(np.int64)
-    nb = int(b[-1]) + 1 if len(b) else 0
-    if nb < 2:
+    means = bin_means(t_ns, x, bin_s) if len(t_ns) else np.zeros((0, 3))
+    if len(means) < 2:
         return 0.0
-    counts = np.bincount(b, minlength=nb)
-    sums = np.stack([np.bincount(b, weights=x[:, k], minlength=nb) for k in range(3)], 1)
-    means = sums[counts > 0] / counts[counts > 0, None]
     return float(np.sqrt(np.mean(np.sum((means - means.mean(0)) ** 2, axis=1))))
 
 

@@ -27,15 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..camera import in_image, project, unproject
+from ..camera import REFERENCE_WIDTH_PX, in_image, project, unproject
 from ..config import KltConfig
 from ..errors import DatasetError
 from ..inertial import gyro_rotation
 from ..types import CameraModel, FeatureTracks, ImuSamples
-
-
-# The image width the pixel thresholds of KltConfig are given for (EuRoC's 752).
-REFERENCE_WIDTH_PX = 752.0
 
 
 @dataclass

@@ -109,9 +109,9 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     # would let the outlier test absorb the clock error, and rho(d) would not be one curve)
     keep, plain = None, cfg
     if cfg.robust:
-        r0 = at_zero if at_zero is not None else try_initialize(imu, window(0.0), noise, cfg, gravity)
+        w0 = window(0.0)
+        r0 = at_zero if at_zero is not None else try_initialize(imu, w0, noise, cfg, gravity)
         if r0.ok:
-            w0 = window(0.0)
             # the gate, not the inlier threshold: at a wrong clock, fast-moving features fit worse
             keep = refined_inliers(imu, w0, r0.v_B0, r0.g_B0, r0.b_a, r0.b_g, cfg.outlier_gate_sigma)
             keep &= np.isin(w0.feature_ids[w0.obs_feature], r0.feature_ids)

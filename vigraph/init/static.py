@@ -28,59 +28,69 @@ updates / factors until the motion begins.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
 
 from ..config import STANDARD_GRAVITY, InitConfig
-from ..standstill import REST_MIN_TRACKS, imu_still, mean_variation
-from ..types import CameraModel, FeatureTracks, ImuSamples, InitResult
-from .driver import InitSearch
+from ..camera import REFERENCE_WIDTH_PX
+from ..standstill import REST_MIN_TRACKS, bin_means, imu_still, mean_variation
+from ..errors import VigraphError
+from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
+from .driver import InitSearch, first_initialization
 from .initializer import roll_pitch, roll_pitch_jacobian
 
-# The image width the disparity threshold is given for (EuRoC's 752 px).
-REFERENCE_WIDTH_PX = 752.0
 # The rest interval grows in steps of this many seconds.
 GROW_STEP_S = 0.25
 # The rest ends when the last step's mean moves this many of its sigmas, and more than these
 # floors [m/s^2, rad/s], off the rest's mean (_moved_off).
 CHANGE_SIGMAS = 4.0
 CHANGE_FLOOR = (0.02, 0.002)
-# Bins over which the spread of the means is measured [s] (as in vigraph.standstill).
+# Bins over which the spread of the means is measured [s] (as vigraph.standstill's).
 BIN_S = 0.1
 
 
-def tracks_still(tracks: FeatureTracks, first: int, last: int, disparity_px: float) -> bool | None:
-    """Whether the image stood still over frames [first, last]: the median displacement of every
-    track from where it was first seen in the interval is below ``disparity_px`` in each frame.
-    None when too few tracks to tell (fewer than REST_MIN_TRACKS in a frame)."""
-    seen: dict[int, np.ndarray] = {}
-    for f in range(first, last + 1):
-        ids, uv = tracks.at_frame(f)
-        if len(ids) < REST_MIN_TRACKS:
-            return None
-        d = []
-        for tid, p in zip(ids.tolist(), uv):
-            q = seen.setdefault(tid, p)
-            d.append(np.hypot(*(p - q)))
-        if np.median(d) >= disparity_px:
-            return False
-    return True
+class TrackDisparity:
+    """The image's motion from frame ``first`` on: per frame, the median displacement [px] of
+    its tracks from where each was first seen since ``first``, computed once per frame as the
+    rest grows (the rest test asks for ever longer intervals). ``enough`` is False once a
+    frame has fewer than REST_MIN_TRACKS tracks: the image cannot tell, the IMU decides."""
+
+    def __init__(self, tracks: FeatureTracks, first: int):
+        self.tracks, self.next = tracks, first
+        self.seen: dict[int, np.ndarray] = {}
+        self.worst = 0.0  # the largest median so far
+        self.enough = True
+
+    def worst_until(self, last: int) -> float:
+        """The largest per-frame median displacement [px] over frames [first, last]."""
+        while self.next <= last and self.enough:
+            ids, uv = self.tracks.at_frame(self.next)
+            self.next += 1
+            if len(ids) < REST_MIN_TRACKS:
+                self.enough = False
+                break
+            q = np.array([self.seen.setdefault(tid, p) for tid, p in zip(ids.tolist(), uv)])
+            self.worst = max(self.worst, float(np.median(np.hypot(*(uv - q).T))))
+        return self.worst
 
 
 def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
-                  first: int, last: int) -> int | None:
-    """The last frame of the rest that starts at frame ``first`` (module docstring), or None if
-    the sequence does not start at rest for ``standstill_s`` seconds."""
+                  first: int, last: int) -> tuple[int, bool] | None:
+    """(the last frame of the rest that starts at frame ``first``, whether the tracks were
+    enough to judge it; module docstring), or None if the sequence does not start at rest for
+    ``standstill_s`` seconds."""
     t = tracks.frame_t_ns
     disparity = cfg.standstill_disparity_px * max(camera.width, camera.height) / REFERENCE_WIDTH_PX
+    image = TrackDisparity(tracks, first)
 
     def still(k: int) -> bool:
         if not imu_still(imu, int(t[first]), int(t[k]), cfg.standstill_accel, cfg.standstill_gyro):
             return False
         if k > first and _moved_off(imu, int(t[first]), int(t[k]) - int(GROW_STEP_S * 1e9), int(t[k])):
             return False
-        return tracks_still(tracks, first, k, disparity) is not False
+        return image.worst_until(k) < disparity  # (frames after the tracks ran out: the IMU alone)
 
     k = int(np.searchsorted(t, t[first] + int(cfg.standstill_s * 1e9)))
     if k > last or not still(k):
@@ -90,7 +100,7 @@ def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, c
         k += step
     while k + 1 <= last and still(k + 1):  # the last frames one by one
         k += 1
-    return k
+    return k, image.enough
 
 
 def _moved_off(imu: ImuSamples, t0: int, t_split: int, t1: int) -> bool:
@@ -116,9 +126,10 @@ def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: Camera
     sequence does not start at rest. Its InitResult has branch 'standstill', the rest's frames as
     its window, no features."""
     started = time.perf_counter()
-    end = rest_interval(imu, tracks, camera, cfg, first, last)
-    if end is None:
+    rest = rest_interval(imu, tracks, camera, cfg, first, last)
+    if rest is None:
         return None
+    end, image_judged = rest
     t = tracks.frame_t_ns
     m = slice(int(np.searchsorted(imu.t_ns, t[first])), int(np.searchsorted(imu.t_ns, t[end], side="right")))
     ts, acc, gyr = imu.t_ns[m], imu.accel[m], imu.gyro[m]
@@ -138,7 +149,7 @@ def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: Camera
     # the disparity threshold over the rest's length (with fewer tracks, the IMU's threshold)
     rest_s = max((t[end] - t[first]) * 1e-9, 1e-3)
     disparity_rad = cfg.standstill_disparity_px / REFERENCE_WIDTH_PX * camera.width / camera.fx
-    turn = disparity_rad / rest_s if tracks_still(tracks, first, end, np.inf) is not None else cfg.standstill_gyro
+    turn = disparity_rad / rest_s if image_judged else cfg.standstill_gyro
     cov[9:12, 9:12] = _mean_covariance(ts, gyr) + np.eye(3) * turn ** 2
     K = np.zeros((11, 12))  # to INIT_COV_LABELS: [v, roll, pitch, b_a, b_g]
     K[0:3, 0:3] = np.eye(3)
@@ -156,10 +167,37 @@ def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: Camera
 def _mean_covariance(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
     """Covariance (3, 3) of the mean of ``x`` (n, 3): the spread of its BIN_S means over their
     number (correlated vibration included), at least the white-noise value cov(x) / n."""
-    b = (t_ns - t_ns[0]) // int(BIN_S * 1e9)
-    means = np.array([x[b == k].mean(0) for k in np.unique(b)])
+    means = bin_means(t_ns, x, BIN_S)
     white = np.cov(x.T) / len(x)
     if len(means) < 2:
         return white
     binned = np.cov(means.T) / len(means)
     return binned if np.trace(binned) > np.trace(white) else white
+
+
+def start_of_sequence(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
+                      cfg: InitConfig, first: int, last: int, search_s: float,
+                      gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
+                      max_wall_s: float = float("inf"), progress: bool = False) -> InitSearch:
+    """The state a run starts from: at rest from the IMU (``cfg.standstill`` and the sequence
+    starts at rest), else the first closed-form window that passes (driver.first_initialization,
+    with its arguments). The camera-IMU offset (``offset_span_s`` > 0) needs motion: after a
+    rest it is searched on the first closed-form window after the rest, and the rest's frames
+    move to the clock it gives; none passing leaves it at 0, said in the result's notes."""
+    search = static_initialization(imu, tracks, camera, cfg, first, last, gravity) if cfg.standstill else None
+    if search is None:
+        return first_initialization(imu, tracks, camera, noise, cfg, first, last, search_s, gravity,
+                                    offset_span_s, max_wall_s, progress)
+    if offset_span_s <= 0:
+        return search
+    rest_end = first + len(search.result.frame_t_ns) - 1
+    try:
+        moving = first_initialization(imu, tracks, camera, noise, cfg, rest_end, last, search_s, gravity,
+                                      offset_span_s, max_wall_s)
+    except VigraphError as e:
+        note = f"time offset not estimated (no closed-form window after the rest: {e})"
+        return dataclasses.replace(search, result=dataclasses.replace(search.result, notes=search.result.notes + (note,)))
+    shift = int(round(moving.time_offset_s * 1e9))
+    rest = dataclasses.replace(search.result, frame_t_ns=search.result.frame_t_ns + shift)
+    return dataclasses.replace(search, result=rest, time_offset_s=moving.time_offset_s,
+                               offset_curve=moving.offset_curve)
