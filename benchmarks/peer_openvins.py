@@ -1,0 +1,110 @@
+"""vigraph against OpenVINS on identical measurements: OpenVINS's own simulation (a peer set:
+measurements made by OpenVINS's simulator in the ASL layout, with OpenVINS's estimates on exactly
+those measurements in ``openvins/<configuration>/openvins.tum`` and its timings in
+``openvins_timing.json``).
+
+Every vigraph back-end runs on the set with its defaults, told the set's pixel noise
+(``--pixel-noise``, 1 px for OpenVINS's simulator); vigraph initialises itself, OpenVINS was
+started from the true state. Per estimator: ATE (position+yaw on all its poses), RPE (mean
+translation error over 10-50% of the path), NEES of position and orientation (the estimate
+aligned on its FIRST pose - a filter's gauge - then the median over time and the share of the
+poses inside the 95% chi-square bounds of 3 dof; OpenVINS's TUM files carry no covariance) and
+the estimator's wall time (vigraph: the back-end; OpenVINS: its estimator, from its timing file).
+
+    python benchmarks/peer_openvins.py [--dataset DIR] [--backends ...] [--out docs/peer_openvins.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vigraph.eval import evaluate
+from vigraph.eval import metrics as M
+from vigraph.io.euroc import read_dataset
+from vigraph.io.tum import read_tum
+from vigraph.pipeline import run
+
+from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared back-end labels)
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+DEFAULT = SHARED / "peer" / "openvins_sim_MH_03_medium"
+BACKENDS = ["imu-only", "msckf", "graph-msckf", "fixed-lag", "isam2", "batch"]
+HEADER = ["| estimator | poses | ATE rmse [m] | ATE % dist | RPE mean [%] | NEES pos (median) | "
+          "NEES pos inside 95% | NEES rot (median) | NEES rot inside 95% | time [s] |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+
+
+def metrics(traj, gt) -> dict:
+    """ATE, RPE and NEES summaries of one estimate against the ground truth."""
+    ev = evaluate(traj, gt, "posyaw")
+    m = ev.metrics
+    rpe = [x["translation_pct"]["mean"] for x in m.get("rpe", [])]
+    out = {"poses": len(traj.t_ns), "ate": m["ate"]["translation"]["rmse"], "ate_pct": m["ate_pct_of_distance"],
+           "rpe": float(np.mean(rpe)) if rpe else None}
+    first = evaluate(traj, gt, "posyaw", n_first=1)
+    lo, hi = M.nees_bounds(3)
+    for k, v in (M.nees(first.est, first.gt) or {}).items():
+        out[f"nees_{k}"] = (float(np.median(v)), float(np.mean((v >= lo) & (v <= hi))))
+    return out
+
+
+def row(name: str, x: dict, seconds: float | None) -> str:
+    def f(v, fmt):
+        return "-" if v is None or not np.isfinite(v) else fmt.format(v)
+    p = x.get("nees_position", (None, None))
+    o = x.get("nees_orientation", (None, None))
+    return (f"| {name} | {x['poses']} | {x['ate']:.4f} | {x['ate_pct']:.4f} | {f(x['rpe'], '{:.3f}')} | "
+            f"{f(p[0], '{:.2f}')} | {f(p[1] and 100 * p[1], '{:.0f}%')} | {f(o[0], '{:.2f}')} | "
+            f"{f(o[1] and 100 * o[1], '{:.0f}%')} | {f(seconds, '{:.2f}')} |")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", default=str(DEFAULT), help="a peer set (ASL layout with openvins/)")
+    ap.add_argument("--backends", nargs="*", default=BACKENDS)
+    ap.add_argument("--pixel-noise", type=float, default=1.0)
+    ap.add_argument("--out", help="also write the table to this markdown file")
+    args = ap.parse_args()
+    root = Path(args.dataset)
+    ds = read_dataset(root)
+    gt = ds.ground_truth
+    lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
+             f"`python benchmarks/peer_openvins.py --out docs/peer_openvins.md`. Peer set `{root.name}`: "
+             f"{ds.tracks.n_frames} frames, {(ds.tracks.frame_t_ns[-1] - ds.tracks.frame_t_ns[0]) * 1e-9:.1f} s, "
+             f"pixel noise told to vigraph {args.pixel_noise:g} px. OpenVINS started from the true state, vigraph "
+             "initialises itself. ATE after position+yaw alignment on all poses; NEES after alignment on the "
+             "first pose, its median over time and the share of poses inside the 95% bounds of 3 dof "
+             "(0.22-9.35); time: the estimator's wall time (vigraph: the back-end).", "", *HEADER]
+    print("\n".join(lines), flush=True)
+    for tum in sorted((root / "openvins").glob("*/openvins.tum")):
+        timing = json.loads((tum.parent / "openvins_timing.json").read_text()) \
+            if (tum.parent / "openvins_timing.json").exists() else {}
+        lines.append(row(f"OpenVINS {tum.parent.name}", metrics(read_tum(tum), gt), timing.get("estimator_wall_s")))
+        print(lines[-1], flush=True)
+    for label in args.backends:
+        started = time.perf_counter()
+        try:
+            with tempfile.TemporaryDirectory() as d:
+                r = run(ds, config(label, args.pixel_noise), Path(d) / "run")
+        except Exception as e:  # report, do not stop the table
+            lines.append(f"| vigraph {label} | failed: {str(e).splitlines()[0][:80]} | | | | | | | | |")
+            print(lines[-1], flush=True)
+            continue
+        wall = time.perf_counter() - started
+        backend_s = r.summary["wall_time_s"]["backend_s"]
+        lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), backend_s))
+        print(lines[-1], f"(whole run {wall:.1f} s)", file=sys.stderr, flush=True)
+        print(lines[-1], flush=True)
+    if args.out:
+        Path(args.out).write_text("\n".join(lines) + "\n")
+
+
+if __name__ == "__main__":
+    main()
