@@ -2,7 +2,7 @@
 search, the MSCKF's state and the smoother (preintegrated at the initialisation's estimate),
 and the ATE against the synchronised run.
 
-EuRoC replays (``--duration`` s, EuRoC noise, 0.5 px, seed 1) simulated twice: synchronised,
+EuRoC replays (``--duration`` s, EuRoC noise, 0.5 px, seeds ``--seeds``) simulated twice: synchronised,
 and with the camera clock ``--offset-ms`` behind the IMU's (t_imu = t_cam + offset). The
 synchronised data run as they are; the offset data with `camera.estimate_time_offset=true`.
 
@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 from vigraph.config import SimConfig, with_values
 from vigraph.eval import evaluate
@@ -32,17 +34,21 @@ def main():
     ap.add_argument("--offset-ms", type=float, default=15.0)
     ap.add_argument("--sequences", nargs="*", default=["V2_02_medium", "MH_03_medium", "V1_01_easy"])
     ap.add_argument("--backends", nargs="*", default=["msckf", "isam2", "batch"])
+    ap.add_argument("--seeds", nargs="*", type=int, default=[1], help="noise seeds (each sequence once per seed)")
     args = ap.parse_args()
+    ratios: dict[str, list] = {}
     print("| sequence | back-end | offset by init [ms] | total [ms] | error [ms] | ATE synchronised [m] "
           "| ATE with offset [m] | ratio |")
     print("|---|---|---|---|---|---|---|---|")
-    for seq in args.sequences:
+    for seq, seed in [(q, s) for q in args.sequences for s in args.seeds]:
         gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
+        if len(args.seeds) > 1:
+            seq = f"{seq} seed {seed}"
         with tempfile.TemporaryDirectory() as d:
             data = {}
             for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
                 sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
-                                                           {"camera.time_offset_s": off}), seed=1)
+                                                           {"camera.time_offset_s": off}), seed=seed)
                 write_dataset(sim, Path(d) / name)
                 data[name] = (sim, read_dataset(Path(d) / name))
             for label in args.backends:
@@ -65,6 +71,14 @@ def main():
                 total_ms = 1e3 * off["total"]
                 print(f"| {seq} | {label} | {init_ms:.2f} | {total_ms:.2f} | {total_ms - args.offset_ms:+.2f} | "
                       f"{a0:.4f} | {a1:.4f} | {a1 / a0:.2f} |", flush=True)
+                ratios.setdefault(label, []).append((a0, a1, total_ms - args.offset_ms))
+    print("\n| back-end | runs | mean ATE synchronised [m] | mean ATE with offset [m] | ratio of means | "
+          "largest offset error [ms] |")
+    print("|---|---|---|---|---|---|")
+    for label, xs in ratios.items():
+        a0, a1, e = (np.array(v) for v in zip(*xs))
+        print(f"| {label} | {len(xs)} | {a0.mean():.4f} | {a1.mean():.4f} | {a1.mean() / a0.mean():.2f} | "
+              f"{np.abs(e).max():.2f} |")
 
 
 if __name__ == "__main__":
