@@ -119,3 +119,25 @@ def test_irregular_frame_spacing_is_one_warning(tmp_path):
         read_dataset(tmp_path / "ds")
     frames = [str(w.message) for w in caught if "frame spacing" in str(w.message)]
     assert len(frames) == 1 and "cam0/data.csv" in frames[0] and "its own time" in frames[0]
+
+
+def test_msckf_ends_where_the_offset_puts_frames_after_the_imu(offset_dataset):
+    """A frame whose capture time on the IMU clock (frame time + the filter's offset) is after
+    the IMU's last sample ends the trajectory there (it was an ImuError at the stream's end)."""
+    from vigraph.backends.base import BackendInput
+    from vigraph.backends.msckf.filter import run_filter
+    from vigraph.io.euroc import read_dataset
+    from vigraph.pipeline import backend_input
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="msckf"), {"init.pixel_noise": sim.pixel_noise,
+                                                   "msckf.pixel_noise": sim.pixel_noise})
+    inp, _ = backend_input(read_dataset(d), cfg)
+    t = inp.tracks.frame_t_ns
+    imu = inp.imu.slice_time(int(inp.imu.t_ns[0]), int(t[inp.last_frame - 1]) + 1_000_000)  # 1 ms after the last-but-one
+    cut = BackendInput(imu, inp.noise, inp.camera, inp.tracks, inp.seed, inp.first_frame, inp.last_frame, inp.gravity,
+                       config=inp.config, sections=inp.sections)
+    out = run_filter(cut, cut.config, time_offset_sigma=0.005)
+    # the filter estimates the whole 15 ms here: the last two frames fall after the IMU's end
+    assert inp.last_frame - 3 <= out.keyframes[-1] < inp.last_frame
+    assert len(out.trajectory) == out.keyframes[-1] - inp.first_frame + 1
+    assert out.trajectory.t_ns[-1] <= imu.t_ns[-1]  # capture times on the IMU clock

@@ -416,6 +416,8 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         if fr == start_frame:
             f.augment(fr)
             f.observe(ids, uv, z)
+        elif int(tracks.frame_t_ns[fr]) + int(round(f.td * 1e9)) > int(inp.imu.t_ns[-1]):
+            break  # the estimated offset puts the last frames after the IMU's last sample
         else:
             f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
@@ -431,4 +433,4 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td)
-    return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames), stats)
+    return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames)[:len(rows)], stats)
