@@ -141,3 +141,20 @@ def test_msckf_ends_where_the_offset_puts_frames_after_the_imu(offset_dataset):
     assert inp.last_frame - 3 <= out.keyframes[-1] < inp.last_frame
     assert len(out.trajectory) == out.keyframes[-1] - inp.first_frame + 1
     assert out.trajectory.t_ns[-1] <= imu.t_ns[-1]  # capture times on the IMU clock
+
+
+def test_smoother_starts_from_the_msckf_refined_offset(offset_dataset):
+    """A back-end without the offset in its state gets the MSCKF's estimate on top of the
+    initialisation's (pipeline.refine_time_offset): to a few tenths of a millisecond."""
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="smoother"), {"init.pixel_noise": sim.pixel_noise,
+                                                      "smoother.pixel_noise": sim.pixel_noise,
+                                                      "camera.estimate_time_offset": True})
+    r = run(d, cfg)
+    off = r.summary["time_offset_s"]
+    assert off["refined_by_msckf"] is not None and off["refined_sigma"] < 5e-4
+    assert off["total"] == pytest.approx(off["estimated_by_init"] + off["refined_by_msckf"])
+    assert abs(off["total"] - 0.015) < 2e-4
+    assert "offset_refinement_s" in r.summary["wall_time_s"]
+    assert off["seed"] == "the closed form solved again at the refined offset"
+    assert r.init.t0_ns == r.trajectory.t_ns[0]

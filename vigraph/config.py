@@ -260,6 +260,10 @@ class InitConfig(_Section):
     ``use_bias_priors``, regularise the estimated ones (a MAP estimate; off = the pure closed
     form, exact on noise-free data). ``refine: false`` returns the closed form itself (no
     Gauss-Newton on the gravity sphere, no gyro bias), as evaluated in RR-7530 section 8.
+    ``linear_solver``: "lsq" the least-squares solution of the bearing equations (branches
+    a/b/c); "ratio" the bias-free heteroscedastic total least squares of docs/closed_form.md
+    ("Bias of the algebraic residual": a generalised eigenproblem, gravity free, its |g| the
+    check; the re-weighting passes as for "lsq").
     Outliers (``robust``; init/robust.py, docs/closed_form.md): a solution leaving an
     observation beyond ``outlier_gate_sigma`` (or a feature beyond the ``gate_prob`` chi-square
     quantile), or a window failing no_fit / cheirality, is solved again from the inliers
@@ -296,6 +300,7 @@ class InitConfig(_Section):
     max_iterations: int = 10
     weight_by_distance: bool = True
     reweight_passes: int = 3
+    linear_solver: Literal["lsq", "ratio"] = "lsq"
     refine: bool = True
     standstill: bool = True
     standstill_s: float = 1.0
@@ -453,8 +458,9 @@ class CameraRunConfig(_Section):
     (Kalibr's sign: t_imu = t_cam + shift; None = the calibration file's, else 0), applied to
     every frame time before anything else; ``estimate_time_offset``: estimate what remains of
     it - the initialisation searches +-``time_offset_search_s`` around it on the closed form's
-    residual, the MSCKF keeps it in its state (Li & Mourikis 2014), the smoother preintegrates
-    at the estimate (docs/architecture.md)."""
+    residual, the MSCKF keeps it in its state (Li & Mourikis 2014); the smoothers and
+    graph-msckf preintegrate at the MSCKF pass's estimate on top of the initialisation's
+    (vigraph.pipeline.refine_time_offset; docs/time_offset.md)."""
 
     time_offset_s: Optional[float] = None
     estimate_time_offset: bool = False

@@ -6,13 +6,16 @@
    ``init.stride``) until one passes its guards (vigraph.init.first_initialization); none
    within ``init_search_s`` is an error that says why (the reasons of the windows tried).
 3. The back-end registered as ``config.backend`` (vigraph.backends), from the initialisation
-   window's first frame, with its own config section (BackendInput -> BackendOutput).
+   window's first frame, with its own config section (BackendInput -> BackendOutput). With
+   ``camera.estimate_time_offset`` a back-end that does not estimate the offset itself (the
+   smoothers, graph-msckf) starts from the MSCKF's estimate (:func:`refine_time_offset`).
 4. The run directory (docs/architecture.md): trajectory.tum, states.csv, init.json,
    summary.json, config.yaml, each written atomically.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +27,7 @@ from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import VigraphError
-from .init import InitSearch, start_of_sequence
+from .init import InitSearch, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.euroc import Dataset, read_dataset
 from .io.states import write_states
@@ -69,7 +72,8 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     """Initialise on ``ds`` (its tracks unless ``tracks`` are given; frames [first, last],
     default the config's time range) and build the input of the back-end ``cfg.backend``:
     (BackendInput, the InitSearch that found the seed). What :func:`run` does before the
-    back-end, for scripts that drive a back-end themselves."""
+    back-end, for scripts that drive a back-end themselves (with the offset estimated, run
+    also refines it: :func:`refine_time_offset`)."""
     tracks = ds.tracks if tracks is None else tracks
     if tracks is None:
         raise VigraphError(f"{ds.root}: no tracks (track the images first)")
@@ -91,13 +95,66 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     return inp, search
 
 
-def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, backend: dict) -> dict:
+# Back-ends that estimate the time offset in their own state; the others get refine_time_offset.
+ESTIMATE_OFFSET_THEMSELVES = ("msckf",)
+# Back-ends without vision: the offset does not enter them.
+NO_VISION = ("imu-only",)
+# The MSCKF's offset is taken when its sigma is below this [s] (else the initialisation's stays).
+REFINE_MAX_SIGMA_S = 0.5e-3
+
+
+def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | None = None
+                       ) -> tuple[BackendInput, dict, InitResult | None]:
+    """The initialisation's offset refined by an MSCKF pass with the offset in its state (Li &
+    Mourikis 2014; cfg.msckf, at the back-end's pixel noise): a smoother needs the offset to a
+    tenth of a millisecond (0.6 ms left by the closed form's search doubled a batch ATE in
+    docs/time_offset.md), which the filter's state reaches and one window's search does not. The
+    frame times move by the filter's correction when its sigma is below REFINE_MAX_SIGMA_S and it
+    stays within the search span, and the closed form ``init`` is solved again on its window at
+    the refined clock (a seed from a clock off by a millisecond costs iSAM2 up to 2x its ATE;
+    a start at rest, or a window that no longer passes, moves with its frame: by well under a
+    millisecond, less than the prior's sigma). Returns (the input, the summary's entries, the
+    initialisation the seed comes from)."""
+    mcfg = cfg.msckf
+    px = getattr(inp.config, "pixel_noise", None)
+    if px is not None:
+        mcfg = dataclasses.replace(mcfg, pixel_noise=px)
+    camera = dataclasses.replace(cfg.camera, estimate_time_offset=True)
+    started = time.perf_counter()
+    try:
+        out = get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None))
+    except VigraphError as e:
+        return inp, {"refinement": f"not refined: the MSCKF pass failed ({e})"}, init
+    td = out.stats.summary().get("time_offset_s", {})
+    corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
+    info = {"refined_by_msckf": corr, "refined_sigma": sigma, "refinement_s": time.perf_counter() - started}
+    if corr is None or sigma is None or sigma > REFINE_MAX_SIGMA_S or abs(corr) > cfg.camera.time_offset_search_s:
+        return inp, {**info, "refined_by_msckf": None, "refinement": "not refined: the MSCKF's offset is not determined"}, init
+    tracks = inp.tracks.shifted(corr)
+    last = min(inp.last_frame, int(np.searchsorted(tracks.frame_t_ns, inp.imu.t_ns[-1], side="right")) - 1)
+    again = None
+    if init is not None and init.branch != "standstill":
+        again = next(iter(run_windows(inp.imu, tracks, inp.camera, inp.noise, cfg.init, [inp.first_frame],
+                                      gravity=cfg.gravity)))
+    if again is not None and again.ok:
+        seed, init = seed_from_init(again), again
+        info["seed"] = "the closed form solved again at the refined offset"
+    else:
+        seed = dataclasses.replace(inp.seed, state=dataclasses.replace(
+            inp.seed.state, t_ns=int(tracks.frame_t_ns[inp.first_frame])))
+        info["seed"] = "moved with its frame"
+    return dataclasses.replace(inp, tracks=tracks, seed=seed, last_frame=last), info, init
+
+
+def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, backend: dict,
+                        refined: dict | None = None) -> dict:
     """summary.json's time_offset_s [s] (t_imu = t_cam + offset): the offset applied to the frame
-    times, the initialisation's estimate on top of it, the back-end's correction (the MSCKF's
-    state) and the total."""
+    times, the initialisation's estimate on top of it, the MSCKF pass's refinement (``refined``,
+    :func:`refine_time_offset`), the back-end's correction (the MSCKF's state) and the total."""
     init = search.time_offset_s if cfg.camera.estimate_time_offset else None
-    total = applied + (init or 0.0) + backend.get("backend_correction", 0.0)
-    return {"applied": applied, "estimated_by_init": init, **backend, "total": total}
+    refined = refined or {}
+    total = applied + (init or 0.0) + (refined.get("refined_by_msckf") or 0.0) + backend.get("backend_correction", 0.0)
+    return {"applied": applied, "estimated_by_init": init, **refined, **backend, "total": total}
 
 
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
@@ -139,6 +196,11 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     inp, search = backend_input(ds, cfg, tracks, first, last, bar)
     init = search.result
     timings["init_s"] = time.perf_counter() - t
+    refined = None
+    if cfg.camera.estimate_time_offset and cfg.backend not in ESTIMATE_OFFSET_THEMSELVES + NO_VISION:
+        t = time.perf_counter()
+        inp, refined, init = refine_time_offset(inp, cfg, init)
+        timings["offset_refinement_s"] = time.perf_counter() - t
     t = time.perf_counter()
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t
@@ -149,7 +211,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
-        "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {})),
+        "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {}), refined),
         "calibration": list(ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
