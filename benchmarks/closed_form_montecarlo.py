@@ -75,10 +75,13 @@ def main():
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs"))
     ap.add_argument("--refine", action="store_true",
                     help="evaluate the refined solution (Gauss-Newton on the gravity sphere) too")
+    ap.add_argument("--solver", choices=["lsq", "ratio"], default="lsq",
+                    help="init.linear_solver: least squares, or the bias-free ratio solve")
     args = ap.parse_args()
     global CFG
     if args.refine:
         CFG = dataclasses.replace(CFG, refine=True)
+    CFG = dataclasses.replace(CFG, linear_solver=args.solver)
     global MIN_RUNS
     MIN_RUNS = max(1, min(10, args.runs // 2))
     started = time.perf_counter()
@@ -94,10 +97,11 @@ def main():
                 print(f"done N_f={n_f} mu_a={mu_a} noise={NOISE[k]} ({time.perf_counter() - started:.0f} s)",
                       flush=True)
     lines = ["# Closed-form Monte Carlo (RR-7530 section 8.1, Fig. 9)", "",
-             f"`python benchmarks/closed_form_montecarlo.py --runs {args.runs}` "
+             f"`python benchmarks/closed_form_montecarlo.py --runs {args.runs} --solver {args.solver}` "
              f"({time.perf_counter() - started:.0f} s). Median over {args.runs} runs of the "
              "error of the feature distance [%], the speed [%], roll and pitch [deg] of the pure "
-             "closed form (gravity known: branch b at the rank-deficient n_obs, c above), against "
+             "closed form (lsq, gravity known: branch b at the rank-deficient n_obs, c above; ratio: "
+             "gravity free), against "
              "n_obs. Noise per 100 Hz sample (sigma_gyro deg/s, sigma_acc cm/s^2); a frame every "
              "0.3 s with 1 deg bearing noise. Blank: fewer than 10 (or half the) runs solvable (Theorem 1 "
              "needs n_obs >= 4 for N_f = 1).", ""]
@@ -126,13 +130,18 @@ def main():
                                 for m in (0.0, 0.3) for k in range(4) for n in N_OBS if n >= 5])
         better_mu = np.nanmean([med(f, 0.0, k, q, n) / med(f, 0.3, k, q, n)
                                 for f in (1, 2) for k in range(4) for n in N_OBS if n >= 5])
-        checks.append(f"| {name} | {better_nf:.2f} | {better_mu:.2f} |")
+        low_noise = np.nanmean([med(f, m, 0, q, n) / med(f, m, 3, q, n)
+                                for f in (1, 2) for m in (0.0, 0.3) for n in N_OBS if n >= 5])
+        more_obs = np.nanmean([med(f, m, k, q, 10) / med(f, m, k, q, 5)
+                               for f in (1, 2) for m in (0.0, 0.3) for k in range(4)])
+        checks.append(f"| {name} | {better_nf:.2f} | {better_mu:.2f} | {low_noise:.2f} | {more_obs:.2f} |")
     lines += ["## Trends (mean ratio of median errors, n_obs >= 5)", "",
-              "| quantity | N_f=1 / N_f=2 (> 1: two features better) | mu_a=0 / mu_a=0.3 (> 1: 0.3 better) |",
-              "|---|---|---|"] + checks + [""]
+              "| quantity | N_f=1 / N_f=2 (> 1: two features better) | mu_a=0 / mu_a=0.3 (> 1: 0.3 better) | "
+              "lowest / highest IMU noise (< 1: rises with the noise) | n_obs 10 / n_obs 5 (< 1: falls with n_obs) |",
+              "|---|---|---|---|---|"] + checks + [""]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = "closed_form_montecarlo" + ("_refined" if args.refine else "")
+    stem = "closed_form_montecarlo" + ("_refined" if args.refine else "") + ("_ratio" if args.solver == "ratio" else "")
     if args.refine:
         lines[0] += " - refined (Gauss-Newton on the gravity sphere)"
     (out / f"{stem}.md").write_text("\n".join(lines))

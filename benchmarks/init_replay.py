@@ -43,6 +43,8 @@ CONFIGS = {
     "1% gross outliers, robust off": (["camera.gross_outlier_rate=0.01", GROSS], {"robust": False}),
     "EuRoC biases, b_g estimated": (EUROC_BIAS, {}),
     "EuRoC biases, b_g held at 0": (EUROC_BIAS, {"estimate_gyro_bias": False}),
+    "ratio solver (init.linear_solver)": ([], {"linear_solver": "ratio"}),
+    "ratio solver, 1% gross outliers": (["camera.gross_outlier_rate=0.01", GROSS], {"linear_solver": "ratio"}),
 }
 
 

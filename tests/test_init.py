@@ -324,3 +324,44 @@ def test_covariance_is_consistent_monte_carlo():
     for mean, dof in ((nv.mean(), 3), (ng.mean(), 2)):
         lo, hi = chi2.ppf(0.025, n * dof) / n, chi2.ppf(0.975, n * dof) / n
         assert lo <= mean <= hi, (mean, lo, hi)
+
+
+def test_ratio_solver_exact_noise_free():
+    """The ratio solve (init.linear_solver: ratio) is exact on noise-free data: the tangent
+    residuals vanish at the truth, the smallest generalised eigenvalue is 0."""
+    res = sim("seed-random")
+    cfg = InitConfig(**KNOWN, linear_solver="ratio", refine=False)
+    win = window(res, np.arange(10), cfg)
+    r = initialize(res.imu, win, res.imu_noise, cfg)
+    assert r.branch.startswith("ratio")
+    assert_exact(res, r, win)
+
+
+# RR-7530's Monte Carlo setting (benchmarks/closed_form_montecarlo.py): 1 deg bearing noise,
+# a frame every 0.3 s, 100 Hz IMU with small noise
+MC_SETS = ["seed_random.mu_a=0", "imu.rate_hz=100", f"imu.gyro_sigma={np.deg2rad(0.3)}", "imu.accel_sigma=0.01",
+           "imu.gyro_random_walk=0", "imu.accel_random_walk=0"]
+
+
+def test_ratio_solver_removes_the_scale_collapse():
+    """Under 1 deg bearing noise least squares shrinks the scene (features at a few % of their
+    distance, docs/closed_form_montecarlo.md); the ratio solve's depths are unbiased to within
+    the spread of ten runs."""
+    ratios = {"lsq": [], "ratio": []}
+    for seed in range(10):
+        res = simulate("seed-random", apply_overrides(SimConfig(duration=3.2), MC_SETS), seed=seed)
+        gt = res.ground_truth
+        for solver in ratios:
+            cfg = InitConfig(**{**KNOWN, "pixel_noise": res.pixel_noise}, linear_solver=solver, refine=False,
+                             robust=False, max_gravity_sigma_deg=1e9, max_depth_rel_sigma=1e9, max_residual=1e9,
+                             max_cheirality_violations=1.0)
+            win = window(res, np.arange(10), cfg, min_track=10)
+            r = try_initialize(res.imu, win, res.imu_noise, cfg)
+            if r.status not in ("ok", "ambiguous"):
+                continue
+            lm = res.world.landmarks[res.track_landmark[r.feature_ids]]
+            d_true = np.linalg.norm((lm - gt.p_W[0]) @ gt.R_W_B[0], axis=1)
+            ratios[solver].append(np.median(np.linalg.norm(r.F0, axis=1) / d_true))
+    assert len(ratios["lsq"]) >= 8 and len(ratios["ratio"]) >= 8
+    assert np.median(ratios["lsq"]) < 0.3
+    assert 0.7 < np.median(ratios["ratio"]) < 1.4

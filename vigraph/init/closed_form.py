@@ -142,3 +142,28 @@ def _secular(sig: np.ndarray, qt: np.ndarray, G: float) -> list[tuple[np.ndarray
     g = qt / (sig - lam)
     g *= G / np.linalg.norm(g)  # remove the root-finding residue
     return [(g, "")]
+
+
+def solve_ratio(T: np.ndarray, D: np.ndarray, w: np.ndarray, prior: tuple | None = None) -> tuple[np.ndarray, float]:
+    """The ratio solve (docs/closed_form.md, "Bias of the algebraic residual"): x~ = [x, 1]
+    minimising sum_i w_i^2 |T_i x~|^2 / sum_i w_i^2 (D_i x~)^2 - the squared tangent residuals
+    over the squared depths along the measured rays, both weighted per observation by w_i -
+    i.e. the generalised eigenvector of (M, B) = (sum w^2 T^T T (+ the prior's rows), sum
+    w^2 D^T D) with the smallest eigenvalue, scaled to a last component of 1. T (m, 2, q),
+    D (m, q), w (m,); ``prior`` (rows (k, q), noise-free) added to M. Returns (x (q - 1,),
+    the eigenvalue: about 2 sigma^2 when the noise model holds)."""
+    from scipy.linalg import eigh
+    Tw = (T * w[:, None, None]).reshape(-1, T.shape[-1])
+    Dw = D * w[:, None]
+    M = Tw.T @ Tw
+    if prior is not None:
+        M = M + prior.T @ prior
+    B = Dw.T @ Dw
+    scale = np.sqrt(np.clip(np.diag(M) + np.diag(B), 1e-300, None))  # Jacobi scaling
+    Ms, Bs = M / np.outer(scale, scale), B / np.outer(scale, scale)
+    Bs = Bs + 1e-12 * np.eye(len(Bs))  # B is singular where a column has no depth (b_A, gravity)
+    lam, V = eigh(Ms, Bs, subset_by_index=[0, 0])
+    v = V[:, 0] / scale
+    if abs(v[-1]) < 1e-12 * np.linalg.norm(v):
+        raise np.linalg.LinAlgError("the ratio solve's eigenvector has no constant term")
+    return v[:-1] / v[-1], float(lam[0])

@@ -33,7 +33,7 @@ from ..types import ImuNoise, ImuSamples, InitResult
 from . import closed_form as cf
 from .gyro_bias import gyro_bias_from_rotations
 from .linear_system import (build_rows, camera_points, degenerate_features, nuisance_rows,
-                            reduce, row_starts)
+                            ratio_rows, reduce, row_starts)
 from .preintegration import Preintegrated, error_covariance, preintegrate
 from .robust import angular_errors, clean_window, inlier_observations, refined_inliers
 from .refine import (Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
@@ -122,6 +122,7 @@ class _Model:
     b_a_prior: np.ndarray
     b_a_sigma: float
     rank_tol: float
+    solver: str = "lsq"
 
 
 def _linear(win: Window, pre: Preintegrated, rows, w: np.ndarray, m: _Model):
@@ -136,6 +137,8 @@ def _linear(win: Window, pre: Preintegrated, rows, w: np.ndarray, m: _Model):
         N[6:9, 6:9] += np.eye(3) / m.b_a_sigma ** 2
         n[6:9] += m.b_a_prior / m.b_a_sigma ** 2
     sp = cf.spectrum(N, m.rank_tol)
+    if m.solver == "ratio":
+        return _ratio(win, pre, w, m, p), sp
     if not m.gravity_known:
         if sp.rank < p:
             raise InitError("rank_deficient", f"the system has rank {sp.rank} of {p} (condition "
@@ -156,6 +159,26 @@ def _linear(win: Window, pre: Preintegrated, rows, w: np.ndarray, m: _Model):
         theta = c.theta if p == 9 else np.concatenate([c.theta, m.b_a_prior])
         out.append((c, theta, red.features(c.theta[:p])))
     return out, sp
+
+
+def _ratio(win: Window, pre: Preintegrated, w: np.ndarray, m: _Model, p: int):
+    """The ratio solve's candidate (closed_form.solve_ratio) with the rows' weights ``w`` (two
+    per observation); gravity free (its magnitude reported in the note), b_A with its prior."""
+    T, D = ratio_rows(win, pre, p, m.b_a_prior)
+    prior = None
+    nf = win.n_features
+    if p == 9 and m.b_a_sigma > 0:
+        prior = np.zeros((3, T.shape[-1]))
+        prior[:, 3 * nf + 6:3 * nf + 9] = np.eye(3) / m.b_a_sigma
+        prior[:, -1] = -m.b_a_prior / m.b_a_sigma
+    try:
+        x, _ = cf.solve_ratio(T, D, w[::2], prior)
+    except np.linalg.LinAlgError as e:
+        raise InitError("rank_deficient", f"the ratio solve is degenerate ({e})") from None
+    theta = x[3 * nf:]
+    theta = theta if p == 9 else np.concatenate([theta, m.b_a_prior])
+    cand = cf.Candidate(theta[:p], "ratio", f"|g| = {np.linalg.norm(theta[3:6]):.3f} m/s^2")
+    return [(cand, theta, x[:3 * nf].reshape(nf, 3))]
 
 
 def _linear_with_fallback(win, pre, rows, w, m: _Model, notes: list):
@@ -324,7 +347,7 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
     if len(rows.rhs) < n_unknowns:
         raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
     model = _Model(cfg.gravity_known, gravity, estimate_ba, b_a_prior,
-                   cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol)
+                   cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol, cfg.linear_solver)
     cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
     w = w_unit
     for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):

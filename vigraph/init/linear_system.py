@@ -84,6 +84,25 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
     return Rows(a.reshape(-1, 3), H.reshape(-1, 9), rhs.reshape(-1), U, Q)
 
 
+def ratio_rows(win: Window, pre: Preintegrated, p: int, b_a_held: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The dense rows of the ratio solve (docs/closed_form.md, "Bias of the algebraic
+    residual") over x~ = [F0 (3 N_f), theta[:p], 1]: T (m, 2, 3 N_f + p + 1) the two tangent
+    rows u^T p_C of each observation, D (m, 3 N_f + p + 1) its bearing row b^T p_C (the depth
+    along the measured ray). With p = 6, b_A is held at ``b_a_held`` (moved to the constant)."""
+    U = np.concatenate([tangent_basis(win.bearing), win.bearing[:, None, :]], axis=1)
+    rows = build_rows(win, pre, U)
+    m, nf = len(win.bearing), win.n_features
+    rhs = rows.rhs if p == 9 or b_a_held is None else rows.rhs - rows.H[:, 6:9] @ b_a_held
+    A = np.zeros((3 * m, 3 * nf + p + 1))
+    f = np.repeat(win.obs_feature, 3)
+    A[np.arange(3 * m)[:, None], 3 * f[:, None] + np.arange(3)] = rows.J
+    A[:, 3 * nf:3 * nf + p] = rows.H[:, :p]
+    A[:, -1] = -rhs
+    A = A.reshape(m, 3, -1)
+    return A[:, :2], A[:, 2]
+
+
 def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A])."""
     k = win.obs_frame
