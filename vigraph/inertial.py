@@ -1,4 +1,4 @@
-"""The IMU layer (numpy only): reading interpolation, exact-on-SO(3) rotation steps and
+"""The IMU layer (numpy; the rotation chain compiled by numba in inertial_kernels.py): reading interpolation, exact-on-SO(3) rotation steps and
 strapdown integration, shared by the initialisation, the filters, the smoother's
 preintegration, the KLT's gyro prediction and the simulator's checks.
 
@@ -79,10 +79,8 @@ def integrate_rotations(R0: np.ndarray, w_grid: np.ndarray, w_mid: np.ndarray,
     ex = so3_exp(magnus(np.concatenate([w_grid[:-1], w_grid[:-1]]), np.concatenate([w_mid, w_q]),
                         np.concatenate([w_grid[1:], w_mid]), np.concatenate([h, h / 2])))
     steps, half = ex[:G - 1], ex[G - 1:]
-    R = np.empty((G, 3, 3))
-    R[0] = R0
-    for k in range(G - 1):
-        R[k + 1] = R[k] @ steps[k]
+    from .inertial_kernels import chain_rotations  # numba: loaded when first integrated
+    R = chain_rotations(np.ascontiguousarray(R0, float), np.ascontiguousarray(steps))
     return R, R[:-1] @ half
 
 

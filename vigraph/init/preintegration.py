@@ -24,6 +24,7 @@ jointly over the frames: needed for an honest covariance of the closed-form esti
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -62,17 +63,16 @@ class Preintegrated:
     h: np.ndarray = None          # (G-1,) interval lengths [s]
 
 
-def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegrated:
-    """Integrate R, S, M from the first to the last frame time (gyro bias b_g removed)."""
-    frame_t_ns = np.asarray(frame_t_ns, np.int64)
+@lru_cache(maxsize=32)
+def _grid_readings(imu: ImuSamples, frame_key: bytes):
+    """The integration grid of the frames (their times and the IMU's samples between them) and
+    the readings on it and at its interval midpoints (cubic through nearby samples), read-only:
+    the same for every gyro bias, so a window's refinement (its finite differences over b_g, its
+    iterations) interpolates once (ImuSamples hash by identity; the cache holds the last 32)."""
+    frame_t_ns = np.frombuffer(frame_key, np.int64)
     t0, t1 = int(frame_t_ns[0]), int(frame_t_ns[-1])
-    if imu.t_ns[0] > t0 or imu.t_ns[-1] < t1:
-        raise InitError("no_imu", "the IMU data does not cover the window "
-                        f"({t0} to {t1} ns; IMU {imu.t_ns[0]} to {imu.t_ns[-1]} ns)")
-    b_g = np.zeros(3) if b_g is None else np.asarray(b_g, float)
     inside = (imu.t_ns > t0) & (imu.t_ns < t1)
     grid = np.union1d(imu.t_ns[inside], frame_t_ns)
-    # readings on the grid and at the interval midpoints (cubic through nearby samples)
     lo = max(0, int(np.searchsorted(imu.t_ns, t0)) - 3)
     hi = min(len(imu), int(np.searchsorted(imu.t_ns, t1, side="right")) + 3)
     ts, ys = imu.t_ns[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]])
@@ -84,6 +84,20 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     except ImuError as e:
         raise InitError("no_imu", str(e)) from None
     h = np.diff(grid).astype(float) * 1e-9
+    for a in (grid, y_grid, y_mid, h):
+        a.flags.writeable = False
+    return grid, y_grid, y_mid, h
+
+
+def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegrated:
+    """Integrate R, S, M from the first to the last frame time (gyro bias b_g removed)."""
+    frame_t_ns = np.asarray(frame_t_ns, np.int64)
+    t0, t1 = int(frame_t_ns[0]), int(frame_t_ns[-1])
+    if imu.t_ns[0] > t0 or imu.t_ns[-1] < t1:
+        raise InitError("no_imu", "the IMU data does not cover the window "
+                        f"({t0} to {t1} ns; IMU {imu.t_ns[0]} to {imu.t_ns[-1]} ns)")
+    b_g = np.zeros(3) if b_g is None else np.asarray(b_g, float)
+    grid, y_grid, y_mid, h = _grid_readings(imu, frame_t_ns.tobytes())
     w_g, a_g = y_grid[:, :3] - b_g, y_grid[:, 3:]
     w_m, a_m = y_mid[:, :3] - b_g, y_mid[:, 3:]
     R, Rm = integrate_rotations(np.eye(3), w_g, w_m, h)  # at grid points and midpoints
