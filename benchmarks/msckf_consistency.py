@@ -1,6 +1,6 @@
 """MSCKF consistency on msckf-circle (the seed's section 4.1, Fig. 1): 20 Monte Carlo runs, the
 average NEES of position and orientation against the two-sided 95% chi-square bounds (3 dof),
-with and without first-estimates Jacobians; errors with +-3 sigma like Fig. 1 into docs/.
+without first-estimates Jacobians, with them in the propagation, and in the measurement Jacobians too; errors with +-3 sigma like Fig. 1 into docs/.
 
 The filter's gauge is its first pose (position and yaw fixed at the start), so the estimate is
 aligned to the ground truth on the first pose only (position + yaw) before the NEES.
@@ -27,10 +27,15 @@ from vigraph.pipeline import run
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
-def one(seed, fej, duration):
+# (label, msckf.fej, msckf.fej_measurement)
+VARIANTS = [("off", False, False), ("propagation", True, False), ("propagation + measurement", True, True)]
+
+
+def one(seed, fej, duration, fej_measurement=False):
     res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": res.pixel_noise,
-                                    "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej})
+                                    "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej,
+                                    "msckf.fej_measurement": fej_measurement})
     with tempfile.TemporaryDirectory() as d:
         write_dataset(res, Path(d) / "ds")
         r = run(Path(d) / "ds", cfg)
@@ -48,20 +53,20 @@ def main():
     lines = ["| FEJ | runs | mean NEES position | mean NEES orientation | 95% bounds (3 dof, "
              f"{args.runs} runs) | ATE rmse [m] (median) | real-time factor (median) |", "|---|---|---|---|---|---|---|"]
     figs = {}
-    for fej in (False, True):
+    for label, fej, fej_m in VARIANTS:
         P, O, ates, rts = [], [], [], []
         for s in range(args.runs):
-            ev, n, summ = one(s, fej, args.duration)
+            ev, n, summ = one(s, fej, args.duration, fej_m)
             P.append(n["position"])
             O.append(n["orientation"])
             ates.append(ev.metrics["ate"]["translation"]["rmse"])
             rts.append(summ["realtime_factor"])
-            if s == 0:
+            if s == 0 and not fej_m:
                 figs[fej] = ev
         L = min(len(x) for x in P)
         mp = np.mean([x[:L] for x in P], axis=0)
         mo = np.mean([x[:L] for x in O], axis=0)
-        lines.append(f"| {fej} | {args.runs} | {mp.mean():.2f} | {mo.mean():.2f} | [{lo:.2f}, {hi:.2f}] | "
+        lines.append(f"| {label} | {args.runs} | {mp.mean():.2f} | {mo.mean():.2f} | [{lo:.2f}, {hi:.2f}] | "
                      f"{np.median(ates):.4f} | {np.median(rts):.1f} |")
         print(lines[-1], flush=True)
     _fig(figs, DOCS / "msckf_consistency.png")

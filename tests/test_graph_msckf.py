@@ -81,8 +81,8 @@ def test_schur_complement_of_the_landmark_is_the_null_space_projection(rng):
         assert res @ res == pytest.approx(x @ L @ x - 2 * eta @ x + c, rel=1e-9)
 
 
-@pytest.mark.parametrize("fej", [False, True])
-def test_graph_msckf_equals_the_ekf(tmp_path, fej):
+@pytest.mark.parametrize("fej,fej_measurement", [(False, False), (True, False), (True, True)])
+def test_graph_msckf_equals_the_ekf(tmp_path, fej, fej_measurement):
     """Same InitResult, same linearisation points: the graph (square-root information window,
     landmarks eliminated by QR, clones marginalised) and the EKF (covariance, null-space
     projection, Joseph update) give the same estimates and covariances."""
@@ -90,7 +90,8 @@ def test_graph_msckf_equals_the_ekf(tmp_path, fej):
     write_dataset(sim, tmp_path / "ds")
     ds = read_dataset(tmp_path / "ds")
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": 0.5, "msckf.pixel_noise": 0.5,
-                                    "msckf.n_max": 12, "msckf.fej": fej})
+                                    "msckf.n_max": 12, "msckf.fej": fej,
+                                    "msckf.fej_measurement": fej_measurement})
     inp, _ = backend_input(ds, cfg, first=0, last=ds.tracks.n_frames - 1)
     ekf = run_filter(inp, cfg.msckf)
     graph = run_filter(inp, cfg.msckf, InformationState())

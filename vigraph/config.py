@@ -372,7 +372,9 @@ class SmootherConfig(_Section):
 class MsckfConfig(_Section):
     """The MSCKF (vigraph.backends.msckf): ``n_max`` clones, ``pixel_noise`` [px],
     ``min_track_length``, the per-feature chi-square gate probability, first-estimates
-    Jacobians (``fej``), triangulated features beyond ``max_range`` [m] rejected, at most
+    Jacobians (``fej``: in the propagation; with ``fej_measurement`` in the measurement
+    Jacobians too, the residual at the current estimate as in OpenVINS; both off by default,
+    docs/msckf_consistency.md), triangulated features beyond ``max_range`` [m] rejected, at most
     ``max_features_per_update`` tracks per update (the longest; 0 = all), a zero-velocity update
     (``zupt``, sigma ``zupt_sigma`` m/s) when the tracks move less than ``zupt_disparity_px``
     between frames and the IMU reads rest, and ``no_reuse``: a track used at a clone removal
@@ -385,6 +387,7 @@ class MsckfConfig(_Section):
     min_track_length: int = 3
     chi2_prob: float = 0.95
     fej: bool = False
+    fej_measurement: bool = False
     max_range: float = 60.0
     max_features_per_update: int = 60
     zupt: bool = True

@@ -20,9 +20,15 @@ Per camera frame:
 At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
 measurement is applied: the features then have no parallax and would leave the IMU alone.
 First-estimates Jacobians (``fej``, Li & Mourikis 2012): the propagation's attitude couplings
-are evaluated at the propagated (pre-update) velocity and position, so the filter does not gain
-spurious information along the unobservable yaw from relinearisation. (First estimates in the
-measurement Jacobians, also implemented, made the NEES worse here: see FEJ_MEASUREMENT.)
+are evaluated at the propagated (pre-update) velocity and position; with ``fej_measurement``
+also, as OpenVINS does them, the measurement Jacobians H_X, H_f at each clone's first estimate
+(the pose it was cloned with) and the feature triangulated from the current clones, while the
+residual stays at the current estimate, r = z - h(x_hat): the unobservable yaw and translation
+stay in the null space of every H the filter applies. Measured in docs/msckf_consistency.md:
+from a closed-form start (errors of centimetres and a degree) the first estimates are poor
+linearisation points and the measurement part makes the NEES far too high, so both are off by
+default. (An earlier variant also took the residual at the first estimates,
+r_fe - H_fe (x_hat - x_fe): position NEES 21-30.)
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
-from ...geometry import skew, so3_exp, so3_log
+from ...geometry import skew, so3_exp
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed
@@ -47,10 +53,6 @@ from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator
 TD = N_IMU
 from .state import CovarianceState
 
-# First estimates in the measurement Jacobians too (MSCKF 2.0). Measured on msckf-circle (4-6 Monte
-# Carlo runs): position NEES 21-30 with it against 5.2 without, so ``fej`` applies to the
-# propagation only until the cause is found; the code path is kept for that investigation.
-FEJ_MEASUREMENT = False
 
 
 @dataclass
@@ -242,21 +244,11 @@ class Msckf:
             return
         sel = np.flatnonzero(ok)
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
-        if not FEJ_MEASUREMENT:  # linearised at the current estimate
-            r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
-        else:
-            # linearised at the clones' first estimates x_fe (and the feature triangulated from
-            # them): r(x) ~ r_fe - H_fe (x - x_fe), so the residual for the correction of the
-            # current estimate is r_fe - H_fe (x_hat - x_fe). The unobservable yaw and
-            # translation then stay in H's null space along the whole run.
-            R_lin = np.array([c.R_fe for c in self.clones])[cl]
-            p_lin = np.array([c.p_fe for c in self.clones])[cl]
-            p_f_lin, ok_lin, _ = triangulate(R_lin, p_lin, z[sel], mask, self.sigma_norm)
-            p_f_lin = np.where(ok_lin[:, None], p_f_lin, p_f)
-            r, Hc, Hf = feature_jacobians(R_lin, p_lin, uv, mask, p_f_lin, self.cam)
-            d_th = so3_log(R_WC[sel] @ np.swapaxes(R_lin, -1, -2))  # R_hat = Exp(d) R_fe
-            d_p = p_WC[sel] - p_lin
-            r = r - np.einsum("tmck,tmk->tmc", Hc, np.concatenate([d_th, d_p], axis=-1))
+        r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
+        if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
+            R_fe = np.array([c.R_fe for c in self.clones])[cl]
+            p_fe = np.array([c.p_fe for c in self.clones])[cl]
+            _, Hc, Hf = feature_jacobians(R_fe, p_fe, uv, mask, p_f, self.cam)
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
