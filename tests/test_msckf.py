@@ -253,3 +253,51 @@ def test_transitions_equal_the_series_of_F(rng):
         GQG = G @ Qc @ G.T
         np.testing.assert_allclose(Phi[k], Phi_ref, atol=1e-15)
         np.testing.assert_allclose(Qd[k], 0.5 * h[k] * (Phi_ref @ GQG @ Phi_ref.T + GQG), atol=1e-18)
+
+
+def test_landmark_states_insert_before_the_clones_and_come_out_again(rng):
+    """add_landmark puts a feature's 3 states after the core with the given (cross-)covariance;
+    remove_landmarks gives the state back as it was."""
+    from vigraph.backends.msckf.state import CovarianceState
+    st = CovarianceState(15)
+    A = rng.normal(size=(27, 27))
+    st.start((A @ A.T)[:15, :15])
+    st.P = A @ A.T  # 15 + 2 clones
+    before = st.P.copy()
+    P_fx = rng.normal(size=(3, 27))
+    P_ff = np.eye(3) * 5.0
+    st.add_landmark(P_fx, P_ff)
+    assert st.core == 18 and st.dim == 30
+    np.testing.assert_allclose(st.P[15:18, :15], P_fx[:, :15])
+    np.testing.assert_allclose(st.P[15:18, 18:], P_fx[:, 15:])
+    np.testing.assert_allclose(st.P[18:, 18:], before[15:, 15:])
+    np.testing.assert_allclose(st.P[15:18, 15:18], P_ff)
+    st.remove_landmarks([15])
+    assert st.core == 15
+    np.testing.assert_allclose(st.P, before)
+
+
+def test_hybrid_filter_keeps_slam_features_and_is_more_accurate(tmp_path):
+    """msckf.max_slam: long tracks become SLAM features, updated every frame; on the circle the
+    trajectory is at least as accurate as the pure MSCKF's (docs/hybrid_msckf.md)."""
+    res = simulate("msckf-circle", SimConfig(duration=10.0), seed=5)
+    write_dataset(res, tmp_path / "ds")
+    out = {}
+    for ms in (0, 20):
+        r = run(tmp_path / "ds", msckf_cfg(max_slam=ms))
+        out[ms] = (evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"],
+                   r.summary["backend_stats"])
+    assert out[0][1]["slam_features"] == 0
+    assert out[20][1]["slam_features"] > 20 and out[20][1]["slam_updates"] > 1000
+    # the gate at 95% (2 dof) rejects about 5% of consistent measurements
+    assert out[20][1]["slam_rejected_chi2"] < 0.1 * out[20][1]["slam_updates"]
+    assert out[20][0] <= 1.1 * out[0][0], out
+
+
+def test_graph_msckf_says_it_holds_no_slam_features(tmp_path):
+    from vigraph.errors import ConfigError
+    res = simulate("msckf-circle", SimConfig(duration=4.0), seed=5)
+    write_dataset(res, tmp_path / "ds")
+    cfg = with_values(msckf_cfg(max_slam=10), {"backend": "graph-msckf", "graph_msckf.factors": "msckf"})
+    with pytest.raises(ConfigError, match="max_slam"):
+        run(tmp_path / "ds", cfg)

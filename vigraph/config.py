@@ -380,7 +380,9 @@ class MsckfConfig(_Section):
     between frames and the IMU reads rest, and ``no_reuse``: a track used at a clone removal
     is not used again. With the run's ``camera.estimate_time_offset`` the camera-IMU time
     offset that remains after the initialisation's estimate is a state (prior sigma
-    ``time_offset_sigma`` [s])."""
+    ``time_offset_sigma`` [s]). ``max_slam``: up to this many long tracks (seen by at least
+    ``slam_min_track`` clones when a clone removal would use them) kept in the state as SLAM
+    features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; the EKF only)."""
 
     n_max: int = 30
     pixel_noise: float = 1.0
@@ -388,6 +390,8 @@ class MsckfConfig(_Section):
     chi2_prob: float = 0.95
     fej: bool = False
     fej_measurement: bool = False
+    max_slam: int = 0
+    slam_min_track: int = 10
     max_range: float = 60.0
     max_features_per_update: int = 60
     zupt: bool = True

@@ -15,8 +15,11 @@ Per camera frame:
    observed - the oldest clone stays (when both happen in one frame, one update with both sets);
 4. the update (measurement.py): batched inverse-depth triangulation, residuals and Jacobians
    (eq. 20-23), left-null-space projection (eq. 25-26), a chi-square gate per feature at 95%,
-   the QR compression of the stacked H_X (eq. 28-30) from its information and the Joseph form
-   P <- (I - K H) P (I - K H)^T + K R K^T (eq. 31-33).
+   the QR compression of the stacked H_X (eq. 28-30) from its information and the update
+   P <- P - K H P (eq. 31-33 with the optimal gain, symmetrised; state.linear_update).
+5. with ``max_slam`` > 0, the hybrid filter (Li & Mourikis 2012; docs/hybrid_msckf.md): long
+   tracks at a clone removal are kept in the state as SLAM features (world positions),
+   updated at every frame, marginalised when their track ends.
 At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
 measurement is applied: the features then have no parallax and would leave the IMU alone.
 First-estimates Jacobians (``fej``, Li & Mourikis 2012): the propagation's attitude couplings
@@ -41,6 +44,7 @@ from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
+from ...errors import ConfigError
 from ...geometry import skew, so3_exp
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
@@ -77,6 +81,9 @@ class FilterStats:
     features_rejected_chi2: int = 0
     features_rejected_triangulation: int = 0
     zupts: int = 0
+    slam_promoted: int = 0
+    slam_updates: int = 0
+    slam_rejected_chi2: int = 0
     update_ms: list = field(default_factory=list)
 
 
@@ -93,6 +100,9 @@ class MsckfStats(BackendStats):
     zero_velocity_updates: int = 0
     filter_s: float = 0.0
     time_offset_s: dict = field(default_factory=dict)
+    slam_features: int = 0
+    slam_updates: int = 0
+    slam_rejected_chi2: int = 0
 
 
 def chi2_ppf(p: float, dof) -> np.ndarray:
@@ -124,10 +134,16 @@ class Msckf:
         # the camera-IMU time offset t_d in the state (Li & Mourikis 2014): an image stamped t
         # was taken at t + t_d; t_d is what remains after the offset already applied
         self.td_sigma0 = time_offset_sigma
-        self.core = N_IMU + (time_offset_sigma is not None)
+        self.base = N_IMU + (time_offset_sigma is not None)  # IMU (+ t_d): the SLAM features follow
+        self.core = self.base  # + 3 per SLAM feature; the clones start here
         if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.core:
             raise ValueError("this filter state has no time-offset variable")
+        if cfg.max_slam and state is not None and not isinstance(state, CovarianceState):
+            raise ConfigError("SLAM features (msckf.max_slam > 0) are held by the covariance-form EKF only: "
+                             "set msckf.max_slam: 0 for graph-msckf")
         self.state = CovarianceState(self.core) if state is None else state
+        self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
+        self.slam_f: list[np.ndarray] = []    # its world position [m]
         self.td = 0.0
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
@@ -147,7 +163,7 @@ class Msckf:
         self.b_g, self.b_a = s.b_g.copy(), s.b_a.copy()
         self.fe = (self.v.copy(), self.p.copy())
         P0 = self.initial_covariance(seed)
-        if self.core > N_IMU:
+        if self.base > N_IMU:
             P0 = np.pad(P0, ((0, 1), (0, 1)))
             P0[TD, TD] = self.td_sigma0 ** 2
         self.state.start(P0)
@@ -182,7 +198,7 @@ class Msckf:
         J[0:3, TH] = np.eye(3)  # world-frame attitude errors: the camera turns with the body
         J[3:6, TH] = -skew(self.R @ self.p_BC)
         J[3:6, POS] = np.eye(3)
-        if self.core > N_IMU:
+        if self.base > N_IMU:
             # the clone is the pose at t + t_d: d(clone)/d(t_d) = the camera's angular velocity
             # and the velocity of its centre (Li & Mourikis 2014, eq. 19)
             w_W = self.R @ (self.prop.gyro_at(self.t) - self.b_g)
@@ -198,8 +214,9 @@ class Msckf:
         if z is None:
             z = undistort_points(self.cam, uv)
         cid = self.clones[-1].cid
+        slam = set(self.slam_ids)
         for tid, pix, zz in zip(ids.tolist(), uv, z):
-            if tid not in self._consumed:
+            if tid not in self._consumed and tid not in slam:
                 self.tracks.setdefault(tid, []).append((cid, pix, zz))
 
     # -- the update -------------------------------------------------------------------------
@@ -279,8 +296,11 @@ class Msckf:
         self.v = self.v + dx[VEL]
         self.b_a = self.b_a + dx[BA]
         self.p = self.p + dx[POS]
-        if self.core > N_IMU:
+        if self.base > N_IMU:
             self.td += float(dx[TD])
+        if self.slam_f:
+            df = dx[self.base:self.core].reshape(-1, 3)
+            self.slam_f = [f + d for f, d in zip(self.slam_f, df)]
         if self.clones:
             dc = dx[self.core:].reshape(-1, 6)
             dR = so3_exp(dc[:, :3])  # all clones in one batch
@@ -343,16 +363,117 @@ class Msckf:
             cids = {self.clones[k].cid for k in positions}
             users = [tid for tid, obs in self.tracks.items()
                      if tid in seen and any(o[0] in cids for o in obs)]
+        promote = self._promotion_candidates(users)
         if ended or users:  # both triggers of this frame in one update
             self.update(ended + users)
+        kept = {tid: self.tracks[tid] for tid in promote}
         for tid in ended:
             self.tracks.pop(tid, None)
         for tid in users:  # their measurements are used: they must not be used again
             self.tracks.pop(tid, None)
             if self.cfg.no_reuse:
                 self._consumed.add(tid)
+        if self.slam_ids:
+            self._slam_update(ids, uv, seen)
+        for tid, obs in kept.items():
+            self._promote(tid, obs)
         if positions:
             self.remove_clones(positions)
+
+    # -- SLAM features (the hybrid filter, docs/hybrid_msckf.md) ---------------------------------
+    def _promotion_candidates(self, users: list[int]) -> list[int]:
+        """The tracks to keep in the state as SLAM features: of those about to be used at a clone
+        removal (alive and long: seen by at least ``slam_min_track`` clones), the longest, as
+        many as free SLAM slots (``max_slam``)."""
+        free = self.cfg.max_slam - len(self.slam_ids)
+        if free <= 0 or not users:
+            return []
+        long = [tid for tid in users if len(self.tracks[tid]) >= self.cfg.slam_min_track]
+        return sorted(long, key=lambda tid: len(self.tracks[tid]), reverse=True)[:free]
+
+    def _promote(self, tid: int, obs: list) -> None:
+        """Delayed initialisation of a SLAM feature from its track's observations (already used
+        by this frame's MSCKF update for what they say about the clones): triangulated at the
+        updated clones, r ~ H_X dx + H_f df + n split by the QR of H_f = [Q1 Q2] [R1; 0]; the
+        Q1 part determines the feature, f = f_hat + R1^-1 Q1^T r, with error
+        -R1^-1 (Q1^T H_X dx + Q1^T n): Cov(f) = R1^-1 (Q1^T H_X P H_X^T Q1 + s^2 I) R1^-T and
+        Cov(f, x) = -R1^-1 Q1^T H_X P (the Q2 part is the MSCKF update already made)."""
+        idx = self._clone_index()
+        obs = [(idx[c], pix, zz) for c, pix, zz in obs if c in idx]
+        if len(obs) < 3:
+            return
+        cl = np.array([[o[0] for o in obs]])
+        uv = np.array([[o[1] for o in obs]])
+        z = np.array([[o[2] for o in obs]])
+        mask = np.ones(cl.shape, bool)
+        R_WC = np.array([c.R for c in self.clones])[cl]
+        p_WC = np.array([c.p for c in self.clones])[cl]
+        p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
+        if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
+            return
+        r, Hc, Hf = feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
+        M = cl.shape[1]
+        # H_X on the track's clones only: columns (6 per clone seen), the rest of H_X is zero
+        cols = (self.core + 6 * np.unique(cl[0])[:, None] + np.arange(6)).reshape(-1)
+        pos = {int(k): j for j, k in enumerate(np.unique(cl[0]))}
+        Hx = np.zeros((2 * M, len(cols)))
+        for i in range(M):
+            j = pos[int(cl[0, i])]
+            Hx[2 * i:2 * i + 2, 6 * j:6 * j + 6] = Hc[0, i]
+        Q, R1 = np.linalg.qr(Hf[0].reshape(2 * M, 3))
+        R1inv = np.linalg.inv(R1)
+        H1 = Q.T @ Hx
+        r1 = Q.T @ r[0].reshape(-1)
+        H1P = H1 @ self.state.covariance()[cols, :]  # (3, dim)
+        P_ff = R1inv @ (H1P[:, cols] @ H1.T + self.sigma ** 2 * np.eye(3)) @ R1inv.T
+        P_fx = -R1inv @ H1P
+        self.state.add_landmark(P_fx, P_ff)
+        self.core = self.state.core
+        self.slam_ids.append(tid)
+        self.slam_f.append(p_f[0] + R1inv @ r1)
+        self.stats.slam_promoted += 1
+
+    def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:
+        """The SLAM features seen in this frame updated on the newest clone (a chi-square gate
+        of 2 dof each, one EKF update for all), those not seen marginalised (their track ended)."""
+        lost = [k for k, tid in enumerate(self.slam_ids) if tid not in seen]
+        where = {tid: k for k, tid in enumerate(self.slam_ids)}
+        pix = {tid: p for tid, p in zip(ids.tolist(), uv) if tid in where}
+        ks = [where[tid] for tid in pix]
+        if ks:
+            c = self.clones[-1]
+            T = len(ks)
+            R_WC = np.repeat(c.R[None, None], T, axis=0)
+            p_WC = np.repeat(c.p[None, None], T, axis=0)
+            p_f = np.array([self.slam_f[k] for k in ks])
+            u = np.array([pix[self.slam_ids[k]] for k in ks])[:, None, :]
+            r, Hc, Hf = feature_jacobians(R_WC, p_WC, u, np.ones((T, 1), bool), p_f, self.cam)
+            cc = self.core + 6 * (len(self.clones) - 1)
+            cols_c = np.arange(cc, cc + 6)
+            P = self.state.covariance()
+            # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6, batched
+            cols = np.concatenate([self.base + 3 * np.array(ks)[:, None] + np.arange(3),
+                                   np.broadcast_to(cols_c, (T, 6))], axis=1)            # (T, 9)
+            Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                         # (T, 2, 9)
+            Pi = P[cols[:, :, None], cols[:, None, :]]                                 # (T, 9, 9)
+            S = Hi @ Pi @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
+            d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
+            good = np.flatnonzero(d2 <= self._chi2[2]).tolist()
+            self.stats.slam_rejected_chi2 += T - len(good)
+            if good:
+                fcols = np.concatenate([np.arange(self.base + 3 * ks[i], self.base + 3 * ks[i] + 3) for i in good])
+                cols = np.r_[fcols, cols_c]
+                H = np.zeros((2 * len(good), len(cols)))
+                for j, i in enumerate(good):
+                    H[2 * j:2 * j + 2, 3 * j:3 * j + 3] = Hf[i, 0]
+                    H[2 * j:2 * j + 2, -6:] = Hc[i, 0]
+                self._correct(self.state.linear_update(H, r[good, 0].reshape(-1), cols, self.sigma))
+                self.stats.slam_updates += len(good)
+        if lost:
+            self.state.remove_landmarks([self.base + 3 * k for k in lost])
+            self.core = self.state.core
+            self.slam_ids = [t for k, t in enumerate(self.slam_ids) if k not in set(lost)]
+            self.slam_f = [f for k, f in enumerate(self.slam_f) if k not in set(lost)]
 
     def state_row(self):
         """The state with the covariance of [rotation, position, velocity], the rotation as the
@@ -419,10 +540,12 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         t[k] = max(t[k], t[k - 1] + 1)
     s = f.stats
     td = {}
-    if f.core > N_IMU:
+    if f.base > N_IMU:
         td = {"backend_correction": f.td, "backend_sigma": float(np.sqrt(f.state.covariance()[TD, TD]))}
     stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
-                       zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td)
+                       zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
+                       slam_features=s.slam_promoted, slam_updates=s.slam_updates,
+                       slam_rejected_chi2=s.slam_rejected_chi2)
     return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames)[:len(rows)], stats)
