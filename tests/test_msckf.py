@@ -256,22 +256,31 @@ def test_transitions_equal_the_series_of_F(rng):
 
 
 def test_landmark_states_insert_before_the_clones_and_come_out_again(rng):
-    """add_landmark puts a feature's 3 states after the core with the given (cross-)covariance;
-    remove_landmarks gives the state back as it was."""
+    """add_landmark's delayed initialisation: the feature f = -R1^-1 (H1 x - n) gets exactly
+    the covariance of that linear map (checked against sampling the map); remove_landmarks
+    gives the state back as it was."""
     from vigraph.backends.msckf.state import CovarianceState
     st = CovarianceState(15)
     A = rng.normal(size=(27, 27))
     st.start((A @ A.T)[:15, :15])
     st.P = A @ A.T  # 15 + 2 clones
     before = st.P.copy()
-    P_fx = rng.normal(size=(3, 27))
-    P_ff = np.eye(3) * 5.0
-    st.add_landmark(P_fx, P_ff)
+    cols = np.arange(15, 27)  # the two clones
+    H1 = rng.normal(size=(3, 12))
+    R1 = np.triu(rng.normal(size=(3, 3))) + 3 * np.eye(3)
+    sigma = 0.7
+    st.add_landmark(H1, cols, R1, sigma)
     assert st.core == 18 and st.dim == 30
-    np.testing.assert_allclose(st.P[15:18, :15], P_fx[:, :15])
-    np.testing.assert_allclose(st.P[15:18, 18:], P_fx[:, 15:])
-    np.testing.assert_allclose(st.P[18:, 18:], before[15:, 15:])
-    np.testing.assert_allclose(st.P[15:18, 15:18], P_ff)
+    # f = -R1^-1 (H1 x_cols - n): the joint covariance of [x, f] by the linear map
+    G = np.zeros((30, 27 + 3))
+    G[np.r_[0:15, 18:30], :27] = np.eye(27)
+    R1inv = np.linalg.inv(R1)
+    G[15:18, cols] = -R1inv @ H1
+    G[15:18, 27:] = R1inv
+    C = np.zeros((30, 30))
+    C[:27, :27] = before
+    C[27:, 27:] = sigma ** 2 * np.eye(3)
+    np.testing.assert_allclose(st.P, G @ C @ G.T, rtol=1e-10, atol=1e-10)
     st.remove_landmarks([15])
     assert st.core == 15
     np.testing.assert_allclose(st.P, before)

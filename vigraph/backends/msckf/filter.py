@@ -421,16 +421,10 @@ class Msckf:
             j = pos[int(cl[0, i])]
             Hx[2 * i:2 * i + 2, 6 * j:6 * j + 6] = Hc[0, i]
         Q, R1 = np.linalg.qr(Hf[0].reshape(2 * M, 3))
-        R1inv = np.linalg.inv(R1)
-        H1 = Q.T @ Hx
-        r1 = Q.T @ r[0].reshape(-1)
-        H1P = H1 @ self.state.covariance()[cols, :]  # (3, dim)
-        P_ff = R1inv @ (H1P[:, cols] @ H1.T + self.sigma ** 2 * np.eye(3)) @ R1inv.T
-        P_fx = -R1inv @ H1P
-        self.state.add_landmark(P_fx, P_ff)
+        self.state.add_landmark(Q.T @ Hx, cols, R1, self.sigma)
         self.core = self.state.core
         self.slam_ids.append(tid)
-        self.slam_f.append(p_f[0] + R1inv @ r1)
+        self.slam_f.append(p_f[0] + np.linalg.solve(R1, Q.T @ r[0].reshape(-1)))
         self.stats.slam_promoted += 1
 
     def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:

@@ -8,7 +8,7 @@ information form on a factor-graph window (vigraph.backends.graph_msckf.Informat
 - ``propagate(Phi, Qd)``: eq. 12, P_II <- Phi P_II Phi^T + Q_d, P_IC <- Phi P_IC;
 - ``augment(J)``: eq. 14-16, a new clone c = J x_IMU (J (6, 15));
 - ``marginalize_clones(positions)``: clones dropped (rows and columns of P);
-- ``add_landmark(P_fx, P_ff)`` / ``remove_landmarks(starts)``: a SLAM feature's 3 error states
+- ``add_landmark(H1, cols, R1, sigma)`` / ``remove_landmarks(starts)``: a SLAM feature's 3 error states
   in the core, after the IMU (and time offset), before the clones (the hybrid filter; the
   covariance form only);
 - ``covariance(idx)``: P (or its block) in the EKF layout [IMU 15, 6 per clone];
@@ -67,10 +67,15 @@ class CovarianceState:
             keep[self.core + 6 * k:self.core + 6 * k + 6] = False
         self.P = self.P[np.ix_(keep, keep)]
 
-    def add_landmark(self, P_fx: np.ndarray, P_ff: np.ndarray) -> None:
-        """A SLAM feature's 3 error states inserted after the core (before the clones), with
-        its covariance P_ff (3, 3) and its cross-covariance P_fx (3, dim) with the state as it
-        was; the core grows by 3 (filter._promote gives the delayed initialisation)."""
+    def add_landmark(self, H1: np.ndarray, cols: np.ndarray, R1: np.ndarray, sigma: float) -> None:
+        """A SLAM feature's 3 error states inserted after the core (before the clones) from its
+        delayed initialisation R1 df = -H1 dx + n1 (filter._promote: H1 = Q1^T H_X (3, k) on the
+        state columns ``cols``, R1 (3, 3) from the QR of H_f, noise ``sigma`` per row):
+        Cov(f) = R1^-1 (H1 P H1^T + s^2 I) R1^-T, Cov(f, x) = -R1^-1 H1 P; the core grows by 3."""
+        R1inv = np.linalg.inv(R1)
+        H1P = H1 @ self.P[cols, :]  # (3, dim)
+        P_ff = R1inv @ (H1P[:, cols] @ H1.T + sigma ** 2 * np.eye(3)) @ R1inv.T
+        P_fx = -R1inv @ H1P
         n, c = self.dim, self.core
         P = np.empty((n + 3, n + 3))
         P[:c, :c], P[:c, c + 3:] = self.P[:c, :c], self.P[:c, c:]
