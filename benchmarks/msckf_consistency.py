@@ -27,15 +27,16 @@ from vigraph.pipeline import run
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
-# (label, msckf.fej, msckf.fej_measurement)
-VARIANTS = [("off", False, False), ("propagation", True, False), ("propagation + measurement", True, True)]
+# (label, msckf.fej, msckf.fej_measurement, msckf.max_slam)
+VARIANTS = [("off", False, False, 0), ("propagation", True, False, 0), ("propagation + measurement", True, True, 0),
+            ("off, hybrid (max_slam 20)", False, False, 20)]
 
 
-def one(seed, fej, duration, fej_measurement=False):
+def one(seed, fej, duration, fej_measurement=False, max_slam=0):
     res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": res.pixel_noise,
                                     "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej,
-                                    "msckf.fej_measurement": fej_measurement})
+                                    "msckf.fej_measurement": fej_measurement, "msckf.max_slam": max_slam})
     with tempfile.TemporaryDirectory() as d:
         write_dataset(res, Path(d) / "ds")
         r = run(Path(d) / "ds", cfg)
@@ -50,18 +51,18 @@ def main():
     ap.add_argument("--duration", type=float, default=20.0)
     args = ap.parse_args()
     lo, hi = chi2.ppf(0.025, 3 * args.runs) / args.runs, chi2.ppf(0.975, 3 * args.runs) / args.runs
-    lines = ["| FEJ | runs | mean NEES position | mean NEES orientation | 95% bounds (3 dof, "
+    lines = ["| FEJ (and SLAM features) | runs | mean NEES position | mean NEES orientation | 95% bounds (3 dof, "
              f"{args.runs} runs) | ATE rmse [m] (median) | real-time factor (median) |", "|---|---|---|---|---|---|---|"]
     figs = {}
-    for label, fej, fej_m in VARIANTS:
+    for label, fej, fej_m, max_slam in VARIANTS:
         P, O, ates, rts = [], [], [], []
         for s in range(args.runs):
-            ev, n, summ = one(s, fej, args.duration, fej_m)
+            ev, n, summ = one(s, fej, args.duration, fej_m, max_slam)
             P.append(n["position"])
             O.append(n["orientation"])
             ates.append(ev.metrics["ate"]["translation"]["rmse"])
             rts.append(summ["realtime_factor"])
-            if s == 0 and not fej_m:
+            if s == 0 and not fej_m and not max_slam:
                 figs[fej] = ev
         L = min(len(x) for x in P)
         mp = np.mean([x[:L] for x in P], axis=0)

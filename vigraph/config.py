@@ -381,8 +381,9 @@ class MsckfConfig(_Section):
     is not used again. With the run's ``camera.estimate_time_offset`` the camera-IMU time
     offset that remains after the initialisation's estimate is a state (prior sigma
     ``time_offset_sigma`` [s]). ``max_slam``: up to this many long tracks (seen by at least
-    ``slam_min_track`` clones when a clone removal would use them) kept in the state as SLAM
-    features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; the EKF only)."""
+    ``slam_min_track`` clones when a clone removal would use them, their position's largest
+    sigma from the track below ``slam_max_rel_sigma`` of their distance) kept in the state as
+    SLAM features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; the EKF only)."""
 
     n_max: int = 30
     pixel_noise: float = 1.0
@@ -392,6 +393,7 @@ class MsckfConfig(_Section):
     fej_measurement: bool = False
     max_slam: int = 0
     slam_min_track: int = 10
+    slam_max_rel_sigma: float = 0.1
     max_range: float = 60.0
     max_features_per_update: int = 60
     zupt: bool = True

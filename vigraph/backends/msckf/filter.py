@@ -53,6 +53,8 @@ from ...standstill import imu_at_rest, tracks_at_rest
 from .measurement import feature_jacobians, gate_statistics, project_features, projected_jacobian, triangulate
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 
+# A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_update).
+SLAM_MIN_DEPTH_M = 0.1
 # The time offset's place in the error state, after the IMU's 15 (when it is estimated).
 TD = N_IMU
 from .state import CovarianceState
@@ -421,6 +423,13 @@ class Msckf:
             j = pos[int(cl[0, i])]
             Hx[2 * i:2 * i + 2, 6 * j:6 * j + 6] = Hc[0, i]
         Q, R1 = np.linalg.qr(Hf[0].reshape(2 * M, 3))
+        # the position from the track alone, Cov = s^2 (R1^T R1)^-1: promoted only when its
+        # largest sigma is below slam_max_rel_sigma of its distance (XYZ is nearly linear only
+        # then; V2_02 replay: 1.0 -> ATE 0.037 m and 14% of the updates gated out, 0.1 -> 0.009 m
+        # and 5.5%); a far, low-parallax point stays with the MSCKF
+        sd = self.sigma * np.sqrt(np.linalg.eigvalsh(np.linalg.inv(R1.T @ R1))[-1])
+        if not sd < self.cfg.slam_max_rel_sigma * np.linalg.norm(p_f[0] - p_WC[0, -1]):
+            return
         self.state.add_landmark(Q.T @ Hx, cols, R1, self.sigma)
         self.core = self.state.core
         self.slam_ids.append(tid)
@@ -430,12 +439,15 @@ class Msckf:
     def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:
         """The SLAM features seen in this frame updated on the newest clone (a chi-square gate
         of 2 dof each, one EKF update for all), those not seen marginalised (their track ended)."""
-        lost = [k for k, tid in enumerate(self.slam_ids) if tid not in seen]
-        where = {tid: k for k, tid in enumerate(self.slam_ids)}
+        c = self.clones[-1]
+        # a landmark that has come within SLAM_MIN_DEPTH_M of the camera (or behind it) is lost
+        # too: its projection's Jacobian grows as 1 / depth and would break the update
+        depth = {tid: float((c.R.T @ (f - c.p))[2]) for tid, f in zip(self.slam_ids, self.slam_f)}
+        lost = [k for k, tid in enumerate(self.slam_ids) if tid not in seen or depth[tid] < SLAM_MIN_DEPTH_M]
+        where = {tid: k for k, tid in enumerate(self.slam_ids) if k not in set(lost)}
         pix = {tid: p for tid, p in zip(ids.tolist(), uv) if tid in where}
         ks = [where[tid] for tid in pix]
         if ks:
-            c = self.clones[-1]
             T = len(ks)
             R_WC = np.repeat(c.R[None, None], T, axis=0)
             p_WC = np.repeat(c.p[None, None], T, axis=0)
@@ -452,7 +464,7 @@ class Msckf:
             Pi = P[cols[:, :, None], cols[:, None, :]]                                 # (T, 9, 9)
             S = Hi @ Pi @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
             d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
-            good = np.flatnonzero(d2 <= self._chi2[2]).tolist()
+            good = np.flatnonzero(np.isfinite(d2) & (d2 <= self._chi2[2])).tolist()
             self.stats.slam_rejected_chi2 += T - len(good)
             if good:
                 fcols = np.concatenate([np.arange(self.base + 3 * ks[i], self.base + 3 * ks[i] + 3) for i in good])
