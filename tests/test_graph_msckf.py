@@ -81,8 +81,9 @@ def test_schur_complement_of_the_landmark_is_the_null_space_projection(rng):
         assert res @ res == pytest.approx(x @ L @ x - 2 * eta @ x + c, rel=1e-9)
 
 
-@pytest.mark.parametrize("fej,fej_measurement", [(False, False), (True, False), (True, True)])
-def test_graph_msckf_equals_the_ekf(tmp_path, fej, fej_measurement):
+@pytest.mark.parametrize("fej,fej_measurement,max_slam", [(False, False, 0), (True, False, 0), (True, True, 0),
+                                                           (False, False, 10)])
+def test_graph_msckf_equals_the_ekf(tmp_path, fej, fej_measurement, max_slam):
     """Same InitResult, same linearisation points: the graph (square-root information window,
     landmarks eliminated by QR, clones marginalised) and the EKF (covariance, null-space
     projection, Joseph update) give the same estimates and covariances."""
@@ -91,12 +92,14 @@ def test_graph_msckf_equals_the_ekf(tmp_path, fej, fej_measurement):
     ds = read_dataset(tmp_path / "ds")
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": 0.5, "msckf.pixel_noise": 0.5,
                                     "msckf.n_max": 12, "msckf.fej": fej,
-                                    "msckf.fej_measurement": fej_measurement})
+                                    "msckf.fej_measurement": fej_measurement, "msckf.max_slam": max_slam})
     inp, _ = backend_input(ds, cfg, first=0, last=ds.tracks.n_frames - 1)
     ekf = run_filter(inp, cfg.msckf)
     graph = run_filter(inp, cfg.msckf, InformationState())
     a, sa, b, sb = ekf.trajectory, ekf.stats, graph.trajectory, graph.stats
     assert sa.features_used == sb.features_used > 500
+    assert sa.slam_features == sb.slam_features and (sa.slam_features > 5) == (max_slam > 0)
+    assert sa.slam_updates == sb.slam_updates
     assert sa.features_rejected_chi2 == sb.features_rejected_chi2
     np.testing.assert_allclose(b.p_W, a.p_W, atol=1e-8)
     np.testing.assert_allclose(b.R_W_B, a.R_W_B, atol=1e-9)

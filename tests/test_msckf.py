@@ -269,8 +269,11 @@ def test_landmark_states_insert_before_the_clones_and_come_out_again(rng):
     H1 = rng.normal(size=(3, 12))
     R1 = np.triu(rng.normal(size=(3, 3))) + 3 * np.eye(3)
     sigma = 0.7
-    st.add_landmark(H1, cols, R1, sigma)
+    r1 = np.array([0.3, -0.2, 0.1])
+    dx = st.add_landmark(H1, cols, R1, r1, sigma)
     assert st.core == 18 and st.dim == 30
+    np.testing.assert_allclose(dx[15:18], np.linalg.solve(R1, r1))
+    assert not np.any(dx[:15]) and not np.any(dx[18:])
     # f = -R1^-1 (H1 x_cols - n): the joint covariance of [x, f] by the linear map
     G = np.zeros((30, 27 + 3))
     G[np.r_[0:15, 18:30], :27] = np.eye(27)
@@ -301,12 +304,3 @@ def test_hybrid_filter_keeps_slam_features_and_is_more_accurate(tmp_path):
     # the gate at 95% (2 dof) rejects about 5% of consistent measurements
     assert out[20][1]["slam_rejected_chi2"] < 0.1 * out[20][1]["slam_updates"]
     assert out[20][0] <= 1.1 * out[0][0], out
-
-
-def test_graph_msckf_says_it_holds_no_slam_features(tmp_path):
-    from vigraph.errors import ConfigError
-    res = simulate("msckf-circle", SimConfig(duration=4.0), seed=5)
-    write_dataset(res, tmp_path / "ds")
-    cfg = with_values(msckf_cfg(max_slam=10), {"backend": "graph-msckf", "graph_msckf.factors": "msckf"})
-    with pytest.raises(ConfigError, match="max_slam"):
-        run(tmp_path / "ds", cfg)

@@ -383,7 +383,8 @@ class MsckfConfig(_Section):
     ``time_offset_sigma`` [s]). ``max_slam``: up to this many long tracks (seen by at least
     ``slam_min_track`` clones when a clone removal would use them, their position's largest
     sigma from the track below ``slam_max_rel_sigma`` of their distance) kept in the state as
-    SLAM features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; the EKF only)."""
+    SLAM features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; graph-msckf
+    with the msckf factors holds them as landmark variables of its window)."""
 
     n_max: int = 30
     pixel_noise: float = 1.0

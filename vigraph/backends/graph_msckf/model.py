@@ -41,15 +41,22 @@ class InformationState:
         self._k = 0
         self._tied = None       # id of the clone that is still a function of the IMU pose
         self._J = None          # its d(clone)/d(IMU error) (6, 15)
+        self.fids: list[int] = []  # the SLAM features' window ids (the EKF's order)
+
+    @property
+    def core(self) -> int:
+        """Where the clones start in the EKF layout: the IMU's 15, then 3 per SLAM feature."""
+        return N_IMU + 3 * len(self.fids)
 
     @property
     def dim(self) -> int:
-        """Size of the EKF-layout error state: 15 + 6 per clone."""
-        return N_IMU + 6 * len(self.cids)
+        """Size of the EKF-layout error state: 15 + 3 per SLAM feature + 6 per clone."""
+        return self.core + 6 * len(self.cids)
 
     def start(self, P0: np.ndarray) -> None:
         """The seed as a prior ||Lp^-1 dx||^2 on the first IMU error state (Lp Lp^T = P0)."""
         self.win, self.cids, self._next, self._k, self._tied, self._J = InfoWindow(), [], 0, 0, None, None
+        self.fids = []
         self.win.add_variable(("x", 0), N_IMU)
         Lp = np.linalg.cholesky(0.5 * (P0 + P0.T))
         self.win.add_jacobian([("x", 0)], np.linalg.inv(Lp), np.zeros(N_IMU))
@@ -60,8 +67,10 @@ class InformationState:
         n_w = self.win.n
         M = np.zeros((self.dim, n_w))
         M[:N_IMU] = self._rows(("x", self._k), n_w)
+        for k, fid in enumerate(self.fids):
+            M[N_IMU + 3 * k:N_IMU + 3 * k + 3] = self._rows(("f", fid), n_w)
         for k, cid in enumerate(self.cids):
-            o = N_IMU + 6 * k
+            o = self.core + 6 * k
             if cid == self._tied:
                 M[o:o + 6] = self._J @ M[:N_IMU]
             else:
@@ -113,7 +122,7 @@ class InformationState:
         """A new clone c = J_imu x_IMU, tied to the IMU state until the next propagation."""
         if self._tied is not None:
             raise RuntimeError("two clones tied to one IMU state")
-        self._tied, self._J = self._next, J_imu
+        self._tied, self._J = self._next, J_imu[:, :N_IMU]  # the landmarks' columns are zero
         self.cids.append(self._next)
         self._next += 1
 
@@ -139,6 +148,28 @@ class InformationState:
         self.win.add_jacobian(list(self.win.keys), He @ M, r, sigma)
         return self._solution(M)
 
+    def add_landmark(self, H1: np.ndarray, cols: np.ndarray, R1: np.ndarray, r1: np.ndarray,
+                     sigma: float) -> np.ndarray:
+        """A SLAM feature as a new window variable ("f", id) with the delayed initialisation's
+        factor ||H1 dx + R1 df - r1||^2 / s^2 (``cols``: H1's EKF-layout columns), solved:
+        returns the correction in the EKF layout with the feature (the covariance form's
+        Cov(f), Cov(f, x) are this factor's marginals)."""
+        He = np.zeros((3, self.dim))
+        He[:, cols] = H1
+        A = He @ self._map()
+        fid = self._next
+        self._next += 1
+        self.win.add_variable(("f", fid), 3)
+        self.fids.append(fid)
+        self.win.add_jacobian(list(self.win.keys), np.hstack([A, R1]), r1, sigma)
+        return self._solution(self._map())
+
+    def remove_landmarks(self, starts: list[int]) -> None:
+        """Marginalise the SLAM features whose EKF-layout states start at ``starts``."""
+        gone = [self.fids[(i - N_IMU) // 3] for i in starts]
+        self.win.marginalize([("f", fid) for fid in gone])
+        self.fids = [f for f in self.fids if f not in set(gone)]
+
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float) -> np.ndarray:
         """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
         eliminated: QR with the landmark's 3 columns first (GTSAM's elimination of a landmark;
@@ -150,7 +181,7 @@ class InformationState:
             obs = np.flatnonzero(mask[t_i])
             Hx = np.zeros((2 * len(obs), self.dim))
             for j, m in enumerate(obs):
-                o = N_IMU + 6 * cl[t_i, m]
+                o = self.core + 6 * cl[t_i, m]
                 Hx[2 * j:2 * j + 2, o:o + 6] = Hc[t_i, m]
             Rq = np.linalg.qr(np.column_stack([Hf[t_i, obs].reshape(-1, 3), Hx @ M,
                                                r[t_i, obs].reshape(-1)]) / sigma, mode="r")

@@ -44,7 +44,6 @@ from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
-from ...errors import ConfigError
 from ...geometry import skew, so3_exp
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
@@ -140,9 +139,6 @@ class Msckf:
         self.core = self.base  # + 3 per SLAM feature; the clones start here
         if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.core:
             raise ValueError("this filter state has no time-offset variable")
-        if cfg.max_slam and state is not None and not isinstance(state, CovarianceState):
-            raise ConfigError("SLAM features (msckf.max_slam > 0) are held by the covariance-form EKF only: "
-                             "set msckf.max_slam: 0 for graph-msckf")
         self.state = CovarianceState(self.core) if state is None else state
         self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
         self.slam_f: list[np.ndarray] = []    # its world position [m]
@@ -430,10 +426,11 @@ class Msckf:
         sd = self.sigma * np.sqrt(np.linalg.eigvalsh(np.linalg.inv(R1.T @ R1))[-1])
         if not sd < self.cfg.slam_max_rel_sigma * np.linalg.norm(p_f[0] - p_WC[0, -1]):
             return
-        self.state.add_landmark(Q.T @ Hx, cols, R1, self.sigma)
+        dx = self.state.add_landmark(Q.T @ Hx, cols, R1, Q.T @ r[0].reshape(-1), self.sigma)
         self.core = self.state.core
         self.slam_ids.append(tid)
-        self.slam_f.append(p_f[0] + np.linalg.solve(R1, Q.T @ r[0].reshape(-1)))
+        self.slam_f.append(p_f[0])
+        self._correct(dx)
         self.stats.slam_promoted += 1
 
     def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:

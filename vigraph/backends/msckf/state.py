@@ -8,9 +8,9 @@ information form on a factor-graph window (vigraph.backends.graph_msckf.Informat
 - ``propagate(Phi, Qd)``: eq. 12, P_II <- Phi P_II Phi^T + Q_d, P_IC <- Phi P_IC;
 - ``augment(J)``: eq. 14-16, a new clone c = J x_IMU (J (6, 15));
 - ``marginalize_clones(positions)``: clones dropped (rows and columns of P);
-- ``add_landmark(H1, cols, R1, sigma)`` / ``remove_landmarks(starts)``: a SLAM feature's 3 error states
-  in the core, after the IMU (and time offset), before the clones (the hybrid filter; the
-  covariance form only);
+- ``add_landmark(H1, cols, R1, r1, sigma)`` / ``remove_landmarks(starts)``: a SLAM feature's 3
+  error states in the core, after the IMU (and time offset), before the clones (the hybrid
+  filter); add_landmark returns the correction like the updates;
 - ``covariance(idx)``: P (or its block) in the EKF layout [IMU 15, 6 per clone];
 - ``linear_update(H, r, cols, sigma)`` and ``vision_update(...)``: the update, returning the
   correction dx (EKF layout) for the filter to apply to its nominal state.
@@ -67,11 +67,14 @@ class CovarianceState:
             keep[self.core + 6 * k:self.core + 6 * k + 6] = False
         self.P = self.P[np.ix_(keep, keep)]
 
-    def add_landmark(self, H1: np.ndarray, cols: np.ndarray, R1: np.ndarray, sigma: float) -> None:
+    def add_landmark(self, H1: np.ndarray, cols: np.ndarray, R1: np.ndarray, r1: np.ndarray,
+                     sigma: float) -> np.ndarray:
         """A SLAM feature's 3 error states inserted after the core (before the clones) from its
-        delayed initialisation R1 df = -H1 dx + n1 (filter._promote: H1 = Q1^T H_X (3, k) on the
-        state columns ``cols``, R1 (3, 3) from the QR of H_f, noise ``sigma`` per row):
-        Cov(f) = R1^-1 (H1 P H1^T + s^2 I) R1^-T, Cov(f, x) = -R1^-1 H1 P; the core grows by 3."""
+        delayed initialisation H1 dx + R1 df = r1 + n1 (filter._promote: H1 = Q1^T H_X (3, k) on
+        the state columns ``cols``, R1 (3, 3) from the QR of H_f, noise ``sigma`` per row): the
+        feature moves by R1^-1 r1, Cov(f) = R1^-1 (H1 P H1^T + s^2 I) R1^-T,
+        Cov(f, x) = -R1^-1 H1 P; the core grows by 3. Returns the correction (EKF layout, the
+        new dimension: only the feature's part is non-zero)."""
         R1inv = np.linalg.inv(R1)
         H1P = H1 @ self.P[cols, :]  # (3, dim)
         P_ff = R1inv @ (H1P[:, cols] @ H1.T + sigma ** 2 * np.eye(3)) @ R1inv.T
@@ -85,6 +88,9 @@ class CovarianceState:
         P[c:c + 3, c:c + 3] = 0.5 * (P_ff + P_ff.T)
         self.P = P
         self.core = c + 3
+        dx = np.zeros(n + 3)
+        dx[c:c + 3] = R1inv @ r1
+        return dx
 
     def remove_landmarks(self, starts: list[int]) -> None:
         """Marginalise the SLAM features whose error states start at ``starts`` (indices into
