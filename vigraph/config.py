@@ -383,8 +383,9 @@ class MsckfConfig(_Section):
     ``time_offset_sigma`` [s]). ``max_slam``: up to this many long tracks (seen by at least
     ``slam_min_track`` clones when a clone removal would use them, their position's largest
     sigma from the track below ``slam_max_rel_sigma`` of their distance) kept in the state as
-    SLAM features, the hybrid filter of docs/hybrid_msckf.md (0 = the pure MSCKF; graph-msckf
-    with the msckf factors holds them as landmark variables of its window)."""
+    SLAM features, the hybrid filter of docs/hybrid_msckf.md (default 20, what measured best;
+    0 = the pure MSCKF; graph-msckf with the msckf factors holds them as landmark variables of
+    its window)."""
 
     n_max: int = 30
     pixel_noise: float = 1.0
@@ -392,7 +393,7 @@ class MsckfConfig(_Section):
     chi2_prob: float = 0.95
     fej: bool = False
     fej_measurement: bool = False
-    max_slam: int = 0
+    max_slam: int = 20
     slam_min_track: int = 10
     slam_max_rel_sigma: float = 0.1
     max_range: float = 60.0
