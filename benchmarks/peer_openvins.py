@@ -3,8 +3,8 @@ measurements made by OpenVINS's simulator in the ASL layout, with OpenVINS's est
 those measurements in ``openvins/<configuration>/openvins.tum`` and its timings in
 ``openvins_timing.json``).
 
-Every vigraph back-end runs on the set with its defaults (and ``msckf-hybrid``: the msckf with
-``msckf.max_slam: 20``, docs/hybrid_msckf.md), told the set's pixel noise
+Every vigraph back-end runs on the set with its defaults (the msckf with its 20 SLAM features,
+docs/hybrid_msckf.md; and ``msckf-pure``: ``msckf.max_slam: 0``), told the set's pixel noise
 (``--pixel-noise``, 1 px for OpenVINS's simulator); vigraph initialises itself, OpenVINS was
 started from the true state. Per estimator: ATE (position+yaw on all its poses), RPE (mean
 translation error over 10-50% of the path), NEES of position and orientation (the estimate
@@ -37,9 +37,9 @@ from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared bac
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT = SHARED / "peer" / "openvins_sim_MH_03_medium"
-BACKENDS = ["imu-only", "msckf", "msckf-hybrid", "graph-msckf", "fixed-lag", "isam2", "batch"]
+BACKENDS = ["imu-only", "msckf", "msckf-pure", "graph-msckf", "fixed-lag", "isam2", "batch"]
 # labels that are a back-end with settings of their own
-VARIANTS = {"msckf-hybrid": ("msckf", {"msckf.max_slam": 20})}
+VARIANTS = {"msckf-pure": ("msckf", {"msckf.max_slam": 0})}
 HEADER = ["| estimator | poses | ATE rmse [m] | ATE % dist | RPE mean [%] | NEES pos (median) | "
           "NEES pos inside 95% | NEES rot (median) | NEES rot inside 95% | time [s] |",
           "|---|---|---|---|---|---|---|---|---|---|"]
