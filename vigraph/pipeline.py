@@ -63,7 +63,7 @@ def _time_range(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> tuple[int
     else:
         last = tracks.n_frames - 1
     # the IMU must cover every processed frame
-    last = min(last, int(np.searchsorted(tracks.frame_t_ns, ds.imu.t_ns[-1], side="right")) - 1)
+    last = _last_covered(tracks, ds.imu, last)
     return first, last
 
 
@@ -87,7 +87,7 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     # the back-end works on the clock the initialisation found (t_imu = t_cam + offset), on the
     # frames the IMU still covers there
     tracks = tracks.shifted(search.time_offset_s)
-    last = min(last, int(np.searchsorted(tracks.frame_t_ns, ds.imu.t_ns[-1], side="right")) - 1)
+    last = _last_covered(tracks, ds.imu, last)
     inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks,
                        seed_from_init(search.result), search.frame, last, cfg.gravity,
                        getattr(cfg, spec.section) if spec.section else None,
@@ -95,10 +95,11 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     return inp, search
 
 
-# Back-ends that estimate the time offset in their own state; the others get refine_time_offset.
-ESTIMATE_OFFSET_THEMSELVES = ("msckf",)
-# Back-ends without vision: the offset does not enter them.
-NO_VISION = ("imu-only",)
+def _last_covered(tracks: FeatureTracks, imu, last: int) -> int:
+    """``last``, or the last frame the IMU still covers if that comes first."""
+    return min(last, int(np.searchsorted(tracks.frame_t_ns, imu.t_ns[-1], side="right")) - 1)
+
+
 # The MSCKF's offset is taken when its sigma is below this [s] (else the initialisation's stays).
 REFINE_MAX_SIGMA_S = 0.5e-3
 
@@ -120,18 +121,17 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     if px is not None:
         mcfg = dataclasses.replace(mcfg, pixel_noise=px)
     camera = dataclasses.replace(cfg.camera, estimate_time_offset=True)
-    started = time.perf_counter()
     try:
         out = get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None))
     except VigraphError as e:
         return inp, {"refinement": f"not refined: the MSCKF pass failed ({e})"}, init
     td = out.stats.summary().get("time_offset_s", {})
     corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
-    info = {"refined_by_msckf": corr, "refined_sigma": sigma, "refinement_s": time.perf_counter() - started}
+    info = {"refined_by_msckf": corr, "refined_sigma": sigma}
     if corr is None or sigma is None or sigma > REFINE_MAX_SIGMA_S or abs(corr) > cfg.camera.time_offset_search_s:
         return inp, {**info, "refined_by_msckf": None, "refinement": "not refined: the MSCKF's offset is not determined"}, init
     tracks = inp.tracks.shifted(corr)
-    last = min(inp.last_frame, int(np.searchsorted(tracks.frame_t_ns, inp.imu.t_ns[-1], side="right")) - 1)
+    last = _last_covered(tracks, inp.imu, inp.last_frame)
     again = None
     if init is not None and init.branch != "standstill":
         again = next(iter(run_windows(inp.imu, tracks, inp.camera, inp.noise, cfg.init, [inp.first_frame],
@@ -197,7 +197,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     init = search.result
     timings["init_s"] = time.perf_counter() - t
     refined = None
-    if cfg.camera.estimate_time_offset and cfg.backend not in ESTIMATE_OFFSET_THEMSELVES + NO_VISION:
+    if cfg.camera.estimate_time_offset and spec.offset_pass:
         t = time.perf_counter()
         inp, refined, init = refine_time_offset(inp, cfg, init)
         timings["offset_refinement_s"] = time.perf_counter() - t

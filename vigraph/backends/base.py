@@ -114,8 +114,10 @@ class BackendOutput:
 class BackendSpec:
     """A registered back-end: its ``name``, ``run`` function, the RunConfig ``section`` with its
     settings (None: it has none), further sections it ``reads``, ``describe`` (its config ->
-    the settings worth a top-level field of summary.json, e.g. the smoother's mode) and a
-    one-line ``help``."""
+    the settings worth a top-level field of summary.json, e.g. the smoother's mode), a
+    one-line ``help`` and ``offset_pass``: with ``camera.estimate_time_offset`` the pipeline
+    refines the camera-IMU offset for it by an MSCKF pass (pipeline.refine_time_offset; False
+    for a back-end that estimates the offset itself or uses no camera)."""
 
     name: str
     run: Callable[[BackendInput], BackendOutput]
@@ -123,6 +125,7 @@ class BackendSpec:
     reads: tuple[str, ...] = ()
     describe: Callable[[Any], dict] | None = None
     help: str = ""
+    offset_pass: bool = True
 
     def settings(self, config: Any) -> dict:
         """The summary fields ``describe`` gives for this back-end's config section."""
@@ -134,12 +137,12 @@ _loaded = False
 
 
 def register_backend(name: str, *, section: str | None = None, reads: tuple[str, ...] = (),
-                     describe: Callable[[Any], dict] | None = None, help: str = ""):
+                     describe: Callable[[Any], dict] | None = None, help: str = "", offset_pass: bool = True):
     """Decorator: register ``run(BackendInput) -> BackendOutput`` under ``name``."""
     def deco(fn: Callable[[BackendInput], BackendOutput]):
         if name in _REGISTRY and _REGISTRY[name].run is not fn:
             raise ValueError(f"a back-end named {name!r} is already registered")
-        _REGISTRY[name] = BackendSpec(name, fn, section, tuple(reads), describe, help)
+        _REGISTRY[name] = BackendSpec(name, fn, section, tuple(reads), describe, help, offset_pass)
         return fn
     return deco
 

@@ -22,7 +22,7 @@ from .base import BackendInput, BackendOutput, BackendStats, register_backend
 from .msckf.propagation import OUTPUT_ROWS, ImuPropagator, output_covariance
 
 
-@register_backend("imu-only", help="dead reckoning from the closed-form seed (no camera): the baseline")
+@register_backend("imu-only", offset_pass=False, help="dead reckoning from the closed-form seed (no camera): the baseline")
 def run_imu_only(inp: BackendInput) -> BackendOutput:
     """Integrate the IMU from the seed through frames first_frame..last_frame (module docstring)."""
     s = inp.seed.state

@@ -136,10 +136,9 @@ class Msckf:
         # was taken at t + t_d; t_d is what remains after the offset already applied
         self.td_sigma0 = time_offset_sigma
         self.base = N_IMU + (time_offset_sigma is not None)  # IMU (+ t_d): the SLAM features follow
-        self.core = self.base  # + 3 per SLAM feature; the clones start here
-        if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.core:
+        if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.base:
             raise ValueError("this filter state has no time-offset variable")
-        self.state = CovarianceState(self.core) if state is None else state
+        self.state = CovarianceState(self.base) if state is None else state
         self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
         self.slam_f: list[np.ndarray] = []    # its world position [m]
         self.td = 0.0
@@ -165,6 +164,11 @@ class Msckf:
             P0 = np.pad(P0, ((0, 1), (0, 1)))
             P0[TD, TD] = self.td_sigma0 ** 2
         self.state.start(P0)
+
+    @property
+    def core(self) -> int:
+        """Where the clones start in the error state: base + 3 per SLAM feature (the state's)."""
+        return self.state.core
 
     @property
     def P(self) -> np.ndarray:
@@ -412,8 +416,9 @@ class Msckf:
         r, Hc, Hf = feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
         M = cl.shape[1]
         # H_X on the track's clones only: columns (6 per clone seen), the rest of H_X is zero
-        cols = (self.core + 6 * np.unique(cl[0])[:, None] + np.arange(6)).reshape(-1)
-        pos = {int(k): j for j, k in enumerate(np.unique(cl[0]))}
+        seen_by = np.unique(cl[0])
+        cols = (self.core + 6 * seen_by[:, None] + np.arange(6)).reshape(-1)
+        pos = {int(k): j for j, k in enumerate(seen_by)}
         Hx = np.zeros((2 * M, len(cols)))
         for i in range(M):
             j = pos[int(cl[0, i])]
@@ -427,7 +432,6 @@ class Msckf:
         if not sd < self.cfg.slam_max_rel_sigma * np.linalg.norm(p_f[0] - p_WC[0, -1]):
             return
         dx = self.state.add_landmark(Q.T @ Hx, cols, R1, Q.T @ r[0].reshape(-1), self.sigma)
-        self.core = self.state.core
         self.slam_ids.append(tid)
         self.slam_f.append(p_f[0])
         self._correct(dx)
@@ -440,8 +444,8 @@ class Msckf:
         # a landmark that has come within SLAM_MIN_DEPTH_M of the camera (or behind it) is lost
         # too: its projection's Jacobian grows as 1 / depth and would break the update
         depth = {tid: float((c.R.T @ (f - c.p))[2]) for tid, f in zip(self.slam_ids, self.slam_f)}
-        lost = [k for k, tid in enumerate(self.slam_ids) if tid not in seen or depth[tid] < SLAM_MIN_DEPTH_M]
-        where = {tid: k for k, tid in enumerate(self.slam_ids) if k not in set(lost)}
+        lost = {k for k, tid in enumerate(self.slam_ids) if tid not in seen or depth[tid] < SLAM_MIN_DEPTH_M}
+        where = {tid: k for k, tid in enumerate(self.slam_ids) if k not in lost}
         pix = {tid: p for tid, p in zip(ids.tolist(), uv) if tid in where}
         ks = [where[tid] for tid in pix]
         if ks:
@@ -473,10 +477,9 @@ class Msckf:
                 self._correct(self.state.linear_update(H, r[good, 0].reshape(-1), cols, self.sigma))
                 self.stats.slam_updates += len(good)
         if lost:
-            self.state.remove_landmarks([self.base + 3 * k for k in lost])
-            self.core = self.state.core
-            self.slam_ids = [t for k, t in enumerate(self.slam_ids) if k not in set(lost)]
-            self.slam_f = [f for k, f in enumerate(self.slam_f) if k not in set(lost)]
+            self.state.remove_landmarks([self.base + 3 * k for k in sorted(lost)])
+            self.slam_ids = [t for k, t in enumerate(self.slam_ids) if k not in lost]
+            self.slam_f = [f for k, f in enumerate(self.slam_f) if k not in lost]
 
     def state_row(self):
         """The state with the covariance of [rotation, position, velocity], the rotation as the
