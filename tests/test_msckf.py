@@ -6,7 +6,7 @@ import pytest
 from scipy.stats import chi2
 
 from vigraph.backends.msckf.measurement import (compress_information, feature_jacobians,
-                                                 gate_statistics, information, project_features,
+                                                 covariance_factor, gate_statistics, information, project_features,
                                                  projected_jacobian, triangulate)
 from vigraph.backends.msckf.propagation import error_jacobians
 from vigraph.config import RunConfig, SimConfig, with_values
@@ -95,7 +95,7 @@ def test_null_space_projection(rng):
         np.testing.assert_allclose(H0[t].T @ r0[t], Hx.T @ A @ A.T @ r[t].reshape(-1), atol=1e-10)
         # and the same chi-square statistic (with P = I and unit noise)
         ra = A.T @ r[t].reshape(-1)
-        maha = gate_statistics(H0[t:t + 1], r0[t:t + 1], np.eye(6 * n), 1.0)[0]
+        maha = gate_statistics(H0[t:t + 1], r0[t:t + 1], covariance_factor(np.eye(6 * n)), 1.0)[0]
         assert maha == pytest.approx(ra @ np.linalg.solve(A.T @ Hx @ Hx.T @ A + np.eye(2 * M - 3), ra), rel=1e-9)
         A_stack.append(A.T @ Hx)
         r_stack.append(ra)
@@ -146,14 +146,14 @@ def test_filter_runs_on_noisy_data_and_covariance_stays_psd(tmp_path):
     ids, uv = ds.tracks.at_frame(f0)
     f.augment(f0)
     f.observe(ids, uv)
-    first_clone = f.clones[0].cid
+    first_clone = int(f.clones.cid[0])
     for fr in range(f0 + 1, ds.tracks.n_frames):
         ids, uv = ds.tracks.at_frame(fr)
         f.process_frame(fr, int(ds.tracks.frame_t_ns[fr]), ids, uv)
         assert len(f.clones) <= 12
         np.testing.assert_allclose(f.P, f.P.T, atol=1e-12)
         assert np.linalg.eigvalsh(f.P).min() > -1e-12
-    assert f.clones[0].cid == first_clone  # the oldest clone stays (section 3.5)
+    assert f.clones.cid[0] == first_clone  # the oldest clone stays (section 3.5)
     assert f.stats.features_used > 50
 
 

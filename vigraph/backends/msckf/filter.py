@@ -49,7 +49,8 @@ from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed
 from ...standstill import imu_at_rest, tracks_at_rest
-from .measurement import feature_jacobians, gate_statistics, project_features, projected_jacobian, triangulate
+from .measurement import (covariance_factor, feature_jacobians, gate_statistics, project_features, projected_jacobian,
+                          triangulate)
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 
 # A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_update).
@@ -60,17 +61,37 @@ from .state import CovarianceState
 
 
 
-@dataclass
-class Clone:
-    """A camera-pose clone: id ``cid``, the camera ``frame`` it was taken at, the camera's pose
-    in the world (R = R_W_C, p = p_W_C [m]) and its first estimate (R_fe, p_fe)."""
+class Clones:
+    """The camera-pose clones, oldest first, as arrays (a correction moves all of them in one
+    batch): ids ``cid``, the camera ``frame`` each was taken at, the camera's pose in the world
+    (R (n, 3, 3) = R_W_C, p (n, 3) = p_W_C [m]) and its first estimate (R_fe, p_fe)."""
 
-    cid: int
-    frame: int
-    R: np.ndarray
-    p: np.ndarray
-    R_fe: np.ndarray
-    p_fe: np.ndarray
+    def __init__(self):
+        self.cid = np.zeros(0, np.int64)
+        self.frame = np.zeros(0, np.int64)
+        self.R, self.R_fe = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
+        self.p, self.p_fe = np.zeros((0, 3)), np.zeros((0, 3))
+
+    def __len__(self) -> int:
+        return len(self.cid)
+
+    def append(self, cid: int, frame: int, R: np.ndarray, p: np.ndarray) -> None:
+        """A new clone (the newest) at pose (R, p), which is also its first estimate."""
+        self.cid, self.frame = np.r_[self.cid, cid], np.r_[self.frame, frame]
+        self.R, self.R_fe = np.concatenate([self.R, R[None]]), np.concatenate([self.R_fe, R[None]])
+        self.p, self.p_fe = np.concatenate([self.p, p[None]]), np.concatenate([self.p_fe, p[None]])
+
+    def remove(self, positions: list[int]) -> None:
+        """Drop the clones at ``positions`` (indices, oldest = 0)."""
+        keep = np.ones(len(self), bool)
+        keep[positions] = False
+        for name in ("cid", "frame", "R", "R_fe", "p", "p_fe"):
+            setattr(self, name, getattr(self, name)[keep])
+
+    def correct(self, dc: np.ndarray) -> None:
+        """Apply the clones' error states dc (n, 6) [dtheta (world frame), dp]."""
+        self.R = so3_exp(dc[:, :3]) @ self.R
+        self.p = self.p + dc[:, 3:]
 
 
 @dataclass
@@ -140,13 +161,13 @@ class Msckf:
             raise ValueError("this filter state has no time-offset variable")
         self.state = CovarianceState(self.base) if state is None else state
         self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
-        self.slam_f: list[np.ndarray] = []    # its world position [m]
+        self.slam_f = np.zeros((0, 3))        # their world positions [m] (k, 3)
         self.td = 0.0
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
         self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
         self.stats = FilterStats()
-        self.clones: list[Clone] = []
-        self.tracks: dict[int, list] = {}  # track id -> [(clone id, raw pixel, normalised z)]
+        self.clones = Clones()
+        self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
@@ -207,54 +228,52 @@ class Msckf:
             J[0:3, TD] = w_W
             J[3:6, TD] = self.v + np.cross(w_W, self.R @ self.p_BC)
         self.state.augment(J)
-        self.clones.append(Clone(self._next_cid, frame, R_WC, p_WC, R_WC.copy(), p_WC.copy()))
+        self.clones.append(self._next_cid, frame, R_WC, p_WC)
         self._next_cid += 1
 
     def observe(self, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
-        """Record (clone, raw pixel, undistorted normalised coordinates) per track (``z``
+        """Record (clone id, raw pixel u, v, undistorted normalised x, y) per track (``z``
         computed here unless given: run_msckf undistorts all observations in one batch)."""
         if z is None:
             z = undistort_points(self.cam, uv)
-        cid = self.clones[-1].cid
-        slam = set(self.slam_ids)
-        for tid, pix, zz in zip(ids.tolist(), uv, z):
-            if tid not in self._consumed and tid not in slam:
-                self.tracks.setdefault(tid, []).append((cid, pix, zz))
+        cid = int(self.clones.cid[-1])
+        skip = self._consumed.union(self.slam_ids)
+        for tid, (u, v), (x, y) in zip(ids.tolist(), uv.tolist(), z.tolist()):
+            if tid not in skip:
+                self.tracks.setdefault(tid, []).append((cid, u, v, x, y))
+
+    def _stack(self, feats: list[list[tuple]]):
+        """The observations of tracks (lists of observe's tuples, their clones alive), padded:
+        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2)."""
+        n = np.array([len(f) for f in feats])
+        T, M = len(feats), int(n.max())
+        flat = np.array([o for f in feats for o in f], float)
+        t_i = np.repeat(np.arange(T), n)
+        m_i = np.arange(len(flat)) - np.repeat(np.cumsum(n) - n, n)
+        mask = np.zeros((T, M), bool)
+        mask[t_i, m_i] = True
+        cl = np.zeros((T, M), np.int64)
+        cl[t_i, m_i] = np.searchsorted(self.clones.cid, flat[:, 0].astype(np.int64))  # ids increase
+        uv, z = np.zeros((T, M, 2)), np.zeros((T, M, 2))
+        uv[t_i, m_i], z[t_i, m_i] = flat[:, 1:3], flat[:, 3:5]
+        return mask, cl, uv, z
 
     # -- the update -------------------------------------------------------------------------
-    def _clone_index(self) -> dict[int, int]:
-        return {c.cid: k for k, c in enumerate(self.clones)}
-
     def update(self, track_ids: list[int]):
         """EKF update with the given tracks (their observations in the current clones)."""
         started = time.perf_counter()
-        idx = self._clone_index()
-        feats = []
-        for tid in track_ids:
-            obs = [(idx[c], pix, zz) for c, pix, zz in self.tracks.get(tid, []) if c in idx]
-            if len(obs) >= self.cfg.min_track_length:
-                feats.append(obs)
+        feats = [obs for obs in (self.tracks.get(tid, ()) for tid in track_ids)
+                 if len(obs) >= self.cfg.min_track_length]
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
             feats = sorted(feats, key=len, reverse=True)[: self.cfg.max_features_per_update]
         if not feats:
             return
-        T, M = len(feats), max(len(f) for f in feats)
-        mask = np.zeros((T, M), bool)
-        cl = np.zeros((T, M), int)
-        z = np.zeros((T, M, 2))
-        uv = np.zeros((T, M, 2))
-        for t_i, f in enumerate(feats):
-            n = len(f)
-            mask[t_i, :n] = True
-            cl[t_i, :n] = [o[0] for o in f]
-            uv[t_i, :n] = [o[1] for o in f]
-            z[t_i, :n] = [o[2] for o in f]  # normalised coordinates to triangulate
+        mask, cl, uv, z = self._stack(feats)
+        M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
         mask &= ~bad
         z[~mask] = 0.0
-        Rs = np.array([c.R for c in self.clones])
-        ps = np.array([c.p for c in self.clones])
-        R_WC, p_WC = Rs[cl], ps[cl]
+        R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
         p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
         dist = np.linalg.norm(p_f - p_WC[:, 0], axis=1)
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
@@ -265,8 +284,7 @@ class Msckf:
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
         r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
-            R_fe = np.array([c.R_fe for c in self.clones])[cl]
-            p_fe = np.array([c.p_fe for c in self.clones])[cl]
+            R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
             _, Hc, Hf = feature_jacobians(R_fe, p_fe, uv, mask, p_f, self.cam)
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
@@ -275,12 +293,12 @@ class Msckf:
         nobs = mask.sum(1)
         last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
         maha = np.empty(len(sel))
-        P_cc = self.state.covariance(slice(self.core, None))
+        F_cc = covariance_factor(self.state.covariance(slice(self.core, None)))
         for group in _length_groups(last):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
                                     len(self.clones), mask[group, :Mb])
-            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], P_cc, self.sigma)
+            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma)
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         if not gate.any():
@@ -300,21 +318,16 @@ class Msckf:
         self.p = self.p + dx[POS]
         if self.base > N_IMU:
             self.td += float(dx[TD])
-        if self.slam_f:
-            df = dx[self.base:self.core].reshape(-1, 3)
-            self.slam_f = [f + d for f, d in zip(self.slam_f, df)]
-        if self.clones:
-            dc = dx[self.core:].reshape(-1, 6)
-            dR = so3_exp(dc[:, :3])  # all clones in one batch
-            for k, c in enumerate(self.clones):
-                c.R = dR[k] @ c.R
-                c.p = c.p + dc[k, 3:]
+        if len(self.slam_f):
+            self.slam_f = self.slam_f + dx[self.base:self.core].reshape(-1, 3)
+        if len(self.clones):
+            self.clones.correct(dx[self.core:].reshape(-1, 6))
 
     def remove_clones(self, positions: list[int]):
         """Drop the clones at ``positions`` (indices into ``clones``) and their observations."""
         self.state.marginalize_clones(positions)
-        gone = {self.clones[k].cid for k in positions}
-        self.clones = [c for k, c in enumerate(self.clones) if k not in set(positions)]
+        gone = set(self.clones.cid[positions].tolist())
+        self.clones.remove(positions)
         for tid in list(self.tracks):
             obs = [o for o in self.tracks[tid] if o[0] not in gone]
             if obs:
@@ -326,12 +339,12 @@ class Msckf:
     def _standstill(self, t_ns: int, ids: np.ndarray, uv: np.ndarray) -> bool:
         """At rest (``imu_at_rest`` and ``tracks_at_rest``): without parallax the features give
         no update, so the vehicle's rest is measured directly (as OpenVINS' zero-velocity update)."""
-        if not self.clones or len(ids) < 10:
+        if not len(self.clones) or len(ids) < 10:
             return False
         if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
-        last = self.clones[-1].cid
-        prev = {tid: obs[-1][1] for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
+        last = int(self.clones.cid[-1])
+        prev = {tid: np.array(obs[-1][1:3]) for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
         return tracks_at_rest(prev, ids, uv, self.cfg.zupt_disparity_px)
 
     def _zero_velocity_update(self):
@@ -362,7 +375,7 @@ class Msckf:
         if len(self.clones) > self.cfg.n_max:
             n_rm = max(1, self.cfg.n_max // 3)
             positions = list(range(1, 1 + 2 * n_rm, 2))[:n_rm]  # evenly spaced from the second-oldest
-            cids = {self.clones[k].cid for k in positions}
+            cids = set(self.clones.cid[positions].tolist())
             users = [tid for tid, obs in self.tracks.items()
                      if tid in seen and any(o[0] in cids for o in obs)]
         promote = self._promotion_candidates(users)
@@ -400,16 +413,10 @@ class Msckf:
         Q1 part determines the feature, f = f_hat + R1^-1 Q1^T r, with error
         -R1^-1 (Q1^T H_X dx + Q1^T n): Cov(f) = R1^-1 (Q1^T H_X P H_X^T Q1 + s^2 I) R1^-T and
         Cov(f, x) = -R1^-1 Q1^T H_X P (the Q2 part is the MSCKF update already made)."""
-        idx = self._clone_index()
-        obs = [(idx[c], pix, zz) for c, pix, zz in obs if c in idx]
         if len(obs) < 3:
             return
-        cl = np.array([[o[0] for o in obs]])
-        uv = np.array([[o[1] for o in obs]])
-        z = np.array([[o[2] for o in obs]])
-        mask = np.ones(cl.shape, bool)
-        R_WC = np.array([c.R for c in self.clones])[cl]
-        p_WC = np.array([c.p for c in self.clones])[cl]
+        mask, cl, uv, z = self._stack([obs])
+        R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
         p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
         if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
             return
@@ -433,53 +440,50 @@ class Msckf:
             return
         dx = self.state.add_landmark(Q.T @ Hx, cols, R1, Q.T @ r[0].reshape(-1), self.sigma)
         self.slam_ids.append(tid)
-        self.slam_f.append(p_f[0])
+        self.slam_f = np.concatenate([self.slam_f, p_f[:1]])
         self._correct(dx)
         self.stats.slam_promoted += 1
 
     def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:
         """The SLAM features seen in this frame updated on the newest clone (a chi-square gate
         of 2 dof each, one EKF update for all), those not seen marginalised (their track ended)."""
-        c = self.clones[-1]
+        R_c, p_c = self.clones.R[-1], self.clones.p[-1]
         # a landmark that has come within SLAM_MIN_DEPTH_M of the camera (or behind it) is lost
         # too: its projection's Jacobian grows as 1 / depth and would break the update
-        depth = {tid: float((c.R.T @ (f - c.p))[2]) for tid, f in zip(self.slam_ids, self.slam_f)}
-        lost = {k for k, tid in enumerate(self.slam_ids) if tid not in seen or depth[tid] < SLAM_MIN_DEPTH_M}
-        where = {tid: k for k, tid in enumerate(self.slam_ids) if k not in lost}
-        pix = {tid: p for tid, p in zip(ids.tolist(), uv) if tid in where}
-        ks = [where[tid] for tid in pix]
-        if ks:
+        depth = (self.slam_f - p_c) @ R_c[:, 2]
+        row = {tid: i for i, tid in enumerate(ids.tolist())}
+        at = np.array([row.get(tid, -1) for tid in self.slam_ids], int)   # its row in this frame
+        lost = (at < 0) | ~(depth >= SLAM_MIN_DEPTH_M)
+        ks = np.flatnonzero(~lost)
+        if len(ks):
             T = len(ks)
-            R_WC = np.repeat(c.R[None, None], T, axis=0)
-            p_WC = np.repeat(c.p[None, None], T, axis=0)
-            p_f = np.array([self.slam_f[k] for k in ks])
-            u = np.array([pix[self.slam_ids[k]] for k in ks])[:, None, :]
-            r, Hc, Hf = feature_jacobians(R_WC, p_WC, u, np.ones((T, 1), bool), p_f, self.cam)
+            r, Hc, Hf = feature_jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
+                                          uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], self.cam)
             cc = self.core + 6 * (len(self.clones) - 1)
             cols_c = np.arange(cc, cc + 6)
-            P = self.state.covariance()
+            fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
             # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6, batched
-            cols = np.concatenate([self.base + 3 * np.array(ks)[:, None] + np.arange(3),
-                                   np.broadcast_to(cols_c, (T, 6))], axis=1)            # (T, 9)
-            Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                         # (T, 2, 9)
-            Pi = P[cols[:, :, None], cols[:, None, :]]                                 # (T, 9, 9)
-            S = Hi @ Pi @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
+            cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6))], axis=1)     # (T, 9)
+            Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                          # (T, 2, 9)
+            P = self.state.covariance()
+            S = Hi @ P[cols[:, :, None], cols[:, None, :]] @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
             d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
-            good = np.flatnonzero(np.isfinite(d2) & (d2 <= self._chi2[2])).tolist()
-            self.stats.slam_rejected_chi2 += T - len(good)
-            if good:
-                fcols = np.concatenate([np.arange(self.base + 3 * ks[i], self.base + 3 * ks[i] + 3) for i in good])
-                cols = np.r_[fcols, cols_c]
-                H = np.zeros((2 * len(good), len(cols)))
-                for j, i in enumerate(good):
-                    H[2 * j:2 * j + 2, 3 * j:3 * j + 3] = Hf[i, 0]
-                    H[2 * j:2 * j + 2, -6:] = Hc[i, 0]
-                self._correct(self.state.linear_update(H, r[good, 0].reshape(-1), cols, self.sigma))
-                self.stats.slam_updates += len(good)
-        if lost:
-            self.state.remove_landmarks([self.base + 3 * k for k in sorted(lost)])
-            self.slam_ids = [t for k, t in enumerate(self.slam_ids) if k not in lost]
-            self.slam_f = [f for k, f in enumerate(self.slam_f) if k not in lost]
+            good = np.flatnonzero(np.isfinite(d2) & (d2 <= self._chi2[2]))
+            n = len(good)
+            self.stats.slam_rejected_chi2 += T - n
+            if n:
+                # H on [the good features' 3 columns each, the clone's 6]: block-diagonal in the features
+                H = np.zeros((n, 2, n, 3))
+                H[np.arange(n), :, np.arange(n)] = Hf[good, 0]
+                H = np.concatenate([H.reshape(2 * n, 3 * n), Hc[good, 0].reshape(2 * n, 6)], axis=1)
+                self._correct(self.state.linear_update(H, r[good, 0].reshape(-1), np.r_[fcols[good].ravel(), cols_c],
+                                                       self.sigma))
+                self.stats.slam_updates += n
+        if lost.any():
+            gone = np.flatnonzero(lost)
+            self.state.remove_landmarks((self.base + 3 * gone).tolist())
+            self.slam_ids = [t for t, x in zip(self.slam_ids, lost) if not x]
+            self.slam_f = self.slam_f[~lost]
 
     def state_row(self):
         """The state with the covariance of [rotation, position, velocity], the rotation as the

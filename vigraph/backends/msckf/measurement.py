@@ -1,4 +1,5 @@
-"""MSCKF measurement model (section 3.3, eq. 18-30; appendix eq. 34-40), numpy only.
+"""MSCKF measurement model (section 3.3, eq. 18-30; appendix eq. 34-40), numpy (the
+triangulation's loop compiled by numba).
 
 A feature j seen from camera clones i (R_W_Ci, p_W_Ci) at raw pixels uv_i: with
 p_Ci = R_W_Ci^T (p_f - p_W_Ci), uv_i = project(p_Ci) + n, n ~ N(0, s^2 I) [px] (the paper's
@@ -7,7 +8,7 @@ normalised pinhole coordinates generalised to the distorted camera models).
 Triangulation (appendix): inverse depth in the first clone's frame, p_f = R_W_C1 [a, b, 1]/r +
 p_W_C1; in clone i, p_Ci / r = R_i1 [a, b, 1] + r t_i1 (R_i1 = R_W_Ci^T R_W_C1,
 t_i1 = R_W_Ci^T (p_W_C1 - p_W_Ci)); Gauss-Newton on (a, b, r) over all its observations,
-batched over features (padded to the longest track).
+feature by feature in a compiled kernel (kernels.py).
 
 Residual and Jacobians (eq. 20-23), the clone error being [dtheta_Ci (world frame: R_W_Ci =
 Exp(dtheta) R_hat), dp_Ci]: with J_h = d uv / d p_C (for a plain pinhole
@@ -30,72 +31,22 @@ from ...geometry import skew
 
 def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndarray,
                 sigma: float, iterations: int = 8, max_rho_rel: float = 0.5):
-    """Batched inverse-depth Gauss-Newton.
+    """Inverse-depth Gauss-Newton per feature (compiled: kernels.triangulate_features).
 
     R_WC (T, M, 3, 3), p_WC (T, M, 3): the clones of each feature's observations (padded);
-    z (T, M, 2) normalised coordinates; mask (T, M) valid observations, the first valid one
-    being the anchor (index 0); sigma the measurement noise. A feature is ``ok`` when it is in
-    front of every camera and its inverse depth is known to better than max_rho_rel (relative
-    1-sigma). Returns (p_W (T, 3), ok (T,), rms (T,) normalised residual).
-    """
-    T, M = mask.shape
-    R1 = R_WC[:, 0]
-    p1 = p_WC[:, 0]
-    Ri1 = np.swapaxes(R_WC, -1, -2) @ R1[:, None]                   # R_W_Ci^T R_W_C1 (T, M, 3, 3)
-    ti1 = (np.swapaxes(R_WC, -1, -2) @ (p1[:, None, :] - p_WC)[..., None])[..., 0]  # (T, M, 3)
-    # h(a, b, rho) = c0 a + c1 b + c2 + rho t (T, M, 3); its derivatives are c0, c1, t
-    c0, c1, c2 = Ri1[..., 0], Ri1[..., 1], Ri1[..., 2]
-    D = np.stack([c0, c1, ti1], axis=-1)                             # (T, M, 3 [xyz], 3 [a b rho])
-    m = mask.astype(float)
-    a, b = z[:, 0, 0].copy(), z[:, 0, 1].copy()                      # the anchor's bearing
-    # initial inverse depth along the anchor's bearing: z_i = (c_xy + rho t_xy) / (c_z + rho t_z)
-    # is linear in rho once multiplied out, (z_i c_z - c_xy) + rho (z_i t_z - t_xy) = 0
-    c = c0 * a[:, None, None] + c1 * b[:, None, None] + c2
-    A_ = (z * c[..., 2:3] - c[..., :2]) * m[..., None]
-    B_ = (z * ti1[..., 2:3] - ti1[..., :2]) * m[..., None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rho = -np.sum(A_ * B_, axis=(1, 2)) / np.sum(B_ * B_, axis=(1, 2))
-    rho = np.where(np.isfinite(rho) & (rho > 1e-3) & (rho < 10.0), rho, 0.2)  # else 5 m
-
-    def linearise(a, b, rho):
-        h = c0 * a[:, None, None] + c1 * b[:, None, None] + c2 + rho[:, None, None] * ti1
-        hz = np.where(np.abs(h[..., 2]) > 1e-9, h[..., 2], 1e-9)
-        u, w = h[..., 0] / hz, h[..., 1] / hz
-        res = (z - np.stack([u, w], axis=-1)) * m[..., None]          # (T, M, 2)
-        # d(h_x / h_z, h_y / h_z) / d(a, b, rho) = (D_xy - [u, w] D_z) / h_z
-        J = (D[..., :2, :] - np.stack([u, w], axis=-1)[..., None] * D[..., 2:3, :])
-        J = J * (m / hz)[..., None, None]                            # (T, M, 2, 3)
-        return h, res, J.reshape(T, 2 * M, 3)
-
-    failed = np.zeros(T, bool)   # a feature whose normal equations broke down (rays near 90 deg)
-    for it in range(iterations):
-        h, res, J = linearise(a, b, rho)
-        Jt = np.swapaxes(J, 1, 2)
-        JtJ = Jt @ J + 1e-9 * np.eye(3)
-        rhs = Jt @ res.reshape(T, 2 * M, 1)
-        with np.errstate(over="ignore", invalid="ignore"):
-            scale = np.trace(JtJ, axis1=1, axis2=2) / 3
-            failed |= ~(np.isfinite(JtJ).all((1, 2)) & np.isfinite(rhs).all((1, 2))
-                        & (np.linalg.det(JtJ) > 1e-12 * scale ** 3))
-        if failed.any():  # left out of the batch solve (one singular feature must not stop the rest)
-            JtJ[failed], rhs[failed] = np.eye(3), 0.0
-        d = np.linalg.solve(JtJ, rhs)[..., 0]
-        a, b, rho = a + d[:, 0], b + d[:, 1], rho + d[:, 2]
-        step = np.maximum(np.abs(d[:, 0]) + np.abs(d[:, 1]), np.abs(d[:, 2]) / np.maximum(np.abs(rho), 1e-9))
-        if np.max(step, initial=0.0) < 1e-9:
-            break  # converged everywhere, far below the noise (GN is quadratic: typically 3-4 steps)
-    h, res, _ = linearise(a, b, rho)
-    depth_ok = np.all((h[..., 2] > 0) | (m == 0), axis=1)
-    rms = np.sqrt(np.sum(res ** 2, axis=(1, 2)) / np.maximum(m.sum(1), 1))
-    # conditioning: the information on rho relative to its value
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cov = np.linalg.inv(JtJ)
-    rho_rel = sigma * np.sqrt(np.abs(cov[:, 2, 2])) / np.maximum(np.abs(rho), 1e-12)
-    ok = depth_ok & (rho > 1e-3) & np.isfinite(rho) & (rho_rel < max_rho_rel) & (m.sum(1) >= 2) & ~failed
-    safe = np.where(np.abs(rho) > 1e-9, rho, 1e-9)
-    f = np.stack([a, b, np.ones(T)], axis=1)
-    p_W = np.einsum("tij,tj->ti", R1, f / safe[:, None]) + p1
-    return p_W, ok, rms
+    z (T, M, 2) normalised coordinates; mask (T, M) valid observations, index 0 the anchor;
+    sigma the measurement noise. With c = R_i1 [a, b, 1], h = c + rho t_i1, the start is the
+    inverse depth along the anchor's bearing that solves (z_i c_z - c_xy) + rho (z_i t_z - t_xy)
+    = 0 in least squares (5 m when that is not in (0.1, 1000) m); then at most ``iterations``
+    Gauss-Newton steps on (a, b, rho) with d(h_xy / h_z)/d(a, b, rho) = (D_xy - [u, w] D_z) / h_z,
+    D = [c0, c1, t_i1]. A feature is ``ok`` when it is in front of every camera, its normal
+    equations stayed regular (rays near 90 deg break them) and its inverse depth is known to
+    better than max_rho_rel (relative 1-sigma, sigma^2 (J^T J)^-1). Returns (p_W (T, 3), ok (T,),
+    rms (T,) normalised residual per observation)."""
+    from .kernels import triangulate_features  # numba: loaded at the first update
+    f64 = np.ascontiguousarray
+    return triangulate_features(f64(R_WC, float), f64(p_WC, float), f64(z, float), f64(mask, bool),
+                                float(sigma), int(iterations), float(max_rho_rel))
 
 
 def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
@@ -184,13 +135,29 @@ def dense_w(W: np.ndarray, clone_pos: np.ndarray, mask: np.ndarray | None, n_clo
     return Wd[:, :, :6 * n_clones]
 
 
-def gate_statistics(H0: np.ndarray, r0: np.ndarray, P_cc: np.ndarray, sigma: float) -> np.ndarray:
+def covariance_factor(P: np.ndarray) -> tuple[np.ndarray, bool]:
+    """A square root F of a covariance, F F^T = P: its Cholesky factor (lower triangular: the
+    flag True), or V sqrt(max(lambda, 0)) from its eigendecomposition when rounding has made P
+    numerically indefinite (flag False)."""
+    try:
+        return np.linalg.cholesky(P), True
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(0.5 * (P + P.T))
+        return V * np.sqrt(np.maximum(lam, 0.0)), False
+
+
+def gate_statistics(H0: np.ndarray, r0: np.ndarray, F: tuple[np.ndarray, bool], sigma: float) -> np.ndarray:
     """Mahalanobis distance r0^T (H0 P H0^T + s^2 I)^-1 r0 of each feature, H0 (T, 2M, 6 n) on
-    the clone columns and P_cc the clones' covariance (6 n, 6 n). (Gathering each feature's
-    blocks of P and multiplying block-wise was measured slower than this dense BLAS product.)"""
+    the clone columns and F = covariance_factor(P_cc) of the clones' covariance (6 n, 6 n):
+    H0 P H0^T = G G^T with G = H0 F, a triangular product (BLAS trmm, half a general one's
+    work). (Gathering each feature's blocks of P and multiplying block-wise was measured slower
+    than these dense products: 9.9 against 3.7 ms for 16 tracks of 30 clones.)"""
+    from scipy.linalg.blas import dtrmm
     T, R, d = H0.shape
-    HP = (H0.reshape(-1, d) @ P_cc).reshape(T, R, d)
-    S = HP @ np.swapaxes(H0, 1, 2)
+    L, lower = F
+    flat = H0.reshape(-1, d)
+    G = (dtrmm(1.0, L, flat, side=1, lower=1) if lower else flat @ L).reshape(T, R, d)
+    S = G @ np.swapaxes(G, 1, 2)
     S[:, np.arange(R), np.arange(R)] += sigma ** 2
     return np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
 

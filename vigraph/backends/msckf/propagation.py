@@ -1,4 +1,5 @@
-"""MSCKF propagation (Mourikis & Roumeliotis 2007, section 3.2, eq. 7-13), numpy only.
+"""MSCKF propagation (Mourikis & Roumeliotis 2007, section 3.2, eq. 7-13), numpy (the
+covariance's per-sample chain compiled by numba, kernels.py).
 
 IMU state (eq. 1): rotation R = R_W_B, gyro bias b_g, velocity v_W, accel bias b_a, position
 p_W. Error state (eq. 3, 15 dof) [dtheta, db_g, dv, db_a, dp] with the rotation error a
@@ -30,6 +31,7 @@ from ...errors import ImuError
 from ...geometry import skew
 from ...inertial import integrate_rotations, interp_readings, sample_grid
 from ...types import ImuNoise, ImuSamples
+from .kernels import chain_transitions
 
 TH, BG, VEL, BA, POS = (slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15))
 N_IMU = 15
@@ -72,27 +74,24 @@ def error_jacobians(R: np.ndarray, w: np.ndarray, a: np.ndarray) -> tuple[np.nda
 
 def transitions(R_mid: np.ndarray, a: np.ndarray, h: np.ndarray,
                 Qc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(Phi, Q_d) of each interval (module docstring), batched: R_mid (K, 3, 3), a (K, 3)
+    """(Phi, Q_d) of each interval (module docstring): R_mid (K, 3, 3), a (K, 3)
     bias-corrected accelerometer, h (K,) -> (K, 15, 15) each. The noise enters through
-    G Q_c G^T = diag(s_g^2, s_wg^2, s_a^2, s_wa^2, 0) (R s^2 I R^T = s^2 I: isotropic)."""
-    # Phi = I + F h + (F h)^2 / 2 written out: F^2 has [v, bg] = [R a]x R, [p, th] = -[R a]x,
-    # [p, ba] = -R (the same as through error_jacobians, a test checks it)
+    G Q_c G^T = diag(s_g^2, s_wg^2, s_a^2, s_wa^2, 0) (R s^2 I R^T = s^2 I: isotropic).
+    Phi = I + F h + (F h)^2 / 2 written out: F^2 has [v, bg] = [R a]x R, [p, th] = -[R a]x,
+    [p, ba] = -R (the same as through error_jacobians, a test checks it); computed by the
+    compiled kernels.interval_transition, which the propagation chains (chain_transitions)."""
+    from .kernels import interval_transition
     K = len(h)
-    hh = h[:, None, None]
-    Ra = skew(np.einsum("kij,kj->ki", R_mid, a))
-    Phi = np.zeros((K, 15, 15))
-    Phi[:, np.arange(15), np.arange(15)] = 1.0
-    Phi[:, TH, BG] = -hh * R_mid
-    Phi[:, VEL, TH] = -hh * Ra
-    Phi[:, VEL, BA] = -hh * R_mid
-    Phi[:, VEL, BG] = 0.5 * hh * hh * (Ra @ R_mid)
-    Phi[:, POS, TH] = -0.5 * hh * hh * Ra
-    Phi[:, POS, VEL] = hh * np.eye(3)
-    Phi[:, POS, BA] = -0.5 * hh * hh * R_mid
-    d = np.diag(Qc)
-    GQG = np.concatenate([d, np.zeros(3)])  # the diagonal of G Q_c G^T
-    Qd = 0.5 * hh * ((Phi * GQG) @ np.swapaxes(Phi, 1, 2) + np.diag(GQG))
+    Phi, Qd = np.empty((K, 15, 15)), np.empty((K, 15, 15))
+    for k in range(K):
+        interval_transition(np.ascontiguousarray(R_mid[k], float), np.ascontiguousarray(a[k], float), float(h[k]),
+                            _gqg(Qc), Phi[k], Qd[k])
     return Phi, Qd
+
+
+def _gqg(Qc: np.ndarray) -> np.ndarray:
+    """The diagonal of G Q_c G^T (15,)."""
+    return np.concatenate([np.diag(Qc), np.zeros(3)])
 
 
 class ImuPropagator:
@@ -109,6 +108,7 @@ class ImuPropagator:
         t = imu.t_ns
         self._mid = interp_readings(t, self._readings, t[:-1] + np.diff(t) // 2) if len(t) >= 4 else None
         self.Qc = noise_matrix(noise)
+        self._gqg = _gqg(self.Qc)
         self.g = np.array([0.0, 0.0, -gravity])
 
     def gyro_at(self, t_ns: int) -> np.ndarray:
@@ -160,15 +160,10 @@ class ImuPropagator:
         v_k = v + np.concatenate([np.zeros((1, 3)), np.cumsum(dv, axis=0)])
         p1 = p + np.sum(hc * v_k[:-1] + 0.5 * self.g * hc * hc + hc * hc / 6.0 * (f_g[:-1] + 2 * f_m), axis=0)
         v1 = v_k[-1]
-        Phis, Qds = transitions(Rm, a_m, h, self.Qc)
-        Phi_tot, Q_tot = Phis[0], Qds[0]
-        for k in range(1, G - 1):
-            Phi_tot = Phis[k] @ Phi_tot
-            Q_tot = Phis[k] @ Q_tot @ Phis[k].T + Qds[k]
-        Phi_tot = Phi_tot.copy()
+        Phi_tot, Q_tot = chain_transitions(np.ascontiguousarray(Rm), np.ascontiguousarray(a_m), h, self._gqg)
         if fe is not None:
             v_fe, p_fe = fe
             dt = (t1 - t0) * 1e-9
             Phi_tot[VEL, TH] = -skew(v1 - v_fe - self.g * dt)
             Phi_tot[POS, TH] = -skew(p1 - p_fe - v_fe * dt - 0.5 * self.g * dt * dt)
-        return Rg[-1], v1, p1, Phi_tot, 0.5 * (Q_tot + Q_tot.T)
+        return Rg[-1], v1, p1, Phi_tot, Q_tot

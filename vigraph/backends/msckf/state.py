@@ -19,7 +19,7 @@ information form on a factor-graph window (vigraph.backends.graph_msckf.Informat
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import solve_triangular
 
 from .measurement import compress_information, information
 from .propagation import N_IMU
@@ -54,11 +54,13 @@ class CovarianceState:
     def augment(self, J_imu: np.ndarray) -> None:
         """Eq. 14-16: append a clone c = J_imu x_core (J_imu (6, core): the IMU error and, when
         estimated, the time offset)."""
-        J = np.zeros((6, self.dim))
-        J[:, :J_imu.shape[1]] = J_imu
-        P = self.P
-        PJ = P @ J.T
-        self.P = np.block([[P, PJ], [PJ.T, J @ PJ]])
+        n, k = self.dim, J_imu.shape[1]
+        PJ = self.P[:, :k] @ J_imu.T                       # P J^T (J is zero past the core's first k)
+        P = np.empty((n + 6, n + 6))
+        P[:n, :n], P[:n, n:], P[n:, :n] = self.P, PJ, PJ.T
+        C = J_imu @ PJ[:k]
+        P[n:, n:] = 0.5 * (C + C.T)
+        self.P = P
 
     def marginalize_clones(self, positions: list[int]) -> None:
         """Drop the clones at ``positions`` (their rows and columns)."""
@@ -110,18 +112,20 @@ class CovarianceState:
         return self.P[np.ix_(idx, idx)]
 
     def linear_update(self, H: np.ndarray, r: np.ndarray, cols: np.ndarray | None, sigma: float) -> np.ndarray:
-        """The EKF update for H dx = r with noise ``sigma``: K = P H^T S^-1, P <- P - K H P,
-        symmetrised (as OpenVINS; with the optimal gain it equals the Joseph form of eq. 31-33,
+        """The EKF update for H dx = r with noise ``sigma``: K = P H^T S^-1, P <- P - K H P (as
+        OpenVINS; with the optimal gain it equals the Joseph form of eq. 31-33,
         (I - K H) P (I - K H)^T + K R K^T, at a third of its products - it was measured: 9.8 s
-        against 8.3 s on the peer set with 50 SLAM features). ``cols``: the state columns H
-        covers (the rest of H is zero; None = all). Returns the correction dx = K r."""
+        against 8.3 s on the peer set with 50 SLAM features). Computed through S = L L^T:
+        X = L^-1 (P H^T)^T, K H P = X^T X (a symmetric rank-m product: exactly symmetric, half a
+        general product) and dx = K r = X^T L^-1 r. ``cols``: the state columns H covers (the
+        rest of H is zero; None = all). Returns the correction dx."""
         P = self.P
         PHt = P @ H.T if cols is None else P[:, cols] @ H.T
         S = (H @ PHt if cols is None else H @ PHt[cols]) + sigma ** 2 * np.eye(len(r))
-        K = cho_solve(cho_factor(S, check_finite=False), PHt.T, check_finite=False).T  # S is SPD
-        P = P - K @ PHt.T
-        self.P = 0.5 * (P + P.T)
-        return K @ r
+        L = np.linalg.cholesky(S)  # S is SPD
+        X = solve_triangular(L, PHt.T, lower=True, check_finite=False)
+        P -= X.T @ X
+        return X.T @ solve_triangular(L, r, lower=True, check_finite=False)
 
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected

@@ -1,0 +1,176 @@
+"""The MSCKF's per-feature kernel (numba): the inverse-depth Gauss-Newton of
+measurement.triangulate. In numpy it was batched over features padded to the longest track, a
+dozen array operations per iteration: 1.2 s of the 6-7 s the hybrid filter spent on the
+OpenVINS peer set, nearly all of it call overhead on 3-parameter problems. Compiled, the
+features are solved one by one, each stopping when its own step is negligible. One
+implementation: triangulate calls it, nothing keeps a numpy copy."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def _rays(R_WC, p_WC, t, M, Ri1, ti1):
+    """R_i1 = R_W_Ci^T R_W_C1 and t_i1 = R_W_Ci^T (p_W_C1 - p_W_Ci) of feature t's observations."""
+    for i in range(M):
+        for r in range(3):
+            s = 0.0
+            for k in range(3):
+                s += R_WC[t, i, k, r] * (p_WC[t, 0, k] - p_WC[t, i, k])
+                Ri1[i, r, k] = (R_WC[t, i, 0, r] * R_WC[t, 0, 0, k] + R_WC[t, i, 1, r] * R_WC[t, 0, 1, k]
+                                + R_WC[t, i, 2, r] * R_WC[t, 0, 2, k])
+            ti1[i, r] = s
+
+
+@njit(cache=True, error_model="numpy")
+def _normal_equations(z, mask, t, M, Ri1, ti1, a, b, rho, JtJ, rhs):
+    """J^T J and J^T res of feature t at (a, b, rho); returns (sum of squared residuals, all in
+    front: h_z > 0 at every valid observation)."""
+    JtJ[:, :] = 0.0
+    rhs[:] = 0.0
+    sse = 0.0
+    front = True
+    for i in range(M):
+        if not mask[t, i]:
+            continue
+        hx = Ri1[i, 0, 0] * a + Ri1[i, 0, 1] * b + Ri1[i, 0, 2] + rho * ti1[i, 0]
+        hy = Ri1[i, 1, 0] * a + Ri1[i, 1, 1] * b + Ri1[i, 1, 2] + rho * ti1[i, 1]
+        h2 = Ri1[i, 2, 0] * a + Ri1[i, 2, 1] * b + Ri1[i, 2, 2] + rho * ti1[i, 2]
+        front = front and h2 > 0
+        hz = h2 if abs(h2) > 1e-9 else 1e-9
+        uw = (hx / hz, hy / hz)
+        for q in range(2):
+            res = z[t, i, q] - uw[q]
+            sse += res * res
+            # d(h_q / h_z) / d(a, b, rho) = (D_q - uw_q D_z) / h_z, D = [R_i1 e_x, R_i1 e_y, t_i1]
+            j0 = (Ri1[i, q, 0] - uw[q] * Ri1[i, 2, 0]) / hz
+            j1 = (Ri1[i, q, 1] - uw[q] * Ri1[i, 2, 1]) / hz
+            j2 = (ti1[i, q] - uw[q] * ti1[i, 2]) / hz
+            jr = (j0, j1, j2)
+            for u in range(3):
+                rhs[u] += jr[u] * res
+                for v in range(3):
+                    JtJ[u, v] += jr[u] * jr[v]
+    return sse, front
+
+
+@njit(cache=True, error_model="numpy")
+def _solve3(A, y, det, x):
+    """x = A^-1 y for a 3 x 3 A of determinant det (its adjugate: Cramer's rule)."""
+    for u in range(3):
+        s = 0.0
+        for v in range(3):
+            # adj(A)[u, v] = the cofactor of A[v, u]
+            r0, r1 = (v + 1) % 3, (v + 2) % 3
+            c0, c1 = (u + 1) % 3, (u + 2) % 3
+            s += (A[r0, c0] * A[r1, c1] - A[r0, c1] * A[r1, c0]) * y[v]
+        x[u] = s / det
+
+
+@njit(cache=True, error_model="numpy")
+def triangulate_features(R_WC, p_WC, z, mask, sigma, iterations, max_rho_rel):
+    """measurement.triangulate's arrays in, (p_W (T, 3), ok (T,), rms (T,)) out."""
+    T, M = mask.shape
+    p_W = np.zeros((T, 3))
+    ok = np.zeros(T, np.bool_)
+    rms = np.zeros(T)
+    Ri1 = np.empty((M, 3, 3))
+    ti1 = np.empty((M, 3))
+    JtJ = np.empty((3, 3))
+    rhs = np.empty(3)
+    d = np.empty(3)
+    for t in range(T):
+        _rays(R_WC, p_WC, t, M, Ri1, ti1)
+        a, b = z[t, 0, 0], z[t, 0, 1]     # the anchor's bearing
+        # initial inverse depth along it: (z_i c_z - c_xy) + rho (z_i t_z - t_xy) = 0, c = R_i1 [a, b, 1]
+        num, den, n = 0.0, 0.0, 0
+        for i in range(M):
+            if not mask[t, i]:
+                continue
+            n += 1
+            cz = Ri1[i, 2, 0] * a + Ri1[i, 2, 1] * b + Ri1[i, 2, 2]
+            for q in range(2):
+                A = z[t, i, q] * cz - (Ri1[i, q, 0] * a + Ri1[i, q, 1] * b + Ri1[i, q, 2])
+                B = z[t, i, q] * ti1[i, 2] - ti1[i, q]
+                num += A * B
+                den += B * B
+        rho = -num / den
+        if not (np.isfinite(rho) and 1e-3 < rho < 10.0):
+            rho = 0.2  # 5 m
+        failed = False   # the normal equations broke down (rays near 90 deg)
+        for it in range(iterations):
+            _normal_equations(z, mask, t, M, Ri1, ti1, a, b, rho, JtJ, rhs)
+            for u in range(3):
+                JtJ[u, u] += 1e-9
+            scale = (JtJ[0, 0] + JtJ[1, 1] + JtJ[2, 2]) / 3
+            det = (JtJ[0, 0] * (JtJ[1, 1] * JtJ[2, 2] - JtJ[1, 2] * JtJ[2, 1])
+                   - JtJ[0, 1] * (JtJ[1, 0] * JtJ[2, 2] - JtJ[1, 2] * JtJ[2, 0])
+                   + JtJ[0, 2] * (JtJ[1, 0] * JtJ[2, 1] - JtJ[1, 1] * JtJ[2, 0]))
+            if not (np.isfinite(det) and np.all(np.isfinite(rhs)) and det > 1e-12 * scale ** 3):
+                failed = True
+                break
+            _solve3(JtJ, rhs, det, d)
+            a, b, rho = a + d[0], b + d[1], rho + d[2]
+            if max(abs(d[0]) + abs(d[1]), abs(d[2]) / max(abs(rho), 1e-9)) < 1e-9:
+                break  # far below the noise (GN is quadratic: typically 3-4 steps)
+        cov_rr = (JtJ[0, 0] * JtJ[1, 1] - JtJ[0, 1] * JtJ[1, 0]) / det   # (J^T J)^-1 [rho, rho]
+        sse, front = _normal_equations(z, mask, t, M, Ri1, ti1, a, b, rho, JtJ, rhs)
+        rms[t] = np.sqrt(sse / max(n, 1))
+        rho_rel = sigma * np.sqrt(abs(cov_rr)) / max(abs(rho), 1e-12)
+        ok[t] = (front and rho > 1e-3 and np.isfinite(rho) and rho_rel < max_rho_rel and n >= 2
+                 and not failed)
+        safe = rho if abs(rho) > 1e-9 else 1e-9
+        f = (a / safe, b / safe, 1.0 / safe)
+        for r in range(3):
+            p_W[t, r] = (R_WC[t, 0, r, 0] * f[0] + R_WC[t, 0, r, 1] * f[1] + R_WC[t, 0, r, 2] * f[2]
+                         + p_WC[t, 0, r])
+    return p_W, ok, rms
+
+
+@njit(cache=True)
+def interval_transition(R, a, h, gqg, Phi, Qd):
+    """propagation.transitions for one interval: Phi (15, 15) = I + F h + (F h)^2 / 2 written
+    out (F at the midpoint attitude R (3, 3) with the bias-corrected accelerometer a (3,)),
+    Q_d = h / 2 (Phi diag(gqg) Phi^T + diag(gqg)) (gqg the diagonal of G Q_c G^T, 15), into
+    the given arrays."""
+    Ra = R[:, 0] * a[0] + R[:, 1] * a[1] + R[:, 2] * a[2]
+    S = np.zeros((3, 3))   # [R a]x
+    S[0, 1], S[0, 2], S[1, 0], S[1, 2], S[2, 0], S[2, 1] = -Ra[2], Ra[1], Ra[2], -Ra[0], -Ra[1], Ra[0]
+    SR = S @ R
+    Phi[:, :] = 0.0
+    for i in range(15):
+        Phi[i, i] = 1.0
+    hh = 0.5 * h * h
+    for i in range(3):
+        Phi[12 + i, 6 + i] = h                          # [p, v]
+        for j in range(3):
+            Phi[i, 3 + j] = -h * R[i, j]                 # [th, bg]
+            Phi[6 + i, j] = -h * S[i, j]                 # [v, th]
+            Phi[6 + i, 9 + j] = -h * R[i, j]             # [v, ba]
+            Phi[6 + i, 3 + j] = hh * SR[i, j]            # [v, bg]
+            Phi[12 + i, j] = -hh * S[i, j]               # [p, th]
+            Phi[12 + i, 9 + j] = -hh * R[i, j]           # [p, ba]
+    for i in range(15):
+        for j in range(15):
+            s = 0.0
+            for k in range(15):
+                s += Phi[i, k] * gqg[k] * Phi[j, k]
+            Qd[i, j] = 0.5 * h * s
+        Qd[i, i] += 0.5 * h * gqg[i]
+
+
+@njit(cache=True)
+def chain_transitions(R_mid, a, h, gqg):
+    """The transition and noise of consecutive intervals (interval_transition each),
+    multiplied up: Phi = Phi_K ... Phi_1, Q <- Phi_k Q Phi_k^T + Q_d,k. Returns (Phi, Q) (15, 15)."""
+    Phi_k = np.empty((15, 15))
+    Qd_k = np.empty((15, 15))
+    Phi = np.eye(15)
+    Q = np.zeros((15, 15))
+    for k in range(len(h)):
+        interval_transition(R_mid[k], a[k], h[k], gqg, Phi_k, Qd_k)
+        Phi = Phi_k @ Phi
+        Q = Phi_k @ Q @ Phi_k.T + Qd_k
+    return Phi, 0.5 * (Q + Q.T)
