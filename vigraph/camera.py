@@ -30,105 +30,39 @@ _NEWTON_TOL = 1e-15
 REFERENCE_WIDTH_PX = 752.0
 
 
-def _radtan_coeffs(cam: CameraModel) -> tuple[float, float, float, float, float]:
-    c = cam.coeffs
-    k3 = c[4] if len(c) > 4 else 0.0
-    return c[0], c[1], c[2], c[3], k3
+def kernel_model(cam: CameraModel):
+    """The compiled kernels' description of ``cam``: (model code, coefficients padded to 5)."""
+    from .camera_kernels import MODEL_CODES
+    k = np.zeros(5)
+    k[:len(cam.coeffs)] = cam.coeffs
+    return MODEL_CODES[cam.distortion], k
 
 
 def distort_normalized(cam: CameraModel, xy: np.ndarray, jacobian: bool = False):
-    """Distort normalised points (N, 2) -> (N, 2) [and d xy_d / d xy (N, 2, 2)].
+    """Distort normalised points (N, 2) -> (N, 2) [and d xy_d / d xy (N, 2, 2)]: the model at
+    the 3-D point (x, y, 1) with unit intrinsics (so d/dx = d/dX).
 
     For 'equidistant' this is the model restricted to Z > 0 (x = X/Z).
     """
+    from .camera_kernels import project_points
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    x, y = xy[:, 0], xy[:, 1]
-    if cam.distortion == "none":
-        J = np.broadcast_to(np.eye(2), (len(xy), 2, 2)).copy()
-        return (xy.copy(), J) if jacobian else xy.copy()
-    if cam.distortion == "radtan":
-        k1, k2, p1, p2, k3 = _radtan_coeffs(cam)
-        r2 = x * x + y * y
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        out = np.stack([xd, yd], axis=1)
-        if not jacobian:
-            return out
-        dr = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
-        J = np.empty((len(xy), 2, 2))
-        J[:, 0, 0] = radial + 2 * x * x * dr + 2 * p1 * y + 6 * p2 * x
-        J[:, 0, 1] = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
-        J[:, 1, 0] = 2 * x * y * dr + 2 * p1 * x + 2 * p2 * y
-        J[:, 1, 1] = radial + 2 * y * y * dr + 6 * p1 * y + 2 * p2 * x
-        return out, J
-    # equidistant on the normalised plane: the 3-D point (x, y, 1)
-    p = np.column_stack([xy, np.ones(len(xy))])
-    if not jacobian:
-        return _equidistant_3d(cam, p)
-    out, J3 = _equidistant_3d(cam, p, jacobian=True)
-    return out, J3[:, :, :2]  # Z = 1 fixed: d/dx = d/dX
-
-
-def _equidistant_3d(cam: CameraModel, P: np.ndarray, jacobian: bool = False):
-    """Equidistant distorted normalised coordinates of 3-D points (N, 3) [+ (N, 2, 3)]."""
-    k1, k2, k3, k4 = cam.coeffs
-    X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
-    rho2 = X * X + Y * Y
-    rho = np.sqrt(rho2)
-    theta = np.arctan2(rho, Z)
-    t2 = theta * theta
-    poly = 1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
-    theta_d = theta * poly
-    small = rho < 1e-9 * np.maximum(np.abs(Z), 1e-300)
-    rho_safe = np.where(small, 1.0, rho)
-    Zs = np.where(small, np.where(Z == 0, 1.0, Z), Z)
-    s = np.where(small, 1.0 / Zs, theta_d / rho_safe)  # theta_d / rho; limit 1/Z at the axis
-    out = np.stack([s * X, s * Y], axis=1)
-    if not jacobian:
-        return out
-    dtd = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))  # d theta_d/d theta
-    r2 = rho2 + Z * Z
-    # ds/dX = X g with g = dtd Z / (rho^2 r^2) - theta_d / rho^3; series 2 (k1 - 1/3) / Z^3 at 0.
-    g = np.where(small, 2 * (k1 - 1.0 / 3.0) / Zs**3,
-                 dtd * Z / (rho_safe**2 * r2) - theta_d / rho_safe**3)
-    dsdZ = -dtd / r2
-    J = np.empty((len(P), 2, 3))
-    J[:, 0, 0] = s + X * X * g
-    J[:, 0, 1] = X * Y * g
-    J[:, 0, 2] = X * dsdZ
-    J[:, 1, 0] = X * Y * g
-    J[:, 1, 1] = s + Y * Y * g
-    J[:, 1, 2] = Y * dsdZ
-    return out, J
+    kind, k = kernel_model(cam)
+    out, J = project_points(kind, k, 1.0, 1.0, 0.0, 0.0, np.column_stack([xy, np.ones(len(xy))]))
+    return (out, J[:, :, :2]) if jacobian else out
 
 
 def project(cam: CameraModel, p_C: np.ndarray, jacobian: bool = False):
-    """Project camera-frame points (N, 3) [m] to raw pixels (N, 2) [px].
+    """Project camera-frame points (N, 3) [m] to raw pixels (N, 2) [px] (compiled:
+    camera_kernels.project_one).
 
     Returns uv, and with ``jacobian=True`` also d uv / d p_C (N, 2, 3). Points with Z <= 0
     give NaN for pinhole models (equidistant handles rays up to 180 degrees).
     """
-    P = np.asarray(p_C, dtype=float).reshape(-1, 3)
-    F = np.array([cam.fx, cam.fy])
-    if cam.distortion == "equidistant":
-        res = _equidistant_3d(cam, P, jacobian)
-        xd, Jd = res if jacobian else (res, None)
-        uv = xd * F + [cam.cx, cam.cy]
-        return (uv, Jd * F[None, :, None]) if jacobian else uv
-    Z = P[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        invZ = np.where(Z > 0, 1.0 / Z, np.nan)
-    xy = P[:, :2] * invZ[:, None]
-    if not jacobian:
-        return distort_normalized(cam, xy) * F + [cam.cx, cam.cy]
-    xd, Jd = distort_normalized(cam, xy, jacobian=True)
-    Jp = np.zeros((len(P), 2, 3))  # d xy / d P
-    Jp[:, 0, 0] = invZ
-    Jp[:, 1, 1] = invZ
-    Jp[:, 0, 2] = -xy[:, 0] * invZ
-    Jp[:, 1, 2] = -xy[:, 1] * invZ
-    return xd * F + [cam.cx, cam.cy], (Jd @ Jp) * F[None, :, None]
+    from .camera_kernels import project_points
+    P = np.ascontiguousarray(np.asarray(p_C, dtype=float).reshape(-1, 3))
+    kind, k = kernel_model(cam)
+    uv, J = project_points(kind, k, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), P)
+    return (uv, J) if jacobian else uv
 
 
 def _undistort_radtan(cam: CameraModel, xd: np.ndarray) -> np.ndarray:

@@ -170,11 +170,12 @@ class InformationState:
         self.win.marginalize([("f", fid) for fid in gone])
         self.fids = [f for f in self.fids if f not in set(gone)]
 
-    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float) -> np.ndarray:
+    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
         """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
         eliminated: QR with the landmark's 3 columns first (GTSAM's elimination of a landmark;
         the rows left are the Schur complement's square root - and the MSCKF's A^T [H_X r],
-        eq. 25-26, since A spans the left null space of H_f); the window solved."""
+        eq. 25-26, since A spans the left null space of H_f), and the ``extra`` rows (H, r,
+        EKF-layout columns) as one more factor; the window solved once."""
         M = self._map()
         rows, rhs = [], []
         for t_i in range(len(cl)):
@@ -187,6 +188,12 @@ class InformationState:
                                                r[t_i, obs].reshape(-1)]) / sigma, mode="r")
             rows.append(Rq[3:, 3:-1])
             rhs.append(Rq[3:, -1])
+        if extra is not None:
+            He, re, ce = extra
+            Hx = np.zeros((len(re), self.dim))
+            Hx[:, ce] = He
+            rows.append(Hx @ M / sigma)
+            rhs.append(re / sigma)
         self.win.add_jacobian(list(self.win.keys), np.vstack(rows), np.concatenate(rhs))
         return self._solution(M)
 

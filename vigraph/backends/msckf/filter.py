@@ -53,7 +53,7 @@ from .measurement import (covariance_factor, feature_jacobians, gate_statistics,
                           triangulate)
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 
-# A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_update).
+# A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_measurements).
 SLAM_MIN_DEPTH_M = 0.1
 # The time offset's place in the error state, after the IMU's 15 (when it is estimated).
 TD = N_IMU
@@ -259,15 +259,18 @@ class Msckf:
         return mask, cl, uv, z
 
     # -- the update -------------------------------------------------------------------------
-    def update(self, track_ids: list[int]):
-        """EKF update with the given tracks (their observations in the current clones)."""
+    def update(self, track_ids: list[int], extra=None):
+        """EKF update with the given tracks (their observations in the current clones) and
+        ``extra`` linear rows (H, r, state columns; the SLAM features' of this frame, noise
+        ``sigma``) in the same update (with only those when no track passes)."""
         started = time.perf_counter()
+        done = self._extra_update(extra)
         feats = [obs for obs in (self.tracks.get(tid, ()) for tid in track_ids)
                  if len(obs) >= self.cfg.min_track_length]
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
             feats = sorted(feats, key=len, reverse=True)[: self.cfg.max_features_per_update]
         if not feats:
-            return
+            return done()
         mask, cl, uv, z = self._stack(feats)
         M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
@@ -279,7 +282,7 @@ class Msckf:
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
         self.stats.features_rejected_triangulation += int((~ok).sum())
         if not ok.any():
-            return
+            return done()
         sel = np.flatnonzero(ok)
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
         r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
@@ -302,12 +305,19 @@ class Msckf:
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         if not gate.any():
-            return
+            return done()
         g = np.flatnonzero(gate)
-        self._correct(self.state.vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], self.sigma))
+        self._correct(self.state.vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], self.sigma, extra))
         self.stats.updates += 1
         self.stats.features_used += int(gate.sum())
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
+
+    def _extra_update(self, extra):
+        """What update() does when no track passes: the ``extra`` rows alone."""
+        def done():
+            if extra is not None:
+                self._correct(self.state.linear_update(*extra, self.sigma))
+        return done
 
     def _correct(self, dx: np.ndarray):
         """Apply the correction dx (EKF layout) to the nominal state and the clones."""
@@ -379,8 +389,11 @@ class Msckf:
             users = [tid for tid, obs in self.tracks.items()
                      if tid in seen and any(o[0] in cids for o in obs)]
         promote = self._promotion_candidates(users)
-        if ended or users:  # both triggers of this frame in one update
-            self.update(ended + users)
+        slam_rows, lost = self._slam_measurements(ids, uv) if self.slam_ids else (None, None)
+        if ended or users:  # both triggers of this frame and the SLAM features in one update
+            self.update(ended + users, slam_rows)
+        elif slam_rows is not None:
+            self._correct(self.state.linear_update(*slam_rows, self.sigma))
         kept = {tid: self.tracks[tid] for tid in promote}
         for tid in ended:
             self.tracks.pop(tid, None)
@@ -388,8 +401,8 @@ class Msckf:
             self.tracks.pop(tid, None)
             if self.cfg.no_reuse:
                 self._consumed.add(tid)
-        if self.slam_ids:
-            self._slam_update(ids, uv, seen)
+        if lost is not None and lost.any():
+            self._drop_slam(lost)
         for tid, obs in kept.items():
             self._promote(tid, obs)
         if positions:
@@ -444,9 +457,10 @@ class Msckf:
         self._correct(dx)
         self.stats.slam_promoted += 1
 
-    def _slam_update(self, ids: np.ndarray, uv: np.ndarray, seen: set) -> None:
-        """The SLAM features seen in this frame updated on the newest clone (a chi-square gate
-        of 2 dof each, one EKF update for all), those not seen marginalised (their track ended)."""
+    def _slam_measurements(self, ids: np.ndarray, uv: np.ndarray):
+        """The SLAM features seen in this frame as measurements on the newest clone, each gated
+        (chi-square, 2 dof): (H, r, state columns) of those that pass, for this frame's update
+        (None when none does), and the mask of the features lost (not seen: their track ended)."""
         R_c, p_c = self.clones.R[-1], self.clones.p[-1]
         # a landmark that has come within SLAM_MIN_DEPTH_M of the camera (or behind it) is lost
         # too: its projection's Jacobian grows as 1 / depth and would break the update
@@ -455,35 +469,38 @@ class Msckf:
         at = np.array([row.get(tid, -1) for tid in self.slam_ids], int)   # its row in this frame
         lost = (at < 0) | ~(depth >= SLAM_MIN_DEPTH_M)
         ks = np.flatnonzero(~lost)
-        if len(ks):
-            T = len(ks)
-            r, Hc, Hf = feature_jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
-                                          uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], self.cam)
-            cc = self.core + 6 * (len(self.clones) - 1)
-            cols_c = np.arange(cc, cc + 6)
-            fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
-            # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6, batched
-            cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6))], axis=1)     # (T, 9)
-            Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                          # (T, 2, 9)
-            P = self.state.covariance()
-            S = Hi @ P[cols[:, :, None], cols[:, None, :]] @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
-            d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
-            good = np.flatnonzero(np.isfinite(d2) & (d2 <= self._chi2[2]))
-            n = len(good)
-            self.stats.slam_rejected_chi2 += T - n
-            if n:
-                # H on [the good features' 3 columns each, the clone's 6]: block-diagonal in the features
-                H = np.zeros((n, 2, n, 3))
-                H[np.arange(n), :, np.arange(n)] = Hf[good, 0]
-                H = np.concatenate([H.reshape(2 * n, 3 * n), Hc[good, 0].reshape(2 * n, 6)], axis=1)
-                self._correct(self.state.linear_update(H, r[good, 0].reshape(-1), np.r_[fcols[good].ravel(), cols_c],
-                                                       self.sigma))
-                self.stats.slam_updates += n
-        if lost.any():
-            gone = np.flatnonzero(lost)
-            self.state.remove_landmarks((self.base + 3 * gone).tolist())
-            self.slam_ids = [t for t, x in zip(self.slam_ids, lost) if not x]
-            self.slam_f = self.slam_f[~lost]
+        if not len(ks):
+            return None, lost
+        T = len(ks)
+        r, Hc, Hf = feature_jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
+                                      uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], self.cam)
+        cc = self.core + 6 * (len(self.clones) - 1)
+        cols_c = np.arange(cc, cc + 6)
+        fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
+        # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6, batched
+        cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6))], axis=1)     # (T, 9)
+        Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                          # (T, 2, 9)
+        P = self.state.covariance()
+        S = Hi @ P[cols[:, :, None], cols[:, None, :]] @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
+        d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
+        good = np.flatnonzero(np.isfinite(d2) & (d2 <= self._chi2[2]))
+        n = len(good)
+        self.stats.slam_rejected_chi2 += T - n
+        self.stats.slam_updates += n
+        if not n:
+            return None, lost
+        # H on [the good features' 3 columns each, the clone's 6]: block-diagonal in the features
+        H = np.zeros((n, 2, n, 3))
+        H[np.arange(n), :, np.arange(n)] = Hf[good, 0]
+        H = np.concatenate([H.reshape(2 * n, 3 * n), Hc[good, 0].reshape(2 * n, 6)], axis=1)
+        return (H, r[good, 0].reshape(-1), np.r_[fcols[good].ravel(), cols_c]), lost
+
+    def _drop_slam(self, lost: np.ndarray) -> None:
+        """Marginalise the SLAM features of the mask ``lost``."""
+        gone = np.flatnonzero(lost)
+        self.state.remove_landmarks((self.base + 3 * gone).tolist())
+        self.slam_ids = [t for t, x in zip(self.slam_ids, lost) if not x]
+        self.slam_f = self.slam_f[~lost]
 
     def state_row(self):
         """The state with the covariance of [rotation, position, velocity], the rotation as the

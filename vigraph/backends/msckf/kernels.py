@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ...camera_kernels import project_one
+
 
 @njit(cache=True, error_model="numpy")
 def _rays(R_WC, p_WC, t, M, Ri1, ti1):
@@ -174,3 +176,39 @@ def chain_transitions(R_mid, a, h, gqg):
         Phi = Phi_k @ Phi
         Q = Phi_k @ Q @ Phi_k.T + Qd_k
     return Phi, 0.5 * (Q + Q.T)
+
+
+@njit(cache=True, error_model="numpy")
+def measurement_jacobians(kind, k, fx, fy, cx, cy, R_WC, p_WC, uv, mask, p_f):
+    """measurement.feature_jacobians per observation: p_C = R_W_C^T (p_f - p_W_C) (depth kept
+    >= 1e-6 m), uv_hat and J_h = d uv / d p_C from camera_kernels.project_one, r = uv - uv_hat,
+    H_f = J_h R^T, H_p = -J_h R^T, H_theta = J_h R^T [p_f - p_W_C]x; zero where ``mask`` is
+    False. Returns r (T, M, 2), H_clone (T, M, 2, 6) [theta, p], H_f (T, M, 2, 3)."""
+    T, M = mask.shape
+    r = np.zeros((T, M, 2))
+    Hc = np.zeros((T, M, 2, 6))
+    Hf = np.zeros((T, M, 2, 3))
+    J = np.empty((2, 3))
+    JR = np.empty((2, 3))
+    d = np.empty(3)
+    pc = np.empty(3)
+    for t in range(T):
+        for i in range(M):
+            if not mask[t, i]:
+                continue
+            for b in range(3):
+                d[b] = p_f[t, b] - p_WC[t, i, b]
+            for b in range(3):
+                pc[b] = R_WC[t, i, 0, b] * d[0] + R_WC[t, i, 1, b] * d[1] + R_WC[t, i, 2, b] * d[2]
+            u, v = project_one(kind, k, fx, fy, cx, cy, pc[0], pc[1], max(pc[2], 1e-6), J)
+            r[t, i, 0], r[t, i, 1] = uv[t, i, 0] - u, uv[t, i, 1] - v
+            for a in range(2):
+                for c in range(3):
+                    JR[a, c] = J[a, 0] * R_WC[t, i, c, 0] + J[a, 1] * R_WC[t, i, c, 1] + J[a, 2] * R_WC[t, i, c, 2]
+                    Hf[t, i, a, c] = JR[a, c]
+                    Hc[t, i, a, 3 + c] = -JR[a, c]
+                # (J_h R^T [d]x)[a] = JR[a] x d
+                Hc[t, i, a, 0] = JR[a, 1] * d[2] - JR[a, 2] * d[1]
+                Hc[t, i, a, 1] = JR[a, 2] * d[0] - JR[a, 0] * d[2]
+                Hc[t, i, a, 2] = JR[a, 0] * d[1] - JR[a, 1] * d[0]
+    return r, Hc, Hf

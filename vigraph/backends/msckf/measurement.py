@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...geometry import skew
 
 
 def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndarray,
@@ -51,25 +50,18 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
 
 def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
     """Residuals in raw pixels (T, M, 2), H_clone (T, M, 2, 6) [dtheta, dp] of each
-    observation's own clone, H_f (T, M, 2, 3); zero for padded observations.
+    observation's own clone, H_f (T, M, 2, 3); zero for padded observations (compiled:
+    kernels.measurement_jacobians, the module docstring's equations).
 
     The measurement is the raw (distorted) pixel, uv = project(p_C): the projection Jacobian
     J_h = d uv / d p_C includes the distortion, so the pixel noise is modelled where it occurs
     (undistorting first would stretch it towards the image border)."""
-    from ...camera import project
-    m = mask.astype(float)[..., None]
-    pC = np.einsum("tmji,tmj->tmi", R_WC, p_f[:, None, :] - p_WC)
-    flat = pC.reshape(-1, 3).copy()
-    flat[:, 2] = np.where(flat[:, 2] > 1e-6, flat[:, 2], 1e-6)
-    pred, Jh = project(camera, flat, jacobian=True)
-    Jh = Jh.reshape(pC.shape[:2] + (2, 3))
-    r = (uv - pred.reshape(pC.shape[:2] + (2,))) * m
-    RT = np.swapaxes(R_WC, -1, -2)
-    Hth = Jh @ RT @ skew(p_f[:, None, :] - p_WC)  # world-frame attitude error
-    Hp = -Jh @ RT
-    Hf = Jh @ RT
-    Hc = np.concatenate([Hth, Hp], axis=-1) * m[..., None]
-    return r, Hc, Hf * m[..., None]
+    from ...camera import kernel_model
+    from .kernels import measurement_jacobians
+    kind, k = kernel_model(camera)
+    c = np.ascontiguousarray
+    return measurement_jacobians(kind, k, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
+                                 c(R_WC, float), c(p_WC, float), c(uv, float), c(mask, bool), c(p_f, float))
 
 
 def range_basis(Hf: np.ndarray) -> np.ndarray:
@@ -172,14 +164,15 @@ def information(Hc: np.ndarray, W: np.ndarray, r0: np.ndarray, clone_pos: np.nda
     valid = mask.ravel()
     c = clone_pos.ravel()[valid]
     Hv = Hc.reshape(T * M, 2, 6)[valid]
-    D = np.zeros((n_clones, 6, 6))
-    np.add.at(D, c, np.swapaxes(Hv, 1, 2) @ Hv)
-    eta = np.zeros((n_clones, 6))
-    np.add.at(eta, c, np.einsum("oak,oa->ok", Hv, r0.reshape(T * M, 2)[valid]))
+    # the per-clone sums as one product with the observations' one-hot clone matrix
+    onehot = np.zeros((n_clones, len(c)))
+    onehot[c, np.arange(len(c))] = 1.0
+    D = (onehot @ (np.swapaxes(Hv, 1, 2) @ Hv).reshape(-1, 36)).reshape(n_clones, 6, 6)
+    eta = onehot @ np.einsum("oak,oa->ok", Hv, r0.reshape(T * M, 2)[valid])
     Wf = dense_w(W, clone_pos, mask, n_clones).reshape(3 * T, n6)
     Lam = -(Wf.T @ Wf)
-    for k in range(n_clones):
-        Lam[6 * k:6 * k + 6, 6 * k:6 * k + 6] += D[k]
+    k = np.arange(n_clones)
+    Lam.reshape(n_clones, 6, n_clones, 6)[k, :, k, :] += D
     return Lam, eta.ravel()
 
 

@@ -12,8 +12,9 @@ information form on a factor-graph window (vigraph.backends.graph_msckf.Informat
   error states in the core, after the IMU (and time offset), before the clones (the hybrid
   filter); add_landmark returns the correction like the updates;
 - ``covariance(idx)``: P (or its block) in the EKF layout [IMU 15, 6 per clone];
-- ``linear_update(H, r, cols, sigma)`` and ``vision_update(...)``: the update, returning the
-  correction dx (EKF layout) for the filter to apply to its nominal state.
+- ``linear_update(H, r, cols, sigma)`` and ``vision_update(..., extra)``: the update (the
+  MSCKF features with, optionally, extra linear rows: the SLAM features' of the same frame),
+  returning the correction dx (EKF layout) for the filter to apply to its nominal state.
 """
 
 from __future__ import annotations
@@ -127,11 +128,21 @@ class CovarianceState:
         P -= X.T @ X
         return X.T @ solve_triangular(L, r, lower=True, check_finite=False)
 
-    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float) -> np.ndarray:
+    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected
-        information (eq. 25-30), compressed, and the EKF update (linear_update) on the clones seen."""
+        information (eq. 25-30), compressed, and the EKF update (linear_update) on the clones
+        seen; ``extra`` rows (H, r, state columns; noise ``sigma``) stacked onto the compressed
+        ones (the SLAM features' of the same frame)."""
         n_clones = (self.dim - self.core) // 6
         Lam, eta = information(Hc, W, r0, cl, mask, n_clones)
         Hs, rr = compress_information(Lam, eta)
         used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
-        return self.linear_update(Hs[:, used], rr, self.core + used, sigma)
+        H, rr, cols = Hs[:, used], rr, self.core + used
+        if extra is not None:
+            He, re, ce = extra
+            allc = np.union1d(cols, ce)
+            Hj = np.zeros((len(rr) + len(re), len(allc)))
+            Hj[:len(rr), np.searchsorted(allc, cols)] = H
+            Hj[len(rr):, np.searchsorted(allc, ce)] = He
+            H, rr, cols = Hj, np.r_[rr, re], allc
+        return self.linear_update(H, rr, cols, sigma)
