@@ -75,6 +75,25 @@ def test_modes_write_the_run_directory(tmp_path, mode):
         assert r.trajectory.t_ns[0] == res.frame_t_ns[0]
 
 
+def test_batch_bundle_adjustment_converges_below_isam2(tmp_path):
+    """The batch's Levenberg-Marquardt converges (the smart factors' degeneracy switches made it
+    give up after one step on OpenVINS's simulation: 0.0187 m against 0.0084 m now) and its
+    optimum, on every frame with every track one landmark, is below iSAM2's error (the mean
+    over two runs of 20 s: single short runs go either way, 3 of 5 at 10 s)."""
+    ate = {"isam2": [], "batch": []}
+    for seed in (1, 2):
+        ds, res = dataset(tmp_path, "msckf-circle", duration=20.0, seed=seed, name=f"ds{seed}")
+        for mode in ate:
+            r = run(ds, run_cfg(pixel=res.pixel_noise, mode=mode, covariances=mode == "batch" and seed == 1))
+            ate[mode].append(evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"])
+            s = r.summary["backend_stats"]
+        assert s["batch_iterations"] > 1 and s["batch_error_after"] < s["batch_error_before"]
+        assert s["keyframes"] == r.summary["frames_processed"]  # every frame a keyframe
+        if seed == 1:
+            assert np.all(np.isfinite(r.trajectory.cov))
+    assert np.mean(ate["batch"]) < np.mean(ate["isam2"])
+
+
 def test_outlier_tracks_still_converge(tmp_path):
     ds, res = dataset(tmp_path, "msckf-circle", ["camera.outlier_rate=0.05"], duration=10.0)
     r = run(ds, run_cfg())

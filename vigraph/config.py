@@ -332,7 +332,13 @@ class SmootherConfig(_Section):
     keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
     ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
     (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
-    ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve.
+    ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve;
+    ``batch_keyframe``: the batch's keyframe policy (default 'every': an offline solve uses
+    every frame; its warm start, an iSAM2 run, keeps ``keyframe``); ``batch_landmarks``:
+    'explicit' (every track one landmark variable with projection factors: the bundle
+    adjustment, default; its covariances from smart factors of ``batch_max_factor_keyframes``
+    keyframes at the solution) or 'smart' (smart factors of that length, whose degeneracy
+    switches stopped Levenberg-Marquardt after one step; docs/smoother.md "Batch").
     ``covariances``: marginal covariances of the final states into states.csv.
     ``zupt``: at rest between keyframes (the IMU reads rest and the tracks move less than
     ``zupt_disparity_px``; vigraph.standstill) a zero-velocity factor of ``zupt_sigma`` m/s,
@@ -354,6 +360,8 @@ class SmootherConfig(_Section):
     min_observations: int = 3
     max_factor_keyframes: int = 15
     batch_max_factor_keyframes: int = 60
+    batch_landmarks: Literal["explicit", "smart"] = "explicit"
+    batch_keyframe: Literal["every", "time", "parallax"] = "every"
     lag_s: float = 3.0
     integration_sigma: float = 1e-4
     imu_substeps: int = 2

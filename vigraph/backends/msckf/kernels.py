@@ -212,3 +212,40 @@ def measurement_jacobians(kind, k, fx, fy, cx, cy, R_WC, p_WC, uv, mask, p_f):
                 Hc[t, i, a, 1] = JR[a, 2] * d[0] - JR[a, 0] * d[2]
                 Hc[t, i, a, 2] = JR[a, 0] * d[1] - JR[a, 1] * d[0]
     return r, Hc, Hf
+
+
+@njit(cache=True)
+def scatter_w(W, clone_pos, mask, n_clones):
+    """measurement.dense_w: W (T, 3, M, 6) onto the clone columns (T, 3, 6 n); padded
+    observations (``mask`` False) left out."""
+    T, _, M, _ = W.shape
+    Wd = np.zeros((T, 3, 6 * n_clones))
+    for t in range(T):
+        for i in range(M):
+            if mask[t, i]:
+                o = 6 * clone_pos[t, i]
+                for k in range(3):
+                    for j in range(6):
+                        Wd[t, k, o + j] = W[t, k, i, j]
+    return Wd
+
+
+@njit(cache=True)
+def projected_rows(Hc, Q, Wd, clone_pos, mask):
+    """measurement.projected_jacobian: H0 = H_X - Q W_d (T, 2M, 6 n), H_X from the
+    per-observation blocks Hc (T, M, 2, 6) on their clones' columns, W_d from scatter_w."""
+    T, M = clone_pos.shape
+    d = Wd.shape[2]
+    H0 = np.empty((T, 2 * M, d))
+    for t in range(T):
+        for r in range(2 * M):
+            q0, q1, q2 = Q[t, r, 0], Q[t, r, 1], Q[t, r, 2]
+            for j in range(d):
+                H0[t, r, j] = -(q0 * Wd[t, 0, j] + q1 * Wd[t, 1, j] + q2 * Wd[t, 2, j])
+        for i in range(M):
+            if mask[t, i]:
+                o = 6 * clone_pos[t, i]
+                for a in range(2):
+                    for j in range(6):
+                        H0[t, 2 * i + a, o + j] += Hc[t, i, a, j]
+    return H0

@@ -100,31 +100,25 @@ def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
 
 def projected_jacobian(Hc: np.ndarray, Q: np.ndarray, W: np.ndarray, clone_pos: np.ndarray,
                        n_clones: int, mask: np.ndarray | None = None) -> np.ndarray:
-    """H0 = H_X - Q W of each feature on the clone columns (T, 2M, 6 n): H_X scattered from the
+    """H0 = H_X - Q W of each feature on the clone columns (T, 2M, 6 n): H_X from the
     per-observation blocks, W = Q^T H_X from its compact form (padded observations, ``mask``
-    False, are zero; they go to a scratch block so they cannot overwrite a real one)."""
-    T, M = clone_pos.shape
-    n6 = 6 * n_clones
-    cols = _clone_columns(clone_pos, mask, n_clones)
-    Hx = np.zeros((T, M, 2, n6 + 6))
-    Hx[np.arange(T)[:, None, None, None], np.arange(M)[None, :, None, None], np.arange(2)[:, None], cols] = Hc
-    return Hx.reshape(T, 2 * M, n6 + 6)[:, :, :n6] - Q @ dense_w(W, clone_pos, mask, n_clones)
+    False, are zero; compiled: kernels.projected_rows)."""
+    from .kernels import projected_rows
+    mask = _mask(mask, clone_pos)
+    c = np.ascontiguousarray
+    return projected_rows(c(Hc, float), c(Q, float), dense_w(W, clone_pos, mask, n_clones), c(clone_pos, np.int64), mask)
 
 
-def _clone_columns(clone_pos, mask, n_clones) -> np.ndarray:
-    """(T, M, 1, 6) state columns of each observation's clone; padded observations (``mask``
-    False) point at a scratch block after the last clone, so they never overwrite a real one."""
-    c = clone_pos if mask is None else np.where(mask, clone_pos, n_clones)
-    return (6 * c[:, :, None] + np.arange(6))[:, :, None, :]
+def _mask(mask, clone_pos) -> np.ndarray:
+    return np.ones(clone_pos.shape, bool) if mask is None else np.ascontiguousarray(mask, bool)
 
 
 def dense_w(W: np.ndarray, clone_pos: np.ndarray, mask: np.ndarray | None, n_clones: int) -> np.ndarray:
-    """W = Q^T H_X (T, 3, M, 6) of each feature scattered onto the clone columns (T, 3, 6 n)."""
-    T = len(clone_pos)
-    Wd = np.zeros((T, 3, 6 * n_clones + 6))
-    Wd[np.arange(T)[:, None, None, None], np.arange(3)[:, None], _clone_columns(clone_pos, mask, n_clones)] = \
-        np.swapaxes(W, 1, 2)                                         # (T, M, 3, 6)
-    return Wd[:, :, :6 * n_clones]
+    """W = Q^T H_X (T, 3, M, 6) of each feature scattered onto the clone columns (T, 3, 6 n)
+    (compiled: kernels.scatter_w)."""
+    from .kernels import scatter_w
+    return scatter_w(np.ascontiguousarray(W, float), np.ascontiguousarray(clone_pos, np.int64),
+                     _mask(mask, clone_pos), int(n_clones))
 
 
 def covariance_factor(P: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -118,6 +118,13 @@ class Projection:
             f.add(gtsam.Point2(float(z[0]), float(z[1])), key)
         return f
 
+    def landmark_factors(self, obs, landmark_key):
+        """The same observations [(key, pixel (2,))] as projection factors on an explicit
+        landmark variable (the batch's bundle adjustment)."""
+        cls = gtsam.GenericProjectionFactorCal3DS2 if self.raw else gtsam.GenericProjectionFactorCal3_S2
+        return [cls(gtsam.Point2(float(z[0]), float(z[1])), self.noise, key, landmark_key, self.K, False, False,
+                    self.body_P_sensor) for key, z in obs]
+
 
 def bias(b_a, b_g):
     """gtsam ConstantBias from b_a [m/s^2] and b_g [rad/s]."""
@@ -208,6 +215,16 @@ class KeyframeFactors:
     def smart_factor(self, obs):
         """A smart projection factor from [(keyframe index, pixel (2,))]."""
         return self.proj.factor([(X(k), p) for k, p in obs])
+
+    def landmark(self, obs, values, key):
+        """Projection factors of [(keyframe index, pixel (2,))] on the landmark ``key`` and its
+        start: the smart factor's triangulation at ``values`` (None when that is degenerate, behind
+        a camera, beyond the landmark distance threshold or an outlier by the smart factors' test:
+        the track then gets no factor, as a smart factor would give none there)."""
+        p = self.smart_factor(obs).point(values)
+        if not p.valid():
+            return None, None
+        return self.proj.landmark_factors([(X(k), z) for k, z in obs], key), p.get()
 
     def trajectory(self, keyframes: np.ndarray, states: dict, covs: dict) -> Trajectory:
         """One row per camera frame from the first estimated keyframe: the keyframe estimates

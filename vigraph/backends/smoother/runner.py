@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import resource
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 import gtsam
-from gtsam.symbol_shorthand import B, V, X
+from gtsam.symbol_shorthand import B, L, V, X
 
 from ...config import SmootherConfig
 from ...types import FeatureTracks
@@ -51,7 +51,7 @@ class SmootherStats(BackendStats):
     """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
     computed (``covariance_failures``; then no row gets one), peak and per-keyframe resident
     memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
-    and its graph error before and after."""
+    and its graph error before and after, and its Levenberg-Marquardt iterations."""
 
     keyframes: int = 0
     zero_velocity_updates: int = 0
@@ -62,6 +62,7 @@ class SmootherStats(BackendStats):
     batch_s: float | None = None
     batch_error_before: float | None = None
     batch_error_after: float | None = None
+    batch_iterations: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -399,33 +400,46 @@ class BatchSmoother:
 
     def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
         """The batch solution from the first frame the IMU covers to ``last`` (the seed at frame
-        ``first``)."""
+        ``first``) on the keyframes of ``batch_keyframe`` (every frame by default); the warm
+        start's iSAM2 runs on the incremental smoothers' keyframes."""
         tracks = self.f.tracks
-        kfs = select_keyframes(tracks, first, last, self.cfg)
+        cfg_b = replace(self.cfg, keyframe=self.cfg.batch_keyframe)
+        kfs = select_keyframes(tracks, first, last, cfg_b)
         covered = int(np.searchsorted(tracks.frame_t_ns, self.f.imu.t_ns[0]))  # the IMU's first frame
         if first > covered:
-            before = select_keyframes(tracks, covered, first, self.cfg)
+            before = select_keyframes(tracks, covered, first, cfg_b)
             kfs = np.concatenate([before[:-1], kfs])
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
+        warm_kfs = select_keyframes(tracks, first, last, self.cfg)
         warm, _ = Isam2Smoother(self.f, self.cfg, covariances=False, record=self.record).smooth(
-            seed, kfs[j0:], each)
+            seed, warm_kfs, each)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
-        est, covs, before_err, after_err = self.solve(seed, kfs, j0, warm)
+        est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
+                                                             {int(warm_kfs[j]): x for j, x in warm.items()})
         stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
-                                  batch_error_before=before_err, batch_error_after=after_err)
+                                  batch_error_before=before_err, batch_error_after=after_err, batch_iterations=iters)
         return SmootherResult(kfs, est, covs, stats)
 
     def solve(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict):
         """LM over all keyframes; ``j0`` is the index of the seed's keyframe, ``warm`` the
-        incremental estimates for keyframes j0.. (indexed from 0). Returns (states,
-        covariances, graph error before, after)."""
+        incremental estimates by frame (from the seed's on; a keyframe between them starts at
+        the IMU's prediction from the one before). Returns (states, covariances, graph error
+        before, after, Levenberg-Marquardt iterations)."""
         t = self.f.tracks.frame_t_ns
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         n = len(keyframes)
-        init = {j: warm[j - j0] for j in range(j0, n) if (j - j0) in warm}
+        init, last = {}, None
+        for j in range(j0, n):
+            f = int(keyframes[j])
+            if f in warm:
+                last = f
+                init[j] = warm[f]
+            elif last is not None:  # no incremental estimate: predicted from the last one
+                nav0, b0 = warm[last]
+                init[j] = (self.f.stream.preintegrate(int(t[last]), int(t[f]), b0).predict(nav0, b0), b0)
         # keyframes before the initialisation window: integrate backwards from j0
         for j in range(j0 - 1, -1, -1):
             nav1, b1 = init[j + 1]
@@ -447,18 +461,20 @@ class BatchSmoother:
             if self.cfg.zupt and j > 0 and self.f.at_rest(int(keyframes[j - 1]), int(f), init[j - 1][1], prev, ids, z):
                 graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
             prev = dict(zip(ids.tolist(), z))
-        L = self.cfg.batch_max_factor_keyframes
-        for tid, o in obs.items():
-            # the same segmentation as the incremental run: segments of L keyframes, overlapping by one
-            segments = [o] if not L or len(o) <= L else [o[i:i + L] for i in range(0, len(o) - 1, L - 1)]
-            for seg in segments:
-                if len(seg) >= min(self.cfg.min_observations, len(o)) and len(seg) >= 2 \
-                        and _baseline(init, seg) >= BATCH_MIN_BASELINE_M:
-                    graph.add(self.f.smart_factor(seg))
+        base, graph = graph, gtsam.NonlinearFactorGraph()  # base: IMU, priors, zero velocity
+        graph.push_back(base)
+        explicit = self.cfg.batch_landmarks == "explicit"
+        if explicit:
+            self._landmarks(graph, values, obs, init)
+        else:
+            self._smart_segments(graph, obs, init, self.cfg.batch_max_factor_keyframes)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
+        iters = 0
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            result = lm.optimize()
+            iters = int(lm.iterations())
         except RuntimeError as e:
             self.record.fail(e)
             result = values
@@ -467,12 +483,47 @@ class BatchSmoother:
         covs = {}
         if self.cfg.covariances:
             try:
-                marg = gtsam.Marginals(graph, result)
+                # with explicit landmarks, GTSAM's marginals of the whole bundle adjustment cost
+                # 0.17 s per keyframe on a 30 s replay (104 of 110 s: long tracks make the cliques
+                # large) and on the peer set found the system indeterminate. The covariances come
+                # from the smart-factor graph of the same measurements at the solution instead:
+                # tracks split into segments of batch_max_factor_keyframes, so they are larger
+                # than the bundle adjustment's (docs/smoother.md "Batch")
+                cov_graph = graph
+                if explicit:
+                    cov_graph = gtsam.NonlinearFactorGraph()
+                    cov_graph.push_back(base)
+                    self._smart_segments(cov_graph, obs, init, self.cfg.batch_max_factor_keyframes)
+                marg = gtsam.Marginals(cov_graph, result)
                 for j in range(n):
                     covs[j] = keyframe_covariance(marg, j, est[j][0])
             except RuntimeError as e:
                 self.record.fail(e)
-        return est, covs, graph.error(values), graph.error(result)
+        return est, covs, graph.error(values), graph.error(result), iters
+
+    def _usable(self, o: list, init: dict, n_track: int) -> bool:
+        """A track (segment) gets factors: enough observations and a baseline."""
+        return len(o) >= min(self.cfg.min_observations, n_track) and len(o) >= 2 \
+            and _baseline(init, o) >= BATCH_MIN_BASELINE_M
+
+    def _landmarks(self, graph, values, obs: dict, init: dict) -> None:
+        """Every track as one landmark variable L(i) with its projection factors (docs/smoother.md
+        "Batch"): the bundle adjustment whose optimum the incremental smoothers approximate."""
+        for i, o in enumerate(obs.values()):
+            if self._usable(o, init, len(o)):
+                factors, p = self.f.landmark(o, values, L(i))
+                if factors is not None:
+                    values.insert(L(i), p)
+                    for f in factors:
+                        graph.add(f)
+
+    def _smart_segments(self, graph, obs: dict, init: dict, n: int) -> None:
+        """Smart factors of ``n`` keyframes (overlapping by one; 0 = whole tracks)."""
+        for o in obs.values():
+            segments = [o] if not n or len(o) <= n else [o[i:i + n] for i in range(0, len(o) - 1, n - 1)]
+            for seg in segments:
+                if self._usable(seg, init, len(o)):
+                    graph.add(self.f.smart_factor(seg))
 
 
 # A feature seen only from keyframes closer together than this [m] (at rest) gets no smart
