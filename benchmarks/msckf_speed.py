@@ -44,9 +44,9 @@ class Timed(F.Msckf):
         super().propagate(t1)
         self.clock["propagate"] += time.perf_counter() - s
 
-    def update(self, ids):
+    def update(self, ids, extra=None):
         s = time.perf_counter()
-        super().update(ids)
+        super().update(ids, extra)
         self.clock["update"] += time.perf_counter() - s
 
 
