@@ -235,6 +235,26 @@ def test_seed_joint_covariance_maps_gravity_to_world_tilt(rng):
     np.testing.assert_allclose(emp, mapped, atol=0.05 * np.abs(mapped).max())
 
 
+def test_gate_on_a_singular_covariance(rng):
+    """The gate's square root of P falls back to the eigendecomposition when P is only
+    positive semi-definite (its Cholesky factorisation fails) and gives the same statistic."""
+    T, M, n = 3, 5, 6
+    Hc = rng.normal(size=(T, M, 2, 6))
+    Hf = rng.normal(size=(T, M, 2, 3))
+    r = rng.normal(size=(T, M, 2))
+    cl = np.array([rng.choice(n, M, replace=False) for _ in range(T)])
+    r0, Q, W = project_features(r, Hc, Hf)
+    H0 = projected_jacobian(Hc, Q, W, cl, n)
+    A = rng.normal(size=(6 * n, 6 * n))
+    P = A @ A.T
+    P[0], P[:, 0] = 0.0, 0.0  # singular: a zero pivot, the factorisation must fail
+    F = covariance_factor(P)
+    assert not F[1]
+    for t in range(T):
+        S = H0[t] @ P @ H0[t].T + np.eye(2 * M)
+        assert gate_statistics(H0[t:t + 1], r0[t:t + 1], F, 1.0)[0] == pytest.approx(r0[t] @ np.linalg.solve(S, r0[t]), rel=1e-8)
+
+
 def test_transitions_equal_the_series_of_F(rng):
     """Phi written out equals I + F h + (F h)^2 / 2 with F from error_jacobians, and Q_d the
     trapezoid of Phi G Q_c G^T Phi^T."""

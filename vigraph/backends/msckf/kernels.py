@@ -1,9 +1,14 @@
-"""The MSCKF's per-feature kernel (numba): the inverse-depth Gauss-Newton of
-measurement.triangulate. In numpy it was batched over features padded to the longest track, a
-dozen array operations per iteration: 1.2 s of the 6-7 s the hybrid filter spent on the
-OpenVINS peer set, nearly all of it call overhead on 3-parameter problems. Compiled, the
-features are solved one by one, each stopping when its own step is negligible. One
-implementation: triangulate calls it, nothing keeps a numpy copy."""
+"""The MSCKF's compiled kernels (numba), each the one implementation of a step the profile
+showed dominated by numpy's per-call overhead on small arrays (docs/hybrid_msckf.md "Speed";
+the hybrid filter spent 6-7 s on the OpenVINS peer set, now 3.7 s):
+
+- triangulate_features: measurement.triangulate's inverse-depth Gauss-Newton, feature by
+  feature (each stops when its own step is negligible), where numpy ran a dozen batched array
+  operations per iteration on 3-parameter problems (1.2 s);
+- measurement_jacobians: measurement.feature_jacobians (with camera_kernels.project_one);
+- scatter_w and projected_rows: measurement.dense_w and projected_jacobian's scatters;
+- interval_transition and chain_transitions: propagation's per-sample Phi, Q_d and their product.
+"""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""MSCKF measurement model (section 3.3, eq. 18-30; appendix eq. 34-40), numpy (the
-triangulation's loop compiled by numba).
+"""MSCKF measurement model (section 3.3, eq. 18-30; appendix eq. 34-40), numpy, with the
+per-feature loops compiled by numba (kernels.py: triangulation, Jacobians, the scatters).
 
 A feature j seen from camera clones i (R_W_Ci, p_W_Ci) at raw pixels uv_i: with
 p_Ci = R_W_Ci^T (p_f - p_W_Ci), uv_i = project(p_Ci) + n, n ~ N(0, s^2 I) [px] (the paper's
