@@ -50,6 +50,18 @@ def test_batch_on_a_dask_local_cluster(tmp_path):
     assert s["backend"] == "smoother"
 
 
+def test_the_example_matrix_is_valid_and_the_format_is_in_the_help(capsys):
+    """examples/batch_matrix.yaml (the README's batch example) loads: 2 datasets x 3 back-ends x
+    3 seeds; `vigraph batch --help` shows the format."""
+    from pathlib import Path
+    example = Path(__file__).resolve().parents[1] / "examples" / "batch_matrix.yaml"
+    assert len(jobs_of(load_matrix(example), Path("/tmp/out"))) == 18
+    with pytest.raises(SystemExit):
+        main(["batch", "--help"])
+    out = capsys.readouterr().out
+    assert "datasets:" in out and "examples/batch_matrix.yaml" in out and "Layout of --out" in out
+
+
 def test_matrix_errors(tmp_path):
     m = tmp_path / "m.yaml"
     m.write_text("datasets: []\nbackends: [{name: a}]\n")

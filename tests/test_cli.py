@@ -39,6 +39,18 @@ def test_simulate_refuses_to_overwrite(tmp_path):
     assert (out / "keep.txt").read_text() == "mine"
 
 
+def test_run_overwrite_replaces_the_whole_folder(tmp_path):
+    """`run --overwrite` leaves nothing of the folder it replaces (a failed batch run's error.txt)."""
+    ds = tmp_path / "ds"
+    assert run("simulate", "--scenario", "msckf-circle", "--duration", "4", "--out", str(ds)).returncode == 0
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "error.txt").write_text("an earlier failure")
+    r = run("run", str(ds), "--backend", "imu-only", "--out", str(out), "--overwrite")
+    assert r.returncode == 0, r.stderr
+    assert (out / "summary.json").exists() and not (out / "error.txt").exists()
+
+
 @pytest.mark.parametrize("args, message", [
     (["simulate", "--scenario", "nope", "--out", "x"], "unknown scenario 'nope'"),
     (["simulate", "--scenario", "msckf-circle", "--out", "x", "--set", "camera.fov=3"], "unknown key"),
@@ -117,3 +129,55 @@ def test_init_bad_option_values(circle_dataset_dir, tmp_path):
     assert r.returncode == 2 and "frames >= 2" in r.stderr
     r = run("init", str(root), "--out", str(tmp_path / "i.csv"), "--set", "pixel_nosie=1")
     assert r.returncode == 2 and "unknown key" in r.stderr
+
+
+def test_new_user_error_wording(tmp_path, capsys):
+    """The messages a new user met (issue 16): a missing estimate is called an estimate; a
+    ground truth of another sequence names both files; --first 0 is refused; timestamps in
+    seconds are recognised as such; `track` on a pre-tracked dataset says what it holds."""
+    from vigraph.io.table import parse_ns
+    from vigraph.errors import DatasetError
+    gt = tmp_path / "gt.tum"
+    gt.write_text("".join(f"{t:.1f} {t} 0 0 0 0 0 1\n" for t in range(1, 20)))
+    assert main(["eval", str(tmp_path / "nope.tum"), "--gt", str(gt), "--out", str(tmp_path / "e")]) == 2
+    assert "nope.tum: estimate file not found" in capsys.readouterr().err
+    other = tmp_path / "other.tum"
+    other.write_text("".join(f"{t + 1000:.1f} {t} 0 0 0 0 0 1\n" for t in range(1, 20)))
+    assert main(["eval", str(other), "--gt", str(gt), "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err
+    assert "other.tum against the ground truth" in err and "gt.tum" in err
+    r = run("eval", str(gt), "--gt", str(gt), "--out", str(tmp_path / "e"), "--first", "0")
+    assert r.returncode == 2 and "align on at least the first pose" in r.stderr
+    with pytest.raises(DatasetError, match="this looks like seconds"):
+        parse_ns("1403636579.758555", tmp_path / "imu.csv", 3)
+    ds = tmp_path / "ds"
+    assert run("simulate", "--scenario", "msckf-circle", "--duration", "2", "--out", str(ds)).returncode == 0
+    r = run("track", str(ds), "--out", str(tmp_path / "t.csv"))
+    assert r.returncode == 2 and "pre-tracked features" in r.stderr and "neither images" not in r.stderr
+
+
+def test_small_camera_coverage_is_said():
+    import numpy as np
+    from pathlib import Path
+    from vigraph.io.euroc import coverage_notes
+    imu = np.arange(0, 145 * 10**9, 5 * 10**6)
+    assert coverage_notes(Path("m"), np.arange(0, 5 * 10**9, 5 * 10**7), imu)[0].count("only that part") == 1
+    assert coverage_notes(Path("m"), np.arange(0, 140 * 10**9, 5 * 10**7), imu) == []
+
+
+def test_init_plots_without_a_passing_window_have_no_empty_legend(tmp_path, monkeypatch):
+    """With no window ok, the plots say so instead of a legend entry without points."""
+    import numpy as np
+    import matplotlib.axes
+    from vigraph.errors import INIT_REASONS
+    from vigraph.init.plots import plot_windows
+    from vigraph.types import InitResult
+    labels = []
+    real = matplotlib.axes.Axes.legend
+    monkeypatch.setattr(matplotlib.axes.Axes, "legend",
+                        lambda self, *a, **k: labels.append(self.get_legend_handles_labels()[1]) or real(self, *a, **k))
+    failed = [InitResult(next(iter(INIT_REASONS)), np.array([i * 10**9, i * 10**9 + 5 * 10**8])) for i in range(3)]
+    texts = []
+    monkeypatch.setattr(matplotlib.axes.Axes, "text", lambda self, x, y, s, **k: texts.append(s))
+    assert len(plot_windows(failed, None, tmp_path)) == 3
+    assert labels == [] and texts == ["no window passed (3 tried)"] * 3

@@ -221,6 +221,24 @@ def test_eval_and_compare_cli(tmp_path):
     assert "rpg_laptop_vio_mono_MH_01/stamped_traj_estimate" in md and "7.0" in md
 
 
+def test_eval_and_compare_refuse_a_non_empty_out_unless_overwrite(tmp_path, capsys):
+    """As `run`: an --out folder that holds something is refused before any work; --overwrite
+    replaces it as a whole (a stale file of the earlier contents does not stay)."""
+    gt = tmp_path / "gt.tum"
+    gt.write_text("".join(f"{t:.1f} {t} 0 0 0 0 0 1\n" for t in range(1, 40)))
+    est = tmp_path / "est.tum"
+    est.write_text("".join(f"{t:.1f} {t + 0.01} 0 0 0 0 0 1\n" for t in range(1, 40)))
+    for cmd, extra in (("eval", []), ("compare", [str(est)])):
+        out = tmp_path / f"out_{cmd}"
+        out.mkdir()
+        (out / "error.txt").write_text("from an earlier attempt")
+        assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out)]) == 2
+        assert "already exists and is not empty" in capsys.readouterr().err
+        assert (out / "error.txt").exists()
+        assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out), "--overwrite"]) == 0
+        assert (out / "metrics.json").exists() and not (out / "error.txt").exists()
+
+
 def test_eval_bad_inputs_exit_2(tmp_path, capsys):
     bad = tmp_path / "bad.tum"
     bad.write_text("1 2 3\n")

@@ -27,7 +27,8 @@ def replace_line(path, lineno, text):
 
 def test_real_v1_01_loads():
     root = shared_path("euroc", "V1_01_easy")
-    ds = read_dataset(root)
+    with pytest.warns(VigraphWarning, match=r"the frames cover 4.70 s of the IMU's 145.6 s"):
+        ds = read_dataset(root)  # the shared copy holds 95 of the sequence's frames
     assert len(ds.imu) == 29120
     assert ds.imu_noise.gyro_noise_density == pytest.approx(1.6968e-4)
     assert ds.camera.distortion == "radtan" and ds.camera.width == 752

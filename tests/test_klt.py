@@ -68,7 +68,7 @@ def test_synthetic_plane_tracks_follow_the_truth(rng):
 def test_real_v1_01_tracks_stay_put():
     ds_root = shared_path("euroc", "V1_01_easy")
     from vigraph.io.euroc import read_dataset
-    ds = read_dataset(ds_root)
+    ds = read_dataset(ds_root, warn=False)  # (its short camera coverage: tests/test_io_euroc.py)
     tracks, st = track_dataset(ds)
     # the first frame's corners above the quality floor (119), kept: nothing is lost, so
     # nothing is detected again (klt.detect_below)

@@ -15,6 +15,14 @@ MATRIX.yaml::
     set: [init.pixel_noise=0.5, smoother.pixel_noise=0.5, msckf.pixel_noise=0.5]
     align: posyaw
 
+Keys: ``datasets`` (each a ``name`` and exactly one of ``path``, a dataset folder (relative to
+the matrix file), or
+``simulate``: ``scenario`` as `vigraph simulate --scenario`, ``duration`` [s], ``set``: simulator
+overrides), ``backends`` (each a ``name`` for the reports, the ``backend`` of `vigraph run
+--backend` (default smoother), ``set``: run overrides), ``seeds`` (the simulator's), ``set`` (overrides for every
+run, before the back-end's), ``align`` (the reports' alignment: se3, sim3, posyaw, none).
+An example to copy: examples/batch_matrix.yaml.
+
 Layout of --out: datasets/<name>_seed<N>/ (simulated), runs/<dataset>_<backend>_seed<N>/ (run
 directories; one with summary.json is finished and skipped when the batch is restarted; a failed
 one holds error.txt), reports/<dataset>/report.md and .html (every back-end and seed; runs of a
@@ -30,6 +38,7 @@ from pathlib import Path
 import yaml
 
 from .errors import ConfigError, VigraphError
+from .eval.align import ALIGNMENTS
 
 
 @dataclass(frozen=True)
@@ -77,6 +86,8 @@ def load_matrix(path: str | Path) -> dict:
     m.setdefault("seeds", [0])
     m.setdefault("set", [])
     m.setdefault("align", "posyaw")
+    if m["align"] not in ALIGNMENTS:
+        raise ConfigError(f"{path}: align: {m['align']!r} is not one of {', '.join(ALIGNMENTS)}")
     m["_root"] = str(path.parent.resolve())
     return m
 

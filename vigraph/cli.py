@@ -175,6 +175,11 @@ def cmd_track(args) -> int:
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
     ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
+    tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
+    if not ds.has_images and tracks_csv.exists():
+        from .errors import DatasetError
+        raise DatasetError("no images to track: the dataset holds pre-tracked features "
+                           "(cam0/tracks.csv), which `vigraph run` reads as they are", tracks_csv)
     offset = ds.time_offset_s or 0.0  # the gyro prediction needs the frames on the IMU clock
     tracks, st = track_dataset(ds.shifted(offset), cfg, progress=True)
     tracks = tracks.shifted(-offset)  # tracks.csv keeps the camera's stamps
@@ -205,28 +210,28 @@ def cmd_track(args) -> int:
 
 def cmd_eval(args) -> int:
     """vigraph eval: one run (or init.csv) against ground truth -> metrics.json and plots."""
-    from .eval import evaluate, load_estimate, load_gt
+    from .eval import load_estimate, load_gt
     from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
     from .eval.plots import all_plots
     from .eval.report import METRICS_DROP
-    from .io.atomic import write_json_atomic
+    from .io.atomic import atomic_directory, write_json_atomic
     src = Path(args.estimate)
+    out = _refuse_non_empty(args)
     gt = load_gt(args.gt)
-    out = Path(args.out)
     if src.is_file() and is_init_csv(src):
         m = init_metrics(read_init_csv(src), gt)
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "metrics.json", m, drop=METRICS_DROP)
+        with atomic_directory(out, overwrite=True) as tmp:
+            write_json_atomic(tmp / "metrics.json", m, drop=METRICS_DROP)
         g = m["gravity_direction_error_deg"]
         v = m["velocity_error_pct_of_speed"]
         print(f"{src}: {m['ok']}/{m['windows']} windows ok; gravity direction error median "
               f"{g['median']:.3f} deg, velocity error median {v['median']:.2f}% of speed")
         return 0
     est = load_estimate(src)
-    ev = evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=_run_name(src))
-    out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "metrics.json", ev.metrics, drop=METRICS_DROP)
-    all_plots([ev], out)
+    ev = _evaluate(est, gt, args, src, name=_run_name(src))
+    with atomic_directory(out, overwrite=True) as tmp:
+        write_json_atomic(tmp / "metrics.json", ev.metrics, drop=METRICS_DROP)
+        all_plots([ev], tmp)
     a = ev.metrics["ate"]["translation"]
     print(f"{ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}% of "
           f"{ev.metrics['path_length_m']:.1f} m) over {ev.metrics['poses_matched']} poses, "
@@ -236,21 +241,31 @@ def cmd_eval(args) -> int:
 
 def cmd_compare(args) -> int:
     """vigraph compare: several runs against one ground truth -> report.md and report.html."""
-    from .eval import evaluate, load_estimate, load_gt
+    from .eval import load_estimate, load_gt
     from .eval.report import write_report
+    from .io.atomic import atomic_directory
+    out = _refuse_non_empty(args)
     gt = load_gt(args.gt)
     paths = [Path(r) for r in args.runs]
     names = [_run_name(p) for p in paths]
     if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
         names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
-    evals = [evaluate(load_estimate(p), gt, args.align, args.first, _rpe_lengths(args), name=n)
-             for p, n in zip(paths, names)]
-    md, html_path = write_report(evals, Path(args.out), gt_name=str(args.gt))
+    evals = [_evaluate(load_estimate(p), gt, args, p, name=n) for p, n in zip(paths, names)]
+    with atomic_directory(out, overwrite=True) as tmp:
+        md, html_path = write_report(evals, tmp, gt_name=str(args.gt))
+    md, html_path = out / Path(md).name, out / Path(html_path).name
     for ev in evals:
         a = ev.metrics["ate"]["translation"]
         print(f"  {ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}%)")
     print(f"wrote {md} and {html_path}")
     return 0
+
+
+def _batch_doc() -> str:
+    """vigraph batch --help's description: the MATRIX.yaml format (vigraph/batch.py's docstring,
+    one text for both)."""
+    from . import batch
+    return batch.__doc__
 
 
 def cmd_batch(args) -> int:
@@ -268,14 +283,47 @@ def cmd_batch(args) -> int:
     return 0 if ok == len(runs) else 1
 
 
+def _positive_int(text: str) -> int:
+    """--first N: a pose count >= 1 (0 would silently mean all poses)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: align on at least the first pose (1); leave --first out "
+                                         "to align on all poses")
+    return n
+
+
+def _evaluate(est, gt, args, src: Path, name: str):
+    """eval.evaluate with the command's options; an error names the estimate and the ground
+    truth it was compared with (a wrong-sequence ground truth is the usual cause)."""
+    from .errors import EvalError
+    from .eval import evaluate
+    try:
+        return evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name)
+    except EvalError as e:
+        raise EvalError(f"{src} against the ground truth {args.gt}: {e}") from None
+
+
+def _refuse_non_empty(args) -> Path:
+    """The --out folder of eval / compare, refused before any work when it exists and is not
+    empty unless --overwrite (then it is replaced as a whole when the new one is complete)."""
+    out = Path(args.out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
+        raise VigraphError(f"{out} already exists and is not empty (choose another --out or pass --overwrite)")
+    return out
+
+
 def _eval_options(p):
     p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file or ASL dataset folder")
     p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"])
-    p.add_argument("--first", type=int, default=None,
+    p.add_argument("--first", type=_positive_int, default=None,
                    help="align on the first N poses only (1 = first frame)")
     p.add_argument("--rpe-lengths", dest="rpe_lengths", default=None,
                    help="'rpg' (10-50%% of the path, default), 'euroc' (7-35 m) or metres a,b,c")
     p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
 
 
 def _run_config(args):
@@ -387,8 +435,9 @@ def build_parser() -> argparse.ArgumentParser:
     _eval_options(c)
     c.set_defaults(func=cmd_compare)
 
-    b = sub.add_parser("batch", help="datasets x back-ends x seeds from a MATRIX.yaml, then reports")
-    b.add_argument("matrix", help="MATRIX.yaml (see vigraph/batch.py)")
+    b = sub.add_parser("batch", help="datasets x back-ends x seeds from a MATRIX.yaml, then reports",
+                       description=_batch_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("matrix", help="MATRIX.yaml (the format above; an example: examples/batch_matrix.yaml)")
     b.add_argument("--out", required=True, help="output folder (re-running skips finished runs)")
     b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
     b.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")

@@ -245,10 +245,14 @@ def init_json(init: InitResult) -> dict:
 
 
 def write_run(out: Path, result: RunResult, cfg: RunConfig) -> None:
-    """The run directory: trajectory.tum, states.csv, init.json, summary.json, config.yaml."""
-    out.mkdir(parents=True, exist_ok=True)
-    write_tum(out / "trajectory.tum", result.trajectory)
-    write_states(out / "states.csv", result.trajectory)
-    write_json_atomic(out / "init.json", init_json(result.init))
-    write_json_atomic(out / "summary.json", result.summary | {"config": to_dict(cfg)})
-    write_text_atomic(out / "config.yaml", dump_yaml(cfg))
+    """The run directory: trajectory.tum, states.csv, init.json, summary.json, config.yaml,
+    built beside ``out`` and moved in complete: an existing folder (run() refuses one that is not
+    empty unless told to overwrite) is replaced as a whole, so nothing of it (an error.txt of a
+    failed attempt, plots) stays behind."""
+    from .io.atomic import atomic_directory
+    with atomic_directory(out, overwrite=True) as tmp:
+        write_tum(tmp / "trajectory.tum", result.trajectory)
+        write_states(tmp / "states.csv", result.trajectory)
+        write_json_atomic(tmp / "init.json", init_json(result.init))
+        write_json_atomic(tmp / "summary.json", result.summary | {"config": to_dict(cfg)})
+        write_text_atomic(tmp / "config.yaml", dump_yaml(cfg))

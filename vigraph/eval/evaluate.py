@@ -44,7 +44,7 @@ def load_estimate(path: str | Path) -> Trajectory:
             raise DatasetError("not a run directory: no trajectory.tum or states.csv", path)
         from ..io.tum import read_tum
         return read_tum(tum, what="trajectory")
-    return read_ground_truth(path)  # the same readers: TUM / EuRoC csv / Kimera csv
+    return read_ground_truth(path, what="estimate file")  # the same readers: TUM / EuRoC csv / Kimera csv
 
 
 def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: int | None = None,

@@ -48,11 +48,16 @@ def plot_windows(results: list[InitResult], gt: Trajectory | None, out_dir: str 
         fig, ax = plt.subplots(figsize=(8, 3.2))
         if truth is not None:
             ax.plot(truth[0], truth[1][name] * scale, "k-", lw=1, label="ground truth")
-        ax.plot(t, vals * scale, "o", ms=4, color="tab:red", label="closed form (window start)")
+        if len(ok):
+            ax.plot(t, vals * scale, "o", ms=4, color="tab:red", label="closed form (window start)")
+        else:  # no legend entry without points: say it on the plot
+            ax.text(0.5, 0.5, f"no window passed ({len(results)} tried)", transform=ax.transAxes,
+                    ha="center", va="center", color="tab:red")
         ax.set_xlabel("time [s]")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(loc="best", fontsize=8)
         fig.tight_layout()
         path = out_dir / f"{name}.png"
         with atomic_write(path, "wb") as fh:

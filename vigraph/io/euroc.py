@@ -279,6 +279,24 @@ def read_groundtruth_folder(mav0: Path, T_body_imu: np.ndarray) -> tuple[Optiona
     return None, ""
 
 
+# The camera's frames covering less than this share of the IMU stream are said (V1_01 as
+# published: 4.75 s of images in 145 s of IMU).
+MIN_CAMERA_COVERAGE = 0.5
+
+
+def coverage_notes(mav0: Path, frame_t: np.ndarray, imu_t: np.ndarray) -> list[str]:
+    """A note when the camera's frames span a small part of the IMU stream (only that part can
+    be estimated)."""
+    if len(frame_t) < 2 or len(imu_t) < 2:
+        return []
+    cam_s, imu_s = (frame_t[-1] - frame_t[0]) * 1e-9, (imu_t[-1] - imu_t[0]) * 1e-9
+    if cam_s >= MIN_CAMERA_COVERAGE * imu_s:
+        return []
+    return [f"{mav0 / 'cam0' / 'data.csv'}: the frames cover {cam_s:.2f} s of the IMU's {imu_s:.1f} s "
+            f"({100 * cam_s / imu_s:.0f}%, from {(frame_t[0] - imu_t[0]) * 1e-9:.2f} s into it): only that "
+            "part can be estimated"]
+
+
 def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, calib: str | Path | None = None,
                  imu_calib: str | Path | None = None) -> Dataset:
     """Load an ASL dataset folder (EuRoC or TUM-VI), with the Kalibr calibration ``calib``
@@ -306,6 +324,7 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
         sources = (f"{Path(calib).name}: {', '.join(cal.sources) or 'nothing'}; the rest from sensor.yaml",)
     frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
     notes += frame_spacing_notes(mav0 / "cam0" / "data.csv", frame_t)
+    notes += coverage_notes(mav0, frame_t, imu.t_ns)
     img_dir = mav0 / "cam0" / "data"
     if img_dir.is_dir():
         present = {p.name for p in img_dir.iterdir()}
@@ -320,7 +339,7 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
     tracks_csv = mav0 / "cam0" / "tracks.csv"
     if load_tracks and tracks_csv.exists():
         tracks = read_tracks(tracks_csv, frame_t)
-    if not img_dir.is_dir() and tracks is None:
+    if not img_dir.is_dir() and not tracks_csv.exists():
         notes.append(f"{mav0 / 'cam0'}: neither images (data/) nor tracks.csv")
     gt, source = read_groundtruth_folder(mav0, T_body_imu)
     if warn:
@@ -330,9 +349,10 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
                    sources)
 
 
-def read_ground_truth(path: str | Path) -> Trajectory:
+def read_ground_truth(path: str | Path, what: str = "ground-truth file") -> Trajectory:
     """Ground truth from any supported source: an ASL dataset folder, an EuRoC csv (17, 8 or 4
-    columns) or a TUM file (8 whitespace-separated columns, seconds)."""
+    columns) or a TUM file (8 whitespace-separated columns, seconds); ``what`` names the file
+    in errors (the same readers load estimates)."""
     path = Path(path)
     if path.is_dir():
         mav0 = _mav0(path)
@@ -344,12 +364,12 @@ def read_ground_truth(path: str | Path) -> Trajectory:
         if traj is None:
             raise DatasetError(f"no ground truth folder ({', '.join(GT_FOLDERS)})", mav0)
         return traj
-    text = read_text(path, "ground-truth file")
+    text = read_text(path, what)
     first = next((ln.strip() for ln in text.splitlines()
                   if ln.strip() and not ln.lstrip().startswith("#") and not ln.lstrip()[0].isalpha()), "")
     if "," not in first:
         from .tum import read_tum
-        return read_tum(path, what="ground-truth file")
+        return read_tum(path, what=what)
     n = len(first.split(","))
     if n == 17:
         return read_state_csv(path)
@@ -357,5 +377,5 @@ def read_ground_truth(path: str | Path) -> Trajectory:
         return read_pose_csv(path)
     if n == 4:
         return read_position_csv(path)
-    raise DatasetError(f"unrecognised ground-truth csv: {n} columns (expected 17 state, 8 pose "
+    raise DatasetError(f"unrecognised {what.replace(' file', '')} csv: {n} columns (expected 17 state, 8 pose "
                        f"or 4 position columns)", path)

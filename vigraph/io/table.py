@@ -68,7 +68,13 @@ def parse_ns(token: str, path: Path, line: int, column_name: str = "timestamp") 
             raise DatasetError(
                 f"{column_name} '{token}' is in scientific notation (as Excel writes it) and "
                 f"has lost the nanoseconds; re-export it as integer nanoseconds", path, line)
-        raise DatasetError(f"{column_name} '{token}' is not integer nanoseconds", path, line)
+        hint = ""
+        try:
+            if 1e5 < float(token) < 1e11:  # 1 day .. 3000 years after 1970 in seconds: not nanoseconds
+                hint = " (this looks like seconds: multiply by 1e9 and write integers)"
+        except ValueError:
+            pass
+        raise DatasetError(f"{column_name} '{token}' is not integer nanoseconds{hint}", path, line)
     raise DatasetError(f"{column_name} '{token}' is not a number", path, line)
 
 

@@ -17,9 +17,13 @@ from ..base import BackendInput, BackendOutput, register_backend
                   describe=lambda c: {"factors": c.factors},
                   help="the MSCKF as a factor graph (graph_msckf.factors: smoother | msckf)")
 def run(inp: BackendInput) -> BackendOutput:
-    """The ``graph-msckf`` back-end: the factor source of ``inp.config.factors``."""
-    if inp.config.factors == "msckf":
-        from .model import run_model
-        return run_model(inp, inp.section("msckf"))
-    from .smoother_factors import run_with_smoother_factors
-    return run_with_smoother_factors(inp, inp.config, inp.section("smoother"))
+    """The ``graph-msckf`` back-end: the factor source of ``inp.config.factors``, with BLAS on
+    one thread as the MSCKF (its window's algebra is small: a contended thread pool made a 30 s
+    run 3-4x slower on an idle machine and once 168 s against 2.9 s under load)."""
+    from ..msckf.filter import single_blas_thread
+    with single_blas_thread():
+        if inp.config.factors == "msckf":
+            from .model import run_model
+            return run_model(inp, inp.section("msckf"))
+        from .smoother_factors import run_with_smoother_factors
+        return run_with_smoother_factors(inp, inp.config, inp.section("smoother"))
