@@ -106,6 +106,17 @@ def test_imu_only_through_the_cli_eval_and_compare(circle, tmp_path):
                  "--out", str(tmp_path / "cmp")]) == 0
     m = json.loads((tmp_path / "cmp" / "metrics.json").read_text())
     assert m["imu"]["ate"]["translation"]["rmse"] > m["msckf"]["ate"]["translation"]["rmse"]
+    # the report: NEES in the filter's gauge as median and share inside the bounds (not a mean
+    # that the first poses blow up), explained; the initialisation errors; each stage's time;
+    # captions in words; no literal backticks on the page
+    nees = m["msckf"]["nees"]["position"]
+    assert nees["gauge"].startswith("first pose") and 0.5 < nees["median"] < 30 and nees["fraction_inside"] > 0.5
+    md = (tmp_path / "cmp" / "report.md").read_text()
+    assert "NEES pos (median)" in md and "NEES: each estimate aligned on its first pose" in md
+    assert "## Initialisation against the ground truth" in md and "| msckf | ok (" in md
+    assert "## Run time of each stage [s]" in md and "![Trajectories seen from above" in md
+    page = (tmp_path / "cmp" / "report.html").read_text()
+    assert "`" not in page and "<code>" in page and "<figcaption>NEES over time" in page
 
 
 def test_config_file_backend_is_kept_unless_the_flag_is_given(circle, tmp_path):

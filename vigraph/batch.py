@@ -205,7 +205,7 @@ def _reports(matrix, jobs, out: Path) -> list[str]:
     for j in jobs:
         by_dataset.setdefault(j.dataset, []).append(j)
     for name, js in by_dataset.items():
-        evals = []
+        evals, runs = [], []
         for j in js:
             run_dir = Path(j.out)
             if not (run_dir / "summary.json").exists():
@@ -214,10 +214,11 @@ def _reports(matrix, jobs, out: Path) -> list[str]:
                 gt = load_gt(j.dataset_path)
                 evals.append(evaluate(load_estimate(run_dir), gt, matrix["align"],
                                       name=f"{j.backend_name}_seed{j.seed}"))
+                runs.append((run_dir, gt))
             except VigraphError:
                 continue
         if evals:
             md, _ = write_report(evals, out / "reports" / name, title=f"vigraph batch: {name}",
-                                 gt_name=str(js[0].dataset_path))
+                                 gt_name=str(js[0].dataset_path), runs=runs)
             made.append(str(md))
     return made

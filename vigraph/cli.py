@@ -105,7 +105,8 @@ def cmd_demo(args) -> int:
               f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
               f"{res.summary['realtime_factor']:.1f}x real time -> {base / label}")
     md, html_path = write_report(evals, base / "report", title="vigraph demo: smoother versus MSCKF",
-                                 gt_name=str(dataset))
+                                 gt_name=str(dataset),
+                                 runs=[(base / ev.name, result.ground_truth) for ev in evals])
     print(f"comparison report: {html_path} (and {md.name}, plots, metrics.json)")
     return 0
 
@@ -252,7 +253,8 @@ def cmd_compare(args) -> int:
         names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
     evals = [_evaluate(load_estimate(p), gt, args, p, name=n) for p, n in zip(paths, names)]
     with atomic_directory(out, overwrite=True) as tmp:
-        md, html_path = write_report(evals, tmp, gt_name=str(args.gt))
+        md, html_path = write_report(evals, tmp, gt_name=str(args.gt),
+                                     runs=[(p if p.is_dir() else None, gt) for p in paths])
     md, html_path = out / Path(md).name, out / Path(html_path).name
     for ev in evals:
         a = ev.metrics["ate"]["translation"]

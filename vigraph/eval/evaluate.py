@@ -29,6 +29,7 @@ class Evaluation:
     est: Trajectory      # associated and aligned
     gt: Trajectory       # associated
     alignment: Alignment
+    nees: dict | None = None  # per-pose NEES series (position, orientation) in the filter's gauge
 
 
 def load_estimate(path: str | Path) -> Trajectory:
@@ -68,14 +69,19 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
         out["rpe_frames"] = M.rpe_frames(ea, g, 1)
         out["rpe"] = M.rpe_lengths(ea, g, rpe_lengths)
         out.update(M.drift_and_tilt(ea, g))
-        nees = M.nees(ea, g)
-        if nees is not None:
-            lo, hi = M.nees_bounds(3)
-            out["nees"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)),
-                               "bounds_95_single_pose": [lo, hi],
-                               "fraction_inside": float(np.mean((v >= lo) & (v <= hi)))}
-                           for k, v in nees.items()}
-    return Evaluation(name, out, ea, g, al)
+    nees = None
+    if e.cov is not None:
+        # in the estimator's own gauge: aligned on its first pose (position and yaw), where a
+        # filter's or smoother's covariance starts; aligned on all poses, the first poses' errors
+        # grow by the alignment's shift while their covariance is near zero (NEES ~1e5)
+        nees = M.nees(align(e, g, "posyaw", 1).apply(e), g)
+    if nees is not None:
+        lo, hi = M.nees_bounds(3)
+        out["nees"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)),
+                           "bounds_95_single_pose": [lo, hi], "gauge": "first pose (position + yaw)",
+                           "fraction_inside": float(np.mean((v >= lo) & (v <= hi)))}
+                       for k, v in nees.items()}
+    return Evaluation(name, out, ea, g, al, nees)
 
 
 def load_gt(path: str | Path) -> Trajectory:

@@ -95,16 +95,16 @@ def rpe_boxplots(evals, path: Path) -> Path | None:
 
 
 def nees_plot(evals, path: Path) -> Path | None:
-    """NEES over time of the estimates with covariances -> PNG at ``path`` (None when none has
-    one)."""
+    """NEES over time of the estimates with covariances (in their gauge: Evaluation.nees) and
+    its 95% bounds -> PNG at ``path`` (None when none has one)."""
     plt = _plt()
-    with_cov = [ev for ev in evals if "nees" in ev.metrics]
+    with_cov = [ev for ev in evals if ev.nees]
     if not with_cov:
         return None
     fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     lo, hi = M.nees_bounds(3)
     for k, ev in enumerate(with_cov):
-        n = M.nees(ev.est, ev.gt)
+        n = ev.nees
         t = (ev.gt.t_ns - ev.gt.t_ns[0]) * 1e-9
         for ax, key in zip(axes, ("position", "orientation")):
             if key in n:

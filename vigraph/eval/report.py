@@ -29,12 +29,27 @@ COLUMNS = [
     ("yaw drift [deg/m]", lambda m: m.get("yaw_drift_deg_per_m")),
     ("tilt rmse [deg]", lambda m: m.get("tilt_error_deg", {}).get("rmse")),
     ("scale err [%]", lambda m: m.get("scale_error_pct")),
-    ("NEES pos", lambda m: m.get("nees", {}).get("position", {}).get("mean")),
-    ("NEES rot", lambda m: m.get("nees", {}).get("orientation", {}).get("mean")),
+    ("NEES pos (median)", lambda m: m.get("nees", {}).get("position", {}).get("median")),
+    ("NEES pos in 95% [%]", lambda m: _pct(m.get("nees", {}).get("position", {}).get("fraction_inside"))),
+    ("NEES rot (median)", lambda m: m.get("nees", {}).get("orientation", {}).get("median")),
+    ("NEES rot in 95% [%]", lambda m: _pct(m.get("nees", {}).get("orientation", {}).get("fraction_inside"))),
 ]
+NEES_NOTE = ("NEES: each estimate aligned on its first pose (position and yaw: the gauge its covariance "
+             "has), the median over its poses and the share of poses inside the 95% bounds of a "
+             "3-dof chi-square (0.22 to 9.35); a consistent estimator has a median near 2.4 and about "
+             "95% inside, far above means over-confident, far below conservative.")
+# Plot captions by file stem (the figures' names in words).
+CAPTIONS = {"trajectory_top": "Trajectories seen from above, aligned to the ground truth",
+            "errors": "Position and rotation errors over time",
+            "rpe": "Relative pose errors by segment length",
+            "nees": "NEES over time with its 95% bounds (first-pose gauge)"}
 # Per-segment RPE error lists belong in plots, not in metrics.json.
 METRICS_DROP = ("errors_m",)
 SEED_RE = re.compile(r"^(.*?)[_-]?seed[_-]?\d+$")
+
+
+def _pct(x):
+    return None if x is None else 100.0 * x
 
 
 def _mean(x):
@@ -85,8 +100,11 @@ def markdown_table(evals) -> list[str]:
     return lines
 
 
-def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_name: str = "") -> tuple[Path, Path]:
-    """report.md and report.html (+ the PNGs and metrics.json) in out_dir."""
+def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_name: str = "",
+                 runs: list | None = None) -> tuple[Path, Path]:
+    """report.md and report.html (+ the PNGs and metrics.json) in out_dir. ``runs``: for each
+    evaluation (run directory or None, its whole ground truth or None): the initialisation
+    errors and the run time of each stage are reported for those with a run directory."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     pngs = plots.all_plots(evals, out_dir)
@@ -96,6 +114,9 @@ def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_nam
           f"{evals[0].metrics['aligned_on']} poses; RPE over "
           + ", ".join(f"{r['length_m']:.1f}" for r in evals[0].metrics.get("rpe", [])) + " m.", ""]
     md += markdown_table(evals) + [""]
+    if any("nees" in ev.metrics for ev in evals):
+        md += [NEES_NOTE, ""]
+    md += run_tables(evals, runs or [])
     stats = seed_statistics(evals)
     if stats:
         md += ["## Over Monte Carlo seeds (mean / std / median)", "",
@@ -105,12 +126,60 @@ def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_nam
             cells = [("-" if v is None else f"{v[0]:.4g} / {v[1]:.2g} / {v[2]:.4g}") for v in st.values()]
             md.append(f"| {g} | {n} | " + " | ".join(cells) + " |")
         md.append("")
-    md += [f"![{p.stem}]({p.name})" for p in pngs]
+    md += [f"![{CAPTIONS.get(p.stem, p.stem)}]({p.name})" for p in pngs]
     md_path = out_dir / "report.md"
     write_text_atomic(md_path, "\n".join(md) + "\n")
     html_path = out_dir / "report.html"
     write_text_atomic(html_path, _html(title, md, pngs))
     return md_path, html_path
+
+
+def _code_spans(text: str) -> str:
+    """Markdown `code` spans as HTML <code> (no literal backticks on the page)."""
+    return re.sub(r"`([^`]*)`", r"<code>\1</code>", text)
+
+
+def run_tables(evals, runs: list) -> list[str]:
+    """Markdown tables of the runs' initialisation errors against their ground truth (from
+    init.json) and of the run time of each stage (summary.json); ``runs``: (run directory or
+    None, ground truth or None) per evaluation."""
+    import json
+    from .init_metrics import init_metrics
+    init_rows, time_rows = [], []
+    for ev, (run, gt) in zip(evals, runs):
+        if run is None or not Path(run).is_dir():
+            continue
+        run = Path(run)
+        if (run / "summary.json").exists():
+            w = json.loads((run / "summary.json").read_text()).get("wall_time_s", {})
+            cells = [w.get(k) for k in ("load_s", "init_s", "offset_refinement_s", "backend_s")]
+            total = sum(c for c in cells if c is not None)
+            time_rows.append(f"| {ev.name} | " + " | ".join(_fmt(c) for c in cells + [total]) + " |")
+        if gt is not None and gt.R_W_B is not None and (run / "init.json").exists():
+            j = json.loads((run / "init.json").read_text())
+            if j.get("status") != "ok":
+                init_rows.append(f"| {ev.name} | {j.get('status')} | - | - | - | - | - | - |")
+                continue
+            row = {"status": "ok", "t0_ns": int(j["window"]["t0_ns"])}
+            for name, key in (("g", "g_B0"), ("v", "v_B0"), ("ba", "b_a"), ("bg", "b_g")):
+                row.update({f"{name}{c}": float(x) for c, x in zip("xyz", j[key])})
+            m = init_metrics([row], gt)
+            med = [m[k]["median"] if m[k] else None for k in ("velocity_error_mps", "velocity_error_pct_of_speed",
+                                                              "gravity_direction_error_deg", "accel_bias_error",
+                                                              "gyro_bias_error")]
+            init_rows.append(f"| {ev.name} | ok ({j.get('branch', '')}) | {_fmt(j['window'].get('duration_s'))} | "
+                             + " | ".join(_fmt(v) for v in med) + " |")
+    out = []
+    if init_rows:
+        out += ["## Initialisation against the ground truth", "",
+                "| run | status | window [s] | velocity error [m/s] | velocity error [% of speed] | "
+                "gravity direction error [deg] | accel bias error [m/s^2] | gyro bias error [rad/s] |",
+                "|---|---|---|---|---|---|---|---|", *init_rows, ""]
+    if time_rows:
+        out += ["## Run time of each stage [s]", "",
+                "| run | loading and tracking | initialisation | offset refinement | back-end | total |",
+                "|---|---|---|---|---|---|", *time_rows, ""]
+    return out
 
 
 def _html(title, md_lines, pngs) -> str:
@@ -134,12 +203,13 @@ def _html(title, md_lines, pngs) -> str:
         elif line.startswith("!["):
             continue
         elif line.strip():
-            body.append(f"<p>{html.escape(line)}</p>")
+            body.append(f"<p>{_code_spans(html.escape(line))}</p>")
     if table:
         body.append("<table>" + "".join(table) + "</table>")
     for p in pngs:
         data = base64.b64encode(p.read_bytes()).decode()
-        body.append(f'<figure><img src="data:image/png;base64,{data}" alt="{p.stem}"><figcaption>{p.stem}</figcaption></figure>')
+        cap = html.escape(CAPTIONS.get(p.stem, p.stem))
+        body.append(f'<figure><img src="data:image/png;base64,{data}" alt="{cap}"><figcaption>{cap}</figcaption></figure>')
     style = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;"
              "font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}"
              "th{background:#eee}img{max-width:100%}")
