@@ -264,13 +264,25 @@ class Msckf:
         ``extra`` linear rows (H, r, state columns; the SLAM features' of this frame, noise
         ``sigma``) in the same update (with only those when no track passes)."""
         started = time.perf_counter()
-        done = self._extra_update(extra)
+        gated = self._gated_features(track_ids)
+        if gated is None:
+            if extra is not None:
+                self._correct(self.state.linear_update(*extra, self.sigma))
+            return
+        self._correct(self.state.vision_update(*gated, self.sigma, extra))
+        self.stats.updates += 1
+        self.stats.features_used += len(gated[0])
+        self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
+
+    def _gated_features(self, track_ids: list[int]):
+        """The tracks' measurements that pass triangulation and the chi-square gate, as
+        state.vision_update takes them (r, Hc, Hf, r0, W, cl, mask), or None when none does."""
         feats = [obs for obs in (self.tracks.get(tid, ()) for tid in track_ids)
                  if len(obs) >= self.cfg.min_track_length]
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
             feats = sorted(feats, key=len, reverse=True)[: self.cfg.max_features_per_update]
         if not feats:
-            return done()
+            return None
         mask, cl, uv, z = self._stack(feats)
         M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
@@ -282,7 +294,7 @@ class Msckf:
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
         self.stats.features_rejected_triangulation += int((~ok).sum())
         if not ok.any():
-            return done()
+            return None
         sel = np.flatnonzero(ok)
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
         r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
@@ -305,19 +317,9 @@ class Msckf:
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         if not gate.any():
-            return done()
+            return None
         g = np.flatnonzero(gate)
-        self._correct(self.state.vision_update(r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], self.sigma, extra))
-        self.stats.updates += 1
-        self.stats.features_used += int(gate.sum())
-        self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
-
-    def _extra_update(self, extra):
-        """What update() does when no track passes: the ``extra`` rows alone."""
-        def done():
-            if extra is not None:
-                self._correct(self.state.linear_update(*extra, self.sigma))
-        return done
+        return r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g]
 
     def _correct(self, dx: np.ndarray):
         """Apply the correction dx (EKF layout) to the nominal state and the clones."""
@@ -390,10 +392,8 @@ class Msckf:
                      if tid in seen and any(o[0] in cids for o in obs)]
         promote = self._promotion_candidates(users)
         slam_rows, lost = self._slam_measurements(ids, uv) if self.slam_ids else (None, None)
-        if ended or users:  # both triggers of this frame and the SLAM features in one update
+        if ended or users or slam_rows is not None:  # both triggers and the SLAM features: one update
             self.update(ended + users, slam_rows)
-        elif slam_rows is not None:
-            self._correct(self.state.linear_update(*slam_rows, self.sigma))
         kept = {tid: self.tracks[tid] for tid in promote}
         for tid in ended:
             self.tracks.pop(tid, None)
