@@ -70,7 +70,7 @@ def main():
         start = time.perf_counter()
         z_all = undistort_points(sim.camera, tr.uv)  # as run_msckf: once, in one batch
         ids, uv = tr.at_frame(f0)
-        f.augment(f0)
+        f.augment()
         a = int(np.searchsorted(tr.frame_idx, f0))
         f.observe(ids, uv, z_all[a:a + len(ids)])
         frames = range(f0 + 1, tr.n_frames)
@@ -78,7 +78,7 @@ def main():
         for fr in frames:
             ids, uv = tr.at_frame(fr)
             a = int(np.searchsorted(tr.frame_idx, fr))
-            f.process_frame(fr, int(tr.frame_t_ns[fr]), ids, uv, z_all[a:a + len(ids)])
+            f.process_frame(int(tr.frame_t_ns[fr]), ids, uv, z_all[a:a + len(ids)])
             if full is None and len(f.clones) == cfg.msckf.n_max:
                 c = time.perf_counter()
                 full = copy.deepcopy(f)

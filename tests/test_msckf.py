@@ -73,14 +73,19 @@ def test_measurement_jacobians_numeric(rng):
         np.testing.assert_allclose(-(rp - rm)[0, 0] / (2 * h), Hf[0, 0, :, k], rtol=1e-5, atol=1e-3)
 
 
-def test_null_space_projection(rng):
-    T, M, n = 4, 6, 8
+def random_features(rng, T, M, n):
+    """T random features of M observations on n clones, projected: (Hc, Hf, r, cl, r0, Q, W, H0)."""
     Hc = rng.normal(size=(T, M, 2, 6))
     Hf = rng.normal(size=(T, M, 2, 3))
     r = rng.normal(size=(T, M, 2))
     cl = np.array([rng.choice(n, M, replace=False) for _ in range(T)])
     r0, Q, W = project_features(r, Hc, Hf)
-    H0 = projected_jacobian(Hc, Q, W, cl, n)
+    return Hc, Hf, r, cl, r0, Q, W, projected_jacobian(Hc, Q, W, cl, n)
+
+
+def test_null_space_projection(rng):
+    T, M, n = 4, 6, 8
+    Hc, Hf, r, cl, r0, Q, W, H0 = random_features(rng, T, M, n)
     A_stack, r_stack = [], []
     for t in range(T):
         Hx = np.zeros((2 * M, 6 * n))
@@ -144,12 +149,12 @@ def test_filter_runs_on_noisy_data_and_covariance_stays_psd(tmp_path):
     f = Msckf(ds.imu, ds.imu_noise, ds.camera, 9.81, MsckfConfig(n_max=12, pixel_noise=0.5))
     f.start(inp.seed)
     ids, uv = ds.tracks.at_frame(f0)
-    f.augment(f0)
+    f.augment()
     f.observe(ids, uv)
     first_clone = int(f.clones.cid[0])
     for fr in range(f0 + 1, ds.tracks.n_frames):
         ids, uv = ds.tracks.at_frame(fr)
-        f.process_frame(fr, int(ds.tracks.frame_t_ns[fr]), ids, uv)
+        f.process_frame(int(ds.tracks.frame_t_ns[fr]), ids, uv)
         assert len(f.clones) <= 12
         np.testing.assert_allclose(f.P, f.P.T, atol=1e-12)
         assert np.linalg.eigvalsh(f.P).min() > -1e-12
@@ -239,12 +244,7 @@ def test_gate_on_a_singular_covariance(rng):
     """The gate's square root of P falls back to the eigendecomposition when P is only
     positive semi-definite (its Cholesky factorisation fails) and gives the same statistic."""
     T, M, n = 3, 5, 6
-    Hc = rng.normal(size=(T, M, 2, 6))
-    Hf = rng.normal(size=(T, M, 2, 3))
-    r = rng.normal(size=(T, M, 2))
-    cl = np.array([rng.choice(n, M, replace=False) for _ in range(T)])
-    r0, Q, W = project_features(r, Hc, Hf)
-    H0 = projected_jacobian(Hc, Q, W, cl, n)
+    *_, r0, Q, W, H0 = random_features(rng, T, M, n)
     A = rng.normal(size=(6 * n, 6 * n))
     P = A @ A.T
     P[0], P[:, 0] = 0.0, 0.0  # singular: a zero pivot, the factorisation must fail

@@ -73,9 +73,8 @@ def cmd_demo(args) -> int:
     from .eval.report import write_report
     from .frontends.sim import simulate, write_dataset
     from .pipeline import run
-    base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
-    if base.exists() and any(base.iterdir()) and not args.overwrite:
-        raise VigraphError(f"{base} already exists and is not empty (pass --overwrite)")
+    from .io.atomic import refuse_non_empty
+    base = refuse_non_empty(args.out, args.overwrite) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
     result = simulate("msckf-circle", SimConfig(duration=args.duration), seed=args.seed)
     dataset = base / "dataset"
     write_dataset(result, dataset, overwrite=True)
@@ -215,9 +214,9 @@ def cmd_eval(args) -> int:
     from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
     from .eval.plots import all_plots
     from .eval.report import METRICS_DROP
-    from .io.atomic import atomic_directory, write_json_atomic
+    from .io.atomic import atomic_directory, refuse_non_empty, write_json_atomic
     src = Path(args.estimate)
-    out = _refuse_non_empty(args)
+    out = refuse_non_empty(args.out, args.overwrite)
     gt = load_gt(args.gt)
     if src.is_file() and is_init_csv(src):
         m = init_metrics(read_init_csv(src), gt)
@@ -244,8 +243,8 @@ def cmd_compare(args) -> int:
     """vigraph compare: several runs against one ground truth -> report.md and report.html."""
     from .eval import load_estimate, load_gt
     from .eval.report import write_report
-    from .io.atomic import atomic_directory
-    out = _refuse_non_empty(args)
+    from .io.atomic import atomic_directory, refuse_non_empty
+    out = refuse_non_empty(args.out, args.overwrite)
     gt = load_gt(args.gt)
     paths = [Path(r) for r in args.runs]
     names = [_run_name(p) for p in paths]
@@ -306,15 +305,6 @@ def _evaluate(est, gt, args, src: Path, name: str):
         return evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name)
     except EvalError as e:
         raise EvalError(f"{src} against the ground truth {args.gt}: {e}") from None
-
-
-def _refuse_non_empty(args) -> Path:
-    """The --out folder of eval / compare, refused before any work when it exists and is not
-    empty unless --overwrite (then it is replaced as a whole when the new one is complete)."""
-    out = Path(args.out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not args.overwrite:
-        raise VigraphError(f"{out} already exists and is not empty (choose another --out or pass --overwrite)")
-    return out
 
 
 def _eval_options(p):

@@ -177,9 +177,8 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
                                                                    imu_calib=cfg.imu_calib)
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
-    out = Path(out_dir) if out_dir is not None else None
-    if out is not None and out.exists() and any(out.iterdir()) and not overwrite:
-        raise VigraphError(f"{out} already exists and is not empty (choose another --out or pass --overwrite)")
+    from .io.atomic import refuse_non_empty
+    out = refuse_non_empty(out_dir, overwrite) if out_dir is not None else None
     tracks = ds.tracks
     klt_stats = None
     if tracks is None:  # no tracks.csv: track the images

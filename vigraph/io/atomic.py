@@ -73,6 +73,16 @@ def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) ->
     write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
 
 
+def refuse_non_empty(target: str | Path, overwrite: bool = False) -> Path:
+    """``target`` as a Path; a VigraphError when it exists and is not an empty folder, unless
+    ``overwrite`` (the commands' --out rule, checked before any work)."""
+    target = Path(target)
+    if target.exists() and (not target.is_dir() or any(target.iterdir())) and not overwrite:
+        raise VigraphError(f"{target} already exists and is not empty "
+                           f"(choose another --out or pass --overwrite)")
+    return target
+
+
 @contextmanager
 def atomic_directory(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Build a directory in a temporary sibling and move it to ``target`` when complete.
@@ -80,10 +90,7 @@ def atomic_directory(target: str | Path, overwrite: bool = False) -> Iterator[Pa
     An existing non-empty ``target`` is refused unless ``overwrite``; then it is replaced only
     after the new one is complete.
     """
-    target = Path(target)
-    if target.exists() and (not target.is_dir() or any(target.iterdir())) and not overwrite:
-        raise VigraphError(f"{target} already exists and is not empty "
-                           f"(choose another --out or pass --overwrite)")
+    target = refuse_non_empty(target, overwrite)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
     try:

@@ -63,21 +63,20 @@ from .state import CovarianceState
 
 class Clones:
     """The camera-pose clones, oldest first, as arrays (a correction moves all of them in one
-    batch): ids ``cid``, the camera ``frame`` each was taken at, the camera's pose in the world
+    batch): ids ``cid``, the camera's pose in the world
     (R (n, 3, 3) = R_W_C, p (n, 3) = p_W_C [m]) and its first estimate (R_fe, p_fe)."""
 
     def __init__(self):
         self.cid = np.zeros(0, np.int64)
-        self.frame = np.zeros(0, np.int64)
         self.R, self.R_fe = np.zeros((0, 3, 3)), np.zeros((0, 3, 3))
         self.p, self.p_fe = np.zeros((0, 3)), np.zeros((0, 3))
 
     def __len__(self) -> int:
         return len(self.cid)
 
-    def append(self, cid: int, frame: int, R: np.ndarray, p: np.ndarray) -> None:
+    def append(self, cid: int, R: np.ndarray, p: np.ndarray) -> None:
         """A new clone (the newest) at pose (R, p), which is also its first estimate."""
-        self.cid, self.frame = np.r_[self.cid, cid], np.r_[self.frame, frame]
+        self.cid = np.r_[self.cid, cid]
         self.R, self.R_fe = np.concatenate([self.R, R[None]]), np.concatenate([self.R_fe, R[None]])
         self.p, self.p_fe = np.concatenate([self.p, p[None]]), np.concatenate([self.p_fe, p[None]])
 
@@ -85,7 +84,7 @@ class Clones:
         """Drop the clones at ``positions`` (indices, oldest = 0)."""
         keep = np.ones(len(self), bool)
         keep[positions] = False
-        for name in ("cid", "frame", "R", "R_fe", "p", "p_fe"):
+        for name in ("cid", "R", "R_fe", "p", "p_fe"):
             setattr(self, name, getattr(self, name)[keep])
 
     def correct(self, dc: np.ndarray) -> None:
@@ -213,8 +212,8 @@ class Msckf:
         self.R, self.v, self.p, self.t = R, v, p, t1
         self.fe = (v.copy(), p.copy())  # the propagated (pre-update) state: FEJ's first estimates
 
-    def augment(self, frame: int):
-        """Clone the camera pose at the current time (eq. 14-16) for camera ``frame``."""
+    def augment(self):
+        """Clone the camera pose at the current time (eq. 14-16)."""
         R_WC = self.R @ self.R_BC
         p_WC = self.p + self.R @ self.p_BC
         J = np.zeros((6, self.core))
@@ -228,7 +227,7 @@ class Msckf:
             J[0:3, TD] = w_W
             J[3:6, TD] = self.v + np.cross(w_W, self.R @ self.p_BC)
         self.state.augment(J)
-        self.clones.append(self._next_cid, frame, R_WC, p_WC)
+        self.clones.append(self._next_cid, R_WC, p_WC)
         self._next_cid += 1
 
     def observe(self, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
@@ -370,7 +369,7 @@ class Msckf:
         self.stats.zupts += 1
 
     # -- one camera frame ---------------------------------------------------------------------
-    def process_frame(self, frame: int, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+    def process_frame(self, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
         """One camera frame at t_ns [ns] with its tracks (ids, raw pixels uv (k, 2), optionally
         their undistorted normalised coordinates z): ZUPT check, propagation, augmentation,
         the update triggers of section 3.5 and the clone removal."""
@@ -379,7 +378,7 @@ class Msckf:
         self.propagate(t_ns)
         if still:
             self._zero_velocity_update()
-        self.augment(frame)
+        self.augment()
         self.observe(ids, uv, z)
         seen = set(ids.tolist())
         ended = [tid for tid in self.tracks if tid not in seen]
@@ -554,12 +553,12 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         a = int(np.searchsorted(tracks.frame_idx, fr)) - bounds[0]
         z = z_all[a:a + len(ids)]
         if fr == start_frame:
-            f.augment(fr)
+            f.augment()
             f.observe(ids, uv, z)
         elif int(tracks.frame_t_ns[fr]) + int(round(f.td * 1e9)) > int(inp.imu.t_ns[-1]):
             break  # the estimated offset puts the last frames after the IMU's last sample
         else:
-            f.process_frame(fr, int(tracks.frame_t_ns[fr]), ids, uv, z)
+            f.process_frame(int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
     t = t.astype(np.int64)
