@@ -121,7 +121,7 @@ def cmd_init(args) -> int:
     from .init import run_windows, write_init_csv
     from .io.euroc import read_dataset
     cfg = _init_config(args)
-    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib)
+    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=_topics(args))
     ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
     if tracks is None:  # no tracks.csv: track the images
@@ -174,7 +174,8 @@ def cmd_track(args) -> int:
     from .io.euroc import read_dataset
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
-    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib,
+                      topics=_topics(args))
     tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
     if not ds.has_images and tracks_csv.exists():
         from .errors import DatasetError
@@ -197,7 +198,7 @@ def cmd_track(args) -> int:
         out = Path(args.viz)
         out.mkdir(parents=True, exist_ok=True)
         for f in range(0, tracks.n_frames, max(1, args.viz_every)):
-            if ds.image_paths[f] is None:
+            if not ds.has_image(f):
                 continue
             try:
                 img = ds.image(f)
@@ -217,7 +218,7 @@ def cmd_eval(args) -> int:
     from .io.atomic import atomic_directory, refuse_non_empty, write_json_atomic
     src = Path(args.estimate)
     out = refuse_non_empty(args.out, args.overwrite)
-    gt = load_gt(args.gt)
+    gt = load_gt(args.gt, args.gt_topic)
     if src.is_file() and is_init_csv(src):
         m = init_metrics(read_init_csv(src), gt)
         with atomic_directory(out, overwrite=True) as tmp:
@@ -245,7 +246,7 @@ def cmd_compare(args) -> int:
     from .eval.report import write_report
     from .io.atomic import atomic_directory, refuse_non_empty
     out = refuse_non_empty(args.out, args.overwrite)
-    gt = load_gt(args.gt)
+    gt = load_gt(args.gt, args.gt_topic)
     paths = [Path(r) for r in args.runs]
     names = [_run_name(p) for p in paths]
     if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
@@ -308,7 +309,9 @@ def _evaluate(est, gt, args, src: Path, name: str):
 
 
 def _eval_options(p):
-    p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file or ASL dataset folder")
+    p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file, ASL dataset folder or ROS bag")
+    p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="with a ROS bag as --gt: its ground-truth "
+                   "topic (default: a PoseStamped, TransformStamped, Odometry or PointStamped topic)")
     p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"])
     p.add_argument("--first", type=_positive_int, default=None,
                    help="align on the first N poses only (1 = first frame)")
@@ -322,7 +325,7 @@ def _run_config(args):
     from .config import RunConfig
     return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode, "t0": args.t0,
                                      "duration": args.duration, "calib": _path(args.calib),
-                                     "imu_calib": _path(args.imu_calib)})
+                                     "imu_calib": _path(args.imu_calib), **_topics(args)})
 
 
 def _path(p: str | None) -> str | None:
@@ -330,11 +333,24 @@ def _path(p: str | None) -> str | None:
 
 
 def _calib_options(p) -> None:
-    """--calib camchain.yaml and --imu-calib imu.yaml (Kalibr) over the dataset's sensor.yaml."""
+    """--calib camchain.yaml and --imu-calib imu.yaml (Kalibr) over the dataset's sensor.yaml,
+    and the topics of a ROS bag."""
     p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, "
-                   "distortion, resolution, timeshift_cam_imu) instead of the ASL sensor.yaml values")
+                   "distortion, resolution, timeshift_cam_imu) instead of the ASL sensor.yaml values; "
+                   "for a ROS bag, this or an ASL cam0/sensor.yaml")
     p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help="Kalibr imu.yaml (noise densities, "
-                   "random walks, update_rate)")
+                   "random walks, update_rate); for a ROS bag, this or an ASL imu0/sensor.yaml")
+    p.add_argument("--image-topic", dest="image_topic", metavar="TOPIC",
+                   help="ROS bag: the camera topic (default: the bag's sensor_msgs/Image or CompressedImage topic)")
+    p.add_argument("--imu-topic", dest="imu_topic", metavar="TOPIC",
+                   help="ROS bag: the IMU topic (default: the bag's sensor_msgs/Imu topic)")
+    p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="ROS bag: the ground-truth topic "
+                   "(default: a PoseStamped, TransformStamped, Odometry or PointStamped topic, if any)")
+
+
+def _topics(args) -> dict:
+    """The ROS bag topics named on the command line (None = found from the bag)."""
+    return {k: getattr(args, k, None) for k in ("image_topic", "imu_topic", "gt_topic")}
 
 
 def cmd_run(args) -> int:
@@ -377,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate)
 
     i = sub.add_parser("init", help="closed-form initialisation on successive windows")
-    i.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")
+    i.add_argument("dataset", help="ASL dataset folder (images or mav0/cam0/tracks.csv) or ROS bag")
     i.add_argument("--out", required=True, help="init.csv to write")
     i.add_argument("--frames", type=int, help="frames per window (default 10)")
     i.add_argument("--frame-step", dest="frame_step", type=int,
@@ -392,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     i.set_defaults(func=cmd_init)
 
     k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
-    k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png")
+    k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png, or ROS bag")
     k.add_argument("--out", required=True, help="tracks.csv to write")
     k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
     k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
@@ -403,7 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
-    r.add_argument("dataset", help="ASL dataset folder (with mav0/cam0/tracks.csv)")
+    r.add_argument("dataset", help="ASL dataset folder (images or mav0/cam0/tracks.csv) or ROS bag "
+                   "(.bag, .db3, .mcap or a ROS 2 bag folder)")
     r.add_argument("--backend", choices=backend_names(),
                    help="the back-end (default smoother): " + "; ".join(
                        f"{n}: {get_backend(n).help}" for n in backend_names()))

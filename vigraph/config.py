@@ -493,7 +493,9 @@ class RunConfig(_Section):
     dataset's start; duration 0 = to the end); ``init_search_s``: how long (of the data) to look
     for a window that initialises, ``init_search_wall_s`` how long to work at it; ``gravity`` [m/s^2]: |g| of the world (z up), used by the
     initialisation and every back-end; ``calib`` / ``imu_calib``: Kalibr camchain.yaml and
-    imu.yaml replacing the dataset's sensor.yaml values (vigraph.io.kalibr). One section per
+    imu.yaml replacing the dataset's sensor.yaml values (vigraph.io.kalibr; a ROS bag's
+    calibration: vigraph.io.rosbag); ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
+    of a ROS bag to read (None = found from the bag's message types). One section per
     stage: ``camera`` (its clock), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, and one per back-end."""
 
@@ -505,6 +507,9 @@ class RunConfig(_Section):
     gravity: float = STANDARD_GRAVITY
     calib: Optional[str] = None
     imu_calib: Optional[str] = None
+    image_topic: Optional[str] = None
+    imu_topic: Optional[str] = None
+    gt_topic: Optional[str] = None
     camera: CameraRunConfig = field(default_factory=CameraRunConfig)
     klt: KltConfig = field(default_factory=KltConfig)
     init: InitConfig = field(default_factory=InitConfig)

@@ -164,6 +164,11 @@ def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
     return float(ds.time_offset_s or 0.0)
 
 
+def bag_topics(cfg: RunConfig) -> dict:
+    """The ROS bag topics the config names (vigraph.io.rosbag)."""
+    return {"image_topic": cfg.image_topic, "imu_topic": cfg.imu_topic, "gt_topic": cfg.gt_topic}
+
+
 def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: str | Path | None = None,
         overwrite: bool = False, progress: bool = False) -> RunResult:
     """The pipeline on a dataset (an ASL folder or a loaded Dataset) with ``cfg`` (default
@@ -174,7 +179,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     timings = {}
     t = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
-                                                                   imu_calib=cfg.imu_calib)
+                                                                   imu_calib=cfg.imu_calib, topics=bag_topics(cfg))
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
     from .io.atomic import refuse_non_empty

@@ -84,6 +84,7 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
     return Evaluation(name, out, ea, g, al, nees)
 
 
-def load_gt(path: str | Path) -> Trajectory:
-    """Ground truth from an EuRoC csv, a TUM file or an ASL dataset folder."""
-    return read_ground_truth(Path(path))
+def load_gt(path: str | Path, topic: str | None = None) -> Trajectory:
+    """Ground truth from an EuRoC csv, a TUM file, an ASL dataset folder or a ROS bag (its
+    ``topic``, or the one found from the message types)."""
+    return read_ground_truth(Path(path), topic=topic)

@@ -287,7 +287,7 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
         frames = bar(frames, desc="tracking")
     for f in frames:
         img = None
-        if ds.image_paths[f] is None:
+        if not ds.has_image(f):
             tr.stats.missing_images += 1
         else:
             try:

@@ -48,7 +48,9 @@ class Dataset:
     """A loaded ASL dataset. Images are not read until :meth:`image` is called.
 
     frame_t_ns : (F,) cam0 frame times; image_paths : per frame, the image file or None when
-    it is listed but missing; tracks : cam0/tracks.csv if present; ground_truth : the body
+    it is listed but missing (empty when ``images`` gives them); images : where the frames'
+    images come from when they are not files (a ROS bag's image topic,
+    :class:`vigraph.io.rosbag.BagImages`); tracks : cam0/tracks.csv if present; ground_truth : the body
     (IMU) trajectory in the ground-truth world frame, if any; gt_source : the folder it came
     from; warnings : what the reader noticed but accepted; time_offset_s : the calibration's
     camera-IMU offset timeshift_cam_imu [s] (t_imu = t_cam + shift; None if it gives none) and
@@ -67,6 +69,7 @@ class Dataset:
     warnings: tuple = ()
     time_offset_s: Optional[float] = None
     calibration: tuple = ("sensor.yaml",)
+    images: Optional[object] = None
 
     def shifted(self, offset_s: float) -> "Dataset":
         """The dataset with its camera times moved onto the IMU clock: t_imu = t_cam +
@@ -83,11 +86,19 @@ class Dataset:
 
     @property
     def has_images(self) -> bool:
-        """True if cam0 has at least one image file on disk."""
+        """True if cam0 has at least one image (a file on disk, or a bag's image message)."""
+        if self.images is not None:
+            return len(self.frame_t_ns) > 0
         return any(p is not None for p in self.image_paths)
+
+    def has_image(self, i: int) -> bool:
+        """True if frame i has an image to read (it may still fail to decode)."""
+        return self.images is not None or self.image_paths[i] is not None
 
     def image(self, i: int) -> np.ndarray:
         """Grayscale image of frame i (uint8, H x W)."""
+        if self.images is not None:
+            return self.images.gray(i, (self.camera.width, self.camera.height))
         from .images import load_gray
         p = self.image_paths[i]
         if p is None:
@@ -110,7 +121,19 @@ def _mav0(root: Path) -> Path:
 
 def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSamples, list[str]]:
     """IMU samples from imu0/data.csv and one warning each about gaps (> 3 sample periods) and
-    merged near-duplicates.
+    merged near-duplicates (:func:`condition_imu`)."""
+    path = Path(path)
+    table = read_table(path, 7, what="IMU data file")
+    return condition_imu(table.ints[:, 0], table.floats[:, :3], table.floats[:, 3:6], rate_hz, str(path),
+                         lambda row: f"line {table.line_of(row)}")
+
+
+def condition_imu(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, rate_hz: float | None, where: str,
+                  position) -> tuple[ImuSamples, list[str]]:
+    """IMU samples (increasing times ``t`` [ns]) made ready to integrate, and one note each
+    about merged near-duplicates, gaps (> IMU_GAP_PERIODS sample periods) and irregular
+    sampling; ``where`` names the source and ``position(row)`` a row of it ("line 12",
+    "message 12").
 
     Consumer devices merge separate accelerometer and gyro streams: a sample is then followed
     microseconds later by another that repeats one sensor's reading beside the other's new one.
@@ -118,12 +141,8 @@ def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSam
     merged into its last sample (which carries the newest reading of both sensors); the
     irregular intervals that remain are integrated as they are (every integrator uses each
     sample's own time)."""
-    path = Path(path)
-    table = read_table(path, 7, what="IMU data file")
-    t = table.ints[:, 0]
-    gyro, accel = table.floats[:, :3], table.floats[:, 3:6]
     notes = []
-    row = np.arange(len(t))  # each kept sample's row in the file
+    row = np.arange(len(t))  # each kept sample's row in the source
     if len(t) > 2:
         dt = np.diff(t)
         median = float(np.median(dt))
@@ -131,23 +150,23 @@ def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSam
         if close.size:
             keep = np.ones(len(t), bool)
             keep[close] = False  # the earlier sample of each close pair: the run's last stays
-            notes.append(f"{path}: {close.size} near-duplicate IMU sample(s) (less than "
+            notes.append(f"{where}: {close.size} near-duplicate IMU sample(s) (less than "
                          f"{NEAR_DUPLICATE_PERIODS * median * 1e-6:.2f} ms after the previous one, first at "
-                         f"line {table.line_of(int(close[0]) + 1)}) merged into the later sample "
+                         f"{position(int(close[0]) + 1)}) merged into the later sample "
                          f"(merged accelerometer/gyro streams)")
             t, gyro, accel, row = t[keep], gyro[keep], accel[keep], row[keep]
             dt = np.diff(t)
         period = 1e9 / rate_hz if rate_hz else float(np.median(dt))
         big = np.flatnonzero(dt > IMU_GAP_PERIODS * period)
         if big.size:
-            notes.append(f"{path}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample periods "
-                         f"({period * 1e-6:.2f} ms), the first at line {table.line_of(int(row[big[0] + 1]))}: "
+            notes.append(f"{where}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample periods "
+                         f"({period * 1e-6:.2f} ms), the first at {position(int(row[big[0] + 1]))}: "
                          f"{dt[big[0]] * 1e-6:.1f} ms, the longest {dt[big].max() * 1e-6:.1f} ms; the "
                          f"integration spans them")
         regular = np.delete(dt, big)
         jitter = float(np.std(regular) / np.mean(regular)) if regular.size > 1 else 0.0
         if jitter > IRREGULAR_STD:
-            notes.append(f"{path}: irregular IMU sampling (interval std {100 * jitter:.0f}% of its mean "
+            notes.append(f"{where}: irregular IMU sampling (interval std {100 * jitter:.0f}% of its mean "
                          f"{np.mean(regular) * 1e-6:.2f} ms); every sample is integrated at its own time")
     return ImuSamples(t, gyro, accel), notes
 
@@ -284,29 +303,37 @@ def read_groundtruth_folder(mav0: Path, T_body_imu: np.ndarray) -> tuple[Optiona
 MIN_CAMERA_COVERAGE = 0.5
 
 
-def coverage_notes(mav0: Path, frame_t: np.ndarray, imu_t: np.ndarray) -> list[str]:
-    """A note when the camera's frames span a small part of the IMU stream (only that part can
-    be estimated)."""
+def coverage_notes(where: str | Path, frame_t: np.ndarray, imu_t: np.ndarray) -> list[str]:
+    """A note when the camera's frames (listed in ``where``) span a small part of the IMU stream
+    (only that part can be estimated)."""
     if len(frame_t) < 2 or len(imu_t) < 2:
         return []
     cam_s, imu_s = (frame_t[-1] - frame_t[0]) * 1e-9, (imu_t[-1] - imu_t[0]) * 1e-9
     if cam_s >= MIN_CAMERA_COVERAGE * imu_s:
         return []
-    return [f"{mav0 / 'cam0' / 'data.csv'}: the frames cover {cam_s:.2f} s of the IMU's {imu_s:.1f} s "
+    return [f"{where}: the frames cover {cam_s:.2f} s of the IMU's {imu_s:.1f} s "
             f"({100 * cam_s / imu_s:.0f}%, from {(frame_t[0] - imu_t[0]) * 1e-9:.2f} s into it): only that "
             "part can be estimated"]
 
 
 def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, calib: str | Path | None = None,
-                 imu_calib: str | Path | None = None) -> Dataset:
+                 imu_calib: str | Path | None = None, topics: dict | None = None) -> Dataset:
     """Load an ASL dataset folder (EuRoC or TUM-VI), with the Kalibr calibration ``calib``
     (camchain.yaml) and ``imu_calib`` (imu.yaml) over its sensor.yaml files when given
-    (vigraph.io.kalibr).
+    (vigraph.io.kalibr) - or a ROS bag (vigraph.io.rosbag.read_bag; ``topics`` maps
+    image_topic / imu_topic / gt_topic to the topics to read, None = found from the bag).
 
     Raises DatasetError naming the file (and line) for anything missing or malformed; IMU
     gaps, merged near-duplicate IMU samples and irregular sampling are warned about (one
     VigraphWarning each) and recorded in ``Dataset.warnings``.
     """
+    from .rosbag import is_bag, read_bag
+    topics = {k: v for k, v in (topics or {}).items() if v is not None}
+    if is_bag(root):
+        return read_bag(root, calib=calib, imu_calib=imu_calib, warn=warn, **topics)
+    if topics:
+        flag = "--" + next(iter(topics)).replace("_", "-")
+        raise DatasetError(f"{flag} is for ROS bags; this is a dataset folder", root)
     mav0 = _mav0(Path(root))
     for sub in ("imu0", "cam0"):
         if not (mav0 / sub).is_dir():
@@ -324,7 +351,7 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
         sources = (f"{Path(calib).name}: {', '.join(cal.sources) or 'nothing'}; the rest from sensor.yaml",)
     frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
     notes += frame_spacing_notes(mav0 / "cam0" / "data.csv", frame_t)
-    notes += coverage_notes(mav0, frame_t, imu.t_ns)
+    notes += coverage_notes(mav0 / "cam0" / "data.csv", frame_t, imu.t_ns)
     img_dir = mav0 / "cam0" / "data"
     if img_dir.is_dir():
         present = {p.name for p in img_dir.iterdir()}
@@ -349,11 +376,15 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
                    sources)
 
 
-def read_ground_truth(path: str | Path, what: str = "ground-truth file") -> Trajectory:
+def read_ground_truth(path: str | Path, what: str = "ground-truth file", topic: str | None = None) -> Trajectory:
     """Ground truth from any supported source: an ASL dataset folder, an EuRoC csv (17, 8 or 4
-    columns) or a TUM file (8 whitespace-separated columns, seconds); ``what`` names the file
-    in errors (the same readers load estimates)."""
+    columns), a TUM file (8 whitespace-separated columns, seconds) or a ROS bag (its ``topic``,
+    or the one found from the message types); ``what`` names the file in errors (the same
+    readers load estimates)."""
     path = Path(path)
+    from .rosbag import is_bag, read_ground_truth_bag
+    if is_bag(path):
+        return read_ground_truth_bag(path, topic)
     if path.is_dir():
         mav0 = _mav0(path)
         T_body_imu = np.eye(4)

@@ -95,15 +95,20 @@ def read_calibration(camchain: str | Path, base_camera: CameraModel, base_noise:
         sources.append("timeshift_cam_imu")
     noise = None
     if imu_yaml is not None:
-        ipath = Path(imu_yaml)
-        if not ipath.is_file():
-            raise DatasetError("IMU calibration file not found", ipath)
-        noise = _noise(_section(load_yaml(ipath, "Kalibr imu.yaml"), "imu0", ipath), ipath, base_noise)
-        sources.append(f"IMU noise from {ipath.name}")
+        noise = read_imu_noise(imu_yaml, base_noise)
+        sources.append(f"IMU noise from {Path(imu_yaml).name}")
     elif all(k in cam for k in IMU_KEYS):
         noise = _noise(cam, path, base_noise)
         sources.append("IMU noise from the camchain")
     return Calibration(camera, noise, offset, tuple(sources))
+
+
+def read_imu_noise(imu_yaml: str | Path, base_noise: ImuNoise) -> ImuNoise:
+    """The IMU noise of a Kalibr imu.yaml (``update_rate`` missing: ``base_noise``'s rate)."""
+    ipath = Path(imu_yaml)
+    if not ipath.is_file():
+        raise DatasetError("IMU calibration file not found", ipath)
+    return _noise(_section(load_yaml(ipath, "Kalibr imu.yaml"), "imu0", ipath), ipath, base_noise)
 
 
 def _noise(doc: dict, path: Path, base: ImuNoise) -> ImuNoise:
