@@ -1,4 +1,4 @@
-"""The structure docs/architecture.md promises: where gtsam, OpenCV and open3d may be imported,
+"""The structure docs/architecture.md promises: where gtsam, OpenCV, open3d, rerun and rosbags may be imported,
 a docstring on every public module, class and function, no citation of a file the repo lacks."""
 
 import ast
@@ -12,6 +12,8 @@ ALLOWED = {
     "gtsam": ("backends/smoother/",),
     "cv2": ("frontends/", "io/images.py"),
     "open3d": ("_open3d.py",),
+    "rerun": ("viz/",),          # the optional extra 'viz'
+    "rosbags": ("io/rosbag.py", "io/rosbag_write.py"),
 }
 
 

@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bags import write_bag
 from conftest import shared_path
 from vigraph.cli import main
 from vigraph.errors import DatasetError
 from vigraph.io.euroc import read_dataset
 from vigraph.io.images import decode_ros_image as decode_image
 from vigraph.io.rosbag import is_bag, read_bag
+from vigraph.io.rosbag_write import write_bag
 from vigraph.io.table import read_table
 
 
@@ -60,12 +60,14 @@ def _assert_same(bag, ds, velocity: bool):
 
 
 @pytest.mark.parametrize("ros, compressed, gt, storage", [
-    (1, False, "pose", "sqlite3"), (1, True, "transform", "sqlite3"),
+    (1, False, "pose", None), (1, True, "transform", "lz4"), (1, False, "odometry", "bz2"),
     (2, False, "odometry", "sqlite3"), (2, True, "pose", "mcap")])
 def test_bag_round_trip_equals_the_folder_reader(euroc, tmp_path, ros, compressed, gt, storage):
+    """storage: a ROS 1 bag's chunk compression, a ROS 2 bag's storage plugin."""
     root, ds, q = euroc
     out = write_bag(ds, tmp_path / ("rec.bag" if ros == 1 else "rec"), ros=ros, compressed=compressed, gt=gt,
-                    storage=storage, gt_quat_xyzw=q)
+                    storage=storage if ros == 2 else "sqlite3", chunk_compression=storage if ros == 1 else None,
+                    gt_quat_xyzw=q)
     assert is_bag(out)
     bag = read_bag(out, warn=False, **_asl_calib(root))
     _assert_same(bag, ds, velocity=gt == "odometry")
@@ -249,15 +251,14 @@ def test_cli_on_a_bag_equals_the_folder(euroc, tmp_path, capsys):
 
 
 def test_simulated_recording_through_a_bag(tmp_path):
-    """Without the shared data: a rendered simulation written as a ROS 2 MCAP bag with PNG
-    images runs to the folder's trajectory byte for byte, and evaluates against the bag's
-    ground truth as against the folder's."""
+    """Without the shared data: a rendered simulation written by `vigraph to-bag` as a ROS 2
+    MCAP bag with PNG images runs to the folder's trajectory byte for byte, and evaluates
+    against the bag's ground truth as against the folder's."""
     sim = tmp_path / "sim"
     assert main(["simulate", "--scenario", "msckf-circle", "--duration", "6", "--render", "--out", str(sim)]) == 0
-    ds = read_dataset(sim, warn=False)
-    q = read_table(sim / "mav0" / "state_groundtruth_estimate0" / "data.csv", 17, allow_header=True).floats[:, 3:7]
-    bag = write_bag(ds, tmp_path / "rec", ros=2, storage="mcap", compressed=True, gt="odometry",
-                    gt_quat_xyzw=q[:, [1, 2, 3, 0]])
+    bag = tmp_path / "rec"
+    assert main(["to-bag", str(sim), "--out", str(bag), "--storage", "mcap", "--compressed", "--gt", "odometry"]) == 0
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "rec.mcap"]
     cal = ["--calib", str(sim / "mav0" / "cam0" / "sensor.yaml"), "--imu-calib", str(sim / "mav0" / "imu0" / "sensor.yaml")]
     assert main(["run", str(bag), *cal, "--backend", "msckf", "--out", str(tmp_path / "rb")]) == 0
     assert main(["run", str(sim), "--backend", "msckf", "--out", str(tmp_path / "rf")]) == 0
@@ -265,4 +266,18 @@ def test_simulated_recording_through_a_bag(tmp_path):
     for d, gt in (("eb", bag), ("ef", sim)):
         assert main(["eval", str(tmp_path / "rb"), "--gt", str(gt), "--out", str(tmp_path / d)]) == 0
     mb, mf = (json.loads((tmp_path / d / "metrics.json").read_text()) for d in ("eb", "ef"))
-    assert mb["ate"] == mf["ate"] and mb["ate_pct_of_distance"] < 2.0
+    # the bag's quaternions come from the rotations: the same ground truth to rounding
+    assert mb["ate"]["translation"]["rmse"] == pytest.approx(mf["ate"]["translation"]["rmse"], rel=1e-9)
+    assert mb["ate_pct_of_distance"] < 2.0
+
+
+def test_to_bag_command(tmp_path, circle_dataset_dir, capsys):
+    """`vigraph to-bag` writes a bag that reads back to the dataset; it refuses a tracks-only
+    dataset and an existing --out, and leaves nothing half-written."""
+    ds_dir, _ = circle_dataset_dir
+    assert main(["to-bag", str(ds_dir), "--out", str(tmp_path / "x.bag")]) == 2
+    assert "no images to write" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    (tmp_path / "x.bag").write_bytes(b"mine")
+    assert main(["to-bag", str(ds_dir), "--out", str(tmp_path / "x.bag")]) == 2
+    assert "exists (--overwrite replaces it)" in capsys.readouterr().err and (tmp_path / "x.bag").read_bytes() == b"mine"

@@ -308,6 +308,28 @@ def _evaluate(est, gt, args, src: Path, name: str):
         raise EvalError(f"{src} against the ground truth {args.gt}: {e}") from None
 
 
+def cmd_to_bag(args) -> int:
+    """vigraph to-bag: a dataset (with images) written as a ROS 1 .bag or a ROS 2 bag folder."""
+    from .errors import DatasetError
+    from .io.euroc import read_dataset
+    from .io.rosbag_write import write_bag
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        from .errors import ConfigError
+        raise ConfigError(f"--out {out} exists (--overwrite replaces it)")
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
+    if not ds.has_images:
+        raise DatasetError("no images to write (a bag carries the camera's images, not tracks.csv)", ds.root)
+    ros = 1 if out.suffix == ".bag" else 2
+    write_bag(ds, out, ros=ros, compressed=args.compressed, gt=None if args.gt == "none" else args.gt,
+              storage=args.storage)
+    n = sum(ds.has_image(f) for f in range(len(ds.frame_t_ns)))
+    gt = "no ground truth" if ds.ground_truth is None or args.gt == "none" else f"{len(ds.ground_truth)} ground-truth poses"
+    print(f"wrote {out} (ROS {ros}{'' if ros == 1 else ', ' + args.storage}): {n} images, "
+          f"{len(ds.imu.t_ns)} IMU samples, {gt}")
+    return 0
+
+
 def _eval_options(p):
     p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file, ASL dataset folder or ROS bag")
     p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="with a ROS bag as --gt: its ground-truth "
@@ -357,11 +379,13 @@ def cmd_run(args) -> int:
     """vigraph run: closed-form init + back-end -> a run directory."""
     from .pipeline import run
     cfg = _run_config(args)
-    res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True)
+    res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True, viz=args.viz)
     s = res.summary
     print(f"wrote {args.out}: {s['frames_processed']} frames, {s['sequence_s']:.1f} s of data in "
           f"{s['wall_time_s']['backend_s']:.1f} s ({s['realtime_factor']:.1f}x real time), "
           f"init at {res.init.t0_ns} ({res.init.branch}), {s['failures_recovered']} failures recovered")
+    if args.viz and args.viz != "rerun":
+        print(f"  Rerun recording {args.viz} (open it with `rerun {args.viz}`)")
     return 0
 
 
@@ -431,8 +455,23 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
     _calib_options(r)
-    r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    r.add_argument("--viz", metavar="rerun|FILE.rrd", help="log the run to Rerun (pip install 'vigraph[viz]'): "
+                   "'rerun' spawns the viewer, FILE.rrd writes a recording to open with `rerun FILE.rrd` "
+                   "(trajectories, keyframe covariances, features on the images, the filter's window, the "
+                   "initialisation window, velocity, biases and NEES over time)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (and --viz file)")
     r.set_defaults(func=cmd_run)
+
+    o = sub.add_parser("to-bag", help="write a dataset with images as a ROS bag (for systems that read bags)")
+    o.add_argument("dataset", help="ASL dataset folder with cam0 images")
+    o.add_argument("--out", required=True, help="NAME.bag (ROS 1) or a folder name (ROS 2 bag)")
+    o.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="ROS 2 storage (default sqlite3)")
+    o.add_argument("--compressed", action="store_true", help="sensor_msgs/CompressedImage (PNG, lossless)")
+    o.add_argument("--gt", choices=("pose", "transform", "odometry", "none"), default="pose",
+                   help="ground truth as PoseStamped (default), TransformStamped, Odometry or not at all")
+    _calib_options(o)
+    o.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    o.set_defaults(func=cmd_to_bag)
 
     e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
     e.add_argument("estimate", help="run directory, trajectory file (TUM/EuRoC csv) or init.csv")

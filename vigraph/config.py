@@ -487,6 +487,23 @@ class CameraRunConfig(_Section):
 
 
 @dataclass(frozen=True)
+class VizConfig(_Section):
+    """What ``--viz`` logs to Rerun (vigraph.viz.rerun_log): every ``image_every``-th frame's
+    image, JPEG-compressed at ``jpeg_quality`` (0 = uncompressed; 752x480 grey: ~40 KB a frame
+    at 75 against 360 KB raw)."""
+
+    image_every: int = 1
+    jpeg_quality: int = 75
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.image_every < 1:
+            raise ConfigError(f"VizConfig.image_every: a frame count >= 1, got {self.image_every}")
+        if not 0 <= self.jpeg_quality <= 100:
+            raise ConfigError(f"VizConfig.jpeg_quality: 0 (raw) or 1-100, got {self.jpeg_quality}")
+
+
+@dataclass(frozen=True)
 class RunConfig(_Section):
     """One run of the pipeline: ``backend`` (a registered back-end: smoother, msckf,
     graph-msckf, imu-only, ...); the time range [t0, t0 + duration] (seconds from the
@@ -497,7 +514,7 @@ class RunConfig(_Section):
     calibration: vigraph.io.rosbag); ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
     of a ROS bag to read (None = found from the bag's message types). One section per
     stage: ``camera`` (its clock), ``klt`` (the image tracker, when the dataset has no
-    tracks.csv), ``init``, and one per back-end."""
+    tracks.csv), ``init``, one per back-end, and ``viz`` (what ``--viz`` logs)."""
 
     backend: str = field(default="smoother", metadata={"choices": _backend_names})
     t0: float = 0.0
@@ -516,6 +533,7 @@ class RunConfig(_Section):
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
     graph_msckf: GraphMsckfConfig = field(default_factory=GraphMsckfConfig)
+    viz: VizConfig = field(default_factory=VizConfig)
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------

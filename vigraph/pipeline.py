@@ -170,11 +170,28 @@ def bag_topics(cfg: RunConfig) -> dict:
 
 
 def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: str | Path | None = None,
-        overwrite: bool = False, progress: bool = False) -> RunResult:
-    """The pipeline on a dataset (an ASL folder or a loaded Dataset) with ``cfg`` (default
-    RunConfig()); writes the run directory ``out_dir`` if given (an existing non-empty one only
-    with ``overwrite``); ``progress`` shows bars on a terminal."""
+        overwrite: bool = False, progress: bool = False, viz: str | None = None) -> RunResult:
+    """The pipeline on a dataset (an ASL folder, a ROS bag or a loaded Dataset) with ``cfg``
+    (default RunConfig()); writes the run directory ``out_dir`` if given (an existing non-empty
+    one only with ``overwrite``); ``progress`` shows bars on a terminal; ``viz`` logs the run to
+    Rerun: 'rerun' (a spawned viewer) or an .rrd file (vigraph.viz.rerun_log), each stage when
+    it is done."""
     cfg = cfg or RunConfig()
+    if viz is None:
+        return _run(dataset, cfg, out_dir, overwrite, progress, None)
+    from .viz.rerun_log import RerunLog, check_target
+    check_target(viz, overwrite)
+    log = RerunLog(viz, name=Path(str(out_dir or getattr(dataset, "root", dataset))).name)
+    try:
+        result = _run(dataset, cfg, out_dir, overwrite, progress, log)
+    except BaseException:
+        log.close(ok=False)
+        raise
+    log.close()
+    return result
+
+
+def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log) -> RunResult:
     spec = get_backend(cfg.backend)
     timings = {}
     t = time.perf_counter()
@@ -182,6 +199,8 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
                                                                    imu_calib=cfg.imu_calib, topics=bag_topics(cfg))
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
+    if log is not None:
+        log.dataset(ds)
     from .io.atomic import refuse_non_empty
     out = refuse_non_empty(out_dir, overwrite) if out_dir is not None else None
     tracks = ds.tracks
@@ -200,6 +219,8 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     inp, search = backend_input(ds, cfg, tracks, first, last, bar)
     init = search.result
     timings["init_s"] = time.perf_counter() - t
+    if log is not None:
+        log.init(init)
     refined = None
     if cfg.camera.estimate_time_offset and spec.offset_pass:
         t = time.perf_counter()
@@ -208,6 +229,8 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     t = time.perf_counter()
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t
+    if log is not None:
+        log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
     traj = out_b.trajectory
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
     summary = {

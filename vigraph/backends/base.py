@@ -103,11 +103,17 @@ class BackendStats:
 class BackendOutput:
     """A back-end's result: ``trajectory`` (one row per camera frame from the input's
     first_frame, with covariances where the back-end has them), ``keyframes`` (the frame
-    indices of the states it estimated; every frame for a filter) and its ``stats``."""
+    indices of the states it estimated; every frame for a filter) and its ``stats``; for the
+    viewer, where a back-end reports them: ``windows`` (per trajectory row, the rows of the
+    states in its sliding window after that frame: a filter's clones) and ``track_status``
+    (track id -> "used" in an update, "rejected" by its tests, or "slam" when kept as a
+    landmark in the state)."""
 
     trajectory: Trajectory
     keyframes: np.ndarray
     stats: BackendStats
+    windows: tuple = ()
+    track_status: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -30,16 +30,21 @@ def load_gray(path: str | Path, expected_size: tuple[int, int] | None = None) ->
     return img
 
 
-def write_png(path: str | Path, img: np.ndarray) -> None:
-    """Write an 8-bit image (H, W) or (H, W, 3 BGR) as PNG, atomically."""
+def encode_png(img: np.ndarray, path: str | Path | None = None) -> bytes:
+    """An 8-bit image (H, W) or (H, W, 3 BGR) as PNG bytes (``path`` names it in the error)."""
     import cv2
-
-    from .atomic import atomic_write
     ok, png = cv2.imencode(".png", img)
     if not ok:
         raise DatasetError("image cannot be encoded as PNG", path)
+    return png.tobytes()
+
+
+def write_png(path: str | Path, img: np.ndarray) -> None:
+    """Write an 8-bit image (H, W) or (H, W, 3 BGR) as PNG, atomically."""
+    from .atomic import atomic_write
+    png = encode_png(img, path)
     with atomic_write(path, "wb") as fh:
-        fh.write(png.tobytes())
+        fh.write(png)
 
 
 # ROS encoding -> (channels, dtype, OpenCV conversion to grey or None). cv_bridge's Bayer

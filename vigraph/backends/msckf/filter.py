@@ -106,6 +106,9 @@ class FilterStats:
     slam_updates: int = 0
     slam_rejected_chi2: int = 0
     update_ms: list = field(default_factory=list)
+    used_ids: set = field(default_factory=set)       # tracks of an update (the viewer's inliers)
+    rejected_ids: set = field(default_factory=set)   # tracks the triangulation or the gate refused
+    slam_ids: set = field(default_factory=set)       # tracks promoted to SLAM features
 
 
 @dataclass(frozen=True)
@@ -276,12 +279,14 @@ class Msckf:
     def _gated_features(self, track_ids: list[int]):
         """The tracks' measurements that pass triangulation and the chi-square gate, as
         state.vision_update takes them (r, Hc, Hf, r0, W, cl, mask), or None when none does."""
-        feats = [obs for obs in (self.tracks.get(tid, ()) for tid in track_ids)
+        feats = [(tid, obs) for tid, obs in ((tid, self.tracks.get(tid, ())) for tid in track_ids)
                  if len(obs) >= self.cfg.min_track_length]
         if self.cfg.max_features_per_update and len(feats) > self.cfg.max_features_per_update:
-            feats = sorted(feats, key=len, reverse=True)[: self.cfg.max_features_per_update]
+            feats = sorted(feats, key=lambda f: len(f[1]), reverse=True)[: self.cfg.max_features_per_update]
         if not feats:
             return None
+        tids = np.array([tid for tid, _ in feats])
+        feats = [obs for _, obs in feats]
         mask, cl, uv, z = self._stack(feats)
         M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
@@ -292,9 +297,11 @@ class Msckf:
         dist = np.linalg.norm(p_f - p_WC[:, 0], axis=1)
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
         self.stats.features_rejected_triangulation += int((~ok).sum())
+        self.stats.rejected_ids.update(tids[~ok].tolist())
         if not ok.any():
             return None
         sel = np.flatnonzero(ok)
+        tids = tids[sel]
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
         r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
@@ -315,6 +322,8 @@ class Msckf:
             maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma)
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
+        self.stats.rejected_ids.update(tids[~gate].tolist())
+        self.stats.used_ids.update(tids[gate].tolist())
         if not gate.any():
             return None
         g = np.flatnonzero(gate)
@@ -452,6 +461,7 @@ class Msckf:
             return
         dx = self.state.add_landmark(Q.T @ Hx, cols, R1, Q.T @ r[0].reshape(-1), self.sigma)
         self.slam_ids.append(tid)
+        self.stats.slam_ids.add(tid)
         self.slam_f = np.concatenate([self.slam_f, p_f[:1]])
         self._correct(dx)
         self.stats.slam_promoted += 1
@@ -542,7 +552,7 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma)
     f.start(inp.seed)
-    rows = []
+    rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()
     # every observation undistorted once, in one batch (the triangulation's input)
@@ -560,6 +570,7 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         else:
             f.process_frame(int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
+        windows.append(f.clones.cid.copy())  # clone k is row k: one clone per frame from the first
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
     t = t.astype(np.int64)
     for k in range(1, len(t)):  # capture times follow the offset's estimate: keep them increasing
@@ -574,4 +585,7 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
                        slam_features=s.slam_promoted, slam_updates=s.slam_updates,
                        slam_rejected_chi2=s.slam_rejected_chi2)
-    return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames)[:len(rows)], stats)
+    status = {tid: "rejected" for tid in s.rejected_ids} | {tid: "used" for tid in s.used_ids}
+    status |= {tid: "slam" for tid in s.slam_ids}
+    return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames)[:len(rows)], stats,
+                         tuple(windows), status)

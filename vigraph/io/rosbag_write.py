@@ -1,13 +1,22 @@
-"""Test helper: write an ASL dataset (as vigraph's folder reader loads it) into a ROS 1 or ROS 2
-bag with rosbags' writers, as a recording would hold it."""
+"""A loaded dataset written as a ROS bag (``vigraph to-bag``): the camera, IMU and ground truth
+as a recording holds them, for systems that read bags (OpenVINS, Kimera, VINS-Fusion) and for
+the bag reader's tests (vigraph.io.rosbag reads it back to the folder's values exactly).
+
+Topics ``/cam0/image_raw`` (sensor_msgs/Image mono8, or CompressedImage PNG: lossless),
+``/imu0`` (sensor_msgs/Imu, orientation unknown: covariance -1) and ``/vicon/body`` (the
+ground truth of the IMU: PoseStamped, TransformStamped or nav_msgs/Odometry with the twist in
+the body frame); header stamp = record time = the sample's time. ROS 1: one .bag file; ROS 2:
+a bag folder (sqlite3 or MCAP storage), rosbag2 version 9. Images are read one at a time."""
 
 from __future__ import annotations
 
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from vigraph.geometry import rot_to_quat_xyzw
+from ..geometry import rot_to_quat_xyzw
 
 
 def _time(ts, t_ns: int):
@@ -22,12 +31,11 @@ def _header(ts, ros: int, t_ns: int, frame: str):
 
 
 def _image_msg(ts, ros, t_ns, img: np.ndarray, compressed: bool, encoding: str = "mono8"):
-    import cv2
     if compressed:
-        ok, buf = cv2.imencode(".png", img)
-        assert ok
+        from .images import encode_png
+        buf = encode_png(img)
         return "sensor_msgs/msg/CompressedImage", ts.types["sensor_msgs/msg/CompressedImage"](
-            header=_header(ts, ros, t_ns, "cam0"), format="mono8; png compressed", data=buf.ravel())
+            header=_header(ts, ros, t_ns, "cam0"), format="mono8; png compressed", data=np.frombuffer(buf, np.uint8))
     data = img
     if encoding == "rgb8":
         data = np.repeat(img[:, :, None], 3, axis=2)
@@ -71,24 +79,32 @@ def _gt_msg(ts, ros, kind, t_ns, p, q, v_B):
                                                               twist=twist)
 
 
+GT_KINDS = ("pose", "transform", "odometry")
+
+
 def write_bag(ds, out: Path, ros: int = 1, compressed: bool = False, gt: str | None = "pose",
               storage: str = "sqlite3", encoding: str = "mono8", frames: slice = slice(None),
-              topics: dict | None = None, zero_image_stamps: bool = False, gt_quat_xyzw=None) -> Path:
+              topics: dict | None = None, zero_image_stamps: bool = False, gt_quat_xyzw=None,
+              chunk_compression: str | None = None) -> Path:
     """Write the loaded dataset ``ds`` (its frames ``frames``, the whole IMU and ground truth)
-    to ``out``: a ROS 1 .bag, or a ROS 2 bag folder (``storage`` sqlite3 or mcap); ``gt``
-    'pose', 'transform', 'odometry' or None; record time = stamp (zero_image_stamps: the image
-    stamps are left 0, as some drivers do); ``gt_quat_xyzw``: the ground truth's quaternions as
-    its file has them (else from its rotations: equal only to rounding)."""
+    to ``out``: a ROS 1 .bag, or a ROS 2 bag folder (``storage`` sqlite3 or mcap); ``gt`` one
+    of GT_KINDS or None; ``encoding`` of raw images mono8, rgb8 or mono16 (the grey replicated /
+    shifted: the reader gives the same grey back); ``topics`` renames image / imu / gt;
+    ``zero_image_stamps`` leaves the image stamps 0 (as some drivers do; record times stay);
+    ``gt_quat_xyzw``: the ground truth's quaternions as its file has them (else from its
+    rotations: equal to them only to rounding); ``chunk_compression`` of a ROS 1 bag: None, 'bz2'
+    or 'lz4' (as ``rosbag record --bz2 / --lz4`` writes). Written beside ``out`` and moved onto it."""
     from rosbags.typesys import Stores, get_typestore
+    out = Path(out)
     topics = {"image": "/cam0/image_raw", "imu": "/imu0", "gt": "/vicon/body"} | (topics or {})
     ts = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
     serialize = ts.serialize_ros1 if ros == 1 else ts.serialize_cdr
     if ros == 1:
         from rosbags.rosbag1 import Writer
-        writer = Writer(out)
     else:
         from rosbags.rosbag2 import StoragePlugin, Writer
-        writer = Writer(out, version=9, storage_plugin=StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3)
+    work = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    tmp = work / out.name  # a ROS 2 bag names its storage file after its folder
     conns = {}
 
     def put(topic, t_ns, msgtype, msg, log_ns=None):
@@ -96,17 +112,29 @@ def write_bag(ds, out: Path, ros: int = 1, compressed: bool = False, gt: str | N
             conns[topic] = writer.add_connection(topic, msgtype, typestore=ts)
         writer.write(conns[topic], int(t_ns if log_ns is None else log_ns), serialize(msg, msgtype))
 
-    with writer:
-        for i in range(len(ds.imu.t_ns)):
-            put(topics["imu"], ds.imu.t_ns[i], *_imu_msg(ts, ros, int(ds.imu.t_ns[i]), ds.imu.gyro[i], ds.imu.accel[i]))
-        for f in range(len(ds.frame_t_ns))[frames]:
-            t = int(ds.frame_t_ns[f])
-            put(topics["image"], t, *_image_msg(ts, ros, 0 if zero_image_stamps else t, ds.image(f), compressed,
-                                                encoding), log_ns=t)
-        g = ds.ground_truth
-        if gt and g is not None:
-            q = rot_to_quat_xyzw(g.R_W_B) if gt_quat_xyzw is None else gt_quat_xyzw
-            v_B = (np.einsum("nji,nj->ni", g.R_W_B, g.v_W) if g.v_W is not None else np.zeros((len(g), 3)))
-            for i in range(len(g)):
-                put(topics["gt"], g.t_ns[i], *_gt_msg(ts, ros, gt, int(g.t_ns[i]), g.p_W[i], q[i], v_B[i]))
+    try:
+        writer = Writer(tmp) if ros == 1 else Writer(tmp, version=9, storage_plugin=(
+            StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3))
+        if ros == 1 and chunk_compression:
+            writer.set_compression(Writer.CompressionFormat[chunk_compression.upper()])
+        with writer:
+            for i in range(len(ds.imu.t_ns)):
+                put(topics["imu"], ds.imu.t_ns[i], *_imu_msg(ts, ros, int(ds.imu.t_ns[i]), ds.imu.gyro[i], ds.imu.accel[i]))
+            for f in range(len(ds.frame_t_ns))[frames]:
+                if not ds.has_image(f):
+                    continue
+                t = int(ds.frame_t_ns[f])
+                put(topics["image"], t, *_image_msg(ts, ros, 0 if zero_image_stamps else t, ds.image(f), compressed,
+                                                    encoding), log_ns=t)
+            g = ds.ground_truth
+            if gt and g is not None and g.R_W_B is not None:
+                q = rot_to_quat_xyzw(g.R_W_B) if gt_quat_xyzw is None else gt_quat_xyzw
+                v_B = np.einsum("nji,nj->ni", g.R_W_B, g.v_W) if g.v_W is not None else np.zeros((len(g), 3))
+                for i in range(len(g)):
+                    put(topics["gt"], g.t_ns[i], *_gt_msg(ts, ros, gt, int(g.t_ns[i]), g.p_W[i], q[i], v_B[i]))
+        if out.exists():
+            shutil.rmtree(out) if out.is_dir() else out.unlink()
+        tmp.replace(out)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     return out
