@@ -87,6 +87,12 @@ def test_smoother_recording_and_images(tmp_path):
     img = cv2.imdecode(np.array(blobs[0][0], np.uint8), cv2.IMREAD_GRAYSCALE)
     assert np.abs(img.astype(int) - ds.image(first)).mean() < 3.0  # JPEG at 75
     assert "/world/estimate/window" not in rec
+    colors = collections.Counter(_rgb(c) for frame in rec["/world/estimate/body/camera/image/features"]["Points2D:colors"]
+                                 for c in frame)
+    assert colors[STATUS_COLORS["used"]] > 0.5 * sum(colors.values())  # iSAM2's smart factors at the solution
+    axes = np.array(rec["/world/keyframes/axes"]["Arrows3D:vectors"]).reshape(-1, 3, 3)
+    gram = axes @ np.swapaxes(axes, 1, 2)  # three orthogonal arrows of one length per keyframe
+    np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3) * gram[0, 0, 0], gram.shape), atol=1e-5 * gram[0, 0, 0])
     kf = json.loads((tmp_path / "r" / "summary.json").read_text())["backend_stats"]
     assert len(np.array(rec["/world/keyframes"]["Ellipsoids3D:centers"]).reshape(-1, 3)) == kf["keyframes"]
 

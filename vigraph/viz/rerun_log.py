@@ -10,9 +10,11 @@ Entities (timeline ``time``: seconds from the dataset's first IMU sample, and ``
   calibration's T_B_C and pinhole: its frustum in 3-D) and ``camera/image`` (the frame, JPEG)
   with ``camera/image/features`` (the tracks seen in it, coloured by what the back-end did with
   the track: green used in an update, red rejected by its tests, blue kept as a SLAM landmark,
-  grey not reported: too short, still open at the end, or a back-end that does not say);
+  grey not reported: too short, still open at the end, or a back-end that does not say - the
+  MSCKF and graph-msckf report their gate's verdicts, iSAM2 its smart factors' triangulation at
+  the solution);
   ``estimate/uncertainty`` (the pose's 95% position ellipsoid over time), ``keyframes`` (static:
-  each keyframe's position and 95% ellipsoid), ``estimate/window`` (the filter's window: the
+  each keyframe's 95% position ellipsoid, and its body axes in ``keyframes/axes``), ``estimate/window`` (the filter's window: the
   positions of the states it keeps after each frame, for back-ends that report it) and
   ``init_window`` (the closed-form initialisation's frames);
 - ``init`` (a text document: what the closed form found);
@@ -139,6 +141,11 @@ class RerunLog:
             keyframes |= {"half_sizes": half[rows], "quaternions": quat[rows]}
         rec.log("world/keyframes", rr.Ellipsoids3D(**keyframes) if half is not None else rr.Points3D(traj.p_W[rows]),
                 static=True)
+        # each keyframe's body axes (x red, y green, z blue), 5% of the trajectory's extent long
+        scale = 0.05 * max(float(np.ptp(traj.p_W, axis=0).max()), 0.2)
+        rec.log("world/keyframes/axes", rr.Arrows3D(
+            origins=np.repeat(traj.p_W[rows], 3, axis=0), vectors=scale * np.swapaxes(traj.R_W_B[rows], 1, 2).reshape(-1, 3),
+            colors=np.tile([(230, 40, 40), (40, 200, 60), (40, 90, 230)], (len(rows), 1))), static=True)
         init_rows = np.searchsorted(traj.t_ns, init.frame_t_ns)
         init_rows = init_rows[init_rows < len(traj)]
         rec.log("world/init_window", rr.Points3D(traj.p_W[init_rows], colors=[(200, 0, 200)], radii=0.02), static=True)

@@ -69,12 +69,14 @@ class SmootherStats(BackendStats):
 class SmootherResult:
     """What a strategy returns: the keyframes (frame indices), the estimate of each
     (keyframe index -> (gtsam NavState, ConstantBias)), their 9x9 covariances (keyframe index
-    -> [rotation (body), position (world), velocity (world)]) and the stats."""
+    -> [rotation (body), position (world), velocity (world)]), the stats and, where the strategy
+    says, each track's status at the solution (BackendOutput.track_status)."""
 
     keyframes: np.ndarray
     states: dict
     covariances: dict
     stats: SmootherStats
+    track_status: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -161,8 +163,9 @@ class IncrementalSmoother:
         """Smooth from frame ``first`` (the seed's) to ``last``; ``each`` wraps the keyframe
         loop (a progress bar)."""
         kfs = self.keyframes(first, last)
+        self.track_status = {}
         states, covs = self.smooth(seed, kfs, each)
-        return SmootherResult(kfs, states, covs, self.record.stats(len(kfs)))
+        return SmootherResult(kfs, states, covs, self.record.stats(len(kfs)), self.track_status)
 
     def smooth(self, seed: Seed, keyframes: np.ndarray, each=lambda x: x) -> tuple[dict, dict]:
         """The loop over ``keyframes`` (the first at the seed's time): (states, covariances)
@@ -311,6 +314,10 @@ class Isam2Smoother(IncrementalSmoother):
             if final.exists(X(j)):
                 est[j] = (gtsam.NavState(final.atPose3(X(j)), final.atVector(V(j))),
                           final.atConstantBias(B(j)))
+        # each track (its last segment) as its smart factor sees it at the solution: a valid
+        # triangulation is used, a degenerate, far or outlier one contributes nothing
+        self.track_status = {tid: "used" if tr.factor.point(final).valid() else "rejected"
+                             for tid, tr in self.tracks.items() if tr.factor is not None and final.exists(X(tr.obs[-1][0]))}
         if self.covariances:
             for j in est:
                 self._covariance(covs, j, est[j][0])
@@ -543,7 +550,7 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg)
     result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
-    return BackendOutput(traj, result.keyframes, result.stats)
+    return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
 
 
 def _rss_kb() -> float:
