@@ -67,6 +67,7 @@ def test_msckf_run_recording_holds_the_estimate(circle_dataset_dir, tmp_path):
     assert "closed-form initialisation: ok" in rec["/init"]["TextDocument:text"][0][0]
     assert rec["/world/ground_truth/path"]["LineStrips3D:strips"]
     assert not list(tmp_path.glob(".run.rrd.partial-*"))
+    assert "/world/estimate/live" not in rec  # a file logs the live states only when asked
 
 
 def test_smoother_recording_and_images(tmp_path):
@@ -76,7 +77,7 @@ def test_smoother_recording_and_images(tmp_path):
     sim = tmp_path / "sim"
     assert main(["simulate", "--scenario", "msckf-circle", "--duration", "4", "--render", "--out", str(sim)]) == 0
     assert main(["run", str(sim), "--out", str(tmp_path / "r"), "--viz", str(tmp_path / "r.rrd"),
-                 "--set", "viz.image_every=2"]) == 0
+                 "--set", "viz.image_every=2", "--set", "viz.live=true"]) == 0
     rec = read_rrd(tmp_path / "r.rrd")
     blobs = rec["/world/estimate/body/camera/image"]["EncodedImage:blob"]
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
@@ -95,6 +96,9 @@ def test_smoother_recording_and_images(tmp_path):
     np.testing.assert_allclose(gram, np.broadcast_to(np.eye(3) * gram[0, 0, 0], gram.shape), atol=1e-5 * gram[0, 0, 0])
     kf = json.loads((tmp_path / "r" / "summary.json").read_text())["backend_stats"]
     assert len(np.array(rec["/world/keyframes"]["Ellipsoids3D:centers"]).reshape(-1, 3)) == kf["keyframes"]
+    # live: each keyframe's estimate as iSAM2 made it, before later keyframes moved it
+    live = np.array(rec["/world/estimate/live"]["Transform3D:translation"]).reshape(-1, 3)
+    assert len(live) == kf["keyframes"] and rec["/world/estimate/live_path"]["LineStrips3D:strips"]
 
 
 def test_viz_targets_refused_before_any_work(circle_dataset_dir, tmp_path, capsys, monkeypatch):

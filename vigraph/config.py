@@ -490,10 +490,12 @@ class CameraRunConfig(_Section):
 class VizConfig(_Section):
     """What ``--viz`` logs to Rerun (vigraph.viz.rerun_log): every ``image_every``-th frame's
     image, JPEG-compressed at ``jpeg_quality`` (0 = uncompressed; 752x480 grey: ~40 KB a frame
-    at 75 against 360 KB raw)."""
+    at 75 against 360 KB raw); ``live``: also log each state as the back-end estimates it (on
+    for ``--viz rerun``; in a file it shows how the estimate came about before smoothing)."""
 
     image_every: int = 1
     jpeg_quality: int = 75
+    live: bool = False
 
     def __post_init__(self):
         super().__post_init__()

@@ -122,7 +122,8 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
         mcfg = dataclasses.replace(mcfg, pixel_noise=px)
     camera = dataclasses.replace(cfg.camera, estimate_time_offset=True)
     try:
-        out = get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None))
+        out = get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None,
+                                                           observer=None))
     except VigraphError as e:
         return inp, {"refinement": f"not refined: the MSCKF pass failed ({e})"}, init
     td = out.stats.summary().get("time_offset_s", {})
@@ -181,7 +182,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         return _run(dataset, cfg, out_dir, overwrite, progress, None)
     from .viz.rerun_log import RerunLog, check_target
     check_target(viz, overwrite)
-    log = RerunLog(viz, name=Path(str(out_dir or getattr(dataset, "root", dataset))).name)
+    log = RerunLog(viz, name=Path(str(out_dir or getattr(dataset, "root", dataset))).name, live=cfg.viz.live)
     try:
         result = _run(dataset, cfg, out_dir, overwrite, progress, log)
     except BaseException:
@@ -226,6 +227,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         t = time.perf_counter()
         inp, refined, init = refine_time_offset(inp, cfg, init)
         timings["offset_refinement_s"] = time.perf_counter() - t
+    if log is not None and log.live:
+        inp = dataclasses.replace(inp, observer=log.live_state)
     t = time.perf_counter()
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t

@@ -43,7 +43,8 @@ class BackendInput:
     inclusive). gravity : |g| [m/s^2] (g_W = [0, 0, -gravity]). config : the back-end's own
     config section (None if it has none). sections : the further sections it declared it reads
     (e.g. graph-msckf reads ``smoother`` and ``msckf``). progress : wraps an iterable in a
-    progress bar (or None).
+    progress bar (or None). observer : called as ``observer(frame, t_ns, R_W_B, p_W)`` with each
+    state as the back-end estimates it (a live view, ``vigraph run --viz rerun``; or None).
     """
 
     imu: ImuSamples
@@ -57,6 +58,7 @@ class BackendInput:
     config: Any = None
     sections: Mapping[str, Any] = field(default_factory=dict)
     progress: Callable[[Iterable], Iterable] | None = None
+    observer: Callable[[int, int, np.ndarray, np.ndarray], None] | None = None
 
     def __post_init__(self):
         n = self.tracks.n_frames
@@ -77,6 +79,11 @@ class BackendInput:
     def each(self, items: Iterable) -> Iterable:
         """``items`` wrapped in the progress callback (if any)."""
         return items if self.progress is None else self.progress(items)
+
+    def observe(self, frame: int, t_ns: int, R_W_B: np.ndarray, p_W: np.ndarray) -> None:
+        """Tell the observer (if any) the state just estimated at camera frame ``frame``."""
+        if self.observer is not None:
+            self.observer(frame, t_ns, R_W_B, p_W)
 
 
 @dataclass(frozen=True)

@@ -33,9 +33,10 @@ class Evaluation:
 
 
 def load_estimate(path: str | Path) -> Trajectory:
-    """A run directory or a trajectory file."""
+    """A run directory, a trajectory file or a ROS bag (its pose topic: vigraph.io.rosbag)."""
     path = Path(path)
-    if path.is_dir():
+    from ..io.rosbag import is_bag
+    if path.is_dir() and not is_bag(path):
         states = path / "states.csv"
         if states.exists():
             from ..io.states import read_states

@@ -18,6 +18,9 @@ Entities (timeline ``time``: seconds from the dataset's first IMU sample, and ``
   positions of the states it keeps after each frame, for back-ends that report it) and
   ``init_window`` (the closed-form initialisation's frames);
 - ``init`` (a text document: what the closed form found);
+- live (``--viz rerun``, or ``viz.live: true`` in a file): ``world/estimate/live`` and
+  ``live_path``, each state as the back-end estimates it (a filter's every frame, a smoother's keyframes before smoothing moves
+  them), so the run is watched while it goes;
 - ``plots/velocity/*``, ``plots/speed`` (and the ground truth's), ``plots/gyro_bias/*``,
   ``plots/accel_bias/*``, ``plots/nees/*`` with the 95% single-pose bounds (against ground truth
   in the first-pose gauge, as the report's).
@@ -39,6 +42,7 @@ from ..errors import ConfigError, VigraphError
 # Colours of a feature by its track's status (RGB).
 STATUS_COLORS = {"used": (40, 200, 60), "rejected": (230, 40, 40), "slam": (40, 120, 255), None: (160, 160, 160)}
 ELLIPSOID_SIGMAS = float(np.sqrt(7.814727903251178))  # chi2.ppf(0.95, 3)
+LIVE_PATH_EVERY = 10
 
 
 def _rerun():
@@ -70,9 +74,10 @@ def check_target(target: str, overwrite: bool = False) -> None:
 class RerunLog:
     """One run's recording: ``open`` spawns the viewer or starts the .rrd (written beside the
     target and moved onto it by ``close``, so an existing file is replaced only by a whole
-    one); ``dataset`` / ``init`` / ``result`` log each stage when it is done."""
+    one); ``dataset`` / ``init`` / ``result`` log each stage when it is done, ``live_state``
+    each state while the back-end runs (when ``live``, always for a viewer)."""
 
-    def __init__(self, target: str, name: str = "vigraph"):
+    def __init__(self, target: str, name: str = "vigraph", live: bool = False):
         rr = _rerun()
         self.rr, self.target = rr, target
         self.rec = rr.RecordingStream("vigraph", recording_id=name)
@@ -88,6 +93,8 @@ class RerunLog:
             self.rec.save(str(self._tmp))
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.t0 = None
+        self.live = live or target == "rerun"  # a viewer watches: the back-end's states as they come
+        self._live_path: list = []
 
     def _time(self, t_ns) -> np.ndarray:
         return (np.asarray(t_ns, np.int64) - self.t0) * 1e-9
@@ -108,6 +115,17 @@ class RerunLog:
                                                                        mat3x3=cam.T_B_C[:3, :3]), static=True)
         self.rec.log("world/estimate/body/camera", self.rr.Pinhole(image_from_camera=K,
                                                                    resolution=[cam.width, cam.height]), static=True)
+
+    def live_state(self, frame: int, t_ns: int, R_W_B: np.ndarray, p_W: np.ndarray) -> None:
+        """A state as the back-end estimates it (BackendInput.observer): ``estimate/live`` and
+        its path so far (re-sent every LIVE_PATH_EVERY states)."""
+        rr = self.rr
+        self.rec.set_time("time", duration=float(self._time(t_ns)))
+        self.rec.set_time("frame", sequence=frame)
+        self.rec.log("world/estimate/live", rr.Transform3D(translation=p_W, mat3x3=R_W_B))
+        self._live_path.append(np.asarray(p_W, float))
+        if len(self._live_path) % LIVE_PATH_EVERY == 1:
+            self.rec.log("world/estimate/live_path", rr.LineStrips3D([np.array(self._live_path)], colors=[(255, 220, 0)]))
 
     def init(self, init) -> None:
         """The closed form's result as a text document."""

@@ -570,6 +570,7 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         else:
             f.process_frame(int(tracks.frame_t_ns[fr]), ids, uv, z)
         rows.append(f.state_row())
+        inp.observe(fr, *rows[-1][:3])
         windows.append(f.clones.cid.copy())  # clone k is row k: one clone per frame from the first
     t, R, p, v, bg, ba, C = map(np.array, zip(*rows))
     t = t.astype(np.int64)

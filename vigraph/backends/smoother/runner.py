@@ -154,16 +154,19 @@ class IncrementalSmoother:
         self.covariances = cfg.covariances if covariances is None else covariances
         self.record = record or _Record()
         self.t = factors.tracks.frame_t_ns
+        self.observe = None  # told each keyframe's estimate (run's observe)
 
     def keyframes(self, first: int, last: int) -> np.ndarray:
         """The keyframes (frame indices) of the frame range."""
         return select_keyframes(self.f.tracks, first, last, self.cfg)
 
-    def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
+    def run(self, seed: Seed, first: int, last: int, each=lambda x: x, observe=None) -> SmootherResult:
         """Smooth from frame ``first`` (the seed's) to ``last``; ``each`` wraps the keyframe
-        loop (a progress bar)."""
+        loop (a progress bar), ``observe(frame, t_ns, R_W_B, p_W)`` is told each keyframe's
+        estimate when it is made (BackendInput.observe)."""
         kfs = self.keyframes(first, last)
         self.track_status = {}
+        self.observe = observe
         states, covs = self.smooth(seed, kfs, each)
         return SmootherResult(kfs, states, covs, self.record.stats(len(kfs)), self.track_status)
 
@@ -206,6 +209,8 @@ class IncrementalSmoother:
                 self.record.fail(e)
                 self._restart(j, seed, nav, b)
             est[j] = (nav, b)
+            if self.observe is not None:
+                self.observe(f, int(self.t[f]), nav.pose().rotation().matrix(), nav.pose().translation())
             self._after_keyframe(j, est, covs)
             self.record.update_ms.append((time.perf_counter() - started) * 1e3)
             self.record.rss_kb.append(_rss_kb())
@@ -405,10 +410,10 @@ class BatchSmoother:
         self.cfg = cfg
         self.record = _Record()
 
-    def run(self, seed: Seed, first: int, last: int, each=lambda x: x) -> SmootherResult:
+    def run(self, seed: Seed, first: int, last: int, each=lambda x: x, observe=None) -> SmootherResult:
         """The batch solution from the first frame the IMU covers to ``last`` (the seed at frame
         ``first``) on the keyframes of ``batch_keyframe`` (every frame by default); the warm
-        start's iSAM2 runs on the incremental smoothers' keyframes."""
+        start's iSAM2 runs on the incremental smoothers' keyframes (and tells ``observe``)."""
         tracks = self.f.tracks
         cfg_b = replace(self.cfg, keyframe=self.cfg.batch_keyframe)
         kfs = select_keyframes(tracks, first, last, cfg_b)
@@ -419,8 +424,9 @@ class BatchSmoother:
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
         warm_kfs = select_keyframes(tracks, first, last, self.cfg)
-        warm, _ = Isam2Smoother(self.f, self.cfg, covariances=False, record=self.record).smooth(
-            seed, warm_kfs, each)
+        warm_start = Isam2Smoother(self.f, self.cfg, covariances=False, record=self.record)
+        warm_start.observe = observe
+        warm, _ = warm_start.smooth(seed, warm_kfs, each)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
         est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
@@ -548,7 +554,7 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     cfg: SmootherConfig = inp.config
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
     factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg)
-    result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each)
+    result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
     return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
 
