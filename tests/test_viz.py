@@ -120,3 +120,26 @@ def test_viz_targets_refused_before_any_work(circle_dataset_dir, tmp_path, capsy
     assert main(base + ["--out", str(tmp_path / "d"), "--viz", "rerun"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no display to open a viewer on" in err and "--viz out.rrd" in err
+
+
+def test_viewer_that_cannot_start_or_goes_away(circle_dataset_dir, tmp_path, capsys, monkeypatch):
+    """--viz rerun: a viewer that cannot be spawned is one line and exit 2; one that is not
+    reached at the end (no X server behind DISPLAY) is a warning, the run's outputs complete."""
+    ds_dir, _ = circle_dataset_dir
+    monkeypatch.setenv("DISPLAY", ":99")
+    base = ["run", str(ds_dir), "--backend", "imu-only", "--viz", "rerun"]
+
+    def no_viewer(self, **kw):
+        raise RuntimeError("Failed to find Rerun Viewer executable in PATH.\n\n    You can install ...")
+    monkeypatch.setattr(rr.RecordingStream, "spawn", no_viewer)
+    assert main(base + ["--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the viewer cannot be started (Failed to find Rerun Viewer executable" in err
+    monkeypatch.setattr(rr.RecordingStream, "spawn", lambda self, **kw: None)
+
+    def unreachable(self, *a, **kw):
+        raise RuntimeError("gRPC has been unable to connect for 8s")
+    monkeypatch.setattr(rr.RecordingStream, "flush", unreachable)
+    assert main(base + ["--out", str(tmp_path / "b")]) == 0
+    assert "warning: --viz rerun: the viewer was not reached (gRPC has been unable" in capsys.readouterr().err
+    assert (tmp_path / "b" / "trajectory.tum").exists()

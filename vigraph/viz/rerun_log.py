@@ -83,10 +83,17 @@ class RerunLog:
         self.rec = rr.RecordingStream("vigraph", recording_id=name)
         self._tmp = None
         if target == "rerun":
+            # the viewer ships beside this Python (rerun-sdk's `rerun`), which an unactivated
+            # .venv leaves off PATH
+            here = Path(sys.executable).parent
+            if (here / "rerun").exists() and str(here) not in os.environ.get("PATH", "").split(os.pathsep):
+                os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
             try:
                 self.rec.spawn()
             except Exception as e:
-                raise VigraphError(f"--viz rerun: the viewer cannot be started ({e}); --viz out.rrd writes a file") from None
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise VigraphError(f"--viz rerun: the viewer cannot be started ({first}); --viz out.rrd writes "
+                                   "a file") from None
         else:
             path = Path(target)
             self._tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
@@ -235,9 +242,23 @@ class RerunLog:
                 self._series(f"plots/nees/{name}", e.t_ns[[0, -1]], [v, v], f"95% bound ({v:.2f})", (120, 120, 120))
 
     def close(self, ok: bool = True) -> None:
-        """Finish the recording: the .rrd moved onto its target (removed when not ``ok``)."""
-        self.rec.flush()
-        self.rec.disconnect()
+        """Finish the recording: the .rrd moved onto its target (removed when not ``ok``); a
+        viewer that went away (or never opened: no X server) is a warning - the run's own
+        outputs are complete."""
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except Exception as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            if self._tmp is None:
+                import warnings
+
+                from ..errors import VigraphWarning
+                warnings.warn(f"--viz rerun: the viewer was not reached ({first}); nothing more was shown "
+                              "(--viz out.rrd writes a file)", VigraphWarning, stacklevel=2)
+                return
+            self._tmp.unlink(missing_ok=True)
+            raise VigraphError(f"--viz {self.target}: the recording could not be written ({first})") from None
         if self._tmp is not None:
             if ok:
                 os.replace(self._tmp, self.target)
