@@ -281,3 +281,29 @@ def test_to_bag_command(tmp_path, circle_dataset_dir, capsys):
     (tmp_path / "x.bag").write_bytes(b"mine")
     assert main(["to-bag", str(ds_dir), "--out", str(tmp_path / "x.bag")]) == 2
     assert "exists (--overwrite replaces it)" in capsys.readouterr().err and (tmp_path / "x.bag").read_bytes() == b"mine"
+
+
+def test_bad_imu_message_names_the_topic_and_message(euroc, tmp_path):
+    import dataclasses
+    from types import SimpleNamespace
+    root, ds, _ = euroc
+    gyro = ds.imu.gyro.copy()
+    gyro[6, 1] = np.nan
+    bad = dataclasses.replace(ds, imu=SimpleNamespace(t_ns=ds.imu.t_ns[:50], gyro=gyro[:50], accel=ds.imu.accel[:50]))
+    out = write_bag(bad, tmp_path / "rec.bag", frames=slice(0, 2), gt=None)
+    with pytest.raises(DatasetError, match=r"rec.bag: topic /imu0, message 7: non-finite angular velocity"):
+        read_bag(out, **_asl_calib(root))
+
+
+def test_stamp_order_repeats_and_unstamped_messages():
+    """Messages sorted by stamp, a repeated stamp keeps the first, an unstamped message among
+    stamped ones is left out, all unstamped falls back to the record times."""
+    from vigraph.io.rosbag import _order, _stamps
+    stamps, logs = np.array([10, 30, 20, 30, 0, 40]), np.array([1, 2, 3, 4, 5, 6])
+    t, valid, notes = _stamps(stamps, logs, Path("b.bag"), "/imu0")
+    order, ts, more = _order(t, valid, Path("b.bag"), "/imu0")
+    assert order.tolist() == [0, 2, 1, 5] and ts.tolist() == [10, 20, 30, 40]
+    assert "1 message(s) without a header stamp (0; the first is message 5) left out" in notes[0]
+    assert "sorted by stamp" in more[0] and "1 message(s) repeat an earlier stamp" in more[1]
+    t, valid, notes = _stamps(np.zeros(3, np.int64), logs[:3], Path("b.bag"), "/cam0")
+    assert t.tolist() == [1, 2, 3] and valid.all() and "record times are used" in notes[0]

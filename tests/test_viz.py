@@ -68,6 +68,7 @@ def test_msckf_run_recording_holds_the_estimate(circle_dataset_dir, tmp_path):
     assert rec["/world/ground_truth/path"]["LineStrips3D:strips"]
     assert not list(tmp_path.glob(".run.rrd.partial-*"))
     assert "/world/estimate/live" not in rec  # a file logs the live states only when asked
+    assert rr.chunk.RrdReader(tmp_path / "run.rrd").blueprints()  # the layout travels with the file
 
 
 def test_smoother_recording_and_images(tmp_path):

@@ -28,6 +28,7 @@ bag's time index otherwise (:class:`BagImages`).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,9 +111,21 @@ def find_topic(reader, path: Path, wanted: str | None, types: tuple, what: str, 
     return chosen, notes
 
 
-def read_topic(reader, path: Path, topic: str, parse) -> tuple[np.ndarray, list, list[str]]:
-    """(stamps [ns], parsed values, notes) of every message of ``topic`` in stamp order:
-    ``parse(msg, where)`` gives each message's value; repeated stamps keep the first message."""
+@dataclass(frozen=True)
+class TopicMessages:
+    """A topic read in stamp order: ``t_ns`` the stamps (the record times when ``by_log``),
+    ``log_ns`` the record times, ``values`` what the parser made of each message."""
+
+    t_ns: np.ndarray
+    log_ns: np.ndarray
+    values: list
+    by_log: bool
+    notes: list
+
+
+def read_topic(reader, path: Path, topic: str, parse=None) -> TopicMessages:
+    """Every message of ``topic`` in stamp order: ``parse(msg, where)`` gives each message's
+    value (None: only the stamps are kept); repeated stamps keep the first message."""
     conns = [c for c in reader.connections if c.topic == topic]
     stamps, logs, values = [], [], []
     for i, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns), 1):
@@ -122,26 +135,37 @@ def read_topic(reader, path: Path, topic: str, parse) -> tuple[np.ndarray, list,
             raise DatasetError(f"topic {topic}, message {i}: cannot be decoded ({e})", path) from None
         stamps.append(stamp_ns(msg))
         logs.append(log_ns)
-        values.append(parse(msg, f"topic {topic}, message {i}"))
-    t, notes = _stamps(np.array(stamps, np.int64), np.array(logs, np.int64), path, topic)
-    order, t, more = _order(t, path, topic)
-    return t, [values[k] for k in order], notes + more
+        values.append(None if parse is None else parse(msg, f"topic {topic}, message {i}"))
+    stamps, logs = np.array(stamps, np.int64), np.array(logs, np.int64)
+    t, valid, notes = _stamps(stamps, logs, path, topic)
+    order, t, more = _order(t, valid, path, topic)
+    return TopicMessages(t, logs[order], [values[k] for k in order], not np.any(stamps), notes + more)
 
 
-def _stamps(stamps: np.ndarray, logs: np.ndarray, path: Path, topic: str) -> tuple[np.ndarray, list[str]]:
-    if len(stamps) and not np.any(stamps):
-        return logs, [f"{path}: topic {topic} has no header stamps (all zero): the bag's record times are used"]
-    return stamps, []
+def _stamps(stamps: np.ndarray, logs: np.ndarray, path: Path, topic: str
+            ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(the times to use, which messages have one, notes): the header stamps; the record times
+    when every stamp is zero (a driver that sets none); a message without a stamp among stamped
+    ones is left out."""
+    zero = stamps == 0
+    if len(stamps) and zero.all():
+        return logs, np.ones(len(stamps), bool), [f"{path}: topic {topic} has no header stamps (all zero): the bag's record "
+                                    "times are used"]
+    if zero.any():
+        return stamps, ~zero, [f"{path}: topic {topic}: {int(zero.sum())} message(s) without a header stamp "
+                               f"(0; the first is message {int(np.argmax(zero)) + 1}) left out"]
+    return stamps, ~zero, []
 
 
-def _order(t: np.ndarray, path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """(message order by stamp without repeats, the sorted stamps, notes)."""
-    order = np.argsort(t, kind="stable")
+def _order(t: np.ndarray, valid: np.ndarray, path: Path, topic: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(the valid messages' order by stamp without repeats, the sorted stamps, notes)."""
+    idx = np.flatnonzero(valid)
+    order = idx[np.argsort(t[idx], kind="stable")]
     ts = t[order]
     keep = np.ones(len(ts), bool)
     keep[1:] = np.diff(ts) > 0
     notes = []
-    if np.any(order != np.arange(len(t))):
+    if np.any(order != idx):
         notes.append(f"{path}: topic {topic}: messages recorded out of stamp order were sorted by stamp")
     if not np.all(keep):
         notes.append(f"{path}: topic {topic}: {int(np.sum(~keep))} message(s) repeat an earlier stamp; "
@@ -190,9 +214,10 @@ def read_bag_ground_truth(reader, path: Path, topic: str) -> Trajectory:
     """The ground-truth topic as a Trajectory (poses in the bag's world frame, taken as the IMU's)."""
     from ..geometry import quat_xyzw_to_rot
     try:
-        t, samples, _ = read_topic(reader, path, topic, _gt_sample)
+        msgs = read_topic(reader, path, topic, _gt_sample)
     except DatasetError as e:
         raise _with_bag(e, path) from None
+    t, samples = msgs.t_ns, msgs.values
     p = np.array([s[0] for s in samples], float)
     R = v_W = None
     if samples[0][1] is not None:
@@ -261,23 +286,6 @@ class BagImages:
         from .images import decode_ros_image
         msg, msgtype = self._message(i)
         return decode_ros_image(msg, msgtype, f"topic {self.topic}, frame {i}", self.path, size)
-
-
-def _image_index(reader, path: Path, topic: str) -> tuple[BagImages, np.ndarray, list[str]]:
-    """The image topic's stamps (one pass; the pixels are not kept) and its BagImages."""
-    conns = [c for c in reader.connections if c.topic == topic]
-    stamps, logs = [], []
-    for i, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns), 1):
-        try:
-            stamps.append(stamp_ns(reader.deserialize(raw, conn.msgtype)))
-        except Exception as e:
-            raise DatasetError(f"topic {topic}, message {i}: cannot be decoded ({e})", path) from None
-        logs.append(log_ns)
-    stamps, logs = np.array(stamps, np.int64), np.array(logs, np.int64)
-    t, notes = _stamps(stamps, logs, path, topic)
-    order, t, more = _order(t, path, topic)
-    by_log = not np.any(stamps)  # _stamps fell back to the record times
-    return BagImages(path, topic, logs[order], t, by_log), t, notes + more
 
 
 def _median_rate(t: np.ndarray) -> float:
@@ -357,17 +365,18 @@ def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | 
                                        required=False)
         notes += more + gt_notes
         try:
-            t, samples, more = read_topic(reader, path, imu_name, _imu_sample)
+            imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
+            frames = read_topic(reader, path, img_name)  # the stamps only: the pixels stay in the bag
         except DatasetError as e:
             raise _with_bag(e, path) from None
-        notes += more
-        values = np.array(samples, float).reshape(-1, 6)
+        notes += imu_msgs.notes + frames.notes
+        t, values = imu_msgs.t_ns, np.array(imu_msgs.values, float).reshape(-1, 6)
         camera, noise, offset, sources = bag_calibration(path, calib, imu_calib, _median_rate(t), 0.0)
         imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz, f"{path} topic {imu_name}",
                                   lambda row: f"message {row + 1} in stamp order")
         notes += more
-        images, frame_t, more = _image_index(reader, path, img_name)
-        notes += more
+        frame_t = frames.t_ns
+        images = BagImages(path, img_name, frames.log_ns, frame_t, frames.by_log)
         if not camera.rate_hz and len(frame_t) > 1:
             import dataclasses
             camera = dataclasses.replace(camera, rate_hz=_median_rate(frame_t))

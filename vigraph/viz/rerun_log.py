@@ -89,7 +89,7 @@ class RerunLog:
             if (here / "rerun").exists() and str(here) not in os.environ.get("PATH", "").split(os.pathsep):
                 os.environ["PATH"] = f"{here}{os.pathsep}{os.environ.get('PATH', '')}"
             try:
-                self.rec.spawn()
+                self.rec.spawn(default_blueprint=_blueprint())
             except Exception as e:
                 first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
                 raise VigraphError(f"--viz rerun: the viewer cannot be started ({first}); --viz out.rrd writes "
@@ -97,7 +97,7 @@ class RerunLog:
         else:
             path = Path(target)
             self._tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
-            self.rec.save(str(self._tmp))
+            self.rec.save(str(self._tmp), default_blueprint=_blueprint())
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.t0 = None
         self.live = live or target == "rerun"  # a viewer watches: the back-end's states as they come
@@ -264,6 +264,22 @@ class RerunLog:
                 os.replace(self._tmp, self.target)
             else:
                 self._tmp.unlink(missing_ok=True)
+
+
+def _blueprint():
+    """The viewer's layout: the 3-D scene beside the camera's image (features by verdict), the
+    time series in tabs and the initialisation's result."""
+    import rerun.blueprint as rrb
+    series = [rrb.TimeSeriesView(origin=f"plots/{k}", name=name) for k, name in (
+        ("velocity", "velocity [m/s]"), ("speed", "speed [m/s]"), ("gyro_bias", "gyro bias [rad/s]"),
+        ("accel_bias", "accelerometer bias [m/s^2]"), ("nees", "NEES (3 dof, 95% bounds)"))]
+    return rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(origin="world", name="estimate and ground truth"),
+        rrb.Vertical(rrb.Spatial2DView(origin="world/estimate/body/camera/image",
+                                       name="camera: features used (green), rejected (red), SLAM (blue)"),
+                     rrb.Tabs(*series), rrb.TextDocumentView(origin="init", name="initialisation"),
+                     row_shares=[3, 3, 1]),
+        column_shares=[3, 2]))
 
 
 def _ellipsoids(cov):
