@@ -188,7 +188,7 @@ def test_kalibr_calibration_of_a_bag(euroc, tmp_path):
     assert bag.imu_noise.rate_hz == pytest.approx(200.0, rel=1e-3)  # no update_rate: the bag's own
     del cam["cam0"]["intrinsics"]
     (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(cam))
-    with pytest.raises(DatasetError, match="missing key 'intrinsics': with a bag the camchain gives the whole camera"):
+    with pytest.raises(DatasetError, match="missing key 'intrinsics': a bag holds no camera calibration, so the camchain must give the whole camera"):
         read_bag(out, calib=tmp_path / "camchain.yaml", imu_calib=tmp_path / "imu.yaml")
 
 

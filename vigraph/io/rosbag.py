@@ -319,7 +319,9 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
         if not ("T_cam_imu" in cam or "T_imu_cam" in cam):
             missing.insert(0, "T_cam_imu")
         if missing:
-            raise DatasetError(f"missing key '{missing[0]}': with a bag the camchain gives the whole camera", calib)
+            raise DatasetError(f"missing key '{missing[0]}': a bag holds no camera calibration, so the camchain must "
+                               "give the whole camera (as Kalibr's camchain-imucam.yaml does), or --calib an ASL "
+                               "cam0/sensor.yaml (the clock offset then by --set camera.time_offset_s=...)", calib)
         placeholder = CameraModel(1, 1, 1.0, 1.0, 0.0, 0.0, "none", np.zeros(0), np.eye(4), cam_rate)
         cal = read_calibration(calib, placeholder, rate_only, None if asl_imu else imu_calib)
         camera, noise, offset = cal.camera, cal.noise, cal.time_offset_s
