@@ -368,15 +368,17 @@ def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | 
         notes += more + gt_notes
         try:
             imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
-            frames = read_topic(reader, path, img_name)  # the stamps only: the pixels stay in the bag
         except DatasetError as e:
             raise _with_bag(e, path) from None
-        notes += imu_msgs.notes + frames.notes
         t, values = imu_msgs.t_ns, np.array(imu_msgs.values, float).reshape(-1, 6)
         camera, noise, offset, sources = bag_calibration(path, calib, imu_calib, _median_rate(t), 0.0)
         imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz, f"{path} topic {imu_name}",
                                   lambda row: f"message {row + 1} in stamp order")
-        notes += more
+        try:  # the images' stamps only (the long pass, after the checks): the pixels stay in the bag
+            frames = read_topic(reader, path, img_name)
+        except DatasetError as e:
+            raise _with_bag(e, path) from None
+        notes += imu_msgs.notes + more + frames.notes
         frame_t = frames.t_ns
         images = BagImages(path, img_name, frames.log_ns, frame_t, frames.by_log)
         if not camera.rate_hz and len(frame_t) > 1:
