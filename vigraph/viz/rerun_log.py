@@ -80,7 +80,9 @@ class RerunLog:
     def __init__(self, target: str, name: str = "vigraph", live: bool = False):
         rr = _rerun()
         self.rr, self.target = rr, target
-        self.rec = rr.RecordingStream("vigraph", recording_id=name)
+        import uuid
+        # a recording id of its own: two runs of one name in one viewer stay two recordings
+        self.rec = rr.RecordingStream("vigraph", recording_id=f"{name}-{uuid.uuid4().hex[:8]}")
         self._tmp = None
         if target == "rerun":
             # the viewer ships beside this Python (rerun-sdk's `rerun`), which an unactivated
@@ -98,6 +100,7 @@ class RerunLog:
             path = Path(target)
             self._tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
             self.rec.save(str(self._tmp), default_blueprint=_blueprint())
+        self.rec.send_recording_name(name)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.t0 = None
         self.live = live or target == "rerun"  # a viewer watches: the back-end's states as they come
