@@ -100,6 +100,11 @@ def test_smoother_recording_and_images(tmp_path):
     # live: each keyframe's estimate as iSAM2 made it, before later keyframes moved it
     live = np.array(rec["/world/estimate/live"]["Transform3D:translation"]).reshape(-1, 3)
     assert len(live) == kf["keyframes"] and rec["/world/estimate/live_path"]["LineStrips3D:strips"]
+    # the recording's time is the run's own stage in summary.json and the comparison report
+    assert s["wall_time_s"]["viz_s"] > 0
+    assert main(["compare", str(tmp_path / "r"), "--gt", str(sim), "--out", str(tmp_path / "rep")]) == 0
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| back-end | Rerun recording | total |" in md
 
 
 def test_viz_targets_refused_before_any_work(circle_dataset_dir, tmp_path, capsys, monkeypatch):

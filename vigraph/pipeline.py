@@ -220,20 +220,22 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     inp, search = backend_input(ds, cfg, tracks, first, last, bar)
     init = search.result
     timings["init_s"] = time.perf_counter() - t
-    if log is not None:
-        log.init(init)
     refined = None
     if cfg.camera.estimate_time_offset and spec.offset_pass:
         t = time.perf_counter()
         inp, refined, init = refine_time_offset(inp, cfg, init)
         timings["offset_refinement_s"] = time.perf_counter() - t
-    if log is not None and log.live:
-        inp = dataclasses.replace(inp, observer=log.live_state)
+    if log is not None:
+        log.init(init)  # the one the seed comes from (solved again at a refined offset)
+        if log.live:
+            inp = dataclasses.replace(inp, observer=log.live_state)
     t = time.perf_counter()
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t
     if log is not None:
+        t = time.perf_counter()
         log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
+        timings["viz_s"] = time.perf_counter() - t
     traj = out_b.trajectory
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
     summary = {

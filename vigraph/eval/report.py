@@ -151,10 +151,7 @@ def run_tables(evals, runs: list) -> list[str]:
             continue
         run = Path(run)
         if (run / "summary.json").exists():
-            w = json.loads((run / "summary.json").read_text()).get("wall_time_s", {})
-            cells = [w.get(k) for k in ("load_s", "init_s", "offset_refinement_s", "backend_s")]
-            total = sum(c for c in cells if c is not None)
-            time_rows.append(f"| {ev.name} | " + " | ".join(_fmt(c) for c in cells + [total]) + " |")
+            time_rows.append((ev.name, json.loads((run / "summary.json").read_text()).get("wall_time_s", {})))
         if gt is not None and gt.R_W_B is not None and (run / "init.json").exists():
             j = json.loads((run / "init.json").read_text())
             if j.get("status") != "ok":
@@ -176,10 +173,21 @@ def run_tables(evals, runs: list) -> list[str]:
                 "gravity direction error [deg] | accel bias error [m/s^2] | gyro bias error [rad/s] |",
                 "|---|---|---|---|---|---|---|---|", *init_rows, ""]
     if time_rows:
+        stages = [(k, name) for k, name in STAGES if k != "viz_s" or any(k in w for _, w in time_rows)]
         out += ["## Run time of each stage [s]", "",
-                "| run | loading and tracking | initialisation | offset refinement | back-end | total |",
-                "|---|---|---|---|---|---|", *time_rows, ""]
+                "| run | " + " | ".join(name for _, name in stages) + " | total |",
+                "|---|" + "---|" * (len(stages) + 1)]
+        for name, w in time_rows:
+            cells = [w.get(k) for k, _ in stages]
+            out.append(f"| {name} | " + " | ".join(_fmt(c) for c in cells + [sum(c for c in cells if c is not None)]) + " |")
+        out.append("")
     return out
+
+
+# summary.json's wall_time_s keys in the report's stage table (the Rerun recording's only when a
+# run has one: vigraph run --viz)
+STAGES = (("load_s", "loading and tracking"), ("init_s", "initialisation"), ("offset_refinement_s", "offset refinement"),
+          ("backend_s", "back-end"), ("viz_s", "Rerun recording"))
 
 
 def _html(title, md_lines, pngs) -> str:
