@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import sys
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -72,7 +73,7 @@ def check_target(target: str, overwrite: bool = False) -> None:
 
 
 class RerunLog:
-    """One run's recording: ``open`` spawns the viewer or starts the .rrd (written beside the
+    """One run's recording: made, it spawns the viewer or starts the .rrd (written beside the
     target and moved onto it by ``close``, so an existing file is replaced only by a whole
     one); ``dataset`` / ``init`` / ``result`` log each stage when it is done, ``live_state``
     each state while the back-end runs (when ``live``, always for a viewer)."""
@@ -80,7 +81,6 @@ class RerunLog:
     def __init__(self, target: str, name: str = "vigraph", live: bool = False):
         rr = _rerun()
         self.rr, self.target = rr, target
-        import uuid
         # a recording id of its own: two runs of one name in one viewer stay two recordings
         self.rec = rr.RecordingStream("vigraph", recording_id=f"{name}-{uuid.uuid4().hex[:8]}")
         self._tmp = None
