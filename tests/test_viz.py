@@ -149,3 +149,13 @@ def test_viewer_that_cannot_start_or_goes_away(circle_dataset_dir, tmp_path, cap
     assert main(base + ["--out", str(tmp_path / "b")]) == 0
     assert "warning: --viz rerun: the viewer was not reached (gRPC has been unable" in capsys.readouterr().err
     assert (tmp_path / "b" / "trajectory.tum").exists()
+
+
+def test_viz_without_rerun_sdk_says_how_to_install(circle_dataset_dir, tmp_path, capsys, monkeypatch):
+    import sys
+    ds_dir, _ = circle_dataset_dir
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as on an install without the extra
+    assert main(["run", str(ds_dir), "--backend", "imu-only", "--out", str(tmp_path / "a"),
+                 "--viz", str(tmp_path / "a.rrd")]) == 2
+    assert "--viz needs rerun-sdk: pip install 'vigraph[viz]'" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()
