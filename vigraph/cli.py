@@ -18,6 +18,8 @@ from . import __version__
 from .backends import backend_names, get_backend
 from .config import SIM_PRESETS, STANDARD_GRAVITY, SmootherConfig, allowed_values
 from .errors import VigraphError, VigraphWarning
+from .io.rosbag import topics_of
+from .io.rosbag_write import GT_KINDS
 
 EXIT_USAGE = 2
 
@@ -121,7 +123,7 @@ def cmd_init(args) -> int:
     from .init import run_windows, write_init_csv
     from .io.euroc import read_dataset
     cfg = _init_config(args)
-    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=_topics(args))
+    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=topics_of(args))
     ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
     if tracks is None:  # no tracks.csv: track the images
@@ -175,7 +177,7 @@ def cmd_track(args) -> int:
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
     ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib,
-                      topics=_topics(args))
+                      topics=topics_of(args))
     tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
     if not ds.has_images and tracks_csv.exists():
         from .errors import DatasetError
@@ -347,7 +349,7 @@ def _run_config(args):
     from .config import RunConfig
     return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode, "t0": args.t0,
                                      "duration": args.duration, "calib": _path(args.calib),
-                                     "imu_calib": _path(args.imu_calib), **_topics(args)})
+                                     "imu_calib": _path(args.imu_calib), **topics_of(args)})
 
 
 def _path(p: str | None) -> str | None:
@@ -369,10 +371,6 @@ def _calib_options(p) -> None:
     p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="ROS bag: the ground-truth topic "
                    "(default: a PoseStamped, TransformStamped, Odometry or PointStamped topic, if any)")
 
-
-def _topics(args) -> dict:
-    """The ROS bag topics named on the command line (None = found from the bag)."""
-    return {k: getattr(args, k, None) for k in ("image_topic", "imu_topic", "gt_topic")}
 
 
 def cmd_run(args) -> int:
@@ -467,7 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--out", required=True, help="NAME.bag (ROS 1) or a folder name (ROS 2 bag)")
     o.add_argument("--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="ROS 2 storage (default sqlite3)")
     o.add_argument("--compressed", action="store_true", help="sensor_msgs/CompressedImage (PNG, lossless)")
-    o.add_argument("--gt", choices=("pose", "transform", "odometry", "none"), default="pose",
+    o.add_argument("--gt", choices=(*GT_KINDS, "none"), default="pose",
                    help="ground truth as PoseStamped (default), TransformStamped, Odometry or not at all")
     _calib_options(o)
     o.add_argument("--overwrite", action="store_true", help="replace an existing --out")

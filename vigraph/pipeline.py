@@ -30,6 +30,7 @@ from .errors import VigraphError
 from .init import InitSearch, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.euroc import Dataset, read_dataset
+from .io.rosbag import topics_of
 from .io.states import write_states
 from .io.tum import write_tum
 from .types import INIT_COV_LABELS, FeatureTracks, InitResult, Trajectory
@@ -165,11 +166,6 @@ def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
     return float(ds.time_offset_s or 0.0)
 
 
-def bag_topics(cfg: RunConfig) -> dict:
-    """The ROS bag topics the config names (vigraph.io.rosbag)."""
-    return {"image_topic": cfg.image_topic, "imu_topic": cfg.imu_topic, "gt_topic": cfg.gt_topic}
-
-
 def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: str | Path | None = None,
         overwrite: bool = False, progress: bool = False, viz: str | None = None) -> RunResult:
     """The pipeline on a dataset (an ASL folder, a ROS bag or a loaded Dataset) with ``cfg``
@@ -197,7 +193,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     timings = {}
     t = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
-                                                                   imu_calib=cfg.imu_calib, topics=bag_topics(cfg))
+                                                                   imu_calib=cfg.imu_calib, topics=topics_of(cfg))
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
     if log is not None:

@@ -39,7 +39,7 @@ NEAR_DUPLICATE_PERIODS = 0.1
 # Interval std / mean above which the sampling is reported as irregular.
 IRREGULAR_STD = 0.1
 # Quaternions in ground truth files are normalised; further off than this means wrong columns.
-_QUAT_NORM_TOL = 1e-2
+QUAT_NORM_TOL = 1e-2
 GT_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "mocap0", "leica0")
 
 
@@ -229,7 +229,7 @@ def _header_names(path: Path) -> list[str]:
 def _check_quats(table, q: np.ndarray) -> None:
     with np.errstate(over="ignore"):  # a huge entry gives an infinite norm: reported below
         norms = np.linalg.norm(q, axis=1)
-    bad = np.abs(norms - 1) > _QUAT_NORM_TOL
+    bad = np.abs(norms - 1) > QUAT_NORM_TOL
     if np.any(bad):
         row = int(np.argmax(bad))
         raise table.error(row, f"quaternion has norm {norms[row]:.4f}, not 1")

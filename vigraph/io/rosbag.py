@@ -44,8 +44,7 @@ BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 # When a bag has several topics of a kind, the first whose name holds one of these is read.
 PREFERRED = {"image": ("cam0", "left", "image_raw"), "IMU": ("imu0", "imu"),
              "ground-truth": ("groundtruth", "ground_truth", "vicon", "mocap", "leica", "gt")}
-# Quaternions of ground truth further from unit norm than this mean a wrong field.
-_QUAT_NORM_TOL = 1e-2
+TOPIC_KEYS = ("image_topic", "imu_topic", "gt_topic")  # read_bag's topic arguments, RunConfig's keys
 
 
 def is_bag(path: str | Path) -> bool:
@@ -54,6 +53,11 @@ def is_bag(path: str | Path) -> bool:
     if p.suffix in BAG_SUFFIXES:
         return not p.is_dir()
     return p.is_dir() and (p / "metadata.yaml").is_file()
+
+
+def topics_of(source) -> dict:
+    """The bag topics a RunConfig or the command line's arguments name (None: found from the bag)."""
+    return {k: getattr(source, k, None) for k in TOPIC_KEYS}
 
 
 def open_bag(path: str | Path):
@@ -135,7 +139,10 @@ def read_topic(reader, path: Path, topic: str, parse=None) -> TopicMessages:
             raise DatasetError(f"topic {topic}, message {i}: cannot be decoded ({e})", path) from None
         stamps.append(stamp_ns(msg))
         logs.append(log_ns)
-        values.append(None if parse is None else parse(msg, f"topic {topic}, message {i}"))
+        try:
+            values.append(None if parse is None else parse(msg, f"topic {topic}, message {i}"))
+        except DatasetError as e:  # the parser names the message; the bag is named here
+            raise DatasetError(e.reason, path) from None
     stamps, logs = np.array(stamps, np.int64), np.array(logs, np.int64)
     t, valid, notes = _stamps(stamps, logs, path, topic)
     order, t, more = _order(t, valid, path, topic)
@@ -201,22 +208,16 @@ def _gt_sample(msg, where: str) -> tuple:
     values = p + (q or ()) + (v_B or ())
     if not np.all(np.isfinite(values)):
         raise DatasetError(f"{where}: non-finite pose {values}")
-    if q is not None and abs(np.linalg.norm(q) - 1) > _QUAT_NORM_TOL:
+    from .euroc import QUAT_NORM_TOL
+    if q is not None and abs(np.linalg.norm(q) - 1) > QUAT_NORM_TOL:
         raise DatasetError(f"{where}: quaternion has norm {np.linalg.norm(q):.4f}, not 1")
     return p, q, v_B
-
-
-def _with_bag(error: DatasetError, path: Path) -> DatasetError:
-    return DatasetError(error.reason, path) if error.path is None else error
 
 
 def read_bag_ground_truth(reader, path: Path, topic: str) -> Trajectory:
     """The ground-truth topic as a Trajectory (poses in the bag's world frame, taken as the IMU's)."""
     from ..geometry import quat_xyzw_to_rot
-    try:
-        msgs = read_topic(reader, path, topic, _gt_sample)
-    except DatasetError as e:
-        raise _with_bag(e, path) from None
+    msgs = read_topic(reader, path, topic, _gt_sample)
     t, samples = msgs.t_ns, msgs.values
     p = np.array([s[0] for s in samples], float)
     R = v_W = None
@@ -292,11 +293,12 @@ def _median_rate(t: np.ndarray) -> float:
     return 1e9 / float(np.median(np.diff(t))) if len(t) > 1 else 0.0
 
 
-def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path | None, imu_rate: float,
-                    cam_rate: float) -> tuple[CameraModel, ImuNoise, float | None, tuple[str, ...]]:
+def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path | None, imu_rate: float
+                    ) -> tuple[CameraModel, ImuNoise, float | None, tuple[str, ...]]:
     """(camera, IMU noise, timeshift_cam_imu or None, sources) from ``calib`` (Kalibr
     camchain or ASL cam0 sensor.yaml) and ``imu_calib`` (Kalibr imu.yaml or ASL imu0
-    sensor.yaml); rates missing from the files are the bag's measured ones."""
+    sensor.yaml); an IMU rate missing from the files is ``imu_rate`` (the bag's measured one),
+    a camera rate missing stays 0 (read_bag measures it from the frames)."""
     from .kalibr import IMU_KEYS, read_calibration, read_imu_noise
     from .sensor_yaml import load_yaml, read_camera_yaml, read_imu_yaml
     if calib is None:
@@ -322,16 +324,13 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
             raise DatasetError(f"missing key '{missing[0]}': a bag holds no camera calibration, so the camchain must "
                                "give the whole camera (as Kalibr's camchain-imucam.yaml does), or --calib an ASL "
                                "cam0/sensor.yaml (the clock offset then by --set camera.time_offset_s=...)", calib)
-        placeholder = CameraModel(1, 1, 1.0, 1.0, 0.0, 0.0, "none", np.zeros(0), np.eye(4), cam_rate)
+        placeholder = CameraModel(1, 1, 1.0, 1.0, 0.0, 0.0, "none", np.zeros(0), np.eye(4), 0.0)
         cal = read_calibration(calib, placeholder, rate_only, None if asl_imu else imu_calib)
         camera, noise, offset = cal.camera, cal.noise, cal.time_offset_s
         sources.append(f"{calib.name}: {', '.join(cal.sources)}")
     else:
         camera = read_camera_yaml(calib, T_body_imu)
         noise, offset = None, None
-        if camera.rate_hz == 0 and cam_rate:
-            import dataclasses
-            camera = dataclasses.replace(camera, rate_hz=cam_rate)
         sources.append(f"camera from {calib.name} (ASL sensor.yaml)")
         if imu_calib is not None and not asl_imu:
             noise = read_imu_noise(imu_calib, rate_only)
@@ -366,18 +365,13 @@ def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | 
         gt_name, gt_notes = find_topic(reader, path, gt_topic, GT_TYPES, "ground-truth", "--gt-topic",
                                        required=False)
         notes += more + gt_notes
-        try:
-            imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
-        except DatasetError as e:
-            raise _with_bag(e, path) from None
+        imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
         t, values = imu_msgs.t_ns, np.array(imu_msgs.values, float).reshape(-1, 6)
-        camera, noise, offset, sources = bag_calibration(path, calib, imu_calib, _median_rate(t), 0.0)
+        camera, noise, offset, sources = bag_calibration(path, calib, imu_calib, _median_rate(t))
         imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz, f"{path} topic {imu_name}",
                                   lambda row: f"message {row + 1} in stamp order")
-        try:  # the images' stamps only (the long pass, after the checks): the pixels stay in the bag
-            frames = read_topic(reader, path, img_name)
-        except DatasetError as e:
-            raise _with_bag(e, path) from None
+        # the images' stamps only (the long pass, after the checks): the pixels stay in the bag
+        frames = read_topic(reader, path, img_name)
         notes += imu_msgs.notes + more + frames.notes
         frame_t = frames.t_ns
         images = BagImages(path, img_name, frames.log_ns, frame_t, frames.by_log)
