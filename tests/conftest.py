@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# The register of file outputs (vigraph.io.outputs) of this test session, not the user's.
+os.environ["VIGRAPH_STATE_DIR"] = tempfile.mkdtemp(prefix="vigraph-test-state-")
 
 SHARED = Path(os.environ.get("VIGRAPH_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 

@@ -44,8 +44,9 @@ def test_run_overwrite_replaces_the_whole_folder(tmp_path):
     ds = tmp_path / "ds"
     assert run("simulate", "--scenario", "msckf-circle", "--duration", "4", "--out", str(ds)).returncode == 0
     out = tmp_path / "run"
-    out.mkdir()
-    (out / "error.txt").write_text("an earlier failure")
+    from vigraph.io.atomic import atomic_directory
+    with atomic_directory(out, "run") as tmp:  # as vigraph batch leaves a failed run
+        (tmp / "error.txt").write_text("an earlier failure")
     r = run("run", str(ds), "--backend", "imu-only", "--out", str(out), "--overwrite")
     assert r.returncode == 0, r.stderr
     assert (out / "summary.json").exists() and not (out / "error.txt").exists()
@@ -110,7 +111,7 @@ def test_init_writes_csv_and_plots(circle_dataset_dir, tmp_path):
     from vigraph.errors import INIT_REASONS
     assert all(r[1] == "ok" or r[1] in INIT_REASONS for r in rows)
     assert all(r[17] == "6" for r in rows)
-    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == ["pitch.png", "roll.png", "speed.png"]
+    assert sorted(p.name for p in (tmp_path / "plots").glob("[!.]*")) == ["pitch.png", "roll.png", "speed.png"]
 
 
 def test_init_without_tracks_or_images_is_a_clear_error(circle_dataset_dir, tmp_path, capsys):

@@ -235,8 +235,16 @@ def test_eval_and_compare_refuse_a_non_empty_out_unless_overwrite(tmp_path, caps
         assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out)]) == 2
         assert "already exists and is not empty" in capsys.readouterr().err
         assert (out / "error.txt").exists()
+        # --overwrite does not replace what the command did not write ...
+        assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out), "--overwrite"]) == 2
+        assert "was not written by" in capsys.readouterr().err and (out / "error.txt").exists()
+        # ... but its own previous output, as a whole
+        (out / "error.txt").unlink()
+        out.rmdir()
+        assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out)]) == 0
+        (out / "metrics.json").write_text("stale")
         assert main([cmd, str(est), *extra, "--gt", str(gt), "--out", str(out), "--overwrite"]) == 0
-        assert (out / "metrics.json").exists() and not (out / "error.txt").exists()
+        assert (out / "metrics.json").read_text() != "stale"
 
 
 def test_eval_bad_inputs_exit_2(tmp_path, capsys):

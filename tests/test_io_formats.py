@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from vigraph.errors import DatasetError
 from vigraph.geometry import so3_exp
 from vigraph.io.atomic import atomic_directory, atomic_write
+from vigraph.io.outputs import MARKER
 from vigraph.io.euroc import (read_frames_csv, read_ground_truth, read_imu_csv, read_pose_csv,
                               read_position_csv, read_state_csv)
 from vigraph.io.tracks import read_tracks, write_tracks
@@ -83,22 +84,38 @@ def test_atomic_write_keeps_old_file_on_failure(tmp_path):
 
 
 def test_atomic_directory_refuses_to_clobber(tmp_path):
+    """A folder the command did not write is never replaced, --overwrite or not; its own
+    previous output is, as a whole, and only once the new one is complete."""
     target = tmp_path / "ds"
     target.mkdir()
     (target / "mine.txt").write_text("user data")
     from vigraph.errors import VigraphError
     with pytest.raises(VigraphError, match="already exists"):
-        with atomic_directory(target):
+        with atomic_directory(target, "run"):
             pass
+    with pytest.raises(VigraphError, match="was not written by `vigraph run`"):
+        with atomic_directory(target, "run", overwrite=True):
+            pass
+    assert (target / "mine.txt").read_text() == "user data"
+    own = tmp_path / "own"
+    with atomic_directory(own, "run") as tmp:
+        (tmp / "x").write_text("first")
     with pytest.raises(RuntimeError):
-        with atomic_directory(target, overwrite=True) as tmp:
+        with atomic_directory(own, "run", overwrite=True) as tmp:
             (tmp / "x").write_text("partial")
             raise RuntimeError
-    assert (target / "mine.txt").read_text() == "user data"
-    with atomic_directory(target, overwrite=True) as tmp:
-        (tmp / "x").write_text("complete")
-    assert sorted(os.listdir(target)) == ["x"]
-    assert sorted(os.listdir(tmp_path)) == ["ds"]
+    assert (own / "x").read_text() == "first"
+    with atomic_directory(own, "run", overwrite=True) as tmp:
+        (tmp / "y").write_text("complete")
+    assert sorted(os.listdir(own)) == [MARKER, "y"]
+    with pytest.raises(VigraphError, match="is the output of `vigraph run`, not of `vigraph eval`"):
+        with atomic_directory(own, "eval", overwrite=True):
+            pass
+    (own / "notes.txt").write_text("the user's")
+    with pytest.raises(VigraphError, match="holds notes.txt, which `vigraph run` did not write"):
+        with atomic_directory(own, "run", overwrite=True):
+            pass
+    assert sorted(os.listdir(tmp_path)) == ["ds", "own"]
 
 
 # --- property-based: random rows -------------------------------------------------------

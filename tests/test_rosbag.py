@@ -259,6 +259,10 @@ def test_simulated_recording_through_a_bag(tmp_path):
     bag = tmp_path / "rec"
     assert main(["to-bag", str(sim), "--out", str(bag), "--storage", "mcap", "--compressed", "--gt", "odometry"]) == 0
     assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "rec.mcap"]
+    # its own bag is replaced with --overwrite (the register of file outputs: vigraph.io.outputs)
+    assert main(["to-bag", str(sim), "--out", str(bag), "--storage", "mcap", "--compressed", "--gt", "odometry",
+                 "--overwrite"]) == 0
+    assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "rec.mcap"]
     cal = ["--calib", str(sim / "mav0" / "cam0" / "sensor.yaml"), "--imu-calib", str(sim / "mav0" / "imu0" / "sensor.yaml")]
     assert main(["run", str(bag), *cal, "--backend", "msckf", "--out", str(tmp_path / "rb")]) == 0
     assert main(["run", str(sim), "--backend", "msckf", "--out", str(tmp_path / "rf")]) == 0
@@ -280,7 +284,10 @@ def test_to_bag_command(tmp_path, circle_dataset_dir, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
     (tmp_path / "x.bag").write_bytes(b"mine")
     assert main(["to-bag", str(ds_dir), "--out", str(tmp_path / "x.bag")]) == 2
-    assert "exists (--overwrite replaces it)" in capsys.readouterr().err and (tmp_path / "x.bag").read_bytes() == b"mine"
+    assert "already exists (--overwrite replaces a previous output" in capsys.readouterr().err
+    assert main(["to-bag", str(ds_dir), "--out", str(tmp_path / "x.bag"), "--overwrite"]) == 2
+    assert "was not written by `vigraph to-bag`" in capsys.readouterr().err
+    assert (tmp_path / "x.bag").read_bytes() == b"mine"
 
 
 def test_bad_imu_message_names_the_topic_and_message(euroc, tmp_path):

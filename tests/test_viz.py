@@ -115,12 +115,12 @@ def test_viz_targets_refused_before_any_work(circle_dataset_dir, tmp_path, capsy
     old = tmp_path / "old.rrd"
     old.write_bytes(b"what the user had")
     assert main(base + ["--out", str(tmp_path / "b"), "--viz", str(old)]) == 2
-    assert "the file exists (--overwrite replaces it)" in capsys.readouterr().err
+    assert "already exists (--overwrite replaces a previous output of `vigraph run`)" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
     # a run that fails leaves the old recording as it was and no partial file
     assert main(["run", str(tmp_path / "missing"), "--out", str(tmp_path / "c"), "--viz", str(old), "--overwrite"]) == 2
     assert old.read_bytes() == b"what the user had" and not list(tmp_path.glob(".old.rrd.partial-*"))
-    assert "dataset folder not found" in capsys.readouterr().err
+    assert "was not written by `vigraph run`" in capsys.readouterr().err
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     assert main(base + ["--out", str(tmp_path / "d"), "--viz", "rerun"]) == 2

@@ -137,8 +137,9 @@ def run_job(job: Job) -> tuple[str, str]:
         run(dpath, rcfg, out, overwrite=True)
         return job.name, "ok"
     except Exception as e:  # one failed run must not stop the batch
-        out.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(out / "error.txt", f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
+        from .io.atomic import atomic_directory
+        with atomic_directory(out, "run", overwrite=True) as tmp:  # a run folder holding why it failed
+            write_text_atomic(tmp / "error.txt", f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
         return job.name, f"failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
 
 
@@ -147,10 +148,12 @@ def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_a
     """Run every job of the matrix at ``matrix_path`` into ``out`` (finished runs are skipped) on
     ``workers`` local processes or the Dask scheduler at ``dask_address``, then write one
     comparison report per dataset. Returns {'runs': name -> status, 'reports': [paths]}."""
+    from .io.outputs import open_folder
     matrix = load_matrix(matrix_path)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     jobs = jobs_of(matrix, out)
+    inputs = [matrix_path, *{j.dataset_path for j in jobs if j.simulate is None}]
+    out = open_folder(out, "batch", ["datasets", "runs", "reports"], inputs)
     # simulate each (dataset, seed) once before fanning out the back-ends over it
     first_per_dataset = {}
     for j in jobs:
@@ -218,7 +221,10 @@ def _reports(matrix, jobs, out: Path) -> list[str]:
             except VigraphError:
                 continue
         if evals:
-            md, _ = write_report(evals, out / "reports" / name, title=f"vigraph batch: {name}",
-                                 gt_name=str(js[0].dataset_path), runs=runs)
-            made.append(str(md))
+            from .io.atomic import atomic_directory
+            target = out / "reports" / name
+            with atomic_directory(target, "batch", overwrite=True) as tmp:
+                md, _ = write_report(evals, tmp, title=f"vigraph batch: {name}",
+                                     gt_name=str(js[0].dataset_path), runs=runs)
+            made.append(str(target / Path(md).name))
     return made

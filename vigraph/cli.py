@@ -51,10 +51,14 @@ def _sim_config(args):
 def cmd_simulate(args) -> int:
     """vigraph simulate: a scenario into an ASL dataset folder."""
     from .frontends.sim import simulate, write_dataset
+    from .io.outputs import check_output
     cfg = _sim_config(args)
+    replay = args.scenario.split(":", 1)[1] if args.scenario.startswith("replay:") else None
+    inputs = [replay, args.config, cfg.camera.texture_dir]
+    check_output(args.out, "simulate", args.overwrite, inputs)  # before the work
     result = simulate(args.scenario, cfg, seed=args.seed)
     started = time.perf_counter()
-    write_dataset(result, args.out, overwrite=args.overwrite, progress=True)
+    write_dataset(result, args.out, overwrite=args.overwrite, progress=True, inputs=inputs)
     for note in result.notes:
         print(f"vigraph: note: {note}", file=sys.stderr)
     s = result.summary()
@@ -75,8 +79,14 @@ def cmd_demo(args) -> int:
     from .eval.report import write_report
     from .frontends.sim import simulate, write_dataset
     from .pipeline import run
-    from .io.atomic import refuse_non_empty
-    base = refuse_non_empty(args.out, args.overwrite) if args.out else Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
+    from .io.atomic import atomic_directory
+    from .io.outputs import check_output, open_folder
+    labels = (("smoother-isam2", "smoother"), ("msckf", "msckf"))
+    if args.out:  # a previous demo is replaced output by output (each its own command's)
+        check_output(args.out, "demo", args.overwrite)
+        base = open_folder(args.out, "demo", ["dataset", "report", *(label for label, _ in labels)])
+    else:
+        base = Path(tempfile.mkdtemp(prefix="vigraph-demo-"))
     result = simulate("msckf-circle", SimConfig(duration=args.duration), seed=args.seed)
     dataset = base / "dataset"
     write_dataset(result, dataset, overwrite=True)
@@ -87,7 +97,7 @@ def cmd_demo(args) -> int:
         print(f"  {k:<{width}}  {v}")
     print(f"  {'dataset':<{width}}  {dataset}")
     evals = []
-    for label, backend in (("smoother-isam2", "smoother"), ("msckf", "msckf")):
+    for label, backend in labels:
         px = result.pixel_noise
         rcfg = with_values(RunConfig(), {"backend": backend, "init.pixel_noise": px,
                                          "smoother.pixel_noise": px, "msckf.pixel_noise": px})
@@ -105,10 +115,11 @@ def cmd_demo(args) -> int:
         print(f"{label}: ATE rmse {a['rmse'] * 1000:.1f} mm over {ev.metrics['path_length_m']:.1f} m "
               f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
               f"{res.summary['realtime_factor']:.1f}x real time -> {base / label}")
-    md, html_path = write_report(evals, base / "report", title="vigraph demo: smoother versus MSCKF",
-                                 gt_name=str(dataset),
-                                 runs=[(base / ev.name, result.ground_truth) for ev in evals])
-    print(f"comparison report: {html_path} (and {md.name}, plots, metrics.json)")
+    with atomic_directory(base / "report", "compare", overwrite=True) as tmp:
+        md, html_path = write_report(evals, tmp, title="vigraph demo: smoother versus MSCKF",
+                                     gt_name=str(dataset),
+                                     runs=[(base / ev.name, result.ground_truth) for ev in evals])
+    print(f"comparison report: {base / 'report' / Path(html_path).name} (and {Path(md).name}, plots, metrics.json)")
     return 0
 
 
@@ -122,7 +133,12 @@ def cmd_init(args) -> int:
     from .errors import DatasetError
     from .init import run_windows, write_init_csv
     from .io.euroc import read_dataset
+    from .io.outputs import check_output, register_path
     cfg = _init_config(args)
+    inputs = _inputs_of(args)
+    check_output(args.out, "init", args.overwrite, inputs, kind="file")
+    if args.plot:
+        check_output(args.plot, "init", args.overwrite, inputs, flag="--plot")
     ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=topics_of(args))
     ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
@@ -136,6 +152,7 @@ def cmd_init(args) -> int:
         raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "
                            f"window of {cfg.frames} frames every {cfg.frame_step}", ds.root)
     write_init_csv(args.out, results)
+    register_path(args.out, "init")
     n_ok = sum(r.ok for r in results)
     print(f"wrote {args.out}: {len(results)} windows, {n_ok} ok")
     counts = {}
@@ -146,9 +163,17 @@ def cmd_init(args) -> int:
         print(f"  {k}: {v}")
     if args.plot:
         from .init.plots import plot_windows
-        for p in plot_windows(results, ds.ground_truth, args.plot, args.gravity):
-            print(f"  plot {p}")
+        from .io.atomic import atomic_directory
+        with atomic_directory(args.plot, "init", overwrite=args.overwrite, inputs=inputs) as tmp:
+            names = [p.name for p in plot_windows(results, ds.ground_truth, tmp, args.gravity)]
+        for name in names:
+            print(f"  plot {Path(args.plot) / name}")
     return 0
+
+
+def _inputs_of(args) -> list:
+    """The files a command reads (its dataset, calibration and config): never an output."""
+    return [getattr(args, k, None) for k in ("dataset", "calib", "imu_calib", "config")]
 
 
 def _rpe_lengths(args):
@@ -174,8 +199,13 @@ def cmd_track(args) -> int:
     from .config import KltConfig
     from .frontends.klt import draw_tracks, track_dataset
     from .io.euroc import read_dataset
+    from .io.outputs import check_output, register_path
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
+    inputs = _inputs_of(args)
+    check_output(args.out, "track", args.overwrite, inputs, kind="file")
+    if args.viz:
+        check_output(args.viz, "track", args.overwrite, inputs, flag="--viz")
     ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib,
                       topics=topics_of(args))
     tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
@@ -187,6 +217,7 @@ def cmd_track(args) -> int:
     tracks, st = track_dataset(ds.shifted(offset), cfg, progress=True)
     tracks = tracks.shifted(-offset)  # tracks.csv keeps the camera's stamps
     write_tracks(args.out, tracks)
+    register_path(args.out, "track")
     import numpy as np
     lengths = tracks.track_lengths()
     fps = st.frames / max(sum(st.ms_per_frame) * 1e-3, 1e-9)
@@ -196,18 +227,18 @@ def cmd_track(args) -> int:
           f"RANSAC inliers {100 * np.mean(st.ransac_inlier_ratios) if st.ransac_inlier_ratios else 100:.1f}%, "
           f"{fps:.0f} frames/s; skipped {st.missing_images} missing and {st.bad_images} unreadable images")
     if args.viz:
+        from .io.atomic import atomic_directory
         from .io.images import write_png
-        out = Path(args.viz)
-        out.mkdir(parents=True, exist_ok=True)
-        for f in range(0, tracks.n_frames, max(1, args.viz_every)):
-            if not ds.has_image(f):
-                continue
-            try:
-                img = ds.image(f)
-            except VigraphError:
-                continue
-            write_png(out / f"{ds.frame_t_ns[f]}.png", draw_tracks(img, tracks, f))
-        print(f"  drew tracks into {out}")
+        with atomic_directory(args.viz, "track", overwrite=args.overwrite, inputs=inputs) as tmp:
+            for f in range(0, tracks.n_frames, max(1, args.viz_every)):
+                if not ds.has_image(f):
+                    continue
+                try:
+                    img = ds.image(f)
+                except VigraphError:
+                    continue
+                write_png(tmp / f"{ds.frame_t_ns[f]}.png", draw_tracks(img, tracks, f))
+        print(f"  drew tracks into {args.viz}")
     return 0
 
 
@@ -217,13 +248,15 @@ def cmd_eval(args) -> int:
     from .eval.init_metrics import init_metrics, is_init_csv, read_init_csv
     from .eval.plots import all_plots
     from .eval.report import METRICS_DROP
-    from .io.atomic import atomic_directory, refuse_non_empty, write_json_atomic
+    from .io.atomic import atomic_directory, write_json_atomic
+    from .io.outputs import check_output
     src = Path(args.estimate)
-    out = refuse_non_empty(args.out, args.overwrite)
+    inputs = [src, args.gt]
+    out = check_output(args.out, "eval", args.overwrite, inputs)
     gt = load_gt(args.gt, args.gt_topic)
     if src.is_file() and is_init_csv(src):
         m = init_metrics(read_init_csv(src), gt)
-        with atomic_directory(out, overwrite=True) as tmp:
+        with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
             write_json_atomic(tmp / "metrics.json", m, drop=METRICS_DROP)
         g = m["gravity_direction_error_deg"]
         v = m["velocity_error_pct_of_speed"]
@@ -232,7 +265,7 @@ def cmd_eval(args) -> int:
         return 0
     est = load_estimate(src)
     ev = _evaluate(est, gt, args, src, name=_run_name(src))
-    with atomic_directory(out, overwrite=True) as tmp:
+    with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
         write_json_atomic(tmp / "metrics.json", ev.metrics, drop=METRICS_DROP)
         all_plots([ev], tmp)
     a = ev.metrics["ate"]["translation"]
@@ -246,15 +279,17 @@ def cmd_compare(args) -> int:
     """vigraph compare: several runs against one ground truth -> report.md and report.html."""
     from .eval import load_estimate, load_gt
     from .eval.report import write_report
-    from .io.atomic import atomic_directory, refuse_non_empty
-    out = refuse_non_empty(args.out, args.overwrite)
-    gt = load_gt(args.gt, args.gt_topic)
+    from .io.atomic import atomic_directory
+    from .io.outputs import check_output
     paths = [Path(r) for r in args.runs]
+    inputs = [*paths, args.gt]
+    out = check_output(args.out, "compare", args.overwrite, inputs)
+    gt = load_gt(args.gt, args.gt_topic)
     names = [_run_name(p) for p in paths]
     if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
         names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
     evals = [_evaluate(load_estimate(p), gt, args, p, name=n) for p, n in zip(paths, names)]
-    with atomic_directory(out, overwrite=True) as tmp:
+    with atomic_directory(out, "compare", overwrite=args.overwrite, inputs=inputs) as tmp:
         md, html_path = write_report(evals, tmp, gt_name=str(args.gt),
                                      runs=[(p if p.is_dir() else None, gt) for p in paths])
     md, html_path = out / Path(md).name, out / Path(html_path).name
@@ -314,17 +349,15 @@ def cmd_to_bag(args) -> int:
     """vigraph to-bag: a dataset (with images) written as a ROS 1 .bag or a ROS 2 bag folder."""
     from .errors import DatasetError
     from .io.euroc import read_dataset
+    from .io.outputs import check_output
     from .io.rosbag_write import write_bag
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        from .errors import ConfigError
-        raise ConfigError(f"--out {out} exists (--overwrite replaces it)")
+    out = check_output(args.out, "to-bag", args.overwrite, _inputs_of(args), kind="file")
     ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
     if not ds.has_images:
         raise DatasetError("no images to write (a bag carries the camera's images, not tracks.csv)", ds.root)
     ros = 1 if out.suffix == ".bag" else 2
     write_bag(ds, out, ros=ros, compressed=args.compressed, gt=None if args.gt == "none" else args.gt,
-              storage=args.storage)
+              storage=args.storage, overwrite=args.overwrite)
     n = sum(ds.has_image(f) for f in range(len(ds.frame_t_ns)))
     gt = "no ground truth" if ds.ground_truth is None or args.gt == "none" else f"{len(ds.ground_truth)} ground-truth poses"
     print(f"wrote {out} (ROS {ros}{'' if ros == 1 else ', ' + args.storage}): {n} images, "
@@ -342,7 +375,7 @@ def _eval_options(p):
     p.add_argument("--rpe-lengths", dest="rpe_lengths", default=None,
                    help="'rpg' (10-50%% of the path, default), 'euroc' (7-35 m) or metres a,b,c")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
 
 
 def _run_config(args):
@@ -375,8 +408,10 @@ def _calib_options(p) -> None:
 
 def cmd_run(args) -> int:
     """vigraph run: closed-form init + back-end -> a run directory."""
+    from .io.outputs import check_output
     from .pipeline import run
     cfg = _run_config(args)
+    check_output(args.out, "run", args.overwrite, _inputs_of(args))
     res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True, viz=args.viz)
     s = res.summary
     print(f"wrote {args.out}: {s['frames_processed']} frames, {s['sequence_s']:.1f} s of data in "
@@ -385,6 +420,11 @@ def cmd_run(args) -> int:
     if args.viz and args.viz != "rerun":
         print(f"  Rerun recording {args.viz} (open it with `rerun {args.viz}`)")
     return 0
+
+
+# --overwrite's rule (vigraph.io.outputs): what the command itself wrote, nothing else.
+_OVERWRITE_HELP = ("replace a previous output of this same command (never an input, nor a file or folder "
+                   "this command did not write)")
 
 
 def _config_options(p, cls_name: str, example: str) -> None:
@@ -411,7 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, help="output dataset folder")
     _config_options(s, "SimConfig", "camera.pixel_noise=1.0")
-    s.add_argument("--overwrite", action="store_true", help="replace an existing --out folder")
+    s.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     s.set_defaults(func=cmd_simulate)
 
     i = sub.add_parser("init", help="closed-form initialisation on successive windows")
@@ -427,6 +467,7 @@ def build_parser() -> argparse.ArgumentParser:
     _calib_options(i)
     i.add_argument("--time-offset", dest="time_offset", type=float, default=None,
                    help="camera-IMU time offset timeshift_cam_imu [s] (default: the calibration's, else 0)")
+    i.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     i.set_defaults(func=cmd_init)
 
     k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
@@ -438,6 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
     _config_options(k, "KltConfig", "fb_threshold_px=1.0")
     _calib_options(k)
+    k.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     k.set_defaults(func=cmd_track)
 
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
@@ -457,7 +499,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "'rerun' spawns the viewer, FILE.rrd writes a recording to open with `rerun FILE.rrd` "
                    "(trajectories, keyframe covariances, features on the images, the filter's window, the "
                    "initialisation window, velocity, biases and NEES over time)")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing --out folder (and --viz file)")
+    r.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP + " (--out and the --viz file)")
     r.set_defaults(func=cmd_run)
 
     o = sub.add_parser("to-bag", help="write a dataset with images as a ROS bag (for systems that read bags)")
@@ -468,7 +510,7 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--gt", choices=(*GT_KINDS, "none"), default="pose",
                    help="ground truth as PoseStamped (default), TransformStamped, Odometry or not at all")
     _calib_options(o)
-    o.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    o.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     o.set_defaults(func=cmd_to_bag)
 
     e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
@@ -493,7 +535,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--duration", type=float, default=30.0)
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--out", help="folder for the demo's outputs (default: a temporary folder)")
-    d.add_argument("--overwrite", action="store_true")
+    d.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     d.set_defaults(func=cmd_demo)
     return p
 

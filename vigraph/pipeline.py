@@ -29,6 +29,7 @@ from .config import RunConfig, dump_yaml, to_dict
 from .errors import VigraphError
 from .init import InitSearch, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
+from .io.outputs import check_output
 from .io.euroc import Dataset, read_dataset
 from .io.rosbag import topics_of
 from .io.states import write_states
@@ -177,7 +178,7 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
     if viz is None:
         return _run(dataset, cfg, out_dir, overwrite, progress, None)
     from .viz.rerun_log import RerunLog, check_target
-    check_target(viz, overwrite)
+    check_target(viz, overwrite, inputs=_inputs(dataset, cfg))
     log = RerunLog(viz, name=Path(str(out_dir or getattr(dataset, "root", dataset))).name, live=cfg.viz.live)
     try:
         result = _run(dataset, cfg, out_dir, overwrite, progress, log)
@@ -186,6 +187,12 @@ def run(dataset: str | Path | Dataset, cfg: RunConfig | None = None, out_dir: st
         raise
     log.close()
     return result
+
+
+def _inputs(dataset, cfg: RunConfig) -> list:
+    """What a run reads: its dataset and calibration files (an output never replaces them)."""
+    root = dataset.root if isinstance(dataset, Dataset) else dataset
+    return [root, cfg.calib, cfg.imu_calib]
 
 
 def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log) -> RunResult:
@@ -198,8 +205,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
     if log is not None:
         log.dataset(ds)
-    from .io.atomic import refuse_non_empty
-    out = refuse_non_empty(out_dir, overwrite) if out_dir is not None else None
+    out = check_output(out_dir, "run", overwrite, _inputs(dataset, cfg)) if out_dir is not None else None
     tracks = ds.tracks
     klt_stats = None
     if tracks is None:  # no tracks.csv: track the images
@@ -278,7 +284,7 @@ def write_run(out: Path, result: RunResult, cfg: RunConfig) -> None:
     empty unless told to overwrite) is replaced as a whole, so nothing of it (an error.txt of a
     failed attempt, plots) stays behind."""
     from .io.atomic import atomic_directory
-    with atomic_directory(out, overwrite=True) as tmp:
+    with atomic_directory(out, "run", overwrite=True) as tmp:
         write_tum(tmp / "trajectory.tum", result.trajectory)
         write_states(tmp / "states.csv", result.trajectory)
         write_json_atomic(tmp / "init.json", init_json(result.init))

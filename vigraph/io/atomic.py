@@ -17,7 +17,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from ..errors import VigraphError
+from .outputs import check_output, write_marker
 
 
 def _umask() -> int:
@@ -73,29 +73,25 @@ def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) ->
     write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
 
 
-def refuse_non_empty(target: str | Path, overwrite: bool = False) -> Path:
-    """``target`` as a Path; a VigraphError when it exists and is not an empty folder, unless
-    ``overwrite`` (the commands' --out rule, checked before any work)."""
-    target = Path(target)
-    if target.exists() and (not target.is_dir() or any(target.iterdir())) and not overwrite:
-        raise VigraphError(f"{target} already exists and is not empty "
-                           f"(choose another --out or pass --overwrite)")
-    return target
-
-
 @contextmanager
-def atomic_directory(target: str | Path, overwrite: bool = False) -> Iterator[Path]:
-    """Build a directory in a temporary sibling and move it to ``target`` when complete.
+def atomic_directory(target: str | Path, command: str, overwrite: bool = False,
+                     inputs=()) -> Iterator[Path]:
+    """Build the folder output of ``vigraph command`` in a temporary sibling and move it to
+    ``target`` when complete, marked as that command's (vigraph.io.outputs).
 
-    An existing non-empty ``target`` is refused unless ``overwrite``; then it is replaced only
-    after the new one is complete.
+    ``target`` is checked by :func:`vigraph.io.outputs.check_output` (never an input, an
+    existing one only with ``overwrite`` and only when it is a previous output of the same
+    command) before the work and again before the swap; the old folder is removed only after
+    the new one is in place.
     """
-    target = refuse_non_empty(target, overwrite)
+    target = check_output(target, command, overwrite, inputs)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
+        write_marker(tmp, command)
+        check_output(target, command, overwrite)  # nobody put anything there meanwhile
         old = None
         if target.exists():
             old = target.parent / f".{target.name}.old-{os.getpid()}"

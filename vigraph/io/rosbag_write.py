@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry import rot_to_quat_xyzw
+from .outputs import check_output, register_path
 
 
 def _time(ts, t_ns: int):
@@ -85,7 +86,7 @@ GT_KINDS = ("pose", "transform", "odometry")
 def write_bag(ds, out: Path, ros: int = 1, compressed: bool = False, gt: str | None = "pose",
               storage: str = "sqlite3", encoding: str = "mono8", frames: slice = slice(None),
               topics: dict | None = None, zero_image_stamps: bool = False, gt_quat_xyzw=None,
-              chunk_compression: str | None = None) -> Path:
+              chunk_compression: str | None = None, overwrite: bool = False) -> Path:
     """Write the loaded dataset ``ds`` (its frames ``frames``, the whole IMU and ground truth)
     to ``out``: a ROS 1 .bag, or a ROS 2 bag folder (``storage`` sqlite3 or mcap); ``gt`` one
     of GT_KINDS or None; ``encoding`` of raw images mono8, rgb8 or mono16 (the grey replicated /
@@ -93,9 +94,11 @@ def write_bag(ds, out: Path, ros: int = 1, compressed: bool = False, gt: str | N
     ``zero_image_stamps`` leaves the image stamps 0 (as some drivers do; record times stay);
     ``gt_quat_xyzw``: the ground truth's quaternions as its file has them (else from its
     rotations: equal to them only to rounding); ``chunk_compression`` of a ROS 1 bag: None, 'bz2'
-    or 'lz4' (as ``rosbag record --bz2 / --lz4`` writes). Written beside ``out`` and moved onto it."""
+    or 'lz4' (as ``rosbag record --bz2 / --lz4`` writes). Written beside ``out`` and moved onto it;
+    an existing ``out`` is replaced only with ``overwrite`` and only when it is a bag this function
+    wrote (vigraph.io.outputs), never the dataset's own folder."""
     from rosbags.typesys import Stores, get_typestore
-    out = Path(out)
+    out = check_output(out, "to-bag", overwrite, [ds.root], kind="file")
     topics = {"image": "/cam0/image_raw", "imu": "/imu0", "gt": "/vicon/body"} | (topics or {})
     ts = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
     serialize = ts.serialize_ros1 if ros == 1 else ts.serialize_cdr
@@ -132,9 +135,12 @@ def write_bag(ds, out: Path, ros: int = 1, compressed: bool = False, gt: str | N
                 v_B = np.einsum("nji,nj->ni", g.R_W_B, g.v_W) if g.v_W is not None else np.zeros((len(g), 3))
                 for i in range(len(g)):
                     put(topics["gt"], g.t_ns[i], *_gt_msg(ts, ros, gt, int(g.t_ns[i]), g.p_W[i], q[i], v_B[i]))
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
+        check_output(out, "to-bag", overwrite, kind="file")  # nobody put anything there meanwhile
+        if out.exists():  # moved aside, removed only once the new bag is in place
+            old = work / f"{out.name}.old"
+            out.replace(old)
         tmp.replace(out)
+        register_path(out, "to-bag")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return out

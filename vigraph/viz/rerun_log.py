@@ -54,9 +54,10 @@ def _rerun():
     return rr
 
 
-def check_target(target: str, overwrite: bool = False) -> None:
-    """Refuse before any work: no rerun-sdk, an .rrd that exists (unless ``overwrite``), a
-    target that is neither 'rerun' nor a file ending .rrd, or 'rerun' without a display."""
+def check_target(target: str, overwrite: bool = False, inputs=()) -> None:
+    """Refuse before any work: no rerun-sdk, an .rrd that exists (unless ``overwrite`` and it is
+    a previous run's recording: vigraph.io.outputs), a target that is neither 'rerun' nor a file
+    ending .rrd, or 'rerun' without a display."""
     _rerun()
     if target == "rerun":
         if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
@@ -66,8 +67,8 @@ def check_target(target: str, overwrite: bool = False) -> None:
     path = Path(target)
     if path.suffix != ".rrd":
         raise ConfigError(f"--viz {target}: 'rerun' (spawn the viewer) or a file name ending .rrd")
-    if path.exists() and not overwrite:
-        raise ConfigError(f"--viz {target}: the file exists (--overwrite replaces it)")
+    from ..io.outputs import check_output
+    check_output(path, "run", overwrite, inputs, kind="file", flag="--viz")
     if not path.parent.is_dir():
         raise ConfigError(f"--viz {target}: folder {path.parent} does not exist")
 
@@ -264,7 +265,9 @@ class RerunLog:
             raise VigraphError(f"--viz {self.target}: the recording could not be written ({first})") from None
         if self._tmp is not None:
             if ok:
+                from ..io.outputs import register_path
                 os.replace(self._tmp, self.target)
+                register_path(self.target, "run")
             else:
                 self._tmp.unlink(missing_ok=True)
 

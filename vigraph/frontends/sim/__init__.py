@@ -124,7 +124,9 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
                      time.perf_counter() - started, capture_t, offset, render_seed)
 
 
-def write_dataset(result: SimResult, out, overwrite: bool = False, progress: bool = False):
-    """Write the ASL layout (see writer.py); ``progress``: a bar while rendering images."""
+def write_dataset(result: SimResult, out, overwrite: bool = False, progress: bool = False, inputs=()):
+    """Write the ASL layout (see writer.py); ``progress``: a bar while rendering images; an
+    existing ``out`` only with ``overwrite`` when it is a previous simulation, never one of
+    ``inputs`` (vigraph.io.outputs)."""
     from .writer import write_dataset as _write
-    return _write(result, out, overwrite, progress)
+    return _write(result, out, overwrite, progress, inputs)

@@ -40,12 +40,14 @@ def _write_rows(path: Path, header: str, t_ns: np.ndarray, values: np.ndarray, f
         fh.writelines(row % ((int(t),) + tuple(v)) for t, v in zip(t_ns, values))
 
 
-def write_dataset(result, out: str | Path, overwrite: bool = False, progress: bool = False) -> Path:
-    """Write the dataset; returns the folder. The directory appears only when complete.
-    ``progress``: a bar while rendering."""
+def write_dataset(result, out: str | Path, overwrite: bool = False, progress: bool = False,
+                  inputs=()) -> Path:
+    """Write the dataset; returns the folder. The directory appears only when complete; an
+    existing one is replaced only with ``overwrite`` and only when it is a previous simulation
+    (never one of ``inputs``: vigraph.io.outputs). ``progress``: a bar while rendering."""
     out = Path(out)
     render = result.config.camera.render
-    with atomic_directory(out, overwrite=overwrite) as tmp:
+    with atomic_directory(out, "simulate", overwrite=overwrite, inputs=inputs) as tmp:
         mav0 = tmp / "mav0"
         for sub in ("imu0", "cam0", "state_groundtruth_estimate0"):
             (mav0 / sub).mkdir(parents=True)
