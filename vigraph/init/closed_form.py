@@ -150,20 +150,41 @@ def solve_ratio(T: np.ndarray, D: np.ndarray, w: np.ndarray, prior: tuple | None
     over the squared depths along the measured rays, both weighted per observation by w_i -
     i.e. the generalised eigenvector of (M, B) = (sum w^2 T^T T (+ the prior's rows), sum
     w^2 D^T D) with the smallest eigenvalue, scaled to a last component of 1. T (m, 2, q),
-    D (m, q), w (m,); ``prior`` (rows (k, q), noise-free) added to M. Returns (x (q - 1,),
-    the eigenvalue: about 2 sigma^2 when the noise model holds)."""
-    from scipy.linalg import eigh
+    D (m, q), w (m,); ``prior`` (rows (k, q), noise-free) stacked under the tangent rows.
+    Returns (x (q - 1,), the eigenvalue: about 2 sigma^2 when the noise model holds).
+
+    Computed without forming M and B (their reduction to a standard eigenproblem amplified
+    round-off by ||M|| ||B^-1|| / gap, ~1e9 here, since B is singular): the columns without
+    depth (gravity, b_A) are eliminated by projecting the tangent rows off them (their least
+    squares given the rest); the remaining quotient |Ty y|^2 / |Dy y|^2 is a generalised SVD,
+    taken from R of the QR of [Ty; Dy]: with Q2 = Dy R^-1, the minimiser is y = R^-1 u for u
+    the top eigenvector of Q2^T Q2 (eigenvalue c^2; the quotient is (1 - c^2) / c^2). The
+    error is then the data's (noise-free: the integration's), whatever the BLAS."""
+    from scipy.linalg import eigh, qr, solve_triangular
     Tw = (T * w[:, None, None]).reshape(-1, T.shape[-1])
-    Dw = D * w[:, None]
-    M = Tw.T @ Tw
     if prior is not None:
-        M = M + prior.T @ prior
-    B = Dw.T @ Dw
-    scale = np.sqrt(np.clip(np.diag(M) + np.diag(B), 1e-300, None))  # Jacobi scaling
-    Ms, Bs = M / np.outer(scale, scale), B / np.outer(scale, scale)
-    Bs = Bs + 1e-12 * np.eye(len(Bs))  # B is singular where a column has no depth (b_A, gravity)
-    lam, V = eigh(Ms, Bs, subset_by_index=[0, 0])
-    v = V[:, 0] / scale
+        Tw = np.vstack([Tw, prior])
+    Dw = D * w[:, None]
+    z = ~np.any(Dw != 0, axis=0)  # no depth: determined by the tangent rows alone
+    y = ~z
+    Ty, Dy = Tw[:, y], Dw[:, y]
+    if z.any():
+        Qz, _ = np.linalg.qr(Tw[:, z])
+        Ty = Ty - Qz @ (Qz.T @ Ty)
+    scale = np.sqrt(np.einsum("ij,ij->j", Ty, Ty) + np.einsum("ij,ij->j", Dy, Dy))  # Jacobi scaling
+    if np.any(scale <= 0):
+        raise np.linalg.LinAlgError("a column of the ratio solve has no rows")
+    n = len(scale)
+    R = qr(np.vstack([Ty, Dy]) / scale, mode="r", overwrite_a=True, check_finite=False)[0][:n]
+    if np.min(np.abs(np.diag(R))) <= 1e-13 * np.max(np.abs(np.diag(R))):
+        raise np.linalg.LinAlgError("the ratio solve's rows are rank deficient")
+    Q2 = solve_triangular(R, (Dy / scale).T, trans="T", check_finite=False).T
+    c2, U = eigh(Q2.T @ Q2, subset_by_index=[n - 1, n - 1], check_finite=False)
+    v = np.empty(T.shape[-1])
+    v[y] = solve_triangular(R, U[:, 0], check_finite=False) / scale
+    if z.any():
+        v[z] = -np.linalg.lstsq(Tw[:, z], Tw[:, y] @ v[y], rcond=None)[0]
     if abs(v[-1]) < 1e-12 * np.linalg.norm(v):
         raise np.linalg.LinAlgError("the ratio solve's eigenvector has no constant term")
-    return v[:-1] / v[-1], float(lam[0])
+    c2 = float(np.clip(c2[0], np.finfo(float).tiny, 1.0))
+    return v[:-1] / v[-1], (1.0 - c2) / c2
