@@ -144,3 +144,56 @@ def test_rendered_dataset_runs_from_images(tmp_path):
     from vigraph.io.states import read_states
     ev = evaluate(read_states(tmp_path / "r" / "states.csv"), read_dataset(out).ground_truth, "posyaw")
     assert ev.metrics["ate_pct_of_distance"] < 1.0
+
+
+def _interrupt(tmp_path, wait_for, twice: bool):
+    """`vigraph simulate --render` on worker processes, Ctrl-C'd (SIGINT to its process group, as
+    a terminal sends it) once ``wait_for()`` holds: (exit code, stderr, live processes left in the
+    group, what is left in tmp_path)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    p = subprocess.Popen([sys.executable, "-m", "vigraph.cli", "simulate", "--scenario", "msckf-circle",
+                          "--duration", "4", "--render", "--out", str(tmp_path / "X")],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while not wait_for() and p.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(p.pid, signal.SIGINT)
+    if twice:
+        time.sleep(0.2)
+        with contextlib_suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    live = []
+    for _ in range(100):  # the workers' exit is immediate; zombies awaiting their reaper are not alive
+        out = subprocess.run(["ps", "-o", "stat=", "-g", str(p.pid)], capture_output=True, text=True).stdout
+        live = [s for s in out.split() if not s.startswith("Z")]
+        if not live:
+            break
+        time.sleep(0.05)
+    return p.returncode, err, live, sorted(x.name for x in tmp_path.iterdir())
+
+
+def contextlib_suppress(*exc):
+    import contextlib
+    return contextlib.suppress(*exc)
+
+
+@pytest.mark.parametrize("when, twice", [("early", False), ("rendering", True)])
+def test_ctrl_c_while_rendering_stops_everything(tmp_path, when, twice):
+    """Ctrl-C (once, or twice) during `simulate --render`: one line, exit 130, no worker left,
+    no output folder (not even the half-written one beside it)."""
+    import time
+    start = time.time()
+
+    def ready():
+        if when == "early":
+            return time.time() - start > 1.0
+        return any(tmp_path.glob(".X.*/mav0/cam0/data/*.png"))  # the workers write frames
+
+    code, err, live, left = _interrupt(tmp_path, ready, twice)
+    assert (code, err) == (130, "vigraph: interrupted\n")
+    assert live == [] and left == []

@@ -190,8 +190,10 @@ def _execute(jobs, workers, dask_address, progress) -> dict:
             from .progress import bar
             it = bar(jobs, desc="batch runs")
         return dict(run_job(j) for j in it)
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    with ProcessPoolExecutor(max_workers=workers) as ex:
+    from concurrent.futures import as_completed
+
+    from .process_pool import WorkerPool
+    with WorkerPool(workers) as ex:  # Ctrl-C stops the workers with the batch
         futs = [ex.submit(run_job, j) for j in jobs]
         it = as_completed(futs)
         if progress:

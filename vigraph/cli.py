@@ -15,13 +15,19 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .backends import backend_names, get_backend
-from .config import SIM_PRESETS, STANDARD_GRAVITY, SmootherConfig, allowed_values
 from .errors import VigraphError, VigraphWarning
-from .io.rosbag import topics_of
-from .io.rosbag_write import GT_KINDS
+
+# Heavy modules (numpy, scipy, the back-ends) are imported inside the commands, after main()
+# has taken over Ctrl-C: an interrupt during the imports is one line too.
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def topics_of(args) -> dict:
+    """The ROS bag topics given on the command line (vigraph.io.rosbag.topics_of)."""
+    from .io.rosbag import topics_of as _topics_of
+    return _topics_of(args)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -436,6 +442,9 @@ def _config_options(p, cls_name: str, example: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of every subcommand (back-end choices from the registry)."""
+    from .backends import backend_names, get_backend
+    from .config import SIM_PRESETS, STANDARD_GRAVITY, SmootherConfig, allowed_values
+    from .io.rosbag_write import GT_KINDS
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
@@ -542,12 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``vigraph`` command: returns the exit code (2 for a user error, printed
-    on one line)."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return EXIT_USAGE
+    on one line; 130 when interrupted)."""
+    restore = _stop_on_first_interrupt()
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         if issubclass(category, VigraphWarning):
@@ -555,15 +560,50 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")
 
-    warnings.showwarning = show_warning
     try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return EXIT_USAGE
+        warnings.showwarning = show_warning
         return int(args.func(args) or 0)
     except VigraphError as e:
         print(f"vigraph: error: {e}", file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
+    except BaseException as e:
+        if not _interrupted(e):
+            raise
         print("vigraph: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+def _stop_on_first_interrupt():
+    """Ctrl-C raises KeyboardInterrupt once; later ones are ignored, so the clean-up it starts
+    (workers stopped, half-written outputs removed: vigraph/process_pool.py, io/atomic.py) is
+    not cut short and the command ends in one line. Returns the function that restores the
+    previous handler."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def first(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGINT, first)
+    return lambda: signal.signal(signal.SIGINT, old)
+
+
+def _interrupted(e: BaseException) -> bool:
+    """A KeyboardInterrupt, or an error it caused (a library that turns it into its own: open3d
+    raises ImportError when Ctrl-C hits its import)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
 
 
 if __name__ == "__main__":  # pragma: no cover

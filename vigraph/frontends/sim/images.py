@@ -114,11 +114,10 @@ def render_images(result, out_dir, progress: bool = False, workers: int | None =
             from ...progress import bar
             it = bar(jobs, desc="rendering")
         return [writer(job) for job in it]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    # spawn, not fork: the parent may already run open3d's and numba's thread pools
-    with _main_not_reimported(), ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                                     initializer=_start_worker, initargs=(result, out_dir)) as pool:
+    from ...process_pool import WorkerPool
+    # spawn, not fork: the parent may already run open3d's and numba's thread pools; Ctrl-C
+    # stops the workers with the command (vigraph/process_pool.py)
+    with _main_not_reimported(), WorkerPool(workers, _start_worker, (result, out_dir)) as pool:
         it = pool.map(_work, jobs, chunksize=8)
         if progress:
             from ...progress import bar

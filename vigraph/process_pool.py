@@ -1,0 +1,102 @@
+"""Worker processes that stop with the command: Ctrl-C is the parent's alone.
+
+A terminal's Ctrl-C (or ``timeout -s INT``) signals the whole process group. Workers of a plain
+ProcessPoolExecutor each raise KeyboardInterrupt wherever they are (dozens of traceback lines),
+and the parent's ``with`` block then waits for every queued job before it can exit (minutes) -
+or for ever when a worker died holding the queue. Here:
+
+- workers ignore SIGINT from their first instruction: it is blocked in the parent's thread
+  while they are started (a blocked signal stays blocked across fork and exec; the
+  initializer then ignores it and unblocks), so it is not lost for the parent either: another
+  thread takes it, or it is delivered when the parent's thread unblocks it;
+- when the block is left by an exception (KeyboardInterrupt among them) the pending jobs are
+  cancelled and the workers terminated (SIGTERM, then SIGKILL after a grace period), with
+  SIGINT ignored meanwhile so that a second Ctrl-C cannot interrupt the clean-up;
+- the parent's KeyboardInterrupt then reaches the CLI, which prints one line and exits 130.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import signal
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from typing import Callable, Iterator
+
+# Seconds a terminated worker gets before it is killed.
+TERMINATE_GRACE_S = 3.0
+
+
+@contextlib.contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored in this block (main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextlib.contextmanager
+def sigint_blocked() -> Iterator[None]:
+    """SIGINT blocked (held pending, not lost) for this thread in this block: the processes it
+    starts are born with it blocked."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _ignore_sigint_then(initializer: Callable | None, initargs: tuple) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one is now discarded
+    if initializer is not None:
+        initializer(*initargs)
+
+
+class WorkerPool:
+    """A ProcessPoolExecutor (``spawn`` by default) of ``workers`` processes that ignore SIGINT;
+    use it as a context manager: on an exception in the block it is torn down at once
+    (:meth:`terminate`), else shut down after its jobs. ``map`` and ``submit`` start the workers
+    with SIGINT blocked."""
+
+    def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = (),
+                 context: str = "spawn"):
+        self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(context),
+                                        initializer=_ignore_sigint_then, initargs=(initializer, initargs))
+
+    def submit(self, fn, *args, **kwargs):
+        with sigint_blocked():  # a worker started now is born with SIGINT blocked
+            return self.pool.submit(fn, *args, **kwargs)
+
+    def map(self, fn, iterable, chunksize: int = 1):
+        with sigint_blocked():
+            return self.pool.map(fn, iterable, chunksize=chunksize)
+
+    def terminate(self) -> None:
+        """Cancel what is pending and stop every worker now."""
+        with sigint_ignored():
+            procs = list((getattr(self.pool, "_processes", None) or {}).values())
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                if p.is_alive():
+                    p.terminate()
+            for p in procs:
+                p.join(TERMINATE_GRACE_S)
+                if p.is_alive():
+                    p.kill()
+                    p.join(TERMINATE_GRACE_S)
+
+    def __enter__(self) -> "WorkerPool":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.pool.shutdown(wait=True)
+        else:
+            self.terminate()
