@@ -1,5 +1,6 @@
 """The console script: subcommands, one-line errors with exit code 2, atomic outputs."""
 
+import json
 import subprocess
 import sys
 
@@ -182,3 +183,24 @@ def test_init_plots_without_a_passing_window_have_no_empty_legend(tmp_path, monk
     monkeypatch.setattr(matplotlib.axes.Axes, "text", lambda self, x, y, s, **k: texts.append(s))
     assert len(plot_windows(failed, None, tmp_path)) == 3
     assert labels == [] and texts == ["no window passed (3 tried)"] * 3
+
+
+def test_nonsense_is_refused_before_any_work_and_a_run_without_the_camera_says_so(circle_dataset_dir, tmp_path, capsys):
+    """Range checks at load (exit 2, nothing written); a run whose every feature was rejected
+    succeeds but says it is dead reckoning, in its line and in summary.json."""
+    from vigraph.cli import main
+    ds, _ = circle_dataset_dir
+    for extra in (["--duration", "-3"], ["--t0", "-5"], ["--set", "klt.max_features=-5"], ["--set", "gravity=0"],
+                  ["--set", "msckf.pixel_noise=-1"]):
+        assert main(["run", str(ds), "--backend", "msckf", "--out", str(tmp_path / "x"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("vigraph: error: ") and err.count("\n") == 1
+    assert not (tmp_path / "x").exists()
+    out = tmp_path / "blind"
+    assert main(["run", str(ds), "--backend", "msckf", "--out", str(out), "--set", "msckf.pixel_noise=1e-5"]) == 0
+    assert "NO camera measurement was used" in capsys.readouterr().out
+    assert json.loads((out / "summary.json").read_text())["camera_updates"] == 0
+    assert main(["run", str(ds), "--backend", "msckf", "--out", str(tmp_path / "seeing")]) == 0
+    line = capsys.readouterr().out
+    assert "NO camera" not in line and "initialised 0.0 s into the data" in line
+    assert json.loads((tmp_path / "seeing" / "summary.json").read_text())["camera_updates"] > 100

@@ -74,3 +74,62 @@ def test_gravity_and_klt_belong_to_the_run():
     d = to_dict(RunConfig())
     assert d["gravity"] == 9.81 and "gravity" not in d["init"]
     assert apply_overrides(RunConfig(), ["klt.max_features=200"]).klt.max_features == 200
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("klt.max_features", -5, "klt.max_features: -5 is not >= 1"),
+    ("msckf.pixel_noise", -1, "msckf.pixel_noise: -1.0 is not > 0"),
+    ("duration", -3, "duration: -3.0 is not >= 0"),
+    ("t0", -5, "t0: -5.0 is not >= 0"),
+    ("gravity", 0, "gravity: 0.0 is not in (0, 100]"),
+    ("gravity", float("nan"), "gravity: nan is not a finite number"),
+    ("init.accel_bias_prior", [0, float("inf"), 0], "init.accel_bias_prior: inf is not a finite number"),
+    ("msckf.chi2_prob", 1.5, "msckf.chi2_prob: 1.5 is not in (0, 1]"),
+    ("init.ransac_min_iterations", 500, "init: ransac_min_iterations (500) is more than ransac_iterations"),
+    ("smoother.max_factor_keyframes", 1, "smoother: max_factor_keyframes: 1 keyframe"),
+    ("camera.time_offset_search_s", 0, "camera.time_offset_search_s: 0.0 is not in (0, 1]"),
+])
+def test_every_value_is_range_checked_when_read(key, value, message, tmp_path):
+    """Every number of the run's configuration has a range, checked when --set or the YAML is
+    read (before any work), with the dotted key in the one-line error."""
+    from vigraph.config import RunConfig, load_yaml_config, with_values
+    from vigraph.errors import ConfigError
+    with pytest.raises(ConfigError) as e:
+        with_values(RunConfig(), {key: value})
+    assert message in str(e.value)
+    *parents, leaf = key.split(".")
+    doc = {leaf: value}
+    for p in reversed(parents):
+        doc = {p: doc}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="c.yaml: "):
+        load_yaml_config(RunConfig, tmp_path / "c.yaml")
+
+
+def test_every_number_has_a_range():
+    """No number of any section is left unchecked beyond finiteness by accident: each int and
+    float field carries a Range, except those where any finite value is meaningful."""
+    import dataclasses
+    import typing
+
+    from vigraph import config as c
+    free = {"ImuSimConfig.gyro_bias", "ImuSimConfig.accel_bias", "CameraSimConfig.time_offset_s",
+            "SeedRandomConfig.mu_a", "SeedRandomConfig.v0", "CircleConfig.height", "CircleConfig.pillar_x",
+            "CircleConfig.pillar_y", "InitConfig.accel_bias_prior", "InitConfig.gyro_bias_prior",
+            "CameraRunConfig.time_offset_s"}
+    sections = [v for v in vars(c).values() if isinstance(v, type) and issubclass(v, c._Section) and v is not c._Section]
+    missing = []
+    for cls in sections:
+        hints = typing.get_type_hints(cls, include_extras=True)
+        plain = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = plain[f.name]
+            tp = next((a for a in typing.get_args(tp) if a is not type(None)), tp) if typing.get_origin(tp) is typing.Union else tp
+            if tp in (int, float) and "Range(" not in repr(hints[f.name]) and f"{cls.__name__}.{f.name}" not in free:
+                missing.append(f"{cls.__name__}.{f.name}")
+    assert missing == []
+
+
+def test_yaml_numbers_without_a_dot_are_numbers():
+    from vigraph.config import RunConfig, apply_overrides
+    assert apply_overrides(RunConfig(), ["msckf.pixel_noise=1e-5"]).msckf.pixel_noise == 1e-5

@@ -419,10 +419,7 @@ def cmd_run(args) -> int:
     cfg = _run_config(args)
     check_output(args.out, "run", args.overwrite, _inputs_of(args))
     res = run(args.dataset, cfg, args.out, overwrite=args.overwrite, progress=True, viz=args.viz)
-    s = res.summary
-    print(f"wrote {args.out}: {s['frames_processed']} frames, {s['sequence_s']:.1f} s of data in "
-          f"{s['wall_time_s']['backend_s']:.1f} s ({s['realtime_factor']:.1f}x real time), "
-          f"init at {res.init.t0_ns} ({res.init.branch}), {s['failures_recovered']} failures recovered")
+    print(f"wrote {args.out}: {run_line(res.summary, res.init.branch)}")
     if args.viz and args.viz != "rerun":
         print(f"  Rerun recording {args.viz} (open it with `rerun {args.viz}`)")
     return 0
@@ -431,6 +428,23 @@ def cmd_run(args) -> int:
 # --overwrite's rule (vigraph.io.outputs): what the command itself wrote, nothing else.
 _OVERWRITE_HELP = ("replace a previous output of this same command (never an input, nor a file or folder "
                    "this command did not write)")
+
+
+def run_line(s: dict, branch: str) -> str:
+    """A run's success line from its summary: what was estimated (from when, and what was not),
+    how fast, where it initialised, and whether the camera was used at all."""
+    rate = f"{s['realtime_factor']:.1f}x real time" if s.get("realtime_factor") else "no time measured"
+    line = (f"{s['frames_processed']} frames, {s['sequence_s']:.1f} s of data from {s['estimated_from_s']:.1f} s in "
+            f"{s['wall_time_s']['backend_s']:.1f} s ({rate}), initialised {s['init_at_s']:.1f} s into the data "
+            f"({branch}), {s['failures_recovered']} failures recovered")
+    skipped = s["estimated_from_s"] - s.get("requested_from_s", 0.0)
+    if skipped > 0.5:
+        line += (f"; the first {skipped:.1f} s{' after --t0' if s.get('requested_from_s') else ''} are not "
+                 f"estimated (no window initialised there)")
+    if s.get("camera_updates") == 0:
+        line += ("; NO camera measurement was used (every feature was rejected): the trajectory is IMU dead "
+                 "reckoning - check the pixel noise, the calibration and the tracks")
+    return line
 
 
 def _config_options(p, cls_name: str, example: str) -> None:

@@ -15,8 +15,9 @@ import dataclasses
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
+import numpy as np
 import yaml
 
 from .errors import ConfigError
@@ -25,6 +26,76 @@ from .errors import ConfigError
 Vector3 = tuple[float, float, float]
 # Standard gravity [m/s^2]: the default magnitude of g in the world frame (z up).
 STANDARD_GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a number may take, given with its type: ``Annotated[float, Range(lo=0,
+    lo_open=True)]`` (> 0). Every number is also finite; ``why`` says what the bound protects."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    why: str = ""
+
+    def holds(self, x: float) -> bool:
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return False
+        return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
+
+    def text(self) -> str:
+        if self.lo is not None and self.hi is not None:
+            return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
+        if self.lo is not None:
+            return f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        return f"{'<' if self.hi_open else '<='} {self.hi:g}" if self.hi is not None else "finite"
+
+
+def at_least(n: float, why: str = "") -> Range:
+    """>= n."""
+    return Range(lo=n, why=why)
+
+
+def within(lo: float, hi: float, lo_open: bool = False, hi_open: bool = False, why: str = "") -> Range:
+    """In [lo, hi] (ends open as asked)."""
+    return Range(lo, hi, lo_open, hi_open, why)
+
+
+# The kinds of number most settings are.
+Positive = Annotated[float, Range(lo=0.0, lo_open=True)]
+NonNegative = Annotated[float, Range(lo=0.0)]
+Fraction = Annotated[float, within(0.0, 1.0)]
+Probability = Annotated[float, within(0.0, 1.0, True, True)]
+Count = Annotated[int, at_least(1)]
+NonNegativeCount = Annotated[int, at_least(0)]
+Gravity = Annotated[float, within(0.0, 100.0, lo_open=True, why="|g| in m/s^2 (9.81 on Earth)")]
+
+
+def _range_error(value: Any, tp: Any) -> str | None:
+    """Why ``value`` is outside the range its (possibly Annotated / Optional) type ``tp``
+    gives, or None. Every float (and every element of a vector) must be finite."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Union:
+        if value is None:
+            return None
+        tp = next(a for a in typing.get_args(tp) if a is not type(None))
+        origin = typing.get_origin(tp)
+    ranges = []
+    if origin is Annotated:
+        tp, *meta = typing.get_args(tp)
+        ranges = [m for m in meta if isinstance(m, Range)]
+        origin = typing.get_origin(tp)
+    values = value if origin is tuple and isinstance(value, (tuple, list)) else (value,)
+    for v in values:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if not np.isfinite(v):
+            return f"{v!r} is not a finite number"
+        for r in ranges:
+            if not r.holds(v):
+                return f"{v!r} is not {r.text()}" + (f" ({r.why})" if r.why else "")
+    return None
 
 
 def _allowed(f: dataclasses.Field, tp: Any) -> tuple | None:
@@ -48,13 +119,25 @@ def _check_choice(value: Any, allowed: tuple | None, where: str) -> None:
 
 
 class _Section:
-    """Base of the config dataclasses: enumerated fields are checked on construction."""
+    """Base of the config dataclasses: enumerated fields and the ranges of numbers (their
+    ``Range``) are checked on construction; ``_check`` holds a section's checks across fields."""
 
     def __post_init__(self):
         hints = typing.get_type_hints(type(self))
+        extras = typing.get_type_hints(type(self), include_extras=True)
         for f in dataclasses.fields(self):
-            _check_choice(getattr(self, f.name), _allowed(f, hints[f.name]),
-                          f"{type(self).__name__}.{f.name}")
+            where = f"{type(self).__name__}.{f.name}"
+            _check_choice(getattr(self, f.name), _allowed(f, hints[f.name]), where)
+            why = _range_error(getattr(self, f.name), extras[f.name])
+            if why:
+                raise ConfigError(f"{where}: {why}")
+        why = self._check()
+        if why:
+            raise ConfigError(f"{type(self).__name__}: {why}")
+
+    def _check(self) -> str | None:
+        """What is wrong across fields (None: nothing)."""
+        return None
 
 
 # --- simulator ----------------------------------------------------------------------------
@@ -68,18 +151,18 @@ class ImuSimConfig(_Section):
     intervals) and ``duplicate_rate`` (fraction of samples followed 1 us later by a
     near-duplicate, as merged accelerometer/gyro streams)."""
 
-    rate_hz: float = 200.0
-    gyro_noise_density: float = 1.6968e-4
-    accel_noise_density: float = 2.0e-3
-    gyro_random_walk: float = 1.9393e-5
-    accel_random_walk: float = 3.0e-3
-    gyro_sigma: Optional[float] = None
-    accel_sigma: Optional[float] = None
+    rate_hz: Positive = 200.0
+    gyro_noise_density: NonNegative = 1.6968e-4
+    accel_noise_density: NonNegative = 2.0e-3
+    gyro_random_walk: NonNegative = 1.9393e-5
+    accel_random_walk: NonNegative = 3.0e-3
+    gyro_sigma: Optional[NonNegative] = None
+    accel_sigma: Optional[NonNegative] = None
     gyro_bias: Vector3 = (0.0, 0.0, 0.0)
     accel_bias: Vector3 = (0.0, 0.0, 0.0)
-    gravity: float = 9.81
-    rate_jitter: float = 0.0
-    duplicate_rate: float = 0.0
+    gravity: Gravity = 9.81
+    rate_jitter: Annotated[float, within(0.0, 1.0, hi_open=True)] = 0.0
+    duplicate_rate: Fraction = 0.0
 
 
 @dataclass(frozen=True)
@@ -107,36 +190,36 @@ class CameraSimConfig(_Section):
     (shot and read noise, electrons), ``gain_jitter`` (exposure/gain changes: std of the
     per-frame log-gain walk), ``jpeg_quality`` (0 = PNG)."""
 
-    rate_hz: Optional[float] = None
+    rate_hz: Optional[Positive] = None
     model: Literal["euroc", "tumvi", "pinhole", "ideal", "handheld"] = "euroc"
-    pixel_noise: Optional[float] = None
-    max_features: int = 150
-    min_depth: float = 0.2
-    max_range: Optional[float] = None
-    border_px: float = 2.0
-    track_max_length: int = 0
-    dropout_prob: float = 0.0
-    outlier_rate: float = 0.0
-    outlier_step_px: float = 3.0
-    gross_outlier_rate: float = 0.0
-    gross_outlier_px: float = 30.0
+    pixel_noise: Optional[NonNegative] = None
+    max_features: Count = 150
+    min_depth: Positive = 0.2
+    max_range: Optional[Positive] = None
+    border_px: NonNegative = 2.0
+    track_max_length: NonNegativeCount = 0
+    dropout_prob: Fraction = 0.0
+    outlier_rate: Fraction = 0.0
+    outlier_step_px: NonNegative = 3.0
+    gross_outlier_rate: Fraction = 0.0
+    gross_outlier_px: NonNegative = 30.0
     occlusion: bool = True
     render: bool = False
     render_tracks: bool = False
     texture: Literal["natural", "noise", "checker"] = "natural"
     texture_dir: Optional[str] = None
-    texel_m: float = 0.006
-    supersample: int = 1
-    exposure_ms: float = 0.0
-    blur_subframes: int = 8
-    line_delay_us: float = 0.0
+    texel_m: Positive = 0.006
+    supersample: Count = 1
+    exposure_ms: NonNegative = 0.0
+    blur_subframes: Count = 8
+    line_delay_us: NonNegative = 0.0
     time_offset_s: float = 0.0
-    frame_jitter_ms: float = 0.0
-    frame_drop_rate: float = 0.0
-    full_well_e: float = 0.0
-    read_noise_e: float = 0.0
-    gain_jitter: float = 0.0
-    jpeg_quality: int = 0
+    frame_jitter_ms: NonNegative = 0.0
+    frame_drop_rate: Annotated[float, within(0.0, 1.0, hi_open=True)] = 0.0
+    full_well_e: NonNegative = 0.0
+    read_noise_e: NonNegative = 0.0
+    gain_jitter: NonNegative = 0.0
+    jpeg_quality: Annotated[int, within(0, 100, why='0 = PNG, else the JPEG quality 1-100')] = 0
 
 
 @dataclass(frozen=True)
@@ -149,15 +232,15 @@ class SeedRandomConfig(_Section):
     ``bearing_noise_deg`` of bearing noise."""
 
     mu_a: float = 0.3
-    sigma_a: float = 1.0
-    sigma_w_deg: float = 1.0
+    sigma_a: NonNegative = 1.0
+    sigma_w_deg: NonNegative = 1.0
     v0: float = 0.3
-    motion_rate_hz: float = 10.0
-    box_size: float = 5.0
-    range: float = 5.0
-    n_landmarks: int = 200
-    camera_rate_hz: float = 1.0 / 0.3
-    bearing_noise_deg: float = 1.0
+    motion_rate_hz: Positive = 10.0
+    box_size: Positive = 5.0
+    range: Positive = 5.0
+    n_landmarks: Count = 200
+    camera_rate_hz: Positive = 1.0 / 0.3
+    bearing_noise_deg: NonNegative = 1.0
     random_attitude: bool = True
 
 
@@ -168,15 +251,15 @@ class CircleConfig(_Section):
     outwards; a small vertical oscillation and attitude wobble keep the motion exciting.
     An optional square pillar (``pillar_size`` > 0, centred at pillar_x, pillar_y) occludes."""
 
-    radius: float = 3.0
-    room_size: float = 12.0
-    room_height: float = 5.0
+    radius: Positive = 3.0
+    room_size: Positive = 12.0
+    room_height: Positive = 5.0
     height: float = 1.5
-    speed: float = 2.0
-    vertical_amplitude: float = 0.3
-    wobble_deg: float = 10.0
-    n_landmarks: int = 1000
-    pillar_size: float = 0.0
+    speed: Positive = 2.0
+    vertical_amplitude: NonNegative = 0.3
+    wobble_deg: NonNegative = 10.0
+    n_landmarks: Count = 1000
+    pillar_size: NonNegative = 0.0
     pillar_x: float = 4.5
     pillar_y: float = 0.0
 
@@ -192,15 +275,15 @@ class ReplayConfig(_Section):
     stands at the first pose for that long, then eases into the trajectory over ``ramp_s``
     (a C2 time warp: speed and rate grow smoothly from zero), as a real sequence starts."""
 
-    t0: float = 0.0
-    rest_s: float = 0.0
-    ramp_s: float = 2.0
-    knot_spacing: float = 0.1
-    degree: int = 5
-    room_margin: float = 2.5
-    landmark_density: float = 4.0
-    render_boxes: int = 8
-    box_clearance: float = 1.0
+    t0: NonNegative = 0.0
+    rest_s: NonNegative = 0.0
+    ramp_s: NonNegative = 2.0
+    knot_spacing: Positive = 0.1
+    degree: Annotated[int, within(3, 9, why='a spline of degree >= 3 has continuous acceleration')] = 5
+    room_margin: Positive = 2.5
+    landmark_density: Positive = 4.0
+    render_boxes: NonNegativeCount = 8
+    box_clearance: NonNegative = 1.0
 
 
 @dataclass(frozen=True)
@@ -213,7 +296,7 @@ class SimConfig(_Section):
     and IMU, as EuRoC's); keys given beside it override them. The preset is not kept: the
     config (and a dataset's sim.yaml) holds the values it expanded to."""
 
-    duration: float = 30.0
+    duration: Positive = 30.0
     noise: bool = True
     imu: ImuSimConfig = field(default_factory=ImuSimConfig)
     camera: CameraSimConfig = field(default_factory=CameraSimConfig)
@@ -276,45 +359,51 @@ class InitConfig(_Section):
     comes from the IMU at rest (zero velocity with sigma ``standstill_velocity_sigma`` m/s) at
     the first frame instead of the first closed-form window."""
 
-    frames: int = 10
-    frame_step: int = 4
-    stride: int = 10
-    min_track_length: int = 3
-    max_features: int = 100
+    frames: Annotated[int, at_least(3, 'a window needs three frames at least (RR-7530, Theorem 1)')] = 10
+    frame_step: Count = 4
+    stride: Count = 10
+    min_track_length: Annotated[int, at_least(2, 'a track seen once constrains nothing')] = 3
+    max_features: Count = 100
     gravity_known: bool = True
     estimate_accel_bias: bool = True
     estimate_gyro_bias: bool = True
     accel_bias_prior: Vector3 = (0.0, 0.0, 0.0)
     gyro_bias_prior: Vector3 = (0.0, 0.0, 0.0)
-    accel_bias_prior_sigma: float = 0.2
-    gyro_bias_prior_sigma: float = 0.1
+    accel_bias_prior_sigma: Positive = 0.2
+    gyro_bias_prior_sigma: Positive = 0.1
     use_bias_priors: bool = True
-    pixel_noise: float = 1.0
-    min_accel_excitation: float = 0.1
-    min_rotation_deg: float = 5.0
-    max_gravity_sigma_deg: float = 3.0
-    max_depth_rel_sigma: float = 0.5
-    max_residual: float = 3.0
-    rank_tol: float = 1e-6
-    max_cheirality_violations: float = 0.02
-    max_iterations: int = 10
+    pixel_noise: Positive = 1.0
+    min_accel_excitation: NonNegative = 0.1
+    min_rotation_deg: NonNegative = 5.0
+    max_gravity_sigma_deg: Positive = 3.0
+    max_depth_rel_sigma: Positive = 0.5
+    max_residual: Positive = 3.0
+    rank_tol: Probability = 1e-6
+    max_cheirality_violations: Fraction = 0.02
+    max_iterations: NonNegativeCount = 10
     weight_by_distance: bool = True
-    reweight_passes: int = 3
+    reweight_passes: NonNegativeCount = 3
     linear_solver: Literal["lsq", "ratio"] = "lsq"
     refine: bool = True
     standstill: bool = True
-    standstill_s: float = 1.0
-    standstill_accel: float = 0.3
-    standstill_gyro: float = 0.02
-    standstill_disparity_px: float = 2.0
-    standstill_velocity_sigma: float = 0.01
+    standstill_s: Positive = 1.0
+    standstill_accel: Positive = 0.3
+    standstill_gyro: Positive = 0.02
+    standstill_disparity_px: Positive = 2.0
+    standstill_velocity_sigma: Positive = 0.01
     robust: bool = True
-    outlier_gate_sigma: float = 6.0
-    gate_prob: float = 0.999
-    outlier_sigma: float = 4.0
-    ransac_features: int = 5
-    ransac_iterations: int = 100
-    ransac_min_iterations: int = 5
+    outlier_gate_sigma: Positive = 6.0
+    gate_prob: Probability = 0.999
+    outlier_sigma: Positive = 4.0
+    ransac_features: Annotated[int, at_least(2)] = 5
+    ransac_iterations: Count = 100
+    ransac_min_iterations: Count = 5
+
+    def _check(self):
+        if self.ransac_min_iterations > self.ransac_iterations:
+            return (f"ransac_min_iterations ({self.ransac_min_iterations}) is more than ransac_iterations "
+                    f"({self.ransac_iterations})")
+        return None
 
 
 # --- back-ends and the run ---------------------------------------------------------------
@@ -351,29 +440,35 @@ class SmootherConfig(_Section):
 
     mode: Literal["isam2", "fixed-lag", "batch"] = "isam2"
     keyframe: Literal["every", "time", "parallax"] = "time"
-    keyframe_interval_s: float = 0.1
-    keyframe_parallax_px: float = 10.0
-    pixel_noise: float = 1.0
-    landmark_distance_threshold: float = 50.0
-    outlier_threshold: float = 10.0
-    rank_tolerance: float = 1.0
-    min_observations: int = 3
-    max_factor_keyframes: int = 15
-    batch_max_factor_keyframes: int = 60
+    keyframe_interval_s: Positive = 0.1
+    keyframe_parallax_px: Positive = 10.0
+    pixel_noise: Positive = 1.0
+    landmark_distance_threshold: Positive = 50.0
+    outlier_threshold: Positive = 10.0
+    rank_tolerance: Positive = 1.0
+    min_observations: Annotated[int, at_least(2, 'a landmark needs two keyframes to be triangulated')] = 3
+    max_factor_keyframes: Annotated[int, Range(lo=0, why='0 = never split; else >= 2')] = 15
+    batch_max_factor_keyframes: Annotated[int, Range(lo=0, why='0 = never split; else >= 2')] = 60
     batch_landmarks: Literal["explicit", "smart"] = "explicit"
     batch_keyframe: Literal["every", "time", "parallax"] = "every"
-    lag_s: float = 3.0
-    integration_sigma: float = 1e-4
-    imu_substeps: int = 2
-    isam2_iterations: int = 0
-    relinearize_threshold: float = 0.01
-    relinearize_skip: int = 10
-    batch_max_iterations: int = 50
+    lag_s: Positive = 3.0
+    integration_sigma: Positive = 1e-4
+    imu_substeps: Count = 2
+    isam2_iterations: NonNegativeCount = 0
+    relinearize_threshold: Positive = 0.01
+    relinearize_skip: Count = 10
+    batch_max_iterations: Count = 50
     covariances: bool = True
     use_init_priors: bool = True
     zupt: bool = True
-    zupt_disparity_px: float = 1.5
-    zupt_sigma: float = 0.01
+    zupt_disparity_px: Positive = 1.5
+    zupt_sigma: Positive = 0.01
+
+    def _check(self):
+        for name in ("max_factor_keyframes", "batch_max_factor_keyframes"):
+            if getattr(self, name) == 1:
+                return f"{name}: 1 keyframe cannot hold a projection factor (0 = never split; else >= 2)"
+        return None
 
 
 @dataclass(frozen=True)
@@ -395,22 +490,22 @@ class MsckfConfig(_Section):
     0 = the pure MSCKF; graph-msckf with the msckf factors holds them as landmark variables of
     its window)."""
 
-    n_max: int = 30
-    pixel_noise: float = 1.0
-    min_track_length: int = 3
-    chi2_prob: float = 0.95
+    n_max: Annotated[int, at_least(2, 'a feature needs two clones')] = 30
+    pixel_noise: Positive = 1.0
+    min_track_length: Annotated[int, at_least(2)] = 3
+    chi2_prob: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.95
     fej: bool = False
     fej_measurement: bool = False
-    max_slam: int = 20
-    slam_min_track: int = 10
-    slam_max_rel_sigma: float = 0.1
-    max_range: float = 60.0
-    max_features_per_update: int = 60
+    max_slam: NonNegativeCount = 20
+    slam_min_track: Annotated[int, at_least(2)] = 10
+    slam_max_rel_sigma: Positive = 0.1
+    max_range: Positive = 60.0
+    max_features_per_update: NonNegativeCount = 60
     zupt: bool = True
-    zupt_disparity_px: float = 1.5
-    zupt_sigma: float = 0.01
+    zupt_disparity_px: Positive = 1.5
+    zupt_sigma: Positive = 0.01
     no_reuse: bool = False
-    time_offset_sigma: float = 0.005
+    time_offset_sigma: Positive = 0.005
 
 
 @dataclass(frozen=True)
@@ -427,10 +522,10 @@ class GraphMsckfConfig(_Section):
     without it drifts on the IMU alone while the vehicle stands, as the MSCKF did."""
 
     factors: Literal["smoother", "msckf"] = "smoother"
-    window: int = 30
+    window: Annotated[int, at_least(2)] = 30
     zupt: bool = True
-    zupt_disparity_px: float = 1.5
-    zupt_sigma: float = 0.01
+    zupt_disparity_px: Positive = 1.5
+    zupt_sigma: Positive = 0.01
 
 
 def _backend_names() -> tuple[str, ...]:
@@ -454,20 +549,20 @@ class KltConfig(_Section):
     hundred). Pixel sizes are for a 752-pixel-wide image and scale with the image (the
     window, distances, thresholds; one pyramid level more per doubling)."""
 
-    max_features: int = 150
-    detect_below: float = 0.9
-    grid_rows: int = 4
-    grid_cols: int = 5
-    min_distance_px: float = 15.0
-    quality_level: float = 0.005
-    win_size: int = 15
-    pyramid_levels: int = 3
-    fb_threshold_px: float = 0.5
-    fb_motion_ratio: float = 0.02
-    ransac_threshold_px: float = 1.0
-    max_track_length: int = 200
+    max_features: Annotated[int, at_least(1, 'at least one feature per frame')] = 150
+    detect_below: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.9
+    grid_rows: Count = 4
+    grid_cols: Count = 5
+    min_distance_px: Positive = 15.0
+    quality_level: Probability = 0.005
+    win_size: Annotated[int, at_least(3, 'the Lucas-Kanade window in pixels')] = 15
+    pyramid_levels: NonNegativeCount = 3
+    fb_threshold_px: Positive = 0.5
+    fb_motion_ratio: NonNegative = 0.02
+    ransac_threshold_px: Positive = 1.0
+    max_track_length: Annotated[int, at_least(2)] = 200
     clahe: bool = False
-    border_px: int = 8
+    border_px: NonNegativeCount = 8
     gyro_prediction: bool = True
 
 
@@ -483,7 +578,7 @@ class CameraRunConfig(_Section):
 
     time_offset_s: Optional[float] = None
     estimate_time_offset: bool = False
-    time_offset_search_s: float = 0.05
+    time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
 
 
 @dataclass(frozen=True)
@@ -493,16 +588,9 @@ class VizConfig(_Section):
     at 75 against 360 KB raw); ``live``: also log each state as the back-end estimates it (on
     for ``--viz rerun``; in a file it shows how the estimate came about before smoothing)."""
 
-    image_every: int = 1
-    jpeg_quality: int = 75
+    image_every: Count = 1
+    jpeg_quality: Annotated[int, within(0, 100, why='0 = raw, else the JPEG quality 1-100')] = 75
     live: bool = False
-
-    def __post_init__(self):
-        super().__post_init__()
-        if self.image_every < 1:
-            raise ConfigError(f"VizConfig.image_every: a frame count >= 1, got {self.image_every}")
-        if not 0 <= self.jpeg_quality <= 100:
-            raise ConfigError(f"VizConfig.jpeg_quality: 0 (raw) or 1-100, got {self.jpeg_quality}")
 
 
 @dataclass(frozen=True)
@@ -519,11 +607,11 @@ class RunConfig(_Section):
     tracks.csv), ``init``, one per back-end, and ``viz`` (what ``--viz`` logs)."""
 
     backend: str = field(default="smoother", metadata={"choices": _backend_names})
-    t0: float = 0.0
-    duration: float = 0.0
-    init_search_s: float = 30.0
-    init_search_wall_s: float = 120.0
-    gravity: float = STANDARD_GRAVITY
+    t0: Annotated[float, at_least(0.0, 'seconds from the start of the dataset')] = 0.0
+    duration: Annotated[float, at_least(0.0, 'seconds to process; 0 = to the end')] = 0.0
+    init_search_s: Positive = 30.0
+    init_search_wall_s: Positive = 120.0
+    gravity: Gravity = STANDARD_GRAVITY
     calib: Optional[str] = None
     imu_calib: Optional[str] = None
     image_topic: Optional[str] = None
@@ -555,6 +643,8 @@ def _coerce(value: Any, tp: Any, where: str, f: dataclasses.Field | None = None)
     """``value`` (from YAML) as type ``tp``, or a ConfigError naming ``where``."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
+    if origin is Annotated:  # a number with its range (checked by from_dict)
+        return _coerce(value, args[0], where, f)
     if origin is typing.Union:
         if value is None and type(None) in args:
             return None
@@ -578,6 +668,11 @@ def _coerce(value: Any, tp: Any, where: str, f: dataclasses.Field | None = None)
             raise ConfigError(f"{where}: expected an integer, got {value!r}")
         return value
     if tp is float:
+        if isinstance(value, str):  # YAML 1.1 reads 1e-5 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         return float(value)
@@ -633,7 +728,7 @@ def from_dict(cls, data: dict, where: str = "") -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{where or cls.__name__}: expected a mapping")
     data = _with_preset(cls, data)
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - set(fields))
     if unknown:
@@ -641,7 +736,14 @@ def from_dict(cls, data: dict, where: str = "") -> Any:
                           f"{', '.join(repr((where + '.' if where else '') + str(k)) for k in unknown)}"
                           f" (known: {', '.join(sorted(fields))})")
     kwargs = {k: _coerce(v, hints[k], f"{where}.{k}" if where else k, fields[k]) for k, v in data.items()}
-    return cls(**kwargs)
+    for k, v in kwargs.items():
+        why = _range_error(v, hints[k])
+        if why:
+            raise ConfigError(f"{where}.{k}: {why}" if where else f"{k}: {why}")
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:  # a check across fields: name the section as the file does
+        raise ConfigError(str(e).replace(f"{cls.__name__}: ", f"{where}: " if where else "", 1)) from None
 
 
 def with_values(cfg: Any, values: dict[str, Any]) -> Any:

@@ -240,10 +240,13 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         timings["viz_s"] = time.perf_counter() - t
     traj = out_b.trajectory
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
+    start = int(tracks.frame_t_ns[0])  # the data's first frame (the times below count from it)
     summary = {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend, **spec.settings(inp.config),
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
+        "requested_from_s": float(cfg.t0), "estimated_from_s": (int(traj.t_ns[0]) - start) * 1e-9,
+        "init_at_s": (int(init.t0_ns) - start) * 1e-9, "camera_updates": out_b.stats.camera_updates,
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
         "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {}), refined),
         "calibration": list(ds.calibration),

@@ -90,12 +90,16 @@ class BackendInput:
 class BackendStats:
     """What every back-end reports: the wall time of each update [ms] (a keyframe for the
     smoothers, a camera frame for the filters), failures it recovered from (with up to ten
-    messages). A back-end adds its own fields by subclassing (a frozen dataclass whose fields
-    all have defaults)."""
+    messages), and ``camera_updates``: how many camera measurements entered the estimate (the
+    filters' features used in an update, SLAM observations included; the smoothers' vision
+    factors: smart factors or landmarks; None for a back-end that uses no camera) - 0 means the
+    result is dead reckoning, which the run says. A back-end adds its own fields by subclassing
+    (a frozen dataclass whose fields all have defaults)."""
 
     update_ms: tuple[float, ...] = ()
     failures_recovered: int = 0
     failure_messages: tuple[str, ...] = ()
+    camera_updates: int | None = None
 
     def summary(self) -> dict:
         """The fields as a JSON-ready dict, the update times as their median and 95th percentile."""

@@ -92,5 +92,5 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         update_ms.append((time.perf_counter() - started) * 1e3)
     stats = GraphMsckfStats(update_ms=tuple(update_ms), keyframes=int(len(kfs)), smart_factors=n_smart,
                             degenerate_factors=n_degenerate, window=gcfg.window, factors="smoother",
-                            zero_velocity_updates=n_zupt)
+                            zero_velocity_updates=n_zupt, camera_updates=n_smart - n_degenerate)
     return BackendOutput(lin.trajectory(kfs), kfs, stats)

@@ -585,7 +585,7 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
                        features_rejected_triangulation=s.features_rejected_triangulation,
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
                        slam_features=s.slam_promoted, slam_updates=s.slam_updates,
-                       slam_rejected_chi2=s.slam_rejected_chi2)
+                       slam_rejected_chi2=s.slam_rejected_chi2, camera_updates=s.features_used + s.slam_updates)
     status = {tid: "rejected" for tid in s.rejected_ids} | {tid: "used" for tid in s.used_ids}
     status |= {tid: "slam" for tid in s.slam_ids}
     return BackendOutput(Trajectory(t.astype(np.int64), p, R, v, bg, ba, C), np.array(frames)[:len(rows)], stats,

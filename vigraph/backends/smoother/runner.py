@@ -96,6 +96,7 @@ class _Record:
     messages: list = field(default_factory=list)
     covariance_failures: int = 0
     zupts: int = 0
+    vision_factors: int = 0
     update_ms: list = field(default_factory=list)
     rss_kb: list = field(default_factory=list)
 
@@ -109,7 +110,7 @@ class _Record:
         rss = self.rss_kb[:: max(1, len(self.rss_kb) // 50)]
         return SmootherStats(update_ms=tuple(self.update_ms), failures_recovered=self.failures,
                              failure_messages=tuple(self.messages), keyframes=keyframes,
-                             zero_velocity_updates=self.zupts,
+                             zero_velocity_updates=self.zupts, camera_updates=self.vision_factors,
                              covariance_failures=self.covariance_failures,
                              peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                              rss_mb_by_keyframe=tuple(r / 1024 for r in rss), **extra)
@@ -202,6 +203,7 @@ class IncrementalSmoother:
             n_before = graph.size()
             for factor in self._track_factors(j, ids, z):
                 graph.add(factor)
+            self.record.vision_factors += graph.size() - n_before
             try:
                 self._update(graph, values, j, n_before)
                 nav, b = self._estimate(j)
@@ -481,6 +483,7 @@ class BatchSmoother:
             self._landmarks(graph, values, obs, init)
         else:
             self._smart_segments(graph, obs, init, self.cfg.batch_max_factor_keyframes)
+        self.record.vision_factors = graph.size() - base.size()  # the batch's, not the warm start's
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
         iters = 0
