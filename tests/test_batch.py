@@ -75,9 +75,39 @@ def test_matrix_errors(tmp_path):
         load_matrix(m)
 
 
+@pytest.mark.parametrize("entry, message", [
+    ("datasets: [{name: x, path: no/such/folder}]\nbackends: [{name: a}]", "dataset 'x': path"),
+    ("datasets: [{name: x, simulate: {scenario: circle}}]\nbackends: [{name: a}]", "unknown scenario 'circle'"),
+    ("datasets: [{name: x, simulate: {scenario: 'replay:gone.txt'}}]\nbackends: [{name: a}]", "gone.txt is not found"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle, set: [camera.fov=2]}}]\nbackends: [{name: a}]",
+     "dataset 'x': unknown key 'camera.fov'"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle, duration: -4}}]\nbackends: [{name: a}]",
+     "duration: -4.0 is not > 0"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle}}]\nbackends: [{name: a, backend: kalman}]",
+     "backend 'a': unknown backend 'kalman'"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle}}]\nbackends: [{name: a, set: [smoother.mode=isam3]}]",
+     "backend 'a': smoother.mode"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle}}]\nbackends: [{name: a}]\nset: [klt.max_features=-5]",
+     "klt.max_features: -5 is not >= 1"),
+    ("datasets: [{name: x, simulate: {scenario: msckf-circle}}]\nbackends: [{name: a}, {name: a}]", "used twice"),
+])
+def test_the_whole_matrix_is_checked_before_any_work(tmp_path, capsys, entry, message):
+    """A bad entry anywhere: one line on stderr, exit 2, nothing simulated or run."""
+    m = tmp_path / "m.yaml"
+    m.write_text(entry + "\n")
+    assert main(["batch", str(m), "--out", str(tmp_path / "out"), "--workers", "1"]) == 2
+    cap = capsys.readouterr()
+    assert message in cap.err and cap.err.count("\n") == 1 and cap.out == ""
+    assert not (tmp_path / "out").exists()
+
+
 def test_failed_run_is_recorded_not_fatal(tmp_path):
     m = tmp_path / "m.yaml"
-    m.write_text("datasets: [{name: nope, path: does/not/exist}]\nbackends: [{name: a, backend: smoother}]\n")
+    broken = tmp_path / "broken" / "mav0"
+    (broken / "imu0").mkdir(parents=True)
+    (broken / "cam0").mkdir()
+    (broken / "imu0" / "data.csv").write_text("not,an,imu\n")
+    m.write_text(f"datasets: [{{name: nope, path: {broken.parent}}}]\nbackends: [{{name: a, backend: smoother}}]\n")
     res = run_batch(m, tmp_path / "out", workers=1, progress=False)
     assert res["runs"]["nope_a_seed0"].startswith("failed")
     assert (tmp_path / "out" / "runs" / "nope_a_seed0" / "error.txt").exists()

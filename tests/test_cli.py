@@ -112,7 +112,7 @@ def test_init_writes_csv_and_plots(circle_dataset_dir, tmp_path):
     from vigraph.errors import INIT_REASONS
     assert all(r[1] == "ok" or r[1] in INIT_REASONS for r in rows)
     assert all(r[17] == "6" for r in rows)
-    assert sorted(p.name for p in (tmp_path / "plots").glob("[!.]*")) == ["pitch.png", "roll.png", "speed.png"]
+    assert sorted(p.name for p in (tmp_path / "plots").glob("[!.]*")) == ["pitch.png", "residual.png", "roll.png", "speed.png"]
 
 
 def test_init_without_tracks_or_images_is_a_clear_error(circle_dataset_dir, tmp_path, capsys):

@@ -130,7 +130,8 @@ def test_file_outputs(workspace, tmp_path, capsys):
 
 
 def test_batch_out_must_be_a_batch(workspace, tmp_path, capsys):
-    (tmp_path / "m.yaml").write_text("datasets: [{name: d, path: x}]\nbackends: [{name: i, backend: imu-only}]\n")
+    _, ds, _ = workspace
+    (tmp_path / "m.yaml").write_text(f"datasets: [{{name: d, path: {ds}}}]\nbackends: [{{name: i, backend: imu-only}}]\n")
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "keep.txt").write_text("x")

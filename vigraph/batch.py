@@ -16,12 +16,13 @@ MATRIX.yaml::
     align: posyaw
 
 Keys: ``datasets`` (each a ``name`` and exactly one of ``path``, a dataset folder (relative to
-the matrix file), or
-``simulate``: ``scenario`` as `vigraph simulate --scenario`, ``duration`` [s], ``set``: simulator
-overrides), ``backends`` (each a ``name`` for the reports, the ``backend`` of `vigraph run
---backend` (default smoother), ``set``: run overrides), ``seeds`` (the simulator's), ``set`` (overrides for every
-run, before the back-end's), ``align`` (the reports' alignment: se3, sim3, posyaw, none).
-An example to copy: examples/batch_matrix.yaml.
+the matrix file), or ``simulate``: ``scenario`` as `vigraph simulate --scenario` (a replay's file
+relative to the matrix file), ``duration`` [s], ``set``: simulator overrides), ``backends`` (each
+a ``name`` for the reports, the ``backend`` of `vigraph run --backend` (default smoother),
+``set``: run overrides), ``seeds`` (the simulator's), ``set`` (overrides for every run, before
+the back-end's), ``align`` (the reports' alignment: se3, sim3, posyaw, none). The whole matrix is
+checked before any work (a bad entry: one line, exit 2). An example to copy:
+examples/batch_matrix.yaml.
 
 Layout of --out: datasets/<name>_seed<N>/ (simulated), runs/<dataset>_<backend>_seed<N>/ (run
 directories; one with summary.json is finished and skipped when the batch is restarted; a failed
@@ -62,8 +63,10 @@ class Job:
 
 
 def load_matrix(path: str | Path) -> dict:
-    """Read and check a MATRIX.yaml (module docstring): datasets, backends, seeds, set, align; a
-    ConfigError names what is wrong."""
+    """Read and check a MATRIX.yaml (module docstring) as a whole before any work: datasets
+    (their paths exist, scenarios and simulator ``set`` keys are valid), backends (registered,
+    their ``set`` keys with the matrix's valid for a run), seeds, set, align; a ConfigError
+    names the file, the entry and what is wrong."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: matrix file not found")
@@ -89,7 +92,66 @@ def load_matrix(path: str | Path) -> dict:
     if m["align"] not in ALIGNMENTS:
         raise ConfigError(f"{path}: align: {m['align']!r} is not one of {', '.join(ALIGNMENTS)}")
     m["_root"] = str(path.parent.resolve())
+    _check_entries(m, path)
     return m
+
+
+def _strings(value, where: str) -> list:
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{where}: a list of key=value strings, got {value!r}")
+    return value
+
+
+def _check_entries(m: dict, path: Path) -> None:
+    """Every entry of a loaded matrix as its run will read it (no work done)."""
+    from .backends import get_backend
+    from .config import RunConfig, SimConfig, apply_overrides
+    root = Path(m["_root"])
+    for key in ("datasets", "backends"):
+        names = [e["name"] for e in m[key]]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(f"{path}: {key}: the name {dup[0]!r} is used twice (run folders are named by it)")
+    if not isinstance(m["seeds"], list) or not all(isinstance(s, int) and not isinstance(s, bool) for s in m["seeds"]):
+        raise ConfigError(f"{path}: seeds: a list of whole numbers, got {m['seeds']!r}")
+    common = _strings(m["set"], f"{path}: set")
+    for d in m["datasets"]:
+        where = f"{path}: dataset {d['name']!r}"
+        if "path" in d:
+            p = Path(d["path"])
+            p = p if p.is_absolute() else root / p
+            if not p.exists():
+                raise ConfigError(f"{where}: path {p} not found")
+            continue
+        spec = d["simulate"]
+        if not isinstance(spec, dict) or "scenario" not in spec:
+            raise ConfigError(f"{where}: simulate needs a mapping with a scenario")
+        unknown = set(spec) - {"scenario", "duration", "set"}
+        if unknown:
+            raise ConfigError(f"{where}: simulate: unknown key(s) {', '.join(sorted(unknown))} (scenario, duration, set)")
+        scenario = str(spec["scenario"])
+        if scenario.startswith("replay:"):
+            gt = Path(scenario[len("replay:"):])
+            if not (gt if gt.is_absolute() else root / gt).exists():
+                raise ConfigError(f"{where}: the replayed ground truth {gt} is not found (relative to {root})")
+        elif scenario not in ("seed-random", "msckf-circle"):
+            raise ConfigError(f"{where}: unknown scenario {scenario!r} (seed-random, msckf-circle, replay:<file>)")
+        try:
+            apply_overrides(SimConfig(), [f"duration={spec.get('duration', 30.0)}",
+                                          *_strings(spec.get("set", []), f"{where}: set")])
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
+    for b in m["backends"]:
+        where = f"{path}: backend {b['name']!r}"
+        unknown = set(b) - {"name", "backend", "set"}
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {', '.join(sorted(unknown))} (name, backend, set)")
+        try:
+            get_backend(b.get("backend", "smoother"))
+            apply_overrides(RunConfig(backend=b.get("backend", "smoother")),
+                            [*common, *_strings(b.get("set", []), f"{where}: set")])
+        except ConfigError as e:
+            raise ConfigError(f"{where}: {e}") from None
 
 
 def jobs_of(matrix: dict, out: Path) -> list[Job]:
@@ -105,9 +167,13 @@ def jobs_of(matrix: dict, out: Path) -> list[Job]:
             else:
                 p = Path(d["path"])
                 dpath = p if p.is_absolute() else (root / p)
+            spec = d.get("simulate")
+            if spec is not None and str(spec["scenario"]).startswith("replay:"):
+                gt = Path(str(spec["scenario"])[len("replay:"):])  # relative to the matrix file
+                spec = {**spec, "scenario": f"replay:{gt if gt.is_absolute() else root / gt}"}
             for b in matrix["backends"]:
                 sets = tuple(matrix["set"]) + tuple(b.get("set", []))
-                jobs.append(Job(d["name"], b["name"], int(seed), str(dpath), d.get("simulate"),
+                jobs.append(Job(d["name"], b["name"], int(seed), str(dpath), spec,
                                 b.get("backend", "smoother"), sets,
                                 str(out / "runs" / f"{d['name']}_{b['name']}_seed{seed}")))
     return jobs

@@ -145,7 +145,8 @@ def cmd_init(args) -> int:
     check_output(args.out, "init", args.overwrite, inputs, kind="file")
     if args.plot:
         check_output(args.plot, "init", args.overwrite, inputs, flag="--plot")
-    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=topics_of(args))
+    ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=topics_of(args),
+                      gravity=args.gravity)
     ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
     if tracks is None:  # no tracks.csv: track the images
@@ -171,7 +172,7 @@ def cmd_init(args) -> int:
         from .init.plots import plot_windows
         from .io.atomic import atomic_directory
         with atomic_directory(args.plot, "init", overwrite=args.overwrite, inputs=inputs) as tmp:
-            names = [p.name for p in plot_windows(results, ds.ground_truth, tmp, args.gravity)]
+            names = [p.name for p in plot_windows(results, ds.ground_truth, tmp, args.gravity, cfg.max_residual)]
         for name in names:
             print(f"  plot {Path(args.plot) / name}")
     return 0
@@ -274,10 +275,8 @@ def cmd_eval(args) -> int:
     with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
         write_json_atomic(tmp / "metrics.json", ev.metrics, drop=METRICS_DROP)
         all_plots([ev], tmp)
-    a = ev.metrics["ate"]["translation"]
-    print(f"{ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}% of "
-          f"{ev.metrics['path_length_m']:.1f} m) over {ev.metrics['poses_matched']} poses, "
-          f"{args.align} alignment; wrote {out}/metrics.json and plots")
+    print(f"{ev.name}: {ate_text(ev.metrics)} over {ev.metrics['poses_matched']} of "
+          f"{ev.metrics['poses_estimated']} poses, {args.align} alignment; wrote {out}/metrics.json and plots")
     return 0
 
 
@@ -300,8 +299,7 @@ def cmd_compare(args) -> int:
                                      runs=[(p if p.is_dir() else None, gt) for p in paths])
     md, html_path = out / Path(md).name, out / Path(html_path).name
     for ev in evals:
-        a = ev.metrics["ate"]["translation"]
-        print(f"  {ev.name}: ATE rmse {a['rmse']:.4f} m ({ev.metrics['ate_pct_of_distance']:.3f}%)")
+        print(f"  {ev.name}: {ate_text(ev.metrics)}")
     print(f"wrote {md} and {html_path}")
     return 0
 
@@ -326,6 +324,19 @@ def cmd_batch(args) -> int:
     for r in res["reports"]:
         print(f"  report {r}")
     return 0 if ok == len(runs) else 1
+
+
+# Below this path length [m] a percentage of the distance says nothing.
+MIN_PATH_FOR_PCT_M = 0.5
+
+
+def ate_text(m: dict) -> str:
+    """'ATE rmse 0.0123 m (0.123% of 10.0 m)'; on a path too short for a percentage, the path's
+    length alone."""
+    rmse, path = m["ate"]["translation"]["rmse"], m["path_length_m"]
+    if path < MIN_PATH_FOR_PCT_M:
+        return f"ATE rmse {rmse:.4f} m (the ground truth moves {path:.3g} m: too little for a % of the distance)"
+    return f"ATE rmse {rmse:.4f} m ({m['ate_pct_of_distance']:.3f}% of {path:.1f} m)"
 
 
 def _positive_int(text: str) -> int:
@@ -484,7 +495,8 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--frame-step", dest="frame_step", type=int,
                    help="use every K-th camera frame (default 4)")
     i.add_argument("--stride", type=int, help="frames between window starts (default 10)")
-    i.add_argument("--plot", metavar="DIR", help="write speed/roll/pitch plots against ground truth")
+    i.add_argument("--plot", metavar="DIR", help="write plots: speed, roll, pitch against ground truth and every "
+                   "window's residual with why it failed (residual.png)")
     i.add_argument("--gravity", type=float, default=STANDARD_GRAVITY, help="|g| [m/s^2] (default 9.81)")
     _config_options(i, "InitConfig", "pixel_noise=0.5")
     _calib_options(i)

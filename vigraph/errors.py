@@ -88,12 +88,14 @@ INIT_HINTS["no_fit"] = INIT_HINTS["cheirality"]
 class InitError(VigraphError):
     """The initialiser cannot determine the state from a window.
 
-    ``reason`` is one of the short codes in :data:`INIT_REASONS`; ``message`` explains.
+    ``reason`` is one of the short codes in :data:`INIT_REASONS`; ``message`` explains;
+    ``residual``: the weighted RMS residual of the solution refused, when there was one.
     """
 
-    def __init__(self, reason: str, message: str):
+    def __init__(self, reason: str, message: str, residual: float = float("nan")):
         self.reason = reason
         self.detail = message
+        self.residual = residual
         super().__init__(f"{reason}: {message}")
 
 

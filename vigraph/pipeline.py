@@ -200,7 +200,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     timings = {}
     t = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
-                                                                   imu_calib=cfg.imu_calib, topics=topics_of(cfg))
+                                                                   imu_calib=cfg.imu_calib, topics=topics_of(cfg),
+                                                                   gravity=cfg.gravity)
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
     if log is not None:

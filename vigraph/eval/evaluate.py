@@ -7,12 +7,13 @@ EuRoC csv, a TUM file or an ASL dataset folder.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, VigraphWarning
 from ..io.euroc import read_ground_truth
 from ..types import Trajectory
 from . import metrics as M
@@ -49,14 +50,27 @@ def load_estimate(path: str | Path) -> Trajectory:
     return read_ground_truth(path, what="estimate file")  # the same readers: TUM / EuRoC csv / Kimera csv
 
 
+# Below this share of an estimate's poses scored, evaluate() says so.
+MIN_SCORED_SHARE = 0.9
+
+
 def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: int | None = None,
              rpe_lengths=None, name: str = "estimate", max_gap_ns: int = 20_000_000) -> Evaluation:
-    """All metrics of one estimate (JSON-ready dict in Evaluation.metrics)."""
+    """All metrics of one estimate (JSON-ready dict in Evaluation.metrics). Ground truth that
+    covers less than MIN_SCORED_SHARE of the estimate's poses is warned about (the metrics
+    score only the part it covers; ``poses_scored_share``)."""
     e, g = associate(est, gt, max_gap_ns)
+    share = len(e) / max(len(est), 1)
+    if share < MIN_SCORED_SHARE:
+        t0 = est.t_ns[0]
+        warnings.warn(f"{name}: only {len(e)} of {len(est)} estimated poses ({100 * share:.0f}%) have ground truth "
+                      f"within {max_gap_ns * 1e-6:.0f} ms: the ground truth covers {(gt.t_ns[0] - t0) * 1e-9:.1f} to "
+                      f"{(gt.t_ns[-1] - t0) * 1e-9:.1f} s of the estimate's 0 to {(est.t_ns[-1] - t0) * 1e-9:.1f} s, "
+                      f"and the metrics score that part only", VigraphWarning, stacklevel=2)
     al = align(e, g, method, n_first)
     ea = al.apply(e)
     out = {"name": name, "alignment": method, "aligned_on": n_first or "all",
-           "poses_matched": len(e), "poses_estimated": len(est),
+           "poses_matched": len(e), "poses_estimated": len(est), "poses_scored_share": share,
            "path_length_m": float(M.path_distances(g.p_W)[-1]),
            "duration_s": float((g.t_ns[-1] - g.t_ns[0]) * 1e-9),
            "ate": M.ate(ea, g)}

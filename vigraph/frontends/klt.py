@@ -23,15 +23,19 @@ counted (decided: one bad image should not stop a long sequence; the counts are 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..camera import REFERENCE_WIDTH_PX, in_image, project, unproject
 from ..config import KltConfig
-from ..errors import DatasetError
+from ..errors import DatasetError, VigraphWarning
 from ..inertial import gyro_rotation
 from ..types import CameraModel, FeatureTracks, ImuSamples
+
+# Unreadable images are named one by one up to this many.
+MAX_BAD_IMAGE_WARNINGS = 5
 
 
 @dataclass
@@ -292,8 +296,12 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
         else:
             try:
                 img = ds.image(f)
-            except DatasetError:
+            except DatasetError as e:  # each one named (the first few), the frame skipped
                 tr.stats.bad_images += 1
+                if tr.stats.bad_images <= MAX_BAD_IMAGE_WARNINGS:
+                    more = " (further ones are counted in the run's summary)" \
+                        if tr.stats.bad_images == MAX_BAD_IMAGE_WARNINGS else ""
+                    warnings.warn(f"{e}; frame {f} is skipped{more}", VigraphWarning, stacklevel=2)
         ids, pts = tr.step(int(ds.frame_t_ns[f]), img)
         fi.append(np.full(len(ids), f))
         tid.append(ids)

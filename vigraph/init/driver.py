@@ -170,6 +170,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
     reasons = Counter()
+    failed = []  # the starts of the windows that failed
     tried = 0
     edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
     for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts, progress,
@@ -189,6 +190,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                 continue
             return InitSearch(r, s, tried, dict(reasons))
         reasons[r.status] += 1
+        failed.append(s)
         if time.perf_counter() - started > max_wall_s:
             break
     if edge is not None:
@@ -199,7 +201,50 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
         f"(init.frames {cfg.frames} every {cfg.frame_step})")
     what = f"{tried} of {len(starts)} windows in {time.perf_counter() - started:.0f} s of work"
     hint = f": {INIT_HINTS.get(reasons.most_common(1)[0][0], '')}" if reasons else ""
-    raise VigraphError(f"initialisation failed in the first {search_s:g} s of data ({what}; {why}){hint}")
+    cause = noise_diagnosis(imu, tracks, camera, noise, cfg, failed, gravity) if failed else ""
+    if cause:
+        hint = f": {cause}"
+    searched = (min(int(tracks.frame_t_ns[min(last, tracks.n_frames - 1)]), t_limit) - int(tracks.frame_t_ns[first])) * 1e-9
+    raise VigraphError(f"initialisation failed: no window passed in the {searched:.1f} s of data searched "
+                       f"({what}; {why}){hint}")
+
+
+# A datasheet's noise of an industrial MEMS IMU (EuRoC's ADIS16448, the simulator's default):
+# what a stated noise is held against when no window initialises.
+DATASHEET_NOISE = {"gyro_noise_density": 1.6968e-4, "accel_noise_density": 2.0e-3,
+                   "gyro_random_walk": 1.9393e-5, "accel_random_walk": 3.0e-3}
+# A stated density this far (either way) from the datasheet's is put to the test, on so many
+# of the failed windows.
+NOISE_SUSPECT_RATIO = 10.0
+NOISE_TEST_WINDOWS = 3
+_NOISE_NAMES = {"accel_noise_density": ("accelerometer noise density", "m/s^2/sqrt(Hz)"),
+                "gyro_noise_density": ("gyroscope noise density", "rad/s/sqrt(Hz)")}
+
+
+def noise_diagnosis(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
+                    cfg: InitConfig, failed: list[int], gravity: float = STANDARD_GRAVITY) -> str:
+    """Whether the stated IMU noise is why no window passed, found by trying: when a stated
+    density is NOISE_SUSPECT_RATIO or more from the datasheet's (DATASHEET_NOISE), up to
+    NOISE_TEST_WINDOWS of the ``failed`` windows are solved again with the datasheet's noise;
+    if any then passes, the sentence naming the stated value (else "": the noise is not it)."""
+    ratios = {k: getattr(noise, k) / DATASHEET_NOISE[k] for k in _NOISE_NAMES if getattr(noise, k) > 0}
+    suspect = {k: r for k, r in ratios.items() if r >= NOISE_SUSPECT_RATIO or r <= 1 / NOISE_SUSPECT_RATIO}
+    if not suspect:
+        return ""
+    datasheet = ImuNoise(**DATASHEET_NOISE, rate_hz=noise.rate_hz)
+    pick = [failed[int(i)] for i in np.unique(np.linspace(0, len(failed) - 1, min(NOISE_TEST_WINDOWS, len(failed))).round())]
+    passed = sum(r.ok for r in run_windows(imu, tracks, camera, datasheet, cfg, pick, gravity=gravity))
+    if not passed:
+        return ""
+    k = max(suspect, key=lambda name: abs(np.log(suspect[name])))
+    label, unit = _NOISE_NAMES[k]
+    r = suspect[k]
+    how = f"{r:.0f}x" if r > 1 else f"1/{1 / r:.0f} of"
+    return (f"the stated IMU noise is the cause: {passed} of {len(pick)} of the failed windows pass with a "
+            f"datasheet's noise (accelerometer {DATASHEET_NOISE['accel_noise_density']:g}, gyroscope "
+            f"{DATASHEET_NOISE['gyro_noise_density']:g}), and the stated {label} {getattr(noise, k):.3g} {unit} "
+            f"is {how} that: check the IMU noise values (imu0/sensor.yaml or --imu-calib; values inflated for "
+            f"a filter, or in other units)")
 
 
 def _fmt(x: float) -> str:

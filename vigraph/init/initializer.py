@@ -607,17 +607,17 @@ def _quality_guards(res: InitResult, cfg: InitConfig) -> None:
     if res.residual > cfg.max_residual:
         raise InitError("no_fit", f"weighted RMS residual {res.residual:.2f} > {cfg.max_residual} "
                         f"(pixel_noise {cfg.pixel_noise} px): the solution does not explain the "
-                        f"tracks (outliers, a wrong bias or a local minimum)")
+                        f"tracks (outliers, a wrong bias or a local minimum)", res.residual)
     G = np.linalg.norm(res.g_B0)
     P = np.eye(3) - np.outer(res.g_B0, res.g_B0) / G ** 2
     sig_dir = np.degrees(np.sqrt(max(np.trace(P @ res.cov_g @ P), 0.0) / 2) / G)
     if sig_dir > cfg.max_gravity_sigma_deg:
         raise InitError("ill_conditioned", f"gravity direction sigma {sig_dir:.2f} deg > "
-                        f"{cfg.max_gravity_sigma_deg} deg: too little excitation or parallax")
+                        f"{cfg.max_gravity_sigma_deg} deg: too little excitation or parallax", res.residual)
     rel = res.depth_sigma / np.maximum(np.linalg.norm(res.F0, axis=1), 1e-9)
     if np.median(rel) > cfg.max_depth_rel_sigma:
         raise InitError("ill_conditioned", f"median relative depth sigma {np.median(rel):.2f} > "
-                        f"{cfg.max_depth_rel_sigma}: the scale is weakly determined")
+                        f"{cfg.max_depth_rel_sigma}: the scale is weakly determined", res.residual)
 
 
 def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
@@ -625,11 +625,12 @@ def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfi
     """Like :func:`initialize`, but a window that cannot determine the state comes back as an
     InitResult whose ``status`` is the reason (and ``message`` says why) instead of raising."""
     t0 = time.perf_counter()
+    residual = float("nan")
     try:
         return initialize(imu, win, noise, cfg, gravity)
     except InitError as e:
-        reason, message = e.reason, str(e)
+        reason, message, residual = e.reason, str(e), e.residual
     except np.linalg.LinAlgError as e:  # a singular system the guards did not foresee
         reason, message = "rank_deficient", f"rank_deficient: singular system ({e})"
     return InitResult(status=reason, frame_t_ns=win.frame_t_ns, feature_ids=win.feature_ids,
-                      message=message, timings_ms={"total": (time.perf_counter() - t0) * 1e3})
+                      message=message, residual=residual, timings_ms={"total": (time.perf_counter() - t0) * 1e3})

@@ -1,5 +1,5 @@
-"""Plots of a sliding-window run against ground truth: speed, roll and pitch over time
-(like Figs. 11-12 of RR-7530)."""
+"""Plots of a sliding-window run: speed, roll and pitch over time against ground truth (like
+Figs. 11-12 of RR-7530), and every window's residual with its verdict (why it failed)."""
 
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ def truth_at(gt: Trajectory, t_ns: np.ndarray, gravity: float):
 
 
 def plot_windows(results: list[InitResult], gt: Trajectory | None, out_dir: str | Path,
-                 gravity: float = 9.81) -> list[Path]:
-    """Write speed.png, roll.png and pitch.png into out_dir; returns the paths."""
+                 gravity: float = 9.81, max_residual: float | None = None) -> list[Path]:
+    """Write speed.png, roll.png, pitch.png and residual.png into out_dir; returns the paths."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -64,4 +64,47 @@ def plot_windows(results: list[InitResult], gt: Trajectory | None, out_dir: str 
             fig.savefig(fh, format="png", dpi=110)
         plt.close(fig)
         paths.append(path)
+    paths.append(_residual_plot(results, t0, out_dir, max_residual))
     return paths
+
+
+def _residual_plot(results: list[InitResult], t0: int, out_dir: Path, max_residual: float | None) -> Path:
+    """residual.png: each window's weighted RMS residual (about 1 when the noise model holds)
+    at its start time, coloured by its verdict; windows refused before a solution (too few
+    features, no excitation, ...) on a strip below, by reason."""
+    import matplotlib.pyplot as plt
+
+    from ..io.atomic import atomic_write
+    fig, (ax, strip) = plt.subplots(2, 1, figsize=(8, 4.2), sharex=True, gridspec_kw={"height_ratios": [4, 1]})
+    reasons = sorted({r.status for r in results}, key=lambda s: (s != "ok", s))
+    colours = {s: ("tab:green" if s == "ok" else plt.cm.tab10(i % 10)) for i, s in enumerate(reasons)}
+    unsolved = [s for s in reasons if not any(r.status == s and np.isfinite(r.residual) for r in results)]
+    for s in reasons:
+        rs = [r for r in results if r.status == s]
+        t = np.array([(r.t0_ns - t0) * 1e-9 for r in rs])
+        res = np.array([r.residual for r in rs])
+        fin = np.isfinite(res)
+        if fin.any():
+            ax.semilogy(t[fin], res[fin], "o", ms=4, color=colours[s], label=f"{s} ({len(rs)})")
+        if (~fin).any():
+            strip.plot(t[~fin], np.full((~fin).sum(), unsolved.index(s) if s in unsolved else 0), "x",
+                       color=colours[s], label=f"{s} ({(~fin).sum()}, no solution)")
+    if max_residual is not None:
+        ax.axhline(max_residual, color="k", ls="--", lw=1, label=f"max_residual {max_residual:g}")
+    if not any(np.isfinite(r.residual) for r in results):
+        ax.text(0.5, 0.5, f"no window reached a solution ({len(results)} tried)", transform=ax.transAxes,
+                ha="center", va="center", color="tab:red")
+    ax.set_ylabel("weighted RMS residual")
+    ax.grid(alpha=0.3, which="both")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=7)
+    strip.set_yticks(range(len(unsolved)), unsolved if unsolved else [], fontsize=7)
+    strip.set_ylim(-0.5, max(len(unsolved), 1) - 0.5)
+    strip.set_xlabel("window start [s]")
+    strip.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out_dir / "residual.png"
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=110)
+    plt.close(fig)
+    return path

@@ -25,9 +25,11 @@ from typing import Optional
 
 import numpy as np
 
+from ..config import STANDARD_GRAVITY
 from ..errors import DatasetError, VigraphWarning
 from ..geometry import quat_wxyz_to_rot, quat_xyzw_to_rot
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
+from .plausibility import check_recording, image_size_error
 from .sensor_yaml import load_yaml, parse_transform, read_camera_yaml, read_imu_yaml
 from .table import read_table, read_text
 from .tracks import read_tracks
@@ -317,20 +319,23 @@ def coverage_notes(where: str | Path, frame_t: np.ndarray, imu_t: np.ndarray) ->
 
 
 def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, calib: str | Path | None = None,
-                 imu_calib: str | Path | None = None, topics: dict | None = None) -> Dataset:
+                 imu_calib: str | Path | None = None, topics: dict | None = None,
+                 gravity: float = STANDARD_GRAVITY) -> Dataset:
     """Load an ASL dataset folder (EuRoC or TUM-VI), with the Kalibr calibration ``calib``
     (camchain.yaml) and ``imu_calib`` (imu.yaml) over its sensor.yaml files when given
     (vigraph.io.kalibr) - or a ROS bag (vigraph.io.rosbag.read_bag; ``topics`` maps
     image_topic / imu_topic / gt_topic to the topics to read, None = found from the bag).
 
-    Raises DatasetError naming the file (and line) for anything missing or malformed; IMU
-    gaps, merged near-duplicate IMU samples and irregular sampling are warned about (one
-    VigraphWarning each) and recorded in ``Dataset.warnings``.
+    Raises DatasetError naming the file (and line) for anything missing or malformed, and for
+    data in the wrong units or images of another size than the calibration's
+    (vigraph.io.plausibility; |g| = ``gravity`` is what the accelerometer should read); IMU
+    gaps, merged near-duplicate IMU samples, irregular sampling and implausible noise values
+    are warned about (one VigraphWarning each) and recorded in ``Dataset.warnings``.
     """
     from .rosbag import is_bag, read_bag
     topics = {k: v for k, v in (topics or {}).items() if v is not None}
     if is_bag(root):
-        return read_bag(root, calib=calib, imu_calib=imu_calib, warn=warn, **topics)
+        return read_bag(root, calib=calib, imu_calib=imu_calib, warn=warn, gravity=gravity, **topics)
     if topics:
         flag = "--" + next(iter(topics)).replace("_", "-")
         raise DatasetError(f"{flag} is for ROS bags; this is a dataset folder", root)
@@ -342,6 +347,7 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
     imu, notes = read_imu_csv(mav0 / "imu0" / "data.csv", noise.rate_hz)
     camera = read_camera_yaml(mav0 / "cam0" / "sensor.yaml", T_body_imu)
     offset, sources = None, ("sensor.yaml",)
+    noise_file = mav0 / "imu0" / "sensor.yaml"
     if imu_calib is not None and calib is None:
         raise DatasetError("an IMU calibration (--imu-calib) needs the camchain (--calib) beside it", imu_calib)
     if calib is not None:
@@ -349,7 +355,11 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
         cal = read_calibration(calib, camera, noise, imu_calib)
         camera, noise, offset = cal.camera, cal.noise or noise, cal.time_offset_s
         sources = (f"{Path(calib).name}: {', '.join(cal.sources) or 'nothing'}; the rest from sensor.yaml",)
+        if cal.noise is not None:
+            noise_file = Path(imu_calib or calib)
     frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
+    notes += check_recording(imu, frame_t, noise, gravity, mav0 / "imu0" / "data.csv", mav0 / "cam0" / "data.csv",
+                             noise_file)
     notes += frame_spacing_notes(mav0 / "cam0" / "data.csv", frame_t)
     notes += coverage_notes(mav0 / "cam0" / "data.csv", frame_t, imu.t_ns)
     img_dir = mav0 / "cam0" / "data"
@@ -360,6 +370,16 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
         if missing:
             notes.append(f"{img_dir}: {missing} of {len(paths)} images listed in cam0/data.csv "
                          f"are missing; those frames are skipped by the image tracker")
+        first = next((q for q in paths if q is not None), None)
+        if first is not None:  # one image, against the calibration's size (not every frame refused later)
+            from .images import load_gray
+            try:
+                size = load_gray(first).shape
+            except DatasetError:
+                size = None  # unreadable: the tracker names it and skips the frame
+            why = size and image_size_error(size, camera.width, camera.height)
+            if why:
+                raise DatasetError(why, first)
     else:
         paths = tuple(None for _ in names)
     tracks = None

@@ -10,22 +10,39 @@ import numpy as np
 from ..errors import DatasetError
 
 
+def truncation(data: bytes) -> str | None:
+    """Why an encoded image is cut short (None: it is complete or not a JPEG/PNG): a JPEG
+    without its end-of-image marker, a PNG without its IEND chunk. libjpeg decodes a truncated
+    JPEG with grey rows in place of the missing ones and says so only on stderr, unnamed."""
+    if data[:2] == b"\xff\xd8":
+        if b"\xff\xd9" not in data[-64:]:
+            return "truncated JPEG (no end-of-image marker: its lower rows are missing)"
+    elif data[:8] == b"\x89PNG\r\n\x1a\n":
+        if b"IEND" not in data[-16:]:
+            return "truncated PNG (no IEND chunk)"
+    return None
+
+
 def load_gray(path: str | Path, expected_size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an image as 8-bit grayscale (H, W).
 
-    Raises DatasetError for an unreadable/corrupt file or a size other than
-    ``expected_size`` = (width, height) from cam0/sensor.yaml.
+    Raises DatasetError for an unreadable, corrupt or truncated file (:func:`truncation`) or
+    a size other than ``expected_size`` = (width, height) from the camera's calibration.
     """
     import cv2
 
     path = Path(path)
     if not path.is_file():
         raise DatasetError("image not found", path)
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    data = path.read_bytes()
+    cut = truncation(data)
+    if cut:
+        raise DatasetError(cut, path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
     if img is None:
         raise DatasetError("image cannot be decoded (corrupt or not an image)", path)
     if expected_size is not None and (img.shape[1], img.shape[0]) != tuple(expected_size):
-        raise DatasetError(f"image is {img.shape[1]}x{img.shape[0]}, but cam0/sensor.yaml says "
+        raise DatasetError(f"image is {img.shape[1]}x{img.shape[0]}, but the camera's calibration says "
                            f"{expected_size[0]}x{expected_size[1]}", path)
     return img
 

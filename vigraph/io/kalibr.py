@@ -39,13 +39,26 @@ class Calibration:
     sources: tuple[str, ...] = ()
 
 
-def _section(doc: dict, name: str, path: Path) -> dict:
+# The keys vigraph reads from a camchain's camera section (others, e.g. rostopic, are Kalibr's own).
+CAMERA_KEYS = ("T_cam_imu", "T_imu_cam", "camera_model", "intrinsics", "distortion_model", "distortion_coeffs",
+               "resolution", "timeshift_cam_imu", *IMU_KEYS)
+
+
+def _section(doc: dict, name: str, path: Path, keys: tuple[str, ...]) -> dict:
+    """Section ``name`` of a Kalibr file, or its top level when that holds the ``keys`` itself;
+    a file with neither (a misspelt section: 'camera0:' for 'cam0:') is refused, never read as
+    empty."""
     if name in doc:
         sec = doc[name]
         if not isinstance(sec, dict):
             raise DatasetError(f"'{name}' must be a mapping", path)
         return sec
-    return doc  # a file with the keys at the top level
+    if any(k in doc for k in keys):
+        return doc  # a file with the keys at the top level
+    found = ", ".join(repr(k) for k in doc) or "nothing"
+    raise DatasetError(f"no '{name}' section (the file holds {found}) and none of its keys at the top level "
+                       f"({', '.join(keys[:4])}, ...): Kalibr names the sections {name[:-1]}0, {name[:-1]}1, ...",
+                       path)
 
 
 def read_calibration(camchain: str | Path, base_camera: CameraModel, base_noise: ImuNoise,
@@ -55,7 +68,10 @@ def read_calibration(camchain: str | Path, base_camera: CameraModel, base_noise:
     path = Path(camchain)
     if not path.is_file():
         raise DatasetError("calibration file not found", path)
-    cam = _section(load_yaml(path, "Kalibr camchain"), "cam0", path)
+    cam = _section(load_yaml(path, "Kalibr camchain"), "cam0", path, CAMERA_KEYS)
+    if not any(k in cam for k in CAMERA_KEYS):
+        raise DatasetError(f"the camera section holds none of the keys vigraph reads ({', '.join(CAMERA_KEYS[:8])}, "
+                           f"the IMU noise keys): misspelt?", path)
     sources = []
     if "T_cam_imu" in cam:
         T_B_C = np.linalg.inv(parse_transform(cam, "T_cam_imu", path))
@@ -108,7 +124,7 @@ def read_imu_noise(imu_yaml: str | Path, base_noise: ImuNoise) -> ImuNoise:
     ipath = Path(imu_yaml)
     if not ipath.is_file():
         raise DatasetError("IMU calibration file not found", ipath)
-    return _noise(_section(load_yaml(ipath, "Kalibr imu.yaml"), "imu0", ipath), ipath, base_noise)
+    return _noise(_section(load_yaml(ipath, "Kalibr imu.yaml"), "imu0", ipath, IMU_KEYS), ipath, base_noise)
 
 
 def _noise(doc: dict, path: Path, base: ImuNoise) -> ImuNoise:

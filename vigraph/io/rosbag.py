@@ -349,7 +349,7 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
 
 def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
              gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
-             warn: bool = True):
+             warn: bool = True, gravity: float = 9.81):
     """A bag as a :class:`vigraph.io.euroc.Dataset` (the folder reader's type: the same
     pipeline runs on both); images stay in the bag (:class:`BagImages`). Topics, times and
     calibration: module docstring."""
@@ -379,6 +379,13 @@ def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | 
             import dataclasses
             camera = dataclasses.replace(camera, rate_hz=_median_rate(frame_t))
         where = f"{path} topic {img_name}"
+        from .plausibility import check_recording, image_size_error
+        notes += check_recording(imu, frame_t, noise, gravity, f"{path} topic {imu_name}", where,
+                                 Path(imu_calib or calib))
+        if len(frame_t):  # one image against the calibration's size (not every frame refused later)
+            why = image_size_error(images.gray(0).shape, camera.width, camera.height)
+            if why:
+                raise DatasetError(f"topic {img_name}: {why}", path)
         notes += frame_spacing_notes(where, frame_t) + coverage_notes(where, frame_t, imu.t_ns)
         gt = None if gt_name is None else read_bag_ground_truth(reader, path, gt_name)
     finally:
