@@ -128,7 +128,7 @@ def test_init_without_tracks_or_images_is_a_clear_error(circle_dataset_dir, tmp_
 def test_init_bad_option_values(circle_dataset_dir, tmp_path):
     root, _ = circle_dataset_dir
     r = run("init", str(root), "--out", str(tmp_path / "i.csv"), "--frames", "1")
-    assert r.returncode == 2 and "frames >= 2" in r.stderr
+    assert r.returncode == 2 and "frames: 1 is not >= 3" in r.stderr
     r = run("init", str(root), "--out", str(tmp_path / "i.csv"), "--set", "pixel_nosie=1")
     assert r.returncode == 2 and "unknown key" in r.stderr
 
@@ -181,8 +181,8 @@ def test_init_plots_without_a_passing_window_have_no_empty_legend(tmp_path, monk
     failed = [InitResult(next(iter(INIT_REASONS)), np.array([i * 10**9, i * 10**9 + 5 * 10**8])) for i in range(3)]
     texts = []
     monkeypatch.setattr(matplotlib.axes.Axes, "text", lambda self, x, y, s, **k: texts.append(s))
-    assert len(plot_windows(failed, None, tmp_path)) == 3
-    assert labels == [] and texts == ["no window passed (3 tried)"] * 3
+    assert len(plot_windows(failed, None, tmp_path)) == 4
+    assert labels == [] and texts == ["no window passed (3 tried)"] * 3 + ["no window reached a solution (3 tried)"]
 
 
 def test_nonsense_is_refused_before_any_work_and_a_run_without_the_camera_says_so(circle_dataset_dir, tmp_path, capsys):
@@ -204,3 +204,24 @@ def test_nonsense_is_refused_before_any_work_and_a_run_without_the_camera_says_s
     line = capsys.readouterr().out
     assert "NO camera" not in line and "initialised 0.0 s into the data" in line
     assert json.loads((tmp_path / "seeing" / "summary.json").read_text())["camera_updates"] > 100
+
+
+def test_each_command_offers_its_own_options(capsys):
+    """track does not offer the run's ground-truth topic, to-bag's topics are the ones it
+    writes, eval says its alignment's default; no 'a InitConfig'."""
+    from vigraph.cli import main
+    helps = {}
+    for cmd in ("track", "to-bag", "eval", "init", "run"):
+        with pytest.raises(SystemExit):
+            main([cmd, "--help"])
+        helps[cmd] = capsys.readouterr().out
+    assert "--gt-topic" not in helps["track"] and "--image-topic" in helps["track"]
+    assert "the topic to write the images on" in helps["to-bag"] and "--imu-calib" not in helps["to-bag"]
+    assert "yaw, the gauge of a visual-inertial estimate; default)" in " ".join(helps["eval"].split())
+    assert "a InitConfig" not in helps["init"] and "one InitConfig key" in helps["init"]
+    assert "residual" in helps["init"]
+
+
+def test_simulate_says_how_long_it_rendered(tmp_path):
+    r = run("simulate", "--scenario", "msckf-circle", "--duration", "1", "--render", "--out", str(tmp_path / "s"))
+    assert r.returncode == 0 and "s to render and write" in r.stdout

@@ -269,3 +269,50 @@ def test_init_metrics_over_init_csv(circle_dataset_dir, tmp_path):
     import json
     m = json.loads((tmp_path / "m" / "metrics.json").read_text())
     assert m["windows"] >= 3 and "gravity_direction_error_deg" in m
+
+
+def _evals(rng, names_scales):
+    """Evaluations of noisy copies of one ground truth (name -> position noise [m])."""
+    from vigraph.eval import evaluate
+    gt = random_traj(rng)
+    out = []
+    for name, s in names_scales:
+        est = Trajectory(gt.t_ns, gt.p_W + s * rng.standard_normal(gt.p_W.shape), gt.R_W_B)
+        out.append(evaluate(est, gt, "posyaw", name=name))
+    return out
+
+
+def test_report_marks_the_best_of_each_column_and_puts_the_seed_summary_first(rng, tmp_path):
+    from vigraph.eval.report import best_rows, write_report
+    evs = _evals(rng, [("isam2_seed0", 0.01), ("isam2_seed1", 0.012), ("imu_seed0", 0.5), ("imu_seed1", 0.6)])
+    md, html = write_report(evs, tmp_path / "r")
+    text = md.read_text()
+    assert text.index("## Over Monte Carlo seeds") < text.index("| isam2_seed0 |")
+    row = next(ln for ln in text.splitlines() if ln.startswith("| isam2_seed0 |"))
+    assert row.split(" | ")[3].startswith("**")  # ATE rmse: the best run
+    assert not next(ln for ln in text.splitlines() if ln.startswith("| imu_seed1 |")).split(" | ")[3].startswith("**")
+    assert "<td class='best'><b>" in html.read_text()
+    # NEES: the closest to a consistent estimator's median (2.37) is best, not the smallest
+    assert best_rows([0.1, 2.0, 40.0], ("log", 2.366)) == {1}
+    assert best_rows([-3.0, 0.5, 2.0], "abs") == {1} and best_rows([1.0], "min") == set()
+
+
+def test_plot_colours_are_one_hue_per_back_end(rng):
+    from matplotlib.colors import to_rgb
+
+    from vigraph.eval.plots import colours
+    evs = _evals(rng, [("isam2_seed0", 0.01), ("msckf_seed0", 0.02), ("isam2_seed1", 0.01), ("msckf_seed1", 0.02)])
+    c = [np.array(to_rgb(x)) for x in colours(evs)]
+    hue = lambda x: int(np.argmax(x))  # the dominant channel: Blues vs Oranges
+    assert hue(c[0]) == hue(c[2]) != hue(c[1]) == hue(c[3])
+    assert not np.allclose(c[0], c[2])  # shades per seed
+
+
+def test_init_velocity_error_at_rest_is_not_a_share_of_the_speed():
+    from vigraph.eval.init_metrics import init_metrics
+    gt = Trajectory(np.array([0, 10**9]), np.zeros((2, 3)), np.stack([np.eye(3)] * 2), np.zeros((2, 3)))
+    row = {"status": "ok", "t0_ns": 0, **{f"g{c}": v for c, v in zip("xyz", (0, 0, -9.81))},
+           **{f"v{c}": v for c, v in zip("xyz", (0.01, 0, 0))}, **{f"ba{c}": 0.0 for c in "xyz"},
+           **{f"bg{c}": 0.0 for c in "xyz"}}
+    m = init_metrics([row], gt)
+    assert m["velocity_error_mps"]["median"] == pytest.approx(0.01) and m["velocity_error_pct_of_speed"]["n"] == 0

@@ -68,11 +68,15 @@ def cmd_simulate(args) -> int:
     for note in result.notes:
         print(f"vigraph: note: {note}", file=sys.stderr)
     s = result.summary()
-    what = (f"{s['frames']} rendered images ({s['frames'] / max(time.perf_counter() - started, 1e-9):.1f} "
-            f"frames/s)" if cfg.camera.render else
-            f"{s['frames']} frames, {s['tracks']} tracks, {s['features_per_frame_mean']} features/frame")
-    print(f"wrote {args.out}: {s['duration_s']} s, {s['imu_samples']} IMU samples, {what} "
-          f"({s['wall_time_s']} s to simulate)")
+    written = time.perf_counter() - started
+    if cfg.camera.render:
+        what = f"{s['frames']} rendered images"
+        took = (f"{s['wall_time_s']:.1f} s to simulate, {written:.1f} s to render and write "
+                f"({s['frames'] / max(written, 1e-9):.1f} frames/s)")
+    else:
+        what = f"{s['frames']} frames, {s['tracks']} tracks, {s['features_per_frame_mean']} features/frame"
+        took = f"{s['wall_time_s'] + written:.1f} s to simulate and write"
+    print(f"wrote {args.out}: {s['duration_s']} s, {s['imu_samples']} IMU samples, {what} ({took})")
     return 0
 
 
@@ -113,8 +117,7 @@ def cmd_demo(args) -> int:
             print(f"closed-form init at t = {(res.init.t0_ns - result.frame_t_ns[0]) * 1e-9:.2f} s "
                   f"(branch {res.init.branch}, {len(res.init.feature_ids)} features, "
                   f"{res.init.window_s:.1f} s window): gravity direction error "
-                  f"{e['gravity_direction_error_deg']['median']:.2f} deg, velocity error "
-                  f"{e['velocity_error_pct_of_speed']['median']:.1f}% of the speed")
+                  f"{e['gravity_direction_error_deg']['median']:.2f} deg, velocity error {velocity_text(e)}")
         ev = evaluate(res.trajectory, result.ground_truth, "posyaw", name=label)
         evals.append(ev)
         a = ev.metrics["ate"]["translation"]
@@ -266,9 +269,8 @@ def cmd_eval(args) -> int:
         with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
             write_json_atomic(tmp / "metrics.json", m, drop=METRICS_DROP)
         g = m["gravity_direction_error_deg"]
-        v = m["velocity_error_pct_of_speed"]
         print(f"{src}: {m['ok']}/{m['windows']} windows ok; gravity direction error median "
-              f"{g['median']:.3f} deg, velocity error median {v['median']:.2f}% of speed")
+              f"{g['median']:.3f} deg, velocity error median {velocity_text(m)}")
         return 0
     est = load_estimate(src)
     ev = _evaluate(est, gt, args, src, name=_run_name(src))
@@ -339,6 +341,14 @@ def ate_text(m: dict) -> str:
     return f"ATE rmse {rmse:.4f} m ({m['ate_pct_of_distance']:.3f}% of {path:.1f} m)"
 
 
+def velocity_text(m: dict) -> str:
+    """The initialisation's median velocity error from init_metrics: in m/s, and as a share of
+    the speed where the windows moved (none at rest)."""
+    mps, pct = m["velocity_error_mps"], m["velocity_error_pct_of_speed"]
+    text = f"{mps['median']:.3f} m/s"
+    return text + (f" ({pct['median']:.1f}% of the speed)" if pct["n"] else " (at rest: no share of the speed)")
+
+
 def _positive_int(text: str) -> int:
     """--first N: a pose count >= 1 (0 would silently mean all poses)."""
     try:
@@ -369,12 +379,13 @@ def cmd_to_bag(args) -> int:
     from .io.outputs import check_output
     from .io.rosbag_write import write_bag
     out = check_output(args.out, "to-bag", args.overwrite, _inputs_of(args), kind="file")
-    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib)
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib)
     if not ds.has_images:
         raise DatasetError("no images to write (a bag carries the camera's images, not tracks.csv)", ds.root)
     ros = 1 if out.suffix == ".bag" else 2
     write_bag(ds, out, ros=ros, compressed=args.compressed, gt=None if args.gt == "none" else args.gt,
-              storage=args.storage, overwrite=args.overwrite)
+              storage=args.storage, overwrite=args.overwrite,
+              topics={"image": args.image_topic, "imu": args.imu_topic, "gt": args.gt_topic})
     n = sum(ds.has_image(f) for f in range(len(ds.frame_t_ns)))
     gt = "no ground truth" if ds.ground_truth is None or args.gt == "none" else f"{len(ds.ground_truth)} ground-truth poses"
     print(f"wrote {out} (ROS {ros}{'' if ros == 1 else ', ' + args.storage}): {n} images, "
@@ -386,7 +397,9 @@ def _eval_options(p):
     p.add_argument("--gt", required=True, help="ground truth: EuRoC csv, TUM file, ASL dataset folder or ROS bag")
     p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="with a ROS bag as --gt: its ground-truth "
                    "topic (default: a PoseStamped, TransformStamped, Odometry or PointStamped topic)")
-    p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"])
+    p.add_argument("--align", default="posyaw", choices=["se3", "sim3", "posyaw", "none"],
+                   help="trajectory alignment before the metrics: se3, sim3 (with scale), posyaw (position and "
+                        "yaw, the gauge of a visual-inertial estimate; default) or none")
     p.add_argument("--first", type=_positive_int, default=None,
                    help="align on the first N poses only (1 = first frame)")
     p.add_argument("--rpe-lengths", dest="rpe_lengths", default=None,
@@ -406,20 +419,25 @@ def _path(p: str | None) -> str | None:
     return None if p is None else str(Path(p).resolve())
 
 
-def _calib_options(p) -> None:
+def _calib_options(p, imu_help: str | None = None, topics: tuple[str, ...] = ("image", "imu", "gt")) -> None:
     """--calib camchain.yaml and --imu-calib imu.yaml (Kalibr) over the dataset's sensor.yaml,
-    and the topics of a ROS bag."""
+    and the ``topics`` of a ROS bag the command reads; ``imu_help`` says what the command uses
+    the IMU calibration for."""
     p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, "
                    "distortion, resolution, timeshift_cam_imu) instead of the ASL sensor.yaml values; "
                    "for a ROS bag, this or an ASL cam0/sensor.yaml")
-    p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help="Kalibr imu.yaml (noise densities, "
-                   "random walks, update_rate); for a ROS bag, this or an ASL imu0/sensor.yaml")
-    p.add_argument("--image-topic", dest="image_topic", metavar="TOPIC",
-                   help="ROS bag: the camera topic (default: the bag's sensor_msgs/Image or CompressedImage topic)")
-    p.add_argument("--imu-topic", dest="imu_topic", metavar="TOPIC",
-                   help="ROS bag: the IMU topic (default: the bag's sensor_msgs/Imu topic)")
-    p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="ROS bag: the ground-truth topic "
-                   "(default: a PoseStamped, TransformStamped, Odometry or PointStamped topic, if any)")
+    p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help=imu_help or (
+        "Kalibr imu.yaml (noise densities, random walks, update_rate); for a ROS bag, this or an ASL "
+        "imu0/sensor.yaml"))
+    if "image" in topics:
+        p.add_argument("--image-topic", dest="image_topic", metavar="TOPIC", help="ROS bag: the camera topic "
+                       "(default: the bag's sensor_msgs/Image or CompressedImage topic)")
+    if "imu" in topics:
+        p.add_argument("--imu-topic", dest="imu_topic", metavar="TOPIC",
+                       help="ROS bag: the IMU topic (default: the bag's sensor_msgs/Imu topic)")
+    if "gt" in topics:
+        p.add_argument("--gt-topic", dest="gt_topic", metavar="TOPIC", help="ROS bag: the ground-truth topic "
+                       "(default: a PoseStamped, TransformStamped, Odometry or PointStamped topic, if any)")
 
 
 
@@ -462,7 +480,7 @@ def _config_options(p, cls_name: str, example: str) -> None:
     """--config FILE and repeatable --set KEY=VALUE for a command whose settings are ``cls_name``."""
     p.add_argument("--config", help=f"YAML file with {cls_name} keys")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
-                   help=f"override a {cls_name} key, e.g. {example} (repeatable)")
+                   help=f"override one {cls_name} key, e.g. {example} (repeatable)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -513,7 +531,9 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--max-features", dest="max_features", type=int, default=None)
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
     _config_options(k, "KltConfig", "fb_threshold_px=1.0")
-    _calib_options(k)
+    _calib_options(k, imu_help="for a ROS bag whose --calib gives no IMU noise: a Kalibr imu.yaml or an ASL "
+                   "imu0/sensor.yaml (the bag reader asks for it; tracking uses the gyroscope's readings, not its "
+                   "noise)", topics=("image", "imu"))
     k.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     k.set_defaults(func=cmd_track)
 
@@ -544,7 +564,12 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--compressed", action="store_true", help="sensor_msgs/CompressedImage (PNG, lossless)")
     o.add_argument("--gt", choices=(*GT_KINDS, "none"), default="pose",
                    help="ground truth as PoseStamped (default), TransformStamped, Odometry or not at all")
-    _calib_options(o)
+    o.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml over the folder's cam0/sensor.yaml "
+                   "(for reading the folder: a bag carries no calibration)")
+    for name, default in (("image", "/cam0/image_raw"), ("imu", "/imu0"), ("gt", "/vicon/body")):
+        o.add_argument(f"--{name}-topic", dest=f"{name}_topic", metavar="TOPIC", default=default,
+                       help=f"the topic to write the {'ground truth' if name == 'gt' else name.upper() if name == 'imu' else 'images'} "
+                            f"on (default {default})")
     o.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     o.set_defaults(func=cmd_to_bag)
 

@@ -51,10 +51,15 @@ def is_init_csv(path: Path) -> bool:
         return False
 
 
+# Below this true speed [m/s] the velocity error is not given as a share of the speed.
+MIN_SPEED_FOR_PCT = 0.05
+
+
 def init_metrics(rows: list[dict], gt: Trajectory, gravity: float = 9.81) -> dict:
     """Statistics of the initialisation windows that passed against the ground truth: gravity-
-    direction error [deg], velocity error [m/s and % of the speed], bias errors, and the count
-    of windows per status (|g| = ``gravity`` [m/s^2])."""
+    direction error [deg], velocity error [m/s, and % of the speed for windows moving at
+    MIN_SPEED_FOR_PCT or more], bias errors, and the count of windows per status (|g| =
+    ``gravity`` [m/s^2])."""
     if gt.R_W_B is None:
         raise DatasetError("initialisation metrics need ground-truth orientations")
     ok = [r for r in rows if r["status"] == "ok"]
@@ -72,7 +77,8 @@ def init_metrics(rows: list[dict], gt: Trajectory, gravity: float = 9.81) -> dic
             v_true = R.T @ gt.v_W[i]
             dv = np.linalg.norm(np.array([r["vx"], r["vy"], r["vz"]]) - v_true)
             v_err.append(dv)
-            v_rel.append(100 * dv / max(np.linalg.norm(v_true), 1e-9))
+            if np.linalg.norm(v_true) >= MIN_SPEED_FOR_PCT:  # at rest a share of the speed says nothing
+                v_rel.append(100 * dv / np.linalg.norm(v_true))
         if gt.b_a is not None:
             ba_err.append(np.linalg.norm(np.array([r["bax"], r["bay"], r["baz"]]) - gt.b_a[i]))
         if gt.b_g is not None:

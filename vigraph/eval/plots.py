@@ -1,6 +1,11 @@
 """Evaluation plots (matplotlib, Agg): trajectory top view, errors over time, RPE boxplots,
 NEES with chi-square bounds. Every function draws one or more Evaluations (overlaid), writes a
-PNG atomically and returns its path."""
+PNG atomically and returns its path.
+
+One colour per back-end, in shades per Monte Carlo seed (runs named <label>_seed<N>: report.
+group_of); where the runs' errors differ by more than LOG_RATIO (a dead-reckoning baseline
+beside filters) the error axes are logarithmic, and the top view is framed on the ground truth
+(a run that leaves it is said in the legend), so no run flattens the others."""
 
 from __future__ import annotations
 
@@ -18,6 +23,36 @@ def _plt():
     return plt
 
 
+# Errors of the runs spanning more than this ratio are drawn on a log axis.
+LOG_RATIO = 20.0
+_SHADES = ("Blues", "Oranges", "Greens", "Reds", "Purples", "Greys", "YlOrBr", "PuRd", "BuGn", "GnBu")
+
+
+def colours(evals) -> list:
+    """A colour per evaluation: one hue per group (back-end), a shade per run of the group (seed);
+    a group of one run gets the hue's default colour."""
+    plt = _plt()
+    from .report import group_of
+    groups: dict[str, list[int]] = {}
+    for i, ev in enumerate(evals):
+        groups.setdefault(group_of(ev.name), []).append(i)
+    out = [None] * len(evals)
+    for g, (name, idx) in enumerate(groups.items()):
+        if len(idx) == 1:
+            out[idx[0]] = f"C{g % 10}"
+            continue
+        cmap = plt.get_cmap(_SHADES[g % len(_SHADES)])
+        for k, i in enumerate(idx):
+            out[i] = cmap(0.45 + 0.5 * k / max(len(idx) - 1, 1))
+    return out
+
+
+def _spread(values) -> bool:
+    """True when positive ``values`` span more than LOG_RATIO (a log axis shows them all)."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x) and x > 0], float)
+    return v.size >= 2 and v.max() / v.min() > LOG_RATIO
+
+
 def _save(fig, path: Path) -> Path:
     from ..io.atomic import atomic_write
     with atomic_write(path, "wb") as fh:
@@ -31,10 +66,18 @@ def trajectory_top(evals, path: Path) -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 6))
     g = evals[0].gt
+    lo, hi = g.p_W[:, :2].min(0), g.p_W[:, :2].max(0)
+    pad = 0.25 * max(float(np.max(hi - lo)), 1e-3)
+    lo, hi = lo - pad, hi + pad
     ax.plot(g.p_W[:, 0], g.p_W[:, 1], "k-", lw=2, alpha=0.6, label="ground truth")
-    for k, ev in enumerate(evals):
-        ax.plot(ev.est.p_W[:, 0], ev.est.p_W[:, 1], "-", lw=1, color=f"C{k}", label=ev.name)
-    ax.set_aspect("equal", adjustable="datalim")
+    for ev, c in zip(evals, colours(evals)):
+        p = ev.est.p_W[:, :2]
+        out = np.any((p < lo) | (p > hi), axis=1).mean()
+        label = ev.name + (f" ({100 * out:.0f}% of it outside the frame)" if out > 0.01 else "")
+        ax.plot(p[:, 0], p[:, 1], "-", lw=1, color=c, label=label)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"top view ({evals[0].alignment.method} alignment)")
@@ -50,11 +93,21 @@ def errors_over_time(evals, path: Path) -> Path:
     has_rot = all(ev.est.R_W_B is not None and ev.gt.R_W_B is not None for ev in evals)
     fig, axes = plt.subplots(2 if has_rot else 1, 1, figsize=(8, 5 if has_rot else 3), sharex=True,
                              squeeze=False)
-    for k, ev in enumerate(evals):
-        t = (ev.gt.t_ns - ev.gt.t_ns[0]) * 1e-9
-        axes[0, 0].plot(t, np.linalg.norm(ev.est.p_W - ev.gt.p_W, axis=1), color=f"C{k}", lw=1, label=ev.name)
+    trans, rot = [], []
+    t0 = min(int(ev.gt.t_ns[0]) for ev in evals)  # one clock for runs that start at different times
+    for ev, c in zip(evals, colours(evals)):
+        t = (ev.gt.t_ns - t0) * 1e-9
+        e = np.linalg.norm(ev.est.p_W - ev.gt.p_W, axis=1)
+        trans.append(float(np.median(e)))
+        axes[0, 0].plot(t, e, color=c, lw=1, label=ev.name)
         if has_rot:
-            axes[1, 0].plot(t, M.rotation_angles_deg(ev.gt.R_W_B, ev.est.R_W_B), color=f"C{k}", lw=1)
+            r = M.rotation_angles_deg(ev.gt.R_W_B, ev.est.R_W_B)
+            rot.append(float(np.median(r)))
+            axes[1, 0].plot(t, r, color=c, lw=1)
+    if _spread(trans):
+        axes[0, 0].set_yscale("log")
+    if has_rot and _spread(rot):
+        axes[1, 0].set_yscale("log")
     axes[0, 0].set_ylabel("translation error [m]")
     axes[0, 0].legend(fontsize=8)
     if has_rot:
@@ -75,15 +128,20 @@ def rpe_boxplots(evals, path: Path) -> Path | None:
     lengths = [r["length_m"] for r in evals[0].metrics["rpe"]]
     fig, ax = plt.subplots(figsize=(8, 3.8))
     width = 0.8 / len(evals)
-    for k, ev in enumerate(evals):
+    medians = []
+    for k, (ev, c) in enumerate(zip(evals, colours(evals))):
         data = [np.array(r["errors_m"]) for r in ev.metrics["rpe"]]
+        medians += [float(np.median(d)) for d in data if len(d)]
         pos = np.arange(len(data)) + (k - (len(evals) - 1) / 2) * width
+        # the median a black line over the box (a light one vanished into its box)
         bp = ax.boxplot([d if len(d) else [np.nan] for d in data], positions=pos, widths=width * 0.9,
-                        patch_artist=True, showfliers=False)
+                        patch_artist=True, showfliers=False, medianprops={"color": "black", "linewidth": 1.6})
         for b in bp["boxes"]:
-            b.set_facecolor(f"C{k}")
+            b.set_facecolor(c)
             b.set_alpha(0.6)
-        ax.plot([], [], "s", color=f"C{k}", label=ev.name)
+        ax.plot([], [], "s", color=c, label=ev.name)
+    if _spread(medians):
+        ax.set_yscale("log")
     ax.set_xticks(np.arange(len(lengths)))
     ax.set_xticklabels([f"{L:.1f}" for L in lengths])
     ax.set_xlabel("sub-trajectory length [m]")
@@ -103,12 +161,13 @@ def nees_plot(evals, path: Path) -> Path | None:
         return None
     fig, axes = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     lo, hi = M.nees_bounds(3)
-    for k, ev in enumerate(with_cov):
+    t0 = min(int(ev.gt.t_ns[0]) for ev in with_cov)
+    for ev, c in zip(with_cov, colours(with_cov)):
         n = ev.nees
-        t = (ev.gt.t_ns - ev.gt.t_ns[0]) * 1e-9
+        t = (ev.gt.t_ns - t0) * 1e-9
         for ax, key in zip(axes, ("position", "orientation")):
             if key in n:
-                ax.semilogy(t, n[key], color=f"C{k}", lw=0.8, label=ev.name)
+                ax.semilogy(t, n[key], color=c, lw=0.8, label=ev.name)
     for ax, key in zip(axes, ("position", "orientation")):
         ax.axhline(3, color="k", lw=0.8)
         ax.axhline(lo, color="k", ls="--", lw=0.8)

@@ -14,26 +14,54 @@ import numpy as np
 from ..io.atomic import write_json_atomic, write_text_atomic
 from . import plots
 
-# Table columns: (header, function of a metrics dict)
+# The median of a 3-dof chi-square: a consistent estimator's NEES median.
+NEES_MEDIAN_3DOF = 2.366
+# Table columns: (header, function of a metrics dict, which value is best: "min", "abs" (the
+# smallest magnitude), ("log", target) / ("lin", target) (the closest to it), None (no best))
 COLUMNS = [
-    ("poses", lambda m: m["poses_matched"]),
-    ("path [m]", lambda m: m["path_length_m"]),
-    ("ATE rmse [m]", lambda m: m["ate"]["translation"]["rmse"]),
-    ("ATE mean [m]", lambda m: m["ate"]["translation"]["mean"]),
-    ("ATE median [m]", lambda m: m["ate"]["translation"]["median"]),
-    ("ATE max [m]", lambda m: m["ate"]["translation"]["max"]),
-    ("ATE % dist", lambda m: m["ate_pct_of_distance"]),
-    ("rot rmse [deg]", lambda m: m["ate"].get("rotation_deg", {}).get("rmse")),
-    ("RPE mean [%]", lambda m: _mean([r["translation_pct"]["mean"] for r in m.get("rpe", [])])),
-    ("RPE [deg/m]", lambda m: _mean([r["rotation_deg_per_m"]["mean"] for r in m.get("rpe", [])])),
-    ("yaw drift [deg/m]", lambda m: m.get("yaw_drift_deg_per_m")),
-    ("tilt rmse [deg]", lambda m: m.get("tilt_error_deg", {}).get("rmse")),
-    ("scale err [%]", lambda m: m.get("scale_error_pct")),
-    ("NEES pos (median)", lambda m: m.get("nees", {}).get("position", {}).get("median")),
-    ("NEES pos in 95% [%]", lambda m: _pct(m.get("nees", {}).get("position", {}).get("fraction_inside"))),
-    ("NEES rot (median)", lambda m: m.get("nees", {}).get("orientation", {}).get("median")),
-    ("NEES rot in 95% [%]", lambda m: _pct(m.get("nees", {}).get("orientation", {}).get("fraction_inside"))),
+    ("poses", lambda m: m["poses_matched"], None),
+    ("path [m]", lambda m: m["path_length_m"], None),
+    ("ATE rmse [m]", lambda m: m["ate"]["translation"]["rmse"], "min"),
+    ("ATE mean [m]", lambda m: m["ate"]["translation"]["mean"], "min"),
+    ("ATE median [m]", lambda m: m["ate"]["translation"]["median"], "min"),
+    ("ATE max [m]", lambda m: m["ate"]["translation"]["max"], "min"),
+    ("ATE % dist", lambda m: m["ate_pct_of_distance"], "min"),
+    ("rot rmse [deg]", lambda m: m["ate"].get("rotation_deg", {}).get("rmse"), "min"),
+    ("RPE mean [%]", lambda m: _mean([r["translation_pct"]["mean"] for r in m.get("rpe", [])]), "min"),
+    ("RPE [deg/m]", lambda m: _mean([r["rotation_deg_per_m"]["mean"] for r in m.get("rpe", [])]), "min"),
+    ("yaw drift [deg/m]", lambda m: m.get("yaw_drift_deg_per_m"), "abs"),
+    ("tilt rmse [deg]", lambda m: m.get("tilt_error_deg", {}).get("rmse"), "min"),
+    ("scale err [%]", lambda m: m.get("scale_error_pct"), "abs"),
+    ("NEES pos (median)", lambda m: m.get("nees", {}).get("position", {}).get("median"), ("log", NEES_MEDIAN_3DOF)),
+    ("NEES pos in 95% [%]", lambda m: _pct(m.get("nees", {}).get("position", {}).get("fraction_inside")), ("lin", 95.0)),
+    ("NEES rot (median)", lambda m: m.get("nees", {}).get("orientation", {}).get("median"), ("log", NEES_MEDIAN_3DOF)),
+    ("NEES rot in 95% [%]", lambda m: _pct(m.get("nees", {}).get("orientation", {}).get("fraction_inside")),
+     ("lin", 95.0)),
 ]
+BEST_NOTE = ("The best value of each column is in bold (the smallest error; for the NEES, the closest to "
+             "a consistent estimator's: median 2.37, 95% inside).")
+
+
+def _badness(v, rule) -> float | None:
+    """How far a value is from the best by its column's rule (None: not ranked)."""
+    if rule is None or v is None or not np.isfinite(v):
+        return None
+    if rule == "min":
+        return float(v)
+    if rule == "abs":
+        return abs(float(v))
+    kind, target = rule
+    return abs(np.log(max(float(v), 1e-12) / target)) if kind == "log" else abs(float(v) - target)
+
+
+def best_rows(values: list, rule) -> set[int]:
+    """Indices of the best values of one column (ties included; none with fewer than two)."""
+    bad = [_badness(v, rule) for v in values]
+    ranked = [b for b in bad if b is not None]
+    if len(ranked) < 2:
+        return set()
+    top = min(ranked)
+    return {i for i, b in enumerate(bad) if b is not None and b <= top + 1e-12 * max(abs(top), 1e-300)}
 NEES_NOTE = ("NEES: each estimate aligned on its first pose (position and yaw: the gauge its covariance "
              "has), the median over its poses and the share of poses inside the 95% bounds of a "
              "3-dof chi-square (0.22 to 9.35); a consistent estimator has a median near 2.4 and about "
@@ -83,7 +111,7 @@ def seed_statistics(evals) -> list[tuple[str, int, dict]]:
         if len(ms) < 2:
             continue
         stats = {}
-        for head, fn in COLUMNS[2:]:
+        for head, fn, _ in COLUMNS[2:]:
             vals = np.array([fn(m) for m in ms if fn(m) is not None], float)
             vals = vals[np.isfinite(vals)]
             stats[head] = (float(vals.mean()), float(vals.std()), float(np.median(vals))) if len(vals) else None
@@ -92,12 +120,34 @@ def seed_statistics(evals) -> list[tuple[str, int, dict]]:
 
 
 def markdown_table(evals) -> list[str]:
-    """The metrics table (one row per evaluation, COLUMNS) as Markdown lines."""
-    lines = ["| run | " + " | ".join(h for h, _ in COLUMNS) + " |",
+    """The metrics table (one row per evaluation, COLUMNS) as Markdown lines, each column's best
+    value in bold."""
+    values = [[fn(ev.metrics) for ev in evals] for _, fn, _ in COLUMNS]
+    best = [best_rows(col, rule) for col, (_, _, rule) in zip(values, COLUMNS)]
+    lines = ["| run | " + " | ".join(h for h, _, _ in COLUMNS) + " |",
              "|---|" + "---|" * len(COLUMNS)]
-    for ev in evals:
-        lines.append(f"| {ev.name} | " + " | ".join(_fmt(fn(ev.metrics)) for _, fn in COLUMNS) + " |")
+    for i, ev in enumerate(evals):
+        cells = [f"**{_fmt(col[i])}**" if i in b else _fmt(col[i]) for col, b in zip(values, best)]
+        lines.append(f"| {ev.name} | " + " | ".join(cells) + " |")
     return lines
+
+
+def seed_table(stats) -> list[str]:
+    """The Monte Carlo summary (seed_statistics) as Markdown lines, each column's best mean in bold."""
+    heads = [(h, rule) for h, _, rule in COLUMNS[2:]]
+    means = [[None if st[h] is None else st[h][0] for _, _, st in stats] for h, _ in heads]
+    best = [best_rows(col, rule) for col, (_, rule) in zip(means, heads)]
+    lines = ["## Over Monte Carlo seeds (mean / std / median)", "",
+             "| group | runs | " + " | ".join(h for h, _ in heads) + " |",
+             "|---|---|" + "---|" * len(heads)]
+    for i, (g, n, st) in enumerate(stats):
+        cells = []
+        for (h, _), b in zip(heads, best):
+            v = st[h]
+            text = "-" if v is None else f"{v[0]:.4g} / {v[1]:.2g} / {v[2]:.4g}"
+            cells.append(f"**{text}**" if i in b else text)
+        lines.append(f"| {g} | {n} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_name: str = "",
@@ -113,25 +163,27 @@ def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_nam
     md = [f"# {title}", "", f"Ground truth: `{gt_name}`; alignment: {align} on "
           f"{evals[0].metrics['aligned_on']} poses; RPE over "
           + ", ".join(f"{r['length_m']:.1f}" for r in evals[0].metrics.get("rpe", [])) + " m.", ""]
-    md += markdown_table(evals) + [""]
+    stats = seed_statistics(evals)
+    if stats:  # the summary over seeds first: what a reader of a Monte Carlo batch wants
+        md += seed_table(stats)
+        md += ["## Every run", ""]
+    md += markdown_table(evals) + ["", BEST_NOTE, ""]
     if any("nees" in ev.metrics for ev in evals):
         md += [NEES_NOTE, ""]
     md += run_tables(evals, runs or [])
-    stats = seed_statistics(evals)
-    if stats:
-        md += ["## Over Monte Carlo seeds (mean / std / median)", "",
-               "| group | runs | " + " | ".join(h for h, _ in COLUMNS[2:]) + " |",
-               "|---|---|" + "---|" * (len(COLUMNS) - 2)]
-        for g, n, st in stats:
-            cells = [("-" if v is None else f"{v[0]:.4g} / {v[1]:.2g} / {v[2]:.4g}") for v in st.values()]
-            md.append(f"| {g} | {n} | " + " | ".join(cells) + " |")
-        md.append("")
     md += [f"![{CAPTIONS.get(p.stem, p.stem)}]({p.name})" for p in pngs]
     md_path = out_dir / "report.md"
     write_text_atomic(md_path, "\n".join(md) + "\n")
     html_path = out_dir / "report.html"
     write_text_atomic(html_path, _html(title, md, pngs))
     return md_path, html_path
+
+
+def _cell(tag: str, text: str) -> str:
+    """A table cell; a Markdown **best** value bold."""
+    if text.startswith("**") and text.endswith("**") and len(text) > 4:
+        return f"<{tag} class='best'><b>{html.escape(text[2:-2])}</b></{tag}>"
+    return f"<{tag}>{html.escape(text)}</{tag}>"
 
 
 def _code_spans(text: str) -> str:
@@ -199,7 +251,7 @@ def _html(title, md_lines, pngs) -> str:
                 continue
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             tag = "th" if not table else "td"
-            table.append("<tr>" + "".join(f"<{tag}>{html.escape(c)}</{tag}>" for c in cells) + "</tr>")
+            table.append("<tr>" + "".join(_cell(tag, c) for c in cells) + "</tr>")
             continue
         if table:
             body.append("<table>" + "".join(table) + "</table>")
@@ -220,6 +272,6 @@ def _html(title, md_lines, pngs) -> str:
         body.append(f'<figure><img src="data:image/png;base64,{data}" alt="{cap}"><figcaption>{cap}</figcaption></figure>')
     style = ("body{font-family:sans-serif;margin:2em;max-width:1400px}table{border-collapse:collapse;"
              "font-size:12px}td,th{border:1px solid #ccc;padding:3px 6px;text-align:right}"
-             "th{background:#eee}img{max-width:100%}")
+             "th{background:#eee}td.best{background:#e3f4e3}img{max-width:100%}")
     return (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
             f"<style>{style}</style></head><body>" + "\n".join(body) + "</body></html>\n")
