@@ -225,3 +225,47 @@ def test_each_command_offers_its_own_options(capsys):
 def test_simulate_says_how_long_it_rendered(tmp_path):
     r = run("simulate", "--scenario", "msckf-circle", "--duration", "1", "--render", "--out", str(tmp_path / "s"))
     assert r.returncode == 0 and "s to render and write" in r.stdout
+
+
+def test_a_run_says_which_seconds_it_did_not_estimate(circle_dataset_dir, tmp_path, capsys):
+    """A start after the data's first frame (no window passed there) is said in seconds."""
+    from vigraph.cli import main
+    ds, _ = circle_dataset_dir
+    assert main(["run", str(ds), "--backend", "imu-only", "--out", str(tmp_path / "r"), "--set", "init.standstill=false",
+                 "--set", "init.min_accel_excitation=1e3"]) == 2  # nothing initialises
+    assert "no window passed in the" in capsys.readouterr().err
+    import shutil
+    shutil.copytree(ds, tmp_path / "late")
+    # the first 2 s of tracks gone: the first window that can pass starts at 2 s
+    p = tmp_path / "late" / "mav0" / "cam0" / "tracks.csv"
+    lines = p.read_text().splitlines()
+    t0 = int(lines[1].split(",")[0])
+    p.write_text("\n".join([lines[0]] + [ln for ln in lines[1:] if int(ln.split(",")[0]) >= t0 + 2 * 10**9]) + "\n")
+    assert main(["run", str(tmp_path / "late"), "--backend", "msckf", "--out", str(tmp_path / "r2"),
+                 "--set", "init.standstill=false"]) == 0
+    line = capsys.readouterr().out
+    import re
+    at = float(re.search(r"initialised ([0-9.]+) s into the data", line).group(1))
+    assert at >= 0.5 and f"the first {at:.1f} s are not estimated" in line
+
+
+def test_eval_gives_no_share_of_a_path_too_short(tmp_path, capsys):
+    from vigraph.cli import main
+    gt = tmp_path / "gt.tum"
+    gt.write_text("".join(f"{t:.1f} {0.001 * t} 0 0 0 0 0 1\n" for t in range(1, 40)))
+    est = tmp_path / "est.tum"
+    est.write_text("".join(f"{t:.1f} {0.001 * t + 0.01} 0 0 0 0 0 1\n" for t in range(1, 40)))
+    assert main(["eval", str(est), "--gt", str(gt), "--out", str(tmp_path / "e")]) == 0
+    out = capsys.readouterr().out
+    assert "too little for a % of the distance" in out and "% of 0.0 m" not in out
+
+
+def test_readme_links_every_document_and_shows_every_command():
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    readme = (root / "README.md").read_text()
+    missing = [p.name for p in (root / "docs").glob("*.md") if p.name not in readme]
+    assert missing == []
+    from vigraph.cli import build_parser
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    assert [c for c in sub.choices if f"vigraph {c}" not in readme] == []

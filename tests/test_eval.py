@@ -316,3 +316,23 @@ def test_init_velocity_error_at_rest_is_not_a_share_of_the_speed():
            **{f"bg{c}": 0.0 for c in "xyz"}}
     m = init_metrics([row], gt)
     assert m["velocity_error_mps"]["median"] == pytest.approx(0.01) and m["velocity_error_pct_of_speed"]["n"] == 0
+
+
+def test_a_baseline_far_worse_than_the_rest_gets_log_axes(rng, tmp_path, monkeypatch):
+    """A dead-reckoning baseline 100x worse than the filters: the error plots' axes are
+    logarithmic (the others are not flattened), and the RPE medians are drawn in black."""
+    import matplotlib.axes
+
+    from vigraph.eval import plots
+    scales, medians = [], []
+    real_scale, real_box = matplotlib.axes.Axes.set_yscale, matplotlib.axes.Axes.boxplot
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_yscale", lambda self, v, **k: scales.append(v) or real_scale(self, v, **k))
+    monkeypatch.setattr(matplotlib.axes.Axes, "boxplot",
+                        lambda self, *a, **k: medians.append(k.get("medianprops")) or real_box(self, *a, **k))
+    evs = _evals(rng, [("msckf", 0.01), ("imu-only", 2.0)])
+    plots.errors_over_time(evs, tmp_path / "e.png")
+    plots.rpe_boxplots(evs, tmp_path / "r.png")
+    assert scales.count("log") >= 2 and all(m["color"] == "black" for m in medians)
+    scales.clear()
+    plots.errors_over_time(_evals(rng, [("a", 0.01), ("b", 0.02)]), tmp_path / "e2.png")
+    assert "log" not in scales

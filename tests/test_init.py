@@ -365,3 +365,18 @@ def test_ratio_solver_removes_the_scale_collapse():
     assert len(ratios["lsq"]) >= 8 and len(ratios["ratio"]) >= 8
     assert np.median(ratios["lsq"]) < 0.3
     assert 0.7 < np.median(ratios["ratio"]) < 1.4
+
+
+def test_ratio_solver_does_not_depend_on_the_blas_threads():
+    """The ratio solve's noise-free result is the same with one BLAS thread and with several (its
+    eigenproblem of the normal matrices amplified round-off ~1e9: the velocity moved by 1e-6
+    relative between thread counts)."""
+    from threadpoolctl import threadpool_limits
+    res = sim("seed-random")
+    cfg = InitConfig(**KNOWN, linear_solver="ratio", refine=False)
+    win = window(res, np.arange(10), cfg)
+    out = []
+    for n in (1, 4):
+        with threadpool_limits(limits=n, user_api="blas"):
+            out.append(initialize(res.imu, win, res.imu_noise, cfg).v_B0)
+    assert np.linalg.norm(out[0] - out[1]) <= 1e-9 * np.linalg.norm(out[0])

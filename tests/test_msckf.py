@@ -271,7 +271,8 @@ def test_transitions_equal_the_series_of_F(rng):
         Fh = F * h[k]
         Phi_ref = np.eye(15) + Fh + 0.5 * Fh @ Fh
         GQG = G @ Qc @ G.T
-        np.testing.assert_allclose(Phi[k], Phi_ref, atol=1e-15)
+        # the kernel and this reference sum in other orders: a few ulps of Phi's unit entries
+        np.testing.assert_allclose(Phi[k], Phi_ref, atol=16 * np.finfo(float).eps)
         np.testing.assert_allclose(Qd[k], 0.5 * h[k] * (Phi_ref @ GQG @ Phi_ref.T + GQG), atol=1e-18)
 
 
