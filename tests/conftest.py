@@ -44,3 +44,14 @@ def circle_dataset_dir(tmp_path_factory):
     res = simulate("msckf-circle", SimConfig(duration=5.0), seed=7)
     write_dataset(res, out)
     return out, res
+
+
+@pytest.fixture(scope="session")
+def rendered_circle(tmp_path_factory):
+    """A rendered msckf-circle dataset (6 s, 121 JPEG frames at quality 90, no tracks.csv), made
+    once through the CLI; a test that changes it works on a copy."""
+    from vigraph.cli import main
+    out = tmp_path_factory.mktemp("rendered") / "circle"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "6", "--render", "--out", str(out),
+                 "--set", "camera.jpeg_quality=90"]) == 0
+    return out

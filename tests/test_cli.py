@@ -222,10 +222,6 @@ def test_each_command_offers_its_own_options(capsys):
     assert "residual" in helps["init"]
 
 
-def test_simulate_says_how_long_it_rendered(tmp_path):
-    r = run("simulate", "--scenario", "msckf-circle", "--duration", "1", "--render", "--out", str(tmp_path / "s"))
-    assert r.returncode == 0 and "s to render and write" in r.stdout
-
 
 def test_a_run_says_which_seconds_it_did_not_estimate(circle_dataset_dir, tmp_path, capsys):
     """A start after the data's first frame (no window passed there) is said in seconds."""

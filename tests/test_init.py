@@ -368,7 +368,7 @@ def test_ratio_solver_removes_the_scale_collapse():
 
 
 def test_ratio_solver_does_not_depend_on_the_blas_threads():
-    """The ratio solve's noise-free result is the same with one BLAS thread and with several (its
+    """The ratio solve's noise-free result is the same with one BLAS thread and with two (its
     eigenproblem of the normal matrices amplified round-off ~1e9: the velocity moved by 1e-6
     relative between thread counts)."""
     from threadpoolctl import threadpool_limits
@@ -376,7 +376,7 @@ def test_ratio_solver_does_not_depend_on_the_blas_threads():
     cfg = InitConfig(**KNOWN, linear_solver="ratio", refine=False)
     win = window(res, np.arange(10), cfg)
     out = []
-    for n in (1, 4):
+    for n in (1, 2):  # (more threads than cores spin: 25x slower)
         with threadpool_limits(limits=n, user_api="blas"):
             out.append(initialize(res.imu, win, res.imu_noise, cfg).v_B0)
     assert np.linalg.norm(out[0] - out[1]) <= 1e-9 * np.linalg.norm(out[0])

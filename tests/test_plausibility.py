@@ -81,18 +81,18 @@ def test_noise_values_far_from_any_imu_are_warned_about():
     assert len(w) == 1 and "accelerometer_noise_density 2 m/s^2/sqrt(Hz) is 100x above" in w[0]
 
 
-def test_image_size_other_than_the_calibration_is_refused(tmp_path):
+def test_image_size_other_than_the_calibration_is_refused(tmp_path, capsys):
     assert main(["simulate", "--scenario", "msckf-circle", "--duration", "1", "--render", "--out",
                  str(tmp_path / "ds")]) == 0
+    assert "s to render and write" in capsys.readouterr().out  # the render's own time, not the simulation's
     yml = tmp_path / "ds" / "mav0" / "cam0" / "sensor.yaml"
     yml.write_text(yml.read_text().replace("resolution: [752, 480]", "resolution: [640, 480]"))
     with pytest.raises(DatasetError, match=r"the images are 752x480, but the camera's calibration is for 640x480"):
         read_dataset(tmp_path / "ds")
 
 
-def test_truncated_image_is_named_and_skipped(tmp_path, capsys):
-    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "2", "--render", "--set",
-                 "camera.jpeg_quality=90", "--out", str(tmp_path / "ds")]) == 0
+def test_truncated_image_is_named_and_skipped(tmp_path, capsys, rendered_circle):
+    shutil.copytree(rendered_circle, tmp_path / "ds")
     img = sorted((tmp_path / "ds" / "mav0" / "cam0" / "data").glob("*.jpg"))[5]
     img.write_bytes(img.read_bytes()[: img.stat().st_size // 2])
     assert main(["track", str(tmp_path / "ds"), "--out", str(tmp_path / "t.csv")]) == 0

@@ -115,6 +115,7 @@ def test_clocks_jitter_drops_offset_and_imu_duplicates():
     assert sim.tracks.frame_t_ns[0] == sim.frame_t_ns[0]
 
 
+@pytest.mark.slow  # 75 s: two renderings of 65 frames
 def test_images_do_not_depend_on_the_number_of_workers(tmp_path):
     from vigraph.frontends.sim.images import render_images
     cfg = with_values(SimConfig(duration=3.2), {"preset": "realistic", "camera.exposure_ms": 6.0})
@@ -126,16 +127,14 @@ def test_images_do_not_depend_on_the_number_of_workers(tmp_path):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
 
 
-def test_rendered_dataset_runs_from_images(tmp_path):
+def test_rendered_dataset_runs_from_images(tmp_path, rendered_circle):
     """`vigraph simulate --render` writes images (no tracks.csv) that `vigraph run` tracks."""
     from vigraph.cli import main
-    out = tmp_path / "ds"
-    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "8", "--render", "--out", str(out),
-                 "--set", "camera.jpeg_quality=90"]) == 0
+    out = rendered_circle
     cam0 = out / "mav0" / "cam0"
     assert not (cam0 / "tracks.csv").exists() and (out / "mav0" / "scene.ply").exists()
     files = sorted((cam0 / "data").iterdir())
-    assert len(files) == 161 and files[0].suffix == ".jpg"
+    assert len(files) == 121 and files[0].suffix == ".jpg"
     assert main(["run", str(out), "--backend", "msckf", "--out", str(tmp_path / "r")]) == 0
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["features"]["source"] == "KLT tracker" and s["features"]["features_per_frame"] > 100

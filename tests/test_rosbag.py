@@ -250,12 +250,11 @@ def test_cli_on_a_bag_equals_the_folder(euroc, tmp_path, capsys):
     assert "none.bag: bag not found" in capsys.readouterr().err
 
 
-def test_simulated_recording_through_a_bag(tmp_path):
+def test_simulated_recording_through_a_bag(tmp_path, rendered_circle):
     """Without the shared data: a rendered simulation written by `vigraph to-bag` as a ROS 2
     MCAP bag with PNG images runs to the folder's trajectory byte for byte, and evaluates
     against the bag's ground truth as against the folder's."""
-    sim = tmp_path / "sim"
-    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "6", "--render", "--out", str(sim)]) == 0
+    sim = rendered_circle
     bag = tmp_path / "rec"
     assert main(["to-bag", str(sim), "--out", str(bag), "--storage", "mcap", "--compressed", "--gt", "odometry"]) == 0
     assert sorted(p.name for p in bag.iterdir()) == ["metadata.yaml", "rec.mcap"]

@@ -600,10 +600,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``vigraph`` command: returns the exit code (2 for a user error, printed
-    on one line; 130 when interrupted)."""
-    restore = _stop_on_first_interrupt()
+def main(argv: list[str] | None = None, exiting: bool = False) -> int:
+    """Run the ``vigraph`` command: returns the exit code (2 for a user error, printed on one
+    line; 130 when interrupted, also in one line: the clean-up Ctrl-C starts - workers stopped,
+    half-written outputs removed - runs with SIGINT ignored, vigraph/process_pool.py and
+    io/atomic.py). ``exiting``: the process ends after it (:func:`entry`), so an interrupt leaves
+    SIGINT ignored (a second Ctrl-C cannot break the exit); else the caller's handler is back."""
+    import signal
 
     def show_warning(message, category, filename, lineno, file=None, line=None):
         if issubclass(category, VigraphWarning):
@@ -611,6 +614,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")
 
+    handler = signal.getsignal(signal.SIGINT)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -625,24 +629,38 @@ def main(argv: list[str] | None = None) -> int:
     except BaseException as e:
         if not _interrupted(e):
             raise
+        if threading_main():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # the command is over: no second one mid-exit
+        # CPython marks an interrupt that escaped an exec() of a string (dataclasses build their
+        # __init__ so, during an import) as unhandled and ends the process by SIGINT (exit -2)
+        # even though it was caught: a clean exec() clears that mark
+        exec("None")
         print("vigraph: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-def _stop_on_first_interrupt():
-    """Ctrl-C raises KeyboardInterrupt once; later ones are ignored, so the clean-up it starts
-    (workers stopped, half-written outputs removed: vigraph/process_pool.py, io/atomic.py) is
-    not cut short and the command ends in one line. Returns the function that restores the
-    previous handler."""
-    import signal
+    finally:
+        if threading_main() and handler is not None and not (exiting and signal.getsignal(signal.SIGINT)
+                                                               is signal.SIG_IGN):
+            signal.signal(signal.SIGINT, handler)
+
+
+def entry() -> None:
+    """The ``vigraph`` console command (and ``python -m vigraph.cli``). Interrupted, it ends at
+    once when the clean-up is done: the interpreter's own exit would run what the interrupt cut
+    short (a library's half-made import prints its allocator's leak report from a destructor
+    and exits 1)."""
+    code = main(exiting=True)
+    if code == EXIT_INTERRUPTED:
+        import os
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
+def threading_main() -> bool:
+    """True in the main thread (the only one that may set signal handlers)."""
     import threading
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def first(signum, frame):
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        raise KeyboardInterrupt
-
-    old = signal.signal(signal.SIGINT, first)
-    return lambda: signal.signal(signal.SIGINT, old)
+    return threading.current_thread() is threading.main_thread()
 
 
 def _interrupted(e: BaseException) -> bool:
@@ -658,4 +676,4 @@ def _interrupted(e: BaseException) -> bool:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

@@ -40,11 +40,13 @@ class Range:
     why: str = ""
 
     def holds(self, x: float) -> bool:
+        """True if ``x`` lies in the range."""
         if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
             return False
         return not (self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi))
 
     def text(self) -> str:
+        """The range in words: '> 0', 'in [0, 1]'."""
         if self.lo is not None and self.hi is not None:
             return f"in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}{')' if self.hi_open else ']'}"
         if self.lo is not None:

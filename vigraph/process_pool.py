@@ -13,6 +13,10 @@ or for ever when a worker died holding the queue. Here:
   cancelled and the workers terminated (SIGTERM, then SIGKILL after a grace period), with
   SIGINT ignored meanwhile so that a second Ctrl-C cannot interrupt the clean-up;
 - the parent's KeyboardInterrupt then reaches the CLI, which prints one line and exits 130.
+
+Each worker's BLAS gets its share of the cores (cores // workers threads, at least one):
+OpenBLAS's own default, one thread per core in every process, spins threads against each other
+(an initialisation window took 16 s instead of 0.6 s with 4 threads on 2 cores).
 """
 
 from __future__ import annotations
@@ -52,29 +56,36 @@ def sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
-def _ignore_sigint_then(initializer: Callable | None, initargs: tuple) -> None:
+def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one is now discarded
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=blas_threads, user_api="blas")  # for the worker's life
     if initializer is not None:
         initializer(*initargs)
 
 
 class WorkerPool:
-    """A ProcessPoolExecutor (``spawn`` by default) of ``workers`` processes that ignore SIGINT;
+    """A ProcessPoolExecutor (``spawn`` by default) of ``workers`` processes that ignore SIGINT
+    and share the cores' BLAS threads;
     use it as a context manager: on an exception in the block it is torn down at once
     (:meth:`terminate`), else shut down after its jobs. ``map`` and ``submit`` start the workers
     with SIGINT blocked."""
 
     def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = (),
                  context: str = "spawn"):
+        import os
+        blas = max(1, (os.cpu_count() or 1) // max(1, workers))
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(context),
-                                        initializer=_ignore_sigint_then, initargs=(initializer, initargs))
+                                        initializer=_ignore_sigint_then, initargs=(initializer, initargs, blas))
 
     def submit(self, fn, *args, **kwargs):
+        """ProcessPoolExecutor.submit, workers started with SIGINT blocked."""
         with sigint_blocked():  # a worker started now is born with SIGINT blocked
             return self.pool.submit(fn, *args, **kwargs)
 
     def map(self, fn, iterable, chunksize: int = 1):
+        """ProcessPoolExecutor.map, workers started with SIGINT blocked."""
         with sigint_blocked():
             return self.pool.map(fn, iterable, chunksize=chunksize)
 

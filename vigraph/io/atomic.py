@@ -100,5 +100,7 @@ def atomic_directory(target: str | Path, command: str, overwrite: bool = False,
         if old is not None:
             shutil.rmtree(old) if old.is_dir() else old.unlink()
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        from ..process_pool import sigint_ignored
+        with sigint_ignored():  # a second Ctrl-C does not leave the half-written folder behind
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
