@@ -37,6 +37,16 @@ def euroc():
     return root, ds, q_wxyz[:, [1, 2, 3, 0]]
 
 
+def _short_imu(ds):
+    """``ds`` with the IMU of its frames' span only (+1 s): V1_01's whole 145 s stream is 29,120
+    messages to write and read for tests about the images and topics."""
+    import dataclasses
+
+    from vigraph.types import ImuSamples
+    keep = ds.imu.t_ns <= ds.frame_t_ns[-1] + 10**9
+    return dataclasses.replace(ds, imu=ImuSamples(ds.imu.t_ns[keep], ds.imu.gyro[keep], ds.imu.accel[keep]))
+
+
 def _assert_same(bag, ds, velocity: bool):
     np.testing.assert_array_equal(bag.imu.t_ns, ds.imu.t_ns)
     np.testing.assert_array_equal(bag.imu.gyro, ds.imu.gyro)
@@ -100,6 +110,7 @@ def test_images_are_streamed_in_bounded_memory(euroc, tmp_path):
     higher than one of 10 (the IMU and the bag's index are the rest), and reading all 95
     images holds a few at a time."""
     root, ds, _ = euroc
+    ds = _short_imu(ds)  # (the whole IMU took 25 s of deserialising under tracemalloc)
     one = ds.camera.width * ds.camera.height
     small, large = (write_bag(ds, tmp_path / f"{n}.bag", frames=slice(0, n), gt=None) for n in (10, 95))
     read_bag(small, warn=False, **_asl_calib(root))  # imports and compiled types out of the count
@@ -115,6 +126,7 @@ def test_images_are_streamed_in_bounded_memory(euroc, tmp_path):
 
 def test_topics_found_named_and_refused(euroc, tmp_path):
     root, ds, _ = euroc
+    ds = _short_imu(ds)
     out = write_bag(ds, tmp_path / "rec.bag", frames=slice(0, 10), topics={"image": "/camera/left/image_raw"})
     bag = read_bag(out, warn=False, **_asl_calib(root))
     assert len(bag.frame_t_ns) == 10
@@ -135,6 +147,7 @@ def test_two_image_topics_and_unset_stamps(euroc, tmp_path):
     """Of two camera topics cam0's is read with a note naming both; a driver's zero stamps
     fall back to the record times."""
     root, ds, _ = euroc
+    ds = _short_imu(ds)
     out = write_bag(ds, tmp_path / "rec", ros=2, frames=slice(0, 6), gt=None, zero_image_stamps=True)
     bag = read_bag(out, warn=False, **_asl_calib(root))
     np.testing.assert_array_equal(bag.frame_t_ns, ds.frame_t_ns[:6])
