@@ -24,7 +24,7 @@ from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.eval import metrics as M
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

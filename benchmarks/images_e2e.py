@@ -31,7 +31,7 @@ from vigraph.eval import evaluate
 from vigraph.frontends.klt import KltTracker, track_dataset
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.truth import tracking_errors
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 from tests.test_klt import plane_tracking_errors, textured_plane_sequence  # noqa: E402
 from vigraph.config import KltConfig  # noqa: E402
 from vigraph.frontends.klt import KltTracker, track_dataset  # noqa: E402
-from vigraph.io.euroc import read_dataset  # noqa: E402
+from vigraph.io.dataset import read_dataset  # noqa: E402
 
 SHARED = ROOT.parent / "shared" / "data"
 

@@ -29,7 +29,7 @@ import numpy as np
 from vigraph.config import with_values
 from vigraph.eval import evaluate
 from vigraph.eval import metrics as M
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.io.tum import read_tum
 from vigraph.pipeline import run
 

@@ -80,7 +80,7 @@ def main() -> None:
     args = ap.parse_args()
     if args.measure:
         return _measure(*args.measure)
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     from vigraph.io.rosbag_write import write_bag
     ds = _cycled(read_dataset(SHARED, warn=False), args.frames, 40.0)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="vigraph-bags-"))

@@ -18,7 +18,7 @@ from pathlib import Path
 from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

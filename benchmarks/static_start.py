@@ -22,7 +22,7 @@ from pathlib import Path
 from vigraph.config import SimConfig, apply_overrides, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared back-end labels)

@@ -13,7 +13,7 @@ from vigraph.config import RunConfig, SimConfig, dump_yaml, with_values
 from vigraph.errors import ConfigError, ImuError
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.io.states import read_states
 from vigraph.pipeline import backend_input, run
 

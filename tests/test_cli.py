@@ -25,7 +25,7 @@ def test_simulate_writes_loadable_dataset(tmp_path):
     r = run("simulate", "--scenario", "msckf-circle", "--duration", "2", "--seed", "3",
             "--out", str(out), "--set", "camera.pixel_noise=1.0")
     assert r.returncode == 0, r.stderr
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     ds = read_dataset(out)
     assert len(ds.imu) == 401 and ds.tracks is not None
     assert "pixel_noise: 1.0" in (out / "mav0" / "sim.yaml").read_text()
@@ -84,7 +84,7 @@ def test_replay_v2_01_done_criterion(tmp_path):
     out = tmp_path / "v201"
     assert main(["simulate", "--scenario", f"replay:{gt_file}", "--duration", "30",
                  "--out", str(out)]) == 0
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     ds = read_dataset(out)
     gt = ds.ground_truth
     assert (gt.t_ns[-1] - gt.t_ns[0]) == 30_000_000_000
@@ -161,7 +161,7 @@ def test_new_user_error_wording(tmp_path, capsys):
 def test_small_camera_coverage_is_said():
     import numpy as np
     from pathlib import Path
-    from vigraph.io.euroc import coverage_notes
+    from vigraph.io.dataset import coverage_notes
     imu = np.arange(0, 145 * 10**9, 5 * 10**6)
     assert coverage_notes(Path("m"), np.arange(0, 5 * 10**9, 5 * 10**7), imu)[0].count("only that part") == 1
     assert coverage_notes(Path("m"), np.arange(0, 140 * 10**9, 5 * 10**7), imu) == []

@@ -12,7 +12,7 @@ from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.errors import ConfigError
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import backend_input, run
 
 

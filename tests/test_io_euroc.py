@@ -8,7 +8,8 @@ import pytest
 
 from tests.conftest import shared_path
 from vigraph.errors import DatasetError, VigraphWarning
-from vigraph.io.euroc import read_dataset, read_ground_truth, read_imu_csv
+from vigraph.io.dataset import read_dataset, read_ground_truth
+from vigraph.io.euroc import read_imu_csv
 
 
 @pytest.fixture
@@ -175,7 +176,7 @@ def test_missing_images_are_skipped_and_counted(ds_dir):
 
 
 @pytest.mark.parametrize("sensor, key", [
-    ("imu0", "gyroscope_noise_density"), ("imu0", "rate_hz"), ("imu0", "T_BS"),
+    ("imu0", "gyroscope_noise_density"), ("imu0", "T_BS"),
     ("cam0", "intrinsics"), ("cam0", "resolution"), ("cam0", "T_BS"),
 ])
 def test_sensor_yaml_missing_key(ds_dir, sensor, key):

@@ -13,8 +13,8 @@ from vigraph.errors import DatasetError
 from vigraph.geometry import so3_exp
 from vigraph.io.atomic import atomic_directory, atomic_write
 from vigraph.io.outputs import MARKER
-from vigraph.io.euroc import (read_frames_csv, read_ground_truth, read_imu_csv, read_pose_csv,
-                              read_position_csv, read_state_csv)
+from vigraph.io.dataset import read_ground_truth
+from vigraph.io.euroc import read_frames_csv, read_imu_csv, read_pose_csv, read_position_csv, read_state_csv
 from vigraph.io.tracks import read_tracks, write_tracks
 from vigraph.io.tum import read_tum, write_tum
 from vigraph.types import FeatureTracks, Trajectory

@@ -9,7 +9,7 @@ from vigraph.cli import main
 from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.errors import DatasetError
 from vigraph.frontends.sim import simulate, write_dataset
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 T_CAM_IMU = np.array([[0.0, -1.0, 0.0, 0.02], [1.0, 0.0, 0.0, -0.01], [0.0, 0.0, 1.0, 0.005], [0, 0, 0, 1.0]])
@@ -126,7 +126,7 @@ def test_msckf_ends_where_the_offset_puts_frames_after_the_imu(offset_dataset):
     the IMU's last sample ends the trajectory there (it was an ImuError at the stream's end)."""
     from vigraph.backends.base import BackendInput
     from vigraph.backends.msckf.filter import run_filter
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     from vigraph.pipeline import backend_input
     sim, d = offset_dataset
     cfg = with_values(RunConfig(backend="msckf"), {"init.pixel_noise": sim.pixel_noise,

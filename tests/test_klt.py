@@ -67,7 +67,7 @@ def test_synthetic_plane_tracks_follow_the_truth(rng):
 
 def test_real_v1_01_tracks_stay_put():
     ds_root = shared_path("euroc", "V1_01_easy")
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     ds = read_dataset(ds_root, warn=False)  # (its short camera coverage: tests/test_io_euroc.py)
     tracks, st = track_dataset(ds)
     # the first frame's corners above the quality floor (119), kept: nothing is lost, so
@@ -86,7 +86,7 @@ def test_missing_and_corrupt_images_are_skipped_and_counted(tmp_path):
     imgs = sorted((dst / "mav0" / "cam0" / "data").iterdir())
     imgs[10].unlink()
     imgs[20].write_bytes(b"garbage")
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     import warnings
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

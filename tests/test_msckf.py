@@ -139,7 +139,7 @@ def test_noise_free_circle_within_a_millimetre(tmp_path):
 def test_filter_runs_on_noisy_data_and_covariance_stays_psd(tmp_path):
     from vigraph.backends.msckf.filter import Msckf
     from vigraph.config import MsckfConfig
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     from vigraph.pipeline import backend_input
     res = simulate("msckf-circle", SimConfig(duration=6.0), seed=3)
     write_dataset(res, tmp_path / "ds")

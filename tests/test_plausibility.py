@@ -13,7 +13,7 @@ import pytest
 from tests.conftest import shared_path
 from vigraph.cli import main
 from vigraph.errors import DatasetError
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.io.plausibility import (CAMERA_RATES_HZ, IMU_RATES_HZ, accel_unit_error, gyro_unit_error,
                                      noise_warnings, stamp_unit_error)
 from vigraph.types import ImuNoise

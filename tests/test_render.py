@@ -139,7 +139,7 @@ def test_rendered_dataset_runs_from_images(tmp_path, rendered_circle):
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["features"]["source"] == "KLT tracker" and s["features"]["features_per_frame"] > 100
     from vigraph.eval import evaluate
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     from vigraph.io.states import read_states
     ev = evaluate(read_states(tmp_path / "r" / "states.csv"), read_dataset(out).ground_truth, "posyaw")
     assert ev.metrics["ate_pct_of_distance"] < 1.0

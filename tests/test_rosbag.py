@@ -15,7 +15,7 @@ import pytest
 from conftest import shared_path
 from vigraph.cli import main
 from vigraph.errors import DatasetError
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.io.images import decode_ros_image as decode_image
 from vigraph.io.rosbag import is_bag, read_bag
 from vigraph.io.rosbag_write import write_bag
@@ -201,7 +201,7 @@ def test_kalibr_calibration_of_a_bag(euroc, tmp_path):
     assert bag.imu_noise.rate_hz == pytest.approx(200.0, rel=1e-3)  # no update_rate: the bag's own
     del cam["cam0"]["intrinsics"]
     (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(cam))
-    with pytest.raises(DatasetError, match="missing key 'intrinsics': a bag holds no camera calibration, so the camchain must give the whole camera"):
+    with pytest.raises(DatasetError, match="camchain.yaml gives no intrinsics, and a bag holds no camera calibration: the camchain must give the whole camera"):
         read_bag(out, calib=tmp_path / "camchain.yaml", imu_calib=tmp_path / "imu.yaml")
 
 
@@ -248,7 +248,7 @@ def test_cli_on_a_bag_equals_the_folder(euroc, tmp_path, capsys):
     assert main(["eval", str(tmp_path / "rf"), "--gt", str(root), "--out", str(tmp_path / "ef")]) == 0
     mb, mf = (json.loads((tmp_path / d / "metrics.json").read_text())["ate"] for d in ("ev", "ef"))
     assert mb == mf
-    assert main(["track", str(bag), *cal, "--out", str(tmp_path / "tracks.csv")]) == 0
+    assert main(["track", str(bag), *cal[:2], "--out", str(tmp_path / "tracks.csv")]) == 0  # no IMU noise needed
     assert main(["init", str(bag), *cal, "--out", str(tmp_path / "init.csv"), "--frames", "6", "--stride", "20"]) == 0
     capsys.readouterr()
     assert main(["run", str(bag), *cal, "--imu-topic", "/imu", "--out", str(tmp_path / "x")]) == 2

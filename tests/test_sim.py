@@ -209,7 +209,7 @@ def test_seed_random_follows_martinelli_settings():
 def test_replay_follows_the_real_trajectory():
     path = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
     res = simulate(f"replay:{path}", SimConfig(duration=20.0, noise=False), seed=0)
-    from vigraph.io.euroc import read_ground_truth
+    from vigraph.io.dataset import read_ground_truth
     real = read_ground_truth(path)
     i = np.searchsorted(real.t_ns, res.ground_truth.t_ns)
     # the smoothing spline stays within a few mm of the motion capture

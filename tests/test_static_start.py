@@ -9,7 +9,7 @@ from vigraph.config import InitConfig, RunConfig, SimConfig, apply_overrides, wi
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.init import static_initialization
-from vigraph.io.euroc import read_dataset
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 from vigraph.standstill import imu_still, mean_variation
 

@@ -83,7 +83,7 @@ def test_smoother_recording_and_images(tmp_path):
     blobs = rec["/world/estimate/body/camera/image"]["EncodedImage:blob"]
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert len(blobs) == (s["frames_processed"] + 1) // 2
-    from vigraph.io.euroc import read_dataset
+    from vigraph.io.dataset import read_dataset
     ds = read_dataset(sim, warn=False)
     first = int(np.searchsorted(ds.frame_t_ns, s["first_frame_t_ns"]))
     img = cv2.imdecode(np.array(blobs[0][0], np.uint8), cv2.IMREAD_GRAYSCALE)

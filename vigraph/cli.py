@@ -141,7 +141,7 @@ def cmd_init(args) -> int:
     """vigraph init: the closed form on every window -> init.csv (and plots)."""
     from .errors import DatasetError
     from .init import run_windows, write_init_csv
-    from .io.euroc import read_dataset
+    from .io.dataset import read_dataset
     from .io.outputs import check_output, register_path
     cfg = _init_config(args)
     inputs = _inputs_of(args)
@@ -208,7 +208,7 @@ def cmd_track(args) -> int:
     """vigraph track: KLT on the cam0 images -> tracks.csv (and drawn frames)."""
     from .config import KltConfig
     from .frontends.klt import draw_tracks, track_dataset
-    from .io.euroc import read_dataset
+    from .io.dataset import read_dataset
     from .io.outputs import check_output, register_path
     from .io.tracks import write_tracks
     cfg = _config(KltConfig, args, {"max_features": args.max_features, "clahe": args.clahe})
@@ -216,8 +216,8 @@ def cmd_track(args) -> int:
     check_output(args.out, "track", args.overwrite, inputs, kind="file")
     if args.viz:
         check_output(args.viz, "track", args.overwrite, inputs, flag="--viz")
-    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, imu_calib=args.imu_calib,
-                      topics=topics_of(args))
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, topics=topics_of(args),
+                      needs=("camera",))  # tracking reads the gyroscope, not its noise
     tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
     if not ds.has_images and tracks_csv.exists():
         from .errors import DatasetError
@@ -375,11 +375,11 @@ def _evaluate(est, gt, args, src: Path, name: str):
 def cmd_to_bag(args) -> int:
     """vigraph to-bag: a dataset (with images) written as a ROS 1 .bag or a ROS 2 bag folder."""
     from .errors import DatasetError
-    from .io.euroc import read_dataset
+    from .io.dataset import read_dataset
     from .io.outputs import check_output
     from .io.rosbag_write import write_bag
     out = check_output(args.out, "to-bag", args.overwrite, _inputs_of(args), kind="file")
-    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib)
+    ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, needs=())
     if not ds.has_images:
         raise DatasetError("no images to write (a bag carries the camera's images, not tracks.csv)", ds.root)
     ros = 1 if out.suffix == ".bag" else 2
@@ -419,16 +419,17 @@ def _path(p: str | None) -> str | None:
     return None if p is None else str(Path(p).resolve())
 
 
-def _calib_options(p, imu_help: str | None = None, topics: tuple[str, ...] = ("image", "imu", "gt")) -> None:
-    """--calib camchain.yaml and --imu-calib imu.yaml (Kalibr) over the dataset's sensor.yaml,
-    and the ``topics`` of a ROS bag the command reads; ``imu_help`` says what the command uses
-    the IMU calibration for."""
-    p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, "
-                   "distortion, resolution, timeshift_cam_imu) instead of the ASL sensor.yaml values; "
-                   "for a ROS bag, this or an ASL cam0/sensor.yaml")
-    p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help=imu_help or (
-        "Kalibr imu.yaml (noise densities, random walks, update_rate); for a ROS bag, this or an ASL "
-        "imu0/sensor.yaml"))
+def _calib_options(p, imu: bool = True, topics: tuple[str, ...] = ("image", "imu", "gt")) -> None:
+    """--calib camchain.yaml and (``imu``) --imu-calib imu.yaml over the dataset's own sensor.yaml
+    files, value by value (vigraph.io.calibration), and the ``topics`` of a ROS bag the command
+    reads."""
+    p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, distortion, "
+                   "resolution, timeshift_cam_imu; what it gives replaces the folder's cam0/sensor.yaml values) "
+                   "or an ASL cam0/sensor.yaml; a ROS bag needs one")
+    if imu:
+        p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help="Kalibr imu.yaml (noise densities, "
+                       "random walks, update_rate) or an ASL imu0/sensor.yaml, over the folder's imu0/sensor.yaml; "
+                       "a ROS bag needs one unless the camchain carries the IMU noise")
     if "image" in topics:
         p.add_argument("--image-topic", dest="image_topic", metavar="TOPIC", help="ROS bag: the camera topic "
                        "(default: the bag's sensor_msgs/Image or CompressedImage topic)")
@@ -471,8 +472,12 @@ def run_line(s: dict, branch: str) -> str:
         line += (f"; the first {skipped:.1f} s{' after --t0' if s.get('requested_from_s') else ''} are not "
                  f"estimated (no window initialised there)")
     if s.get("camera_updates") == 0:
-        line += ("; NO camera measurement was used (every feature was rejected): the trajectory is IMU dead "
-                 "reckoning - check the pixel noise, the calibration and the tracks")
+        st = s.get("backend_stats") or {}
+        updates = st.get("keyframes") or s["frames_processed"]  # the smoothers test rest per keyframe
+        why = ("the vehicle stood still: no parallax, zero-velocity updates held it"
+               if (st.get("zero_velocity_updates") or 0) >= 0.5 * updates
+               else "every feature was rejected - check the pixel noise, the calibration and the tracks")
+        line += f"; NO camera measurement was used: the trajectory is IMU dead reckoning ({why})"
     return line
 
 
@@ -531,9 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--max-features", dest="max_features", type=int, default=None)
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
     _config_options(k, "KltConfig", "fb_threshold_px=1.0")
-    _calib_options(k, imu_help="for a ROS bag whose --calib gives no IMU noise: a Kalibr imu.yaml or an ASL "
-                   "imu0/sensor.yaml (the bag reader asks for it; tracking uses the gyroscope's readings, not its "
-                   "noise)", topics=("image", "imu"))
+    _calib_options(k, imu=False, topics=("image", "imu"))
     k.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     k.set_defaults(func=cmd_track)
 

@@ -601,9 +601,9 @@ class RunConfig(_Section):
     graph-msckf, imu-only, ...); the time range [t0, t0 + duration] (seconds from the
     dataset's start; duration 0 = to the end); ``init_search_s``: how long (of the data) to look
     for a window that initialises, ``init_search_wall_s`` how long to work at it; ``gravity`` [m/s^2]: |g| of the world (z up), used by the
-    initialisation and every back-end; ``calib`` / ``imu_calib``: Kalibr camchain.yaml and
-    imu.yaml replacing the dataset's sensor.yaml values (vigraph.io.kalibr; a ROS bag's
-    calibration: vigraph.io.rosbag); ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
+    initialisation and every back-end; ``calib`` / ``imu_calib``: a Kalibr camchain.yaml / imu.yaml
+    (or ASL sensor.yaml files) over the dataset's own, value by value (vigraph.io.calibration);
+    ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
     of a ROS bag to read (None = found from the bag's message types). One section per
     stage: ``camera`` (its clock), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, and ``viz`` (what ``--viz`` logs)."""

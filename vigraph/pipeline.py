@@ -30,7 +30,7 @@ from .errors import VigraphError
 from .init import InitSearch, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.outputs import check_output
-from .io.euroc import Dataset, read_dataset
+from .io.dataset import Dataset, read_dataset
 from .io.rosbag import topics_of
 from .io.states import write_states
 from .io.tum import write_tum
@@ -250,7 +250,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "init_at_s": (int(init.t0_ns) - start) * 1e-9, "camera_updates": out_b.stats.camera_updates,
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
         "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {}), refined),
-        "calibration": list(ds.calibration),
+        "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError, VigraphWarning
-from ..io.euroc import read_ground_truth
+from ..io.dataset import read_ground_truth
 from ..types import Trajectory
 from . import metrics as M
 from .align import Alignment, align, associate

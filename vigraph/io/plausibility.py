@@ -161,15 +161,15 @@ def image_size_error(shape: tuple[int, ...], width: int, height: int) -> str | N
     return f"the images are {w}x{h}, but the camera's calibration is for {width}x{height}{hint}"
 
 
-def check_recording(imu: ImuSamples, frame_t: np.ndarray, noise: ImuNoise, gravity: float, imu_where,
+def check_recording(imu: ImuSamples, frame_t: np.ndarray, noise: ImuNoise | None, gravity: float, imu_where,
                     frame_where, noise_where) -> list[str]:
     """Every check of the module on a loaded recording: the first error raises a DatasetError
     naming its file (``imu_where``: the IMU data, ``frame_where``: the frame list); the
-    noise's warnings come back as notes naming ``noise_where``."""
+    noise's warnings (if it has one) come back as notes naming ``noise_where``."""
     from ..errors import DatasetError
     for why, where in ((stamp_unit_error(imu.t_ns, IMU_RATES_HZ, "IMU"), imu_where),
                        (stamp_unit_error(frame_t, CAMERA_RATES_HZ, "camera"), frame_where),
                        (accel_unit_error(imu, gravity), imu_where), (gyro_unit_error(imu), imu_where)):
         if why:
             raise DatasetError(why, where)
-    return [f"{noise_where}: {w}" for w in noise_warnings(noise)]
+    return [] if noise is None else [f"{noise_where}: {w}" for w in noise_warnings(noise)]

@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
-from ..types import CameraModel, ImuNoise, Trajectory
+from ..types import Trajectory
+from .calibration import NEEDS_ALL, camera_file, imu_file, resolve
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 IMU_TYPES = ("sensor_msgs/msg/Imu",)
@@ -293,70 +294,44 @@ def _median_rate(t: np.ndarray) -> float:
     return 1e9 / float(np.median(np.diff(t))) if len(t) > 1 else 0.0
 
 
-def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path | None, imu_rate: float
-                    ) -> tuple[CameraModel, ImuNoise, float | None, tuple[str, ...]]:
-    """(camera, IMU noise, timeshift_cam_imu or None, sources) from ``calib`` (Kalibr
-    camchain or ASL cam0 sensor.yaml) and ``imu_calib`` (Kalibr imu.yaml or ASL imu0
-    sensor.yaml); an IMU rate missing from the files is ``imu_rate`` (the bag's measured one),
-    a camera rate missing stays 0 (read_bag measures it from the frames)."""
-    from .kalibr import IMU_KEYS, read_calibration, read_imu_noise
-    from .sensor_yaml import load_yaml, read_camera_yaml, read_imu_yaml
-    if calib is None:
-        raise DatasetError("a bag holds no calibration vigraph reads: give --calib (a Kalibr camchain.yaml or "
-                           "an ASL cam0/sensor.yaml) and --imu-calib (a Kalibr imu.yaml or an ASL "
-                           "imu0/sensor.yaml)", path)
-    calib = Path(calib)
-    if not calib.is_file():
-        raise DatasetError("calibration file not found", calib)
-    doc = load_yaml(calib, "calibration file")
-    kalibr = "cam0" in doc or "T_cam_imu" in doc or "T_imu_cam" in doc
-    rate_only = ImuNoise(1.0, 1.0, 1.0, 1.0, imu_rate or 200.0)  # only its rate is used (a file's missing update_rate)
-    imu_doc = load_yaml(Path(imu_calib), "IMU calibration file") if imu_calib and Path(imu_calib).is_file() else {}
-    asl_imu = "T_BS" in imu_doc or "rate_hz" in imu_doc
-    asl_noise, T_body_imu = read_imu_yaml(Path(imu_calib)) if asl_imu else (None, None)
-    sources = []
-    if kalibr:
-        cam = doc.get("cam0", doc)
-        missing = [k for k in ("intrinsics", "resolution") if k not in cam]
-        if not ("T_cam_imu" in cam or "T_imu_cam" in cam):
-            missing.insert(0, "T_cam_imu")
-        if missing:
-            raise DatasetError(f"missing key '{missing[0]}': a bag holds no camera calibration, so the camchain must "
-                               "give the whole camera (as Kalibr's camchain-imucam.yaml does), or --calib an ASL "
-                               "cam0/sensor.yaml (the clock offset then by --set camera.time_offset_s=...)", calib)
-        placeholder = CameraModel(1, 1, 1.0, 1.0, 0.0, 0.0, "none", np.zeros(0), np.eye(4), 0.0)
-        cal = read_calibration(calib, placeholder, rate_only, None if asl_imu else imu_calib)
-        camera, noise, offset = cal.camera, cal.noise, cal.time_offset_s
-        sources.append(f"{calib.name}: {', '.join(cal.sources)}")
-    else:
-        camera = read_camera_yaml(calib, T_body_imu)
-        noise, offset = None, None
-        sources.append(f"camera from {calib.name} (ASL sensor.yaml)")
-        if imu_calib is not None and not asl_imu:
-            noise = read_imu_noise(imu_calib, rate_only)
-            sources.append(f"IMU noise from {Path(imu_calib).name}")
-    if asl_imu:
-        noise = asl_noise
-        sources.append(f"IMU noise from {Path(imu_calib).name} (ASL sensor.yaml)")
-    elif imu_calib is not None and not Path(imu_calib).is_file():
-        raise DatasetError("IMU calibration file not found", imu_calib)
-    if noise is None:
-        where = "" if not kalibr else f" (nor does {calib.name} carry {', '.join(IMU_KEYS)})"
-        raise DatasetError(f"a bag holds no IMU noise{where}: give --imu-calib (a Kalibr imu.yaml or an ASL "
-                           "imu0/sensor.yaml)", path)
-    return camera, noise, offset, tuple(sources)
+def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path | None, imu_rate: float | None,
+                    needs: tuple[str, ...] = NEEDS_ALL):
+    """The calibration of a bag (a bag holds none vigraph reads) from ``calib`` (a Kalibr
+    camchain or an ASL cam0 sensor.yaml) and ``imu_calib`` (a Kalibr imu.yaml or an ASL imu0
+    sensor.yaml), value by value (vigraph.io.calibration); an IMU rate the files do not give is
+    ``imu_rate`` (the bag's measured one), a camera rate missing stays 0 (read_bag measures it)."""
+    parts = [camera_file(calib)] if calib is not None else []
+    if imu_calib is not None:
+        parts.append(imu_file(imu_calib))
+    camera = (f"{calib} gives no intrinsics, and a bag holds no camera calibration: the camchain must give the whole "
+              f"camera (intrinsics, resolution, distortion, as Kalibr's camchain-imucam.yaml does), or --calib an ASL "
+              f"cam0/sensor.yaml" if calib is not None else
+              f"a bag holds no calibration vigraph reads: give --calib (a Kalibr camchain.yaml with intrinsics and "
+              f"resolution, or an ASL cam0/sensor.yaml) for {path}")
+    return resolve(parts, needs, imu_rate, None, hints={
+        "camera": camera,
+        "imu_noise": f"a bag holds no IMU noise: give --imu-calib (a Kalibr imu.yaml or an ASL imu0/sensor.yaml), "
+                     f"or a camchain with the IMU noise keys, for {path}"})
 
 
 def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
              gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
-             warn: bool = True, gravity: float = 9.81):
-    """A bag as a :class:`vigraph.io.euroc.Dataset` (the folder reader's type: the same
-    pipeline runs on both); images stay in the bag (:class:`BagImages`). Topics, times and
-    calibration: module docstring."""
-    import warnings
+             warn: bool = True, needs: tuple[str, ...] = NEEDS_ALL, gravity: float = 9.81):
+    """A bag read as vigraph.io.dataset.read_dataset reads one (checked, its notes warned
+    about when ``warn``)."""
+    from .dataset import read_dataset
+    return read_dataset(path, warn=warn, calib=calib, imu_calib=imu_calib, gravity=gravity, needs=needs,
+                        topics={"image_topic": image_topic, "imu_topic": imu_topic, "gt_topic": gt_topic})
 
-    from ..errors import VigraphWarning
-    from .euroc import Dataset, condition_imu, coverage_notes, frame_spacing_notes
+
+def bag_source(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
+               gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
+               needs: tuple[str, ...] = NEEDS_ALL):
+    """A bag as a :class:`vigraph.io.dataset.Dataset` (the folder source's type: the same
+    pipeline runs on both; vigraph.io.dataset.read_dataset checks and warns); images stay in
+    the bag (:class:`BagImages`). Topics, times and calibration: module docstring; ``needs``
+    the calibration values that must be determined."""
+    from .dataset import Dataset, condition_imu, coverage_notes, frame_spacing_notes
     path = Path(path)
     reader = open_bag(path)
     try:
@@ -367,31 +342,22 @@ def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | 
         notes += more + gt_notes
         imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
         t, values = imu_msgs.t_ns, np.array(imu_msgs.values, float).reshape(-1, 6)
-        camera, noise, offset, sources = bag_calibration(path, calib, imu_calib, _median_rate(t))
-        imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz, f"{path} topic {imu_name}",
-                                  lambda row: f"message {row + 1} in stamp order")
+        cal = bag_calibration(path, calib, imu_calib, _median_rate(t), needs)
+        camera, noise, offset = cal.camera, cal.noise, cal.time_offset_s
+        imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz if noise else None,
+                                  f"{path} topic {imu_name}", lambda row: f"message {row + 1} in stamp order")
         # the images' stamps only (the long pass, after the checks): the pixels stay in the bag
         frames = read_topic(reader, path, img_name)
         notes += imu_msgs.notes + more + frames.notes
         frame_t = frames.t_ns
         images = BagImages(path, img_name, frames.log_ns, frame_t, frames.by_log)
-        if not camera.rate_hz and len(frame_t) > 1:
+        if camera is not None and not camera.rate_hz and len(frame_t) > 1:
             import dataclasses
             camera = dataclasses.replace(camera, rate_hz=_median_rate(frame_t))
         where = f"{path} topic {img_name}"
-        from .plausibility import check_recording, image_size_error
-        notes += check_recording(imu, frame_t, noise, gravity, f"{path} topic {imu_name}", where,
-                                 Path(imu_calib or calib))
-        if len(frame_t):  # one image against the calibration's size (not every frame refused later)
-            why = image_size_error(images.gray(0).shape, camera.width, camera.height)
-            if why:
-                raise DatasetError(f"topic {img_name}: {why}", path)
         notes += frame_spacing_notes(where, frame_t) + coverage_notes(where, frame_t, imu.t_ns)
         gt = None if gt_name is None else read_bag_ground_truth(reader, path, gt_name)
     finally:
         reader.close()
-    if warn:
-        for n in notes:
-            warnings.warn(n, VigraphWarning, stacklevel=2)
     return Dataset(path, imu, noise, camera, frame_t, (), None, gt, gt_name or "", tuple(notes), offset,
-                   sources, images)
+                   tuple(cal.summary()), images, imu_source=f"{path} topic {imu_name}", frames_source=where)

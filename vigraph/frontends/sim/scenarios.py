@@ -174,7 +174,7 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
     """A real trajectory through a least-squares quintic spline (knots every
     ``replay.knot_spacing`` s), which removes the motion-capture jitter that would otherwise
     be differentiated twice into the accelerometer."""
-    from ...io.euroc import read_ground_truth
+    from ...io.dataset import read_ground_truth
 
     rc = cfg.replay
     gt = read_ground_truth(Path(path))

@@ -1,0 +1,102 @@
+"""Calibration as the user has it (vigraph.io.calibration): any combination of files that
+determines the sensors works, value by value, and says which file gave what."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from vigraph.cli import main
+from vigraph.errors import DatasetError
+from vigraph.io.dataset import read_dataset
+
+
+@pytest.fixture
+def folder(circle_dataset_dir, tmp_path):
+    """A copy of the simulated dataset and its calibration as Kalibr files (camchain with
+    intrinsics, imu.yaml), written beside it."""
+    root, _ = circle_dataset_dir
+    ds = tmp_path / "ds"
+    shutil.copytree(root, ds)
+    (ds / ".vigraph-output.json").unlink()
+    ref = read_dataset(ds, warn=False)
+    c, n = ref.camera, ref.imu_noise
+    cam = {"cam0": {"camera_model": "pinhole", "intrinsics": [c.fx, c.fy, c.cx, c.cy],
+                    "distortion_model": {"radtan": "radtan", "none": "none", "equidistant": "equidistant"}[c.distortion],
+                    "distortion_coeffs": c.coeffs.tolist(), "resolution": [c.width, c.height],
+                    "T_cam_imu": np.linalg.inv(c.T_B_C).tolist(), "timeshift_cam_imu": 0.0}}
+    imu = {"imu0": {"gyroscope_noise_density": n.gyro_noise_density, "gyroscope_random_walk": n.gyro_random_walk,
+                    "accelerometer_noise_density": n.accel_noise_density,
+                    "accelerometer_random_walk": n.accel_random_walk, "update_rate": n.rate_hz}}
+    (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(cam))
+    (tmp_path / "imu.yaml").write_text(yaml.safe_dump(imu))
+    return ds, ref, tmp_path / "camchain.yaml", tmp_path / "imu.yaml"
+
+
+def _same_sensors(a, b):
+    assert (a.camera.fx, a.camera.width, a.camera.distortion) == (b.camera.fx, b.camera.width, b.camera.distortion)
+    np.testing.assert_allclose(a.camera.T_B_C, b.camera.T_B_C, atol=1e-12)
+    assert a.imu_noise.accel_noise_density == b.imu_noise.accel_noise_density
+
+
+def test_kalibr_files_over_a_folder_without_yaml_files(folder):
+    ds, ref, camchain, imu = folder
+    (ds / "mav0" / "cam0" / "sensor.yaml").unlink()
+    (ds / "mav0" / "imu0" / "sensor.yaml").unlink()
+    got = read_dataset(ds, calib=camchain, imu_calib=imu, warn=False)
+    _same_sensors(got, ref)
+    src = dict(line.split(": ", 1) for line in got.calibration)
+    assert src["camera"] == str(camchain) and src["imu_noise"] == str(imu)
+    # without them, one line says which value is missing and what could give it
+    with pytest.raises(DatasetError, match=r"no camera calibration: .*cam0/sensor.yaml not found and no --calib"):
+        read_dataset(ds, warn=False)
+    with pytest.raises(DatasetError, match=r"no IMU noise: .*imu0/sensor.yaml not found, and neither --imu-calib"):
+        read_dataset(ds, calib=camchain, warn=False)
+
+
+def test_an_imu_yaml_alone_overrides_the_folders_noise(folder, tmp_path):
+    ds, ref, _, imu = folder
+    doc = yaml.safe_load(imu.read_text())
+    doc["imu0"]["accelerometer_noise_density"] = 0.004
+    imu.write_text(yaml.safe_dump(doc))
+    got = read_dataset(ds, imu_calib=imu, warn=False)
+    assert got.imu_noise.accel_noise_density == 0.004 and got.camera.fx == ref.camera.fx
+    out = tmp_path / "r"
+    assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(out)]) == 0
+    cal = json.loads((out / "summary.json").read_text())["calibration"]
+    assert cal["imu_noise"] == str(imu.resolve()) and cal["camera"].endswith("cam0/sensor.yaml")
+
+
+def test_a_camchain_without_intrinsics_keeps_the_folders_camera(folder):
+    ds, ref, camchain, _ = folder
+    doc = yaml.safe_load(camchain.read_text())
+    T = np.eye(4)
+    T[:3, 3] = [0.01, -0.02, 0.03]
+    doc["cam0"] = {"T_cam_imu": np.linalg.inv(T).tolist(), "timeshift_cam_imu": 0.002}
+    camchain.write_text(yaml.safe_dump(doc))
+    got = read_dataset(ds, calib=camchain, warn=False)
+    assert got.camera.fx == ref.camera.fx and got.time_offset_s == 0.002
+    np.testing.assert_allclose(got.camera.T_B_C, T, atol=1e-12)
+    src = dict(line.split(": ", 1) for line in got.calibration)
+    assert src["camera"].endswith("cam0/sensor.yaml") and src["T_B_C"] == str(camchain)
+
+
+def test_track_asks_for_no_imu_noise(folder, rendered_circle, tmp_path):
+    """`vigraph track` on a bag with a camchain that carries no IMU noise (tracking uses the
+    gyroscope's readings, not their noise)."""
+    _, _, camchain, _ = folder
+    bag = tmp_path / "rec.bag"
+    assert main(["to-bag", str(rendered_circle), "--out", str(bag)]) == 0
+    ref = read_dataset(rendered_circle, warn=False)
+    c = ref.camera
+    doc = {"cam0": {"camera_model": "pinhole", "intrinsics": [c.fx, c.fy, c.cx, c.cy], "distortion_model": "radtan",
+                    "distortion_coeffs": c.coeffs.tolist(), "resolution": [c.width, c.height],
+                    "T_cam_imu": np.linalg.inv(c.T_B_C).tolist()}}
+    camchain.write_text(yaml.safe_dump(doc))
+    assert main(["track", str(bag), "--calib", str(camchain), "--out", str(tmp_path / "t.csv")]) == 0
+    with pytest.raises(DatasetError, match="a bag holds no IMU noise"):
+        read_dataset(bag, calib=camchain, warn=False)  # a run needs it

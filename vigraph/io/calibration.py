@@ -1,0 +1,249 @@
+"""A recording's calibration from the files a user has, value by value.
+
+The files (any may be absent): the folder's ``mav0/cam0/sensor.yaml`` and
+``mav0/imu0/sensor.yaml`` (ASL), then ``--calib`` (a Kalibr camchain.yaml, or an ASL cam0
+sensor.yaml) and ``--imu-calib`` (a Kalibr imu.yaml, or an ASL imu0 sensor.yaml), each later file
+overriding the earlier ones for the values it gives. A file is ASL when it has ``T_BS``, else
+Kalibr (docs/architecture.md section 3 for their keys and frames). The values:
+
+- ``camera``: resolution, intrinsics and distortion, taken together from the last file that
+  gives intrinsics (a camchain without intrinsics over the folder's camera yaml keeps the
+  folder's camera);
+- ``T_B_C``: the camera in the IMU frame (ASL: inv(T_BS of imu0) T_BS of cam0; Kalibr: inv of
+  T_cam_imu, or T_imu_cam);
+- ``time_offset_s``: Kalibr's timeshift_cam_imu (t_imu = t_cam + shift);
+- ``imu_noise``: the four densities and random walks, together (ASL keys or Kalibr's; a
+  camchain's camera section may carry them);
+- ``imu_rate_hz`` / ``camera_rate_hz``: from a file, else measured from the stamps.
+
+What a command needs (``needs``: "camera" (with T_B_C), "imu_noise") must be determined, else one
+DatasetError says which value is missing and which files could give it; what it does not need
+may stay None (``vigraph track`` reads no IMU noise). :attr:`Resolved.sources` says which file
+gave each value (summary.json ``calibration``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import DatasetError
+from ..types import CameraModel, ImuNoise
+from .sensor_yaml import DISTORTION_ALIASES, as_float, as_vector, load_yaml, parse_transform
+
+IMU_KEYS = ("gyroscope_noise_density", "accelerometer_noise_density", "gyroscope_random_walk",
+            "accelerometer_random_walk")
+# The keys vigraph reads from a camchain's camera section (others, e.g. rostopic, are Kalibr's own).
+CAMERA_KEYS = ("T_cam_imu", "T_imu_cam", "camera_model", "intrinsics", "distortion_model", "distortion_coeffs",
+               "resolution", "timeshift_cam_imu", *IMU_KEYS)
+NEEDS_ALL = ("camera", "imu_noise")
+
+
+@dataclass(frozen=True)
+class Parts:
+    """What one calibration file gives (None: not given). ``T_body_cam`` / ``T_body_imu``: an ASL
+    file's T_BS (in its body frame); ``T_B_C``: a Kalibr file's extrinsics (in the IMU frame)."""
+
+    source: str
+    camera: tuple | None = None          # (width or None, height or None, fx, fy, cx, cy, distortion, coeffs)
+    resolution: tuple | None = None      # (width, height)
+    T_B_C: np.ndarray | None = None
+    T_body_cam: np.ndarray | None = None
+    T_body_imu: np.ndarray | None = None
+    time_offset_s: float | None = None
+    noise: tuple | None = None           # (gyro nd, accel nd, gyro rw, accel rw)
+    imu_rate_hz: float | None = None
+    camera_rate_hz: float | None = None
+
+
+@dataclass(frozen=True)
+class Resolved:
+    """The calibration a reader hands on: ``camera`` (None if not needed and not given),
+    ``noise`` (likewise), ``time_offset_s`` (None: not given) and ``sources`` (value -> file)."""
+
+    camera: CameraModel | None
+    noise: ImuNoise | None
+    time_offset_s: float | None
+    sources: dict = field(default_factory=dict)
+
+    def summary(self) -> list[str]:
+        """'value: file' lines (summary.json ``calibration``)."""
+        return [f"{k}: {v}" for k, v in self.sources.items()]
+
+
+def _section(doc: dict, name: str, path: Path, keys: tuple[str, ...]) -> dict:
+    """Section ``name`` of a Kalibr file, or its top level when that holds the ``keys`` itself;
+    a file with neither (a misspelt section: 'camera0:' for 'cam0:') is refused, never read as
+    empty."""
+    if name in doc:
+        sec = doc[name]
+        if not isinstance(sec, dict):
+            raise DatasetError(f"'{name}' must be a mapping", path)
+        return sec
+    if any(k in doc for k in keys):
+        return doc  # a file with the keys at the top level
+    found = ", ".join(repr(k) for k in doc) or "nothing"
+    raise DatasetError(f"no '{name}' section (the file holds {found}) and none of its keys at the top level "
+                       f"({', '.join(keys[:4])}, ...): Kalibr names the sections {name[:-1]}0, {name[:-1]}1, ...",
+                       path)
+
+
+def _noise_of(doc: dict, path: Path, required: bool) -> tuple | None:
+    present = [k for k in IMU_KEYS if k in doc]
+    if not present and not required:
+        return None
+    missing = [k for k in IMU_KEYS if k not in doc]
+    if missing:
+        raise DatasetError(f"missing key '{missing[0]}' (an IMU noise needs {', '.join(IMU_KEYS)})", path)
+    return tuple(as_float(doc, k, path) for k in IMU_KEYS)
+
+
+def _camera_of(doc: dict, path: Path, resolution_key: str = "resolution", coeffs_key: str = "distortion_coeffs"):
+    """(camera tuple, resolution) of a camera section with intrinsics (None, None without)."""
+    res = tuple(int(x) for x in as_vector(doc, resolution_key, path, (2,))) if resolution_key in doc else None
+    if "intrinsics" not in doc:
+        return None, res
+    model = str(doc.get("camera_model", "pinhole")).lower()
+    if model != "pinhole":
+        raise DatasetError(f"camera_model '{model}' is not supported (only 'pinhole')", path)
+    fx, fy, cx, cy = as_vector(doc, "intrinsics", path, (4,))
+    name = str(doc.get("distortion_model", "none") or "none").lower()
+    if name not in DISTORTION_ALIASES:
+        raise DatasetError(f"distortion_model '{name}' is not supported (radial-tangential, equidistant or none)",
+                           path)
+    dist = DISTORTION_ALIASES[name]
+    if dist == "none":
+        coeffs = np.zeros(0)
+        if coeffs_key in doc and np.any(np.asarray(doc[coeffs_key] or [], float)):
+            raise DatasetError(f"distortion_model is none but {coeffs_key} are non-zero", path)
+    else:
+        coeffs = as_vector(doc, coeffs_key, path, (4, 5) if dist == "radtan" else (4,))
+    w, h = res if res is not None else (None, None)
+    return (w, h, float(fx), float(fy), float(cx), float(cy), dist, coeffs), res
+
+
+def is_asl(doc: dict) -> bool:
+    """An ASL sensor.yaml (it has T_BS) rather than a Kalibr file."""
+    return "T_BS" in doc
+
+
+def camera_file(path: str | Path, label: str | None = None, asl: bool | None = None) -> Parts:
+    """The parts of a camera calibration file: an ASL cam0 sensor.yaml or a Kalibr camchain
+    (``asl``: which, None = found from the keys; ``label`` names it in the sources, default
+    its path)."""
+    path = Path(path)
+    label = label or str(path)
+    if not path.is_file():
+        raise DatasetError("calibration file not found", path)
+    doc = load_yaml(path, "camera calibration file")
+    if asl or (asl is None and is_asl(doc)):
+        cam, res = _camera_of(doc, path, coeffs_key="distortion_coefficients")
+        if cam is None:
+            raise DatasetError("missing key 'intrinsics'", path)
+        rate = float(doc.get("rate_hz", 0.0) or 0.0) or None
+        return Parts(label, camera=cam, resolution=res, T_body_cam=parse_transform(doc, "T_BS", path),
+                     camera_rate_hz=rate)
+    sec = _section(doc, "cam0", path, CAMERA_KEYS)
+    if not any(k in sec for k in CAMERA_KEYS):
+        raise DatasetError(f"the camera section holds none of the keys vigraph reads ({', '.join(CAMERA_KEYS[:8])}, "
+                           f"the IMU noise keys): misspelt?", path)
+    T = None
+    if "T_cam_imu" in sec:
+        T = np.linalg.inv(parse_transform(sec, "T_cam_imu", path))
+    elif "T_imu_cam" in sec:
+        T = parse_transform(sec, "T_imu_cam", path)
+    cam, res = _camera_of(sec, path)
+    offset = None
+    if "timeshift_cam_imu" in sec:
+        v = sec["timeshift_cam_imu"]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise DatasetError(f"key 'timeshift_cam_imu' must be a number of seconds, got {v!r}", path)
+        offset = float(v)
+    return Parts(label, camera=cam, resolution=res, T_B_C=T, time_offset_s=offset,
+                 noise=_noise_of(sec, path, required=False))
+
+
+def imu_file(path: str | Path, label: str | None = None, asl: bool | None = None) -> Parts:
+    """The parts of an IMU calibration file: an ASL imu0 sensor.yaml or a Kalibr imu.yaml
+    (``asl`` and ``label`` as for :func:`camera_file`); an IMU rate it does not give is measured
+    from the stamps."""
+    path = Path(path)
+    label = label or str(path)
+    if not path.is_file():
+        raise DatasetError("IMU calibration file not found", path)
+    doc = load_yaml(path, "IMU calibration file")
+    if asl or (asl is None and is_asl(doc)):
+        rate = as_float(doc, "rate_hz", path, positive=True) if "rate_hz" in doc else None
+        return Parts(label, noise=_noise_of(doc, path, required=True), imu_rate_hz=rate,
+                     T_body_imu=parse_transform(doc, "T_BS", path))
+    sec = _section(doc, "imu0", path, IMU_KEYS)
+    rate = as_float(sec, "update_rate", path, positive=True) if "update_rate" in sec else None
+    return Parts(label, noise=_noise_of(sec, path, required=True), imu_rate_hz=rate)
+
+
+def resolve(parts: list[Parts], needs: tuple[str, ...] = NEEDS_ALL, measured_imu_rate: float | None = None,
+            measured_camera_rate: float | None = None, hints: dict | None = None) -> Resolved:
+    """The calibration from ``parts`` (lowest precedence first; module docstring), with the
+    values ``needs`` asks for required (``hints``: value -> what could give it, for the error)."""
+    hints = hints or {}
+    sources: dict[str, str] = {}
+
+    def last(attr):
+        for p in reversed(parts):
+            if getattr(p, attr) is not None:
+                return getattr(p, attr), p.source
+        return None, None
+
+    cam, cam_src = last("camera")
+    camera = None
+    T_B_C, T_src = None, None
+    for p in reversed(parts):  # the last file with extrinsics: Kalibr's directly, ASL's via the IMU's T_BS
+        if p.T_B_C is not None:
+            T_B_C, T_src = p.T_B_C, p.source
+            break
+        if p.T_body_cam is not None:
+            T_body_imu, imu_src = last("T_body_imu")
+            T_B_C = (np.linalg.inv(T_body_imu) @ p.T_body_cam) if T_body_imu is not None else p.T_body_cam
+            T_src = p.source + (f" (with T_BS of {imu_src})" if imu_src else "")
+            break
+    offset, off_src = last("time_offset_s")
+    cam_rate, rate_src = last("camera_rate_hz")
+    if cam is not None:
+        w, h = cam[0], cam[1]
+        if w is None:
+            res, res_src = last("resolution")
+            if res is None:
+                raise DatasetError("missing key 'resolution' (the file gives intrinsics, and no other calibration "
+                                   "file the resolution)", cam_src)
+            (w, h), sources["resolution"] = res, res_src
+        if T_B_C is None and "camera" in needs:
+            raise DatasetError(f"no camera-IMU extrinsics: none of {', '.join(p.source for p in parts)} gives "
+                               f"T_cam_imu / T_imu_cam (Kalibr) or T_BS (ASL)")
+        try:
+            camera = CameraModel(int(w), int(h), cam[2], cam[3], cam[4], cam[5], cam[6], cam[7],
+                                 T_B_C if T_B_C is not None else np.eye(4),
+                                 cam_rate or measured_camera_rate or 0.0)
+        except ValueError as e:
+            raise DatasetError(f"{cam_src}: {e}") from None
+        sources["camera"] = cam_src
+        sources["T_B_C"] = T_src or "none given (identity)"
+        sources["camera_rate_hz"] = rate_src or "measured from the frame stamps"
+    elif "camera" in needs:
+        raise DatasetError(f"no camera calibration: {hints.get('camera', 'no file gives the intrinsics')}")
+    noise_vals, noise_src = last("noise")
+    noise = None
+    if noise_vals is not None:
+        rate, irate_src = last("imu_rate_hz")
+        rate = rate or measured_imu_rate
+        if not rate:
+            raise DatasetError(f"no IMU rate: {noise_src} gives none, and the IMU stream too few samples to measure it")
+        noise = ImuNoise(*noise_vals, rate)
+        sources["imu_noise"] = noise_src
+        sources["imu_rate_hz"] = irate_src or "measured from the IMU stamps"
+    elif "imu_noise" in needs:
+        raise DatasetError(f"no IMU noise: {hints.get('imu_noise', 'no file gives it')}")
+    if offset is not None:
+        sources["time_offset_s"] = off_src
+    return Resolved(camera, noise, offset, sources)
