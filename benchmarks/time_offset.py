@@ -6,7 +6,12 @@ EuRoC replays (``--duration`` s, EuRoC noise, 0.5 px, seeds ``--seeds``) simulat
 and with the camera clock ``--offset-ms`` behind the IMU's (t_imu = t_cam + offset). The
 synchronised data run as they are; the offset data with `camera.estimate_time_offset=true`.
 
-    python benchmarks/time_offset.py [--duration 30] [--offset-ms 15] [--sequences ...]
+``--default``: the DEFAULT configuration (the offset estimated unless camera.time_offset_s fixes
+it) against the offset fixed at 0, on both: the synchronised replay's default run within 5% of
+the fixed one, the offset replay's default run within 1.2x of the synchronised one; and the
+cost in time (initialisation + offset refinement + back-end).
+
+    python benchmarks/time_offset.py [--duration 30] [--offset-ms 15] [--sequences ...] [--default]
 """
 
 from __future__ import annotations
@@ -35,7 +40,10 @@ def main():
     ap.add_argument("--sequences", nargs="*", default=["V2_02_medium", "MH_03_medium", "V1_01_easy"])
     ap.add_argument("--backends", nargs="*", default=["msckf", "isam2", "batch"])
     ap.add_argument("--seeds", nargs="*", type=int, default=[1], help="noise seeds (each sequence once per seed)")
+    ap.add_argument("--default", action="store_true", help="the default configuration against the offset fixed")
     args = ap.parse_args()
+    if args.default:
+        return default_against_fixed(args)
     ratios: dict[str, list] = {}
     print("| sequence | back-end | offset by init [ms] | total [ms] | error [ms] | ATE synchronised [m] "
           "| ATE with offset [m] | ratio |")
@@ -79,6 +87,56 @@ def main():
         a0, a1, e = (np.array(v) for v in zip(*xs))
         print(f"| {label} | {len(xs)} | {a0.mean():.4f} | {a1.mean():.4f} | {a1.mean() / a0.mean():.2f} | "
               f"{np.abs(e).max():.2f} |")
+
+
+def _stage_s(r) -> float:
+    w = r.summary["wall_time_s"]
+    return sum(w.get(k, 0.0) for k in ("init_s", "offset_refinement_s", "backend_s"))
+
+
+def default_against_fixed(args) -> None:
+    """The default run (offset estimated) and the run with the offset fixed at 0, on the
+    synchronised and the offset replay of each sequence."""
+    print("| sequence | back-end | sync, fixed at 0 [m] | sync, default [m] | ratio | offset, default [m] | "
+          "ratio to sync fixed | offset found [ms] | time fixed / default [s] |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    means: dict[str, list] = {}
+    for seq, seed in [(q, s) for q in args.sequences for s in args.seeds]:
+        gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
+        with tempfile.TemporaryDirectory() as d:
+            data = {}
+            for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
+                sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
+                                                           {"camera.time_offset_s": off}), seed=seed)
+                write_dataset(sim, Path(d) / name)
+                data[name] = (sim, read_dataset(Path(d) / name, warn=False))
+            for label in args.backends:
+                res = {}
+                for name, fixed in (("sync", True), ("sync", False), ("offset", False)):
+                    sim, ds = data[name]
+                    rc = config(label, sim.pixel_noise)
+                    if fixed:
+                        rc = with_values(rc, {"camera.time_offset_s": 0.0})
+                    try:
+                        r = run(ds, rc)
+                    except Exception as e:  # report, do not stop the table
+                        res[(name, fixed)] = (None, str(e).splitlines()[0][:60], None, None)
+                        continue
+                    ate = evaluate(r.trajectory, sim.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
+                    res[(name, fixed)] = (ate, None, r.summary["time_offset_s"]["total"], _stage_s(r))
+                a, b, c = res[("sync", True)], res[("sync", False)], res[("offset", False)]
+                if a[0] is None or b[0] is None or c[0] is None:
+                    print(f"| {seq} | {label} | failed: {a[1] or b[1] or c[1]} ||||||||", flush=True)
+                    continue
+                means.setdefault(label, []).append((a[0], b[0], c[0]))
+                print(f"| {seq} seed {seed} | {label} | {a[0]:.4f} | {b[0]:.4f} | {b[0] / a[0]:.3f} | {c[0]:.4f} | "
+                      f"{c[0] / a[0]:.2f} | {1e3 * c[2]:.2f} | {a[3]:.1f} / {b[3]:.1f} |", flush=True)
+    print("\n| back-end | runs | mean ATE sync, fixed [m] | mean ATE sync, default [m] | ratio of means "
+          "| mean ATE offset, default [m] | ratio of means |")
+    print("|---|---|---|---|---|---|---|")
+    for label, rows in means.items():
+        a, b, c = np.mean(rows, axis=0)
+        print(f"| {label} | {len(rows)} | {a:.4f} | {b:.4f} | {b / a:.3f} | {c:.4f} | {c / a:.2f} |")
 
 
 if __name__ == "__main__":

@@ -156,6 +156,35 @@ def test_branch_b_cheirality_picks_the_root():
     assert_exact(res, r, win)
 
 
+def test_gyro_bias_jacobians_match_reintegration():
+    """The analytic gyro-bias Jacobians (preintegration.gyro_bias_jacobians, refine.gyro_columns)
+    against re-integrating at b_g + eps e_j. Their approximations (each step's right Jacobian
+    taken as I: |w h|^2 / 6 ~ 1e-5 at 1.5 rad/s and 5 ms; VM's midpoint by a trapezoid) and the
+    difference's own truncation (eps |d^2 / db^2| / |d / db| ~ eps T ~ 1e-6) are all far below
+    the 1e-3 relative tolerance."""
+    from vigraph.init.preintegration import gyro_bias_jacobians
+    from vigraph.init.refine import State, angular_residuals, gyro_columns
+    res = sim("msckf-circle", BIASES)
+    cfg = InitConfig(pixel_noise=0.5)
+    win = window(res, np.arange(40, 80, 4), cfg, min_track=3)
+    bg, b = np.array([0.01, -0.02, 0.03]), np.array([0.1, -0.2, 0.05])
+    pre = preintegrate(res.imu, win.frame_t_ns, bg)
+    jac = gyro_bias_jacobians(pre)
+    rng = np.random.default_rng(0)
+    st = State(rng.normal(size=3), np.array([0, 0.3, -9.8]), b, bg,
+               rng.normal(size=(win.n_features, 3)) + np.array([0, 0, 6.0]))
+    rows3, e, L = angular_residuals(win, pre, st)
+    cols = gyro_columns(win, pre, st, rows3, L)
+    eps = 1e-6
+    for j in range(3):
+        p2 = preintegrate(res.imu, win.frame_t_ns, bg + eps * np.eye(3)[j])
+        fd = {"R": np.array([so3_log(a.T @ c) for a, c in zip(pre.R, p2.R)]) / eps, "S": (p2.S - pre.S) / eps,
+              "Mb": (p2.M @ b - pre.M @ b) / eps, "e": (angular_residuals(win, p2, st)[1] - e).reshape(-1) / eps}
+        got = {"R": jac.JR[:, :, j], "S": jac.JS[:, :, j], "Mb": jac.JMb(b)[:, :, j], "e": cols[:, j]}
+        for name in fd:
+            assert np.abs(got[name] - fd[name]).max() <= 1e-3 * np.abs(fd[name]).max(), (name, j)
+
+
 def test_refinement_recovers_both_biases_exactly():
     """(d) with the gyro bias: real-size biases, estimated from a replayed EuRoC window."""
     path = shared_path("euroc", "groundtruth", "V2_01_easy.txt")

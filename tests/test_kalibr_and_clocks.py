@@ -158,3 +158,33 @@ def test_smoother_starts_from_the_msckf_refined_offset(offset_dataset):
     assert "offset_refinement_s" in r.summary["wall_time_s"]
     assert off["seed"] == "the closed form solved again at the refined offset"
     assert r.init.t0_ns == r.trajectory.t_ns[0]
+
+
+def test_the_default_run_finds_an_unsynchronised_clock(offset_dataset):
+    """camera.estimate_time_offset unset (the default): a 15 ms offset is told apart from 0 on
+    the initialisation window and estimated, as if the flag had been given."""
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="msckf"), {"init.pixel_noise": sim.pixel_noise,
+                                                   "msckf.pixel_noise": sim.pixel_noise})
+    off = run(d, cfg).summary["time_offset_s"]
+    assert off["mode"].startswith("automatic:") and off["mode"].endswith("estimated")
+    # the test's sigma: the offset is many of them from 0
+    assert abs(off["tested"] - 0.015) < 3 * off["tested_sigma"] + 1e-3 and off["tested"] > 3 * off["tested_sigma"]
+    assert abs(off["total"] - 0.015) < 1e-3
+
+
+def test_the_default_run_on_synchronised_clocks_is_the_fixed_run(circle_dataset_dir):
+    """On synchronised data the default's test does not tell the offset apart from 0, and the
+    run is then the run with the offset fixed at 0, pose for pose (estimating a right clock
+    costs a smoother accuracy: docs/time_offset.md)."""
+    d, sim = circle_dataset_dir
+    cfg = with_values(RunConfig(backend="msckf"), {"init.pixel_noise": sim.pixel_noise,
+                                                   "msckf.pixel_noise": sim.pixel_noise})
+    auto = run(d, cfg)
+    fixed = run(d, with_values(cfg, {"camera.time_offset_s": 0.0}))
+    off = auto.summary["time_offset_s"]
+    assert "taken as synchronised" in off["mode"], off["mode"]
+    assert abs(off["tested"]) < 3 * off["tested_sigma"]
+    assert fixed.summary["time_offset_s"]["mode"] == "not estimated: camera.time_offset_s fixes it"
+    np.testing.assert_array_equal(auto.trajectory.t_ns, fixed.trajectory.t_ns)
+    np.testing.assert_array_equal(auto.trajectory.p_W, fixed.trajectory.p_W)

@@ -576,10 +576,12 @@ class CameraRunConfig(_Section):
     it - the initialisation searches +-``time_offset_search_s`` around it on the closed form's
     residual, the MSCKF keeps it in its state (Li & Mourikis 2014); the smoothers and
     graph-msckf preintegrate at the MSCKF pass's estimate on top of the initialisation's
-    (vigraph.pipeline.refine_time_offset; docs/time_offset.md)."""
+    (vigraph.pipeline.refine_time_offset; docs/time_offset.md). None (the default, auto): a run
+    estimates it unless ``time_offset_s`` fixes the offset - a user's recording is rarely
+    synchronised in hardware, and a wrong clock costs a filter 100x its error silently."""
 
     time_offset_s: Optional[float] = None
-    estimate_time_offset: bool = False
+    estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
 
 

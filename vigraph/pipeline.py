@@ -27,7 +27,7 @@ from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import VigraphError
-from .init import InitSearch, run_windows, start_of_sequence
+from .init import InitSearch, first_initialization, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.outputs import check_output
 from .io.dataset import Dataset, read_dataset
@@ -160,6 +160,66 @@ def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, back
     return {"applied": applied, "estimated_by_init": init, **refined, **backend, "total": total}
 
 
+def clock_auto(cfg: RunConfig) -> bool:
+    """The automatic clock (``camera.estimate_time_offset`` None, the default): unless
+    ``camera.time_offset_s`` fixes the offset, it is tested on the initialisation's window
+    (:func:`probe_clock`) and estimated when it is told apart from 0 (:func:`decide_clock`)."""
+    return cfg.camera.estimate_time_offset is None and cfg.camera.time_offset_s is None
+
+
+def with_estimate(cfg: RunConfig, estimate: bool) -> RunConfig:
+    """``cfg`` with ``camera.estimate_time_offset`` set."""
+    return dataclasses.replace(cfg, camera=dataclasses.replace(cfg.camera, estimate_time_offset=estimate))
+
+
+def probe_clock(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: InitSearch, last: int) -> InitSearch | None:
+    """The automatic clock's test: the offset searched over +-``camera.time_offset_search_s``
+    (driver.search_time_offset, with its 1-sigma from the residual's curvature) on the closed-form
+    windows from the run's initialisation window on (after a start at rest: from the rest's
+    end) whose frames the IMU covers at every offset searched; None when none passes."""
+    span = cfg.camera.time_offset_search_s
+    start = search.frame
+    if search.result.branch == "standstill":
+        start += len(search.result.frame_t_ns) - 1
+    start = max(start, int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(span * 1e9))))
+    try:
+        return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, start, last,
+                                    cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s, offset_auto=True)
+    except VigraphError:
+        return None
+
+
+def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, str]:
+    """The run's clock: ``cfg`` with ``camera.estimate_time_offset`` decided, and the decision in
+    words (summary.json time_offset_s.mode). ``probe``: the automatic clock's test
+    (:func:`probe_clock`). An offset told apart from 0 (OFFSET_SIGNIFICANT_SIGMAS) is estimated
+    (the search, the MSCKF pass's refinement, the MSCKF's state); one that is not leaves the run
+    exactly as with the offset fixed at 0 - estimating a clock that is right costs a smoother
+    up to 1.25x its ATE (docs/time_offset.md); one that no window determines is estimated."""
+    cam = cfg.camera
+    if cam.estimate_time_offset is not None:
+        return cfg, ("estimated (camera.estimate_time_offset: true)" if cam.estimate_time_offset
+                     else "not estimated (camera.estimate_time_offset: false)")
+    if cam.time_offset_s is not None:
+        return with_estimate(cfg, False), "not estimated: camera.time_offset_s fixes it"
+    if probe is None:
+        return with_estimate(cfg, True), ("automatic: no closed-form window to test it on (a start at rest with no "
+                                          "window passing after it): estimated by the back-end")
+    d, sigma = probe.time_offset_s, probe.time_offset_sigma_s
+    if probe.offset_significant is False:
+        return with_estimate(cfg, False), (f"automatic: not told apart from 0 on the initialisation window "
+                                           f"(sigma {sigma * 1e3:.2f} ms): the clocks are taken as synchronised")
+    if probe.offset_significant:
+        return with_estimate(cfg, True), (f"automatic: {d * 1e3:.2f} +- {sigma * 1e3:.2f} ms found on the "
+                                          f"initialisation window: estimated")
+    return with_estimate(cfg, True), ("automatic: not determined on the initialisation windows (too little image "
+                                      "motion): estimated by the back-end")
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
     """The camera-IMU offset to apply [s]: the config's, else the calibration's, else 0."""
     if cfg.camera.time_offset_s is not None:
@@ -197,6 +257,7 @@ def _inputs(dataset, cfg: RunConfig) -> list:
 
 def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log) -> RunResult:
     spec = get_backend(cfg.backend)
+    auto = clock_auto(cfg)
     timings = {}
     t = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
@@ -213,14 +274,22 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         from .frontends.klt import track_dataset
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
     timings["load_s"] = time.perf_counter() - t
-    first, last = _time_range(ds, tracks, cfg)
-
     t = time.perf_counter()
     bar = None
     if progress:
         from .progress import bar as make_bar
         bar = lambda it: make_bar(it, desc=f"{cfg.backend}")  # noqa: E731
-    inp, search = backend_input(ds, cfg, tracks, first, last, bar)
+    # the automatic clock: initialised as with the offset fixed at 0, then tested; estimated
+    # (initialised again, searching it) only when the test tells it apart from 0
+    probe = None
+    if auto:
+        first, last = _time_range(ds, tracks, with_estimate(cfg, False))
+        inp, search = backend_input(ds, with_estimate(cfg, False), tracks, first, last, bar)
+        probe = probe_clock(ds, tracks, cfg, search, last)
+    cfg, clock = decide_clock(cfg, probe)
+    if not auto or cfg.camera.estimate_time_offset:
+        first, last = _time_range(ds, tracks, cfg)
+        inp, search = backend_input(ds, cfg, tracks, first, last, bar)
     init = search.result
     timings["init_s"] = time.perf_counter() - t
     refined = None
@@ -249,7 +318,10 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "requested_from_s": float(cfg.t0), "estimated_from_s": (int(traj.t_ns[0]) - start) * 1e-9,
         "init_at_s": (int(init.t0_ns) - start) * 1e-9, "camera_updates": out_b.stats.camera_updates,
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
-        "time_offset_s": time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {}), refined),
+        "time_offset_s": {"mode": clock, **time_offset_summary(offset, search, cfg,
+                                                               out_b.stats.summary().get("time_offset_s", {}), refined),
+                          **({} if probe is None else {"tested": probe.time_offset_s,
+                                                       "tested_sigma": _finite(probe.time_offset_sigma_s)})},
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,

@@ -78,7 +78,10 @@ class InitSearch:
     """The first window that passed: its ``result``, its first ``frame``, how many windows were
     ``tried``, the ``reasons`` (status -> count) of those that failed before it, and the
     camera-IMU time offset found on it (``time_offset_s``, relative to the frame times given;
-    0 unless searched; ``offset_curve``: the (offset [s], residual) pairs evaluated)."""
+    0 unless searched; ``offset_curve``: the (offset [s], residual) pairs evaluated;
+    ``time_offset_sigma_s`` its 1-sigma from the residual's curvature; ``offset_significant``:
+    with the automatic clock, whether it is told apart from 0 - False: the clocks are taken as
+    synchronised and ``time_offset_s`` is 0)."""
 
     result: InitResult
     frame: int
@@ -86,6 +89,8 @@ class InitSearch:
     reasons: dict = field(default_factory=dict)
     time_offset_s: float = 0.0
     offset_curve: tuple = ()
+    time_offset_sigma_s: float = float("nan")
+    offset_significant: bool | None = None
 
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
@@ -128,13 +133,14 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         r = seen[d]
         return r.residual ** 2 if r.ok else np.inf
 
-    convex = []
+    convex, curvature = [], []
 
     def vertex(x: np.ndarray, y: np.ndarray) -> float:
         """The parabola's minimum through three points (the middle one if it is not convex)."""
         A = np.vander(x, 3)
         a, b, _ = np.linalg.solve(A, y)
         convex.append(a > 0)
+        curvature.append(a)
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
     grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
@@ -151,21 +157,39 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         best = min(seen, key=lambda d: f(d))
     curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
     determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
-    return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined
+    # rho^2 is the mean of M squared whitened residuals of variance s^2 (1 when the stated noise is
+    # right; rho_min^2 estimates it), so the chi-square M rho^2(d) / s^2 has the Hessian
+    # 2 M a / s^2 and d's variance is s^2 / (M a) (a: the last parabola's d^2 coefficient)
+    n_res = 2 * len(window(0.0).obs_feature) if keep is None else 2 * int(keep.sum())
+    rho_min = seen[float(np.clip(best, -span_s, span_s))].residual
+    sigma = float(rho_min / np.sqrt(n_res * curvature[-1])) if determined and n_res else float("nan")
+    return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined, sigma
+
+
+# The automatic clock takes an offset found as the clocks' when it is this many sigmas from 0.
+OFFSET_SIGNIFICANT_SIGMAS = 3.0
+
+
+def offset_decision(d: float, sigma: float) -> bool:
+    """Whether an offset ``d`` found with ``sigma`` is told apart from 0 (OFFSET_SIGNIFICANT_SIGMAS)."""
+    return bool(np.isfinite(sigma)) and abs(d) > OFFSET_SIGNIFICANT_SIGMAS * sigma
 
 
 def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                          cfg: InitConfig, first: int, last: int, search_s: float,
                          gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
-                         max_wall_s: float = float("inf"), progress: bool = False) -> InitSearch:
+                         max_wall_s: float = float("inf"), progress: bool = False,
+                         offset_auto: bool = False) -> InitSearch:
     """The closed form on the windows from frame ``first`` (every ``cfg.stride`` frames, inside
     [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
     after ``first`` are not tried, nor any after ``max_wall_s`` seconds of work. With
     ``offset_span_s`` > 0 the camera-IMU time offset is searched on the window that passed
     (:func:`search_time_offset`); a window whose offset is not determined hands over to the
     next passing windows (up to OFFSET_EDGE_WINDOWS; the first is kept if none does
-    better). None passing is a VigraphError that says why (the reasons of
-    the windows tried) and what to do (errors.INIT_HINTS)."""
+    better); with ``offset_auto`` an offset that is not significant (:func:`offset_decision`)
+    gives the window's solution at 0 (the clocks taken as synchronised). None passing is a
+    VigraphError that says why (the reasons of the windows tried) and what to do
+    (errors.INIT_HINTS)."""
     started = time.perf_counter()
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
@@ -177,9 +201,15 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                                                            gravity=gravity)), 1):
         if r.ok:
             if offset_span_s > 0:
-                d, r, curve, determined = search_time_offset(imu, tracks, camera, noise, cfg, s, offset_span_s,
-                                                             gravity, r)
-                found = InitSearch(r, s, tried, dict(reasons), d, curve)
+                at_zero = r
+                d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
+                                                                    offset_span_s, gravity, r)
+                found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma)
+                if offset_auto and determined:
+                    significant = offset_decision(d, sigma)
+                    found = dataclasses.replace(found, offset_significant=significant)
+                    if not significant:
+                        return dataclasses.replace(found, result=at_zero, time_offset_s=0.0)
                 # a flat or edge optimum is a window with too little image motion to tell the
                 # clocks apart: the next passing windows (up to OFFSET_EDGE_WINDOWS) are tried
                 if determined:

@@ -10,7 +10,7 @@ translation t; with n_f = b0_f x R bk_f, t is orthogonal to every n_f, so
 
 solved locally from the gyro's rotation (a few degrees away). In the body frame
 R_B0_Bk = R_B_C R_hat R_C_B, and with the preintegrated R_k(b) = R_k(b_bar) Exp(J_k db)
-(J_k by re-integration) the bias follows from the stacked linear least squares
+(J_k analytic, preintegration.gyro_bias_jacobians) the bias follows from the stacked linear least squares
 
     log(R_k(b_bar)^T R_B0_Bk,vision) = J_k db,   k = 1 .. n-1.
 """
@@ -18,14 +18,15 @@ R_B0_Bk = R_B_C R_hat R_C_B, and with the preintegrated R_k(b) = R_k(b_bar) Exp(
 from __future__ import annotations
 
 import numpy as np
-from ..geometry import skew, so3_exp, so3_log
+from ..geometry import cross, so3_exp, so3_log
 from ..types import ImuSamples
-from .preintegration import preintegrate
+from .preintegration import gyro_bias_jacobians, preintegrate
 from .window import Window
 
 # Fewer common features than this make the eigen-solver's minimum unreliable.
 MIN_COMMON = 8
-EPS = 1e-6
+# A rotation step below this [rad] ends the alternation (a pixel is ~1e-3 rad).
+PHI_TOL = 1e-9
 
 
 def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
@@ -36,17 +37,16 @@ def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
     R; then a Gauss-Newton step in R = R Exp(phi), using
     n_f(phi) = n_f - [b0_f]x R [bk_f]x phi to first order."""
     R = R_init.copy()
-    Xb0 = skew(b0)
-    Xbk = skew(bk)
     for _ in range(iterations):
-        n = np.cross(b0, bk @ R.T)
+        n = cross(b0, bk @ R.T)
         _, V = np.linalg.eigh(n.T @ n)
         t = V[:, 0]
         r = n @ t
-        A = -np.einsum("i,fij,jk,fkl->fl", t, Xb0, R, Xbk)
+        # row f of d r / d phi: -t^T [b0_f]x R [bk_f]x = -((t x b0_f)^T R) x bk_f
+        A = -cross(cross(t, b0) @ R, bk)
         phi = -np.linalg.lstsq(A, r, rcond=None)[0]
         R = R @ so3_exp(phi)
-        if np.linalg.norm(phi) < 1e-12:
+        if np.linalg.norm(phi) < PHI_TOL:
             break
     return R
 
@@ -56,7 +56,7 @@ def gyro_bias_from_rotations(imu: ImuSamples, win: Window, b_g0: np.ndarray) -> 
     too few frames share enough features with frame 0."""
     R_BC = win.T_B_C[:3, :3]
     pre = preintegrate(imu, win.frame_t_ns, b_g0)
-    pres = [preintegrate(imu, win.frame_t_ns, b_g0 + EPS * e) for e in np.eye(3)]
+    JR = gyro_bias_jacobians(pre).JR
     in0 = win.obs_frame == 0
     feat0 = {int(f): i for f, i in zip(win.obs_feature[in0], np.flatnonzero(in0))}
     rows, rhs = [], []
@@ -69,8 +69,7 @@ def gyro_bias_from_rotations(imu: ImuSamples, win: Window, b_g0: np.ndarray) -> 
         R_gyro_C = R_BC.T @ pre.R[k] @ R_BC
         R_vis_C = relative_rotation(win.bearing[i0], win.bearing[i1], R_gyro_C)
         R_vis_B = R_BC @ R_vis_C @ R_BC.T
-        J = np.column_stack([so3_log(pre.R[k].T @ p.R[k]) / EPS for p in pres])
-        rows.append(J)
+        rows.append(JR[k])
         rhs.append(so3_log(pre.R[k].T @ R_vis_B))
     if len(rows) < 2:
         return None

@@ -422,7 +422,7 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
         held.append((through_L(lin.L, lin.rows3.H.reshape(m, 3, 9)[:, :, 6:9]),
                      cfg.accel_bias_prior_sigma))
     if not lay.gyro_bias:
-        held.append((gyro_columns(win, imu, st, lin.e), cfg.gyro_bias_prior_sigma))
+        held.append((gyro_columns(win, lin.pre, st, lin.rows3, lin.L), cfg.gyro_bias_prior_sigma))
     cov_psi, cov_F0 = _covariance(win, lin, st, noise, held)
     timings["covariance"] = (time.perf_counter() - t) * 1e3
 

@@ -118,6 +118,60 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
                          V_all[fi], VM_all[fi], Rm, a_m, w_g, w_m, h)
 
 
+@dataclass(frozen=True, eq=False)
+class GyroBiasJacobians:
+    """First-order effect of a gyro-bias change delta on the preintegrated quantities at the
+    window's frames (:func:`gyro_bias_jacobians`): R_k(b_g + delta) = R_k Exp(JR_k delta),
+    S_k(b_g + delta) = S_k + JS_k delta, M_k(b_g + delta) b = M_k b + (sum_i b_i K_k[i]) delta."""
+
+    JR: np.ndarray  # (n, 3, 3)
+    JS: np.ndarray  # (n, 3, 3)
+    K: np.ndarray   # (n, 3, 3, 3): K[k, i] for the unit vector e_i
+
+    def JMb(self, b: np.ndarray) -> np.ndarray:
+        """(n, 3, 3): d (M_k b) / d delta."""
+        return np.einsum("i,kiab->kab", b, self.K)
+
+
+def gyro_bias_jacobians(pre: Preintegrated) -> GyroBiasJacobians:
+    """The gyro-bias Jacobians of R, S, M at the frames, integrated once with the quantities
+    themselves (no re-integration at b_g + eps). A bias change delta turns the body rate by
+    -delta; to first order (the right Jacobian of each step ~ I: a step turns by |w| h ~ 1e-2
+    rad) the rotation's right perturbation is
+
+        JR(t) = -R(t)^T int_0^t R(s) ds = -R(t)^T VM(t)                  (Forster et al. 2017, eq. 44)
+
+    so the specific force f = R a_m moves by R [JR delta]x a_m = [f]x VM delta, and
+
+        JS(t) = int_0^t int_0^tau [f(s)]x VM(s) ds dtau,
+        d(M(t) b)/d delta = int_0^t int_0^tau [R(s) b]x VM(s) ds dtau = sum_i b_i K_i(t),
+
+    on the grid by the same Simpson rule as S and M (VM at an interval's midpoint by the
+    trapezoid over its first half)."""
+    h = pre.h
+    R, Rm = pre.grid_R, pre.mid_R
+    hh = h[:, None, None]
+    VM = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(hh / 6.0 * (R[:-1] + 4 * Rm + R[1:]), axis=0)])
+    VM_mid = VM[:-1] + hh / 4.0 * (R[:-1] + Rm)
+    f_mid = np.einsum("nij,nj->ni", Rm, pre.mid_a)
+
+    def double_integral(g0, gm, g1):
+        hx = h.reshape((-1,) + (1,) * (g0.ndim - 1))
+        v = np.concatenate([np.zeros((1,) + g0.shape[1:]), np.cumsum(hx / 6.0 * (g0 + 4 * gm + g1), axis=0)])
+        dp = hx * v[:-1] + hx * hx / 6.0 * (g0 + 2 * gm)
+        return np.concatenate([np.zeros((1,) + g0.shape[1:]), np.cumsum(dp, axis=0)])
+
+    # [x]x VM for x = f and the columns R e_i of R, on the grid and at the midpoints, in one go
+    x_grid = np.concatenate([pre.grid_f[:, None, :], np.swapaxes(R, 1, 2)], axis=1)  # (G, 4, 3)
+    x_mid = np.concatenate([f_mid[:, None, :], np.swapaxes(Rm, 1, 2)], axis=1)
+    g_grid = skew(x_grid) @ VM[:, None]
+    g_mid = skew(x_mid) @ VM_mid[:, None]
+    D = double_integral(g_grid[:-1], g_mid, g_grid[1:])[pre.frame_grid_index]  # (n, 4, 3, 3)
+    fi = pre.frame_grid_index
+    JR = -np.swapaxes(R[fi], 1, 2) @ VM[fi]
+    return GyroBiasJacobians(JR, D[:, 0], D[:, 1:])
+
+
 def error_covariance(pre: Preintegrated, noise: ImuNoise) -> np.ndarray:
     """Joint covariance of the preintegration errors nu_k = [dtheta_k, dp_k] (B0 frame) at
     frames k = 1..n-1 caused by IMU white noise: (6 (n-1), 6 (n-1)).

@@ -11,9 +11,10 @@ with the feature positions eliminated at every step exactly as in the linear sol
 stays on the sphere |g| = G: g = G (cos|d| g_hat + sin|d| T d / |d|), T an orthonormal
 basis of the tangent plane at g_hat (this is the roll/pitch refinement of RR-7530 eq. 33,
 parameterised without the gimbal lock of roll/pitch at pitch = +-90 deg, which EuRoC's IMU,
-x axis up, sits at). The b_g columns are the derivative of the rows w.r.t. the bias, by
-re-integrating the gyro (first-order bias correction of the preintegrated rotations) at
-b_g + eps e_j; every iteration re-integrates at the new b_g, so the fixed point is exact.
+x axis up, sits at). The b_g columns are the derivative of the residuals w.r.t. the bias,
+analytic through the preintegration's first-order bias Jacobians (gyro_columns,
+preintegration.gyro_bias_jacobians; they were finite differences, three re-integrations per
+step); every iteration re-integrates at the new b_g, so the fixed point is exact.
 The residual is the geometric one (the angle between the predicted and the measured ray, in
 units of its sigma, see angular_residuals), not the algebraic u^T p_C of the linear system:
 with fixed weights the algebraic residual shrinks with the scene, which biases the scale
@@ -26,13 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import skew
 from ..types import ImuSamples
-from .linear_system import Reduced, build_rows, reduce, row_starts, tangent_basis
-from .preintegration import Preintegrated, preintegrate
+from .linear_system import Reduced, build_rows, camera_points, reduce, row_starts, tangent_basis
+from .preintegration import Preintegrated, gyro_bias_jacobians, preintegrate
 from .window import Window
 
-# Finite-difference step of the gyro bias [rad/s]: rotation error eps * window ~ 1e-6 rad.
-EPS_BG = 1e-6
 # A relative cost decrease below this ends the iteration.
 COST_TOL = 1e-8
 
@@ -162,15 +162,23 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State):
     return rows3, s * k[:, None], L
 
 
-def gyro_columns(win: Window, imu: ImuSamples, st: State, e: np.ndarray) -> np.ndarray:
-    """d e / d b_g (2m, 3) by re-integrating the gyro at b_g + eps e_j."""
-    cols = []
-    for k in range(3):
-        bg = st.b_g.copy()
-        bg[k] += EPS_BG
-        _, e_k, _ = angular_residuals(win, preintegrate(imu, win.frame_t_ns, bg), st)
-        cols.append((e_k.reshape(-1) - e) / EPS_BG)
-    return np.column_stack(cols)
+def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarray) -> np.ndarray:
+    """d e / d b_g (2m, 3), analytic (preintegration.gyro_bias_jacobians): with x = F0 - P_k,
+    p_C = R_CB (R_k^T x - p_BC), R_k^T -> Exp(-JR_k delta) R_k^T and P_k -> P_k + (JS_k -
+    d(M_k b_A)) delta,
+
+        d p_C / d delta = R_CB ([R_k^T x]x JR_k - R_k^T (JS_k - d(M_k b_A)/d delta)),
+
+    and e follows through L (angular_residuals) from s = U3 p_C."""
+    jac = gyro_bias_jacobians(pre)
+    k = win.obs_frame
+    R_BC, p_BC = win.T_B_C[:3, :3], win.T_B_C[:3, 3]
+    p_C = camera_points(win, pre, st.F0, st.theta())
+    y = p_C @ R_BC.T + p_BC  # R_k^T x
+    dP = (jac.JS - jac.JMb(st.b_a))[k]
+    d_body = skew(y) @ jac.JR[k] - np.swapaxes(pre.R[k], 1, 2) @ dP
+    X3 = rows3.U @ (R_BC.T @ d_body)
+    return through_L(L, X3)
 
 
 def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
@@ -196,7 +204,7 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) ->
     if lay.accel_bias:
         cols.append(He[:, 6:9])
     if lay.gyro_bias:
-        cols.append(gyro_columns(win, imu, st, e))
+        cols.append(gyro_columns(win, pre, st, rows3, L))
     Hpsi = np.column_stack(cols)
     red = reduce(Je, Hpsi, -e, np.ones(len(e)), row_starts(win))
     cost = float(e @ e)

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..config import InitConfig
 from ..errors import InitError
+from ..geometry import cross
 from ..types import ImuSamples
 from .linear_system import build_rows, camera_points, reduce, row_starts
 from .preintegration import preintegrate
@@ -49,7 +50,7 @@ def angular_errors(win: Window, pre, theta: np.ndarray, F0: np.ndarray) -> np.nd
     frame, over the pixel's angular sigma (behind the camera: inf)."""
     p_C = camera_points(win, pre, F0, theta)
     d = np.linalg.norm(p_C, axis=1)
-    sin = np.linalg.norm(np.cross(win.bearing, p_C), axis=1) / np.maximum(d, 1e-12)
+    sin = np.linalg.norm(cross(win.bearing, p_C), axis=1) / np.maximum(d, 1e-12)
     e = sin / win.pixel_sigma_rad
     return np.where(np.sum(win.bearing * p_C, axis=1) > 0, e, np.inf)
 
