@@ -12,7 +12,7 @@ from vigraph.config import InitConfig, SimConfig, apply_overrides
 from vigraph.errors import InitError
 from vigraph.frontends.sim import simulate
 from vigraph.frontends.sim.camera import camera_poses
-from vigraph.geometry import so3_log
+from vigraph.geometry import skew, so3_log
 from vigraph.init import initialize, make_window, roll_pitch, try_initialize
 from vigraph.init.linear_system import build_rows, reduce, row_starts
 from vigraph.init.preintegration import interp_readings, preintegrate
@@ -183,6 +183,60 @@ def test_gyro_bias_jacobians_match_reintegration():
         got = {"R": jac.JR[:, :, j], "S": jac.JS[:, :, j], "Mb": jac.JMb(b)[:, :, j], "e": cols[:, j]}
         for name in fd:
             assert np.abs(got[name] - fd[name]).max() <= 1e-3 * np.abs(fd[name]).max(), (name, j)
+
+
+def _error_covariance_by_recursion(pre, noise):
+    """The reference: P = F P F^T + Q per grid interval, Cov(e_k, e_j) = Phi(k<-j) P_j."""
+    grid_t = pre.grid_t_ns
+    h = np.diff(grid_t).astype(float) * 1e-9
+    qg = noise.gyro_noise_density ** 2
+    qa = noise.accel_noise_density ** 2
+    n = len(pre.dt)
+    P = np.zeros((9, 9))
+    Phi_acc = np.eye(9)  # transition from the start
+    frames = {int(i): k for k, i in enumerate(pre.frame_grid_index)}
+    P_f = [np.zeros((9, 9))] * n
+    Phi_f = [np.eye(9)] * n
+    I3 = np.eye(3)
+    F = np.eye(9)
+    Q = np.zeros((9, 9))
+    for k in range(len(h)):
+        dt = h[k]
+        fx = skew(pre.grid_f[k])
+        F[3:6, 0:3] = -fx * dt
+        F[6:9, 0:3] = -0.5 * fx * dt * dt
+        F[6:9, 3:6] = I3 * dt
+        # continuous white noise integrated over dt (first-order in dt for each block)
+        Q[0:3, 0:3] = qg * dt * I3
+        Q[3:6, 3:6] = qa * dt * I3
+        Q[6:9, 6:9] = qa * dt ** 3 / 3.0 * I3
+        Q[3:6, 6:9] = Q[6:9, 3:6] = qa * dt ** 2 / 2.0 * I3
+        P = F @ P @ F.T + Q
+        Phi_acc = F @ Phi_acc
+        if k + 1 in frames:
+            P_f[frames[k + 1]] = P.copy()
+            Phi_f[frames[k + 1]] = Phi_acc.copy()
+    sel = np.r_[0:3, 6:9]  # dtheta and dp
+    m = n - 1
+    C = np.zeros((6 * m, 6 * m))
+    for a in range(1, n):
+        for b in range(a, n):
+            # Cov(e_b, e_a) = Phi(b <- a) P_a, Phi(b <- a) = Phi_b Phi_a^-1
+            Phi_ba = Phi_f[b] @ np.linalg.inv(Phi_f[a])
+            block = (Phi_ba @ P_f[a])[np.ix_(sel, sel)]
+            C[6 * (b - 1):6 * b, 6 * (a - 1):6 * a] = block
+            C[6 * (a - 1):6 * a, 6 * (b - 1):6 * b] = block.T
+    return C
+
+def test_error_covariance_equals_the_recursion():
+    """The vectorised preintegration error covariance is the per-interval recursion's, to
+    round-off (both sum the same products; 1e-12 relative leaves 1e3 ulps per term)."""
+    from vigraph.init.preintegration import error_covariance
+    res = sim("msckf-circle", BIASES, noise=True)
+    pre = preintegrate(res.imu, res.tracks.frame_t_ns[20:50:3], np.zeros(3))
+    a, b = error_covariance(pre, res.imu_noise), _error_covariance_by_recursion(pre, res.imu_noise)
+    assert a.shape == b.shape == (54, 54)
+    assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
 
 
 def test_refinement_recovers_both_biases_exactly():

@@ -178,45 +178,38 @@ def error_covariance(pre: Preintegrated, noise: ImuNoise) -> np.ndarray:
 
     Error dynamics (left perturbation R = Exp(dtheta) R_hat, f = R_hat a_m):
         dtheta' = -R_hat n_g,   dv' = -[f]x dtheta - R_hat n_a,   dp' = dv,
-    discretised per grid interval; cross-covariances via Cov(e_k, e_j) = Phi(k<-j) P_j.
-    """
-    grid_t = pre.grid_t_ns
-    h = np.diff(grid_t).astype(float) * 1e-9
+    discretised per grid interval j (length h_j; first order in h for the [f]x coupling, the
+    white noise integrated exactly). Both noises enter in B0 rotated by R_hat, so they are
+    isotropic there (covariance q h I per interval) and every error is a sum over the
+    intervals' independent increments: the gyro's g_j (added to dtheta after interval j) reaches
+    frame k at grid index K > j as
+
+        dtheta_K += g_j,   dp_K += -(D_K - D_(j+1) - (T_K - T_(j+1)) C_(j+1)) g_j,
+
+    with the running sums C_i = sum_(l<i) [f_l]x h_l, D_i = sum_(l<i) (h_l C_l + [f_l]x h_l^2 / 2),
+    T_i = sum_(l<i) h_l; the accelerometer's reaches dp only, through the double integral:
+    Cov(dp_a, dp_b) = q_a (t_a t_b m - (t_a + t_b) m^2 / 2 + m^3 / 3) I, m = min(t_a, t_b).
+    Cov(nu_a, nu_b) = sum_(j < min(K_a, K_b)) q_g h_j A_aj A_bj^T + the accelerometer's, all
+    frames at once (the recursion P = F P F^T + Q per interval, vectorised)."""
+    h = np.diff(pre.grid_t_ns).astype(float) * 1e-9
     qg = noise.gyro_noise_density ** 2
     qa = noise.accel_noise_density ** 2
-    n = len(pre.dt)
-    P = np.zeros((9, 9))
-    Phi_acc = np.eye(9)  # transition from the start
-    frames = {int(i): k for k, i in enumerate(pre.frame_grid_index)}
-    P_f = [np.zeros((9, 9))] * n
-    Phi_f = [np.eye(9)] * n
-    I3 = np.eye(3)
-    F = np.eye(9)
-    Q = np.zeros((9, 9))
-    for k in range(len(h)):
-        dt = h[k]
-        fx = skew(pre.grid_f[k])
-        F[3:6, 0:3] = -fx * dt
-        F[6:9, 0:3] = -0.5 * fx * dt * dt
-        F[6:9, 3:6] = I3 * dt
-        # continuous white noise integrated over dt (first-order in dt for each block)
-        Q[0:3, 0:3] = qg * dt * I3
-        Q[3:6, 3:6] = qa * dt * I3
-        Q[6:9, 6:9] = qa * dt ** 3 / 3.0 * I3
-        Q[3:6, 6:9] = Q[6:9, 3:6] = qa * dt ** 2 / 2.0 * I3
-        P = F @ P @ F.T + Q
-        Phi_acc = F @ Phi_acc
-        if k + 1 in frames:
-            P_f[frames[k + 1]] = P.copy()
-            Phi_f[frames[k + 1]] = Phi_acc.copy()
-    sel = np.r_[0:3, 6:9]  # dtheta and dp
-    m = n - 1
-    C = np.zeros((6 * m, 6 * m))
-    for a in range(1, n):
-        for b in range(a, n):
-            # Cov(e_b, e_a) = Phi(b <- a) P_a, Phi(b <- a) = Phi_b Phi_a^-1
-            Phi_ba = Phi_f[b] @ np.linalg.inv(Phi_f[a])
-            block = (Phi_ba @ P_f[a])[np.ix_(sel, sel)]
-            C[6 * (b - 1):6 * b, 6 * (a - 1):6 * a] = block
-            C[6 * (a - 1):6 * a, 6 * (b - 1):6 * b] = block.T
-    return C
+    fx = skew(pre.grid_f[:-1])  # (G-1, 3, 3)
+    zero = np.zeros((1, 3, 3))
+    C = np.concatenate([zero, np.cumsum(fx * h[:, None, None], axis=0)])  # (G, 3, 3)
+    D = np.concatenate([zero, np.cumsum(h[:, None, None] * C[:-1] + 0.5 * fx * (h * h)[:, None, None], axis=0)])
+    T = np.concatenate([[0.0], np.cumsum(h)])
+    K = pre.frame_grid_index[1:]  # the frames k >= 1
+    m = len(K)
+    # A_p of frame a for increment j (zero unless j < K_a)
+    Ap = -(D[K][:, None] - D[None, 1:] - (T[K][:, None] - T[None, 1:])[:, :, None, None] * C[None, 1:])
+    mask = (np.arange(len(h))[None, :] < K[:, None]).astype(float)  # (m, G-1)
+    A = np.concatenate([np.broadcast_to(np.eye(3), Ap.shape), Ap], axis=2) * mask[:, :, None, None]  # (m, G-1, 6, 3)
+    A2 = np.swapaxes(A, 1, 2).reshape(6 * m, -1)  # rows (a, x), columns (j, k)
+    Cov = (A2 * np.repeat(qg * h, 3)) @ A2.T
+    ta = T[K]
+    mm = np.minimum(ta[:, None], ta[None, :])
+    pp = qa * (ta[:, None] * ta[None, :] * mm - (ta[:, None] + ta[None, :]) * mm ** 2 / 2 + mm ** 3 / 3)
+    Cov = Cov.reshape(m, 6, m, 6)
+    Cov[:, 3:, :, 3:] += pp[:, None, :, None] * np.eye(3)[None, :, None, :]
+    return Cov.reshape(6 * m, 6 * m)
