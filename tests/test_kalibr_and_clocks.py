@@ -9,6 +9,7 @@ from vigraph.cli import main
 from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.errors import DatasetError
 from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.init.driver import OFFSET_SIGNIFICANT_SIGMAS
 from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
@@ -169,7 +170,8 @@ def test_the_default_run_finds_an_unsynchronised_clock(offset_dataset):
     off = run(d, cfg).summary["time_offset_s"]
     assert off["mode"].startswith("automatic:") and off["mode"].endswith("estimated")
     # the test's sigma: the offset is many of them from 0
-    assert abs(off["tested"] - 0.015) < 3 * off["tested_sigma"] + 1e-3 and off["tested"] > 3 * off["tested_sigma"]
+    assert abs(off["tested"] - 0.015) < 3 * off["tested_sigma"] + 1e-3
+    assert off["tested"] > OFFSET_SIGNIFICANT_SIGMAS * off["tested_sigma"]
     assert abs(off["total"] - 0.015) < 1e-3
 
 
@@ -184,7 +186,7 @@ def test_the_default_run_on_synchronised_clocks_is_the_fixed_run(circle_dataset_
     fixed = run(d, with_values(cfg, {"camera.time_offset_s": 0.0}))
     off = auto.summary["time_offset_s"]
     assert "taken as synchronised" in off["mode"], off["mode"]
-    assert abs(off["tested"]) < 3 * off["tested_sigma"]
+    assert abs(off["tested"]) < OFFSET_SIGNIFICANT_SIGMAS * off["tested_sigma"]
     assert fixed.summary["time_offset_s"]["mode"] == "not estimated: camera.time_offset_s fixes it"
     np.testing.assert_array_equal(auto.trajectory.t_ns, fixed.trajectory.t_ns)
     np.testing.assert_array_equal(auto.trajectory.p_W, fixed.trajectory.p_W)

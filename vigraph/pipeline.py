@@ -205,10 +205,10 @@ def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, s
     if probe is None:
         return with_estimate(cfg, True), ("automatic: no closed-form window to test it on (a start at rest with no "
                                           "window passing after it): estimated by the back-end")
-    d, sigma = probe.time_offset_s, probe.time_offset_sigma_s
+    d, sigma = probe.offset_found_s, probe.time_offset_sigma_s
     if probe.offset_significant is False:
-        return with_estimate(cfg, False), (f"automatic: not told apart from 0 on the initialisation window "
-                                           f"(sigma {sigma * 1e3:.2f} ms): the clocks are taken as synchronised")
+        return with_estimate(cfg, False), (f"automatic: {d * 1e3:.2f} +- {sigma * 1e3:.2f} ms on the initialisation "
+                                           f"window is not told apart from 0: the clocks are taken as synchronised")
     if probe.offset_significant:
         return with_estimate(cfg, True), (f"automatic: {d * 1e3:.2f} +- {sigma * 1e3:.2f} ms found on the "
                                           f"initialisation window: estimated")
@@ -320,7 +320,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
         "time_offset_s": {"mode": clock, **time_offset_summary(offset, search, cfg,
                                                                out_b.stats.summary().get("time_offset_s", {}), refined),
-                          **({} if probe is None else {"tested": probe.time_offset_s,
+                          **({} if probe is None else {"tested": _finite(probe.offset_found_s),
                                                        "tested_sigma": _finite(probe.time_offset_sigma_s)})},
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,

@@ -81,7 +81,7 @@ class InitSearch:
     0 unless searched; ``offset_curve``: the (offset [s], residual) pairs evaluated;
     ``time_offset_sigma_s`` its 1-sigma from the residual's curvature; ``offset_significant``:
     with the automatic clock, whether it is told apart from 0 - False: the clocks are taken as
-    synchronised and ``time_offset_s`` is 0)."""
+    synchronised and ``time_offset_s`` is 0, ``offset_found_s`` keeps what the search found)."""
 
     result: InitResult
     frame: int
@@ -91,6 +91,7 @@ class InitSearch:
     offset_curve: tuple = ()
     time_offset_sigma_s: float = float("nan")
     offset_significant: bool | None = None
+    offset_found_s: float = float("nan")
 
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
@@ -166,8 +167,10 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined, sigma
 
 
-# The automatic clock takes an offset found as the clocks' when it is this many sigmas from 0.
-OFFSET_SIGNIFICANT_SIGMAS = 3.0
+# The automatic clock takes an offset found as the clocks' when it is this many sigmas from 0:
+# the curvature's sigma leaves out the model's systematic error (on a slow window after a rest,
+# synchronised data gave -1.75 +- 0.54 ms), and 15 ms is 30-60 of them (docs/time_offset.md).
+OFFSET_SIGNIFICANT_SIGMAS = 5.0
 
 
 def offset_decision(d: float, sigma: float) -> bool:
@@ -204,7 +207,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                 at_zero = r
                 d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
                                                                     offset_span_s, gravity, r)
-                found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma)
+                found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma, offset_found_s=d)
                 if offset_auto and determined:
                     significant = offset_decision(d, sigma)
                     found = dataclasses.replace(found, offset_significant=significant)
