@@ -96,7 +96,7 @@ class InitSearch:
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                        cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
-                       at_zero: InitResult | None = None) -> tuple[float, InitResult, tuple]:
+                       at_zero: InitResult | None = None, quick: bool = False) -> tuple[float, InitResult, tuple]:
     """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
@@ -104,7 +104,10 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     one through d1 and d1 +- span/8 the answer (8 closed-form solves), all on the same
     observations (with ``cfg.robust``: the inliers of the solution at 0, solved plainly). Returns (offset, the
     InitResult there, the (offset, residual) pairs tried, whether it is determined: the final
-    parabola convex and the optimum inside the span); the window must pass at 0."""
+    parabola convex and the optimum inside the span, and its 1-sigma); the window must pass at
+    0. ``quick`` (the automatic clock's test): only 0 and +-span/2 - rho^2 is a parabola, so
+    three points give its vertex and curvature, hence the offset and its sigma (2 solves
+    besides the one at 0, not 8); the InitResult returned is then the one at 0."""
     frames = window_frames(start, cfg)
     seen: dict[float, InitResult] = {}
 
@@ -144,6 +147,17 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         curvature.append(a)
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
+    if quick:
+        x = np.array([-0.5, 0.0, 0.5]) * span_s
+        y = np.array([f(d) for d in x])
+        best = vertex(x, y) if np.all(np.isfinite(y)) else 0.0
+        determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
+        a, b, c = np.linalg.solve(np.vander(x, 3), y) if determined else (np.nan, np.nan, np.nan)
+        rho_min = float(np.sqrt(max(c - b * b / (4 * a), 1e-12))) if determined else np.nan
+        curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
+        n_res = 2 * len(window(0.0).obs_feature) if keep is None else 2 * int(keep.sum())
+        sigma = float(rho_min / np.sqrt(n_res * a)) if determined and n_res else float("nan")
+        return best, seen[0.0], curve, determined, sigma
     grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
     vals = np.array([f(d) for d in grid])
     k = int(np.clip(np.argmin(vals), 1, 3))
@@ -206,7 +220,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
             if offset_span_s > 0:
                 at_zero = r
                 d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
-                                                                    offset_span_s, gravity, r)
+                                                                    offset_span_s, gravity, r, quick=offset_auto)
                 found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma, offset_found_s=d)
                 if offset_auto and determined:
                     significant = offset_decision(d, sigma)
