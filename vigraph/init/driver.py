@@ -107,7 +107,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     parabola convex and the optimum inside the span, and its 1-sigma); the window must pass at
     0. ``quick`` (the automatic clock's test): only 0 and +-span/2 - rho^2 is a parabola, so
     three points give its vertex and curvature, hence the offset and its sigma (2 solves
-    besides the one at 0, not 8); the InitResult returned is then the one at 0."""
+    besides the one at 0, not 8; the InitResult returned is then the one at 0); when one of
+    them fails its guards (far from the clocks' offset) the full search runs on."""
     frames = window_frames(start, cfg)
     seen: dict[float, InitResult] = {}
 
@@ -147,10 +148,9 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         curvature.append(a)
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
-    if quick:
-        x = np.array([-0.5, 0.0, 0.5]) * span_s
-        y = np.array([f(d) for d in x])
-        best = vertex(x, y) if np.all(np.isfinite(y)) else 0.0
+    x = np.array([-0.5, 0.0, 0.5]) * span_s
+    if quick and np.all(np.isfinite(y := np.array([f(d) for d in x]))):
+        best = vertex(x, y)
         determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
         a, b, c = np.linalg.solve(np.vander(x, 3), y) if determined else (np.nan, np.nan, np.nan)
         rho_min = float(np.sqrt(max(c - b * b / (4 * a), 1e-12))) if determined else np.nan
