@@ -53,12 +53,7 @@ def main():
         if len(args.seeds) > 1:
             seq = f"{seq} seed {seed}"
         with tempfile.TemporaryDirectory() as d:
-            data = {}
-            for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
-                sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
-                                                           {"camera.time_offset_s": off}), seed=seed)
-                write_dataset(sim, Path(d) / name)
-                data[name] = (sim, read_dataset(Path(d) / name))
+            data = replay_pair(gt, seed, args, Path(d))
             for label in args.backends:
                 out = {}
                 for name in ("sync", "offset"):
@@ -89,6 +84,18 @@ def main():
               f"{np.abs(e).max():.2f} |")
 
 
+def replay_pair(gt: Path, seed: int, args, d: Path) -> dict:
+    """{"sync": (sim, dataset), "offset": (sim, dataset)}: the replay of ``gt`` simulated with
+    the same noise synchronised and with the camera ``args.offset_ms`` behind, written to ``d``."""
+    data = {}
+    for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
+        sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
+                                                   {"camera.time_offset_s": off}), seed=seed)
+        write_dataset(sim, d / name)
+        data[name] = (sim, read_dataset(d / name, warn=False))
+    return data
+
+
 def _stage_s(r) -> float:
     w = r.summary["wall_time_s"]
     return sum(w.get(k, 0.0) for k in ("init_s", "offset_refinement_s", "backend_s"))
@@ -104,12 +111,7 @@ def default_against_fixed(args) -> None:
     for seq, seed in [(q, s) for q in args.sequences for s in args.seeds]:
         gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
         with tempfile.TemporaryDirectory() as d:
-            data = {}
-            for name, off in (("sync", 0.0), ("offset", args.offset_ms * 1e-3)):
-                sim = simulate(f"replay:{gt}", with_values(SimConfig(duration=args.duration),
-                                                           {"camera.time_offset_s": off}), seed=seed)
-                write_dataset(sim, Path(d) / name)
-                data[name] = (sim, read_dataset(Path(d) / name, warn=False))
+            data = replay_pair(gt, seed, args, Path(d))
             for label in args.backends:
                 res = {}
                 for name, fixed in (("sync", True), ("sync", False), ("offset", False)):

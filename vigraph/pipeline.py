@@ -181,10 +181,12 @@ def probe_clock(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: Init
     start = search.frame
     if search.result.branch == "standstill":
         start += len(search.result.frame_t_ns) - 1
-    start = max(start, int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(span * 1e9))))
+    covered = int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(span * 1e9)))
+    known = search.result if start >= covered and search.result.branch != "standstill" else None
     try:
-        return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, start, last,
-                                    cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s, offset_auto=True)
+        return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, max(start, covered), last,
+                                    cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s, offset_auto=True,
+                                    at_first=known)
     except VigraphError:
         return None
 
@@ -214,10 +216,6 @@ def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, s
                                           f"initialisation window: estimated")
     return with_estimate(cfg, True), ("automatic: not determined on the initialisation windows (too little image "
                                       "motion): estimated by the back-end")
-
-
-def _finite(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
 
 
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
@@ -320,8 +318,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
         "time_offset_s": {"mode": clock, **time_offset_summary(offset, search, cfg,
                                                                out_b.stats.summary().get("time_offset_s", {}), refined),
-                          **({} if probe is None else {"tested": _finite(probe.offset_found_s),
-                                                       "tested_sigma": _finite(probe.time_offset_sigma_s)})},
+                          **({} if probe is None else {"tested": probe.offset_found_s,  # NaN -> null in the file
+                                                       "tested_sigma": probe.time_offset_sigma_s})},
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,

@@ -16,6 +16,7 @@ wall time spent on the window, all stages).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -96,7 +97,8 @@ class InitSearch:
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                        cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
-                       at_zero: InitResult | None = None, quick: bool = False) -> tuple[float, InitResult, tuple]:
+                       at_zero: InitResult | None = None, quick: bool = False
+                       ) -> tuple[float, InitResult, tuple, bool, float]:
     """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
@@ -138,47 +140,41 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         r = seen[d]
         return r.residual ** 2 if r.ok else np.inf
 
-    convex, curvature = [], []
+    parabolas = []  # (a, b, c) of every parabola fitted, rho^2 = a d^2 + b d + c
 
     def vertex(x: np.ndarray, y: np.ndarray) -> float:
         """The parabola's minimum through three points (the middle one if it is not convex)."""
-        A = np.vander(x, 3)
-        a, b, _ = np.linalg.solve(A, y)
-        convex.append(a > 0)
-        curvature.append(a)
+        a, b, c = np.linalg.solve(np.vander(x, 3), y)
+        parabolas.append((a, b, c))
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
     x = np.array([-0.5, 0.0, 0.5]) * span_s
     if quick and np.all(np.isfinite(y := np.array([f(d) for d in x]))):
-        best = vertex(x, y)
-        determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
-        a, b, c = np.linalg.solve(np.vander(x, 3), y) if determined else (np.nan, np.nan, np.nan)
-        rho_min = float(np.sqrt(max(c - b * b / (4 * a), 1e-12))) if determined else np.nan
-        curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
-        n_res = 2 * len(window(0.0).obs_feature) if keep is None else 2 * int(keep.sum())
-        sigma = float(rho_min / np.sqrt(n_res * a)) if determined and n_res else float("nan")
-        return best, seen[0.0], curve, determined, sigma
-    grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
-    vals = np.array([f(d) for d in grid])
-    k = int(np.clip(np.argmin(vals), 1, 3))
-    x, y = grid[k - 1:k + 2], vals[k - 1:k + 2]
-    d1 = vertex(x, y) if np.all(np.isfinite(y)) else float(grid[np.argmin(vals)])
-    h = span_s / 8
-    x2 = np.clip(np.array([d1 - h, d1, d1 + h]), -span_s, span_s)
-    y2 = np.array([f(d) for d in x2])
-    best = vertex(x2, y2) if np.all(np.isfinite(y2)) and len(set(x2)) == 3 else d1
-    best = float(np.clip(best, -span_s, span_s))
-    if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
-        best = min(seen, key=lambda d: f(d))
+        best, result = vertex(x, y), seen[0.0]
+    else:
+        grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
+        vals = np.array([f(d) for d in grid])
+        k = int(np.clip(np.argmin(vals), 1, 3))
+        x, y = grid[k - 1:k + 2], vals[k - 1:k + 2]
+        d1 = vertex(x, y) if np.all(np.isfinite(y)) else float(grid[np.argmin(vals)])
+        h = span_s / 8
+        x2 = np.clip(np.array([d1 - h, d1, d1 + h]), -span_s, span_s)
+        y2 = np.array([f(d) for d in x2])
+        best = vertex(x2, y2) if np.all(np.isfinite(y2)) and len(set(x2)) == 3 else d1
+        best = float(np.clip(best, -span_s, span_s))
+        if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
+            best = min(seen, key=lambda d: f(d))
+        result = seen[float(np.clip(best, -span_s, span_s))]
     curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
-    determined = bool(convex) and convex[-1] and abs(best) < OFFSET_EDGE * span_s
+    a, b, c = parabolas[-1] if parabolas else (0.0, 0.0, 0.0)
+    determined = a > 0 and abs(best) < OFFSET_EDGE * span_s
     # rho^2 is the mean of M squared whitened residuals of variance s^2 (1 when the stated noise is
-    # right; rho_min^2 estimates it), so the chi-square M rho^2(d) / s^2 has the Hessian
-    # 2 M a / s^2 and d's variance is s^2 / (M a) (a: the last parabola's d^2 coefficient)
+    # right; the parabola's minimum rho_min^2 estimates it), so the chi-square M rho^2(d) / s^2
+    # has the Hessian 2 M a / s^2 and d's variance is s^2 / (M a)
     n_res = 2 * len(window(0.0).obs_feature) if keep is None else 2 * int(keep.sum())
-    rho_min = seen[float(np.clip(best, -span_s, span_s))].residual
-    sigma = float(rho_min / np.sqrt(n_res * curvature[-1])) if determined and n_res else float("nan")
-    return best, seen[float(np.clip(best, -span_s, span_s))], curve, determined, sigma
+    rho_min = np.sqrt(max(c - b * b / (4 * a), 1e-12)) if determined else np.nan
+    sigma = float(rho_min / np.sqrt(n_res * a)) if determined and n_res else float("nan")
+    return best, result, curve, bool(determined), sigma
 
 
 # The automatic clock takes an offset found as the clocks' when it is this many sigmas from 0:
@@ -196,7 +192,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                          cfg: InitConfig, first: int, last: int, search_s: float,
                          gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
                          max_wall_s: float = float("inf"), progress: bool = False,
-                         offset_auto: bool = False) -> InitSearch:
+                         offset_auto: bool = False, at_first: InitResult | None = None) -> InitSearch:
     """The closed form on the windows from frame ``first`` (every ``cfg.stride`` frames, inside
     [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
     after ``first`` are not tried, nor any after ``max_wall_s`` seconds of work. With
@@ -204,9 +200,9 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     (:func:`search_time_offset`); a window whose offset is not determined hands over to the
     next passing windows (up to OFFSET_EDGE_WINDOWS; the first is kept if none does
     better); with ``offset_auto`` an offset that is not significant (:func:`offset_decision`)
-    gives the window's solution at 0 (the clocks taken as synchronised). None passing is a
-    VigraphError that says why (the reasons of the windows tried) and what to do
-    (errors.INIT_HINTS)."""
+    gives the window's solution at 0 (the clocks taken as synchronised). ``at_first``: the
+    window at ``first`` already solved (not solved again). None passing is a VigraphError that
+    says why (the reasons of the windows tried) and what to do (errors.INIT_HINTS)."""
     started = time.perf_counter()
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
@@ -214,8 +210,11 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     failed = []  # the starts of the windows that failed
     tried = 0
     edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
-    for tried, (s, r) in enumerate(zip(starts, run_windows(imu, tracks, camera, noise, cfg, starts, progress,
-                                                           gravity=gravity)), 1):
+    solved = run_windows(imu, tracks, camera, noise, cfg, starts, progress, gravity=gravity)
+    if at_first is not None and starts and starts[0] == first:
+        solved = itertools.chain([at_first], run_windows(imu, tracks, camera, noise, cfg, starts[1:], progress,
+                                                         gravity=gravity))
+    for tried, (s, r) in enumerate(zip(starts, solved), 1):
         if r.ok:
             if offset_span_s > 0:
                 at_zero = r

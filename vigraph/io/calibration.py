@@ -129,15 +129,19 @@ def is_asl(doc: dict) -> bool:
     return "T_BS" in doc
 
 
+def _open(path: str | Path, label: str | None, what: str, missing: str) -> tuple[Path, str, dict]:
+    """(path, its label in the sources: ``label`` or the path, the YAML document)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(missing, path)
+    return path, label or str(path), load_yaml(path, what)
+
+
 def camera_file(path: str | Path, label: str | None = None, asl: bool | None = None) -> Parts:
     """The parts of a camera calibration file: an ASL cam0 sensor.yaml or a Kalibr camchain
     (``asl``: which, None = found from the keys; ``label`` names it in the sources, default
     its path)."""
-    path = Path(path)
-    label = label or str(path)
-    if not path.is_file():
-        raise DatasetError("calibration file not found", path)
-    doc = load_yaml(path, "camera calibration file")
+    path, label, doc = _open(path, label, "camera calibration file", "calibration file not found")
     if asl or (asl is None and is_asl(doc)):
         cam, res = _camera_of(doc, path, coeffs_key="distortion_coefficients")
         if cam is None:
@@ -169,11 +173,7 @@ def imu_file(path: str | Path, label: str | None = None, asl: bool | None = None
     """The parts of an IMU calibration file: an ASL imu0 sensor.yaml or a Kalibr imu.yaml
     (``asl`` and ``label`` as for :func:`camera_file`); an IMU rate it does not give is measured
     from the stamps."""
-    path = Path(path)
-    label = label or str(path)
-    if not path.is_file():
-        raise DatasetError("IMU calibration file not found", path)
-    doc = load_yaml(path, "IMU calibration file")
+    path, label, doc = _open(path, label, "IMU calibration file", "IMU calibration file not found")
     if asl or (asl is None and is_asl(doc)):
         rate = as_float(doc, "rate_hz", path, positive=True) if "rate_hz" in doc else None
         return Parts(label, noise=_noise_of(doc, path, required=True), imu_rate_hz=rate,
