@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -287,7 +288,14 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     cfg, clock = decide_clock(cfg, probe)
     if not auto or cfg.camera.estimate_time_offset:
         first, last = _time_range(ds, tracks, cfg)
-        inp, search = backend_input(ds, cfg, tracks, first, last, bar)
+        # after a closed-form start the windows before the one that passed at 0 fail again: the
+        # estimating initialisation starts at that one (or the first the search span lets it)
+        again = search.frame if probe is not None and search.result.branch != "standstill" else first
+        inp, est = backend_input(ds, cfg, tracks, max(first, again), last, bar)
+        if again > first:  # the windows solved in all
+            est = dataclasses.replace(est, tried=search.tried + est.tried,
+                                      reasons=dict(Counter(search.reasons) + Counter(est.reasons)))
+        search = est
     init = search.result
     timings["init_s"] = time.perf_counter() - t
     refined = None
