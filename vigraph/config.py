@@ -586,6 +586,19 @@ class CameraRunConfig(_Section):
 
 
 @dataclass(frozen=True)
+class ImuRunConfig(_Section):
+    """The IMU noise a run uses (vigraph.imu_noise, docs/imu_noise.md): ``noise`` 'stated' (the
+    calibration's, the default), 'estimated' (the white-noise densities measured from the
+    readings; the random walks stated) or 'auto' (the stated density unless the measured one is
+    10x or more away, either way). A density 5x or more from its measurement is warned about
+    whatever the mode, and summary.json imu_noise gives both. 'auto' is not the default yet: on
+    the real hand-held slice the measured white noise (the sample-to-sample level) is 30x below
+    what its back-ends need, and the run diverges where 'stated' fails with a clear message."""
+
+    noise: Literal["stated", "estimated", "auto"] = "stated"
+
+
+@dataclass(frozen=True)
 class VizConfig(_Section):
     """What ``--viz`` logs to Rerun (vigraph.viz.rerun_log): every ``image_every``-th frame's
     image, JPEG-compressed at ``jpeg_quality`` (0 = uncompressed; 752x480 grey: ~40 KB a frame
@@ -607,7 +620,7 @@ class RunConfig(_Section):
     (or ASL sensor.yaml files) over the dataset's own, value by value (vigraph.io.calibration);
     ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
     of a ROS bag to read (None = found from the bag's message types). One section per
-    stage: ``camera`` (its clock), ``klt`` (the image tracker, when the dataset has no
+    stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, and ``viz`` (what ``--viz`` logs)."""
 
     backend: str = field(default="smoother", metadata={"choices": _backend_names})
@@ -622,6 +635,7 @@ class RunConfig(_Section):
     imu_topic: Optional[str] = None
     gt_topic: Optional[str] = None
     camera: CameraRunConfig = field(default_factory=CameraRunConfig)
+    imu: ImuRunConfig = field(default_factory=ImuRunConfig)
     klt: KltConfig = field(default_factory=KltConfig)
     init: InitConfig = field(default_factory=InitConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)

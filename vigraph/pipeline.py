@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,8 @@ from . import __version__
 from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
-from .errors import VigraphError
+from .errors import VigraphError, VigraphWarning
+from .imu_noise import estimate_noise, noise_to_use
 from .init import InitSearch, first_initialization, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.outputs import check_output
@@ -219,6 +221,16 @@ def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, s
                                       "motion): estimated by the back-end")
 
 
+def noise_of_run(ds: Dataset, cfg: RunConfig) -> tuple[Dataset, dict]:
+    """``ds`` with the IMU noise the run uses (``imu.noise``: stated, measured from the readings
+    or auto; vigraph.imu_noise) and summary.json's imu_noise; a stated density far from the
+    measured one is one warning (also in the dataset's warnings)."""
+    noise, summary, notes = noise_to_use(ds.imu_noise, estimate_noise(ds.imu), cfg.imu.noise)
+    for n in notes:
+        warnings.warn(n, VigraphWarning, stacklevel=2)
+    return dataclasses.replace(ds, imu_noise=noise, warnings=tuple(ds.warnings) + tuple(notes)), summary
+
+
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
     """The camera-IMU offset to apply [s]: the config's, else the calibration's, else 0."""
     if cfg.camera.time_offset_s is not None:
@@ -264,6 +276,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
                                                                    gravity=cfg.gravity)
     offset = camera_time_offset(ds, cfg)
     ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
+    ds, imu_noise = noise_of_run(ds, cfg)
     if log is not None:
         log.dataset(ds)
     out = check_output(out_dir, "run", overwrite, _inputs(dataset, cfg)) if out_dir is not None else None
@@ -332,7 +345,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),
-        "backend_stats": out_b.stats.summary(), "dataset_warnings": list(ds.warnings),
+        "backend_stats": out_b.stats.summary(), "dataset_warnings": list(ds.warnings), "imu_noise": imu_noise,
         "features": "cam0/tracks.csv" if klt_stats is None else {
             "source": "KLT tracker", "missing_images": klt_stats.missing_images,
             "bad_images": klt_stats.bad_images,
