@@ -29,7 +29,7 @@ from ..config import STANDARD_GRAVITY, InitConfig
 from ..errors import INIT_HINTS, VigraphError
 from ..io.atomic import atomic_write
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
-from .initializer import try_initialize
+from .initializer import refit_residual, try_initialize
 from .robust import clean_window, refined_inliers
 from .window import make_window
 
@@ -103,16 +103,18 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
     evaluated at 0, +-span/2, +-span; a parabola through the best and its neighbours gives d1,
-    one through d1 and d1 +- span/8 the answer (8 closed-form solves), all on the same
-    observations (with ``cfg.robust``: the inliers of the solution at 0, solved plainly). Returns (offset, the
+    one through d1 and d1 +- span/8 the answer, all on the same observations (with
+    ``cfg.robust``: the inliers of the solution at 0, solved plainly), each rho(d) refined from
+    the solution at 0 (initializer.refit_residual: a few iterations, not a solve) and the window
+    solved in full once, at the answer. Returns (offset, the
     InitResult there, the (offset, residual) pairs tried, whether it is determined: the final
     parabola convex and the optimum inside the span, and its 1-sigma); the window must pass at
     0. ``quick`` (the automatic clock's test): only 0 and +-span/2 - rho^2 is a parabola, so
-    three points give its vertex and curvature, hence the offset and its sigma (2 solves
-    besides the one at 0, not 8; the InitResult returned is then the one at 0); when one of
-    them fails its guards (far from the clocks' offset) the full search runs on."""
+    three points give its vertex and curvature, hence the offset and its sigma (the InitResult
+    returned is then the one at 0); when one of them cannot be refined the full search runs
+    on."""
     frames = window_frames(start, cfg)
-    seen: dict[float, InitResult] = {}
+    seen: dict[float, float] = {}  # offset -> residual
 
     def window(d: float):
         return make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features)
@@ -120,25 +122,23 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     # one set of observations for every d: the inliers of the solution at 0 (a robust solve per d
     # would let the outlier test absorb the clock error, and rho(d) would not be one curve)
     keep, plain = None, cfg
-    if cfg.robust:
-        w0 = window(0.0)
-        r0 = at_zero if at_zero is not None else try_initialize(imu, w0, noise, cfg, gravity)
-        if r0.ok:
-            # the gate, not the inlier threshold: at a wrong clock, fast-moving features fit worse
-            keep = refined_inliers(imu, w0, r0.v_B0, r0.g_B0, r0.b_a, r0.b_g, cfg.outlier_gate_sigma)
-            keep &= np.isin(w0.feature_ids[w0.obs_feature], r0.feature_ids)
-            plain = dataclasses.replace(cfg, robust=False)
+    w0 = window(0.0)
+    r0 = at_zero if at_zero is not None else try_initialize(imu, w0, noise, cfg, gravity)
+    if cfg.robust and r0.ok:
+        # the gate, not the inlier threshold: at a wrong clock, fast-moving features fit worse
+        keep = refined_inliers(imu, w0, r0.v_B0, r0.g_B0, r0.b_a, r0.b_g, cfg.outlier_gate_sigma)
+        keep &= np.isin(w0.feature_ids[w0.obs_feature], r0.feature_ids)
+        plain = dataclasses.replace(cfg, robust=False)
+
+    def at(d: float):
+        return window(d) if keep is None else clean_window(window(d), keep, cfg.min_track_length)
 
     def f(d: float) -> float:
+        # rho(d) refined from the solution at 0 (refit_residual): a few iterations, not a solve
         d = float(np.clip(d, -span_s, span_s))
         if d not in seen:
-            if d == 0.0 and at_zero is not None and keep is None:
-                seen[d] = at_zero
-            else:
-                win = window(d) if keep is None else clean_window(window(d), keep, cfg.min_track_length)
-                seen[d] = try_initialize(imu, win, noise, plain, gravity)
-        r = seen[d]
-        return r.residual ** 2 if r.ok else np.inf
+            seen[d] = refit_residual(imu, at(d), plain, r0, gravity) if r0.ok else float("nan")
+        return seen[d] ** 2 if np.isfinite(seen[d]) else np.inf
 
     parabolas = []  # (a, b, c) of every parabola fitted, rho^2 = a d^2 + b d + c
 
@@ -150,7 +150,7 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
 
     x = np.array([-0.5, 0.0, 0.5]) * span_s
     if quick and np.all(np.isfinite(y := np.array([f(d) for d in x]))):
-        best, result = vertex(x, y), seen[0.0]
+        best, result = vertex(x, y), r0
     else:
         grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
         vals = np.array([f(d) for d in grid])
@@ -164,10 +164,11 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         best = float(np.clip(best, -span_s, span_s))
         if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
             best = min(seen, key=lambda d: f(d))
-        result = seen[float(np.clip(best, -span_s, span_s))]
-    curve = tuple(sorted((d, (r.residual if r.ok else float("nan"))) for d, r in seen.items()))
+        # the window solved in full at the offset found (the seed's solution)
+        result = r0 if best == 0.0 else try_initialize(imu, at(best), noise, plain, gravity)
+    curve = tuple(sorted(seen.items()))
     a, b, c = parabolas[-1] if parabolas else (0.0, 0.0, 0.0)
-    determined = a > 0 and abs(best) < OFFSET_EDGE * span_s
+    determined = a > 0 and abs(best) < OFFSET_EDGE * span_s and result.ok
     # rho^2 is the mean of M squared whitened residuals of variance s^2 (1 when the stated noise is
     # right; the parabola's minimum rho_min^2 estimates it), so the chi-square M rho^2(d) / s^2
     # has the Hessian 2 M a / s^2 and d's variance is s^2 / (M a)

@@ -620,6 +620,32 @@ def _quality_guards(res: InitResult, cfg: InitConfig) -> None:
                         f"{cfg.max_depth_rel_sigma}: the scale is weakly determined", res.residual)
 
 
+def refit_residual(imu: ImuSamples, win: Window, cfg: InitConfig, start: InitResult,
+                   gravity: float = STANDARD_GRAVITY) -> float:
+    """The weighted RMS residual of ``win`` refined from ``start``, the solution of a nearby
+    problem (the same window at another clock, driver.search_time_offset): Levenberg-Marquardt
+    from it over velocity, gravity (on its sphere when ``cfg.gravity_known``), the biases (as
+    ``cfg`` estimates them, with its priors) and the features of ``start`` - all of them: with
+    b_A held the 15 ms replay's residual curve put its minimum at 7.7 ms. A few iterations
+    instead of a solve from nothing (the linear closed form, the vision gyro bias, two starts in
+    three stages, the covariance); NaN when the window cannot be linearised there."""
+    sub = win.subset(np.isin(win.feature_ids, start.feature_ids))
+    if sub.n_features == 0:
+        return float("nan")
+    row = {int(f): i for i, f in enumerate(start.feature_ids)}
+    F0 = start.F0[[row[int(f)] for f in sub.feature_ids]]
+    lay = Layout("sphere" if cfg.gravity_known else "free", cfg.estimate_accel_bias, cfg.estimate_gyro_bias and cfg.refine,
+                 accel_prior=(np.asarray(cfg.accel_bias_prior, float), cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0),
+                 gyro_prior=(np.asarray(cfg.gyro_bias_prior, float),
+                             cfg.gyro_bias_prior_sigma if cfg.use_bias_priors else 0.0))
+    st = State(start.v_B0.copy(), start.g_B0.copy(), start.b_a.copy(), start.b_g.copy(), F0.copy())
+    try:
+        _, lin, _ = gauss_newton(sub, imu, st, lay, gravity, cfg.max_iterations)
+    except (np.linalg.LinAlgError, ValueError, InitError):
+        return float("nan")
+    return float(np.sqrt(np.mean(lin.e ** 2)))
+
+
 def try_initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
                    gravity: float = STANDARD_GRAVITY) -> InitResult:
     """Like :func:`initialize`, but a window that cannot determine the state comes back as an
