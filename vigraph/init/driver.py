@@ -97,8 +97,7 @@ class InitSearch:
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                        cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
-                       at_zero: InitResult | None = None, quick: bool = False
-                       ) -> tuple[float, InitResult, tuple, bool, float]:
+                       at_zero: InitResult | None = None) -> tuple[float, InitResult, tuple, bool, float]:
     """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
@@ -109,10 +108,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     solved in full once, at the answer. Returns (offset, the
     InitResult there, the (offset, residual) pairs tried, whether it is determined: the final
     parabola convex and the optimum inside the span, and its 1-sigma); the window must pass at
-    0. ``quick`` (the automatic clock's test): only 0 and +-span/2 - rho^2 is a parabola, so
-    three points give its vertex and curvature, hence the offset and its sigma (the InitResult
-    returned is then the one at 0); when one of them cannot be refined the full search runs
-    on."""
+    0.
+    """
     frames = window_frames(start, cfg)
     seen: dict[float, float] = {}  # offset -> residual
 
@@ -148,24 +145,20 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
         parabolas.append((a, b, c))
         return float(-b / (2 * a)) if a > 0 else float(x[1])
 
-    x = np.array([-0.5, 0.0, 0.5]) * span_s
-    if quick and np.all(np.isfinite(y := np.array([f(d) for d in x]))):
-        best, result = vertex(x, y), r0
-    else:
-        grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
-        vals = np.array([f(d) for d in grid])
-        k = int(np.clip(np.argmin(vals), 1, 3))
-        x, y = grid[k - 1:k + 2], vals[k - 1:k + 2]
-        d1 = vertex(x, y) if np.all(np.isfinite(y)) else float(grid[np.argmin(vals)])
-        h = span_s / 8
-        x2 = np.clip(np.array([d1 - h, d1, d1 + h]), -span_s, span_s)
-        y2 = np.array([f(d) for d in x2])
-        best = vertex(x2, y2) if np.all(np.isfinite(y2)) and len(set(x2)) == 3 else d1
-        best = float(np.clip(best, -span_s, span_s))
-        if not np.isfinite(f(best)):  # the vertex failed its guards: the best point tried
-            best = min(seen, key=lambda d: f(d))
-        # the window solved in full at the offset found (the seed's solution)
-        result = r0 if best == 0.0 else try_initialize(imu, at(best), noise, plain, gravity)
+    grid = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * span_s
+    vals = np.array([f(d) for d in grid])
+    k = int(np.clip(np.argmin(vals), 1, 3))
+    x, y = grid[k - 1:k + 2], vals[k - 1:k + 2]
+    d1 = vertex(x, y) if np.all(np.isfinite(y)) else float(grid[np.argmin(vals)])
+    h = span_s / 8
+    x2 = np.clip(np.array([d1 - h, d1, d1 + h]), -span_s, span_s)
+    y2 = np.array([f(d) for d in x2])
+    best = vertex(x2, y2) if np.all(np.isfinite(y2)) and len(set(x2)) == 3 else d1
+    best = float(np.clip(best, -span_s, span_s))
+    if not np.isfinite(f(best)):  # the vertex could not be refined: the best point tried
+        best = min(seen, key=lambda d: f(d))
+    # the window solved in full at the offset found (the seed's solution)
+    result = r0 if best == 0.0 else try_initialize(imu, at(best), noise, plain, gravity)
     curve = tuple(sorted(seen.items()))
     a, b, c = parabolas[-1] if parabolas else (0.0, 0.0, 0.0)
     determined = a > 0 and abs(best) < OFFSET_EDGE * span_s and result.ok
@@ -220,7 +213,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
             if offset_span_s > 0:
                 at_zero = r
                 d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
-                                                                    offset_span_s, gravity, r, quick=offset_auto)
+                                                                    offset_span_s, gravity, r)
                 found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma, offset_found_s=d)
                 if offset_auto and determined:
                     significant = offset_decision(d, sigma)
