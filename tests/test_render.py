@@ -156,7 +156,10 @@ def _interrupt(tmp_path, wait_for, twice: bool):
     import time
     p = subprocess.Popen([sys.executable, "-m", "vigraph.cli", "simulate", "--scenario", "msckf-circle",
                           "--duration", "4", "--render", "--out", str(tmp_path / "X")],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         # as from a terminal: a test run started in the background (`pytest &`, a CI
+                         # script) has SIGINT ignored, and a child would inherit that
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not wait_for() and p.poll() is None and time.time() < deadline:
         time.sleep(0.05)
