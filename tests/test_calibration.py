@@ -100,3 +100,71 @@ def test_track_asks_for_no_imu_noise(folder, rendered_circle, tmp_path):
     assert main(["track", str(bag), "--calib", str(camchain), "--out", str(tmp_path / "t.csv")]) == 0
     with pytest.raises(DatasetError, match="a bag holds no IMU noise"):
         read_dataset(bag, calib=camchain, warn=False)  # a run needs it
+
+
+def _error_line(capsys) -> str:
+    """The command's one error line (stderr's warnings before it aside)."""
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("vigraph: error:")]
+    assert len(err) == 1
+    return err[0]
+
+
+def test_an_inverted_camchain_is_one_line(folder, tmp_path, capsys):
+    """A camchain holding T_imu_cam as T_cam_imu: the camera's rotations match the gyroscope's
+    through the inverse (vigraph.init.extrinsic_check); both run and init say so, naming it."""
+    ds, ref, camchain, _ = folder
+    doc = yaml.safe_load(camchain.read_text())
+    doc["cam0"]["T_cam_imu"] = ref.camera.T_B_C.tolist()  # the inverse of what belongs there
+    camchain.write_text(yaml.safe_dump(doc))
+    for argv in (["run", str(ds), "--out", str(tmp_path / "r")], ["init", str(ds), "--out", str(tmp_path / "i.csv")]):
+        assert main([*argv, "--calib", str(camchain)]) == 2
+        line = _error_line(capsys)
+        assert str(camchain) in line and "extrinsics are inverted" in line and "invert it" in line
+    assert not (tmp_path / "r").exists() and not (tmp_path / "i.csv").exists()
+
+
+def test_the_extrinsic_check_passes_the_right_rotation(circle_dataset_dir):
+    """The given rotation explains the camera's rotations to a fraction of a degree, its
+    inverse by tens of degrees (the simulated camera is rotated 90 deg about the body's z)."""
+    from vigraph.geometry import se3_inverse
+    from vigraph.init.extrinsic_check import MIN_ERROR_DEG, inverted_extrinsics_error, rotation_errors
+    _, res = circle_dataset_dir
+    given, inverted, n = rotation_errors(res.imu, res.tracks, res.camera)
+    assert given < MIN_ERROR_DEG / 3 and inverted > 10 and n >= 5
+    assert inverted_extrinsics_error(res.imu, res.tracks, res.camera) is None
+    import dataclasses
+    flipped = dataclasses.replace(res.camera, T_B_C=se3_inverse(res.camera.T_B_C))
+    assert "inverted" in inverted_extrinsics_error(res.imu, res.tracks, flipped)
+
+
+def test_noise_given_as_per_sample_sigmas_is_one_line(folder, tmp_path, capsys):
+    """Densities multiplied by sqrt(rate) (the discrete sigmas of a 200 Hz IMU given as
+    densities): refused with the factor; ``imu.check_units=false`` runs them as given."""
+    ds, ref, _, imu = folder
+    doc = yaml.safe_load(imu.read_text())
+    root = ref.imu_noise.rate_hz ** 0.5
+    for k in ("accelerometer_noise_density", "gyroscope_noise_density"):
+        doc["imu0"][k] *= root
+    imu.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "r"
+    assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(out)]) == 2
+    line = _error_line(capsys)
+    assert str(imu.resolve()) in line and "per-sample sigmas" in line and f"divide them by {root:.1f}" in line
+    assert not out.exists()
+    assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(out),
+                 "--set", "imu.check_units=false"]) == 0
+    # densities inflated by hand (x3) are not taken for sigmas
+    for k in ("accelerometer_noise_density", "gyroscope_noise_density"):
+        doc["imu0"][k] *= 3 / root
+    imu.write_text(yaml.safe_dump(doc))
+    assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(tmp_path / "r3")]) == 0
+
+
+def test_an_imu_yaml_with_a_missing_key_is_one_line(folder, tmp_path, capsys):
+    ds, _, _, imu = folder
+    doc = yaml.safe_load(imu.read_text())
+    del doc["imu0"]["gyroscope_random_walk"]
+    imu.write_text(yaml.safe_dump(doc))
+    assert main(["run", str(ds), "--imu-calib", str(imu), "--out", str(tmp_path / "r")]) == 2
+    line = _error_line(capsys)
+    assert str(imu) in line and "missing key 'gyroscope_random_walk'" in line

@@ -157,6 +157,8 @@ def cmd_init(args) -> int:
             raise DatasetError("no cam0/tracks.csv and no images to track", ds.root)
         from .frontends.klt import track_dataset
         tracks, _ = track_dataset(ds, progress=True)
+    from .pipeline import check_extrinsics
+    check_extrinsics(ds, tracks)
     results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True, gravity=args.gravity))
     if not results:
         raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "

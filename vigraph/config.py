@@ -593,9 +593,12 @@ class ImuRunConfig(_Section):
     10x or more away, either way). A density 5x or more from its measurement is warned about
     whatever the mode, and summary.json imu_noise gives both. 'auto' is not the default yet: on
     the real hand-held slice the measured white noise (the sample-to-sample level) is 30x below
-    what its back-ends need, and the run diverges where 'stated' fails with a clear message."""
+    what its back-ends need, and the run diverges where 'stated' fails with a clear message.
+    ``check_units``: refuse densities that are per-sample sigmas (both sqrt(rate) x the measured
+    ones, imu_noise.sigma_as_density_error); off for values inflated that much on purpose."""
 
     noise: Literal["stated", "estimated", "auto"] = "stated"
+    check_units: bool = True
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,31 @@ def estimate_noise(imu: ImuSamples) -> NoiseEstimate | None:
     return NoiseEstimate(dens["accel_noise_density"], dens["gyro_noise_density"], len(s))
 
 
+# A stated density this close (either way) to sqrt(rate) x the measured one, for both sensors
+# alike, is a per-sample sigma given as a density (sigma_d = N sqrt(rate)); judged only when
+# sqrt(rate) is itself far from 1 (>= MIN_SQRT_RATE: a hand-inflated x2-x3 is not it).
+SIGMA_AS_DENSITY_TOL = 1.5
+MIN_SQRT_RATE = 5.0
+
+
+def sigma_as_density_error(stated: ImuNoise, estimate: NoiseEstimate | None) -> str | None:
+    """Why the stated densities are per-sample (discrete) sigmas: both are sqrt(rate) x the
+    measured density, to within SIGMA_AS_DENSITY_TOL and alike; None otherwise."""
+    root = float(np.sqrt(stated.rate_hz))
+    if estimate is None or root < MIN_SQRT_RATE or min(getattr(estimate, k) for k in DENSITIES) <= 0:
+        return None
+    ratio = [getattr(stated, k) / getattr(estimate, k) for k in DENSITIES]
+    if not all(root / SIGMA_AS_DENSITY_TOL <= r <= root * SIGMA_AS_DENSITY_TOL for r in ratio):
+        return None
+    if max(ratio) / min(ratio) > SIGMA_AS_DENSITY_TOL:
+        return None
+    return (f"the IMU noise densities are per-sample sigmas, not densities: accelerometer {stated.accel_noise_density:.3g} "
+            f"and gyroscope {stated.gyro_noise_density:.3g} are {ratio[0]:.1f}x and {ratio[1]:.1f}x the densities "
+            f"measured in the readings ({estimate.accel_noise_density:.3g}, {estimate.gyro_noise_density:.3g}), i.e. "
+            f"sqrt({stated.rate_hz:g} Hz) = {root:.1f}x: divide them by {root:.1f} (sigma_d = N sqrt(rate)), or "
+            f"--set imu.check_units=false to use them as given")
+
+
 def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) -> tuple[ImuNoise, dict, list[str]]:
     """(the noise a run uses, summary.json's imu_noise, warnings) for ``mode`` (imu.noise):
     'stated' the calibration's; 'estimated' the estimate's densities (the random walks

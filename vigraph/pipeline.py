@@ -28,8 +28,9 @@ from . import __version__
 from .backends import BackendInput, get_backend
 from .backends.seed import seed_from_init
 from .config import RunConfig, dump_yaml, to_dict
-from .errors import VigraphError, VigraphWarning
-from .imu_noise import estimate_noise, noise_to_use
+from .errors import DatasetError, VigraphError, VigraphWarning
+from .imu_noise import estimate_noise, noise_to_use, sigma_as_density_error
+from .init.extrinsic_check import inverted_extrinsics_error
 from .init import InitSearch, first_initialization, run_windows, start_of_sequence
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.outputs import check_output
@@ -224,11 +225,25 @@ def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, s
 def noise_of_run(ds: Dataset, cfg: RunConfig) -> tuple[Dataset, dict]:
     """``ds`` with the IMU noise the run uses (``imu.noise``: stated, measured from the readings
     or auto; vigraph.imu_noise) and summary.json's imu_noise; a stated density far from the
-    measured one is one warning (also in the dataset's warnings)."""
-    noise, summary, notes = noise_to_use(ds.imu_noise, estimate_noise(ds.imu), cfg.imu.noise)
+    measured one is one warning (also in the dataset's warnings); densities that are per-sample
+    sigmas (sqrt(rate) x the measured ones) are refused unless ``imu.check_units`` is off."""
+    estimate = estimate_noise(ds.imu)
+    why = sigma_as_density_error(ds.imu_noise, estimate) if cfg.imu.check_units else None
+    if why:
+        raise DatasetError(why, ds.source_of("imu_noise") or ds.root)
+    noise, summary, notes = noise_to_use(ds.imu_noise, estimate, cfg.imu.noise)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
     return dataclasses.replace(ds, imu_noise=noise, warnings=tuple(ds.warnings) + tuple(notes)), summary
+
+
+def check_extrinsics(ds: Dataset, tracks: FeatureTracks) -> None:
+    """Refuse a calibration whose camera-IMU rotation is inverted (the camera's rotations match
+    the gyroscope's through its inverse: vigraph.init.extrinsic_check), naming the file that
+    gave it."""
+    why = inverted_extrinsics_error(ds.imu, tracks, ds.camera)
+    if why:
+        raise DatasetError(why, ds.source_of("T_B_C") or ds.root)
 
 
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
@@ -285,6 +300,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     if tracks is None:  # no tracks.csv: track the images
         from .frontends.klt import track_dataset
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
+    check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
     t = time.perf_counter()
     bar = None

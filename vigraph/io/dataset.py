@@ -76,6 +76,11 @@ class Dataset:
         tracks = None if self.tracks is None else self.tracks.shifted(offset_s)
         return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + int(round(offset_s * 1e9)), tracks=tracks)
 
+    def source_of(self, value: str) -> str:
+        """The file that gave the calibration ``value`` ('T_B_C', 'imu_noise', 'camera', ...:
+        the keys of :attr:`calibration`), or '' when none is recorded."""
+        return next((line.split(": ", 1)[1] for line in self.calibration if line.startswith(value + ": ")), "")
+
     @property
     def n_missing_images(self) -> int:
         """Frames listed in cam0/data.csv whose image file does not exist."""
@@ -229,9 +234,8 @@ def _checked(ds: Dataset, gravity: float) -> Dataset:
     """The recording as a whole against what real sensors give (vigraph.io.plausibility): an
     error for units or image sizes that cannot be right, the noise's warnings added."""
     from .plausibility import check_recording, image_size_error
-    noise_where = next((line.split(": ", 1)[1] for line in ds.calibration if line.startswith("imu_noise: ")), "")
     notes = check_recording(ds.imu, ds.frame_t_ns, ds.imu_noise, gravity, ds.imu_source, ds.frames_source,
-                            noise_where)
+                            ds.source_of("imu_noise"))
     first = ds.first_image() if ds.camera is not None else None
     if first is not None:  # one image against the calibration's size (not every frame refused later)
         i, where = first
