@@ -139,7 +139,8 @@ def test_the_extrinsic_check_passes_the_right_rotation(circle_dataset_dir):
 
 def test_noise_given_as_per_sample_sigmas_is_one_line(folder, tmp_path, capsys):
     """Densities multiplied by sqrt(rate) (the discrete sigmas of a 200 Hz IMU given as
-    densities): refused with the factor; ``imu.check_units=false`` runs them as given."""
+    densities): refused with the factor; ``imu.check_units=false`` runs them as given; x10 (a
+    hand inflation) runs."""
     ds, ref, _, imu = folder
     doc = yaml.safe_load(imu.read_text())
     root = ref.imu_noise.rate_hz ** 0.5
@@ -153,9 +154,9 @@ def test_noise_given_as_per_sample_sigmas_is_one_line(folder, tmp_path, capsys):
     assert not out.exists()
     assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(out),
                  "--set", "imu.check_units=false"]) == 0
-    # densities inflated by hand (x3) are not taken for sigmas
+    # densities inflated by hand (x10, as OpenVINS's configs advise at most) are not taken for sigmas
     for k in ("accelerometer_noise_density", "gyroscope_noise_density"):
-        doc["imu0"][k] *= 3 / root
+        doc["imu0"][k] *= 10 / root
     imu.write_text(yaml.safe_dump(doc))
     assert main(["run", str(ds), "--backend", "imu-only", "--imu-calib", str(imu), "--out", str(tmp_path / "r3")]) == 0
 

@@ -33,12 +33,14 @@ def test_the_measured_densities_are_the_simulated_ones(scale):
 
 
 def test_the_modes_and_the_warning():
-    near = NoiseEstimate(accel_noise_density=2e-3 * 2, gyro_noise_density=1.7e-4 / 2, windows=10)
+    near = NoiseEstimate(accel_noise_density=2e-3 * 2, gyro_noise_density=1.7e-4 / 2, windows=10, accel_growth=1.0,
+                         gyro_growth=1.0)
     used, summary, notes = noise_to_use(STATED, near, "auto")
     assert used == STATED and notes == [] and summary["used"]["from"] == {"accel_noise_density": "stated",
                                                                           "gyro_noise_density": "stated"}
     # 6x: warned, kept (auto switches at AUTO_RATIO); 20x below: switched
-    far = NoiseEstimate(accel_noise_density=2e-3 / 6, gyro_noise_density=1.7e-4 * 20, windows=10)
+    far = NoiseEstimate(accel_noise_density=2e-3 / 6, gyro_noise_density=1.7e-4 * 20, windows=10, accel_growth=1.1,
+                        gyro_growth=0.9)
     assert WARN_RATIO < 6 < AUTO_RATIO < 20
     used, summary, notes = noise_to_use(STATED, far, "auto")
     assert used.accel_noise_density == STATED.accel_noise_density and used.gyro_noise_density == far.gyro_noise_density
@@ -49,6 +51,35 @@ def test_the_modes_and_the_warning():
     est = noise_to_use(STATED, far, "estimated")[0]
     assert (est.accel_noise_density, est.gyro_noise_density) == (far.accel_noise_density, far.gyro_noise_density)
     assert noise_to_use(STATED, None, "auto")[0] == STATED
+    # readings that are not white (a filtered stream: the 4-sample means' density 8x the samples')
+    # give a lower bound, which auto does not take; "estimated" takes it as asked
+    filtered = dataclasses.replace(far, gyro_growth=8.0)
+    assert noise_to_use(STATED, filtered, "auto")[0] == STATED
+    assert noise_to_use(STATED, filtered, "estimated")[0].gyro_noise_density == far.gyro_noise_density
+
+
+@pytest.mark.parametrize("block", [2, 4])
+def test_whiteness_tells_a_filtered_stream(block):
+    """White readings measure the same density from means of 4 samples (growth ~1); the same
+    noise through a moving average of ``block`` samples (a device's low-pass) has neighbours
+    that move together: its sample-to-sample level reads below the density, the 4-sample means'
+    much less so, and the growth beyond WHITE_GROWTH gives it away."""
+    from vigraph.imu_noise import WHITE_GROWTH
+    from vigraph.types import ImuSamples
+    rng = np.random.default_rng(4)
+    n, dt = 20 * 200, 0.005
+    t_ns = (np.arange(n) * dt * 1e9).astype(np.int64)
+    sigma = 2e-3 / np.sqrt(dt)
+    accel = np.array([0.0, 0.0, 9.81]) + sigma * rng.standard_normal((n, 3))
+    gyro = 1.7e-4 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    white = estimate_noise(ImuSamples(t_ns, gyro, accel))
+    assert white.white("accel_noise_density") and white.white("gyro_noise_density")
+    assert 0.8 < white.accel_noise_density / 2e-3 < 1.25
+    kernel = np.ones(block) / block
+    smooth = lambda x: np.stack([np.convolve(x[:, i], kernel, mode="same") for i in range(3)], axis=1)  # noqa: E731
+    filt = estimate_noise(ImuSamples(t_ns, smooth(gyro), smooth(accel)))
+    assert not filt.white("accel_noise_density") and not filt.white("gyro_noise_density")
+    assert filt.accel_growth > WHITE_GROWTH and filt.accel_noise_density < 0.8 * white.accel_noise_density
 
 
 def test_a_run_reports_and_uses_the_measured_noise(circle_dataset_dir, tmp_path):

@@ -328,7 +328,9 @@ _PRESETS = {SimConfig: SIM_PRESETS}
 @dataclass(frozen=True)
 class InitConfig(_Section):
     """Closed-form initialisation (vigraph.init). Windows: ``frames`` camera frames taken every
-    ``frame_step``-th frame; the sliding driver starts a window every ``stride`` frames.
+    ``frame_step``-th frame; the sliding driver starts a window every ``stride`` frames; an
+    ill-conditioned window is solved again with its frames every 2x .. (1 + ``grow_steps``)x
+    ``frame_step`` (a longer span, the first that passes is taken; init.driver.solve_start).
 
     ``gravity_known`` (true: |g_B0| = the run's gravity magnitude is imposed, branches b/c;
     false: g_B0 is a free 3-vector, branch a; the magnitude itself is an argument of the
@@ -364,6 +366,7 @@ class InitConfig(_Section):
     frames: Annotated[int, at_least(3, 'a window needs three frames at least (RR-7530, Theorem 1)')] = 10
     frame_step: Count = 4
     stride: Count = 10
+    grow_steps: NonNegativeCount = 2
     min_track_length: Annotated[int, at_least(2, 'a track seen once constrains nothing')] = 3
     max_features: Count = 100
     gravity_known: bool = True
@@ -587,17 +590,15 @@ class CameraRunConfig(_Section):
 
 @dataclass(frozen=True)
 class ImuRunConfig(_Section):
-    """The IMU noise a run uses (vigraph.imu_noise, docs/imu_noise.md): ``noise`` 'stated' (the
-    calibration's, the default), 'estimated' (the white-noise densities measured from the
-    readings; the random walks stated) or 'auto' (the stated density unless the measured one is
-    10x or more away, either way). A density 5x or more from its measurement is warned about
-    whatever the mode, and summary.json imu_noise gives both. 'auto' is not the default yet: on
-    the real hand-held slice the measured white noise (the sample-to-sample level) is 30x below
-    what its back-ends need, and the run diverges where 'stated' fails with a clear message.
+    """The IMU noise a run uses (vigraph.imu_noise, docs/imu_noise.md): ``noise`` 'auto' (the
+    default: the stated density unless the measured one is 10x or more away, either way, and
+    measured on white readings), 'stated' (the calibration's) or 'estimated' (the white-noise
+    densities measured from the readings; the random walks stated). A density 5x or more from
+    its measurement is warned about whatever the mode, and summary.json imu_noise gives both.
     ``check_units``: refuse densities that are per-sample sigmas (both sqrt(rate) x the measured
     ones, imu_noise.sigma_as_density_error); off for values inflated that much on purpose."""
 
-    noise: Literal["stated", "estimated", "auto"] = "stated"
+    noise: Literal["stated", "estimated", "auto"] = "auto"
     check_units: bool = True
 
 

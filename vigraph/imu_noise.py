@@ -16,9 +16,16 @@ three axes (robust to spikes), and the density is sigma_d / sqrt(rate): N = sigm
 
 Motion with content near the sampling rate (vibration, footsteps, rotor noise) adds to every
 window: the QUANTILE-th quietest window is taken (a rest, or the smoothest stretch), which
-reads white noise when the recording has such a stretch and is an upper bound otherwise. The
-random walks need hours of data (the Allan deviation at long tau) and are not estimated; the
-back-end's normalised IMU residuals are not used yet (docs/imu_noise.md, limits).
+reads white noise when the recording has such a stretch and is an upper bound otherwise.
+
+Whiteness: for white noise the density is the same at every tau - the means of k samples have
+sigma_d / sqrt(k) at k dt, N = sigma_d sqrt(dt) again (the Allan deviation's -1/2 slope). A
+stream low-passed or interpolated inside the device (consumer IMUs, merged streams) has
+neighbours that move together: its sample-to-sample level is far below its density and the
+density from WHITE_BLOCK-sample means comes out higher (``*_growth``). Such a measurement is a
+lower bound, and ``imu.noise: auto`` does not use it. The random walks need hours of data (the
+Allan deviation at long tau) and are not estimated; the back-end's normalised IMU residuals
+are not used yet (docs/imu_noise.md, limits).
 """
 
 from __future__ import annotations
@@ -41,19 +48,35 @@ MIN_WINDOW_SAMPLES = 50
 WARN_RATIO = 5.0
 AUTO_RATIO = 10.0
 DENSITIES = ("accel_noise_density", "gyro_noise_density")
+# Whiteness (module docstring): the density measured from the means of WHITE_BLOCK samples is
+# the same for white noise (white simulated readings: 0.93-1.15), grows for readings filtered
+# or interpolated inside the device (the real hand-held slice's: 12x, 7.7x) and shrinks for
+# vibration above the means' band (EuRoC's rotors: 0.48 on the accelerometer); outside
+# [1 / WHITE_GROWTH, WHITE_GROWTH] the sample-to-sample level is not the white-noise density.
+WHITE_BLOCK = 4
+WHITE_GROWTH = 1.5
 
 
 @dataclass(frozen=True)
 class NoiseEstimate:
     """The white-noise densities measured from the readings (module docstring): accel
-    [m/s^2/sqrt(Hz)], gyro [rad/s/sqrt(Hz)], from ``windows`` windows of WINDOW_S."""
+    [m/s^2/sqrt(Hz)], gyro [rad/s/sqrt(Hz)], from ``windows`` windows of WINDOW_S; ``*_growth``
+    the density from WHITE_BLOCK-sample means over it (1 for white noise)."""
 
     accel_noise_density: float
     gyro_noise_density: float
     windows: int
+    accel_growth: float = float("nan")
+    gyro_growth: float = float("nan")
+
+    def white(self, density: str) -> bool:
+        """Whether the readings behind ``density`` (a name of DENSITIES) are white at their
+        rate: the density from WHITE_BLOCK-sample means within a factor WHITE_GROWTH of it."""
+        g = self.accel_growth if density == "accel_noise_density" else self.gyro_growth
+        return bool(np.isfinite(g)) and 1 / WHITE_GROWTH <= g <= WHITE_GROWTH
 
 
-def _window_sigmas(t: np.ndarray, x: np.ndarray, edges: np.ndarray) -> np.ndarray:
+def _window_sigmas(t: np.ndarray, x: np.ndarray, edges: np.ndarray, min_samples: int) -> np.ndarray:
     """Per window [edges_i, edges_(i+1)): the robust per-sample sigma of ``x`` (N, 3)."""
     ta, tb = t[1:-1] - t[:-2], t[2:] - t[1:-1]
     span = ta + tb
@@ -66,40 +89,63 @@ def _window_sigmas(t: np.ndarray, x: np.ndarray, edges: np.ndarray) -> np.ndarra
     out = []
     for i in range(len(edges) - 1):
         m = (which == i) & ok
-        if m.sum() >= MIN_WINDOW_SAMPLES:
+        if m.sum() >= min_samples:
             out.append(1.4826 * np.median(z[m]))
     return np.array(out)
 
 
+def _density(t: np.ndarray, x: np.ndarray, block: int = 1) -> tuple[float, int] | None:
+    """(the white-noise density of ``x`` at times ``t`` [s] from the means of ``block``
+    consecutive samples (module docstring; 1 = the samples themselves), the windows it comes
+    from), or None."""
+    n = len(t) // block * block
+    tb = t[:n].reshape(-1, block).mean(axis=1)
+    xb = np.asarray(x, float)[:n].reshape(-1, block, 3).mean(axis=1)
+    edges = np.arange(0.0, tb[-1] + WINDOW_S, WINDOW_S)
+    s = _window_sigmas(tb, xb, edges, MIN_WINDOW_SAMPLES // block)
+    if len(s) == 0:
+        return None
+    return float(np.quantile(s, QUANTILE) * np.sqrt(np.median(np.diff(tb)))), len(s)
+
+
 def estimate_noise(imu: ImuSamples) -> NoiseEstimate | None:
-    """The white-noise densities of ``imu`` (module docstring); None when the data is shorter
-    than one window of MIN_WINDOW_SAMPLES samples."""
+    """The white-noise densities of ``imu`` (module docstring) and their whiteness; None when
+    the data is shorter than one window of MIN_WINDOW_SAMPLES samples."""
     t = (imu.t_ns - imu.t_ns[0]) * 1e-9
     if len(t) < MIN_WINDOW_SAMPLES + 2:
         return None
-    edges = np.arange(0.0, t[-1] + WINDOW_S, WINDOW_S)
-    dt = float(np.median(np.diff(t)))
-    dens = {}
+    dens, growth, windows = {}, {}, 0
     for name, x in (("accel_noise_density", imu.accel), ("gyro_noise_density", imu.gyro)):
-        s = _window_sigmas(t, np.asarray(x, float), edges)
-        if len(s) == 0:
+        got = _density(t, x)
+        if got is None:
             return None
-        dens[name] = float(np.quantile(s, QUANTILE) * np.sqrt(dt))
-    return NoiseEstimate(dens["accel_noise_density"], dens["gyro_noise_density"], len(s))
+        dens[name], windows = got
+        wide = _density(t, x, WHITE_BLOCK)
+        growth[name] = wide[0] / dens[name] if wide is not None and dens[name] > 0 else float("nan")
+    return NoiseEstimate(dens["accel_noise_density"], dens["gyro_noise_density"], windows,
+                         growth["accel_noise_density"], growth["gyro_noise_density"])
 
 
 # A stated density this close (either way) to sqrt(rate) x the measured one, for both sensors
-# alike, is a per-sample sigma given as a density (sigma_d = N sqrt(rate)); judged only when
-# sqrt(rate) is itself far from 1 (>= MIN_SQRT_RATE: a hand-inflated x2-x3 is not it).
-SIGMA_AS_DENSITY_TOL = 1.5
-MIN_SQRT_RATE = 5.0
+# alike, is a per-sample sigma given as a density (sigma_d = N sqrt(rate)). Densities inflated
+# by hand (OpenVINS's configs advise x5-x10) read up to HAND_INFLATION x the measurement (x10
+# with the estimator up to 17% low, as on a few seconds of data): judged only where
+# sqrt(rate) / SIGMA_AS_DENSITY_TOL is above that (rates from ~190 Hz), so no inflation is
+# taken for a unit error.
+SIGMA_AS_DENSITY_TOL = 1.15
+HAND_INFLATION = 12.0
 
 
 def sigma_as_density_error(stated: ImuNoise, estimate: NoiseEstimate | None) -> str | None:
     """Why the stated densities are per-sample (discrete) sigmas: both are sqrt(rate) x the
-    measured density, to within SIGMA_AS_DENSITY_TOL and alike; None otherwise."""
+    measured density, to within SIGMA_AS_DENSITY_TOL and alike, at a rate where no hand
+    inflation reads so (HAND_INFLATION); None otherwise."""
     root = float(np.sqrt(stated.rate_hz))
-    if estimate is None or root < MIN_SQRT_RATE or min(getattr(estimate, k) for k in DENSITIES) <= 0:
+    if estimate is None or root / SIGMA_AS_DENSITY_TOL <= HAND_INFLATION:
+        return None
+    if min(getattr(estimate, k) for k in DENSITIES) <= 0:
+        return None
+    if not all(estimate.white(k) for k in DENSITIES):
         return None
     ratio = [getattr(stated, k) / getattr(estimate, k) for k in DENSITIES]
     if not all(root / SIGMA_AS_DENSITY_TOL <= r <= root * SIGMA_AS_DENSITY_TOL for r in ratio):
@@ -117,9 +163,12 @@ def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) ->
     """(the noise a run uses, summary.json's imu_noise, warnings) for ``mode`` (imu.noise):
     'stated' the calibration's; 'estimated' the estimate's densities (the random walks
     stated); 'auto' the stated density unless the estimate is AUTO_RATIO or more away either
-    way. A density WARN_RATIO or more from its estimate gets one warning."""
+    way and its readings are white (NoiseEstimate.white: else it is only a lower bound). A density WARN_RATIO or more from its estimate gets one warning."""
     summary = {"stated": {k: getattr(stated, k) for k in (*DENSITIES, "accel_random_walk", "gyro_random_walk")},
-               "estimated": None if estimate is None else {k: getattr(estimate, k) for k in DENSITIES},
+               "estimated": None if estimate is None else {
+                   **{k: getattr(estimate, k) for k in DENSITIES},
+                   "white": {k: estimate.white(k) for k in DENSITIES},
+                   "growth": {k: getattr(estimate, k.split("_")[0] + "_growth") for k in DENSITIES}},
                "mode": mode}
     if estimate is None:
         if mode == "estimated":
@@ -137,8 +186,8 @@ def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) ->
         use = []
     elif mode == "estimated":
         use = list(DENSITIES)
-    else:
-        use = [k for k, r in ratio.items() if max(r, 1 / r) >= AUTO_RATIO]
+    else:  # auto: a density far from a white measurement (a lower bound is no evidence)
+        use = [k for k, r in ratio.items() if max(r, 1 / r) >= AUTO_RATIO and estimate.white(k)]
     used = dataclasses.replace(stated, **{k: getattr(estimate, k) for k in use})
     summary["used"] = {**{k: getattr(used, k) for k in summary["stated"]},
                        "from": {k: ("measured" if k in use else "stated") for k in DENSITIES}}

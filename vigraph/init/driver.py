@@ -59,8 +59,9 @@ def window_frames(start: int, cfg: InitConfig) -> np.ndarray:
 
 def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                 cfg: InitConfig, starts: list[int] | None = None, progress: bool = False,
-                gravity: float = STANDARD_GRAVITY) -> Iterator[InitResult]:
-    """Yield the InitResult of every window (see the module docstring), |g| = ``gravity``."""
+                gravity: float = STANDARD_GRAVITY, last: int | None = None) -> Iterator[InitResult]:
+    """Yield the InitResult of every window (see the module docstring; an ill-conditioned one
+    grown within frames [start, ``last``]: :func:`solve_start`), |g| = ``gravity``."""
     if starts is None:
         starts = window_starts(tracks.n_frames, cfg)
     it = starts
@@ -68,10 +69,39 @@ def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
         from ..progress import bar
         it = bar(starts, desc="init windows")
     for s in it:
-        frames = window_frames(s, cfg)
-        win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length,
-                          cfg.max_features)
-        yield try_initialize(imu, win, noise, cfg, gravity)
+        yield solve_start(imu, tracks, camera, noise, cfg, s, gravity, last)
+
+
+def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
+                cfg: InitConfig, start: int, gravity: float = STANDARD_GRAVITY, last: int | None = None) -> InitResult:
+    """The window at frame ``start``, grown while it is ill-conditioned: solved again with the
+    frames taken every 2, 3 .. (1 + ``cfg.grow_steps``) x ``cfg.frame_step`` (a longer span:
+    more excitation and parallax; a large stated IMU noise needs it) as long as it fits in
+    frames [start, ``last``]. The first grown window that passes is the result; if none does,
+    the window as configured (its reason, the growth said in its message)."""
+    last = tracks.n_frames - 1 if last is None else last
+    r = _solve(imu, tracks, camera, noise, cfg, window_frames(start, cfg), gravity)
+    if r.status != "ill_conditioned":
+        return r
+    tried = []
+    for k in range(2, cfg.grow_steps + 2):
+        frames = window_frames(start, dataclasses.replace(cfg, frame_step=cfg.frame_step * k))
+        if frames[-1] > last:
+            break
+        grown = _solve(imu, tracks, camera, noise, cfg, frames, gravity)
+        if grown.ok:
+            return dataclasses.replace(grown, notes=(*grown.notes, f"window grown to frames every "
+                                                                   f"{cfg.frame_step * k} (x{k}): ill-conditioned "
+                                                                   f"at {cfg.frame_step}"))
+        tried.append(f"x{k}: {grown.status}")
+    if not tried:
+        return r
+    return dataclasses.replace(r, message=f"{r.message} (grown {', '.join(tried)})")
+
+
+def _solve(imu, tracks, camera, noise, cfg: InitConfig, frames: np.ndarray, gravity: float) -> InitResult:
+    win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features)
+    return try_initialize(imu, win, noise, cfg, gravity)
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,7 +140,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     parabola convex and the optimum inside the span, and its 1-sigma); the window must pass at
     0.
     """
-    frames = window_frames(start, cfg)
+    # the frames of the window solved at 0 (grown when ill-conditioned: solve_start)
+    frames = window_frames(start, cfg) if at_zero is None else np.searchsorted(tracks.frame_t_ns, at_zero.frame_t_ns)
     seen: dict[float, float] = {}  # offset -> residual
 
     def window(d: float):
@@ -204,10 +235,10 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     failed = []  # the starts of the windows that failed
     tried = 0
     edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
-    solved = run_windows(imu, tracks, camera, noise, cfg, starts, progress, gravity=gravity)
+    solved = run_windows(imu, tracks, camera, noise, cfg, starts, progress, gravity=gravity, last=last)
     if at_first is not None and starts and starts[0] == first:
         solved = itertools.chain([at_first], run_windows(imu, tracks, camera, noise, cfg, starts[1:], progress,
-                                                         gravity=gravity))
+                                                         gravity=gravity, last=last))
     for tried, (s, r) in enumerate(zip(starts, solved), 1):
         if r.ok:
             if offset_span_s > 0:
