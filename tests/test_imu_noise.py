@@ -56,6 +56,17 @@ def test_the_modes_and_the_warning():
     filtered = dataclasses.replace(far, gyro_growth=8.0)
     assert noise_to_use(STATED, filtered, "auto")[0] == STATED
     assert noise_to_use(STATED, filtered, "estimated")[0].gyro_noise_density == far.gyro_noise_density
+    # a stated density beyond any real IMU's (the hand-held slice's published 0.183) with only a
+    # lower bound measured (its filtered stream's 5.9e-4): the largest a real IMU has
+    from vigraph.io.plausibility import PLAUSIBLE_NOISE
+    big = dataclasses.replace(STATED, accel_noise_density=0.183)
+    low = NoiseEstimate(accel_noise_density=5.9e-4, gyro_noise_density=1.7e-4, windows=20, accel_growth=12.0,
+                        gyro_growth=1.0)
+    used, summary, notes = noise_to_use(big, low, "auto")
+    assert used.accel_noise_density == PLAUSIBLE_NOISE["accel_noise_density"][1]
+    assert summary["used"]["from"]["accel_noise_density"] == "largest plausible"
+    assert "not white" in notes[0] and "largest plausible" in notes[0]
+    assert noise_to_use(big, low, "stated")[0] == big
 
 
 @pytest.mark.parametrize("block", [2, 4])

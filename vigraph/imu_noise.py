@@ -159,11 +159,28 @@ def sigma_as_density_error(stated: ImuNoise, estimate: NoiseEstimate | None) -> 
             f"--set imu.check_units=false to use them as given")
 
 
+def _auto_source(stated: float, estimate: NoiseEstimate, k: str) -> str:
+    """What imu.noise=auto takes for the density ``k``: 'measured' when the stated value is
+    AUTO_RATIO or more from a white measurement; 'largest plausible' when, without one, the stated
+    value is above what any real IMU has (plausibility.PLAUSIBLE_NOISE: a value no sensor
+    has is no evidence either, and the largest a real one has is the widest honest value);
+    else 'stated'."""
+    from .io.plausibility import PLAUSIBLE_NOISE
+    measured = getattr(estimate, k)
+    if estimate.white(k) and max(stated / measured, measured / stated) >= AUTO_RATIO:
+        return "measured"
+    if stated > PLAUSIBLE_NOISE[k][1] >= measured:
+        return "largest plausible"
+    return "stated"
+
+
 def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) -> tuple[ImuNoise, dict, list[str]]:
     """(the noise a run uses, summary.json's imu_noise, warnings) for ``mode`` (imu.noise):
     'stated' the calibration's; 'estimated' the estimate's densities (the random walks
-    stated); 'auto' the stated density unless the estimate is AUTO_RATIO or more away either
-    way and its readings are white (NoiseEstimate.white: else it is only a lower bound). A density WARN_RATIO or more from its estimate gets one warning."""
+    stated); 'auto' per density :func:`_auto_source` (the stated value unless a white
+    measurement is AUTO_RATIO or more away, or it is beyond any real IMU's). A density
+    WARN_RATIO or more from its estimate gets one warning, saying what is used."""
+    from .io.plausibility import PLAUSIBLE_NOISE
     summary = {"stated": {k: getattr(stated, k) for k in (*DENSITIES, "accel_random_walk", "gyro_random_walk")},
                "estimated": None if estimate is None else {
                    **{k: getattr(estimate, k) for k in DENSITIES},
@@ -175,20 +192,22 @@ def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) ->
             raise VigraphError("imu.noise: estimated needs at least one second of IMU data to measure it from")
         summary["used"] = {**summary["stated"], "from": "stated (too little IMU data to measure it)"}
         return stated, summary, []
+    if mode == "stated":
+        source = dict.fromkeys(DENSITIES, "stated")
+    elif mode == "estimated":
+        source = dict.fromkeys(DENSITIES, "measured")
+    else:
+        source = {k: _auto_source(getattr(stated, k), estimate, k) for k in DENSITIES}
+    value = {"stated": lambda k: getattr(stated, k), "measured": lambda k: getattr(estimate, k),
+             "largest plausible": lambda k: PLAUSIBLE_NOISE[k][1]}
+    used = dataclasses.replace(stated, **{k: value[source[k]](k) for k in DENSITIES})
     ratio = {k: getattr(stated, k) / getattr(estimate, k) for k in DENSITIES}
     far = [k for k, r in ratio.items() if max(r, 1 / r) >= WARN_RATIO]
     warnings = []
     if far:
         warnings.append("stated IMU noise differs from the noise measured in the readings: " + "; ".join(
-            f"{k} {getattr(stated, k):.3g} stated, {getattr(estimate, k):.3g} measured ({ratio[k]:.3g}x)"
-            for k in far) + f" (imu.noise: {mode}" + (", the measured value used)" if mode != "stated" else ")"))
-    if mode == "stated":
-        use = []
-    elif mode == "estimated":
-        use = list(DENSITIES)
-    else:  # auto: a density far from a white measurement (a lower bound is no evidence)
-        use = [k for k, r in ratio.items() if max(r, 1 / r) >= AUTO_RATIO and estimate.white(k)]
-    used = dataclasses.replace(stated, **{k: getattr(estimate, k) for k in use})
-    summary["used"] = {**{k: getattr(used, k) for k in summary["stated"]},
-                       "from": {k: ("measured" if k in use else "stated") for k in DENSITIES}}
+            f"{k} {getattr(stated, k):.3g} stated, {getattr(estimate, k):.3g} measured ({ratio[k]:.3g}x"
+            f"{'' if estimate.white(k) else ', readings not white: a lower bound'}; {getattr(used, k):.3g} used, "
+            f"{source[k]})" for k in far) + f" (imu.noise: {mode})")
+    summary["used"] = {**{k: getattr(used, k) for k in summary["stated"]}, "from": source}
     return used, summary, warnings
