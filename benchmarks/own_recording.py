@@ -122,7 +122,7 @@ def real(args) -> None:
     if not REAL.exists():
         print(f"\n(no real slice at {REAL})")
         return
-    print("\n| real slice: calibration | stated accel / gyro density | back-end | result | trajectory from [s] "
+    print("\n| real slice: calibration | accel / gyro density used | back-end | result | trajectory from [s] "
           "| path [m] | speed median / 95% [m/s] | init windows | init per window [ms] | "
           "wall: load / init / offset / back-end [s] | whole run [s] |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

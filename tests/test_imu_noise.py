@@ -52,9 +52,15 @@ def test_the_modes_and_the_warning():
     assert (est.accel_noise_density, est.gyro_noise_density) == (far.accel_noise_density, far.gyro_noise_density)
     assert noise_to_use(STATED, None, "auto")[0] == STATED
     # readings that are not white (a filtered stream: the 4-sample means' density 8x the samples')
-    # give a lower bound, which auto does not take; "estimated" takes it as asked
+    # give a lower bound: 20x below the stated value it refutes nothing (a white one would
+    # switch), 20x above it the density is at least the bound; "estimated" takes it as asked
+    below = NoiseEstimate(accel_noise_density=2e-3, gyro_noise_density=1.7e-4 / 20, windows=10, accel_growth=1.0,
+                          gyro_growth=1.0)
+    assert noise_to_use(STATED, below, "auto")[0].gyro_noise_density == below.gyro_noise_density
+    assert noise_to_use(STATED, dataclasses.replace(below, gyro_growth=8.0), "auto")[0] == STATED
     filtered = dataclasses.replace(far, gyro_growth=8.0)
-    assert noise_to_use(STATED, filtered, "auto")[0] == STATED
+    assert noise_to_use(STATED, filtered, "auto")[0].gyro_noise_density == far.gyro_noise_density
+    assert noise_to_use(STATED, filtered, "auto")[1]["used"]["from"]["gyro_noise_density"] == "measured (a lower bound)"
     assert noise_to_use(STATED, filtered, "estimated")[0].gyro_noise_density == far.gyro_noise_density
     # a stated density beyond any real IMU's (the hand-held slice's published 0.183) with only a
     # lower bound measured (its filtered stream's 5.9e-4): the largest a real IMU has
@@ -67,6 +73,11 @@ def test_the_modes_and_the_warning():
     assert summary["used"]["from"]["accel_noise_density"] == "largest plausible"
     assert "not white" in notes[0] and "largest plausible" in notes[0]
     assert noise_to_use(big, low, "stated")[0] == big
+    # a stated density 10x or more below even a lower bound cannot be: at least the bound
+    tiny = dataclasses.replace(STATED, gyro_noise_density=1.7e-4 / 40)
+    used, summary, _ = noise_to_use(tiny, dataclasses.replace(low, gyro_growth=8.0), "auto")
+    assert used.gyro_noise_density == low.gyro_noise_density
+    assert summary["used"]["from"]["gyro_noise_density"] == "measured (a lower bound)"
 
 
 @pytest.mark.parametrize("block", [2, 4])

@@ -121,14 +121,20 @@ def test_eval_says_what_share_of_the_estimate_the_ground_truth_covers(tmp_path, 
 
 
 def test_failed_initialisation_names_the_stated_imu_noise(copy, capsys):
-    """The stated accelerometer noise 500x a datasheet's: no window passes, and the error says
-    that this is why (the windows pass with a datasheet's noise), not 'longer windows'."""
+    """The stated accelerometer noise 500x a datasheet's, used as stated (imu.noise=stated): no
+    window passes, and the error says that this is why (the windows pass with a datasheet's
+    noise), not 'longer windows'. By default (auto) the white measurement replaces it and the
+    run goes through."""
     yml = copy / "mav0" / "imu0" / "sensor.yaml"
     text = yml.read_text()
     import re
     yml.write_text(re.sub(r"accelerometer_noise_density: .*", "accelerometer_noise_density: 1.0", text))
     assert main(["run", str(copy), "--backend", "msckf", "--out", str(copy.parent / "r"),
-                 "--set", "init.standstill=false"]) == 2
+                 "--set", "init.standstill=false", "--set", "imu.noise=stated"]) == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "no window passed in the 5.0 s of data searched" in err
     assert "the stated IMU noise is the cause" in err and "accelerometer noise density 1 m/s^2/sqrt(Hz) is 500x" in err
+    assert main(["run", str(copy), "--backend", "msckf", "--out", str(copy.parent / "r"),
+                 "--set", "init.standstill=false"]) == 0
+    s = json.loads((copy.parent / "r" / "summary.json").read_text())["imu_noise"]
+    assert s["used"]["from"]["accel_noise_density"] == "measured"

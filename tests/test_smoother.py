@@ -38,8 +38,9 @@ def test_noise_free_replay_equals_truth(tmp_path):
     gt = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
     ds, res = dataset(tmp_path, f"replay:{gt}", duration=25.0, noise=False)
     # from the (exact) closed form: the static start's zero velocity is an approximation, and the
-    # replay's first seconds creep at a few mm/s
-    r = run(ds, with_values(run_cfg(covariances=False), {"init.standstill": False}))
+    # replay's first seconds creep at a few mm/s (the zero-velocity factors' 0.01 m/s too: from a
+    # window grown over the creep they cost 4 mm there)
+    r = run(ds, with_values(run_cfg(covariances=False), {"init.standstill": False, "smoother.zupt": False}))
     ev = evaluate(r.trajectory, res.ground_truth, "posyaw")
     assert ev.metrics["ate"]["translation"]["rmse"] < NOISE_FREE_ATE_M
     assert ev.metrics["ate"]["translation"]["max"] < 3 * NOISE_FREE_ATE_M

@@ -161,14 +161,17 @@ def sigma_as_density_error(stated: ImuNoise, estimate: NoiseEstimate | None) -> 
 
 def _auto_source(stated: float, estimate: NoiseEstimate, k: str) -> str:
     """What imu.noise=auto takes for the density ``k``: 'measured' when the stated value is
-    AUTO_RATIO or more from a white measurement; 'largest plausible' when, without one, the stated
-    value is above what any real IMU has (plausibility.PLAUSIBLE_NOISE: a value no sensor
-    has is no evidence either, and the largest a real one has is the widest honest value);
-    else 'stated'."""
+    AUTO_RATIO or more from a white measurement; 'measured (a lower bound)' when it is AUTO_RATIO
+    or more below a measurement that is only a lower bound (readings not white: the density is
+    at least that); 'largest plausible' when the stated value is above what any real IMU has
+    (plausibility.PLAUSIBLE_NOISE: a value no sensor has is no evidence, and the largest a real
+    one has is the widest honest value) and the measurement does not refute it; else 'stated'."""
     from .io.plausibility import PLAUSIBLE_NOISE
     measured = getattr(estimate, k)
     if estimate.white(k) and max(stated / measured, measured / stated) >= AUTO_RATIO:
         return "measured"
+    if measured >= AUTO_RATIO * stated:
+        return "measured (a lower bound)"
     if stated > PLAUSIBLE_NOISE[k][1] >= measured:
         return "largest plausible"
     return "stated"
@@ -199,6 +202,7 @@ def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) ->
     else:
         source = {k: _auto_source(getattr(stated, k), estimate, k) for k in DENSITIES}
     value = {"stated": lambda k: getattr(stated, k), "measured": lambda k: getattr(estimate, k),
+             "measured (a lower bound)": lambda k: getattr(estimate, k),
              "largest plausible": lambda k: PLAUSIBLE_NOISE[k][1]}
     used = dataclasses.replace(stated, **{k: value[source[k]](k) for k in DENSITIES})
     ratio = {k: getattr(stated, k) / getattr(estimate, k) for k in DENSITIES}

@@ -85,11 +85,18 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
         raise VigraphError(f"{ds.root}: no tracks (track the images first)")
     if first is None or last is None:
         first, last = _time_range(ds, tracks, cfg)
-    spec = get_backend(cfg.backend)
     span = cfg.camera.time_offset_search_s if cfg.camera.estimate_time_offset else 0.0
     search = start_of_sequence(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
                                cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
                                progress=progress is not None)
+    return input_from(ds, cfg, tracks, search, last, progress), search
+
+
+def input_from(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, search: InitSearch, last: int,
+               progress=None) -> BackendInput:
+    """The input of the back-end ``cfg.backend`` seeded by the initialisation ``search``, to
+    frame ``last``."""
+    spec = get_backend(cfg.backend)
     # the back-end works on the clock the initialisation found (t_imu = t_cam + offset), on the
     # frames the IMU still covers there
     tracks = tracks.shifted(search.time_offset_s)
@@ -98,7 +105,7 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
                        seed_from_init(search.result), search.frame, last, cfg.gravity,
                        getattr(cfg, spec.section) if spec.section else None,
                        {name: getattr(cfg, name) for name in spec.reads}, progress)
-    return inp, search
+    return inp
 
 
 def _last_covered(tracks: FeatureTracks, imu, last: int) -> int:
@@ -181,18 +188,28 @@ def probe_clock(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: Init
     (driver.search_time_offset, with its 1-sigma from the residual's curvature) on the closed-form
     windows from the run's initialisation window on (after a start at rest: from the rest's
     end) whose frames the IMU covers at every offset searched; None when none passes."""
-    span = cfg.camera.time_offset_search_s
+    start = probe_start(ds, tracks, cfg, search)
+    known = search.result if start == search.frame and search.result.branch != "standstill" else None
+    try:
+        return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, start, last,
+                                    cfg.init_search_s, cfg.gravity, cfg.camera.time_offset_search_s,
+                                    cfg.init_search_wall_s, offset_auto=True, at_first=known)
+    except VigraphError:
+        return None
+
+
+def _covered(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> int:
+    """The first frame the IMU covers at every offset the search tries."""
+    return int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(cfg.camera.time_offset_search_s * 1e9)))
+
+
+def probe_start(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: InitSearch) -> int:
+    """The first window the clock's test (:func:`probe_clock`) tries: the initialisation's
+    (after a start at rest, the rest's end), or the first the search span lets it."""
     start = search.frame
     if search.result.branch == "standstill":
         start += len(search.result.frame_t_ns) - 1
-    covered = int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(span * 1e9)))
-    known = search.result if start >= covered and search.result.branch != "standstill" else None
-    try:
-        return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, max(start, covered), last,
-                                    cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s, offset_auto=True,
-                                    at_first=known)
-    except VigraphError:
-        return None
+    return max(start, _covered(ds, tracks, cfg))
 
 
 def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, str]:
@@ -320,7 +337,13 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         # after a closed-form start the windows before the one that passed at 0 fail again: the
         # estimating initialisation starts at that one (or the first the search span lets it)
         again = search.frame if probe is not None and search.result.branch != "standstill" else first
-        inp, est = backend_input(ds, cfg, tracks, max(first, again), last, bar)
+        start = max(first, again)
+        if probe is not None and search.result.branch != "standstill" and start == probe_start(ds, tracks, cfg, search):
+            # the clock's test searched the offset on the same windows, as this would: its result
+            est = probe
+            inp = input_from(ds, cfg, tracks, est, last, bar)
+        else:
+            inp, est = backend_input(ds, cfg, tracks, start, last, bar)
         if again > first:  # the windows solved in all
             est = dataclasses.replace(est, tried=search.tried + est.tried,
                                       reasons=dict(Counter(search.reasons) + Counter(est.reasons)))

@@ -130,7 +130,40 @@ class Linearization:
     cost: float
 
 
-def angular_residuals(win: Window, pre: Preintegrated, st: State):
+# The preintegration and bearing rows of the last few (window, gyro bias) pairs: a refinement's
+# stages with the gyro bias held, its rejected trial steps and its covariance all linearise at
+# a bias already integrated (by identity of the window and the IMU; a few entries only).
+_AT_BIAS: list = []
+_AT_BIAS_SIZE = 4
+
+
+@dataclass(eq=False)
+class _AtBias:
+    pre: Preintegrated
+    rows3: object
+    jac: object = None
+
+
+def at_bias(win: Window, imu: ImuSamples, b_g: np.ndarray) -> _AtBias:
+    """The preintegration of ``win`` at the gyro bias ``b_g`` and its three-direction rows
+    (cached: _AT_BIAS)."""
+    key = np.asarray(b_g, float).tobytes()
+    for w, i, k, item in _AT_BIAS:
+        if w is win and i is imu and k == key:
+            return item
+    pre = preintegrate(imu, win.frame_t_ns, b_g)
+    item = _AtBias(pre, build_rows(win, pre, _directions(win)))
+    _AT_BIAS.insert(0, (win, imu, key, item))
+    del _AT_BIAS[_AT_BIAS_SIZE:]
+    return item
+
+
+def _directions(win: Window) -> np.ndarray:
+    """U3 (m, 3, 3): the two tangents of every measured bearing and the bearing itself."""
+    return np.concatenate([tangent_basis(win.bearing), win.bearing[:, None, :]], axis=1)
+
+
+def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
     """The geometric residual of every observation: with s = [u1^T p_C, u2^T p_C] (u the
     tangents of the measured bearing b), s_b = b^T p_C, d = |p_C| and D = d + s_b,
 
@@ -143,9 +176,9 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State):
 
     Returns (rows3, e (m, 2), L (m, 2, 3)) where rows3 hold [u1, u2, b]^T p_C (linear in the
     unknowns) and L maps their derivatives to those of e:
-    de_c = 2 / (sigma D) (ds_c - (s_c / D) ((s / d) . ds + (1 + s_b / d) ds_b))."""
-    U3 = np.concatenate([tangent_basis(win.bearing), win.bearing[:, None, :]], axis=1)
-    rows3 = build_rows(win, pre, U3)
+    de_c = 2 / (sigma D) (ds_c - (s_c / D) ((s / d) . ds + (1 + s_b / d) ds_b)).
+    ``rows3``: the rows of ``pre`` if already built."""
+    rows3 = build_rows(win, pre, _directions(win)) if rows3 is None else rows3
     m = len(win.obs_frame)
     J3 = rows3.J.reshape(m, 3, 3)
     s3 = (np.einsum("mci,mi->mc", J3, st.F0[win.obs_feature])
@@ -162,15 +195,16 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State):
     return rows3, s * k[:, None], L
 
 
-def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarray) -> np.ndarray:
+def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarray, jac=None) -> np.ndarray:
     """d e / d b_g (2m, 3), analytic (preintegration.gyro_bias_jacobians): with x = F0 - P_k,
     p_C = R_CB (R_k^T x - p_BC), R_k^T -> Exp(-JR_k delta) R_k^T and P_k -> P_k + (JS_k -
     d(M_k b_A)) delta,
 
         d p_C / d delta = R_CB ([R_k^T x]x JR_k - R_k^T (JS_k - d(M_k b_A)/d delta)),
 
-    and e follows through L (angular_residuals) from s = U3 p_C."""
-    jac = gyro_bias_jacobians(pre)
+    and e follows through L (angular_residuals) from s = U3 p_C. ``jac``: those of ``pre`` if
+    already computed."""
+    jac = gyro_bias_jacobians(pre) if jac is None else jac
     k = win.obs_frame
     R_BC, p_BC = win.T_B_C[:3, :3], win.T_B_C[:3, 3]
     p_C = camera_points(win, pre, st.F0, st.theta())
@@ -188,8 +222,9 @@ def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
 
 def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) -> Linearization:
     """Residuals and the reduced normal equations over psi at the state."""
-    pre = preintegrate(imu, win.frame_t_ns, st.b_g)
-    rows3, e2, L = angular_residuals(win, pre, st)
+    item = at_bias(win, imu, st.b_g)
+    pre = item.pre
+    rows3, e2, L = angular_residuals(win, pre, st, item.rows3)
     m = len(L)
     e = e2.reshape(-1)
     Je = through_L(L, rows3.J.reshape(m, 3, 3))
@@ -204,7 +239,9 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) ->
     if lay.accel_bias:
         cols.append(He[:, 6:9])
     if lay.gyro_bias:
-        cols.append(gyro_columns(win, pre, st, rows3, L))
+        if item.jac is None:
+            item.jac = gyro_bias_jacobians(pre)
+        cols.append(gyro_columns(win, pre, st, rows3, L, item.jac))
     Hpsi = np.column_stack(cols)
     red = reduce(Je, Hpsi, -e, np.ones(len(e)), row_starts(win))
     cost = float(e @ e)
@@ -215,6 +252,17 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) ->
         cost += float(r_prior @ r_prior)
     red = Reduced(N, n, red.Ainv, red.B, red.c, red.Jw, red.Hw, red.rw)
     return Linearization(red, pre, rows3, e, L, Hpsi, T, cost)
+
+
+def trial_cost(win: Window, imu: ImuSamples, st: State, lay: Layout) -> float:
+    """The cost :func:`linearize` gives at ``st`` (the same operations: the same number),
+    without the Jacobians: what a trial step is accepted on."""
+    item = at_bias(win, imu, st.b_g)
+    e = angular_residuals(win, item.pre, st, item.rows3)[1].reshape(-1)
+    cost = float(e @ e)
+    for _, r_prior, _ in lay.prior_terms(st):
+        cost += float(r_prior @ r_prior)
+    return cost
 
 
 def apply_step(st: State, lay: Layout, step: np.ndarray, dF0: np.ndarray, T, G: float) -> State:
@@ -258,14 +306,14 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
             except np.linalg.LinAlgError:
                 step = np.linalg.lstsq(red.N + lam * D, red.n, rcond=None)[0]
             new = apply_step(st, lay, step, red.features(step), lin.T, G)
-            try:
-                new_lin = linearize(win, imu, new, lay, G)
+            try:  # the trial's cost first; the Jacobians only for a step taken
+                c = trial_cost(win, imu, new, lay)
+                if np.isfinite(c) and c <= cost * (1 + 1e-12) + 1e-30:
+                    new_lin = linearize(win, imu, new, lay, G)
+                    accepted = True
+                    break
             except (np.linalg.LinAlgError, ValueError):
-                lam *= 8
-                continue
-            if np.isfinite(new_lin.cost) and new_lin.cost <= cost * (1 + 1e-12) + 1e-30:
-                accepted = True
-                break
+                pass
             lam *= 8
         if not accepted:
             break  # no step decreases the cost: at the minimum to working precision

@@ -146,7 +146,8 @@ def noise_warnings(noise: ImuNoise) -> list[str]:
         far = v / hi if v > hi else lo / v
         cause = ("a per-sample sigma or a variance instead of a density, a value inflated by hand for a "
                  "filter, or other units (deg, g, micro-g)") if v > hi else "a variance instead of a sigma, or other units"
-        out.append(f"{key} {v:.3g} {unit} is {far:.2g}x {'above' if v > hi else 'below'} what real IMUs have "
+        times = f"{far:.1f}" if far < 10 else f"{far:.0f}"
+        out.append(f"{key} {v:.3g} {unit} is {times}x {'above' if v > hi else 'below'} what real IMUs have "
                    f"({lo:g} to {hi:g}, navigation grade to consumer MEMS): {cause}?")
     return out
 
