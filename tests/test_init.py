@@ -463,3 +463,32 @@ def test_ratio_solver_does_not_depend_on_the_blas_threads():
         with threadpool_limits(limits=n, user_api="blas"):
             out.append(initialize(res.imu, win, res.imu_noise, cfg).v_B0)
     assert np.linalg.norm(out[0] - out[1]) <= 1e-9 * np.linalg.norm(out[0])
+
+
+def test_an_ill_conditioned_window_grows_and_stays_exact():
+    """driver.solve_start: a window refused as ill-conditioned at frame_step is solved again
+    with its frames further apart (a longer span) and the first that passes is the result, with
+    a note; on noise-free data it is as exact as any window (the closed form is exact for every
+    span). The replay of V2_01 creeps for its first seconds: the early windows are too short."""
+    from vigraph.init.driver import solve_start, window_starts
+    gt = shared_path("euroc", "groundtruth", "V2_01_easy.txt")
+    sim = simulate(f"replay:{gt}", SimConfig(duration=8.0, noise=False), seed=3)
+    cfg = InitConfig(standstill=False, pixel_noise=0.5)
+    plain = dataclasses.replace(cfg, grow_steps=0)
+    for s in window_starts(sim.tracks.n_frames, cfg):
+        r0 = solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, plain, s)
+        if r0.status == "ill_conditioned":
+            break
+    else:
+        pytest.fail("no ill-conditioned window to grow")
+    r = solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, cfg, s)
+    assert r.ok and "window grown" in r.notes[-1]
+    assert len(r.frame_t_ns) == cfg.frames and r.frame_t_ns[0] == r0.frame_t_ns[0] and r.window_s > r0.window_s
+    gt_traj = sim.ground_truth
+    i = int(np.searchsorted(gt_traj.t_ns, r.t0_ns))
+    v_true = gt_traj.R_W_B[i].T @ gt_traj.v_W[i]
+    np.testing.assert_allclose(r.v_B0, v_true, atol=1e-5)  # integration round-off: ~1e-8 m/s
+    # a window that passes as configured is not grown
+    ok = next(x for x in window_starts(sim.tracks.n_frames, cfg)
+              if solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, plain, x).ok)
+    assert not any("grown" in n for n in solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, cfg, ok).notes)
