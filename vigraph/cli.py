@@ -138,7 +138,8 @@ def _init_config(args):
 
 
 def cmd_init(args) -> int:
-    """vigraph init: the closed form on every window -> init.csv (and plots)."""
+    """vigraph init: the closed form on every window -> init.csv (and plots), with the IMU noise
+    a run would use (imu.noise: auto, pipeline.noise_of_run)."""
     from .errors import DatasetError
     from .init import run_windows, write_init_csv
     from .io.dataset import read_dataset
@@ -157,8 +158,10 @@ def cmd_init(args) -> int:
             raise DatasetError("no cam0/tracks.csv and no images to track", ds.root)
         from .frontends.klt import track_dataset
         tracks, _ = track_dataset(ds, progress=True)
-    from .pipeline import check_extrinsics
+    from .config import RunConfig
+    from .pipeline import check_extrinsics, noise_of_run
     check_extrinsics(ds, tracks)
+    ds, _ = noise_of_run(ds, RunConfig())  # the noise a run would use (imu.noise: auto)
     results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True, gravity=args.gravity))
     if not results:
         raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "
