@@ -591,9 +591,10 @@ class CameraRunConfig(_Section):
 @dataclass(frozen=True)
 class ImuRunConfig(_Section):
     """The IMU noise a run uses (vigraph.imu_noise, docs/imu_noise.md): ``noise`` 'auto' (the
-    default: the stated density unless the measured one is 10x or more away, either way, and
-    measured on white readings), 'stated' (the calibration's) or 'estimated' (the white-noise
-    densities measured from the readings; the random walks stated). A density 5x or more from
+    default, per density: the measured value when a white measurement is 10x or more away from
+    the stated one, or the stated one is 10x or more below a lower bound; the largest a real IMU
+    has for a stated value beyond it; else the stated value), 'stated' (the calibration's) or
+    'estimated' (the white-noise densities measured from the readings; the random walks stated). A density 5x or more from
     its measurement is warned about whatever the mode, and summary.json imu_noise gives both.
     ``check_units``: refuse densities that are per-sample sigmas (both sqrt(rate) x the measured
     ones, imu_noise.sigma_as_density_error); off for values inflated that much on purpose."""

@@ -22,10 +22,11 @@ Whiteness: for white noise the density is the same at every tau - the means of k
 sigma_d / sqrt(k) at k dt, N = sigma_d sqrt(dt) again (the Allan deviation's -1/2 slope). A
 stream low-passed or interpolated inside the device (consumer IMUs, merged streams) has
 neighbours that move together: its sample-to-sample level is far below its density and the
-density from WHITE_BLOCK-sample means comes out higher (``*_growth``). Such a measurement is a
-lower bound, and ``imu.noise: auto`` does not use it. The random walks need hours of data (the
-Allan deviation at long tau) and are not estimated; the back-end's normalised IMU residuals
-are not used yet (docs/imu_noise.md, limits).
+density from WHITE_BLOCK-sample means comes out higher (``*_growth``). Such a measurement is
+only a lower bound: ``imu.noise: auto`` takes it only for a stated value far below it
+(:func:`_auto_source`). The random walks need hours of data (the Allan deviation at long tau)
+and are not estimated; the back-end's normalised IMU residuals were tried and do not measure
+the noise (docs/imu_noise.md, limits).
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import VigraphError
+from .io.plausibility import PLAUSIBLE_NOISE
 from .types import ImuNoise, ImuSamples
 
 # Windows of this length [s] each give one sigma; the QUANTILE-th of them is the estimate.
@@ -166,7 +168,6 @@ def _auto_source(stated: float, estimate: NoiseEstimate, k: str) -> str:
     at least that); 'largest plausible' when the stated value is above what any real IMU has
     (plausibility.PLAUSIBLE_NOISE: a value no sensor has is no evidence, and the largest a real
     one has is the widest honest value) and the measurement does not refute it; else 'stated'."""
-    from .io.plausibility import PLAUSIBLE_NOISE
     measured = getattr(estimate, k)
     if estimate.white(k) and max(stated / measured, measured / stated) >= AUTO_RATIO:
         return "measured"
@@ -180,10 +181,8 @@ def _auto_source(stated: float, estimate: NoiseEstimate, k: str) -> str:
 def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) -> tuple[ImuNoise, dict, list[str]]:
     """(the noise a run uses, summary.json's imu_noise, warnings) for ``mode`` (imu.noise):
     'stated' the calibration's; 'estimated' the estimate's densities (the random walks
-    stated); 'auto' per density :func:`_auto_source` (the stated value unless a white
-    measurement is AUTO_RATIO or more away, or it is beyond any real IMU's). A density
+    stated); 'auto' per density :func:`_auto_source`. A density
     WARN_RATIO or more from its estimate gets one warning, saying what is used."""
-    from .io.plausibility import PLAUSIBLE_NOISE
     summary = {"stated": {k: getattr(stated, k) for k in (*DENSITIES, "accel_random_walk", "gyro_random_walk")},
                "estimated": None if estimate is None else {
                    **{k: getattr(estimate, k) for k in DENSITIES},

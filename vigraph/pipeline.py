@@ -198,18 +198,14 @@ def probe_clock(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: Init
         return None
 
 
-def _covered(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> int:
-    """The first frame the IMU covers at every offset the search tries."""
-    return int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(cfg.camera.time_offset_search_s * 1e9)))
-
-
 def probe_start(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: InitSearch) -> int:
     """The first window the clock's test (:func:`probe_clock`) tries: the initialisation's
     (after a start at rest, the rest's end), or the first the search span lets it."""
     start = search.frame
     if search.result.branch == "standstill":
         start += len(search.result.frame_t_ns) - 1
-    return max(start, _covered(ds, tracks, cfg))
+    covered = int(np.searchsorted(tracks.frame_t_ns, int(ds.imu.t_ns[0]) + int(cfg.camera.time_offset_search_s * 1e9)))
+    return max(start, covered)  # the first frame the IMU covers at every offset searched
 
 
 def decide_clock(cfg: RunConfig, probe: InitSearch | None) -> tuple[RunConfig, str]:
@@ -336,16 +332,18 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         first, last = _time_range(ds, tracks, cfg)
         # after a closed-form start the windows before the one that passed at 0 fail again: the
         # estimating initialisation starts at that one (or the first the search span lets it)
-        again = search.frame if probe is not None and search.result.branch != "standstill" else first
-        start = max(first, again)
-        if probe is not None and search.result.branch != "standstill" and start == probe_start(ds, tracks, cfg, search):
-            # the clock's test searched the offset on the same windows, as this would: its result
-            est = probe
+        closed = probe is not None and search.result.branch != "standstill"
+        start = max(first, search.frame if closed else first)
+        shared = 0  # windows of the first search the estimating one did not solve again
+        if closed and start == probe_start(ds, tracks, cfg, search):
+            # the clock's test searched the offset on these windows, as this would: its result
+            # (its first window being the first search's last)
+            est, shared = probe, int(start == search.frame)
             inp = input_from(ds, cfg, tracks, est, last, bar)
         else:
             inp, est = backend_input(ds, cfg, tracks, start, last, bar)
-        if again > first:  # the windows solved in all
-            est = dataclasses.replace(est, tried=search.tried + est.tried,
+        if start > first:  # the windows solved in all
+            est = dataclasses.replace(est, tried=search.tried + est.tried - shared,
                                       reasons=dict(Counter(search.reasons) + Counter(est.reasons)))
         search = est
     init = search.result

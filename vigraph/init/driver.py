@@ -235,10 +235,11 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     failed = []  # the starts of the windows that failed
     tried = 0
     edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
-    solved = run_windows(imu, tracks, camera, noise, cfg, starts, progress, gravity=gravity, last=last)
-    if at_first is not None and starts and starts[0] == first:
-        solved = itertools.chain([at_first], run_windows(imu, tracks, camera, noise, cfg, starts[1:], progress,
-                                                         gravity=gravity, last=last))
+    known = at_first is not None and starts and starts[0] == first
+    solved = run_windows(imu, tracks, camera, noise, cfg, starts[1:] if known else starts, progress,
+                         gravity=gravity, last=last)
+    if known:
+        solved = itertools.chain([at_first], solved)
     for tried, (s, r) in enumerate(zip(starts, solved), 1):
         if r.ok:
             if offset_span_s > 0:
