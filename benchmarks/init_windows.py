@@ -8,7 +8,11 @@ tracks (e.g. the real slice tracked once by ``vigraph track``). Prints the media
 percentile wall time per window, the stage medians and the verdicts.
 
     python benchmarks/init_windows.py [--sequences MH_03_medium V1_01_easy] [--windows 20]
-        [--dataset DS --calib camchain.yaml --imu-calib imu.yaml]
+        [--dataset DS [--tracks tracks.csv] --calib camchain.yaml --imu-calib imu.yaml]
+
+(the real slice: ``vigraph track ../shared/data/real_handheld/dmvio_room_70-90s --out T`` once,
+then ``--dataset ../shared/data/real_handheld/dmvio_room_70-90s --tracks T/tracks.csv``; the
+IMU noise is the one a run uses, imu.noise auto.)
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from vigraph.config import RunConfig, SimConfig
 from vigraph.frontends.sim import simulate
 from vigraph.init.driver import run_windows, window_starts
 from vigraph.io.dataset import read_dataset
+from vigraph.io.tracks import read_tracks
+from vigraph.pipeline import noise_of_run
 
 SHARED = Path(os.environ.get("VIGRAPH_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 STAGES = ("preintegration", "solve", "gyro_bias", "refine", "covariance")
@@ -53,7 +59,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sequences", nargs="*", default=["MH_03_medium", "V1_01_easy", "V2_02_medium"])
     ap.add_argument("--windows", type=int, default=20)
-    ap.add_argument("--dataset", help="a recorded dataset with cam0/tracks.csv")
+    ap.add_argument("--dataset", help="a recorded dataset with cam0/tracks.csv (or --tracks)")
+    ap.add_argument("--tracks", help="the dataset's tracks (vigraph track's tracks.csv)")
     ap.add_argument("--calib")
     ap.add_argument("--imu-calib")
     args = ap.parse_args()
@@ -66,9 +73,11 @@ def main():
         measure(f"{seq} (simulated tracks)", res.imu, res.tracks, res.camera, res.imu_noise, args.windows)
     if args.dataset:
         ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, warn=False)
-        if ds.tracks is None:
-            raise SystemExit(f"{args.dataset}: no cam0/tracks.csv (run vigraph track first)")
-        measure(Path(args.dataset).name, ds.imu, ds.tracks, ds.camera, ds.imu_noise, args.windows)
+        tracks = read_tracks(args.tracks) if args.tracks else ds.tracks
+        if tracks is None:
+            raise SystemExit(f"{args.dataset}: no cam0/tracks.csv (run vigraph track first, give --tracks)")
+        ds = noise_of_run(ds, RunConfig())[0]
+        measure(Path(args.dataset).name, ds.imu, tracks, ds.camera, ds.imu_noise, args.windows)
 
 
 if __name__ == "__main__":

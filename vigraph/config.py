@@ -355,7 +355,8 @@ class InitConfig(_Section):
     observation beyond ``outlier_gate_sigma`` (or a feature beyond the ``gate_prob`` chi-square
     quantile), or a window failing no_fit / cheirality, is solved again from the inliers
     (within ``outlier_sigma``) of a RANSAC over subsets of ``ransac_features`` features
-    (``ransac_min_iterations`` to ``ransac_iterations`` hypotheses, adaptive).
+    (``ransac_min_iterations`` to ``ransac_iterations`` hypotheses, adaptive, and no new one
+    after ``ransac_max_s`` seconds: a bound on a slow machine or a huge window).
     Starts at rest (``standstill``; init/static.py): when the first ``standstill_s`` seconds
     are at rest (the 0.1 s means of the accelerometer and gyroscope vary by at most
     ``standstill_accel`` m/s^2 and ``standstill_gyro`` rad/s, and the tracks move less than
@@ -403,6 +404,7 @@ class InitConfig(_Section):
     ransac_features: Annotated[int, at_least(2)] = 5
     ransac_iterations: Count = 100
     ransac_min_iterations: Count = 5
+    ransac_max_s: Positive = 0.5
 
     def _check(self):
         if self.ransac_min_iterations > self.ransac_iterations:

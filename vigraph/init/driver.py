@@ -247,6 +247,8 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                 d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
                                                                     offset_span_s, gravity, r)
                 found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma, offset_found_s=d)
+                if not r.ok:  # the window fails at the offset found: its solution at 0 stands
+                    found = dataclasses.replace(found, result=at_zero, time_offset_s=0.0)
                 if offset_auto and determined:
                     significant = offset_decision(d, sigma)
                     found = dataclasses.replace(found, offset_significant=significant)

@@ -25,28 +25,46 @@ from .window import Window
 
 # Fewer common features than this make the eigen-solver's minimum unreliable.
 MIN_COMMON = 8
-# A rotation step below this [rad] ends the alternation (a pixel is ~1e-3 rad).
+# A step below this [rad] ends the Gauss-Newton of relative_rotation (a pixel is ~1e-3 rad).
 PHI_TOL = 1e-9
+# Its iterations: 4 leave 1e-7 rad (median over simulated EuRoC windows) of the converged
+# rotation, far below what the refinement's start needs (a pixel).
+ROTATION_ITERATIONS = 4
 
 
 def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
-                      iterations: int = 10) -> np.ndarray:
+                      iterations: int = ROTATION_ITERATIONS) -> np.ndarray:
     """R_C0_Ck minimising sum_f (t^T n_f)^2 = lambda_min, from R_init.
 
-    Alternation: t = the eigenvector of the smallest eigenvalue of sum n n^T for the current
-    R; then a Gauss-Newton step in R = R Exp(phi), using
-    n_f(phi) = n_f - [b0_f]x R [bk_f]x phi to first order."""
+    Gauss-Newton on the rotation and the unit translation direction together: from
+    R = R Exp(phi), t = (t + T dt) / |.| (T the tangent plane of the unit sphere at t),
+
+        r_f = t^T n_f,   d r_f / d phi = -((t x b0_f)^T R) x bk_f,   d r_f / d dt = n_f^T T,
+
+    using n_f(phi) = n_f - [b0_f]x R [bk_f]x phi to first order; t starts as the eigenvector of
+    the smallest eigenvalue of sum n n^T. (Alternating the two - t from the eigenvector, then a
+    step in R alone - is linear in its convergence: 3e-4 rad left after 10 alternations.)
+    A pair whose translation is short against its depths (the rotation-translation ambiguity)
+    has a flat valley here that no few steps cross; the refinement takes b_g from there."""
     R = R_init.copy()
+    n = cross(b0, bk @ R.T)
+    t = np.linalg.eigh(n.T @ n)[1][:, 0]
     for _ in range(iterations):
-        n = cross(b0, bk @ R.T)
-        _, V = np.linalg.eigh(n.T @ n)
-        t = V[:, 0]
         r = n @ t
-        # row f of d r / d phi: -t^T [b0_f]x R [bk_f]x = -((t x b0_f)^T R) x bk_f
-        A = -cross(cross(t, b0) @ R, bk)
-        phi = -np.linalg.lstsq(A, r, rcond=None)[0]
-        R = R @ so3_exp(phi)
-        if np.linalg.norm(phi) < PHI_TOL:
+        e = np.zeros(3)
+        e[np.argmin(np.abs(t))] = 1.0
+        T = np.column_stack([np.cross(t, e), np.cross(t, np.cross(t, e))])
+        T /= np.linalg.norm(T, axis=0)
+        A = np.column_stack([-cross(cross(t, b0) @ R, bk), n @ T])
+        try:
+            x = -np.linalg.solve(A.T @ A, A.T @ r)
+        except np.linalg.LinAlgError:
+            x = -np.linalg.lstsq(A, r, rcond=None)[0]
+        R = R @ so3_exp(x[:3])
+        t = t + T @ x[3:]
+        t /= np.linalg.norm(t)
+        n = cross(b0, bk @ R.T)
+        if np.linalg.norm(x) < PHI_TOL:
             break
     return R
 

@@ -250,16 +250,17 @@ def _solve_inliers(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfi
     inl = inlier_observations(imu, win, cfg, model, _linear, rng)
     cleaned = clean_window(win, inl, cfg.min_track_length)
     res = _solve_window(imu, cleaned, noise, cfg, gravity)
+    # the re-solves start from the solution before (nearly the same observations)
     for _ in range(REFINED_PASSES):
         inl2 = refined_inliers(imu, win, res.v_B0, res.g_B0, res.b_a, res.b_g, cfg.outlier_sigma)
         if np.array_equal(inl2, inl):
             break
         inl, cleaned = inl2, clean_window(win, inl2, cfg.min_track_length)
-        res = _solve_window(imu, cleaned, noise, cfg, gravity)
+        res = _solve_window(imu, cleaned, noise, cfg, gravity, warm=res)
     drifting = _failing_features(imu, cleaned, res, cfg)
     if drifting.any():
         cleaned = cleaned.subset(~drifting)
-        res = _solve_window(imu, cleaned, noise, cfg, gravity)
+        res = _solve_window(imu, cleaned, noise, cfg, gravity, warm=res)
     return res, int((~inl).sum()), int(drifting.sum())
 
 
@@ -299,8 +300,11 @@ def _feature_chi2_fails(win: Window, e: np.ndarray, cfg: InitConfig) -> np.ndarr
 
 
 def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
-                  gravity: float = STANDARD_GRAVITY) -> InitResult:
-    """One window, every observation taken as it is (module docstring, steps 1-8)."""
+                  gravity: float = STANDARD_GRAVITY, warm: InitResult | None = None) -> InitResult:
+    """One window, every observation taken as it is (module docstring, steps 1-8). ``warm``: the
+    solution of a window with nearly the same observations (the robust path's re-solves after a
+    re-classification): the refinement starts from it with every unknown free (steps 4-6
+    skipped: no closed form, no vision gyro bias, one start) and its rivals stand."""
     t_start = time.perf_counter()
     timings: dict = {}
     notes: list[str] = []
@@ -348,42 +352,56 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
         raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
     model = _Model(cfg.gravity_known, gravity, estimate_ba, b_a_prior,
                    cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol, cfg.linear_solver)
-    cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
-    w = w_unit
-    for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):
-        # iteratively re-weighted: 1 / (sigma |p_C|) from the last solution makes each row an
-        # angle, removing the pull of the algebraic residual towards a smaller scene
-        w = _distance_weights(win, pre, _best(win, pre, cands))
-        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
-    timings["solve"] = (time.perf_counter() - t) * 1e3
-
-    b_g = b_g_prior
-    if cfg.estimate_gyro_bias and cfg.refine:
+    if warm is not None and cfg.refine:
         t = time.perf_counter()
-        b_g, iters = _gyro_bias(imu, win, w, model, n, nf, b_g_prior, cfg)
-        timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
-        timings["gyro_bias_iterations"] = iters
-        pre = preintegrate(imu, win.frame_t_ns, b_g)
-        _check_excitation(pre, cfg, " once the gyro bias is removed")
-        rows = build_rows(win, pre)
-        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
+        starts, sp = _warm_start(imu, win, warm, model, estimate_ba)
+        branch = warm.branch.removesuffix("+d")
+        timings["solve"] = (time.perf_counter() - t) * 1e3
+    else:
+        cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
+        w = w_unit
+        for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):
+            # iteratively re-weighted: 1 / (sigma |p_C|) from the last solution makes each row an
+            # angle, removing the pull of the algebraic residual towards a smaller scene
+            w = _distance_weights(win, pre, _best(win, pre, cands))
+            cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
+        timings["solve"] = (time.perf_counter() - t) * 1e3
 
-    if estimate_ba:
-        # the closed form with b_A free is ill-conditioned over a short window; the one with
-        # b_A at its prior is a second start for the refinement (the lower final cost wins)
-        try:
-            held, _ = _linear(win, pre, rows, w, dataclasses.replace(model, accel_bias=False))
-            cands = cands + held
-        except InitError:
-            pass
-    scored = sorted(((c, th, F0, cheirality_violations(win, pre, th, F0)) for c, th, F0 in cands),
-                    key=lambda s: s[3])
-    notes += [c.note for c, *_ in scored if c.note]
-    ok = [s for s in scored if s[3] <= cfg.max_cheirality_violations]
-    if not ok:
-        raise InitError("cheirality", f"every solution puts {100 * scored[0][3]:.0f}% of the "
-                        f"observations behind the camera")
-    branch = ok[0][0].branch
+        b_g = b_g_prior
+        if cfg.estimate_gyro_bias and cfg.refine:
+            t = time.perf_counter()
+            b_g, iters = _gyro_bias(imu, win, w, model, n, nf, b_g_prior, cfg)
+            timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
+            timings["gyro_bias_iterations"] = iters
+            pre = preintegrate(imu, win.frame_t_ns, b_g)
+            _check_excitation(pre, cfg, " once the gyro bias is removed")
+            rows = build_rows(win, pre)
+            cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
+
+        if estimate_ba:
+            # the closed form with b_A free is ill-conditioned over a short window; the one with
+            # b_A at its prior is a second start for the refinement (the lower final cost wins)
+            try:
+                held, _ = _linear(win, pre, rows, w, dataclasses.replace(model, accel_bias=False))
+                cands = cands + held
+            except InitError:
+                pass
+        scored = sorted(((c, th, F0, cheirality_violations(win, pre, th, F0)) for c, th, F0 in cands),
+                        key=lambda s: s[3])
+        notes += [c.note for c, *_ in scored if c.note]
+        ok = [s for s in scored if s[3] <= cfg.max_cheirality_violations]
+        if not ok:
+            raise InitError("cheirality", f"every solution puts {100 * scored[0][3]:.0f}% of the "
+                            f"observations behind the camera")
+        branch = ok[0][0].branch
+        starts = []
+        for c, th, F0, _ in ok:
+            st = State(th[0:3].copy(), th[3:6].copy(), th[6:9].copy(), b_g.copy(), F0.copy())
+            if estimate_ba:
+                # b_A is weakly observable over a short window and the closed form's b_A carries
+                # its algebraic-error bias: start it at its prior
+                st.b_a = b_a_prior.copy()
+            starts.append(st)
 
     t = time.perf_counter()
     use = cfg.use_bias_priors
@@ -391,19 +409,17 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
                  cfg.estimate_gyro_bias and cfg.refine,
                  (b_a_prior, cfg.accel_bias_prior_sigma if use else 0.0),
                  (b_g_prior, cfg.gyro_bias_prior_sigma if use else 0.0))
-    refined = []
-    for c, th, F0, _ in ok:
-        st = State(th[0:3].copy(), th[3:6].copy(), th[6:9].copy(), b_g.copy(), F0.copy())
-        if estimate_ba:
-            # b_A is weakly observable over a short window and the closed form's b_A carries
-            # its algebraic-error bias: start it at its prior
-            st.b_a = b_a_prior.copy()
-        if cfg.refine:
-            st, lin, iters = _refine_progressively(win, imu, st, lay, cfg, gravity)
-        else:  # the closed form as it is: only linearised, for its covariance
+    if cfg.refine and warm is not None:  # from a solution: all unknowns free at once
+        ends = [gauss_newton(win, imu, starts[0], lay, gravity, cfg.max_iterations)]
+    elif cfg.refine:
+        ends = _refine_progressively(win, imu, starts, lay, cfg, gravity)
+    else:  # the closed form as it is: only linearised, for its covariance
+        ends = []
+        for st, (c, th, F0, _) in zip(starts, ok):
             st.b_a = th[6:9].copy()
-            lin, iters = linearize(win, imu, st, lay, gravity), 0
-        refined.append((st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0)))
+            ends.append((st, linearize(win, imu, st, lay, gravity), 0))
+    refined = [(st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0))
+               for st, lin, iters in ends]
     timings["refine"] = (time.perf_counter() - t) * 1e3
     refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
     st, lin, iters, viol = refined[0]
@@ -427,10 +443,34 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
     timings["covariance"] = (time.perf_counter() - t) * 1e3
 
     alternatives = _distinct(st, rivals, cov_psi, lay.gravity == "sphere")
+    if warm is not None:  # one start: the rivals are those of the solve it came from
+        alternatives = warm.alternatives
     result = _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch + ("+d" if cfg.refine else ""),
                        sp, notes, alternatives, timings, t_start, iters)
     _quality_guards(result, cfg)
     return result
+
+
+def _warm_start(imu: ImuSamples, win: Window, warm: InitResult, model: _Model, estimate_ba: bool):
+    """([the refinement's start from ``warm``], the spectrum of the window's linear system at
+    ``warm``'s gyro bias). A feature ``warm`` did not have starts at its linear triangulation
+    given ``warm``'s state (the per-feature least squares of the bearing rows, distance-weighted
+    by the other features' mean depth)."""
+    pre = preintegrate(imu, win.frame_t_ns, warm.b_g)
+    rows = build_rows(win, pre)
+    theta = np.concatenate([warm.v_B0, warm.g_B0, warm.b_a if estimate_ba else model.b_a_prior])
+    w = np.full(len(rows.rhs), 1.0 / win.pixel_sigma_rad)
+    red = reduce(rows.J, rows.H, rows.rhs, w, row_starts(win))
+    p = 9 if estimate_ba else 6
+    N = red.N[:p, :p].copy()
+    if estimate_ba and model.b_a_sigma > 0:  # as _linear's system
+        N[6:9, 6:9] += np.eye(3) / model.b_a_sigma ** 2
+    sp = cf.spectrum(N, model.rank_tol)
+    F0 = red.features(theta)
+    row = {int(f): i for i, f in enumerate(warm.feature_ids)}
+    known = np.array([int(f) in row for f in win.feature_ids])
+    F0[known] = warm.F0[[row[int(f)] for f in win.feature_ids[known]]]
+    return [State(warm.v_B0.copy(), warm.g_B0.copy(), theta[6:9].copy(), warm.b_g.copy(), F0)], sp
 
 
 def _distinct(st: State, rivals, cov_psi: np.ndarray, sphere: bool) -> tuple:
@@ -453,21 +493,56 @@ def _distinct(st: State, rivals, cov_psi: np.ndarray, sphere: bool) -> tuple:
     return tuple(out)
 
 
-def _refine_progressively(win, imu, st: State, lay: Layout, cfg: InitConfig, gravity: float):
+def _refine_progressively(win, imu, starts: list, lay: Layout, cfg: InitConfig, gravity: float):
     """Release the unknowns in stages: velocity, gravity and features with both biases at
     their current values; then the gyro bias; then the accel bias. Each stage starts where the
     last ended, so the weak, curved directions (gyro bias, b_A / tilt) are entered from a
-    consistent point instead of from the closed form's algebraic-error solution."""
+    consistent point instead of from the closed form's algebraic-error solution.
+
+    All ``starts`` go through a stage before the next; starts that a stage brought to the same
+    point (:func:`_same_point`: the closed forms with b_A free and held usually meet in the
+    first stage) go on as one. Returns [(state, linearisation, iterations)] per distinct end."""
     stages = [dataclasses.replace(lay, accel_bias=False, gyro_bias=False)]
     if lay.gyro_bias:
         stages.append(dataclasses.replace(lay, accel_bias=False))
     if lay.accel_bias:
         stages.append(lay)
-    total = 0
+    runs = [(st, None, 0) for st in starts]
     for stage in stages:
-        st, lin, it = gauss_newton(win, imu, st, stage, gravity, cfg.max_iterations)
-        total += it
-    return st, lin, total
+        ended = []
+        for st, _, total in runs:
+            st, lin, it = gauss_newton(win, imu, st, stage, gravity, cfg.max_iterations)
+            ended.append((st, lin, total + it))
+        ended.sort(key=lambda r: r[1].cost)
+        runs = []
+        for r in ended:
+            if not any(_same_point(r[0], k[0], k[1], stage) for k in runs):
+                runs.append(r)
+    return runs
+
+
+# Two refined states closer than this (squared, in the units of the estimate's own sigma: the
+# reduced information over psi) are one point: a thousandth of a sigma apart.
+SAME_POINT_CHI2 = 1e-6
+
+
+def _same_point(a: State, b: State, lin_b, lay: Layout) -> bool:
+    """Whether ``a`` and ``b`` are one solution of the stage ``lay``: the held biases equal and
+    the free unknowns psi within SAME_POINT_CHI2 of each other in the information N of ``b``'s
+    linearisation ``lin_b`` (the features follow psi: eliminated)."""
+    if not lay.accel_bias and not np.array_equal(a.b_a, b.b_a):
+        return False
+    if not lay.gyro_bias and not np.array_equal(a.b_g, b.b_g):
+        return False
+    G = np.linalg.norm(b.g)
+    d = [a.V0 - b.V0]
+    d.append(lin_b.T.T @ (a.g - b.g) / G if lay.gravity == "sphere" else a.g - b.g)
+    if lay.accel_bias:
+        d.append(a.b_a - b.b_a)
+    if lay.gyro_bias:
+        d.append(a.b_g - b.b_g)
+    d = np.concatenate(d)
+    return bool(d @ lin_b.red.N @ d <= SAME_POINT_CHI2)
 
 
 def _best(win, pre, cands):

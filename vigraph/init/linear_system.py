@@ -76,11 +76,11 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
     Q = R_CB @ np.swapaxes(pre.R, 1, 2)  # (n, 3, 3)
     U = tangent_basis(win.bearing) if U is None else U  # (m, c, 3)
     k = win.obs_frame
-    a = np.einsum("mji,mcj->mci", Q[k], U)  # a = Q_k^T u, (m, c, 3)
+    a = U @ Q[k]  # a = Q_k^T u, (m, c, 3)
     dt = pre.dt[k][:, None, None]
-    Ma = np.einsum("mji,mcj->mci", pre.M[k], a)  # M_k^T a
+    Ma = a @ pre.M[k]  # M_k^T a
     H = np.concatenate([-dt * a, -0.5 * dt * dt * a, Ma], axis=2)
-    rhs = np.einsum("mci,mi->mc", a, pre.S[k]) + U @ (R_CB @ p_BC)
+    rhs = (a @ pre.S[k][:, :, None])[:, :, 0] + U @ (R_CB @ p_BC)
     return Rows(a.reshape(-1, 3), H.reshape(-1, 9), rhs.reshape(-1), U, Q)
 
 
@@ -110,7 +110,7 @@ def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.nda
          - pre.M @ theta[6:9])
     R_CB = win.T_B_C[:3, :3].T
     d = F0[win.obs_feature] - P[k]
-    return np.einsum("mji,mj->mi", pre.R[k], d) @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
+    return (d[:, None, :] @ pre.R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,7 +129,7 @@ class Reduced:
 
     def features(self, theta: np.ndarray) -> np.ndarray:
         """F0 (N_f, 3) = A^-1 (c - B theta)."""
-        return np.einsum("fij,fj->fi", self.Ainv, self.c - self.B @ theta)
+        return (self.Ainv @ (self.c - self.B @ theta)[:, :, None])[:, :, 0]
 
 
 def row_starts(win: Window) -> np.ndarray:
@@ -141,7 +141,19 @@ def feature_blocks(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.ndarr
     """Each feature's 3x3 block J_f^T W J_f of the weighted normal equations (rows of J weighted by
     w, features starting at ``starts``)."""
     Jw = J * w[:, None]
-    return np.add.reduceat(np.einsum("ri,rj->rij", Jw, Jw), starts, axis=0)
+    return feature_grams(Jw, starts)
+
+
+def feature_grams(X: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """(N_f, q, q): X_f^T X_f for the rows of each feature (X (R, q), feature f's rows from
+    starts[f] to the next start), as one batched product over the features' rows zero-padded
+    to the longest (zero rows add nothing; ~5x faster than summing per-row outer products)."""
+    R = len(X)
+    counts = np.diff(np.append(starts, R))
+    feat = np.repeat(np.arange(len(starts)), counts)
+    P = np.zeros((len(starts), int(counts.max(initial=0)), X.shape[1]))
+    P[feat, np.arange(R) - starts[feat]] = X
+    return np.swapaxes(P, 1, 2) @ P
 
 
 def degenerate_features(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -155,16 +167,27 @@ def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: n
     Jw = J * w[:, None]
     Hw = H * w[:, None]
     rw = r * w
-    A = np.add.reduceat(np.einsum("ri,rj->rij", Jw, Jw), starts, axis=0)
-    B = np.add.reduceat(np.einsum("ri,rp->rip", Jw, Hw), starts, axis=0)
-    c = np.add.reduceat(Jw * rw[:, None], starts, axis=0)
+    # every feature's [J H r]^T W [J H r] at once: A, B, c and its share of H^T W H, H^T W r
+    Gr = feature_grams(np.concatenate([Jw, Hw, rw[:, None]], axis=1), starts)
+    A, B, c = Gr[:, :3, :3], Gr[:, :3, 3:-1], Gr[:, :3, -1]
+    HH = Gr[:, 3:, 3:].sum(axis=0)
     # a tiny relative ridge keeps a feature that lost its parallax mid-iteration invertible
     A = A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
     Ainv = np.linalg.inv(A)
     AinvB = Ainv @ B
-    N = Hw.T @ Hw - np.einsum("fip,fiq->pq", B, AinvB)
-    n = Hw.T @ rw - np.einsum("fip,fi->p", AinvB, c)
+    N = HH[:-1, :-1] - np.einsum("fip,fiq->pq", B, AinvB)
+    n = HH[:-1, -1] - np.einsum("fip,fi->p", AinvB, c)
     return Reduced(0.5 * (N + N.T), n, Ainv, B, c, Jw, Hw, rw)
+
+
+def features_given(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: np.ndarray,
+                   theta: np.ndarray) -> np.ndarray:
+    """F0 (N_f, 3) for known theta: each feature's weighted least squares J_f F0 = r_f - H_f theta
+    on its own (what ``reduce(...).features(theta)`` gives, without the Schur complement)."""
+    Jw = J * w[:, None]
+    G = feature_grams(np.concatenate([Jw, ((r - H @ theta) * w)[:, None]], axis=1), starts)
+    A = G[:, :3, :3] + (RIDGE * np.trace(G[:, :3, :3], axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
+    return np.linalg.solve(A, G[:, :3, 3:4])[:, :, 0]
 
 
 def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,

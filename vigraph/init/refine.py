@@ -181,7 +181,7 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
     rows3 = build_rows(win, pre, _directions(win)) if rows3 is None else rows3
     m = len(win.obs_frame)
     J3 = rows3.J.reshape(m, 3, 3)
-    s3 = (np.einsum("mci,mi->mc", J3, st.F0[win.obs_feature])
+    s3 = ((J3 @ st.F0[win.obs_feature][:, :, None])[:, :, 0]
           + rows3.H.reshape(m, 3, 9) @ st.theta() - rows3.rhs.reshape(m, 3))
     d = np.maximum(np.linalg.norm(s3, axis=1), 1e-12)
     D = np.maximum(d + s3[:, 2], 1e-12 * d)
@@ -217,7 +217,7 @@ def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarra
 
 def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
     """Map derivatives of s (m, 3, q) to derivatives of e (2m, q)."""
-    return np.einsum("mck,mkq->mcq", L, X3).reshape(2 * len(L), -1)
+    return (L @ X3).reshape(2 * len(L), -1)
 
 
 def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) -> Linearization:

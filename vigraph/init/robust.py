@@ -15,7 +15,9 @@ affordable:
    improved by the closed form from all its inliers, repeated while that gains inliers
    (LO-RANSAC, Chum et al. 2003: a 5-feature hypothesis is too noisy to be final); the number of
    iterations adapts to the best hypothesis's inlier ratio (w: 99% chance of one clean subset,
-   N = log(0.01) / log(1 - w^k)), between ``ransac_min_iterations`` and ``ransac_iterations``.
+   N = log(0.01) / log(1 - w^k)), between ``ransac_min_iterations`` and ``ransac_iterations``,
+   and no hypothesis past the minimum is drawn after ``ransac_max_s`` seconds (a time bound:
+   on a slow machine or a window of many features the result then depends on the clock).
 
 The window keeps the best hypothesis's inlier observations (a feature with fewer than
 ``min_track_length`` of them is dropped) and is solved by the full initialiser. A window
@@ -26,13 +28,15 @@ chi-square gate on the refined solution catches what is left of them (initialize
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from ..config import InitConfig
 from ..errors import InitError
 from ..geometry import cross
 from ..types import ImuSamples
-from .linear_system import build_rows, camera_points, reduce, row_starts
+from .linear_system import build_rows, camera_points, features_given, row_starts
 from .preintegration import preintegrate
 from .window import Window
 
@@ -71,7 +75,8 @@ def inlier_observations(imu: ImuSamples, win: Window, cfg: InitConfig, model, li
     thr = cfg.outlier_sigma
     best, best_key = None, (-1, 0.0)
     n_iter, it = cfg.ransac_iterations, 0
-    while it < n_iter:
+    deadline = time.perf_counter() + cfg.ransac_max_s
+    while it < n_iter and (it < cfg.ransac_min_iterations or time.perf_counter() < deadline):
         it += 1
         keep = np.zeros(nf, bool)
         keep[rng.choice(nf, k, replace=False)] = True
@@ -130,12 +135,12 @@ def _test(win: Window, pre, rows, starts, w, theta: np.ndarray, thr: float) -> t
     far that its good observations fail the test and the whole feature is lost."""
     wr = w
     for _ in range(IRLS_STEPS):
-        F0 = reduce(rows.J, rows.H, rows.rhs, wr, starts).features(theta)
+        F0 = features_given(rows.J, rows.H, rows.rhs, wr, starts, theta)
         e = angular_errors(win, pre, theta, F0)
         # the outliers keep a vanishing weight so that every feature's block stays invertible
         wr = w * np.repeat(1.0 / (1.0 + (np.minimum(e, 1e6) / CAUCHY_SIGMA) ** 2) + 1e-6, 2)
     inl = e < thr
-    F0 = reduce(rows.J, rows.H, rows.rhs, w * (np.repeat(inl, 2) + 1e-6), starts).features(theta)
+    F0 = features_given(rows.J, rows.H, rows.rhs, w * (np.repeat(inl, 2) + 1e-6), starts, theta)
     e = angular_errors(win, pre, theta, F0)
     inl = e < thr
     return inl, float(np.sum(np.where(inl, e, 0.0) ** 2))
