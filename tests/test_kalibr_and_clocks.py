@@ -190,3 +190,24 @@ def test_the_default_run_on_synchronised_clocks_is_the_fixed_run(circle_dataset_
     assert fixed.summary["time_offset_s"]["mode"] == "not estimated: camera.time_offset_s fixes it"
     np.testing.assert_array_equal(auto.trajectory.t_ns, fixed.trajectory.t_ns)
     np.testing.assert_array_equal(auto.trajectory.p_W, fixed.trajectory.p_W)
+
+
+def test_a_window_failing_at_its_offset_keeps_its_solution_at_zero(offset_dataset, monkeypatch):
+    # an edge window whose solve at the offset found fails (no_fit on the real hand-held slice)
+    # must hand on its passing solution at 0, not the failed one (a NaN seed crashed the run)
+    import dataclasses
+
+    import vigraph.init.driver as D
+    sim, _ = offset_dataset
+    cfg = RunConfig().init
+    real = D.search_time_offset
+
+    def failing(*a, **k):
+        d, r, curve, determined, sigma = real(*a, **k)
+        return d, dataclasses.replace(r, status="no_fit"), curve, False, sigma
+
+    monkeypatch.setattr(D, "search_time_offset", failing)
+    s = D.first_initialization(sim.imu, sim.tracks, sim.camera, sim.imu_noise, cfg, 0,
+                               sim.tracks.n_frames - 1, 10.0, offset_span_s=0.05)
+    assert s.result.ok and np.all(np.isfinite(s.result.v_B0))
+    assert s.time_offset_s == 0.0
