@@ -34,9 +34,11 @@ from .robust import clean_window, refined_inliers
 from .window import make_window
 
 # A time offset beyond this share of the search span is "on the edge" (not determined), and so
-# many passing windows are tried for one that is determined.
+# many passing windows are tried for one that is determined. Two: each costs a robust solve and
+# a search (2.5 s on the real hand-held slice, where five never determined it: 10 s of its 15 s
+# initialisation), and an offset the windows leave open is estimated by the back-end's pass.
 OFFSET_EDGE = 0.95
-OFFSET_EDGE_WINDOWS = 5
+OFFSET_EDGE_WINDOWS = 2
 
 INIT_CSV_COLUMNS = ("t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,bgy,bgz,"
                     "g_norm,n_frames,n_features,window_s,solve_ms")

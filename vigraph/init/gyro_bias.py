@@ -18,7 +18,7 @@ R_B0_Bk = R_B_C R_hat R_C_B, and with the preintegrated R_k(b) = R_k(b_bar) Exp(
 from __future__ import annotations
 
 import numpy as np
-from ..geometry import cross, so3_exp, so3_log
+from ..geometry import cross, skew, so3_exp, so3_log
 from ..types import ImuSamples
 from .preintegration import gyro_bias_jacobians, preintegrate
 from .window import Window
@@ -53,9 +53,10 @@ def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
         r = n @ t
         e = np.zeros(3)
         e[np.argmin(np.abs(t))] = 1.0
-        T = np.column_stack([np.cross(t, e), np.cross(t, np.cross(t, e))])
-        T /= np.linalg.norm(T, axis=0)
-        A = np.column_stack([-cross(cross(t, b0) @ R, bk), n @ T])
+        t1 = e - (e @ t) * t  # the tangent plane at t (Gram-Schmidt; t is a unit vector)
+        t1 /= np.linalg.norm(t1)
+        T = np.column_stack([t1, skew(t) @ t1])
+        A = np.column_stack([-cross(b0 @ (skew(t).T @ R), bk), n @ T])
         try:
             x = -np.linalg.solve(A.T @ A, A.T @ r)
         except np.linalg.LinAlgError:

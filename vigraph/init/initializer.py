@@ -36,7 +36,7 @@ from .linear_system import (build_rows, camera_points, degenerate_features, nuis
                             ratio_rows, reduce, row_starts)
 from .preintegration import Preintegrated, error_covariance, preintegrate
 from .robust import angular_errors, clean_window, inlier_observations, refined_inliers
-from .refine import (Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
+from .refine import (COST_TOL, Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
                      linearize, through_L)
 from .window import Window
 
@@ -522,8 +522,9 @@ def _refine_progressively(win, imu, starts: list, lay: Layout, cfg: InitConfig, 
 
 
 # Two refined states closer than this (squared, in the units of the estimate's own sigma: the
-# reduced information over psi) are one point: a thousandth of a sigma apart.
-SAME_POINT_CHI2 = 1e-6
+# reduced information over psi) are one point: a hundredth of a sigma apart - or within what
+# the refinement's tolerance leaves of one minimum (each end within COST_TOL x cost of it).
+SAME_POINT_CHI2 = 1e-4
 
 
 def _same_point(a: State, b: State, lin_b, lay: Layout) -> bool:
@@ -542,7 +543,7 @@ def _same_point(a: State, b: State, lin_b, lay: Layout) -> bool:
     if lay.gyro_bias:
         d.append(a.b_g - b.b_g)
     d = np.concatenate(d)
-    return bool(d @ lin_b.red.N @ d <= SAME_POINT_CHI2)
+    return bool(d @ lin_b.red.N @ d <= max(SAME_POINT_CHI2, 4 * COST_TOL * lin_b.cost))
 
 
 def _best(win, pre, cands):

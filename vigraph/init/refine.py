@@ -41,9 +41,9 @@ def sphere_tangent(g_hat: np.ndarray) -> np.ndarray:
     """(3, 2) orthonormal basis of the plane orthogonal to the unit vector g_hat."""
     e = np.zeros(3)
     e[np.argmin(np.abs(g_hat))] = 1.0
-    t1 = np.cross(g_hat, e)
+    t1 = skew(g_hat) @ e
     t1 /= np.linalg.norm(t1)
-    return np.column_stack([t1, np.cross(g_hat, t1)])
+    return np.column_stack([t1, skew(g_hat) @ t1])
 
 
 def sphere_exp(g_hat: np.ndarray, T: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -291,13 +291,18 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
     """Levenberg-Marquardt (Gauss-Newton with Marquardt damping) on the angular residuals.
     The weak direction b_A / gravity tilt / velocity is curved (the gravity sphere, the gyro
     bias), where plain Gauss-Newton steps overshoot; damping keeps the iteration count low.
-    Returns the state, its linearisation and the number of iterations."""
+    It ends when a step gains less than COST_TOL of the cost, or before a step when the model
+    predicts less than that (:func:`_decrement`: one linearisation fewer per run).
+    Returns the state, its linearisation and the number of iterations (steps taken)."""
     lin = linearize(win, imu, st, lay, G)
     cost = lin.cost
     lam = 1e-6
     it = 0
     for it in range(1, max_iterations + 1):
         red = lin.red
+        if _decrement(red) <= COST_TOL * cost + 1e-30:
+            it -= 1
+            break  # the full Gauss-Newton step would gain less than the tolerance: converged
         D = np.diag(np.diag(red.N))
         accepted = False
         for _ in range(12):
@@ -324,6 +329,16 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
         if done:
             break
     return st, lin, it
+
+
+def _decrement(red: Reduced) -> float:
+    """The cost decrease the Gauss-Newton model predicts for its full step, n^T N^-1 n (the
+    Newton decrement squared, Boyd & Vandenberghe 9.5.1: cost(x) ~ cost - 2 n^T x + x^T N x);
+    inf when N is singular."""
+    try:
+        return float(red.n @ np.linalg.solve(red.N, red.n))
+    except np.linalg.LinAlgError:
+        return float("inf")
 
 
 def gyro_bias_variable_projection(b_g0: np.ndarray, solve_at, prior=(np.zeros(3), 0.0),
