@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,6 +37,8 @@ from ..types import CameraModel, FeatureTracks, ImuSamples
 
 # Unreadable images are named one by one up to this many.
 MAX_BAD_IMAGE_WARNINGS = 5
+# Images decoded ahead of the tracker (track_dataset).
+PREFETCH_FRAMES = 3
 
 
 @dataclass
@@ -289,25 +292,47 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
     if progress:
         from ..progress import bar
         frames = bar(frames, desc="tracking")
-    for f in frames:
-        img = None
-        if not ds.has_image(f):
-            tr.stats.missing_images += 1
-        else:
-            try:
-                img = ds.image(f)
-            except DatasetError as e:  # each one named (the first few), the frame skipped
-                tr.stats.bad_images += 1
-                if tr.stats.bad_images <= MAX_BAD_IMAGE_WARNINGS:
-                    more = " (further ones are counted in the run's summary)" \
-                        if tr.stats.bad_images == MAX_BAD_IMAGE_WARNINGS else ""
-                    warnings.warn(f"{e}; frame {f} is skipped{more}", VigraphWarning, stacklevel=2)
-        ids, pts = tr.step(int(ds.frame_t_ns[f]), img)
-        fi.append(np.full(len(ids), f))
-        tid.append(ids)
-        uv.append(pts)
+    # the next frames' images read and decoded by one worker thread while this one tracks
+    # (OpenCV's decoder and tracker release the GIL: 2.8 s of decoding under 6.4 s of tracking
+    # on the real hand-held slice); one worker keeps a bag reader to one thread, in order
+    pool = ThreadPoolExecutor(max_workers=1)
+    ahead: dict[int, object] = {}
+
+    def prefetch(g: int) -> None:
+        if g < len(ds.frame_t_ns) and g not in ahead and ds.has_image(g):
+            ahead[g] = pool.submit(ds.image, g)
+
+    try:
+        for f in frames:
+            for g in range(f, f + PREFETCH_FRAMES + 1):
+                prefetch(g)
+            _track_frame(tr, ds, f, ahead.pop(f, None), fi, tid, uv)
+    finally:
+        for fut in ahead.values():
+            fut.cancel()
+        pool.shutdown(wait=True)
     tracks = FeatureTracks(ds.frame_t_ns, np.concatenate(fi), np.concatenate(tid), np.vstack(uv))
     return tracks, tr.stats
+
+
+def _track_frame(tr: "KltTracker", ds, f: int, image_future, fi: list, tid: list, uv: list) -> None:
+    """Frame ``f`` through the tracker: its image from ``image_future`` (None: no image)."""
+    img = None
+    if image_future is None:
+        tr.stats.missing_images += 1
+    else:
+        try:
+            img = image_future.result()
+        except DatasetError as e:  # each one named (the first few), the frame skipped
+            tr.stats.bad_images += 1
+            if tr.stats.bad_images <= MAX_BAD_IMAGE_WARNINGS:
+                more = " (further ones are counted in the run's summary)" \
+                    if tr.stats.bad_images == MAX_BAD_IMAGE_WARNINGS else ""
+                warnings.warn(f"{e}; frame {f} is skipped{more}", VigraphWarning, stacklevel=2)
+    ids, pts = tr.step(int(ds.frame_t_ns[f]), img)
+    fi.append(np.full(len(ids), f))
+    tid.append(ids)
+    uv.append(pts)
 
 
 def draw_tracks(img: np.ndarray, tracks: FeatureTracks, frame: int, trail: int = 10) -> np.ndarray:
