@@ -492,3 +492,47 @@ def test_an_ill_conditioned_window_grows_and_stays_exact():
     ok = next(x for x in window_starts(sim.tracks.n_frames, cfg)
               if solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, plain, x).ok)
     assert not any("grown" in n for n in solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, cfg, ok).notes)
+
+
+def _outlier_window(seed=2):
+    res = sim("msckf-circle", ["camera.outlier_rate=0.05"], noise=True, seed=seed)
+    cfg = InitConfig(pixel_noise=res.pixel_noise)
+    return res, cfg, window(res, 20 + 4 * np.arange(10), cfg)
+
+
+def test_ransac_stops_drawing_at_its_time_bound(monkeypatch):
+    # past ransac_min_iterations no hypothesis is drawn once ransac_max_s is spent
+    import vigraph.init.robust as robust
+    res, cfg, win = _outlier_window()
+    from vigraph.init.initializer import _Model, _linear
+    drawn = []
+
+    def counting(sub, *a):  # a hypothesis is the closed form of ransac_features features
+        drawn.append(sub.n_features == cfg.ransac_features)
+        return _linear(sub, *a)
+
+    model = _Model(True, res.gravity, False, np.zeros(3), 0.0, cfg.rank_tol)
+    bounded = dataclasses.replace(cfg, ransac_max_s=1e-9, ransac_min_iterations=2)
+    robust.inlier_observations(res.imu, win, bounded, model, counting, np.random.default_rng(0))
+    assert sum(drawn) == 2
+    drawn.clear()
+    unbounded = dataclasses.replace(bounded, ransac_max_s=1e9)
+    robust.inlier_observations(res.imu, win, unbounded, model, counting, np.random.default_rng(0))
+    assert sum(drawn) > 2  # without the bound the adaptive count draws more on 5% outliers
+
+
+def test_a_warm_resolve_reaches_the_cold_solution():
+    # the robust path's re-solves start from the solution before: on the same observations the
+    # refinement from it ends where a solve from nothing ends (within a small share of its sigma)
+    from vigraph.init.initializer import _solve_window
+    res, cfg, win = _outlier_window()
+    r = initialize(res.imu, win, res.imu_noise, cfg, res.gravity)
+    keep = np.isin(win.feature_ids, r.feature_ids)
+    sub = win.subset(keep)
+    plain = dataclasses.replace(cfg, robust=False)
+    cold = _solve_window(res.imu, sub, res.imu_noise, plain, res.gravity)
+    nudged = dataclasses.replace(cold, v_B0=cold.v_B0 + 3 * np.sqrt(np.diag(cold.cov[:3, :3])))
+    warm = _solve_window(res.imu, sub, res.imu_noise, plain, res.gravity, warm=nudged)
+    sig = np.sqrt(np.diag(cold.cov[:3, :3]))
+    assert np.all(np.abs(warm.v_B0 - cold.v_B0) < 0.05 * sig)
+    assert warm.residual == pytest.approx(cold.residual, rel=1e-3)

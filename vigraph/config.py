@@ -404,7 +404,7 @@ class InitConfig(_Section):
     ransac_features: Annotated[int, at_least(2)] = 5
     ransac_iterations: Count = 100
     ransac_min_iterations: Count = 5
-    ransac_max_s: Positive = 0.5
+    ransac_max_s: Positive = 2.0
 
     def _check(self):
         if self.ransac_min_iterations > self.ransac_iterations:

@@ -12,7 +12,7 @@ solved locally from the gyro's rotation (a few degrees away). In the body frame
 R_B0_Bk = R_B_C R_hat R_C_B, and with the preintegrated R_k(b) = R_k(b_bar) Exp(J_k db)
 (J_k analytic, preintegration.gyro_bias_jacobians) the bias follows from the stacked linear least squares
 
-    log(R_k(b_bar)^T R_B0_Bk,vision) = J_k db,   k = 1 .. n-1.
+    log(R_k(b_bar)^T R_B0_Bk,vision) = J_k db,   k = n-1, n-2, ... (ROTATION_PAIRS of them).
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ PHI_TOL = 1e-9
 # Its iterations: 4 leave 1e-7 rad (median over simulated EuRoC windows) of the converged
 # rotation, far below what the refinement's start needs (a pixel).
 ROTATION_ITERATIONS = 4
+# Frame pairs (with frame 0) the bias is solved from.
+ROTATION_PAIRS = 4
 
 
 def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
@@ -71,25 +73,31 @@ def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
 
 
 def gyro_bias_from_rotations(imu: ImuSamples, win: Window, b_g0: np.ndarray) -> np.ndarray | None:
-    """Gyro bias from the vision rotations of frames 1..n-1 relative to frame 0, or None when
-    too few frames share enough features with frame 0."""
+    """Gyro bias from the vision rotations of up to ROTATION_PAIRS frames relative to frame 0,
+    the last frames first (a bias turns frame k by J_k db with |J_k| ~ t_k: the last four of ten
+    frames hold 81% of the information of all nine), or None when fewer than two frames share
+    MIN_COMMON features with frame 0."""
     R_BC = win.T_B_C[:3, :3]
     pre = preintegrate(imu, win.frame_t_ns, b_g0)
     JR = gyro_bias_jacobians(pre).JR
-    in0 = win.obs_frame == 0
-    feat0 = {int(f): i for f, i in zip(win.obs_feature[in0], np.flatnonzero(in0))}
+    in0 = np.flatnonzero(win.obs_frame == 0)
+    at0 = np.full(win.n_features, -1)
+    at0[win.obs_feature[in0]] = in0  # each feature's observation in frame 0
     rows, rhs = [], []
-    for k in range(1, win.n_frames):
+    for k in range(win.n_frames - 1, 0, -1):
         ik = np.flatnonzero(win.obs_frame == k)
-        pairs = [(feat0[int(win.obs_feature[i])], i) for i in ik if int(win.obs_feature[i]) in feat0]
-        if len(pairs) < MIN_COMMON:
+        i0 = at0[win.obs_feature[ik]]
+        i1 = ik[i0 >= 0]
+        i0 = i0[i0 >= 0]
+        if len(i0) < MIN_COMMON:
             continue
-        i0, i1 = np.array(pairs).T
         R_gyro_C = R_BC.T @ pre.R[k] @ R_BC
         R_vis_C = relative_rotation(win.bearing[i0], win.bearing[i1], R_gyro_C)
         R_vis_B = R_BC @ R_vis_C @ R_BC.T
         rows.append(JR[k])
         rhs.append(so3_log(pre.R[k].T @ R_vis_B))
+        if len(rows) == ROTATION_PAIRS:
+            break
     if len(rows) < 2:
         return None
     A = np.vstack(rows)
