@@ -536,16 +536,3 @@ def test_a_warm_resolve_reaches_the_cold_solution():
     sig = np.sqrt(np.diag(cold.cov[:3, :3]))
     assert np.all(np.abs(warm.v_B0 - cold.v_B0) < 0.05 * sig)
     assert warm.residual == pytest.approx(cold.residual, rel=1e-3)
-
-
-def test_a_refinement_stopped_away_from_its_minimum_is_not_converged():
-    # no Levenberg-Marquardt step (max_iterations 0) leaves the closed form's start: a further
-    # step would still gain far more than a chi-square unit, and the window says so
-    res = sim("msckf-circle", noise=True, seed=3)
-    cfg = InitConfig(pixel_noise=res.pixel_noise, robust=False)
-    win = window(res, 20 + 4 * np.arange(10), cfg)
-    ok = initialize(res.imu, win, res.imu_noise, cfg, res.gravity)
-    assert ok.timings_ms["remaining_chi2"] < 1e-3
-    with pytest.raises(InitError) as e:
-        initialize(res.imu, win, res.imu_noise, dataclasses.replace(cfg, max_iterations=0), res.gravity)
-    assert e.value.reason == "not_converged"

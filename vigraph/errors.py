@@ -59,7 +59,6 @@ INIT_REASONS = {
     "cheirality": "the solution puts features behind the camera",
     "ill_conditioned": "the estimate is too uncertain to be used",
     "no_fit": "the solution does not explain the measurements",
-    "not_converged": "the refinement ends away from a minimum (a long, curved valley)",
     "ambiguous": "two solutions satisfy every constraint",
 }
 
@@ -84,8 +83,6 @@ INIT_HINTS = {
     "too_few_frames": "windows shorter than Theorem 1 of RR-7530 allows: more frames (init.frames)",
 }
 INIT_HINTS["no_fit"] = INIT_HINTS["cheirality"]
-INIT_HINTS["not_converged"] = ("the windows weakly determine the state (or outliers bend the fit): longer windows "
-                               "(init.frame_step), more iterations (init.max_iterations); " + INIT_HINTS["cheirality"])
 
 
 class InitError(VigraphError):

@@ -38,8 +38,6 @@ from .window import make_window
 # a search (2.5 s on the real hand-held slice, where five never determined it: 10 s of its 15 s
 # initialisation), and an offset the windows leave open is estimated by the back-end's pass.
 OFFSET_EDGE = 0.95
-# A window failing for these is solved again longer (solve_start).
-GROWN_REASONS = ("ill_conditioned", "not_converged")
 OFFSET_EDGE_WINDOWS = 2
 
 INIT_CSV_COLUMNS = ("t0_ns,status,vx,vy,vz,gx,gy,gz,roll,pitch,bax,bay,baz,bgx,bgy,bgz,"
@@ -85,7 +83,7 @@ def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
     the window as configured (its reason, the growth said in its message)."""
     last = tracks.n_frames - 1 if last is None else last
     r = _solve(imu, tracks, camera, noise, cfg, window_frames(start, cfg), gravity)
-    if r.status not in GROWN_REASONS:
+    if r.status != "ill_conditioned":
         return r
     tried = []
     for k in range(2, cfg.grow_steps + 2):

@@ -36,7 +36,7 @@ from .linear_system import (build_rows, camera_points, degenerate_features, nuis
                             ratio_rows, reduce, row_starts)
 from .preintegration import Preintegrated, error_covariance, preintegrate
 from .robust import angular_errors, clean_window, inlier_observations, refined_inliers
-from .refine import (COST_TOL, Layout, State, decrement, gauss_newton, gyro_bias_variable_projection, gyro_columns,
+from .refine import (COST_TOL, Layout, State, gauss_newton, gyro_bias_variable_projection, gyro_columns,
                      linearize, through_L)
 from .window import Window
 
@@ -218,17 +218,12 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
     a window that failed for a reason outliers cause (no_fit, cheirality) or whose solution
     leaves an observation beyond the gate is solved again from the inliers of a RANSAC over
     feature subsets (robust.py), and features whose refined residual still fails the
-    chi-square gate at ``gate_prob`` (drifting tracks) are dropped and it is solved once more.
-    A solution whose refinement stopped away from its minimum (a further Gauss-Newton step
-    would gain more than UNCONVERGED_CHI2) is not returned: robustly solved again (outliers bend
-    the fit), then refused as not_converged (the driver grows the window)."""
+    chi-square gate at ``gate_prob`` (drifting tracks) are dropped and it is solved once more."""
     t_start = time.perf_counter()
     first_error = None
     try:
         res = _solve_window(imu, win, noise, cfg, gravity)
-        if not cfg.robust:
-            return _converged(res, cfg)
-        if _clean(imu, win, res, cfg) and res.timings_ms["remaining_chi2"] <= UNCONVERGED_CHI2:
+        if not cfg.robust or _clean(imu, win, res, cfg):
             return res
     except InitError as e:
         if not cfg.robust or e.reason not in OUTLIER_REASONS:
@@ -236,7 +231,6 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
         first_error = e
     try:
         res, n_out, n_drift = _solve_inliers(imu, win, noise, cfg, gravity)
-        _converged(res, cfg)
     except InitError as e:
         if first_error is None:
             raise
@@ -245,17 +239,6 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
     note = f"robust: {n_out} outlier observation(s) and {n_drift} drifting feature(s) left out"
     timings = dict(res.timings_ms, total=(time.perf_counter() - t_start) * 1e3)
     return dataclasses.replace(res, notes=tuple(res.notes) + (note,), timings_ms=timings)
-
-
-def _converged(res: InitResult, cfg: InitConfig) -> InitResult:
-    """``res``, if its refinement ended at a minimum (a further step would gain at most
-    UNCONVERGED_CHI2); else the InitError not_converged."""
-    gain = res.timings_ms.get("remaining_chi2", 0.0)
-    if gain > UNCONVERGED_CHI2:
-        raise InitError("not_converged", f"the refinement did not converge in its {cfg.max_iterations} "
-                        f"iterations per stage (a further step would still gain {gain:.3g} in chi-square): "
-                        f"a long, curved valley - the window weakly determines the state", res.residual)
-    return res
 
 
 def _solve_inliers(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig, gravity: float):
@@ -440,9 +423,6 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
     timings["refine"] = (time.perf_counter() - t) * 1e3
     refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
     st, lin, iters, viol = refined[0]
-    # what a further Gauss-Newton step would gain (initialize refuses a solution away from its
-    # minimum: the covariance, and the guards on it, would describe another point)
-    timings["remaining_chi2"] = decrement(lin.red) if cfg.refine else 0.0
     if viol > cfg.max_cheirality_violations:
         raise InitError("cheirality", f"the refined solution puts {100 * viol:.0f}% of the "
                         f"observations behind the camera")
@@ -540,10 +520,6 @@ def _refine_progressively(win, imu, starts: list, lay: Layout, cfg: InitConfig, 
                 runs.append(r)
     return runs
 
-
-# A refined solution whose Gauss-Newton step would still gain more than this (chi-square: the
-# minimum about a sigma away along its own information) is not at a minimum.
-UNCONVERGED_CHI2 = 1.0
 
 # Two refined states closer than this (squared, in the units of the estimate's own sigma: the
 # reduced information over psi) are one point: a hundredth of a sigma apart - or within what

@@ -292,7 +292,7 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
     The weak direction b_A / gravity tilt / velocity is curved (the gravity sphere, the gyro
     bias), where plain Gauss-Newton steps overshoot; damping keeps the iteration count low.
     It ends when a step gains less than COST_TOL of the cost, or before a step when the model
-    predicts less than that (:func:`decrement`: one linearisation fewer per run).
+    predicts less than that (:func:`_decrement`: one linearisation fewer per run).
     Returns the state, its linearisation and the number of iterations (steps taken)."""
     lin = linearize(win, imu, st, lay, G)
     cost = lin.cost
@@ -300,7 +300,7 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
     it = 0
     for it in range(1, max_iterations + 1):
         red = lin.red
-        if decrement(red) <= COST_TOL * cost + 1e-30:
+        if _decrement(red) <= COST_TOL * cost + 1e-30:
             it -= 1
             break  # the full Gauss-Newton step would gain less than the tolerance: converged
         D = np.diag(np.diag(red.N))
@@ -331,7 +331,7 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
     return st, lin, it
 
 
-def decrement(red: Reduced) -> float:
+def _decrement(red: Reduced) -> float:
     """The cost decrease the Gauss-Newton model predicts for its full step, n^T N^-1 n (the
     Newton decrement squared, Boyd & Vandenberghe 9.5.1: cost(x) ~ cost - 2 n^T x + x^T N x);
     inf when N is singular."""
