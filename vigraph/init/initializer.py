@@ -454,8 +454,8 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
 def _warm_start(imu: ImuSamples, win: Window, warm: InitResult, model: _Model, estimate_ba: bool):
     """([the refinement's start from ``warm``], the spectrum of the window's linear system at
     ``warm``'s gyro bias). A feature ``warm`` did not have starts at its linear triangulation
-    given ``warm``'s state (the per-feature least squares of the bearing rows, distance-weighted
-    by the other features' mean depth)."""
+    given ``warm``'s state (the per-feature least squares of its bearing rows, unit weights; the
+    refinement takes it from there)."""
     pre = preintegrate(imu, win.frame_t_ns, warm.b_g)
     rows = build_rows(win, pre)
     theta = np.concatenate([warm.v_B0, warm.g_B0, warm.b_a if estimate_ba else model.b_a_prior])
