@@ -21,6 +21,7 @@ import numpy as np
 from ..geometry import cross, skew, so3_exp, so3_log
 from ..types import ImuSamples
 from .preintegration import gyro_bias_jacobians, preintegrate
+from .refine import sphere_tangent
 from .window import Window
 
 # Fewer common features than this make the eigen-solver's minimum unreliable.
@@ -53,11 +54,7 @@ def relative_rotation(b0: np.ndarray, bk: np.ndarray, R_init: np.ndarray,
     t = np.linalg.eigh(n.T @ n)[1][:, 0]
     for _ in range(iterations):
         r = n @ t
-        e = np.zeros(3)
-        e[np.argmin(np.abs(t))] = 1.0
-        t1 = e - (e @ t) * t  # the tangent plane at t (Gram-Schmidt; t is a unit vector)
-        t1 /= np.linalg.norm(t1)
-        T = np.column_stack([t1, skew(t) @ t1])
+        T = sphere_tangent(t)
         A = np.column_stack([-cross(b0 @ (skew(t).T @ R), bk), n @ T])
         try:
             x = -np.linalg.solve(A.T @ A, A.T @ r)

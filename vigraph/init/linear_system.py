@@ -171,9 +171,7 @@ def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: n
     Gr = feature_grams(np.concatenate([Jw, Hw, rw[:, None]], axis=1), starts)
     A, B, c = Gr[:, :3, :3], Gr[:, :3, 3:-1], Gr[:, :3, -1]
     HH = Gr[:, 3:, 3:].sum(axis=0)
-    # a tiny relative ridge keeps a feature that lost its parallax mid-iteration invertible
-    A = A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
-    Ainv = np.linalg.inv(A)
+    Ainv = np.linalg.inv(_ridged(A))
     AinvB = Ainv @ B
     N = HH[:-1, :-1] - np.einsum("fip,fiq->pq", B, AinvB)
     n = HH[:-1, -1] - np.einsum("fip,fi->p", AinvB, c)
@@ -186,8 +184,13 @@ def features_given(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, s
     on its own (what ``reduce(...).features(theta)`` gives, without the Schur complement)."""
     Jw = J * w[:, None]
     G = feature_grams(np.concatenate([Jw, ((r - H @ theta) * w)[:, None]], axis=1), starts)
-    A = G[:, :3, :3] + (RIDGE * np.trace(G[:, :3, :3], axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
-    return np.linalg.solve(A, G[:, :3, 3:4])[:, :, 0]
+    return np.linalg.solve(_ridged(G[:, :3, :3]), G[:, :3, 3:4])[:, :, 0]
+
+
+def _ridged(A: np.ndarray) -> np.ndarray:
+    """The feature blocks A (N_f, 3, 3) with RIDGE x their trace on the diagonal: a tiny relative
+    ridge keeps a feature that lost its parallax mid-iteration invertible."""
+    return A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
 
 
 def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,
