@@ -510,8 +510,9 @@ def _refine_progressively(win, imu, starts: list, lay: Layout, cfg: InitConfig, 
     runs = [(st, None, 0) for st in starts]
     for stage in stages:
         ended = []
-        for st, _, total in runs:
-            st, lin, it = gauss_newton(win, imu, st, stage, gravity, cfg.max_iterations)
+        for st, lin, total in runs:
+            known = None if lin is None else (lin.rows3, lin.e, lin.L)  # at st, its b_g
+            st, lin, it = gauss_newton(win, imu, st, stage, gravity, cfg.max_iterations, known)
             ended.append((st, lin, total + it))
         ended.sort(key=lambda r: r[1].cost)
         runs = []

@@ -29,7 +29,7 @@ import numpy as np
 
 from ..geometry import skew
 from ..types import ImuSamples
-from .linear_system import Reduced, build_rows, camera_points, reduce, row_starts, tangent_basis
+from .linear_system import Reduced, build_rows, camera_points, reduce, row_starts
 from .preintegration import Preintegrated, gyro_bias_jacobians, preintegrate
 from .window import Window
 
@@ -152,15 +152,10 @@ def at_bias(win: Window, imu: ImuSamples, b_g: np.ndarray) -> _AtBias:
         if w is win and i is imu and k == key:
             return item
     pre = preintegrate(imu, win.frame_t_ns, b_g)
-    item = _AtBias(pre, build_rows(win, pre, _directions(win)))
+    item = _AtBias(pre, build_rows(win, pre, win.directions))
     _AT_BIAS.insert(0, (win, imu, key, item))
     del _AT_BIAS[_AT_BIAS_SIZE:]
     return item
-
-
-def _directions(win: Window) -> np.ndarray:
-    """U3 (m, 3, 3): the two tangents of every measured bearing and the bearing itself."""
-    return np.concatenate([tangent_basis(win.bearing), win.bearing[:, None, :]], axis=1)
 
 
 def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
@@ -178,7 +173,7 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
     unknowns) and L maps their derivatives to those of e:
     de_c = 2 / (sigma D) (ds_c - (s_c / D) ((s / d) . ds + (1 + s_b / d) ds_b)).
     ``rows3``: the rows of ``pre`` if already built."""
-    rows3 = build_rows(win, pre, _directions(win)) if rows3 is None else rows3
+    rows3 = build_rows(win, pre, win.directions) if rows3 is None else rows3
     m = len(win.obs_frame)
     J3 = rows3.J.reshape(m, 3, 3)
     s3 = ((J3 @ st.F0[win.obs_feature][:, :, None])[:, :, 0]
@@ -220,11 +215,14 @@ def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
     return (L @ X3).reshape(2 * len(L), -1)
 
 
-def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) -> Linearization:
-    """Residuals and the reduced normal equations over psi at the state."""
+def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
+              residuals=None) -> Linearization:
+    """Residuals and the reduced normal equations over psi at the state. ``residuals``: what
+    :func:`angular_residuals` gives at ``st`` when already computed (a trial's, or the last
+    stage's at the same state)."""
     item = at_bias(win, imu, st.b_g)
     pre = item.pre
-    rows3, e2, L = angular_residuals(win, pre, st, item.rows3)
+    rows3, e2, L = angular_residuals(win, pre, st, item.rows3) if residuals is None else residuals
     m = len(L)
     e = e2.reshape(-1)
     Je = through_L(L, rows3.J.reshape(m, 3, 3))
@@ -254,15 +252,17 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float) ->
     return Linearization(red, pre, rows3, e, L, Hpsi, T, cost)
 
 
-def trial_cost(win: Window, imu: ImuSamples, st: State, lay: Layout) -> float:
+def trial_cost(win: Window, imu: ImuSamples, st: State, lay: Layout) -> tuple[float, tuple]:
     """The cost :func:`linearize` gives at ``st`` (the same operations: the same number),
-    without the Jacobians: what a trial step is accepted on."""
+    without the Jacobians: what a trial step is accepted on; and the residuals it computed
+    (:func:`angular_residuals`), for the linearisation of a step taken."""
     item = at_bias(win, imu, st.b_g)
-    e = angular_residuals(win, item.pre, st, item.rows3)[1].reshape(-1)
+    residuals = angular_residuals(win, item.pre, st, item.rows3)
+    e = residuals[1].reshape(-1)
     cost = float(e @ e)
     for _, r_prior, _ in lay.prior_terms(st):
         cost += float(r_prior @ r_prior)
-    return cost
+    return cost, residuals
 
 
 def apply_step(st: State, lay: Layout, step: np.ndarray, dF0: np.ndarray, T, G: float) -> State:
@@ -287,14 +287,15 @@ def apply_step(st: State, lay: Layout, step: np.ndarray, dF0: np.ndarray, T, G: 
 
 
 def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
-                 max_iterations: int) -> tuple[State, Linearization, int]:
+                 max_iterations: int, residuals=None) -> tuple[State, Linearization, int]:
     """Levenberg-Marquardt (Gauss-Newton with Marquardt damping) on the angular residuals.
     The weak direction b_A / gravity tilt / velocity is curved (the gravity sphere, the gyro
     bias), where plain Gauss-Newton steps overshoot; damping keeps the iteration count low.
     It ends when a step gains less than COST_TOL of the cost, or before a step when the model
     predicts less than that (:func:`_decrement`: one linearisation fewer per run).
+    ``residuals``: :func:`angular_residuals` at ``st`` if known (the stage before ended there).
     Returns the state, its linearisation and the number of iterations (steps taken)."""
-    lin = linearize(win, imu, st, lay, G)
+    lin = linearize(win, imu, st, lay, G, residuals)
     cost = lin.cost
     lam = 1e-6
     it = 0
@@ -312,9 +313,9 @@ def gauss_newton(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
                 step = np.linalg.lstsq(red.N + lam * D, red.n, rcond=None)[0]
             new = apply_step(st, lay, step, red.features(step), lin.T, G)
             try:  # the trial's cost first; the Jacobians only for a step taken
-                c = trial_cost(win, imu, new, lay)
+                c, residuals = trial_cost(win, imu, new, lay)
                 if np.isfinite(c) and c <= cost * (1 + 1e-12) + 1e-30:
-                    new_lin = linearize(win, imu, new, lay, G)
+                    new_lin = linearize(win, imu, new, lay, G, residuals)
                     accepted = True
                     break
             except (np.linalg.LinAlgError, ValueError):

@@ -9,6 +9,7 @@ un-projected to unit bearings in the camera frame, so every camera model enters 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -45,6 +46,13 @@ class Window:
     def feature_starts(self) -> np.ndarray:
         """Start index of each feature's observations (for np.add.reduceat)."""
         return np.searchsorted(self.obs_feature, np.arange(self.n_features))
+
+    @cached_property
+    def directions(self) -> np.ndarray:
+        """U3 (m, 3, 3): the two tangents of every measured bearing and the bearing itself
+        (computed once per window: the refinement's rows at every gyro bias use them)."""
+        from .linear_system import tangent_basis
+        return np.concatenate([tangent_basis(self.bearing), self.bearing[:, None, :]], axis=1)
 
     def subset(self, keep: np.ndarray) -> "Window":
         """The window restricted to the features where ``keep`` (N_f,) is true."""
