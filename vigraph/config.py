@@ -583,9 +583,13 @@ class CameraRunConfig(_Section):
     graph-msckf preintegrate at the MSCKF pass's estimate on top of the initialisation's
     (vigraph.pipeline.refine_time_offset; docs/time_offset.md). None (the default, auto): a run
     estimates it unless ``time_offset_s`` fixes the offset - a user's recording is rarely
-    synchronised in hardware, and a wrong clock costs a filter 100x its error silently."""
+    synchronised in hardware, and a wrong clock costs a filter 100x its error silently.
+    ``readout_s``: the rolling shutter's readout, first row to last [s] (None = the calibration's
+    ``line_delay`` times height - 1, else 0: a global shutter); every back-end measures each
+    observation at its row's time (vigraph.rolling_shutter, docs/camera_model.md)."""
 
     time_offset_s: Optional[float] = None
+    readout_s: Optional[NonNegative] = None
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
 

@@ -259,6 +259,16 @@ def check_extrinsics(ds: Dataset, tracks: FeatureTracks) -> None:
         raise DatasetError(why, ds.source_of("T_B_C") or ds.root)
 
 
+def with_readout(ds: Dataset, cfg: RunConfig) -> Dataset:
+    """The dataset with the configuration's rolling-shutter readout (``camera.readout_s``, when
+    set) in its camera, and summary.json's calibration saying so."""
+    if cfg.camera.readout_s is None or ds.camera is None:
+        return ds
+    cal = tuple(line for line in ds.calibration if not line.startswith("readout_s: "))
+    return dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, readout_s=float(cfg.camera.readout_s)),
+                               calibration=cal + ("readout_s: configuration camera.readout_s",))
+
+
 def camera_time_offset(ds: Dataset, cfg: RunConfig) -> float:
     """The camera-IMU offset to apply [s]: the config's, else the calibration's, else 0."""
     if cfg.camera.time_offset_s is not None:
@@ -303,7 +313,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
                                                                    gravity=cfg.gravity)
     offset = camera_time_offset(ds, cfg)
-    ds = ds.shifted(offset)  # every frame time on the IMU clock from here on
+    ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
     ds, imu_noise = noise_of_run(ds, cfg)
     if log is not None:
         log.dataset(ds)

@@ -132,7 +132,10 @@ class CameraModel:
     width, height : image size [px]; fx, fy, cx, cy : pinhole intrinsics [px];
     distortion : 'none' | 'radtan' (k1 k2 p1 p2 [k3], EuRoC) | 'equidistant' (k1..k4, TUM-VI /
     Kalibr); coeffs : the coefficients; T_B_C : (4, 4) camera-to-body transform (EuRoC's T_BS);
-    rate_hz : nominal frame rate (0 if unknown). Projection functions live in vigraph.camera.
+    rate_hz : nominal frame rate (0 if unknown); readout_s : the rolling shutter's readout, the
+    time from the first row's capture to the last's [s] (0 = global shutter; row v of a frame
+    stamped t is captured at t + v * readout_s / (height - 1), Kalibr's line delay per row).
+    Projection functions live in vigraph.camera.
     """
 
     width: int
@@ -145,6 +148,7 @@ class CameraModel:
     coeffs: np.ndarray = field(default_factory=lambda: np.zeros(0))
     T_B_C: np.ndarray = field(default_factory=lambda: np.eye(4))
     rate_hz: float = 0.0
+    readout_s: float = 0.0
 
     def __post_init__(self):
         if self.distortion not in DISTORTION_MODELS:
@@ -155,13 +159,15 @@ class CameraModel:
             if v <= 0:
                 raise ValueError(f"CameraModel.{name}: must be > 0")
             _set(self, name, v)
-        for name in ("fx", "fy", "cx", "cy", "rate_hz"):
+        for name in ("fx", "fy", "cx", "cy", "rate_hz", "readout_s"):
             v = float(getattr(self, name))
             if not np.isfinite(v):
                 raise ValueError(f"CameraModel.{name}: non-finite")
             _set(self, name, v)
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError("CameraModel: focal lengths must be > 0")
+        if self.readout_s < 0:
+            raise ValueError("CameraModel.readout_s: must be >= 0")
         coeffs = _frozen_array(self.coeffs, "CameraModel.coeffs", shape=(None,))
         if len(coeffs) not in _N_COEFFS[self.distortion]:
             raise ValueError(f"CameraModel.coeffs: {self.distortion} takes "
@@ -173,6 +179,11 @@ class CameraModel:
         if not np.allclose(T[3], [0, 0, 0, 1]):
             raise ValueError("CameraModel.T_B_C: last row must be [0, 0, 0, 1]")
         _set(self, "T_B_C", T)
+
+    @property
+    def line_delay_s(self) -> float:
+        """The rolling shutter's delay from one row to the next [s] (0: global shutter)."""
+        return self.readout_s / max(self.height - 1, 1)
 
     @property
     def K(self) -> np.ndarray:

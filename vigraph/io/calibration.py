@@ -12,6 +12,9 @@ Kalibr (docs/architecture.md section 3 for their keys and frames). The values:
 - ``T_B_C``: the camera in the IMU frame (ASL: inv(T_BS of imu0) T_BS of cam0; Kalibr: inv of
   T_cam_imu, or T_imu_cam);
 - ``time_offset_s``: Kalibr's timeshift_cam_imu (t_imu = t_cam + shift);
+- ``line_delay``: a rolling shutter's delay per row [s] (Kalibr's rolling-shutter models; row v
+  at t + v * line_delay), in either kind of camera file: the camera's readout_s =
+  line_delay * (height - 1) (0, a global shutter, when no file gives it);
 - ``imu_noise``: the four densities and random walks, together (ASL keys or Kalibr's; a
   camchain's camera section may carry them);
 - ``imu_rate_hz`` / ``camera_rate_hz``: from a file, else measured from the stamps.
@@ -37,7 +40,7 @@ IMU_KEYS = ("gyroscope_noise_density", "accelerometer_noise_density", "gyroscope
             "accelerometer_random_walk")
 # The keys vigraph reads from a camchain's camera section (others, e.g. rostopic, are Kalibr's own).
 CAMERA_KEYS = ("T_cam_imu", "T_imu_cam", "camera_model", "intrinsics", "distortion_model", "distortion_coeffs",
-               "resolution", "timeshift_cam_imu", *IMU_KEYS)
+               "resolution", "timeshift_cam_imu", "line_delay", *IMU_KEYS)
 NEEDS_ALL = ("camera", "imu_noise")
 
 
@@ -53,6 +56,7 @@ class Parts:
     T_body_cam: np.ndarray | None = None
     T_body_imu: np.ndarray | None = None
     time_offset_s: float | None = None
+    line_delay_s: float | None = None
     noise: tuple | None = None           # (gyro nd, accel nd, gyro rw, accel rw)
     imu_rate_hz: float | None = None
     camera_rate_hz: float | None = None
@@ -148,7 +152,7 @@ def camera_file(path: str | Path, label: str | None = None, asl: bool | None = N
             raise DatasetError("missing key 'intrinsics'", path)
         rate = float(doc.get("rate_hz", 0.0) or 0.0) or None
         return Parts(label, camera=cam, resolution=res, T_body_cam=parse_transform(doc, "T_BS", path),
-                     camera_rate_hz=rate)
+                     camera_rate_hz=rate, line_delay_s=_line_delay(doc, path))
     sec = _section(doc, "cam0", path, CAMERA_KEYS)
     if not any(k in sec for k in CAMERA_KEYS):
         raise DatasetError(f"the camera section holds none of the keys vigraph reads ({', '.join(CAMERA_KEYS[:8])}, "
@@ -166,7 +170,18 @@ def camera_file(path: str | Path, label: str | None = None, asl: bool | None = N
             raise DatasetError(f"key 'timeshift_cam_imu' must be a number of seconds, got {v!r}", path)
         offset = float(v)
     return Parts(label, camera=cam, resolution=res, T_B_C=T, time_offset_s=offset,
-                 noise=_noise_of(sec, path, required=False))
+                 noise=_noise_of(sec, path, required=False), line_delay_s=_line_delay(sec, path))
+
+
+def _line_delay(doc: dict, path: Path) -> float | None:
+    """A camera section's rolling-shutter ``line_delay`` [s per row] (None: not given)."""
+    if "line_delay" not in doc:
+        return None
+    v = as_float(doc, "line_delay", path)
+    if not 0 <= v < 1e-3:
+        raise DatasetError(f"key 'line_delay' must be the delay from one row to the next in seconds "
+                           f"(0 to 1e-3; 30 us = 3e-05), got {v!r}", path)
+    return v
 
 
 def imu_file(path: str | Path, label: str | None = None, asl: bool | None = None) -> Parts:
@@ -210,6 +225,7 @@ def resolve(parts: list[Parts], needs: tuple[str, ...] = NEEDS_ALL, measured_imu
             break
     offset, off_src = last("time_offset_s")
     cam_rate, rate_src = last("camera_rate_hz")
+    delay, delay_src = last("line_delay_s")
     if cam is not None:
         w, h = cam[0], cam[1]
         if w is None:
@@ -224,12 +240,13 @@ def resolve(parts: list[Parts], needs: tuple[str, ...] = NEEDS_ALL, measured_imu
         try:
             camera = CameraModel(int(w), int(h), cam[2], cam[3], cam[4], cam[5], cam[6], cam[7],
                                  T_B_C if T_B_C is not None else np.eye(4),
-                                 cam_rate or measured_camera_rate or 0.0)
+                                 cam_rate or measured_camera_rate or 0.0, (delay or 0.0) * (int(h) - 1))
         except ValueError as e:
             raise DatasetError(f"{cam_src}: {e}") from None
         sources["camera"] = cam_src
         sources["T_B_C"] = T_src or "none given (identity)"
         sources["camera_rate_hz"] = rate_src or "measured from the frame stamps"
+        sources["readout_s"] = delay_src or "none given (global shutter)"
     elif "camera" in needs:
         raise DatasetError(f"no camera calibration: {hints.get('camera', 'no file gives the intrinsics')}")
     noise_vals, noise_src = last("noise")

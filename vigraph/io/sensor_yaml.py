@@ -178,6 +178,8 @@ def camera_yaml_text(cam: CameraModel, comment: str = "") -> str:
         f"intrinsics: {_fmt_list([cam.fx, cam.fy, cam.cx, cam.cy])}\n"
         f"distortion_model: {_DIST_FILE_NAMES[cam.distortion]}\n"
         f"distortion_coefficients: {_fmt_list(cam.coeffs)}\n"
+        + (f"line_delay: {cam.line_delay_s!r}  # rolling shutter: row v at t + v * line_delay [s]\n"
+           if cam.readout_s > 0 else "")
     )
 
 

@@ -58,13 +58,13 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         ids, z = lin.observations(f)
         zupt = gcfg.zupt and j > 0 and at_rest(
             inp.imu, int(t[kfs[j - 1]]), int(t[f]), *lin.bias(), inp.gravity,
-            {tid: o[-1][1] for tid, o in obs.items() if o[-1][0] == j - 1}, ids, z, gcfg.zupt_disparity_px)
+            {tid: o[-1][1][:2] for tid, o in obs.items() if o[-1][0] == j - 1}, ids, z, gcfg.zupt_disparity_px)
         n_zupt += int(bool(zupt))
         factors = lin.add_keyframe(j, kfs, inp.seed, gcfg.zupt_sigma if zupt else None)
         for key, dim in lin.variables(j):
             win.add_variable(key, dim)
         poses.append(j)
-        for tid, zz in zip(ids.tolist(), z):
+        for tid, zz in zip(ids.tolist(), lin.measurements(f, z)):
             obs.setdefault(tid, []).append((j, zz))
         seen = set(ids.tolist())
         leaving = poses[0] if len(poses) > gcfg.window else None

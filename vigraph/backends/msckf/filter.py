@@ -20,6 +20,11 @@ Per camera frame:
 5. with ``max_slam`` > 0, the hybrid filter (Li & Mourikis 2012; docs/hybrid_msckf.md): long
    tracks at a clone removal are kept in the state as SLAM features (world positions),
    updated at every frame, marginalised when their track ends.
+Rolling shutter (camera.readout_s > 0; vigraph/rolling_shutter.py, docs/camera_model.md): an
+observation in row v is of the camera's pose at its row's time, the clone's pose moved by the
+body's motion over v * line_delay (from the gyro and the state at the clone's time, recorded
+with the observation); its Jacobians act on the clone as a global shutter's, evaluated at the
+row's pose, with H_theta about the clone's centre (H_theta = J_h R_r^T [p_f - p_W_C]x).
 At rest (tracks not moving, and the IMU agreeing through a chi-square test) a zero-velocity
 measurement is applied: the features then have no parallax and would leave the IMU alone.
 First-estimates Jacobians (``fej``, Li & Mourikis 2012): the propagation's attitude couplings
@@ -45,6 +50,7 @@ from scipy.special import gammaincinv
 from ...camera import undistort_points
 from ...config import MsckfConfig
 from ...geometry import skew, so3_exp
+from ...rolling_shutter import body_motion, camera_motion, row_poses, row_times_s
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed
@@ -172,6 +178,7 @@ class Msckf:
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
+        self._rows = None  # the last _stack's row motions (rolling shutter)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
 
     # -- state ------------------------------------------------------------------------------
@@ -240,13 +247,26 @@ class Msckf:
             z = undistort_points(self.cam, uv)
         cid = int(self.clones.cid[-1])
         skip = self._consumed.union(self.slam_ids)
-        for tid, (u, v), (x, y) in zip(ids.tolist(), uv.tolist(), z.tolist()):
+        obs = np.hstack([uv, z])
+        if self.cam.readout_s > 0:  # with the camera's motion to each row's time (12 values)
+            dR, dp = self.row_motion(uv)
+            obs = np.hstack([obs, dR.reshape(-1, 9), dp])
+        for tid, o in zip(ids.tolist(), obs.tolist()):
             if tid not in skip:
-                self.tracks.setdefault(tid, []).append((cid, u, v, x, y))
+                self.tracks.setdefault(tid, []).append((cid, *o))
+
+    def row_motion(self, uv: np.ndarray):
+        """(dR_C (k, 3, 3), dp_C (k, 3)): the camera's motion from the current time to each
+        pixel's row time (vigraph.rolling_shutter), from the current state."""
+        dR_B, dp_B = body_motion(self.prop.imu, self.t, row_times_s(self.cam, uv), self.R, self.v,
+                                 self.b_g, self.b_a, self.prop.g)
+        return camera_motion(self.cam, dR_B, dp_B)
 
     def _stack(self, feats: list[list[tuple]]):
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
-        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2)."""
+        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2);
+        with a rolling shutter also ``self._rows`` = (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each
+        observation's motion from its clone to its row (identity and 0 where padded)."""
         n = np.array([len(f) for f in feats])
         T, M = len(feats), int(n.max())
         flat = np.array([o for f in feats for o in f], float)
@@ -258,7 +278,30 @@ class Msckf:
         cl[t_i, m_i] = np.searchsorted(self.clones.cid, flat[:, 0].astype(np.int64))  # ids increase
         uv, z = np.zeros((T, M, 2)), np.zeros((T, M, 2))
         uv[t_i, m_i], z[t_i, m_i] = flat[:, 1:3], flat[:, 3:5]
+        self._rows = None
+        if flat.shape[1] > 5:
+            dR = np.broadcast_to(np.eye(3), (T, M, 3, 3)).copy()
+            dp = np.zeros((T, M, 3))
+            dR[t_i, m_i], dp[t_i, m_i] = flat[:, 5:14].reshape(-1, 3, 3), flat[:, 14:17]
+            self._rows = (dR, dp)
         return mask, cl, uv, z
+
+    def _poses(self, R_WC: np.ndarray, p_WC: np.ndarray):
+        """The camera poses the observations of the last :meth:`_stack` measure: the clones'
+        (R_WC, p_WC) moved to each row's time with a rolling shutter, else themselves."""
+        return (R_WC, p_WC) if self._rows is None else row_poses(R_WC, p_WC, *self._rows)
+
+    def _jacobians(self, R_WC: np.ndarray, p_WC: np.ndarray, uv, mask, p_f, sel=slice(None)):
+        """measurement.feature_jacobians on the clone poses (R_WC, p_WC) of the observations
+        (the features ``sel`` of the last :meth:`_stack`): at the row poses with a rolling
+        shutter, H_theta then about the clone's centre, H_theta = J_h R_r^T [p_f - p_W_C]x =
+        H_theta(row) - H_p [p_r - p_W_C]x (module docstring)."""
+        if self._rows is None:
+            return feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
+        R_r, p_r = row_poses(R_WC, p_WC, self._rows[0][sel], self._rows[1][sel])
+        r, Hc, Hf = feature_jacobians(R_r, p_r, uv, mask, p_f, self.cam)
+        Hc[..., :3] -= Hc[..., 3:] @ skew(p_r - p_WC)
+        return r, Hc, Hf
 
     # -- the update -------------------------------------------------------------------------
     def update(self, track_ids: list[int], extra=None):
@@ -293,7 +336,7 @@ class Msckf:
         mask &= ~bad
         z[~mask] = 0.0
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
-        p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
+        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC), z, mask, self.sigma_norm)
         dist = np.linalg.norm(p_f - p_WC[:, 0], axis=1)
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
         self.stats.features_rejected_triangulation += int((~ok).sum())
@@ -303,10 +346,10 @@ class Msckf:
         sel = np.flatnonzero(ok)
         tids = tids[sel]
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
-        r, Hc, Hf = feature_jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, self.cam)
+        r, Hc, Hf = self._jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, sel)
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
             R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
-            _, Hc, Hf = feature_jacobians(R_fe, p_fe, uv, mask, p_f, self.cam)
+            _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, sel)
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
@@ -438,10 +481,10 @@ class Msckf:
             return
         mask, cl, uv, z = self._stack([obs])
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
-        p_f, ok, rms = triangulate(R_WC, p_WC, z, mask, self.sigma_norm)
+        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC), z, mask, self.sigma_norm)
         if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
             return
-        r, Hc, Hf = feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
+        r, Hc, Hf = self._jacobians(R_WC, p_WC, uv, mask, p_f)
         M = cl.shape[1]
         # H_X on the track's clones only: columns (6 per clone seen), the rest of H_X is zero
         seen_by = np.unique(cl[0])
@@ -481,8 +524,12 @@ class Msckf:
         if not len(ks):
             return None, lost
         T = len(ks)
-        r, Hc, Hf = feature_jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
-                                      uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], self.cam)
+        self._rows = None
+        if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone
+            dR, dp = self.row_motion(uv[at[ks]])
+            self._rows = (dR[:, None], dp[:, None])
+        r, Hc, Hf = self._jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
+                                    uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks])
         cc = self.core + 6 * (len(self.clones) - 1)
         cols_c = np.arange(cc, cc + 6)
         fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)

@@ -11,6 +11,14 @@ Vision: SmartProjectionPoseFactorCal3DS2 on raw pixels for radial-tangential cam
 SmartProjectionPoseFactorCal3_S2 on undistorted pixels (f x + c with the camera's f, c) for the
 other models; body_P_sensor = T_B_C; ZERO_ON_DEGENERACY, a landmark distance threshold and
 dynamic outlier rejection.
+
+Rolling shutter (camera.readout_s > 0; vigraph/rolling_shutter.py, docs/camera_model.md): an
+observation measures the camera at its row's time, which is the keyframe's body pose composed
+with the body's motion over the row's delay (from the gyro and the keyframe's state when the
+observation enters) and T_B_C: a per-observation body_P_sensor. The smart factors are then
+SmartProjectionRigFactor over a rig of one camera per observation (the same smart factor,
+the landmark eliminated as before; a measurement is [pixel, R_B_S (9), p_B_S (3)]), the
+explicit landmarks' GenericProjectionFactor takes the observation's body_P_sensor.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from ...camera import undistort_points
 from ...config import SmootherConfig
 from ...geometry import skew, so3_exp
 from ...inertial import interp_readings
+from ...rolling_shutter import body_motion, row_times_s
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
 from ...standstill import at_rest
@@ -98,10 +107,14 @@ class Projection:
         if cam.distortion == "radtan" and c[4] == 0.0:
             self.K = gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, c[0], c[1], c[2], c[3])
             self._cls = gtsam.SmartProjectionPoseFactorCal3DS2
+            self._rig = (gtsam.SmartProjectionRigFactorPinholePoseCal3DS2, gtsam.CameraSetPinholePoseCal3DS2,
+                         gtsam.PinholePoseCal3DS2)
             self.raw = True
         else:  # equidistant, pinhole, and radtan with k3 (Cal3DS2 has no k3): undistorted pixels
             self.K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
             self._cls = gtsam.SmartProjectionPoseFactorCal3_S2
+            self._rig = (gtsam.SmartProjectionRigFactorPinholePoseCal3_S2, gtsam.CameraSetPinholePoseCal3_S2,
+                         gtsam.PinholePoseCal3_S2)
             self.raw = False
 
     def pixels(self, uv: np.ndarray) -> np.ndarray:
@@ -112,18 +125,33 @@ class Projection:
         return xy * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
 
     def factor(self, obs):
-        """A smart factor from [(key, pixel (2,))]."""
+        """A smart factor from [(key, measurement)]: a pixel (2,), or with a rolling shutter
+        [pixel, R_B_S, p_B_S] (14,) (a rig of one camera per observation, module docstring)."""
+        if len(obs[0][1]) > 2:
+            factor_cls, rig_cls, camera_cls = self._rig
+            rig = rig_cls()
+            for _, z in obs:
+                rig.push_back(camera_cls(sensor_pose(z), self.K))
+            f = factor_cls(self.noise, rig, self.params)
+            for i, (key, z) in enumerate(obs):
+                f.add(np.array([z[0], z[1]], float), key, i)
+            return f
         f = self._cls(self.noise, self.K, self.body_P_sensor, self.params)
         for key, z in obs:
             f.add(gtsam.Point2(float(z[0]), float(z[1])), key)
         return f
 
     def landmark_factors(self, obs, landmark_key):
-        """The same observations [(key, pixel (2,))] as projection factors on an explicit
-        landmark variable (the batch's bundle adjustment)."""
+        """The same observations [(key, measurement)] as projection factors on an explicit
+        landmark variable (the batch's bundle adjustment), each with its body_P_sensor."""
         cls = gtsam.GenericProjectionFactorCal3DS2 if self.raw else gtsam.GenericProjectionFactorCal3_S2
         return [cls(gtsam.Point2(float(z[0]), float(z[1])), self.noise, key, landmark_key, self.K, False, False,
-                    self.body_P_sensor) for key, z in obs]
+                    sensor_pose(z) if len(z) > 2 else self.body_P_sensor) for key, z in obs]
+
+
+def sensor_pose(z: np.ndarray):
+    """The body_P_sensor (Pose3) of a rolling-shutter measurement [pixel, R_B_S (9), p_B_S (3)]."""
+    return gtsam.Pose3(gtsam.Rot3(np.asarray(z[2:11], float).reshape(3, 3)), np.asarray(z[11:14], float))
 
 
 def bias(b_a, b_g):
@@ -178,6 +206,21 @@ class KeyframeFactors:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
         ids, uv = self.tracks.at_frame(frame)
         return ids, self.proj.pixels(uv) if len(uv) else uv
+
+    def with_rows(self, frame: int, z: np.ndarray, nav, b) -> np.ndarray:
+        """The measurements of camera frame ``frame`` (its :meth:`observations` pixels ``z``):
+        ``z`` itself for a global shutter; with a rolling shutter each pixel with the camera's
+        pose in the body frame at its row's time, [pixel, R_B_S (9), p_B_S (3)] (n, 14), from
+        the keyframe's state (nav: NavState, b: ConstantBias) at the frame (module docstring)."""
+        cam = self.proj.cam
+        if cam.readout_s == 0 or not len(z):
+            return z
+        _, uv = self.tracks.at_frame(frame)
+        R = nav.pose().rotation().matrix()
+        dR, dp = body_motion(self.imu, int(self.tracks.frame_t_ns[frame]), row_times_s(cam, uv), R,
+                             nav.velocity(), b.gyroscope(), b.accelerometer(), np.asarray(self.params.n_gravity))
+        R_BC, p_BC = cam.T_B_C[:3, :3], cam.T_B_C[:3, 3]
+        return np.hstack([z, (dR @ R_BC).reshape(-1, 9), dR @ p_BC + dp])
 
     def imu_factor(self, j: int, frame0: int, frame1: int, b) -> tuple:
         """(CombinedImuFactor from keyframe j-1 to j, its preintegration at bias b) for the

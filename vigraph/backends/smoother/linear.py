@@ -65,6 +65,11 @@ class LinearizedKeyframes:
         """(track ids, measured pixels) of a camera frame."""
         return self.factors.observations(frame)
 
+    def measurements(self, frame: int, z: np.ndarray) -> np.ndarray:
+        """The frame's pixels ``z`` as its factors measure them (KeyframeFactors.with_rows) at the
+        newest keyframe's prediction (after :meth:`add_keyframe`)."""
+        return self.factors.with_rows(frame, z, self._nav, self._b)
+
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
         """(b_g [rad/s], b_a [m/s^2]) of the newest keyframe."""
         return self._b.gyroscope(), self._b.accelerometer()

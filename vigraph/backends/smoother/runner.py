@@ -9,7 +9,9 @@ solver from the last good state with priors, and is counted.
 
 - :class:`Isam2Smoother`: every track seen at j either grows its smart factor IN PLACE (iSAM2
   is told through ISAM2UpdateParams.newAffectedKeys, keeping a track-id -> factor-slot map)
-  or, once seen in ``min_observations`` keyframes, enters the graph.
+  or, once seen in ``min_observations`` keyframes, enters the graph. With a rolling shutter a
+  factor's rig (one camera per observation) is fixed when it is made: a grown track's factor is
+  made anew and replaces the old one (ISAM2UpdateParams.removeFactorIndices).
 - :class:`FixedLagSmoother`: IncrementalFixedLagSmoother with the keyframe times; a track's
   smart factor enters once, complete (when the track ends, is full, or its first keyframe is
   about to leave the window), so the smoother marginalises it with the poses and no factor is
@@ -201,7 +203,7 @@ class IncrementalSmoother:
                 self.record.zupts += 1
             prev = dict(zip(ids.tolist(), z))
             n_before = graph.size()
-            for factor in self._track_factors(j, ids, z):
+            for factor in self._track_factors(j, ids, self.f.with_rows(f, z, nav, b)):
                 graph.add(factor)
             self.record.vision_factors += graph.size() - n_before
             try:
@@ -278,18 +280,23 @@ class Isam2Smoother(IncrementalSmoother):
         self.tracks: dict[int, Track] = {}
         self._new_tracks: list[int] = []
         self._affected: dict = {}
+        self._removed: list[int] = []
         return gtsam.ISAM2(self._params())
 
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
-        self._affected, self._new_tracks = {}, []
+        self._affected, self._new_tracks, self._removed = {}, [], []
         for tid, zz in zip(ids.tolist(), z):
             tr = self.tracks.setdefault(tid, Track())
             if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
                 # freeze this segment; the track continues in a new factor from its last keyframe
                 tr = self.tracks[tid] = Track(obs=[tr.obs[-1]])
             tr.obs.append((j, zz))
-            if tr.factor is not None:
+            if tr.factor is not None and len(zz) > 2:  # a rolling shutter's rig: the factor anew
+                self._removed.append(tr.slot)
+                tr.factor = self.f.smart_factor(tr.obs)
+                self._new_tracks.append(tid)
+            elif tr.factor is not None:
                 tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
                 self._affected[tr.slot] = {X(j)}
             elif len(tr.obs) >= cfg.min_observations:
@@ -303,6 +310,8 @@ class Isam2Smoother(IncrementalSmoother):
     def _update(self, graph, values, j, n_before) -> None:
         up = gtsam.ISAM2UpdateParams()
         up.newAffectedKeys = self._affected
+        if self._removed:
+            up.removeFactorIndices = self._removed
         res = self.solver.update(graph, values, up)
         slots = list(res.getNewFactorsIndices())
         for _ in range(self.cfg.isam2_iterations):
@@ -471,7 +480,7 @@ class BatchSmoother:
         obs, prev = {}, {}
         for j, f in enumerate(keyframes):
             ids, z = self.f.observations(int(f))
-            for tid, zz in zip(ids.tolist(), z):
+            for tid, zz in zip(ids.tolist(), self.f.with_rows(int(f), z, *init[j])):
                 obs.setdefault(tid, []).append((j, zz))
             if self.cfg.zupt and j > 0 and self.f.at_rest(int(keyframes[j - 1]), int(f), init[j - 1][1], prev, ids, z):
                 graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))

@@ -9,6 +9,8 @@ sensor with the flaws of sensor.py.
 
 from __future__ import annotations
 
+import dataclasses
+
 import time
 from dataclasses import dataclass, field
 
@@ -103,6 +105,10 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     render_seed = int(seqs[4].generate_state(1)[0])  # textures, furniture, image sensor
     if cfg.camera.render:  # furniture in a replayed room: depth for the parallax
         sc = with_boxes(sc, cfg, np.random.default_rng([render_seed, 0]))
+    if cfg.camera.line_delay_us > 0 and cfg.noise:  # a rolling shutter (a real sensor's flaw)
+        cam = sc.camera
+        sc = dataclasses.replace(sc, camera=dataclasses.replace(
+            cam, readout_s=cfg.camera.line_delay_us * 1e-6 * (cam.height - 1)))
     noise = imu_noise_of(cfg)
     imu_t = imu_sample_times(sc.t_start_ns, sc.duration, noise.rate_hz, cfg.imu, rng_clock, cfg.noise)
     imu, b_g, b_a = simulate_imu(sc.motion, imu_t, noise, cfg.imu.gyro_bias, cfg.imu.accel_bias,

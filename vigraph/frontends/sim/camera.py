@@ -80,10 +80,29 @@ def visible_landmarks(cam: CameraModel, R_W_C, p_W_C, landmarks, occluder: Occlu
     return idx, uv
 
 
+# Fixed-point steps for a rolling shutter's pixel (the row fixes the time, the time the row):
+# each step shrinks the row's error by the image's speed times the line delay (~1e-2).
+ROW_ITERATIONS = 4
+
+
+def rolling_shutter_pixels(motion: SplineMotion, cam: CameraModel, t_ns: int, points: np.ndarray,
+                           uv: np.ndarray) -> np.ndarray:
+    """The pixels (k, 2) of world ``points`` (k, 3) seen by a rolling shutter (cam.readout_s) in
+    the frame stamped t_ns: row v captured at t_ns + v * line delay, solved by fixed point from
+    ``uv`` (the frame time's pixels)."""
+    from ...rolling_shutter import row_times_s
+    for _ in range(ROW_ITERATIONS):
+        R, p = camera_poses(motion, cam, int(t_ns) + np.round(row_times_s(cam, uv) * 1e9).astype(np.int64))
+        uv = project(cam, np.einsum("kji,kj->ki", R, points - p))
+    return uv
+
+
 def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
                     cfg: CameraSimConfig, pixel_noise: float, max_range: float,
                     rng: np.random.Generator, noisy: bool = True) -> SimTracks:
-    """Feature tracks over the frames (see the module docstring for the rules)."""
+    """Feature tracks over the frames (see the module docstring for the rules); with a rolling
+    shutter (cam.readout_s > 0) each pixel is the point seen from the pose at its row's time
+    (:func:`rolling_shutter_pixels`; visibility decided at the frame time)."""
     occluder = Occluder(world) if cfg.occlusion else None
     R_W_C, p_W_C = camera_poses(motion, cam, frame_t_ns)
     active: dict[int, list] = {}  # landmark -> [track id, length, outlier offset or None]
@@ -100,6 +119,10 @@ def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_
         idx, uv = visible_landmarks(cam, R_W_C[f], p_W_C[f], world.landmarks, occluder,
                                     cfg.min_depth, max_range, cfg.border_px,
                                     use_occlusion=occluder is not None)
+        if cam.readout_s > 0 and len(idx):
+            uv = rolling_shutter_pixels(motion, cam, int(frame_t_ns[f]), world.landmarks[idx], uv)
+            inside = in_image(cam, uv, cfg.border_px)
+            idx, uv = idx[inside], uv[inside]
         true_uv = dict(zip(idx.tolist(), uv))
         ended = set()
         for lm in list(active):

@@ -1,0 +1,108 @@
+"""The rolling shutter (vigraph.rolling_shutter, docs/camera_model.md): the simulator's row times,
+the camera's motion over a row's delay from the IMU, the calibration's line delay, and every
+back-end measuring each observation at its row's time."""
+
+import numpy as np
+import pytest
+
+from vigraph.camera import project
+from vigraph.config import RunConfig, SimConfig, with_values
+from vigraph.errors import DatasetError
+from vigraph.eval.evaluate import evaluate
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.frontends.sim.camera import camera_poses
+from vigraph.io.dataset import read_dataset
+from vigraph.pipeline import run
+from vigraph.rolling_shutter import body_motion, camera_motion, row_poses, row_times_s
+
+LINE_DELAY_US = 30.0
+
+
+def _sim(duration=12.0, delay=LINE_DELAY_US, seed=5, **extra):
+    return simulate("msckf-circle", with_values(SimConfig(duration=duration),
+                                                {"camera.line_delay_us": delay, **extra}), seed=seed)
+
+
+@pytest.fixture(scope="module")
+def shutter_datasets(tmp_path_factory):
+    """The same circle with a rolling shutter (30 us per row) and with a global one."""
+    out = {}
+    for name, delay in (("rolling", LINE_DELAY_US), ("global", 0.0)):
+        sim = _sim(delay=delay)
+        d = tmp_path_factory.mktemp(name) / "ds"
+        write_dataset(sim, d)
+        out[name] = (sim, d)
+    return out
+
+
+def test_simulated_pixels_are_seen_at_their_rows_time():
+    sim = _sim(duration=3.0, **{"camera.pixel_noise": 0.0})
+    cam, tr = sim.camera, sim.tracks
+    assert cam.readout_s == pytest.approx(LINE_DELAY_US * 1e-6 * (cam.height - 1))
+    t = tr.frame_t_ns[tr.frame_idx] + np.round(row_times_s(cam, tr.uv) * 1e9).astype(np.int64)
+    R, p = camera_poses(sim.motion, cam, t)
+    X = sim.world.landmarks[sim.track_landmark[tr.track_id]]
+    uv = project(cam, np.einsum("kji,kj->ki", R, X - p))
+    # the fixed point's residual: image speed x line delay per step (~1e-2 each), 4 steps;
+    # the row time is rounded to the ns (1e-9 s x ~1e3 px/s)
+    assert np.max(np.abs(uv - tr.uv)) < 1e-4
+    R0, p0 = camera_poses(sim.motion, cam, tr.frame_t_ns[tr.frame_idx])
+    uv0 = project(cam, np.einsum("kji,kj->ki", R0, X - p0))
+    assert np.median(np.linalg.norm(uv0 - tr.uv, axis=1)) > 0.5  # the shutter moved them (not a no-op)
+
+
+def test_the_camera_motion_over_a_row_delay_is_the_trajectorys():
+    """From the true state at a frame and the noise-free IMU, the pose at t + dt (dt up to the
+    readout) is the trajectory's to second order: rotation error ~ |dw/dt| dt^2 / 2, position
+    ~ |da/dt| dt^3 / 6 (the acceleration's change over the readout)."""
+    sim = simulate("msckf-circle", SimConfig(duration=4.0, noise=False), seed=2)
+    cam = simulate("msckf-circle", with_values(SimConfig(duration=1.0), {"camera.line_delay_us": 30.0}),
+                   seed=2).camera
+    gt, g_W = sim.ground_truth, np.array([0.0, 0.0, -sim.gravity])
+    dt = np.linspace(0.0, cam.readout_s, 7)
+    worst_r = worst_p = 0.0
+    for k in range(50, len(gt.t_ns) - 50, 97):
+        t = int(gt.t_ns[k])
+        dR_B, dp_B = body_motion(sim.imu, t, dt, gt.R_W_B[k], gt.v_W[k], gt.b_g[k], gt.b_a[k], g_W)
+        dR_C, dp_C = camera_motion(cam, dR_B, dp_B)
+        R0, p0 = camera_poses(sim.motion, cam, np.array([t]))
+        R, p = row_poses(R0[0], p0[0], dR_C, dp_C)
+        Rt, pt = camera_poses(sim.motion, cam, t + np.round(dt * 1e9).astype(np.int64))
+        ang = np.arccos(np.clip((np.trace(np.swapaxes(R, 1, 2) @ Rt, axis1=1, axis2=2) - 1) / 2, -1, 1))
+        worst_r, worst_p = max(worst_r, ang.max()), max(worst_p, np.linalg.norm(p - pt, axis=1).max())
+    assert worst_r < 1e-5   # [rad]: 7 px of rotation over the readout reproduced to < 0.005 px
+    assert worst_p < 1e-5   # [m]
+
+
+def test_the_calibrations_line_delay_sets_the_readout(shutter_datasets, tmp_path):
+    sim, d = shutter_datasets["rolling"]
+    ds = read_dataset(d, warn=False)
+    assert ds.camera.readout_s == pytest.approx(sim.camera.readout_s, rel=1e-9)
+    assert any(line.startswith("readout_s: ") and "sensor.yaml" in line for line in ds.calibration)
+    y = d / "mav0" / "cam0" / "sensor.yaml"
+    bad = tmp_path / "cam0.yaml"
+    bad.write_text(y.read_text().replace(f"line_delay: {sim.camera.line_delay_s!r}", "line_delay: 30"))
+    with pytest.raises(DatasetError, match="line_delay"):
+        read_dataset(d, calib=bad, warn=False)
+
+
+def _ate(d, backend, readout=None, **extra):
+    values = {"camera.estimate_time_offset": False, **extra}
+    if readout is not None:
+        values["camera.readout_s"] = readout
+    r = run(d, with_values(RunConfig(backend=backend), values))
+    ds = read_dataset(d, warn=False)
+    return evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
+
+
+@pytest.mark.parametrize("backend,extra", [("msckf", {}), ("smoother", {"smoother.mode": "isam2"})])
+def test_every_backend_measures_at_the_rows_time(shutter_datasets, backend, extra):
+    """On the circle (~2 m/s, 1 rad/s) a 14 ms readout left unmodelled costs >5x the error; modelled,
+    the error is that of the same scene seen by a global shutter (the bar: 1.5x; the two runs'
+    noise differs, hence 2x here)."""
+    rolling, glob = shutter_datasets["rolling"][1], shutter_datasets["global"][1]
+    on = _ate(rolling, backend, **extra)
+    off = _ate(rolling, backend, readout=0.0, **extra)
+    gs = _ate(glob, backend, **extra)
+    assert on < 2.0 * gs + 0.002
+    assert off > 5 * on
