@@ -106,3 +106,46 @@ def test_every_backend_measures_at_the_rows_time(shutter_datasets, backend, extr
     gs = _ate(glob, backend, **extra)
     assert on < 2.0 * gs + 0.002
     assert off > 5 * on
+
+
+def _perturbed(ds, deg: float, m: float):
+    """The dataset with its camera's T_B_C turned by ``deg`` about a skew axis and moved by ``m``."""
+    import dataclasses
+    from vigraph.geometry import so3_exp
+    T = ds.camera.T_B_C.copy()
+    ax = np.array([1.0, -0.6, 0.4]) / np.linalg.norm([1.0, -0.6, 0.4])
+    T[:3, :3] = so3_exp(np.radians(deg) * ax) @ T[:3, :3]
+    T[:3, 3] += np.array([0.6, 0.8, 0.0]) * m
+    return dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, T_B_C=T))
+
+
+def test_the_msckf_estimates_the_extrinsics_online(tmp_path):
+    """A calibration 1 deg / 1 cm off, on a replay of EuRoC's V2_02 motion (rotation about every
+    axis): estimated to well inside its prior, with a covariance that covers the error, and the
+    ATE back to the true calibration's."""
+    from conftest import shared_path
+    gt = shared_path("euroc", "groundtruth", "V2_02_medium.txt")
+    d = tmp_path / "v202"
+    write_dataset(simulate(f"replay:{gt}", SimConfig(duration=25.0), seed=3), d)
+    ds = read_dataset(d, warn=False)
+    bad = _perturbed(ds, 1.0, 0.01)
+
+    def go(dataset, estimate):
+        cfg = with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
+                                                      "camera.estimate_extrinsics": estimate})
+        r = run(dataset, cfg)
+        ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
+        return ate, r.summary["backend_stats"].get("extrinsics")
+
+    ate_true, _ = go(ds, False)
+    ate_bad, _ = go(bad, False)
+    ate_est, ext = go(bad, True)
+    T = np.array(ext["T_B_C"])
+    dR = T[:3, :3] @ ds.camera.T_B_C[:3, :3].T
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+    dp = np.abs(T[:3, 3] - ds.camera.T_B_C[:3, 3])
+    # the issue's bar 0.1 deg / 3 mm, and within 4 sigma of the filter's own covariance
+    assert ang < 0.1 and ang < 4 * np.linalg.norm(ext["sigma_rot_deg"])
+    assert np.linalg.norm(dp) < 0.003 and np.all(dp < 4 * np.array(ext["sigma_pos_m"]) + 1e-4)
+    assert ext["change_deg"] > 0.9  # it moved (the 1 deg)
+    assert ate_bad > 3 * ate_true and ate_est < 1.2 * ate_true + 0.001

@@ -586,10 +586,17 @@ class CameraRunConfig(_Section):
     synchronised in hardware, and a wrong clock costs a filter 100x its error silently.
     ``readout_s``: the rolling shutter's readout, first row to last [s] (None = the calibration's
     ``line_delay`` times height - 1, else 0: a global shutter); every back-end measures each
-    observation at its row's time (vigraph.rolling_shutter, docs/camera_model.md)."""
+    observation at its row's time (vigraph.rolling_shutter, docs/camera_model.md).
+    ``estimate_extrinsics``: the camera-IMU extrinsics T_B_C estimated online by the MSCKF (in
+    its state, a prior of ``extrinsics_sigma_deg`` / ``extrinsics_sigma_m`` per axis around the
+    calibration's; summary.json backend_stats.extrinsics), as OpenVINS does; observable under
+    rotation about two or more axes (docs/camera_model.md)."""
 
     time_offset_s: Optional[float] = None
     readout_s: Optional[NonNegative] = None
+    estimate_extrinsics: bool = False
+    extrinsics_sigma_deg: Positive = 1.0
+    extrinsics_sigma_m: Positive = 0.02
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
 

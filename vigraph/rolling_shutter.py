@@ -53,10 +53,13 @@ def body_motion(imu: ImuSamples, t_ns: int, dt: np.ndarray, R_W_B: np.ndarray, v
     return dR, dp
 
 
-def camera_motion(cam: CameraModel, dR_B: np.ndarray, dp_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def camera_motion(cam: CameraModel, dR_B: np.ndarray, dp_B: np.ndarray, R_BC: np.ndarray | None = None,
+                  p_BC: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(dR_C (m, 3, 3), dp_C (m, 3)): the body's motion turned into the camera's, in the camera
-    frame at the frame time (module docstring)."""
-    R_BC, p_BC = cam.T_B_C[:3, :3], cam.T_B_C[:3, 3]
+    frame at the frame time (module docstring); the extrinsics (R_BC, p_BC) the camera's unless
+    given (an estimate of them)."""
+    R_BC = cam.T_B_C[:3, :3] if R_BC is None else R_BC
+    p_BC = cam.T_B_C[:3, 3] if p_BC is None else p_BC
     dR_C = R_BC.T @ dR_B @ R_BC
     dp_C = ((dR_B @ p_BC) + dp_B - p_BC) @ R_BC
     return dR_C, dp_C

@@ -61,7 +61,8 @@ from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator
 
 # A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_measurements).
 SLAM_MIN_DEPTH_M = 0.1
-# The time offset's place in the error state, after the IMU's 15 (when it is estimated).
+# The time offset's place in the error state, after the IMU's 15 (when it is estimated); the
+# camera-IMU extrinsics' 6 (rotation, translation) follow it (when estimated).
 TD = N_IMU
 from .state import CovarianceState
 
@@ -130,6 +131,7 @@ class MsckfStats(BackendStats):
     zero_velocity_updates: int = 0
     filter_s: float = 0.0
     time_offset_s: dict = field(default_factory=dict)
+    extrinsics: dict = field(default_factory=dict)
     slam_features: int = 0
     slam_updates: int = 0
     slam_rejected_chi2: int = 0
@@ -155,7 +157,8 @@ class Msckf:
     ``gravity`` [m/s^2] is |g| (g_W = [0, 0, -gravity]); ``cfg`` the MsckfConfig."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
-                 cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None):
+                 cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
+                 extrinsics_sigma: tuple[float, float] | None = None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
@@ -164,9 +167,14 @@ class Msckf:
         # the camera-IMU time offset t_d in the state (Li & Mourikis 2014): an image stamped t
         # was taken at t + t_d; t_d is what remains after the offset already applied
         self.td_sigma0 = time_offset_sigma
-        self.base = N_IMU + (time_offset_sigma is not None)  # IMU (+ t_d): the SLAM features follow
-        if state is not None and time_offset_sigma is not None and getattr(state, "core", N_IMU) != self.base:
-            raise ValueError("this filter state has no time-offset variable")
+        # the extrinsics T_B_C in the state (OpenVINS's calib_cam_extrinsics; docs/camera_model.md):
+        # R_BC = Exp(dphi) R_BC_hat (body frame), p_BC = p_BC_hat + dp; prior sigmas (rad, m)
+        self.ext_sigma0 = extrinsics_sigma
+        n_td = int(time_offset_sigma is not None)
+        self.EXT = slice(N_IMU + n_td, N_IMU + n_td + 6) if extrinsics_sigma is not None else None
+        self.base = N_IMU + n_td + 6 * (extrinsics_sigma is not None)  # IMU (+ t_d, T_B_C): the SLAM features follow
+        if state is not None and self.base > N_IMU and getattr(state, "core", N_IMU) != self.base:
+            raise ValueError("this filter state has no calibration variables (time offset, extrinsics)")
         self.state = CovarianceState(self.base) if state is None else state
         self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
         self.slam_f = np.zeros((0, 3))        # their world positions [m] (k, 3)
@@ -191,8 +199,13 @@ class Msckf:
         self.fe = (self.v.copy(), self.p.copy())
         P0 = self.initial_covariance(seed)
         if self.base > N_IMU:
-            P0 = np.pad(P0, ((0, 1), (0, 1)))
-            P0[TD, TD] = self.td_sigma0 ** 2
+            P0 = np.pad(P0, ((0, self.base - N_IMU), (0, self.base - N_IMU)))
+            if self.td_sigma0 is not None:
+                P0[TD, TD] = self.td_sigma0 ** 2
+            if self.EXT is not None:
+                e = self.EXT.start
+                P0[e:e + 3, e:e + 3] = np.eye(3) * self.ext_sigma0[0] ** 2
+                P0[e + 3:e + 6, e + 3:e + 6] = np.eye(3) * self.ext_sigma0[1] ** 2
         self.state.start(P0)
 
     @property
@@ -230,12 +243,17 @@ class Msckf:
         J[0:3, TH] = np.eye(3)  # world-frame attitude errors: the camera turns with the body
         J[3:6, TH] = -skew(self.R @ self.p_BC)
         J[3:6, POS] = np.eye(3)
-        if self.base > N_IMU:
+        if self.td_sigma0 is not None:
             # the clone is the pose at t + t_d: d(clone)/d(t_d) = the camera's angular velocity
             # and the velocity of its centre (Li & Mourikis 2014, eq. 19)
             w_W = self.R @ (self.prop.gyro_at(self.t) - self.b_g)
             J[0:3, TD] = w_W
             J[3:6, TD] = self.v + np.cross(w_W, self.R @ self.p_BC)
+        if self.EXT is not None:
+            # R_W_C = Exp(dth) R Exp(dphi) R_BC: dth_C = dth + R dphi; p_W_C = p + R (p_BC + dp_BC)
+            e = self.EXT.start
+            J[0:3, e:e + 3] = self.R
+            J[3:6, e + 3:e + 6] = self.R
         self.state.augment(J)
         self.clones.append(self._next_cid, R_WC, p_WC)
         self._next_cid += 1
@@ -260,7 +278,7 @@ class Msckf:
         pixel's row time (vigraph.rolling_shutter), from the current state."""
         dR_B, dp_B = body_motion(self.prop.imu, self.t, row_times_s(self.cam, uv), self.R, self.v,
                                  self.b_g, self.b_a, self.prop.g)
-        return camera_motion(self.cam, dR_B, dp_B)
+        return camera_motion(self.cam, dR_B, dp_B, self.R_BC, self.p_BC)
 
     def _stack(self, feats: list[list[tuple]]):
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
@@ -379,8 +397,12 @@ class Msckf:
         self.v = self.v + dx[VEL]
         self.b_a = self.b_a + dx[BA]
         self.p = self.p + dx[POS]
-        if self.base > N_IMU:
+        if self.td_sigma0 is not None:
             self.td += float(dx[TD])
+        if self.EXT is not None:
+            e = self.EXT.start
+            self.R_BC = so3_exp(dx[e:e + 3]) @ self.R_BC
+            self.p_BC = self.p_BC + dx[e + 3:e + 6]
         if len(self.slam_f):
             self.slam_f = self.slam_f + dx[self.base:self.core].reshape(-1, 3)
         if len(self.clones):
@@ -576,28 +598,53 @@ def single_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
-def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None
-               ) -> BackendOutput:
+def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
+               extrinsics_sigma: tuple[float, float] | None = None) -> BackendOutput:
     """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
     the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
     given): one state per camera frame at its capture time, with the covariance of [rotation,
     position, velocity]. ``time_offset_sigma`` [s]: estimate the camera-IMU time offset that
-    remains in the frame times (prior sigma), reported in the stats."""
+    remains in the frame times (prior sigma); ``extrinsics_sigma`` (rad, m): estimate the
+    camera-IMU extrinsics from the camera's (prior sigmas); both reported in the stats."""
     with single_blas_thread():
-        return _run(inp, cfg, state, time_offset_sigma)
+        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma)
+
+
+def calibration_sigmas(inp: BackendInput) -> dict:
+    """run_filter's keyword arguments for the calibration the run's ``camera`` section asks to
+    estimate: the time offset (``estimate_time_offset``, sigma msckf.time_offset_sigma) and the
+    extrinsics (``estimate_extrinsics``, sigmas camera.extrinsics_sigma_deg / _m)."""
+    camera = inp.sections.get("camera")
+    out = {}
+    if camera is not None and camera.estimate_time_offset:
+        out["time_offset_sigma"] = inp.config.time_offset_sigma
+    if camera is not None and camera.estimate_extrinsics:
+        out["extrinsics_sigma"] = (np.radians(camera.extrinsics_sigma_deg), camera.extrinsics_sigma_m)
+    return out
 
 
 def run_msckf(inp: BackendInput) -> BackendOutput:
     """The ``msckf`` back-end: the EKF (covariance form) with ``inp.config`` (MsckfConfig);
-    with the run's ``camera.estimate_time_offset`` the time offset in its state."""
-    camera = inp.sections.get("camera")
-    estimate = camera is not None and camera.estimate_time_offset
-    return run_filter(inp, inp.config, time_offset_sigma=inp.config.time_offset_sigma if estimate else None)
+    the time offset and the extrinsics in its state as the run's ``camera`` section asks."""
+    return run_filter(inp, inp.config, **calibration_sigmas(inp))
 
 
-def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> BackendOutput:
+def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
+    """The estimated T_B_C (row-major 4x4), its 1-sigma (rotation [deg], translation [m] per axis,
+    body frame) and its change from the ``given`` calibration (angle [deg], distance [m])."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = f.R_BC, f.p_BC
+    C = f.state.covariance()[f.EXT, f.EXT]
+    dR = f.R_BC @ given[:3, :3].T
+    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    return {"T_B_C": T.tolist(), "sigma_rot_deg": np.degrees(np.sqrt(np.diag(C)[:3])).tolist(),
+            "sigma_pos_m": np.sqrt(np.diag(C)[3:]).tolist(), "change_deg": float(ang),
+            "change_m": float(np.linalg.norm(f.p_BC - given[:3, 3]))}
+
+
+def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
-    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma)
+    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma)
     f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
@@ -625,12 +672,14 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma) -> Backe
         t[k] = max(t[k], t[k - 1] + 1)
     s = f.stats
     td = {}
-    if f.base > N_IMU:
+    if f.td_sigma0 is not None:
         td = {"backend_correction": f.td, "backend_sigma": float(np.sqrt(f.state.covariance()[TD, TD]))}
+    ext = extrinsics_summary(f, inp.camera.T_B_C) if f.EXT is not None else {}
     stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
+                       extrinsics=ext,
                        slam_features=s.slam_promoted, slam_updates=s.slam_updates,
                        slam_rejected_chi2=s.slam_rejected_chi2, camera_updates=s.features_used + s.slam_updates)
     status = {tid: "rejected" for tid in s.rejected_ids} | {tid: "used" for tid in s.used_ids}
