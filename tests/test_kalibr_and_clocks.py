@@ -144,13 +144,29 @@ def test_msckf_ends_where_the_offset_puts_frames_after_the_imu(offset_dataset):
     assert out.trajectory.t_ns[-1] <= imu.t_ns[-1]  # capture times on the IMU clock
 
 
-def test_smoother_starts_from_the_msckf_refined_offset(offset_dataset):
-    """A back-end without the offset in its state gets the MSCKF's estimate on top of the
-    initialisation's (pipeline.refine_time_offset): to a few tenths of a millisecond."""
+def test_the_smoother_estimates_the_offset_in_its_graph(offset_dataset):
+    """The smoother holds the offset as a variable of its graph (smoother/calibration.py), on top
+    of the initialisation's estimate: to a few tenths of a millisecond, without an MSCKF pass."""
     sim, d = offset_dataset
     cfg = with_values(RunConfig(backend="smoother"), {"init.pixel_noise": sim.pixel_noise,
                                                       "smoother.pixel_noise": sim.pixel_noise,
                                                       "camera.estimate_time_offset": True})
+    r = run(d, cfg)
+    off = r.summary["time_offset_s"]
+    assert "refined_by_msckf" not in off and "offset_refinement_s" not in r.summary["wall_time_s"]
+    assert off["backend_sigma"] < 5e-4
+    assert off["total"] == pytest.approx(off["estimated_by_init"] + off["backend_correction"])
+    assert abs(off["total"] - 0.015) < 2e-4
+    assert r.init.t0_ns == r.trajectory.t_ns[0]
+
+
+def test_graph_msckf_starts_from_the_msckf_refined_offset(offset_dataset):
+    """A back-end without the offset in its state gets the MSCKF's estimate on top of the
+    initialisation's (pipeline.refine_time_offset): to a few tenths of a millisecond."""
+    sim, d = offset_dataset
+    cfg = with_values(RunConfig(backend="graph-msckf"), {"init.pixel_noise": sim.pixel_noise,
+                                                         "msckf.pixel_noise": sim.pixel_noise,
+                                                         "camera.estimate_time_offset": True})
     r = run(d, cfg)
     off = r.summary["time_offset_s"]
     assert off["refined_by_msckf"] is not None and off["refined_sigma"] < 5e-4
@@ -158,7 +174,6 @@ def test_smoother_starts_from_the_msckf_refined_offset(offset_dataset):
     assert abs(off["total"] - 0.015) < 2e-4
     assert "offset_refinement_s" in r.summary["wall_time_s"]
     assert off["seed"] == "the closed form solved again at the refined offset"
-    assert r.init.t0_ns == r.trajectory.t_ns[0]
 
 
 def test_the_default_run_finds_an_unsynchronised_clock(offset_dataset):

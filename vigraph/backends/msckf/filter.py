@@ -187,6 +187,7 @@ class Msckf:
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._rows = None  # the last _stack's row motions (rolling shutter)
+        self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
 
     # -- state ------------------------------------------------------------------------------
@@ -266,9 +267,10 @@ class Msckf:
         cid = int(self.clones.cid[-1])
         skip = self._consumed.union(self.slam_ids)
         obs = np.hstack([uv, z])
-        if self.cam.readout_s > 0:  # with the camera's motion to each row's time (12 values)
-            dR, dp = self.row_motion(uv)
-            obs = np.hstack([obs, dR.reshape(-1, 9), dp])
+        if self.cam.readout_s > 0:  # the camera's motion to each row's time, kept by clone; an
+            # observation carries its row in it
+            self._row_motion[cid] = self.row_motion(uv)
+            obs = np.hstack([obs, np.arange(len(uv))[:, None]])
         for tid, o in zip(ids.tolist(), obs.tolist()):
             if tid not in skip:
                 self.tracks.setdefault(tid, []).append((cid, *o))
@@ -284,7 +286,8 @@ class Msckf:
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
         mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2);
         with a rolling shutter also ``self._rows`` = (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each
-        observation's motion from its clone to its row (identity and 0 where padded)."""
+        observation's motion from its clone to its row (identity and 0 where padded; an
+        observation's sixth value is its row in its clone's ``_row_motion``)."""
         n = np.array([len(f) for f in feats])
         T, M = len(feats), int(n.max())
         flat = np.array([o for f in feats for o in f], float)
@@ -300,7 +303,11 @@ class Msckf:
         if flat.shape[1] > 5:
             dR = np.broadcast_to(np.eye(3), (T, M, 3, 3)).copy()
             dp = np.zeros((T, M, 3))
-            dR[t_i, m_i], dp[t_i, m_i] = flat[:, 5:14].reshape(-1, 3, 3), flat[:, 14:17]
+            cids, rows = flat[:, 0].astype(np.int64), flat[:, 5].astype(np.int64)
+            for c in np.unique(cids):
+                sel = cids == c
+                R_c, p_c = self._row_motion[int(c)]
+                dR[t_i[sel], m_i[sel]], dp[t_i[sel], m_i[sel]] = R_c[rows[sel]], p_c[rows[sel]]
             self._rows = (dR, dp)
         return mask, cl, uv, z
 
@@ -413,6 +420,8 @@ class Msckf:
         self.state.marginalize_clones(positions)
         gone = set(self.clones.cid[positions].tolist())
         self.clones.remove(positions)
+        for c in gone:
+            self._row_motion.pop(c, None)
         for tid in list(self.tracks):
             obs = [o for o in self.tracks[tid] if o[0] not in gone]
             if obs:
@@ -547,9 +556,9 @@ class Msckf:
             return None, lost
         T = len(ks)
         self._rows = None
-        if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone
-            dR, dp = self.row_motion(uv[at[ks]])
-            self._rows = (dR[:, None], dp[:, None])
+        if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone (observe's)
+            dR, dp = self._row_motion[int(self.clones.cid[-1])]
+            self._rows = (dR[at[ks]][:, None], dp[at[ks]][:, None])
         r, Hc, Hf = self._jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
                                     uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks])
         cc = self.core + 6 * (len(self.clones) - 1)

@@ -7,7 +7,8 @@ gtsam; importing it does not (the registration below loads runner.py when the ba
 from ..base import BackendInput, BackendOutput, register_backend
 
 
-@register_backend("smoother", section="smoother", describe=lambda c: {"mode": c.mode},
+@register_backend("smoother", section="smoother", reads=("camera", "msckf"), offset_pass=False,
+                  describe=lambda c: {"mode": c.mode},
                   help="GTSAM smoother: iSAM2, fixed-lag or batch (smoother.mode)")
 def run(inp: BackendInput) -> BackendOutput:
     """The ``smoother`` back-end (runner.run_smoother)."""

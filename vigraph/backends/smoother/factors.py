@@ -37,6 +37,7 @@ from ...rolling_shutter import body_motion, row_times_s
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
 from ...standstill import at_rest
+from .calibration import C, E_KEY, TD_KEY, CameraCalibration
 
 
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
@@ -93,8 +94,9 @@ class Projection:
     """Builds smart factors and converts raw pixels for them (the camera ``cam``; noise and
     smart-factor settings from ``cfg``)."""
 
-    def __init__(self, cam: CameraModel, cfg: SmootherConfig):
+    def __init__(self, cam: CameraModel, cfg: SmootherConfig, on_camera: bool = False):
         self.cam = cam
+        self.on_camera = on_camera  # the factors act on camera poses C(j) (calibration.py)
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_noise)
         self.params = gtsam.SmartProjectionParams()
         self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
@@ -102,7 +104,8 @@ class Projection:
         self.params.setLandmarkDistanceThreshold(cfg.landmark_distance_threshold)
         self.params.setDynamicOutlierRejectionThreshold(cfg.outlier_threshold)
         self.params.setRankTolerance(cfg.rank_tolerance)
-        self.body_P_sensor = gtsam.Pose3(cam.T_B_C)
+        self.body_P_sensor = gtsam.Pose3() if on_camera else gtsam.Pose3(cam.T_B_C)
+        self._C_P_B = gtsam.Pose3(cam.T_B_C).inverse()
         c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
         if cam.distortion == "radtan" and c[4] == 0.0:
             self.K = gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, c[0], c[1], c[2], c[3])
@@ -131,7 +134,7 @@ class Projection:
             factor_cls, rig_cls, camera_cls = self._rig
             rig = rig_cls()
             for _, z in obs:
-                rig.push_back(camera_cls(sensor_pose(z), self.K))
+                rig.push_back(camera_cls(self.sensor(z), self.K))
             f = factor_cls(self.noise, rig, self.params)
             for i, (key, z) in enumerate(obs):
                 f.add(np.array([z[0], z[1]], float), key, i)
@@ -146,7 +149,13 @@ class Projection:
         landmark variable (the batch's bundle adjustment), each with its body_P_sensor."""
         cls = gtsam.GenericProjectionFactorCal3DS2 if self.raw else gtsam.GenericProjectionFactorCal3_S2
         return [cls(gtsam.Point2(float(z[0]), float(z[1])), self.noise, key, landmark_key, self.K, False, False,
-                    sensor_pose(z) if len(z) > 2 else self.body_P_sensor) for key, z in obs]
+                    self.sensor(z) if len(z) > 2 else self.body_P_sensor) for key, z in obs]
+
+    def sensor(self, z: np.ndarray):
+        """The pose of a rolling-shutter measurement's camera in the variable's frame: its
+        body_P_sensor (sensor_pose), or on a camera pose C(j) the camera's own motion to the row,
+        T_C_B body_P_sensor (T_C_B from the calibration: the motion is a few mm)."""
+        return self._C_P_B.compose(sensor_pose(z)) if self.on_camera else sensor_pose(z)
 
 
 def sensor_pose(z: np.ndarray):
@@ -194,13 +203,15 @@ class KeyframeFactors:
     frame from the keyframe estimates. Shared by the smoothers and graph-msckf."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
-                 gravity: float, cfg: SmootherConfig):
+                 gravity: float, cfg: SmootherConfig, calib: CameraCalibration | None = None):
         self.imu = imu
         self.tracks = tracks
         self.cfg = cfg
         self.params = imu_params(noise, gravity, cfg.integration_sigma)
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
-        self.proj = Projection(camera, cfg)
+        self.calib = calib  # the camera's calibration as variables (calibration.py), or None
+        self.proj = Projection(camera, cfg, on_camera=calib is not None)
+        self._gyro = np.asarray(imu.gyro, float)
 
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
@@ -255,9 +266,25 @@ class KeyframeFactors:
         return at_rest(self.imu, int(t[frame0]), int(t[frame1]), b.gyroscope(), b.accelerometer(),
                        float(np.linalg.norm(self.params.n_gravity)), prev, ids, z, self.cfg.zupt_disparity_px)
 
+    def pose_key(self, k: int) -> int:
+        """The variable a vision factor of keyframe k acts on: its camera pose C(k) when the
+        calibration is estimated, else its body pose X(k)."""
+        return C(k) if self.calib is not None else X(k)
+
     def smart_factor(self, obs):
         """A smart projection factor from [(keyframe index, pixel (2,))]."""
-        return self.proj.factor([(X(k), p) for k, p in obs])
+        return self.proj.factor([(self.pose_key(k), p) for k, p in obs])
+
+    def camera(self, graph, values, j: int, frame: int, nav, b, E, td: float) -> None:
+        """Keyframe j's camera pose C(j) (when the calibration is estimated): its value from the
+        body's (nav) and the estimates E, t_d, and its tie (calibration.py) with the keyframe's
+        twist [w_B, v_B] (the gyro's at the frame minus b, the body-frame velocity)."""
+        t = int(self.tracks.frame_t_ns[frame])
+        i = int(np.clip(np.searchsorted(self.imu.t_ns, t), 3, len(self.imu) - 3))
+        w = interp_readings(self.imu.t_ns[i - 3:i + 3], self._gyro[i - 3:i + 3], np.array([t]))[0] - b.gyroscope()
+        tau = np.r_[w, nav.pose().rotation().matrix().T @ nav.velocity()]
+        values.insert(C(j), CameraCalibration.camera_value(nav.pose(), E, td, tau))
+        graph.add(self.calib.tie(j, X(j), tau))
 
     def landmark(self, obs, values, key):
         """Projection factors of [(keyframe index, pixel (2,))] on the landmark ``key`` and its
@@ -267,7 +294,7 @@ class KeyframeFactors:
         p = self.smart_factor(obs).point(values)
         if not p.valid():
             return None, None
-        return self.proj.landmark_factors([(X(k), z) for k, z in obs], key), p.get()
+        return self.proj.landmark_factors([(self.pose_key(k), z) for k, z in obs], key), p.get()
 
     def trajectory(self, keyframes: np.ndarray, states: dict, covs: dict) -> Trajectory:
         """One row per camera frame from the first estimated keyframe: the keyframe estimates

@@ -37,6 +37,7 @@ from ...config import SmootherConfig
 from ...types import FeatureTracks
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
+from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .factors import KeyframeFactors, bias, keyframe_covariance, pose
 
 # Priors of a restart after a failure (relative to the last good state).
@@ -65,6 +66,8 @@ class SmootherStats(BackendStats):
     batch_error_before: float | None = None
     batch_error_after: float | None = None
     batch_iterations: int | None = None
+    calibration: dict = field(default_factory=dict)
+    time_offset_s: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +104,7 @@ class _Record:
     vision_factors: int = 0
     update_ms: list = field(default_factory=list)
     rss_kb: list = field(default_factory=list)
+    calibration: dict = field(default_factory=dict)
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -115,7 +119,8 @@ class _Record:
                              zero_velocity_updates=self.zupts, camera_updates=self.vision_factors,
                              covariance_failures=self.covariance_failures,
                              peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                             rss_mb_by_keyframe=tuple(r / 1024 for r in rss), **extra)
+                             rss_mb_by_keyframe=tuple(r / 1024 for r in rss), calibration=self.calibration,
+                             time_offset_s=self.calibration.get("time_offset_s", {}), **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -183,6 +188,8 @@ class IncrementalSmoother:
         b = bias(seed.state.b_a, seed.state.b_g)
         est, covs = {}, {}
         prev = {}  # track id -> pixel at the previous keyframe (the standstill test)
+        calib = self.f.calib
+        self.calib_now = (calib.T_B_C, 0.0) if calib is not None else None  # (E, t_d) estimates
         for j in each(range(len(keyframes))):
             started = time.perf_counter()
             f = int(keyframes[j])
@@ -197,6 +204,10 @@ class IncrementalSmoother:
             values.insert(X(j), nav.pose())
             values.insert(V(j), nav.velocity())
             values.insert(B(j), b)
+            if calib is not None:
+                if j == self.first_j:
+                    calib.start(graph, values, *self.calib_now)
+                self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
             ids, z = self.f.observations(f)
             if self.cfg.zupt and j > self.first_j and self.f.at_rest(int(keyframes[j - 1]), f, b, prev, ids, z):
                 graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
@@ -209,6 +220,8 @@ class IncrementalSmoother:
             try:
                 self._update(graph, values, j, n_before)
                 nav, b = self._estimate(j)
+                if calib is not None:
+                    self.calib_now = self._calibration_estimate()
             except RuntimeError as e:  # IndeterminantLinearSystemException and friends
                 self.record.fail(e)
                 self._restart(j, seed, nav, b)
@@ -234,6 +247,9 @@ class IncrementalSmoother:
         values.insert(X(j), nav.pose())
         values.insert(V(j), nav.velocity())
         values.insert(B(j), b)
+        if self.f.calib is not None:
+            self.f.calib.start(graph, values, *self.calib_now)
+            self.f.camera(graph, values, j, int(self.kfs[j]), nav, b, *self.calib_now)
         self._solver_update(graph, values, j)
 
     def _covariance(self, covs: dict, k: int, nav) -> None:
@@ -264,6 +280,10 @@ class IncrementalSmoother:
         raise NotImplementedError
 
     def _estimate(self, j: int) -> tuple:
+        raise NotImplementedError
+
+    def _calibration_estimate(self) -> tuple:
+        """(E, t_d): the solver's estimates of the camera's calibration."""
         raise NotImplementedError
 
     def _after_keyframe(self, j: int, est: dict, covs: dict) -> None:
@@ -297,8 +317,9 @@ class Isam2Smoother(IncrementalSmoother):
                 tr.factor = self.f.smart_factor(tr.obs)
                 self._new_tracks.append(tid)
             elif tr.factor is not None:
-                tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), X(j))
-                self._affected[tr.slot] = {X(j)}
+                key = self.f.pose_key(j)
+                tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), key)
+                self._affected[tr.slot] = {key}
             elif len(tr.obs) >= cfg.min_observations:
                 tr.factor = self.f.smart_factor(tr.obs)
                 self._new_tracks.append(tid)
@@ -324,6 +345,11 @@ class Isam2Smoother(IncrementalSmoother):
         return (gtsam.NavState(s.calculateEstimatePose3(X(j)), s.calculateEstimateVector(V(j))),
                 s.calculateEstimateConstantBias(B(j)))
 
+    def _calibration_estimate(self):
+        s, c = self.solver, self.f.calib
+        return (s.calculateEstimatePose3(E_KEY) if c.extrinsics is not None else c.T_B_C,
+                float(s.calculateEstimateVector(TD_KEY)[0]) if c.time_offset is not None else 0.0)
+
     def _finish(self, est, covs) -> None:
         final = self.solver.calculateEstimate()
         for j in list(est):
@@ -334,6 +360,8 @@ class Isam2Smoother(IncrementalSmoother):
         # triangulation is used, a degenerate, far or outlier one contributes nothing
         self.track_status = {tid: "used" if tr.factor.point(final).valid() else "rejected"
                              for tid, tr in self.tracks.items() if tr.factor is not None and final.exists(X(tr.obs[-1][0]))}
+        if self.f.calib is not None:
+            self.record.calibration = self.f.calib.summary(final, self.solver if self.covariances else None)
         if self.covariances:
             for j in est:
                 self._covariance(covs, j, est[j][0])
@@ -351,7 +379,10 @@ class FixedLagSmoother(IncrementalSmoother):
 
     def _stamps(self, j: int) -> dict:
         s = self.t[self.kfs[j]] * 1e-9
-        return {X(j): s, V(j): s, B(j): s}
+        out = {X(j): s, V(j): s, B(j): s}
+        if self.f.calib is not None:  # the calibration stays in the window: stamped now, always
+            out.update({C(j): s, **{k: s for k in self.f.calib.keys()}})
+        return out
 
     def _track_factors(self, j, ids, z) -> list:
         """A track's factor enters the graph ONCE, complete - when the track ends, reaches
@@ -392,6 +423,11 @@ class FixedLagSmoother(IncrementalSmoother):
         c = self.current
         return gtsam.NavState(c.atPose3(X(j)), c.atVector(V(j))), c.atConstantBias(B(j))
 
+    def _calibration_estimate(self):
+        v, c = self.current, self.f.calib
+        return (v.atPose3(E_KEY) if c.extrinsics is not None else c.T_B_C,
+                float(v.atVector(TD_KEY)[0]) if c.time_offset is not None else 0.0)
+
     def _after_keyframe(self, j, est, covs) -> None:
         # fixed-lag smoothing: a keyframe's estimate keeps improving while it is in the window;
         # keep the latest, and its covariance just before it leaves
@@ -409,6 +445,8 @@ class FixedLagSmoother(IncrementalSmoother):
             for k in est:
                 if k not in covs:
                     self._covariance(covs, k, est[k][0])
+        if self.f.calib is not None and self.current is not None:
+            self.record.calibration = self.f.calib.summary(self.current, self.solver if self.covariances else None)
 
 
 class BatchSmoother:
@@ -440,6 +478,7 @@ class BatchSmoother:
         warm, _ = warm_start.smooth(seed, warm_kfs, each)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
+        self.calib_now = warm_start.calib_now
         est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
                                                              {int(warm_kfs[j]): x for j, x in warm.items()})
         stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
@@ -477,6 +516,12 @@ class BatchSmoother:
                 graph.add(self.f.imu_factor(j, int(keyframes[j - 1]), int(keyframes[j]), init[j - 1][1])[0])
         nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
         self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
+        calib = self.f.calib
+        if calib is not None:  # from the warm start's estimates
+            E0, td0 = getattr(self, "calib_now", None) or (calib.T_B_C, 0.0)
+            calib.start(graph, values, E0, td0)
+            for j in range(n):
+                self.f.camera(graph, values, j, int(keyframes[j]), init[j][0], init[j][1], E0, td0)
         obs, prev = {}, {}
         for j, f in enumerate(keyframes):
             ids, z = self.f.observations(int(f))
@@ -522,8 +567,12 @@ class BatchSmoother:
                 marg = gtsam.Marginals(cov_graph, result)
                 for j in range(n):
                     covs[j] = keyframe_covariance(marg, j, est[j][0])
+                if calib is not None:
+                    self.record.calibration = calib.summary(result, marg)
             except RuntimeError as e:
                 self.record.fail(e)
+        if calib is not None and not self.record.calibration.get("extrinsics", {}).get("sigma_rot_deg"):
+            self.record.calibration = calib.summary(result)
         return est, covs, graph.error(values), graph.error(result), iters
 
     def _usable(self, o: list, init: dict, n_track: int) -> bool:
@@ -565,10 +614,26 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     ``use_init_priors: false`` the closed-form seed is replaced by :func:`naive_seed`."""
     cfg: SmootherConfig = inp.config
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
-    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg)
+    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calibration_of(inp))
     result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
     return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
+
+
+def calibration_of(inp: BackendInput) -> CameraCalibration | None:
+    """The camera calibration the smoother estimates in its graph (calibration.py), as the run's
+    ``camera`` section asks: the extrinsics (``estimate_extrinsics``) and the time offset
+    (``estimate_time_offset``, prior msckf.time_offset_sigma); None when neither."""
+    camera = inp.sections.get("camera")
+    ext = td = None
+    if camera is not None and camera.estimate_extrinsics:
+        ext = (np.radians(camera.extrinsics_sigma_deg), camera.extrinsics_sigma_m)
+    if camera is not None and camera.estimate_time_offset:
+        msckf = inp.sections.get("msckf")
+        td = msckf.time_offset_sigma if msckf is not None else 0.005
+    if ext is None and td is None:
+        return None
+    return CameraCalibration(inp.camera.T_B_C, ext, td)
 
 
 def _rss_kb() -> float:
