@@ -9,20 +9,30 @@ with the model on (the calibration's line_delay, as a user with it has) and off
 the bar 1.5x. With ``--render`` the sequences are rendered (images, KLT) instead of simulated
 tracks (slow: minutes per sequence).
 
+``--extrinsics``: the calibration given 0.5 deg / 1 cm, 1 deg / 1 cm and 2 deg / 2 cm off
+(rotation about a skew axis, translation in x-y), each back-end with the extrinsics held (the
+wrong ones) and estimated (``camera.estimate_extrinsics``), against the true calibration; the
+estimate's error. ``--offsets``: a camera clock 15 ms behind the IMU's, each back-end estimating
+the offset itself (``camera.estimate_time_offset``), against the synchronised replay.
+
     python benchmarks/camera_model.py [--sequences V2_02_medium MH_03_medium] [--readouts-ms 0 15 30]
         [--cameras euroc handheld] [--backends msckf isam2 batch] [--duration 40] [--render]
+        [--extrinsics] [--offsets]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
-import time
 from pathlib import Path
+
+import numpy as np
 
 from vigraph.config import SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.frontends.sim.calibrations import extrinsics_error, miscalibrated
 from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
@@ -44,17 +54,57 @@ def dataset(seq: str, camera: str, readout_ms: float, duration: float, render: b
     return d
 
 
-def ate(d: Path, label: str, readout_off: bool) -> tuple[float, float, float]:
-    ds = read_dataset(d, warn=False)
+def ate(d, label: str, readout_off: bool, **values) -> tuple[float, float, float, dict]:
+    """(ATE [m], ATE [% of the distance], back-end time [s], summary) of back-end ``label`` on the
+    dataset ``d`` (a folder or a Dataset) with the configuration ``values``."""
+    ds = read_dataset(d, warn=False) if isinstance(d, Path) else d
     cfg = config(label, 0.5)
-    values = {"camera.estimate_time_offset": False}
+    values = {"camera.estimate_time_offset": False, **values}
     if readout_off:
         values["camera.readout_s"] = 0.0
-    t = time.perf_counter()
     r = run(ds, with_values(cfg, values))
-    wall = time.perf_counter() - t
     m = evaluate(r.trajectory, ds.ground_truth, "se3").metrics
-    return m["ate"]["translation"]["rmse"], m["ate_pct_of_distance"], r.summary["wall_time_s"]["backend_s"] or wall
+    return m["ate"]["translation"]["rmse"], m["ate_pct_of_distance"], r.summary["wall_time_s"]["backend_s"], r.summary
+
+
+def extrinsics_of(summary: dict) -> np.ndarray:
+    """The estimated T_B_C in a run's summary (the MSCKF's stats or the smoothers' calibration)."""
+    bs = summary["backend_stats"]
+    return np.array((bs.get("extrinsics") or bs["calibration"]["extrinsics"])["T_B_C"])
+
+
+def extrinsics_section(args, root: Path) -> None:
+    print("\n| sequence | back-end | given off by | ATE true [m] | ATE held (wrong) [m] | ATE estimated [m] "
+          "| estimated / true | estimate's error [deg, mm] | back-end time held -> estimated [s] |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for seq in args.sequences:
+        ds = read_dataset(dataset(seq, "euroc", 0.0, args.duration, args.render, root), warn=False)
+        true = {b: ate(ds, b, False) for b in args.backends}
+        for deg, m in ((0.5, 0.01), (1.0, 0.01), (2.0, 0.02)):
+            bad = dataclasses.replace(ds, camera=miscalibrated(ds.camera, deg, m))
+            for b in args.backends:
+                held, est = ate(bad, b, False), ate(bad, b, False, **{"camera.estimate_extrinsics": True})
+                e = extrinsics_error(extrinsics_of(est[3]), ds.camera.T_B_C)
+                print(f"| {seq} | {b} | {deg:g} deg, {100 * m:g} cm | {true[b][0]:.4f} | {held[0]:.4f} | {est[0]:.4f} | "
+                      f"{est[0] / true[b][0]:.2f} | {e[0]:.3f}, {1e3 * e[1]:.1f} | {held[2]:.1f} -> {est[2]:.1f} |", flush=True)
+
+
+def offsets_section(args, root: Path) -> None:
+    print("\n| sequence | back-end | ATE synchronised [m] | ATE 15 ms, estimated [m] | ratio | offset found [ms] "
+          "| error [ms] | back-end time [s] |")
+    print("|---|---|---|---|---|---|---|---|")
+    for seq in args.sequences:
+        sync = dataset(seq, "euroc", 0.0, args.duration, args.render, root)
+        sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / f'{seq}.txt'}",
+                       with_values(SimConfig(duration=args.duration), {"camera.time_offset_s": 0.015}), seed=1)
+        off_d = root / f"{seq}_offset15"
+        write_dataset(sim, off_d)
+        for b in args.backends:
+            base = ate(sync, b, False)
+            est = ate(off_d, b, False, **{"camera.estimate_time_offset": True})
+            total = est[3]["time_offset_s"]["total"]
+            print(f"| {seq} | {b} | {base[0]:.4f} | {est[0]:.4f} | {est[0] / base[0]:.2f} | {1e3 * total:.3f} | "
+                  f"{1e3 * (total - 0.015):+.3f} | {est[2]:.1f} |", flush=True)
 
 
 def main():
@@ -65,7 +115,16 @@ def main():
     ap.add_argument("--backends", nargs="*", default=["msckf", "isam2", "batch"])
     ap.add_argument("--duration", type=float, default=40.0)
     ap.add_argument("--render", action="store_true")
+    ap.add_argument("--extrinsics", action="store_true", help="the extrinsics section only")
+    ap.add_argument("--offsets", action="store_true", help="the time-offset section only")
     args = ap.parse_args()
+    if args.extrinsics or args.offsets:
+        with tempfile.TemporaryDirectory() as tmp:
+            if args.extrinsics:
+                extrinsics_section(args, Path(tmp))
+            if args.offsets:
+                offsets_section(args, Path(tmp))
+        return
     print("| sequence | camera | readout [ms] | back-end | ATE global shutter [m] | ATE model off [m] "
           "| ATE model on [m] | on / global | back-end time off -> on [s] |")
     print("|---|---|---|---|---|---|---|---|---|")

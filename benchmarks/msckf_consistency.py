@@ -6,11 +6,16 @@ The filter's gauge is its first pose (position and yaw fixed at the start), so t
 aligned to the ground truth on the first pose only (position + yaw) before the NEES.
 
     python benchmarks/msckf_consistency.py [--runs 20] [--duration 20]
+
+``--extrinsics``: instead, the filter with the camera-IMU extrinsics in its state (issue 25)
+from a calibration 1 deg / 1 cm off, against the filter with the true extrinsics (printed, for
+docs/camera_model.md; the docs' files are left as they are).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import tempfile
 from pathlib import Path
 
@@ -21,7 +26,9 @@ from vigraph.config import RunConfig, SimConfig, with_values
 from vigraph.eval import evaluate
 from vigraph.eval import metrics as M
 from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.frontends.sim.calibrations import extrinsics_error, miscalibrated
 from vigraph.geometry import so3_log
+from vigraph.io.dataset import read_dataset
 from vigraph.pipeline import run
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
@@ -32,14 +39,20 @@ VARIANTS = [("off", False, False, 0), ("propagation", True, False, 0), ("propaga
             ("off, hybrid (max_slam 20)", False, False, 20)]
 
 
-def one(seed, fej, duration, fej_measurement=False, max_slam=0):
+def one(seed, fej, duration, fej_measurement=False, max_slam=0, extrinsics_off=None):
+    """One Monte Carlo run; ``extrinsics_off`` (deg, m): the calibration given that far off and the
+    extrinsics estimated."""
     res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": res.pixel_noise,
                                     "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej,
-                                    "msckf.fej_measurement": fej_measurement, "msckf.max_slam": max_slam})
+                                    "msckf.fej_measurement": fej_measurement, "msckf.max_slam": max_slam,
+                                    "camera.estimate_extrinsics": extrinsics_off is not None})
     with tempfile.TemporaryDirectory() as d:
         write_dataset(res, Path(d) / "ds")
-        r = run(Path(d) / "ds", cfg)
+        ds = read_dataset(Path(d) / "ds", warn=False)
+        if extrinsics_off is not None:
+            ds = dataclasses.replace(ds, camera=miscalibrated(ds.camera, *extrinsics_off))
+        r = run(ds, cfg)
     ev = evaluate(r.trajectory, res.ground_truth, "posyaw", n_first=1)
     n = M.nees(ev.est, ev.gt)
     return ev, n, r.summary
@@ -49,7 +62,10 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--extrinsics", action="store_true", help="the extrinsics estimated (printed only)")
     args = ap.parse_args()
+    if args.extrinsics:
+        return extrinsics_consistency(args)
     lo, hi = chi2.ppf(0.025, 3 * args.runs) / args.runs, chi2.ppf(0.975, 3 * args.runs) / args.runs
     lines = ["| FEJ (and SLAM features) | runs | mean NEES position | mean NEES orientation | 95% bounds (3 dof, "
              f"{args.runs} runs) | ATE rmse [m] (median) | real-time factor (median) |", "|---|---|---|---|---|---|---|"]
@@ -77,6 +93,30 @@ def main():
             "", "![errors with 3-sigma bounds](msckf_consistency.png)", ""]
     (DOCS / "msckf_consistency.md").write_text("\n".join(text))
     print("\n".join(text))
+
+
+def extrinsics_consistency(args):
+    lo, hi = chi2.ppf(0.025, 3 * args.runs) / args.runs, chi2.ppf(0.975, 3 * args.runs) / args.runs
+    print("| extrinsics | runs | mean NEES position | mean NEES orientation | 95% bounds | ATE rmse [m] (median) "
+          "| extrinsics error [deg, mm] (median) |")
+    print("|---|---|---|---|---|---|---|")
+    for label, off in (("true, held", None), ("1 deg / 1 cm off, estimated", (1.0, 0.01))):
+        P, O, ates, errs = [], [], [], []
+        for s in range(args.runs):
+            ev, n, summ = one(s, False, args.duration, extrinsics_off=off)
+            P.append(n["position"])
+            O.append(n["orientation"])
+            ates.append(ev.metrics["ate"]["translation"]["rmse"])
+            ext = summ["backend_stats"].get("extrinsics")
+            if ext:
+                true = simulate("msckf-circle", SimConfig(duration=1.0), seed=100 + s).camera.T_B_C
+                ang, dist = extrinsics_error(np.array(ext["T_B_C"]), true)
+                errs.append((ang, 1e3 * dist))
+        L = min(len(x) for x in P)
+        mp, mo = np.mean([x[:L] for x in P], axis=0), np.mean([x[:L] for x in O], axis=0)
+        e = np.median(errs, axis=0) if errs else (np.nan, np.nan)
+        print(f"| {label} | {args.runs} | {mp.mean():.2f} | {mo.mean():.2f} | [{lo:.2f}, {hi:.2f}] | "
+              f"{np.median(ates):.4f} | {e[0]:.3f}, {e[1]:.1f} |", flush=True)
 
 
 def _fig(figs, path):

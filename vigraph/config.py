@@ -579,17 +579,19 @@ class CameraRunConfig(_Section):
     (Kalibr's sign: t_imu = t_cam + shift; None = the calibration file's, else 0), applied to
     every frame time before anything else; ``estimate_time_offset``: estimate what remains of
     it - the initialisation searches +-``time_offset_search_s`` around it on the closed form's
-    residual, the MSCKF keeps it in its state (Li & Mourikis 2014); the smoothers and
-    graph-msckf preintegrate at the MSCKF pass's estimate on top of the initialisation's
-    (vigraph.pipeline.refine_time_offset; docs/time_offset.md). None (the default, auto): a run
+    residual, the MSCKF keeps it in its state (Li & Mourikis 2014), the smoothers in their
+    graph (smoother/calibration.py, docs/camera_model.md); graph-msckf preintegrates at an MSCKF
+    pass's estimate on top of the initialisation's (vigraph.pipeline.refine_time_offset;
+    docs/time_offset.md). None (the default, auto): a run
     estimates it unless ``time_offset_s`` fixes the offset - a user's recording is rarely
     synchronised in hardware, and a wrong clock costs a filter 100x its error silently.
     ``readout_s``: the rolling shutter's readout, first row to last [s] (None = the calibration's
     ``line_delay`` times height - 1, else 0: a global shutter); every back-end measures each
     observation at its row's time (vigraph.rolling_shutter, docs/camera_model.md).
-    ``estimate_extrinsics``: the camera-IMU extrinsics T_B_C estimated online by the MSCKF (in
-    its state, a prior of ``extrinsics_sigma_deg`` / ``extrinsics_sigma_m`` per axis around the
-    calibration's; summary.json backend_stats.extrinsics), as OpenVINS does; observable under
+    ``estimate_extrinsics``: the camera-IMU extrinsics T_B_C estimated online, as OpenVINS does:
+    in the MSCKF's state and as a variable of the smoothers' graph, with a prior of
+    ``extrinsics_sigma_deg`` / ``extrinsics_sigma_m`` per axis around the calibration's
+    (summary.json backend_stats.extrinsics, or .calibration for the smoothers); observable under
     rotation about two or more axes (docs/camera_model.md)."""
 
     time_offset_s: Optional[float] = None

@@ -7,8 +7,9 @@
    within ``init_search_s`` is an error that says why (the reasons of the windows tried).
 3. The back-end registered as ``config.backend`` (vigraph.backends), from the initialisation
    window's first frame, with its own config section (BackendInput -> BackendOutput). With
-   ``camera.estimate_time_offset`` a back-end that does not estimate the offset itself (the
-   smoothers, graph-msckf) starts from the MSCKF's estimate (:func:`refine_time_offset`).
+   ``camera.estimate_time_offset`` a back-end that does not estimate the offset itself
+   (graph-msckf; the MSCKF keeps it in its state, the smoothers in their graph) starts from
+   the MSCKF's estimate (:func:`refine_time_offset`).
 4. The run directory (docs/architecture.md): trajectory.tum, states.csv, init.json,
    summary.json, config.yaml, each written atomically.
 """

@@ -61,3 +61,27 @@ def camera_model(name: str, rate_hz: float) -> CameraModel:
         return CameraModel(**base, T_B_C=np.eye(4), rate_hz=rate_hz)
     from ...errors import ConfigError
     raise ConfigError(f"camera.model {name!r} is not one of euroc, tumvi, pinhole, ideal, handheld")
+
+
+# The direction a miscalibration turns the camera about (skew to every axis) and moves it along.
+MISCALIBRATION_AXIS = np.array([1.0, -0.6, 0.4]) / np.linalg.norm([1.0, -0.6, 0.4])
+MISCALIBRATION_SHIFT = np.array([0.6, 0.8, 0.0])
+
+
+def miscalibrated(camera: CameraModel, deg: float, m: float) -> CameraModel:
+    """``camera`` with its extrinsics T_B_C turned by ``deg`` about a skew axis and moved by ``m``
+    in the body's x-y plane: a user's slightly wrong calibration (issue 25's benchmarks)."""
+    import dataclasses
+
+    from ...geometry import so3_exp
+    T = camera.T_B_C.copy()
+    T[:3, :3] = so3_exp(np.radians(deg) * MISCALIBRATION_AXIS) @ T[:3, :3]
+    T[:3, 3] += MISCALIBRATION_SHIFT * m
+    return dataclasses.replace(camera, T_B_C=T)
+
+
+def extrinsics_error(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(rotation [deg], translation [m]) between two T_B_C."""
+    from ...geometry import so3_log
+    return (float(np.degrees(np.linalg.norm(so3_log(T[:3, :3] @ T_true[:3, :3].T)))),
+            float(np.linalg.norm(T[:3, 3] - T_true[:3, 3])))
