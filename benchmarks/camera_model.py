@@ -43,13 +43,15 @@ HEIGHT = {"euroc": 480, "handheld": 720}
 
 
 def dataset(seq: str, camera: str, readout_ms: float, duration: float, render: bool, root: Path) -> Path:
+    d = root / f"{seq}_{camera}_{readout_ms:g}"
+    if d.exists():  # made by another section of this run
+        return d
     height = HEIGHT[camera]
     values = {"camera.model": camera, "camera.line_delay_us": 1e3 * readout_ms / (height - 1)}
     if render:
         values.update({"camera.render": True, "camera.exposure_ms": 0.0})
     sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / f'{seq}.txt'}",
                    with_values(SimConfig(duration=duration), values), seed=1)
-    d = root / f"{seq}_{camera}_{readout_ms:g}"
     write_dataset(sim, d)
     return d
 

@@ -13,7 +13,7 @@ and ``msckf`` for the factors' settings)."""
 from ..base import BackendInput, BackendOutput, register_backend
 
 
-@register_backend("graph-msckf", section="graph_msckf", reads=("smoother", "msckf"),
+@register_backend("graph-msckf", section="graph_msckf", reads=("smoother", "msckf", "camera"),
                   describe=lambda c: {"factors": c.factors},
                   help="the MSCKF as a factor graph (graph_msckf.factors: smoother | msckf)")
 def run(inp: BackendInput) -> BackendOutput:
@@ -21,6 +21,13 @@ def run(inp: BackendInput) -> BackendOutput:
     one thread as the MSCKF (its window's algebra is small: a contended thread pool made a 30 s
     run 3-4x slower on an idle machine and once 168 s against 2.9 s under load)."""
     from ..msckf.filter import single_blas_thread
+    camera = inp.sections.get("camera")
+    if camera is not None and camera.estimate_extrinsics:
+        import warnings
+
+        from ...errors import VigraphWarning
+        warnings.warn("graph-msckf holds the camera-IMU extrinsics as given: camera.estimate_extrinsics is "
+                      "estimated by the msckf and smoother back-ends (docs/camera_model.md)", VigraphWarning)
     with single_blas_thread():
         if inp.config.factors == "msckf":
             from .model import run_model
