@@ -17,7 +17,10 @@ the offset itself (``camera.estimate_time_offset``), against the synchronised re
 
     python benchmarks/camera_model.py [--sequences V2_02_medium MH_03_medium] [--readouts-ms 0 15 30]
         [--cameras euroc handheld] [--backends msckf isam2 batch] [--duration 40] [--render]
-        [--extrinsics] [--offsets]
+        [--extrinsics] [--offsets] [--speed]
+
+``--speed``: the MSCKF's back-end time with nothing modelled, the readout modelled, and all three
+estimated (median of 3 runs each), on a global-shutter replay and one with the largest readout.
 """
 
 from __future__ import annotations
@@ -109,6 +112,27 @@ def offsets_section(args, root: Path) -> None:
                   f"{1e3 * (total - 0.015):+.3f} | {est[2]:.1f} |", flush=True)
 
 
+def speed_section(args, root: Path, repeats: int = 3) -> None:
+    """The MSCKF's back-end time with nothing estimated, with the rolling-shutter model, and with
+    all three (readout, time offset, extrinsics): medians of ``repeats`` runs."""
+    import numpy as np
+    print("\n| sequence | readout [ms] | nothing modelled [s] | readout modelled [s] | all three [s] "
+          "| all / nothing | features used: nothing -> all |")
+    print("|---|---|---|---|---|---|---|")
+    variants = (("nothing", {"camera.readout_s": 0.0}), ("readout", {}),
+                ("all", {"camera.estimate_time_offset": True, "camera.estimate_extrinsics": True}))
+    for seq in args.sequences:
+        for ro in (0.0, max(args.readouts_ms)):
+            ds = read_dataset(dataset(seq, "euroc", ro, args.duration, args.render, root), warn=False)
+            t, used = {}, {}
+            for name, v in variants:
+                runs = [ate(ds, "msckf", False, **v) for _ in range(repeats)]
+                t[name] = float(np.median([r[2] for r in runs]))
+                used[name] = runs[0][3]["backend_stats"]["features_used"]
+            print(f"| {seq} | {ro:g} | {t['nothing']:.2f} | {t['readout']:.2f} | {t['all']:.2f} | "
+                  f"{t['all'] / t['nothing']:.2f} | {used['nothing']} -> {used['all']} |", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--sequences", nargs="*", default=["V2_02_medium", "MH_03_medium"])
@@ -119,13 +143,16 @@ def main():
     ap.add_argument("--render", action="store_true")
     ap.add_argument("--extrinsics", action="store_true", help="the extrinsics section only")
     ap.add_argument("--offsets", action="store_true", help="the time-offset section only")
+    ap.add_argument("--speed", action="store_true", help="the MSCKF's cost of the models only")
     args = ap.parse_args()
-    if args.extrinsics or args.offsets:
+    if args.extrinsics or args.offsets or args.speed:
         with tempfile.TemporaryDirectory() as tmp:
             if args.extrinsics:
                 extrinsics_section(args, Path(tmp))
             if args.offsets:
                 offsets_section(args, Path(tmp))
+            if args.speed:
+                speed_section(args, Path(tmp))
         return
     print("| sequence | camera | readout [ms] | back-end | ATE global shutter [m] | ATE model off [m] "
           "| ATE model on [m] | on / global | back-end time off -> on [s] |")
