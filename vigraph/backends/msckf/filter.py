@@ -207,6 +207,11 @@ class Msckf:
                 e = self.EXT.start
                 P0[e:e + 3, e:e + 3] = np.eye(3) * self.ext_sigma0[0] ** 2
                 P0[e + 3:e + 6, e + 3:e + 6] = np.eye(3) * self.ext_sigma0[1] ** 2
+                # the seed came from the closed form with the extrinsics as given: their error
+                # tilts its attitude and turns its velocity by up to the rotation's (its own
+                # covariance assumed them exact), so both get that much more uncertainty
+                P0[TH, TH] += np.eye(3) * self.ext_sigma0[0] ** 2
+                P0[VEL, VEL] += np.eye(3) * (np.linalg.norm(self.v) * self.ext_sigma0[0]) ** 2
         self.state.start(P0)
 
     @property

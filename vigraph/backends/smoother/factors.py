@@ -247,8 +247,14 @@ class KeyframeFactors:
         cov[:3, :3] = seed.cov_rot
         R = state.pose().rotation().matrix()
         cov[3:, 3:] = R.T @ seed.cov_pos @ R  # GTSAM's translation perturbation is body-frame
+        cov_vel = seed.cov_vel
+        if self.calib is not None and self.calib.extrinsics is not None:
+            # the seed came from the closed form with the extrinsics as given (as the MSCKF's start)
+            rot = self.calib.extrinsics[0]
+            cov[:3, :3] = cov[:3, :3] + np.eye(3) * rot ** 2
+            cov_vel = cov_vel + np.eye(3) * (np.linalg.norm(state.velocity()) * rot) ** 2
         graph.add(gtsam.PriorFactorPose3(X(j), state.pose(), gaussian(cov)))
-        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(seed.cov_vel)))
+        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(cov_vel)))
         bc = np.zeros((6, 6))
         bc[:3, :3] = seed.cov_ba
         bc[3:, 3:] = seed.cov_bg
