@@ -37,7 +37,7 @@ from ...rolling_shutter import body_motion, row_times_s
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
 from ...standstill import at_rest
-from .calibration import C, E_KEY, TD_KEY, CameraCalibration
+from .calibration import C, CameraCalibration
 
 
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
