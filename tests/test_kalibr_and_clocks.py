@@ -144,14 +144,19 @@ def test_msckf_ends_where_the_offset_puts_frames_after_the_imu(offset_dataset):
     assert out.trajectory.t_ns[-1] <= imu.t_ns[-1]  # capture times on the IMU clock
 
 
+def _estimating_offset(sim, backend: str) -> RunConfig:
+    """``backend`` estimating the camera-IMU offset, with the simulation's pixel noise."""
+    return with_values(RunConfig(backend=backend), {"init.pixel_noise": sim.pixel_noise,
+                                                    "msckf.pixel_noise": sim.pixel_noise,
+                                                    "smoother.pixel_noise": sim.pixel_noise,
+                                                    "camera.estimate_time_offset": True})
+
+
 def test_the_smoother_estimates_the_offset_in_its_graph(offset_dataset):
     """The smoother holds the offset as a variable of its graph (smoother/calibration.py), on top
     of the initialisation's estimate: to a few tenths of a millisecond, without an MSCKF pass."""
     sim, d = offset_dataset
-    cfg = with_values(RunConfig(backend="smoother"), {"init.pixel_noise": sim.pixel_noise,
-                                                      "smoother.pixel_noise": sim.pixel_noise,
-                                                      "camera.estimate_time_offset": True})
-    r = run(d, cfg)
+    r = run(d, _estimating_offset(sim, "smoother"))
     off = r.summary["time_offset_s"]
     assert "refined_by_msckf" not in off and "offset_refinement_s" not in r.summary["wall_time_s"]
     assert off["backend_sigma"] < 5e-4
@@ -164,10 +169,7 @@ def test_graph_msckf_starts_from_the_msckf_refined_offset(offset_dataset):
     """A back-end without the offset in its state gets the MSCKF's estimate on top of the
     initialisation's (pipeline.refine_time_offset): to a few tenths of a millisecond."""
     sim, d = offset_dataset
-    cfg = with_values(RunConfig(backend="graph-msckf"), {"init.pixel_noise": sim.pixel_noise,
-                                                         "msckf.pixel_noise": sim.pixel_noise,
-                                                         "camera.estimate_time_offset": True})
-    r = run(d, cfg)
+    r = run(d, _estimating_offset(sim, "graph-msckf"))
     off = r.summary["time_offset_s"]
     assert off["refined_by_msckf"] is not None and off["refined_sigma"] < 5e-4
     assert off["total"] == pytest.approx(off["estimated_by_init"] + off["refined_by_msckf"])

@@ -59,6 +59,17 @@ def interp_readings(t_ns: np.ndarray, y: np.ndarray, tq_ns: np.ndarray) -> np.nd
     return np.einsum("qa,qad->qd", L, y[idx])
 
 
+def readings_at(imu: ImuSamples, tq_ns: np.ndarray) -> np.ndarray:
+    """[gyro, accel] (Q, 6) of ``imu`` interpolated at the times tq_ns (Q,) [ns] by
+    :func:`interp_readings`, from the samples around them only (three either side, at least six:
+    the same stencils as over the whole stream)."""
+    tq_ns = np.asarray(tq_ns, np.int64)
+    t, n = imu.t_ns, len(imu)
+    lo = max(0, min(int(np.searchsorted(t, int(tq_ns.min()))) - 3, n - 6))
+    hi = min(n, max(int(np.searchsorted(t, int(tq_ns.max()))) + 3, lo + 6))
+    return interp_readings(t[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]]), tq_ns)
+
+
 def magnus(w0: np.ndarray, wm: np.ndarray, w1: np.ndarray, h: np.ndarray) -> np.ndarray:
     """4th-order Magnus rotation vectors (K, 3) [rad] over K intervals of lengths h (K,) [s]
     from the body rates [rad/s] at their start w0, midpoint wm and end w1 (each (K, 3)):

@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 
 from .geometry import so3_exp
-from .inertial import interp_readings
+from .inertial import readings_at
 from .types import CameraModel, ImuSamples
 
 
@@ -43,10 +43,7 @@ def body_motion(imu: ImuSamples, t_ns: int, dt: np.ndarray, R_W_B: np.ndarray, v
     """(dR_B (m, 3, 3), dp_B (m, 3)): the body's motion from t_ns over each dt (m,) [s] in the
     body frame at t_ns (module docstring)."""
     dt = np.asarray(dt, float)
-    mid = int(t_ns) + np.round(0.5 * dt * 1e9).astype(np.int64)
-    lo = max(0, int(np.searchsorted(imu.t_ns, int(t_ns))) - 3)
-    hi = min(len(imu), int(np.searchsorted(imu.t_ns, int(mid.max(initial=t_ns)), side="right")) + 3)
-    y = interp_readings(imu.t_ns[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]]), mid)
+    y = readings_at(imu, int(t_ns) + np.round(0.5 * dt * 1e9).astype(np.int64))
     dR = so3_exp((y[:, :3] - b_g) * dt[:, None])
     f = y[:, 3:] - b_a + R_W_B.T @ g_W
     dp = (R_W_B.T @ v_W)[None] * dt[:, None] + 0.5 * f * (dt * dt)[:, None]

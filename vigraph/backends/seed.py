@@ -10,7 +10,7 @@ error state use.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -55,6 +55,20 @@ class Seed:
         P[JOINT_BG, JOINT_BG], P[JOINT_VEL, JOINT_VEL] = self.cov_bg, self.cov_vel
         P[JOINT_BA, JOINT_BA], P[JOINT_POS, JOINT_POS] = self.cov_ba, self.cov_pos
         return P
+
+    def widened(self, rot_sigma: float) -> "Seed":
+        """The seed with ``rot_sigma`` [rad] more attitude uncertainty per axis and the velocity's
+        turn by it, |v| rot_sigma: what a closed form solved with the camera-IMU extrinsics as given
+        carries when those are off by that much (its own covariance took them as exact); the
+        back-ends that estimate the extrinsics start from it (docs/camera_model.md)."""
+        d_rot = np.eye(3) * rot_sigma ** 2
+        d_vel = np.eye(3) * (np.linalg.norm(self.state.v_W) * rot_sigma) ** 2
+        joint = None
+        if self.cov_joint is not None:
+            joint = self.cov_joint.copy()
+            joint[JOINT_TH, JOINT_TH] += d_rot  # isotropic: the same in the world frame
+            joint[JOINT_VEL, JOINT_VEL] += d_vel
+        return replace(self, cov_rot=self.cov_rot + d_rot, cov_vel=self.cov_vel + d_vel, cov_joint=joint)
 
 
 def world_from_gravity(g_B0: np.ndarray) -> np.ndarray:

@@ -49,7 +49,7 @@ from scipy.special import gammaincinv
 
 from ...camera import undistort_points
 from ...config import MsckfConfig
-from ...geometry import skew, so3_exp
+from ...geometry import skew, so3_exp, so3_log
 from ...rolling_shutter import body_motion, camera_motion, row_poses, row_times_s
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
@@ -186,7 +186,6 @@ class Msckf:
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
-        self._rows = None  # the last _stack's row motions (rolling shutter)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
 
@@ -207,11 +206,6 @@ class Msckf:
                 e = self.EXT.start
                 P0[e:e + 3, e:e + 3] = np.eye(3) * self.ext_sigma0[0] ** 2
                 P0[e + 3:e + 6, e + 3:e + 6] = np.eye(3) * self.ext_sigma0[1] ** 2
-                # the seed came from the closed form with the extrinsics as given: their error
-                # tilts its attitude and turns its velocity by up to the rotation's (its own
-                # covariance assumed them exact), so both get that much more uncertainty
-                P0[TH, TH] += np.eye(3) * self.ext_sigma0[0] ** 2
-                P0[VEL, VEL] += np.eye(3) * (np.linalg.norm(self.v) * self.ext_sigma0[0]) ** 2
         self.state.start(P0)
 
     @property
@@ -289,10 +283,10 @@ class Msckf:
 
     def _stack(self, feats: list[list[tuple]]):
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
-        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2);
-        with a rolling shutter also ``self._rows`` = (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each
-        observation's motion from its clone to its row (identity and 0 where padded; an
-        observation's sixth value is its row in its clone's ``_row_motion``)."""
+        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2) and
+        ``rows``: with a rolling shutter (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each observation's
+        motion from its clone to its row (identity and 0 where padded; an observation's sixth
+        value is its row in its clone's ``_row_motion``), else None."""
         n = np.array([len(f) for f in feats])
         T, M = len(feats), int(n.max())
         flat = np.array([o for f in feats for o in f], float)
@@ -304,31 +298,32 @@ class Msckf:
         cl[t_i, m_i] = np.searchsorted(self.clones.cid, flat[:, 0].astype(np.int64))  # ids increase
         uv, z = np.zeros((T, M, 2)), np.zeros((T, M, 2))
         uv[t_i, m_i], z[t_i, m_i] = flat[:, 1:3], flat[:, 3:5]
-        self._rows = None
+        rows = None
         if flat.shape[1] > 5:
             dR = np.broadcast_to(np.eye(3), (T, M, 3, 3)).copy()
             dp = np.zeros((T, M, 3))
-            cids, rows = flat[:, 0].astype(np.int64), flat[:, 5].astype(np.int64)
+            cids, row = flat[:, 0].astype(np.int64), flat[:, 5].astype(np.int64)
             for c in np.unique(cids):
                 sel = cids == c
                 R_c, p_c = self._row_motion[int(c)]
-                dR[t_i[sel], m_i[sel]], dp[t_i[sel], m_i[sel]] = R_c[rows[sel]], p_c[rows[sel]]
-            self._rows = (dR, dp)
-        return mask, cl, uv, z
+                dR[t_i[sel], m_i[sel]], dp[t_i[sel], m_i[sel]] = R_c[row[sel]], p_c[row[sel]]
+            rows = (dR, dp)
+        return mask, cl, uv, z, rows
 
-    def _poses(self, R_WC: np.ndarray, p_WC: np.ndarray):
-        """The camera poses the observations of the last :meth:`_stack` measure: the clones'
-        (R_WC, p_WC) moved to each row's time with a rolling shutter, else themselves."""
-        return (R_WC, p_WC) if self._rows is None else row_poses(R_WC, p_WC, *self._rows)
+    @staticmethod
+    def _poses(R_WC: np.ndarray, p_WC: np.ndarray, rows):
+        """The camera poses the observations measure: the clones' (R_WC, p_WC) moved to each
+        row's time by ``rows`` (:meth:`_stack`'s) with a rolling shutter, else themselves."""
+        return (R_WC, p_WC) if rows is None else row_poses(R_WC, p_WC, *rows)
 
-    def _jacobians(self, R_WC: np.ndarray, p_WC: np.ndarray, uv, mask, p_f, sel=slice(None)):
-        """measurement.feature_jacobians on the clone poses (R_WC, p_WC) of the observations
-        (the features ``sel`` of the last :meth:`_stack`): at the row poses with a rolling
-        shutter, H_theta then about the clone's centre, H_theta = J_h R_r^T [p_f - p_W_C]x =
-        H_theta(row) - H_p [p_r - p_W_C]x (module docstring)."""
-        if self._rows is None:
+    def _jacobians(self, R_WC: np.ndarray, p_WC: np.ndarray, uv, mask, p_f, rows):
+        """measurement.feature_jacobians on the clone poses (R_WC, p_WC) of the observations: at
+        the row poses (``rows``, as :meth:`_stack` gives them) with a rolling shutter, H_theta then
+        about the clone's centre, H_theta = J_h R_r^T [p_f - p_W_C]x = H_theta(row) -
+        H_p [p_r - p_W_C]x (module docstring)."""
+        if rows is None:
             return feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
-        R_r, p_r = row_poses(R_WC, p_WC, self._rows[0][sel], self._rows[1][sel])
+        R_r, p_r = row_poses(R_WC, p_WC, *rows)
         r, Hc, Hf = feature_jacobians(R_r, p_r, uv, mask, p_f, self.cam)
         Hc[..., :3] -= Hc[..., 3:] @ skew(p_r - p_WC)
         return r, Hc, Hf
@@ -360,13 +355,13 @@ class Msckf:
             return None
         tids = np.array([tid for tid, _ in feats])
         feats = [obs for _, obs in feats]
-        mask, cl, uv, z = self._stack(feats)
+        mask, cl, uv, z, rows = self._stack(feats)
         M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
         mask &= ~bad
         z[~mask] = 0.0
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
-        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC), z, mask, self.sigma_norm)
+        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC, rows), z, mask, self.sigma_norm)
         dist = np.linalg.norm(p_f - p_WC[:, 0], axis=1)
         ok &= (dist < self.cfg.max_range) & (rms < 10 * self.sigma_norm + 1e-12)
         self.stats.features_rejected_triangulation += int((~ok).sum())
@@ -376,10 +371,11 @@ class Msckf:
         sel = np.flatnonzero(ok)
         tids = tids[sel]
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
-        r, Hc, Hf = self._jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, sel)
+        rows = None if rows is None else (rows[0][sel], rows[1][sel])
+        r, Hc, Hf = self._jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, rows)
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
             R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
-            _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, sel)
+            _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, rows)
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
@@ -515,12 +511,12 @@ class Msckf:
         Cov(f, x) = -R1^-1 Q1^T H_X P (the Q2 part is the MSCKF update already made)."""
         if len(obs) < 3:
             return
-        mask, cl, uv, z = self._stack([obs])
+        mask, cl, uv, z, rows = self._stack([obs])
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
-        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC), z, mask, self.sigma_norm)
+        p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC, rows), z, mask, self.sigma_norm)
         if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
             return
-        r, Hc, Hf = self._jacobians(R_WC, p_WC, uv, mask, p_f)
+        r, Hc, Hf = self._jacobians(R_WC, p_WC, uv, mask, p_f, rows)
         M = cl.shape[1]
         # H_X on the track's clones only: columns (6 per clone seen), the rest of H_X is zero
         seen_by = np.unique(cl[0])
@@ -560,12 +556,12 @@ class Msckf:
         if not len(ks):
             return None, lost
         T = len(ks)
-        self._rows = None
+        rows = None
         if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone (observe's)
             dR, dp = self._row_motion[int(self.clones.cid[-1])]
-            self._rows = (dR[at[ks]][:, None], dp[at[ks]][:, None])
+            rows = (dR[at[ks]][:, None], dp[at[ks]][:, None])
         r, Hc, Hf = self._jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
-                                    uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks])
+                                    uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], rows)
         cc = self.core + 6 * (len(self.clones) - 1)
         cols_c = np.arange(cc, cc + 6)
         fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
@@ -649,8 +645,7 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = f.R_BC, f.p_BC
     C = f.state.covariance()[f.EXT, f.EXT]
-    dR = f.R_BC @ given[:3, :3].T
-    ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1.0, 1.0)))
+    ang = np.degrees(np.linalg.norm(so3_log(f.R_BC @ given[:3, :3].T)))
     return {"T_B_C": T.tolist(), "sigma_rot_deg": np.degrees(np.sqrt(np.diag(C)[:3])).tolist(),
             "sigma_pos_m": np.sqrt(np.diag(C)[3:]).tolist(), "change_deg": float(ang),
             "change_m": float(np.linalg.norm(f.p_BC - given[:3, 3]))}
@@ -659,7 +654,8 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
 def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma)
-    f.start(inp.seed)
+    # the seed was solved with the extrinsics as given: as uncertain as they are (Seed.widened)
+    f.start(inp.seed if extrinsics_sigma is None else inp.seed.widened(extrinsics_sigma[0]))
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()

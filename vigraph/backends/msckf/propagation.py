@@ -29,7 +29,7 @@ import numpy as np
 
 from ...errors import ImuError
 from ...geometry import skew
-from ...inertial import integrate_rotations, interp_readings, sample_grid
+from ...inertial import integrate_rotations, interp_readings, readings_at, sample_grid
 from ...types import ImuNoise, ImuSamples
 from .kernels import chain_transitions
 
@@ -113,11 +113,7 @@ class ImuPropagator:
 
     def gyro_at(self, t_ns: int) -> np.ndarray:
         """The gyro reading [rad/s] at t_ns (the cubic through the nearby samples)."""
-        t = self.imu.t_ns
-        i = int(np.searchsorted(t, t_ns))
-        lo = max(0, min(i - 3, len(t) - 6))  # six samples around t_ns, also at the stream's ends
-        hi = min(len(t), lo + 6)
-        return interp_readings(t[lo:hi], self._readings[lo:hi, :3], np.array([t_ns]))[0]
+        return readings_at(self.imu, np.array([t_ns]))[0, :3]
 
     def step(self, R, v, p, b_g, b_a, t0: int, t1: int, fe=None):
         """Propagate from t0 to t1: returns (R, v, p, Phi (15, 15), Q_d (15, 15)).

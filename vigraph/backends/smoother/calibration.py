@@ -27,6 +27,8 @@ import numpy as np
 
 import gtsam
 
+from ...geometry import so3_log
+
 # The tie C(j) = X(j) D E's sigma [rad, m]: far below anything a camera resolves (0.1 mm,
 # 0.006 deg), and not so small that its information (1e8) breaks the solvers' conditioning.
 TIE_SIGMA = 1e-4
@@ -108,7 +110,7 @@ class CameraCalibration:
             E = values.atPose3(E_KEY)
             dR = E.rotation().matrix() @ self.T_B_C.rotation().matrix().T
             out["extrinsics"] = {"T_B_C": E.matrix().tolist(),
-                                 "change_deg": float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))),
+                                 "change_deg": float(np.degrees(np.linalg.norm(so3_log(dR)))),
                                  "change_m": float(np.linalg.norm(E.translation() - self.T_B_C.translation()))}
         if self.time_offset is not None:
             out["time_offset_s"] = {"backend_correction": float(values.atVector(TD_KEY)[0])}

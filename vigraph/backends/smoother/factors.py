@@ -32,7 +32,7 @@ from gtsam.symbol_shorthand import B, V, X
 from ...camera import undistort_points
 from ...config import SmootherConfig
 from ...geometry import skew, so3_exp
-from ...inertial import interp_readings
+from ...inertial import interp_readings, readings_at
 from ...rolling_shutter import body_motion, row_times_s
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
 from ..seed import Seed
@@ -211,7 +211,6 @@ class KeyframeFactors:
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None)
-        self._gyro = np.asarray(imu.gyro, float)
 
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
@@ -247,14 +246,8 @@ class KeyframeFactors:
         cov[:3, :3] = seed.cov_rot
         R = state.pose().rotation().matrix()
         cov[3:, 3:] = R.T @ seed.cov_pos @ R  # GTSAM's translation perturbation is body-frame
-        cov_vel = seed.cov_vel
-        if self.calib is not None and self.calib.extrinsics is not None:
-            # the seed came from the closed form with the extrinsics as given (as the MSCKF's start)
-            rot = self.calib.extrinsics[0]
-            cov[:3, :3] = cov[:3, :3] + np.eye(3) * rot ** 2
-            cov_vel = cov_vel + np.eye(3) * (np.linalg.norm(state.velocity()) * rot) ** 2
         graph.add(gtsam.PriorFactorPose3(X(j), state.pose(), gaussian(cov)))
-        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(cov_vel)))
+        graph.add(gtsam.PriorFactorVector(V(j), state.velocity(), gaussian(seed.cov_vel)))
         bc = np.zeros((6, 6))
         bc[:3, :3] = seed.cov_ba
         bc[3:, 3:] = seed.cov_bg
@@ -285,9 +278,7 @@ class KeyframeFactors:
         """Keyframe j's camera pose C(j) (when the calibration is estimated): its value from the
         body's (nav) and the estimates E, t_d, and its tie (calibration.py) with the keyframe's
         twist [w_B, v_B] (the gyro's at the frame minus b, the body-frame velocity)."""
-        t = int(self.tracks.frame_t_ns[frame])
-        i = int(np.clip(np.searchsorted(self.imu.t_ns, t), 3, len(self.imu) - 3))
-        w = interp_readings(self.imu.t_ns[i - 3:i + 3], self._gyro[i - 3:i + 3], np.array([t]))[0] - b.gyroscope()
+        w = readings_at(self.imu, self.tracks.frame_t_ns[frame:frame + 1])[0, :3] - b.gyroscope()
         tau = np.r_[w, nav.pose().rotation().matrix().T @ nav.velocity()]
         values.insert(C(j), CameraCalibration.camera_value(nav.pose(), E, td, tau))
         graph.add(self.calib.tie(j, X(j), tau))

@@ -614,7 +614,10 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     ``use_init_priors: false`` the closed-form seed is replaced by :func:`naive_seed`."""
     cfg: SmootherConfig = inp.config
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
-    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calibration_of(inp))
+    calib = calibration_of(inp)
+    if calib is not None and calib.extrinsics is not None:  # solved with the extrinsics as given
+        seed = seed.widened(calib.extrinsics[0])
+    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calib)
     result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
     return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
