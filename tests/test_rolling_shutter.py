@@ -179,3 +179,42 @@ def test_the_smoother_estimates_the_extrinsics_in_its_graph(tmp_path):
     assert np.all(dp < 4 * np.array(ext["sigma_pos_m"]) + 1e-4) and np.linalg.norm(dp) < 0.006
     ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
     assert ate < 0.03  # (1 deg left in: 0.14 m on this replay)
+
+
+def test_the_seed_follows_the_extrinsics_it_was_solved_with(tmp_path):
+    """The closed form takes T_B_C as given: solved with a calibration 1 deg off, its velocity is
+    several of its own sigmas off. The sensitivity (pipeline.extrinsics_sensitivity) predicts that
+    change, and the warm-up pass's seed (pipeline.calibrate_seed) is back within its sigmas of
+    the seed solved with the true calibration (docs/camera_model.md)."""
+    from vigraph.backends.seed import error_state, without_yaw
+    from vigraph.geometry import so3_log
+    from vigraph.pipeline import backend_input, calibrate_seed, extrinsics_sensitivity
+    res = simulate("msckf-circle", SimConfig(duration=8.0), seed=100)
+    d = tmp_path / "circle"
+    write_dataset(res, d)
+    ds = read_dataset(d, warn=False)
+    cfg = with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
+                                                   "camera.estimate_extrinsics": True,
+                                                   "init.pixel_noise": res.pixel_noise, "msckf.pixel_noise": res.pixel_noise})
+    true_inp, true_search = backend_input(ds, cfg)
+    bad = _perturbed(ds, 1.0, 0.0)
+    inp, search = backend_input(bad, cfg)
+    assert search.frame == true_search.frame
+
+    def off(seed):  # the seed's error against the true calibration's, in its own sigmas (yaw: the gauge)
+        e = without_yaw(error_state(seed.state, true_inp.seed.state)[:, None], seed.state.v_W)[:, 0]
+        return e, e / np.sqrt(np.diag(seed.error_covariance()))
+
+    e0, z0 = off(inp.seed)
+    assert np.max(np.abs(z0[6:9])) > 3  # the velocity: several sigmas off
+    cal, info, _ = calibrate_seed(inp, cfg, search.result)
+    assert info["seed"] == "the closed form solved again at these extrinsics"
+    # the sensitivity at the given calibration predicts the change
+    Jg = extrinsics_sensitivity(inp, cfg, search.result).ext_jacobian
+    d_ext = so3_log(ds.camera.T_B_C[:3, :3] @ bad.camera.T_B_C[:3, :3].T)
+    pred = Jg[:, :3] @ d_ext
+    sig = np.sqrt(np.diag(inp.seed.error_covariance()))
+    # predicted to within ~1.5 own sigmas where the change is 3 or more (a secant over 1 deg)
+    assert np.all(np.abs((e0 - pred) / sig)[6:9] < 0.5 * np.abs(z0[6:9]) + 1.5)
+    _, z1 = off(cal.seed)
+    assert np.all(np.abs(z1[np.r_[0:2, 3:12]]) < 3)

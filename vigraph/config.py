@@ -592,13 +592,18 @@ class CameraRunConfig(_Section):
     in the MSCKF's state and as a variable of the smoothers' graph, with a prior of
     ``extrinsics_sigma_deg`` / ``extrinsics_sigma_m`` per axis around the calibration's
     (summary.json backend_stats.extrinsics, or .calibration for the smoothers); observable under
-    rotation about two or more axes (docs/camera_model.md)."""
+    rotation about two or more axes (docs/camera_model.md). ``extrinsics_warmup_s``: the seed
+    is solved again with the extrinsics an MSCKF pass over that much of the data found (a seed
+    solved with extrinsics 1 deg off has its velocity several sigmas off, and no back-end
+    recovers from that consistently; summary.json ``extrinsics_warmup``); 0: no pass, the seed
+    widened by its sensitivity to the extrinsics instead."""
 
     time_offset_s: Optional[float] = None
     readout_s: Optional[NonNegative] = None
     estimate_extrinsics: bool = False
     extrinsics_sigma_deg: Positive = 1.0
     extrinsics_sigma_m: Positive = 0.02
+    extrinsics_warmup_s: NonNegative = 5.0
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
 

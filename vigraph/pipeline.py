@@ -27,7 +27,7 @@ import numpy as np
 
 from . import __version__
 from .backends import BackendInput, get_backend
-from .backends.seed import seed_from_init
+from .backends.seed import Seed, error_state, seed_from_init, without_yaw
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import DatasetError, VigraphError, VigraphWarning
 from .imu_noise import estimate_noise, noise_to_use, sigma_as_density_error
@@ -102,11 +102,38 @@ def input_from(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, search: InitS
     # frames the IMU still covers there
     tracks = tracks.shifted(search.time_offset_s)
     last = _last_covered(tracks, ds.imu, last)
-    inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks,
-                       seed_from_init(search.result), search.frame, last, cfg.gravity,
+    inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks, seed_from_init(search.result), search.frame, last,
+                       cfg.gravity,
                        getattr(cfg, spec.section) if spec.section else None,
                        {name: getattr(cfg, name) for name in spec.reads}, progress)
     return inp
+
+
+def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) -> Seed:
+    """The seed with its ``ext_jacobian``: how the closed form's answer moves with the camera-IMU
+    extrinsics it was given, for a back-end that estimates them (Seed.with_extrinsics). The
+    window is solved again with R_BC turned, and p_BC moved, by one prior sigma along each body
+    axis (a secant over the range the prior allows). A start at rest does not use the camera
+    (J = 0); a window that no longer passes leaves J unknown (None: the back-end widens the seed
+    instead)."""
+    seed = inp.seed
+    if init.branch == "standstill":
+        return dataclasses.replace(seed, ext_jacobian=np.zeros((15, 6)))
+    from .geometry import so3_exp
+    steps = np.r_[np.full(3, np.radians(cfg.camera.extrinsics_sigma_deg)), np.full(3, cfg.camera.extrinsics_sigma_m)]
+    J = np.zeros((15, 6))
+    for i, step in enumerate(steps):
+        T = inp.camera.T_B_C.copy()
+        if i < 3:
+            T[:3, :3] = so3_exp(step * np.eye(3)[i]) @ T[:3, :3]
+        else:
+            T[i - 3, 3] += step
+        again = next(iter(run_windows(inp.imu, inp.tracks, dataclasses.replace(inp.camera, T_B_C=T), inp.noise,
+                                      cfg.init, [inp.first_frame], gravity=cfg.gravity)))
+        if not again.ok:
+            return seed
+        J[:, i] = error_state(seed.state, seed_from_init(again).state) / step
+    return dataclasses.replace(seed, ext_jacobian=without_yaw(J, seed.state.v_W))
 
 
 def _last_covered(tracks: FeatureTracks, imu, last: int) -> int:
@@ -130,14 +157,9 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     a start at rest, or a window that no longer passes, moves with its frame: by well under a
     millisecond, less than the prior's sigma). Returns (the input, the summary's entries, the
     initialisation the seed comes from)."""
-    mcfg = cfg.msckf
-    px = getattr(inp.config, "pixel_noise", None)
-    if px is not None:
-        mcfg = dataclasses.replace(mcfg, pixel_noise=px)
     camera = dataclasses.replace(cfg.camera, estimate_time_offset=True)
     try:
-        out = get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None,
-                                                           observer=None))
+        out = msckf_pass(inp, cfg, camera)
     except VigraphError as e:
         return inp, {"refinement": f"not refined: the MSCKF pass failed ({e})"}, init
     td = out.stats.summary().get("time_offset_s", {})
@@ -159,6 +181,77 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
             inp.seed.state, t_ns=int(tracks.frame_t_ns[inp.first_frame])))
         info["seed"] = "moved with its frame"
     return dataclasses.replace(inp, tracks=tracks, seed=seed, last_frame=last), info, init
+
+
+def msckf_pass(inp: BackendInput, cfg: RunConfig, camera, **changes):
+    """The MSCKF (cfg.msckf at the back-end's pixel noise) on ``inp`` with the camera section
+    ``camera``, for a calibration pass (``changes``: of the input, e.g. last_frame)."""
+    mcfg = cfg.msckf
+    px = getattr(inp.config, "pixel_noise", None)
+    if px is not None:
+        mcfg = dataclasses.replace(mcfg, pixel_noise=px)
+    return get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None,
+                                                        observer=None, **changes))
+
+
+def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple[BackendInput, dict | None, InitResult]:
+    """For a back-end that estimates the extrinsics (docs/camera_model.md): the closed form took
+    them as given, and a seed solved with extrinsics 1 deg off has its velocity 3-5 of its
+    sigmas off; started there, the filter was 5-10 sigma off on the circle (NEES 20 / 58) with
+    the extrinsics recovered. So the seed is solved again with the extrinsics an MSCKF pass over
+    the first ``camera.extrinsics_warmup_s`` found (itself seeded with the seed's sensitivity to
+    the extrinsics, :func:`extrinsics_sensitivity`). The back-end still starts at the
+    calibration's extrinsics with their prior; only the seed changes (its error no longer
+    follows theirs). Where the pass is off or fails, or does not determine the rotation to a
+    third of its prior, the seed carries that sensitivity instead. At rest the seed does not use the camera. Returns (the
+    input, summary.json's ``extrinsics_warmup`` or None, the init the seed comes from)."""
+    c = cfg.camera
+    if not c.estimate_extrinsics or not get_backend(cfg.backend).estimates_extrinsics:
+        return inp, None, init
+    if init.branch == "standstill":
+        return dataclasses.replace(inp, seed=dataclasses.replace(inp.seed, ext_jacobian=np.zeros((15, 6)))), None, init
+    sensitive = dataclasses.replace(inp, seed=extrinsics_sensitivity(inp, cfg, init))
+    info = {"seed": "widened by its sensitivity to the extrinsics (no warm-up pass)"}
+    if c.extrinsics_warmup_s > 0:
+        info = warmup_extrinsics(sensitive, cfg)
+        if "T_B_C" in info and info.get("sigma_ok"):
+            camera = dataclasses.replace(inp.camera, T_B_C=np.array(info["T_B_C"]))
+            again = next(iter(run_windows(inp.imu, inp.tracks, camera, inp.noise, cfg.init, [inp.first_frame],
+                                          gravity=cfg.gravity)))
+            if again.ok:
+                # its error now follows what the pass left of the extrinsics' error (its sigmas,
+                # through the same sensitivity), not the given extrinsics' error
+                J = sensitive.seed.ext_jacobian
+                seed = seed_from_init(again)
+                if J is not None:
+                    S = np.diag(np.r_[np.radians(info["sigma_rot_deg"]), info["sigma_pos_m"]] ** 2)
+                    seed = seed.with_added(J @ S @ J.T)
+                seed = dataclasses.replace(seed, ext_jacobian=np.zeros((15, 6)))
+                info["seed"] = "the closed form solved again at these extrinsics"
+                return dataclasses.replace(inp, seed=seed), info, again
+            info["seed"] = f"widened by its sensitivity: the window fails at these extrinsics ({again.status})"
+    return sensitive, info, init
+
+
+def warmup_extrinsics(inp: BackendInput, cfg: RunConfig) -> dict:
+    """The extrinsics an MSCKF pass over the first ``camera.extrinsics_warmup_s`` of ``inp``
+    estimates (summary.json ``extrinsics_warmup``; ``sigma_ok``: the rotation determined to a
+    third of its prior)."""
+    c = cfg.camera
+    t = inp.tracks.frame_t_ns
+    last = min(inp.last_frame, int(np.searchsorted(t, t[inp.first_frame] + c.extrinsics_warmup_s * 1e9, "right")) - 1)
+    info = {"span_s": float((t[last] - t[inp.first_frame]) * 1e-9)}
+    try:
+        ext = msckf_pass(inp, cfg, dataclasses.replace(c, estimate_time_offset=False), last_frame=last
+                         ).stats.summary().get("extrinsics")
+    except VigraphError as e:
+        return {**info, "seed": f"widened by its sensitivity: the warm-up pass failed ({e})"}
+    ok = max(ext["sigma_rot_deg"]) <= c.extrinsics_sigma_deg / 3
+    info.update(T_B_C=ext["T_B_C"], sigma_rot_deg=ext["sigma_rot_deg"], sigma_pos_m=ext["sigma_pos_m"],
+                change_deg=ext["change_deg"], change_m=ext["change_m"], sigma_ok=bool(ok))
+    if not ok:
+        info["seed"] = "widened by its sensitivity: the warm-up did not determine the extrinsics"
+    return info
 
 
 def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, backend: dict,
@@ -364,8 +457,12 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         t = time.perf_counter()
         inp, refined, init = refine_time_offset(inp, cfg, init)
         timings["offset_refinement_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    inp, warmup, init = calibrate_seed(inp, cfg, init)
+    if warmup is not None:
+        timings["seed_calibration_s"] = time.perf_counter() - t
     if log is not None:
-        log.init(init)  # the one the seed comes from (solved again at a refined offset)
+        log.init(init)  # the one the seed comes from (solved again at a refined offset or extrinsics)
         if log.live:
             inp = dataclasses.replace(inp, observer=log.live_state)
     t = time.perf_counter()
@@ -390,6 +487,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
                           **({} if probe is None else {"tested": probe.offset_found_s,  # NaN -> null in the file
                                                        "tested_sigma": probe.time_offset_sigma_s})},
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
+        **({} if warmup is None else {"extrinsics_warmup": warmup}),
         "sequence_s": float(duration), "wall_time_s": timings,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),

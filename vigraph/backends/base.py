@@ -134,7 +134,9 @@ class BackendSpec:
     the settings worth a top-level field of summary.json, e.g. the smoother's mode), a
     one-line ``help`` and ``offset_pass``: with ``camera.estimate_time_offset`` the pipeline
     refines the camera-IMU offset for it by an MSCKF pass (pipeline.refine_time_offset; False
-    for a back-end that estimates the offset itself or uses no camera)."""
+    for a back-end that estimates the offset itself or uses no camera); ``estimates_extrinsics``:
+    it honours ``camera.estimate_extrinsics`` (the pipeline then calibrates its seed:
+    pipeline.calibrate_seed)."""
 
     name: str
     run: Callable[[BackendInput], BackendOutput]
@@ -143,6 +145,7 @@ class BackendSpec:
     describe: Callable[[Any], dict] | None = None
     help: str = ""
     offset_pass: bool = True
+    estimates_extrinsics: bool = False
 
     def settings(self, config: Any) -> dict:
         """The summary fields ``describe`` gives for this back-end's config section."""
@@ -154,12 +157,13 @@ _loaded = False
 
 
 def register_backend(name: str, *, section: str | None = None, reads: tuple[str, ...] = (),
-                     describe: Callable[[Any], dict] | None = None, help: str = "", offset_pass: bool = True):
+                     describe: Callable[[Any], dict] | None = None, help: str = "", offset_pass: bool = True,
+                     estimates_extrinsics: bool = False):
     """Decorator: register ``run(BackendInput) -> BackendOutput`` under ``name``."""
     def deco(fn: Callable[[BackendInput], BackendOutput]):
         if name in _REGISTRY and _REGISTRY[name].run is not fn:
             raise ValueError(f"a back-end named {name!r} is already registered")
-        _REGISTRY[name] = BackendSpec(name, fn, section, tuple(reads), describe, help, offset_pass)
+        _REGISTRY[name] = BackendSpec(name, fn, section, tuple(reads), describe, help, offset_pass, estimates_extrinsics)
         return fn
     return deco
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..geometry import so3_exp
+from ..geometry import so3_exp, so3_log
 from ..types import InitResult, NavState
 
 # Blocks of Seed.cov_joint, the IMU error state [dtheta_W, b_g, v_W, b_a, p_W] (the MSCKF's).
@@ -42,6 +42,10 @@ class Seed:
     cov_ba: np.ndarray
     cov_bg: np.ndarray
     cov_joint: np.ndarray | None = None
+    # d(error state [dtheta_W, b_g, v_W, b_a, p_W]) / d(extrinsics' error [dphi, dp_BC]), (15, 6):
+    # how the closed form's answer moves with the camera-IMU extrinsics it was given
+    # (pipeline.extrinsics_sensitivity); None when not measured
+    ext_jacobian: np.ndarray | None = None
 
     def error_covariance(self) -> np.ndarray:
         """The covariance (15, 15) of the IMU error state [dtheta_W, b_g, v_W, b_a, p_W]:
@@ -56,6 +60,28 @@ class Seed:
         P[JOINT_BA, JOINT_BA], P[JOINT_POS, JOINT_POS] = self.cov_ba, self.cov_pos
         return P
 
+    def with_extrinsics(self, rot_sigma: float, pos_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+        """(P (15, 15), P_x (15, 6)): the error state's covariance and its cross-covariance with
+        the extrinsics' error [dphi, dp_BC] (R_BC = Exp(dphi) R_BC_hat, p_BC = p_BC_hat + dp_BC;
+        prior ``rot_sigma`` [rad], ``pos_sigma`` [m] per axis), for a back-end that estimates
+        them. The closed form was solved with the extrinsics as given, so its error is
+        e = e_own + J de with J = ``ext_jacobian``: P = P_own + J S J^T, P_x = J S
+        (docs/camera_model.md). Without J, the looser :meth:`widened` and no correlation."""
+        S = np.diag(np.r_[np.full(3, rot_sigma ** 2), np.full(3, pos_sigma ** 2)])
+        if self.ext_jacobian is None:
+            return self.widened(rot_sigma).error_covariance(), np.zeros((15, 6))
+        J = self.ext_jacobian
+        return self.error_covariance() + J @ S @ J.T, J @ S
+
+    def with_added(self, dP: np.ndarray) -> "Seed":
+        """The seed with ``dP`` (15, 15, the error state's layout) more uncertainty, in its joint
+        covariance and its separate blocks alike."""
+        R = self.state.R_W_B
+        joint = None if self.cov_joint is None else self.cov_joint + dP
+        return replace(self, cov_joint=joint, cov_rot=self.cov_rot + R.T @ dP[JOINT_TH, JOINT_TH] @ R,
+                       cov_vel=self.cov_vel + dP[JOINT_VEL, JOINT_VEL], cov_ba=self.cov_ba + dP[JOINT_BA, JOINT_BA],
+                       cov_bg=self.cov_bg + dP[JOINT_BG, JOINT_BG], cov_pos=self.cov_pos + dP[JOINT_POS, JOINT_POS])
+
     def widened(self, rot_sigma: float) -> "Seed":
         """The seed with ``rot_sigma`` [rad] more attitude uncertainty per axis and the velocity's
         turn by it, |v| rot_sigma: what a closed form solved with the camera-IMU extrinsics as given
@@ -69,6 +95,21 @@ class Seed:
             joint[JOINT_TH, JOINT_TH] += d_rot  # isotropic: the same in the world frame
             joint[JOINT_VEL, JOINT_VEL] += d_vel
         return replace(self, cov_rot=self.cov_rot + d_rot, cov_vel=self.cov_vel + d_vel, cov_joint=joint)
+
+
+def error_state(a: NavState, b: NavState) -> np.ndarray:
+    """b - a in the error state [dtheta_W, b_g, v_W, b_a, p_W] (15,): R_b = Exp(dtheta_W) R_a."""
+    return np.r_[so3_log(b.R_W_B @ a.R_W_B.T), b.b_g - a.b_g, b.v_W - a.v_W, b.b_a - a.b_a, b.p_W - a.p_W]
+
+
+def without_yaw(J: np.ndarray, v_W: np.ndarray) -> np.ndarray:
+    """J (15, k) over the error state with its world-yaw part removed: each seed sets its world's
+    yaw to 0, so two seeds differ by a turn of the world about z (dtheta_z = psi, dv = psi e_z x v)
+    that is the gauge, not an error; near a vertical body axis a small tilt moves it a lot."""
+    u = np.zeros(15)
+    u[2] = 1.0
+    u[JOINT_VEL] = np.cross([0.0, 0.0, 1.0], v_W)
+    return J - np.outer(u, J[2])
 
 
 def world_from_gravity(g_B0: np.ndarray) -> np.ndarray:

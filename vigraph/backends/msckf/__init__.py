@@ -7,7 +7,7 @@ this package loads none of the filter (filter.py is imported when the back-end r
 from ..base import BackendInput, BackendOutput, register_backend
 
 
-@register_backend("msckf", section="msckf", reads=("camera",), offset_pass=False,
+@register_backend("msckf", section="msckf", reads=("camera",), offset_pass=False, estimates_extrinsics=True,
                   describe=lambda c: {"fej": c.fej, "fej_measurement": c.fej_measurement},
                   help="the MSCKF (EKF, covariance form)")
 def run(inp: BackendInput) -> BackendOutput:

@@ -203,7 +203,12 @@ class Msckf:
             if self.td_sigma0 is not None:
                 P0[TD, TD] = self.td_sigma0 ** 2
             if self.EXT is not None:
+                # the seed was solved with the extrinsics as given: its error is correlated with
+                # theirs (Seed.with_extrinsics; without that the filter is 5-10 sigma off)
                 e = self.EXT.start
+                P0[:N_IMU, :N_IMU], cross = seed.with_extrinsics(*self.ext_sigma0)
+                P0[:N_IMU, e:e + 6] = cross
+                P0[e:e + 6, :N_IMU] = cross.T
                 P0[e:e + 3, e:e + 3] = np.eye(3) * self.ext_sigma0[0] ** 2
                 P0[e + 3:e + 6, e + 3:e + 6] = np.eye(3) * self.ext_sigma0[1] ** 2
         self.state.start(P0)
@@ -654,8 +659,7 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
 def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma)
-    # the seed was solved with the extrinsics as given: as uncertain as they are (Seed.widened)
-    f.start(inp.seed if extrinsics_sigma is None else inp.seed.widened(extrinsics_sigma[0]))
+    f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()

@@ -7,7 +7,7 @@ gtsam; importing it does not (the registration below loads runner.py when the ba
 from ..base import BackendInput, BackendOutput, register_backend
 
 
-@register_backend("smoother", section="smoother", reads=("camera", "msckf"), offset_pass=False,
+@register_backend("smoother", section="smoother", reads=("camera", "msckf"), offset_pass=False, estimates_extrinsics=True,
                   describe=lambda c: {"mode": c.mode},
                   help="GTSAM smoother: iSAM2, fixed-lag or batch (smoother.mode)")
 def run(inp: BackendInput) -> BackendOutput:

@@ -23,11 +23,14 @@ with ``msckf.time_offset_sigma`` (the MSCKF's, so both estimate from the same pr
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 import gtsam
 
 from ...geometry import so3_log
+from ..seed import JOINT_BA, JOINT_BG, JOINT_POS, JOINT_TH, JOINT_VEL, Seed
 
 # The tie C(j) = X(j) D E's sigma [rad, m]: far below anything a camera resolves (0.1 mm,
 # 0.006 deg), and not so small that its information (1e8) breaks the solvers' conditioning.
@@ -55,15 +58,17 @@ class CameraCalibration:
         """The calibration's variables: E and / or t_d, those estimated."""
         return [k for k, on in ((E_KEY, self.extrinsics), (TD_KEY, self.time_offset)) if on is not None]
 
-    def start(self, graph, values, E=None, td: float = 0.0) -> None:
+    def start(self, graph, values, E=None, td: float = 0.0, e_prior: bool = True) -> None:
         """The estimated E and t_d with their priors (at the calibration's, or a restart's last
-        estimates); a value not estimated is no variable (the tie holds it)."""
+        estimates); a value not estimated is no variable (the tie holds it). ``e_prior`` False:
+        E's prior is the seed's joint one (:meth:`seed_prior`), E starts at ``E``."""
         if self.extrinsics is not None:
             E = self.T_B_C if E is None else E
             values.insert(E_KEY, E)
             rot, pos = self.extrinsics
             sig = np.r_[np.full(3, rot), np.full(3, pos)]
-            graph.add(gtsam.PriorFactorPose3(E_KEY, E, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            if e_prior:
+                graph.add(gtsam.PriorFactorPose3(E_KEY, E, gtsam.noiseModel.Diagonal.Sigmas(sig)))
         if self.time_offset is not None:
             values.insert(TD_KEY, np.array([td]))
             graph.add(gtsam.PriorFactorVector(TD_KEY, np.array([td]),
@@ -96,6 +101,43 @@ class CameraCalibration:
             return e
 
         return gtsam.CustomFactor(self.tie_noise, keys, error)
+
+    def seed_prior(self, seed: Seed, keys: tuple, pose0, v0: np.ndarray, b0):
+        """One prior on (X, V, B, E) = ``keys`` + E at the seed (pose0, v0, b0) and the
+        calibration: the seed was solved with the extrinsics as given, so its error is
+        correlated with theirs (Seed.with_extrinsics; the seed's own blocks as the separate priors
+        have them). Covariance in GTSAM's tangents: Pose3 [body rotation, body translation],
+        world velocity, bias [b_a, b_g], E's [camera-frame rotation, translation]
+        (R_BC = Exp(dphi) R_BC_hat is E Exp(R_BC^T dphi))."""
+        rot, pos = self.extrinsics
+        P, cross = replace(seed, cov_joint=None).with_extrinsics(rot, pos)
+        cov = np.zeros((21, 21))  # EKF layout [th_W, b_g, v, b_a, p_W, dphi, dp_BC]
+        cov[:15, :15], cov[:15, 15:], cov[15:, :15] = P, cross, cross.T
+        cov[15:18, 15:18], cov[18:21, 18:21] = np.eye(3) * rot ** 2, np.eye(3) * pos ** 2
+        R, R_BC = pose0.rotation().matrix(), self.T_B_C.rotation().matrix()
+        T = np.zeros((21, 21))
+        T[0:3, JOINT_TH], T[3:6, JOINT_POS], T[6:9, JOINT_VEL] = R.T, R.T, np.eye(3)
+        T[9:12, JOINT_BA], T[12:15, JOINT_BG] = np.eye(3), np.eye(3)
+        T[15:18, 15:18], T[18:21, 18:21] = R_BC.T, R_BC.T
+        C_g = T @ cov @ T.T
+        noise = gtsam.noiseModel.Gaussian.Covariance(0.5 * (C_g + C_g.T))
+        X_key, V_key, B_key = keys
+        v0, b0v, E0 = np.asarray(v0, float), b0.vector(), self.T_B_C
+
+        def error(this, values, H):
+            eX = gtsam.Pose3.Logmap(pose0.between(values.atPose3(X_key)))
+            eE = gtsam.Pose3.Logmap(E0.between(values.atPose3(E_KEY)))
+            e = np.r_[eX, values.atVector(V_key) - v0, values.atConstantBias(B_key).vector() - b0v, eE]
+            if H is not None:
+                H[0] = np.vstack([gtsam.Pose3.LogmapDerivative(eX), np.zeros((15, 6))])
+                H[1] = np.zeros((21, 3))
+                H[1][6:9] = np.eye(3)
+                H[2] = np.zeros((21, 6))
+                H[2][9:15] = np.eye(6)
+                H[3] = np.vstack([np.zeros((15, 6)), gtsam.Pose3.LogmapDerivative(eE)])
+            return e
+
+        return gtsam.CustomFactor(noise, [X_key, V_key, B_key, E_KEY], error)
 
     @staticmethod
     def camera_value(body, E, td: float, tau: np.ndarray):

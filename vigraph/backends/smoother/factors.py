@@ -239,9 +239,14 @@ class KeyframeFactors:
         pim = self.stream.preintegrate(int(t[frame0]), int(t[frame1]), b)
         return gtsam.CombinedImuFactor(X(j - 1), V(j - 1), X(j), V(j), B(j - 1), B(j), pim), pim
 
-    def priors(self, graph, j: int, seed: Seed, state, b) -> None:
+    def priors(self, graph, j: int, seed: Seed, state, b, with_extrinsics: bool = False) -> None:
         """Separate priors on X(j), V(j), B(j) at (state: a NavState, b) with the seed's
-        covariances (the position's turned into GTSAM's body-frame translation perturbation)."""
+        covariances (the position's turned into GTSAM's body-frame translation perturbation).
+        ``with_extrinsics`` (and E estimated): one joint prior on them and E instead
+        (CameraCalibration.seed_prior; calib.start then adds none on E)."""
+        if with_extrinsics and self.calib is not None and self.calib.extrinsics is not None:
+            graph.add(self.calib.seed_prior(seed, (X(j), V(j), B(j)), state.pose(), state.velocity(), b))
+            return
         cov = np.zeros((6, 6))
         cov[:3, :3] = seed.cov_rot
         R = state.pose().rotation().matrix()

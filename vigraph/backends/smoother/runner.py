@@ -196,7 +196,7 @@ class IncrementalSmoother:
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             if j == self.first_j:
-                self.f.priors(graph, j, seed, nav, b)
+                self.f.priors(graph, j, seed, nav, b, with_extrinsics=True)
             else:
                 factor, pim = self.f.imu_factor(j, int(keyframes[j - 1]), f, b)
                 graph.add(factor)
@@ -206,7 +206,7 @@ class IncrementalSmoother:
             values.insert(B(j), b)
             if calib is not None:
                 if j == self.first_j:
-                    calib.start(graph, values, *self.calib_now)
+                    calib.start(graph, values, *self.calib_now, e_prior=False)
                 self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
             ids, z = self.f.observations(f)
             if self.cfg.zupt and j > self.first_j and self.f.at_rest(int(keyframes[j - 1]), f, b, prev, ids, z):
@@ -515,11 +515,11 @@ class BatchSmoother:
             if j > 0:
                 graph.add(self.f.imu_factor(j, int(keyframes[j - 1]), int(keyframes[j]), init[j - 1][1])[0])
         nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
-        self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g))
+        self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g), with_extrinsics=True)
         calib = self.f.calib
         if calib is not None:  # from the warm start's estimates
             E0, td0 = getattr(self, "calib_now", None) or (calib.T_B_C, 0.0)
-            calib.start(graph, values, E0, td0)
+            calib.start(graph, values, E0, td0, e_prior=False)
             for j in range(n):
                 self.f.camera(graph, values, j, int(keyframes[j]), init[j][0], init[j][1], E0, td0)
         obs, prev = {}, {}
@@ -615,8 +615,6 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     cfg: SmootherConfig = inp.config
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
     calib = calibration_of(inp)
-    if calib is not None and calib.extrinsics is not None:  # solved with the extrinsics as given
-        seed = seed.widened(calib.extrinsics[0])
     factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calib)
     result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
