@@ -117,20 +117,23 @@ def speed_section(args, root: Path, repeats: int = 3) -> None:
     all three (readout, time offset, extrinsics): medians of ``repeats`` runs."""
     import numpy as np
     print("\n| sequence | readout [ms] | nothing modelled [s] | readout modelled [s] | all three [s] "
-          "| all / nothing | features used: nothing -> all |")
-    print("|---|---|---|---|---|---|---|")
+          "| all / nothing | + the seed's calibration [s] | all with it / nothing | features used: nothing -> all |")
+    print("|---|---|---|---|---|---|---|---|---|")
     variants = (("nothing", {"camera.readout_s": 0.0}), ("readout", {}),
                 ("all", {"camera.estimate_time_offset": True, "camera.estimate_extrinsics": True}))
     for seq in args.sequences:
         for ro in (0.0, max(args.readouts_ms)):
             ds = read_dataset(dataset(seq, "euroc", ro, args.duration, args.render, root), warn=False)
-            t, used = {}, {}
+            t, used, cal = {}, {}, {}
             for name, v in variants:
                 runs = [ate(ds, "msckf", False, **v) for _ in range(repeats)]
                 t[name] = float(np.median([r[2] for r in runs]))
+                # the extrinsics' warm-up pass and the seed's re-solves (pipeline.calibrate_seed)
+                cal[name] = float(np.median([r[3]["wall_time_s"].get("seed_calibration_s", 0.0) for r in runs]))
                 used[name] = runs[0][3]["backend_stats"]["features_used"]
             print(f"| {seq} | {ro:g} | {t['nothing']:.2f} | {t['readout']:.2f} | {t['all']:.2f} | "
-                  f"{t['all'] / t['nothing']:.2f} | {used['nothing']} -> {used['all']} |", flush=True)
+                  f"{t['all'] / t['nothing']:.2f} | {cal['all']:.2f} | {(t['all'] + cal['all']) / t['nothing']:.2f} | "
+                  f"{used['nothing']} -> {used['all']} |", flush=True)
 
 
 def main():

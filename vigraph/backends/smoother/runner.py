@@ -261,7 +261,16 @@ class IncrementalSmoother:
 
     def _params(self):
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(self.cfg.relinearize_threshold)
+        thr = self.cfg.relinearize_threshold
+        if self.f.calib is None:
+            p.setRelinearizeThreshold(thr)
+        else:  # the camera poses and calibration, stiffly tied to the body, relinearised sooner
+            m = gtsam.ISAM2ThresholdMap()
+            tied = min(thr, RELINEARIZE_THRESHOLD_TIED)
+            for ch, n, t in (("x", 6, thr), ("v", 3, thr), ("b", 6, thr), ("l", 3, thr),
+                             ("c", 6, tied), ("e", 6, tied), ("d", 1, tied)):
+                m.insert((ch, np.full(n, t)))
+            p.setRelinearizeThreshold(m)
         p.relinearizeSkip = self.cfg.relinearize_skip
         return p
 
@@ -604,6 +613,13 @@ class BatchSmoother:
 # factor in the batch solve: its triangulation is degenerate at the start and flips to a
 # garbage point under any step, and Levenberg-Marquardt then finds no step that lowers the error.
 BATCH_MIN_BASELINE_M = 0.01
+
+# iSAM2's relinearisation threshold for the variables tied to the body by calibration.py's
+# stiff tie (camera poses C, extrinsics E, offset d). At the solver's 0.01 they moved that far
+# on a stale linearisation of a constraint with a 1e-4 sigma: estimating an exact calibration
+# cost iSAM2 1.26x its ATE on a V2_02 replay (0.0084 -> 0.0106 m); at 0.003 it is 0.0071 m,
+# for 1.7x the update time (docs/camera_model.md).
+RELINEARIZE_THRESHOLD_TIED = 0.003
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 
