@@ -217,6 +217,33 @@ def test_replay_follows_the_real_trajectory():
     assert res.tracks.features_per_frame().mean() > 100
 
 
+def test_a_looped_replay_goes_forth_and_back_smoothly():
+    """replay.loop: a duration longer than the ground truth (from replay.t0) plays it forth and
+    back, from rest, stopping at each end; its positions are the real trajectory's, and its IMU
+    still integrates onto it (the turns are as smooth as the rest)."""
+    from scipy.spatial import cKDTree
+    from vigraph.io.dataset import read_ground_truth
+    path = shared_path("euroc", "groundtruth", "V1_01_easy.txt")
+    real = read_ground_truth(path)
+    span = (real.t_ns[-1] - real.t_ns[0]) * 1e-9
+    cfg = apply_overrides(SimConfig(duration=20.0, noise=False), ["replay.loop=true", f"replay.t0={span - 8.0}"])
+    res = simulate(f"replay:{path}", cfg, seed=0)
+    gt = res.ground_truth
+    assert (gt.t_ns[-1] - gt.t_ns[0]) * 1e-9 > 19.9
+    assert np.linalg.norm(gt.v_W[0]) < 1e-3  # from rest
+    # every position is one of the real trajectory's (within the smoothing spline's few mm)
+    d, _ = cKDTree(real.p_W).query(gt.p_W[::20])
+    assert d.max() < 0.02
+    # legs of ~8 s: the speed goes to zero at each turn, and not between
+    t = (gt.t_ns - gt.t_ns[0]) * 1e-9
+    speed = np.linalg.norm(gt.v_W, axis=1)
+    for lo, hi in ((6.0, 11.0), (14.0, 19.0)):
+        assert speed[(t > lo) & (t < hi)].min() < 1e-3
+    assert speed[(t > 2.0) & (t < 6.0)].min() > 1e-2
+    pos, rot = integration_error(res)
+    assert pos < 2 * INTEGRATION_TOL_M and rot < 1e-5
+
+
 def test_tumvi_camera_model_replay():
     path = shared_path("tumvi", "groundtruth", "dataset-room2_512_16.txt")
     cfg = apply_overrides(SimConfig(duration=5.0, noise=False), ["camera.model=tumvi"])

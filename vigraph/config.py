@@ -275,13 +275,16 @@ class ReplayConfig(_Section):
     also holds ``render_boxes`` boxes (furniture, pillars: depth for parallax) standing on the
     floor at least ``box_clearance`` metres from the trajectory. ``rest_s`` > 0: the vehicle
     stands at the first pose for that long, then eases into the trajectory over ``ramp_s``
-    (a C2 time warp: speed and rate grow smoothly from zero), as a real sequence starts."""
+    (a C2 time warp: speed and rate grow smoothly from zero), as a real sequence starts.
+    ``loop``: a ``duration`` longer than the ground truth replays it forth and back (the
+    vehicle slows to a stop over ``ramp_s`` at each end and turns back), for long recordings."""
 
     t0: NonNegative = 0.0
     rest_s: NonNegative = 0.0
     ramp_s: NonNegative = 2.0
     knot_spacing: Positive = 0.1
     degree: Annotated[int, within(3, 9, why='a spline of degree >= 3 has continuous acceleration')] = 5
+    loop: bool = False
     room_margin: Positive = 2.5
     landmark_density: Positive = 4.0
     render_boxes: NonNegativeCount = 8

@@ -39,6 +39,7 @@ from .io.dataset import Dataset, read_dataset
 from .io.rosbag import topics_of
 from .io.states import write_states
 from .io.tum import write_tum
+from .memory import peak_rss_mb, rss_mb
 from .types import INIT_COV_LABELS, FeatureTracks, InitResult, Trajectory
 
 
@@ -113,13 +114,26 @@ def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) 
     """The seed with its ``ext_jacobian``: how the closed form's answer moves with the camera-IMU
     extrinsics it was given, for a back-end that estimates them (Seed.with_extrinsics). The
     window is solved again with R_BC turned, and p_BC moved, by one prior sigma along each body
-    axis (a secant over the range the prior allows). A start at rest does not use the camera
-    (J = 0); a window that no longer passes leaves J unknown (None: the back-end widens the seed
-    instead)."""
+    axis (a secant over the range the prior allows), each against the same window solved at the
+    given extrinsics. These solves keep to the features the closed form used, without its outlier
+    search (which would cost a second each and could pick other inliers). A start at rest does
+    not use the camera (J = 0); a window that no longer passes leaves J unknown (None: the
+    back-end widens the seed instead)."""
     seed = inp.seed
-    if init.branch == "standstill":
-        return dataclasses.replace(seed, ext_jacobian=np.zeros((15, 6)))
     from .geometry import so3_exp
+    tr = inp.tracks
+    keep = np.isin(tr.track_id, init.feature_ids)
+    tracks = FeatureTracks(tr.frame_t_ns, tr.frame_idx[keep], tr.track_id[keep], tr.uv[keep])
+    icfg = dataclasses.replace(cfg.init, robust=False)
+
+    def solve(T):
+        r = next(iter(run_windows(inp.imu, tracks, dataclasses.replace(inp.camera, T_B_C=T), inp.noise, icfg,
+                                  [inp.first_frame], gravity=cfg.gravity)))
+        return seed_from_init(r).state if r.ok else None
+
+    base = solve(inp.camera.T_B_C)
+    if base is None:
+        return seed
     steps = np.r_[np.full(3, np.radians(cfg.camera.extrinsics_sigma_deg)), np.full(3, cfg.camera.extrinsics_sigma_m)]
     J = np.zeros((15, 6))
     for i, step in enumerate(steps):
@@ -128,11 +142,10 @@ def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) 
             T[:3, :3] = so3_exp(step * np.eye(3)[i]) @ T[:3, :3]
         else:
             T[i - 3, 3] += step
-        again = next(iter(run_windows(inp.imu, inp.tracks, dataclasses.replace(inp.camera, T_B_C=T), inp.noise,
-                                      cfg.init, [inp.first_frame], gravity=cfg.gravity)))
-        if not again.ok:
+        moved = solve(T)
+        if moved is None:
             return seed
-        J[:, i] = error_state(seed.state, seed_from_init(again).state) / step
+        J[:, i] = error_state(base, moved) / step
     return dataclasses.replace(seed, ext_jacobian=without_yaw(J, seed.state.v_W))
 
 
@@ -212,6 +225,8 @@ def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple
         return dataclasses.replace(inp, seed=dataclasses.replace(inp.seed, ext_jacobian=np.zeros((15, 6)))), None, init
     sensitive = dataclasses.replace(inp, seed=extrinsics_sensitivity(inp, cfg, init))
     info = {"seed": "widened by its sensitivity to the extrinsics (no warm-up pass)"}
+    if insensitive(sensitive.seed, c):
+        return sensitive, {"seed": "as solved: the extrinsics' prior moves it by less than its own sigmas"}, init
     if c.extrinsics_warmup_s > 0:
         info = warmup_extrinsics(sensitive, cfg)
         if "T_B_C" in info and info.get("sigma_ok"):
@@ -231,6 +246,18 @@ def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple
                 return dataclasses.replace(inp, seed=seed), info, again
             info["seed"] = f"widened by its sensitivity: the window fails at these extrinsics ({again.status})"
     return sensitive, info, init
+
+
+def insensitive(seed: Seed, camera) -> bool:
+    """The extrinsics' prior moves the seed by less than half its own sigma in every component
+    (the sensitivity J S J^T against the seed's covariance): no warm-up pass is needed."""
+    J = seed.ext_jacobian
+    if J is None:
+        return False
+    S = np.r_[np.full(3, np.radians(camera.extrinsics_sigma_deg)), np.full(3, camera.extrinsics_sigma_m)] ** 2
+    added = np.einsum("ij,j,ij->i", J, S, J)
+    own = np.diag(seed.error_covariance())
+    return bool(np.all(added <= 0.25 * own))
 
 
 def warmup_extrinsics(inp: BackendInput, cfg: RunConfig) -> dict:
@@ -419,6 +446,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
+    memory = {"load": _memory()}
     t = time.perf_counter()
     bar = None
     if progress:
@@ -452,6 +480,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         search = est
     init = search.result
     timings["init_s"] = time.perf_counter() - t
+    memory["init"] = _memory()
     refined = None
     if cfg.camera.estimate_time_offset and spec.offset_pass:
         t = time.perf_counter()
@@ -468,6 +497,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     t = time.perf_counter()
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t
+    memory["backend"] = _memory()
     if log is not None:
         t = time.perf_counter()
         log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
@@ -489,6 +519,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         **({} if warmup is None else {"extrinsics_warmup": warmup}),
         "sequence_s": float(duration), "wall_time_s": timings,
+        "peak_rss_mb": peak_rss_mb(), "memory_mb": memory,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),
         "backend_stats": out_b.stats.summary(), "dataset_warnings": list(ds.warnings), "imu_noise": imu_noise,
@@ -517,6 +548,11 @@ def init_json(init: InitResult) -> dict:
             "condition": init.condition, "cov_labels": list(INIT_COV_LABELS),
             "cov": [arr(r) for r in init.cov], "notes": list(init.notes),
             "timings_ms": {k: float(v) for k, v in init.timings_ms.items()}}
+
+
+def _memory() -> dict:
+    """The process's resident memory now and its peak so far [MB], after a stage."""
+    return {"rss": round(rss_mb(), 1), "peak_rss": round(peak_rss_mb(), 1)}
 
 
 def write_run(out: Path, result: RunResult, cfg: RunConfig) -> None:

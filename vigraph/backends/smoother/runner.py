@@ -24,7 +24,6 @@ Each returns a :class:`SmootherResult`; :func:`run_smoother` is the ``smoother``
 
 from __future__ import annotations
 
-import resource
 import time
 from dataclasses import dataclass, field, replace
 
@@ -34,6 +33,7 @@ import gtsam
 from gtsam.symbol_shorthand import B, L, V, X
 
 from ...config import SmootherConfig
+from ...memory import peak_rss_mb, rss_mb
 from ...types import FeatureTracks
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
@@ -103,7 +103,7 @@ class _Record:
     zupts: int = 0
     vision_factors: int = 0
     update_ms: list = field(default_factory=list)
-    rss_kb: list = field(default_factory=list)
+    rss_mb: list = field(default_factory=list)
     calibration: dict = field(default_factory=dict)
 
     def fail(self, e: Exception) -> None:
@@ -113,13 +113,12 @@ class _Record:
             self.messages.append(msg[:200])
 
     def stats(self, keyframes: int, **extra) -> SmootherStats:
-        rss = self.rss_kb[:: max(1, len(self.rss_kb) // 50)]
+        rss = self.rss_mb[:: max(1, len(self.rss_mb) // 50)]
         return SmootherStats(update_ms=tuple(self.update_ms), failures_recovered=self.failures,
                              failure_messages=tuple(self.messages), keyframes=keyframes,
                              zero_velocity_updates=self.zupts, camera_updates=self.vision_factors,
                              covariance_failures=self.covariance_failures,
-                             peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                             rss_mb_by_keyframe=tuple(r / 1024 for r in rss), calibration=self.calibration,
+                             peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
                              time_offset_s=self.calibration.get("time_offset_s", {}), **extra)
 
 
@@ -230,7 +229,7 @@ class IncrementalSmoother:
                 self.observe(f, int(self.t[f]), nav.pose().rotation().matrix(), nav.pose().translation())
             self._after_keyframe(j, est, covs)
             self.record.update_ms.append((time.perf_counter() - started) * 1e3)
-            self.record.rss_kb.append(_rss_kb())
+            self.record.rss_mb.append(rss_mb())
         self._finish(est, covs)
         return est, covs
 
@@ -651,15 +650,6 @@ def calibration_of(inp: BackendInput) -> CameraCalibration | None:
     if ext is None and td is None:
         return None
     return CameraCalibration(inp.camera.T_B_C, ext, td)
-
-
-def _rss_kb() -> float:
-    """Current resident set size [kB] (Linux /proc; the peak where unavailable)."""
-    try:
-        with open("/proc/self/statm") as fh:
-            return int(fh.read().split()[1]) * (resource.getpagesize() / 1024)
-    except OSError:
-        return float(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 
 
 def _baseline(init: dict, seg: list) -> float:

@@ -186,14 +186,24 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
         raise ConfigError(f"replay.t0 = {rc.t0} s is outside the ground truth (0 to {t_all[-1]:.1f} s)")
     t_start = rc.t0
     duration = cfg.duration
-    if t_start + duration > t_all[-1]:
+    looped = rc.loop and t_start + duration > t_all[-1]
+    if t_start + duration > t_all[-1] and not looped:
         duration = float(t_all[-1] - t_start)
         notes.append(f"the ground truth ends after {duration:.2f} s of replay; duration shortened")
-    sel = (t_all >= t_start - MOTION_MARGIN_S) & (t_all <= t_start + duration + MOTION_MARGIN_S)
+    span = t_all[-1] - t_start if looped else duration
+    sel = (t_all >= t_start - MOTION_MARGIN_S) & (t_all <= t_start + span + MOTION_MARGIN_S)
     motion = SplineMotion.fit(int(gt.t_ns[0]), t_all[sel], gt.p_W[sel],
                               rotations_to_quats(gt.R_W_B[sel]), rc.knot_spacing, rc.degree)
-    duration = min(duration, motion.t_end - t_start)
     t_start_ns = int(gt.t_ns[0]) + int(round(t_start * 1e9))
+    if looped:
+        leg = min(span, motion.t_end - t_start)
+        if leg <= 2 * rc.ramp_s:
+            raise ConfigError(f"replay.loop: {leg:.1f} s of ground truth from replay.t0 is too short to turn "
+                              f"back in (replay.ramp_s = {rc.ramp_s} s)")
+        motion = forth_and_back(motion, t_start, leg, duration, rc.ramp_s, t_start_ns)
+        t_start = 0.0
+        notes.append(f"the {leg:.1f} s of ground truth replayed forth and back to {duration:g} s")
+    duration = min(duration, motion.t_end - t_start)
     if rc.rest_s > 0:
         motion = start_at_rest(motion, t_start, duration, rc.rest_s, rc.ramp_s, t_start_ns)
         duration, t_start_ns = motion.t_end, motion.t0_ns
@@ -229,6 +239,30 @@ def start_at_rest(motion: SplineMotion, t_start: float, duration: float, rest_s:
     total = rest_s + ramp_s / 2 + duration
     u = np.linspace(0.0, total, int(np.ceil(total / REST_SAMPLE_S)) + 1)
     tau = t_start + np.minimum(rest_warp(u, rest_s, ramp_s), duration)
+    return SplineMotion.interpolate(t_start_ns, u, motion.position(tau), motion.quaternion(tau))
+
+
+def forth_and_back(motion: SplineMotion, t_start: float, leg: float, duration: float, ramp_s: float,
+                   t_start_ns: int) -> SplineMotion:
+    """``motion`` over [t_start, t_start + leg] [s] played forth, back, forth ... for ``duration``
+    [s]. The time rate is 0 at each turn and rises to +-1 (falls back to 0) by a smoothstep over
+    ``ramp_s / 2``: the vehicle starts from rest, slows to a stop at each end and turns back, its
+    acceleration continuous. A rate-1 stretch plus two half-ramps (mean rate 5/8 each) covers the
+    leg, so turns are P = leg + 3/8 ramp_s apart. The new motion starts (t = 0) at
+    ``t_start_ns``."""
+    du = REST_SAMPLE_S
+    u = np.arange(0.0, duration + MOTION_MARGIN_S + du / 2, du)
+    half = ramp_s / 2
+    P = leg + 0.375 * ramp_s
+    k, r = np.divmod(u, P)
+    smooth = lambda x: x * x * (3 - 2 * x)  # noqa: E731
+    f = np.ones_like(u)
+    start, end = r < half, r > P - half
+    f[start] = 2 * smooth(0.5 + r[start] / ramp_s) - 1
+    f[end] = 1 - 2 * smooth((r[end] - (P - half)) / ramp_s)
+    rate = np.where(k % 2 == 0, f, -f)
+    tau = np.r_[0.0, np.cumsum(0.5 * (rate[1:] + rate[:-1]) * du)]
+    tau = t_start + np.clip(tau, 0.0, leg)
     return SplineMotion.interpolate(t_start_ns, u, motion.position(tau), motion.quaternion(tau))
 
 
