@@ -430,10 +430,15 @@ class SmootherConfig(_Section):
     ``max_factor_keyframes``: a longer track continues in a new smart factor (overlapping by one
     keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
     ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
-    (sigma per sqrt(s)). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    (sigma per sqrt(s)), added to the preintegrated position's: at 1e-4 (1e-9 m^2 over a 0.1 s
+    keyframe interval, beside the EuRoC accelerometer's 1.3e-9) iSAM2 met an indeterminate
+    system after 5 minutes of the circle at 1 px, and lost every covariance to the restart;
+    at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve;
     ``batch_keyframe``: the batch's keyframe policy (default 'every': an offline solve uses
-    every frame; its warm start, an iSAM2 run, keeps ``keyframe``); ``batch_landmarks``:
+    every frame; its warm start keeps ``keyframe``); ``batch_warm_start``: the incremental run
+    that gives the solve its start, 'fixed-lag' (flat memory, docs/long_recording.md) or
+    'isam2' (its memory grows with the sequence); ``batch_landmarks``:
     'explicit' (every track one landmark variable with projection factors: the bundle
     adjustment, default; its covariances from smart factors of ``batch_max_factor_keyframes``
     keyframes at the solution) or 'smart' (smart factors of that length, whose degeneracy
@@ -461,8 +466,9 @@ class SmootherConfig(_Section):
     batch_max_factor_keyframes: Annotated[int, Range(lo=0, why='0 = never split; else >= 2')] = 60
     batch_landmarks: Literal["explicit", "smart"] = "explicit"
     batch_keyframe: Literal["every", "time", "parallax"] = "every"
+    batch_warm_start: Literal["fixed-lag", "isam2"] = "fixed-lag"
     lag_s: Positive = 3.0
-    integration_sigma: Positive = 1e-4
+    integration_sigma: Positive = 3e-4
     imu_substeps: Count = 2
     isam2_iterations: NonNegativeCount = 0
     relinearize_threshold: Positive = 0.01

@@ -17,8 +17,8 @@ solver from the last good state with priors, and is counted.
   about to leave the window), so the smoother marginalises it with the poses and no factor is
   ever removed.
 - :class:`BatchSmoother`: Levenberg-Marquardt over all keyframes (including those before the
-  initialisation window, seeded by integrating the IMU backwards), warm-started from an iSAM2
-  run without covariances.
+  initialisation window, seeded by integrating the IMU backwards), warm-started from a
+  fixed-lag (or, ``batch_warm_start``, an iSAM2) run without covariances.
 Each returns a :class:`SmootherResult`; :func:`run_smoother` is the ``smoother`` back-end.
 """
 
@@ -108,7 +108,8 @@ class _Record:
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+        msg = " ".join(lines[:2]) if lines else type(e).__name__  # gtsam names the variable on line 2
         if len(self.messages) < MAX_MESSAGES:
             self.messages.append(msg[:200])
 
@@ -271,6 +272,9 @@ class IncrementalSmoother:
                 m.insert((ch, np.full(n, t)))
             p.setRelinearizeThreshold(m)
         p.relinearizeSkip = self.cfg.relinearize_skip
+        import os
+        if os.environ.get("ISAM_QR"):
+            p.setFactorization("QR")
         return p
 
     # -- the strategy's part -------------------------------------------------------------------
@@ -459,8 +463,8 @@ class FixedLagSmoother(IncrementalSmoother):
 
 class BatchSmoother:
     """Levenberg-Marquardt over all keyframes from the sequence start, warm-started from an
-    iSAM2 run (without covariances) from the seed's frame; the keyframes before it are
-    integrated backwards from the seed's keyframe."""
+    incremental run (``batch_warm_start``: fixed-lag or iSAM2, without covariances) from the
+    seed's frame; the keyframes before it are integrated backwards from the seed's keyframe."""
 
     def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig):
         self.f = factors
@@ -481,12 +485,16 @@ class BatchSmoother:
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
         warm_kfs = select_keyframes(tracks, first, last, self.cfg)
-        warm_start = Isam2Smoother(self.f, self.cfg, covariances=False, record=self.record)
+        strategy = FixedLagSmoother if self.cfg.batch_warm_start == "fixed-lag" else Isam2Smoother
+        warm_start = strategy(self.f, self.cfg, covariances=False, record=self.record)
         warm_start.observe = observe
         warm, _ = warm_start.smooth(seed, warm_kfs, each)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
         self.calib_now = warm_start.calib_now
+        # the warm start's solver (iSAM2's Bayes tree: 2.2 GB after 5 minutes) is not needed for
+        # the solve: freed before it, not held beside the bundle adjustment's
+        del warm_start
         est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
                                                              {int(warm_kfs[j]): x for j, x in warm.items()})
         stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
