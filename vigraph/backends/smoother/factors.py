@@ -100,8 +100,7 @@ class Projection:
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_noise)
         self.params = gtsam.SmartProjectionParams()
         self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
-        import os
-        self.params.setLinearizationMode(getattr(gtsam.LinearizationMode, os.environ.get("SMART_LIN", "HESSIAN")))
+        self.params.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
         self.params.setLandmarkDistanceThreshold(cfg.landmark_distance_threshold)
         self.params.setDynamicOutlierRejectionThreshold(cfg.outlier_threshold)
         self.params.setRankTolerance(cfg.rank_tolerance)

@@ -272,9 +272,6 @@ class IncrementalSmoother:
                 m.insert((ch, np.full(n, t)))
             p.setRelinearizeThreshold(m)
         p.relinearizeSkip = self.cfg.relinearize_skip
-        import os
-        if os.environ.get("ISAM_QR"):
-            p.setFactorization("QR")
         return p
 
     # -- the strategy's part -------------------------------------------------------------------
