@@ -558,9 +558,13 @@ class BatchSmoother:
             lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
             result = lm.optimize()
             iters = int(lm.iterations())
+            del lm
         except RuntimeError as e:
             self.record.fail(e)
             result = values
+        errors = graph.error(values), graph.error(result)
+        if explicit:  # the bundle adjustment's factors are not needed for the covariances
+            graph = None
         est = {j: (gtsam.NavState(result.atPose3(X(j)), result.atVector(V(j))), result.atConstantBias(B(j)))
                for j in range(n)}
         covs = {}
@@ -571,7 +575,9 @@ class BatchSmoother:
                 # large) and on the peer set found the system indeterminate. The covariances come
                 # from the smart-factor graph of the same measurements at the solution instead:
                 # tracks split into segments of batch_max_factor_keyframes, so they are larger
-                # than the bundle adjustment's (docs/smoother.md "Batch")
+                # than the bundle adjustment's (docs/smoother.md "Batch"). The marginals' Bayes
+                # tree is most of the batch's memory: 5.3 GB after 5 minutes with segments of 60,
+                # 2.7 GB with 15, whose covariances are 4x too large (docs/long_recording.md)
                 cov_graph = graph
                 if explicit:
                     cov_graph = gtsam.NonlinearFactorGraph()
@@ -586,7 +592,7 @@ class BatchSmoother:
                 self.record.fail(e)
         if calib is not None and not self.record.calibration.get("extrinsics", {}).get("sigma_rot_deg"):
             self.record.calibration = calib.summary(result)
-        return est, covs, graph.error(values), graph.error(result), iters
+        return est, covs, errors[0], errors[1], iters
 
     def _usable(self, o: list, init: dict, n_track: int) -> bool:
         """A track (segment) gets factors: enough observations and a baseline."""
