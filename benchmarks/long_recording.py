@@ -50,7 +50,7 @@ def dataset(scenario: str, minutes: float, root: Path) -> Path:
 
 def run_one(ds: Path, backend: str, out: Path, timeout: float) -> dict:
     """One ``vigraph run`` process: its row of the table (or the reason it has none)."""
-    cmd = [sys.executable, "-m", "vigraph", "run", str(ds), "--out", str(out), *BACKENDS[backend],
+    cmd = [sys.executable, "-c", "from vigraph.cli import entry; entry()", "run", str(ds), "--out", str(out), *BACKENDS[backend],
            "--set", "init.pixel_noise=0.5", "--set", "smoother.pixel_noise=0.5", "--set", "msckf.pixel_noise=0.5"]
     t = time.perf_counter()
     try:
