@@ -433,7 +433,8 @@ class SmootherConfig(_Section):
     (sigma per sqrt(s)), added to the preintegrated position's: at 1e-4 (1e-9 m^2 over a 0.1 s
     keyframe interval, beside the EuRoC accelerometer's 1.3e-9) iSAM2 met an indeterminate
     system after 5 minutes of the circle at 1 px, and lost every covariance to the restart;
-    at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged
+    (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve;
     ``batch_keyframe``: the batch's keyframe policy (default 'every': an offline solve uses
     every frame; its warm start keeps ``keyframe``); ``batch_warm_start``: the incremental run
@@ -615,6 +616,11 @@ class CameraRunConfig(_Section):
     extrinsics_warmup_s: NonNegative = 5.0
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
+
+    @property
+    def extrinsics_sigmas(self) -> tuple[float, float]:
+        """The extrinsics' prior sigmas per axis: (rotation [rad], translation [m])."""
+        return float(np.radians(self.extrinsics_sigma_deg)), float(self.extrinsics_sigma_m)
 
 
 @dataclass(frozen=True)

@@ -27,12 +27,14 @@ import numpy as np
 
 from . import __version__
 from .backends import BackendInput, get_backend
-from .backends.seed import Seed, error_state, seed_from_init, without_yaw
+from .backends.seed import Seed, error_state, extrinsics_variances, seed_from_init, without_yaw
+from .geometry import so3_exp
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import DatasetError, VigraphError, VigraphWarning
 from .imu_noise import estimate_noise, noise_to_use, sigma_as_density_error
 from .init.extrinsic_check import inverted_extrinsics_error
-from .init import InitSearch, first_initialization, run_windows, start_of_sequence
+from .init import InitSearch, first_initialization, start_of_sequence
+from .init.driver import solve_start
 from .io.atomic import write_json_atomic, write_text_atomic
 from .io.outputs import check_output
 from .io.dataset import Dataset, read_dataset
@@ -120,21 +122,19 @@ def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) 
     not use the camera (J = 0); a window that no longer passes leaves J unknown (None: the
     back-end widens the seed instead)."""
     seed = inp.seed
-    from .geometry import so3_exp
     tr = inp.tracks
     keep = np.isin(tr.track_id, init.feature_ids)
     tracks = FeatureTracks(tr.frame_t_ns, tr.frame_idx[keep], tr.track_id[keep], tr.uv[keep])
     icfg = dataclasses.replace(cfg.init, robust=False)
 
     def solve(T):
-        r = next(iter(run_windows(inp.imu, tracks, dataclasses.replace(inp.camera, T_B_C=T), inp.noise, icfg,
-                                  [inp.first_frame], gravity=cfg.gravity)))
+        r = solve_again(inp, cfg, dataclasses.replace(inp.camera, T_B_C=T), tracks, icfg)
         return seed_from_init(r).state if r.ok else None
 
     base = solve(inp.camera.T_B_C)
     if base is None:
         return seed
-    steps = np.r_[np.full(3, np.radians(cfg.camera.extrinsics_sigma_deg)), np.full(3, cfg.camera.extrinsics_sigma_m)]
+    steps = np.sqrt(extrinsics_variances(*cfg.camera.extrinsics_sigmas))
     J = np.zeros((15, 6))
     for i, step in enumerate(steps):
         T = inp.camera.T_B_C.copy()
@@ -147,6 +147,14 @@ def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) 
             return seed
         J[:, i] = error_state(base, moved) / step
     return dataclasses.replace(seed, ext_jacobian=without_yaw(J, seed.state.v_W))
+
+
+def solve_again(inp: BackendInput, cfg: RunConfig, camera=None, tracks: FeatureTracks | None = None,
+                init_cfg=None) -> InitResult:
+    """The closed form on the seed's window (``inp.first_frame``) again, with another camera,
+    tracks or init config than the input's."""
+    return solve_start(inp.imu, inp.tracks if tracks is None else tracks, inp.camera if camera is None else camera,
+                       inp.noise, cfg.init if init_cfg is None else init_cfg, inp.first_frame, cfg.gravity)
 
 
 def _last_covered(tracks: FeatureTracks, imu, last: int) -> int:
@@ -184,8 +192,7 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     last = _last_covered(tracks, inp.imu, inp.last_frame)
     again = None
     if init is not None and init.branch != "standstill":
-        again = next(iter(run_windows(inp.imu, tracks, inp.camera, inp.noise, cfg.init, [inp.first_frame],
-                                      gravity=cfg.gravity)))
+        again = solve_again(inp, cfg, tracks=tracks)
     if again is not None and again.ok:
         seed, init = seed_from_init(again), again
         info["seed"] = "the closed form solved again at the refined offset"
@@ -216,8 +223,9 @@ def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple
     the extrinsics, :func:`extrinsics_sensitivity`). The back-end still starts at the
     calibration's extrinsics with their prior; only the seed changes (its error no longer
     follows theirs). Where the pass is off or fails, or does not determine the rotation to a
-    third of its prior, the seed carries that sensitivity instead. At rest the seed does not use the camera. Returns (the
-    input, summary.json's ``extrinsics_warmup`` or None, the init the seed comes from)."""
+    third of its prior, the seed carries that sensitivity instead. At rest the seed does not use
+    the camera. Returns (the input, summary.json's ``extrinsics_warmup`` or None, the init the
+    seed comes from)."""
     c = cfg.camera
     if not c.estimate_extrinsics or not get_backend(cfg.backend).estimates_extrinsics:
         return inp, None, init
@@ -231,8 +239,7 @@ def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple
         info = warmup_extrinsics(sensitive, cfg)
         if "T_B_C" in info and info.get("sigma_ok"):
             camera = dataclasses.replace(inp.camera, T_B_C=np.array(info["T_B_C"]))
-            again = next(iter(run_windows(inp.imu, inp.tracks, camera, inp.noise, cfg.init, [inp.first_frame],
-                                          gravity=cfg.gravity)))
+            again = solve_again(inp, cfg, camera=camera)
             if again.ok:
                 # its error now follows what the pass left of the extrinsics' error (its sigmas,
                 # through the same sensitivity), not the given extrinsics' error
@@ -251,13 +258,11 @@ def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple
 def insensitive(seed: Seed, camera) -> bool:
     """The extrinsics' prior moves the seed by less than half its own sigma in every component
     (the sensitivity J S J^T against the seed's covariance): no warm-up pass is needed."""
-    J = seed.ext_jacobian
-    if J is None:
+    if seed.ext_jacobian is None:
         return False
-    S = np.r_[np.full(3, np.radians(camera.extrinsics_sigma_deg)), np.full(3, camera.extrinsics_sigma_m)] ** 2
-    added = np.einsum("ij,j,ij->i", J, S, J)
     own = np.diag(seed.error_covariance())
-    return bool(np.all(added <= 0.25 * own))
+    widened = np.diag(seed.with_extrinsics(*camera.extrinsics_sigmas)[0])
+    return bool(np.all(widened - own <= 0.25 * own))
 
 
 def warmup_extrinsics(inp: BackendInput, cfg: RunConfig) -> dict:

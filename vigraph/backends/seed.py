@@ -67,7 +67,7 @@ class Seed:
         them. The closed form was solved with the extrinsics as given, so its error is
         e = e_own + J de with J = ``ext_jacobian``: P = P_own + J S J^T, P_x = J S
         (docs/camera_model.md). Without J, the looser :meth:`widened` and no correlation."""
-        S = np.diag(np.r_[np.full(3, rot_sigma ** 2), np.full(3, pos_sigma ** 2)])
+        S = np.diag(extrinsics_variances(rot_sigma, pos_sigma))
         if self.ext_jacobian is None:
             return self.widened(rot_sigma).error_covariance(), np.zeros((15, 6))
         J = self.ext_jacobian
@@ -95,6 +95,11 @@ class Seed:
             joint[JOINT_TH, JOINT_TH] += d_rot  # isotropic: the same in the world frame
             joint[JOINT_VEL, JOINT_VEL] += d_vel
         return replace(self, cov_rot=self.cov_rot + d_rot, cov_vel=self.cov_vel + d_vel, cov_joint=joint)
+
+
+def extrinsics_variances(rot_sigma: float, pos_sigma: float) -> np.ndarray:
+    """(6,) the variances of the extrinsics' error [dphi, dp_BC] with these sigmas per axis."""
+    return np.r_[np.full(3, rot_sigma ** 2), np.full(3, pos_sigma ** 2)]
 
 
 def error_state(a: NavState, b: NavState) -> np.ndarray:

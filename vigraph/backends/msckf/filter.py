@@ -53,7 +53,7 @@ from ...geometry import skew, so3_exp, so3_log
 from ...rolling_shutter import body_motion, camera_motion, row_poses, row_times_s
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
-from ..seed import Seed
+from ..seed import Seed, extrinsics_variances
 from ...standstill import imu_at_rest, tracks_at_rest
 from .measurement import (covariance_factor, feature_jacobians, gate_statistics, project_features, projected_jacobian,
                           triangulate)
@@ -209,8 +209,7 @@ class Msckf:
                 P0[:N_IMU, :N_IMU], cross = seed.with_extrinsics(*self.ext_sigma0)
                 P0[:N_IMU, e:e + 6] = cross
                 P0[e:e + 6, :N_IMU] = cross.T
-                P0[e:e + 3, e:e + 3] = np.eye(3) * self.ext_sigma0[0] ** 2
-                P0[e + 3:e + 6, e + 3:e + 6] = np.eye(3) * self.ext_sigma0[1] ** 2
+                P0[e:e + 6, e:e + 6] = np.diag(extrinsics_variances(*self.ext_sigma0))
         self.state.start(P0)
 
     @property
@@ -634,7 +633,7 @@ def calibration_sigmas(inp: BackendInput) -> dict:
     if camera is not None and camera.estimate_time_offset:
         out["time_offset_sigma"] = inp.config.time_offset_sigma
     if camera is not None and camera.estimate_extrinsics:
-        out["extrinsics_sigma"] = (np.radians(camera.extrinsics_sigma_deg), camera.extrinsics_sigma_m)
+        out["extrinsics_sigma"] = camera.extrinsics_sigmas
     return out
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import gtsam
 
 from ...geometry import so3_log
-from ..seed import JOINT_BA, JOINT_BG, JOINT_POS, JOINT_TH, JOINT_VEL, Seed
+from ..seed import JOINT_BA, JOINT_BG, JOINT_POS, JOINT_TH, JOINT_VEL, Seed, extrinsics_variances
 
 # The tie C(j) = X(j) D E's sigma [rad, m]: far below anything a camera resolves (0.1 mm,
 # 0.006 deg), and not so small that its information (1e8) breaks the solvers' conditioning.
@@ -66,9 +66,9 @@ class CameraCalibration:
             E = self.T_B_C if E is None else E
             values.insert(E_KEY, E)
             rot, pos = self.extrinsics
-            sig = np.r_[np.full(3, rot), np.full(3, pos)]
             if e_prior:
-                graph.add(gtsam.PriorFactorPose3(E_KEY, E, gtsam.noiseModel.Diagonal.Sigmas(sig)))
+                graph.add(gtsam.PriorFactorPose3(E_KEY, E, gtsam.noiseModel.Diagonal.Variances(
+                    extrinsics_variances(rot, pos))))
         if self.time_offset is not None:
             values.insert(TD_KEY, np.array([td]))
             graph.add(gtsam.PriorFactorVector(TD_KEY, np.array([td]),
@@ -113,7 +113,7 @@ class CameraCalibration:
         P, cross = replace(seed, cov_joint=None).with_extrinsics(rot, pos)
         cov = np.zeros((21, 21))  # EKF layout [th_W, b_g, v, b_a, p_W, dphi, dp_BC]
         cov[:15, :15], cov[:15, 15:], cov[15:, :15] = P, cross, cross.T
-        cov[15:18, 15:18], cov[18:21, 18:21] = np.eye(3) * rot ** 2, np.eye(3) * pos ** 2
+        cov[15:, 15:] = np.diag(extrinsics_variances(rot, pos))
         R, R_BC = pose0.rotation().matrix(), self.T_B_C.rotation().matrix()
         T = np.zeros((21, 21))
         T[0:3, JOINT_TH], T[3:6, JOINT_POS], T[6:9, JOINT_VEL] = R.T, R.T, np.eye(3)

@@ -654,7 +654,7 @@ def calibration_of(inp: BackendInput) -> CameraCalibration | None:
     camera = inp.sections.get("camera")
     ext = td = None
     if camera is not None and camera.estimate_extrinsics:
-        ext = (np.radians(camera.extrinsics_sigma_deg), camera.extrinsics_sigma_m)
+        ext = camera.extrinsics_sigmas
     if camera is not None and camera.estimate_time_offset:
         msckf = inp.sections.get("msckf")
         td = msckf.time_offset_sigma if msckf is not None else 0.005
