@@ -54,6 +54,9 @@ class CameraCalibration:
         self.time_offset = time_offset
         self.tie_noise = gtsam.noiseModel.Isotropic.Sigma(6, TIE_SIGMA)
 
+    def __reduce__(self):  # to a worker process: rebuilt from its settings
+        return CameraCalibration, (self.T_B_C.matrix(), self.extrinsics, self.time_offset)
+
     def keys(self) -> list[int]:
         """The calibration's variables: E and / or t_d, those estimated."""
         return [k for k, on in ((E_KEY, self.extrinsics), (TD_KEY, self.time_offset)) if on is not None]

@@ -204,6 +204,7 @@ class KeyframeFactors:
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
                  gravity: float, cfg: SmootherConfig, calib: CameraCalibration | None = None):
+        self._args = (imu, noise, camera, tracks, gravity, cfg, calib)
         self.imu = imu
         self.tracks = tracks
         self.cfg = cfg
@@ -211,6 +212,9 @@ class KeyframeFactors:
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None)
+
+    def __reduce__(self):  # to a worker process: rebuilt there from its inputs (no GTSAM objects)
+        return KeyframeFactors, self._args
 
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
@@ -288,15 +292,13 @@ class KeyframeFactors:
         values.insert(C(j), CameraCalibration.camera_value(nav.pose(), E, td, tau))
         graph.add(self.calib.tie(j, X(j), tau))
 
-    def landmark(self, obs, values, key):
-        """Projection factors of [(keyframe index, pixel (2,))] on the landmark ``key`` and its
-        start: the smart factor's triangulation at ``values`` (None when that is degenerate, behind
-        a camera, beyond the landmark distance threshold or an outlier by the smart factors' test:
-        the track then gets no factor, as a smart factor would give none there)."""
+    def triangulate(self, obs, values):
+        """The smart factor's triangulation of [(keyframe index, pixel)] at ``values`` (a Point3;
+        the start of the batch's explicit landmark), or None when that is degenerate, behind a
+        camera, beyond the landmark distance threshold or an outlier by the smart factors' test
+        (the track then gets no factor, as a smart factor would give none there)."""
         p = self.smart_factor(obs).point(values)
-        if not p.valid():
-            return None, None
-        return self.proj.landmark_factors([(self.pose_key(k), z) for k, z in obs], key), p.get()
+        return p.get() if p.valid() else None
 
     def trajectory(self, keyframes: np.ndarray, states: dict, covs: dict) -> Trajectory:
         """One row per camera frame from the first estimated keyframe: the keyframe estimates

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 import gtsam
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, V, X
 
 from ...config import SmootherConfig
 from ...memory import peak_rss_mb, rss_mb
@@ -38,7 +38,9 @@ from ...types import FeatureTracks
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
+from .batch_problem import BatchProblem, segment_bounds
 from .factors import KeyframeFactors, bias, keyframe_covariance, pose
+from .segments import Covariances, SegmentedSolver, executor
 
 # Priors of a restart after a failure (relative to the last good state).
 RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
@@ -504,8 +506,6 @@ class BatchSmoother:
         the IMU's prediction from the one before). Returns (states, covariances, graph error
         before, after, Levenberg-Marquardt iterations)."""
         t = self.f.tracks.frame_t_ns
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
         n = len(keyframes)
         init, last = {}, None
         for j in range(j0, n):
@@ -521,36 +521,20 @@ class BatchSmoother:
             nav1, b1 = init[j + 1]
             pim = self.f.stream.preintegrate(int(t[keyframes[j]]), int(t[keyframes[j + 1]]), b1)
             init[j] = (_backward(nav1, pim, np.asarray(self.f.params.n_gravity)), b1)
-        for j in range(n):
-            values.insert(X(j), init[j][0].pose())
-            values.insert(V(j), init[j][0].velocity())
-            values.insert(B(j), init[j][1])
-            if j > 0:
-                graph.add(self.f.imu_factor(j, int(keyframes[j - 1]), int(keyframes[j]), init[j - 1][1])[0])
-        nav_seed = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
-        self.f.priors(graph, j0, seed, nav_seed, bias(seed.state.b_a, seed.state.b_g), with_extrinsics=True)
         calib = self.f.calib
-        if calib is not None:  # from the warm start's estimates
-            E0, td0 = getattr(self, "calib_now", None) or (calib.T_B_C, 0.0)
-            calib.start(graph, values, E0, td0, e_prior=False)
-            for j in range(n):
-                self.f.camera(graph, values, j, int(keyframes[j]), init[j][0], init[j][1], E0, td0)
-        obs, prev = {}, {}
-        for j, f in enumerate(keyframes):
-            ids, z = self.f.observations(int(f))
-            for tid, zz in zip(ids.tolist(), self.f.with_rows(int(f), z, *init[j])):
-                obs.setdefault(tid, []).append((j, zz))
-            if self.cfg.zupt and j > 0 and self.f.at_rest(int(keyframes[j - 1]), int(f), init[j - 1][1], prev, ids, z):
-                graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
-            prev = dict(zip(ids.tolist(), z))
-        base, graph = graph, gtsam.NonlinearFactorGraph()  # base: IMU, priors, zero velocity
-        graph.push_back(base)
-        explicit = self.cfg.batch_landmarks == "explicit"
-        if explicit:
-            self._landmarks(graph, values, obs, init)
-        else:
-            self._smart_segments(graph, obs, init, self.cfg.batch_max_factor_keyframes)
-        self.record.vision_factors = graph.size() - base.size()  # the batch's, not the warm start's
+        E0, td0 = (getattr(self, "calib_now", None) or (calib.T_B_C, 0.0)) if calib is not None else (None, 0.0)
+        length = int(round(self.cfg.batch_segment_s / max(_frame_interval_s(t, keyframes), 1e-9))) \
+            if self.cfg.batch_segment_s > 0 else 0
+        problem = BatchProblem(self.f, seed, keyframes, j0, init, E0, td0, segment_bounds(n, length))
+        self.record.vision_factors = problem.vision_factors["solve"]  # the batch's, not the warm start's
+        values, problem.start = problem.start, None
+        if problem.segments == 1 and self.cfg.batch_workers <= 1 and not self.cfg.batch_dask:
+            return self._monolithic(problem, values, n)
+        return self._segmented(problem, values, n)
+
+    def _monolithic(self, problem: BatchProblem, values, n: int):
+        """GTSAM's Levenberg-Marquardt and marginals on the whole graph."""
+        graph = problem.graph(0)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
         iters = 0
@@ -563,11 +547,9 @@ class BatchSmoother:
             self.record.fail(e)
             result = values
         errors = graph.error(values), graph.error(result)
-        if explicit:  # the bundle adjustment's factors are not needed for the covariances
-            graph = None
-        est = {j: (gtsam.NavState(result.atPose3(X(j)), result.atVector(V(j))), result.atConstantBias(B(j)))
-               for j in range(n)}
-        covs = {}
+        del graph  # the bundle adjustment's factors are not needed for the covariances
+        est = _states(result, n)
+        marg = None
         if self.cfg.covariances:
             try:
                 # with explicit landmarks, GTSAM's marginals of the whole bundle adjustment cost
@@ -575,54 +557,63 @@ class BatchSmoother:
                 # large) and on the peer set found the system indeterminate. The covariances come
                 # from the smart-factor graph of the same measurements at the solution instead:
                 # tracks split into segments of batch_max_factor_keyframes, so they are larger
-                # than the bundle adjustment's (docs/smoother.md "Batch"). The marginals' Bayes
-                # tree is most of the batch's memory: 5.3 GB after 5 minutes with segments of 60,
-                # 2.7 GB with 15, whose covariances are 4x too large (docs/long_recording.md)
-                cov_graph = graph
-                if explicit:
-                    cov_graph = gtsam.NonlinearFactorGraph()
-                    cov_graph.push_back(base)
-                    self._smart_segments(cov_graph, obs, init, self.cfg.batch_max_factor_keyframes)
-                marg = gtsam.Marginals(cov_graph, result)
-                for j in range(n):
-                    covs[j] = keyframe_covariance(marg, j, est[j][0])
-                if calib is not None:
-                    self.record.calibration = calib.summary(result, marg)
+                # than the bundle adjustment's (docs/smoother.md "Batch"). Its Bayes tree was
+                # 5.3 GB after 5 minutes: long runs take them by segments (_segmented)
+                marg = gtsam.Marginals(problem.graph(0, "covariance"), result)
             except RuntimeError as e:
                 self.record.fail(e)
+        return self._outputs(result, est, marg, errors, iters)
+
+    def _segmented(self, problem: BatchProblem, values, n: int):
+        """Levenberg-Marquardt and marginals by segments (segments.py) on the workers of
+        ``batch_workers`` / ``batch_dask``."""
+        ex = executor(problem, self.cfg.batch_workers, self.cfg.batch_dask)
+        try:
+            try:
+                res = SegmentedSolver(problem, ex).optimize(values, self.cfg.batch_max_iterations)
+                result, errors, iters = res.values, (res.error_before, res.error_after), res.iterations
+            except RuntimeError as e:
+                self.record.fail(e)
+                result, errors, iters = values, (float("nan"), float("nan")), 0
+            est = _states(result, n)
+            marg = None
+            if self.cfg.covariances:
+                try:
+                    solver = SegmentedSolver(problem, ex, "covariance")
+                    calib_keys = problem.factors.calib.keys() if problem.factors.calib is not None else []
+                    keys_of = [[k for j in range(problem.bounds[s], problem.bounds[s + 1]) for k in (X(j), V(j))]
+                               + (calib_keys if s == 0 else []) for s in range(problem.segments)]
+                    marg = Covariances(solver.marginals(result, keys_of))
+                except RuntimeError as e:
+                    self.record.fail(e)
+        except BaseException as e:
+            ex.close(e)
+            raise
+        ex.close()
+        return self._outputs(result, est, marg, errors, iters)
+
+    def _outputs(self, result, est: dict, marg, errors: tuple, iters: int):
+        covs = {}
+        calib = self.f.calib
+        if marg is not None:
+            for j in est:
+                covs[j] = keyframe_covariance(marg, j, est[j][0])
+            if calib is not None:
+                self.record.calibration = calib.summary(result, marg)
         if calib is not None and not self.record.calibration.get("extrinsics", {}).get("sigma_rot_deg"):
             self.record.calibration = calib.summary(result)
         return est, covs, errors[0], errors[1], iters
 
-    def _usable(self, o: list, init: dict, n_track: int) -> bool:
-        """A track (segment) gets factors: enough observations and a baseline."""
-        return len(o) >= min(self.cfg.min_observations, n_track) and len(o) >= 2 \
-            and _baseline(init, o) >= BATCH_MIN_BASELINE_M
 
-    def _landmarks(self, graph, values, obs: dict, init: dict) -> None:
-        """Every track as one landmark variable L(i) with its projection factors (docs/smoother.md
-        "Batch"): the bundle adjustment whose optimum the incremental smoothers approximate."""
-        for i, o in enumerate(obs.values()):
-            if self._usable(o, init, len(o)):
-                factors, p = self.f.landmark(o, values, L(i))
-                if factors is not None:
-                    values.insert(L(i), p)
-                    for f in factors:
-                        graph.add(f)
-
-    def _smart_segments(self, graph, obs: dict, init: dict, n: int) -> None:
-        """Smart factors of ``n`` keyframes (overlapping by one; 0 = whole tracks)."""
-        for o in obs.values():
-            segments = [o] if not n or len(o) <= n else [o[i:i + n] for i in range(0, len(o) - 1, n - 1)]
-            for seg in segments:
-                if self._usable(seg, init, len(o)):
-                    graph.add(self.f.smart_factor(seg))
+def _states(result, n: int) -> dict:
+    return {j: (gtsam.NavState(result.atPose3(X(j)), result.atVector(V(j))), result.atConstantBias(B(j)))
+            for j in range(n)}
 
 
-# A feature seen only from keyframes closer together than this [m] (at rest) gets no smart
-# factor in the batch solve: its triangulation is degenerate at the start and flips to a
-# garbage point under any step, and Levenberg-Marquardt then finds no step that lowers the error.
-BATCH_MIN_BASELINE_M = 0.01
+def _frame_interval_s(t_ns: np.ndarray, keyframes: np.ndarray) -> float:
+    """The median interval [s] between the batch's keyframes."""
+    return float(np.median(np.diff(t_ns[keyframes]))) * 1e-9 if len(keyframes) > 1 else 1.0
+
 
 # iSAM2's relinearisation threshold for the variables tied to the body by calibration.py's
 # stiff tie (camera poses C, extrinsics E, offset d). At the solver's 0.01 they moved that far
@@ -661,13 +652,6 @@ def calibration_of(inp: BackendInput) -> CameraCalibration | None:
     if ext is None and td is None:
         return None
     return CameraCalibration(inp.camera.T_B_C, ext, td)
-
-
-def _baseline(init: dict, seg: list) -> float:
-    """The extent [m] of the positions (in ``init``, keyframe -> (NavState, bias)) of the
-    keyframes that observe a feature segment ``seg`` [(keyframe, pixel)]."""
-    P = np.array([init[j][0].pose().translation() for j, _ in seg])
-    return float(np.linalg.norm(P.max(0) - P.min(0)))
 
 
 def _backward(nav1, pim, g_W):

@@ -1,0 +1,173 @@
+"""The batch's graph, built segment by segment from the data (segments.py; docs/smoother.md
+"Batch", docs/long_recording.md "Split batch").
+
+A factor belongs to the segment of its latest frame: the IMU factor j-1 -> j, keyframe j's camera
+tie and zero-velocity factor, an observation at frame j (a projection factor on its landmark),
+a smart factor at its last keyframe; the seed's priors to the segment of the seed's keyframe, the
+calibration's priors to the first. A problem holds no GTSAM object (the factors are made where
+they are used: in a worker, one segment at a time), so a 30-minute graph never sits in one
+process's memory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import gtsam
+
+from gtsam.symbol_shorthand import B, L, V, X
+
+from ..seed import Seed
+from .factors import KeyframeFactors, bias, pose
+
+# A feature seen only from keyframes closer together than this [m] (at rest) gets no factor in
+# the batch solve: its triangulation is degenerate at the start and flips to a garbage point
+# under any step, and Levenberg-Marquardt then finds no step that lowers the error.
+BATCH_MIN_BASELINE_M = 0.01
+
+
+class BatchProblem:
+    """The batch's factors on keyframes 0..n-1 (``keyframes``: their frames) in segments
+    ``bounds`` (keyframe indices, [0, ..., n]); ``init`` keyframe -> (NavState, ConstantBias),
+    the start, which also fixes what the factors are linearised with beyond the states (the
+    preintegration's bias, a rolling-shutter row's motion, a camera tie's twist)."""
+
+    def __init__(self, factors: KeyframeFactors, seed: Seed, keyframes: np.ndarray, j0: int, init: dict,
+                 E0, td0: float, bounds: list[int]):
+        cfg = factors.cfg
+        self.factors, self.cfg, self.seed, self.j0 = factors, cfg, seed, j0
+        self.keyframes = np.asarray(keyframes)
+        self.bounds = list(bounds)
+        n = len(keyframes)
+        self._R = np.array([init[j][0].pose().rotation().matrix() for j in range(n)])
+        self._p = np.array([init[j][0].pose().translation() for j in range(n)])
+        self._v = np.array([init[j][0].velocity() for j in range(n)])
+        self._b = np.array([init[j][1].vector() for j in range(n)])
+        self._E0 = None if E0 is None else E0.matrix()
+        self.td0 = td0
+        self._cache = {}
+        segment = np.searchsorted(self.bounds, np.arange(n), side="right") - 1
+        obs, prev, zupt = {}, {}, []
+        for j, f in enumerate(self.keyframes):
+            ids, z = factors.observations(int(f))
+            for tid, zz in zip(ids.tolist(), factors.with_rows(int(f), z, *self.state(j))):
+                obs.setdefault(tid, []).append((j, zz))
+            if cfg.zupt and j > 0 and factors.at_rest(int(self.keyframes[j - 1]), int(f), self.state(j - 1)[1],
+                                                      prev, ids, z):
+                zupt.append(j)
+            prev = dict(zip(ids.tolist(), z))
+        self.zupt = [[j for j in zupt if segment[j] == s] for s in range(self.segments)]
+        values = self.initial_values()
+        self.landmarks = [[] for _ in range(self.segments)]  # (key, [(keyframe, measurement)])
+        self.smart = [[] for _ in range(self.segments)]  # [(keyframe, measurement)] per smart factor
+        self.vision_factors = {"solve": 0, "covariance": 0}
+        self.landmark_values = {}  # landmark key -> its start (Point3)
+        for i, o in enumerate(obs.values()):
+            for seg in _split(o, cfg.batch_max_factor_keyframes):
+                if self.usable(seg, len(o)):
+                    self.smart[segment[seg[-1][0]]].append(seg)
+            if cfg.batch_landmarks == "explicit" and self.usable(o, len(o)):
+                p = factors.triangulate(o, values)
+                if p is not None:
+                    self.landmark_values[L(i)] = p
+                    for s in sorted({int(segment[j]) for j, _ in o}):
+                        self.landmarks[s].append((L(i), [(j, z) for j, z in o if segment[j] == s]))
+        for k, p in self.landmark_values.items():
+            values.insert(k, p)
+        self.start = values  # the Values to start from (not sent to a worker)
+        self.vision_factors["covariance"] = sum(len(x) for x in self.smart)
+        self.vision_factors["solve"] = (sum(len(o) for x in self.landmarks for _, o in x)
+                                        if cfg.batch_landmarks == "explicit" else self.vision_factors["covariance"])
+
+    @property
+    def segments(self) -> int:
+        return len(self.bounds) - 1
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_cache"], d["start"] = {}, None
+        return d
+
+    def state(self, j: int) -> tuple:
+        """Keyframe j's start (NavState, ConstantBias)."""
+        return gtsam.NavState(pose(self._R[j], self._p[j]), self._v[j]), \
+            gtsam.imuBias.ConstantBias(self._b[j, :3], self._b[j, 3:])
+
+    def usable(self, o: list, n_track: int) -> bool:
+        """A track (segment) gets factors: enough observations and a baseline."""
+        if len(o) < min(self.cfg.min_observations, n_track) or len(o) < 2:
+            return False
+        P = self._p[[j for j, _ in o]]
+        return float(np.linalg.norm(P.max(0) - P.min(0))) >= BATCH_MIN_BASELINE_M
+
+    def initial_values(self):
+        """The states' start (and the camera poses', the calibration's) as Values, without the
+        landmarks (:attr:`landmark_values`)."""
+        values = gtsam.Values()
+        for j in range(len(self.keyframes)):
+            nav, b = self.state(j)
+            values.insert(X(j), nav.pose())
+            values.insert(V(j), nav.velocity())
+            values.insert(B(j), b)
+        if self.factors.calib is not None:
+            scratch = gtsam.NonlinearFactorGraph()
+            E0 = self.E0
+            self.factors.calib.start(scratch, values, E0, self.td0, e_prior=False)
+            for j in range(len(self.keyframes)):
+                self.factors.camera(scratch, values, j, int(self.keyframes[j]), *self.state(j), E0, self.td0)
+        return values
+
+    @property
+    def E0(self):
+        return None if self._E0 is None else gtsam.Pose3(self._E0)
+
+    def _imu(self, j: int):
+        f = self._cache.get(j)
+        if f is None:
+            f = self._cache[j] = self.factors.imu_factor(j, int(self.keyframes[j - 1]), int(self.keyframes[j]),
+                                                         self.state(j - 1)[1])[0]
+        return f
+
+    def graph(self, s: int, kind: str = "solve"):
+        """Segment s's factors (module docstring); ``kind`` 'solve' has the vision of
+        ``batch_landmarks``, 'covariance' smart factors (docs/smoother.md "Batch")."""
+        f, cfg, seed = self.factors, self.cfg, self.seed
+        a, b = self.bounds[s], self.bounds[s + 1]
+        g = gtsam.NonlinearFactorGraph()
+        for j in range(max(a, 1), b):
+            g.add(self._imu(j))
+        if a <= self.j0 < b:
+            nav = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
+            f.priors(g, self.j0, seed, nav, bias(seed.state.b_a, seed.state.b_g), with_extrinsics=True)
+        if f.calib is not None:
+            scratch = gtsam.Values()
+            E0 = self.E0
+            if s == 0:
+                f.calib.start(g, scratch, E0, self.td0, e_prior=False)
+            for j in range(a, b):
+                f.camera(g, scratch, j, int(self.keyframes[j]), *self.state(j), E0, self.td0)
+        for j in self.zupt[s]:
+            g.add(f.zero_velocity(j, cfg.zupt_sigma))
+        if kind == "solve" and cfg.batch_landmarks == "explicit":
+            for key, o in self.landmarks[s]:
+                for factor in f.proj.landmark_factors([(f.pose_key(j), z) for j, z in o], key):
+                    g.add(factor)
+        else:
+            for o in self.smart[s]:
+                g.add(f.smart_factor(o))
+        return g
+
+
+def _split(o: list, n: int) -> list:
+    """Smart-factor segments of ``n`` keyframes of a track (overlapping by one; 0 = whole)."""
+    return [o] if not n or len(o) <= n else [o[i:i + n] for i in range(0, len(o) - 1, n - 1)]
+
+
+def segment_bounds(n: int, length: int) -> list[int]:
+    """[0, length, 2 length, ..., n] (the last segment takes a remainder shorter than half)."""
+    if length <= 0 or n < 2 * length:
+        return [0, n]
+    b = list(range(0, n, length))
+    if n - b[-1] < length // 2:
+        b.pop()
+    return b + [n]

@@ -1,0 +1,408 @@
+"""The batch solved in time segments, in parallel and joined exactly (docs/long_recording.md
+"Split batch"; the sub-map idea of Tectonic SAM, Ni, Steedly & Dellaert, ICRA 2007).
+
+The frames 0..n-1 are cut into K segments [a_s, a_s+1). Every factor belongs to one segment
+(:class:`BatchProblem`: the segment of its latest frame), so the graph's error is the sum of the
+segments' errors. A variable touched only by segment s's factors is *interior* to s; one touched
+by two or more segments is *shared*. With V_s the variables touched both by a segment < s and by
+a segment >= s (the boundary between s-1 and s):
+
+1. Each segment's factors are linearised and its interior eliminated (in a worker, sparse, by
+   GTSAM): the reduced factor R_s on its shared variables, the Schur complement
+   G_bb - G_bi G_ii^-1 G_ib, g_b - G_bi G_ii^-1 g_i (GTSAM's information form 1/2 x'Gx - g'x).
+2. The boundary problem, a chain: forward messages M_0 = 0, M_s+1 = the marginal of M_s + R_s
+   onto V_s+1; backward messages N_K = 0, N_s = the marginal of R_s + N_s+1 onto V_s. M_s + N_s
+   is the whole graph's information on V_s, exactly (each side's own variables integrated out),
+   so its solution is the shared variables' step.
+3. Each segment's interior step by back-substitution given its shared variables' (a worker),
+   and the segment's error after the step.
+
+Steps 1-3 are one Gauss-Newton step of the whole graph, equal to the monolithic one up to
+rounding. Levenberg-Marquardt wraps them: lambda I added to every variable (in the segment where
+it first appears), a step kept when the total error falls (lambda / 10), else lambda x 10 -
+GTSAM's defaults (lambdaInitial 1e-5, factor 10, upper bound 1e5; relative and absolute error
+decrease 1e-5 end it). A kept step's worker also returns its segment's reduced factor at the new
+point, so an iteration costs one graph build and two linearisations per segment.
+
+Covariances (exact marginals of the whole graph in the memory of one segment): segment s's
+linearised factors plus M_s and N_s+1 hold all the graph's information on s's variables, so
+GTSAM's marginals of that small graph are the whole graph's. The messages enter as HessianFactors
+on one key or a pair of keys, whose sum is the message (elimination sums every factor on a
+variable before it pivots, so the pieces need not be positive on their own).
+
+Workers: the problem (data and settings, no GTSAM objects) is given to each worker once (a
+WorkerPool's initializer, or Dask's scatter); a task carries a segment's index and values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+
+import gtsam
+
+# Levenberg-Marquardt as GTSAM's defaults (LevenbergMarquardtParams)
+LAMBDA_INITIAL = 1e-5
+LAMBDA_FACTOR = 10.0
+LAMBDA_UPPER = 1e5
+RELATIVE_TOL = 1e-5
+ABSOLUTE_TOL = 1e-5
+
+# a variable's dimension by its symbol's character (the smoother's keys)
+_DIMS = {"x": 6, "c": 6, "e": 6, "v": 3, "b": 6, "l": 3, "d": 1}
+
+
+def key_dim(key: int) -> int:
+    return _DIMS[chr(gtsam.Symbol(key).chr())]
+
+
+@dataclass
+class Info:
+    """A Gaussian in information form on ``keys``: 1/2 x'Gx - g'x (x the keys' stacked steps)."""
+    keys: list
+    G: np.ndarray
+    g: np.ndarray
+
+    @staticmethod
+    def empty() -> "Info":
+        return Info([], np.zeros((0, 0)), np.zeros(0))
+
+    @staticmethod
+    def of(gfg) -> "Info":
+        """The sum of a GaussianFactorGraph's factors."""
+        if gfg.size() == 0:
+            return Info.empty()
+        H = gtsam.HessianFactor(gfg)
+        A = H.augmentedInformation()
+        return Info(list(H.keys()), A[:-1, :-1].copy(), A[:-1, -1].copy())
+
+    def offsets(self) -> dict:
+        out, o = {}, 0
+        for k in self.keys:
+            out[k] = (o, o + key_dim(k))
+            o += key_dim(k)
+        return out
+
+    def plus(self, other: "Info") -> "Info":
+        keys = list(self.keys) + [k for k in other.keys if k not in set(self.keys)]
+        out = Info(keys, np.zeros((0, 0)), np.zeros(0))
+        off = out.offsets()
+        n = sum(key_dim(k) for k in keys)
+        G, g = np.zeros((n, n)), np.zeros(n)
+        for part in (self, other):
+            idx = np.concatenate([np.arange(*off[k]) for k in part.keys]) if part.keys else np.zeros(0, int)
+            G[np.ix_(idx, idx)] += part.G
+            g[idx] += part.g
+        out.G, out.g = G, g
+        return out
+
+    def marginal(self, keep) -> "Info":
+        """The marginal on the keys of ``keep`` (all of them must be here): the others eliminated."""
+        keep = [k for k in self.keys if k in keep]
+        drop = [k for k in self.keys if k not in set(keep)]
+        if not drop:
+            return self
+        off = self.offsets()
+        ik = _index(off, keep)
+        idr = _index(off, drop)
+        c = cho_factor(self.G[np.ix_(idr, idr)])
+        Gdk = self.G[np.ix_(idr, ik)]
+        X = cho_solve(c, np.column_stack([Gdk, self.g[idr]]))
+        G = self.G[np.ix_(ik, ik)] - Gdk.T @ X[:, :-1]
+        g = self.g[ik] - Gdk.T @ X[:, -1]
+        return Info(keep, 0.5 * (G + G.T), g)
+
+    def solve(self) -> dict:
+        """The step of each key (G x = g)."""
+        x = cho_solve(cho_factor(self.G), self.g)
+        return {k: x[a:b] for k, (a, b) in self.offsets().items()}
+
+    def factors(self) -> list:
+        """HessianFactors on one key or a pair of keys whose sum is this Gaussian (module docstring)."""
+        off = self.offsets()
+        out = []
+        for i, ki in enumerate(self.keys):
+            a, b = off[ki]
+            out.append(gtsam.HessianFactor(ki, self.G[a:b, a:b], self.g[a:b], 0.0))
+            for kj in self.keys[i + 1:]:
+                c, d = off[kj]
+                Z1, Z2 = np.zeros((b - a, b - a)), np.zeros((d - c, d - c))
+                out.append(gtsam.HessianFactor(ki, kj, Z1, self.G[a:b, c:d], np.zeros(b - a), Z2,
+                                               np.zeros(d - c), 0.0))
+        return out
+
+
+def _index(off: dict, keys) -> np.ndarray:
+    return np.concatenate([np.arange(*off[k]) for k in keys]) if keys else np.zeros(0, int)
+
+
+@dataclass
+class Structure:
+    """Which segment's factors touch which variable: ``interior[s]`` the keys only segment s
+    touches, ``shared[s]`` its keys that others touch too, ``damped[s]`` the keys whose damping
+    it adds (those it is the first to touch), ``boundary[s]`` V_s (s = 1..K-1; 0 and K empty)."""
+    interior: list
+    shared: list
+    damped: list
+    boundary: list
+
+    @staticmethod
+    def of(keys_per_segment: list) -> "Structure":
+        first, last = {}, {}
+        for s, keys in enumerate(keys_per_segment):
+            for k in keys:
+                first.setdefault(k, s)
+                last[k] = s
+        K = len(keys_per_segment)
+        interior = [[k for k in ks if first[k] == last[k]] for ks in keys_per_segment]
+        shared = [[k for k in ks if first[k] != last[k]] for ks in keys_per_segment]
+        damped = [[k for k in ks if first[k] == s] for s, ks in enumerate(keys_per_segment)]
+        boundary = [set() for _ in range(K + 1)]
+        for k in first:
+            for s in range(first[k] + 1, last[k] + 1):
+                boundary[s].add(k)
+        return Structure(interior, shared, damped, boundary)
+
+
+def chain(reduced: list, boundary: list) -> tuple[list, list]:
+    """The forward and backward messages (module docstring, step 2): M[s], N[s] on V_s."""
+    K = len(reduced)
+    M = [Info.empty() for _ in range(K + 1)]
+    N = [Info.empty() for _ in range(K + 1)]
+    for s in range(K - 1):
+        M[s + 1] = M[s].plus(reduced[s]).marginal(boundary[s + 1])
+    for s in range(K - 1, 0, -1):
+        N[s] = reduced[s].plus(N[s + 1]).marginal(boundary[s])
+    return M, N
+
+
+def shared_steps(M: list, N: list) -> dict:
+    """The step of every shared variable: the solution of M_s + N_s on each boundary V_s."""
+    out = {}
+    for s in range(1, len(M) - 1):
+        out.update(M[s].plus(N[s]).solve())
+    return out
+
+
+# ---------------------------------------------------------------- the workers' side
+
+_PROBLEM = None  # the problem of this worker process (WorkerPool's initializer)
+
+
+def set_problem(problem) -> None:
+    global _PROBLEM
+    _PROBLEM = problem
+
+
+def _problem(p):
+    return _PROBLEM if p is None else p
+
+
+def _damping(keys, lam: float) -> list:
+    return [gtsam.JacobianFactor(k, np.sqrt(lam) * np.eye(key_dim(k)), np.zeros(key_dim(k)),
+                                 gtsam.noiseModel.Unit.Create(key_dim(k))) for k in keys]
+
+
+def _linear(graph, values, damped, lam: float):
+    gfg = graph.linearize(values)
+    if lam > 0:
+        for f in _damping(damped, lam):
+            gfg.push_back(f)
+    return gfg
+
+
+def _reduce(gfg, interior, shared) -> Info:
+    if not shared:
+        return Info.empty()
+    _, rest = gfg.eliminatePartialSequential(list(interior)) if interior else (None, gfg)
+    info = Info.of(rest)
+    return info.marginal(set(shared)) if set(info.keys) != set(shared) else info
+
+
+def task_keys(problem, s: int, kind: str) -> list:
+    """The keys segment s's factors touch."""
+    return list(_problem(problem).graph(s, kind).keyVector())
+
+
+def task_reduce(problem, s: int, kind: str, values, interior, shared, damped, lam: float):
+    """(R_s, segment s's error) at ``values`` (step 1)."""
+    graph = _problem(problem).graph(s, kind)
+    return _reduce(_linear(graph, values, damped, lam), interior, shared), graph.error(values)
+
+
+def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam: float,
+              steps: dict, next_lam: float):
+    """Segment s's step (step 3) at ``lam`` given its shared variables' ``steps``: (the new
+    values of its keys, its error there, R_s there at ``next_lam``)."""
+    graph = _problem(problem).graph(s, kind)
+    gfg = _linear(graph, values, damped, lam)
+    given = gtsam.VectorValues()
+    for k in shared:
+        given.insert(k, steps[k])
+    if interior:
+        bn, _ = gfg.eliminatePartialSequential(list(interior))
+        delta = bn.optimize(given)
+    else:
+        delta = gtsam.VectorValues()
+    for k in shared:
+        if not delta.exists(k):  # optimize(given) returns the given ones too
+            delta.insert(k, steps[k])
+    new = values.retract(delta)
+    err = graph.error(new)
+    return new, err, _reduce(_linear(graph, new, damped, next_lam), interior, shared)
+
+
+def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, keys: list) -> dict:
+    """The whole graph's marginal covariances of ``keys`` from segment s's factors and its
+    messages (module docstring): key -> covariance."""
+    gfg = _problem(problem).graph(s, kind).linearize(values)
+    for part in (M, N):
+        for f in part.factors():
+            gfg.push_back(f)
+    marg = gtsam.Marginals(gfg, values)
+    return {k: marg.marginalCovariance(k) for k in keys}
+
+
+# ---------------------------------------------------------------- the master's side
+
+class LocalExecutor:
+    """Runs the tasks here, one after the other (one worker)."""
+
+    def __init__(self, problem):
+        self.problem = problem
+        set_problem(problem)
+
+    def map(self, fn, *iterables) -> list:
+        return [fn(None, *args) for args in zip(*iterables)]
+
+    def close(self, exc=None) -> None:
+        set_problem(None)
+
+
+class PoolExecutor:
+    """``workers`` local processes (vigraph.process_pool), each given the problem once."""
+
+    def __init__(self, problem, workers: int):
+        from ...process_pool import WorkerPool
+        self._ctx = WorkerPool(workers, initializer=set_problem, initargs=(problem,))
+        self.pool = self._ctx.__enter__()
+
+    def map(self, fn, *iterables) -> list:
+        futs = [self.pool.submit(fn, None, *args) for args in zip(*iterables)]
+        return [f.result() for f in futs]
+
+    def close(self, exc: BaseException | None = None) -> None:
+        self._ctx.__exit__(type(exc) if exc else None, exc, None)
+
+
+class DaskExecutor:
+    """A Dask scheduler's workers (``address``); the problem scattered to each once."""
+
+    def __init__(self, problem, address: str):
+        from dask.distributed import Client
+        self.client = Client(address)
+        self.ref = self.client.scatter(problem, broadcast=True)
+
+    def map(self, fn, *iterables) -> list:
+        futs = [self.client.submit(fn, self.ref, *args, pure=False) for args in zip(*iterables)]
+        return self.client.gather(futs)
+
+    def close(self, exc=None) -> None:
+        self.client.close()
+
+
+def executor(problem, workers: int = 1, dask: str | None = None):
+    if dask:
+        try:
+            return DaskExecutor(problem, dask)
+        except ImportError:
+            from ...errors import VigraphError
+            raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") \
+                from None
+    if workers > 1:
+        return PoolExecutor(problem, workers)
+    return LocalExecutor(problem)
+
+
+@dataclass
+class SegmentedResult:
+    values: object
+    error_before: float
+    error_after: float
+    iterations: int
+    seconds: dict = field(default_factory=dict)
+
+
+class SegmentedSolver:
+    """Levenberg-Marquardt of ``problem``'s graph by segments (module docstring) on ``ex``."""
+
+    def __init__(self, problem, ex, kind: str = "solve"):
+        self.p, self.ex, self.kind = problem, ex, kind
+        K = problem.segments
+        keys = ex.map(task_keys, range(K), [kind] * K)
+        self.st = Structure.of(keys)
+
+    def _sub(self, values, s: int):
+        return values.extract(self.st.interior[s] + self.st.shared[s])
+
+    def _args(self, values, lam):
+        K, st = self.p.segments, self.st
+        return (range(K), [self.kind] * K, [self._sub(values, s) for s in range(K)], st.interior, st.shared,
+                st.damped, [lam] * K)
+
+    def optimize(self, values, max_iterations: int, progress=None) -> SegmentedResult:
+        K = self.p.segments
+        lam = LAMBDA_INITIAL
+        out = self.ex.map(task_reduce, *self._args(values, lam))
+        reduced, error = [r for r, _ in out], float(sum(e for _, e in out))
+        before, iters = error, 0
+        while iters < max_iterations:
+            M, N = chain(reduced, self.st.boundary)
+            steps = shared_steps(M, N)
+            del M, N
+            res = self.ex.map(task_step, *self._args(values, lam), [steps] * K, [lam / LAMBDA_FACTOR] * K)
+            new_error = float(sum(e for _, e, _ in res))
+            iters += 1
+            if progress is not None:
+                progress(iters, error, new_error, lam)
+            if new_error < error:
+                for new, _, _ in res:
+                    values.update(new)
+                reduced = [r for _, _, r in res]
+                done = (error - new_error) < ABSOLUTE_TOL or (error - new_error) / max(error, 1e-300) < RELATIVE_TOL
+                error, lam = new_error, lam / LAMBDA_FACTOR
+                if done:
+                    break
+            else:
+                lam *= LAMBDA_FACTOR
+                if lam > LAMBDA_UPPER:
+                    break
+                out = self.ex.map(task_reduce, *self._args(values, lam))
+                reduced = [r for r, _ in out]
+        return SegmentedResult(values, before, error, iters)
+
+    def marginals(self, values, keys_of: list) -> dict:
+        """key -> the whole graph's marginal covariance, for ``keys_of[s]`` of each segment."""
+        K = self.p.segments
+        out = self.ex.map(task_reduce, *self._args(values, 0.0))
+        M, N = chain([r for r, _ in out], self.st.boundary)
+        subs = [values.extract(sorted(set(self.st.interior[s] + self.st.shared[s]) | set(M[s].keys)
+                                      | set(N[s + 1].keys))) for s in range(K)]
+        res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], keys_of)
+        covs = {}
+        for r in res:
+            covs.update(r)
+        return covs
+
+
+class Covariances:
+    """marginalCovariance(key) over a dict (what calib.summary and keyframe_covariance ask)."""
+
+    def __init__(self, covs: dict):
+        self.covs = covs
+
+    def marginalCovariance(self, key: int) -> np.ndarray:
+        return self.covs[key]
+
