@@ -415,7 +415,9 @@ def _eval_options(p):
 
 def _run_config(args):
     from .config import RunConfig
-    return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode, "t0": args.t0,
+    return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode,
+                                     "smoother.batch_workers": args.workers, "smoother.batch_dask": args.dask,
+                                     "t0": args.t0,
                                      "duration": args.duration, "calib": _path(args.calib),
                                      "imu_calib": _path(args.imu_calib), **topics_of(args)})
 
@@ -554,6 +556,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mode", choices=allowed_values(SmootherConfig, "mode"),
                    help="smoother mode (default isam2)")
     r.add_argument("--out", required=True, help="run directory to write")
+    r.add_argument("--workers", type=int, help="the batch's segments on this many local processes "
+                   "(smoother.batch_workers; default one per core)")
+    r.add_argument("--dask", metavar="ADDRESS", help="the batch's segments on an existing Dask scheduler, "
+                   "e.g. tcp://host:8786 (smoother.batch_dask)")
     _config_options(r, "RunConfig", "smoother.pixel_noise=0.5 or klt.max_features=200")
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")

@@ -444,10 +444,11 @@ class SmootherConfig(_Section):
     adjustment, default; its covariances from smart factors of ``batch_max_factor_keyframes``
     keyframes at the solution) or 'smart' (smart factors of that length, whose degeneracy
     switches stopped Levenberg-Marquardt after one step; docs/smoother.md "Batch").
-    ``batch_segment_s``: the batch solved by segments of this many seconds (in parallel and joined
-    exactly, its covariances by segment in bounded memory: backends/smoother/segments.py,
-    docs/long_recording.md "Split batch"; 0 = one graph, GTSAM's Levenberg-Marquardt); on
-    ``batch_workers`` local processes or the Dask scheduler at ``batch_dask`` (an address).
+    ``batch_segment_s``: a sequence of two segments or more of this many seconds is solved by
+    segments (in parallel and joined exactly, its covariances by segment, in the memory of a
+    few segments: backends/smoother/segments.py, docs/long_recording.md "Split batch"; a
+    shorter one, or 0, as one graph by GTSAM's Levenberg-Marquardt); on ``batch_workers`` local
+    processes (0 = one per core) or the Dask scheduler at ``batch_dask`` (an address).
     ``covariances``: marginal covariances of the final states into states.csv.
     ``zupt``: at rest between keyframes (the IMU reads rest and the tracks move less than
     ``zupt_disparity_px``; vigraph.standstill) a zero-velocity factor of ``zupt_sigma`` m/s,
@@ -472,8 +473,8 @@ class SmootherConfig(_Section):
     batch_landmarks: Literal["explicit", "smart"] = "explicit"
     batch_keyframe: Literal["every", "time", "parallax"] = "every"
     batch_warm_start: Literal["fixed-lag", "isam2"] = "fixed-lag"
-    batch_segment_s: NonNegative = 0.0
-    batch_workers: Count = 1
+    batch_segment_s: NonNegative = 30.0
+    batch_workers: NonNegativeCount = 0
     batch_dask: Optional[str] = None
     lag_s: Positive = 3.0
     integration_sigma: Positive = 3e-4

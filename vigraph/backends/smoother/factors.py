@@ -148,7 +148,7 @@ class Projection:
         """The same observations [(key, measurement)] as projection factors on an explicit
         landmark variable (the batch's bundle adjustment), each with its body_P_sensor."""
         cls = gtsam.GenericProjectionFactorCal3DS2 if self.raw else gtsam.GenericProjectionFactorCal3_S2
-        return [cls(gtsam.Point2(float(z[0]), float(z[1])), self.noise, key, landmark_key, self.K, False, False,
+        return [cls(np.asarray(z[:2], float), self.noise, key, landmark_key, self.K, False, False,
                     self.sensor(z) if len(z) > 2 else self.body_P_sensor) for key, z in obs]
 
     def sensor(self, z: np.ndarray):
@@ -195,6 +195,30 @@ def keyframe_covariance(solver, j: int, nav) -> np.ndarray:
     C[:6, :6] = solver.marginalCovariance(X(j))
     C[6:, 6:] = solver.marginalCovariance(V(j))
     return world_covariance(C, nav.pose().rotation().matrix())
+
+
+# Keyframes per joint-marginal query of the batch's covariances: GTSAM's marginal of one key
+# walks the Bayes tree to its root (2.1 ms a key on a 15 s segment); a joint marginal of 20
+# keyframes' X and V costs the same as 2 single ones (4x faster per keyframe; 100 at once: 3x
+# slower than 20) and gives the pose-velocity cross-covariance too.
+JOINT_MARGINAL_KEYFRAMES = 20
+
+
+def joint_covariances(marginals, js) -> dict:
+    """Keyframe j -> 9x9 GTSAM-tangent [pose (6), velocity (3)] joint marginal covariance, for the
+    keyframes ``js`` of a Marginals, in joint queries of JOINT_MARGINAL_KEYFRAMES."""
+    js = list(js)
+    out = {}
+    for i in range(0, len(js), JOINT_MARGINAL_KEYFRAMES):
+        chunk = js[i:i + JOINT_MARGINAL_KEYFRAMES]
+        J = marginals.jointMarginalCovariance([k for j in chunk for k in (X(j), V(j))])
+        for j in chunk:
+            C = np.zeros((9, 9))
+            C[:6, :6], C[6:, 6:] = J.at(X(j), X(j)), J.at(V(j), V(j))
+            C[:6, 6:] = J.at(X(j), V(j))
+            C[6:, :6] = C[:6, 6:].T
+            out[j] = C
+    return out
 
 
 class KeyframeFactors:

@@ -24,6 +24,7 @@ Each returns a :class:`SmootherResult`; :func:`run_smoother` is the ``smoother``
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, field, replace
 
@@ -39,7 +40,7 @@ from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
-from .factors import KeyframeFactors, bias, keyframe_covariance, pose
+from .factors import KeyframeFactors, bias, joint_covariances, keyframe_covariance, pose, world_covariance
 from .segments import Covariances, SegmentedSolver, executor
 
 # Priors of a restart after a failure (relative to the last good state).
@@ -56,7 +57,8 @@ class SmootherStats(BackendStats):
     """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
     computed (``covariance_failures``; then no row gets one), peak and per-keyframe resident
     memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
-    and its graph error before and after, and its Levenberg-Marquardt iterations."""
+    and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
+    was solved in, on how many workers, and their peak resident memory [MB] (None: here)."""
 
     keyframes: int = 0
     zero_velocity_updates: int = 0
@@ -68,6 +70,9 @@ class SmootherStats(BackendStats):
     batch_error_before: float | None = None
     batch_error_after: float | None = None
     batch_iterations: int | None = None
+    batch_segments: int | None = None
+    batch_workers: int | None = None
+    batch_worker_peak_rss_mb: float | None = None
     calibration: dict = field(default_factory=dict)
     time_offset_s: dict = field(default_factory=dict)
 
@@ -469,12 +474,15 @@ class BatchSmoother:
         self.f = factors
         self.cfg = cfg
         self.record = _Record()
+        self.each = lambda x: x
+        self.segment_stats = {"batch_segments": 1, "batch_workers": 1}
 
     def run(self, seed: Seed, first: int, last: int, each=lambda x: x, observe=None) -> SmootherResult:
         """The batch solution from the first frame the IMU covers to ``last`` (the seed at frame
         ``first``) on the keyframes of ``batch_keyframe`` (every frame by default); the warm
         start's iSAM2 runs on the incremental smoothers' keyframes (and tells ``observe``)."""
         tracks = self.f.tracks
+        self.each = each  # the segmented solve's passes too
         cfg_b = replace(self.cfg, keyframe=self.cfg.batch_keyframe)
         kfs = select_keyframes(tracks, first, last, cfg_b)
         covered = int(np.searchsorted(tracks.frame_t_ns, self.f.imu.t_ns[0]))  # the IMU's first frame
@@ -497,7 +505,8 @@ class BatchSmoother:
         est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
                                                              {int(warm_kfs[j]): x for j, x in warm.items()})
         stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
-                                  batch_error_before=before_err, batch_error_after=after_err, batch_iterations=iters)
+                                  batch_error_before=before_err, batch_error_after=after_err, batch_iterations=iters,
+                                  **self.segment_stats)
         return SmootherResult(kfs, est, covs, stats)
 
     def solve(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict):
@@ -528,7 +537,7 @@ class BatchSmoother:
         problem = BatchProblem(self.f, seed, keyframes, j0, init, E0, td0, segment_bounds(n, length))
         self.record.vision_factors = problem.vision_factors["solve"]  # the batch's, not the warm start's
         values, problem.start = problem.start, None
-        if problem.segments == 1 and self.cfg.batch_workers <= 1 and not self.cfg.batch_dask:
+        if problem.segments == 1:
             return self._monolithic(problem, values, n)
         return self._segmented(problem, values, n)
 
@@ -559,7 +568,8 @@ class BatchSmoother:
                 # tracks split into segments of batch_max_factor_keyframes, so they are larger
                 # than the bundle adjustment's (docs/smoother.md "Batch"). Its Bayes tree was
                 # 5.3 GB after 5 minutes: long runs take them by segments (_segmented)
-                marg = gtsam.Marginals(problem.graph(0, "covariance"), result)
+                m = gtsam.Marginals(problem.graph(0, "covariance"), result)
+                marg = (joint_covariances(m, range(n)), m)
             except RuntimeError as e:
                 self.record.fail(e)
         return self._outputs(result, est, marg, errors, iters)
@@ -567,7 +577,8 @@ class BatchSmoother:
     def _segmented(self, problem: BatchProblem, values, n: int):
         """Levenberg-Marquardt and marginals by segments (segments.py) on the workers of
         ``batch_workers`` / ``batch_dask``."""
-        ex = executor(problem, self.cfg.batch_workers, self.cfg.batch_dask)
+        workers = min(self.cfg.batch_workers or os.cpu_count() or 1, problem.segments)
+        ex = executor(problem, workers, self.cfg.batch_dask, self.each)
         try:
             try:
                 res = SegmentedSolver(problem, ex).optimize(values, self.cfg.batch_max_iterations)
@@ -580,26 +591,26 @@ class BatchSmoother:
             if self.cfg.covariances:
                 try:
                     solver = SegmentedSolver(problem, ex, "covariance")
-                    calib_keys = problem.factors.calib.keys() if problem.factors.calib is not None else []
-                    keys_of = [[k for j in range(problem.bounds[s], problem.bounds[s + 1]) for k in (X(j), V(j))]
-                               + (calib_keys if s == 0 else []) for s in range(problem.segments)]
-                    marg = Covariances(solver.marginals(result, keys_of))
+                    covs, other = solver.marginals(result, self.f.calib.keys() if self.f.calib is not None else [])
+                    marg = (covs, Covariances(other))
                 except RuntimeError as e:
                     self.record.fail(e)
         except BaseException as e:
             ex.close(e)
             raise
         ex.close()
+        self.segment_stats = {"batch_segments": problem.segments, "batch_workers": ex.workers,
+                              "batch_worker_peak_rss_mb": ex.worker_peak_rss_mb}
         return self._outputs(result, est, marg, errors, iters)
 
     def _outputs(self, result, est: dict, marg, errors: tuple, iters: int):
         covs = {}
         calib = self.f.calib
-        if marg is not None:
-            for j in est:
-                covs[j] = keyframe_covariance(marg, j, est[j][0])
+        if marg is not None:  # (keyframe -> 9x9 GTSAM-tangent covariance, what has the calibration's)
+            for j, C in marg[0].items():
+                covs[j] = world_covariance(C, est[j][0].pose().rotation().matrix())
             if calib is not None:
-                self.record.calibration = calib.summary(result, marg)
+                self.record.calibration = calib.summary(result, marg[1])
         if calib is not None and not self.record.calibration.get("extrinsics", {}).get("sigma_rot_deg"):
             self.record.calibration = calib.summary(result)
         return est, covs, errors[0], errors[1], iters

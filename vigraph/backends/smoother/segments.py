@@ -43,6 +43,9 @@ from scipy.linalg import cho_factor, cho_solve
 
 import gtsam
 
+from ...memory import peak_rss_mb
+from .factors import joint_covariances
+
 # Levenberg-Marquardt as GTSAM's defaults (LevenbergMarquardtParams)
 LAMBDA_INITIAL = 1e-5
 LAMBDA_FACTOR = 10.0
@@ -254,28 +257,40 @@ def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam:
     return new, err, _reduce(_linear(graph, new, damped, next_lam), interior, shared)
 
 
-def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, keys: list) -> dict:
-    """The whole graph's marginal covariances of ``keys`` from segment s's factors and its
-    messages (module docstring): key -> covariance."""
+def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames, keys: list) -> tuple:
+    """The whole graph's marginal covariances from segment s's factors and its messages (module
+    docstring): (keyframe -> 9x9 of ``frames``, key -> covariance of ``keys``)."""
     gfg = _problem(problem).graph(s, kind).linearize(values)
     for part in (M, N):
         for f in part.factors():
             gfg.push_back(f)
     marg = gtsam.Marginals(gfg, values)
-    return {k: marg.marginalCovariance(k) for k in keys}
+    return joint_covariances(marg, frames), {k: marg.marginalCovariance(k) for k in keys}
+
+
+def _measured(fn, problem, *args):
+    """fn's result and this worker's peak RSS [MB] so far."""
+    return fn(problem, *args), peak_rss_mb()
 
 
 # ---------------------------------------------------------------- the master's side
 
-class LocalExecutor:
-    """Runs the tasks here, one after the other (one worker)."""
+def _identity(x):
+    return x
 
-    def __init__(self, problem):
-        self.problem = problem
+
+class LocalExecutor:
+    """Runs the tasks here, one after the other (one worker). ``each`` wraps the loop over a
+    pass's segments (a progress bar with the pass's ETA), as for the executors below."""
+
+    def __init__(self, problem, each=_identity):
+        self.problem, self.each = problem, each
+        self.workers, self.worker_peak_rss_mb = 1, None  # here: the process's own
         set_problem(problem)
 
     def map(self, fn, *iterables) -> list:
-        return [fn(None, *args) for args in zip(*iterables)]
+        args = list(zip(*iterables))
+        return [fn(None, *args[i]) for i in self.each(range(len(args)))]
 
     def close(self, exc=None) -> None:
         set_problem(None)
@@ -284,14 +299,15 @@ class LocalExecutor:
 class PoolExecutor:
     """``workers`` local processes (vigraph.process_pool), each given the problem once."""
 
-    def __init__(self, problem, workers: int):
+    def __init__(self, problem, workers: int, each=_identity):
         from ...process_pool import WorkerPool
+        self.each, self.workers, self.worker_peak_rss_mb = each, workers, 0.0
         self._ctx = WorkerPool(workers, initializer=set_problem, initargs=(problem,))
         self.pool = self._ctx.__enter__()
 
     def map(self, fn, *iterables) -> list:
-        futs = [self.pool.submit(fn, None, *args) for args in zip(*iterables)]
-        return [f.result() for f in futs]
+        futs = [self.pool.submit(_measured, fn, None, *args) for args in zip(*iterables)]
+        return _gather(self, futs)
 
     def close(self, exc: BaseException | None = None) -> None:
         self._ctx.__exit__(type(exc) if exc else None, exc, None)
@@ -300,30 +316,46 @@ class PoolExecutor:
 class DaskExecutor:
     """A Dask scheduler's workers (``address``); the problem scattered to each once."""
 
-    def __init__(self, problem, address: str):
+    def __init__(self, problem, address: str, each=_identity):
         from dask.distributed import Client
+        self.each, self.worker_peak_rss_mb = each, 0.0
         self.client = Client(address)
+        self.workers = len(self.client.scheduler_info().get("workers", {}))
         self.ref = self.client.scatter(problem, broadcast=True)
 
     def map(self, fn, *iterables) -> list:
-        futs = [self.client.submit(fn, self.ref, *args, pure=False) for args in zip(*iterables)]
-        return self.client.gather(futs)
+        futs = [self.client.submit(_measured, fn, self.ref, *args, pure=False) for args in zip(*iterables)]
+        return _gather(self, futs)
 
     def close(self, exc=None) -> None:
         self.client.close()
 
 
-def executor(problem, workers: int = 1, dask: str | None = None):
+def _gather(ex, futs) -> list:
+    """The futures' results in order (through ``ex.each``); ex.worker_peak_rss_mb their peak."""
+    out = []
+    for i in ex.each(range(len(futs))):
+        r, rss = futs[i].result()
+        ex.worker_peak_rss_mb = max(ex.worker_peak_rss_mb, rss)
+        out.append(r)
+    return out
+
+
+def executor(problem, workers: int = 1, dask: str | None = None, each=_identity):
+    """Dask's workers at the scheduler ``dask``, else ``workers`` local processes, else here."""
     if dask:
         try:
-            return DaskExecutor(problem, dask)
+            return DaskExecutor(problem, dask, each)
         except ImportError:
             from ...errors import VigraphError
             raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") \
                 from None
+        except OSError as e:  # no scheduler there
+            from ...errors import VigraphError
+            raise VigraphError(f"--dask {dask}: cannot reach the scheduler ({e})") from None
     if workers > 1:
-        return PoolExecutor(problem, workers)
-    return LocalExecutor(problem)
+        return PoolExecutor(problem, workers, each)
+    return LocalExecutor(problem, each)
 
 
 @dataclass
@@ -383,22 +415,26 @@ class SegmentedSolver:
                 reduced = [r for r, _ in out]
         return SegmentedResult(values, before, error, iters)
 
-    def marginals(self, values, keys_of: list) -> dict:
-        """key -> the whole graph's marginal covariance, for ``keys_of[s]`` of each segment."""
+    def marginals(self, values, keys: list) -> tuple[dict, dict]:
+        """The whole graph's marginal covariances: (keyframe -> 9x9 GTSAM-tangent [pose,
+        velocity], key -> covariance of ``keys``)."""
         K = self.p.segments
         out = self.ex.map(task_reduce, *self._args(values, 0.0))
         M, N = chain([r for r, _ in out], self.st.boundary)
         subs = [values.extract(sorted(set(self.st.interior[s] + self.st.shared[s]) | set(M[s].keys)
                                       | set(N[s + 1].keys))) for s in range(K)]
-        res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], keys_of)
-        covs = {}
-        for r in res:
-            covs.update(r)
-        return covs
+        frames = [range(self.p.bounds[s], self.p.bounds[s + 1]) for s in range(K)]
+        res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], frames,
+                          [keys if s == 0 else [] for s in range(K)])
+        covs, other = {}, {}
+        for c, o in res:
+            covs.update(c)
+            other.update(o)
+        return covs, other
 
 
 class Covariances:
-    """marginalCovariance(key) over a dict (what calib.summary and keyframe_covariance ask)."""
+    """marginalCovariance(key) over a dict (what calib.summary asks)."""
 
     def __init__(self, covs: dict):
         self.covs = covs

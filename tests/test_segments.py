@@ -1,0 +1,130 @@
+"""The batch solved by segments (backends/smoother/segments.py, docs/long_recording.md "Split
+batch"): the boundary chain's messages are the whole Gaussian's marginals, and the split batch
+equals the monolithic one - its states, covariances and iterations - here, on local worker
+processes and on Dask."""
+
+import numpy as np
+import pytest
+
+import gtsam
+
+from tests.test_smoother import dataset, run_cfg
+from vigraph.backends.smoother.segments import Info, Structure, chain, shared_steps
+from vigraph.pipeline import run
+
+# Conditioning-derived bound for comparing two exact eliminations of the same linear system in
+# a different order: the relative rounding error is ~ cond * eps (cond <= 1e4 below).
+LINEAR_RTOL = 1e-9
+
+
+def _chain_gaussian(rng, K=4, per=3):
+    """A random positive-definite Gaussian on K*per Point3 keys in a chain of overlapping
+    blocks: segment s's factor on keys [s*per - 1, (s+1)*per] (one key shared with each
+    neighbour), as an Info per segment and the dense whole."""
+    keys = [gtsam.symbol("l", i) for i in range(K * per)]
+    n = 3 * len(keys)
+    G, g = np.zeros((n, n)), np.zeros(n)
+    parts = []
+    for s in range(K):
+        ks = keys[max(0, s * per - 1):(s + 1) * per]
+        A = rng.normal(size=(3 * len(ks) + 6, 3 * len(ks)))
+        Gs, gs = A.T @ A + 0.5 * np.eye(3 * len(ks)), rng.normal(size=3 * len(ks))
+        parts.append((ks, Info(ks, Gs, gs)))
+        idx = np.concatenate([np.arange(3 * keys.index(k), 3 * keys.index(k) + 3) for k in ks])
+        G[np.ix_(idx, idx)] += Gs
+        g[idx] += gs
+    return keys, parts, G, g
+
+
+def _reduced(info: Info, shared) -> Info:
+    return info.marginal(set(shared)) if shared else Info.empty()
+
+
+def test_chain_messages_give_the_whole_solution_and_marginals():
+    rng = np.random.default_rng(0)
+    keys, parts, G, g = _chain_gaussian(rng)
+    assert np.linalg.cond(G) < 1e4
+    st = Structure.of([ks for ks, _ in parts])
+    reduced = [_reduced(info, st.shared[s]) for s, (_, info) in enumerate(parts)]
+    M, N = chain(reduced, st.boundary)
+    x = np.linalg.solve(G, g)
+    cov = np.linalg.inv(G)
+    steps = shared_steps(M, N)
+    for k, d in steps.items():  # the shared keys' step is the whole system's
+        i = 3 * keys.index(k)
+        np.testing.assert_allclose(d, x[i:i + 3], rtol=LINEAR_RTOL, atol=LINEAR_RTOL * np.abs(x).max())
+    for s, (ks, info) in enumerate(parts):  # a segment with its messages: the whole's marginal
+        local = info.plus(M[s]).plus(N[s + 1])
+        C = np.linalg.inv(local.G)
+        off = local.offsets()
+        for k in ks:
+            a, b = off[k]
+            i = 3 * keys.index(k)
+            np.testing.assert_allclose(C[a:b, a:b], cov[i:i + 3, i:i + 3], rtol=LINEAR_RTOL,
+                                       atol=LINEAR_RTOL * np.abs(cov).max())
+
+
+def test_a_message_as_pairwise_factors_sums_to_itself():
+    rng = np.random.default_rng(1)
+    _, parts, _, _ = _chain_gaussian(rng, K=1, per=4)
+    info = parts[0][1]
+    gfg = gtsam.GaussianFactorGraph()
+    for f in info.factors():
+        gfg.push_back(f)
+    back = Info.of(gfg)
+    order = [back.keys.index(k) for k in info.keys]
+    idx = np.concatenate([np.arange(3 * i, 3 * i + 3) for i in order])
+    np.testing.assert_allclose(back.G[np.ix_(idx, idx)], info.G, rtol=1e-12, atol=1e-12 * np.abs(info.G).max())
+    np.testing.assert_allclose(back.g[idx], info.g, rtol=1e-12, atol=1e-12 * np.abs(info.g).max())
+
+
+def _compare(a, b, n_rows):
+    """Two batch runs' trajectories: the same solution (positions to 1 um) and covariances (0.01%)."""
+    assert len(a.t_ns) == len(b.t_ns) == n_rows
+    np.testing.assert_allclose(a.p_W, b.p_W, rtol=0, atol=1e-6)
+    da, db = np.diagonal(a.cov, axis1=1, axis2=2), np.diagonal(b.cov, axis1=1, axis2=2)
+    np.testing.assert_allclose(db, da, rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def short_circle(tmp_path_factory):
+    ds, res = dataset(tmp_path_factory.mktemp("seg"), "msckf-circle", duration=12.0, seed=3)
+    mono = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=0.0))
+    return ds, res, mono
+
+
+@pytest.mark.parametrize("where", ["here", "processes"])
+def test_split_batch_equals_the_monolithic_one(short_circle, where):
+    ds, res, mono = short_circle
+    split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=4.0,
+                            batch_workers=1 if where == "here" else 2))
+    s, m = split.summary["backend_stats"], mono.summary["backend_stats"]
+    assert s["batch_segments"] == 3 and m["batch_segments"] == 1
+    assert s["batch_workers"] == (1 if where == "here" else 2)
+    assert s["batch_iterations"] == m["batch_iterations"] > 1
+    assert s["batch_error_after"] == pytest.approx(m["batch_error_after"], rel=1e-6)
+    _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
+
+
+def test_split_batch_with_the_calibration_estimated(tmp_path):
+    """The extrinsics and the time offset are variables of every segment (on each boundary)."""
+    ds, res = dataset(tmp_path, "msckf-circle", duration=8.0, seed=4)
+    cfg = dict(pixel=res.pixel_noise, mode="batch")
+    calib = {"camera.estimate_extrinsics": True, "camera.estimate_time_offset": True}
+    from vigraph.config import with_values
+    mono = run(ds, with_values(run_cfg(**cfg, batch_segment_s=0.0), calib))
+    split = run(ds, with_values(run_cfg(**cfg, batch_segment_s=3.0, batch_workers=1), calib))
+    assert split.summary["backend_stats"]["batch_segments"] >= 2
+    _compare(mono.trajectory, split.trajectory, len(mono.trajectory.t_ns))
+    cm, cs = (r.summary["backend_stats"]["calibration"] for r in (mono, split))
+    for key in ("sigma_rot_deg", "sigma_pos_m"):
+        assert cs["extrinsics"][key] == pytest.approx(cm["extrinsics"][key], rel=1e-4)
+
+
+def test_split_batch_on_dask(short_circle):
+    distributed = pytest.importorskip("dask.distributed")
+    ds, res, mono = short_circle
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as c:
+        split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=4.0, batch_dask=c.scheduler_address))
+    assert split.summary["backend_stats"]["batch_workers"] == 2
+    _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
