@@ -48,9 +48,10 @@ def dataset(scenario: str, minutes: float, root: Path) -> Path:
     return d
 
 
-def run_one(ds: Path, backend: str, out: Path, timeout: float) -> dict:
+def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = ()) -> dict:
     """One ``vigraph run`` process: its row of the table (or the reason it has none)."""
-    cmd = [sys.executable, "-c", "from vigraph.cli import entry; entry()", "run", str(ds), "--out", str(out), *BACKENDS[backend],
+    cmd = [sys.executable, "-c", "from vigraph.cli import entry; entry()", "run", str(ds), "--out", str(out),
+           *BACKENDS[backend], *extra,
            "--set", "init.pixel_noise=0.5", "--set", "smoother.pixel_noise=0.5", "--set", "msckf.pixel_noise=0.5"]
     t = time.perf_counter()
     try:
@@ -73,7 +74,8 @@ def run_one(ds: Path, backend: str, out: Path, timeout: float) -> dict:
             "sequence_s": s["sequence_s"], "ate_m": m["ate"]["translation"]["rmse"],
             "ate_pct": m["ate_pct_of_distance"], "restarts": s.get("failures_recovered", 0),
             "covariance_share": float(np.mean(cov)) if traj.cov is not None else 0.0,
-            "update_p95_ms": bs.get("update_ms_p95")}
+            "update_p95_ms": bs.get("update_ms_p95"), "workers": bs.get("batch_workers"),
+            "worker_rss_mb": bs.get("batch_worker_peak_rss_mb"), "solve_s": bs.get("batch_s")}
 
 
 def main():
@@ -83,28 +85,37 @@ def main():
     ap.add_argument("--backends", nargs="*", default=["fixed-lag", "isam2", "batch"], choices=sorted(BACKENDS))
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--timeout", type=float, default=7200.0)
+    ap.add_argument("--workers", nargs="*", type=int, default=[0],
+                    help="the batch's workers (one row each; 0 = one per core, the default)")
     args = ap.parse_args()
     tmp = tempfile.TemporaryDirectory()
     root = args.data or Path(tmp.name)
     root.mkdir(parents=True, exist_ok=True)
     print("| sequence | minutes | back-end | peak RSS [MB] | RSS per minute of data [MB] | back-end wall [s] "
-          "| real-time factor | ATE [m] | ATE [% of distance] | restarts | rows with a covariance | update p95 [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| real-time factor | ATE [m] | ATE [% of distance] | restarts | rows with a covariance | update p95 [ms] "
+          "| batch workers | worker peak RSS [MB] | batch solve [s] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for sc in args.scenarios:
         for minutes in args.minutes:
             ds = dataset(sc, minutes, root)
-            for b in args.backends:
-                out = Path(tmp.name) / f"run_{sc}_{minutes:g}_{b}"
-                r = run_one(ds, b, out, args.timeout)
+            runs = [(b, w) for b in args.backends for w in (args.workers if b == "batch" else [0])]
+            for b, w in runs:
+                out = Path(tmp.name) / f"run_{sc}_{minutes:g}_{b}_{w}"
+                r = run_one(ds, b, out, args.timeout, ("--workers", str(w)) if w else ())
                 if "error" in r:
-                    print(f"| {sc} | {minutes:g} | {b} | {r['error']} |||||||||", flush=True)
+                    print(f"| {sc} | {minutes:g} | {b} | {r['error']} ||||||||||||", flush=True)
                     continue
                 rss = r["peak_rss_mb"]
                 p95 = r["update_p95_ms"]
                 print(f"| {sc} | {minutes:g} | {b} | {rss:.0f} | {rss / minutes:.0f} | {r['backend_s']:.0f} | "
                       f"{r['sequence_s'] / r['backend_s']:.1f} | {r['ate_m']:.4f} | {r['ate_pct']:.4f} | "
                       f"{r['restarts']} | {100 * r['covariance_share']:.1f}% | "
-                      f"{'-' if p95 is None else f'{p95:.0f}'} |", flush=True)
+                      f"{_num(p95)} | {r['workers'] or '-'} | {_num(r['worker_rss_mb'])} | {_num(r['solve_s'])} |",
+                      flush=True)
+
+
+def _num(x) -> str:
+    return "-" if not x else f"{x:.0f}"
 
 
 if __name__ == "__main__":

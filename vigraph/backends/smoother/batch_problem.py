@@ -58,25 +58,37 @@ class BatchProblem:
             prev = dict(zip(ids.tolist(), z))
         self.zupt = [[j for j in zupt if segment[j] == s] for s in range(self.segments)]
         values = self.initial_values()
-        self.landmarks = [[] for _ in range(self.segments)]  # (key, [(keyframe, measurement)])
-        self.smart = [[] for _ in range(self.segments)]  # [(keyframe, measurement)] per smart factor
-        self.vision_factors = {"solve": 0, "covariance": 0}
+        # every track's observations in one flat array, a track's contiguous (by keyframe): the
+        # factors below are ranges of it, so a worker gets a few arrays, not millions of objects
+        lengths = np.array([len(o) for o in obs.values()], int)
+        self.obs_j = np.array([j for o in obs.values() for j, _ in o], np.int32)
+        self.obs_z = np.array([z for o in obs.values() for _, z in o], float).reshape(len(self.obs_j), -1) \
+            if len(self.obs_j) else np.zeros((0, 2))
+        starts = np.concatenate([[0], np.cumsum(lengths)])
+        self.landmarks = [[] for _ in range(self.segments)]  # (key, lo, hi) of flat ranges
+        self.smart = [[] for _ in range(self.segments)]  # (lo, hi) per smart factor
         self.landmark_values = {}  # landmark key -> its start (Point3)
+        n_max = cfg.batch_max_factor_keyframes
         for i, o in enumerate(obs.values()):
-            for seg in _split(o, cfg.batch_max_factor_keyframes):
-                if self.usable(seg, len(o)):
-                    self.smart[segment[seg[-1][0]]].append(seg)
-            if cfg.batch_landmarks == "explicit" and self.usable(o, len(o)):
+            lo, hi = int(starts[i]), int(starts[i + 1])
+            pieces = [(lo, hi)] if not n_max or hi - lo <= n_max else \
+                [(a, min(a + n_max, hi)) for a in range(lo, hi - 1, n_max - 1)]
+            for a, b in pieces:
+                if self.usable(a, b, len(o)):
+                    self.smart[segment[self.obs_j[b - 1]]].append((a, b))
+            if cfg.batch_landmarks == "explicit" and self.usable(lo, hi, len(o)):
                 p = factors.triangulate(o, values)
                 if p is not None:
                     self.landmark_values[L(i)] = p
-                    for s in sorted({int(segment[j]) for j, _ in o}):
-                        self.landmarks[s].append((L(i), [(j, z) for j, z in o if segment[j] == s]))
+                    seg = segment[self.obs_j[lo:hi]]
+                    for s in np.unique(seg):
+                        idx = np.flatnonzero(seg == s)
+                        self.landmarks[s].append((L(i), lo + int(idx[0]), lo + int(idx[-1]) + 1))
         for k, p in self.landmark_values.items():
             values.insert(k, p)
         self.start = values  # the Values to start from (not sent to a worker)
-        self.vision_factors["covariance"] = sum(len(x) for x in self.smart)
-        self.vision_factors["solve"] = (sum(len(o) for x in self.landmarks for _, o in x)
+        self.vision_factors = {"covariance": sum(len(x) for x in self.smart)}
+        self.vision_factors["solve"] = (sum(b - a for x in self.landmarks for _, a, b in x)
                                         if cfg.batch_landmarks == "explicit" else self.vision_factors["covariance"])
 
     @property
@@ -93,12 +105,17 @@ class BatchProblem:
         return gtsam.NavState(pose(self._R[j], self._p[j]), self._v[j]), \
             gtsam.imuBias.ConstantBias(self._b[j, :3], self._b[j, 3:])
 
-    def usable(self, o: list, n_track: int) -> bool:
-        """A track (segment) gets factors: enough observations and a baseline."""
-        if len(o) < min(self.cfg.min_observations, n_track) or len(o) < 2:
+    def usable(self, lo: int, hi: int, n_track: int) -> bool:
+        """A track (its observations lo:hi of the flat arrays) gets factors: enough observations
+        and a baseline."""
+        if hi - lo < min(self.cfg.min_observations, n_track) or hi - lo < 2:
             return False
-        P = self._p[[j for j, _ in o]]
+        P = self._p[self.obs_j[lo:hi]]
         return float(np.linalg.norm(P.max(0) - P.min(0))) >= BATCH_MIN_BASELINE_M
+
+    def observations(self, lo: int, hi: int) -> list:
+        """[(keyframe, measurement)] of the flat range lo:hi."""
+        return list(zip(self.obs_j[lo:hi].tolist(), self.obs_z[lo:hi]))
 
     def initial_values(self):
         """The states' start (and the camera poses', the calibration's) as Values, without the
@@ -149,18 +166,13 @@ class BatchProblem:
         for j in self.zupt[s]:
             g.add(f.zero_velocity(j, cfg.zupt_sigma))
         if kind == "solve" and cfg.batch_landmarks == "explicit":
-            for key, o in self.landmarks[s]:
-                for factor in f.proj.landmark_factors([(f.pose_key(j), z) for j, z in o], key):
+            for key, lo, hi in self.landmarks[s]:
+                for factor in f.proj.landmark_factors([(f.pose_key(j), z) for j, z in self.observations(lo, hi)], key):
                     g.add(factor)
         else:
-            for o in self.smart[s]:
-                g.add(f.smart_factor(o))
+            for lo, hi in self.smart[s]:
+                g.add(f.smart_factor(self.observations(lo, hi)))
         return g
-
-
-def _split(o: list, n: int) -> list:
-    """Smart-factor segments of ``n`` keyframes of a track (overlapping by one; 0 = whole)."""
-    return [o] if not n or len(o) <= n else [o[i:i + n] for i in range(0, len(o) - 1, n - 1)]
 
 
 def segment_bounds(n: int, length: int) -> list[int]:

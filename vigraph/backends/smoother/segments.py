@@ -204,8 +204,10 @@ def _problem(p):
 
 
 def _damping(keys, lam: float) -> list:
-    return [gtsam.JacobianFactor(k, np.sqrt(lam) * np.eye(key_dim(k)), np.zeros(key_dim(k)),
-                                 gtsam.noiseModel.Unit.Create(key_dim(k))) for k in keys]
+    """lambda I on each key: a JacobianFactor sqrt(lambda) I (the matrices and models made once
+    per dimension: made per key they were most of the cost)."""
+    parts = {d: (np.sqrt(lam) * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)) for d in set(_DIMS.values())}
+    return [gtsam.JacobianFactor(k, *parts[key_dim(k)]) for k in keys]
 
 
 def _linear(graph, values, damped, lam: float):
