@@ -265,3 +265,20 @@ def test_readme_links_every_document_and_shows_every_command():
     from vigraph.cli import build_parser
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     assert [c for c in sub.choices if f"vigraph {c}" not in readme] == []
+
+
+def test_out_of_memory_is_one_line_and_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    """A memory limit hit mid-run (MemoryError): one line, exit 1, no run folder, no temporary one."""
+    ds = tmp_path / "ds"
+    assert run("simulate", "--scenario", "msckf-circle", "--duration", "4", "--out", str(ds)).returncode == 0
+    import vigraph.pipeline
+
+    def no_memory(*a, **k):
+        raise MemoryError()
+    monkeypatch.setattr(vigraph.pipeline, "write_run", no_memory)
+    from vigraph.cli import main
+    out = tmp_path / "run"
+    assert main(["run", str(ds), "--backend", "imu-only", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vigraph: error: out of memory")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]

@@ -162,3 +162,23 @@ def test_random_rows_give_dataset_error_or_data(tmp_path, reader, lines, valid_p
         assert str(path) in str(e)
         return
     assert out is not None  # valid data: it parsed into a validated type
+
+
+def test_a_killed_runs_temporary_folder_goes_with_the_next_run(tmp_path):
+    """A run killed outright (the out-of-memory killer's SIGKILL) leaves its temporary sibling;
+    the next run at the same target removes it - only that: a live process's and anything not
+    named by atomic_directory stay."""
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(p.stdout)
+    stale = tmp_path / f".run.{dead}.abc123.tmp"
+    live = tmp_path / f".run.{os.getpid()}.def456.tmp"
+    users = tmp_path / ".run.notes.tmp"
+    for d in (stale, live, users):
+        d.mkdir()
+        (d / "x").write_text("x")
+    with atomic_directory(tmp_path / "run", "run") as tmp:
+        (tmp / "summary.json").write_text("{}")
+    assert not stale.exists() and live.exists() and users.exists()
+    assert (tmp_path / "run" / "summary.json").exists()

@@ -21,6 +21,7 @@ from .errors import VigraphError, VigraphWarning
 # has taken over Ctrl-C: an interrupt during the imports is one line too.
 
 EXIT_USAGE = 2
+EXIT_FAILURE = 1  # the machine ran out of something (memory), not a user error
 EXIT_INTERRUPTED = 130
 
 
@@ -640,6 +641,11 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
     except VigraphError as e:
         print(f"vigraph: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError:  # a memory limit (ulimit -v, a container's): the output was not written
+        from .memory import peak_rss_mb
+        print(f"vigraph: error: out of memory (peak resident {peak_rss_mb():.0f} MB); nothing was written "
+              f"(docs/long_recording.md: the memory each back-end needs)", file=sys.stderr)
+        return EXIT_FAILURE
     except BaseException as e:
         if not _interrupted(e):
             raise

@@ -7,6 +7,7 @@ interrupted run never leaves a half-written file and never destroys what was the
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import shutil
@@ -73,6 +74,30 @@ def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) ->
     write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
 
 
+def remove_stale_folders(target: Path) -> list[Path]:
+    """Remove the temporary siblings of ``target`` that a killed run left (the kernel's
+    out-of-memory killer, SIGKILL: no clean-up ran): named ``.<target>.<pid>.<random>.tmp`` by
+    :func:`atomic_directory`, of a process that is gone. Another live run's are kept."""
+    removed = []
+    prefix = f".{target.name}."
+    for p in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
+        pid = p.name[len(prefix):].split(".", 1)[0]
+        if p.is_dir() and not p.is_symlink() and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
+            removed.append(p)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 @contextmanager
 def atomic_directory(target: str | Path, command: str, overwrite: bool = False,
                      inputs=()) -> Iterator[Path]:
@@ -82,11 +107,14 @@ def atomic_directory(target: str | Path, command: str, overwrite: bool = False,
     ``target`` is checked by :func:`vigraph.io.outputs.check_output` (never an input, an
     existing one only with ``overwrite`` and only when it is a previous output of the same
     command) before the work and again before the swap; the old folder is removed only after
-    the new one is in place.
+    the new one is in place. A run that ends by an exception (Ctrl-C, out of memory) removes its
+    temporary folder; one killed outright leaves it, and the next run at ``target`` removes it
+    (:func:`remove_stale_folders`).
     """
     target = check_output(target, command, overwrite, inputs)
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
+    remove_stale_folders(target)
+    tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp"))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
         yield tmp
