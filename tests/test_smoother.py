@@ -170,3 +170,19 @@ def test_init_msckf_eval_do_not_import_gtsam(tmp_path):
     r = subprocess.run([sys.executable, "-c", code, str(out)], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "False"
+
+
+def test_isam2_horizon_marginalises_without_losing_accuracy(tmp_path):
+    """iSAM2 with a horizon (isam2_horizon_s) marginalises the keyframes older than it: no
+    failure, a covariance on every row, and the ATE of the unbounded solver (within 30%: the
+    marginals' fixed linearisation; 0.0198 against 0.0199 m on 60 s with 20 s)."""
+    ds, res = dataset(tmp_path, "msckf-circle", duration=30.0, seed=5)
+    runs = {h: run(ds, run_cfg(pixel=res.pixel_noise, isam2_horizon_s=h)) for h in (0.0, 8.0)}
+    ate = {h: evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for h, r in runs.items()}
+    s = runs[8.0].summary["backend_stats"]
+    assert s["failures_recovered"] == 0 and s["covariance_failures"] == 0
+    assert np.all(np.isfinite(runs[8.0].trajectory.cov))
+    assert ate[8.0] < 1.3 * ate[0.0]
+    # the estimates differ (the old keyframes were marginalised: not a horizon never applied)
+    assert np.abs(runs[8.0].trajectory.p_W - runs[0.0].trajectory.p_W).max() > 1e-6

@@ -435,6 +435,9 @@ class SmootherConfig(_Section):
     system after 5 minutes of the circle at 1 px, and lost every covariance to the restart;
     at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged
     (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 10 s of
+    data; their estimates and covariances final from then on), so that a long recording's
+    memory and update time stop growing (0 = never; docs/long_recording.md "iSAM2's horizon").
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve;
     ``batch_keyframe``: the batch's keyframe policy (default 'every': an offline solve uses
     every frame; its warm start keeps ``keyframe``); ``batch_warm_start``: the incremental run
@@ -480,6 +483,7 @@ class SmootherConfig(_Section):
     integration_sigma: Positive = 3e-4
     imu_substeps: Count = 2
     isam2_iterations: NonNegativeCount = 0
+    isam2_horizon_s: NonNegative = 120.0
     relinearize_threshold: Positive = 0.01
     relinearize_skip: Count = 10
     batch_max_iterations: Count = 50

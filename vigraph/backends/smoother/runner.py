@@ -310,14 +310,71 @@ class IncrementalSmoother:
 
 
 class Isam2Smoother(IncrementalSmoother):
-    """iSAM2 over all keyframes, smart factors grown in place (module docstring)."""
+    """iSAM2 over all keyframes, smart factors grown in place (module docstring). With
+    ``isam2_horizon_s``, every ISAM2_HORIZON_STEP_S the keyframes older than the horizon are
+    marginalised (docs/long_recording.md "iSAM2's horizon"): their estimate and covariance are
+    taken then and are final, and the solver's memory and update time stop growing."""
 
     def _new_solver(self):
         self.tracks: dict[int, Track] = {}
         self._new_tracks: list[int] = []
         self._affected: dict = {}
         self._removed: list[int] = []
+        self._kept_from = 0  # keyframes before it are marginalised (final in est and covs)
+        self._marginalised_at = None  # the time [ns] of the last marginalisation
         return gtsam.ISAM2(self._params())
+
+    def _after_keyframe(self, j, est, covs) -> None:
+        h = self.cfg.isam2_horizon_s
+        t_now = int(self.t[self.kfs[j]])
+        if not h:
+            return
+        if self._marginalised_at is None:
+            self._marginalised_at = t_now
+        if t_now - self._marginalised_at < ISAM2_HORIZON_STEP_S * 1e9:
+            return
+        lo = max(self._kept_from, self.first_j)
+        old = [k for k in range(lo, j) if self.t[self.kfs[k]] < t_now - h * 1e9]
+        if old:
+            self._marginalise(old, est, covs)
+        self._marginalised_at = t_now
+
+    def _marginalise(self, old: list, est: dict, covs: dict) -> None:
+        """Keyframes ``old`` (the oldest in the solver) out of it: their estimates and covariances
+        recorded, then eliminated first (iSAM2's constrained ordering, everything re-eliminated)
+        so that they are the Bayes tree's leaves, and marginalised (ISAM2.marginalizeLeaves: a
+        linear marginal on what they touched). A track whose factor reaches back among them
+        continues in a new factor from its last keyframe, as one past max_factor_keyframes."""
+        s = self.solver
+        now = s.calculateEstimate()
+        for k in old:
+            est[k] = (gtsam.NavState(now.atPose3(X(k)), now.atVector(V(k))), now.atConstantBias(B(k)))
+            if self.covariances:
+                self._covariance(covs, k, est[k][0])
+        keys = [key for k in old for key in ((X(k), V(k), B(k), C(k)) if self.f.calib is not None else
+                                             (X(k), V(k), B(k)))]
+        groups, every, leaves = gtsam.KeyGroupMap(), gtsam.KeyList(), gtsam.KeyList()
+        for key in keys:
+            groups.insert2(key, 0)
+            leaves.push_back(key)
+        for key in now.keys():
+            groups.insert2(key, 1)  # (not replacing the old ones' 0)
+            every.push_back(key)
+        up = gtsam.ISAM2UpdateParams()
+        up.constrainedKeys = groups
+        up.extraReelimKeys = every
+        s.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+        s.marginalizeLeaves(leaves)
+        cut = old[-1] + 1
+        for tid in list(self.tracks):
+            tr = self.tracks[tid]
+            if tr.obs[-1][0] < cut:
+                del self.tracks[tid]  # its factor is in the marginal now
+            elif tr.obs[0][0] < cut and tr.factor is not None:
+                self.tracks[tid] = Track(obs=[tr.obs[-1]])
+            elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
+                tr.obs = [o for o in tr.obs if o[0] >= cut]
+        self._kept_from = cut
 
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
@@ -380,7 +437,8 @@ class Isam2Smoother(IncrementalSmoother):
             self.record.calibration = self.f.calib.summary(final, self.solver if self.covariances else None)
         if self.covariances:
             for j in est:
-                self._covariance(covs, j, est[j][0])
+                if j not in covs:  # (those marginalised have theirs)
+                    self._covariance(covs, j, est[j][0])
 
 
 class FixedLagSmoother(IncrementalSmoother):
@@ -632,6 +690,10 @@ def _frame_interval_s(t_ns: np.ndarray, keyframes: np.ndarray) -> float:
 # cost iSAM2 1.26x its ATE on a V2_02 replay (0.0084 -> 0.0106 m); at 0.003 it is 0.0071 m,
 # for 1.7x the update time (docs/camera_model.md).
 RELINEARIZE_THRESHOLD_TIED = 0.003
+
+# iSAM2 with a horizon marginalises the keyframes older than it this often [s] of data (each
+# time the whole tree is re-eliminated once: about a batch solve of the horizon).
+ISAM2_HORIZON_STEP_S = 10.0
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 
