@@ -47,37 +47,44 @@ class BatchProblem:
         self.td0 = td0
         self._cache = {}
         segment = np.searchsorted(self.bounds, np.arange(n), side="right") - 1
-        obs, prev, zupt = {}, {}, []
+        # every track's observations in one flat array, a track's contiguous (by keyframe; the
+        # tracks in the order they appear): the factors below are ranges of it, so a worker gets
+        # a few arrays, not millions of objects (and the main process never holds them either)
+        J, T, Z, prev, zupt = [], [], [], {}, []
         for j, f in enumerate(self.keyframes):
             ids, z = factors.observations(int(f))
-            for tid, zz in zip(ids.tolist(), factors.with_rows(int(f), z, *self.state(j))):
-                obs.setdefault(tid, []).append((j, zz))
+            J.append(np.full(len(ids), j, np.int32))
+            T.append(np.asarray(ids, np.int64))
+            Z.append(np.asarray(factors.with_rows(int(f), z, *self.state(j)), float).reshape(len(ids), -1))
             if cfg.zupt and j > 0 and factors.at_rest(int(self.keyframes[j - 1]), int(f), self.state(j - 1)[1],
                                                       prev, ids, z):
                 zupt.append(j)
             prev = dict(zip(ids.tolist(), z))
         self.zupt = [[j for j in zupt if segment[j] == s] for s in range(self.segments)]
         values = self.initial_values()
-        # every track's observations in one flat array, a track's contiguous (by keyframe): the
-        # factors below are ranges of it, so a worker gets a few arrays, not millions of objects
-        lengths = np.array([len(o) for o in obs.values()], int)
-        self.obs_j = np.array([j for o in obs.values() for j, _ in o], np.int32)
-        self.obs_z = np.array([z for o in obs.values() for _, z in o], float).reshape(len(self.obs_j), -1) \
-            if len(self.obs_j) else np.zeros((0, 2))
-        starts = np.concatenate([[0], np.cumsum(lengths)])
+        tid, jj = np.concatenate(T), np.concatenate(J)
+        width = max((z.shape[1] for z in Z if len(z)), default=2)
+        Zc = np.concatenate([z for z in Z if len(z)]) if len(tid) else np.zeros((0, width))
+        del T, J, Z
+        _, first, inverse = np.unique(tid, return_index=True, return_inverse=True)
+        rank = np.argsort(np.argsort(first))[inverse]  # a track's place by its first observation
+        order = np.lexsort((jj, rank))
+        self.obs_j, self.obs_z, rank = jj[order], Zc[order], rank[order]
+        starts = np.r_[np.flatnonzero(np.r_[True, rank[1:] != rank[:-1]]), len(rank)] if len(rank) else np.zeros(1, int)
+        del tid, jj, Zc, order, rank
         self.landmarks = [[] for _ in range(self.segments)]  # (key, lo, hi) of flat ranges
         self.smart = [[] for _ in range(self.segments)]  # (lo, hi) per smart factor
         self.landmark_values = {}  # landmark key -> its start (Point3)
         n_max = cfg.batch_max_factor_keyframes
-        for i, o in enumerate(obs.values()):
+        for i in range(len(starts) - 1):
             lo, hi = int(starts[i]), int(starts[i + 1])
             pieces = [(lo, hi)] if not n_max or hi - lo <= n_max else \
                 [(a, min(a + n_max, hi)) for a in range(lo, hi - 1, n_max - 1)]
             for a, b in pieces:
-                if self.usable(a, b, len(o)):
+                if self.usable(a, b, hi - lo):
                     self.smart[segment[self.obs_j[b - 1]]].append((a, b))
-            if cfg.batch_landmarks == "explicit" and self.usable(lo, hi, len(o)):
-                p = factors.triangulate(o, values)
+            if cfg.batch_landmarks == "explicit" and self.usable(lo, hi, hi - lo):
+                p = factors.triangulate(self.observations(lo, hi), values)
                 if p is not None:
                     self.landmark_values[L(i)] = p
                     seg = segment[self.obs_j[lo:hi]]
