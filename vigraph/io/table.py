@@ -125,7 +125,8 @@ class Table:
         """1-based line number of data row ``row``."""
         if self._lines is None:
             nums = []
-            for i, raw in enumerate(self._text.splitlines(), 1):
+            text = read_text(self.path, "table") if self._text is None else self._text
+            for i, raw in enumerate(text.splitlines(), 1):
                 s = raw.strip()
                 if _is_comment_or_blank(s) or i == self._header_line:
                     continue
@@ -163,9 +164,16 @@ def read_table(path: Path, n_cols: int | tuple[int, ...], int_cols: tuple[int, .
     Table with ``ints`` (timestamps, ids; int64) and ``floats`` (the other columns).
     """
     path = Path(path)
-    text = read_text(path, what)
     allowed = (n_cols,) if isinstance(n_cols, int) else tuple(n_cols)
     int_set = set(int_cols) | ({seconds_col} if seconds_col is not None else set())
+    if seconds_col is None and not allow_header and path.is_file():
+        # numpy reads the file itself, in chunks: the text of a 30-minute tracks.csv (232 MB)
+        # read whole and parsed from a StringIO peaked at 1.5 GB; the text is read again only
+        # for an error's line number, or by the line-by-line pass when this one refuses
+        table = _fast_parse(path, path, None, allowed, int_set, delimiter, None)
+        if table is not None:
+            return _checked(table, what, ts_col, strictly_increasing)
+    text = read_text(path, what)
 
     # Header: a first non-comment line that does not start with a number (Kimera csv).
     header_line = None
@@ -179,32 +187,34 @@ def read_table(path: Path, n_cols: int | tuple[int, ...], int_cols: tuple[int, .
 
     table = None
     if seconds_col is None:
-        table = _fast_parse(path, text, allowed, int_set, delimiter, header_line)
+        body = text if header_line is None else "\n".join(text.splitlines()[header_line:])
+        table = _fast_parse(path, io.StringIO(body), text, allowed, int_set, delimiter, header_line)
     if table is None:
         table = _slow_parse(path, text, allowed, int_set, delimiter, header_line, ts_col,
                             seconds_col)
+    return _checked(table, what, ts_col, strictly_increasing)
+
+
+def _checked(table: Table, what: str, ts_col, strictly_increasing: bool) -> Table:
     if len(table) == 0:
-        raise DatasetError(f"{what} has no data rows", path)
+        raise DatasetError(f"{what} has no data rows", table.path)
     if ts_col is not None:
         _check_order(table, strictly_increasing)
     return table
 
 
-def _fast_parse(path, text, allowed, int_set, delimiter, header_line) -> Table | None:
-    """np.loadtxt for well-formed files; None when anything is off (the slow pass explains)."""
+def _fast_parse(path, source, text, allowed, int_set, delimiter, header_line) -> Table | None:
+    """np.loadtxt of ``source`` (the file itself, or its text's StringIO) for well-formed files;
+    None when anything is off (the slow pass explains)."""
     if len(allowed) != 1:
         return None
     n = allowed[0]
-    body = text
-    if header_line is not None:
-        lines = text.splitlines()
-        body = "\n".join(lines[header_line:])
     dtype = np.dtype([(f"c{k}", np.int64 if k in int_set else np.float64) for k in range(n)])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "input contained no data": reported below
-            arr = np.loadtxt(io.StringIO(body), delimiter=delimiter, comments=("#", "%"),
-                             dtype=dtype, ndmin=1)
+            arr = np.loadtxt(source, delimiter=delimiter, comments=("#", "%"), dtype=dtype, ndmin=1,
+                             encoding="utf-8-sig")
     except Exception:  # any refusal: the line-by-line pass names the line
         return None
     ints = np.column_stack([arr[f"c{k}"] for k in sorted(int_set)]).astype(np.int64) \
