@@ -435,7 +435,7 @@ class SmootherConfig(_Section):
     system after 5 minutes of the circle at 1 px, and lost every covariance to the restart;
     at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged
     (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
-    ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 10 s of
+    ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 30 s of
     data; their estimates and covariances final from then on), so that a long recording's
     memory and update time stop growing (0 = never; docs/long_recording.md "iSAM2's horizon").
     ``batch_max_iterations``: Levenberg-Marquardt iterations of the batch solve;

@@ -357,15 +357,23 @@ class Isam2Smoother(IncrementalSmoother):
         for key in keys:
             groups.insert2(key, 0)
             leaves.push_back(key)
+        # the others in time order, the calibration last: the newest keyframes at the root, where
+        # the next updates touch the tree (one group for all let COLAMD put them anywhere, and
+        # the 30-minute circle's p95 update grew to 265 ms)
+        cut, top = old[-1] + 1, 0
         for key in now.keys():
-            groups.insert2(key, 1)  # (not replacing the old ones' 0)
+            sym = gtsam.Symbol(key)
+            if chr(sym.chr()) in "xvbc" and sym.index() >= cut:
+                top = max(top, sym.index() - cut + 1)
+                groups.insert2(key, 1 + (sym.index() - cut) // KEYFRAMES_PER_ORDERING_GROUP)
+        for key in now.keys():
+            groups.insert2(key, 2 + top)  # the calibration (not replacing the others' groups)
             every.push_back(key)
         up = gtsam.ISAM2UpdateParams()
         up.constrainedKeys = groups
         up.extraReelimKeys = every
         s.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
         s.marginalizeLeaves(leaves)
-        cut = old[-1] + 1
         for tid in list(self.tracks):
             tr = self.tracks[tid]
             if tr.obs[-1][0] < cut:
@@ -691,9 +699,13 @@ def _frame_interval_s(t_ns: np.ndarray, keyframes: np.ndarray) -> float:
 # for 1.7x the update time (docs/camera_model.md).
 RELINEARIZE_THRESHOLD_TIED = 0.003
 
-# iSAM2 with a horizon marginalises the keyframes older than it this often [s] of data (each
-# time the whole tree is re-eliminated once: about a batch solve of the horizon).
-ISAM2_HORIZON_STEP_S = 10.0
+# iSAM2 with a horizon marginalises the keyframes older than it this often [s] of data. Each
+# time the whole tree is re-eliminated once, about a batch solve of the horizon: 1.6-2.6 s on
+# the circle, so every 10 s it was a fifth of the run; every 30 s, 2.8-3.1 s.
+ISAM2_HORIZON_STEP_S = 30.0
+# the re-elimination's constrained ordering puts the kept keyframes in groups of this many, in
+# time order
+KEYFRAMES_PER_ORDERING_GROUP = 1
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 
