@@ -96,10 +96,10 @@ def short_circle(tmp_path_factory):
 @pytest.mark.parametrize("where", ["here", "processes"])
 def test_split_batch_equals_the_monolithic_one(short_circle, where):
     ds, res, mono = short_circle
-    split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=4.0,
+    split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0,
                             batch_workers=1 if where == "here" else 2))
     s, m = split.summary["backend_stats"], mono.summary["backend_stats"]
-    assert s["batch_segments"] == 3 and m["batch_segments"] == 1
+    assert s["batch_segments"] == 4 and m["batch_segments"] == 1
     assert s["batch_workers"] == (1 if where == "here" else 2)
     assert s["batch_iterations"] == m["batch_iterations"] > 1
     assert s["batch_error_after"] == pytest.approx(m["batch_error_after"], rel=1e-6)
@@ -113,8 +113,8 @@ def test_split_batch_with_the_calibration_estimated(tmp_path):
     calib = {"camera.estimate_extrinsics": True, "camera.estimate_time_offset": True}
     from vigraph.config import with_values
     mono = run(ds, with_values(run_cfg(**cfg, batch_segment_s=0.0), calib))
-    split = run(ds, with_values(run_cfg(**cfg, batch_segment_s=3.0, batch_workers=1), calib))
-    assert split.summary["backend_stats"]["batch_segments"] >= 2
+    split = run(ds, with_values(run_cfg(**cfg, batch_segment_s=2.0, batch_workers=1), calib))
+    assert split.summary["backend_stats"]["batch_segments"] >= 4
     _compare(mono.trajectory, split.trajectory, len(mono.trajectory.t_ns))
     cm, cs = (r.summary["backend_stats"]["calibration"] for r in (mono, split))
     for key in ("sigma_rot_deg", "sigma_pos_m"):
@@ -125,6 +125,7 @@ def test_split_batch_on_dask(short_circle):
     distributed = pytest.importorskip("dask.distributed")
     ds, res, mono = short_circle
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as c:
-        split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=4.0, batch_dask=c.scheduler_address))
+        split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0,
+                                batch_dask=c.scheduler_address))
     assert split.summary["backend_stats"]["batch_workers"] == 2
     _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))

@@ -176,7 +176,9 @@ def test_isam2_horizon_marginalises_without_losing_accuracy(tmp_path):
     """iSAM2 with a horizon (isam2_horizon_s) marginalises the keyframes older than it: no
     failure, a covariance on every row, and the ATE of the unbounded solver (within 30%: the
     marginals' fixed linearisation; 0.0198 against 0.0199 m on 60 s with 20 s)."""
-    ds, res = dataset(tmp_path, "msckf-circle", duration=30.0, seed=5)
+    from vigraph.backends.smoother.runner import ISAM2_HORIZON_STEP_S
+    assert ISAM2_HORIZON_STEP_S < 40.0 - 8.0
+    ds, res = dataset(tmp_path, "msckf-circle", duration=40.0, seed=5)  # one marginalisation every 30 s
     runs = {h: run(ds, run_cfg(pixel=res.pixel_noise, isam2_horizon_s=h)) for h in (0.0, 8.0)}
     ate = {h: evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
            for h, r in runs.items()}

@@ -447,7 +447,7 @@ class SmootherConfig(_Section):
     adjustment, default; its covariances from smart factors of ``batch_max_factor_keyframes``
     keyframes at the solution) or 'smart' (smart factors of that length, whose degeneracy
     switches stopped Levenberg-Marquardt after one step; docs/smoother.md "Batch").
-    ``batch_segment_s``: a sequence of two segments or more of this many seconds is solved by
+    ``batch_segment_s``: a sequence of four segments or more of this many seconds is solved by
     segments (in parallel and joined exactly, its covariances by segment, in the memory of a
     few segments: backends/smoother/segments.py, docs/long_recording.md "Split batch"; a
     shorter one, or 0, as one graph by GTSAM's Levenberg-Marquardt); on ``batch_workers`` local

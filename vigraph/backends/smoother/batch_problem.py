@@ -182,9 +182,16 @@ class BatchProblem:
         return g
 
 
+# Fewer segments than this: one graph. Built again at every iteration, in Python, a segment's
+# graph costs more than GTSAM's own Levenberg-Marquardt on the whole: the 60 s peer set took
+# 51 s in 2 segments against 16-33 s as one graph (docs/long_recording.md).
+MIN_SEGMENTS = 4
+
+
 def segment_bounds(n: int, length: int) -> list[int]:
-    """[0, length, 2 length, ..., n] (the last segment takes a remainder shorter than half)."""
-    if length <= 0 or n < 2 * length:
+    """[0, length, 2 length, ..., n] (the last segment takes a remainder shorter than half), or
+    [0, n] below MIN_SEGMENTS segments."""
+    if length <= 0 or n < MIN_SEGMENTS * length:
         return [0, n]
     b = list(range(0, n, length))
     if n - b[-1] < length // 2:
