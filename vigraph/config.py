@@ -430,11 +430,11 @@ class SmootherConfig(_Section):
     ``max_factor_keyframes``: a longer track continues in a new smart factor (overlapping by one
     keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
     ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
-    (sigma per sqrt(s)), added to the preintegrated position's: at 1e-4 (1e-9 m^2 over a 0.1 s
-    keyframe interval, beside the EuRoC accelerometer's 1.3e-9) iSAM2 met an indeterminate
-    system after 5 minutes of the circle at 1 px, and lost every covariance to the restart;
-    at 3e-4 (9e-9 m^2) it does not, and the 40 s replays' ATE is unchanged
-    (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    (sigma per sqrt(s)), added to the preintegrated position's. 1e-4 (1e-9 m^2 over a 0.1 s
+    keyframe interval, beside the EuRoC accelerometer's 1.3e-9): at 3e-4 iSAM2 had no restart
+    on 5 minutes of the circle at 1 px (one at 1e-4), but on the real hand-held slice it fell
+    into 77 restarts and a 67 m path (3.87 m at 1e-4; 2e-4 and 1e-3 also fine, 5e-4 not): the
+    restarts' cascade is the cause to find, not this value (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 30 s of
     data; their estimates and covariances final from then on), so that a long recording's
     memory and update time stop growing (0 = never; docs/long_recording.md "iSAM2's horizon").
@@ -480,7 +480,7 @@ class SmootherConfig(_Section):
     batch_workers: NonNegativeCount = 0
     batch_dask: Optional[str] = None
     lag_s: Positive = 3.0
-    integration_sigma: Positive = 3e-4
+    integration_sigma: Positive = 1e-4
     imu_substeps: Count = 2
     isam2_iterations: NonNegativeCount = 0
     isam2_horizon_s: NonNegative = 120.0
