@@ -100,6 +100,7 @@ class BatchProblem:
 
     @property
     def segments(self) -> int:
+        """How many segments."""
         return len(self.bounds) - 1
 
     def __getstate__(self):
@@ -143,6 +144,7 @@ class BatchProblem:
 
     @property
     def E0(self):
+        """The extrinsics' start (Pose3), or None when they are not estimated."""
         return None if self._E0 is None else gtsam.Pose3(self._E0)
 
     def _imu(self, j: int):

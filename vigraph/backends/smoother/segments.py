@@ -58,6 +58,7 @@ _DIMS = {"x": 6, "c": 6, "e": 6, "v": 3, "b": 6, "l": 3, "d": 1}
 
 
 def key_dim(key: int) -> int:
+    """The tangent dimension of one of the smoother's variables, by its symbol."""
     return _DIMS[chr(gtsam.Symbol(key).chr())]
 
 
@@ -70,6 +71,7 @@ class Info:
 
     @staticmethod
     def empty() -> "Info":
+        """No information, on no keys."""
         return Info([], np.zeros((0, 0)), np.zeros(0))
 
     @staticmethod
@@ -82,6 +84,7 @@ class Info:
         return Info(list(H.keys()), A[:-1, :-1].copy(), A[:-1, -1].copy())
 
     def offsets(self) -> dict:
+        """key -> (start, stop) of its block in G and g."""
         out, o = {}, 0
         for k in self.keys:
             out[k] = (o, o + key_dim(k))
@@ -89,6 +92,7 @@ class Info:
         return out
 
     def plus(self, other: "Info") -> "Info":
+        """The product of the two Gaussians (their informations added, on the union of keys)."""
         keys = list(self.keys) + [k for k in other.keys if k not in set(self.keys)]
         out = Info(keys, np.zeros((0, 0)), np.zeros(0))
         off = out.offsets()
@@ -153,6 +157,7 @@ class Structure:
 
     @staticmethod
     def of(keys_per_segment: list) -> "Structure":
+        """From the keys each segment's factors touch."""
         first, last = {}, {}
         for s, keys in enumerate(keys_per_segment):
             for k in keys:
@@ -195,6 +200,7 @@ _PROBLEM = None  # the problem of this worker process (WorkerPool's initializer)
 
 
 def set_problem(problem) -> None:
+    """This process's problem (a worker's initializer, or here for LocalExecutor)."""
     global _PROBLEM
     _PROBLEM = problem
 
@@ -291,10 +297,12 @@ class LocalExecutor:
         set_problem(problem)
 
     def map(self, fn, *iterables) -> list:
+        """fn(problem, *args) for each args of the zipped iterables, in order."""
         args = list(zip(*iterables))
         return [fn(None, *args[i]) for i in self.each(range(len(args)))]
 
     def close(self, exc=None) -> None:
+        """Done (``exc``: the exception that ended the work, if any)."""
         set_problem(None)
 
 
@@ -308,10 +316,12 @@ class PoolExecutor:
         self.pool = self._ctx.__enter__()
 
     def map(self, fn, *iterables) -> list:
+        """As LocalExecutor.map, on the pool."""
         futs = [self.pool.submit(_measured, fn, None, *args) for args in zip(*iterables)]
         return _gather(self, futs)
 
     def close(self, exc: BaseException | None = None) -> None:
+        """Shut the pool down; with ``exc``, terminate its workers at once."""
         self._ctx.__exit__(type(exc) if exc else None, exc, None)
 
 
@@ -326,10 +336,12 @@ class DaskExecutor:
         self.ref = self.client.scatter(problem, broadcast=True)
 
     def map(self, fn, *iterables) -> list:
+        """As LocalExecutor.map, on the scheduler's workers."""
         futs = [self.client.submit(_measured, fn, self.ref, *args, pure=False) for args in zip(*iterables)]
         return _gather(self, futs)
 
     def close(self, exc=None) -> None:
+        """Disconnect from the scheduler."""
         self.client.close()
 
 
@@ -362,6 +374,7 @@ def executor(problem, workers: int = 1, dask: str | None = None, each=_identity)
 
 @dataclass
 class SegmentedResult:
+    """The solution, the graph's error before and after, the Levenberg-Marquardt iterations."""
     values: object
     error_before: float
     error_after: float
@@ -387,6 +400,8 @@ class SegmentedSolver:
                 st.damped, [lam] * K)
 
     def optimize(self, values, max_iterations: int, progress=None) -> SegmentedResult:
+        """Levenberg-Marquardt from ``values`` (updated in place); ``progress(iteration, error,
+        new error, lambda)`` is told each step."""
         K = self.p.segments
         lam = LAMBDA_INITIAL
         out = self.ex.map(task_reduce, *self._args(values, lam))
@@ -442,5 +457,6 @@ class Covariances:
         self.covs = covs
 
     def marginalCovariance(self, key: int) -> np.ndarray:
+        """The covariance of ``key``."""
         return self.covs[key]
 
