@@ -358,16 +358,13 @@ class Isam2Smoother(IncrementalSmoother):
             groups.insert2(key, 0)
             leaves.push_back(key)
         # the others in time order, the calibration last: the newest keyframes at the root, where
-        # the next updates touch the tree (one group for all let COLAMD put them anywhere, and
-        # the 30-minute circle's p95 update grew to 265 ms)
-        cut, top = old[-1] + 1, 0
+        # the next updates touch the tree (one group for all let COLAMD put them anywhere)
+        cut = old[-1] + 1
+        last_group = 2 + max(est) - cut  # est: every keyframe so far, the newest the last
         for key in now.keys():
             sym = gtsam.Symbol(key)
-            if chr(sym.chr()) in "xvbc" and sym.index() >= cut:
-                top = max(top, sym.index() - cut + 1)
-                groups.insert2(key, 1 + (sym.index() - cut) // KEYFRAMES_PER_ORDERING_GROUP)
-        for key in now.keys():
-            groups.insert2(key, 2 + top)  # the calibration (not replacing the others' groups)
+            frame_key = chr(sym.chr()) in "xvbc"
+            groups.insert2(key, 1 + sym.index() - cut if frame_key else last_group)  # (old ones keep 0)
             every.push_back(key)
         up = gtsam.ISAM2UpdateParams()
         up.constrainedKeys = groups
@@ -703,9 +700,6 @@ RELINEARIZE_THRESHOLD_TIED = 0.003
 # time the whole tree is re-eliminated once, about a batch solve of the horizon: 1.6-2.6 s on
 # the circle, so every 10 s it was a fifth of the run; every 30 s, 2.8-3.1 s.
 ISAM2_HORIZON_STEP_S = 30.0
-# the re-elimination's constrained ordering puts the kept keyframes in groups of this many, in
-# time order
-KEYFRAMES_PER_ORDERING_GROUP = 1
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 

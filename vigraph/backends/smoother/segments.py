@@ -36,7 +36,7 @@ WorkerPool's initializer, or Dask's scatter); a task carries a segment's index a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
@@ -93,7 +93,8 @@ class Info:
 
     def plus(self, other: "Info") -> "Info":
         """The product of the two Gaussians (their informations added, on the union of keys)."""
-        keys = list(self.keys) + [k for k in other.keys if k not in set(self.keys)]
+        mine = set(self.keys)
+        keys = list(self.keys) + [k for k in other.keys if k not in mine]
         out = Info(keys, np.zeros((0, 0)), np.zeros(0))
         off = out.offsets()
         n = sum(key_dim(k) for k in keys)
@@ -292,7 +293,7 @@ class LocalExecutor:
     pass's segments (a progress bar with the pass's ETA), as for the executors below."""
 
     def __init__(self, problem, each=_identity):
-        self.problem, self.each = problem, each
+        self.each = each
         self.workers, self.worker_peak_rss_mb = 1, None  # here: the process's own
         set_problem(problem)
 
@@ -379,7 +380,6 @@ class SegmentedResult:
     error_before: float
     error_after: float
     iterations: int
-    seconds: dict = field(default_factory=dict)
 
 
 class SegmentedSolver:
@@ -399,9 +399,8 @@ class SegmentedSolver:
         return (range(K), [self.kind] * K, [self._sub(values, s) for s in range(K)], st.interior, st.shared,
                 st.damped, [lam] * K)
 
-    def optimize(self, values, max_iterations: int, progress=None) -> SegmentedResult:
-        """Levenberg-Marquardt from ``values`` (updated in place); ``progress(iteration, error,
-        new error, lambda)`` is told each step."""
+    def optimize(self, values, max_iterations: int) -> SegmentedResult:
+        """Levenberg-Marquardt from ``values`` (updated in place)."""
         K = self.p.segments
         lam = LAMBDA_INITIAL
         out = self.ex.map(task_reduce, *self._args(values, lam))
@@ -414,8 +413,6 @@ class SegmentedSolver:
             res = self.ex.map(task_step, *self._args(values, lam), [steps] * K, [lam / LAMBDA_FACTOR] * K)
             new_error = float(sum(e for _, e, _ in res))
             iters += 1
-            if progress is not None:
-                progress(iters, error, new_error, lam)
             if new_error < error:
                 for new, _, _ in res:
                     values.update(new)
