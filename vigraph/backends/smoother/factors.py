@@ -40,15 +40,49 @@ from ...standstill import at_rest
 from .calibration import C, CameraCalibration
 
 
+# Priors of a restart after a failure (relative to the last good state; runner.py): also the
+# least information a bias has, which sets the bias random walks' floor below.
+RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
+# GTSAM's Cholesky (4.3) takes a frontal block as indeterminate when a pivot keeps less than
+# 2^-24 of its diagonal (R_ii^2 < 2^-24 A_ii). A bias B(j) tied to B(j+1) by a random walk of
+# information 1 / (rw^2 dt) and known otherwise only to its prior sigma keeps the pivot
+# 1 / sigma^2 of a diagonal ~1 / (rw^2 dt): it passes while rw >= 2^-12 sigma / sqrt(dt).
+# The floor keeps a factor 2 of margin (2^-11) down to dt = 50 ms (a 20 Hz camera's frames as
+# keyframes). On a real device stating gyroscope_random_walk 2.6e-6 every restart failed again
+# (57 restarts on 20 s; docs/smoother.md "Bias random-walk floor").
+BIAS_WALK_MARGIN = 2.0 ** -11
+BIAS_WALK_MIN_DT_S = 0.05
+
+
+def bias_walk_floor() -> dict:
+    """The least gyro_random_walk [rad/s^2/sqrt(Hz)] and accel_random_walk [m/s^3/sqrt(Hz)]
+    the smoother uses (above): 1.1e-5 and 1.1e-4 (EuRoC's ADIS16448: 1.9e-5 and 3e-3)."""
+    scale = BIAS_WALK_MARGIN / np.sqrt(BIAS_WALK_MIN_DT_S)
+    return dict(gyro_random_walk=RESTART_SIGMAS["bg"] * scale, accel_random_walk=RESTART_SIGMAS["ba"] * scale)
+
+
+def bias_walks(noise: ImuNoise) -> tuple[dict, dict]:
+    """(the random walks used, {name: (stated, used)} for those raised to bias_walk_floor)."""
+    used, raised = {}, {}
+    for name, floor in bias_walk_floor().items():
+        stated = float(getattr(noise, name))
+        used[name] = max(stated, floor)
+        if used[name] > stated:
+            raised[name] = (stated, used[name])
+    return used, raised
+
+
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
     """PreintegrationCombinedParams (z up, |g| = gravity [m/s^2]) with the continuous-time
-    noise densities and bias random walks of ``noise`` and an integration sigma [per sqrt(s)]."""
+    noise densities and bias random walks of ``noise`` (the walks at least
+    :func:`bias_walk_floor`) and an integration sigma [per sqrt(s)]."""
     p = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity)
     I3 = np.eye(3)
+    walks, _ = bias_walks(noise)
     p.setGyroscopeCovariance(noise.gyro_noise_density ** 2 * I3)
     p.setAccelerometerCovariance(noise.accel_noise_density ** 2 * I3)
-    p.setBiasOmegaCovariance(noise.gyro_random_walk ** 2 * I3)
-    p.setBiasAccCovariance(noise.accel_random_walk ** 2 * I3)
+    p.setBiasOmegaCovariance(walks["gyro_random_walk"] ** 2 * I3)
+    p.setBiasAccCovariance(walks["accel_random_walk"] ** 2 * I3)
     p.setIntegrationCovariance(integration_sigma ** 2 * I3)
     return p
 
@@ -233,6 +267,7 @@ class KeyframeFactors:
         self.tracks = tracks
         self.cfg = cfg
         self.params = imu_params(noise, gravity, cfg.integration_sigma)
+        self.bias_walks_raised = bias_walks(noise)[1]  # {name: (stated, used)}
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -34,17 +35,16 @@ import gtsam
 from gtsam.symbol_shorthand import B, V, X
 
 from ...config import SmootherConfig
+from ...errors import VigraphWarning
 from ...memory import peak_rss_mb, rss_mb
 from ...types import FeatureTracks
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
-from .factors import KeyframeFactors, bias, joint_covariances, keyframe_covariance, pose, world_covariance
+from .factors import RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, pose, world_covariance
 from .segments import Covariances, SegmentedSolver, executor
 
-# Priors of a restart after a failure (relative to the last good state).
-RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
 # Failure messages kept in the stats (the count is complete).
 MAX_MESSAGES = 10
 # What gtsam raises for an under-constrained system or a key it no longer holds
@@ -58,7 +58,8 @@ class SmootherStats(BackendStats):
     computed (``covariance_failures``; then no row gets one), peak and per-keyframe resident
     memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
     and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
-    was solved in, on how many workers, and their peak resident memory [MB] (None: here)."""
+    was solved in, on how many workers, and their peak resident memory [MB] (None: here); the
+    IMU bias random walks raised to their floor ({name: [stated, used]}, factors.bias_walk_floor)."""
 
     keyframes: int = 0
     zero_velocity_updates: int = 0
@@ -75,6 +76,7 @@ class SmootherStats(BackendStats):
     batch_worker_peak_rss_mb: float | None = None
     calibration: dict = field(default_factory=dict)
     time_offset_s: dict = field(default_factory=dict)
+    bias_walks_raised: dict = field(default_factory=dict)
 
 
 @dataclass(frozen=True, eq=False)
@@ -112,6 +114,7 @@ class _Record:
     update_ms: list = field(default_factory=list)
     rss_mb: list = field(default_factory=list)
     calibration: dict = field(default_factory=dict)
+    bias_walks_raised: dict = field(default_factory=dict)
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -127,7 +130,8 @@ class _Record:
                              zero_velocity_updates=self.zupts, camera_updates=self.vision_factors,
                              covariance_failures=self.covariance_failures,
                              peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
-                             time_offset_s=self.calibration.get("time_offset_s", {}), **extra)
+                             time_offset_s=self.calibration.get("time_offset_s", {}),
+                             bias_walks_raised=self.bias_walks_raised, **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -167,7 +171,7 @@ class IncrementalSmoother:
         self.f = factors
         self.cfg = cfg
         self.covariances = cfg.covariances if covariances is None else covariances
-        self.record = record or _Record()
+        self.record = record or _Record(bias_walks_raised=factors.bias_walks_raised)
         self.t = factors.tracks.frame_t_ns
         self.observe = None  # told each keyframe's estimate (run's observe)
 
@@ -536,7 +540,7 @@ class BatchSmoother:
     def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig):
         self.f = factors
         self.cfg = cfg
-        self.record = _Record()
+        self.record = _Record(bias_walks_raised=factors.bias_walks_raised)
         self.each = lambda x: x
         self.segment_stats = {"batch_segments": 1, "batch_workers": 1}
 
@@ -712,6 +716,10 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
     calib = calibration_of(inp)
     factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calib)
+    for name, (stated, used) in factors.bias_walks_raised.items():
+        warnings.warn(f"{name} {stated:.2g} raised to {used:.2g} in the smoother: below it GTSAM's Cholesky "
+                      "can take a bias as undetermined, and the updates fail (factors.bias_walk_floor)",
+                      VigraphWarning, stacklevel=2)
     result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
     return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
