@@ -433,8 +433,9 @@ class SmootherConfig(_Section):
     (sigma per sqrt(s)), added to the preintegrated position's. 1e-4 (1e-9 m^2 over a 0.1 s
     keyframe interval, beside the EuRoC accelerometer's 1.3e-9): at 3e-4 iSAM2 had no restart
     on 5 minutes of the circle at 1 px (one at 1e-4), but on the real hand-held slice it fell
-    into 77 restarts and a 67 m path (3.87 m at 1e-4; 2e-4 and 1e-3 also fine, 5e-4 not): the
-    restarts' cascade is the cause to find, not this value (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    into 77 restarts and a 67 m path (3.87 m at 1e-4): the cascade was the bias random walk's
+    stiffness, now floored (docs/smoother.md "Bias random-walk floor"); 4 restarts remain there
+    at 3e-4 (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
     ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 30 s of
     data; their estimates and covariances final from then on), so that a long recording's
     memory and update time stop growing (0 = never; docs/long_recording.md "iSAM2's horizon").
