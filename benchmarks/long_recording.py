@@ -48,11 +48,16 @@ def dataset(scenario: str, minutes: float, root: Path) -> Path:
     return d
 
 
-def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = ()) -> dict:
-    """One ``vigraph run`` process: its row of the table (or the reason it has none)."""
+# The simulated tracks' pixel noise, told to every stage.
+HALF_PIXEL = ("--set", "init.pixel_noise=0.5", "--set", "smoother.pixel_noise=0.5", "--set", "msckf.pixel_noise=0.5")
+
+
+def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = (), sets: tuple = HALF_PIXEL,
+            gt: Path | None = None) -> dict:
+    """One ``vigraph run`` process on ``ds`` (a folder or a bag; its ground truth ``gt``, default
+    the folder's): its row of the table (or the reason it has none), and its ``summary``."""
     cmd = [sys.executable, "-c", "from vigraph.cli import entry; entry()", "run", str(ds), "--out", str(out),
-           *BACKENDS[backend], *extra,
-           "--set", "init.pixel_noise=0.5", "--set", "smoother.pixel_noise=0.5", "--set", "msckf.pixel_noise=0.5"]
+           *BACKENDS[backend], *extra, *sets]
     t = time.perf_counter()
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -66,8 +71,8 @@ def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = ()
     from vigraph.io.dataset import read_ground_truth
     from vigraph.io.states import read_states
     traj = read_states(out / "states.csv")
-    gt = read_ground_truth(ds / "mav0" / "state_groundtruth_estimate0" / "data.csv")
-    m = evaluate(traj, gt, "se3").metrics
+    truth = read_ground_truth(gt or ds / "mav0" / "state_groundtruth_estimate0" / "data.csv")
+    m = evaluate(traj, truth, "se3").metrics
     cov = traj.cov is not None and np.isfinite(traj.cov).all(axis=(1, 2))
     bs = s.get("backend_stats", {})
     return {"peak_rss_mb": s.get("peak_rss_mb"), "wall_s": wall, "backend_s": s["wall_time_s"]["backend_s"],
@@ -75,7 +80,7 @@ def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = ()
             "ate_pct": m["ate_pct_of_distance"], "restarts": s.get("failures_recovered", 0),
             "covariance_share": float(np.mean(cov)) if traj.cov is not None else 0.0,
             "update_p95_ms": bs.get("update_ms_p95"), "workers": bs.get("batch_workers"),
-            "worker_rss_mb": bs.get("batch_worker_peak_rss_mb"), "solve_s": bs.get("batch_s")}
+            "worker_rss_mb": bs.get("batch_worker_peak_rss_mb"), "solve_s": bs.get("batch_s"), "summary": s}
 
 
 def main():

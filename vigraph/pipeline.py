@@ -531,7 +531,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "features": "cam0/tracks.csv" if klt_stats is None else {
             "source": "KLT tracker", "missing_images": klt_stats.missing_images,
             "bad_images": klt_stats.bad_images,
-            "features_per_frame": float(np.mean(klt_stats.features_per_frame)) if klt_stats.features_per_frame else 0.0},
+            "features_per_frame": float(np.mean(klt_stats.features_per_frame)) if klt_stats.features_per_frame else 0.0,
+            "rss_mb_by_frame": klt_stats.rss_mb_by_frame},
     }
     result = RunResult(traj, init, summary, out, out_b.keyframes)
     if out is not None:

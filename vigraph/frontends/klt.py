@@ -34,6 +34,7 @@ from ..config import KltConfig
 from ..errors import DatasetError, VigraphWarning
 from ..inertial import gyro_rotation
 from ..types import CameraModel, FeatureTracks, ImuSamples
+from ..memory import rss_mb
 
 # Unreadable images are named one by one up to this many.
 MAX_BAD_IMAGE_WARNINGS = 5
@@ -45,7 +46,9 @@ PREFETCH_FRAMES = 3
 class KltStats:
     """What the tracker did: frames seen and skipped (missing, unreadable images), tracks kept
     and lost at each check (Lucas-Kanade, forward-backward, RANSAC), per-frame RANSAC inlier
-    ratios, features per frame and milliseconds per frame."""
+    ratios, features per frame and milliseconds per frame; the process's resident memory [MB]
+    every 1% of the frames and at the last (``rss_mb_by_frame``: [frame, MB] pairs), so a long
+    image sequence shows that its images' share stays flat."""
 
     frames: int = 0
     frames_skipped: int = 0
@@ -58,6 +61,7 @@ class KltStats:
     ransac_inlier_ratios: list = field(default_factory=list)
     features_per_frame: list = field(default_factory=list)
     ms_per_frame: list = field(default_factory=list)
+    rss_mb_by_frame: list = field(default_factory=list)
 
 
 class _PointGrid:
@@ -302,11 +306,15 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
         if g < len(ds.frame_t_ns) and g not in ahead and ds.has_image(g):
             ahead[g] = pool.submit(ds.image, g)
 
+    n = len(ds.frame_t_ns)
+    every = max(1, n // 100)
     try:
         for f in frames:
             for g in range(f, f + PREFETCH_FRAMES + 1):
                 prefetch(g)
             _track_frame(tr, ds, f, ahead.pop(f, None), fi, tid, uv)
+            if f % every == 0 or f == n - 1:
+                tr.stats.rss_mb_by_frame.append([f, round(rss_mb(), 1)])
     finally:
         for fut in ahead.values():
             fut.cancel()
