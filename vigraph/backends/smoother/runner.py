@@ -59,7 +59,10 @@ class SmootherStats(BackendStats):
     memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
     and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
     was solved in, on how many workers, and their peak resident memory [MB] (None: here); the
-    IMU bias random walks raised to their floor ({name: [stated, used]}, factors.bias_walk_floor)."""
+    IMU bias random walks raised to their floor ({name: [stated, used]}, factors.bias_walk_floor);
+    of the failures (``failures_recovered``), those iSAM2 recovered from by rebuilding its solver
+    with all it held (``solver_rebuilds``: nothing lost) and those that restarted it from the last
+    state (``solver_restarts``: the smoothing and covariances before are lost)."""
 
     keyframes: int = 0
     zero_velocity_updates: int = 0
@@ -77,6 +80,8 @@ class SmootherStats(BackendStats):
     calibration: dict = field(default_factory=dict)
     time_offset_s: dict = field(default_factory=dict)
     bias_walks_raised: dict = field(default_factory=dict)
+    solver_rebuilds: int = 0
+    solver_restarts: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,6 +120,8 @@ class _Record:
     rss_mb: list = field(default_factory=list)
     calibration: dict = field(default_factory=dict)
     bias_walks_raised: dict = field(default_factory=dict)
+    rebuilds: int = 0
+    restarts: int = 0
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -131,7 +138,8 @@ class _Record:
                              covariance_failures=self.covariance_failures,
                              peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
                              time_offset_s=self.calibration.get("time_offset_s", {}),
-                             bias_walks_raised=self.bias_walks_raised, **extra)
+                             bias_walks_raised=self.bias_walks_raised, solver_rebuilds=self.rebuilds,
+                             solver_restarts=self.restarts, **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -228,13 +236,23 @@ class IncrementalSmoother:
             for factor in self._track_factors(j, ids, self.f.with_rows(f, z, nav, b)):
                 graph.add(factor)
             self.record.vision_factors += graph.size() - n_before
+            failed = False
             try:
-                self._update(graph, values, j, n_before)
+                try:
+                    self._update(graph, values, j, n_before)
+                except RuntimeError as e:  # IndeterminantLinearSystemException and friends
+                    failed = True
+                    self.record.fail(e)
+                    if not self._recover(graph, values, j, n_before):
+                        raise
+                    self.record.rebuilds += 1
                 nav, b = self._estimate(j)
                 if calib is not None:
                     self.calib_now = self._calibration_estimate()
-            except RuntimeError as e:  # IndeterminantLinearSystemException and friends
-                self.record.fail(e)
+            except RuntimeError as e:
+                if not failed:
+                    self.record.fail(e)
+                self.record.restarts += 1
                 self._restart(j, seed, nav, b)
             est[j] = (nav, b)
             if self.observe is not None:
@@ -262,6 +280,11 @@ class IncrementalSmoother:
             self.f.calib.start(graph, values, *self.calib_now)
             self.f.camera(graph, values, j, int(self.kfs[j]), nav, b, *self.calib_now)
         self._solver_update(graph, values, j)
+
+    def _recover(self, graph, values, j: int, n_before: int) -> bool:
+        """After a failed update: the solver rebuilt with everything it held (True), or not
+        possible (False: the caller restarts)."""
+        return False
 
     def _covariance(self, covs: dict, k: int, nav) -> None:
         """covs[k] from the solver's marginals (a failure is counted, the keyframe left out)."""
@@ -415,12 +438,48 @@ class Isam2Smoother(IncrementalSmoother):
         up.newAffectedKeys = self._affected
         if self._removed:
             up.removeFactorIndices = self._removed
+        self._slots_before = self.solver.getFactorsUnsafe().size()
         res = self.solver.update(graph, values, up)
         slots = list(res.getNewFactorsIndices())
         for _ in range(self.cfg.isam2_iterations):
             self.solver.update()
         for k, tid in enumerate(self._new_tracks):
             self.tracks[tid].slot = slots[n_before + k]
+
+    def _recover(self, graph, values, j, n_before) -> bool:
+        """A failed update (GTSAM's Cholesky test, docs/smoother.md "Recovering from a failed
+        update") rebuilt: a new ISAM2 given every factor and value the old one held, with this
+        update's, in one batch elimination (a fresh ordering, which the test's verdict depends
+        on). The tracks' factor slots follow the factors. False if that fails too."""
+        old = self.solver
+        held = old.getFactorsUnsafe()
+        theta = gtsam.Values(old.getLinearizationPoint())
+        added = held.size() == self._slots_before + graph.size()  # GTSAM adds them before eliminating
+        removed = set(self._removed)
+        fresh_graph, moved = gtsam.NonlinearFactorGraph(), {}
+        for i in range(held.size()):
+            f = held.at(i)
+            if f is not None and i not in removed:
+                moved[i] = fresh_graph.size()
+                fresh_graph.push_back(f)
+        if not added:
+            for i in range(graph.size()):
+                moved[self._slots_before + i] = fresh_graph.size()
+                fresh_graph.push_back(graph.at(i))
+        if values.size() and not theta.exists(values.keys()[0]):  # added with the factors, or none
+            theta.insert(values)
+        fresh = gtsam.ISAM2(self._params())
+        try:
+            fresh.update(fresh_graph, theta)
+        except GTSAM_ERRORS:
+            return False
+        self.solver = fresh
+        for k, tid in enumerate(self._new_tracks):
+            self.tracks[tid].slot = self._slots_before + n_before + k
+        for tr in self.tracks.values():
+            if tr.factor is not None and tr.slot >= 0:
+                tr.slot = moved.get(tr.slot, -1)
+        return True
 
     def _estimate(self, j):
         s = self.solver
