@@ -188,3 +188,53 @@ def test_isam2_horizon_marginalises_without_losing_accuracy(tmp_path):
     assert ate[8.0] < 1.3 * ate[0.0]
     # the estimates differ (the old keyframes were marginalised: not a horizon never applied)
     assert np.abs(runs[8.0].trajectory.p_W - runs[0.0].trajectory.p_W).max() > 1e-6
+
+
+def test_isam2_gauge_anchor_caps_the_boundary(tmp_path, monkeypatch):
+    """With a gauge cap below the boundary's position sigma, iSAM2's horizon step anchors the
+    boundary keyframe's position at its estimate (factors.gauge_cap_m, docs/smoother.md "The
+    gauge at the horizon"): the later keyframes' position sigmas shrink (the drift before the
+    boundary counts only as the cap) and the estimate stays close (within 25% of the ATE here,
+    where the cap is 10x below the sigma; at the real cap it engages only past 0.05 m)."""
+    from vigraph.backends.smoother import factors
+    ds, res = dataset(tmp_path, "msckf-circle", duration=40.0, seed=5)
+    cfg = run_cfg(pixel=res.pixel_noise, isam2_horizon_s=8.0)
+    free = run(ds, cfg)
+    monkeypatch.setattr(factors, "GAUGE_MARGIN", 0.02)  # a cap of ~4 mm, below the boundary's ~3 cm
+    anchored = run(ds, cfg)
+    s0, s1 = free.summary["backend_stats"], anchored.summary["backend_stats"]
+    assert s0["gauge_anchors"] == 0 and s1["gauge_anchors"] >= 1
+    assert s1["failures_recovered"] == 0 and s1["covariance_failures"] == 0
+    ate = {k: evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for k, r in (("free", free), ("anchored", anchored))}
+    assert ate["anchored"] < 1.25 * ate["free"]
+    sig = lambda r: np.sqrt(np.trace(r.trajectory.cov[-1][3:6, 3:6]))  # the last row's position sigma
+    assert sig(anchored) < 0.8 * sig(free)
+
+
+def test_isam2_failed_update_is_rebuilt_without_loss(tmp_path, monkeypatch):
+    """A failed iSAM2 update is recovered by rebuilding the solver with all it held
+    (docs/smoother.md "Recovering from a failed update"): no restart, a covariance on every row,
+    the tracks keep growing in their (moved) factor slots, and the ATE is no worse than the
+    undisturbed run's (the rebuild relinearises every factor at once: better here, 0.0067
+    against 0.0115 m)."""
+    from vigraph.backends.smoother import runner
+    ds, res = dataset(tmp_path, "msckf-circle", duration=12.0, seed=3)
+    cfg = run_cfg(pixel=res.pixel_noise)
+    clean = run(ds, cfg)
+    original = runner.Isam2Smoother._update
+
+    def failing_once(self, graph, values, j, n_before):
+        original(self, graph, values, j, n_before)
+        if j == 60 and not getattr(self, "_injected", False):
+            self._injected = True  # as GTSAM fails: after the factors and values went in
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+
+    monkeypatch.setattr(runner.Isam2Smoother, "_update", failing_once)
+    hit = run(ds, cfg)
+    s = hit.summary["backend_stats"]
+    assert s["failures_recovered"] == 1 and s["solver_rebuilds"] == 1 and s["solver_restarts"] == 0
+    assert s["covariance_failures"] == 0 and np.all(np.isfinite(hit.trajectory.cov))
+    ate = {k: evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for k, r in (("clean", clean), ("hit", hit))}
+    assert ate["hit"] < 1.2 * ate["clean"]  # (here 0.0067 against 0.0115 m)

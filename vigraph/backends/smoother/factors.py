@@ -72,6 +72,23 @@ def bias_walks(noise: ImuNoise) -> tuple[dict, dict]:
     return used, raised
 
 
+# The same test bounds how far a keyframe's position may be from determined (the gauge: a
+# visual-inertial graph fixes position and yaw only through its first prior). Two keyframes
+# tied by an IMU factor of position sigma s_tie in one frontal block keep the second's pivot at
+# its absolute information 1 / s_abs^2 of a diagonal ~1 / s_tie^2: it fails once
+# s_abs > 2^12 s_tie (0.2 m with EuRoC's accelerometer at 0.1 s keyframes). iSAM2 keeps the
+# position uncertainty of its horizon's boundary below GAUGE_MARGIN of that (runner.py).
+GAUGE_MARGIN = 0.25
+
+
+def gauge_cap_m(noise: ImuNoise, integration_sigma: float, dt: float) -> float:
+    """The position sigma [m] iSAM2 lets its horizon's boundary keyframe reach (above):
+    GAUGE_MARGIN of 2^12 times the IMU factor's position sigma over ``dt`` [s],
+    sqrt(integration_sigma^2 dt + accel_noise_density^2 dt^3 / 3)."""
+    tie = np.sqrt(integration_sigma ** 2 * dt + noise.accel_noise_density ** 2 * dt ** 3 / 3.0)
+    return GAUGE_MARGIN * 2.0 ** 12 * float(tie)
+
+
 def imu_params(noise: ImuNoise, gravity: float, integration_sigma: float):
     """PreintegrationCombinedParams (z up, |g| = gravity [m/s^2]) with the continuous-time
     noise densities and bias random walks of ``noise`` (the walks at least
@@ -268,6 +285,7 @@ class KeyframeFactors:
         self.cfg = cfg
         self.params = imu_params(noise, gravity, cfg.integration_sigma)
         self.bias_walks_raised = bias_walks(noise)[1]  # {name: (stated, used)}
+        self.gauge_cap_m = gauge_cap_m(noise, cfg.integration_sigma, cfg.keyframe_interval_s)
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None)

@@ -82,6 +82,7 @@ class SmootherStats(BackendStats):
     bias_walks_raised: dict = field(default_factory=dict)
     solver_rebuilds: int = 0
     solver_restarts: int = 0
+    gauge_anchors: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,6 +123,7 @@ class _Record:
     bias_walks_raised: dict = field(default_factory=dict)
     rebuilds: int = 0
     restarts: int = 0
+    gauge_anchors: int = 0
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -139,7 +141,7 @@ class _Record:
                              peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
                              time_offset_s=self.calibration.get("time_offset_s", {}),
                              bias_walks_raised=self.bias_walks_raised, solver_rebuilds=self.rebuilds,
-                             solver_restarts=self.restarts, **extra)
+                             solver_restarts=self.restarts, gauge_anchors=self.gauge_anchors, **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -396,7 +398,7 @@ class Isam2Smoother(IncrementalSmoother):
         up = gtsam.ISAM2UpdateParams()
         up.constrainedKeys = groups
         up.extraReelimKeys = every
-        s.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+        s.update(self._gauge_anchor(cut, now), gtsam.Values(), up)
         s.marginalizeLeaves(leaves)
         for tid in list(self.tracks):
             tr = self.tracks[tid]
@@ -407,6 +409,24 @@ class Isam2Smoother(IncrementalSmoother):
             elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
         self._kept_from = cut
+
+    def _gauge_anchor(self, k: int, now):
+        """A graph with, if keyframe k's position sigma exceeds the gauge cap
+        (factors.gauge_cap_m), a prior on its position at its estimate that brings it down to the
+        cap along those directions (docs/smoother.md "The gauge at the horizon"): it keeps the
+        pivots of the newest keyframes inside GTSAM's Cholesky test."""
+        graph = gtsam.NonlinearFactorGraph()
+        P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
+        lam, U = np.linalg.eigh(0.5 * (P + P.T))
+        cap2 = self.f.gauge_cap_m ** 2
+        add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
+        if not add.any():
+            return graph
+        info = np.eye(6) * GAUGE_FREE_INFO
+        info[3:, 3:] += (U * add) @ U.T
+        graph.add(gtsam.PriorFactorPose3(X(k), now.atPose3(X(k)), gtsam.noiseModel.Gaussian.Information(info)))
+        self.record.gauge_anchors += 1
+        return graph
 
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
@@ -763,6 +783,9 @@ RELINEARIZE_THRESHOLD_TIED = 0.003
 # time the whole tree is re-eliminated once, about a batch solve of the horizon: 1.6-2.6 s on
 # the circle, so every 10 s it was a fifth of the run; every 30 s, 2.8-3.1 s.
 ISAM2_HORIZON_STEP_S = 30.0
+# The information [1/rad^2, 1/m^2] of the gauge anchor's free directions (rotation, and the
+# position directions already below the cap): ~nothing, for a positive-definite noise model.
+GAUGE_FREE_INFO = 1e-6
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 
