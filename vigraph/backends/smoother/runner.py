@@ -283,6 +283,25 @@ class IncrementalSmoother:
             self.f.camera(graph, values, j, int(self.kfs[j]), nav, b, *self.calib_now)
         self._solver_update(graph, values, j)
 
+    def _gauge_anchor(self, k: int, now):
+        """A graph with, if keyframe k's position sigma exceeds the gauge cap
+        (factors.gauge_cap_m), a prior on its position at its estimate (in Values ``now``) that
+        brings it down to the cap along those directions (docs/smoother.md "The gauge at the
+        horizon"): it keeps the pivots of the newest keyframes inside GTSAM's Cholesky test.
+        iSAM2 anchors its horizon's boundary, fixed-lag the oldest keyframe of its window."""
+        graph = gtsam.NonlinearFactorGraph()
+        P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
+        lam, U = np.linalg.eigh(0.5 * (P + P.T))
+        cap2 = self.f.gauge_cap_m ** 2
+        add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
+        if not add.any():
+            return graph
+        info = np.eye(6) * GAUGE_FREE_INFO
+        info[3:, 3:] += (U * add) @ U.T
+        graph.add(gtsam.PriorFactorPose3(X(k), now.atPose3(X(k)), gtsam.noiseModel.Gaussian.Information(info)))
+        self.record.gauge_anchors += 1
+        return graph
+
     def _recover(self, graph, values, j: int, n_before: int) -> bool:
         """After a failed update: the solver rebuilt with everything it held (True), or not
         possible (False: the caller restarts)."""
@@ -410,24 +429,6 @@ class Isam2Smoother(IncrementalSmoother):
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
         self._kept_from = cut
 
-    def _gauge_anchor(self, k: int, now):
-        """A graph with, if keyframe k's position sigma exceeds the gauge cap
-        (factors.gauge_cap_m), a prior on its position at its estimate that brings it down to the
-        cap along those directions (docs/smoother.md "The gauge at the horizon"): it keeps the
-        pivots of the newest keyframes inside GTSAM's Cholesky test."""
-        graph = gtsam.NonlinearFactorGraph()
-        P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
-        lam, U = np.linalg.eigh(0.5 * (P + P.T))
-        cap2 = self.f.gauge_cap_m ** 2
-        add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
-        if not add.any():
-            return graph
-        info = np.eye(6) * GAUGE_FREE_INFO
-        info[3:, 3:] += (U * add) @ U.T
-        graph.add(gtsam.PriorFactorPose3(X(k), now.atPose3(X(k)), gtsam.noiseModel.Gaussian.Information(info)))
-        self.record.gauge_anchors += 1
-        return graph
-
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
         self._affected, self._new_tracks, self._removed = {}, [], []
@@ -537,6 +538,7 @@ class FixedLagSmoother(IncrementalSmoother):
     def _new_solver(self):
         self.tracks: dict[int, Track] = {}
         self.current = getattr(self, "current", None)
+        self._anchored_at = None  # the time [ns] of the last gauge check
         return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, self._params())
 
     def _stamps(self, j: int) -> dict:
@@ -594,6 +596,7 @@ class FixedLagSmoother(IncrementalSmoother):
         # fixed-lag smoothing: a keyframe's estimate keeps improving while it is in the window;
         # keep the latest, and its covariance just before it leaves
         cfg, c = self.cfg, self.current
+        self._check_gauge(j)
         leaving = self.t[self.kfs[j]] - (cfg.lag_s - 1.5 * cfg.keyframe_interval_s) * 1e9
         lo = j - 2 * int(cfg.lag_s / max(cfg.keyframe_interval_s, 1e-3)) - 5
         for k in range(max(self.first_j, lo), j):
@@ -601,6 +604,25 @@ class FixedLagSmoother(IncrementalSmoother):
                 est[k] = (gtsam.NavState(c.atPose3(X(k)), c.atVector(V(k))), c.atConstantBias(B(k)))
                 if self.covariances and k not in covs and self.t[self.kfs[k]] <= leaving:
                     self._covariance(covs, k, est[k][0])
+
+    def _check_gauge(self, j: int) -> None:
+        """Every ISAM2_HORIZON_STEP_S, the gauge anchor (:meth:`_gauge_anchor`) on the oldest
+        keyframe of the window that stays for the next update (its marginal carries the
+        window's absolute information from then on)."""
+        t_now = int(self.t[self.kfs[j]])
+        if self._anchored_at is None:
+            self._anchored_at = t_now
+        if t_now - self._anchored_at < ISAM2_HORIZON_STEP_S * 1e9 or self.current is None:
+            return
+        self._anchored_at = t_now
+        keep = t_now - (self.cfg.lag_s - 2 * self.cfg.keyframe_interval_s) * 1e9
+        k = next((k for k in range(self.first_j, j) if self.t[self.kfs[k]] >= keep and self.current.exists(X(k))), None)
+        if k is None:
+            return
+        graph = self._gauge_anchor(k, self.current)
+        if graph.size():
+            self.solver.update(graph, gtsam.Values(), {}, [])
+            self.current = self.solver.calculateEstimate()
 
     def _finish(self, est, covs) -> None:
         if self.covariances:  # the keyframes still in the window at the end
