@@ -59,12 +59,13 @@ def main():
     calib = ("--calib", str(d / "mav0" / "cam0" / "sensor.yaml"), "--imu-calib", str(d / "mav0" / "imu0" / "sensor.yaml"))
     gt = d / "mav0" / "state_groundtruth_estimate0" / "data.csv"
     print("| back-end | frames | tracking RSS at 25 / 50 / 100% of the frames [MB] | back-end RSS at 25 / 50 / 100% "
-          "of the keyframes [MB] | peak RSS [MB] | tracking + init [s] | back-end [s] | real time | ATE [m] | restarts |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "of the keyframes [MB] | peak RSS [MB] | tracking + init [s] | back-end [s] | real time | ATE [m] | failures (rebuilt, restarted) "
+          "| rows with a covariance |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for b in args.backends:
         r = run_one(bag, b, Path(tmp.name) / f"run_{b}", args.timeout, calib, sets=(), gt=gt)
         if "error" in r:
-            print(f"| {b} | {r['error']} |||||||||", flush=True)
+            print(f"| {b} | {r['error']} ||||||||||", flush=True)
             continue
         s = r["summary"]
         track = at_shares(s["features"].get("rss_mb_by_frame", []))
@@ -72,7 +73,8 @@ def main():
         w = s["wall_time_s"]
         print(f"| {b} | {s['frames_processed']} | {' / '.join(f'{v:.0f}' for v in track)} | "
               f"{' / '.join(f'{v:.0f}' for v in est)} | {r['peak_rss_mb']:.0f} | {w['load_s'] + w['init_s']:.0f} | "
-              f"{w['backend_s']:.0f} | {s['sequence_s'] / r['wall_s']:.1f}x | {r['ate_m']:.4f} | {r['restarts']} |",
+              f"{w['backend_s']:.0f} | {s['sequence_s'] / r['wall_s']:.1f}x | {r['ate_m']:.4f} | {r['failures']} | "
+              f"{100 * r['covariance_share']:.0f}% |",
               flush=True)
 
 

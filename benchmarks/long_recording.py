@@ -4,7 +4,7 @@ Sequences: the msckf-circle (``circle``) and EuRoC's V2_02 trajectory replayed f
 (``loop``: ``replay.loop``), 0.5 px tracks, EuRoC IMU noise. Each back-end runs as its own
 ``vigraph run`` process (so its peak RSS is its own) and the table gives, from its
 summary.json and run folder: peak RSS, RSS per minute of data, the back-end's wall time and
-real-time factor, the ATE (SE3, % of the distance), restarts (failures recovered) and the share
+real-time factor, the ATE (SE3, % of the distance), failures (iSAM2 rebuilt, restarted) and the share
 of states.csv rows with a covariance.
 
     python benchmarks/long_recording.py [--minutes 5 10 30] [--scenarios circle loop]
@@ -77,10 +77,16 @@ def run_one(ds: Path, backend: str, out: Path, timeout: float, extra: tuple = ()
     bs = s.get("backend_stats", {})
     return {"peak_rss_mb": s.get("peak_rss_mb"), "wall_s": wall, "backend_s": s["wall_time_s"]["backend_s"],
             "sequence_s": s["sequence_s"], "ate_m": m["ate"]["translation"]["rmse"],
-            "ate_pct": m["ate_pct_of_distance"], "restarts": s.get("failures_recovered", 0),
+            "ate_pct": m["ate_pct_of_distance"], "failures": _failures(bs),
             "covariance_share": float(np.mean(cov)) if traj.cov is not None else 0.0,
             "update_p95_ms": bs.get("update_ms_p95"), "workers": bs.get("batch_workers"),
             "worker_rss_mb": bs.get("batch_worker_peak_rss_mb"), "solve_s": bs.get("batch_s"), "summary": s}
+
+
+def _failures(bs: dict) -> str:
+    """'failures (rebuilt, restarted)' of a run's backend_stats (docs/smoother.md)."""
+    n = bs.get("failures_recovered", 0)
+    return f"{n} ({bs.get('solver_rebuilds', 0)}, {bs.get('solver_restarts', 0)})" if n else "0"
 
 
 def main():
@@ -97,7 +103,7 @@ def main():
     root = args.data or Path(tmp.name)
     root.mkdir(parents=True, exist_ok=True)
     print("| sequence | minutes | back-end | peak RSS [MB] | RSS per minute of data [MB] | back-end wall [s] "
-          "| real-time factor | ATE [m] | ATE [% of distance] | restarts | rows with a covariance | update p95 [ms] "
+          "| real-time factor | ATE [m] | ATE [% of distance] | failures (rebuilt, restarted) | rows with a covariance | update p95 [ms] "
           "| batch workers | worker peak RSS [MB] | batch solve [s] |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for sc in args.scenarios:
@@ -114,7 +120,7 @@ def main():
                 p95 = r["update_p95_ms"]
                 print(f"| {sc} | {minutes:g} | {b} | {rss:.0f} | {rss / minutes:.0f} | {r['backend_s']:.0f} | "
                       f"{r['sequence_s'] / r['backend_s']:.1f} | {r['ate_m']:.4f} | {r['ate_pct']:.4f} | "
-                      f"{r['restarts']} | {100 * r['covariance_share']:.1f}% | "
+                      f"{r['failures']} | {100 * r['covariance_share']:.1f}% | "
                       f"{_num(p95)} | {r['workers'] or '-'} | {_num(r['worker_rss_mb'])} | {_num(r['solve_s'])} |",
                       flush=True)
 
