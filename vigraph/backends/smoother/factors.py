@@ -255,9 +255,34 @@ def keyframe_covariance(solver, j: int, nav) -> np.ndarray:
 JOINT_MARGINAL_KEYFRAMES = 20
 
 
+def marginals(gfg, values):
+    """The marginals of a linear graph ``gfg`` (linearised at ``values``): GTSAM's Marginals
+    (COLAMD); if its Cholesky test takes the system as undetermined (an ordering-dependent
+    verdict on a long run's gauge: docs/smoother.md "The gauge at iSAM2's horizon"), a Bayes
+    tree of the keyframes eliminated oldest first, which answers the same queries."""
+    try:
+        return gtsam.Marginals(gfg, values)
+    except RuntimeError as e:
+        failed = e
+    timed = sorted(gfg.keys(), key=_time_order)
+    for order in (timed, timed[::-1]):
+        try:
+            return gfg.eliminateMultifrontal(gtsam.Ordering(order))
+        except RuntimeError:
+            pass
+    raise failed
+
+
+def _time_order(key: int) -> tuple:
+    sym = gtsam.Symbol(key)
+    frame_key = chr(sym.chr()) in "xvbc"
+    return (0 if frame_key else 1, sym.index(), sym.chr())
+
+
 def joint_covariances(marginals, js) -> dict:
     """Keyframe j -> 9x9 GTSAM-tangent [pose (6), velocity (3)] joint marginal covariance, for the
-    keyframes ``js`` of a Marginals, in joint queries of JOINT_MARGINAL_KEYFRAMES."""
+    keyframes ``js`` of a Marginals (or a GaussianBayesTree: :func:`marginals`), in joint
+    queries of JOINT_MARGINAL_KEYFRAMES."""
     js = list(js)
     out = {}
     for i in range(0, len(js), JOINT_MARGINAL_KEYFRAMES):

@@ -44,7 +44,7 @@ from scipy.linalg import cho_factor, cho_solve
 import gtsam
 
 from ...memory import peak_rss_mb
-from .factors import joint_covariances
+from .factors import joint_covariances, marginals
 
 # Levenberg-Marquardt as GTSAM's defaults (LevenbergMarquardtParams)
 LAMBDA_INITIAL = 1e-5
@@ -273,7 +273,7 @@ def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames,
     for part in (M, N):
         for f in part.factors():
             gfg.push_back(f)
-    marg = gtsam.Marginals(gfg, values)
+    marg = marginals(gfg, values)
     return joint_covariances(marg, frames), {k: marg.marginalCovariance(k) for k in keys}
 
 
