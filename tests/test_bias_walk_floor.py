@@ -81,3 +81,28 @@ def test_floored_walk_eliminates_where_the_stated_one_may_not():
     if version >= (4, 3):  # the normalised pivot test of GTSAM 4.3
         with pytest.raises(RuntimeError, match="Indeterminant|Indeterminate"):
             _eliminate(_restart_graph(raw))
+
+
+def test_marginals_fall_back_to_a_time_ordered_bayes_tree(monkeypatch):
+    """factors.marginals: when GTSAM's Marginals (COLAMD) takes the system as undetermined, a
+    Bayes tree eliminated in time order answers the same joint queries, with the same numbers
+    (here against GTSAM's own Marginals, where it passes)."""
+    from vigraph.backends.smoother import factors
+    lin = _restart_graph(imu_params(STIFF, 9.81, 1e-4))
+    values = gtsam.Values()
+    for j in (0, 1):
+        values.insert(X(j), gtsam.Pose3())
+        values.insert(V(j), np.zeros(3))
+        values.insert(B(j), gtsam.imuBias.ConstantBias())
+    exact = factors.joint_covariances(gtsam.Marginals(lin, values), [0, 1])
+
+    class Refusing:
+        def __init__(self, *args):
+            raise RuntimeError("Indeterminant linear system (refused)")
+
+    monkeypatch.setattr(factors.gtsam, "Marginals", Refusing)
+    tree = factors.marginals(lin, values)
+    assert isinstance(tree, gtsam.GaussianBayesTree)
+    for j, C in factors.joint_covariances(tree, [0, 1]).items():
+        scale = np.sqrt(np.outer(np.diag(exact[j]), np.diag(exact[j])))
+        np.testing.assert_allclose(C / scale, exact[j] / scale, atol=1e-6)
