@@ -291,7 +291,10 @@ class IncrementalSmoother:
         horizon"): it keeps the pivots of the newest keyframes inside GTSAM's Cholesky test.
         iSAM2 anchors its horizon's boundary, fixed-lag the oldest keyframe of its window."""
         graph = gtsam.NonlinearFactorGraph()
-        P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
+        try:
+            P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
+        except GTSAM_ERRORS:  # no marginal to cap: the next step tries again
+            return graph
         lam, U = np.linalg.eigh(0.5 * (P + P.T))
         cap2 = self.f.gauge_cap_m ** 2
         add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
@@ -622,8 +625,11 @@ class FixedLagSmoother(IncrementalSmoother):
             return
         graph = self._gauge_anchor(k, self.current)
         if graph.size():
-            self.solver.update(graph, gtsam.Values(), {}, [])
-            self.current = self.solver.calculateEstimate()
+            try:
+                self.solver.update(graph, gtsam.Values(), {}, [])
+                self.current = self.solver.calculateEstimate()
+            except RuntimeError as e:  # counted; the next keyframe's update restarts if it must
+                self.record.fail(e)
 
     def _finish(self, est, covs) -> None:
         if self.covariances:  # the keyframes still in the window at the end
