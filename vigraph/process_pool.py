@@ -24,12 +24,21 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import signal
+import sys
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterator
 
 # Seconds a terminated worker gets before it is killed.
 TERMINATE_GRACE_S = 3.0
+
+# multiprocessing's resource tracker (a process of its own, started with a pool's first lock)
+# warns at exit about a lock that a pool stopped by a second Ctrl-C did not release, and then
+# releases it: harmless, and not for the user's terminal, which gets one line on Ctrl-C (seen on
+# a loaded machine: tests/test_render.py). The tracker takes this process's -W options.
+QUIET_TRACKER = "ignore::UserWarning:multiprocessing.resource_tracker"
+if QUIET_TRACKER not in sys.warnoptions:
+    sys.warnoptions.append(QUIET_TRACKER)
 
 
 @contextlib.contextmanager
