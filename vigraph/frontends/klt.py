@@ -33,8 +33,8 @@ from ..camera import REFERENCE_WIDTH_PX, in_image, project, unproject
 from ..config import KltConfig
 from ..errors import DatasetError, VigraphWarning
 from ..inertial import gyro_rotation
-from ..types import CameraModel, FeatureTracks, ImuSamples
 from ..memory import rss_mb
+from ..types import CameraModel, FeatureTracks, ImuSamples
 
 # Unreadable images are named one by one up to this many.
 MAX_BAD_IMAGE_WARNINGS = 5

@@ -77,12 +77,13 @@ def bias_walks(noise: ImuNoise) -> tuple[dict, dict]:
 # tied by an IMU factor of position sigma s_tie in one frontal block keep the second's pivot at
 # its absolute information 1 / s_abs^2 of a diagonal ~1 / s_tie^2: it fails once
 # s_abs > 2^12 s_tie (0.2 m with EuRoC's accelerometer at 0.1 s keyframes). iSAM2 keeps the
-# position uncertainty of its horizon's boundary below GAUGE_MARGIN of that (runner.py).
+# position uncertainty of its horizon's boundary, fixed-lag that of the oldest keyframe its
+# window keeps, below GAUGE_MARGIN of that (runner.py, IncrementalSmoother._gauge_anchor).
 GAUGE_MARGIN = 0.25
 
 
 def gauge_cap_m(noise: ImuNoise, integration_sigma: float, dt: float) -> float:
-    """The position sigma [m] iSAM2 lets its horizon's boundary keyframe reach (above):
+    """The position sigma [m] the incremental smoothers let their oldest kept keyframe reach (above):
     GAUGE_MARGIN of 2^12 times the IMU factor's position sigma over ``dt`` [s],
     sqrt(integration_sigma^2 dt + accel_noise_density^2 dt^3 / 3)."""
     tie = np.sqrt(integration_sigma ** 2 * dt + noise.accel_noise_density ** 2 * dt ** 3 / 3.0)
@@ -259,7 +260,8 @@ def marginals(gfg, values):
     """The marginals of a linear graph ``gfg`` (linearised at ``values``): GTSAM's Marginals
     (COLAMD); if its Cholesky test takes the system as undetermined (an ordering-dependent
     verdict on a long run's gauge: docs/smoother.md "The gauge at iSAM2's horizon"), a Bayes
-    tree of the keyframes eliminated oldest first, which answers the same queries."""
+    tree of the keyframes eliminated oldest first (else newest first), which answers the same
+    queries; GTSAM's first error if none passes."""
     try:
         return gtsam.Marginals(gfg, values)
     except RuntimeError as e:
