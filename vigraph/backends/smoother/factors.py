@@ -275,10 +275,16 @@ def marginals(gfg, values):
     raise failed
 
 
-def _time_order(key: int) -> tuple:
+def keyframe_of(key: int) -> int | None:
+    """The keyframe index of a per-keyframe key (X, V, B, or the camera pose C), None for the
+    others (the calibration's)."""
     sym = gtsam.Symbol(key)
-    frame_key = chr(sym.chr()) in "xvbc"
-    return (0 if frame_key else 1, sym.index(), sym.chr())
+    return sym.index() if chr(sym.chr()) in "xvbc" else None
+
+
+def _time_order(key: int) -> tuple:
+    j = keyframe_of(key)
+    return (0, j, gtsam.Symbol(key).chr()) if j is not None else (1, 0, gtsam.Symbol(key).chr())
 
 
 def joint_covariances(marginals, js) -> dict:

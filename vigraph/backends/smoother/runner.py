@@ -42,8 +42,8 @@ from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
-from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, marginals,
-                      pose, world_covariance)
+from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, keyframe_of,
+                      marginals, pose, world_covariance)
 from .segments import Covariances, SegmentedSolver, executor
 
 # Failure messages kept in the stats (the count is complete).
@@ -414,9 +414,8 @@ class Isam2Smoother(IncrementalSmoother):
         cut = old[-1] + 1
         last_group = 2 + max(est) - cut  # est: every keyframe so far, the newest the last
         for key in now.keys():
-            sym = gtsam.Symbol(key)
-            frame_key = chr(sym.chr()) in "xvbc"
-            groups.insert2(key, 1 + sym.index() - cut if frame_key else last_group)  # (old ones keep 0)
+            j = keyframe_of(key)
+            groups.insert2(key, 1 + j - cut if j is not None else last_group)  # (old ones keep 0)
             every.push_back(key)
         up = gtsam.ISAM2UpdateParams()
         up.constrainedKeys = groups
