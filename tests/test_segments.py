@@ -129,3 +129,46 @@ def test_split_batch_on_dask(short_circle):
                                 batch_dask=c.scheduler_address))
     assert split.summary["backend_stats"]["batch_workers"] == 2
     _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
+
+
+def test_summed_smart_factors_are_the_same_gaussian_in_fewer_wider_factors():
+    """factors.linearize: runs of smart factors summed into one HessianFactor each give the
+    graph's own linearisation (the same G and g), no factor spans more keyframes than allowed,
+    and the non-smart factors are kept as they are."""
+    from gtsam.symbol_shorthand import X
+    from vigraph.backends.smoother.factors import keyframe_of, linearize
+    rng = np.random.default_rng(3)
+    K = gtsam.Cal3_S2(400.0, 400.0, 0.0, 320.0, 240.0)
+    n, span = 30, 8
+    poses = [gtsam.Pose3(gtsam.Rot3.Ypr(0.02 * j, 0.0, 0.0), np.array([0.1 * j, 0.0, 0.0])) for j in range(n)]
+    values = gtsam.Values()
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(X(0), poses[0], gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    for j, P in enumerate(poses):
+        values.insert(X(j), P.retract(1e-3 * rng.normal(size=6)))
+        if j:
+            graph.add(gtsam.BetweenFactorPose3(X(j - 1), X(j), poses[j - 1].between(P),
+                                               gtsam.noiseModel.Isotropic.Sigma(6, 1e-2)))
+    params = gtsam.SmartProjectionParams()
+    params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+    smart = 0
+    for t in range(40):  # tracks of 2-8 keyframes, started in keyframe order
+        a = int(t * (n - 8) / 40)
+        length = int(rng.integers(2, 9))
+        point = np.array([0.1 * a + rng.uniform(-1, 2), rng.uniform(-1, 1), rng.uniform(4, 8)])
+        f = gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, 1.0), K, params)
+        for j in range(a, a + length):
+            uv = gtsam.PinholeCameraCal3_S2(poses[j], K).project(point)
+            f.add(uv + rng.normal(scale=0.5, size=2), X(j))
+        graph.add(f)
+        smart += 1
+    plain, summed = graph.linearize(values), linearize(graph, values, span=span)
+    assert summed.size() < plain.size() - smart // 2  # the runs merged most tracks
+    for i in range(summed.size()):
+        js = [keyframe_of(k) for k in summed.at(i).keys()]
+        assert max(js) - min(js) <= max(span, 7)  # a run, or one track wider than the span
+    a, b = Info.of(plain), Info.of(summed)
+    order = [b.keys.index(k) for k in a.keys]
+    idx = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in order])
+    np.testing.assert_allclose(b.G[np.ix_(idx, idx)], a.G, rtol=0, atol=1e-12 * np.abs(a.G).max())
+    np.testing.assert_allclose(b.g[idx], a.g, rtol=0, atol=1e-12 * np.abs(a.g).max() + 1e-300)

@@ -91,6 +91,9 @@ class BatchProblem:
                     for s in np.unique(seg):
                         idx = np.flatnonzero(seg == s)
                         self.landmarks[s].append((L(i), lo + int(idx[0]), lo + int(idx[-1]) + 1))
+        # each segment's smart factors by their first keyframe: neighbours share keyframes, and
+        # factors.linearize sums runs of them into one Hessian each
+        self.smart = [sorted(x, key=lambda ab: int(self.obs_j[ab[0]])) for x in self.smart]
         for k, p in self.landmark_values.items():
             values.insert(k, p)
         self.start = values  # the Values to start from (not sent to a worker)

@@ -275,6 +275,47 @@ def marginals(gfg, values):
     raise failed
 
 
+# Smart factors summed into one HessianFactor per run of keyframes this long (:func:`linearize`):
+# the batch's longest smart factor (batch_max_factor_keyframes), so a sum couples no keyframes
+# farther apart than one factor does already, and the elimination's cliques stay as they were.
+SUMMED_SPAN_KEYFRAMES = 60
+
+_SMART = tuple(c for n, c in vars(gtsam).items() if n.startswith("SmartProjection") and isinstance(c, type)
+               and issubclass(c, gtsam.NonlinearFactor))
+
+
+def linearize(graph, values, span: int = SUMMED_SPAN_KEYFRAMES):
+    """``graph`` linearised at ``values``, the same Gaussian in far less memory: its smart
+    factors in runs (graph order) whose keyframes lie within ``span``, each run summed into one
+    HessianFactor on the union of its keys (a sum of quadratics is one quadratic). A smart
+    factor linearises to a dense Hessian on all its poses, (6 L)^2 numbers for L keyframes, and
+    neighbouring tracks share most of theirs: a 30 s segment's covariance graph took 566 MB as
+    one factor per track and 70 MB summed (docs/long_recording.md "Memory")."""
+    rest, gfg = gtsam.NonlinearFactorGraph(), gtsam.GaussianFactorGraph()
+    run, lo, hi = gtsam.NonlinearFactorGraph(), 0, 0
+
+    def flush():
+        if run.size():
+            lin = run.linearize(values)
+            gfg.push_back(gtsam.HessianFactor(lin) if lin.size() > 1 else lin.at(0))
+
+    for i in range(graph.size()):
+        f = graph.at(i)
+        js = [keyframe_of(k) for k in f.keys()] if isinstance(f, _SMART) else [None]
+        if None in js:
+            rest.add(f)
+            continue
+        a, b = min(js), max(js)
+        if run.size() and max(b, hi) - min(a, lo) > span:
+            flush()
+            run = gtsam.NonlinearFactorGraph()
+        lo, hi = (min(a, lo), max(b, hi)) if run.size() else (a, b)
+        run.add(f)
+    flush()
+    gfg.push_back(rest.linearize(values))
+    return gfg
+
+
 def keyframe_of(key: int) -> int | None:
     """The keyframe index of a per-keyframe key (X, V, B, or the camera pose C), None for the
     others (the calibration's)."""

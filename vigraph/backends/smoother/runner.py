@@ -43,7 +43,7 @@ from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
 from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, keyframe_of,
-                      marginals, pose, world_covariance)
+                      linearize, marginals, pose, world_covariance)
 from .segments import Covariances, SegmentedSolver, executor
 
 # Failure messages kept in the stats (the count is complete).
@@ -742,7 +742,7 @@ class BatchSmoother:
                 # tracks split into segments of batch_max_factor_keyframes, so they are larger
                 # than the bundle adjustment's (docs/smoother.md "Batch"). Its Bayes tree was
                 # 5.3 GB after 5 minutes: long runs take them by segments (_segmented)
-                m = marginals(problem.graph(0, "covariance").linearize(result), result)
+                m = marginals(linearize(problem.graph(0, "covariance"), result), result)
                 marg = (joint_covariances(m, range(n)), m)
             except RuntimeError as e:
                 self.record.fail(e)

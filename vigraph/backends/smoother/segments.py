@@ -44,7 +44,7 @@ from scipy.linalg import cho_factor, cho_solve
 import gtsam
 
 from ...memory import peak_rss_mb
-from .factors import joint_covariances, marginals
+from .factors import joint_covariances, linearize, marginals
 
 # Levenberg-Marquardt as GTSAM's defaults (LevenbergMarquardtParams)
 LAMBDA_INITIAL = 1e-5
@@ -218,7 +218,7 @@ def _damping(keys, lam: float) -> list:
 
 
 def _linear(graph, values, damped, lam: float):
-    gfg = graph.linearize(values)
+    gfg = linearize(graph, values)
     if lam > 0:
         for f in _damping(damped, lam):
             gfg.push_back(f)
@@ -269,7 +269,7 @@ def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam:
 def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames, keys: list) -> tuple:
     """The whole graph's marginal covariances from segment s's factors and its messages (module
     docstring): (keyframe -> 9x9 of ``frames``, key -> covariance of ``keys``)."""
-    gfg = _problem(problem).graph(s, kind).linearize(values)
+    gfg = linearize(_problem(problem).graph(s, kind), values)
     for part in (M, N):
         for f in part.factors():
             gfg.push_back(f)
