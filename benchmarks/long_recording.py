@@ -104,8 +104,8 @@ def main():
     root.mkdir(parents=True, exist_ok=True)
     print("| sequence | minutes | back-end | peak RSS [MB] | RSS per minute of data [MB] | back-end wall [s] "
           "| real-time factor | ATE [m] | ATE [% of distance] | failures (rebuilt, restarted) | rows with a covariance | update p95 [ms] "
-          "| batch workers | worker peak RSS [MB] | batch solve [s] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| batch workers | worker peak RSS [MB] | all processes' peaks summed [MB] | batch solve [s] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for sc in args.scenarios:
         for minutes in args.minutes:
             ds = dataset(sc, minutes, root)
@@ -114,14 +114,15 @@ def main():
                 out = Path(tmp.name) / f"run_{sc}_{minutes:g}_{b}_{w}"
                 r = run_one(ds, b, out, args.timeout, ("--workers", str(w)) if w else ())
                 if "error" in r:
-                    print(f"| {sc} | {minutes:g} | {b} | {r['error']} ||||||||||||", flush=True)
+                    print(f"| {sc} | {minutes:g} | {b} | {r['error']} |||||||||||||", flush=True)
                     continue
                 rss = r["peak_rss_mb"]
+                total = rss + (r["workers"] or 0) * (r["worker_rss_mb"] or 0.0) if (r["workers"] or 0) > 1 else rss
                 p95 = r["update_p95_ms"]
                 print(f"| {sc} | {minutes:g} | {b} | {rss:.0f} | {rss / minutes:.0f} | {r['backend_s']:.0f} | "
                       f"{r['sequence_s'] / r['backend_s']:.1f} | {r['ate_m']:.4f} | {r['ate_pct']:.4f} | "
                       f"{r['failures']} | {100 * r['covariance_share']:.1f}% | "
-                      f"{_num(p95)} | {r['workers'] or '-'} | {_num(r['worker_rss_mb'])} | {_num(r['solve_s'])} |",
+                      f"{_num(p95)} | {r['workers'] or '-'} | {_num(r['worker_rss_mb'])} | {total:.0f} | {_num(r['solve_s'])} |",
                       flush=True)
 
 

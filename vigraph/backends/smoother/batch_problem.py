@@ -109,6 +109,7 @@ class BatchProblem:
     def __getstate__(self):
         d = dict(self.__dict__)
         d["_cache"], d["start"] = {}, None
+        d["factors"] = self.factors.frames_only()  # the observations travel as obs_j, obs_z
         return d
 
     def state(self, j: int) -> tuple:

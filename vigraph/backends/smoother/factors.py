@@ -367,6 +367,14 @@ class KeyframeFactors:
     def __reduce__(self):  # to a worker process: rebuilt there from its inputs (no GTSAM objects)
         return KeyframeFactors, self._args
 
+    def frames_only(self) -> "KeyframeFactors":
+        """These factors with the tracks' frame times but none of their observations: what a
+        batch worker needs (the batch's problem carries its observations as flat arrays), at a
+        fraction of the bytes (a 30-minute recording's observations are 135 MB)."""
+        imu, noise, camera, tracks, gravity, cfg, calib = self._args
+        empty = FeatureTracks(tracks.frame_t_ns, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+        return KeyframeFactors(imu, noise, camera, empty, gravity, cfg, calib)
+
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
         ids, uv = self.tracks.at_frame(frame)
