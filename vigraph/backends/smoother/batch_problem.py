@@ -112,6 +112,10 @@ class BatchProblem:
         d["factors"] = self.factors.frames_only()  # the observations travel as obs_j, obs_z
         return d
 
+    def has_smart(self, kind: str) -> bool:
+        """Whether :meth:`graph` of ``kind`` holds smart factors."""
+        return kind == "covariance" or self.cfg.batch_landmarks != "explicit"
+
     def state(self, j: int) -> tuple:
         """Keyframe j's start (NavState, ConstantBias)."""
         return gtsam.NavState(pose(self._R[j], self._p[j]), self._v[j]), \

@@ -217,8 +217,10 @@ def _damping(keys, lam: float) -> list:
     return [gtsam.JacobianFactor(k, *parts[key_dim(k)]) for k in keys]
 
 
-def _linear(graph, values, damped, lam: float):
-    gfg = linearize(graph, values)
+def _linear(problem, kind: str, graph, values, damped, lam: float):
+    # smart factors summed in runs (factors.linearize: far less memory); without any, GTSAM's
+    # own linearize (linearize walks the factors in Python: 70k of a segment's bundle adjustment)
+    gfg = linearize(graph, values) if _problem(problem).has_smart(kind) else graph.linearize(values)
     if lam > 0:
         for f in _damping(damped, lam):
             gfg.push_back(f)
@@ -241,7 +243,7 @@ def task_keys(problem, s: int, kind: str) -> list:
 def task_reduce(problem, s: int, kind: str, values, interior, shared, damped, lam: float):
     """(R_s, segment s's error) at ``values`` (step 1)."""
     graph = _problem(problem).graph(s, kind)
-    return _reduce(_linear(graph, values, damped, lam), interior, shared), graph.error(values)
+    return _reduce(_linear(problem, kind, graph, values, damped, lam), interior, shared), graph.error(values)
 
 
 def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam: float,
@@ -249,7 +251,7 @@ def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam:
     """Segment s's step (step 3) at ``lam`` given its shared variables' ``steps``: (the new
     values of its keys, its error there, R_s there at ``next_lam``)."""
     graph = _problem(problem).graph(s, kind)
-    gfg = _linear(graph, values, damped, lam)
+    gfg = _linear(problem, kind, graph, values, damped, lam)
     given = gtsam.VectorValues()
     for k in shared:
         given.insert(k, steps[k])
@@ -263,7 +265,7 @@ def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam:
             delta.insert(k, steps[k])
     new = values.retract(delta)
     err = graph.error(new)
-    return new, err, _reduce(_linear(graph, new, damped, next_lam), interior, shared)
+    return new, err, _reduce(_linear(problem, kind, graph, new, damped, next_lam), interior, shared)
 
 
 def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames, keys: list) -> tuple:
