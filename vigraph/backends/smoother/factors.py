@@ -290,7 +290,7 @@ def linearize(graph, values, span: int = SUMMED_SPAN_KEYFRAMES):
     HessianFactor on the union of its keys (a sum of quadratics is one quadratic). A smart
     factor linearises to a dense Hessian on all its poses, (6 L)^2 numbers for L keyframes, and
     neighbouring tracks share most of theirs: a 30 s segment's covariance graph took 566 MB as
-    one factor per track and 70 MB summed (docs/long_recording.md "Memory")."""
+    one factor per track and 70 MB summed (docs/long_recording.md "Memory of the split batch")."""
     rest, gfg = gtsam.NonlinearFactorGraph(), gtsam.GaussianFactorGraph()
     run, lo, hi = gtsam.NonlinearFactorGraph(), 0, 0
 
