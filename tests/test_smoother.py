@@ -212,6 +212,37 @@ def test_isam2_gauge_anchor_caps_the_boundary(tmp_path, monkeypatch):
     assert sig(anchored) < 0.8 * sig(free)
 
 
+@pytest.mark.parametrize("mode", ["isam2", "fixed-lag"])
+def test_a_refused_marginal_is_retried_on_the_whole_graph(tmp_path, monkeypatch, mode):
+    """A keyframe whose marginal the solver's query refuses (GTSAM's Cholesky test: seen at the
+    replayed loop's stops) gets it from the Marginals of the solver's whole linear graph
+    (``covariances_retried``), the sigmas those the solver gives when it does not refuse.
+    fixed-lag: the same Gaussian eliminated in two orderings (rounding ~ cond * eps, cond < 1e8:
+    1e-6; 4e-9 here). iSAM2: its Bayes tree keeps cached linear factors, which a fresh
+    linearisation at its linearisation point reproduces only to a few % (4.6% here): 10%."""
+    from vigraph.backends.smoother import runner
+    ds, res = dataset(tmp_path, "msckf-circle", duration=10.0, seed=4)
+    cfg = run_cfg(pixel=res.pixel_noise, mode=mode)
+    clean = run(ds, cfg)
+    original = runner.keyframe_covariance
+    refused = set()
+
+    def refusing(solver, j, nav):
+        if j % 7 == 3 and type(solver).__name__ in ("ISAM2", "IncrementalFixedLagSmoother"):
+            refused.add(j)
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+        return original(solver, j, nav)
+
+    monkeypatch.setattr(runner, "keyframe_covariance", refusing)
+    hit = run(ds, cfg)
+    s = hit.summary["backend_stats"]
+    assert refused and s["covariances_retried"] == len(refused) and s["covariance_failures"] == 0
+    a, b = clean.trajectory.cov, hit.trajectory.cov
+    assert np.all(np.isfinite(b))
+    sa, sb = (np.sqrt(np.diagonal(c, axis1=1, axis2=2)) for c in (a, b))
+    assert np.abs(sb / sa - 1).max() < (0.1 if mode == "isam2" else 1e-6)
+
+
 def test_isam2_failed_update_is_rebuilt_without_loss(tmp_path, monkeypatch):
     """A failed iSAM2 update is recovered by rebuilding the solver with all it held
     (docs/smoother.md "Recovering from a failed update"): no restart, a covariance on every row,

@@ -56,7 +56,8 @@ GTSAM_ERRORS = (RuntimeError, IndexError, ValueError)
 @dataclass(frozen=True)
 class SmootherStats(BackendStats):
     """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
-    computed (``covariance_failures``; then no row gets one), peak and per-keyframe resident
+    computed (``covariance_failures``; then no row gets one), those whose marginal GTSAM's
+    query refused and the solver's whole linear graph gave (``covariances_retried``), peak and per-keyframe resident
     memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
     and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
     was solved in, on how many workers, and their peak resident memory [MB] (None: here); the
@@ -68,6 +69,7 @@ class SmootherStats(BackendStats):
     keyframes: int = 0
     zero_velocity_updates: int = 0
     covariance_failures: int = 0
+    covariances_retried: int = 0
     peak_rss_mb: float = 0.0
     rss_mb_by_keyframe: tuple[float, ...] = ()
     incremental_s: float = 0.0
@@ -116,6 +118,7 @@ class _Record:
     failures: int = 0
     messages: list = field(default_factory=list)
     covariance_failures: int = 0
+    covariances_retried: int = 0
     zupts: int = 0
     vision_factors: int = 0
     update_ms: list = field(default_factory=list)
@@ -139,6 +142,7 @@ class _Record:
                              failure_messages=tuple(self.messages), keyframes=keyframes,
                              zero_velocity_updates=self.zupts, camera_updates=self.vision_factors,
                              covariance_failures=self.covariance_failures,
+                             covariances_retried=self.covariances_retried,
                              peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
                              time_offset_s=self.calibration.get("time_offset_s", {}),
                              bias_walks_raised=self.bias_walks_raised, solver_rebuilds=self.rebuilds,
@@ -185,6 +189,7 @@ class IncrementalSmoother:
         self.record = record or _Record(bias_walks_raised=factors.bias_walks_raised)
         self.t = factors.tracks.frame_t_ns
         self.observe = None  # told each keyframe's estimate (run's observe)
+        self._refused = []  # (keyframe, nav) whose marginal the solver refused (_retry_covariances)
 
     def keyframes(self, first: int, last: int) -> np.ndarray:
         """The keyframes (frame indices) of the frame range."""
@@ -312,11 +317,36 @@ class IncrementalSmoother:
         return False
 
     def _covariance(self, covs: dict, k: int, nav) -> None:
-        """covs[k] from the solver's marginals (a failure is counted, the keyframe left out)."""
+        """covs[k] from the solver's marginals; a keyframe they refuse waits for
+        :meth:`_retry_covariances`."""
         try:
             covs[k] = keyframe_covariance(self.solver, k, nav)
-        except GTSAM_ERRORS:  # a keyframe of a solver lost to a failure restart, or marginalised
-            self.record.covariance_failures += 1
+        except GTSAM_ERRORS:
+            self._refused.append((k, nav))
+
+    def _retry_covariances(self, covs: dict) -> None:
+        """The keyframes whose marginal the solver refused (GTSAM's Cholesky test on the joint of
+        a clique and its separator: at the stops of the replayed loop, docs/smoother.md "The gauge
+        at iSAM2's horizon") from the Marginals of the solver's whole linear graph, in a fresh
+        ordering (factors.marginals; ``covariances_retried``). If those fail too, or the keyframe
+        is no longer in the solver (lost to a restart), it is a ``covariance_failure``."""
+        refused, self._refused = self._refused, []
+        if not refused:
+            return
+        try:
+            held = self.solver.getFactorsUnsafe() if hasattr(self.solver, "getFactorsUnsafe") \
+                else self.solver.getFactors()
+            graph = gtsam.NonlinearFactorGraph()
+            for i in range(held.size()):
+                if held.at(i) is not None:
+                    graph.push_back(held.at(i))
+            theta = self.solver.getLinearizationPoint()
+            m = marginals(linearize(graph, theta), theta)
+            for k, nav in refused:
+                covs[k] = keyframe_covariance(m, k, nav)
+            self.record.covariances_retried += len(refused)
+        except GTSAM_ERRORS:
+            self.record.covariance_failures += sum(k not in covs for k, _ in refused)
 
     def _params(self):
         p = gtsam.ISAM2Params()
@@ -403,6 +433,7 @@ class Isam2Smoother(IncrementalSmoother):
             est[k] = (gtsam.NavState(now.atPose3(X(k)), now.atVector(V(k))), now.atConstantBias(B(k)))
             if self.covariances:
                 self._covariance(covs, k, est[k][0])
+        self._retry_covariances(covs)  # before they leave the solver
         keys = [key for k in old for key in ((X(k), V(k), B(k), C(k)) if self.f.calib is not None else
                                              (X(k), V(k), B(k)))]
         groups, every, leaves = gtsam.KeyGroupMap(), gtsam.KeyList(), gtsam.KeyList()
@@ -531,6 +562,7 @@ class Isam2Smoother(IncrementalSmoother):
             for j in est:
                 if j not in covs:  # (those marginalised have theirs)
                     self._covariance(covs, j, est[j][0])
+            self._retry_covariances(covs)
 
 
 class FixedLagSmoother(IncrementalSmoother):
@@ -607,6 +639,7 @@ class FixedLagSmoother(IncrementalSmoother):
                 est[k] = (gtsam.NavState(c.atPose3(X(k)), c.atVector(V(k))), c.atConstantBias(B(k)))
                 if self.covariances and k not in covs and self.t[self.kfs[k]] <= leaving:
                     self._covariance(covs, k, est[k][0])
+        self._retry_covariances(covs)
 
     def _check_gauge(self, j: int) -> None:
         """Every ISAM2_HORIZON_STEP_S, the gauge anchor (:meth:`_gauge_anchor`) on the oldest
@@ -635,6 +668,7 @@ class FixedLagSmoother(IncrementalSmoother):
             for k in est:
                 if k not in covs:
                     self._covariance(covs, k, est[k][0])
+            self._retry_covariances(covs)
         if self.f.calib is not None and self.current is not None:
             self.record.calibration = self.f.calib.summary(self.current, self.solver if self.covariances else None)
 
