@@ -117,7 +117,7 @@ def main():
                     print(f"| {sc} | {minutes:g} | {b} | {r['error']} |||||||||||||", flush=True)
                     continue
                 rss = r["peak_rss_mb"]
-                total = rss + (r["workers"] or 0) * (r["worker_rss_mb"] or 0.0) if (r["workers"] or 0) > 1 else rss
+                total = rss + (r["workers"] * r["worker_rss_mb"] if r["worker_rss_mb"] else 0.0)  # None: one process
                 p95 = r["update_p95_ms"]
                 print(f"| {sc} | {minutes:g} | {b} | {rss:.0f} | {rss / minutes:.0f} | {r['backend_s']:.0f} | "
                       f"{r['sequence_s'] / r['backend_s']:.1f} | {r['ate_m']:.4f} | {r['ate_pct']:.4f} | "

@@ -57,8 +57,8 @@ GTSAM_ERRORS = (RuntimeError, IndexError, ValueError)
 class SmootherStats(BackendStats):
     """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
     computed (``covariance_failures``; then no row gets one), those whose marginal GTSAM's
-    query refused and the solver's whole linear graph gave (``covariances_retried``), peak and per-keyframe resident
-    memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
+    query refused and the solver's whole linear graph gave (``covariances_retried``), peak and
+    per-keyframe resident memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
     and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
     was solved in, on how many workers, and their peak resident memory [MB] (None: here); the
     IMU bias random walks raised to their floor ({name: [stated, used]}, factors.bias_walk_floor);
@@ -326,8 +326,8 @@ class IncrementalSmoother:
 
     def _retry_covariances(self, covs: dict) -> None:
         """The keyframes whose marginal the solver refused (GTSAM's Cholesky test on the joint of
-        a clique and its separator: at the stops of the replayed loop, docs/smoother.md "The gauge
-        at iSAM2's horizon") from the Marginals of the solver's whole linear graph, in a fresh
+        a clique and its separator: at the stops of the replayed loop, docs/smoother.md
+        "Recovering from a failed update") from the Marginals of the solver's whole linear graph, in a fresh
         ordering (factors.marginals; ``covariances_retried``). If those fail too, or the keyframe
         is no longer in the solver (lost to a restart), it is a ``covariance_failure``."""
         refused, self._refused = self._refused, []
