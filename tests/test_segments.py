@@ -9,7 +9,9 @@ import pytest
 import gtsam
 
 from tests.test_smoother import dataset, run_cfg
+from vigraph.backends.smoother import warm_start
 from vigraph.backends.smoother.segments import Info, Structure, chain, shared_steps
+from vigraph.geometry import so3_exp
 from vigraph.pipeline import run
 
 # Conditioning-derived bound for comparing two exact eliminations of the same linear system in
@@ -104,6 +106,43 @@ def test_split_batch_equals_the_monolithic_one(short_circle, where):
     assert s["batch_iterations"] == m["batch_iterations"] > 1
     assert s["batch_error_after"] == pytest.approx(m["batch_error_after"], rel=1e-6)
     _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
+
+
+def test_a_chunk_in_its_own_gauge_is_joined_into_the_one_before():
+    """join: a chunk's estimates rotated about gravity and moved (its own yaw and position
+    gauge) are mapped back exactly onto the chunk before's frame, and taken from the boundary on."""
+    rng = np.random.default_rng(4)
+    t_ns = np.arange(40, dtype=np.int64) * 100_000_000
+    truth = {f: (so3_exp(rng.normal(0, 0.3, 3)), rng.normal(0, 2, 3), rng.normal(0, 1, 3), rng.normal(0, .1, 3),
+                 rng.normal(0, .01, 3)) for f in range(40)}
+    Rg, tg = so3_exp(np.array([0, 0, 2.5])), np.array([3.0, -1.0, 0.5])  # the chunk's gauge
+    prev = {f: x for f, x in truth.items() if f < 30}
+    cur = {f: (Rg.T @ R, Rg.T @ (p - tg), Rg.T @ v, ba, bg) for f, (R, p, v, ba, bg) in truth.items() if f >= 10}
+    assert warm_start.alignable(np.arange(40), 10, 25, t_ns)
+    assert not warm_start.alignable(np.arange(40), 20, 25, t_ns)  # 2 keyframes in the second half
+    joined = warm_start.join(prev, cur, 25, t_ns)
+    assert sorted(joined) == list(range(40))
+    for f in range(25, 40):
+        for got, want in zip(joined[f], truth[f]):
+            np.testing.assert_allclose(got, want, atol=1e-12)
+    assert all(joined[f][0] is prev[f][0] for f in range(25))
+
+
+def test_split_batch_warm_started_in_chunks_reaches_the_same_optimum(short_circle, monkeypatch):
+    """The warm start in chunks from their own closed-form seeds (warm_start.py) changes only
+    Levenberg-Marquardt's starting point: the solution is the one-graph batch's."""
+    ds, res, mono = short_circle
+    monkeypatch.setattr(warm_start, "WARM_CHUNK_MIN_S", 5.0)  # the 12 s sequence in 2 chunks
+    monkeypatch.setattr(warm_start, "WARM_OVERLAP_S", 4.0)
+    split = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0, batch_workers=2))
+    s, m = split.summary["backend_stats"], mono.summary["backend_stats"]
+    assert s["batch_warm_chunks"] == 2 and m["batch_warm_chunks"] == 1
+    # LM stops when an iteration lowers the error by less than its relative tolerance (1e-5):
+    # from another start it stops at another point that close to the optimum
+    assert s["batch_error_after"] == pytest.approx(m["batch_error_after"], rel=1e-3)
+    a, b = mono.trajectory, split.trajectory
+    sigma = np.sqrt(np.diagonal(a.cov, axis1=1, axis2=2)[:, 3:6])
+    assert np.max(np.abs(a.p_W - b.p_W) / sigma) < 0.1
 
 
 def test_split_batch_with_the_calibration_estimated(tmp_path):

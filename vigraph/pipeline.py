@@ -108,8 +108,22 @@ def input_from(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, search: InitS
     inp = BackendInput(ds.imu, ds.imu_noise, ds.camera, tracks, seed_from_init(search.result), search.frame, last,
                        cfg.gravity,
                        getattr(cfg, spec.section) if spec.section else None,
-                       {name: getattr(cfg, name) for name in spec.reads}, progress)
+                       {name: getattr(cfg, name) for name in spec.reads}, progress,
+                       seed_at=lambda tr, camera, first, end: seed_between(ds, cfg, tr, camera, first, end))
     return inp
+
+
+def seed_between(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, camera, first: int, last: int) -> tuple | None:
+    """(frame, seed) of the first initialisation in frames [first, last] of ``tracks`` with
+    ``camera`` (the back-end's: on the run's clock, no offset searched), or None when no window
+    there passes (BackendInput.seed_at)."""
+    span_s = (int(tracks.frame_t_ns[last]) - int(tracks.frame_t_ns[first])) * 1e-9
+    try:
+        search = start_of_sequence(ds.imu, tracks, camera, ds.imu_noise, cfg.init, first, last, span_s,
+                                   cfg.gravity, 0.0, cfg.init_search_wall_s)
+    except VigraphError:
+        return None
+    return search.frame, seed_from_init(search.result)
 
 
 def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) -> Seed:

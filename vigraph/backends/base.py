@@ -45,6 +45,10 @@ class BackendInput:
     (e.g. graph-msckf reads ``smoother`` and ``msckf``). progress : wraps an iterable in a
     progress bar (or None). observer : called as ``observer(frame, t_ns, R_W_B, p_W)`` with each
     state as the back-end estimates it (a live view, ``vigraph run --viz rerun``; or None).
+    seed_at : ``seed_at(tracks, camera, first, last)`` is the closed-form seed of the first
+    initialisation window in frames [first, last] of ``tracks`` (this input's, so a replaced
+    input's own) that passes, as (its frame, Seed), or None when none does (the split batch's
+    warm start in parallel seeds its chunks with it; or None).
     """
 
     imu: ImuSamples
@@ -59,6 +63,7 @@ class BackendInput:
     sections: Mapping[str, Any] = field(default_factory=dict)
     progress: Callable[[Iterable], Iterable] | None = None
     observer: Callable[[int, int, np.ndarray, np.ndarray], None] | None = None
+    seed_at: Callable[[FeatureTracks, CameraModel, int, int], tuple | None] | None = None
 
     def __post_init__(self):
         n = self.tracks.n_frames

@@ -346,6 +346,11 @@ def joint_covariances(marginals, js) -> dict:
     return out
 
 
+# Seconds of IMU readings kept either side of a stretch's frames (KeyframeFactors.between):
+# preintegration interpolates at the frame times from the samples around them.
+IMU_MARGIN_S = 1.0
+
+
 class KeyframeFactors:
     """The smoother's factors on keyframe states X(j) (Pose3), V(j) (world velocity), B(j)
     (ConstantBias): preintegration, priors, smart factors, and the trajectory at every camera
@@ -374,6 +379,17 @@ class KeyframeFactors:
         imu, noise, camera, tracks, gravity, cfg, calib = self._args
         empty = FeatureTracks(tracks.frame_t_ns, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
         return KeyframeFactors(imu, noise, camera, empty, gravity, cfg, calib)
+
+    def between(self, first: int, last: int) -> "KeyframeFactors":
+        """These factors with only camera frames [first, last]'s observations and the IMU's
+        readings around them (IMU_MARGIN_S): what a worker running that stretch needs (the
+        frame indices stay the whole sequence's)."""
+        imu, noise, camera, tracks, gravity, cfg, calib = self._args
+        m = (tracks.frame_idx >= first) & (tracks.frame_idx <= last)
+        part = FeatureTracks(tracks.frame_t_ns, tracks.frame_idx[m], tracks.track_id[m], tracks.uv[m])
+        margin = int(IMU_MARGIN_S * 1e9)
+        near = imu.slice_time(int(tracks.frame_t_ns[first]) - margin, int(tracks.frame_t_ns[last]) + margin)
+        return KeyframeFactors(near, noise, camera, part, gravity, cfg, calib)
 
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""

@@ -18,7 +18,8 @@ solver from the last good state with priors, and is counted.
   ever removed.
 - :class:`BatchSmoother`: Levenberg-Marquardt over all keyframes (including those before the
   initialisation window, seeded by integrating the IMU backwards), warm-started from a
-  fixed-lag (or, ``batch_warm_start``, an iSAM2) run without covariances.
+  fixed-lag (or, ``batch_warm_start``, an iSAM2) run without covariances; for a split solve
+  on several workers, in chunks at once (warm_start.py).
 Each returns a :class:`SmootherResult`; :func:`run_smoother` is the ``smoother`` back-end.
 """
 
@@ -44,6 +45,7 @@ from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
 from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, keyframe_of,
                       linearize, marginals, pose, world_covariance)
+from . import warm_start
 from .segments import Covariances, SegmentedSolver, executor
 
 # Failure messages kept in the stats (the count is complete).
@@ -80,6 +82,7 @@ class SmootherStats(BackendStats):
     batch_segments: int | None = None
     batch_workers: int | None = None
     batch_worker_peak_rss_mb: float | None = None
+    batch_warm_chunks: int | None = None
     calibration: dict = field(default_factory=dict)
     time_offset_s: dict = field(default_factory=dict)
     bias_walks_raised: dict = field(default_factory=dict)
@@ -678,9 +681,12 @@ class BatchSmoother:
     incremental run (``batch_warm_start``: fixed-lag or iSAM2, without covariances) from the
     seed's frame; the keyframes before it are integrated backwards from the seed's keyframe."""
 
-    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig):
+    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig, seed_at=None):
         self.f = factors
         self.cfg = cfg
+        self.seed_at = seed_at  # BackendInput.seed_at: the parallel warm start's chunk seeds
+        self.warm_chunks = 1
+        self.calib_now = None
         self.record = _Record(bias_walks_raised=factors.bias_walks_raised)
         self.each = lambda x: x
         self.segment_stats = {"batch_segments": 1, "batch_workers": 1}
@@ -700,22 +706,90 @@ class BatchSmoother:
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
         warm_kfs = select_keyframes(tracks, first, last, self.cfg)
-        strategy = FixedLagSmoother if self.cfg.batch_warm_start == "fixed-lag" else Isam2Smoother
-        warm_start = strategy(self.f, self.cfg, covariances=False, record=self.record)
-        warm_start.observe = observe
-        warm, _ = warm_start.smooth(seed, warm_kfs, each)
+        warm = self._warm_start(seed, warm_kfs, self._split(kfs), each, observe)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
-        self.calib_now = warm_start.calib_now
-        # the warm start's solver (iSAM2's Bayes tree: 2.2 GB after 5 minutes) is not needed for
-        # the solve: freed before it, not held beside the bundle adjustment's
-        del warm_start
-        est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0,
-                                                             {int(warm_kfs[j]): x for j, x in warm.items()})
+        est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0, warm)
         stats = self.record.stats(len(kfs), incremental_s=incremental_s, batch_s=time.perf_counter() - t,
                                   batch_error_before=before_err, batch_error_after=after_err, batch_iterations=iters,
-                                  **self.segment_stats)
+                                  batch_warm_chunks=self.warm_chunks, **self.segment_stats)
         return SmootherResult(kfs, est, covs, stats)
+
+    def _split(self, keyframes: np.ndarray) -> int:
+        """The workers of a split solve of ``keyframes`` (1: solved as one graph, or one worker)."""
+        length = self._segment_length(keyframes)
+        if len(segment_bounds(len(keyframes), length)) <= 2 or self.cfg.batch_dask:
+            return 1
+        return max(1, self.cfg.batch_workers or os.cpu_count() or 1)
+
+    def _segment_length(self, keyframes: np.ndarray) -> int:
+        """batch_segment_s in keyframes (0: not split)."""
+        if self.cfg.batch_segment_s <= 0:
+            return 0
+        return int(round(self.cfg.batch_segment_s / max(_frame_interval_s(self.f.tracks.frame_t_ns, keyframes), 1e-9)))
+
+    def _warm_start(self, seed: Seed, keyframes: np.ndarray, workers: int, each, observe) -> dict:
+        """The incremental run's estimates by frame: one run from the seed, or, for a split solve
+        on several workers, chunks from their own closed-form seeds run at once and joined
+        (warm_start.py; serial when a chunk finds no seed or too little to align on, when the
+        calibration is estimated, or without ``seed_at``)."""
+        strategy = FixedLagSmoother if self.cfg.batch_warm_start == "fixed-lag" else Isam2Smoother
+        t_ns = self.f.tracks.frame_t_ns
+        chunks = warm_start.chunk_count(t_ns, keyframes, workers)
+        plan = self._chunk_seeds(keyframes, chunks) if chunks > 1 and self.f.calib is None else None
+        if plan is None:
+            self.warm_chunks = 1
+            run = strategy(self.f, self.cfg, covariances=False, record=self.record)
+            run.observe = observe
+            warm, _ = run.smooth(seed, keyframes, each)
+            self.calib_now = run.calib_now
+            # returned without the warm start's solver (iSAM2's Bayes tree: 2.2 GB after 5
+            # minutes): freed before the solve, not held beside the bundle adjustment's
+            return {int(keyframes[j]): x for j, x in warm.items()}
+        from ...process_pool import WorkerPool
+        ends = [b for _, _, b in plan[1:]] + [None]
+        with WorkerPool(len(plan) - 1) as pool:
+            futs = [pool.submit(warm_start.run_chunk, strategy, self.f.between(start, end or int(keyframes[-1])),
+                                self.cfg, s, warm_start.chunk_keyframes(keyframes, start, end))
+                    for (start, s, _), end in zip(plan[1:], ends[1:])]
+            run = strategy(self.f, self.cfg, covariances=False, record=self.record)
+            run.observe = observe
+            first = warm_start.chunk_keyframes(keyframes, int(keyframes[0]), ends[0])
+            est, _ = run.smooth(seed, first, each)
+            del run
+            joined = {int(first[j]): warm_start.to_arrays(*x) for j, x in est.items()}
+            for (start, _, boundary), fut in zip(plan[1:], futs):
+                part, counters = fut.result()
+                self._add(counters)
+                joined = warm_start.join(joined, part, boundary, t_ns)
+        self.calib_now, self.warm_chunks = None, len(plan)
+        return {f: warm_start.from_arrays(*x) for f, x in joined.items()}
+
+    def _chunk_seeds(self, keyframes: np.ndarray, chunks: int) -> list | None:
+        """[(start frame, seed, boundary)] of each chunk (the first: the run's seed at its first
+        keyframe, boundary None), or None when a chunk finds no closed-form seed in its overlap
+        early enough to align on."""
+        if self.seed_at is None:
+            return None
+        t_ns = self.f.tracks.frame_t_ns
+        plan = [(int(keyframes[0]), None, None)]
+        for b in warm_start.boundaries(keyframes, chunks):
+            found = self.seed_at(warm_start.overlap_start(t_ns, b), b)
+            if found is None or not warm_start.alignable(keyframes, found[0], b, t_ns):
+                return None
+            plan.append((found[0], found[1], b))
+        return plan
+
+    def _add(self, counters: dict) -> None:
+        """A worker chunk's counters added to the run's."""
+        r = self.record
+        r.failures += counters["failures"]
+        r.restarts += counters["restarts"]
+        r.rebuilds += counters["rebuilds"]
+        r.zupts += counters["zupts"]
+        r.gauge_anchors += counters["gauge_anchors"]
+        r.messages.extend(counters["messages"][:max(0, MAX_MESSAGES - len(r.messages))])
+        r.update_ms.extend(counters["update_ms"])
 
     def solve(self, seed: Seed, keyframes: np.ndarray, j0: int, warm: dict):
         """LM over all keyframes; ``j0`` is the index of the seed's keyframe, ``warm`` the
@@ -740,9 +814,8 @@ class BatchSmoother:
             init[j] = (_backward(nav1, pim, np.asarray(self.f.params.n_gravity)), b1)
         calib = self.f.calib
         E0, td0 = (getattr(self, "calib_now", None) or (calib.T_B_C, 0.0)) if calib is not None else (None, 0.0)
-        length = int(round(self.cfg.batch_segment_s / max(_frame_interval_s(t, keyframes), 1e-9))) \
-            if self.cfg.batch_segment_s > 0 else 0
-        problem = BatchProblem(self.f, seed, keyframes, j0, init, E0, td0, segment_bounds(n, length))
+        problem = BatchProblem(self.f, seed, keyframes, j0, init, E0, td0,
+                               segment_bounds(n, self._segment_length(keyframes)))
         self.record.vision_factors = problem.vision_factors["solve"]  # the batch's, not the warm start's
         values, problem.start = problem.start, None
         if problem.segments == 1:
@@ -864,7 +937,10 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
         warnings.warn(f"{name} {stated:.2g} raised to {used:.2g} in the smoother: below it GTSAM's Cholesky "
                       "can take a bias as undetermined, and the updates fail (factors.bias_walk_floor)",
                       VigraphWarning, stacklevel=2)
-    result = STRATEGIES[cfg.mode](factors, cfg).run(seed, inp.first_frame, inp.last_frame, inp.each, inp.observe)
+    seed_at = (lambda a, b: inp.seed_at(inp.tracks, inp.camera, a, b)) if inp.seed_at and cfg.use_init_priors else None
+    extra = {"seed_at": seed_at} if cfg.mode == "batch" else {}
+    result = STRATEGIES[cfg.mode](factors, cfg, **extra).run(seed, inp.first_frame, inp.last_frame, inp.each,
+                                                             inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)
     return BackendOutput(traj, result.keyframes, result.stats, track_status=result.track_status)
 
