@@ -65,6 +65,12 @@ def sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def blas_share(processes: int) -> int:
+    """BLAS threads for each of ``processes`` processes working at once on this machine's cores."""
+    import os
+    return max(1, (os.cpu_count() or 1) // max(1, processes))
+
+
 def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one is now discarded
@@ -76,15 +82,16 @@ def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_thre
 
 class WorkerPool:
     """A ProcessPoolExecutor (``spawn`` by default) of ``workers`` processes that ignore SIGINT
-    and share the cores' BLAS threads;
+    and share the cores' BLAS threads (with ``sharing`` processes in all: more when the parent
+    works beside them);
     use it as a context manager: on an exception in the block it is torn down at once
     (:meth:`terminate`), else shut down after its jobs. ``map`` and ``submit`` start the workers
     with SIGINT blocked."""
 
     def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = (),
-                 context: str = "spawn"):
+                 context: str = "spawn", sharing: int | None = None):
         import os
-        blas = max(1, (os.cpu_count() or 1) // max(1, workers))
+        blas = blas_share(max(workers, sharing or 0))
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(context),
                                         initializer=_ignore_sigint_then, initargs=(initializer, initargs, blas))
 

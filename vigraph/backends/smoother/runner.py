@@ -746,9 +746,12 @@ class BatchSmoother:
             # returned without the warm start's solver (iSAM2's Bayes tree: 2.2 GB after 5
             # minutes): freed before the solve, not held beside the bundle adjustment's
             return {int(keyframes[j]): x for j, x in warm.items()}
-        from ...process_pool import WorkerPool
+        from threadpoolctl import threadpool_limits
+        from ...process_pool import WorkerPool, blas_share
         ends = [b for _, _, b in plan[1:]] + [None]
-        with WorkerPool(len(plan) - 1) as pool:
+        # this process runs chunk 0 beside the workers: the cores' BLAS threads shared by all
+        with threadpool_limits(blas_share(len(plan)), user_api="blas"), \
+                WorkerPool(len(plan) - 1, sharing=len(plan)) as pool:
             futs = [pool.submit(warm_start.run_chunk, strategy, self.f.between(start, end or int(keyframes[-1])),
                                 self.cfg, s, warm_start.chunk_keyframes(keyframes, start, end))
                     for (start, s, _), end in zip(plan[1:], ends[1:])]
