@@ -13,12 +13,21 @@ poses inside the 95% chi-square bounds of 3 dof; OpenVINS's TUM files carry no c
 the estimator's wall time (vigraph: the back-end; OpenVINS: its estimator, from its timing file).
 
     python benchmarks/peer_openvins.py [--dataset DIR] [--backends ...] [--out docs/peer_openvins.md]
+
+``--images [DIR]``: the images set instead (../shared/data/peer/openvins_images_V2_02: OpenVINS
+with its own KLT and dynamic initialisation on vigraph's rendering of V2_02). The rendering in
+DIR is reused (it must be the one that set's README names: V2_02's replay, 60 s, preset
+``realistic``, seed 3), else rendered there with that README's command. Every back-end then runs
+from the images (the KLT, the closed form, the back-end) at the run's defaults; the table adds
+the whole pipeline's time (vigraph: every stage of the run - loading and tracking the images,
+initialisation, back-end; OpenVINS: its image loading and estimator loop).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -37,6 +46,11 @@ from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared bac
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 DEFAULT = SHARED / "peer" / "openvins_sim_MH_03_medium"
+IMAGES_PEER = SHARED / "peer" / "openvins_images_V2_02"
+IMAGES_TRUTH = SHARED / "euroc" / "groundtruth" / "V2_02_medium.txt"
+# the images set's rendering (its README's command)
+RENDER = ["--duration", "60", "--render", "--preset", "realistic", "--seed", "3"]
+DEFAULT_RENDERING = Path(tempfile.gettempdir()) / "vigraph_V202_render"
 BACKENDS = ["imu-only", "msckf", "msckf-pure", "graph-msckf", "fixed-lag", "isam2", "batch"]
 # labels that are a back-end with settings of their own
 VARIANTS = {"msckf-pure": ("msckf", {"msckf.max_slam": 0})}
@@ -69,28 +83,74 @@ def row(name: str, x: dict, seconds: float | None) -> str:
             f"{f(o[1] and 100 * o[1], '{:.0f}%')} | {f(seconds, '{:.2f}')} |")
 
 
+def rendering(root: Path) -> Path:
+    """The images set's rendering in ``root``: reused when it is the one the set's README names,
+    rendered there when ``root`` holds nothing; anything else is refused (not overwritten)."""
+    sim = root / "mav0" / "sim.yaml"
+    if not root.exists() or not any(root.iterdir()):
+        cmd = [sys.executable, "-c", "from vigraph.cli import entry; entry()", "simulate", "--scenario",
+               f"replay:{IMAGES_TRUTH}", *RENDER, "--out", str(root)]
+        print(f"rendering the images set into {root} ...", file=sys.stderr, flush=True)
+        subprocess.run(cmd, check=True)
+    import yaml
+    meta = yaml.safe_load(sim.read_text()) if sim.exists() else {}
+    if not (str(meta.get("scenario", "")).endswith("V2_02_medium.txt") and meta.get("seed") == 3
+            and float(meta.get("config", {}).get("duration", 0)) == 60.0
+            and (root / "mav0" / "cam0" / "data").is_dir()):
+        sys.exit(f"{root}: not the images set's rendering (V2_02 replay, 60 s, seed 3, with images): "
+                 "give an empty or new folder to render it")
+    return root
+
+
+def peers(root: Path, images: bool) -> list:
+    """[(label, OpenVINS's estimate, its timing)] of the set."""
+    if images:
+        return [("OpenVINS (its KLT and initialiser)", IMAGES_PEER / "openvins.tum",
+                 json.loads((IMAGES_PEER / "openvins_timing.json").read_text()))]
+    out = []
+    for tum in sorted((root / "openvins").glob("*/openvins.tum")):
+        timing = json.loads((tum.parent / "openvins_timing.json").read_text()) \
+            if (tum.parent / "openvins_timing.json").exists() else {}
+        out.append((f"OpenVINS {tum.parent.name}", tum, timing))
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--dataset", default=str(DEFAULT), help="a peer set (ASL layout with openvins/)")
+    ap.add_argument("--images", nargs="?", const=str(DEFAULT_RENDERING), metavar="DIR",
+                    help=f"the images set, its rendering in DIR (default {DEFAULT_RENDERING}; rendered there "
+                         "when empty)")
     ap.add_argument("--backends", nargs="*", default=BACKENDS)
     ap.add_argument("--pixel-noise", type=float, default=1.0)
     ap.add_argument("--out", help="also write the table to this markdown file")
     args = ap.parse_args()
-    root = Path(args.dataset)
+    images = args.images is not None
+    root = rendering(Path(args.images)) if images else Path(args.dataset)
     ds = read_dataset(root)
     gt = ds.ground_truth
-    lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
-             f"`python benchmarks/peer_openvins.py --out docs/peer_openvins.md`. Peer set `{root.name}`: "
-             f"{ds.tracks.n_frames} frames, {(ds.tracks.frame_t_ns[-1] - ds.tracks.frame_t_ns[0]) * 1e-9:.1f} s, "
-             f"pixel noise told to vigraph {args.pixel_noise:g} px. OpenVINS started from the true state, vigraph "
-             "initialises itself. ATE after position+yaw alignment on all poses; NEES after alignment on the "
-             "first pose, its median over time and the share of poses inside the 95% bounds of 3 dof "
-             "(0.22-9.35); time: the estimator's wall time (vigraph: the back-end).", "", *HEADER]
+    if images:
+        lines = ["# vigraph against OpenVINS end to end on vigraph's rendered images", "",
+                 f"`python benchmarks/peer_openvins.py --images`. The rendering `{root}` of V2_02 (60 s, preset "
+                 "realistic, seed 3); OpenVINS with its own KLT and initialiser "
+                 f"({IMAGES_PEER.relative_to(SHARED.parent)}), vigraph from the images with its defaults (its KLT, "
+                 "the closed form from the first frame, the back-end). ATE after position+yaw alignment on all "
+                 "poses; NEES as below; time: the estimator (vigraph: the back-end; OpenVINS: its whole estimator, "
+                 "its KLT included); pipeline: vigraph's every stage (loading and tracking the images, initialisation, "
+                 "back-end), OpenVINS's image loading and estimator loop. Wall times on the shared 2-core machine.", "",
+                 HEADER[0] + " pipeline [s] |", HEADER[1] + "---|"]
+    else:
+        lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
+                 f"`python benchmarks/peer_openvins.py --out docs/peer_openvins.md`. Peer set `{root.name}`: "
+                 f"{ds.tracks.n_frames} frames, {(ds.tracks.frame_t_ns[-1] - ds.tracks.frame_t_ns[0]) * 1e-9:.1f} s, "
+                 f"pixel noise told to vigraph {args.pixel_noise:g} px. OpenVINS started from the true state, vigraph "
+                 "initialises itself. ATE after position+yaw alignment on all poses; NEES after alignment on the "
+                 "first pose, its median over time and the share of poses inside the 95% bounds of 3 dof "
+                 "(0.22-9.35); time: the estimator's wall time (vigraph: the back-end).", "", *HEADER]
     print("\n".join(lines), flush=True)
-    for tum in sorted((root / "openvins").glob("*/openvins.tum")):
-        timing = json.loads((tum.parent / "openvins_timing.json").read_text()) \
-            if (tum.parent / "openvins_timing.json").exists() else {}
-        lines.append(row(f"OpenVINS {tum.parent.name}", metrics(read_tum(tum), gt), timing.get("estimator_wall_s")))
+    for label, tum, timing in peers(root, images):
+        lines.append(row(label, metrics(read_tum(tum), gt), timing.get("estimator_wall_s"))
+                     + (f" {timing.get('loop_wall_s', float('nan')):.2f} |" if images else ""))
         print(lines[-1], flush=True)
     for label in args.backends:
         started = time.perf_counter()
@@ -103,8 +163,9 @@ def main():
             print(lines[-1], flush=True)
             continue
         wall = time.perf_counter() - started
-        backend_s = r.summary["wall_time_s"]["backend_s"]
-        lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), backend_s))
+        stages = r.summary["wall_time_s"]
+        lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), stages["backend_s"])
+                     + (f" {sum(stages.values()):.2f} |" if images else ""))
         print(lines[-1], f"(whole run {wall:.1f} s)", file=sys.stderr, flush=True)
         print(lines[-1], flush=True)
     if args.out:
