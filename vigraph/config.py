@@ -518,7 +518,10 @@ class MsckfConfig(_Section):
     sigma from the track below ``slam_max_rel_sigma`` of their distance) kept in the state as
     SLAM features, the hybrid filter of docs/hybrid_msckf.md (default 20, what measured best;
     0 = the pure MSCKF; graph-msckf with the msckf factors holds them as landmark variables of
-    its window)."""
+    its window). ``slam_drift_px``: a SLAM feature's track drifts by this many pixels (1
+    sigma) per frame, a random walk of the landmark (process noise of slam_drift_px x its
+    distance / f metres per frame; 0 = a fixed landmark; docs/hybrid_msckf.md "The tracks'
+    drift")."""
 
     n_max: Annotated[int, at_least(2, 'a feature needs two clones')] = 30
     pixel_noise: Positive = 1.0
@@ -529,6 +532,7 @@ class MsckfConfig(_Section):
     max_slam: NonNegativeCount = 20
     slam_min_track: Annotated[int, at_least(2)] = 10
     slam_max_rel_sigma: Positive = 0.1
+    slam_drift_px: NonNegative = 0.05
     max_range: Positive = 60.0
     max_features_per_update: NonNegativeCount = 60
     zupt: bool = True

@@ -170,6 +170,22 @@ class InformationState:
         self.win.marginalize([("f", fid) for fid in gone])
         self.fids = [f for f in self.fids if f not in set(gone)]
 
+    def drift_landmarks(self, starts: list[int], sigmas: np.ndarray) -> None:
+        """The SLAM features at ``starts`` random-walk by ``sigmas`` [m]: each becomes a new
+        variable f' with the factor ||f' - f||^2 / sigma^2 and the old one is marginalised
+        (the covariance form's P_ff += sigma^2 I)."""
+        factors, gone = [], []
+        for i, s in zip(starts, sigmas):
+            k = (i - N_IMU) // 3
+            old, new = ("f", self.fids[k]), ("f", self._next)
+            self._next += 1
+            self.win.add_variable(new, 3)
+            factors.append(([old, new], np.hstack([-np.eye(3), np.eye(3)]) / float(s), np.zeros(3)))
+            gone.append(old)
+            self.fids[k] = new[1]
+        self.win.add_jacobians(factors)  # one re-triangularisation and one marginalisation
+        self.win.marginalize(gone)
+
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
         """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
         eliminated: QR with the landmark's 3 columns first (GTSAM's elimination of a landmark;

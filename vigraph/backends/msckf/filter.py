@@ -180,7 +180,8 @@ class Msckf:
         self.slam_f = np.zeros((0, 3))        # their world positions [m] (k, 3)
         self.td = 0.0
         self.sigma = cfg.pixel_noise  # [px]: the update works on raw pixels
-        self.sigma_norm = cfg.pixel_noise / (0.5 * (camera.fx + camera.fy))  # triangulation
+        self._f_px = 0.5 * (camera.fx + camera.fy)
+        self.sigma_norm = cfg.pixel_noise / self._f_px  # triangulation
         self.stats = FilterStats()
         self.clones = Clones()
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
@@ -559,6 +560,9 @@ class Msckf:
         ks = np.flatnonzero(~lost)
         if not len(ks):
             return None, lost
+        if self.cfg.slam_drift_px > 0:  # the tracks' drift since the last frame (docs/hybrid_msckf.md)
+            dist = np.linalg.norm(self.slam_f[ks] - p_c, axis=1)
+            self.state.drift_landmarks((self.base + 3 * ks).tolist(), self.cfg.slam_drift_px * dist / self._f_px)
         T = len(ks)
         rows = None
         if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone (observe's)

@@ -104,6 +104,13 @@ class CovarianceState:
         self.P = self.P[np.ix_(keep, keep)]
         self.core -= 3 * len(starts)
 
+    def drift_landmarks(self, starts: list[int], sigmas: np.ndarray) -> None:
+        """The SLAM features at ``starts`` random-walk by ``sigmas`` [m] (1 sigma, each axis)
+        since the last frame: P_ff += sigma^2 I for each (docs/hybrid_msckf.md, "The tracks'
+        drift")."""
+        d = (np.asarray(starts, int)[:, None] + np.arange(3)).ravel()
+        self.P[d, d] += np.repeat(np.asarray(sigmas, float) ** 2, 3)
+
     def covariance(self, idx=None) -> np.ndarray:
         """P, or its block on ``idx`` (a slice or an index array)."""
         if idx is None:
