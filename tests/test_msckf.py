@@ -325,3 +325,22 @@ def test_hybrid_filter_keeps_slam_features_and_is_more_accurate(tmp_path):
     # the gate at 95% (2 dof) rejects about 5% of consistent measurements
     assert out[20][1]["slam_rejected_chi2"] < 0.1 * out[20][1]["slam_updates"]
     assert out[20][0] <= 1.1 * out[0][0], out
+
+
+def test_a_drifting_landmark_grows_only_its_own_variance():
+    """CovarianceState.drift_landmarks (docs/hybrid_msckf.md "The tracks' drift"): the random
+    walk f_k+1 = f_k + w adds sigma^2 I to each feature's block and leaves every other entry,
+    the cross-covariances included."""
+    from vigraph.backends.msckf.state import CovarianceState
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(27, 27))
+    st = CovarianceState(core=21)  # 15 IMU + 2 features, then a clone
+    st.start(A @ A.T)
+    before = st.covariance().copy()
+    st.drift_landmarks([15, 18], np.array([0.01, 0.03]))
+    added = st.covariance() - before
+    expected = np.zeros_like(added)
+    expected[15:18, 15:18] = 0.01 ** 2 * np.eye(3)
+    expected[18:21, 18:21] = 0.03 ** 2 * np.eye(3)
+    # one rounding of an entry of P's size
+    np.testing.assert_allclose(added, expected, rtol=0, atol=2 * np.finfo(float).eps * np.abs(before).max())
