@@ -131,7 +131,7 @@ def main():
     gt = ds.ground_truth
     if images:
         lines = ["# vigraph against OpenVINS end to end on vigraph's rendered images", "",
-                 f"`python benchmarks/peer_openvins.py --images`. The rendering `{root}` of V2_02 (60 s, preset "
+                 f"`python benchmarks/peer_openvins.py --images`. The rendering `{root.name}` of V2_02 (60 s, preset "
                  "realistic, seed 3); OpenVINS with its own KLT and initialiser "
                  f"({IMAGES_PEER.relative_to(SHARED.parent)}), vigraph from the images with its defaults (its KLT, "
                  "the closed form from the first frame, the back-end). ATE after position+yaw alignment on all "

@@ -26,6 +26,7 @@ import numpy as np
 
 import gtsam
 
+from ...geometry import so3_exp
 from .factors import bias, pose
 
 # Seconds of data each chunk overlaps the one before (half to start up, half to align on).
@@ -88,9 +89,7 @@ def yaw_alignment(prev: dict, cur: dict, frames) -> tuple[np.ndarray, np.ndarray
     """(R_z, t) taking ``cur``'s estimates (frame -> arrays) onto ``prev``'s at ``frames``
     (module docstring)."""
     z = sum(np.exp(1j * _yaw(prev[f][0] @ cur[f][0].T)) for f in frames)
-    yaw = float(np.angle(z))
-    c, s = np.cos(yaw), np.sin(yaw)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    Rz = so3_exp(np.array([0.0, 0.0, float(np.angle(z))]))
     t = np.mean([prev[f][1] - Rz @ cur[f][1] for f in frames], axis=0)
     return Rz, t
 
