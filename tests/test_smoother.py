@@ -102,6 +102,33 @@ def test_outlier_tracks_still_converge(tmp_path):
     assert ev.metrics["ate_pct_of_distance"] < 0.2
 
 
+def test_isam2_final_estimate_converges_and_gates_outlier_tracks(tmp_path):
+    """iSAM2's final estimate (docs/smoother.md "iSAM2's final estimate"): Gauss-Newton steps with
+    everything relinearised lower the graph's error, and the gate at the solution takes out the
+    drifting tracks. With 5% of the tracks drifting off their landmark, the ATE is well below that
+    of the estimate as iSAM2 leaves it (the mean of two 20 s runs: 0.0122 against 0.0230 m here,
+    every one of 5 seeds better by 28-50%); on clean tracks the gate takes out about what the
+    inlier bound lets through (0.1% of observations, ~1% of 15-keyframe segments)."""
+    ate = {10: [], 0: []}
+    for seed in (1, 2):
+        ds, res = dataset(tmp_path, "msckf-circle", ["camera.outlier_rate=0.05"], duration=20.0, seed=seed,
+                          name=f"ds{seed}")
+        for n in ate:
+            r = run(ds, run_cfg(pixel=res.pixel_noise, isam2_final_iterations=n, covariances=False))
+            ate[n].append(evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"])
+            s = r.summary["backend_stats"]
+            if n:
+                assert s["isam2_final_iterations"] >= 1 and s["isam2_gated_at_solution"] >= 1
+                before, after = s["isam2_final_error"]
+                assert after < before
+            else:
+                assert s["isam2_final_iterations"] == 0 and not s["isam2_final_error"]
+    assert np.mean(ate[10]) < 0.8 * np.mean(ate[0])
+    ds, res = dataset(tmp_path, "msckf-circle", duration=20.0, seed=1, name="clean")
+    s = run(ds, run_cfg(pixel=res.pixel_noise, covariances=False)).summary["backend_stats"]
+    assert s["isam2_gated_at_solution"] < 0.05 * s["camera_updates"]
+
+
 def test_failure_is_recovered_and_counted(tmp_path, monkeypatch):
     """A GTSAM failure mid-run restarts from the last good state and is counted."""
     from vigraph.backends.smoother import runner
@@ -184,6 +211,7 @@ def test_isam2_horizon_marginalises_without_losing_accuracy(tmp_path):
            for h, r in runs.items()}
     s = runs[8.0].summary["backend_stats"]
     assert s["failures_recovered"] == 0 and s["covariance_failures"] == 0
+    assert s["isam2_final_iterations"] == 0  # not after a marginalisation (docs/smoother.md)
     assert np.all(np.isfinite(runs[8.0].trajectory.cov))
     assert ate[8.0] < 1.3 * ate[0.0]
     # the estimates differ (the old keyframes were marginalised: not a horizon never applied)

@@ -425,7 +425,10 @@ class SmootherConfig(_Section):
     apart) or 'parallax' (median track motion >= ``keyframe_parallax_px`` px since the last
     keyframe, or ``keyframe_interval_s`` at the latest). ``pixel_noise`` [px] of the
     projection factors; smart-factor settings: ``landmark_distance_threshold`` [m],
-    ``outlier_threshold`` [px] (dynamic outlier rejection), ``rank_tolerance``.
+    ``outlier_threshold`` [px] (dynamic outlier rejection while the estimate converges: a
+    factor any of whose reprojection errors exceeds it contributes nothing; iSAM2's final estimate
+    gates at the 99.9% bound of the stated noise: docs/smoother.md "iSAM2's final estimate"),
+    ``rank_tolerance``.
     ``min_observations``: keyframes a track needs before its factor enters the graph;
     ``max_factor_keyframes``: a longer track continues in a new smart factor (overlapping by one
     keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
@@ -436,6 +439,9 @@ class SmootherConfig(_Section):
     into 77 restarts and a 67 m path (3.87 m at 1e-4): the cascade was the bias random walk's
     stiffness, now floored (docs/smoother.md "Bias random-walk floor"); 4 restarts remain there
     at 3e-4 (docs/long_recording.md). ``isam2_iterations``: extra iSAM2 updates per keyframe.
+    ``isam2_final_iterations``: at the end, up to this many Gauss-Newton steps with every factor
+    relinearised, the tracks then gated at the solution and the steps repeated without the
+    outliers (0 = none of it; docs/smoother.md "iSAM2's final estimate").
     ``isam2_horizon_s``: iSAM2 marginalises the keyframes older than this [s] (every 30 s of
     data; their estimates and covariances final from then on), so that a long recording's
     memory and update time stop growing (0 = never; docs/long_recording.md "iSAM2's horizon").
@@ -484,6 +490,7 @@ class SmootherConfig(_Section):
     integration_sigma: Positive = 1e-4
     imu_substeps: Count = 2
     isam2_iterations: NonNegativeCount = 0
+    isam2_final_iterations: NonNegativeCount = 10
     isam2_horizon_s: NonNegative = 120.0
     relinearize_threshold: Positive = 0.01
     relinearize_skip: Count = 10

@@ -142,6 +142,27 @@ class ImuStream:
         return pim
 
 
+# The share of one inlier observation's errors inside the gate at the solution: the 2-dof
+# chi-square bound, sigma sqrt(-2 ln(1 - p)) (docs/smoother.md "iSAM2's final estimate").
+INLIER_PROB = 0.999
+
+
+def _smart_params(cfg: SmootherConfig, outlier_px: float):
+    """The smart factors' settings, dynamic outlier rejection at ``outlier_px``."""
+    p = gtsam.SmartProjectionParams()
+    p.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
+    p.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
+    p.setLandmarkDistanceThreshold(cfg.landmark_distance_threshold)
+    p.setDynamicOutlierRejectionThreshold(outlier_px)
+    p.setRankTolerance(cfg.rank_tolerance)
+    return p
+
+
+def inlier_bound_px(cfg: SmootherConfig) -> float:
+    """The INLIER_PROB bound [px] of one observation's reprojection error at ``pixel_noise``."""
+    return cfg.pixel_noise * float(np.sqrt(-2.0 * np.log1p(-INLIER_PROB)))
+
+
 class Projection:
     """Builds smart factors and converts raw pixels for them (the camera ``cam``; noise and
     smart-factor settings from ``cfg``)."""
@@ -150,12 +171,8 @@ class Projection:
         self.cam = cam
         self.on_camera = on_camera  # the factors act on camera poses C(j) (calibration.py)
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_noise)
-        self.params = gtsam.SmartProjectionParams()
-        self.params.setDegeneracyMode(gtsam.DegeneracyMode.ZERO_ON_DEGENERACY)
-        self.params.setLinearizationMode(gtsam.LinearizationMode.HESSIAN)
-        self.params.setLandmarkDistanceThreshold(cfg.landmark_distance_threshold)
-        self.params.setDynamicOutlierRejectionThreshold(cfg.outlier_threshold)
-        self.params.setRankTolerance(cfg.rank_tolerance)
+        self.params = _smart_params(cfg, cfg.outlier_threshold)
+        self.gate = _smart_params(cfg, inlier_bound_px(cfg))  # the gate at the solution
         self.body_P_sensor = gtsam.Pose3() if on_camera else gtsam.Pose3(cam.T_B_C)
         self._C_P_B = gtsam.Pose3(cam.T_B_C).inverse()
         c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
@@ -179,19 +196,21 @@ class Projection:
         xy = undistort_points(self.cam, uv)
         return xy * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
 
-    def factor(self, obs):
+    def factor(self, obs, gated: bool = False):
         """A smart factor from [(key, measurement)]: a pixel (2,), or with a rolling shutter
-        [pixel, R_B_S, p_B_S] (14,) (a rig of one camera per observation, module docstring)."""
+        [pixel, R_B_S, p_B_S] (14,) (a rig of one camera per observation, module docstring);
+        ``gated``: its outlier rejection at the gate of the solution (inlier_bound_px)."""
+        params = self.gate if gated else self.params
         if len(obs[0][1]) > 2:
             factor_cls, rig_cls, camera_cls = self._rig
             rig = rig_cls()
             for _, z in obs:
                 rig.push_back(camera_cls(self.sensor(z), self.K))
-            f = factor_cls(self.noise, rig, self.params)
+            f = factor_cls(self.noise, rig, params)
             for i, (key, z) in enumerate(obs):
                 f.add(np.array([z[0], z[1]], float), key, i)
             return f
-        f = self._cls(self.noise, self.K, self.body_P_sensor, self.params)
+        f = self._cls(self.noise, self.K, self.body_P_sensor, params)
         for key, z in obs:
             f.add(gtsam.Point2(float(z[0]), float(z[1])), key)
         return f
@@ -454,9 +473,10 @@ class KeyframeFactors:
         calibration is estimated, else its body pose X(k)."""
         return C(k) if self.calib is not None else X(k)
 
-    def smart_factor(self, obs):
-        """A smart projection factor from [(keyframe index, pixel (2,))]."""
-        return self.proj.factor([(self.pose_key(k), p) for k, p in obs])
+    def smart_factor(self, obs, gated: bool = False):
+        """A smart projection factor from [(keyframe index, pixel (2,))] (``gated``:
+        Projection.factor)."""
+        return self.proj.factor([(self.pose_key(k), p) for k, p in obs], gated)
 
     def camera(self, graph, values, j: int, frame: int, nav, b, E, td: float) -> None:
         """Keyframe j's camera pose C(j) (when the calibration is estimated): its value from the

@@ -66,7 +66,11 @@ class SmootherStats(BackendStats):
     IMU bias random walks raised to their floor ({name: [stated, used]}, factors.bias_walk_floor);
     of the failures (``failures_recovered``), those iSAM2 recovered from by rebuilding its solver
     with all it held (``solver_rebuilds``: nothing lost) and those that restarted it from the last
-    state (``solver_restarts``: the smoothing and covariances before are lost)."""
+    state (``solver_restarts``: the smoothing and covariances before are lost); iSAM2's final
+    Gauss-Newton steps taken, the track segments its gate at the solution took out and the
+    graph's error before and after them (the last without those segments)
+    (``isam2_final_iterations``, ``isam2_gated_at_solution``, ``isam2_final_error``;
+    Isam2Smoother._polish)."""
 
     keyframes: int = 0
     zero_velocity_updates: int = 0
@@ -89,6 +93,9 @@ class SmootherStats(BackendStats):
     solver_rebuilds: int = 0
     solver_restarts: int = 0
     gauge_anchors: int = 0
+    isam2_final_iterations: int = 0
+    isam2_gated_at_solution: int = 0
+    isam2_final_error: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -131,6 +138,9 @@ class _Record:
     rebuilds: int = 0
     restarts: int = 0
     gauge_anchors: int = 0
+    final_iterations: int = 0
+    gated_at_solution: int = 0
+    final_error: list = field(default_factory=list)  # the graph's error before and after
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -149,7 +159,10 @@ class _Record:
                              peak_rss_mb=peak_rss_mb(), rss_mb_by_keyframe=tuple(rss), calibration=self.calibration,
                              time_offset_s=self.calibration.get("time_offset_s", {}),
                              bias_walks_raised=self.bias_walks_raised, solver_rebuilds=self.rebuilds,
-                             solver_restarts=self.restarts, gauge_anchors=self.gauge_anchors, **extra)
+                             solver_restarts=self.restarts, gauge_anchors=self.gauge_anchors,
+                             isam2_final_iterations=self.final_iterations,
+                             isam2_gated_at_solution=self.gated_at_solution,
+                             isam2_final_error=tuple(self.final_error), **extra)
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -327,6 +340,19 @@ class IncrementalSmoother:
         except GTSAM_ERRORS:
             self._refused.append((k, nav))
 
+    def _held_graph(self, skip=frozenset()) -> tuple:
+        """(graph, moved): the factors the solver holds, but those in slots ``skip``, as one
+        graph, and each kept slot's index in it."""
+        held = self.solver.getFactorsUnsafe() if hasattr(self.solver, "getFactorsUnsafe") \
+            else self.solver.getFactors()
+        graph, moved = gtsam.NonlinearFactorGraph(), {}
+        for i in range(held.size()):
+            f = held.at(i)
+            if f is not None and i not in skip:
+                moved[i] = graph.size()
+                graph.push_back(f)
+        return graph, moved
+
     def _retry_covariances(self, covs: dict) -> None:
         """The keyframes whose marginal the solver refused (GTSAM's Cholesky test on the joint of
         a clique and its separator: at the stops of the replayed loop, docs/smoother.md
@@ -337,12 +363,7 @@ class IncrementalSmoother:
         if not refused:
             return
         try:
-            held = self.solver.getFactorsUnsafe() if hasattr(self.solver, "getFactorsUnsafe") \
-                else self.solver.getFactors()
-            graph = gtsam.NonlinearFactorGraph()
-            for i in range(held.size()):
-                if held.at(i) is not None:
-                    graph.push_back(held.at(i))
+            graph, _ = self._held_graph()
             theta = self.solver.getLinearizationPoint()
             m = marginals(linearize(graph, theta), theta)
             for k, nav in refused:
@@ -405,6 +426,7 @@ class Isam2Smoother(IncrementalSmoother):
         self._new_tracks: list[int] = []
         self._affected: dict = {}
         self._removed: list[int] = []
+        self._frozen: list[Track] = []  # the tracks' earlier segments (max_factor_keyframes)
         self._kept_from = 0  # keyframes before it are marginalised (final in est and covs)
         self._marginalised_at = None  # the time [ns] of the last marginalisation
         return gtsam.ISAM2(self._params())
@@ -464,6 +486,7 @@ class Isam2Smoother(IncrementalSmoother):
                 self.tracks[tid] = Track(obs=[tr.obs[-1]])
             elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
+        self._frozen = [tr for tr in self._frozen if tr.obs[0][0] >= cut]
         self._kept_from = cut
 
     def _track_factors(self, j, ids, z) -> list:
@@ -473,6 +496,7 @@ class Isam2Smoother(IncrementalSmoother):
             tr = self.tracks.setdefault(tid, Track())
             if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
                 # freeze this segment; the track continues in a new factor from its last keyframe
+                self._frozen.append(tr)
                 tr = self.tracks[tid] = Track(obs=[tr.obs[-1]])
             tr.obs.append((j, zz))
             if tr.factor is not None and len(zz) > 2:  # a rolling shutter's rig: the factor anew
@@ -509,17 +533,9 @@ class Isam2Smoother(IncrementalSmoother):
         update") rebuilt: a new ISAM2 given every factor and value the old one held, with this
         update's, in one batch elimination (a fresh ordering, which the test's verdict depends
         on). The tracks' factor slots follow the factors. False if that fails too."""
-        old = self.solver
-        held = old.getFactorsUnsafe()
-        theta = gtsam.Values(old.getLinearizationPoint())
-        added = held.size() == self._slots_before + graph.size()  # GTSAM adds them before eliminating
-        removed = set(self._removed)
-        fresh_graph, moved = gtsam.NonlinearFactorGraph(), {}
-        for i in range(held.size()):
-            f = held.at(i)
-            if f is not None and i not in removed:
-                moved[i] = fresh_graph.size()
-                fresh_graph.push_back(f)
+        theta = gtsam.Values(self.solver.getLinearizationPoint())
+        added = self.solver.getFactorsUnsafe().size() == self._slots_before + graph.size()  # added before eliminating
+        fresh_graph, moved = self._held_graph(set(self._removed))
         if not added:
             for i in range(graph.size()):
                 moved[self._slots_before + i] = fresh_graph.size()
@@ -534,10 +550,17 @@ class Isam2Smoother(IncrementalSmoother):
         self.solver = fresh
         for k, tid in enumerate(self._new_tracks):
             self.tracks[tid].slot = self._slots_before + n_before + k
-        for tr in self.tracks.values():
-            if tr.factor is not None and tr.slot >= 0:
-                tr.slot = moved.get(tr.slot, -1)
+        self._move_slots(moved)
         return True
+
+    def _segments(self) -> list:
+        """Every track segment with a factor in the solver (the frozen ones and the current)."""
+        return self._frozen + [tr for tr in self.tracks.values() if tr.factor is not None and tr.slot >= 0]
+
+    def _move_slots(self, moved: dict) -> None:
+        """The segments' factor slots after a rebuild (old slot -> new; -1: gone)."""
+        for tr in self._segments():
+            tr.slot = moved.get(tr.slot, -1)
 
     def _estimate(self, j):
         s = self.solver
@@ -549,7 +572,59 @@ class Isam2Smoother(IncrementalSmoother):
         return (s.calculateEstimatePose3(E_KEY) if c.extrinsics is not None else c.T_B_C,
                 float(s.calculateEstimateVector(TD_KEY)[0]) if c.time_offset is not None else 0.0)
 
+    def _polish(self) -> None:
+        """The final estimate converged, its outliers gated at the solution (docs/smoother.md
+        "iSAM2's final estimate"). iSAM2 relinearises a variable only once its step exceeds
+        ``relinearize_threshold``, so the graph is left linearised where the estimate was up to
+        that far away: Gauss-Newton steps with everything relinearised (:meth:`_converge`).
+        Then a segment whose triangulation there has an error beyond the inlier bound
+        (factors.inlier_bound_px) leaves the graph, and the steps are repeated. Not after a
+        marginalisation: the marginal's linearisation is fixed, and relinearising its neighbours
+        against it moved them away from it."""
+        if not self.cfg.isam2_final_iterations or self._kept_from:
+            return
+        graph, _ = self._held_graph()
+        self.record.final_error = [graph.error(self.solver.calculateEstimate())]
+        self._converge(set())
+        values = self.solver.calculateEstimate()
+        out = [tr for tr in self._segments()
+               if tr.factor.point(values).valid() and not self.f.smart_factor(tr.obs, gated=True).point(values).valid()]
+        if out and self._converge({tr.slot for tr in out}):
+            self.record.gated_at_solution = len(out)
+            for tr in out:
+                tr.factor = self.f.smart_factor(tr.obs, gated=True)  # (its status: rejected)
+        graph, _ = self._held_graph()
+        self.record.final_error.append(graph.error(self.solver.calculateEstimate()))
+
+    def _converge(self, drop: set) -> bool:
+        """Up to ``isam2_final_iterations`` Gauss-Newton steps on the factors held but those in
+        slots ``drop``, each a new ISAM2 given them at the last estimate (one batch elimination,
+        everything relinearised), while the graph's error falls by more than ISAM2_FINAL_TOL
+        relative; a step that raises it is dropped (a gate switching a track can), the first
+        kept whatever its error when ``drop`` changed the graph. Whether a step was kept."""
+        graph, moved = self._held_graph(drop)
+        kept = False
+        err = graph.error(self.solver.calculateEstimate()) if not drop else np.inf
+        for _ in range(self.cfg.isam2_final_iterations):
+            fresh = gtsam.ISAM2(self._params())
+            try:
+                fresh.update(graph, self.solver.calculateEstimate())
+            except GTSAM_ERRORS:
+                break
+            new = graph.error(fresh.calculateEstimate())
+            if not new < err:
+                break
+            self.solver, fell, err = fresh, (err - new) / err, new
+            if not kept:
+                self._move_slots(moved)  # (the next steps' solvers have the same slots)
+                kept = True
+            self.record.final_iterations += 1
+            if fell < ISAM2_FINAL_TOL:
+                break
+        return kept
+
     def _finish(self, est, covs) -> None:
+        self._polish()
         final = self.solver.calculateEstimate()
         for j in list(est):
             if final.exists(X(j)):
@@ -916,6 +991,9 @@ def _frame_interval_s(t_ns: np.ndarray, keyframes: np.ndarray) -> float:
 # cost iSAM2 1.26x its ATE on a V2_02 replay (0.0084 -> 0.0106 m); at 0.003 it is 0.0071 m,
 # for 1.7x the update time (docs/camera_model.md).
 RELINEARIZE_THRESHOLD_TIED = 0.003
+# iSAM2's final Gauss-Newton steps stop when the graph's error falls by less than this
+# (relative), as Levenberg-Marquardt's relative error tolerance in the batch.
+ISAM2_FINAL_TOL = 1e-3
 
 # iSAM2 with a horizon marginalises the keyframes older than it this often [s] of data. Each
 # time the whole tree is re-eliminated once, about a batch solve of the horizon: 1.6-2.6 s on
