@@ -39,7 +39,6 @@ from pathlib import Path
 import yaml
 
 from .errors import ConfigError, VigraphError
-from .eval.align import ALIGNMENTS
 
 
 @dataclass(frozen=True)
@@ -89,6 +88,7 @@ def load_matrix(path: str | Path) -> dict:
     m.setdefault("seeds", [0])
     m.setdefault("set", [])
     m.setdefault("align", "posyaw")
+    from .eval.align import ALIGNMENTS  # (here: the CLI reads this module's docstring at start-up)
     if m["align"] not in ALIGNMENTS:
         raise ConfigError(f"{path}: align: {m['align']!r} is not one of {', '.join(ALIGNMENTS)}")
     m["_root"] = str(path.parent.resolve())
