@@ -103,6 +103,7 @@ class KltTracker:
         self.stats = KltStats()
         self._clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if self.cfg.clahe else None
         self._prev = None       # previous image
+        self._rays = np.zeros((0, 3))  # the unit rays of _pts (each unprojected once)
         self._prev_t = None
         self._ids = np.zeros(0, np.int64)
         self._pts = np.zeros((0, 2), np.float32)
@@ -119,7 +120,9 @@ class KltTracker:
     def _prepare(self, img: np.ndarray) -> np.ndarray:
         return self._clahe.apply(img) if self._clahe is not None else img
 
-    def _predict(self, t0: int, t1: int, pts: np.ndarray) -> np.ndarray:
+    def _predict(self, t0: int, t1: int, pts: np.ndarray, rays: np.ndarray) -> np.ndarray:
+        """Where the points ``pts`` (their unit ``rays``) of frame t0 are at t1 after the gyro's
+        rotation between them (the points themselves without it)."""
         if not (self.cfg.gyro_prediction and self.imu is not None and len(pts)):
             return pts.copy()
         if t0 < self.imu.t_ns[0] or t1 > self.imu.t_ns[-1]:
@@ -127,37 +130,36 @@ class KltTracker:
         R_B = gyro_rotation(self.imu, t0, t1)
         R_BC = self.cam.T_B_C[:3, :3]
         R_C1_C0 = R_BC.T @ R_B.T @ R_BC  # maps rays of the old camera into the new one
-        rays = unproject(self.cam, pts.astype(float)) @ R_C1_C0.T
+        rays = rays @ R_C1_C0.T
         pred = project(self.cam, rays)
         ok = in_image(self.cam, pred) & np.all(np.isfinite(pred), axis=1)
         out = pts.astype(float).copy()
         out[ok] = pred[ok]
         return out.astype(np.float32)
 
-    def _ransac(self, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-        """Inliers of a rigid motion between the two frames. The essential matrix is found by
+    def _ransac(self, b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
+        """Inliers of a rigid motion between the two frames (the points' unit rays b0 in the
+        first, b1 in the second). The essential matrix is found by
         RANSAC (cv2.findEssentialMat) on the normalised coordinates of the points within 60 deg
         of the optical axis (where the normalised plane is a fair metric), then every point is
         judged by the angle between its rays and their epipolar planes, ``ransac_threshold_px``
         over the focal length: rays far off the axis (a fisheye's rim) are judged on the
         sphere, not on a plane that stretches them without bound."""
         cv2 = self.cv2
-        if len(p0) < 8:
-            return np.ones(len(p0), bool)
-        b0 = unproject(self.cam, p0.astype(float))
-        b1 = unproject(self.cam, p1.astype(float))
+        if len(b0) < 8:
+            return np.ones(len(b0), bool)
         f = 0.5 * (self.cam.fx + self.cam.fy)
         thr = self.cfg.ransac_threshold_px * self.scale / f
         # nearly no motion: every point is an inlier of a pure rotation; skip the E estimate
         if np.median(np.linalg.norm(b1 - b0, axis=1)) * f < 0.5:
-            return np.ones(len(p0), bool)
+            return np.ones(len(b0), bool)
         core = (b0[:, 2] > 0.5) & (b1[:, 2] > 0.5)
         if core.sum() < 8:
-            return np.ones(len(p0), bool)
+            return np.ones(len(b0), bool)
         E, _ = cv2.findEssentialMat(b0[core, :2] / b0[core, 2:], b1[core, :2] / b1[core, 2:], focal=1.0,
                                     pp=(0.0, 0.0), method=cv2.RANSAC, prob=0.999, threshold=thr)
         if E is None or E.shape[0] < 3:
-            return np.ones(len(p0), bool)
+            return np.ones(len(b0), bool)
         E = E[:3]
         n1 = b0 @ E.T      # the epipolar plane of b0 in frame 1 (its normal)
         n0 = b1 @ E        # and of b1 in frame 0
@@ -242,7 +244,7 @@ class KltTracker:
             return np.zeros(0, np.int64), np.zeros((0, 2))
         img = self._prepare(img)
         if self._prev is not None and len(self._pts):
-            pred = self._predict(self._prev_t, t_ns, self._pts)
+            pred = self._predict(self._prev_t, t_ns, self._pts, self._rays)
             crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
             lk = dict(winSize=self.win, maxLevel=self.levels, criteria=crit)
             # the backward pass starts at the forward result: no coarse pyramid levels needed
@@ -263,12 +265,15 @@ class KltTracker:
             self.stats.lost_fb += int((ok & ~fb_ok).sum())
             ok &= fb_ok
             inl = np.zeros(len(ok), bool)
+            rays = np.zeros((len(ok), 3))
             if ok.any():
-                inl[np.flatnonzero(ok)] = self._ransac(self._pts[ok], p1[ok])
+                rays[ok] = unproject(self.cam, p1[ok].astype(float))
+                inl[np.flatnonzero(ok)] = self._ransac(self._rays[ok], rays[ok])
                 self.stats.ransac_inlier_ratios.append(float(inl.sum() / max(ok.sum(), 1)))
             self.stats.lost_ransac += int((ok & ~inl).sum())
             ok = inl & (self._age + 1 < cfg.max_track_length)
             self._ids, self._pts, self._age = self._ids[ok], p1[ok].astype(np.float32), self._age[ok] + 1
+            self._rays = rays[ok]
             self.stats.tracked += int(ok.sum())
         # detect when enough tracks were lost since the last detection filled what the image had
         if len(self._pts) < cfg.detect_below * min(cfg.max_features, self._after_detect) or not len(self._pts):
@@ -279,6 +284,7 @@ class KltTracker:
                 self._ids = np.concatenate([self._ids, ids])
                 self._pts = np.vstack([self._pts, new]).astype(np.float32)
                 self._age = np.concatenate([self._age, np.zeros(len(new), int)])
+                self._rays = np.vstack([self._rays, unproject(self.cam, self._pts[-len(new):].astype(float))])
             self._after_detect = len(self._pts)
         self._prev, self._prev_t = img, t_ns
         self.stats.features_per_frame.append(len(self._ids))
