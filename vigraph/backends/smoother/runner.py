@@ -426,7 +426,9 @@ class Isam2Smoother(IncrementalSmoother):
         self._new_tracks: list[int] = []
         self._affected: dict = {}
         self._removed: list[int] = []
-        self._frozen: list[Track] = []  # the tracks' earlier segments (max_factor_keyframes)
+        # the tracks' earlier segments (max_factor_keyframes) while the gate at the solution may
+        # come (_polish: not after a marginalisation, whose cut ends keeping them)
+        self._frozen: list[Track] = []
         self._kept_from = 0  # keyframes before it are marginalised (final in est and covs)
         self._marginalised_at = None  # the time [ns] of the last marginalisation
         return gtsam.ISAM2(self._params())
@@ -486,7 +488,7 @@ class Isam2Smoother(IncrementalSmoother):
                 self.tracks[tid] = Track(obs=[tr.obs[-1]])
             elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
-        self._frozen = [tr for tr in self._frozen if tr.obs[0][0] >= cut]
+        self._frozen = []  # no gate at the solution after a marginalisation (_polish)
         self._kept_from = cut
 
     def _track_factors(self, j, ids, z) -> list:
@@ -496,7 +498,8 @@ class Isam2Smoother(IncrementalSmoother):
             tr = self.tracks.setdefault(tid, Track())
             if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
                 # freeze this segment; the track continues in a new factor from its last keyframe
-                self._frozen.append(tr)
+                if cfg.isam2_final_iterations and not self._kept_from:  # (for the gate at the solution)
+                    self._frozen.append(tr)
                 tr = self.tracks[tid] = Track(obs=[tr.obs[-1]])
             tr.obs.append((j, zz))
             if tr.factor is not None and len(zz) > 2:  # a rolling shutter's rig: the factor anew
