@@ -137,8 +137,9 @@ def main():
                  "the closed form from the first frame, the back-end). ATE after position+yaw alignment on all "
                  "poses; NEES as below; time: the estimator (vigraph: the back-end; OpenVINS: its whole estimator, "
                  "its KLT included); pipeline: vigraph's every stage (loading and tracking the images, initialisation, "
-                 "back-end), OpenVINS's image loading and estimator loop. Wall times on the shared 2-core machine.", "",
-                 HEADER[0] + " pipeline [s] |", HEADER[1] + "---|"]
+                 "back-end; each in the last column), OpenVINS's image loading and estimator loop. Wall times on the "
+                 "shared 2-core machine.", "",
+                 HEADER[0] + " pipeline [s] | load + KLT / init / back-end [s] |", HEADER[1] + "---|---|"]
     else:
         lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
                  f"`python benchmarks/peer_openvins.py --out docs/peer_openvins.md`. Peer set `{root.name}`: "
@@ -150,7 +151,7 @@ def main():
     print("\n".join(lines), flush=True)
     for label, tum, timing in peers(root, images):
         lines.append(row(label, metrics(read_tum(tum), gt), timing.get("estimator_wall_s"))
-                     + (f" {timing.get('loop_wall_s', float('nan')):.2f} |" if images else ""))
+                     + (f" {timing.get('loop_wall_s', float('nan')):.2f} | - |" if images else ""))
         print(lines[-1], flush=True)
     for label in args.backends:
         started = time.perf_counter()
@@ -159,13 +160,15 @@ def main():
                 base, extra = VARIANTS.get(label, (label, {}))
                 r = run(ds, with_values(config(base, args.pixel_noise), extra), Path(d) / "run")
         except Exception as e:  # report, do not stop the table
-            lines.append(f"| vigraph {label} | failed: {str(e).splitlines()[0][:80]} | | | | | | | | |")
+            lines.append(f"| vigraph {label} | failed: {str(e).splitlines()[0][:80]} | | | | | | | | |"
+                     + (" | |" if images else ""))
             print(lines[-1], flush=True)
             continue
         wall = time.perf_counter() - started
         stages = r.summary["wall_time_s"]
+        each = " / ".join(f"{stages.get(k, 0.0):.2f}" for k in ("load_s", "init_s", "backend_s"))
         lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), stages["backend_s"])
-                     + (f" {sum(stages.values()):.2f} |" if images else ""))
+                     + (f" {sum(stages.values()):.2f} | {each} |" if images else ""))
         print(lines[-1], f"(whole run {wall:.1f} s)", file=sys.stderr, flush=True)
         print(lines[-1], flush=True)
     if args.out:
