@@ -586,28 +586,30 @@ class Isam2Smoother(IncrementalSmoother):
         against it moved them away from it."""
         if not self.cfg.isam2_final_iterations or self._kept_from:
             return
-        graph, _ = self._held_graph()
-        self.record.final_error = [graph.error(self.solver.calculateEstimate())]
-        self._converge(set())
+        graph, moved = self._held_graph()
+        start = graph.error(self.solver.calculateEstimate())
+        err, _ = self._converge(graph, moved, start)
         values = self.solver.calculateEstimate()
         out = [tr for tr in self._segments()
                if tr.factor.point(values).valid() and not self.f.smart_factor(tr.obs, gated=True).point(values).valid()]
-        if out and self._converge({tr.slot for tr in out}):
-            self.record.gated_at_solution = len(out)
-            for tr in out:
-                tr.factor = self.f.smart_factor(tr.obs, gated=True)  # (its status: rejected)
-        graph, _ = self._held_graph()
-        self.record.final_error.append(graph.error(self.solver.calculateEstimate()))
+        if out:
+            graph, moved = self._held_graph({tr.slot for tr in out})
+            gated, kept = self._converge(graph, moved, np.inf)  # (another graph: its first step kept)
+            if kept:
+                err = gated
+                self.record.gated_at_solution = len(out)
+                for tr in out:
+                    tr.factor = self.f.smart_factor(tr.obs, gated=True)  # (its status: rejected)
+        self.record.final_error = [start, err]
 
-    def _converge(self, drop: set) -> bool:
-        """Up to ``isam2_final_iterations`` Gauss-Newton steps on the factors held but those in
-        slots ``drop``, each a new ISAM2 given them at the last estimate (one batch elimination,
-        everything relinearised), while the graph's error falls by more than ISAM2_FINAL_TOL
-        relative; a step that raises it is dropped (a gate switching a track can), the first
-        kept whatever its error when ``drop`` changed the graph. Whether a step was kept."""
-        graph, moved = self._held_graph(drop)
+    def _converge(self, graph, moved: dict, err: float) -> tuple[float, bool]:
+        """Up to ``isam2_final_iterations`` Gauss-Newton steps on ``graph`` (the held factors,
+        ``moved``: their slots in it; ``err`` its error now, inf when it is not the solver's
+        graph), each a new ISAM2 given it at the last estimate (one batch elimination,
+        everything relinearised), while the error falls by more than ISAM2_FINAL_TOL relative;
+        a step that raises it is dropped (a gate switching a track can). (The error at the end,
+        whether a step was kept.)"""
         kept = False
-        err = graph.error(self.solver.calculateEstimate()) if not drop else np.inf
         for _ in range(self.cfg.isam2_final_iterations):
             fresh = gtsam.ISAM2(self._params())
             try:
@@ -624,7 +626,7 @@ class Isam2Smoother(IncrementalSmoother):
             self.record.final_iterations += 1
             if fell < ISAM2_FINAL_TOL:
                 break
-        return kept
+        return err, kept
 
     def _finish(self, est, covs) -> None:
         self._polish()
