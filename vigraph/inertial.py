@@ -5,7 +5,7 @@ preintegration, the KLT's gyro prediction and the simulator's checks.
 Readings between samples (interval midpoints, camera times off the IMU grid) come from the
 cubic Lagrange polynomial through the four nearest samples (:func:`interp_readings`, error
 O(h^4)). Rotations R' = R [w]x are stepped per interval of length h with the 4th-order Magnus
-expansion (:func:`magnus`)
+expansion (inertial_kernels.py)
 
     R_(k+1) = R_k Exp(h/6 (w_0 + 4 w_m + w_1) + h^2/12 w_0 x w_1),
 
@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import ImuError
-from .geometry import quat_multiply_wxyz, quat_wxyz_to_rot, rot_to_quat_wxyz, so3_exp
+from .geometry import quat_multiply_wxyz, quat_wxyz_to_rot, rot_to_quat_wxyz
 from .types import ImuSamples, NavState
 
 
@@ -70,29 +70,16 @@ def readings_at(imu: ImuSamples, tq_ns: np.ndarray) -> np.ndarray:
     return interp_readings(t[lo:hi], np.hstack([imu.gyro[lo:hi], imu.accel[lo:hi]]), tq_ns)
 
 
-def magnus(w0: np.ndarray, wm: np.ndarray, w1: np.ndarray, h: np.ndarray) -> np.ndarray:
-    """4th-order Magnus rotation vectors (K, 3) [rad] over K intervals of lengths h (K,) [s]
-    from the body rates [rad/s] at their start w0, midpoint wm and end w1 (each (K, 3)):
-    h/6 (w0 + 4 wm + w1) + h^2/12 w0 x w1 (the body-frame increment, R' = R [w]x)."""
-    cross = w0[:, [1, 2, 0]] * w1[:, [2, 0, 1]] - w0[:, [2, 0, 1]] * w1[:, [1, 2, 0]]  # (np.cross is slow)
-    return (h / 6.0)[:, None] * (w0 + 4 * wm + w1) + (h * h / 12.0)[:, None] * cross
-
-
 def integrate_rotations(R0: np.ndarray, w_grid: np.ndarray, w_mid: np.ndarray,
                         h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotations on a grid of G times from R0 (3, 3), given the (bias-corrected) body rates
     [rad/s] on the grid w_grid (G, 3) and at the interval midpoints w_mid (G-1, 3), interval
     lengths h (G-1,) [s]. Returns (R_grid (G, 3, 3) with R_grid[0] = R0, R_mid (G-1, 3, 3) at
     the midpoints): Magnus steps over each interval and over its first half (the rate at h/4
-    from the quadratic through the three readings)."""
-    G = len(w_grid)
-    w_q = (3 * w_grid[:-1] + 6 * w_mid - w_grid[1:]) / 8.0
-    ex = so3_exp(magnus(np.concatenate([w_grid[:-1], w_grid[:-1]]), np.concatenate([w_mid, w_q]),
-                        np.concatenate([w_grid[1:], w_mid]), np.concatenate([h, h / 2])))
-    steps, half = ex[:G - 1], ex[G - 1:]
-    from .inertial_kernels import chain_rotations  # numba: loaded when first integrated
-    R = chain_rotations(np.ascontiguousarray(R0, float), np.ascontiguousarray(steps))
-    return R, R[:-1] @ half
+    from the quadratic through the three readings), compiled (inertial_kernels.rotations_on_grid)."""
+    from .inertial_kernels import rotations_on_grid  # numba: loaded when first integrated
+    c = np.ascontiguousarray
+    return rotations_on_grid(c(R0, float), c(w_grid, float), c(w_mid, float), c(h, float))
 
 
 def sample_grid(t_ns: np.ndarray, t0: int, t1: int) -> np.ndarray:

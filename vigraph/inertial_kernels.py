@@ -1,24 +1,72 @@
-"""The IMU layer's sequential kernel (numba): the chain of rotation steps R_(k+1) = R_k S_k
-of vigraph.inertial.integrate_rotations. In numpy it is a Python loop of 3x3 products (about
-1 ms for a 2 s window at 200 Hz, a fifth of the closed-form initialisation's time on real
-hand-held data, docs/closed_form.md "Measured"); compiled it is a few microseconds. One
-implementation: integrate_rotations calls it, nothing keeps a numpy copy."""
+"""The IMU layer's sequential kernel (numba): the rotations of
+vigraph.inertial.integrate_rotations on a grid, R_(k+1) = R_k Exp(Magnus_4) and the midpoints'
+R_k Exp(Magnus_4 over h/2) (inertial.py's module docstring). In numpy the chain is a Python loop
+of 3x3 products (about 1 ms for a 2 s window at 200 Hz, a fifth of the closed-form
+initialisation's time on real hand-held data, docs/closed_form.md "Measured") and the Magnus
+vectors and their exponentials cost ~0.15 ms of call overhead per MSCKF frame of 10 intervals;
+compiled, the whole is a few microseconds. One implementation: integrate_rotations calls it,
+nothing keeps a numpy copy."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numba import njit
 
+from .geometry import _SMALL_ANGLE as SMALL_ANGLE
+
 
 @njit(cache=True)
-def chain_rotations(R0: np.ndarray, steps: np.ndarray) -> np.ndarray:
-    """R (G, 3, 3) with R[0] = R0 (3, 3) and R[k + 1] = R[k] @ steps[k] (steps (G-1, 3, 3))."""
-    G = steps.shape[0] + 1
+def _exp_into(x, y, z, out):
+    """out (3, 3) = Exp([x, y, z]) (Rodrigues, geometry.so3_exp's series below SMALL_ANGLE)."""
+    th2 = x * x + y * y + z * z
+    th = math.sqrt(th2)
+    if th < SMALL_ANGLE:
+        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+    d = 1.0 - b * th2
+    out[0, 0], out[0, 1], out[0, 2] = d + b * x * x, b * x * y - a * z, b * x * z + a * y
+    out[1, 0], out[1, 1], out[1, 2] = b * x * y + a * z, d + b * y * y, b * y * z - a * x
+    out[2, 0], out[2, 1], out[2, 2] = b * x * z - a * y, b * y * z + a * x, d + b * z * z
+
+
+@njit(cache=True)
+def _magnus_exp(w0, wm, w1, h, out):
+    """out = Exp(h/6 (w0 + 4 wm + w1) + h^2/12 w0 x w1), the 4th-order Magnus step."""
+    c = h * h / 12.0
+    _exp_into(h / 6.0 * (w0[0] + 4 * wm[0] + w1[0]) + c * (w0[1] * w1[2] - w0[2] * w1[1]),
+              h / 6.0 * (w0[1] + 4 * wm[1] + w1[1]) + c * (w0[2] * w1[0] - w0[0] * w1[2]),
+              h / 6.0 * (w0[2] + 4 * wm[2] + w1[2]) + c * (w0[0] * w1[1] - w0[1] * w1[0]), out)
+
+
+@njit(cache=True)
+def _times(A, B, out):
+    """out (3, 3) = A B."""
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True)
+def rotations_on_grid(R0, w_grid, w_mid, h):
+    """(R (G, 3, 3), R_mid (G-1, 3, 3)): R[0] = R0, R[k + 1] = R[k] Exp(Magnus over h[k] from
+    w_grid[k], w_mid[k], w_grid[k + 1]) and R_mid[k] = R[k] Exp(Magnus over h[k] / 2 from
+    w_grid[k], the rate at h/4 from the quadratic through the three, (3 w_0 + 6 w_m - w_1) / 8,
+    and w_mid[k])."""
+    G = w_grid.shape[0]
     R = np.empty((G, 3, 3))
+    R_mid = np.empty((max(G - 1, 0), 3, 3))
     R[0] = R0
+    step = np.empty((3, 3))
+    w_q = np.empty(3)
     for k in range(G - 1):
+        w0, wm, w1 = w_grid[k], w_mid[k], w_grid[k + 1]
         for i in range(3):
-            for j in range(3):
-                R[k + 1, i, j] = (R[k, i, 0] * steps[k, 0, j] + R[k, i, 1] * steps[k, 1, j]
-                                  + R[k, i, 2] * steps[k, 2, j])
-    return R
+            w_q[i] = (3 * w0[i] + 6 * wm[i] - w1[i]) / 8.0
+        _magnus_exp(w0, wm, w1, h[k], step)
+        _times(R[k], step, R[k + 1])
+        _magnus_exp(w0, w_q, wm, 0.5 * h[k], step)
+        _times(R[k], step, R_mid[k])
+    return R, R_mid

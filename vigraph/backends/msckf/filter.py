@@ -393,7 +393,8 @@ class Msckf:
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
                                     len(self.clones), mask[group, :Mb])
-            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma)
+            first = 6 * int(cl[group, :Mb][mask[group, :Mb]].min())  # H0 is zero before it
+            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma, first)
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         self.stats.rejected_ids.update(tids[~gate].tolist())

@@ -122,27 +122,36 @@ def dense_w(W: np.ndarray, clone_pos: np.ndarray, mask: np.ndarray | None, n_clo
 
 
 def covariance_factor(P: np.ndarray) -> tuple[np.ndarray, bool]:
-    """A square root F of a covariance, F F^T = P: its Cholesky factor (lower triangular: the
-    flag True), or V sqrt(max(lambda, 0)) from its eigendecomposition when rounding has made P
-    numerically indefinite (flag False)."""
+    """A square root F of a covariance, F F^T = P: its upper-triangular Cholesky factor U
+    (the flag True; the lower factor of P with its rows and columns reversed, turned back), or
+    V sqrt(max(lambda, 0)) from its eigendecomposition when rounding has made P numerically
+    indefinite (flag False). U's trailing blocks factor P's: with U[k:, :k] = 0,
+    P[k:, k:] = U[k:, k:] U[k:, k:]^T, so a feature seen only by the newest clones is gated on
+    their block alone (gate_statistics' ``start``)."""
     try:
-        return np.linalg.cholesky(P), True
+        return np.ascontiguousarray(np.linalg.cholesky(P[::-1, ::-1])[::-1, ::-1]), True
     except np.linalg.LinAlgError:
         lam, V = np.linalg.eigh(0.5 * (P + P.T))
         return V * np.sqrt(np.maximum(lam, 0.0)), False
 
 
-def gate_statistics(H0: np.ndarray, r0: np.ndarray, F: tuple[np.ndarray, bool], sigma: float) -> np.ndarray:
+def gate_statistics(H0: np.ndarray, r0: np.ndarray, F: tuple[np.ndarray, bool], sigma: float,
+                    start: int = 0) -> np.ndarray:
     """Mahalanobis distance r0^T (H0 P H0^T + s^2 I)^-1 r0 of each feature, H0 (T, 2M, 6 n) on
     the clone columns and F = covariance_factor(P_cc) of the clones' covariance (6 n, 6 n):
-    H0 P H0^T = G G^T with G = H0 F, a triangular product (BLAS trmm, half a general one's
-    work). (Gathering each feature's blocks of P and multiplying block-wise was measured slower
+    H0 P H0^T = G G^T with G = H0 U, a triangular product (BLAS trmm, half a general one's
+    work), on the columns from ``start`` only when H0 is zero before them (the features' oldest
+    clone's first column): G = H0[:, :, start:] U[start:, start:], (6 n - start)^2 instead of
+    (6 n)^2 per row (on the MH_03 peer set most gated features span 60-120 of 186 columns).
+    (Gathering each feature's blocks of P and multiplying block-wise was measured slower
     than these dense products: 9.9 against 3.7 ms for 16 tracks of 30 clones.)"""
     from scipy.linalg.blas import dtrmm
     T, R, d = H0.shape
-    L, lower = F
-    flat = H0.reshape(-1, d)
-    G = (dtrmm(1.0, L, flat, side=1, lower=1) if lower else flat @ L).reshape(T, R, d)
+    U, upper = F
+    k = start if upper else 0  # an eigen square root has no triangular blocks
+    flat = H0[:, :, k:].reshape(-1, d - k)
+    # G^T = U_k^T flat^T in BLAS's column-major view of these row-major arrays (no copies)
+    G = (dtrmm(1.0, U[k:, k:].T, flat.T, side=0, lower=1).T if upper else flat @ U).reshape(T, R, d - k)
     S = G @ np.swapaxes(G, 1, 2)
     S[:, np.arange(R), np.arange(R)] += sigma ** 2
     return np.einsum("ti,ti->t", r0, np.linalg.solve(S, r0[..., None])[..., 0])
