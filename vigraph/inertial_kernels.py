@@ -18,7 +18,7 @@ from .geometry import _SMALL_ANGLE as SMALL_ANGLE
 
 
 @njit(cache=True)
-def _exp_into(x, y, z, out):
+def so3_exp_into(x, y, z, out):
     """out (3, 3) = Exp([x, y, z]) (Rodrigues, geometry.so3_exp's series below SMALL_ANGLE)."""
     th2 = x * x + y * y + z * z
     th = math.sqrt(th2)
@@ -36,17 +36,29 @@ def _exp_into(x, y, z, out):
 def _magnus_exp(w0, wm, w1, h, out):
     """out = Exp(h/6 (w0 + 4 wm + w1) + h^2/12 w0 x w1), the 4th-order Magnus step."""
     c = h * h / 12.0
-    _exp_into(h / 6.0 * (w0[0] + 4 * wm[0] + w1[0]) + c * (w0[1] * w1[2] - w0[2] * w1[1]),
+    so3_exp_into(h / 6.0 * (w0[0] + 4 * wm[0] + w1[0]) + c * (w0[1] * w1[2] - w0[2] * w1[1]),
               h / 6.0 * (w0[1] + 4 * wm[1] + w1[1]) + c * (w0[2] * w1[0] - w0[0] * w1[2]),
               h / 6.0 * (w0[2] + 4 * wm[2] + w1[2]) + c * (w0[0] * w1[1] - w0[1] * w1[0]), out)
 
 
 @njit(cache=True)
-def _times(A, B, out):
+def times3(A, B, out):
     """out (3, 3) = A B."""
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True)
+def exp_times(dtheta, R):
+    """Exp(dtheta[i]) R[i] for rotations R (n, 3, 3) and their world-frame corrections dtheta
+    (n, 3) (the MSCKF's clones: a correction is a left perturbation)."""
+    out = np.empty_like(R)
+    E = np.empty((3, 3))
+    for i in range(R.shape[0]):
+        so3_exp_into(dtheta[i, 0], dtheta[i, 1], dtheta[i, 2], E)
+        times3(E, R[i], out[i])
+    return out
 
 
 @njit(cache=True)
@@ -66,7 +78,7 @@ def rotations_on_grid(R0, w_grid, w_mid, h):
         for i in range(3):
             w_q[i] = (3 * w0[i] + 6 * wm[i] - w1[i]) / 8.0
         _magnus_exp(w0, wm, w1, h[k], step)
-        _times(R[k], step, R[k + 1])
+        times3(R[k], step, R[k + 1])
         _magnus_exp(w0, w_q, wm, 0.5 * h[k], step)
-        _times(R[k], step, R_mid[k])
+        times3(R[k], step, R_mid[k])
     return R, R_mid

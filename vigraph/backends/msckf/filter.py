@@ -96,7 +96,8 @@ class Clones:
 
     def correct(self, dc: np.ndarray) -> None:
         """Apply the clones' error states dc (n, 6) [dtheta (world frame), dp]."""
-        self.R = so3_exp(dc[:, :3]) @ self.R
+        from ...inertial_kernels import exp_times  # numba (numpy's batch: ~0.1 ms a correction)
+        self.R = exp_times(np.ascontiguousarray(dc[:, :3]), self.R)
         self.p = self.p + dc[:, 3:]
 
 
@@ -388,13 +389,17 @@ class Msckf:
         nobs = mask.sum(1)
         last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
         maha = np.empty(len(sel))
-        F_cc = covariance_factor(self.state.covariance(slice(self.core, None)))
-        for group in _length_groups(last):
+        groups = _length_groups(last)
+        # each group's first clone column (H0 is zero before it); the factor of the clones'
+        # covariance from the earliest on (its trailing blocks factor P's: gate_statistics)
+        firsts = [6 * int(cl[g][mask[g]].min()) for g in groups]
+        k0 = min(firsts)
+        F_cc = covariance_factor(self.state.covariance(slice(self.core + k0, None)))
+        for group, first in zip(groups, firsts):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
                                     len(self.clones), mask[group, :Mb])
-            first = 6 * int(cl[group, :Mb][mask[group, :Mb]].min())  # H0 is zero before it
-            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma, first)
+            maha[group] = gate_statistics(H0[:, :, k0:], r0[group, :2 * Mb], F_cc, self.sigma, first - k0)
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         self.stats.rejected_ids.update(tids[~gate].tolist())

@@ -47,10 +47,10 @@ class CovarianceState:
         """Eq. 12: the IMU block through Phi (15, 15) with the discrete noise Q_d, the
         IMU-clone cross terms through Phi."""
         P = self.P
-        P[:N_IMU, :N_IMU] = Phi @ P[:N_IMU, :N_IMU] @ Phi.T + Qd
+        B = Phi @ P[:N_IMU, :N_IMU] @ Phi.T + Qd
+        P[:N_IMU, :N_IMU] = 0.5 * (B + B.T)
         P[:N_IMU, N_IMU:] = Phi @ P[:N_IMU, N_IMU:]
-        P[N_IMU:, :N_IMU] = P[:N_IMU, N_IMU:].T
-        self.P = 0.5 * (P + P.T)
+        P[N_IMU:, :N_IMU] = P[:N_IMU, N_IMU:].T  # the rest is untouched: P stays exactly symmetric
 
     def augment(self, J_imu: np.ndarray) -> None:
         """Eq. 14-16: append a clone c = J_imu x_core (J_imu (6, core): the IMU error and, when
