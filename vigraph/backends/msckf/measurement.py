@@ -186,8 +186,7 @@ def compress_information(Lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, 
     Vision alone leaves the clones' common rigid motion unobservable, so Lam is singular: T_H is
     its rank-revealing (pivoted) Cholesky factor, P^T Lam P = U^T U with U (rank x k) upper
     trapezoidal (LAPACK dpstrf) - exact, without the fake information a jitter would add."""
-    from scipy.linalg import solve_triangular
-    from scipy.linalg.lapack import dpstrf
+    from scipy.linalg.lapack import dpstrf, dtrtrs
     d = len(eta)
     used = np.flatnonzero(np.diag(Lam) > 0)
     L_u = Lam[np.ix_(used, used)]
@@ -198,5 +197,5 @@ def compress_information(Lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, 
     U = np.triu(c)[:rank]                                   # U^T U = L_u[piv][:, piv]
     TH = np.zeros((rank, d))
     TH[:, used[piv]] = U
-    rc = solve_triangular(U[:, :rank].T, eta[used][piv][:rank], lower=True, check_finite=False)
+    rc = dtrtrs(U[:rank, :rank], eta[used][piv][:rank], lower=0, trans=1)[0]  # U_r^T rc = eta_r
     return TH, rc

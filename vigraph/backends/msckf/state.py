@@ -20,7 +20,8 @@ information form on a factor-graph window (vigraph.backends.graph_msckf.Informat
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dtrsm
+from scipy.linalg.lapack import dtrtrs
 
 from .measurement import compress_information, information
 from .propagation import N_IMU
@@ -130,10 +131,12 @@ class CovarianceState:
         P = self.P
         PHt = P @ H.T if cols is None else P[:, cols] @ H.T
         S = (H @ PHt if cols is None else H @ PHt[cols]) + sigma ** 2 * np.eye(len(r))
-        L = np.linalg.cholesky(S)  # S is SPD
-        X = solve_triangular(L, PHt.T, lower=True, check_finite=False)
+        # L^T is L in BLAS's column-major layout: the solves below copy nothing (scipy's
+        # solve_triangular copied L each call, 30 us of a 3 x 3 one's 33)
+        Lt = np.linalg.cholesky(S).T  # S is SPD
+        X = dtrsm(1.0, Lt, PHt.T, side=0, lower=0, trans_a=1)
         P -= X.T @ X
-        return X.T @ solve_triangular(L, r, lower=True, check_finite=False)
+        return X.T @ dtrtrs(Lt, r, lower=0, trans=1)[0]
 
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected
