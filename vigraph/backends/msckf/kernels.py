@@ -6,6 +6,8 @@ the hybrid filter spent 6-7 s on the OpenVINS peer set, now 3.7 s):
   feature (each stops when its own step is negligible), where numpy ran a dozen batched array
   operations per iteration on 3-parameter problems (1.2 s);
 - measurement_jacobians: measurement.feature_jacobians (with camera_kernels.project_one);
+- null_space_projection: measurement.project_features (Gram-Schmidt basis of each feature's
+  range(H_f), the projected residual and W = Q^T H_X), ~25 numpy calls a feature batch before;
 - scatter_w and projected_rows: measurement.dense_w and projected_jacobian's scatters;
 - interval_transition and chain_transitions: propagation's per-sample Phi, Q_d and their product.
 """
@@ -217,6 +219,49 @@ def measurement_jacobians(kind, k, fx, fy, cx, cy, R_WC, p_WC, uv, mask, p_f):
                 Hc[t, i, a, 1] = JR[a, 2] * d[0] - JR[a, 0] * d[2]
                 Hc[t, i, a, 2] = JR[a, 0] * d[1] - JR[a, 1] * d[0]
     return r, Hc, Hf
+
+
+@njit(cache=True)
+def null_space_projection(r, Hc, Hf):
+    """measurement.project_features per feature: Q (2M, 3) the orthonormal basis of range(H_f)
+    by modified Gram-Schmidt (a column of norm <= 1e-300 left unscaled), r0 = r - Q (Q^T r) and
+    W[k, m, j] = sum_a Q[2m + a, k] Hc[m, a, j]. r (T, M, 2), Hc (T, M, 2, 6), Hf (T, M, 2, 3)
+    -> (r0 (T, 2M), Q (T, 2M, 3), W (T, 3, M, 6))."""
+    T, M = r.shape[0], r.shape[1]
+    R = 2 * M
+    Q = np.zeros((T, R, 3))
+    r0 = np.empty((T, R))
+    W = np.zeros((T, 3, M, 6))
+    for t in range(T):
+        for k in range(3):
+            for i in range(R):
+                Q[t, i, k] = Hf[t, i // 2, i % 2, k]
+            for j in range(k):
+                c = 0.0
+                for i in range(R):
+                    c += Q[t, i, j] * Q[t, i, k]
+                for i in range(R):
+                    Q[t, i, k] -= c * Q[t, i, j]
+            n = 0.0
+            for i in range(R):
+                n += Q[t, i, k] * Q[t, i, k]
+            n = np.sqrt(n)
+            if n > 1e-300:
+                for i in range(R):
+                    Q[t, i, k] /= n
+        c0, c1, c2 = 0.0, 0.0, 0.0
+        for i in range(R):
+            ri = r[t, i // 2, i % 2]
+            c0 += Q[t, i, 0] * ri
+            c1 += Q[t, i, 1] * ri
+            c2 += Q[t, i, 2] * ri
+        for i in range(R):
+            r0[t, i] = r[t, i // 2, i % 2] - (Q[t, i, 0] * c0 + Q[t, i, 1] * c1 + Q[t, i, 2] * c2)
+        for m in range(M):
+            for k in range(3):
+                for j in range(6):
+                    W[t, k, m, j] = Q[t, 2 * m, k] * Hc[t, m, 0, j] + Q[t, 2 * m + 1, k] * Hc[t, m, 1, j]
+    return r0, Q, W
 
 
 @njit(cache=True)

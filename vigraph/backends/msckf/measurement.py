@@ -64,24 +64,12 @@ def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
                                  c(R_WC, float), c(p_WC, float), c(uv, float), c(mask, bool), c(p_f, float))
 
 
-def range_basis(Hf: np.ndarray) -> np.ndarray:
-    """Orthonormal basis Q (T, 2M, 3) of each feature's range(H_f) (T, 2M, 3), by modified
-    Gram-Schmidt, batched; then I - Q Q^T = A A^T is the projector on the left null space."""
-    Q = np.zeros_like(Hf)
-    for k in range(3):
-        q = Hf[:, :, k].copy()
-        for j in range(k):
-            q -= np.sum(Q[:, :, j] * q, axis=1, keepdims=True) * Q[:, :, j]
-        n = np.linalg.norm(q, axis=1, keepdims=True)
-        Q[:, :, k] = q / np.where(n > 1e-300, n, 1.0)
-    return Q
-
-
 def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
     """Left-null-space projection of each feature (eq. 25-26) in its own clone columns.
 
-    With Q (2M, 3) an orthonormal basis of range(H_f), the projector I - Q Q^T = A A^T. Its
-    rows span the same space as A^T and, being idempotent and symmetric, give exactly A^T's
+    With Q (2M, 3) an orthonormal basis of range(H_f) (modified Gram-Schmidt), the projector
+    I - Q Q^T = A A^T. Its rows span the same space as A^T and, being idempotent and symmetric,
+    give exactly A^T's
     information (H^T A A^T H), residual term and chi-square statistic under noise s^2 I; the
     QR compression that follows removes the 3 redundant rows. So neither A nor a complete QR
     of every H_f is formed.
@@ -89,13 +77,10 @@ def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
     r (T, M, 2), Hc (T, M, 2, 6) the per-observation clone blocks, Hf (T, M, 2, 3) (padded
     observations all zero). Returns r0 = (I - Q Q^T) r (T, 2M), Q (T, 2M, 3) and
     W = Q^T H_X (T, 3, M, 6) on the feature's clones (observation i -> columns 6i..6i+5):
-    the projected Jacobian is H0 = H_X - Q W."""
-    T, M = r.shape[:2]
-    Q = range_basis(Hf.reshape(T, 2 * M, 3))
-    rr = r.reshape(T, 2 * M)
-    r0 = rr - (Q @ (np.swapaxes(Q, 1, 2) @ rr[..., None]))[..., 0]
-    W = np.einsum("tmak,tmaj->tkmj", Q.reshape(T, M, 2, 3), Hc)
-    return r0, Q, W
+    the projected Jacobian is H0 = H_X - Q W (compiled: kernels.null_space_projection)."""
+    from .kernels import null_space_projection
+    c = np.ascontiguousarray
+    return null_space_projection(c(r, float), c(Hc, float), c(Hf, float))
 
 
 def projected_jacobian(Hc: np.ndarray, Q: np.ndarray, W: np.ndarray, clone_pos: np.ndarray,
