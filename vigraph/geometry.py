@@ -57,9 +57,10 @@ def _rodrigues_coeffs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return a, b, c
 
 
-def _so3_exp_one(phi: np.ndarray) -> np.ndarray:
-    """so3_exp of one vector with scalar arithmetic (numpy's per-call cost dominates at 3x3)."""
-    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+def rodrigues_into(x: float, y: float, z: float, out: np.ndarray) -> None:
+    """out (3, 3) = Exp([x, y, z]) by Rodrigues (the series below _SMALL_ANGLE), in scalar
+    arithmetic: so3_exp runs it for one vector (numpy's per-call cost dominates at 3 x 3), and
+    inertial_kernels compiles this same function (numba) for its loops."""
     th2 = x * x + y * y + z * z
     th = math.sqrt(th2)
     if th < _SMALL_ANGLE:
@@ -67,9 +68,15 @@ def _so3_exp_one(phi: np.ndarray) -> np.ndarray:
     else:
         a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
     d = 1.0 - b * th2
-    return np.array([[d + b * x * x, b * x * y - a * z, b * x * z + a * y],
-                     [b * x * y + a * z, d + b * y * y, b * y * z - a * x],
-                     [b * x * z - a * y, b * y * z + a * x, d + b * z * z]])
+    out[0, 0], out[0, 1], out[0, 2] = d + b * x * x, b * x * y - a * z, b * x * z + a * y
+    out[1, 0], out[1, 1], out[1, 2] = b * x * y + a * z, d + b * y * y, b * y * z - a * x
+    out[2, 0], out[2, 1], out[2, 2] = b * x * z - a * y, b * y * z + a * x, d + b * z * z
+
+
+def _so3_exp_one(phi: np.ndarray) -> np.ndarray:
+    out = np.empty((3, 3))
+    rodrigues_into(float(phi[0]), float(phi[1]), float(phi[2]), out)
+    return out
 
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:

@@ -9,27 +9,14 @@ nothing keeps a numpy copy."""
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit
 
-from .geometry import _SMALL_ANGLE as SMALL_ANGLE
+from .geometry import rodrigues_into
 
 
-@njit(cache=True)
-def so3_exp_into(x, y, z, out):
-    """out (3, 3) = Exp([x, y, z]) (Rodrigues, geometry.so3_exp's series below SMALL_ANGLE)."""
-    th2 = x * x + y * y + z * z
-    th = math.sqrt(th2)
-    if th < SMALL_ANGLE:
-        a, b = 1.0 - th2 / 6.0, 0.5 - th2 / 24.0
-    else:
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-    d = 1.0 - b * th2
-    out[0, 0], out[0, 1], out[0, 2] = d + b * x * x, b * x * y - a * z, b * x * z + a * y
-    out[1, 0], out[1, 1], out[1, 2] = b * x * y + a * z, d + b * y * y, b * y * z - a * x
-    out[2, 0], out[2, 1], out[2, 2] = b * x * z - a * y, b * y * z + a * x, d + b * z * z
+# Exp of one rotation vector into a 3 x 3 array: geometry's scalar Rodrigues, compiled
+so3_exp_into = njit(cache=True)(rodrigues_into)
 
 
 @njit(cache=True)
@@ -37,8 +24,8 @@ def _magnus_exp(w0, wm, w1, h, out):
     """out = Exp(h/6 (w0 + 4 wm + w1) + h^2/12 w0 x w1), the 4th-order Magnus step."""
     c = h * h / 12.0
     so3_exp_into(h / 6.0 * (w0[0] + 4 * wm[0] + w1[0]) + c * (w0[1] * w1[2] - w0[2] * w1[1]),
-              h / 6.0 * (w0[1] + 4 * wm[1] + w1[1]) + c * (w0[2] * w1[0] - w0[0] * w1[2]),
-              h / 6.0 * (w0[2] + 4 * wm[2] + w1[2]) + c * (w0[0] * w1[1] - w0[1] * w1[0]), out)
+                 h / 6.0 * (w0[1] + 4 * wm[1] + w1[1]) + c * (w0[2] * w1[0] - w0[0] * w1[2]),
+                 h / 6.0 * (w0[2] + 4 * wm[2] + w1[2]) + c * (w0[0] * w1[1] - w0[1] * w1[0]), out)
 
 
 @njit(cache=True)
