@@ -12,7 +12,11 @@ aligned on its FIRST pose - a filter's gauge - then the median over time and the
 poses inside the 95% chi-square bounds of 3 dof; OpenVINS's TUM files carry no covariance) and
 the estimator's wall time (vigraph: the back-end; OpenVINS: its estimator, from its timing file).
 
-    python benchmarks/peer_openvins.py [--dataset DIR] [--backends ...] [--out docs/peer_openvins.md]
+    python benchmarks/peer_openvins.py [--dataset DIR] [--backends ...] [--repeat N] [--out docs/peer_openvins.md]
+
+``--repeat N``: each back-end N times in one process, its times the median of the runs after the
+first (warm, as OpenVINS's target reads; this machine's speed drifts by up to 1.6x within a
+sitting, so one run's time says little).
 
 ``--images [DIR]``: the images set instead (../shared/data/peer/openvins_images_V2_02: OpenVINS
 with its own KLT and dynamic initialisation on vigraph's rendering of V2_02). The rendering in
@@ -124,7 +128,13 @@ def main():
     ap.add_argument("--backends", nargs="*", default=BACKENDS)
     ap.add_argument("--pixel-noise", type=float, default=1.0)
     ap.add_argument("--out", help="also write the table to this markdown file")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="run each back-end N times in this process; its times are the median of the runs "
+                         "after the first (warm: the kernels loaded, the caches filled; the estimate is the "
+                         "same every run)")
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     images = args.images is not None
     root = rendering(Path(args.images)) if images else Path(args.dataset)
     ds = read_dataset(root)
@@ -138,7 +148,9 @@ def main():
                  "poses; NEES as below; time: the estimator (vigraph: the back-end; OpenVINS: its whole estimator, "
                  "its KLT included); pipeline: vigraph's every stage (loading and tracking the images, initialisation, "
                  "back-end; each in the last column), OpenVINS's image loading and estimator loop. Wall times on the "
-                 "shared 2-core machine.", "",
+                 "shared 2-core machine"
+                 + (f", vigraph's the median of {args.repeat - 1} warm runs after a first" if args.repeat > 1 else "")
+                 + ".", "",
                  HEADER[0] + " pipeline [s] | load + KLT / init / back-end [s] |", HEADER[1] + "---|---|"]
     else:
         lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
@@ -147,7 +159,9 @@ def main():
                  f"pixel noise told to vigraph {args.pixel_noise:g} px. OpenVINS started from the true state, vigraph "
                  "initialises itself. ATE after position+yaw alignment on all poses; NEES after alignment on the "
                  "first pose, its median over time and the share of poses inside the 95% bounds of 3 dof "
-                 "(0.22-9.35); time: the estimator's wall time (vigraph: the back-end).", "", *HEADER]
+                 "(0.22-9.35); time: the estimator's wall time (vigraph: the back-end"
+                 + (f", the median of {args.repeat - 1} warm runs after a first" if args.repeat > 1 else "")
+                 + ").", "", *HEADER]
     print("\n".join(lines), flush=True)
     for label, tum, timing in peers(root, images):
         lines.append(row(label, metrics(read_tum(tum), gt), timing.get("estimator_wall_s"))
@@ -156,16 +170,20 @@ def main():
     for label in args.backends:
         started = time.perf_counter()
         try:
+            runs = []
             with tempfile.TemporaryDirectory() as d:
                 base, extra = VARIANTS.get(label, (label, {}))
-                r = run(ds, with_values(config(base, args.pixel_noise), extra), Path(d) / "run")
+                for k in range(args.repeat):
+                    r = run(ds, with_values(config(base, args.pixel_noise), extra), Path(d) / f"run{k}")
+                    runs.append(r.summary["wall_time_s"])
         except Exception as e:  # report, do not stop the table
             lines.append(f"| vigraph {label} | failed: {str(e).splitlines()[0][:80]} | | | | | | | | |"
                      + (" | |" if images else ""))
             print(lines[-1], flush=True)
             continue
         wall = time.perf_counter() - started
-        stages = r.summary["wall_time_s"]
+        warm = runs[1:] or runs
+        stages = {k: float(np.median([x.get(k, 0.0) for x in warm])) for k in runs[-1]}
         each = " / ".join(f"{stages.get(k, 0.0):.2f}" for k in ("load_s", "init_s", "backend_s"))
         lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), stages["backend_s"])
                      + (f" {sum(stages.values()):.2f} | {each} |" if images else ""))
