@@ -139,9 +139,10 @@ def main():
     root = rendering(Path(args.images)) if images else Path(args.dataset)
     ds = read_dataset(root)
     gt = ds.ground_truth
+    repeat = f" --repeat {args.repeat}" if args.repeat > 1 else ""
     if images:
         lines = ["# vigraph against OpenVINS end to end on vigraph's rendered images", "",
-                 f"`python benchmarks/peer_openvins.py --images`. The rendering `{root.name}` of V2_02 (60 s, preset "
+                 f"`python benchmarks/peer_openvins.py --images{repeat}`. The rendering `{root.name}` of V2_02 (60 s, preset "
                  "realistic, seed 3); OpenVINS with its own KLT and initialiser "
                  f"({IMAGES_PEER.relative_to(SHARED.parent)}), vigraph from the images with its defaults (its KLT, "
                  "the closed form from the first frame, the back-end). ATE after position+yaw alignment on all "
@@ -154,7 +155,7 @@ def main():
                  HEADER[0] + " pipeline [s] | load + KLT / init / back-end [s] |", HEADER[1] + "---|---|"]
     else:
         lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
-                 f"`python benchmarks/peer_openvins.py --out docs/peer_openvins.md`. Peer set `{root.name}`: "
+                 f"`python benchmarks/peer_openvins.py{repeat} --out docs/peer_openvins.md`. Peer set `{root.name}`: "
                  f"{ds.tracks.n_frames} frames, {(ds.tracks.frame_t_ns[-1] - ds.tracks.frame_t_ns[0]) * 1e-9:.1f} s, "
                  f"pixel noise told to vigraph {args.pixel_noise:g} px. OpenVINS started from the true state, vigraph "
                  "initialises itself. ATE after position+yaw alignment on all poses; NEES after alignment on the "
