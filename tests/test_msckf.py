@@ -240,6 +240,29 @@ def test_seed_joint_covariance_maps_gravity_to_world_tilt(rng):
     np.testing.assert_allclose(emp, mapped, atol=0.05 * np.abs(mapped).max())
 
 
+def test_gate_on_the_newest_clones_block(rng):
+    """Features seen only by the clones from k on are gated on P's trailing block: the upper
+    factor U of P (U U^T = P) has U[k:, :k] = 0, so U[k:, k:] factors P[k:, k:], and the
+    statistic from ``start`` (or from the trailing block's own factor, as the filter passes it)
+    equals the one on all of P."""
+    T, M, n, k = 3, 4, 8, 3
+    Hc, Hf, r = rng.normal(size=(T, M, 2, 6)), rng.normal(size=(T, M, 2, 3)), rng.normal(size=(T, M, 2))
+    cl = np.array([rng.choice(np.arange(k, n), M, replace=False) for _ in range(T)])
+    r0, Q, W = project_features(r, Hc, Hf)
+    H0 = projected_jacobian(Hc, Q, W, cl, n)
+    np.testing.assert_array_equal(H0[:, :, :6 * k], 0.0)
+    A = rng.normal(size=(6 * n, 6 * n))
+    P = A @ A.T + np.eye(6 * n)
+    U, upper = covariance_factor(P)
+    assert upper
+    np.testing.assert_array_equal(np.tril(U, -1), 0.0)
+    np.testing.assert_allclose(U @ U.T, P, rtol=1e-12, atol=1e-12 * np.abs(P).max())
+    full = [r0[t] @ np.linalg.solve(H0[t] @ P @ H0[t].T + np.eye(2 * M), r0[t]) for t in range(T)]
+    np.testing.assert_allclose(gate_statistics(H0, r0, (U, upper), 1.0, 6 * k), full, rtol=1e-9)
+    Fk = covariance_factor(P[6 * k:, 6 * k:])
+    np.testing.assert_allclose(gate_statistics(H0[:, :, 6 * k:], r0, Fk, 1.0), full, rtol=1e-9)
+
+
 def test_gate_on_a_singular_covariance(rng):
     """The gate's square root of P falls back to the eigendecomposition when P is only
     positive semi-definite (its Cholesky factorisation fails) and gives the same statistic."""
