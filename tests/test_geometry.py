@@ -102,3 +102,30 @@ def test_project_to_so3(rng):
     Rp = g.project_to_so3(R)
     np.testing.assert_allclose(np.swapaxes(Rp, 1, 2) @ Rp, np.broadcast_to(np.eye(3), Rp.shape), atol=1e-12)
     assert np.all(np.linalg.det(Rp) > 0)
+
+
+def test_rotations_on_a_grid(rng):
+    """inertial.integrate_rotations (the compiled Magnus chain): exact for a constant rate
+    (the Magnus vector is w h), its midpoints at h/2, one-vector so3_exp agrees with the batch,
+    and fourth order for a varying rate (halving h divides the error by ~16)."""
+    from vigraph.inertial import integrate_rotations
+    R0 = g.so3_exp(random_rotvecs(rng, 1))[0]
+    w = np.array([0.3, -1.2, 0.7])
+    h = np.full(20, 0.01)
+    Rg, Rm = integrate_rotations(R0, np.tile(w, (21, 1)), np.tile(w, (20, 1)), h)
+    t = np.arange(21) * 0.01
+    np.testing.assert_allclose(Rg, R0 @ g.so3_exp(t[:, None] * w), atol=TIGHT)
+    np.testing.assert_allclose(Rm, R0 @ g.so3_exp((t[:-1] + 0.005)[:, None] * w), atol=TIGHT)
+    for v in random_rotvecs(rng, 5):
+        np.testing.assert_allclose(g.so3_exp(v), g.so3_exp(v[None])[0], atol=TIGHT)
+
+    def rate(s):
+        return np.column_stack([np.sin(3 * s), np.cos(5 * s), 0.5 + s])
+
+    def final(n):  # over 1 s in n steps
+        s = np.linspace(0.0, 1.0, n + 1)
+        return integrate_rotations(np.eye(3), rate(s), rate(0.5 * (s[1:] + s[:-1])), np.diff(s))[0][-1]
+
+    ref = final(4096)
+    e1, e2 = (np.linalg.norm(g.so3_log(final(n).T @ ref)) for n in (16, 32))
+    assert 10 < e1 / e2 < 25
