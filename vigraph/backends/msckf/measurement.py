@@ -69,10 +69,9 @@ def project_features(r: np.ndarray, Hc: np.ndarray, Hf: np.ndarray):
 
     With Q (2M, 3) an orthonormal basis of range(H_f) (modified Gram-Schmidt), the projector
     I - Q Q^T = A A^T. Its rows span the same space as A^T and, being idempotent and symmetric,
-    give exactly A^T's
-    information (H^T A A^T H), residual term and chi-square statistic under noise s^2 I; the
-    QR compression that follows removes the 3 redundant rows. So neither A nor a complete QR
-    of every H_f is formed.
+    give exactly A^T's information (H^T A A^T H), residual term and chi-square statistic under
+    noise s^2 I; the QR compression that follows removes the 3 redundant rows. So neither A nor
+    a complete QR of every H_f is formed.
 
     r (T, M, 2), Hc (T, M, 2, 6) the per-observation clone blocks, Hf (T, M, 2, 3) (padded
     observations all zero). Returns r0 = (I - Q Q^T) r (T, 2M), Q (T, 2M, 3) and
