@@ -390,16 +390,17 @@ class Msckf:
         last = M - np.argmax(mask[:, ::-1], axis=1)  # observations used: a prefix (with holes)
         maha = np.empty(len(sel))
         groups = _length_groups(last)
-        # each group's first clone column (H0 is zero before it); the factor of the clones'
-        # covariance from the earliest on (its trailing blocks factor P's: gate_statistics)
-        firsts = [6 * int(cl[g][mask[g]].min()) for g in groups]
-        k0 = min(firsts)
-        F_cc = covariance_factor(self.state.covariance(slice(self.core + k0, None)))
+        # each group's oldest clone (H0 is zero before it); H0 and the factor of the clones'
+        # covariance only from the earliest of them on (its trailing blocks factor P's:
+        # gate_statistics), the clone positions counted from there (padding is masked out)
+        firsts = [int(cl[g][mask[g]].min()) for g in groups]
+        c0 = min(firsts)
+        F_cc = covariance_factor(self.state.covariance(slice(self.core + 6 * c0, None)))
         for group, first in zip(groups, firsts):
             Mb = int(last[group].max())
-            H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb],
-                                    len(self.clones), mask[group, :Mb])
-            maha[group] = gate_statistics(H0[:, :, k0:], r0[group, :2 * Mb], F_cc, self.sigma, first - k0)
+            H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb] - c0,
+                                    len(self.clones) - c0, mask[group, :Mb])
+            maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma, 6 * (first - c0))
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
         self.stats.rejected_ids.update(tids[~gate].tolist())
