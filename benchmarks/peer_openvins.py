@@ -23,8 +23,9 @@ with its own KLT and dynamic initialisation on vigraph's rendering of V2_02). Th
 DIR is reused (it must be the one that set's README names: V2_02's replay, 60 s, preset
 ``realistic``, seed 3), else rendered there with that README's command. Every back-end then runs
 from the images (the KLT, the closed form, the back-end) at the run's defaults; the table adds
-the whole pipeline's time (vigraph: every stage of the run - loading and tracking the images,
-initialisation, back-end; OpenVINS: its image loading and estimator loop).
+the whole pipeline's time (vigraph: the run from reading the images to its summary, the KLT
+tracking in a process of its own beside the initialisation and the back-end; OpenVINS: its image
+loading and estimator loop) and vigraph's stages (which overlap).
 """
 
 from __future__ import annotations
@@ -61,6 +62,18 @@ VARIANTS = {"msckf-pure": ("msckf", {"msckf.max_slam": 0})}
 HEADER = ["| estimator | poses | ATE rmse [m] | ATE % dist | RPE mean [%] | NEES pos (median) | "
           "NEES pos inside 95% | NEES rot (median) | NEES rot inside 95% | time [s] |",
           "|---|---|---|---|---|---|---|---|---|---|"]
+
+
+def timings(summary: dict) -> dict:
+    """A run's wall times [s] (summary.json): its stages, the whole run (``pipeline_s``), the
+    tracker's (``tracking_s``: to its last frame when it streamed, else loading and tracking) and
+    the back-end's own (``estimator_s``: less its waits for the tracker's frames)."""
+    wall = summary["wall_time_s"]
+    streamed = (summary.get("features") or {}).get("streamed") if isinstance(summary.get("features"), dict) else None
+    waited = streamed["waited_s"]["backend"] if streamed else 0.0
+    return {**wall, "pipeline_s": summary["pipeline_s"],
+            "tracking_s": streamed["tracking_s"] if streamed else wall["load_s"],
+            "estimator_s": wall["backend_s"] - waited}
 
 
 def metrics(traj, gt) -> dict:
@@ -146,13 +159,15 @@ def main():
                  "realistic, seed 3); OpenVINS with its own KLT and initialiser "
                  f"({IMAGES_PEER.relative_to(SHARED.parent)}), vigraph from the images with its defaults (its KLT, "
                  "the closed form from the first frame, the back-end). ATE after position+yaw alignment on all "
-                 "poses; NEES as below; time: the estimator (vigraph: the back-end; OpenVINS: its whole estimator, "
-                 "its KLT included); pipeline: vigraph's every stage (loading and tracking the images, initialisation, "
-                 "back-end; each in the last column), OpenVINS's image loading and estimator loop. Wall times on the "
-                 "shared 2-core machine"
+                 "poses; NEES as below; time: the estimator (vigraph: the back-end's wall time less its waits for "
+                 "the tracker's frames; OpenVINS: its whole estimator, its KLT included); pipeline: vigraph's run from "
+                 "reading the dataset to its summary (the KLT tracks in a process of its own while the closed form and "
+                 "the back-end run, klt.stream; the last column: the tracker's wall time to its last frame, the "
+                 "initialisation's and the back-end's, which overlap it), OpenVINS's image loading and estimator loop. "
+                 "Wall times on the shared 2-core machine"
                  + (f", vigraph's the median of {args.repeat - 1} warm runs after a first" if args.repeat > 1 else "")
                  + ".", "",
-                 HEADER[0] + " pipeline [s] | load + KLT / init / back-end [s] |", HEADER[1] + "---|---|"]
+                 HEADER[0] + " pipeline [s] | KLT / init / back-end [s] |", HEADER[1] + "---|---|"]
     else:
         lines = ["# vigraph against OpenVINS on OpenVINS's own simulation", "",
                  f"`python benchmarks/peer_openvins.py{repeat} --out docs/peer_openvins.md`. Peer set `{root.name}`: "
@@ -176,7 +191,7 @@ def main():
                 base, extra = VARIANTS.get(label, (label, {}))
                 for k in range(args.repeat):
                     r = run(ds, with_values(config(base, args.pixel_noise), extra), Path(d) / f"run{k}")
-                    runs.append(r.summary["wall_time_s"])
+                    runs.append(r.summary)
         except Exception as e:  # report, do not stop the table
             lines.append(f"| vigraph {label} | failed: {str(e).splitlines()[0][:80]} | | | | | | | | |"
                      + (" | |" if images else ""))
@@ -184,10 +199,10 @@ def main():
             continue
         wall = time.perf_counter() - started
         warm = runs[1:] or runs
-        stages = {k: float(np.median([x.get(k, 0.0) for x in warm])) for k in runs[-1]}
-        each = " / ".join(f"{stages.get(k, 0.0):.2f}" for k in ("load_s", "init_s", "backend_s"))
-        lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), stages["backend_s"])
-                     + (f" {sum(stages.values()):.2f} | {each} |" if images else ""))
+        stages = {k: float(np.median([timings(x).get(k, 0.0) for x in warm])) for k in timings(runs[-1])}
+        each = " / ".join(f"{stages[k]:.2f}" for k in ("tracking_s", "init_s", "backend_s"))
+        lines.append(row(f"vigraph {label}", metrics(r.trajectory, gt), stages["estimator_s"])
+                     + (f" {stages['pipeline_s']:.2f} | {each} |" if images else ""))
         print(lines[-1], f"(whole run {wall:.1f} s)", file=sys.stderr, flush=True)
         print(lines[-1], flush=True)
     if args.out:

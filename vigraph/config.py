@@ -588,7 +588,10 @@ class KltConfig(_Section):
     integrated gyro; new corners are detected when fewer than ``detect_below`` x
     ``max_features`` tracks remain (the response map costs as much for one corner as for a
     hundred). Pixel sizes are for a 752-pixel-wide image and scale with the image (the
-    window, distances, thresholds; one pyramid level more per doubling)."""
+    window, distances, thresholds; one pyramid level more per doubling). ``stream``: `vigraph
+    run` tracks in a process of its own while it initialises and estimates (on Linux with two
+    cores or more; the same tracks and results, vigraph.frontends.track_stream); off: tracking
+    first, then the rest."""
 
     max_features: Annotated[int, at_least(1, 'at least one feature per frame')] = 150
     detect_below: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.9
@@ -605,6 +608,7 @@ class KltConfig(_Section):
     clahe: bool = False
     border_px: NonNegativeCount = 8
     gyro_prediction: bool = True
+    stream: bool = True
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 # Below this angle [rad] the Rodrigues coefficients switch to their Taylor series.
 _SMALL_ANGLE = 1e-5
@@ -183,6 +182,7 @@ def rot_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
     """Rotation matrix -> unit quaternion w,x,y,z with w >= 0. (..., 3, 3) -> (..., 4)."""
     R = np.asarray(R, dtype=float)
     flat = R.reshape(-1, 3, 3)
+    from scipy.spatial.transform import Rotation  # (imported here: 0.27 s that the KLT's process skips)
     xyzw = Rotation.from_matrix(flat).as_quat()
     q = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
     q *= np.where(q[:, :1] < 0, -1.0, 1.0)
@@ -274,6 +274,7 @@ def interpolate_poses(t_query_ns: np.ndarray, t_ns: np.ndarray, R: np.ndarray,
     ts = (t_ns - t_ns[0]).astype(float) * 1e-9
     if len(t_ns) == 1:
         return np.repeat(np.asarray(R, float), len(tq), axis=0), np.repeat(np.asarray(p, float), len(tq), axis=0)
+    from scipy.spatial.transform import Rotation, Slerp
     slerp = Slerp(ts, Rotation.from_matrix(np.asarray(R, dtype=float)))
     R_q = slerp(tq).as_matrix()
     p = np.asarray(p, dtype=float)

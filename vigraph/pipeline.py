@@ -446,9 +446,8 @@ def _inputs(dataset, cfg: RunConfig) -> list:
 
 def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log) -> RunResult:
     spec = get_backend(cfg.backend)
-    auto = clock_auto(cfg)
     timings = {}
-    t = time.perf_counter()
+    t = started = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
                                                                    gravity=cfg.gravity)
@@ -460,11 +459,30 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     out = check_output(out_dir, "run", overwrite, _inputs(dataset, cfg)) if out_dir is not None else None
     tracks = ds.tracks
     klt_stats = None
+    if tracks is None and cfg.klt.stream:
+        from .frontends.track_stream import can_stream, stream_dataset
+        stream = stream_dataset(ds, cfg.klt) if can_stream() else None
+        if stream is not None:  # no tracks.csv: tracked in a process of its own while estimating
+            with stream:
+                timings["load_s"] = time.perf_counter() - t
+                try:
+                    return _estimate(ds, cfg, spec, stream, None, offset, imu_noise, timings, out, progress, log, started)
+                except Exception:  # the checks a whole set of tracks passes first come first
+                    check_extrinsics(ds, stream.complete())
+                    raise
     if tracks is None:  # no tracks.csv: track the images
         from .frontends.klt import track_dataset
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
+    return _estimate(ds, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, out, progress, log, started)
+
+
+def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: float, imu_noise: dict, timings: dict,
+              out: Path | None, progress: bool, log, started: float) -> RunResult:
+    """The run from its tracks on (a FeatureTracks, or the StreamedTracks of a tracker still
+    running: vigraph.frontends.track_stream): initialisation, back-end, summary, run directory."""
+    auto = clock_auto(cfg)
     memory = {"load": _memory()}
     t = time.perf_counter()
     bar = None
@@ -499,6 +517,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         search = est
     init = search.result
     timings["init_s"] = time.perf_counter() - t
+    waited_init = getattr(tracks, "waited_s", None)  # streamed: the initialisation's wait for frames
     memory["init"] = _memory()
     refined = None
     if cfg.camera.estimate_time_offset and spec.offset_pass:
@@ -517,6 +536,14 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     out_b = spec.run(inp)
     timings["backend_s"] = time.perf_counter() - t
     memory["backend"] = _memory()
+    streamed = None
+    if klt_stats is None and not isinstance(tracks, FeatureTracks):  # tracked while estimating
+        waited = tracks.waited_s - waited_init
+        check_extrinsics(ds, tracks.complete())
+        klt_stats = tracks.stats
+        streamed = {"tracking_s": tracks.tracking_s, "waited_s": {"init": waited_init, "backend": waited}}
+        tracks = tracks.complete()
+        inp = dataclasses.replace(inp, tracks=inp.tracks.complete())
     if log is not None:
         t = time.perf_counter()
         log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
@@ -538,6 +565,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         **({} if warmup is None else {"extrinsics_warmup": warmup}),
         "sequence_s": float(duration), "wall_time_s": timings,
+        "pipeline_s": time.perf_counter() - started,
         "peak_rss_mb": peak_rss_mb(), "memory_mb": memory,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),
@@ -546,7 +574,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
             "source": "KLT tracker", "missing_images": klt_stats.missing_images,
             "bad_images": klt_stats.bad_images,
             "features_per_frame": float(np.mean(klt_stats.features_per_frame)) if klt_stats.features_per_frame else 0.0,
-            "rss_mb_by_frame": klt_stats.rss_mb_by_frame},
+            "rss_mb_by_frame": klt_stats.rss_mb_by_frame,
+            "streamed": streamed},
     }
     result = RunResult(traj, init, summary, out, out_b.keyframes)
     if out is not None:

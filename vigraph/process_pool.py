@@ -80,6 +80,32 @@ def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_thre
         initializer(*initargs)
 
 
+def _run_child(target: Callable, args: tuple, blas_threads: int) -> None:
+    _ignore_sigint_then(None, (), blas_threads)
+    target(*args)
+
+
+def start_process(target: Callable, args: tuple = (), context: str = "spawn", blas_threads: int = 1) -> mp.Process:
+    """One worker process running ``target(*args)``, started as a pool's workers are: SIGINT
+    blocked while it starts and ignored in it, ``blas_threads`` BLAS threads. Stop it with
+    :func:`stop_process`."""
+    p = mp.get_context(context).Process(target=_run_child, args=(target, args, blas_threads), daemon=True)
+    with sigint_blocked():
+        p.start()
+    return p
+
+
+def stop_process(p: mp.Process) -> None:
+    """Stop a worker now (SIGTERM, then SIGKILL after TERMINATE_GRACE_S), SIGINT ignored meanwhile."""
+    with sigint_ignored():
+        if p.is_alive():
+            p.terminate()
+        p.join(TERMINATE_GRACE_S)
+        if p.is_alive():
+            p.kill()
+            p.join(TERMINATE_GRACE_S)
+
+
 class WorkerPool:
     """A ProcessPoolExecutor (``spawn`` by default) of ``workers`` processes that ignore SIGINT
     and share the cores' BLAS threads (with ``sharing`` processes in all: more when the parent

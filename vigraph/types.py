@@ -268,6 +268,18 @@ class FeatureTracks:
         a, b = self._frame_bounds[i], self._frame_bounds[i + 1]
         return self.track_id[a:b], self.uv[a:b]
 
+    def in_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(track ids (m,), position of each observation's frame in ``frames`` (m,), uv (m, 2))
+        of the observations in ``frames`` (distinct frame indices), in stored order (by frame,
+        then id). With at_frame, the only reads the initialisation and the MSCKF make: a source
+        that tracks while they run (vigraph.frontends.track_stream) answers them as soon as
+        the frames asked for are tracked."""
+        frames = np.asarray(frames, dtype=np.int64)
+        pos = np.full(self.n_frames, -1, np.int64)
+        pos[frames] = np.arange(len(frames))
+        sel = pos[self.frame_idx] >= 0
+        return self.track_id[sel], pos[self.frame_idx[sel]], self.uv[sel]
+
     def track(self, track_id: int) -> tuple[np.ndarray, np.ndarray]:
         """(frame indices (k,), uv (k, 2)) of one track, in time order."""
         order, ids, starts = self._track_order

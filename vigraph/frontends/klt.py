@@ -26,6 +26,7 @@ import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Iterable, Iterator
 
 import numpy as np
 
@@ -297,11 +298,22 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
     if not ds.has_images:
         raise DatasetError("no images to track (cam0/data/ is missing or empty)", ds.root)
     tr = KltTracker(ds.camera, cfg, ds.imu)
-    fi, tid, uv = [], [], []
     frames = range(len(ds.frame_t_ns))
     if progress:
         from ..progress import bar
         frames = bar(frames, desc="tracking")
+    fi, tid, uv = [], [], []
+    for f, ids, pts in each_frame(ds, tr, frames):
+        fi.append(np.full(len(ids), f))
+        tid.append(ids)
+        uv.append(pts)
+    tracks = FeatureTracks(ds.frame_t_ns, np.concatenate(fi), np.concatenate(tid), np.vstack(uv))
+    return tracks, tr.stats
+
+
+def each_frame(ds, tr: KltTracker, frames: Iterable[int]) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+    """(frame, track ids, uv) of each of ``frames`` (in order: all of the dataset's, as
+    track_dataset) through the tracker ``tr``, whose stats count them."""
     # the next frames' images read and decoded by one worker thread while this one tracks
     # (OpenCV's decoder and tracker release the GIL: 2.8 s of decoding under 6.4 s of tracking
     # on the real hand-held slice); one worker keeps a bag reader to one thread, in order
@@ -318,18 +330,17 @@ def track_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> t
         for f in frames:
             for g in range(f, f + PREFETCH_FRAMES + 1):
                 prefetch(g)
-            _track_frame(tr, ds, f, ahead.pop(f, None), fi, tid, uv)
+            ids, pts = _track_frame(tr, ds, f, ahead.pop(f, None))
             if f % every == 0 or f == n - 1:
                 tr.stats.rss_mb_by_frame.append([f, round(rss_mb(), 1)])
+            yield f, ids, pts
     finally:
         for fut in ahead.values():
             fut.cancel()
         pool.shutdown(wait=True)
-    tracks = FeatureTracks(ds.frame_t_ns, np.concatenate(fi), np.concatenate(tid), np.vstack(uv))
-    return tracks, tr.stats
 
 
-def _track_frame(tr: "KltTracker", ds, f: int, image_future, fi: list, tid: list, uv: list) -> None:
+def _track_frame(tr: "KltTracker", ds, f: int, image_future) -> tuple[np.ndarray, np.ndarray]:
     """Frame ``f`` through the tracker: its image from ``image_future`` (None: no image)."""
     img = None
     if image_future is None:
@@ -343,10 +354,7 @@ def _track_frame(tr: "KltTracker", ds, f: int, image_future, fi: list, tid: list
                 more = " (further ones are counted in the run's summary)" \
                     if tr.stats.bad_images == MAX_BAD_IMAGE_WARNINGS else ""
                 warnings.warn(f"{e}; frame {f} is skipped{more}", VigraphWarning, stacklevel=2)
-    ids, pts = tr.step(int(ds.frame_t_ns[f]), img)
-    fi.append(np.full(len(ids), f))
-    tid.append(ids)
-    uv.append(pts)
+    return tr.step(int(ds.frame_t_ns[f]), img)
 
 
 def draw_tracks(img: np.ndarray, tracks: FeatureTracks, frame: int, trail: int = 10) -> np.ndarray:

@@ -70,12 +70,7 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
         from ..errors import ConfigError
         raise ConfigError(f"pixel_noise must be > 0 px (it weights the equations), got {pixel_noise_px}")
     frames = np.asarray(frames, dtype=np.int64)
-    pos = np.full(tracks.n_frames, -1, np.int64)
-    pos[frames] = np.arange(len(frames))
-    sel = pos[tracks.frame_idx] >= 0
-    tid = tracks.track_id[sel]
-    fr = pos[tracks.frame_idx[sel]]
-    uv = tracks.uv[sel]
+    tid, fr, uv = tracks.in_frames(frames)
     ids, counts = np.unique(tid, return_counts=True)
     good = counts >= max(2, min_track_length)
     ids, counts = ids[good], counts[good]

@@ -673,13 +673,10 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsi
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()
-    # every observation undistorted once, in one batch (the triangulation's input)
-    bounds = np.searchsorted(tracks.frame_idx, [start_frame, last_frame + 1])
-    z_all = undistort_points(inp.camera, tracks.uv[bounds[0]:bounds[1]])
     for fr in inp.each(frames):
+        # frame by frame (at_frame: a streamed source answers as each frame is tracked)
         ids, uv = tracks.at_frame(fr)
-        a = int(np.searchsorted(tracks.frame_idx, fr)) - bounds[0]
-        z = z_all[a:a + len(ids)]
+        z = undistort_points(inp.camera, uv)  # the triangulation's input, once per observation
         if fr == start_frame:
             f.augment()
             f.observe(ids, uv, z)
