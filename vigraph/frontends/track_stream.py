@@ -43,10 +43,11 @@ from .klt import KltStats, KltTracker, each_frame
 
 
 def can_stream() -> bool:
-    """Tracking can run beside the estimate: fork is the way to start processes here (Linux)
-    and there is a second core."""
+    """Tracking can run beside the estimate: fork is the way to start processes here (Linux),
+    there is a second core, and this process may have children (a daemonic worker may not)."""
+    import multiprocessing as mp
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return sys.platform.startswith("linux") and cores >= 2
+    return sys.platform.startswith("linux") and cores >= 2 and not mp.current_process().daemon
 
 
 def stream_dataset(ds, cfg: KltConfig | None = None) -> "StreamedTracks":
