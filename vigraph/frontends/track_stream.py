@@ -18,10 +18,12 @@ and cv2.setNumThreads(1) there waits for ever to join them; the child then runs 
 one thread, the parent's estimate having the other core. (A fresh interpreter instead costs
 ~1 s of start-up and 1.5 CPU-seconds: 2 s of a 10 s run on two cores.) The child ignores
 SIGINT (a terminal's Ctrl-C is the parent's, which stops it: process_pool), uses one BLAS
-thread and ends when its pipe closes. A thread of the parent drains the pipe into memory (the child never
-waits for the parent); the child's warnings (unreadable images) are given again by the parent,
-in its main thread, at its next read; an error in the child (a bad image folder, a failure) is
-raised at the parent's next read, as track_dataset would have raised it.
+thread and ends when its pipe closes.
+
+A thread of the parent drains the pipe into memory (the child never waits for the parent); the
+child's warnings (unreadable images) are given again by the parent, in its main thread, at its
+next read; an error in the child (a bad image folder, a failure) is raised at the parent's next
+read of a frame it did not reach, as track_dataset would have raised it.
 """
 
 from __future__ import annotations
@@ -101,7 +103,9 @@ class _Receiver:
         threads = cv2.getNumThreads()
         cv2.setNumThreads(1)  # OpenCV's workers stopped before the fork (module docstring)
         try:
-            self.process = start_process(_track_into, (writer, ds, cfg), context="fork", blas_threads=1)
+            with warnings.catch_warnings():  # (Python 3.12+ warns of any fork beside threads: BLAS's too)
+                warnings.filterwarnings("ignore", r".*use of fork\(\) may lead to deadlocks", DeprecationWarning)
+                self.process = start_process(_track_into, (writer, ds, cfg), context="fork", blas_threads=1)
         finally:
             cv2.setNumThreads(threads)
         writer.close()
