@@ -49,8 +49,17 @@ def test_streamed_tracks_are_the_tracked_ones(rendered_circle):
     assert not st._r.process.is_alive()
 
 
-def test_a_streamed_run_is_the_run_that_tracks_first(rendered_circle, tmp_path):
+def test_a_streamed_run_is_the_run_that_tracks_first(rendered_circle, tmp_path, monkeypatch):
+    """The same run, and one that overlaps: neither the initialisation nor the MSCKF reads the
+    whole arrays (which wait for the last frame)."""
+    from vigraph.frontends.track_stream import StreamedTracks
+    whole_reads = []
+    for name in ("frame_idx", "track_id", "uv"):
+        prop = getattr(StreamedTracks, name)
+        monkeypatch.setattr(StreamedTracks, name, property(
+            lambda self, prop=prop, name=name: whole_reads.append(name) or prop.fget(self)))
     runs = {s: run(rendered_circle, _config(s), tmp_path / str(s)) for s in (True, False)}
+    assert whole_reads == []
     a, b = runs[True], runs[False]
     for name in ("t_ns", "p_W", "R_W_B", "v_W", "b_g", "b_a", "cov"):
         assert np.array_equal(getattr(a.trajectory, name), getattr(b.trajectory, name)), name

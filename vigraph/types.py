@@ -271,9 +271,9 @@ class FeatureTracks:
     def in_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(track ids (m,), position of each observation's frame in ``frames`` (m,), uv (m, 2))
         of the observations in ``frames`` (distinct frame indices), in stored order (by frame,
-        then id). With at_frame, the only reads the initialisation and the MSCKF make: a source
-        that tracks while they run (vigraph.frontends.track_stream) answers them as soon as
-        the frames asked for are tracked."""
+        then id). With at_frame, the only reads the initialisation's windows and rest test and
+        the MSCKF make: a source that tracks while they run (vigraph.frontends.track_stream)
+        answers them as soon as the frames asked for are tracked."""
         frames = np.asarray(frames, dtype=np.int64)
         pos = np.full(self.n_frames, -1, np.int64)
         pos[frames] = np.arange(len(frames))
