@@ -461,7 +461,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     klt_stats = None
     if tracks is None and cfg.klt.stream:
         from .frontends.track_stream import can_stream, stream_dataset
-        stream = stream_dataset(ds, cfg.klt) if can_stream() else None
+        stream = stream_dataset(ds, cfg.klt, progress) if can_stream() else None
         if stream is not None:  # no tracks.csv: tracked in a process of its own while estimating
             with stream:
                 timings["load_s"] = time.perf_counter() - t

@@ -11,3 +11,12 @@ def bar(iterable, desc: str = "", total: int | None = None):
         return iterable
     from tqdm import tqdm
     return tqdm(iterable, desc=desc, total=total, leave=False, dynamic_ncols=True)
+
+
+def counter(desc: str, total: int, initial: int = 0):
+    """A tqdm bar to move by hand (``.n = ...; .refresh()``, then ``.close()``) when stderr is a
+    terminal, else None."""
+    if not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+    return tqdm(desc=desc, total=total, initial=initial, leave=False, dynamic_ncols=True)

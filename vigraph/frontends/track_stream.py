@@ -43,6 +43,11 @@ from ..process_pool import TERMINATE_GRACE_S, start_process, stop_process
 from ..types import FeatureTracks
 from .klt import KltStats, KltTracker, each_frame
 
+# A read waiting for more frames than this shows a progress bar (with progress on), refreshed
+# every BAR_REFRESH_S seconds.
+BAR_AFTER_FRAMES = 100
+BAR_REFRESH_S = 0.25
+
 
 def can_stream() -> bool:
     """Tracking can run beside the estimate: fork is the way to start processes here (Linux),
@@ -52,12 +57,13 @@ def can_stream() -> bool:
     return sys.platform.startswith("linux") and cores >= 2 and not mp.current_process().daemon
 
 
-def stream_dataset(ds, cfg: KltConfig | None = None) -> "StreamedTracks":
+def stream_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> "StreamedTracks":
     """Start tracking ``ds``'s images (klt.track_dataset's tracks) in a child process; close the
-    result (or use it as a context manager) to stop the child early."""
+    result (or use it as a context manager) to stop the child early. ``progress``: a read that
+    waits for more than BAR_AFTER_FRAMES frames shows a "tracking" bar on a terminal."""
     if not ds.has_images:
         raise DatasetError("no images to track (cam0/data/ is missing or empty)", ds.root)
-    return StreamedTracks(_Receiver(ds, cfg), np.asarray(ds.frame_t_ns, np.int64))
+    return StreamedTracks(_Receiver(ds, cfg, progress), np.asarray(ds.frame_t_ns, np.int64))
 
 
 def _track_into(conn, ds, cfg: KltConfig | None) -> None:
@@ -86,11 +92,12 @@ def _track_into(conn, ds, cfg: KltConfig | None) -> None:
 class _Receiver:
     """The child process and what it has sent so far (filled by a thread of the parent)."""
 
-    def __init__(self, ds, cfg: KltConfig | None):
+    def __init__(self, ds, cfg: KltConfig | None, progress: bool = False):
         import multiprocessing as mp
 
         import cv2
         self.n = len(ds.frame_t_ns)
+        self.progress = progress
         self.frames: list[tuple[np.ndarray, np.ndarray]] = []
         self.stats: KltStats | None = None
         self.error: BaseException | None = None
@@ -148,10 +155,19 @@ class _Receiver:
         if frame < len(self.frames) and not self.warnings:
             return
         started = time.perf_counter()
+        shown = None  # a bar for a long wait (a read of the whole arrays: a batch smoother's)
+        if self.progress and frame - len(self.frames) > BAR_AFTER_FRAMES:
+            from ..progress import counter
+            shown = counter("tracking", self.n, len(self.frames))
         with self.cond:
             while frame >= len(self.frames) and self.error is None and self.stats is None:
-                self.cond.wait()
+                self.cond.wait(None if shown is None else BAR_REFRESH_S)
+                if shown is not None:
+                    shown.n = len(self.frames)
+                    shown.refresh()
             pending, self.warnings = self.warnings, []
+        if shown is not None:
+            shown.close()
         self.waited_s += time.perf_counter() - started
         for category, message in pending:
             warnings.warn(message, category, stacklevel=3)
