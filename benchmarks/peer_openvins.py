@@ -69,7 +69,8 @@ def timings(summary: dict) -> dict:
     tracker's (``tracking_s``: to its last frame when it streamed, else loading and tracking) and
     the back-end's own (``estimator_s``: less its waits for the tracker's frames)."""
     wall = summary["wall_time_s"]
-    streamed = (summary.get("features") or {}).get("streamed") if isinstance(summary.get("features"), dict) else None
+    features = summary.get("features")  # (a dict when the run tracked the images)
+    streamed = features.get("streamed") if isinstance(features, dict) else None
     waited = streamed["waited_s"]["backend"] if streamed else 0.0
     return {**wall, "pipeline_s": summary["pipeline_s"],
             "tracking_s": streamed["tracking_s"] if streamed else wall["load_s"],

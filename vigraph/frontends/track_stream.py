@@ -105,6 +105,7 @@ class _Receiver:
         self.waited_s = 0.0
         self.started = time.perf_counter()
         self.tracking_s: float | None = None
+        self._whole: FeatureTracks | None = None
         self.cond = threading.Condition()
         reader, writer = mp.get_context("fork").Pipe(duplex=False)
         threads = cv2.getNumThreads()
@@ -176,6 +177,16 @@ class _Receiver:
                 raise self.error
             raise IndexError(f"frame {frame} of {self.n}")
 
+    def whole(self, frame_t_ns: np.ndarray) -> FeatureTracks:
+        """Every frame's tracks as one FeatureTracks at the dataset's frame times (built once,
+        when the last frame is tracked)."""
+        if self._whole is None:
+            self.wait(self.n - 1)
+            fi = np.concatenate([np.full(len(ids), f) for f, (ids, _) in enumerate(self.frames)])
+            self._whole = FeatureTracks(frame_t_ns, fi, np.concatenate([ids for ids, _ in self.frames]),
+                                        np.concatenate([uv for _, uv in self.frames]).reshape(-1, 2))
+        return self._whole
+
     def finish(self) -> KltStats:
         """The tracker's stats, once it has sent them (after its last frame)."""
         self.wait(self.n - 1)
@@ -235,11 +246,7 @@ class StreamedTracks:
     def complete(self) -> FeatureTracks:
         """All the tracks (once the last frame is tracked), on this view's clock."""
         if self._whole is None:
-            self._r.wait(self.n_frames - 1)
-            got = self._r.frames
-            fi = np.concatenate([np.full(len(ids), f) for f, (ids, _) in enumerate(got)])
-            self._whole = FeatureTracks(self.frame_t_ns, fi, np.concatenate([ids for ids, _ in got]),
-                                        np.concatenate([uv for _, uv in got]).reshape(-1, 2))
+            self._whole = self._r.whole(self._base_t_ns).shifted(self._offset_ns * 1e-9)
         return self._whole
 
     @property

@@ -59,6 +59,8 @@ from .measurement import (covariance_factor, feature_jacobians, gate_statistics,
                           triangulate)
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 
+# Frames whose observations the filter reads and undistorts at once (_ObservationBlocks).
+UNDISTORT_BLOCK_FRAMES = 20
 # A SLAM feature closer than this to the camera plane [m] is marginalised (_slam_measurements).
 SLAM_MIN_DEPTH_M = 0.1
 # The time offset's place in the error state, after the IMU's 15 (when it is estimated); the
@@ -666,6 +668,30 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
             "change_m": float(np.linalg.norm(f.p_BC - given[:3, 3]))}
 
 
+class _ObservationBlocks:
+    """Each frame's (ids, raw uv, undistorted z) for the filter, read and undistorted
+    UNDISTORT_BLOCK_FRAMES frames at a time (tracks.in_frames): a call per frame cost 0.27 s
+    more than one batch on 1200 frames, and a streamed source (frontends/track_stream) cannot
+    give every frame at once; a block of 20 keeps the filter one block behind the tracker."""
+
+    def __init__(self, tracks, camera, last_frame: int):
+        self.tracks, self.camera, self.last = tracks, camera, last_frame
+        self.first, self.bounds = 0, np.zeros(1, np.int64)
+        self.ids = self.uv = self.z = None
+
+    def at(self, fr: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(track ids, uv (k, 2), z (k, 2)) of frame ``fr`` (frames asked for in increasing order)."""
+        k = fr - self.first
+        if not 0 <= k < len(self.bounds) - 1:
+            frames = np.arange(fr, min(fr + UNDISTORT_BLOCK_FRAMES, self.last + 1))
+            self.ids, pos, self.uv = self.tracks.in_frames(frames)
+            self.z = undistort_points(self.camera, self.uv)  # the triangulation's input, once per observation
+            self.first, k = fr, 0
+            self.bounds = np.searchsorted(pos, np.arange(len(frames) + 1))  # (stored order: by frame)
+        a, b = self.bounds[k], self.bounds[k + 1]
+        return self.ids[a:b], self.uv[a:b], self.z[a:b]
+
+
 def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma)
@@ -673,10 +699,9 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsi
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()
+    block = _ObservationBlocks(tracks, inp.camera, last_frame)
     for fr in inp.each(frames):
-        # frame by frame (at_frame: a streamed source answers as each frame is tracked)
-        ids, uv = tracks.at_frame(fr)
-        z = undistort_points(inp.camera, uv)  # the triangulation's input, once per observation
+        ids, uv, z = block.at(fr)
         if fr == start_frame:
             f.augment()
             f.observe(ids, uv, z)
