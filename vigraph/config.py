@@ -432,7 +432,11 @@ class SmootherConfig(_Section):
     ``min_observations``: keyframes a track needs before its factor enters the graph;
     ``max_factor_keyframes``: a longer track continues in a new smart factor (overlapping by one
     keyframe), which bounds the size of the dense Schur blocks and of the cliques (0 = never).
-    ``lag_s``: the fixed-lag window. ``integration_sigma``: GTSAM's integration covariance
+    ``lag_s``: the fixed-lag window; ``fixed_lag_relinearize_skip``: its relinearisation is
+    considered every this many updates (iSAM2's ``relinearize_skip``; 1: every update, since a
+    keyframe's factors are marginalised at their linearisation point: at 10 the real hand-held
+    slice's fixed-lag diverged to a 14 m path and failed, docs/smoother.md "Fixed-lag's
+    linearisation"). ``integration_sigma``: GTSAM's integration covariance
     (sigma per sqrt(s)), added to the preintegrated position's. 1e-4 (1e-9 m^2 over a 0.1 s
     keyframe interval, beside the EuRoC accelerometer's 1.3e-9): at 3e-4 iSAM2 had no restart
     on 5 minutes of the circle at 1 px (one at 1e-4), but on the real hand-held slice it fell
@@ -487,6 +491,7 @@ class SmootherConfig(_Section):
     batch_workers: NonNegativeCount = 0
     batch_dask: Optional[str] = None
     lag_s: Positive = 3.0
+    fixed_lag_relinearize_skip: Count = 1
     integration_sigma: Positive = 1e-4
     imu_substeps: Count = 2
     isam2_iterations: NonNegativeCount = 0

@@ -234,6 +234,54 @@ def sensor_pose(z: np.ndarray):
     return gtsam.Pose3(gtsam.Rot3(np.asarray(z[2:11], float).reshape(3, 3)), np.asarray(z[11:14], float))
 
 
+def joint_prior(keys: list, values, cov: np.ndarray):
+    """One Gaussian prior on several variables at once - ``keys`` (Pose3, Vector or ConstantBias
+    variables) at their ``values`` - with the joint covariance ``cov`` over their GTSAM tangents
+    in that order (a Pose3's [rotation, translation], body frame): what a restarted solver is
+    told of a keyframe from the marginal of the graph it replaces (runner.py, a restart keeps
+    the correlations the separate priors would drop). Error per block: Log(x0^-1 x) for a
+    pose (Jacobian LogmapDerivative), x - x0 for the others (identity)."""
+    kinds, means, dims = [], [], []
+    for k in keys:
+        ch = chr(gtsam.Symbol(k).chr())
+        if ch in "xce":
+            kinds.append("pose"), means.append(values.atPose3(k)), dims.append(6)
+        elif ch == "b":
+            kinds.append("bias"), means.append(values.atConstantBias(k).vector()), dims.append(6)
+        else:
+            v = np.asarray(values.atVector(k), float)
+            kinds.append("vector"), means.append(v), dims.append(len(v))
+    ends = np.cumsum(dims)
+    n = int(ends[-1])
+
+    def error(this, vals, H):
+        e = np.zeros(n)
+        logs = []
+        for i, (k, kind, m) in enumerate(zip(keys, kinds, means)):
+            lo = ends[i] - dims[i]
+            if kind == "pose":
+                logs.append(gtsam.Pose3.Logmap(m.between(vals.atPose3(k))))
+                e[lo:ends[i]] = logs[-1]
+            elif kind == "bias":
+                e[lo:ends[i]] = vals.atConstantBias(k).vector() - m
+            else:
+                e[lo:ends[i]] = np.asarray(vals.atVector(k), float) - m
+        if H is not None:
+            p = 0
+            for i, kind in enumerate(kinds):
+                lo = ends[i] - dims[i]
+                block = np.zeros((n, dims[i]))
+                if kind == "pose":
+                    block[lo:ends[i]] = gtsam.Pose3.LogmapDerivative(logs[p])
+                    p += 1
+                else:
+                    block[lo:ends[i]] = np.eye(dims[i])
+                H[i] = block
+        return e
+
+    return gtsam.CustomFactor(gaussian(cov), list(keys), error)
+
+
 def bias(b_a, b_g):
     """gtsam ConstantBias from b_a [m/s^2] and b_g [rad/s]."""
     return gtsam.imuBias.ConstantBias(np.asarray(b_a, float), np.asarray(b_g, float))

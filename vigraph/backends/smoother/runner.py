@@ -43,8 +43,8 @@ from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
-from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, keyframe_covariance, keyframe_of,
-                      linearize, marginals, pose, world_covariance)
+from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, joint_prior, keyframe_covariance,
+                      keyframe_of, linearize, marginals, pose, world_covariance)
 from . import warm_start
 from .segments import Covariances, SegmentedSolver, executor
 
@@ -96,6 +96,7 @@ class SmootherStats(BackendStats):
     isam2_final_iterations: int = 0
     isam2_gated_at_solution: int = 0
     isam2_final_error: tuple = ()
+    recoveries: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,6 +142,7 @@ class _Record:
     final_iterations: int = 0
     gated_at_solution: int = 0
     final_error: list = field(default_factory=list)  # the graph's error before and after
+    recoveries: list = field(default_factory=list)  # each recovery: when, how, its cost, what was lost
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -148,6 +150,14 @@ class _Record:
         msg = " ".join(lines[:2]) if lines else type(e).__name__  # gtsam names the variable on line 2
         if len(self.messages) < MAX_MESSAGES:
             self.messages.append(msg[:200])
+
+    def recovered(self, t_s: float, j: int, how: str, cost_s: float, lost: str) -> None:
+        """One recovery from a failed update (kept for the first MAX_MESSAGES; the counts are
+        complete): at ``t_s`` [s] from the data's first frame, keyframe ``j``, ``how``, its wall
+        time ``cost_s`` and what the estimate ``lost``."""
+        if len(self.recoveries) < MAX_MESSAGES:
+            self.recoveries.append({"t_s": round(t_s, 3), "keyframe": int(j), "how": how,
+                                    "cost_s": round(cost_s, 4), "lost": lost})
 
     def stats(self, keyframes: int, **extra) -> SmootherStats:
         rss = self.rss_mb[:: max(1, len(self.rss_mb) // 50)]
@@ -162,7 +172,24 @@ class _Record:
                              solver_restarts=self.restarts, gauge_anchors=self.gauge_anchors,
                              isam2_final_iterations=self.final_iterations,
                              isam2_gated_at_solution=self.gated_at_solution,
-                             isam2_final_error=tuple(self.final_error), **extra)
+                             isam2_final_error=tuple(self.final_error), recoveries=tuple(self.recoveries), **extra)
+
+
+def restart_seed(seed: Seed) -> Seed:
+    """The loose priors of a restart that has no marginal of the past (RESTART_SIGMAS)."""
+    return Seed(seed.state, np.eye(3) * RESTART_SIGMAS["rot"] ** 2, np.eye(3) * RESTART_SIGMAS["pos"] ** 2,
+                np.eye(3) * RESTART_SIGMAS["vel"] ** 2, np.eye(3) * RESTART_SIGMAS["ba"] ** 2,
+                np.eye(3) * RESTART_SIGMAS["bg"] ** 2)
+
+
+def anchor_information(P: np.ndarray, cap: float) -> np.ndarray | None:
+    """The information (3, 3) that brings a position covariance ``P`` down to ``cap`` [m] (1-sigma)
+    along the directions where it exceeds it, and no other (docs/smoother.md "The gauge at iSAM2's
+    horizon"), or None when it is inside the cap."""
+    lam, U = np.linalg.eigh(0.5 * (P + P.T))
+    cap2 = cap ** 2
+    add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
+    return (U * add) @ U.T if add.any() else None
 
 
 def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
@@ -227,9 +254,12 @@ class IncrementalSmoother:
         self.kfs = keyframes
         self.solver = self._new_solver()
         self.first_j = 0
+        self._bare = False  # the solver at first_j starts from the bare restart priors (_restart)
+        self._slots_before = 0  # the solver's factor slots before the current update
         nav = gtsam.NavState(pose(seed.state.R_W_B, seed.state.p_W), seed.state.v_W)
         b = bias(seed.state.b_a, seed.state.b_g)
         est, covs = {}, {}
+        self._est, self._covs = est, covs
         prev = {}  # track id -> pixel at the previous keyframe (the standstill test)
         calib = self.f.calib
         self.calib_now = (calib.T_B_C, 0.0) if calib is not None else None  # (E, t_d) estimates
@@ -238,18 +268,21 @@ class IncrementalSmoother:
             f = int(keyframes[j])
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
-            if j == self.first_j:
-                self.f.priors(graph, j, seed, nav, b, with_extrinsics=True)
-            else:
+            if j > 0:
                 factor, pim = self.f.imu_factor(j, int(keyframes[j - 1]), f, b)
-                graph.add(factor)
                 nav = pim.predict(nav, b)
+            if j != self.first_j:
+                graph.add(factor)
+            elif self._bare:  # after a restart that did not take (_restart)
+                self.f.priors(graph, j, restart_seed(seed), nav, b)
+            else:
+                self.f.priors(graph, j, seed, nav, b, with_extrinsics=True)
             values.insert(X(j), nav.pose())
             values.insert(V(j), nav.velocity())
             values.insert(B(j), b)
             if calib is not None:
                 if j == self.first_j:
-                    calib.start(graph, values, *self.calib_now, e_prior=False)
+                    calib.start(graph, values, *self.calib_now, e_prior=self._bare)
                 self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
             ids, z = self.f.observations(f)
             if self.cfg.zupt and j > self.first_j and self.f.at_rest(int(keyframes[j - 1]), f, b, prev, ids, z):
@@ -267,9 +300,12 @@ class IncrementalSmoother:
                 except RuntimeError as e:  # IndeterminantLinearSystemException and friends
                     failed = True
                     self.record.fail(e)
+                    t_fail = time.perf_counter()
                     if not self._recover(graph, values, j, n_before):
                         raise
                     self.record.rebuilds += 1
+                    self.record.recovered(self._time_s(j), j, "rebuilt: a new solver given everything the old one "
+                                          "held, in a fresh ordering", time.perf_counter() - t_fail, "nothing")
                 nav, b = self._estimate(j)
                 if calib is not None:
                     self.calib_now = self._calibration_estimate()
@@ -277,7 +313,8 @@ class IncrementalSmoother:
                 if not failed:
                     self.record.fail(e)
                 self.record.restarts += 1
-                self._restart(j, seed, nav, b)
+                nav, b = self._restart(j, f, seed, nav, b, graph, values)
+            self._bare = self._bare and j < self.first_j
             est[j] = (nav, b)
             if self.observe is not None:
                 self.observe(f, int(self.t[f]), nav.pose().rotation().matrix(), nav.pose().translation())
@@ -287,23 +324,115 @@ class IncrementalSmoother:
         self._finish(est, covs)
         return est, covs
 
-    def _restart(self, j: int, seed: Seed, nav, b) -> None:
-        """A new solver from the last good state (nav, b) with the restart priors."""
+    def _time_s(self, j: int) -> float:
+        """Keyframe j's time [s] from the data's first frame (as summary.json counts)."""
+        return float((int(self.t[self.kfs[j]]) - int(self.t[0])) * 1e-9)
+
+    def _restart(self, j: int, f: int, seed: Seed, nav, b, graph, values) -> tuple:
+        """After a failed update that no rebuild mended (:meth:`_recover`; ``graph``, ``values``:
+        the update's): a new solver that keeps what the old one knew - keyframe j's (and the
+        calibration's) joint marginal in everything the old solver held with this update
+        (:meth:`_marginal_prior`) as one prior. Only where that marginal cannot be had, or its
+        solver fails too, a bare start at j (its prediction with the RESTART_SIGMAS priors, the
+        calibration's at its last estimates); and if that fails, keyframe j stays at its
+        prediction and the next keyframe starts bare. Never raises; each recovery is recorded
+        with what it cost and lost. Returns keyframe j's (nav, b)."""
+        started = time.perf_counter()
+        calib = self.f.calib
+        held = self._marginal_prior(j, graph, values)
+        self._keep_past(j, held[3] if held is not None else None)
+        lost = f"the tracks' factors open at x{j}"
+        for kind in (("marginals", "bare") if held is not None else ("bare",)):
+            self.solver = self._new_solver()
+            self.first_j = j
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            if kind == "marginals":
+                graph.add(held[0])
+                values.insert(held[1])
+                nav, b = held[2]
+            else:
+                self.f.priors(graph, j, restart_seed(seed), nav, b)
+                values.insert(X(j), nav.pose())
+                values.insert(V(j), nav.velocity())
+                values.insert(B(j), b)
+                if calib is not None:
+                    calib.start(graph, values, *self.calib_now)
+            if calib is not None:
+                self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
+            try:
+                self._solver_update(graph, values, j)
+                nav, b = self._estimate(j)
+                if calib is not None:
+                    self.calib_now = self._calibration_estimate()
+            except GTSAM_ERRORS as e:
+                self.record.fail(e)
+                continue
+            what = (f"restarted from the marginal of x{j} in everything the solver held (what it knew of the past)"
+                    if kind == "marginals" else "restarted from the prediction with loose priors (RESTART_SIGMAS): "
+                    "no marginal of the past could be had")
+            self.record.recovered(self._time_s(j), j, what, time.perf_counter() - started,
+                                  lost + ("" if kind == "marginals" else "; everything the solver knew of the past"))
+            return nav, b
         self.solver = self._new_solver()
-        self.first_j = j
-        restart = Seed(seed.state, np.eye(3) * RESTART_SIGMAS["rot"] ** 2,
-                       np.eye(3) * RESTART_SIGMAS["pos"] ** 2, np.eye(3) * RESTART_SIGMAS["vel"] ** 2,
-                       np.eye(3) * RESTART_SIGMAS["ba"] ** 2, np.eye(3) * RESTART_SIGMAS["bg"] ** 2)
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        self.f.priors(graph, j, restart, nav, b)
-        values.insert(X(j), nav.pose())
-        values.insert(V(j), nav.velocity())
-        values.insert(B(j), b)
-        if self.f.calib is not None:
-            self.f.calib.start(graph, values, *self.calib_now)
-            self.f.camera(graph, values, j, int(self.kfs[j]), nav, b, *self.calib_now)
-        self._solver_update(graph, values, j)
+        self.first_j, self._bare = j + 1, True
+        self.record.recovered(self._time_s(j), j, "no solver took: the keyframe kept at its IMU prediction, the next "
+                              "one started from loose priors", time.perf_counter() - started,
+                              lost + "; everything the solver knew of the past")
+        return nav, b
+
+    def _marginal_prior(self, j: int, graph, values):
+        """(prior, values, (nav, b)): keyframe j's X, V, B (and the calibration's variables) at
+        the old solver's linearisation point with their joint marginal covariance in everything
+        it held and this update (``graph``, ``values``) - the graph its rebuild was given - in a
+        fresh ordering (factors.marginals), the position sigma capped at the gauge cap
+        (:func:`anchor_information`); None when that marginal cannot be had."""
+        keys = [X(j), V(j), B(j)] + (self.f.calib.keys() if self.f.calib is not None else [])
+        try:
+            theta = gtsam.Values(self.solver.getLinearizationPoint())
+            held, _ = self._held_graph()
+            if self._held().size() != self._slots_before + graph.size():  # the update's factors did not go in
+                held.push_back(graph)
+            if values.size() and not theta.exists(values.keys()[0]):
+                theta.insert(values)
+            m = marginals(linearize(held, theta), theta)
+            J = m.jointMarginalCovariance(keys)
+            cov = np.block([[J.at(a, c) for c in keys] for a in keys])
+        except GTSAM_ERRORS:
+            return None
+        if not np.all(np.isfinite(cov)):
+            return None
+        add = anchor_information(cov[3:6, 3:6], self.f.gauge_cap_m)
+        if add is not None:  # (the joint's Schur complement on the position gains exactly this)
+            info = np.linalg.inv(cov)
+            info[3:6, 3:6] += add
+            cov = np.linalg.inv(info)
+        at = gtsam.Values()
+        for key in keys:
+            at.insert(key, theta.atPose3(key) if key in (X(j), E_KEY) else
+                      theta.atConstantBias(key) if key == B(j) else theta.atVector(key))
+        nav = gtsam.NavState(at.atPose3(X(j)), at.atVector(V(j)))
+        return joint_prior(keys, at, cov), at, (nav, at.atConstantBias(B(j))), m
+
+    def _keep_past(self, j: int, m) -> None:
+        """Before a restart replaces the solver: the keyframes it still held before j keep their
+        smoothed estimates (its estimate, else its linearisation point, not the estimate each had
+        when it was the newest) and, with ``m`` (the Marginals of everything it held) and
+        covariances asked for, their covariances."""
+        try:
+            now = self.solver.calculateEstimate()
+        except GTSAM_ERRORS:
+            now = self.solver.getLinearizationPoint()
+        held = [k for k in range(self.first_j, j) if k in self._est and now.exists(X(k)) and now.exists(V(k))]
+        for k in held:
+            self._est[k] = (gtsam.NavState(now.atPose3(X(k)), now.atVector(V(k))), now.atConstantBias(B(k)))
+        todo = [k for k in held if k not in self._covs]
+        if m is None or not self.covariances or not todo:
+            return
+        try:
+            for k, Ck in joint_covariances(m, todo).items():
+                self._covs[k] = world_covariance(Ck, self._est[k][0].pose().rotation().matrix())
+        except GTSAM_ERRORS:
+            pass  # those keyframes' rows go without (and say so)
 
     def _gauge_anchor(self, k: int, now):
         """A graph with, if keyframe k's position sigma exceeds the gauge cap
@@ -316,13 +445,11 @@ class IncrementalSmoother:
             P = self.solver.marginalCovariance(X(k))[3:, 3:]  # body-frame translation: isotropic caps alike
         except GTSAM_ERRORS:  # no marginal to cap: the next step tries again
             return graph
-        lam, U = np.linalg.eigh(0.5 * (P + P.T))
-        cap2 = self.f.gauge_cap_m ** 2
-        add = np.where(lam > cap2, 1.0 / cap2 - 1.0 / np.maximum(lam, 1e-300), 0.0)
-        if not add.any():
+        add = anchor_information(P, self.f.gauge_cap_m)
+        if add is None:
             return graph
         info = np.eye(6) * GAUGE_FREE_INFO
-        info[3:, 3:] += (U * add) @ U.T
+        info[3:, 3:] += add
         graph.add(gtsam.PriorFactorPose3(X(k), now.atPose3(X(k)), gtsam.noiseModel.Gaussian.Information(info)))
         self.record.gauge_anchors += 1
         return graph
@@ -340,18 +467,54 @@ class IncrementalSmoother:
         except GTSAM_ERRORS:
             self._refused.append((k, nav))
 
-    def _held_graph(self, skip=frozenset()) -> tuple:
-        """(graph, moved): the factors the solver holds, but those in slots ``skip``, as one
-        graph, and each kept slot's index in it."""
-        held = self.solver.getFactorsUnsafe() if hasattr(self.solver, "getFactorsUnsafe") \
-            else self.solver.getFactors()
+    def _held_graph(self, skip=frozenset(), upto: int | None = None) -> tuple:
+        """(graph, moved): the factors the solver holds (in its first ``upto`` slots), but those
+        in slots ``skip``, as one graph, and each kept slot's index in it."""
+        held = self._held()
         graph, moved = gtsam.NonlinearFactorGraph(), {}
-        for i in range(held.size()):
+        for i in range(held.size() if upto is None else min(upto, held.size())):
             f = held.at(i)
             if f is not None and i not in skip:
                 moved[i] = graph.size()
                 graph.push_back(f)
         return graph, moved
+
+    def _held(self):
+        """The solver's factor graph (its slots; a removed factor's is empty)."""
+        return self.solver.getFactorsUnsafe() if hasattr(self.solver, "getFactorsUnsafe") else self.solver.getFactors()
+
+    def _recover(self, graph, values, j: int, n_before: int) -> bool:
+        """A failed update (GTSAM's Cholesky test, docs/smoother.md "Recovering from a failed
+        update") rebuilt: a new solver (:meth:`_rebuilt`) given every factor and value the old one
+        held, with this update's, in one batch elimination (a fresh ordering, which the test's
+        verdict depends on). The tracks' factor slots follow the factors. False if that fails too."""
+        theta = gtsam.Values(self.solver.getLinearizationPoint())
+        added = self._held().size() == self._slots_before + graph.size()  # added before eliminating
+        fresh_graph, moved = self._held_graph(set(self._removed))
+        if not added:
+            for i in range(graph.size()):
+                moved[self._slots_before + i] = fresh_graph.size()
+                fresh_graph.push_back(graph.at(i))
+        if values.size() and not theta.exists(values.keys()[0]):  # added with the factors, or none
+            theta.insert(values)
+        try:
+            fresh = self._rebuilt(fresh_graph, theta, j)
+        except GTSAM_ERRORS:
+            return False
+        self.solver = fresh
+        for k, tr in enumerate(self._new_segments):
+            tr.slot = self._slots_before + n_before + k
+        self._move_slots(moved)
+        return True
+
+    def _segments(self) -> list:
+        """Every track segment with a factor in the solver."""
+        return [tr for tr in self.tracks.values() if tr.factor is not None and tr.slot >= 0]
+
+    def _move_slots(self, moved: dict) -> None:
+        """The segments' factor slots after a rebuild (old slot -> new; -1: gone)."""
+        for tr in self._segments():
+            tr.slot = moved.get(tr.slot, -1)
 
     def _retry_covariances(self, covs: dict) -> None:
         """The keyframes whose marginal the solver refused (GTSAM's Cholesky test on the joint of
@@ -388,6 +551,11 @@ class IncrementalSmoother:
         return p
 
     # -- the strategy's part -------------------------------------------------------------------
+    # the tracks' factors this update replaces (their slots) and adds (their Track, in order):
+    # none for a strategy whose factors enter once (fixed-lag)
+    _removed: list = []
+    _new_segments: list = []
+
     def _new_solver(self):
         """A new solver (and no tracks in it)."""
         raise NotImplementedError
@@ -408,6 +576,10 @@ class IncrementalSmoother:
         """(E, t_d): the solver's estimates of the camera's calibration."""
         raise NotImplementedError
 
+    def _rebuilt(self, graph, theta, j: int):
+        """A new solver given ``graph`` at ``theta`` in one batch elimination (:meth:`_recover`)."""
+        raise NotImplementedError
+
     def _after_keyframe(self, j: int, est: dict, covs: dict) -> None:
         pass
 
@@ -423,7 +595,7 @@ class Isam2Smoother(IncrementalSmoother):
 
     def _new_solver(self):
         self.tracks: dict[int, Track] = {}
-        self._new_tracks: list[int] = []
+        self._new_segments: list[Track] = []  # the tracks whose new factor this update adds, in order
         self._affected: dict = {}
         self._removed: list[int] = []
         # the tracks' earlier segments (max_factor_keyframes) while the gate at the solution may
@@ -493,7 +665,7 @@ class Isam2Smoother(IncrementalSmoother):
 
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
-        self._affected, self._new_tracks, self._removed = {}, [], []
+        self._affected, self._new_segments, self._removed = {}, [], []
         for tid, zz in zip(ids.tolist(), z):
             tr = self.tracks.setdefault(tid, Track())
             if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
@@ -505,15 +677,15 @@ class Isam2Smoother(IncrementalSmoother):
             if tr.factor is not None and len(zz) > 2:  # a rolling shutter's rig: the factor anew
                 self._removed.append(tr.slot)
                 tr.factor = self.f.smart_factor(tr.obs)
-                self._new_tracks.append(tid)
+                self._new_segments.append(tr)
             elif tr.factor is not None:
                 key = self.f.pose_key(j)
                 tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), key)
                 self._affected[tr.slot] = {key}
             elif len(tr.obs) >= cfg.min_observations:
                 tr.factor = self.f.smart_factor(tr.obs)
-                self._new_tracks.append(tid)
-        return [self.tracks[tid].factor for tid in self._new_tracks]
+                self._new_segments.append(tr)
+        return [tr.factor for tr in self._new_segments]
 
     def _solver_update(self, graph, values, j):
         return self.solver.update(graph, values)
@@ -528,42 +700,17 @@ class Isam2Smoother(IncrementalSmoother):
         slots = list(res.getNewFactorsIndices())
         for _ in range(self.cfg.isam2_iterations):
             self.solver.update()
-        for k, tid in enumerate(self._new_tracks):
-            self.tracks[tid].slot = slots[n_before + k]
+        for k, tr in enumerate(self._new_segments):
+            tr.slot = slots[n_before + k]
 
-    def _recover(self, graph, values, j, n_before) -> bool:
-        """A failed update (GTSAM's Cholesky test, docs/smoother.md "Recovering from a failed
-        update") rebuilt: a new ISAM2 given every factor and value the old one held, with this
-        update's, in one batch elimination (a fresh ordering, which the test's verdict depends
-        on). The tracks' factor slots follow the factors. False if that fails too."""
-        theta = gtsam.Values(self.solver.getLinearizationPoint())
-        added = self.solver.getFactorsUnsafe().size() == self._slots_before + graph.size()  # added before eliminating
-        fresh_graph, moved = self._held_graph(set(self._removed))
-        if not added:
-            for i in range(graph.size()):
-                moved[self._slots_before + i] = fresh_graph.size()
-                fresh_graph.push_back(graph.at(i))
-        if values.size() and not theta.exists(values.keys()[0]):  # added with the factors, or none
-            theta.insert(values)
+    def _rebuilt(self, graph, theta, j):
         fresh = gtsam.ISAM2(self._params())
-        try:
-            fresh.update(fresh_graph, theta)
-        except GTSAM_ERRORS:
-            return False
-        self.solver = fresh
-        for k, tid in enumerate(self._new_tracks):
-            self.tracks[tid].slot = self._slots_before + n_before + k
-        self._move_slots(moved)
-        return True
+        fresh.update(graph, theta)
+        return fresh
 
     def _segments(self) -> list:
         """Every track segment with a factor in the solver (the frozen ones and the current)."""
-        return self._frozen + [tr for tr in self.tracks.values() if tr.factor is not None and tr.slot >= 0]
-
-    def _move_slots(self, moved: dict) -> None:
-        """The segments' factor slots after a rebuild (old slot -> new; -1: gone)."""
-        for tr in self._segments():
-            tr.slot = moved.get(tr.slot, -1)
+        return self._frozen + super()._segments()
 
     def _estimate(self, j):
         s = self.solver
@@ -657,13 +804,22 @@ class FixedLagSmoother(IncrementalSmoother):
         self.tracks: dict[int, Track] = {}
         self.current = getattr(self, "current", None)
         self._anchored_at = None  # the time [ns] of the last gauge check
-        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, self._params())
+        params = self._params()
+        # its factors are marginalised at their linearisation point: relinearised at every
+        # update, not iSAM2's every relinearize_skip (config.SmootherConfig)
+        params.relinearizeSkip = self.cfg.fixed_lag_relinearize_skip
+        return gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, params)
 
-    def _stamps(self, j: int) -> dict:
-        s = self.t[self.kfs[j]] * 1e-9
-        out = {X(j): s, V(j): s, B(j): s}
-        if self.f.calib is not None:  # the calibration stays in the window: stamped now, always
-            out.update({C(j): s, **{k: s for k in self.f.calib.keys()}})
+    def _stamps(self, keys, j: int) -> dict:
+        """The smoother's timestamps [s] of ``keys`` (each its keyframe's time) at keyframe j; the
+        calibration stays in the window: stamped now, always."""
+        now = self.t[self.kfs[j]] * 1e-9
+        out = {}
+        for key in keys:
+            k = keyframe_of(key)
+            out[key] = now if k is None else self.t[self.kfs[k]] * 1e-9
+        if self.f.calib is not None:
+            out.update({k: now for k in self.f.calib.keys()})
         return out
 
     def _track_factors(self, j, ids, z) -> list:
@@ -693,13 +849,22 @@ class FixedLagSmoother(IncrementalSmoother):
         return out
 
     def _solver_update(self, graph, values, j):
-        return self.solver.update(graph, values, self._stamps(j), [])
+        self.solver.update(graph, values, self._stamps(values.keys(), j), [])
+        self.current = self.solver.calculateEstimate()
 
     def _update(self, graph, values, j, n_before) -> None:
+        self._slots_before = self.solver.getFactors().size()
         self._solver_update(graph, values, j)
         for _ in range(self.cfg.isam2_iterations):
             self.solver.update()
-        self.current = self.solver.calculateEstimate()
+        if self.cfg.isam2_iterations:
+            self.current = self.solver.calculateEstimate()
+
+    def _rebuilt(self, graph, theta, j):
+        fresh = gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, self.solver.params())
+        fresh.update(graph, theta, self._stamps(theta.keys(), j), [])
+        self.current = fresh.calculateEstimate()
+        return fresh
 
     def _estimate(self, j):
         c = self.current
