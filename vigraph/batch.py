@@ -32,6 +32,7 @@ back-end over seeds are summarised as mean / std / median).
 
 from __future__ import annotations
 
+import json
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,7 +186,7 @@ def run_job(job: Job) -> tuple[str, str]:
     from .io.atomic import write_text_atomic
     out = Path(job.out)
     if (out / "summary.json").exists():
-        return job.name, "skipped (finished)"
+        return job.name, _status(json.loads((out / "summary.json").read_text()), "skipped (finished)")
     try:
         dpath = Path(job.dataset_path)
         if job.simulate is not None and not (dpath / "mav0" / "sim.yaml").exists():
@@ -200,13 +201,20 @@ def run_job(job: Job) -> tuple[str, str]:
                     raise
         from .pipeline import run
         rcfg = apply_overrides(RunConfig(backend=job.backend), list(job.sets))
-        run(dpath, rcfg, out, overwrite=True)
-        return job.name, "ok"
+        res = run(dpath, rcfg, out, overwrite=True)
+        return job.name, _status(res.summary, "ok")
     except Exception as e:  # one failed run must not stop the batch
         from .io.atomic import atomic_directory
         with atomic_directory(out, "run", overwrite=True) as tmp:  # a run folder holding why it failed
             write_text_atomic(tmp / "error.txt", f"{type(e).__name__}: {e}\n\n{traceback.format_exc()}")
         return job.name, f"failed: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
+
+
+def _status(summary: dict, ok: str) -> str:
+    """A finished run's status: ``ok``, or 'diverged: ...' when its estimate diverged (summary.json
+    ``divergence``: the batch counts it failed)."""
+    d = summary.get("divergence")
+    return ok if not d else f"diverged at {d['at_s']:.1f} s: {d['why']}"
 
 
 def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_address: str | None = None,
@@ -270,6 +278,7 @@ def _execute(jobs, workers, dask_address, progress) -> dict:
 
 def _reports(matrix, jobs, out: Path) -> list[str]:
     from .eval import evaluate, load_estimate, load_gt
+    from .eval.evaluate import segments_of
     from .eval.report import write_report
     made = []
     by_dataset: dict[str, list[Job]] = {}
@@ -284,7 +293,7 @@ def _reports(matrix, jobs, out: Path) -> list[str]:
             try:
                 gt = load_gt(j.dataset_path)
                 evals.append(evaluate(load_estimate(run_dir), gt, matrix["align"],
-                                      name=f"{j.backend_name}_seed{j.seed}"))
+                                      name=f"{j.backend_name}_seed{j.seed}", segments=segments_of(run_dir)))
                 runs.append((run_dir, gt))
             except VigraphError:
                 continue

@@ -372,8 +372,9 @@ def _evaluate(est, gt, args, src: Path, name: str):
     truth it was compared with (a wrong-sequence ground truth is the usual cause)."""
     from .errors import EvalError
     from .eval import evaluate
+    from .eval.evaluate import segments_of
     try:
-        return evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name)
+        return evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name, segments=segments_of(src))
     except EvalError as e:
         raise EvalError(f"{src} against the ground truth {args.gt}: {e}") from None
 
@@ -460,7 +461,22 @@ def cmd_run(args) -> int:
     print(f"wrote {args.out}: {run_line(res.summary, res.init.branch)}")
     if args.viz and args.viz != "rerun":
         print(f"  Rerun recording {args.viz} (open it with `rerun {args.viz}`)")
-    return 0
+    return diverged_exit(res.summary)
+
+
+# `vigraph run` (and a batch's runs) that wrote a trajectory which diverged: its own exit code
+EXIT_DIVERGED = 3
+
+
+def diverged_exit(summary: dict) -> int:
+    """EXIT_DIVERGED with one line on stderr when the run's estimate diverged (summary.json
+    ``divergence``, vigraph.divergence), else 0."""
+    d = summary.get("divergence")
+    if not d:
+        return 0
+    print(f"vigraph: diverged: the estimate left the measurements at {d['at_s']:.1f} s ({d['why']}); the run "
+          f"folder is written, but its trajectory is wrong from there (summary.json divergence)", file=sys.stderr)
+    return EXIT_DIVERGED
 
 
 # --overwrite's rule (vigraph.io.outputs): what the command itself wrote, nothing else.
@@ -476,9 +492,25 @@ def run_line(s: dict, branch: str) -> str:
             f"{s['wall_time_s']['backend_s']:.1f} s ({rate}), initialised {s['init_at_s']:.1f} s into the data "
             f"({branch}), {s['failures_recovered']} failures recovered")
     skipped = s["estimated_from_s"] - s.get("requested_from_s", 0.0)
+    no_imu = (s.get("streams") or {}).get("frames_without_imu", {})
     if skipped > 0.5:
+        before = no_imu.get("before", {}).get("seconds", 0.0) if not s.get("requested_from_s") else 0.0
+        why = "no window initialised there"
+        if before > 0.5 * skipped:
+            why = f"no IMU readings for the first {before:.1f} s" + (
+                f", then no window initialised for {skipped - before:.1f} s" if skipped - before > 0.5 else "")
         line += (f"; the first {skipped:.1f} s{' after --t0' if s.get('requested_from_s') else ''} are not "
-                 f"estimated (no window initialised there)")
+                 f"estimated ({why})")
+    if "after" in no_imu:
+        line += f"; the last {no_imu['after']['seconds']:.1f} s are not estimated (no IMU readings after that)"
+    segs = s.get("segments") or []
+    if len(segs) > 1:
+        line += (f"; in {len(segs)} segments, each in its own world frame (split at IMU gaps the camera could not "
+                 f"bridge: summary.json gaps)")
+    if s.get("divergence"):
+        line += f"; DIVERGED at {s['divergence']['at_s']:.1f} s"
+    if s.get("segments_not_estimated"):
+        line += f"; {len(s['segments_not_estimated'])} segment(s) could not be estimated (summary.json)"
     if s.get("camera_updates") == 0:
         st = s.get("backend_stats") or {}
         updates = st.get("keyframes") or s["frames_processed"]  # the smoothers test rest per keyframe

@@ -665,10 +665,15 @@ class ImuRunConfig(_Section):
     'estimated' (the white-noise densities measured from the readings; the random walks stated). A density 5x or more from
     its measurement is warned about whatever the mode, and summary.json imu_noise gives both.
     ``check_units``: refuse densities that are per-sample sigmas (both sqrt(rate) x the measured
-    ones, imu_noise.sigma_as_density_error); off for values inflated that much on purpose."""
+    ones, imu_noise.sigma_as_density_error); off for values inflated that much on purpose.
+    ``max_gap_s``: an IMU gap (or clipped stretch) up to this long [s] that the camera's frames
+    cover is bridged - its readings filled in with the uncertainty of what nobody measured,
+    vision carrying the estimate across (vigraph/imu_gaps.py); a longer one, or one the frames do
+    not cover, ends a segment of the run, which initialises again after it (docs/faults.md)."""
 
     noise: Literal["stated", "estimated", "auto"] = "auto"
     check_units: bool = True
+    max_gap_s: Positive = 3.0
 
 
 @dataclass(frozen=True)

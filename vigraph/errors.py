@@ -53,6 +53,7 @@ INIT_REASONS = {
     "too_few_frames": "fewer frames than Theorem 1 of RR-7530 requires",
     "too_few_features": "not enough features with two or more observations",
     "no_imu": "the IMU data does not cover the window",
+    "imu_gap": "the window holds IMU readings that were not measured (a gap or a clipped sensor)",
     "no_excitation": "(nearly) constant acceleration: the scale is unobservable",
     "rank_deficient": "the linear system does not determine the unknowns",
     "degenerate_geometry": "features and camera poses are (nearly) coplanar",
@@ -81,6 +82,8 @@ INIT_HINTS = {
     "no_imu": "the IMU does not cover the camera frames: check that both clocks are ns of one epoch and the "
               "camera-IMU time offset (camera.time_offset_s)",
     "too_few_frames": "windows shorter than Theorem 1 of RR-7530 allows: more frames (init.frames)",
+    "imu_gap": "the IMU stream has gaps or clipped readings where the windows lie (summary.json gaps): a "
+               "window after them (a longer init_search_s), or a recording without them",
 }
 INIT_HINTS["no_fit"] = INIT_HINTS["cheirality"]
 

@@ -31,6 +31,8 @@ from .backends.seed import Seed, error_state, extrinsics_variances, seed_from_in
 from .geometry import so3_exp
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import DatasetError, VigraphError, VigraphWarning
+from .divergence import divergence
+from .imu_gaps import GapPlan, plan
 from .imu_noise import estimate_noise, noise_to_use, sigma_as_density_error
 from .init.extrinsic_check import inverted_extrinsics_error
 from .init import InitSearch, first_initialization, start_of_sequence
@@ -48,15 +50,17 @@ from .types import INIT_COV_LABELS, FeatureTracks, InitResult, Trajectory
 @dataclass(frozen=True, eq=False)
 class RunResult:
     """One run: the ``trajectory`` (world-from-body, one row per camera frame from the
-    back-end's first frame), the closed form's ``init``, the ``summary`` (as summary.json), the
-    run directory ``out_dir`` (None if not written) and the back-end's ``keyframes`` (frame
-    indices)."""
+    back-end's first frame; a run split at gaps holds each segment's rows, each in its own world
+    frame: summary ``segments``), the closed form's ``init`` (the first segment's), the
+    ``summary`` (as summary.json), the run directory ``out_dir`` (None if not written), the
+    back-end's ``keyframes`` (frame indices) and the effective ``config``."""
 
     trajectory: Trajectory
     init: InitResult
     summary: dict
     out_dir: Path | None
     keyframes: np.ndarray | None = None
+    config: RunConfig | None = None  # the effective configuration (the clock decided), as config.yaml
 
 
 def _time_range(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> tuple[int, int]:
@@ -454,6 +458,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     offset = camera_time_offset(ds, cfg)
     ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
     ds, imu_noise = noise_of_run(ds, cfg)
+    ds, gaps = bridged(ds, cfg)
     if log is not None:
         log.dataset(ds)
     out = check_output(out_dir, "run", overwrite, _inputs(dataset, cfg)) if out_dir is not None else None
@@ -466,7 +471,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
             with stream:
                 timings["load_s"] = time.perf_counter() - t
                 try:
-                    return _estimate(ds, cfg, spec, stream, None, offset, imu_noise, timings, out, progress, log, started)
+                    return _segments(ds, gaps, cfg, spec, stream, None, offset, imu_noise, timings, out, progress,
+                                     log, started)
                 except Exception:  # the checks a whole set of tracks passes first come first
                     check_extrinsics(ds, stream.complete())
                     raise
@@ -475,13 +481,89 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
-    return _estimate(ds, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, out, progress, log, started)
+    return _segments(ds, gaps, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, out, progress, log, started)
+
+
+def bridged(ds: Dataset, cfg: RunConfig) -> tuple[Dataset, GapPlan]:
+    """The dataset with the IMU stretches that were not measured (gaps, clipped readings) that
+    the run bridges filled in, and the plan of what is done with each (vigraph.imu_gaps.plan;
+    one warning each). A complete stream comes back unchanged."""
+    gaps = plan(ds.imu, ds.frame_t_ns, cfg.imu.max_gap_s)
+    for n in gaps.notes:
+        warnings.warn(n, VigraphWarning, stacklevel=2)
+    return dataclasses.replace(ds, imu=gaps.imu, warnings=tuple(ds.warnings) + gaps.notes), gaps
+
+
+def _segments(ds: Dataset, gaps: GapPlan, cfg: RunConfig, spec, tracks, klt_stats, offset: float, imu_noise: dict,
+              timings: dict, out: Path | None, progress: bool, log, started: float) -> RunResult:
+    """The run over each segment the gaps leave (vigraph.imu_gaps.plan: one unless a gap the run
+    cannot bridge splits it), each initialised on its own, joined into one run (summary.json
+    ``segments``, ``gaps`` and ``streams``) and written."""
+    extra = {"gaps": list(gaps.report), "streams": gaps.streams}
+    if len(gaps.segments) == 1:
+        result = _estimate(ds, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, progress, log, started, extra)
+    else:
+        parts, failed = [], []
+        for k, (t0, t1) in enumerate(gaps.segments):
+            part = dataclasses.replace(ds, imu=ds.imu.slice_time(t0, t1))
+            try:
+                parts.append(_estimate(part, cfg, spec, tracks, klt_stats, offset, imu_noise, dict(timings), progress,
+                                       log, started, extra))
+            except VigraphError as e:  # a segment that does not initialise is said, the others stand
+                failed.append({"from_s": _from_first(ds, t0), "to_s": _from_first(ds, t1), "error": str(e)})
+        if not parts:
+            raise VigraphError(f"no segment of the run could be estimated (the IMU's gaps split it in "
+                               f"{len(gaps.segments)}): {failed[0]['error']}")
+        result = joined(parts, failed, ds)
+    if out is not None:
+        write_run(out, dataclasses.replace(result, out_dir=out), result.config)
+        result = dataclasses.replace(result, out_dir=out)
+    return result
+
+
+def _from_first(ds: Dataset, t_ns: int) -> float:
+    """``t_ns`` [s] from the data's first frame."""
+    return round((int(t_ns) - int(ds.frame_t_ns[0])) * 1e-9, 3)
+
+
+# summary.json entries that add up over the segments of a run split at gaps
+_SUMMED = ("frames_processed", "frames_in_range", "camera_updates", "init_windows_tried", "failures_recovered",
+           "sequence_s")
+
+
+def joined(parts: list[RunResult], failed: list[dict], ds: Dataset) -> RunResult:
+    """One run from the runs of its segments: the trajectories' rows one after the other (each
+    segment in its own world frame, its own gauge), the first segment's initialisation and
+    summary with the counts summed and ``segments`` saying each one's span, initialisation and
+    failures (and those that could not be estimated)."""
+    trajs = [p.trajectory for p in parts]
+
+    def cat(name):
+        vals = [getattr(t, name) for t in trajs]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+    traj = Trajectory(cat("t_ns"), cat("p_W"), cat("R_W_B"), cat("v_W"), cat("b_g"), cat("b_a"), cat("cov"))
+    summary = dict(parts[0].summary)
+    for k in _SUMMED:
+        summary[k] = type(summary[k])(sum(p.summary[k] for p in parts))
+    summary["segments"] = [{"from_s": _from_first(ds, p.trajectory.t_ns[0]), "to_s": _from_first(ds, p.trajectory.t_ns[-1]),
+                            "first_frame_t_ns": int(p.trajectory.t_ns[0]), "last_frame_t_ns": int(p.trajectory.t_ns[-1]),
+                            "frames": int(len(p.trajectory)), "init_at_s": p.summary["init_at_s"],
+                            "init_branch": p.init.branch, "failures_recovered": p.summary["failures_recovered"],
+                            "backend_s": p.summary["wall_time_s"]["backend_s"]} for p in parts]
+    summary["segments_not_estimated"] = failed
+    diverged = [p.summary["divergence"] for p in parts if p.summary.get("divergence")]
+    summary["divergence"] = diverged[0] if diverged else None
+    summary["diverged_at_s"] = diverged[0]["at_s"] if diverged else None
+    keyframes = [p.keyframes for p in parts if p.keyframes is not None]
+    return RunResult(traj, parts[0].init, summary, None, np.concatenate(keyframes) if keyframes else None,
+                     parts[0].config)
 
 
 def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: float, imu_noise: dict, timings: dict,
-              out: Path | None, progress: bool, log, started: float) -> RunResult:
+              progress: bool, log, started: float, extra: dict) -> RunResult:
     """The run from its tracks on (a FeatureTracks, or the StreamedTracks of a tracker still
-    running: vigraph.frontends.track_stream): initialisation, back-end, summary, run directory."""
+    running: vigraph.frontends.track_stream): initialisation, back-end, summary (with ``extra``'s
+    entries)."""
     auto = clock_auto(cfg)
     memory = {"load": _memory()}
     t = time.perf_counter()
@@ -551,6 +633,9 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     traj = out_b.trajectory
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
     start = int(tracks.frame_t_ns[0])  # the data's first frame (the times below count from it)
+    t = time.perf_counter()
+    diverged = divergence(traj, inp.imu, cfg.gravity, start)
+    timings["divergence_check_s"] = time.perf_counter() - t
     summary = {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend, **spec.settings(inp.config),
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
@@ -569,6 +654,7 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         "peak_rss_mb": peak_rss_mb(), "memory_mb": memory,
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),
+        "diverged_at_s": None if diverged is None else diverged["at_s"], "divergence": diverged,
         "backend_stats": out_b.stats.summary(), "dataset_warnings": list(ds.warnings), "imu_noise": imu_noise,
         "features": "cam0/tracks.csv" if klt_stats is None else {
             "source": "KLT tracker", "missing_images": klt_stats.missing_images,
@@ -577,10 +663,8 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
             "rss_mb_by_frame": klt_stats.rss_mb_by_frame,
             "streamed": streamed},
     }
-    result = RunResult(traj, init, summary, out, out_b.keyframes)
-    if out is not None:
-        write_run(out, result, cfg)
-    return result
+    summary.update(extra)
+    return RunResult(traj, init, summary, None, out_b.keyframes, cfg)
 
 
 def init_json(init: InitResult) -> dict:

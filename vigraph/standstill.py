@@ -21,9 +21,10 @@ REST_MIN_TRACKS = 10
 
 def imu_at_rest(imu: ImuSamples, t0: int, t1: int, b_g, b_a, g: float) -> bool:
     """The IMU reads no rotation and only gravity over (t0, t1] [ns]: the bias-corrected
-    (b_g [rad/s], b_a [m/s^2]) means within 0.01 rad/s of zero and 0.05 m/s^2 of |g|."""
+    (b_g [rad/s], b_a [m/s^2]) means within 0.01 rad/s of zero and 0.05 m/s^2 of |g|; never
+    across readings that were filled in (ImuSamples.gaps)."""
     m = slice(int(np.searchsorted(imu.t_ns, t0, side="right")), int(np.searchsorted(imu.t_ns, t1, side="right")))
-    if m.stop - m.start < 2:
+    if m.stop - m.start < 2 or (imu.gaps and imu.gap_overlap(t0, t1)):  # (filled-in readings say nothing)
         return False
     w = np.mean(imu.gyro[m], axis=0) - b_g
     a = np.mean(imu.accel[m], axis=0) - b_a

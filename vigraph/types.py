@@ -63,30 +63,79 @@ def _set(obj, name, value):
 
 
 @dataclass(frozen=True, eq=False)
+class ImuGap:
+    """A stretch (t0_ns, t1_ns) [ns] of an IMU stream whose readings were not measured (a gap
+    in the stream, or a sensor clipped at its range) and were filled in (vigraph/imu_gaps.py),
+    with the 1-sigma of the true readings' departure from the fill over it: ``accel_sigma``
+    [m/s^2], ``gyro_sigma`` [rad/s]. The back-ends integrate across it with the noise density
+    raised to sqrt(density^2 + sigma^2 T) (T its length): the uncertainty of readings nobody
+    measured."""
+
+    t0_ns: int
+    t1_ns: int
+    accel_sigma: float
+    gyro_sigma: float
+
+    def __post_init__(self):
+        _set(self, "t0_ns", int(self.t0_ns))
+        _set(self, "t1_ns", int(self.t1_ns))
+        if self.t1_ns <= self.t0_ns:
+            raise ValueError(f"ImuGap: t1_ns {self.t1_ns} must follow t0_ns {self.t0_ns}")
+        for name in ("accel_sigma", "gyro_sigma"):
+            v = float(getattr(self, name))
+            if not np.isfinite(v) or v < 0:
+                raise ValueError(f"ImuGap.{name}: must be finite and >= 0, got {v}")
+            _set(self, name, v)
+
+    @property
+    def length_s(self) -> float:
+        """Its length [s]."""
+        return (self.t1_ns - self.t0_ns) * 1e-9
+
+
+@dataclass(frozen=True, eq=False)
 class ImuSamples:
     """IMU readings in the body frame B.
 
     t_ns : (N,) int64 strictly increasing [ns]; gyro : (N, 3) [rad/s]; accel : (N, 3) specific
-    force [m/s^2] (at rest it reads +g upwards).
+    force [m/s^2] (at rest it reads +g upwards); gaps : the stretches whose readings were filled
+    in, not measured (:class:`ImuGap`, in time order; none for a complete stream).
     """
 
     t_ns: np.ndarray
     gyro: np.ndarray
     accel: np.ndarray
+    gaps: tuple = ()
 
     def __post_init__(self):
         _set(self, "t_ns", _time_array(self.t_ns, "ImuSamples.t_ns"))
         n = len(self.t_ns)
         _set(self, "gyro", _frozen_array(self.gyro, "ImuSamples.gyro", shape=(n, 3)))
         _set(self, "accel", _frozen_array(self.accel, "ImuSamples.accel", shape=(n, 3)))
+        gaps = tuple(self.gaps)
+        if any(not isinstance(g, ImuGap) for g in gaps):
+            raise ValueError("ImuSamples.gaps: ImuGap entries expected")
+        if any(a.t1_ns > b.t0_ns for a, b in zip(gaps, gaps[1:])):
+            raise ValueError("ImuSamples.gaps: overlapping or out of order")
+        _set(self, "gaps", gaps)
 
     def __len__(self) -> int:
         return len(self.t_ns)
 
     def slice_time(self, t0_ns: int, t1_ns: int) -> "ImuSamples":
-        """Samples with t0_ns <= t <= t1_ns (a new object)."""
+        """Samples with t0_ns <= t <= t1_ns (a new object), with the gaps that overlap them."""
         m = (self.t_ns >= t0_ns) & (self.t_ns <= t1_ns)
-        return ImuSamples(self.t_ns[m], self.gyro[m], self.accel[m])
+        return ImuSamples(self.t_ns[m], self.gyro[m], self.accel[m],
+                          tuple(g for g in self.gaps if g.t1_ns > t0_ns and g.t0_ns < t1_ns))
+
+    def gap_overlap(self, t0_ns: int, t1_ns: int) -> list[tuple["ImuGap", float]]:
+        """[(gap, seconds of it inside [t0_ns, t1_ns])] for the gaps that overlap the interval."""
+        out = []
+        for g in self.gaps:
+            ov = min(g.t1_ns, t1_ns) - max(g.t0_ns, t0_ns)
+            if ov > 0:
+                out.append((g, ov * 1e-9))
+        return out
 
 
 @dataclass(frozen=True)

@@ -50,16 +50,59 @@ def load_estimate(path: str | Path) -> Trajectory:
     return read_ground_truth(path, what="estimate file")  # the same readers: TUM / EuRoC csv / Kimera csv
 
 
+def segments_of(path: str | Path) -> list[tuple[int, int]] | None:
+    """The segments [(first, last frame time [ns])] of a run directory split at gaps (its
+    summary.json ``segments``: each estimated in its own world frame), or None."""
+    summary = Path(path) / "summary.json"
+    if not Path(path).is_dir() or not summary.exists():
+        return None
+    import json
+    try:
+        segs = json.loads(summary.read_text()).get("segments")
+    except (OSError, ValueError):
+        return None
+    return [(int(g["first_frame_t_ns"]), int(g["last_frame_t_ns"])) for g in segs] if segs else None
+
+
 # Below this share of an estimate's poses scored, evaluate() says so.
 MIN_SCORED_SHARE = 0.9
 
 
+def _aligned(e: Trajectory, g: Trajectory, method: str, n_first, parts) -> tuple[Alignment, Trajectory, list]:
+    """(the alignment, the estimate aligned, per part [(mask, alignment)]): one alignment, or
+    with ``parts`` (masks of a run's segments, each in its own world frame) each part aligned on
+    its own and the whole scored together in the ground truth's frame."""
+    if not parts:
+        al = align(e, g, method, n_first)
+        return al, al.apply(e), []
+    pieces, each = [], []
+    for m in parts:
+        al_k = align(e.select(m), g.select(m), method, n_first)
+        pieces.append(al_k.apply(e.select(m)))
+        each.append((m, al_k))
+    def cat(name):
+        vals = [getattr(t, name) for t in pieces]
+        return None if any(v is None for v in vals) else np.concatenate(vals)
+    ea = Trajectory(cat("t_ns"), cat("p_W"), cat("R_W_B"), cat("v_W"), cat("b_g"), cat("b_a"), cat("cov"))
+    return each[0][1], ea, each
+
+
 def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: int | None = None,
-             rpe_lengths=None, name: str = "estimate", max_gap_ns: int = 20_000_000) -> Evaluation:
+             rpe_lengths=None, name: str = "estimate", max_gap_ns: int = 20_000_000,
+             segments: list[tuple[int, int]] | None = None) -> Evaluation:
     """All metrics of one estimate (JSON-ready dict in Evaluation.metrics). Ground truth that
     covers less than MIN_SCORED_SHARE of the estimate's poses is warned about (the metrics
-    score only the part it covers; ``poses_scored_share``)."""
+    score only the part it covers; ``poses_scored_share``). ``segments``: a run split at gaps
+    (:func:`segments_of`): each segment aligned on its own (its own world frame), scored alone
+    (``segments`` in the metrics) and all together (the metrics at the top)."""
     e, g = associate(est, gt, max_gap_ns)
+    parts = None
+    if segments and len(segments) > 1:
+        parts = [(e.t_ns >= a) & (e.t_ns <= b) for a, b in segments]
+        parts = [m for m in parts if m.sum() >= 2]
+        keep = np.any(parts, axis=0) if parts else np.zeros(len(e), bool)
+        e, g = e.select(keep), g.select(keep)
+        parts = [m[keep] for m in parts]
     share = len(e) / max(len(est), 1)
     if share < MIN_SCORED_SHARE:
         t0 = est.t_ns[0]
@@ -67,8 +110,7 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
                       f"within {max_gap_ns * 1e-6:.0f} ms: the ground truth covers {(gt.t_ns[0] - t0) * 1e-9:.1f} to "
                       f"{(gt.t_ns[-1] - t0) * 1e-9:.1f} s of the estimate's 0 to {(est.t_ns[-1] - t0) * 1e-9:.1f} s, "
                       f"and the metrics score that part only", VigraphWarning, stacklevel=2)
-    al = align(e, g, method, n_first)
-    ea = al.apply(e)
+    al, ea, each = _aligned(e, g, method, n_first, parts)
     out = {"name": name, "alignment": method, "aligned_on": n_first or "all",
            "poses_matched": len(e), "poses_estimated": len(est), "poses_scored_share": share,
            "path_length_m": float(M.path_distances(g.p_W)[-1]),
@@ -76,7 +118,16 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
            "ate": M.ate(ea, g)}
     out["ate_pct_of_distance"] = (100 * out["ate"]["translation"]["rmse"] / out["path_length_m"]
                                   if out["path_length_m"] > 0 else float("nan"))
-    if len(e) >= 3:
+    if each:
+        out["segments"] = []
+        for m, al_k in each:
+            ek, gk = e.select(m), g.select(m)
+            seg = {"first_t_ns": int(ek.t_ns[0]), "last_t_ns": int(ek.t_ns[-1]), "poses": int(m.sum()),
+                   "path_length_m": float(M.path_distances(gk.p_W)[-1]), "ate": M.ate(al_k.apply(ek), gk)}
+            seg["ate_pct_of_distance"] = (100 * seg["ate"]["translation"]["rmse"] / seg["path_length_m"]
+                                          if seg["path_length_m"] > 0 else float("nan"))
+            out["segments"].append(seg)
+    elif len(e) >= 3:
         s = align(e, g, "sim3", n_first if (n_first or 0) > 1 else None).s
         out["sim3_scale"] = s
         out["scale_error_pct"] = M.scale_error_pct(s)
@@ -89,7 +140,7 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
         # in the estimator's own gauge: aligned on its first pose (position and yaw), where a
         # filter's or smoother's covariance starts; aligned on all poses, the first poses' errors
         # grow by the alignment's shift while their covariance is near zero (NEES ~1e5)
-        nees = M.nees(align(e, g, "posyaw", 1).apply(e), g)
+        nees = M.nees(_aligned(e, g, "posyaw", 1, parts)[1], g)
     if nees is not None:
         lo, hi = M.nees_bounds(3)
         out["nees"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)),

@@ -60,6 +60,11 @@ def rotation_errors(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel)
         return None
     starts = starts[np.unique(np.linspace(0, len(starts) - 1, min(MAX_PAIRS, len(starts))).astype(int))]
     ends = inside[np.minimum(np.searchsorted(t_in, t[starts] + gap), len(t_in) - 1)]
+    if imu.gaps:  # a pair across readings that were filled in says nothing of the extrinsics
+        measured = np.array([not imu.gap_overlap(int(t[i]), int(t[j])) for i, j in zip(starts, ends)], bool)
+        starts, ends = starts[measured], ends[measured]
+        if len(starts) == 0:
+            return None
     frames = np.unique(np.concatenate([starts, ends]))
     pre = preintegrate(imu, t[frames], np.zeros(3))
     at = {int(f): k for k, f in enumerate(frames)}

@@ -220,6 +220,11 @@ def initialize(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig,
     feature subsets (robust.py), and features whose refined residual still fails the
     chi-square gate at ``gate_prob`` (drifting tracks) are dropped and it is solved once more."""
     t_start = time.perf_counter()
+    gaps = imu.gap_overlap(int(win.frame_t_ns[0]), int(win.frame_t_ns[-1]))
+    if gaps:  # readings filled in (vigraph.imu_gaps): the closed form takes its IMU as measured
+        g = gaps[0][0]
+        raise InitError("imu_gap", f"the window holds {sum(o for _, o in gaps) * 1e3:.0f} ms of IMU readings that "
+                        f"were not measured (a {g.length_s * 1e3:.0f} ms gap or clipped stretch)")
     first_error = None
     try:
         res = _solve_window(imu, win, noise, cfg, gravity)

@@ -86,6 +86,8 @@ def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, c
     image = TrackDisparity(tracks, first)
 
     def still(k: int) -> bool:
+        if imu.gaps and imu.gap_overlap(int(t[first]), int(t[k])):  # filled-in readings say nothing
+            return False
         if not imu_still(imu, int(t[first]), int(t[k]), cfg.standstill_accel, cfg.standstill_gyro):
             return False
         if k > first and _moved_off(imu, int(t[first]), int(t[k]) - int(GROW_STEP_S * 1e9), int(t[k])):

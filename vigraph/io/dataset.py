@@ -150,8 +150,8 @@ def condition_imu(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, rate_hz: f
         if big.size:
             notes.append(f"{where}: {big.size} IMU gap(s) longer than {IMU_GAP_PERIODS:g} sample periods "
                          f"({period * 1e-6:.2f} ms), the first at {position(int(row[big[0] + 1]))}: "
-                         f"{dt[big[0]] * 1e-6:.1f} ms, the longest {dt[big].max() * 1e-6:.1f} ms; the "
-                         f"integration spans them")
+                         f"{dt[big[0]] * 1e-6:.1f} ms, the longest {dt[big].max() * 1e-6:.1f} ms (a run bridges "
+                         f"them or splits at them: summary.json gaps)")
         regular = np.delete(dt, big)
         jitter = float(np.std(regular) / np.mean(regular)) if regular.size > 1 else 0.0
         if jitter > IRREGULAR_STD:

@@ -111,6 +111,29 @@ class ImuPropagator:
         self._gqg = _gqg(self.Qc)
         self.g = np.array([0.0, 0.0, -gravity])
 
+    def _chain(self, Rm: np.ndarray, a_m: np.ndarray, h: np.ndarray, grid: np.ndarray) -> tuple:
+        """(Phi, Q_d) over the sample intervals of ``grid``: kernels.chain_transitions with the
+        densities, and for the intervals inside a stretch of filled-in readings (ImuSamples.gaps)
+        the densities raised by what nobody measured (vigraph.imu_gaps: n^2 + sigma^2 T), the runs
+        of equal noise chained one after the other (Phi = Phi_b Phi_a, Q = Phi_b Q_a Phi_b^T + Q_b)."""
+        gaps = self.imu.gap_overlap(int(grid[0]), int(grid[-1])) if self.imu.gaps else []
+        if not gaps:
+            return chain_transitions(Rm, a_m, h, self._gqg)
+        mid = grid[:-1] + np.diff(grid) // 2
+        noise = np.zeros((len(h), 2))  # the sigma^2 T added to the gyro's and the accelerometer's density^2
+        for g, _ in gaps:
+            inside = (mid > g.t0_ns) & (mid < g.t1_ns)
+            noise[inside] += [g.gyro_sigma ** 2 * g.length_s, g.accel_sigma ** 2 * g.length_s]
+        Phi, Q = np.eye(15), np.zeros((15, 15))
+        cut = np.flatnonzero(np.any(np.diff(noise, axis=0) != 0, axis=1)) + 1
+        for lo, hi in zip(np.r_[0, cut], np.r_[cut, len(h)]):
+            gqg = self._gqg.copy()
+            gqg[0:3] += noise[lo, 0]
+            gqg[6:9] += noise[lo, 1]
+            P, Qr = chain_transitions(Rm[lo:hi], a_m[lo:hi], h[lo:hi], gqg)
+            Phi, Q = P @ Phi, P @ Q @ P.T + Qr
+        return Phi, 0.5 * (Q + Q.T)
+
     def gyro_at(self, t_ns: int) -> np.ndarray:
         """The gyro reading [rad/s] at t_ns (the cubic through the nearby samples)."""
         return readings_at(self.imu, np.array([t_ns]))[0, :3]
@@ -156,7 +179,7 @@ class ImuPropagator:
         v_k = v + np.concatenate([np.zeros((1, 3)), np.cumsum(dv, axis=0)])
         p1 = p + np.sum(hc * v_k[:-1] + 0.5 * self.g * hc * hc + hc * hc / 6.0 * (f_g[:-1] + 2 * f_m), axis=0)
         v1 = v_k[-1]
-        Phi_tot, Q_tot = chain_transitions(np.ascontiguousarray(Rm), np.ascontiguousarray(a_m), h, self._gqg)
+        Phi_tot, Q_tot = self._chain(np.ascontiguousarray(Rm), np.ascontiguousarray(a_m), h, grid)
         if fe is not None:
             v_fe, p_fe = fe
             dt = (t1 - t0) * 1e-9

@@ -23,6 +23,8 @@ explicit landmarks' GenericProjectionFactor takes the observation's body_P_senso
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 import gtsam
@@ -111,11 +113,28 @@ class ImuStream:
     cubic through the nearby samples) and the acceleration turned to the step's midpoint
     attitude, so GTSAM's constant-reading step becomes a midpoint rule."""
 
-    def __init__(self, imu: ImuSamples, params, substeps: int = 2):
+    def __init__(self, imu: ImuSamples, params, substeps: int = 2, noise: ImuNoise | None = None,
+                 gravity: float | None = None, integration_sigma: float | None = None):
         self.imu = imu
         self.params = params
         self.substeps = max(1, int(substeps))
         self._y = np.hstack([imu.gyro, imu.accel])
+        self._gap_args = (noise, gravity, integration_sigma)  # for the params across a gap
+
+    def params_for(self, t0: int, t1: int):
+        """The preintegration's params from t0 to t1 [ns]: the stream's, or across readings that
+        were filled in (ImuSamples.gaps) the same with the gyro and accelerometer densities
+        raised by what nobody measured (vigraph.imu_gaps.raised_density): the IMU factor across
+        a gap carries that uncertainty, and vision carries the estimate across."""
+        gaps = self.imu.gap_overlap(t0, t1) if self.imu.gaps else []
+        noise, gravity, sigma = self._gap_args
+        if not gaps or noise is None:
+            return self.params
+        from ...imu_gaps import raised_density
+        L = (t1 - t0) * 1e-9
+        raised = dataclasses.replace(noise, gyro_noise_density=raised_density(noise.gyro_noise_density, gaps, L, "gyro"),
+                                     accel_noise_density=raised_density(noise.accel_noise_density, gaps, L, "accel"))
+        return imu_params(raised, gravity, sigma)
 
     def preintegrate(self, t0: int, t1: int, bias) -> "gtsam.PreintegratedCombinedMeasurements":
         """The readings from t0 to t1 [ns] preintegrated at ``bias`` (a ConstantBias)."""
@@ -135,7 +154,7 @@ class ImuStream:
         w = y[:, :3] - bias.gyroscope()
         a = y[:, 3:] - bias.accelerometer()
         a_mid = np.einsum("nij,nj->ni", so3_exp(0.5 * w * dt[:, None]), a) + bias.accelerometer()
-        pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias)
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params_for(t0, t1), bias)
         for k in range(len(dt)):
             if dt[k] > 0:
                 pim.integrateMeasurement(a_mid[k], y[k, :3], dt[k])
@@ -413,6 +432,9 @@ def joint_covariances(marginals, js) -> dict:
     return out
 
 
+# The least inlier points a keyframe's pose from vision needs (KeyframeFactors.resection).
+RESECTION_MIN_POINTS = 8
+
 # Seconds of IMU readings kept either side of a stretch's frames (KeyframeFactors.between):
 # preintegration interpolates at the frame times from the samples around them.
 IMU_MARGIN_S = 1.0
@@ -432,7 +454,7 @@ class KeyframeFactors:
         self.params = imu_params(noise, gravity, cfg.integration_sigma)
         self.bias_walks_raised = bias_walks(noise)[1]  # {name: (stated, used)}
         self.gauge_cap_m = gauge_cap_m(noise, cfg.integration_sigma, cfg.keyframe_interval_s)
-        self.stream = ImuStream(imu, self.params, cfg.imu_substeps)
+        self.stream = ImuStream(imu, self.params, cfg.imu_substeps, noise, gravity, cfg.integration_sigma)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None)
 
@@ -534,6 +556,43 @@ class KeyframeFactors:
         tau = np.r_[w, nav.pose().rotation().matrix().T @ nav.velocity()]
         values.insert(C(j), CameraCalibration.camera_value(nav.pose(), E, td, tau))
         graph.add(self.calib.tie(j, X(j), tau))
+
+    def resection(self, pose0, points: np.ndarray, z: np.ndarray):
+        """The body pose (Pose3) that projects the world points ``points`` (n, 3) onto the
+        measured pixels ``z`` (n, 2: :meth:`observations`' raw or undistorted) through the
+        camera, by Levenberg-Marquardt from ``pose0`` with a Huber loss at the outlier threshold:
+        a keyframe's pose from vision where the IMU measured nothing (runner.py: the
+        prediction across a gap). None when fewer than RESECTION_MIN_POINTS points are inliers of
+        the result or it does not converge."""
+        if len(points) < RESECTION_MIN_POINTS:
+            return None
+        from gtsam.symbol_shorthand import L
+        proj = self.proj
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.outlier_threshold),
+                                               proj.noise)
+        cls = gtsam.GenericProjectionFactorCal3DS2 if proj.raw else gtsam.GenericProjectionFactorCal3_S2
+        B_P_C = gtsam.Pose3(proj.cam.T_B_C)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        fixed = gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
+        for i, (p, uv) in enumerate(zip(points, z)):
+            graph.add(cls(np.asarray(uv[:2], float), noise, X(0), L(i), proj.K, False, False, B_P_C))
+            graph.add(gtsam.PriorFactorPoint3(L(i), np.asarray(p, float), fixed))
+            values.insert(L(i), np.asarray(p, float))
+        values.insert(X(0), pose0)
+        try:
+            out = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+        except RuntimeError:
+            return None
+        pose = out.atPose3(X(0))
+        cam = gtsam.PinholeCameraCal3DS2(pose.compose(B_P_C), proj.K) if proj.raw else \
+            gtsam.PinholeCameraCal3_S2(pose.compose(B_P_C), proj.K)
+        inliers = 0
+        for p, uv in zip(points, z):
+            try:
+                inliers += np.linalg.norm(cam.project(np.asarray(p, float)) - uv[:2]) < self.cfg.outlier_threshold
+            except RuntimeError:  # behind the camera
+                pass
+        return pose if inliers >= RESECTION_MIN_POINTS else None
 
     def triangulate(self, obs, values):
         """The smart factor's triangulation of [(keyframe index, pixel)] at ``values`` (a Point3;

@@ -97,6 +97,7 @@ class SmootherStats(BackendStats):
     isam2_gated_at_solution: int = 0
     isam2_final_error: tuple = ()
     recoveries: tuple = ()
+    keyframes_resected: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -143,6 +144,7 @@ class _Record:
     gated_at_solution: int = 0
     final_error: list = field(default_factory=list)  # the graph's error before and after
     recoveries: list = field(default_factory=list)  # each recovery: when, how, its cost, what was lost
+    resections: int = 0  # keyframes started from vision across filled-in IMU readings
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -172,7 +174,8 @@ class _Record:
                              solver_restarts=self.restarts, gauge_anchors=self.gauge_anchors,
                              isam2_final_iterations=self.final_iterations,
                              isam2_gated_at_solution=self.gated_at_solution,
-                             isam2_final_error=tuple(self.final_error), recoveries=tuple(self.recoveries), **extra)
+                             isam2_final_error=tuple(self.final_error), recoveries=tuple(self.recoveries),
+                             keyframes_resected=self.resections, **extra)
 
 
 def restart_seed(seed: Seed) -> Seed:
@@ -270,7 +273,7 @@ class IncrementalSmoother:
             values = gtsam.Values()
             if j > 0:
                 factor, pim = self.f.imu_factor(j, int(keyframes[j - 1]), f, b)
-                nav = pim.predict(nav, b)
+                nav = self._across_gap(j, f, pim.predict(nav, b), nav)
             if j != self.first_j:
                 graph.add(factor)
             elif self._bare:  # after a restart that did not take (_restart)
@@ -323,6 +326,43 @@ class IncrementalSmoother:
             self.record.rss_mb.append(rss_mb())
         self._finish(est, covs)
         return est, covs
+
+    def _across_gap(self, j: int, f: int, predicted, previous):
+        """Keyframe j's start: the IMU's prediction ``predicted``; where the readings since the
+        last keyframe were filled in (ImuSamples.gaps, vigraph/imu_gaps.py) the IMU measured
+        nothing, and a smart factor linearised at a prediction a tenth of a radian off is an
+        outlier that never comes back: the pose from vision instead - the tracks' landmarks
+        triangulated at the current estimate, resected (KeyframeFactors.resection) - and the
+        velocity from the positions, when there are enough of them."""
+        imu = self.f.imu
+        t0, t1 = int(self.t[self.kfs[j - 1]]), int(self.t[f])
+        if not imu.gaps or not imu.gap_overlap(t0, t1) or j - 1 < self.first_j:
+            return predicted
+        try:
+            values = self._values()
+        except GTSAM_ERRORS:
+            return predicted
+        ids, z = self.f.observations(f)
+        points, pixels = [], []
+        for tid, zz in zip(ids.tolist(), z):
+            tr = self.tracks.get(tid)
+            obs = [o for o in tr.obs if o[0] >= self.first_j] if tr is not None else []
+            if len(obs) >= 2:
+                p = self.f.triangulate(obs, values)
+                if p is not None:
+                    points.append(p)
+                    pixels.append(zz)
+        pose = self.f.resection(predicted.pose(), np.array(points), np.array(pixels))
+        if pose is None:
+            return predicted
+        dt = (t1 - t0) * 1e-9
+        v = (pose.translation() - previous.pose().translation()) / dt
+        self.record.resections += 1
+        return gtsam.NavState(pose, v)
+
+    def _values(self):
+        """The solver's current estimate (a Values)."""
+        raise NotImplementedError
 
     def _time_s(self, j: int) -> float:
         """Keyframe j's time [s] from the data's first frame (as summary.json counts)."""
@@ -717,6 +757,9 @@ class Isam2Smoother(IncrementalSmoother):
         return (gtsam.NavState(s.calculateEstimatePose3(X(j)), s.calculateEstimateVector(V(j))),
                 s.calculateEstimateConstantBias(B(j)))
 
+    def _values(self):
+        return self.solver.calculateEstimate()
+
     def _calibration_estimate(self):
         s, c = self.solver, self.f.calib
         return (s.calculateEstimatePose3(E_KEY) if c.extrinsics is not None else c.T_B_C,
@@ -869,6 +912,9 @@ class FixedLagSmoother(IncrementalSmoother):
     def _estimate(self, j):
         c = self.current
         return gtsam.NavState(c.atPose3(X(j)), c.atVector(V(j))), c.atConstantBias(B(j))
+
+    def _values(self):
+        return self.current
 
     def _calibration_estimate(self):
         v, c = self.current, self.f.calib
