@@ -66,15 +66,25 @@ def test_a_covariance_that_explodes_or_collapses_is_named(truth):
     assert "collapses" in divergence(dataclasses.replace(gt, cov=small), truth.imu, 9.81, int(gt.t_ns[0]))["why"]
 
 
-@register_backend("test-diverging", offset_pass=False, help="(tests) dead reckoning that jumps half-way")
 def _diverging(inp):
+    """(tests) dead reckoning that jumps half-way."""
     out = run_imu_only(inp)
     p = out.trajectory.p_W.copy()
     p[len(p) // 2:] += [5.0, 0.0, 0.0]
     return dataclasses.replace(out, trajectory=dataclasses.replace(out.trajectory, p_W=p))
 
 
-def test_a_diverged_run_exits_with_its_own_code(tmp_path, capsys):
+@pytest.fixture
+def diverging_backend(monkeypatch):
+    """The back-end 'test-diverging' registered for one test (the registry's names are the CLI's
+    choices: no other test sees it)."""
+    from vigraph.backends import base
+    base._load_builtins()
+    monkeypatch.setattr(base, "_REGISTRY", dict(base._REGISTRY))
+    register_backend("test-diverging", offset_pass=False, help="(tests) dead reckoning that jumps")(_diverging)
+
+
+def test_a_diverged_run_exits_with_its_own_code(tmp_path, capsys, diverging_backend):
     res = simulate("msckf-circle", SimConfig(duration=6.0), seed=4)
     ds = tmp_path / "ds"
     write_dataset(res, ds)

@@ -103,3 +103,45 @@ def test_a_restart_that_fails_again_does_not_escape(circle, monkeypatch):
     assert calls["n"] == 2 and s["failures_recovered"] == 3
     assert s["recoveries"][0]["how"].startswith("no solver took")
     assert len(hit.trajectory) == hit.summary["frames_processed"] and np.all(np.isfinite(hit.trajectory.p_W))
+
+
+@pytest.mark.parametrize("mode", ["isam2", "batch"])
+def test_one_refused_marginal_loses_only_its_own_rows(circle, monkeypatch, mode, tmp_path):
+    """A keyframe whose marginal every query refuses (the solver's and the retry's, or the
+    batch's joint query and then its own): its rows go without a covariance ('nan' in
+    states.csv) and summary.json covariance_gaps says when and why; every other row keeps its
+    own, as the undisturbed run has it."""
+    from vigraph.backends.smoother import factors, runner
+    from vigraph.io.states import read_states
+    ds, res, _ = circle
+    cfg = run_cfg(pixel=res.pixel_noise, mode=mode)
+    clean = run(ds, cfg)
+    bad = 40 if mode == "isam2" else 81  # (the batch's keyframes are every frame)
+    key = runner.X(bad)
+    real = (runner.keyframe_covariance, factors.joint_covariances)
+
+    class Refusing:
+        """A marginals object refusing ``key``."""
+        def __init__(self, m):
+            self.m = m
+
+        def marginalCovariance(self, k):
+            if k == key:
+                raise RuntimeError(INJECTED)
+            return self.m.marginalCovariance(k)
+
+        def jointMarginalCovariance(self, keys):
+            if key in keys:
+                raise RuntimeError(INJECTED)
+            return self.m.jointMarginalCovariance(keys)
+    monkeypatch.setattr(runner, "keyframe_covariance", lambda s, j, nav: real[0](Refusing(s), j, nav))
+    monkeypatch.setattr(runner, "joint_covariances", lambda m, js, missing=None: real[1](Refusing(m), js, missing))
+    hit = run(ds, cfg, tmp_path / "run")
+    gaps = hit.summary["covariance_gaps"]
+    assert len(gaps) == 1 and INJECTED in gaps[0]["why"]
+    has = hit.trajectory.has_cov
+    assert 1 <= (~has).sum() <= 3 and has.sum() == len(has) - gaps[0]["rows"]  # its own rows only
+    np.testing.assert_allclose(hit.trajectory.cov[has], clean.trajectory.cov[has], rtol=1e-6, atol=1e-12)
+    states = read_states(tmp_path / "run" / "states.csv")
+    assert np.array_equal(states.has_cov, has)
+    assert hit.summary["backend_stats"]["covariance_failures"] == 1

@@ -655,6 +655,7 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         "realtime_factor": float(duration / timings["backend_s"]) if timings["backend_s"] > 0 else None,
         "failures_recovered": int(out_b.stats.failures_recovered),
         "diverged_at_s": None if diverged is None else diverged["at_s"], "divergence": diverged,
+        "covariance_gaps": covariance_gaps(traj, start, getattr(out_b.stats, "covariance_gaps", ())),
         "backend_stats": out_b.stats.summary(), "dataset_warnings": list(ds.warnings), "imu_noise": imu_noise,
         "features": "cam0/tracks.csv" if klt_stats is None else {
             "source": "KLT tracker", "missing_images": klt_stats.missing_images,
@@ -665,6 +666,30 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     }
     summary.update(extra)
     return RunResult(traj, init, summary, None, out_b.keyframes, cfg)
+
+
+def covariance_gaps(traj: Trajectory, t_first_ns: int, why: tuple = ()) -> list:
+    """summary.json's ``covariance_gaps``: each stretch of rows without a covariance in a
+    trajectory that has them elsewhere (a keyframe whose marginal was refused loses only its own
+    rows), from / to [s] from the first frame, its rows, and why (the back-end's reasons for the
+    keyframes in it: BackendStats covariance_gaps)."""
+    if traj.cov is None:
+        return []
+    miss = ~traj.has_cov
+    out, k = [], 0
+    while k < len(miss):
+        if not miss[k]:
+            k += 1
+            continue
+        e = k
+        while e + 1 < len(miss) and miss[e + 1]:
+            e += 1
+        a, b = (int(traj.t_ns[k]) - t_first_ns) * 1e-9, (int(traj.t_ns[e]) - t_first_ns) * 1e-9
+        reasons = sorted({w["why"] for w in why if a - 1e-6 <= w["t_s"] <= b + 1e-6})
+        out.append({"from_s": round(a, 3), "to_s": round(b, 3), "rows": int(e - k + 1),
+                    "why": "; ".join(reasons) or "its keyframes' marginal covariances could not be computed"})
+        k = e + 1
+    return out
 
 
 def init_json(init: InitResult) -> dict:

@@ -361,7 +361,8 @@ class Trajectory:
     t_ns : (N,) int64 strictly increasing [ns]; p_W : (N, 3) body position in W [m];
     R_W_B : (N, 3, 3) body-to-world rotation, or None for position-only ground truth (leica0);
     v_W : (N, 3) velocity in W [m/s]; b_g : (N, 3) [rad/s]; b_a : (N, 3) [m/s^2];
-    cov : (N, k, k), k = 6 for [rotation, position] or 9 for [rotation, position, velocity]
+    cov : (N, k, k), k = 6 for [rotation, position] or 9 for [rotation, position, velocity]; a
+    row of NaN where that pose has none (:attr:`has_cov`)
     (rotation as a right-perturbation R = R_hat Exp(dtheta), in radians).
     """
 
@@ -386,13 +387,25 @@ class Trajectory:
                 _set(self, name, _frozen_array(getattr(self, name), f"Trajectory.{name}",
                                                shape=(n, 3)))
         if self.cov is not None:
-            cov = _frozen_array(self.cov, "Trajectory.cov", shape=(n, None, None))
+            cov = _frozen_array(self.cov, "Trajectory.cov", shape=(n, None, None), finite=False)
             if cov.shape[1] not in (6, 9) or cov.shape[1] != cov.shape[2]:
                 raise ValueError(f"Trajectory.cov: expected (N, 6, 6) or (N, 9, 9), got {cov.shape}")
+            finite = np.isfinite(cov).reshape(n, -1)
+            partial = np.flatnonzero(finite.any(axis=1) & ~finite.all(axis=1))
+            if len(partial) or np.any(np.isinf(cov)):
+                bad = int(partial[0]) if len(partial) else int(np.argwhere(np.isinf(cov))[0][0])
+                raise ValueError(f"Trajectory.cov: row {bad} is neither a covariance nor all NaN (no covariance)")
             _set(self, "cov", cov)
 
     def __len__(self) -> int:
         return len(self.t_ns)
+
+    @property
+    def has_cov(self) -> np.ndarray:
+        """(N,) bool: the rows that have a covariance."""
+        if self.cov is None:
+            return np.zeros(len(self), bool)
+        return np.isfinite(self.cov[:, 0, 0])
 
     @property
     def has_orientation(self) -> bool:

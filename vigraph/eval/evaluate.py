@@ -143,10 +143,12 @@ def evaluate(est: Trajectory, gt: Trajectory, method: str = "posyaw", n_first: i
         nees = M.nees(_aligned(e, g, "posyaw", 1, parts)[1], g)
     if nees is not None:
         lo, hi = M.nees_bounds(3)
+        fin = {k: v[np.isfinite(v)] for k, v in nees.items()}  # (the poses with a covariance)
         out["nees"] = {k: {"mean": float(np.mean(v)), "median": float(np.median(v)),
                            "bounds_95_single_pose": [lo, hi], "gauge": "first pose (position + yaw)",
-                           "fraction_inside": float(np.mean((v >= lo) & (v <= hi)))}
-                       for k, v in nees.items()}
+                           "fraction_inside": float(np.mean((v >= lo) & (v <= hi))),
+                           "poses_with_covariance": int(len(v))}
+                       for k, v in fin.items()}
     return Evaluation(name, out, ea, g, al, nees)
 
 

@@ -150,16 +150,19 @@ def drift_and_tilt(est: Trajectory, gt: Trajectory) -> dict:
 
 
 def nees(est: Trajectory, gt: Trajectory) -> dict | None:
-    """Per-pose NEES of position and orientation (3 dof each) where covariances exist."""
-    if est.cov is None:
+    """Per-pose NEES of position and orientation (3 dof each) where covariances exist (NaN for
+    the poses without one)."""
+    if est.cov is None or not est.has_cov.any():
         return None
-    ep = est.p_W - gt.p_W
-    Pp = est.cov[:, 3:6, 3:6]
-    out = {"position": np.einsum("ni,ni->n", ep, np.linalg.solve(Pp, ep[:, :, None])[:, :, 0])}
+    ok = est.has_cov
+
+    def nees_of(e, P):
+        out = np.full(len(est), np.nan)
+        out[ok] = np.einsum("ni,ni->n", e[ok], np.linalg.solve(P[ok], e[ok][:, :, None])[:, :, 0])
+        return out
+    out = {"position": nees_of(est.p_W - gt.p_W, est.cov[:, 3:6, 3:6])}
     if est.R_W_B is not None and gt.R_W_B is not None:
-        er = so3_log(np.swapaxes(est.R_W_B, 1, 2) @ gt.R_W_B)
-        Pr = est.cov[:, 0:3, 0:3]
-        out["orientation"] = np.einsum("ni,ni->n", er, np.linalg.solve(Pr, er[:, :, None])[:, :, 0])
+        out["orientation"] = nees_of(so3_log(np.swapaxes(est.R_W_B, 1, 2) @ gt.R_W_B), est.cov[:, 0:3, 0:3])
     return out
 
 

@@ -49,11 +49,13 @@ def read_states(path: str | Path) -> Trajectory:
         return None if np.isnan(a).any() else a
     sig = f[:, 16:25]
     cov = None
-    k = 9 if np.isfinite(sig).all() else (6 if np.isfinite(sig[:, :6]).all() else 0)
+    rows = np.isfinite(sig[:, :6]).all(axis=1)  # (a row of 'nan': that pose has no covariance)
+    k = 0 if not rows.any() else (9 if np.isfinite(sig[rows]).all() else 6)
     if k:
-        cov = np.zeros((len(t), k, k))
-        idx = np.arange(k)
-        cov[:, idx, idx] = sig[:, :k] ** 2
+        cov = np.full((len(t), k, k), np.nan)
+        cov[rows] = 0.0
+        for i in range(k):
+            cov[rows, i, i] = sig[rows, i] ** 2
     return Trajectory(t, f[:, 0:3], quat_wxyz_to_rot(f[:, 3:7]), opt(f[:, 7:10]),
                       opt(f[:, 10:13]), opt(f[:, 13:16]), cov)
 

@@ -414,15 +414,27 @@ def _time_order(key: int) -> tuple:
     return (0, j, gtsam.Symbol(key).chr()) if j is not None else (1, 0, gtsam.Symbol(key).chr())
 
 
-def joint_covariances(marginals, js) -> dict:
+def joint_covariances(marginals, js, missing: dict | None = None) -> dict:
     """Keyframe j -> 9x9 GTSAM-tangent [pose (6), velocity (3)] joint marginal covariance, for the
     keyframes ``js`` of a Marginals (or a GaussianBayesTree: :func:`marginals`), in joint
-    queries of JOINT_MARGINAL_KEYFRAMES."""
+    queries of JOINT_MARGINAL_KEYFRAMES. With ``missing`` (a dict) a refused query is asked again
+    keyframe by keyframe and a keyframe refused alone is left out (``missing[j]``: why), so one
+    bad query costs only its own keyframes; without, the refusal is raised."""
     js = list(js)
     out = {}
     for i in range(0, len(js), JOINT_MARGINAL_KEYFRAMES):
         chunk = js[i:i + JOINT_MARGINAL_KEYFRAMES]
-        J = marginals.jointMarginalCovariance([k for j in chunk for k in (X(j), V(j))])
+        try:
+            J = marginals.jointMarginalCovariance([k for j in chunk for k in (X(j), V(j))])
+        except (RuntimeError, IndexError, ValueError) as e:
+            if missing is None:
+                raise
+            if len(chunk) == 1:
+                missing[chunk[0]] = " ".join(str(e).split())[:200]
+                continue
+            for j in chunk:
+                out.update(joint_covariances(marginals, [j], missing))
+            continue
         for j in chunk:
             C = np.zeros((9, 9))
             C[:6, :6], C[6:, 6:] = J.at(X(j), X(j)), J.at(V(j), V(j))
@@ -606,24 +618,26 @@ class KeyframeFactors:
         """One row per camera frame from the first estimated keyframe: the keyframe estimates
         (states: keyframe index -> (NavState, ConstantBias)), and for the frames between them
         the IMU prediction from the previous keyframe. Covariances (covs: keyframe index ->
-        9x9, when every keyframe has one) are propagated to those frames with the prediction's
-        Jacobian and the preintegration noise (the bias uncertainty left out):
+        9x9) are propagated to those frames with the prediction's Jacobian and the
+        preintegration noise (the bias uncertainty left out):
         dth_f = dR^T dth_j + n_th, dp_f = dp_j + dt dv_j - R_j [dp]x dth_j + R_j n_p,
-        dv_f = dv_j - R_j [dv]x dth_j + R_j n_v (body-frame rotation errors)."""
+        dv_f = dv_j - R_j [dv]x dth_j + R_j n_v (body-frame rotation errors); the rows of a
+        keyframe without one (its marginal refused) get NaN, the others keep theirs."""
         t = self.tracks.frame_t_ns
         rows_t, P, R, Vs, bg, ba, C = [], [], [], [], [], [], []
-        have_cov = len(covs) == len(states) and len(covs) > 0
+        have_cov = len(covs) > 0
+        none = np.full((9, 9), np.nan)
         js = sorted(states)
         for a, j in enumerate(js):
             nav, b = states[j]
             end = int(keyframes[js[a + 1]]) if a + 1 < len(js) else int(keyframes[j]) + 1
             for f in range(int(keyframes[j]), end):
                 if f == keyframes[j]:
-                    n, cov = nav, covs.get(j)
+                    n, cov = nav, covs.get(j, none)
                 else:
                     pim = self.stream.preintegrate(int(t[keyframes[j]]), int(t[f]), b)
                     n = pim.predict(nav, b)
-                    cov = _predicted_covariance(covs[j], nav, pim) if have_cov else None
+                    cov = _predicted_covariance(covs[j], nav, pim) if j in covs else none
                 rows_t.append(t[f])
                 P.append(n.pose().translation())
                 R.append(n.pose().rotation().matrix())

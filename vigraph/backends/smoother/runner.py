@@ -58,7 +58,7 @@ GTSAM_ERRORS = (RuntimeError, IndexError, ValueError)
 @dataclass(frozen=True)
 class SmootherStats(BackendStats):
     """The smoother's report: ``keyframes``, keyframes whose marginal covariance could not be
-    computed (``covariance_failures``; then no row gets one), those whose marginal GTSAM's
+    computed (``covariance_failures``; their rows go without one, ``covariance_gaps`` says why), those whose marginal GTSAM's
     query refused and the solver's whole linear graph gave (``covariances_retried``), peak and
     per-keyframe resident memory [MB], the incremental run's time [s] and, in batch mode, the batch solve's time [s]
     and its graph error before and after, and its Levenberg-Marquardt iterations; the segments it
@@ -98,6 +98,7 @@ class SmootherStats(BackendStats):
     isam2_final_error: tuple = ()
     recoveries: tuple = ()
     keyframes_resected: int = 0
+    covariance_gaps: tuple = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,13 +146,19 @@ class _Record:
     final_error: list = field(default_factory=list)  # the graph's error before and after
     recoveries: list = field(default_factory=list)  # each recovery: when, how, its cost, what was lost
     resections: int = 0  # keyframes started from vision across filled-in IMU readings
+    covariance_gaps: list = field(default_factory=list)  # keyframes without a covariance, and why
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
-        lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
-        msg = " ".join(lines[:2]) if lines else type(e).__name__  # gtsam names the variable on line 2
         if len(self.messages) < MAX_MESSAGES:
-            self.messages.append(msg[:200])
+            self.messages.append(_first_line(e))
+
+    def covariance_missing(self, t_s: float, j: int, why: str) -> None:
+        """Keyframe ``j`` (at ``t_s``) has no covariance: its rows go without one, and say why
+        (summary.json covariance_gaps)."""
+        self.covariance_failures += 1
+        if len(self.covariance_gaps) < MAX_MESSAGES:
+            self.covariance_gaps.append({"t_s": round(t_s, 3), "keyframe": int(j), "why": why})
 
     def recovered(self, t_s: float, j: int, how: str, cost_s: float, lost: str) -> None:
         """One recovery from a failed update (kept for the first MAX_MESSAGES; the counts are
@@ -175,7 +182,14 @@ class _Record:
                              isam2_final_iterations=self.final_iterations,
                              isam2_gated_at_solution=self.gated_at_solution,
                              isam2_final_error=tuple(self.final_error), recoveries=tuple(self.recoveries),
-                             keyframes_resected=self.resections, **extra)
+                             keyframes_resected=self.resections, covariance_gaps=tuple(self.covariance_gaps),
+                             **extra)
+
+
+def _first_line(e: Exception) -> str:
+    """An exception's message in one line (gtsam's name the variable on the second)."""
+    lines = [ln.strip() for ln in str(e).strip().splitlines() if ln.strip()]
+    return " ".join(lines[:2])[:200] if lines else type(e).__name__
 
 
 def restart_seed(seed: Seed) -> Seed:
@@ -568,12 +582,18 @@ class IncrementalSmoother:
         try:
             graph, _ = self._held_graph()
             theta = self.solver.getLinearizationPoint()
-            m = marginals(linearize(graph, theta), theta)
-            for k, nav in refused:
-                covs[k] = keyframe_covariance(m, k, nav)
-            self.record.covariances_retried += len(refused)
-        except GTSAM_ERRORS:
-            self.record.covariance_failures += sum(k not in covs for k, _ in refused)
+            m, why = marginals(linearize(graph, theta), theta), ""
+        except GTSAM_ERRORS as e:
+            m, why = None, _first_line(e)
+        for k, nav in refused:  # each on its own: one refused keyframe loses only its own rows
+            if m is not None:
+                try:
+                    covs[k] = keyframe_covariance(m, k, nav)
+                    self.record.covariances_retried += 1
+                    continue
+                except GTSAM_ERRORS as e:
+                    why = _first_line(e)
+            self.record.covariance_missing(self._time_s(k), k, why)
 
     def _params(self):
         p = gtsam.ISAM2Params()
@@ -1092,6 +1112,7 @@ class BatchSmoother:
         before, after, Levenberg-Marquardt iterations)."""
         t = self.f.tracks.frame_t_ns
         n = len(keyframes)
+        self._kfs = keyframes
         init, last = {}, None
         for j in range(j0, n):
             f = int(keyframes[j])
@@ -1115,6 +1136,11 @@ class BatchSmoother:
         if problem.segments == 1:
             return self._monolithic(problem, values, n)
         return self._segmented(problem, values, n)
+
+    def _time_s(self, j: int) -> float:
+        """Keyframe j's time [s] from the data's first frame."""
+        t = self.f.tracks.frame_t_ns
+        return float((int(t[self._kfs[j]]) - int(t[0])) * 1e-9)
 
     def _monolithic(self, problem: BatchProblem, values, n: int):
         """GTSAM's Levenberg-Marquardt and marginals on the whole graph."""
@@ -1144,9 +1170,14 @@ class BatchSmoother:
                 # than the bundle adjustment's (docs/smoother.md "Batch"). Its Bayes tree was
                 # 5.3 GB after 5 minutes: long runs take them by segments (_segmented)
                 m = marginals(linearize(problem.graph(0, "covariance"), result), result)
-                marg = (joint_covariances(m, range(n)), m)
+                missing = {}
+                marg = (joint_covariances(m, range(n), missing), m)
+                for j, why in missing.items():
+                    self.record.covariance_missing(self._time_s(j), j, why)
             except RuntimeError as e:
                 self.record.fail(e)
+                for j in range(n):
+                    self.record.covariance_missing(self._time_s(j), j, _first_line(e))
         return self._outputs(result, est, marg, errors, iters)
 
     def _segmented(self, problem: BatchProblem, values, n: int):
@@ -1166,8 +1197,11 @@ class BatchSmoother:
             if self.cfg.covariances:
                 try:
                     solver = SegmentedSolver(problem, ex, "covariance")
-                    covs, other = solver.marginals(result, self.f.calib.keys() if self.f.calib is not None else [])
+                    covs, other, missing = solver.marginals(result, self.f.calib.keys() if self.f.calib is not None
+                                                            else [])
                     marg = (covs, Covariances(other))
+                    for j, why in sorted(missing.items()):
+                        self.record.covariance_missing(self._time_s(j), j, why)
                 except RuntimeError as e:
                     self.record.fail(e)
         except BaseException as e:

@@ -270,13 +270,27 @@ def task_step(problem, s: int, kind: str, values, interior, shared, damped, lam:
 
 def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames, keys: list) -> tuple:
     """The whole graph's marginal covariances from segment s's factors and its messages (module
-    docstring): (keyframe -> 9x9 of ``frames``, key -> covariance of ``keys``)."""
+    docstring): (keyframe -> 9x9 of ``frames``, key -> covariance of ``keys``, keyframe -> why
+    for those refused: a refused query costs only its own keyframes, a refused segment only its
+    own)."""
     gfg = linearize(_problem(problem).graph(s, kind), values)
     for part in (M, N):
         for f in part.factors():
             gfg.push_back(f)
-    marg = marginals(gfg, values)
-    return joint_covariances(marg, frames), {k: marg.marginalCovariance(k) for k in keys}
+    try:
+        marg = marginals(gfg, values)
+    except RuntimeError as e:
+        why = " ".join(str(e).split())[:200]
+        return {}, {}, {j: why for j in frames}
+    missing = {}
+    covs = joint_covariances(marg, frames, missing)
+    other = {}
+    for k in keys:
+        try:
+            other[k] = marg.marginalCovariance(k)
+        except RuntimeError:
+            pass
+    return covs, other, missing
 
 
 def _measured(fn, problem, *args):
@@ -433,7 +447,7 @@ class SegmentedSolver:
 
     def marginals(self, values, keys: list) -> tuple[dict, dict]:
         """The whole graph's marginal covariances: (keyframe -> 9x9 GTSAM-tangent [pose,
-        velocity], key -> covariance of ``keys``)."""
+        velocity], key -> covariance of ``keys``, keyframe -> why for those refused)."""
         K = self.p.segments
         out = self.ex.map(task_reduce, *self._args(values, 0.0))
         M, N = chain([r for r, _ in out], self.st.boundary)
@@ -442,11 +456,12 @@ class SegmentedSolver:
         frames = [range(self.p.bounds[s], self.p.bounds[s + 1]) for s in range(K)]
         res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], frames,
                           [keys if s == 0 else [] for s in range(K)])
-        covs, other = {}, {}
-        for c, o in res:
+        covs, other, missing = {}, {}, {}
+        for c, o, m in res:
             covs.update(c)
             other.update(o)
-        return covs, other
+            missing.update(m)
+        return covs, other, missing
 
 
 class Covariances:
