@@ -457,7 +457,10 @@ class SmootherConfig(_Section):
     'explicit' (every track one landmark variable with projection factors: the bundle
     adjustment, default; its covariances from smart factors of ``batch_max_factor_keyframes``
     keyframes at the solution) or 'smart' (smart factors of that length, whose degeneracy
-    switches stopped Levenberg-Marquardt after one step; docs/smoother.md "Batch").
+    switches stopped Levenberg-Marquardt after one step; docs/smoother.md "Batch"); ``batch_loss``:
+    the explicit landmarks' projections 'huber' (quadratic inside the 99.9% inlier bound of
+    ``pixel_noise``, linear beyond: a mis-tracked observation does not carry the solution) or
+    'none' (least squares, the batch before).
     ``batch_segment_s``: a sequence of four segments or more of this many seconds is solved by
     segments (in parallel and joined exactly, its covariances by segment, in the memory of a
     few segments: backends/smoother/segments.py, docs/long_recording.md "Split batch"; a
@@ -485,6 +488,7 @@ class SmootherConfig(_Section):
     max_factor_keyframes: Annotated[int, Range(lo=0, why='0 = never split; else >= 2')] = 15
     batch_max_factor_keyframes: Annotated[int, Range(lo=0, why='0 = never split; else >= 2')] = 60
     batch_landmarks: Literal["explicit", "smart"] = "explicit"
+    batch_loss: Literal["huber", "none"] = "huber"
     batch_keyframe: Literal["every", "time", "parallax"] = "every"
     batch_warm_start: Literal["fixed-lag", "isam2"] = "fixed-lag"
     batch_segment_s: NonNegative = 30.0

@@ -190,6 +190,12 @@ class Projection:
         self.cam = cam
         self.on_camera = on_camera  # the factors act on camera poses C(j) (calibration.py)
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_noise)
+        # the bundle adjustment's projections: quadratic inside the inlier bound, linear beyond
+        # (Huber), so that a few mis-tracked observations do not carry the solution (the real
+        # hand-held slice: 5 of 8169 beyond 10 px at the least-squares optimum, one 2563 px,
+        # held 99.97% of the cost); 'none' the least squares of before
+        self.ba_noise = self.noise if cfg.batch_loss == "none" else gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(inlier_bound_px(cfg) / cfg.pixel_noise), self.noise)
         self.params = _smart_params(cfg, cfg.outlier_threshold)
         self.gate = _smart_params(cfg, inlier_bound_px(cfg))  # the gate at the solution
         self.body_P_sensor = gtsam.Pose3() if on_camera else gtsam.Pose3(cam.T_B_C)
@@ -236,9 +242,10 @@ class Projection:
 
     def landmark_factors(self, obs, landmark_key):
         """The same observations [(key, measurement)] as projection factors on an explicit
-        landmark variable (the batch's bundle adjustment), each with its body_P_sensor."""
+        landmark variable (the batch's bundle adjustment), each with its body_P_sensor and the
+        Huber loss of ``batch_loss`` at the inlier bound (inlier_bound_px)."""
         cls = gtsam.GenericProjectionFactorCal3DS2 if self.raw else gtsam.GenericProjectionFactorCal3_S2
-        return [cls(np.asarray(z[:2], float), self.noise, key, landmark_key, self.K, False, False,
+        return [cls(np.asarray(z[:2], float), self.ba_noise, key, landmark_key, self.K, False, False,
                     self.sensor(z) if len(z) > 2 else self.body_P_sensor) for key, z in obs]
 
     def sensor(self, z: np.ndarray):
