@@ -39,6 +39,8 @@ import numpy as np
 from vigraph.eval import evaluate, load_estimate, load_gt
 from vigraph.eval.evaluate import segments_of
 
+from real_modes import emit  # noqa: E402  (the benchmarks' shared table output)
+
 SHARED = Path(os.environ.get("VIGRAPH_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 BACKENDS = {"msckf": ["--backend", "msckf"], "isam2": ["--mode", "isam2"], "fixed-lag": ["--mode", "fixed-lag"],
             "batch": ["--mode", "batch"], "graph-msckf": ["--backend", "graph-msckf"]}
@@ -262,10 +264,7 @@ def main():
     n_wrong = sum(r[7] for r in rows)
     lines += ["", f"Runs beyond {WRONG_RATIO:g}x the clean ATE: {n_wrong} of {len(rows)}; of those ending with exit 0 and "
               f"nothing said (an unannounced wrong answer): {n_unann}.", ""]
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -119,10 +119,15 @@ def main():
     held = all(r["rc"] == 0 and r.get("failures") == 0 for r in rows if r["label"] != BASELINE)
     lines += ["", f"Worst agreement between estimators (not {BASELINE}): {worst:.3f} m (target <= {AGREEMENT_M} m); "
               f"every estimator exit 0 with no failure recovered: {'yes' if held else 'no'}", ""]
+    emit(lines, args.out)
+
+
+def emit(lines: list[str], out: Path | None) -> None:
+    """Print a benchmark's markdown lines, and write them to ``out`` when given."""
     text = "\n".join(lines)
     print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    if out:
+        out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ import numpy as np
 from vigraph.eval import evaluate, load_estimate, load_gt
 from vigraph.eval.evaluate import segments_of
 
+from real_modes import emit  # noqa: E402  (the benchmarks' shared table output)
+
 
 def dataset(scenario: str, duration: float, seed: int, root: Path) -> Path:
     """The simulated dataset (made once under ``root``)."""
@@ -96,10 +98,7 @@ def main():
                      f"{sum(r['restarts'] or 0 for r in k)} | {sum(r['diverged'] is not None for r in k)} | "
                      f"{100 * min(r['cov_share'] for r in k):.0f}% | {np.mean([r['ate'] for r in k]):.4f} / "
                      f"{max(r['ate'] for r in k):.4f} |")
-    text = "\n".join(lines)
-    print(text)
-    if args.out:
-        args.out.write_text(text + "\n")
+    emit(lines, args.out)
 
 
 if __name__ == "__main__":

@@ -160,9 +160,10 @@ def cmd_init(args) -> int:
         from .frontends.klt import track_dataset
         tracks, _ = track_dataset(ds, progress=True)
     from .config import RunConfig
-    from .pipeline import check_extrinsics, noise_of_run
-    check_extrinsics(ds, tracks)
+    from .pipeline import bridged, check_extrinsics, noise_of_run
     ds, _ = noise_of_run(ds, RunConfig())  # the noise a run would use (imu.noise: auto)
+    ds, _ = bridged(ds, RunConfig())  # gaps and clipped readings marked: a window on them says so (imu_gap)
+    check_extrinsics(ds, tracks)
     results = list(run_windows(ds.imu, tracks, ds.camera, ds.imu_noise, cfg, progress=True, gravity=args.gravity))
     if not results:
         raise DatasetError(f"the sequence has {tracks.n_frames} frames: too few for one "
@@ -230,7 +231,10 @@ def cmd_track(args) -> int:
         raise DatasetError("no images to track: the dataset holds pre-tracked features "
                            "(cam0/tracks.csv), which `vigraph run` reads as they are", tracks_csv)
     offset = ds.time_offset_s or 0.0  # the gyro prediction needs the frames on the IMU clock
-    tracks, st = track_dataset(ds.shifted(offset), cfg, progress=True)
+    from .config import RunConfig
+    from .pipeline import bridged
+    on_imu_clock, _ = bridged(ds.shifted(offset), RunConfig())  # (no cubic through samples a gap apart)
+    tracks, st = track_dataset(on_imu_clock, cfg, progress=True)
     tracks = tracks.shifted(-offset)  # tracks.csv keeps the camera's stamps
     write_tracks(args.out, tracks)
     register_path(args.out, "track")

@@ -541,7 +541,11 @@ def joined(parts: list[RunResult], failed: list[dict], ds: Dataset) -> RunResult
     def cat(name):
         vals = [getattr(t, name) for t in trajs]
         return None if any(v is None for v in vals) else np.concatenate(vals)
-    traj = Trajectory(cat("t_ns"), cat("p_W"), cat("R_W_B"), cat("v_W"), cat("b_g"), cat("b_a"), cat("cov"))
+    covs = [t.cov for t in trajs]
+    k = next((c.shape[1] for c in covs if c is not None), None)  # a segment without any: NaN rows
+    cov = None if k is None else np.concatenate([c if c is not None else np.full((len(t), k, k), np.nan)
+                                                 for c, t in zip(covs, trajs)])
+    traj = Trajectory(cat("t_ns"), cat("p_W"), cat("R_W_B"), cat("v_W"), cat("b_g"), cat("b_a"), cov)
     summary = dict(parts[0].summary)
     for k in _SUMMED:
         summary[k] = type(summary[k])(sum(p.summary[k] for p in parts))
