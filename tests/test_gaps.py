@@ -98,9 +98,12 @@ def test_plan_bridges_cuts_and_names_the_streams():
     holes = frames[(frames < 10e9) | (frames > 10.7e9)]
     p2 = plan(without(stream(seconds=30.0), 10.0, 10.5), holes, max_gap_s=3.0)
     assert "no camera frame across it" in p2.report[0]["done"] and len(p2.segments) == 2
-    # frames missing, the IMU running: bridged by the IMU alone
-    p3 = plan(stream(seconds=30.0), holes, max_gap_s=3.0)
+    # frames missing, the IMU running: bridged by the IMU alone, up to camera.max_gap_s
+    p3 = plan(stream(seconds=30.0), holes, max_gap_s=3.0, max_frame_gap_s=3.0)
     assert p3.report[0]["kind"] == "camera frames missing" and len(p3.segments) == 1
+    long_hole = frames[(frames < 10e9) | (frames > 20e9)]
+    p6 = plan(stream(seconds=30.0), long_hole, max_gap_s=3.0, max_frame_gap_s=3.0)
+    assert p6.report[0]["done"].startswith("segment boundary (longer than camera.max_gap_s") and len(p6.segments) == 2
     # streams apart
     late = without(stream(seconds=30.0), 0.0, 5.0)
     p4 = plan(late, frames, max_gap_s=3.0)
@@ -233,3 +236,16 @@ def test_clipped_readings_are_bridged(replay, tmp_path, monkeypatch):
     assert gaps and all(g["kind"] == "IMU clipped at its range" and g["done"].startswith("bridged") for g in gaps)
     assert r.summary["divergence"] is None
     assert ate(r, res) < GAP_ATE_RATIO * ate(run(ds, RunConfig(backend="msckf")), res)
+
+
+def test_blind_frames_are_named():
+    """Frames that track (almost) nothing for longer than three frame intervals (a blackout)."""
+    from vigraph.imu_gaps import BLIND_FEATURES, blind_stretches
+    t = np.arange(100) * int(50e6)
+    per_frame = np.full(100, 40)
+    per_frame[30:70] = BLIND_FEATURES - 1  # 2 s dark
+    per_frame[80] = 0  # one frame: not a stretch
+    idx = np.repeat(np.arange(100), per_frame)
+    out = blind_stretches(t, idx, 0, 99, 0)
+    assert len(out) == 1 and out[0]["t_s"] == 1.5 and out[0]["length_s"] == 2.0
+    assert out[0]["kind"].startswith("camera blind") and out[0]["done"].startswith("bridged by the IMU alone")

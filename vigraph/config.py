@@ -632,6 +632,9 @@ class CameraRunConfig(_Section):
     docs/time_offset.md). None (the default, auto): a run
     estimates it unless ``time_offset_s`` fixes the offset - a user's recording is rarely
     synchronised in hardware, and a wrong clock costs a filter 100x its error silently.
+    ``max_gap_s``: frames missing up to this long [s] are bridged by the IMU alone (no vision
+    there); a longer stretch ends a segment of the run, which initialises again after it (the IMU
+    alone drifts: 10 s of it cost every back-end 5-40x its ATE, docs/faults.md).
     ``readout_s``: the rolling shutter's readout, first row to last [s] (None = the calibration's
     ``line_delay`` times height - 1, else 0: a global shutter); every back-end measures each
     observation at its row's time (vigraph.rolling_shutter, docs/camera_model.md).
@@ -653,6 +656,7 @@ class CameraRunConfig(_Section):
     extrinsics_warmup_s: NonNegative = 5.0
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
+    max_gap_s: Positive = 3.0
 
     @property
     def extrinsics_sigmas(self) -> tuple[float, float]:

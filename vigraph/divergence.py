@@ -74,30 +74,52 @@ def divergence(traj: Trajectory, imu: ImuSamples, gravity: float, t_first_ns: in
 
 def predicted_departures(traj: Trajectory, imu: ImuSamples, gravity: float) -> tuple:
     """(dv (n-1, 3), dp (n-1, 3), held (n-1,)): how far each row's velocity and position depart
-    from the IMU's prediction from the row before (its attitude turned to the step's midpoint by
-    the gyro, its biases), and whether the step is held to the readings (covered, measured).
-    The readings' integrals over each step come from their cumulative trapezoid, so the whole
-    trajectory costs one pass over the stream (a step's second-order terms, ~1e-3 m/s, are far
-    below the bounds)."""
+    from the IMU's prediction from the row before (its state and accelerometer bias, the
+    readings integrated sample by sample), and whether the step is held to the readings
+    (covered, measured, not over frames missing).
+
+    One pass over the stream serves every row: the gyro's rotations R_g on the sample grid from
+    the identity (inertial.integrate_rotations), and the cumulative trapezoids A = int R_g f,
+    M = int R_g and their integrals A2, M2. A step from row k turns them into the world by
+    Q_k = R_k R_g(t_k)^T: dv_pred = Q_k (dA - dM b_a) + g h, and the position's double integral
+    p_pred = p_k + v_k h + Q_k ((dA2 - A(t_k) h) - (dM2 - M(t_k) h) b_a) + g h^2 / 2 (the gyro
+    bias over one step, ~1e-3 rad, left out). A frame-step midpoint rule instead was off by
+    0.6 m/s a step on a hand-held walk played 3.5x faster (7 rad/s)."""
+    from .inertial import integrate_rotations
     t = np.asarray(traj.t_ns, np.int64)
-    b_g = traj.b_g if traj.b_g is not None else np.zeros((len(t), 3))
     b_a = traj.b_a if traj.b_a is not None else np.zeros((len(t), 3))
     ti = imu.t_ns
     s = (ti - ti[0]).astype(float) * 1e-9
+    dt = np.diff(s)
+    w_mid = 0.5 * (imu.gyro[1:] + imu.gyro[:-1])
+    Rg, _ = integrate_rotations(np.eye(3), imu.gyro, w_mid, dt)
+    F = np.einsum("nij,nj->ni", Rg, imu.accel)
 
-    def integral(x):  # of the readings x from the stream's start to each row's time
-        c = np.concatenate([np.zeros((1, 3)), np.cumsum(0.5 * (x[1:] + x[:-1]) * np.diff(s)[:, None], axis=0)])
-        q = (np.clip(t, ti[0], ti[-1]) - ti[0]).astype(float) * 1e-9
-        return np.stack([np.interp(q, s, c[:, k]) for k in range(3)], 1)
-    F, W = integral(imu.accel), integral(imu.gyro)
+    def cum(x):  # cumulative trapezoid over the samples
+        return np.concatenate([np.zeros((1,) + x.shape[1:]),
+                               np.cumsum(0.5 * (x[1:] + x[:-1]) * dt.reshape((-1,) + (1,) * (x.ndim - 1)), axis=0)])
+    A, M = cum(F), cum(Rg)
+    A2, M2 = cum(A), cum(M)
+    q = (np.clip(t, ti[0], ti[-1]) - ti[0]).astype(float) * 1e-9
+    i = np.clip(np.searchsorted(s, q, side="right") - 1, 0, len(s) - 2)
+    u = ((q - s[i]) / dt[i]).reshape(-1, *([1] * 1))
+
+    def at(x):  # x at the rows' times (linear between samples)
+        uu = u.reshape((-1,) + (1,) * (x.ndim - 1))
+        return x[i] + uu * (x[i + 1] - x[i])
+    At, Mt, A2t, M2t = at(A), at(M), at(A2), at(M2)
+    R_at = Rg[i] @ so3_exp(imu.gyro[i] * (q - s[i])[:, None])  # R_g at the rows' times
     h = np.diff(t).astype(float) * 1e-9
-    theta = np.diff(W, axis=0) - b_g[:-1] * h[:, None]
-    f = np.diff(F, axis=0) - b_a[:-1] * h[:, None]
-    R_mid = traj.R_W_B[:-1] @ so3_exp(0.5 * theta)
+    Q = traj.R_W_B[:-1] @ np.swapaxes(R_at[:-1], 1, 2)
     g = np.array([0.0, 0.0, -gravity])
-    dv_pred = np.einsum("kij,kj->ki", R_mid, f) + g * h[:, None]
+    ba = b_a[:-1]
+    dA, dM = At[1:] - At[:-1], Mt[1:] - Mt[:-1]
+    dv_pred = np.einsum("kij,kj->ki", Q, dA - np.einsum("kij,kj->ki", dM, ba)) + g * h[:, None]
+    ddA = A2t[1:] - A2t[:-1] - At[:-1] * h[:, None]
+    ddM = M2t[1:] - M2t[:-1] - Mt[:-1] * h[:, None, None]
+    dp_pred = np.einsum("kij,kj->ki", Q, ddA - np.einsum("kij,kj->ki", ddM, ba)) + 0.5 * g * h[:, None] ** 2
     dv = traj.v_W[1:] - (traj.v_W[:-1] + dv_pred)
-    dp = traj.p_W[1:] - (traj.p_W[:-1] + traj.v_W[:-1] * h[:, None] + 0.5 * dv_pred * h[:, None])
+    dp = traj.p_W[1:] - (traj.p_W[:-1] + traj.v_W[:-1] * h[:, None] + dp_pred)
     held = (t[:-1] >= ti[0]) & (t[1:] <= ti[-1]) & (h <= LONG_STEP_MEDIANS * np.median(h))
     if imu.gaps:
         held &= np.array([not imu.gap_overlap(int(a), int(b)) for a, b in zip(t[:-1], t[1:])], bool)

@@ -221,12 +221,13 @@ class GapPlan:
     notes: tuple
 
 
-def plan(imu: ImuSamples, frame_t_ns: np.ndarray, max_gap_s: float) -> GapPlan:
+def plan(imu: ImuSamples, frame_t_ns: np.ndarray, max_gap_s: float, max_frame_gap_s: float = np.inf) -> GapPlan:
     """The gaps of both streams and clipped IMU readings, and what the run does with each: an IMU
     stretch up to ``max_gap_s`` that the frames cover is bridged (filled in, :func:`filled`);
     a longer one, or one without frames across it, splits the run into segments; frames missing
-    while the IMU runs are bridged by the IMU (no vision there). Streams that start or end apart
-    are named (the frames outside the IMU are not estimated)."""
+    while the IMU runs are bridged by the IMU (no vision there) up to ``max_frame_gap_s``, and
+    split at beyond (the IMU alone drifts). Streams that start or end apart are named (the
+    frames outside the IMU are not estimated)."""
     t_cam = np.asarray(frame_t_ns, np.int64)
     t0 = int(t_cam[0]) if len(t_cam) else int(imu.t_ns[0])
     rel = lambda t: round((int(t) - t0) * 1e-9, 3)  # noqa: E731
@@ -255,9 +256,16 @@ def plan(imu: ImuSamples, frame_t_ns: np.ndarray, max_gap_s: float) -> GapPlan:
     for h in frame_holes:
         if any(c.t0_ns < h[1] and c.t1_ns > h[0] for c in cuts) or h[1] <= imu.t_ns[0] or h[0] >= imu.t_ns[-1]:
             continue  # (the IMU's gap said it, or no IMU there)
-        report.append({"t_s": rel(h[0]), "length_s": round((h[1] - h[0]) * 1e-9, 4), "kind": "camera frames missing",
-                       "done": f"bridged by the IMU alone: no vision for {(h[1] - h[0]) * 1e-9:.2f} s"})
+        length = (h[1] - h[0]) * 1e-9
+        if length <= max_frame_gap_s:
+            done = f"bridged by the IMU alone: no vision for {length:.2f} s"
+        else:
+            cuts.append(Stretch("frames", *h))
+            done = (f"segment boundary (longer than camera.max_gap_s ({max_frame_gap_s:g} s): the IMU alone drifts): "
+                    "the run ends a segment there and initialises again after it")
+        report.append({"t_s": rel(h[0]), "length_s": round(length, 4), "kind": "camera frames missing", "done": done})
     report.sort(key=lambda r: r["t_s"])
+    cuts.sort(key=lambda c: c.t0_ns)
     for r in report:
         notes.append(f"{r['kind']} of {r['length_s'] * 1e3:.0f} ms at {r['t_s']:.2f} s: {r['done']}")
     segments, lo = [], int(imu.t_ns[0])
@@ -288,4 +296,36 @@ def _streams(imu: ImuSamples, t_cam: np.ndarray, med: float, rel, notes: list) -
         out["frames_without_imu"]["after"] = {"frames": after, "seconds": round(s, 3)}
         notes.append(f"the IMU ends {s:.2f} s before the last camera frame: the {after} frames after it are not "
                      "estimated")
+    return out
+
+
+# A frame with fewer tracked features than this sees nothing a back-end can use (a blackout, a
+# lens covered, a blank wall).
+BLIND_FEATURES = 5
+
+
+def blind_stretches(frame_t_ns: np.ndarray, frame_idx: np.ndarray, first: int, last: int,
+                    t_first_ns: int) -> list[dict]:
+    """summary.json ``gaps`` entries for the stretches of frames [first, last] that saw (almost)
+    nothing: runs of frames with fewer than BLIND_FEATURES tracked features lasting more than
+    FRAME_GAP_MEDIANS median frame intervals (``frame_idx``: the tracks' frame of each
+    observation; times from ``t_first_ns``). The IMU alone carried the estimate there."""
+    t = np.asarray(frame_t_ns, np.int64)
+    n = np.bincount(np.asarray(frame_idx, np.int64), minlength=len(t))
+    med = float(np.median(np.diff(t[first:last + 1]))) if last > first else 0.0
+    out, k = [], first
+    while k <= last:
+        if n[k] >= BLIND_FEATURES:
+            k += 1
+            continue
+        e = k
+        while e + 1 <= last and n[e + 1] < BLIND_FEATURES:
+            e += 1
+        end = t[min(e + 1, last)]
+        length = (end - t[k]) * 1e-9
+        if med > 0 and length > FRAME_GAP_MEDIANS * med * 1e-9:
+            out.append({"t_s": round((int(t[k]) - int(t_first_ns)) * 1e-9, 3), "length_s": round(length, 4),
+                        "kind": "camera blind (no features tracked)",
+                        "done": f"bridged by the IMU alone: no vision for {length:.2f} s"})
+        k = e + 1
     return out

@@ -32,7 +32,7 @@ from .geometry import so3_exp
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import DatasetError, VigraphError, VigraphWarning
 from .divergence import divergence
-from .imu_gaps import GapPlan, plan
+from .imu_gaps import GapPlan, blind_stretches, plan
 from .imu_noise import estimate_noise, noise_to_use, sigma_as_density_error
 from .init.extrinsic_check import inverted_extrinsics_error
 from .init import InitSearch, first_initialization, start_of_sequence
@@ -488,7 +488,7 @@ def bridged(ds: Dataset, cfg: RunConfig) -> tuple[Dataset, GapPlan]:
     """The dataset with the IMU stretches that were not measured (gaps, clipped readings) that
     the run bridges filled in, and the plan of what is done with each (vigraph.imu_gaps.plan;
     one warning each). A complete stream comes back unchanged."""
-    gaps = plan(ds.imu, ds.frame_t_ns, cfg.imu.max_gap_s)
+    gaps = plan(ds.imu, ds.frame_t_ns, cfg.imu.max_gap_s, cfg.camera.max_gap_s)
     for n in gaps.notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
     return dataclasses.replace(ds, imu=gaps.imu, warnings=tuple(ds.warnings) + gaps.notes), gaps
@@ -669,6 +669,11 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
             "streamed": streamed},
     }
     summary.update(extra)
+    blind = blind_stretches(tracks.frame_t_ns, tracks.frame_idx, inp.first_frame, inp.last_frame, start)
+    for b in blind:
+        warnings.warn(f"{b['kind']} for {b['length_s'] * 1e3:.0f} ms at {b['t_s']:.2f} s: {b['done']}", VigraphWarning,
+                      stacklevel=2)
+    summary["gaps"] = sorted(list(summary.get("gaps", [])) + blind, key=lambda g: g["t_s"])
     return RunResult(traj, init, summary, None, out_b.keyframes, cfg)
 
 

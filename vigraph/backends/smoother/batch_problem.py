@@ -55,7 +55,8 @@ class BatchProblem:
             ids, z = factors.observations(int(f))
             J.append(np.full(len(ids), j, np.int32))
             T.append(np.asarray(ids, np.int64))
-            Z.append(np.asarray(factors.with_rows(int(f), z, *self.state(j)), float).reshape(len(ids), -1))
+            Z.append(np.asarray(factors.with_rows(int(f), z, *self.state(j)), float).reshape(len(ids), -1)
+                     if len(ids) else np.zeros((0, 2)))  # (a frame without features: a blackout)
             if cfg.zupt and j > 0 and factors.at_rest(int(self.keyframes[j - 1]), int(f), self.state(j - 1)[1],
                                                       prev, ids, z):
                 zupt.append(j)

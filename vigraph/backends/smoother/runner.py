@@ -891,7 +891,7 @@ class FixedLagSmoother(IncrementalSmoother):
         smoother marginalises it properly and no factor ever needs removing."""
         cfg = self.cfg
         t_now = self.t[self.kfs[j]]
-        horizon = t_now - (cfg.lag_s - 2 * cfg.keyframe_interval_s) * 1e9
+        horizon = t_now - (self._lag(j) - 2 * cfg.keyframe_interval_s) * 1e9
         seen = set(ids.tolist())
         out = []
         for tid, zz in zip(ids.tolist(), z):
@@ -911,7 +911,23 @@ class FixedLagSmoother(IncrementalSmoother):
                     tr.obs = tr.obs[-1:]
         return out
 
+    def _lag(self, j: int) -> float:
+        """The window [s] at keyframe j: ``lag_s``, held open across stretches of filled-in IMU
+        readings (ImuSamples.gaps) that end within it - longer by their length - so that vision
+        across a gap is smoothed with the measured IMU on either side of it (a 2 s gap in a 3 s
+        window left 1 s of measured readings: fixed-lag's ATE 0.165 m against 0.0117 m clean; a
+        window held open: 0.0061 m; docs/faults.md)."""
+        now = int(self.t[self.kfs[j]])
+        lag = self.cfg.lag_s
+        for g in self.f.imu.gaps:
+            if g.t0_ns < now and g.t1_ns > now - (self.cfg.lag_s + g.length_s) * 1e9:
+                lag += g.length_s
+        return lag
+
     def _solver_update(self, graph, values, j):
+        lag = self._lag(j)
+        if lag != self.solver.smootherLag():
+            self.solver.setSmootherLag(lag)
         self.solver.update(graph, values, self._stamps(values.keys(), j), [])
         self.current = self.solver.calculateEstimate()
 
@@ -924,7 +940,7 @@ class FixedLagSmoother(IncrementalSmoother):
             self.current = self.solver.calculateEstimate()
 
     def _rebuilt(self, graph, theta, j):
-        fresh = gtsam.IncrementalFixedLagSmoother(self.cfg.lag_s, self.solver.params())
+        fresh = gtsam.IncrementalFixedLagSmoother(self._lag(j), self.solver.params())
         fresh.update(graph, theta, self._stamps(theta.keys(), j), [])
         self.current = fresh.calculateEstimate()
         return fresh
@@ -946,8 +962,9 @@ class FixedLagSmoother(IncrementalSmoother):
         # keep the latest, and its covariance just before it leaves
         cfg, c = self.cfg, self.current
         self._check_gauge(j)
-        leaving = self.t[self.kfs[j]] - (cfg.lag_s - 1.5 * cfg.keyframe_interval_s) * 1e9
-        lo = j - 2 * int(cfg.lag_s / max(cfg.keyframe_interval_s, 1e-3)) - 5
+        lag = self._lag(j)
+        leaving = self.t[self.kfs[j]] - (lag - 1.5 * cfg.keyframe_interval_s) * 1e9
+        lo = j - 2 * int(lag / max(cfg.keyframe_interval_s, 1e-3)) - 5
         for k in range(max(self.first_j, lo), j):
             if k in est and c is not None and c.exists(X(k)):
                 est[k] = (gtsam.NavState(c.atPose3(X(k)), c.atVector(V(k))), c.atConstantBias(B(k)))
@@ -962,10 +979,10 @@ class FixedLagSmoother(IncrementalSmoother):
         t_now = int(self.t[self.kfs[j]])
         if self._anchored_at is None:
             self._anchored_at = t_now
-        if t_now - self._anchored_at < ISAM2_HORIZON_STEP_S * 1e9 or self.current is None:
+        if t_now - self._anchored_at < FIXED_LAG_GAUGE_STEP_S * 1e9 or self.current is None:
             return
         self._anchored_at = t_now
-        keep = t_now - (self.cfg.lag_s - 2 * self.cfg.keyframe_interval_s) * 1e9
+        keep = t_now - (self._lag(j) - 2 * self.cfg.keyframe_interval_s) * 1e9
         k = next((k for k in range(self.first_j, j) if self.t[self.kfs[k]] >= keep and self.current.exists(X(k))), None)
         if k is None:
             return
@@ -1249,6 +1266,11 @@ ISAM2_FINAL_TOL = 1e-3
 # time the whole tree is re-eliminated once, about a batch solve of the horizon: 1.6-2.6 s on
 # the circle, so every 10 s it was a fifth of the run; every 30 s, 2.8-3.1 s.
 ISAM2_HORIZON_STEP_S = 30.0
+# fixed-lag checks its oldest kept keyframe's position sigma against the gauge cap this often [s]
+# of data: its window's information is small and a stretch of weak IMU factors (a bridged gap:
+# vision alone for 2 s) took the sigma past the cap within a few seconds (docs/faults.md); one
+# marginal of one key in a 3 s window costs ~1 ms.
+FIXED_LAG_GAUGE_STEP_S = 1.0
 # The information [1/rad^2, 1/m^2] of the gauge anchor's free directions (rotation, and the
 # position directions already below the cap): ~nothing, for a positive-definite noise model.
 GAUGE_FREE_INFO = 1e-6
