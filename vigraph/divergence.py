@@ -18,7 +18,8 @@ as diverged where:
   SIGMA_VEL_MAX_M_S, or not finite) or collapses (a velocity sigma below SIGMA_VEL_MIN_M_S: no
   real sensor knows a velocity to that).
 
-Steps across readings that were filled in (ImuSamples.gaps: the IMU measured nothing there) and
+Steps across readings that were filled in (ImuSamples.gaps: the IMU measured nothing there, and
+AFTER_GAP_S after them) and
 steps over frames missing (longer than LONG_STEP_MEDIANS median steps: their end corrects what
 the IMU alone carried) are not held to the readings. The bounds are 4-6x outside a working
 estimate's corrections - on the real hand-held slice every back-end's steps depart by at most
@@ -40,6 +41,10 @@ JUMP_MAX_M = 0.25
 # A step this many times the median step spans frames missing: the correction at its end is what
 # vision says after the IMU alone, not held to the readings.
 LONG_STEP_MEDIANS = 3.0
+# Steps starting this soon [s] after filled-in readings end are not held to the readings either:
+# the keyframe after a clipped stretch corrects the velocity the clipped readings carried (a 4 g
+# clip of a 5 g peak: 0.6 m/s), a smoother's keyframes being 0.1 s apart.
+AFTER_GAP_S = 0.25
 # A departure within this many of the estimate's own sigmas (where it has a covariance) is a
 # correction it allowed for, not a divergence: the MSCKF's first update after a second of dead
 # reckoning moves it 0.29 m with a 0.5 m position sigma.
@@ -121,8 +126,9 @@ def predicted_departures(traj: Trajectory, imu: ImuSamples, gravity: float) -> t
     dv = traj.v_W[1:] - (traj.v_W[:-1] + dv_pred)
     dp = traj.p_W[1:] - (traj.p_W[:-1] + traj.v_W[:-1] * h[:, None] + dp_pred)
     held = (t[:-1] >= ti[0]) & (t[1:] <= ti[-1]) & (h <= LONG_STEP_MEDIANS * np.median(h))
-    if imu.gaps:
-        held &= np.array([not imu.gap_overlap(int(a), int(b)) for a, b in zip(t[:-1], t[1:])], bool)
+    if imu.gaps:  # (and the steps just after one: a smoother's next keyframe corrects what it carried)
+        after = int(AFTER_GAP_S * 1e9)
+        held &= np.array([not imu.gap_overlap(int(a) - after, int(b)) for a, b in zip(t[:-1], t[1:])], bool)
     return dv, dp, held
 
 
