@@ -172,9 +172,13 @@ def told(r: dict) -> str:
     if "summary" not in r:
         return f"exit {r['rc']}: {r['said'][:100]}"
     s = r["summary"]
-    out = []
-    for g in s.get("gaps") or []:
-        out.append(f"{g['kind']} {g['length_s']:.2f} s: {g['done'].split(':')[0].split(' (')[0]}")
+    out, groups = [], {}
+    for g in s.get("gaps") or []:  # (stretches of one kind and outcome in one entry)
+        groups.setdefault((g["kind"], g["done"].split(":")[0].split(" (")[0]), []).append(g["length_s"])
+    for (kind, done), lengths in groups.items():
+        n = f" x{len(lengths)}" if len(lengths) > 1 else ""
+        span = f"{min(lengths):.2f}-{max(lengths):.2f}" if len(lengths) > 1 else f"{lengths[0]:.2f}"
+        out.append(f"{kind}{n} {span} s: {done}")
     for k, v in ((s.get("streams") or {}).get("frames_without_imu") or {}).items():
         out.append(f"{v['seconds']:.1f} s of frames {k} the IMU not estimated")
     if len(s.get("segments") or []) > 1:
