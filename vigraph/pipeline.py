@@ -555,6 +555,9 @@ def joined(parts: list[RunResult], failed: list[dict], ds: Dataset) -> RunResult
                             "init_branch": p.init.branch, "failures_recovered": p.summary["failures_recovered"],
                             "backend_s": p.summary["wall_time_s"]["backend_s"]} for p in parts]
     summary["segments_not_estimated"] = failed
+    gaps = {(g["t_s"], g["kind"]): g for p in parts for g in p.summary.get("gaps", [])}  # (each segment's blind frames)
+    summary["gaps"] = sorted(gaps.values(), key=lambda g: g["t_s"])
+    summary["covariance_gaps"] = [c for p in parts for c in p.summary.get("covariance_gaps", [])]
     diverged = [p.summary["divergence"] for p in parts if p.summary.get("divergence")]
     summary["divergence"] = diverged[0] if diverged else None
     summary["diverged_at_s"] = diverged[0]["at_s"] if diverged else None
