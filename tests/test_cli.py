@@ -282,3 +282,55 @@ def test_out_of_memory_is_one_line_and_leaves_no_folder(tmp_path, monkeypatch, c
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("vigraph: error: out of memory")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+
+
+def test_a_ctrl_c_dropped_inside_a_c_callback_still_stops_the_command(monkeypatch, capsys):
+    """A Ctrl-C that lands in a ctypes callback (numba's compile cache) is dropped by the
+    interpreter as "Exception ignored": the command must still stop, exit 130, one line."""
+    import ctypes
+    import time
+    from vigraph import cli
+
+    @ctypes.CFUNCTYPE(None)
+    def callback():
+        raise KeyboardInterrupt
+
+    def command(args):
+        callback()  # the interrupt is swallowed here ...
+        deadline = time.time() + 5
+        while time.time() < deadline:  # ... and must reach the command once the callback is over
+            time.sleep(0.01)
+        return 0
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    monkeypatch.setattr(cli, "cmd_demo", command)
+    parser._subparsers._group_actions[0].choices["demo"].set_defaults(func=command)
+    assert cli.main(["demo"]) == cli.EXIT_INTERRUPTED
+    assert capsys.readouterr().err == "vigraph: interrupted\n"
+
+
+def test_a_ctrl_c_another_thread_takes_waits_until_the_workers_are_recorded():
+    """SIGINT blocked in the main thread is taken by another (BLAS's, open3d's): Python would
+    still raise KeyboardInterrupt inside the block - between a worker's start and the pool's
+    record of it, an orphan waiting for ever. It is raised when the block is over."""
+    import os
+    import signal
+    import threading
+    import time
+    from vigraph.process_pool import sigint_blocked
+    go = threading.Event()
+    other = threading.Thread(target=lambda: (go.wait(), os.kill(os.getpid(), signal.SIGINT)))
+    other.start()  # before the block: this thread does not block SIGINT
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # CI may run with it ignored
+    reached = []
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with sigint_blocked():
+                go.set()
+                other.join()
+                time.sleep(0.2)  # Python-level handlers run here, were they not held
+                reached.append(True)
+    finally:
+        signal.signal(signal.SIGINT, before)
+    assert reached == [True]

@@ -666,6 +666,8 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
             print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")
 
     handler = signal.getsignal(signal.SIGINT)
+    unraisable = sys.unraisablehook
+    sys.unraisablehook = _interrupt_not_lost(unraisable)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -694,6 +696,7 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
         print("vigraph: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
+        sys.unraisablehook = unraisable
         if threading_main() and handler is not None and not (exiting and signal.getsignal(signal.SIGINT)
                                                                is signal.SIG_IGN):
             signal.signal(signal.SIGINT, handler)
@@ -711,6 +714,28 @@ def entry() -> None:
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def _interrupt_not_lost(previous):
+    """An unraisable-exception hook that re-raises a Ctrl-C the interpreter had to drop: one that
+    lands in a C callback (numba's compile cache notifies through ctypes) is printed as "Exception
+    ignored" and the command would run on to exit 0. A bare helper thread (``threading.Thread``
+    would wait in Python code for it to start, and the interrupt would land in this hook) raises
+    it again in the main thread a moment later, once the callback has returned - were it dropped
+    again, this hook comes round again. Every other unraisable goes to ``previous``."""
+    import _thread
+    import time
+
+    def again():
+        time.sleep(0.01)
+        _thread.interrupt_main()
+
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+            _thread.start_new_thread(again, ())
+        else:
+            previous(unraisable)
+    return hook
 
 
 def threading_main() -> bool:

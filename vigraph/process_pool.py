@@ -57,12 +57,23 @@ def sigint_ignored() -> Iterator[None]:
 @contextlib.contextmanager
 def sigint_blocked() -> Iterator[None]:
     """SIGINT blocked (held pending, not lost) for this thread in this block: the processes it
-    starts are born with it blocked."""
+    starts are born with it blocked. Another thread of the process (BLAS's, open3d's) may still
+    take the signal, and Python would raise KeyboardInterrupt here all the same - say between a
+    worker's start and the pool's record of it, leaving a worker no one stops, waiting for ever
+    on its queue: in the main thread the interrupt is held until the block is over."""
+    held = []
+    old_handler = None
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is not None:
+        old_handler = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
     old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)  # one pending is taken here, and held
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+            if held:
+                signal.raise_signal(signal.SIGINT)  # now, to the handler it was meant for
 
 
 def blas_share(processes: int) -> int:
