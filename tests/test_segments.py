@@ -211,3 +211,30 @@ def test_summed_smart_factors_are_the_same_gaussian_in_fewer_wider_factors():
     idx = np.concatenate([np.arange(6 * i, 6 * i + 6) for i in order])
     np.testing.assert_allclose(b.G[np.ix_(idx, idx)], a.G, rtol=0, atol=1e-12 * np.abs(a.G).max())
     np.testing.assert_allclose(b.g[idx], a.g, rtol=0, atol=1e-12 * np.abs(a.g).max() + 1e-300)
+
+
+def test_a_segment_refused_in_every_ordering_is_anchored(short_circle, monkeypatch):
+    """A segment of the split batch whose covariance system GTSAM refuses in every ordering (the
+    30-minute circle from 750 s on: its absolute position uncertainty beyond the pivot test's
+    bound) is solved again anchored at the gauge cap: every row keeps a covariance, the anchored
+    segment is named, and the other segments' covariances are those of the unanchored run."""
+    from vigraph.backends.smoother import segments
+    ds, res, _ = short_circle
+    cfg = run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0, batch_workers=1)
+    clean = run(ds, cfg)
+    real = segments.marginals
+    seen = {"n": 0}
+
+    def refusing(gfg, values):
+        seen["n"] += 1
+        if seen["n"] == 3:  # the third segment's first attempt (its anchored one passes)
+            raise RuntimeError("Indeterminate linear system detected (injected)")
+        return real(gfg, values)
+    monkeypatch.setattr(segments, "marginals", refusing)
+    hit = run(ds, cfg)
+    s = hit.summary["backend_stats"]
+    assert len(s["batch_covariances_anchored_at_s"]) == 1 and not hit.summary["covariance_gaps"]
+    assert np.all(hit.trajectory.has_cov)
+    t0 = s["batch_covariances_anchored_at_s"][0]
+    rows = (hit.trajectory.t_ns - hit.trajectory.t_ns[0]) * 1e-9 < t0 - 1e-6  # the segments before it
+    np.testing.assert_allclose(hit.trajectory.cov[rows], clean.trajectory.cov[rows], rtol=1e-6, atol=1e-15)

@@ -82,6 +82,9 @@ def bias_walks(noise: ImuNoise) -> tuple[dict, dict]:
 # position uncertainty of its horizon's boundary, fixed-lag that of the oldest keyframe its
 # window keeps, below GAUGE_MARGIN of that (runner.py, IncrementalSmoother._gauge_anchor).
 GAUGE_MARGIN = 0.25
+# The information [1/rad^2, 1/m^2] of the gauge anchor's free directions (rotation, and the
+# position directions already below the cap): ~nothing, for a positive-definite noise model.
+GAUGE_FREE_INFO = 1e-6
 
 
 def gauge_cap_m(noise: ImuNoise, integration_sigma: float, dt: float) -> float:

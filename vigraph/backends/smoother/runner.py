@@ -43,8 +43,8 @@ from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
-from .factors import (RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, joint_prior, keyframe_covariance,
-                      keyframe_of, linearize, marginals, pose, world_covariance)
+from .factors import (GAUGE_FREE_INFO, RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, joint_prior,
+                      keyframe_covariance, keyframe_of, linearize, marginals, pose, world_covariance)
 from . import warm_start
 from .segments import Covariances, SegmentedSolver, executor
 
@@ -87,6 +87,7 @@ class SmootherStats(BackendStats):
     batch_workers: int | None = None
     batch_worker_peak_rss_mb: float | None = None
     batch_warm_chunks: int | None = None
+    batch_covariances_anchored_at_s: tuple = ()
     calibration: dict = field(default_factory=dict)
     time_offset_s: dict = field(default_factory=dict)
     bias_walks_raised: dict = field(default_factory=dict)
@@ -1214,11 +1215,13 @@ class BatchSmoother:
             if self.cfg.covariances:
                 try:
                     solver = SegmentedSolver(problem, ex, "covariance")
-                    covs, other, missing = solver.marginals(result, self.f.calib.keys() if self.f.calib is not None
-                                                            else [])
+                    covs, other, missing, anchored = solver.marginals(result, self.f.calib.keys() if self.f.calib
+                                                                      is not None else [])
                     marg = (covs, Covariances(other))
                     for j, why in sorted(missing.items()):
                         self.record.covariance_missing(self._time_s(j), j, why)
+                    self.record.gauge_anchors += len(anchored)
+                    self.covariances_anchored_at_s = [round(self._time_s(problem.bounds[k]), 3) for k in anchored]
                 except RuntimeError as e:
                     self.record.fail(e)
         except BaseException as e:
@@ -1226,7 +1229,8 @@ class BatchSmoother:
             raise
         ex.close()
         self.segment_stats = {"batch_segments": problem.segments, "batch_workers": ex.workers,
-                              "batch_worker_peak_rss_mb": ex.worker_peak_rss_mb}
+                              "batch_worker_peak_rss_mb": ex.worker_peak_rss_mb,
+                              "batch_covariances_anchored_at_s": tuple(getattr(self, "covariances_anchored_at_s", ()))}
         return self._outputs(result, est, marg, errors, iters)
 
     def _outputs(self, result, est: dict, marg, errors: tuple, iters: int):
@@ -1271,9 +1275,6 @@ ISAM2_HORIZON_STEP_S = 30.0
 # vision alone for 2 s) took the sigma past the cap within a few seconds (docs/faults.md); one
 # marginal of one key in a 3 s window costs ~1 ms.
 FIXED_LAG_GAUGE_STEP_S = 1.0
-# The information [1/rad^2, 1/m^2] of the gauge anchor's free directions (rotation, and the
-# position directions already below the cap): ~nothing, for a positive-definite noise model.
-GAUGE_FREE_INFO = 1e-6
 
 STRATEGIES = {"isam2": Isam2Smoother, "fixed-lag": FixedLagSmoother, "batch": BatchSmoother}
 

@@ -44,7 +44,9 @@ from scipy.linalg import cho_factor, cho_solve
 import gtsam
 
 from ...memory import peak_rss_mb
-from .factors import joint_covariances, linearize, marginals
+from gtsam.symbol_shorthand import X
+
+from .factors import GAUGE_FREE_INFO, joint_covariances, linearize, marginals
 
 # Levenberg-Marquardt as GTSAM's defaults (LevenbergMarquardtParams)
 LAMBDA_INITIAL = 1e-5
@@ -272,16 +274,29 @@ def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames,
     """The whole graph's marginal covariances from segment s's factors and its messages (module
     docstring): (keyframe -> 9x9 of ``frames``, key -> covariance of ``keys``, keyframe -> why
     for those refused: a refused query costs only its own keyframes, a refused segment only its
-    own)."""
-    gfg = linearize(_problem(problem).graph(s, kind), values)
+    own; whether the segment's covariances are anchored). A segment whose system GTSAM's Cholesky
+    test refuses in every ordering - its absolute position uncertainty, grown over the
+    kilometres before it, beyond 2^12 times the IMU's position tie (docs/smoother.md "The gauge at
+    iSAM2's horizon": the 30-minute circle from 750 s on) - is solved again with the gauge anchor
+    the incremental smoothers use on their oldest keyframe: its first keyframe's position brought
+    to the gauge cap (factors.gauge_cap_m), so its covariances are absolute up to the cap there."""
+    p = _problem(problem)
+    gfg = linearize(p.graph(s, kind), values)
     for part in (M, N):
         for f in part.factors():
             gfg.push_back(f)
+    anchored = False
     try:
         marg = marginals(gfg, values)
     except RuntimeError as e:
         why = " ".join(str(e).split())[:200]
-        return {}, {}, {j: why for j in frames}
+        cap = p.factors.gauge_cap_m
+        A = np.diag(np.r_[np.full(3, np.sqrt(GAUGE_FREE_INFO)), np.full(3, 1.0 / cap)])
+        gfg.push_back(gtsam.JacobianFactor(X(int(frames[0])), A, np.zeros(6), gtsam.noiseModel.Unit.Create(6)))
+        try:
+            marg, anchored = marginals(gfg, values), True
+        except RuntimeError:
+            return {}, {}, {j: why for j in frames}, False
     missing = {}
     covs = joint_covariances(marg, frames, missing)
     other = {}
@@ -290,7 +305,7 @@ def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames,
             other[k] = marg.marginalCovariance(k)
         except RuntimeError:
             pass
-    return covs, other, missing
+    return covs, other, missing, anchored
 
 
 def _measured(fn, problem, *args):
@@ -447,7 +462,8 @@ class SegmentedSolver:
 
     def marginals(self, values, keys: list) -> tuple[dict, dict]:
         """The whole graph's marginal covariances: (keyframe -> 9x9 GTSAM-tangent [pose,
-        velocity], key -> covariance of ``keys``, keyframe -> why for those refused)."""
+        velocity], key -> covariance of ``keys``, keyframe -> why for those refused, the segments
+        whose covariances are anchored: task_marginals)."""
         K = self.p.segments
         out = self.ex.map(task_reduce, *self._args(values, 0.0))
         M, N = chain([r for r, _ in out], self.st.boundary)
@@ -456,12 +472,14 @@ class SegmentedSolver:
         frames = [range(self.p.bounds[s], self.p.bounds[s + 1]) for s in range(K)]
         res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], frames,
                           [keys if s == 0 else [] for s in range(K)])
-        covs, other, missing = {}, {}, {}
-        for c, o, m in res:
+        covs, other, missing, anchored = {}, {}, {}, []
+        for s, (c, o, m, a) in enumerate(res):
             covs.update(c)
             other.update(o)
             missing.update(m)
-        return covs, other, missing
+            if a:
+                anchored.append(s)
+        return covs, other, missing, anchored
 
 
 class Covariances:
