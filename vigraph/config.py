@@ -697,6 +697,36 @@ class VizConfig(_Section):
 
 
 @dataclass(frozen=True)
+class LoopsConfig(_Section):
+    """Loop closure (vigraph.loops, docs/loop_closure.md): after the back-end, a place keyframe
+    every ``every_s`` described by upright ORB at its tracked features, a vocabulary of
+    ``vocabulary_words`` words learnt from the recording, each place's ``candidates_per_query``
+    best earlier places (more than ``exclude_recent_s`` back) whose normalised score reaches
+    ``min_score`` kept when a neighbouring place has a candidate within ``consistency_s``;
+    verified by descriptor matches (Lowe's ``ratio``), a fundamental-matrix RANSAC and a PnP
+    RANSAC at ``ransac_px`` against the match's landmarks, accepted with ``min_inliers`` inliers,
+    the pose's sigmas within ``max_rotation_sigma_deg`` and ``max_translation_sigma_m`` (a
+    quarter of 0.5 deg and 5 cm: the PnP pose's error was measured at up to 3.7 of its sigmas,
+    its covariance leaving out the landmarks' error; docs/loop_closure.md) and a correction
+    within ``max_drift_pct`` of the path between the visits. ``enabled``:
+    off gives the run without it, bit for bit."""
+
+    enabled: bool = False
+    every_s: Positive = 0.5
+    exclude_recent_s: Positive = 10.0
+    vocabulary_words: Annotated[int, at_least(16, 'words in the vocabulary')] = 500
+    min_score: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.3
+    candidates_per_query: Count = 3
+    consistency_s: Positive = 2.0
+    ratio: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.8
+    ransac_px: Positive = 2.0
+    min_inliers: Annotated[int, at_least(8, 'inliers: a fundamental matrix needs 8')] = 25
+    max_rotation_sigma_deg: Positive = 0.125
+    max_translation_sigma_m: Positive = 0.0125
+    max_drift_pct: Positive = 5.0
+
+
+@dataclass(frozen=True)
 class RunConfig(_Section):
     """One run of the pipeline: ``backend`` (a registered back-end: smoother, msckf,
     graph-msckf, imu-only, ...); the time range [t0, t0 + duration] (seconds from the
@@ -707,7 +737,7 @@ class RunConfig(_Section):
     ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
     of a ROS bag to read (None = found from the bag's message types). One section per
     stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
-    tracks.csv), ``init``, one per back-end, and ``viz`` (what ``--viz`` logs)."""
+    tracks.csv), ``init``, one per back-end, ``loops`` (loop closure) and ``viz`` (what ``--viz`` logs)."""
 
     backend: str = field(default="smoother", metadata={"choices": _backend_names})
     t0: Annotated[float, at_least(0.0, 'seconds from the start of the dataset')] = 0.0
@@ -727,6 +757,7 @@ class RunConfig(_Section):
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
     graph_msckf: GraphMsckfConfig = field(default_factory=GraphMsckfConfig)
+    loops: LoopsConfig = field(default_factory=LoopsConfig)
     viz: VizConfig = field(default_factory=VizConfig)
 
 

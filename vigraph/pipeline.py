@@ -61,6 +61,8 @@ class RunResult:
     out_dir: Path | None
     keyframes: np.ndarray | None = None
     config: RunConfig | None = None  # the effective configuration (the clock decided), as config.yaml
+    odometry: Trajectory | None = None  # with loops: the back-end's estimate without them
+    loops: tuple | None = None  # with loops: (t_query_ns, t_match_ns, vigraph.loops.Loop) of every verified candidate
 
 
 def _time_range(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig) -> tuple[int, int]:
@@ -562,8 +564,13 @@ def joined(parts: list[RunResult], failed: list[dict], ds: Dataset) -> RunResult
     summary["divergence"] = diverged[0] if diverged else None
     summary["diverged_at_s"] = diverged[0]["at_s"] if diverged else None
     keyframes = [p.keyframes for p in parts if p.keyframes is not None]
+    odometry = None
+    if all(p.odometry is not None for p in parts):
+        odometry = Trajectory(*(np.concatenate([getattr(p.odometry, k) for p in parts])
+                                for k in ("t_ns", "p_W", "R_W_B")))
+    loops = None if all(p.loops is None for p in parts) else tuple(x for p in parts for x in (p.loops or ()))
     return RunResult(traj, parts[0].init, summary, None, np.concatenate(keyframes) if keyframes else None,
-                     parts[0].config)
+                     parts[0].config, odometry, loops)
 
 
 def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: float, imu_noise: dict, timings: dict,
@@ -633,6 +640,11 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         streamed = {"tracking_s": tracks.tracking_s, "waited_s": {"init": waited_init, "backend": waited}}
         tracks = tracks.complete()
         inp = dataclasses.replace(inp, tracks=inp.tracks.complete())
+    odometry, loops = None, None
+    if cfg.loops.enabled:
+        t = time.perf_counter()
+        out_b, odometry, loops = close_loops(ds, inp, out_b, spec, cfg)
+        timings["loops_s"] = time.perf_counter() - t
     if log is not None:
         t = time.perf_counter()
         log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
@@ -671,13 +683,53 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
             "rss_mb_by_frame": klt_stats.rss_mb_by_frame,
             "streamed": streamed},
     }
+    if loops is not None:
+        summary["loops"] = loops.summary() | {"applied": loops.applied}
     summary.update(extra)
     blind = blind_stretches(tracks.frame_t_ns, tracks.frame_idx, inp.first_frame, inp.last_frame, start)
     for b in blind:
         warnings.warn(f"{b['kind']} for {b['length_s'] * 1e3:.0f} ms at {b['t_s']:.2f} s: {b['done']}", VigraphWarning,
                       stacklevel=2)
     summary["gaps"] = sorted(list(summary.get("gaps", [])) + blind, key=lambda g: g["t_s"])
-    return RunResult(traj, init, summary, None, out_b.keyframes, cfg)
+    t_f = inp.tracks.frame_t_ns
+    return RunResult(traj, init, summary, None, out_b.keyframes, cfg, odometry,
+                     None if loops is None else tuple((int(t_f[lp.query]), int(t_f[lp.match]), lp) for lp in loops.loops))
+
+
+# Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
+def _takes_merged_tracks(cfg: RunConfig) -> bool:
+    return cfg.backend == "smoother" and cfg.smoother.mode == "batch"
+
+
+def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
+    """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
+    applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
+    solves again on the merged tracks, started from its odometry; other back-ends keep their
+    estimate (their loops are found and written, not yet applied)."""
+    from .loops import find_loops
+    rows = np.searchsorted(ds.frame_t_ns, inp.tracks.frame_t_ns)
+    rows = np.minimum(rows, max(len(ds.frame_t_ns) - 1, 0))
+
+    def image_of(f: int):
+        r = int(rows[f]) if len(ds.frame_t_ns) else -1
+        if r < 0 or ds.frame_t_ns[r] != inp.tracks.frame_t_ns[f] or not ds.has_image(r):
+            return None
+        try:
+            return ds.image(r)
+        except DatasetError:
+            return None
+    search = find_loops(image_of, inp.tracks, inp.camera, out_b.trajectory, cfg.loops)
+    odometry = out_b.trajectory
+    if not search.accepted:
+        search.applied = "no loop accepted"
+    elif not _takes_merged_tracks(cfg):
+        search.applied = f"not applied: the {cfg.backend} back-end ({getattr(inp.config, 'mode', '')}) takes no loops yet"
+    else:
+        t = time.perf_counter()
+        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None))
+        search.timings["solve_s"] = time.perf_counter() - t
+        search.applied = "merged landmarks, solved again"
+    return out_b, odometry, search
 
 
 def covariance_gaps(traj: Trajectory, t_first_ns: int, why: tuple = ()) -> list:
@@ -737,3 +789,8 @@ def write_run(out: Path, result: RunResult, cfg: RunConfig) -> None:
         write_json_atomic(tmp / "init.json", init_json(result.init))
         write_json_atomic(tmp / "summary.json", result.summary | {"config": to_dict(cfg)})
         write_text_atomic(tmp / "config.yaml", dump_yaml(cfg))
+        if result.odometry is not None:  # loops: the estimate without them beside it
+            write_tum(tmp / "trajectory_odometry.tum", result.odometry)
+        if result.loops is not None:
+            from .io.loops_csv import write_loops
+            write_loops(tmp / "loops.csv", result.loops)

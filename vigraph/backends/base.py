@@ -49,6 +49,9 @@ class BackendInput:
     initialisation window in frames [first, last] of ``tracks`` (this input's, so a replaced
     input's own) that passes, as (its frame, Seed), or None when none does (the split batch's
     warm start in parallel seeds its chunks with it; or None).
+    start : an estimate of this run (a Trajectory, a row per frame, as a back-end's output) to
+    start from, or None: the batch takes it in place of its incremental warm start (the
+    loop-closed solve on re-identified tracks, vigraph/loops, starts from the odometry's).
     """
 
     imu: ImuSamples
@@ -64,6 +67,7 @@ class BackendInput:
     progress: Callable[[Iterable], Iterable] | None = None
     observer: Callable[[int, int, np.ndarray, np.ndarray], None] | None = None
     seed_at: Callable[[FeatureTracks, CameraModel, int, int], tuple | None] | None = None
+    start: Trajectory | None = None
 
     def __post_init__(self):
         n = self.tracks.n_frames

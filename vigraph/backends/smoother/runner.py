@@ -1010,10 +1010,11 @@ class BatchSmoother:
     incremental run (``batch_warm_start``: fixed-lag or iSAM2, without covariances) from the
     seed's frame; the keyframes before it are integrated backwards from the seed's keyframe."""
 
-    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig, seed_at=None):
+    def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig, seed_at=None, start=None):
         self.f = factors
         self.cfg = cfg
         self.seed_at = seed_at  # BackendInput.seed_at: the parallel warm start's chunk seeds
+        self.start = start  # BackendInput.start: an estimate in place of the warm start
         self.warm_chunks = 1
         self.calib_now = None
         self.record = _Record(bias_walks_raised=factors.bias_walks_raised)
@@ -1035,7 +1036,10 @@ class BatchSmoother:
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
         warm_kfs = select_keyframes(tracks, first, last, self.cfg)
-        warm = self._warm_start(seed, warm_kfs, self._split(kfs), each, observe)
+        if self.start is not None:
+            warm = self._from_start(warm_kfs)
+        else:
+            warm = self._warm_start(seed, warm_kfs, self._split(kfs), each, observe)
         incremental_s = time.perf_counter() - started
         t = time.perf_counter()
         est, covs, before_err, after_err, iters = self.solve(seed, kfs, j0, warm)
@@ -1096,6 +1100,19 @@ class BatchSmoother:
                 joined = warm_start.join(joined, part, boundary, t_ns)
         self.calib_now, self.warm_chunks = None, len(plan)
         return {f: warm_start.from_arrays(*x) for f, x in joined.items()}
+
+    def _from_start(self, keyframes: np.ndarray) -> dict:
+        """The warm start's estimates by frame taken from BackendInput.start (its rows at
+        ``keyframes``' times; a keyframe it lacks is predicted from the one before, as in
+        :meth:`solve`). The calibration starts from its prior value."""
+        traj, t_ns = self.start, self.f.tracks.frame_t_ns
+        rows = np.searchsorted(traj.t_ns, t_ns[keyframes])
+        out = {}
+        for f, r in zip(keyframes.tolist(), rows.tolist()):
+            if r < len(traj.t_ns) and traj.t_ns[r] == t_ns[f]:
+                nav = gtsam.NavState(pose(traj.R_W_B[r], traj.p_W[r]), traj.v_W[r])
+                out[int(f)] = (nav, gtsam.imuBias.ConstantBias(traj.b_a[r], traj.b_g[r]))
+        return out
 
     def _chunk_seeds(self, keyframes: np.ndarray, chunks: int) -> list | None:
         """[(start frame, seed, boundary)] of each chunk (the first: the run's seed at its first
@@ -1292,7 +1309,7 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
                       "can take a bias as undetermined, and the updates fail (factors.bias_walk_floor)",
                       VigraphWarning, stacklevel=2)
     seed_at = (lambda a, b: inp.seed_at(inp.tracks, inp.camera, a, b)) if inp.seed_at and cfg.use_init_priors else None
-    extra = {"seed_at": seed_at} if cfg.mode == "batch" else {}
+    extra = {"seed_at": seed_at, "start": inp.start} if cfg.mode == "batch" else {}
     result = STRATEGIES[cfg.mode](factors, cfg, **extra).run(seed, inp.first_frame, inp.last_frame, inp.each,
                                                              inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)

@@ -1,0 +1,165 @@
+"""Loop closure (vigraph/loops, docs/loop_closure.md): the pieces against exact answers, then
+the whole on a rendered circle whose every lap sees the same walls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vigraph.geometry import se3, se3_inverse, so3_exp
+from vigraph.loops.merge import merged
+from vigraph.loops.places import Vocabulary, candidates, place_frames
+from vigraph.loops.verify import Poses, adjoint, pose_covariance, triangulate
+from vigraph.types import CameraModel, FeatureTracks, Trajectory
+
+
+def _camera():
+    return CameraModel(width=752, height=480, fx=450.0, fy=450.0, cx=376.0, cy=240.0, T_B_C=np.eye(4))
+
+
+def test_tracks_of_two_visits_merge_unless_they_share_a_frame():
+    # track 1 in frames 0-2, track 7 in frames 5-6 (a revisit), track 8 in frames 2-3
+    fi = np.array([0, 1, 2, 5, 6, 2, 3])
+    tid = np.array([1, 1, 1, 7, 7, 8, 8])
+    tr = FeatureTracks(np.arange(7) * 50_000_000, fi, tid, np.zeros((7, 2)))
+    out, st = merged(tr, np.array([[7, 1], [8, 1]]))
+    assert st == {"pairs": 2, "joined": 1, "refused_shared_frame": 1}
+    f, _ = out.track(1)
+    assert f.tolist() == [0, 1, 2, 5, 6]  # the oldest id survives, across the gap
+    assert out.track(8)[0].tolist() == [2, 3]
+    assert 7 not in out.track_ids
+    same, st = merged(tr, np.zeros((0, 2)))
+    assert same is tr and st["joined"] == 0
+
+
+def test_a_point_seen_from_the_estimate_is_triangulated_exactly():
+    cam = _camera()
+    rng = np.random.default_rng(1)
+    P = np.array([0.3, -0.2, 4.0])
+    t_ns = np.arange(6) * 100_000_000
+    R = np.array([so3_exp(rng.normal(0, 0.05, 3)) for _ in t_ns])
+    p = np.c_[np.linspace(0, 1.0, 6), np.zeros(6), np.zeros(6)]
+    uv = []
+    for Ri, pi in zip(R, p):
+        q = Ri.T @ (P - pi)
+        uv.append([cam.fx * q[0] / q[2] + cam.cx, cam.fy * q[1] / q[2] + cam.cy])
+    tracks = FeatureTracks(t_ns, np.arange(6), np.zeros(6, int), np.array(uv))
+    poses = Poses(t_ns, Trajectory(t_ns, p, R), cam.T_B_C)
+    got = triangulate(tracks, poses, cam, 0, tol=1e-6)
+    assert got is not None and np.linalg.norm(got - P) < 1e-9 * np.linalg.norm(P) * 1e3
+    # too little parallax: two rays from one spot
+    poses0 = Poses(t_ns, Trajectory(t_ns, np.zeros((6, 3)) + p[:1], R), cam.T_B_C)
+    assert triangulate(tracks, poses0, cam, 0, tol=1e-2) is None
+
+
+def test_the_adjoint_moves_a_perturbation_across_a_pose():
+    rng = np.random.default_rng(2)
+    T = se3(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    xi = rng.normal(0, 1e-3, 6)
+    right = T @ se3(so3_exp(xi[:3]), xi[3:])
+    a = adjoint(T) @ xi
+    left = se3(so3_exp(a[:3]), a[3:]) @ T
+    assert np.abs(right - left).max() < 1e-5  # second order in |xi|
+
+
+def test_a_pose_covariance_matches_the_spread_of_noisy_solves():
+    """sigma^2 (J^T J)^-1 against the Gauss-Newton solutions of many noisy views: the sample
+    covariance's trace within 20% (200 samples: the trace's relative sigma is ~ 0.1/sqrt(6)x)."""
+    from scipy.optimize import least_squares
+    from vigraph.loops.verify import _residuals
+    rng = np.random.default_rng(3)
+    P_W = np.c_[rng.uniform(-2, 2, 60), rng.uniform(-1.5, 1.5, 60), rng.uniform(3, 6, 60)]
+    T_W_C = np.eye(4)
+    xy = P_W[:, :2] / P_W[:, 2:3]
+    sigma = 1.0 / 450.0
+    C = pose_covariance(T_W_C, P_W, xy, sigma)
+    sols = []
+    for _ in range(200):
+        z = xy + rng.normal(0, sigma, xy.shape)
+        f = lambda x: _residuals(se3_inverse(T_W_C @ se3(so3_exp(x[:3]), x[3:])), P_W, z)  # noqa: E731
+        sols.append(least_squares(f, np.zeros(6), xtol=1e-12, ftol=1e-12).x)
+    S = np.cov(np.array(sols).T)
+    assert abs(np.trace(S) / np.trace(C) - 1) < 0.2
+
+
+def test_places_every_interval_and_candidates_need_a_neighbour_that_agrees():
+    t_ns = np.arange(100) * 100_000_000
+    counts = np.full(100, 50)
+    counts[10:20] = 3
+    f = place_frames(t_ns, counts, 0.5, 25)
+    assert f[0] == 0 and 10 not in f and np.all(np.diff(t_ns[f]) >= 500_000_000)
+    # 6 places: 3 and 4 revisit 0 and 1; place 5 alike with 2 alone (no neighbour agrees)
+    bags = np.eye(6)
+    bags[3] = bags[0] * 0.9 + bags[3] * 0.436
+    bags[4] = bags[1] * 0.9 + bags[4] * 0.436
+    bags[5] = bags[2] * 0.9 + bags[5] * 0.436
+    bags[3:] /= np.linalg.norm(bags[3:], axis=1, keepdims=True)
+    # neighbours' scores: give each place a little of the one before it
+    bags = bags + 0.05 * np.roll(bags, 1, axis=0)
+    bags /= np.linalg.norm(bags, axis=1, keepdims=True)
+    t_s = np.array([0.0, 0.5, 30.0, 60.0, 60.5, 90.0])
+    got = candidates(bags, t_s, 10.0, 0.3, 1, 2.0)
+    assert {(q, m) for q, m, _ in got} == {(3, 0), (4, 1)}
+
+
+def test_a_vocabulary_puts_a_descriptor_in_its_nearest_word():
+    rng = np.random.default_rng(4)
+    words = rng.integers(0, 256, (8, 32), dtype=np.uint8)
+    noisy = []
+    for w in words:  # 50 copies of each word, 10 of 256 bits flipped
+        bits = np.unpackbits(np.repeat(w[None], 50, 0), axis=1)
+        for row in bits:
+            row[rng.choice(256, 10, replace=False)] ^= 1
+        noisy.append(np.packbits(bits, axis=1))
+    voc = Vocabulary.learn(noisy, 8)
+    got = [voc.words_of(d) for d in noisy]
+    assert all(len(set(g.tolist())) == 1 for g in got)  # each word's copies together
+    assert len({int(g[0]) for g in got}) == 8  # and apart from the others'
+
+
+@pytest.fixture(scope="module")
+def two_laps(tmp_path_factory):
+    """A rendered msckf-circle of 12 s (a lap every 9.4 s: the first 2.6 s seen again)."""
+    from vigraph.cli import main
+    out = tmp_path_factory.mktemp("loops") / "circle"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "12", "--render", "--out", str(out),
+                 "--set", "camera.jpeg_quality=90"]) == 0
+    return out
+
+
+def _relative_truth(gt, t_q: int, t_m: int) -> np.ndarray:
+    from vigraph.geometry import interpolate_poses
+    R, p = interpolate_poses(np.array([t_m, t_q]), gt.t_ns, gt.R_W_B, gt.p_W)
+    return se3_inverse(se3(R[0], p[0])) @ se3(R[1], p[1])
+
+
+def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_path):
+    """The second lap's places are matched to the first's; every accepted loop's relative pose
+    within the issue's 5 cm / 0.5 deg of the truth; the batch solved again on the merged tracks
+    is no worse than its odometry, which is the run without loops bit for bit."""
+    import json
+    from vigraph.cli import main
+    from vigraph.eval import evaluate
+    from vigraph.geometry import so3_log
+    from vigraph.io.dataset import read_dataset
+    from vigraph.io.loops_csv import read_loops
+    from vigraph.io.tum import read_tum
+    common = ["run", str(two_laps), "--mode", "batch"]
+    assert main(common + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(common + ["--set", "loops.enabled=true", "--set", "loops.exclude_recent_s=5",
+                          "--out", str(tmp_path / "loops")]) == 0
+    run = tmp_path / "loops"
+    s = json.loads((run / "summary.json").read_text())["loops"]
+    assert s["accepted"] >= 1 and s["landmarks_merged"] > 0 and s["applied"] == "merged landmarks, solved again"
+    gt = read_dataset(two_laps).ground_truth
+    loops = read_loops(run / "loops.csv")
+    accepted = [lp for lp in loops if lp["accepted"]]
+    assert len(accepted) == s["accepted"] and len(loops) == s["verified"]
+    for lp in accepted:
+        assert lp["t_query_ns"] - lp["t_match_ns"] >= 5e9
+        D = se3_inverse(_relative_truth(gt, lp["t_query_ns"], lp["t_match_ns"])) @ lp["T_match_query"]
+        assert np.linalg.norm(D[:3, 3]) < 0.05 and np.degrees(np.linalg.norm(so3_log(D[:3, :3]))) < 0.5
+    assert (run / "trajectory_odometry.tum").read_bytes() == (tmp_path / "plain" / "trajectory.tum").read_bytes()
+    ate = {name: evaluate(read_tum(run / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for name in ("trajectory.tum", "trajectory_odometry.tum")}
+    assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]

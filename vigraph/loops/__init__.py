@@ -1,0 +1,100 @@
+"""Loop closure, offline: revisits recognised, landmarks re-identified (issue 43;
+docs/loop_closure.md).
+
+After the back-end's run (the odometry: no loops), on its estimate:
+1. place recognition over the keyframes (places.py): upright ORB at the tracked features, a
+   vocabulary learnt from the recording, tf-idf bags, every place scored against every earlier
+   one, candidates kept when neighbouring places agree;
+2. geometric verification (verify.py): descriptor matches, fundamental-matrix RANSAC, PnP RANSAC
+   against the match's landmarks in the estimate, a drift gate; the loop's relative pose
+   T_match_query with its covariance;
+3. the accepted loops' inlier tracks merged (merge.py): one id for one point across the visits.
+
+The back-ends that take the merged tracks solve again on them (pipeline.close_loops); every run
+with loops writes loops.csv and summary.json ``loops``. Nothing here imports gtsam.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..types import FeatureTracks, Trajectory
+from .merge import merged
+from .places import Vocabulary, candidates, describe, place_frames
+from .verify import Loop, Poses, verify
+
+
+@dataclass
+class LoopSearch:
+    """What :func:`find_loops` found: every verified candidate (accepted or not), the place
+    keyframes' count, the tracks with the accepted loops' landmarks merged, the merge's counts
+    and the wall time of each step [s]."""
+
+    loops: list = field(default_factory=list)
+    places: int = 0
+    candidates: int = 0
+    tracks: FeatureTracks | None = None
+    merge: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    why_none: str = ""
+    applied: str = ""  # how the run used them (pipeline.close_loops)
+
+    @property
+    def accepted(self) -> list:
+        return [lp for lp in self.loops if lp.accepted]
+
+    def summary(self) -> dict:
+        """summary.json ``loops``."""
+        rejected = Counter(_reason_kind(lp.reason) for lp in self.loops if not lp.accepted)
+        return {"places": self.places, "candidates": self.candidates, "verified": len(self.loops),
+                "accepted": len(self.accepted), "rejected": dict(rejected),
+                "landmarks_merged": self.merge.get("joined", 0),
+                "merges_refused_shared_frame": self.merge.get("refused_shared_frame", 0),
+                **({"none_because": self.why_none} if self.why_none else {}),
+                "wall_time_s": self.timings}
+
+
+def _reason_kind(reason: str) -> str:
+    """A rejection's reason without its numbers ('12 PnP inliers' -> 'PnP inliers')."""
+    words = [w for w in reason.split() if not any(c.isdigit() for c in w)]
+    return " ".join(words) or reason
+
+
+def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, cfg) -> LoopSearch:
+    """Loops of the recording (module docstring) on ``trajectory`` (a row per frame of
+    ``tracks``, on the tracks' clock); ``image_of(f)`` gives frame f's grayscale image or None;
+    ``cfg`` the ``loops`` config section."""
+    out = LoopSearch(tracks=tracks)
+    t = time.perf_counter()
+    poses = Poses(tracks.frame_t_ns, trajectory, camera.T_B_C)
+    counts = tracks.features_per_frame()
+    counts = np.where(poses.row >= 0, counts, 0)
+    frames = place_frames(tracks.frame_t_ns, counts, cfg.every_s, cfg.min_inliers)
+    places = describe(image_of, tracks, frames)
+    out.places = len(places)
+    out.timings["describe_s"] = time.perf_counter() - t
+    if len(places) < 2:
+        out.why_none = "no images" if len(frames) and not len(places) else "fewer than 2 places"
+        return out
+    t = time.perf_counter()
+    vocab = Vocabulary.learn(list(places.descriptors), cfg.vocabulary_words)
+    bags = vocab.bags(list(places.descriptors))
+    t_s = (tracks.frame_t_ns[places.frames] - tracks.frame_t_ns[0]) * 1e-9
+    cands = candidates(bags, t_s, cfg.exclude_recent_s, cfg.min_score, cfg.candidates_per_query, cfg.consistency_s)
+    out.candidates = len(cands)
+    out.timings["recognise_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    out.loops = [verify(q, m, s, places, tracks, poses, camera, cfg) for q, m, s in cands]
+    out.timings["verify_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pairs = [lp.pairs for lp in out.accepted]
+    out.tracks, out.merge = merged(tracks, np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64))
+    out.timings["merge_s"] = time.perf_counter() - t
+    return out
+
+
+__all__ = ["Loop", "LoopSearch", "find_loops"]

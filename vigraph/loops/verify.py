@@ -1,0 +1,249 @@
+"""Geometric verification of a place candidate (docs/loop_closure.md "Verification").
+
+For a query place q and its candidate m (places.py):
+1. Descriptors matched (Hamming, nearest neighbour, Lowe's ratio ``loops.ratio``).
+2. The matches' undistorted pixels through a fundamental-matrix RANSAC (cv2.findFundamentalMat,
+   ``loops.ransac_px``): matches no epipolar geometry explains are dropped.
+3. m's tracks triangulated in the current estimate (the back-end's trajectory, row per frame):
+   each track's rays from the frames it was seen in, the point nearest all of them (midpoint
+   least squares: p = (sum_i P_i)^-1 sum_i P_i c_i, P_i = I - d_i d_i^T for ray d_i from centre
+   c_i), kept with ``MIN_PARALLAX_DEG`` between its rays, in front of every camera and within
+   ``loops.ransac_px`` of every observation.
+4. PnP RANSAC (cv2.solvePnPRansac, refined by Levenberg-Marquardt on its inliers) of q's
+   normalised image points against those world points: the query camera's pose T_W_Cq in the
+   match's frame of the estimate. At least ``loops.min_inliers`` inliers.
+5. The loop's relative pose, the query's body in the match's body frame,
+   T_match_query = T_W_Bm^-1 T_W_Cq T_C_B, with its covariance sigma^2 (J^T J)^-1 from the
+   inliers' reprojection Jacobian (J: d residual / d xi for T_W_Cq Exp(xi), xi = [rotation,
+   translation] in the camera frame; sigma the inliers' RMS, at least the pixel floor) moved
+   into the query's body frame by the adjoint of T_B_C. It leaves out the match's own pose and
+   landmark uncertainty (both relative to the match's frame, where they are small).
+6. A pose determined well enough: its rotation and translation sigmas (the root of the
+   covariance's trace over each) within ``loops.max_rotation_sigma_deg`` and
+   ``loops.max_translation_sigma_m``.
+7. A drift gate: the pose the loop implies for the query may differ from the estimate's by at
+   most ``loops.max_drift_pct`` of the path between the two visits (plus ``DRIFT_FLOOR_M``):
+   odometry does not drift more, and an aliased place (the same texture elsewhere) implies a
+   jump of metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..camera import undistort_points, unproject
+from ..geometry import se3, se3_inverse, skew
+
+# Rays of a landmark must span this angle [deg] to triangulate it.
+MIN_PARALLAX_DEG = 1.0
+# Observations of a track used to triangulate it (evenly spaced over the track).
+MAX_RAYS = 12
+# The pixel floor of the reprojection sigma of a loop's covariance [px].
+SIGMA_FLOOR_PX = 0.3
+# The drift gate's floor [m] (the estimate's own noise, a short path between visits).
+DRIFT_FLOOR_M = 0.1
+# At least this many descriptor matches before any geometry.
+MIN_MATCHES = 12
+
+
+@dataclass
+class Loop:
+    """One verified (or refused) candidate: the query and matched frames, the inliers, whether
+    accepted and why not, T_match_query (4x4) and its 6x6 covariance ([rotation, translation],
+    right perturbation), the implied correction [m], and the matched (query track, match track)
+    pairs among the inliers."""
+
+    query: int
+    match: int
+    score: float
+    inliers: int = 0
+    accepted: bool = False
+    reason: str = ""
+    T_match_query: np.ndarray | None = None
+    cov: np.ndarray | None = None
+    correction_m: float = float("nan")
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+
+
+class Poses:
+    """The estimate's body poses by frame index (rows of a Trajectory at the tracks' frame times)."""
+
+    def __init__(self, frame_t_ns: np.ndarray, traj, T_B_C: np.ndarray):
+        idx = np.searchsorted(traj.t_ns, frame_t_ns)
+        ok = (idx < len(traj.t_ns)) & (traj.t_ns[np.minimum(idx, len(traj.t_ns) - 1)] == frame_t_ns)
+        self.row = np.where(ok, idx, -1)
+        self.R, self.p = traj.R_W_B, traj.p_W
+        self.T_B_C = np.asarray(T_B_C, float)
+        path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_W, axis=0), axis=1))]
+        self.path = path
+
+    def has(self, f: int) -> bool:
+        return self.row[f] >= 0
+
+    def T_W_B(self, f: int) -> np.ndarray:
+        r = self.row[f]
+        return se3(self.R[r], self.p[r])
+
+    def T_W_C(self, f: int) -> np.ndarray:
+        return self.T_W_B(f) @ self.T_B_C
+
+    def path_between(self, f0: int, f1: int) -> float:
+        return float(abs(self.path[self.row[f1]] - self.path[self.row[f0]]))
+
+
+def match_descriptors(dq: np.ndarray, dm: np.ndarray, ratio: float) -> np.ndarray:
+    """(k, 2) index pairs (query, match) passing the ratio test."""
+    import cv2
+    if len(dq) < 2 or len(dm) < 2:
+        return np.zeros((0, 2), np.int64)
+    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dq, dm, k=2)
+    pairs = [(a.queryIdx, a.trainIdx) for a, *b in knn if b and a.distance < ratio * b[0].distance]
+    return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float) -> np.ndarray | None:
+    """Track ``track_id``'s world point from its rays in the estimate (module docstring, step
+    3), or None; ``tol`` the reprojection bound in normalised units."""
+    frames, uv = tracks.track(int(track_id))
+    have = np.array([poses.has(int(f)) for f in frames], bool)
+    frames, uv = frames[have], uv[have]
+    if len(frames) < 2:
+        return None
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(MAX_RAYS, len(frames))).round().astype(int))
+    frames, uv = frames[pick], uv[pick]
+    rays = unproject(camera, uv)
+    xy = undistort_points(camera, uv)
+    Ts = [poses.T_W_C(int(f)) for f in frames]
+    d = np.array([T[:3, :3] @ r for T, r in zip(Ts, rays)])
+    c = np.array([T[:3, 3] for T in Ts])
+    cosang = np.clip(d @ d.T, -1.0, 1.0)
+    if np.degrees(np.arccos(cosang.min())) < MIN_PARALLAX_DEG:
+        return None
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A, b = P.sum(0), np.einsum("nij,nj->i", P, c)
+    try:
+        p = np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return None
+    for T, x in zip(Ts, xy):
+        q = T[:3, :3].T @ (p - T[:3, 3])
+        if q[2] <= 0 or not np.linalg.norm(q[:2] / q[2] - x) <= tol:  # (NaN: a ray beyond 90 deg)
+            return None
+    return p
+
+
+def _residuals(T_C_W: np.ndarray, P_W: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    q = P_W @ T_C_W[:3, :3].T + T_C_W[:3, 3]
+    return (q[:, :2] / q[:, 2:3] - xy).reshape(-1)
+
+
+def pose_covariance(T_W_C: np.ndarray, P_W: np.ndarray, xy: np.ndarray, sigma: float) -> np.ndarray:
+    """sigma^2 (J^T J)^-1 of T_W_C Exp(xi), xi = [rotation, translation] in the camera frame
+    (central differences)."""
+    from ..geometry import so3_exp
+    J = np.zeros((2 * len(P_W), 6))
+    h = 1e-6
+    for k in range(6):
+        e = np.zeros(6)
+        e[k] = h
+        out = []
+        for s in (1.0, -1.0):
+            D = se3(so3_exp(s * e[:3]), s * e[3:])
+            out.append(_residuals(se3_inverse(T_W_C @ D), P_W, xy))
+        J[:, k] = (out[0] - out[1]) / (2 * h)
+    return sigma ** 2 * np.linalg.pinv(J.T @ J)
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The 6x6 adjoint of T for [rotation, translation] tangents: Exp(Ad xi) T = T Exp(xi)."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(t) @ R
+    return A
+
+
+def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Poses, camera, cfg) -> Loop:
+    """The module docstring's steps for query place ``q_place`` and its candidate ``m_place``."""
+    import cv2
+    fq, fm = int(places.frames[q_place]), int(places.frames[m_place])
+    loop = Loop(fq, fm, score)
+    if not (poses.has(fq) and poses.has(fm)):
+        loop.reason = "not estimated"
+        return loop
+    f_px = float(camera.fx)
+    m = match_descriptors(places.descriptors[q_place], places.descriptors[m_place], cfg.ratio)
+    if len(m) < MIN_MATCHES:
+        loop.reason = f"{len(m)} descriptor matches"
+        return loop
+    xq = undistort_points(camera, places.uv[q_place][m[:, 0]])
+    xm = undistort_points(camera, places.uv[m_place][m[:, 1]])
+    fin = np.isfinite(xq).all(1) & np.isfinite(xm).all(1)
+    m, xq, xm = m[fin], xq[fin], xm[fin]
+    if len(m) < MIN_MATCHES:
+        loop.reason = f"{len(m)} descriptor matches"
+        return loop
+    K = camera.K
+    pq = xq * [camera.fx, camera.fy] + [K[0, 2], K[1, 2]]
+    pm = xm * [camera.fx, camera.fy] + [K[0, 2], K[1, 2]]
+    F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, cfg.ransac_px, 0.999)
+    if F is None or mask is None or int(mask.sum()) < cfg.min_inliers:
+        loop.inliers = 0 if mask is None else int(mask.sum())
+        loop.reason = f"{loop.inliers} fundamental-matrix inliers"
+        return loop
+    m, xq = m[mask.ravel() > 0], xq[mask.ravel() > 0]
+    tol = cfg.ransac_px / f_px
+    ids_m = places.track_ids[m_place][m[:, 1]]
+    pts, keep = [], []
+    for i, tid in enumerate(ids_m):
+        p = triangulate(tracks, poses, camera, int(tid), tol)
+        if p is not None:
+            pts.append(p)
+            keep.append(i)
+    if len(keep) < cfg.min_inliers:
+        loop.inliers = len(keep)
+        loop.reason = f"{len(keep)} landmarks in the match's estimate"
+        return loop
+    P_W, xy, m = np.asarray(pts, float), xq[keep], m[keep]
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(P_W, xy, np.eye(3), None, iterationsCount=200,
+                                             reprojectionError=tol, confidence=0.999,
+                                             flags=cv2.SOLVEPNP_EPNP)
+    n_in = 0 if inl is None else len(inl)
+    if not ok or n_in < cfg.min_inliers:
+        loop.inliers = n_in
+        loop.reason = f"{n_in} PnP inliers"
+        return loop
+    inl = inl.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(P_W[inl], xy[inl], np.eye(3), None, rvec, tvec)
+    R_C_W, _ = cv2.Rodrigues(rvec)
+    T_C_W = se3(R_C_W, tvec.ravel())
+    r = _residuals(T_C_W, P_W[inl], xy[inl])
+    inl = inl[np.linalg.norm(r.reshape(-1, 2), axis=1) <= tol]
+    loop.inliers = len(inl)
+    if len(inl) < cfg.min_inliers:
+        loop.reason = f"{len(inl)} PnP inliers after refinement"
+        return loop
+    T_W_Cq = se3_inverse(T_C_W)
+    T_C_B = se3_inverse(poses.T_B_C)
+    T_W_Bq = T_W_Cq @ T_C_B
+    loop.T_match_query = se3_inverse(poses.T_W_B(fm)) @ T_W_Bq
+    sigma = max(float(np.sqrt(np.mean(_residuals(T_C_W, P_W[inl], xy[inl]) ** 2))), SIGMA_FLOOR_PX / f_px)
+    cov_C = pose_covariance(T_W_Cq, P_W[inl], xy[inl], sigma)
+    A = adjoint(poses.T_B_C)  # T_W_Cq Exp(xi) T_C_B = T_W_Bq Exp(Ad(T_B_C) xi)
+    loop.cov = A @ cov_C @ A.T
+    loop.pairs = np.c_[places.track_ids[q_place][m[inl, 0]], places.track_ids[m_place][m[inl, 1]]].astype(np.int64)
+    sd = np.sqrt(np.maximum(np.diag(loop.cov), 0.0))
+    s_r, s_t = float(np.degrees(np.linalg.norm(sd[:3]))), float(np.linalg.norm(sd[3:]))
+    if s_r > cfg.max_rotation_sigma_deg or s_t > cfg.max_translation_sigma_m:
+        loop.reason = f"pose undetermined: sigma {s_r:.2f} deg {100 * s_t:.1f} cm"
+        return loop
+    loop.correction_m = float(np.linalg.norm(T_W_Bq[:3, 3] - poses.T_W_B(fq)[:3, 3]))
+    allowed = DRIFT_FLOOR_M + cfg.max_drift_pct / 100.0 * poses.path_between(fm, fq)
+    if loop.correction_m > allowed:
+        loop.reason = f"implies {loop.correction_m:.2f} m of drift, more than {allowed:.2f} m"
+        return loop
+    loop.accepted = True
+    return loop
