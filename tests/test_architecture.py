@@ -10,7 +10,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "vigraph"
 # Who may import what (paths relative to the package).
 ALLOWED = {
     "gtsam": ("backends/smoother/",),
-    "cv2": ("frontends/", "io/images.py"),
+    "cv2": ("frontends/", "io/images.py", "loops/"),
     "open3d": ("_open3d.py",),
     "rerun": ("viz/",),          # the optional extra 'viz'
     "rosbags": ("io/rosbag.py", "io/rosbag_write.py"),

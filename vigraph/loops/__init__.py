@@ -45,6 +45,7 @@ class LoopSearch:
 
     @property
     def accepted(self) -> list:
+        """The accepted loops."""
         return [lp for lp in self.loops if lp.accepted]
 
     def summary(self) -> dict:

@@ -80,16 +80,20 @@ class Poses:
         self.path = path
 
     def has(self, f: int) -> bool:
+        """Whether frame f has an estimate."""
         return self.row[f] >= 0
 
     def T_W_B(self, f: int) -> np.ndarray:
+        """Frame f's body pose (4x4)."""
         r = self.row[f]
         return se3(self.R[r], self.p[r])
 
     def T_W_C(self, f: int) -> np.ndarray:
+        """Frame f's camera pose (4x4)."""
         return self.T_W_B(f) @ self.T_B_C
 
     def path_between(self, f0: int, f1: int) -> float:
+        """The estimate's path length [m] between frames f0 and f1."""
         return float(abs(self.path[self.row[f1]] - self.path[self.row[f0]]))
 
 
