@@ -135,8 +135,8 @@ def _relative_truth(gt, t_q: int, t_m: int) -> np.ndarray:
 
 def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_path):
     """The second lap's places are matched to the first's; every accepted loop's relative pose
-    within the issue's 5 cm / 0.5 deg of the truth; the batch solved again on the merged tracks
-    is no worse than its odometry, which is the run without loops bit for bit."""
+    within the issue's 5 cm / 0.5 deg of the truth; the batch (and iSAM2) solved again on the
+    merged tracks is no worse than its odometry, which is the run without loops bit for bit."""
     import json
     from vigraph.cli import main
     from vigraph.eval import evaluate
@@ -161,5 +161,14 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
         assert np.linalg.norm(D[:3, 3]) < 0.05 and np.degrees(np.linalg.norm(so3_log(D[:3, :3]))) < 0.5
     assert (run / "trajectory_odometry.tum").read_bytes() == (tmp_path / "plain" / "trajectory.tum").read_bytes()
     ate = {name: evaluate(read_tum(run / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for name in ("trajectory.tum", "trajectory_odometry.tum")}
+    assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]
+    # iSAM2 takes the merged tracks as they come: a re-identified landmark's smart factor
+    # gains the revisit's observation, and iSAM2 relinearises what it moves
+    assert main(["run", str(two_laps), "--mode", "isam2", "--set", "loops.enabled=true", "--set",
+                 "loops.exclude_recent_s=5", "--out", str(tmp_path / "isam2")]) == 0
+    s = json.loads((tmp_path / "isam2" / "summary.json").read_text())["loops"]
+    assert s["accepted"] >= 1 and s["applied"] == "merged landmarks, solved again"
+    ate = {name: evaluate(read_tum(tmp_path / "isam2" / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
            for name in ("trajectory.tum", "trajectory_odometry.tum")}
     assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]

@@ -698,14 +698,15 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
 
 # Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
 def _takes_merged_tracks(cfg: RunConfig) -> bool:
-    return cfg.backend == "smoother" and cfg.smoother.mode == "batch"
+    return cfg.backend == "smoother" and cfg.smoother.mode in ("batch", "isam2")
 
 
 def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
     applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
-    solves again on the merged tracks, started from its odometry; other back-ends keep their
-    estimate (their loops are found and written, not yet applied)."""
+    solves again on the merged tracks, started from its odometry; iSAM2 runs again on them (a
+    re-identified landmark's factor gains the revisit's observations as they come); the other
+    back-ends keep their estimate (their loops are found and written, not yet applied)."""
     from .loops import find_loops
     rows = np.searchsorted(ds.frame_t_ns, inp.tracks.frame_t_ns)
     rows = np.minimum(rows, max(len(ds.frame_t_ns) - 1, 0))

@@ -60,9 +60,8 @@ class LoopSearch:
 
 
 def _reason_kind(reason: str) -> str:
-    """A rejection's reason without its numbers ('12 PnP inliers' -> 'PnP inliers')."""
-    words = [w for w in reason.split() if not any(c.isdigit() for c in w)]
-    return " ".join(words) or reason
+    """A rejection's step: its reason before the colon ('PnP inliers: 12' -> 'PnP inliers')."""
+    return reason.split(":", 1)[0]
 
 
 def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, cfg) -> LoopSearch:

@@ -28,8 +28,8 @@ import numpy as np
 # ORB's patch: keypoints closer than this to the border get no descriptor.
 ORB_PATCH_PX = 31
 # Descriptors sampled to learn the vocabulary (k-means on bits costs O(samples x words)).
-VOCABULARY_SAMPLES = 20000
-K_MEANS_ITERATIONS = 20
+VOCABULARY_SAMPLES = 10000
+K_MEANS_ITERATIONS = 10
 
 
 @dataclass(frozen=True)

@@ -181,14 +181,14 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     f_px = float(camera.fx)
     m = match_descriptors(places.descriptors[q_place], places.descriptors[m_place], cfg.ratio)
     if len(m) < MIN_MATCHES:
-        loop.reason = f"{len(m)} descriptor matches"
+        loop.reason = f"descriptor matches: {len(m)}"
         return loop
     xq = undistort_points(camera, places.uv[q_place][m[:, 0]])
     xm = undistort_points(camera, places.uv[m_place][m[:, 1]])
     fin = np.isfinite(xq).all(1) & np.isfinite(xm).all(1)
     m, xq, xm = m[fin], xq[fin], xm[fin]
     if len(m) < MIN_MATCHES:
-        loop.reason = f"{len(m)} descriptor matches"
+        loop.reason = f"descriptor matches: {len(m)}"
         return loop
     K = camera.K
     pq = xq * [camera.fx, camera.fy] + [K[0, 2], K[1, 2]]
@@ -196,7 +196,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     F, mask = cv2.findFundamentalMat(pm, pq, cv2.FM_RANSAC, cfg.ransac_px, 0.999)
     if F is None or mask is None or int(mask.sum()) < cfg.min_inliers:
         loop.inliers = 0 if mask is None else int(mask.sum())
-        loop.reason = f"{loop.inliers} fundamental-matrix inliers"
+        loop.reason = f"fundamental-matrix inliers: {loop.inliers}"
         return loop
     m, xq = m[mask.ravel() > 0], xq[mask.ravel() > 0]
     tol = cfg.ransac_px / f_px
@@ -209,7 +209,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
             keep.append(i)
     if len(keep) < cfg.min_inliers:
         loop.inliers = len(keep)
-        loop.reason = f"{len(keep)} landmarks in the match's estimate"
+        loop.reason = f"landmarks in the match's estimate: {len(keep)}"
         return loop
     P_W, xy, m = np.asarray(pts, float), xq[keep], m[keep]
     ok, rvec, tvec, inl = cv2.solvePnPRansac(P_W, xy, np.eye(3), None, iterationsCount=200,
@@ -218,7 +218,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     n_in = 0 if inl is None else len(inl)
     if not ok or n_in < cfg.min_inliers:
         loop.inliers = n_in
-        loop.reason = f"{n_in} PnP inliers"
+        loop.reason = f"PnP inliers: {n_in}"
         return loop
     inl = inl.ravel()
     rvec, tvec = cv2.solvePnPRefineLM(P_W[inl], xy[inl], np.eye(3), None, rvec, tvec)
@@ -228,7 +228,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     inl = inl[np.linalg.norm(r.reshape(-1, 2), axis=1) <= tol]
     loop.inliers = len(inl)
     if len(inl) < cfg.min_inliers:
-        loop.reason = f"{len(inl)} PnP inliers after refinement"
+        loop.reason = f"PnP inliers: {len(inl)} after refinement"
         return loop
     T_W_Cq = se3_inverse(T_C_W)
     T_C_B = se3_inverse(poses.T_B_C)
@@ -247,7 +247,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     loop.correction_m = float(np.linalg.norm(T_W_Bq[:3, 3] - poses.T_W_B(fq)[:3, 3]))
     allowed = DRIFT_FLOOR_M + cfg.max_drift_pct / 100.0 * poses.path_between(fm, fq)
     if loop.correction_m > allowed:
-        loop.reason = f"implies {loop.correction_m:.2f} m of drift, more than {allowed:.2f} m"
+        loop.reason = f"drift: implies {loop.correction_m:.2f} m, more than {allowed:.2f} m"
         return loop
     loop.accepted = True
     return loop
