@@ -172,3 +172,63 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
     ate = {name: evaluate(read_tum(tmp_path / "isam2" / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
            for name in ("trajectory.tum", "trajectory_odometry.tum")}
     assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]
+
+
+def test_a_pose_graph_takes_a_drifted_circle_back_to_its_loop():
+    """A circle whose estimate drifted (a yaw rate error and a scale error); one loop edge with
+    the true relative pose of its last row to its first (sigma 1 mm, 0.01 deg): the last row
+    comes back within a tenth of its drift (the Huber loss leaves a loop 100 of its sigmas off
+    at the start some residual against odometry edges that call the drift 4 of theirs), and the
+    rows between move smoothly (the random-walk edges share the correction)."""
+    from vigraph.backends.smoother.pose_graph import corrected
+    n = 201
+    t_ns = np.arange(n) * 50_000_000
+    a = np.linspace(0, 2 * np.pi, n)
+    R_true = np.array([so3_exp([0, 0, x]) for x in a])
+    p_true = np.c_[np.cos(a), np.sin(a), np.zeros(n)]
+    a_est = a * 1.02
+    R_est = np.array([so3_exp([0, 0, x]) for x in a_est])
+    p_est = 1.03 * np.c_[np.cos(a_est), np.sin(a_est), np.zeros(n)]
+    p_est -= p_est[0] - p_true[0]
+    est = Trajectory(t_ns, p_est, R_est, np.zeros((n, 3)))
+    T_rel = se3_inverse(se3(R_true[0], p_true[0])) @ se3(R_true[-1], p_true[-1])
+    cov = np.diag(np.r_[np.full(3, np.radians(0.01) ** 2), np.full(3, 1e-6)])
+    fixed, st = corrected(est, [(n - 1, 0, T_rel, cov)])
+    before = np.linalg.norm(est.p_W[-1] - p_true[-1])
+    after = np.linalg.norm(fixed.p_W[-1] - p_true[-1])
+    assert before > 0.1 and after < 0.1 * before
+    assert st["error_after"] < st["error_before"]
+    step = np.linalg.norm(np.diff(fixed.p_W, axis=0), axis=1)
+    assert step.max() < 2 * step.mean()  # no jump at the loop
+    assert fixed.cov is None
+
+
+def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(two_laps, tmp_path):
+    """The MSCKF's loops are found on its estimate, which it keeps (loops.pose_graph off: the
+    pose graph cost it 1.13x on this circle) and through the pose graph moves; the first lap
+    alone (no place seen twice) accepts no loop and leaves the estimate as it was."""
+    import json
+    from vigraph.cli import main
+    from vigraph.eval import evaluate
+    from vigraph.io.dataset import read_dataset
+    from vigraph.io.tum import read_tum
+    gt = read_dataset(two_laps).ground_truth
+    loops = ["--set", "loops.enabled=true", "--set", "loops.exclude_recent_s=5"]
+    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--out", str(tmp_path / "m")]) == 0
+    m = tmp_path / "m"
+    s = json.loads((m / "summary.json").read_text())["loops"]
+    assert s["accepted"] >= 1 and s["applied"].startswith("not applied")
+    assert (m / "trajectory.tum").read_bytes() == (m / "trajectory_odometry.tum").read_bytes()
+    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--set", "loops.pose_graph=true",
+                 "--out", str(tmp_path / "pg")]) == 0
+    s = json.loads((tmp_path / "pg" / "summary.json").read_text())["loops"]
+    assert s["applied"] == "pose graph after the back-end" and s["pose_graph"]["error_after"] < s["pose_graph"]["error_before"]
+    ate = {name: evaluate(read_tum(tmp_path / "pg" / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
+           for name in ("trajectory.tum", "trajectory_odometry.tum")}
+    assert ate["trajectory.tum"] <= 2 * ate["trajectory_odometry.tum"]  # moved, not lost
+    assert main(["run", str(two_laps), "--backend", "msckf", "--duration", "9", *loops,
+                 "--out", str(tmp_path / "one")]) == 0
+    s = json.loads((tmp_path / "one" / "summary.json").read_text())["loops"]
+    assert s["accepted"] == 0 and s["applied"] == "no loop accepted"
+    one = tmp_path / "one"
+    assert (one / "trajectory.tum").read_bytes() == (one / "trajectory_odometry.tum").read_bytes()

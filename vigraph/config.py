@@ -708,8 +708,11 @@ class LoopsConfig(_Section):
     the pose's sigmas within ``max_rotation_sigma_deg`` and ``max_translation_sigma_m`` (a
     quarter of 0.5 deg and 5 cm: the PnP pose's error was measured at up to 3.7 of its sigmas,
     its covariance leaving out the landmarks' error; docs/loop_closure.md) and a correction
-    within ``max_drift_pct`` of the path between the visits. ``enabled``:
-    off gives the run without it, bit for bit."""
+    within ``max_drift_pct`` of the path between the visits. The batch and iSAM2 solve again on
+    the re-identified tracks; ``pose_graph``: the other back-ends' estimates through a pose graph
+    with the loops' relative poses (off: their loops are found and written, the estimate kept;
+    on the 12 s rendered circle it cost the MSCKF 1.13x its ATE). ``enabled``: off gives the run
+    without it, bit for bit."""
 
     enabled: bool = False
     every_s: Positive = 0.5
@@ -724,6 +727,7 @@ class LoopsConfig(_Section):
     max_rotation_sigma_deg: Positive = 0.125
     max_translation_sigma_m: Positive = 0.0125
     max_drift_pct: Positive = 5.0
+    pose_graph: bool = False
 
 
 @dataclass(frozen=True)

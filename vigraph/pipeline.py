@@ -705,8 +705,9 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
     applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
     solves again on the merged tracks, started from its odometry; iSAM2 runs again on them (a
-    re-identified landmark's factor gains the revisit's observations as they come); the other
-    back-ends keep their estimate (their loops are found and written, not yet applied)."""
+    re-identified landmark's factor gains the revisit's observations as they come); with
+    ``loops.pose_graph`` the other back-ends' estimates go through a pose graph with the loops'
+    relative poses (backends/smoother/pose_graph.py), else they are kept."""
     from .loops import find_loops
     rows = np.searchsorted(ds.frame_t_ns, inp.tracks.frame_t_ns)
     rows = np.minimum(rows, max(len(ds.frame_t_ns) - 1, 0))
@@ -723,13 +724,30 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     odometry = out_b.trajectory
     if not search.accepted:
         search.applied = "no loop accepted"
+    elif not _takes_merged_tracks(cfg) and not cfg.loops.pose_graph:
+        search.applied = f"not applied: the {cfg.backend} back-end takes no re-identified landmarks (loops.pose_graph)"
     elif not _takes_merged_tracks(cfg):
-        search.applied = f"not applied: the {cfg.backend} back-end ({getattr(inp.config, 'mode', '')}) takes no loops yet"
+        from .backends.smoother.pose_graph import corrected
+        t = time.perf_counter()
+        t_f, rows_of = inp.tracks.frame_t_ns, lambda f: int(np.searchsorted(odometry.t_ns, t_f[f]))
+        edges = [(rows_of(lp.query), rows_of(lp.match), lp.T_match_query, lp.cov) for lp in search.accepted]
+        fixed, search.pose_graph = corrected(odometry, edges)
+        out_b = dataclasses.replace(out_b, trajectory=fixed)
+        search.timings["solve_s"] = time.perf_counter() - t
+        search.applied = "pose graph after the back-end"
     else:
         t = time.perf_counter()
-        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None))
+        # a merged track ties distant segments: no chain to split the batch along; and the whole
+        # loop-closed graph's marginals are beyond reach (its cliques span the visits)
+        section = dataclasses.replace(inp.config, covariances=False)
+        if cfg.smoother.mode == "batch":
+            section = dataclasses.replace(section, batch_segment_s=0.0)
+        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None, config=section))
         search.timings["solve_s"] = time.perf_counter() - t
         search.applied = "merged landmarks, solved again"
+    if out_b.trajectory is not odometry and odometry.cov is not None and np.array_equal(out_b.trajectory.t_ns, odometry.t_ns):
+        # the odometry's covariances, without the loops' information: conservative bounds
+        out_b = dataclasses.replace(out_b, trajectory=dataclasses.replace(out_b.trajectory, cov=odometry.cov))
     return out_b, odometry, search
 
 

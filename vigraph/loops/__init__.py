@@ -42,6 +42,7 @@ class LoopSearch:
     timings: dict = field(default_factory=dict)
     why_none: str = ""
     applied: str = ""  # how the run used them (pipeline.close_loops)
+    pose_graph: dict = field(default_factory=dict)  # its errors and iterations, when one was solved
 
     @property
     def accepted(self) -> list:
@@ -56,6 +57,7 @@ class LoopSearch:
                 "landmarks_merged": self.merge.get("joined", 0),
                 "merges_refused_shared_frame": self.merge.get("refused_shared_frame", 0),
                 **({"none_because": self.why_none} if self.why_none else {}),
+                **({"pose_graph": self.pose_graph} if self.pose_graph else {}),
                 "wall_time_s": self.timings}
 
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..camera import undistort_points, unproject
+from ..camera import undistort_points
 from ..geometry import se3, se3_inverse, skew
 
 # Rays of a landmark must span this angle [deg] to triangulate it.
@@ -78,6 +78,14 @@ class Poses:
         self.T_B_C = np.asarray(T_B_C, float)
         path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_W, axis=0), axis=1))]
         self.path = path
+        self._landmarks: dict = {}
+
+    def landmark(self, track_id: int, make):
+        """Track ``track_id``'s point in this estimate, made by ``make()`` once (a track seen
+        by several candidates is triangulated once)."""
+        if track_id not in self._landmarks:
+            self._landmarks[track_id] = make()
+        return self._landmarks[track_id]
 
     def has(self, f: int) -> bool:
         """Whether frame f has an estimate."""
@@ -117,8 +125,11 @@ def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float) -> np.n
         return None
     pick = np.unique(np.linspace(0, len(frames) - 1, min(MAX_RAYS, len(frames))).round().astype(int))
     frames, uv = frames[pick], uv[pick]
-    rays = unproject(camera, uv)
     xy = undistort_points(camera, uv)
+    if not np.isfinite(xy).all():  # a ray at or beyond 90 deg (a fisheye's rim)
+        return None
+    rays = np.c_[xy, np.ones(len(xy))]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
     Ts = [poses.T_W_C(int(f)) for f in frames]
     d = np.array([T[:3, :3] @ r for T, r in zip(Ts, rays)])
     c = np.array([T[:3, 3] for T in Ts])
@@ -133,7 +144,7 @@ def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float) -> np.n
         return None
     for T, x in zip(Ts, xy):
         q = T[:3, :3].T @ (p - T[:3, 3])
-        if q[2] <= 0 or not np.linalg.norm(q[:2] / q[2] - x) <= tol:  # (NaN: a ray beyond 90 deg)
+        if q[2] <= 0 or np.linalg.norm(q[:2] / q[2] - x) > tol:
             return None
     return p
 
@@ -203,7 +214,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     ids_m = places.track_ids[m_place][m[:, 1]]
     pts, keep = [], []
     for i, tid in enumerate(ids_m):
-        p = triangulate(tracks, poses, camera, int(tid), tol)
+        p = poses.landmark(int(tid), lambda: triangulate(tracks, poses, camera, int(tid), tol))
         if p is not None:
             pts.append(p)
             keep.append(i)
