@@ -163,6 +163,11 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
     ate = {name: evaluate(read_tum(run / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
            for name in ("trajectory.tum", "trajectory_odometry.tum")}
     assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]
+    # eval scores both: the loop-closed estimate and, beside it, the odometry
+    assert main(["eval", str(run), "--gt", str(two_laps), "--out", str(tmp_path / "ev")]) == 0
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert m["ate"]["translation"]["rmse"] == pytest.approx(ate["trajectory.tum"], rel=1e-6)
+    assert m["odometry"]["ate"]["translation"]["rmse"] == pytest.approx(ate["trajectory_odometry.tum"], rel=1e-6)
     # iSAM2 takes the merged tracks as they come: a re-identified landmark's smart factor
     # gains the revisit's observation, and iSAM2 relinearises what it moves
     assert main(["run", str(two_laps), "--mode", "isam2", "--set", "loops.enabled=true", "--set",

@@ -284,12 +284,26 @@ def cmd_eval(args) -> int:
         return 0
     est = load_estimate(src)
     ev = _evaluate(est, gt, args, src, name=_run_name(src))
+    odo = _odometry_eval(src, gt, args, ev.name)
+    metrics = ev.metrics if odo is None else ev.metrics | {"odometry": odo.metrics}
     with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
-        write_json_atomic(tmp / "metrics.json", ev.metrics, drop=METRICS_DROP)
-        all_plots([ev], tmp)
+        write_json_atomic(tmp / "metrics.json", metrics, drop=METRICS_DROP)
+        all_plots([ev] if odo is None else [ev, odo], tmp)
     print(f"{ev.name}: {ate_text(ev.metrics)} over {ev.metrics['poses_matched']} of "
           f"{ev.metrics['poses_estimated']} poses, {args.align} alignment; wrote {out}/metrics.json and plots")
+    if odo is not None:
+        print(f"  {odo.name}: {ate_text(odo.metrics)} (metrics.json odometry)")
     return 0
+
+
+def _odometry_eval(src: Path, gt, args, name: str):
+    """The run's estimate without loops (trajectory_odometry.tum, a run with loops.enabled)
+    scored as the run is, or None when it has none."""
+    f = src / "trajectory_odometry.tum" if src.is_dir() else None
+    if f is None or not f.exists():
+        return None
+    from .io.tum import read_tum
+    return _evaluate(read_tum(f), gt, args, src, name=f"{name} (odometry)")
 
 
 def cmd_compare(args) -> int:
@@ -305,10 +319,17 @@ def cmd_compare(args) -> int:
     names = [_run_name(p) for p in paths]
     if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
         names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
-    evals = [_evaluate(load_estimate(p), gt, args, p, name=n) for p, n in zip(paths, names)]
+    evals, runs = [], []
+    for p, n in zip(paths, names):  # a run with loops: its odometry beside it
+        evals.append(_evaluate(load_estimate(p), gt, args, p, name=n))
+        runs.append((p if p.is_dir() else None, gt))
+        odo = _odometry_eval(p, gt, args, n)
+        if odo is not None:
+            evals.append(odo)
+            runs.append((None, gt))
     with atomic_directory(out, "compare", overwrite=args.overwrite, inputs=inputs) as tmp:
         md, html_path = write_report(evals, tmp, gt_name=str(args.gt),
-                                     runs=[(p if p.is_dir() else None, gt) for p in paths])
+                                     runs=runs)
     md, html_path = out / Path(md).name, out / Path(html_path).name
     for ev in evals:
         print(f"  {ev.name}: {ate_text(ev.metrics)}")
