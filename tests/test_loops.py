@@ -237,3 +237,14 @@ def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(t
     assert s["accepted"] == 0 and s["applied"] == "no loop accepted"
     one = tmp_path / "one"
     assert (one / "trajectory.tum").read_bytes() == (one / "trajectory_odometry.tum").read_bytes()
+
+
+def test_wrong_candidates_are_injected_among_the_true_ones_for_robustness_runs():
+    from vigraph.config import LoopsConfig
+    from vigraph.loops import injected
+    t_s = np.arange(100) * 0.5
+    cands = [(q, q - 30, 1.0) for q in range(40, 100)]
+    assert injected(cands, t_s, LoopsConfig()) == []
+    wrong = injected(cands, t_s, LoopsConfig(inject_wrong=0.1, exclude_recent_s=10.0))
+    assert len(wrong) == 6
+    assert all(t_s[m] <= t_s[q] - 10.0 for q, m, _ in wrong)

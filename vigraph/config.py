@@ -711,7 +711,9 @@ class LoopsConfig(_Section):
     within ``max_drift_pct`` of the path between the visits. The batch and iSAM2 solve again on
     the re-identified tracks; ``pose_graph``: the other back-ends' estimates through a pose graph
     with the loops' relative poses (off: their loops are found and written, the estimate kept;
-    on the 12 s rendered circle it cost the MSCKF 1.13x its ATE). ``enabled``: off gives the run
+    on the 12 s rendered circle it cost the MSCKF 1.13x its ATE). ``inject_wrong``: for
+    robustness tests, this share of the candidates again as wrong ones (each query with a
+    random earlier place, a fixed seed) before verification. ``enabled``: off gives the run
     without it, bit for bit."""
 
     enabled: bool = False
@@ -728,6 +730,7 @@ class LoopsConfig(_Section):
     max_translation_sigma_m: Positive = 0.0125
     max_drift_pct: Positive = 5.0
     pose_graph: bool = False
+    inject_wrong: Fraction = 0.0
 
 
 @dataclass(frozen=True)

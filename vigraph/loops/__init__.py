@@ -87,6 +87,7 @@ def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, 
     bags = vocab.bags(list(places.descriptors))
     t_s = (tracks.frame_t_ns[places.frames] - tracks.frame_t_ns[0]) * 1e-9
     cands = candidates(bags, t_s, cfg.exclude_recent_s, cfg.min_score, cfg.candidates_per_query, cfg.consistency_s)
+    cands += injected(cands, t_s, cfg)
     out.candidates = len(cands)
     out.timings["recognise_s"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -99,4 +100,21 @@ def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, 
     return out
 
 
-__all__ = ["Loop", "LoopSearch", "find_loops"]
+def injected(cands: list, t_s: np.ndarray, cfg) -> list:
+    """``loops.inject_wrong`` x len(cands) wrong candidates (robustness tests): a candidate's
+    query with a random place at least ``exclude_recent_s`` before it (seed 0). On a sequence
+    that revisits, one may by chance be a true revisit: the benchmark scores every accepted
+    loop against the ground truth."""
+    n = int(round(cfg.inject_wrong * len(cands)))
+    if n == 0:
+        return []
+    rng = np.random.default_rng(0)
+    out = []
+    for i in rng.choice(len(cands), n, replace=n > len(cands)):
+        q = cands[i][0]
+        older = np.flatnonzero(t_s <= t_s[q] - cfg.exclude_recent_s)
+        out.append((q, int(rng.choice(older)), 0.0))
+    return out
+
+
+__all__ = ["Loop", "LoopSearch", "find_loops", "injected"]
