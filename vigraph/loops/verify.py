@@ -5,7 +5,7 @@ For a query place q and its candidate m (places.py):
 2. The matches' undistorted pixels through a fundamental-matrix RANSAC (cv2.findFundamentalMat,
    ``loops.ransac_px``): matches no epipolar geometry explains are dropped.
 3. m's tracks triangulated in the current estimate (the back-end's trajectory, row per frame):
-   each track's rays from the frames it was seen in, the point nearest all of them (midpoint
+   each track's rays from the frames within TRIANGULATION_WINDOW_S of m, the point nearest all of them (midpoint
    least squares: p = (sum_i P_i)^-1 sum_i P_i c_i, P_i = I - d_i d_i^T for ray d_i from centre
    c_i), kept with ``MIN_PARALLAX_DEG`` between its rays, in front of every camera and within
    ``loops.ransac_px`` of every observation.
@@ -40,6 +40,11 @@ from ..geometry import se3, se3_inverse, skew
 MIN_PARALLAX_DEG = 1.0
 # Observations of a track used to triangulate it (evenly spaced over the track).
 MAX_RAYS = 12
+# The rays of a loop's landmarks: within this [s] of the matched frame, so that the points are
+# in the frame of the estimate at that keyframe (T_match_query is relative to its pose; the
+# odometry's drift along a 10 s track turned two loops' relative poses by 0.55 deg on the
+# 3-minute circle).
+TRIANGULATION_WINDOW_S = 1.0
 # The pixel floor of the reprojection sigma of a loop's covariance [px].
 SIGMA_FLOOR_PX = 0.3
 # The drift gate's floor [m] (the estimate's own noise, a short path between visits).
@@ -80,12 +85,12 @@ class Poses:
         self.path = path
         self._landmarks: dict = {}
 
-    def landmark(self, track_id: int, make):
-        """Track ``track_id``'s point in this estimate, made by ``make()`` once (a track seen
-        by several candidates is triangulated once)."""
-        if track_id not in self._landmarks:
-            self._landmarks[track_id] = make()
-        return self._landmarks[track_id]
+    def landmark(self, key, make):
+        """A landmark (``key``: track id, matched frame) in this estimate, made by ``make()``
+        once (a place matched by several queries triangulates its tracks once)."""
+        if key not in self._landmarks:
+            self._landmarks[key] = make()
+        return self._landmarks[key]
 
     def has(self, f: int) -> bool:
         """Whether frame f has an estimate."""
@@ -115,11 +120,15 @@ def match_descriptors(dq: np.ndarray, dm: np.ndarray, ratio: float) -> np.ndarra
     return np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
 
 
-def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float) -> np.ndarray | None:
+def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float, near: int | None = None) -> np.ndarray | None:
     """Track ``track_id``'s world point from its rays in the estimate (module docstring, step
-    3), or None; ``tol`` the reprojection bound in normalised units."""
+    3), or None; ``tol`` the reprojection bound in normalised units; ``near``: only the rays
+    within TRIANGULATION_WINDOW_S of that frame."""
     frames, uv = tracks.track(int(track_id))
     have = np.array([poses.has(int(f)) for f in frames], bool)
+    if near is not None:
+        t = tracks.frame_t_ns
+        have &= np.abs(t[frames] - t[near]) <= TRIANGULATION_WINDOW_S * 1e9
     frames, uv = frames[have], uv[have]
     if len(frames) < 2:
         return None
@@ -214,7 +223,7 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     ids_m = places.track_ids[m_place][m[:, 1]]
     pts, keep = [], []
     for i, tid in enumerate(ids_m):
-        p = poses.landmark(int(tid), lambda: triangulate(tracks, poses, camera, int(tid), tol))
+        p = poses.landmark((int(tid), fm), lambda: triangulate(tracks, poses, camera, int(tid), tol, fm))
         if p is not None:
             pts.append(p)
             keep.append(i)
