@@ -288,12 +288,23 @@ def cmd_eval(args) -> int:
     metrics = ev.metrics if odo is None else ev.metrics | {"odometry": odo.metrics}
     with atomic_directory(out, "eval", overwrite=args.overwrite, inputs=inputs) as tmp:
         write_json_atomic(tmp / "metrics.json", metrics, drop=METRICS_DROP)
-        all_plots([ev] if odo is None else [ev, odo], tmp)
+        all_plots([ev] if odo is None else [ev, odo], tmp, loops=_loop_pairs({ev.name: src}))
     print(f"{ev.name}: {ate_text(ev.metrics)} over {ev.metrics['poses_matched']} of "
           f"{ev.metrics['poses_estimated']} poses, {args.align} alignment; wrote {out}/metrics.json and plots")
     if odo is not None:
         print(f"  {odo.name}: {ate_text(odo.metrics)} (metrics.json odometry)")
     return 0
+
+
+def _loop_pairs(runs: dict) -> dict:
+    """name -> the accepted loops' (t_query_ns, t_match_ns) of each run folder with a loops.csv."""
+    from .io.loops_csv import read_loops
+    out = {}
+    for name, src in runs.items():
+        f = Path(src) / "loops.csv"
+        if Path(src).is_dir() and f.exists():
+            out[name] = [(lp["t_query_ns"], lp["t_match_ns"]) for lp in read_loops(f) if lp["accepted"]]
+    return out
 
 
 def _odometry_eval(src: Path, gt, args, name: str):
@@ -329,7 +340,7 @@ def cmd_compare(args) -> int:
             runs.append((None, gt))
     with atomic_directory(out, "compare", overwrite=args.overwrite, inputs=inputs) as tmp:
         md, html_path = write_report(evals, tmp, gt_name=str(args.gt),
-                                     runs=runs)
+                                     runs=runs, loops=_loop_pairs(dict(zip(names, paths))))
     md, html_path = out / Path(md).name, out / Path(html_path).name
     for ev in evals:
         print(f"  {ev.name}: {ate_text(ev.metrics)}")

@@ -61,8 +61,10 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def trajectory_top(evals, path: Path) -> Path:
-    """Top view (x-y) of the ground truth and every aligned estimate -> PNG at ``path``."""
+def trajectory_top(evals, path: Path, loops: dict | None = None) -> Path:
+    """Top view (x-y) of the ground truth and every aligned estimate -> PNG at ``path``;
+    ``loops``: an estimate's name -> its accepted loops' (t_query_ns, t_match_ns), drawn as
+    thin lines between the two keyframes on it (loops.csv)."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6.5, 6))
     g = evals[0].gt
@@ -75,6 +77,14 @@ def trajectory_top(evals, path: Path) -> Path:
         out = np.any((p < lo) | (p > hi), axis=1).mean()
         label = ev.name + (f" ({100 * out:.0f}% of it outside the frame)" if out > 0.01 else "")
         ax.plot(p[:, 0], p[:, 1], "-", lw=1, color=c, label=label)
+        pairs = np.asarray((loops or {}).get(ev.name, []), dtype=np.int64).reshape(-1, 2)
+        rows = np.searchsorted(ev.est.t_ns, pairs)
+        ok = np.all(rows < len(ev.est.t_ns), axis=1)
+        rows = rows[ok]
+        ok = np.all(ev.est.t_ns[rows] == pairs[ok], axis=1)
+        for i, (q, m) in enumerate(rows[ok]):
+            ax.plot(p[[q, m], 0], p[[q, m], 1], "-", lw=0.4, alpha=0.5, color=c,
+                    label=f"{ev.name}: {int(ok.sum())} loops" if i == 0 else None)
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
     ax.set_aspect("equal", adjustable="box")
@@ -180,12 +190,12 @@ def nees_plot(evals, path: Path) -> Path | None:
     return _save(fig, path)
 
 
-def all_plots(evals, out_dir: Path, prefix: str = "") -> list[Path]:
-    """Every plot of the evaluations into ``out_dir`` (file names prefixed by ``prefix``): the
-    paths written."""
+def all_plots(evals, out_dir: Path, prefix: str = "", loops: dict | None = None) -> list[Path]:
+    """Every plot of the evaluations into ``out_dir`` (file names prefixed by ``prefix``; the
+    top view with ``loops``, as :func:`trajectory_top`): the paths written."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    made = [trajectory_top(evals, out_dir / f"{prefix}trajectory_top.png"),
+    made = [trajectory_top(evals, out_dir / f"{prefix}trajectory_top.png", loops),
             errors_over_time(evals, out_dir / f"{prefix}errors.png"),
             rpe_boxplots(evals, out_dir / f"{prefix}rpe.png"),
             nees_plot(evals, out_dir / f"{prefix}nees.png")]

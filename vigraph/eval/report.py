@@ -151,13 +151,14 @@ def seed_table(stats) -> list[str]:
 
 
 def write_report(evals, out_dir: Path, title: str = "vigraph comparison", gt_name: str = "",
-                 runs: list | None = None) -> tuple[Path, Path]:
+                 runs: list | None = None, loops: dict | None = None) -> tuple[Path, Path]:
     """report.md and report.html (+ the PNGs and metrics.json) in out_dir. ``runs``: for each
     evaluation (run directory or None, its whole ground truth or None): the initialisation
-    errors and the run time of each stage are reported for those with a run directory."""
+    errors and the run time of each stage are reported for those with a run directory.
+    ``loops``: the accepted loops drawn on the top view (plots.trajectory_top)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    pngs = plots.all_plots(evals, out_dir)
+    pngs = plots.all_plots(evals, out_dir, loops=loops)
     write_json_atomic(out_dir / "metrics.json", {ev.name: ev.metrics for ev in evals}, drop=METRICS_DROP)
     align = evals[0].alignment.method
     md = [f"# {title}", "", f"Ground truth: `{gt_name}`; alignment: {align} on "
