@@ -248,3 +248,12 @@ def test_wrong_candidates_are_injected_among_the_true_ones_for_robustness_runs()
     wrong = injected(cands, t_s, LoopsConfig(inject_wrong=0.1, exclude_recent_s=10.0))
     assert len(wrong) == 6
     assert all(t_s[m] <= t_s[q] - 10.0 for q, m, _ in wrong)
+
+
+def test_track_frames_find_their_images_on_a_moved_clock():
+    from vigraph.pipeline import image_rows
+    t = np.arange(5) * 50_000_000
+    assert image_rows(t, t - 44_600_000).tolist() == [0, 1, 2, 3, 4]  # the clock the run found
+    assert image_rows(t, t[[1, 3]]).tolist() == [1, 3]  # tracks.csv of some frames
+    assert image_rows(t, np.array([75_000_000])).tolist() == [-1]
+    assert image_rows(np.zeros(0, np.int64), t[:2]).tolist() == [-1, -1]

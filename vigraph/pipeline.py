@@ -701,6 +701,19 @@ def _takes_merged_tracks(cfg: RunConfig) -> bool:
     return cfg.backend == "smoother" and cfg.smoother.mode in ("batch", "isam2")
 
 
+def image_rows(t_ds: np.ndarray, t_tr: np.ndarray) -> np.ndarray:
+    """The dataset frame holding each track frame's image (-1: none): the same frames when the
+    two differ by one constant (the tracks moved onto the clock the run found: the real
+    hand-held slice's images were all missed by exact times), else those at the same time."""
+    t_ds, t_tr = np.asarray(t_ds, np.int64), np.asarray(t_tr, np.int64)
+    if len(t_ds) == len(t_tr) and len(t_ds) and np.ptp(t_tr - t_ds) == 0:
+        return np.arange(len(t_tr))
+    if not len(t_ds):
+        return np.full(len(t_tr), -1)
+    rows = np.minimum(np.searchsorted(t_ds, t_tr), len(t_ds) - 1)
+    return np.where(t_ds[rows] == t_tr, rows, -1)
+
+
 def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
     applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
@@ -709,12 +722,11 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     ``loops.pose_graph`` the other back-ends' estimates go through a pose graph with the loops'
     relative poses (backends/smoother/pose_graph.py), else they are kept."""
     from .loops import find_loops
-    rows = np.searchsorted(ds.frame_t_ns, inp.tracks.frame_t_ns)
-    rows = np.minimum(rows, max(len(ds.frame_t_ns) - 1, 0))
+    rows = image_rows(ds.frame_t_ns, inp.tracks.frame_t_ns)
 
     def image_of(f: int):
-        r = int(rows[f]) if len(ds.frame_t_ns) else -1
-        if r < 0 or ds.frame_t_ns[r] != inp.tracks.frame_t_ns[f] or not ds.has_image(r):
+        r = int(rows[f])
+        if r < 0 or not ds.has_image(r):
             return None
         try:
             return ds.image(r)
