@@ -684,7 +684,7 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
             "streamed": streamed},
     }
     if loops is not None:
-        summary["loops"] = loops.summary() | {"applied": loops.applied}
+        summary["loops"] = loops.summary()
     summary.update(extra)
     blind = blind_stretches(tracks.frame_t_ns, tracks.frame_idx, inp.first_frame, inp.last_frame, start)
     for b in blind:

@@ -58,6 +58,7 @@ class LoopSearch:
                 "merges_refused_shared_frame": self.merge.get("refused_shared_frame", 0),
                 **({"none_because": self.why_none} if self.why_none else {}),
                 **({"pose_graph": self.pose_graph} if self.pose_graph else {}),
+                "applied": self.applied,
                 "wall_time_s": self.timings}
 
 

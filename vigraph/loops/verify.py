@@ -200,13 +200,10 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
         return loop
     f_px = float(camera.fx)
     m = match_descriptors(places.descriptors[q_place], places.descriptors[m_place], cfg.ratio)
-    if len(m) < MIN_MATCHES:
-        loop.reason = f"descriptor matches: {len(m)}"
-        return loop
     xq = undistort_points(camera, places.uv[q_place][m[:, 0]])
     xm = undistort_points(camera, places.uv[m_place][m[:, 1]])
     fin = np.isfinite(xq).all(1) & np.isfinite(xm).all(1)
-    m, xq, xm = m[fin], xq[fin], xm[fin]
+    m, xq, xm = m[fin], xq[fin], xm[fin]  # (a ray beyond 90 deg has no normalised point)
     if len(m) < MIN_MATCHES:
         loop.reason = f"descriptor matches: {len(m)}"
         return loop
