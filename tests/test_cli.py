@@ -302,11 +302,18 @@ def test_a_ctrl_c_dropped_inside_a_c_callback_still_stops_the_command(monkeypatc
             time.sleep(0.01)
         return 0
 
+    import signal
     parser = cli.build_parser()
     monkeypatch.setattr(cli, "build_parser", lambda: parser)
     monkeypatch.setattr(cli, "cmd_demo", command)
     parser._subparsers._group_actions[0].choices["demo"].set_defaults(func=command)
-    assert cli.main(["demo"]) == cli.EXIT_INTERRUPTED
+    # as from a terminal: a test run started in the background has SIGINT ignored, and then
+    # there is no Ctrl-C to raise again (interrupt_main does nothing)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        assert cli.main(["demo"]) == cli.EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert capsys.readouterr().err == "vigraph: interrupted\n"
 
 
