@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vigraph.geometry import se3, se3_inverse, so3_exp
+from vigraph.geometry import adjoint, se3, se3_inverse, so3_exp
 from vigraph.loops.merge import merged
 from vigraph.loops.places import Vocabulary, candidates, place_frames
-from vigraph.loops.verify import Poses, adjoint, pose_covariance, triangulate
+from vigraph.loops.verify import Loop, Poses, pose_covariance, triangulate
 from vigraph.types import CameraModel, FeatureTracks, Trajectory
 
 
@@ -80,6 +80,33 @@ def test_a_pose_covariance_matches_the_spread_of_noisy_solves():
         sols.append(least_squares(f, np.zeros(6), xtol=1e-12, ftol=1e-12).x)
     S = np.cov(np.array(sols).T)
     assert abs(np.trace(S) / np.trace(C) - 1) < 0.2
+
+
+def test_loops_move_onto_keyframes_with_the_estimates_relative_poses():
+    """A loop between two frames that are not keyframes, on a noise-free trajectory: moved to
+    the nearest keyframes its relative pose is exactly theirs; between keyframes it is kept as
+    it is, covariance included; a loop whose two ends meet at one keyframe is left out."""
+    from vigraph.pipeline import keyframe_loops
+    n = 100
+    t_ns = np.arange(n, dtype=np.int64) * 50_000_000
+    a = np.linspace(0, 3, n)
+    R = np.array([so3_exp([0.1 * np.sin(x), 0.2, x]) for x in a])
+    p = np.c_[np.cos(a), np.sin(a), 0.1 * a]
+    traj = Trajectory(t_ns, p, R, np.zeros((n, 3)))
+    T = lambda f: se3(R[f], p[f])
+    cov = np.diag([1e-6, 2e-6, 3e-6, 1e-4, 2e-4, 3e-4])
+    kfs = np.arange(0, n, 2)
+    loops = [Loop(query=81, match=11, score=1.0, T_match_query=se3_inverse(T(11)) @ T(81), cov=cov),
+             Loop(query=80, match=10, score=1.0, T_match_query=se3_inverse(T(10)) @ T(80), cov=cov),
+             Loop(query=41, match=40, score=1.0, T_match_query=se3_inverse(T(40)) @ T(41), cov=cov)]
+    out = keyframe_loops(loops, kfs, t_ns, traj)
+    assert len(out) == 2
+    (q, m, T_mq, C), (q2, m2, T2, C2) = out
+    assert q % 2 == 0 and m % 2 == 0 and abs(q - 81) == 1 and abs(m - 11) == 1
+    assert np.abs(T_mq - se3_inverse(T(m)) @ T(q)).max() < 1e-12
+    assert (q2, m2) == (80, 10) and np.array_equal(C2, cov)
+    A = adjoint(se3_inverse(se3_inverse(T(81)) @ T(q)))
+    assert np.allclose(C, A @ cov @ A.T, rtol=1e-12, atol=0)
 
 
 def test_places_every_interval_and_candidates_need_a_neighbour_that_agrees():
@@ -168,12 +195,14 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert m["ate"]["translation"]["rmse"] == pytest.approx(ate["trajectory.tum"], rel=1e-6)
     assert m["odometry"]["ate"]["translation"]["rmse"] == pytest.approx(ate["trajectory_odometry.tum"], rel=1e-6)
-    # iSAM2 takes the merged tracks as they come: a re-identified landmark's smart factor
-    # gains the revisit's observation, and iSAM2 relinearises what it moves
+    # iSAM2 takes each loop's relative pose when it reaches the query, and relinearises what
+    # it moves
     assert main(["run", str(two_laps), "--mode", "isam2", "--set", "loops.enabled=true", "--set",
                  "loops.exclude_recent_s=5", "--out", str(tmp_path / "isam2")]) == 0
-    s = json.loads((tmp_path / "isam2" / "summary.json").read_text())["loops"]
-    assert s["accepted"] >= 1 and s["applied"] == "merged landmarks, solved again"
+    summary = json.loads((tmp_path / "isam2" / "summary.json").read_text())
+    s = summary["loops"]
+    assert s["accepted"] >= 1 and s["applied"] == "relative-pose factors, solved again"
+    assert 1 <= summary["backend_stats"]["loop_factors"] <= s["accepted"]
     ate = {name: evaluate(read_tum(tmp_path / "isam2" / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
            for name in ("trajectory.tum", "trajectory_odometry.tum")}
     assert ate["trajectory.tum"] <= 1.05 * ate["trajectory_odometry.tum"]
@@ -224,10 +253,20 @@ def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(t
     s = json.loads((m / "summary.json").read_text())["loops"]
     assert s["accepted"] >= 1 and s["applied"].startswith("not applied")
     assert (m / "trajectory.tum").read_bytes() == (m / "trajectory_odometry.tum").read_bytes()
+    try:
+        import rerun  # noqa: F401  (the optional extra 'viz': the loops drawn in the recording)
+        viz = ["--viz", str(tmp_path / "pg.rrd")]
+    except ImportError:
+        viz = []
     assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--set", "loops.pose_graph=true",
-                 "--out", str(tmp_path / "pg")]) == 0
+                 "--out", str(tmp_path / "pg"), *viz]) == 0
     s = json.loads((tmp_path / "pg" / "summary.json").read_text())["loops"]
     assert s["applied"] == "pose graph after the back-end" and s["pose_graph"]["error_after"] < s["pose_graph"]["error_before"]
+    if viz:
+        from test_viz import read_rrd
+        rec = read_rrd(tmp_path / "pg.rrd")
+        assert len(rec["/world/loops"]["LineStrips3D:strips"][0]) == s["accepted"]
+        assert rec["/world/odometry/path"]["LineStrips3D:strips"]
     ate = {name: evaluate(read_tum(tmp_path / "pg" / name), gt, "posyaw").metrics["ate"]["translation"]["rmse"]
            for name in ("trajectory.tum", "trajectory_odometry.tum")}
     assert ate["trajectory.tum"] <= 2 * ate["trajectory_odometry.tum"]  # moved, not lost

@@ -199,3 +199,27 @@ def test_ctrl_c_while_rendering_stops_everything(tmp_path, when, twice):
     code, err, live, left = _interrupt(tmp_path, ready, twice)
     assert (code, err) == (130, "vigraph: interrupted\n")
     assert live == [] and left == []
+
+
+def test_an_aliased_world_shows_two_boxes_alike_and_draws_as_without():
+    """camera.aliased: every face the same texture from its corner, so two boxes of one size in
+    different places look the same from the same relative pose (perceptual aliasing for the
+    loop closure's tests); the random draws are those of the world without it."""
+    from vigraph.frontends.sim.textures import make_textures
+    lo_a, lo_b = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 30.0])  # (each out of the other's view)
+    world = World(np.zeros((0, 3)), tuple((lo, lo + [1.0, 1.0, 1.0]) for lo in (lo_a, lo_b)))
+    plain = box_surfaces(world, 4, np.random.default_rng(3))
+    aliased = box_surfaces(world, 4, np.random.default_rng(3), aliased=True)
+    assert len(set(plain.texture.tolist())) > 1 and set(aliased.texture.tolist()) == {0}
+    assert np.array_equal(plain.vertices, aliased.vertices) and np.array_equal(plain.origin, aliased.origin)
+    cam = camera_model("euroc", 20.0)
+    tex = make_textures(np.random.default_rng(0), 4, size=256)
+    R_W_C = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # looking along +x
+    seen = {}
+    for name, surf in (("plain", plain), ("aliased", aliased)):
+        r = Renderer(world, cam, tex, surf, 0.004)
+        seen[name] = [r.irradiance(R_W_C, lo + [-1.5, 0.5, 0.5])[0] for lo in (lo_a, lo_b)]
+    a, b = seen["aliased"]
+    assert np.std(a) > 0.02 and np.abs(a - b).max() < 1e-3
+    a, b = seen["plain"]
+    assert np.abs(a - b).mean() > 0.01

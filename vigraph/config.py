@@ -190,7 +190,9 @@ class CameraSimConfig(_Section):
     camera-IMU offset timeshift_cam_imu: t_imu = t_cam + shift), ``frame_jitter_ms`` and
     ``frame_drop_rate`` (irregular and dropped frames), ``full_well_e`` and ``read_noise_e``
     (shot and read noise, electrons), ``gain_jitter`` (exposure/gain changes: std of the
-    per-frame log-gain walk), ``jpeg_quality`` (0 = PNG)."""
+    per-frame log-gain walk), ``jpeg_quality`` (0 = PNG). ``aliased``: every surface the same
+    texture at the same offset and brightness (perceptual aliasing for loop closure's tests: the
+    boxes look alike and a wall repeats every texture period)."""
 
     rate_hz: Optional[Positive] = None
     model: Literal["euroc", "tumvi", "pinhole", "ideal", "handheld"] = "euroc"
@@ -222,6 +224,7 @@ class CameraSimConfig(_Section):
     read_noise_e: NonNegative = 0.0
     gain_jitter: NonNegative = 0.0
     jpeg_quality: Annotated[int, within(0, 100, why='0 = PNG, else the JPEG quality 1-100')] = 0
+    aliased: bool = False
 
 
 @dataclass(frozen=True)

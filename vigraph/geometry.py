@@ -240,6 +240,16 @@ def se3_compose(T_A_B: np.ndarray, T_B_C: np.ndarray) -> np.ndarray:
     return np.asarray(T_A_B, dtype=float) @ np.asarray(T_B_C, dtype=float)
 
 
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """The 6x6 adjoint of T for [rotation, translation] tangents: Exp(Ad xi) T = T Exp(xi)."""
+    R, t = T[:3, :3], T[:3, 3]
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, 3:] = R
+    A[3:, :3] = skew(t) @ R
+    return A
+
+
 def transform_points(T_A_B: np.ndarray, p_B: np.ndarray) -> np.ndarray:
     """p_A = R_A_B p_B + t_A_B for points (..., 3)."""
     T_A_B = np.asarray(T_A_B, dtype=float)

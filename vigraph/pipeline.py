@@ -28,7 +28,7 @@ import numpy as np
 from . import __version__
 from .backends import BackendInput, get_backend
 from .backends.seed import Seed, error_state, extrinsics_variances, seed_from_init, without_yaw
-from .geometry import so3_exp
+from .geometry import adjoint, se3, se3_inverse, so3_exp
 from .config import RunConfig, dump_yaml, to_dict
 from .errors import DatasetError, VigraphError, VigraphWarning
 from .divergence import divergence
@@ -647,7 +647,9 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         timings["loops_s"] = time.perf_counter() - t
     if log is not None:
         t = time.perf_counter()
-        log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every)
+        edges = [(int(inp.tracks.frame_t_ns[lp.query]), int(inp.tracks.frame_t_ns[lp.match])) for lp in loops.accepted] if loops else []
+        log.result(ds, inp.tracks, out_b, inp.first_frame, init, cfg.viz.jpeg_quality, cfg.viz.image_every,
+                   odometry=odometry, loops=edges)
         timings["viz_s"] = time.perf_counter() - t
     traj = out_b.trajectory
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
@@ -697,7 +699,7 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
 
 
 # Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
-def _takes_merged_tracks(cfg: RunConfig) -> bool:
+def _takes_loops(cfg: RunConfig) -> bool:
     return cfg.backend == "smoother" and cfg.smoother.mode in ("batch", "isam2")
 
 
@@ -717,8 +719,8 @@ def image_rows(t_ds: np.ndarray, t_tr: np.ndarray) -> np.ndarray:
 def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
     applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
-    solves again on the merged tracks, started from its odometry; iSAM2 runs again on them (a
-    re-identified landmark's factor gains the revisit's observations as they come); with
+    solves again on the merged tracks, started from its odometry; iSAM2 runs again with each
+    loop's relative pose as a factor from the keyframe of its query on (:func:`keyframe_loops`); with
     ``loops.pose_graph`` the other back-ends' estimates go through a pose graph with the loops'
     relative poses (backends/smoother/pose_graph.py), else they are kept."""
     from .loops import find_loops
@@ -736,9 +738,9 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     odometry = out_b.trajectory
     if not search.accepted:
         search.applied = "no loop accepted"
-    elif not _takes_merged_tracks(cfg) and not cfg.loops.pose_graph:
-        search.applied = f"not applied: the {cfg.backend} back-end takes no re-identified landmarks (loops.pose_graph)"
-    elif not _takes_merged_tracks(cfg):
+    elif not _takes_loops(cfg) and not cfg.loops.pose_graph:
+        search.applied = f"not applied: the {cfg.backend} back-end takes no loops into its estimate (loops.pose_graph)"
+    elif not _takes_loops(cfg):
         from .backends.smoother.pose_graph import corrected
         t = time.perf_counter()
         t_f, rows_of = inp.tracks.frame_t_ns, lambda f: int(np.searchsorted(odometry.t_ns, t_f[f]))
@@ -747,6 +749,16 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         out_b = dataclasses.replace(out_b, trajectory=fixed)
         search.timings["solve_s"] = time.perf_counter() - t
         search.applied = "pose graph after the back-end"
+    elif cfg.smoother.mode == "isam2":
+        # each loop's relative pose enters when the run reaches its query: re-identified
+        # landmarks there touch the first visit's keyframes at every update of the revisit (the
+        # 3-minute circle's second pass ran past 10 minutes; docs/loop_closure.md)
+        t = time.perf_counter()
+        edges = keyframe_loops(search.accepted, out_b.keyframes, inp.tracks.frame_t_ns, odometry)
+        section = dataclasses.replace(inp.config, covariances=False)
+        out_b = spec.run(dataclasses.replace(inp, loops=tuple(edges), observer=None, config=section))
+        search.timings["solve_s"] = time.perf_counter() - t
+        search.applied = "relative-pose factors, solved again"
     else:
         t = time.perf_counter()
         # a merged track ties distant segments: no chain to split the batch along; and the whole
@@ -761,6 +773,38 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         # the odometry's covariances, without the loops' information: conservative bounds
         out_b = dataclasses.replace(out_b, trajectory=dataclasses.replace(out_b.trajectory, cov=odometry.cov))
     return out_b, odometry, search
+
+
+def keyframe_loops(loops: list, keyframes: np.ndarray, t_frames: np.ndarray, traj: Trajectory) -> list:
+    """The loops as BackendInput.loops between keyframes: each loop's query and matched frames
+    moved to their nearest keyframes, T_match_query composed with the estimate's own relative
+    poses over the few frames between (T_km_kq = T_km_m T_m_q T_q_kq; odometry over a frame or
+    two adds nothing the loop's covariance would notice). Loops whose two keyframes coincide
+    or that fall outside the trajectory are left out."""
+    kf = np.asarray(keyframes, np.int64)
+
+    def row(f):
+        return int(np.searchsorted(traj.t_ns, t_frames[f]))
+
+    def T_W(f):
+        return se3(traj.R_W_B[row(f)], traj.p_W[row(f)])
+
+    def nearest(f):
+        return int(kf[np.argmin(np.abs(t_frames[kf] - t_frames[f]))])
+    out = []
+    for lp in loops:
+        q, m = nearest(lp.query), nearest(lp.match)
+        if q == m or max(row(lp.query), row(q), row(lp.match), row(m)) >= len(traj.t_ns):
+            continue
+        T, cov = lp.T_match_query, lp.cov
+        if m != lp.match:
+            T = se3_inverse(T_W(m)) @ T_W(lp.match) @ T
+        if q != lp.query:
+            B = se3_inverse(T_W(lp.query)) @ T_W(q)  # T_q_kq: T Exp(xi) B = T B Exp(Ad(B^-1) xi)
+            A = adjoint(se3_inverse(B))
+            T, cov = T @ B, A @ cov @ A.T
+        out.append((q, m, T, cov))
+    return out
 
 
 def covariance_gaps(traj: Trajectory, t_first_ns: int, why: tuple = ()) -> list:

@@ -52,6 +52,10 @@ class BackendInput:
     start : an estimate of this run (a Trajectory, a row per frame, as a back-end's output) to
     start from, or None: the batch takes it in place of its incremental warm start (the
     loop-closed solve on re-identified tracks, vigraph/loops, starts from the odometry's).
+    loops : loop closures as relative-pose measurements, each (query frame, matched frame,
+    T_match_query 4x4, its 6x6 covariance [rotation, translation] in the query's body frame),
+    both frames keyframes of this input's run: iSAM2 adds each when it reaches the query
+    (pipeline.close_loops); empty for every other run.
     """
 
     imu: ImuSamples
@@ -68,6 +72,7 @@ class BackendInput:
     observer: Callable[[int, int, np.ndarray, np.ndarray], None] | None = None
     seed_at: Callable[[FeatureTracks, CameraModel, int, int], tuple | None] | None = None
     start: Trajectory | None = None
+    loops: tuple = ()
 
     def __post_init__(self):
         n = self.tracks.n_frames

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..camera import undistort_points
-from ..geometry import se3, se3_inverse, skew
+from ..geometry import adjoint, se3, se3_inverse, skew
 
 # Rays of a landmark must span this angle [deg] to triangulate it.
 MIN_PARALLAX_DEG = 1.0
@@ -178,16 +178,6 @@ def pose_covariance(T_W_C: np.ndarray, P_W: np.ndarray, xy: np.ndarray, sigma: f
             out.append(_residuals(se3_inverse(T_W_C @ D), P_W, xy))
         J[:, k] = (out[0] - out[1]) / (2 * h)
     return sigma ** 2 * np.linalg.pinv(J.T @ J)
-
-
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """The 6x6 adjoint of T for [rotation, translation] tangents: Exp(Ad xi) T = T Exp(xi)."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, 3:] = R
-    A[3:, :3] = skew(t) @ R
-    return A
 
 
 def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Poses, camera, cfg) -> Loop:

@@ -6,7 +6,8 @@ Entities (timeline ``time``: seconds from the dataset's first IMU sample, and ``
 
 - ``world`` (z up): ``estimate/path`` and ``ground_truth/path`` (static line strips; the ground
   truth moved into the estimate's frame by the position + yaw alignment on the first pose, the
-  estimator's own gauge), ``estimate/body`` (the pose over time) with ``camera`` under it (the
+  estimator's own gauge), with loop closure ``odometry/path`` (the estimate without loops) and
+  ``loops`` (an edge between the two poses of each accepted loop), ``estimate/body`` (the pose over time) with ``camera`` under it (the
   calibration's T_B_C and pinhole: its frustum in 3-D) and ``camera/image`` (the frame, JPEG)
   with ``camera/image/features`` (the tracks seen in it, coloured by what the back-end did with
   the track: green used in an update, red rejected by its tests, blue kept as a SLAM landmark,
@@ -150,13 +151,21 @@ class RerunLog:
             lines.append(f"- {init.message}")
         self.rec.log("init", self.rr.TextDocument("\n".join(lines), media_type=self.rr.MediaType.MARKDOWN), static=True)
 
-    def result(self, ds, tracks, out_b, first_frame: int, init, jpeg_quality: int = 75, image_every: int = 1) -> None:
+    def result(self, ds, tracks, out_b, first_frame: int, init, jpeg_quality: int = 75, image_every: int = 1,
+               odometry=None, loops=()) -> None:
         """The back-end's result: trajectory, keyframes, uncertainty, window, images with
-        features, the initialisation window and the time series (module docstring)."""
+        features, the initialisation window and the time series (module docstring); with loop
+        closure, the odometry's path and each accepted loop (``loops``: (t_query_ns,
+        t_match_ns)) as an edge between its two poses of the loop-closed estimate."""
         rr, rec = self.rr, self.rec
         traj = out_b.trajectory
         t = self._time(traj.t_ns)
         rec.log("world/estimate/path", rr.LineStrips3D([traj.p_W], colors=[(255, 160, 0)]), static=True)
+        if odometry is not None:
+            rec.log("world/odometry/path", rr.LineStrips3D([odometry.p_W], colors=[(160, 110, 40)]), static=True)
+        if len(loops):
+            ends = np.searchsorted(traj.t_ns, np.asarray(loops, np.int64)).clip(0, len(traj) - 1)
+            rec.log("world/loops", rr.LineStrips3D(traj.p_W[ends], colors=[(230, 40, 200)], radii=0.005), static=True)
         rec.send_columns("world/estimate/body", indexes=[rr.TimeColumn("time", duration=t)],
                          columns=rr.Transform3D.columns(translation=traj.p_W, mat3x3=traj.R_W_B))
         half, quat = _ellipsoids(traj.cov)

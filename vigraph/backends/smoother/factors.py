@@ -327,6 +327,20 @@ def gaussian(cov: np.ndarray):
     return gtsam.noiseModel.Gaussian.Covariance(cov)
 
 
+# A loop edge's Huber threshold on its whitened error (GTSAM's robust noise): one its
+# neighbours disagree with is down-weighted, not obeyed (docs/loop_closure.md).
+LOOP_HUBER_K = 1.345
+
+
+def loop_factor(key_match: int, key_query: int, T_match_query: np.ndarray, cov: np.ndarray):
+    """A loop closure as a BetweenFactorPose3 from the matched pose to the query's:
+    T_match_query with its covariance ([rotation, translation] in the query's body frame, the
+    factor's own tangent space) under a Huber loss (LOOP_HUBER_K)."""
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(LOOP_HUBER_K)
+    noise = gtsam.noiseModel.Robust.Create(huber, gaussian(np.asarray(cov, float)))
+    return gtsam.BetweenFactorPose3(key_match, key_query, gtsam.Pose3(np.asarray(T_match_query, float)), noise)
+
+
 def world_covariance(C: np.ndarray, R: np.ndarray) -> np.ndarray:
     """A 9x9 covariance in GTSAM's tangents [rotation (body), translation (body), velocity] ->
     the outputs' [rotation (body), position (world), velocity (world)]: p = t + R dt."""

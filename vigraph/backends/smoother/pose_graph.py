@@ -6,8 +6,8 @@ One Pose3 node per row of the trajectory. Between consecutive rows a BetweenFact
 the estimate's own relative pose, with the noise of a random walk: sigma_rot = ROT_WALK sqrt(dt),
 sigma_pos = POS_WALK sqrt(dt) (dt the rows' spacing; a visual-inertial odometry's drift is of
 this order: 3 cm and 0.2 deg after 10 s). Each accepted loop is a BetweenFactorPose3 from the
-matched row to the query row with T_match_query and its covariance under a Huber loss (k 1.345:
-a loop its neighbours disagree with is down-weighted, not obeyed). The first row is held by a
+matched row to the query row with T_match_query and its covariance under a Huber loss
+(factors.loop_factor). The first row is held by a
 prior (the gauge). Levenberg-Marquardt from the estimate; each row's velocity is turned with its
 pose (v' = R' R^T v). The corrected trajectory carries no covariance: the pose graph's is not
 the back-end's.
@@ -19,12 +19,13 @@ import numpy as np
 
 import gtsam
 
+from .factors import loop_factor
+
 # Random-walk densities of the odometry edges: rad/sqrt(s), m/sqrt(s).
 ROT_WALK = 1e-3
 POS_WALK = 1e-2
 # The gauge prior's sigma on the first row (rad, m).
 GAUGE_SIGMA = 1e-6
-HUBER_K = 1.345
 
 
 def corrected(traj, loops) -> tuple:
@@ -43,11 +44,8 @@ def corrected(traj, loops) -> tuple:
         s = np.sqrt(max(dt[i], 1e-6))
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, ROT_WALK * s), np.full(3, POS_WALK * s)])
         graph.add(gtsam.BetweenFactorPose3(i, i + 1, poses[i].between(poses[i + 1]), noise))
-    huber = gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K)
     for q, m, T, cov in loops:
-        base = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
-        graph.add(gtsam.BetweenFactorPose3(int(m), int(q), gtsam.Pose3(np.asarray(T, float)),
-                                           gtsam.noiseModel.Robust.Create(huber, base)))
+        graph.add(loop_factor(int(m), int(q), T, cov))
     before = graph.error(values)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
     out = opt.optimize()

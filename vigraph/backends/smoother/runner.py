@@ -44,7 +44,7 @@ from ..seed import Seed, naive_seed
 from .calibration import TD_KEY, E_KEY, C, CameraCalibration
 from .batch_problem import BatchProblem, segment_bounds
 from .factors import (GAUGE_FREE_INFO, RESTART_SIGMAS, KeyframeFactors, bias, joint_covariances, joint_prior,
-                      keyframe_covariance, keyframe_of, linearize, marginals, pose, world_covariance)
+                      keyframe_covariance, keyframe_of, linearize, loop_factor, marginals, pose, world_covariance)
 from . import warm_start
 from .segments import Covariances, SegmentedSolver, executor
 
@@ -100,6 +100,7 @@ class SmootherStats(BackendStats):
     recoveries: tuple = ()
     keyframes_resected: int = 0
     covariance_gaps: tuple = ()
+    loop_factors: int | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,6 +149,7 @@ class _Record:
     recoveries: list = field(default_factory=list)  # each recovery: when, how, its cost, what was lost
     resections: int = 0  # keyframes started from vision across filled-in IMU readings
     covariance_gaps: list = field(default_factory=list)  # keyframes without a covariance, and why
+    loop_factors: int | None = None  # loop closures added (BackendInput.loops; None: none given)
 
     def fail(self, e: Exception) -> None:
         self.failures += 1
@@ -184,7 +186,7 @@ class _Record:
                              isam2_gated_at_solution=self.gated_at_solution,
                              isam2_final_error=tuple(self.final_error), recoveries=tuple(self.recoveries),
                              keyframes_resected=self.resections, covariance_gaps=tuple(self.covariance_gaps),
-                             **extra)
+                             loop_factors=self.loop_factors, **extra)
 
 
 def _first_line(e: Exception) -> str:
@@ -243,8 +245,9 @@ class IncrementalSmoother:
     (default: the config's)."""
 
     def __init__(self, factors: KeyframeFactors, cfg: SmootherConfig, covariances: bool | None = None,
-                 record: _Record | None = None):
+                 record: _Record | None = None, loops: tuple = ()):
         self.f = factors
+        self.loops = loops  # BackendInput.loops (iSAM2 adds them: _loop_factors)
         self.cfg = cfg
         self.covariances = cfg.covariances if covariances is None else covariances
         self.record = record or _Record(bias_walks_raised=factors.bias_walks_raised)
@@ -311,6 +314,8 @@ class IncrementalSmoother:
             for factor in self._track_factors(j, ids, self.f.with_rows(f, z, nav, b)):
                 graph.add(factor)
             self.record.vision_factors += graph.size() - n_before
+            for factor in self._loop_factors(j):
+                graph.add(factor)
             failed = False
             try:
                 try:
@@ -621,6 +626,10 @@ class IncrementalSmoother:
         """A new solver (and no tracks in it)."""
         raise NotImplementedError
 
+    def _loop_factors(self, j: int) -> list:
+        """The loop factors that enter with keyframe j (none but in iSAM2)."""
+        return []
+
     def _track_factors(self, j: int, ids: np.ndarray, z: np.ndarray) -> list:
         raise NotImplementedError
 
@@ -750,6 +759,26 @@ class Isam2Smoother(IncrementalSmoother):
 
     def _solver_update(self, graph, values, j):
         return self.solver.update(graph, values)
+
+    def _loop_factors(self, j) -> list:
+        """BackendInput.loops whose query is keyframe j, each a BetweenFactorPose3 from the
+        matched keyframe's pose to j's with T_match_query and its covariance under a Huber loss
+        (factors.loop_factor), when the matched keyframe is still in the solver (not lost to a
+        restart or the horizon). iSAM2 then relinearises what the loop moves."""
+        if not self.loops:
+            return []
+        if not hasattr(self, "_loops_at"):
+            j_of = {int(f): k for k, f in enumerate(self.kfs)}
+            self._loops_at = {}
+            for q, m, T, cov in self.loops:
+                if int(q) in j_of and int(m) in j_of and j_of[int(m)] < j_of[int(q)]:
+                    self._loops_at.setdefault(j_of[int(q)], []).append((j_of[int(m)], T, cov))
+        out = []
+        for m, T, cov in self._loops_at.get(j, []):
+            if m >= self._kept_from and self.solver.valueExists(X(m)):
+                out.append(loop_factor(X(m), X(j), T, cov))
+                self.record.loop_factors = (self.record.loop_factors or 0) + 1
+        return out
 
     def _update(self, graph, values, j, n_before) -> None:
         up = gtsam.ISAM2UpdateParams()
@@ -1310,6 +1339,8 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
                       VigraphWarning, stacklevel=2)
     seed_at = (lambda a, b: inp.seed_at(inp.tracks, inp.camera, a, b)) if inp.seed_at and cfg.use_init_priors else None
     extra = {"seed_at": seed_at, "start": inp.start} if cfg.mode == "batch" else {}
+    if cfg.mode == "isam2" and inp.loops:
+        extra = {"loops": inp.loops}
     result = STRATEGIES[cfg.mode](factors, cfg, **extra).run(seed, inp.first_frame, inp.last_frame, inp.each,
                                                              inp.observe)
     traj = factors.trajectory(result.keyframes, result.states, result.covariances)

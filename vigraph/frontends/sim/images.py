@@ -47,7 +47,7 @@ class FrameWriter:
         cfg = result.config.camera
         seed = result.render_seed
         textures = make_textures(np.random.default_rng([seed, 1]), 8, cfg.texture, photo_dir=cfg.texture_dir)
-        surfaces = box_surfaces(result.world, len(textures), np.random.default_rng([seed, 2]))
+        surfaces = box_surfaces(result.world, len(textures), np.random.default_rng([seed, 2]), cfg.aliased)
         self.renderer = Renderer(result.world, result.camera, textures, surfaces, cfg.texel_m, cfg.supersample,
                                  threads)
         self.result = result

@@ -54,9 +54,12 @@ class Surfaces:
     gain: np.ndarray
 
 
-def box_surfaces(world: World, n_textures: int, rng: np.random.Generator) -> Surfaces:
+def box_surfaces(world: World, n_textures: int, rng: np.random.Generator, aliased: bool = False) -> Surfaces:
     """The six faces of every box of the world (two triangles each), each with a random
-    texture, offset and gain (0.55-1.0: surfaces of a room are not equally lit)."""
+    texture, offset and gain (0.55-1.0: surfaces of a room are not equally lit). ``aliased``:
+    every face the first texture at one offset and gain instead (perceptual aliasing: a face's
+    pattern starts at its corner, so boxes look alike and a wall repeats every texture period;
+    the random draws are made as without, so the rest of the rendering is the same)."""
     verts, tris, tri_face = [], [], []
     origin, u, v, normal = [], [], [], []
     n_v = 0
@@ -80,9 +83,11 @@ def box_surfaces(world: World, n_textures: int, rng: np.random.Generator) -> Sur
         tris.append(bt + n_v)
         n_v += len(bv)
     F = len(origin)
+    texture, offset, gain = rng.integers(0, n_textures, F), rng.uniform(0, 4096, (F, 2)), rng.uniform(0.55, 1.0, F)
+    if aliased:
+        texture, offset, gain = np.zeros_like(texture), np.zeros_like(offset), np.full_like(gain, 0.8)
     return Surfaces(np.vstack(verts), np.vstack(tris), np.array(tri_face), np.array(origin), np.array(u),
-                    np.array(v), np.array(normal), rng.integers(0, n_textures, F),
-                    rng.uniform(0, 4096, (F, 2)), rng.uniform(0.55, 1.0, F))
+                    np.array(v), np.array(normal), texture, offset, gain)
 
 
 class Renderer:
