@@ -172,7 +172,8 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
     from vigraph.io.loops_csv import read_loops
     from vigraph.io.tum import read_tum
     common = ["run", str(two_laps), "--mode", "batch"]
-    assert main(common + ["--out", str(tmp_path / "plain")]) == 0
+    assert main(common + ["--set", "loops.enabled=false", "--out", str(tmp_path / "plain")]) == 0
+    assert not (tmp_path / "plain" / "loops.csv").exists() and not (tmp_path / "plain" / "trajectory_odometry.tum").exists()
     assert main(common + ["--set", "loops.enabled=true", "--set", "loops.exclude_recent_s=5",
                           "--out", str(tmp_path / "loops")]) == 0
     run = tmp_path / "loops"
@@ -238,9 +239,9 @@ def test_a_pose_graph_takes_a_drifted_circle_back_to_its_loop():
 
 
 def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(two_laps, tmp_path):
-    """The MSCKF's loops are found on its estimate, which it keeps (loops.pose_graph off: the
-    pose graph cost it 1.13x on this circle) and through the pose graph moves; the first lap
-    alone (no place seen twice) accepts no loop and leaves the estimate as it was."""
+    """The MSCKF's loops are found on its estimate, which it keeps with loops.pose_graph off
+    and through the pose graph (the default) moves; the first lap alone (no place seen twice)
+    accepts no loop and leaves the estimate as it was."""
     import json
     from vigraph.cli import main
     from vigraph.eval import evaluate
@@ -248,7 +249,8 @@ def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(t
     from vigraph.io.tum import read_tum
     gt = read_dataset(two_laps).ground_truth
     loops = ["--set", "loops.enabled=true", "--set", "loops.exclude_recent_s=5"]
-    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--out", str(tmp_path / "m")]) == 0
+    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--set", "loops.pose_graph=false",
+                 "--out", str(tmp_path / "m")]) == 0
     m = tmp_path / "m"
     s = json.loads((m / "summary.json").read_text())["loops"]
     assert s["accepted"] >= 1 and s["applied"].startswith("not applied")
@@ -258,8 +260,7 @@ def test_the_filter_gets_its_loops_through_a_pose_graph_and_one_lap_finds_none(t
         viz = ["--viz", str(tmp_path / "pg.rrd")]
     except ImportError:
         viz = []
-    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--set", "loops.pose_graph=true",
-                 "--out", str(tmp_path / "pg"), *viz]) == 0
+    assert main(["run", str(two_laps), "--backend", "msckf", *loops, "--out", str(tmp_path / "pg"), *viz]) == 0
     s = json.loads((tmp_path / "pg" / "summary.json").read_text())["loops"]
     assert s["applied"] == "pose graph after the back-end" and s["pose_graph"]["error_after"] < s["pose_graph"]["error_before"]
     if viz:

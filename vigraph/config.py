@@ -711,15 +711,17 @@ class LoopsConfig(_Section):
     the pose's sigmas within ``max_rotation_sigma_deg`` and ``max_translation_sigma_m`` (a
     quarter of 0.5 deg and 5 cm: the PnP pose's error was measured at up to 3.7 of its sigmas,
     its covariance leaving out the landmarks' error; docs/loop_closure.md) and a correction
-    within ``max_drift_pct`` of the path between the visits. The batch and iSAM2 solve again on
-    the re-identified tracks; ``pose_graph``: the other back-ends' estimates through a pose graph
-    with the loops' relative poses (off: their loops are found and written, the estimate kept;
-    on the 12 s rendered circle it cost the MSCKF 1.13x its ATE). ``inject_wrong``: for
-    robustness tests, this share of the candidates again as wrong ones (each query with a
-    random earlier place, a fixed seed) before verification. ``enabled``: off gives the run
-    without it, bit for bit."""
+    within ``max_drift_pct`` of the path between the visits. The batch solves again on the
+    re-identified tracks, iSAM2 again with each loop's relative pose as a factor from its query
+    on; ``pose_graph``: the other back-ends' estimates (the filters, fixed-lag) through a pose
+    graph with the loops' relative poses (off: their loops are found and written, the estimate
+    kept; on a 3-minute rendered circle it took the MSCKF from 0.099 to 0.009 m, on a 12 s one
+    it cost 1.13x). On by default for every back-end; a dataset without images finds none
+    (summary.json ``loops.none_because``). ``inject_wrong``: for robustness tests, this share
+    of the candidates again as wrong ones (each query with a random earlier place, a fixed
+    seed) before verification. ``enabled``: off gives the run without it, bit for bit."""
 
-    enabled: bool = False
+    enabled: bool = True
     every_s: Positive = 0.5
     exclude_recent_s: Positive = 10.0
     vocabulary_words: Annotated[int, at_least(16, 'words in the vocabulary')] = 500
@@ -732,7 +734,7 @@ class LoopsConfig(_Section):
     max_rotation_sigma_deg: Positive = 0.125
     max_translation_sigma_m: Positive = 0.0125
     max_drift_pct: Positive = 5.0
-    pose_graph: bool = False
+    pose_graph: bool = True
     inject_wrong: Fraction = 0.0
 
 
