@@ -9,7 +9,7 @@ import pytest
 from vigraph.geometry import adjoint, se3, se3_inverse, so3_exp
 from vigraph.loops.merge import merged
 from vigraph.loops.places import Vocabulary, candidates, place_frames
-from vigraph.loops.verify import Loop, Poses, pose_covariance, triangulate
+from vigraph.loops.verify import Loop, Poses, drift_gate, pose_covariance, triangulate
 from vigraph.types import CameraModel, FeatureTracks, Trajectory
 
 
@@ -297,3 +297,39 @@ def test_track_frames_find_their_images_on_a_moved_clock():
     assert image_rows(t, t[[1, 3]]).tolist() == [1, 3]  # tracks.csv of some frames
     assert image_rows(t, np.array([75_000_000])).tolist() == [-1]
     assert image_rows(np.zeros(0, np.int64), t[:2]).tolist() == [-1, -1]
+
+
+def test_each_back_end_applies_its_loops_its_own_way():
+    """The batch merges landmarks up to loops.batch_whole_max_s (its whole-graph solve's memory
+    grows with the run) and takes the pose graph beyond; iSAM2 takes relative-pose factors; the
+    filters and fixed-lag the pose graph, or keep their estimate without it, saying why."""
+    from vigraph.config import RunConfig, with_values
+    from vigraph.pipeline import _loops_how
+    def cfg(backend="smoother", **kv):
+        return with_values(RunConfig(), {"backend": backend, **kv})
+    assert _loops_how(cfg(**{"smoother.mode": "batch"}), 600.0) == "merged"
+    longer = _loops_how(cfg(**{"smoother.mode": "batch"}), 601.0)
+    assert longer.startswith("pose graph (601 s") and "loops.batch_whole_max_s = 600 s" in longer
+    assert _loops_how(cfg(**{"smoother.mode": "batch", "loops.batch_whole_max_s": 900}), 601.0) == "merged"
+    assert _loops_how(cfg(**{"smoother.mode": "isam2"}), 1e4) == "factors"
+    assert _loops_how(cfg(**{"smoother.mode": "fixed-lag"}), 10.0) == "pose graph"
+    assert _loops_how(cfg(backend="msckf"), 10.0) == "pose graph"
+    assert _loops_how(cfg(backend="msckf", **{"loops.pose_graph": False}), 10.0).startswith(
+        "not applied: the msckf back-end")
+
+
+def test_the_drift_gate_refuses_a_loop_that_implies_more_than_odometry_drifts():
+    """A symmetric room's other wall looks the same: a loop onto it implies a turn of 90 deg and
+    metres (the aliased render's wrong loops: 90 deg, 4.2 m after 90 m of path, within 5% of it);
+    the gate allows 5% of the path in position and 0.1 deg per metre in rotation, plus floors."""
+    from vigraph.config import LoopsConfig
+    cfg = LoopsConfig()
+    odo = se3(so3_exp([0.0, 0.0, 0.3]), np.array([1.0, 2.0, 0.5]))
+    turned = odo @ se3(so3_exp([0.0, 0.0, np.pi / 2]), np.array([3.0, 3.0, 0.0]))
+    dp, dr, why = drift_gate(turned, odo, 90.0, cfg)
+    assert dp == pytest.approx(np.hypot(3, 3)) and dr == pytest.approx(90.0) and why.startswith("drift: implies a turn of 90.0 deg")
+    small = odo @ se3(so3_exp([0.0, 0.0, np.radians(0.5)]), np.array([0.05, 0.0, 0.0]))
+    assert drift_gate(small, odo, 10.0, cfg)[2] == ""
+    assert drift_gate(small, odo, 0.0, cfg)[2] == ""  # within the floors: 0.1 m, 1 deg
+    far = odo @ se3(np.eye(3), np.array([0.0, 0.7, 0.0]))
+    assert drift_gate(far, odo, 10.0, cfg)[2] == "drift: implies 0.70 m, more than 0.60 m"

@@ -711,8 +711,11 @@ class LoopsConfig(_Section):
     the pose's sigmas within ``max_rotation_sigma_deg`` and ``max_translation_sigma_m`` (a
     quarter of 0.5 deg and 5 cm: the PnP pose's error was measured at up to 3.7 of its sigmas,
     its covariance leaving out the landmarks' error; docs/loop_closure.md) and a correction
-    within ``max_drift_pct`` of the path between the visits. The batch solves again on the
-    re-identified tracks, iSAM2 again with each loop's relative pose as a factor from its query
+    within ``max_drift_pct`` of the path between the visits in position and
+    ``max_drift_deg_per_m`` of it (plus 1 deg) in rotation (an aliased place implies metres or
+    tens of degrees). The batch solves again on the
+    re-identified tracks as one graph (for runs up to ``batch_whole_max_s``: its memory grows
+    with the run, 2.5 GB at 3 minutes; a longer batch takes the pose graph), iSAM2 again with each loop's relative pose as a factor from its query
     on; ``pose_graph``: the other back-ends' estimates (the filters, fixed-lag) through a pose
     graph with the loops' relative poses (off: their loops are found and written, the estimate
     kept; on a 3-minute rendered circle it took the MSCKF from 0.099 to 0.009 m, on a 12 s one
@@ -734,7 +737,9 @@ class LoopsConfig(_Section):
     max_rotation_sigma_deg: Positive = 0.125
     max_translation_sigma_m: Positive = 0.0125
     max_drift_pct: Positive = 5.0
+    max_drift_deg_per_m: Positive = 0.1
     pose_graph: bool = True
+    batch_whole_max_s: Positive = 600.0
     inject_wrong: Fraction = 0.0
 
 

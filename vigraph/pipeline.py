@@ -699,8 +699,23 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
 
 
 # Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
-def _takes_loops(cfg: RunConfig) -> bool:
-    return cfg.backend == "smoother" and cfg.smoother.mode in ("batch", "isam2")
+def _loops_how(cfg: RunConfig, span_s: float) -> str:
+    """How a run of ``span_s`` seconds applies its loops (close_loops): 'merged' (the batch, up
+    to ``loops.batch_whole_max_s``: its loop-closed solve is of the whole graph at once, whose
+    memory grows with the run), 'factors' (iSAM2), 'pose graph...' (the other back-ends, and a
+    longer batch) or why not ('not applied: ...', ``loops.pose_graph`` off)."""
+    smoother = cfg.backend == "smoother"
+    if smoother and cfg.smoother.mode == "batch" and span_s <= cfg.loops.batch_whole_max_s:
+        return "merged"
+    if smoother and cfg.smoother.mode == "isam2":
+        return "factors"
+    why = ""
+    if smoother and cfg.smoother.mode == "batch":
+        why = (f" ({span_s:.0f} s: the batch's solve on merged landmarks is for runs up to "
+               f"loops.batch_whole_max_s = {cfg.loops.batch_whole_max_s:g} s)")
+    if not cfg.loops.pose_graph:
+        return f"not applied: the {cfg.backend} back-end takes no loops into its estimate (loops.pose_graph){why}"
+    return "pose graph" + why
 
 
 def image_rows(t_ds: np.ndarray, t_tr: np.ndarray) -> np.ndarray:
@@ -736,39 +751,35 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
             return None
     search = find_loops(image_of, inp.tracks, inp.camera, out_b.trajectory, cfg.loops)
     odometry = out_b.trajectory
+    how = _loops_how(cfg, (odometry.t_ns[-1] - odometry.t_ns[0]) * 1e-9 if len(odometry) else 0.0)
+    t = time.perf_counter()
     if not search.accepted:
         search.applied = "no loop accepted"
-    elif not _takes_loops(cfg) and not cfg.loops.pose_graph:
-        search.applied = f"not applied: the {cfg.backend} back-end takes no loops into its estimate (loops.pose_graph)"
-    elif not _takes_loops(cfg):
+    elif how == "merged":
+        # a merged track ties distant segments: no chain to split the batch along; and the whole
+        # loop-closed graph's marginals are beyond reach (its cliques span the visits)
+        section = dataclasses.replace(inp.config, covariances=False, batch_segment_s=0.0)
+        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None, config=section))
+        search.applied = "merged landmarks, solved again"
+    elif how == "factors":
+        # each loop's relative pose enters when the run reaches its query: re-identified
+        # landmarks there touch the first visit's keyframes at every update of the revisit (the
+        # 3-minute circle's second pass ran past 10 minutes; docs/loop_closure.md)
+        edges = keyframe_loops(search.accepted, out_b.keyframes, inp.tracks.frame_t_ns, odometry)
+        section = dataclasses.replace(inp.config, covariances=False)
+        out_b = spec.run(dataclasses.replace(inp, loops=tuple(edges), observer=None, config=section))
+        search.applied = "relative-pose factors, solved again"
+    elif how.startswith("pose graph"):
         from .backends.smoother.pose_graph import corrected
-        t = time.perf_counter()
         t_f, rows_of = inp.tracks.frame_t_ns, lambda f: int(np.searchsorted(odometry.t_ns, t_f[f]))
         edges = [(rows_of(lp.query), rows_of(lp.match), lp.T_match_query, lp.cov) for lp in search.accepted]
         fixed, search.pose_graph = corrected(odometry, edges)
         out_b = dataclasses.replace(out_b, trajectory=fixed)
-        search.timings["solve_s"] = time.perf_counter() - t
-        search.applied = "pose graph after the back-end"
-    elif cfg.smoother.mode == "isam2":
-        # each loop's relative pose enters when the run reaches its query: re-identified
-        # landmarks there touch the first visit's keyframes at every update of the revisit (the
-        # 3-minute circle's second pass ran past 10 minutes; docs/loop_closure.md)
-        t = time.perf_counter()
-        edges = keyframe_loops(search.accepted, out_b.keyframes, inp.tracks.frame_t_ns, odometry)
-        section = dataclasses.replace(inp.config, covariances=False)
-        out_b = spec.run(dataclasses.replace(inp, loops=tuple(edges), observer=None, config=section))
-        search.timings["solve_s"] = time.perf_counter() - t
-        search.applied = "relative-pose factors, solved again"
+        search.applied = "pose graph after the back-end" + how[len("pose graph"):]
     else:
-        t = time.perf_counter()
-        # a merged track ties distant segments: no chain to split the batch along; and the whole
-        # loop-closed graph's marginals are beyond reach (its cliques span the visits)
-        section = dataclasses.replace(inp.config, covariances=False)
-        if cfg.smoother.mode == "batch":
-            section = dataclasses.replace(section, batch_segment_s=0.0)
-        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None, config=section))
+        search.applied = how
+    if search.accepted and not how.startswith("not applied"):
         search.timings["solve_s"] = time.perf_counter() - t
-        search.applied = "merged landmarks, solved again"
     if out_b.trajectory is not odometry and odometry.cov is not None and np.array_equal(out_b.trajectory.t_ns, odometry.t_ns):
         # the odometry's covariances, without the loops' information: conservative bounds
         out_b = dataclasses.replace(out_b, trajectory=dataclasses.replace(out_b.trajectory, cov=odometry.cov))

@@ -22,9 +22,13 @@ For a query place q and its candidate m (places.py):
    covariance's trace over each) within ``loops.max_rotation_sigma_deg`` and
    ``loops.max_translation_sigma_m``.
 7. A drift gate: the pose the loop implies for the query may differ from the estimate's by at
-   most ``loops.max_drift_pct`` of the path between the two visits (plus ``DRIFT_FLOOR_M``):
-   odometry does not drift more, and an aliased place (the same texture elsewhere) implies a
-   jump of metres.
+   most ``loops.max_drift_pct`` of the path between the two visits (plus ``DRIFT_FLOOR_M``) in
+   position and ``loops.max_drift_deg_per_m`` of it (plus ``DRIFT_FLOOR_DEG``) in rotation:
+   odometry does not drift more (a visual-inertial estimate's roll and pitch are held by
+   gravity, its yaw drifts by hundredths of a degree per metre), and an aliased place (the same
+   texture elsewhere, a symmetric room's other wall) implies a jump of metres or a turn of tens
+   of degrees (on a square room rendered with one texture: 90 deg, 4.2 m - within 5% of a
+   path of 90 m).
 """
 
 from __future__ import annotations
@@ -47,8 +51,9 @@ MAX_RAYS = 12
 TRIANGULATION_WINDOW_S = 1.0
 # The pixel floor of the reprojection sigma of a loop's covariance [px].
 SIGMA_FLOOR_PX = 0.3
-# The drift gate's floor [m] (the estimate's own noise, a short path between visits).
+# The drift gate's floors [m, deg] (the estimate's own noise, a short path between visits).
 DRIFT_FLOOR_M = 0.1
+DRIFT_FLOOR_DEG = 1.0
 # At least this many descriptor matches before any geometry.
 MIN_MATCHES = 12
 
@@ -57,7 +62,7 @@ MIN_MATCHES = 12
 class Loop:
     """One verified (or refused) candidate: the query and matched frames, the inliers, whether
     accepted and why not, T_match_query (4x4) and its 6x6 covariance ([rotation, translation],
-    right perturbation), the implied correction [m], and the matched (query track, match track)
+    right perturbation), the implied correction [m] and [deg], and the matched (query track, match track)
     pairs among the inliers."""
 
     query: int
@@ -69,6 +74,7 @@ class Loop:
     T_match_query: np.ndarray | None = None
     cov: np.ndarray | None = None
     correction_m: float = float("nan")
+    correction_deg: float = float("nan")
     pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
@@ -251,10 +257,22 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     if s_r > cfg.max_rotation_sigma_deg or s_t > cfg.max_translation_sigma_m:
         loop.reason = f"pose undetermined: sigma {s_r:.2f} deg {100 * s_t:.1f} cm"
         return loop
-    loop.correction_m = float(np.linalg.norm(T_W_Bq[:3, 3] - poses.T_W_B(fq)[:3, 3]))
-    allowed = DRIFT_FLOOR_M + cfg.max_drift_pct / 100.0 * poses.path_between(fm, fq)
-    if loop.correction_m > allowed:
-        loop.reason = f"drift: implies {loop.correction_m:.2f} m, more than {allowed:.2f} m"
-        return loop
-    loop.accepted = True
+    loop.correction_m, loop.correction_deg, loop.reason = drift_gate(T_W_Bq, poses.T_W_B(fq),
+                                                                     poses.path_between(fm, fq), cfg)
+    loop.accepted = not loop.reason
     return loop
+
+
+def drift_gate(T_W_B_loop: np.ndarray, T_W_B_odometry: np.ndarray, path_m: float, cfg) -> tuple:
+    """Step 7 (module docstring): (the correction the loop implies [m], [deg], why it is refused
+    or ''), ``path_m`` the estimate's path between the two visits."""
+    dp = float(np.linalg.norm(T_W_B_loop[:3, 3] - T_W_B_odometry[:3, 3]))
+    cos = np.clip((np.trace(T_W_B_loop[:3, :3].T @ T_W_B_odometry[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    dr = float(np.degrees(np.arccos(cos)))
+    allowed_m = DRIFT_FLOOR_M + cfg.max_drift_pct / 100.0 * path_m
+    allowed_deg = DRIFT_FLOOR_DEG + cfg.max_drift_deg_per_m * path_m
+    if dp > allowed_m:
+        return dp, dr, f"drift: implies {dp:.2f} m, more than {allowed_m:.2f} m"
+    if dr > allowed_deg:
+        return dp, dr, f"drift: implies a turn of {dr:.1f} deg, more than {allowed_deg:.1f} deg"
+    return dp, dr, ""

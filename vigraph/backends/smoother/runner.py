@@ -1211,6 +1211,8 @@ class BatchSmoother:
         graph = problem.graph(0)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
+        if os.environ.get("VG_ORDER"):
+            params.setOrderingType(os.environ["VG_ORDER"])
         iters = 0
         try:
             lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
