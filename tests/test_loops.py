@@ -333,3 +333,27 @@ def test_the_drift_gate_refuses_a_loop_that_implies_more_than_odometry_drifts():
     assert drift_gate(small, odo, 0.0, cfg)[2] == ""  # within the floors: 0.1 m, 1 deg
     far = odo @ se3(np.eye(3), np.array([0.0, 0.7, 0.0]))
     assert drift_gate(far, odo, 10.0, cfg)[2] == "drift: implies 0.70 m, more than 0.60 m"
+
+
+def test_pairwise_consistency_refuses_the_loop_its_neighbours_disagree_with():
+    """Five loops of neighbouring queries onto the true places, exact, and one onto a symmetric
+    wall (a turn of 90 deg, metres off) among them: the cycles through the odometry close for
+    the true ones and not with the wrong one, which alone is refused; a wrong loop with no
+    neighbour is left (nothing to disagree with)."""
+    from vigraph.config import LoopsConfig
+    from vigraph.loops.consistency import inconsistent
+    n = 400
+    t_ns = np.arange(n, dtype=np.int64) * 50_000_000
+    a = np.linspace(0, 4 * np.pi, n)  # two laps of a circle, 20 s
+    R = np.array([so3_exp([0, 0, x + np.pi / 2]) for x in a])
+    p = np.c_[3 * np.cos(a), 3 * np.sin(a), np.zeros(n)]
+    poses = Poses(t_ns, Trajectory(t_ns, p, R, np.zeros((n, 3))), np.eye(4))
+    T = lambda f: se3(R[f], p[f])
+    wrong = se3(so3_exp([0, 0, np.pi / 2]), np.array([3.0, 1.0, 0.0]))
+    loops = [Loop(query=q, match=q - 200, score=1.0, accepted=True, T_match_query=se3_inverse(T(q - 200)) @ T(q))
+             for q in (300, 305, 310, 315, 320)]
+    loops.insert(2, Loop(query=308, match=108, score=1.0, accepted=True,
+                         T_match_query=se3_inverse(T(108)) @ T(308) @ wrong))
+    loops.append(Loop(query=390, match=190, score=1.0, accepted=True, T_match_query=se3_inverse(T(190)) @ T(390) @ wrong))
+    out = inconsistent(loops, poses, t_ns, LoopsConfig())
+    assert list(out) == [2] and out[2].startswith("inconsistent: with 5 of 5")

@@ -8,7 +8,9 @@ After the back-end's run (the odometry: no loops), on its estimate:
 2. geometric verification (verify.py): descriptor matches, fundamental-matrix RANSAC, PnP RANSAC
    against the match's landmarks in the estimate, a drift gate; the loop's relative pose
    T_match_query with its covariance;
-3. the accepted loops' inlier tracks merged (merge.py): one id for one point across the visits.
+3. pairwise consistency (consistency.py, after PCM): loops of neighbouring queries must agree
+   through the odometry; the greedy largest consistent set is kept;
+4. the accepted loops' inlier tracks merged (merge.py): one id for one point across the visits.
 
 The back-ends that take the merged tracks solve again on them (pipeline.close_loops); every run
 with loops writes loops.csv and summary.json ``loops``. Nothing here imports gtsam.
@@ -23,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..types import FeatureTracks, Trajectory
+from .consistency import inconsistent
 from .merge import merged
 from .places import Vocabulary, candidates, describe, place_frames
 from .verify import Loop, Poses, verify
@@ -94,6 +97,11 @@ def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, 
     t = time.perf_counter()
     out.loops = [verify(q, m, s, places, tracks, poses, camera, cfg) for q, m, s in cands]
     out.timings["verify_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    accepted = out.accepted
+    for k, why in inconsistent(accepted, poses, tracks.frame_t_ns, cfg).items():
+        accepted[k].accepted, accepted[k].reason = False, why
+    out.timings["consistency_s"] = time.perf_counter() - t
     t = time.perf_counter()
     pairs = [lp.pairs for lp in out.accepted]
     out.tracks, out.merge = merged(tracks, np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64))
