@@ -713,9 +713,14 @@ class Isam2Smoother(IncrementalSmoother):
         # the next updates touch the tree (one group for all let COLAMD put them anywhere)
         cut = old[-1] + 1
         last_group = 2 + max(est) - cut  # est: every keyframe so far, the newest the last
+        # with loop factors a time order fills every separator with the loops that cross it (a
+        # loop ties keyframes up to the horizon apart: 3-7 GB at this step on the 3-minute
+        # circle): COLAMD orders the window then, but for its newest keyframes, still at the root
+        free_below = max(est) - (self.cfg.max_factor_keyframes or 15) if self.loops else -1
         for key in now.keys():
             j = keyframe_of(key)
-            groups.insert2(key, 1 + j - cut if j is not None else last_group)  # (old ones keep 0)
+            group = 1 if j is not None and j < free_below else (1 + j - cut if j is not None else last_group)
+            groups.insert2(key, group)  # (old ones keep 0)
             every.push_back(key)
         up = gtsam.ISAM2UpdateParams()
         up.constrainedKeys = groups
