@@ -1216,8 +1216,11 @@ class BatchSmoother:
         graph = problem.graph(0)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.batch_max_iterations)
-        if os.environ.get("VG_ORDER"):
-            params.setOrderingType(os.environ["VG_ORDER"])
+        if self.start is not None:
+            # the loop-closed solve (BackendInput.start): merged landmarks tie the visits, and
+            # nested dissection orders such a graph with less fill than COLAMD (60 s of the
+            # rendered circle: 23 s against 46 s, the same solution; docs/loop_closure.md)
+            params.setOrderingType("METIS")
         iters = 0
         try:
             lm = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
