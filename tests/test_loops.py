@@ -357,3 +357,36 @@ def test_pairwise_consistency_refuses_the_loop_its_neighbours_disagree_with():
     loops.append(Loop(query=390, match=190, score=1.0, accepted=True, T_match_query=se3_inverse(T(190)) @ T(390) @ wrong))
     out = inconsistent(loops, poses, t_ns, LoopsConfig())
     assert list(out) == [2] and out[2].startswith("inconsistent: with 5 of 5")
+
+
+@pytest.mark.parametrize("image", ["blank", "none"])
+def test_blank_or_missing_images_find_nothing_and_the_search_runs_on(image):
+    """Two laps of tracked features over blank images (every descriptor the same) or no images
+    at all: no loop is accepted, nothing raises, the tracks come back as they were."""
+    from vigraph.config import LoopsConfig
+    from vigraph.loops import find_loops
+    rng = np.random.default_rng(5)
+    n, k = 400, 60
+    t_ns = np.arange(n, dtype=np.int64) * 50_000_000
+    fi = np.repeat(np.arange(n), k)
+    tid = (np.arange(n)[:, None] // 10 * k + np.arange(k)[None, :]).ravel()
+    uv = np.tile(rng.uniform(60, 400, (k, 2)), (n, 1))
+    tracks = FeatureTracks(t_ns, fi, tid, uv)
+    a = np.linspace(0, 4 * np.pi, n)
+    traj = Trajectory(t_ns, np.c_[3 * np.cos(a), 3 * np.sin(a), np.zeros(n)],
+                      np.array([so3_exp([0, 0, x]) for x in a]), np.zeros((n, 3)))
+    blank = np.full((480, 752), 128, np.uint8)
+    out = find_loops(lambda f: blank if image == "blank" else None, tracks, _camera(), traj, LoopsConfig())
+    assert not out.accepted and out.tracks is tracks
+    if image == "none":
+        assert out.why_none == "no images"
+    else:
+        assert out.places > 0
+
+
+def test_a_loops_value_out_of_range_is_refused_at_load(circle_dataset_dir, tmp_path, capsys):
+    from vigraph.cli import main
+    ds, _ = circle_dataset_dir
+    assert main(["run", str(ds), "--set", "loops.min_score=1.5", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "loops.min_score" in err[0] and not (tmp_path / "r").exists()

@@ -699,6 +699,19 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
 
 
 # Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
+def corrected(traj: Trajectory, edges: list):
+    """The trajectory through the loops' pose graph (backends/smoother/pose_graph.py)."""
+    from .backends.smoother.pose_graph import corrected as through_pose_graph
+    return through_pose_graph(traj, edges)
+
+
+def _pose_graph_edges(loops: list, tracks: FeatureTracks, traj: Trajectory) -> list:
+    """The loops as pose-graph edges between the trajectory's rows: (query row, matched row,
+    T_match_query, covariance)."""
+    row = lambda f: int(np.searchsorted(traj.t_ns, tracks.frame_t_ns[f]))
+    return [(row(lp.query), row(lp.match), lp.T_match_query, lp.cov) for lp in loops]
+
+
 def _loops_how(cfg: RunConfig, span_s: float) -> str:
     """How a run of ``span_s`` seconds applies its loops (close_loops): 'merged' (the batch, up
     to ``loops.batch_whole_max_s``: its loop-closed solve is of the whole graph at once, whose
@@ -757,9 +770,13 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         search.applied = "no loop accepted"
     elif how == "merged":
         # a merged track ties distant segments: no chain to split the batch along; and the whole
-        # loop-closed graph's marginals are beyond reach (its cliques span the visits)
+        # loop-closed graph's marginals are beyond reach (its cliques span the visits). Started
+        # from the odometry through the loops' pose graph: from the odometry itself, whose
+        # drift the merged landmarks contradict, Levenberg-Marquardt stopped at its 50
+        # iterations on the 10-minute circle (0.235 -> 0.172 m)
+        start, search.pose_graph = corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
         section = dataclasses.replace(inp.config, covariances=False, batch_segment_s=0.0)
-        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=odometry, observer=None, config=section))
+        out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=start, observer=None, config=section))
         search.applied = "merged landmarks, solved again"
     elif how == "factors":
         # each loop's relative pose enters when the run reaches its query: re-identified
@@ -770,10 +787,7 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         out_b = spec.run(dataclasses.replace(inp, loops=tuple(edges), observer=None, config=section))
         search.applied = "relative-pose factors, solved again"
     elif how.startswith("pose graph"):
-        from .backends.smoother.pose_graph import corrected
-        t_f, rows_of = inp.tracks.frame_t_ns, lambda f: int(np.searchsorted(odometry.t_ns, t_f[f]))
-        edges = [(rows_of(lp.query), rows_of(lp.match), lp.T_match_query, lp.cov) for lp in search.accepted]
-        fixed, search.pose_graph = corrected(odometry, edges)
+        fixed, search.pose_graph = corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
         out_b = dataclasses.replace(out_b, trajectory=fixed)
         search.applied = "pose graph after the back-end" + how[len("pose graph"):]
     else:
