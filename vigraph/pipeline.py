@@ -698,7 +698,6 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
                      None if loops is None else tuple((int(t_f[lp.query]), int(t_f[lp.match]), lp) for lp in loops.loops))
 
 
-# Back-ends whose estimate takes re-identified landmarks (a solve again on the merged tracks).
 def corrected(traj: Trajectory, edges: list):
     """The trajectory through the loops' pose graph (backends/smoother/pose_graph.py)."""
     from .backends.smoother.pose_graph import corrected as through_pose_graph
@@ -746,8 +745,9 @@ def image_rows(t_ds: np.ndarray, t_tr: np.ndarray) -> np.ndarray:
 
 def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     """Loop closure on the back-end's estimate (vigraph.loops): (the output with the loops
-    applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how). The batch
-    solves again on the merged tracks, started from its odometry; iSAM2 runs again with each
+    applied, the odometry's trajectory, the LoopSearch with ``applied`` saying how, as
+    :func:`_loops_how` chooses). The batch solves again on the merged tracks, started from its
+    odometry through the loops' pose graph (summary.json ``loops.pose_graph``); iSAM2 runs again with each
     loop's relative pose as a factor from the keyframe of its query on (:func:`keyframe_loops`); with
     ``loops.pose_graph`` the other back-ends' estimates go through a pose graph with the loops'
     relative poses (backends/smoother/pose_graph.py), else they are kept."""

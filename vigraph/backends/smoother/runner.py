@@ -1219,7 +1219,8 @@ class BatchSmoother:
         if self.start is not None:
             # the loop-closed solve (BackendInput.start): merged landmarks tie the visits, and
             # nested dissection orders such a graph with less fill than COLAMD (60 s of the
-            # rendered circle: 23 s against 46 s, the same solution; docs/loop_closure.md)
+            # rendered circle: 23 s against 46 s, the same solution; on 3 minutes COLAMD was
+            # still at it after 8.7 min and 10.5 GB where METIS took 5 min, 3.6 GB)
             params.setOrderingType("METIS")
         iters = 0
         try:
