@@ -713,10 +713,10 @@ class LoopsConfig(_Section):
     its covariance leaving out the landmarks' error; docs/loop_closure.md) and a correction
     within ``max_drift_pct`` of the path between the visits in position and
     ``max_drift_deg_per_m`` of it (plus 1 deg) in rotation (an aliased place implies metres or
-    tens of degrees). The batch solves again on the
-    re-identified tracks as one graph (for runs up to ``batch_whole_max_s``: its memory grows
-    with the run, 2.5 GB at 3 minutes; a longer batch takes the pose graph), iSAM2 again with each loop's relative pose as a factor from its query
-    on; ``pose_graph``: the other back-ends' estimates (the filters, fixed-lag) through a pose
+    tens of degrees). The batch solves again on the re-identified tracks as one graph (for
+    runs up to ``batch_whole_max_s``: its memory grows with the run, 3.6 GB at 3 minutes, 8.8
+    GB at 10; a longer batch takes the pose graph), iSAM2 again with each loop's relative pose
+    as a factor from its query on; ``pose_graph``: the other back-ends' estimates (the filters, fixed-lag) through a pose
     graph with the loops' relative poses (off: their loops are found and written, the estimate
     kept; on a 3-minute rendered circle it took the MSCKF from 0.099 to 0.009 m, on a 12 s one
     it cost 1.13x). On by default for every back-end; a dataset without images finds none
