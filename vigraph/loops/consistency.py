@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry import se3_inverse
+from ..geometry import se3_inverse, so3_log
 from .verify import DRIFT_FLOOR_DEG, DRIFT_FLOOR_M
 
 
@@ -29,8 +29,7 @@ def cycle_error(Ti: np.ndarray, Tj: np.ndarray, T_qi_qj: np.ndarray, T_mi_mj: np
     """The cycle of loops T_mi_qi = ``Ti`` and T_mj_qj = ``Tj`` through the odometry's
     T_qi_qj and T_mi_mj (module docstring): its translation [m] and rotation [deg]."""
     E = se3_inverse(Ti @ T_qi_qj) @ T_mi_mj @ Tj
-    cos = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.arccos(cos)))
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(E[:3, :3]))))
 
 
 def inconsistent(loops: list, poses, t_ns: np.ndarray, cfg) -> dict:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..camera import undistort_points
-from ..geometry import adjoint, se3, se3_inverse, skew
+from ..geometry import adjoint, se3, se3_inverse, skew, so3_log
 
 # Rays of a landmark must span this angle [deg] to triangulate it.
 MIN_PARALLAX_DEG = 1.0
@@ -267,8 +267,7 @@ def drift_gate(T_W_B_loop: np.ndarray, T_W_B_odometry: np.ndarray, path_m: float
     """Step 7 (module docstring): (the correction the loop implies [m], [deg], why it is refused
     or ''), ``path_m`` the estimate's path between the two visits."""
     dp = float(np.linalg.norm(T_W_B_loop[:3, 3] - T_W_B_odometry[:3, 3]))
-    cos = np.clip((np.trace(T_W_B_loop[:3, :3].T @ T_W_B_odometry[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-    dr = float(np.degrees(np.arccos(cos)))
+    dr = float(np.degrees(np.linalg.norm(so3_log(T_W_B_loop[:3, :3].T @ T_W_B_odometry[:3, :3]))))
     allowed_m = DRIFT_FLOOR_M + cfg.max_drift_pct / 100.0 * path_m
     allowed_deg = DRIFT_FLOOR_DEG + cfg.max_drift_deg_per_m * path_m
     if dp > allowed_m:

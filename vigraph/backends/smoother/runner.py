@@ -48,6 +48,9 @@ from .factors import (GAUGE_FREE_INFO, RESTART_SIGMAS, KeyframeFactors, bias, jo
 from . import warm_start
 from .segments import Covariances, SegmentedSolver, executor
 
+# With loop factors, the newest keyframes the horizon's marginalisation keeps at the root in
+# time order when max_factor_keyframes is 0 (the reach of the tracks' factors otherwise).
+LOOP_ROOT_KEYFRAMES = 15
 # Failure messages kept in the stats (the count is complete).
 MAX_MESSAGES = 10
 # What gtsam raises for an under-constrained system or a key it no longer holds
@@ -273,6 +276,11 @@ class IncrementalSmoother:
         """The loop over ``keyframes`` (the first at the seed's time): (states, covariances)
         per keyframe index."""
         self.kfs = keyframes
+        j_of = {int(f): k for k, f in enumerate(keyframes)}
+        self._loops_at = {}  # keyframe of the query -> [(keyframe of the match, T_match_query, cov)]
+        for q, m, T, cov in self.loops:
+            if int(q) in j_of and int(m) in j_of and j_of[int(m)] < j_of[int(q)]:
+                self._loops_at.setdefault(j_of[int(q)], []).append((j_of[int(m)], T, cov))
         self.solver = self._new_solver()
         self.first_j = 0
         self._bare = False  # the solver at first_j starts from the bare restart priors (_restart)
@@ -716,7 +724,7 @@ class Isam2Smoother(IncrementalSmoother):
         # with loop factors a time order fills every separator with the loops that cross it (a
         # loop ties keyframes up to the horizon apart: 3-7 GB at this step on the 3-minute
         # circle): COLAMD orders the window then, but for its newest keyframes, still at the root
-        free_below = max(est) - (self.cfg.max_factor_keyframes or 15) if self.loops else -1
+        free_below = max(est) - (self.cfg.max_factor_keyframes or LOOP_ROOT_KEYFRAMES) if self.loops else -1
         for key in now.keys():
             j = keyframe_of(key)
             group = 1 if j is not None and j < free_below else (1 + j - cut if j is not None else last_group)
@@ -770,14 +778,6 @@ class Isam2Smoother(IncrementalSmoother):
         matched keyframe's pose to j's with T_match_query and its covariance under a Huber loss
         (factors.loop_factor), when the matched keyframe is still in the solver (not lost to a
         restart or the horizon). iSAM2 then relinearises what the loop moves."""
-        if not self.loops:
-            return []
-        if not hasattr(self, "_loops_at"):
-            j_of = {int(f): k for k, f in enumerate(self.kfs)}
-            self._loops_at = {}
-            for q, m, T, cov in self.loops:
-                if int(q) in j_of and int(m) in j_of and j_of[int(m)] < j_of[int(q)]:
-                    self._loops_at.setdefault(j_of[int(q)], []).append((j_of[int(m)], T, cov))
         out = []
         for m, T, cov in self._loops_at.get(j, []):
             if m >= self._kept_from and self.solver.valueExists(X(m)):
