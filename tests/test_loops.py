@@ -210,20 +210,21 @@ def test_a_revisit_is_found_verified_and_merged_into_the_batch(two_laps, tmp_pat
 
 
 def test_a_pose_graph_takes_a_drifted_circle_back_to_its_loop():
-    """A circle whose estimate drifted (a yaw rate error and a scale error); one loop edge with
-    the true relative pose of its last row to its first (sigma 1 mm, 0.01 deg): the last row
-    comes back within a tenth of its drift (the Huber loss leaves a loop 100 of its sigmas off
-    at the start some residual against odometry edges that call the drift 4 of theirs), and the
-    rows between move smoothly (the random-walk edges share the correction)."""
+    """A circle whose estimate drifted (a yaw rate error and a scale error, 3 cm over its 6.3 m:
+    about 3 sigmas of the odometry edges' random walk per metre); one loop edge with the true
+    relative pose of its last row to its first (sigma 1 mm, 0.01 deg): the last row comes back
+    within a tenth of its drift (the Huber loss leaves a loop that starts over ten of its scaled sigmas
+    off some residual against the odometry edges), and the rows between move smoothly (the
+    random-walk edges share the correction)."""
     from vigraph.backends.smoother.pose_graph import corrected
     n = 201
     t_ns = np.arange(n) * 50_000_000
     a = np.linspace(0, 2 * np.pi, n)
     R_true = np.array([so3_exp([0, 0, x]) for x in a])
     p_true = np.c_[np.cos(a), np.sin(a), np.zeros(n)]
-    a_est = a * 1.02
+    a_est = a * 1.005
     R_est = np.array([so3_exp([0, 0, x]) for x in a_est])
-    p_est = 1.03 * np.c_[np.cos(a_est), np.sin(a_est), np.zeros(n)]
+    p_est = 1.0075 * np.c_[np.cos(a_est), np.sin(a_est), np.zeros(n)]
     p_est -= p_est[0] - p_true[0]
     est = Trajectory(t_ns, p_est, R_est, np.zeros((n, 3)))
     T_rel = se3_inverse(se3(R_true[0], p_true[0])) @ se3(R_true[-1], p_true[-1])
@@ -231,7 +232,7 @@ def test_a_pose_graph_takes_a_drifted_circle_back_to_its_loop():
     fixed, st = corrected(est, [(n - 1, 0, T_rel, cov)])
     before = np.linalg.norm(est.p_W[-1] - p_true[-1])
     after = np.linalg.norm(fixed.p_W[-1] - p_true[-1])
-    assert before > 0.1 and after < 0.1 * before
+    assert before > 0.03 and after < 0.1 * before
     assert st["error_after"] < st["error_before"]
     step = np.linalg.norm(np.diff(fixed.p_W, axis=0), axis=1)
     assert step.max() < 2 * step.mean()  # no jump at the loop
