@@ -714,8 +714,11 @@ class LoopsConfig(_Section):
     within ``max_drift_pct`` of the path between the visits in position and
     ``max_drift_deg_per_m`` of it (plus 1 deg) in rotation (an aliased place implies metres or
     tens of degrees). The batch solves again on the re-identified tracks as one graph (for
-    runs up to ``batch_whole_max_s``: its memory grows with the run, 3.6 GB at 3 minutes, 8.8
-    GB at 10; a longer batch takes the pose graph), iSAM2 again with each loop's relative pose
+    runs up to ``batch_whole_max_s``: its memory grows with the run; a longer batch takes the
+    pose graph) on a keyframe every ``batch_keyframe_interval_s`` (the frames between them
+    predicted by the IMU, as the smoothers' are; 0 = the odometry batch's keyframes, every
+    frame by default: on the 3-minute rendered circle 0.2 s took the solve from 295 s to 13 s,
+    the ATE the same 2.1 mm), iSAM2 again with each loop's relative pose
     as a factor from its query on; ``pose_graph``: the other back-ends' estimates (the filters, fixed-lag) through a pose
     graph with the loops' relative poses (off: their loops are found and written, the estimate
     kept; on a 3-minute rendered circle it took the MSCKF from 0.099 to 0.009 m, on a 12 s one
@@ -740,6 +743,7 @@ class LoopsConfig(_Section):
     max_drift_deg_per_m: Positive = 0.1
     pose_graph: bool = True
     batch_whole_max_s: Positive = 600.0
+    batch_keyframe_interval_s: NonNegative = 0.2
     inject_wrong: Fraction = 0.0
 
 

@@ -775,7 +775,8 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         # drift the merged landmarks contradict, Levenberg-Marquardt stopped at its 50
         # iterations on the 10-minute circle (0.235 -> 0.172 m)
         start, search.pose_graph = corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
-        section = dataclasses.replace(inp.config, covariances=False, batch_segment_s=0.0)
+        section = dataclasses.replace(inp.config, covariances=False, batch_segment_s=0.0,
+                                      **_loop_closed_keyframes(cfg.loops.batch_keyframe_interval_s))
         out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=start, observer=None, config=section))
         search.applied = "merged landmarks, solved again"
     elif how == "factors":
@@ -798,6 +799,16 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         # the odometry's covariances, without the loops' information: conservative bounds
         out_b = dataclasses.replace(out_b, trajectory=dataclasses.replace(out_b.trajectory, cov=odometry.cov))
     return out_b, odometry, search
+
+
+def _loop_closed_keyframes(interval_s: float) -> dict:
+    """The loop-closed batch's keyframe policy (``loops.batch_keyframe_interval_s``; 0: the
+    odometry batch's). Merged landmarks tie every visit of a place into one clique: solved on
+    every frame, its elimination took 140 s per iteration on the 3-minute circle, on a keyframe
+    every 0.2 s 4 s, the ATE the same (docs/loop_closure.md)."""
+    if interval_s <= 0:
+        return {}
+    return {"batch_keyframe": "time", "keyframe_interval_s": float(interval_s)}
 
 
 def keyframe_loops(loops: list, keyframes: np.ndarray, t_frames: np.ndarray, traj: Trajectory) -> list:

@@ -89,14 +89,20 @@ class Poses:
         self.T_B_C = np.asarray(T_B_C, float)
         path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_W, axis=0), axis=1))]
         self.path = path
-        self._landmarks: dict = {}
+        self._landmarks: dict = {}  # frame -> {track id: point or None}
 
-    def landmark(self, key, make):
-        """A landmark (``key``: track id, matched frame) in this estimate, made by ``make()``
-        once (a place matched by several queries triangulates its tracks once)."""
-        if key not in self._landmarks:
-            self._landmarks[key] = make()
-        return self._landmarks[key]
+    def landmarks(self, track_ids, frame: int, make) -> None:
+        """The landmarks of ``track_ids`` near ``frame`` in this estimate, those not yet made
+        made by ``make(ids)`` ({id: point or None}) once (a place matched by several queries
+        triangulates its tracks once)."""
+        made = self._landmarks.setdefault(frame, {})
+        todo = sorted({int(i) for i in track_ids} - made.keys())
+        if todo:
+            made.update(make(todo))
+
+    def landmark_of(self, track_id: int, frame: int):
+        """A landmark made by :meth:`landmarks` (None: not triangulated)."""
+        return self._landmarks.get(frame, {}).get(int(track_id))
 
     def has(self, f: int) -> bool:
         """Whether frame f has an estimate."""
@@ -110,6 +116,12 @@ class Poses:
     def T_W_C(self, f: int) -> np.ndarray:
         """Frame f's camera pose (4x4)."""
         return self.T_W_B(f) @ self.T_B_C
+
+    def camera_poses(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(R_W_C (n, 3, 3), p_W_C (n, 3)) of frames that have an estimate."""
+        r = self.row[frames]
+        R = self.R[r]
+        return R @ self.T_B_C[:3, :3], self.p[r] + R @ self.T_B_C[:3, 3]
 
     def path_between(self, f0: int, f1: int) -> float:
         """The estimate's path length [m] between frames f0 and f1."""
@@ -130,38 +142,66 @@ def triangulate(tracks, poses: Poses, camera, track_id: int, tol: float, near: i
     """Track ``track_id``'s world point from its rays in the estimate (module docstring, step
     3), or None; ``tol`` the reprojection bound in normalised units; ``near``: only the rays
     within TRIANGULATION_WINDOW_S of that frame."""
-    frames, uv = tracks.track(int(track_id))
-    have = np.array([poses.has(int(f)) for f in frames], bool)
-    if near is not None:
-        t = tracks.frame_t_ns
-        have &= np.abs(t[frames] - t[near]) <= TRIANGULATION_WINDOW_S * 1e9
-    frames, uv = frames[have], uv[have]
-    if len(frames) < 2:
-        return None
-    pick = np.unique(np.linspace(0, len(frames) - 1, min(MAX_RAYS, len(frames))).round().astype(int))
-    frames, uv = frames[pick], uv[pick]
+    return triangulate_tracks(tracks, poses, camera, [track_id], tol, near)[int(track_id)]
+
+
+def triangulate_tracks(tracks, poses: Poses, camera, track_ids, tol: float, near: int | None = None) -> dict:
+    """:func:`triangulate` of every track in ``track_ids`` at once ({id: point or None}): the
+    rays of all of them undistorted in one call and the midpoint solved as (T, 3, 3) systems
+    (one Python pass per track cost 14 ms per candidate on the 3-minute circle, 80% of the
+    verification)."""
+    ids = [int(i) for i in track_ids]
+    out: dict = {i: None for i in ids}
+    t = tracks.frame_t_ns
+    sel_f, sel_uv, owner = [], [], []
+    for k, tid in enumerate(ids):
+        frames, uv = tracks.track(tid)
+        have = poses.row[frames] >= 0
+        if near is not None:
+            have &= np.abs(t[frames] - t[near]) <= TRIANGULATION_WINDOW_S * 1e9
+        frames, uv = frames[have], uv[have]
+        if len(frames) < 2:
+            continue
+        pick = np.unique(np.linspace(0, len(frames) - 1, min(MAX_RAYS, len(frames))).round().astype(int))
+        sel_f.append(frames[pick])
+        sel_uv.append(uv[pick])
+        owner.append(np.full(len(pick), k))
+    if not sel_f:
+        return out
+    frames, uv, owner = np.concatenate(sel_f), np.concatenate(sel_uv), np.concatenate(owner)
     xy = undistort_points(camera, uv)
-    if not np.isfinite(xy).all():  # a ray at or beyond 90 deg (a fisheye's rim)
-        return None
+    R_WC, p_WC = poses.camera_poses(frames)
     rays = np.c_[xy, np.ones(len(xy))]
     rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-    Ts = [poses.T_W_C(int(f)) for f in frames]
-    d = np.array([T[:3, :3] @ r for T, r in zip(Ts, rays)])
-    c = np.array([T[:3, 3] for T in Ts])
-    cosang = np.clip(d @ d.T, -1.0, 1.0)
-    if np.degrees(np.arccos(cosang.min())) < MIN_PARALLAX_DEG:
-        return None
+    d = np.einsum("nij,nj->ni", R_WC, rays)
+    # per track: padded (T, MAX_RAYS) slots for the parallax and reprojection checks
+    tracks_k, first, count = np.unique(owner, return_index=True, return_counts=True)
+    slot = np.arange(len(owner)) - np.repeat(first, count)
+    T = len(tracks_k)
+    D = np.zeros((T, MAX_RAYS, 3))
+    D[np.repeat(np.arange(T), count), slot] = d
+    mask = np.zeros((T, MAX_RAYS), bool)
+    mask[np.repeat(np.arange(T), count), slot] = True
+    cosang = np.einsum("tik,tjk->tij", D, D)
+    cosang = np.where(mask[:, :, None] & mask[:, None, :], cosang, 1.0)
+    parallax_ok = np.degrees(np.arccos(np.clip(cosang.min(axis=(1, 2)), -1.0, 1.0))) >= MIN_PARALLAX_DEG
     P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
-    A, b = P.sum(0), np.einsum("nij,nj->i", P, c)
-    try:
-        p = np.linalg.solve(A, b)
-    except np.linalg.LinAlgError:
-        return None
-    for T, x in zip(Ts, xy):
-        q = T[:3, :3].T @ (p - T[:3, 3])
-        if q[2] <= 0 or np.linalg.norm(q[:2] / q[2] - x) > tol:
-            return None
-    return p
+    A = np.add.reduceat(P, first, axis=0)
+    b = np.add.reduceat(np.einsum("nij,nj->ni", P, p_WC), first, axis=0)
+    finite = np.add.reduceat(np.isfinite(xy).all(axis=1).astype(int), first) == count
+    solvable = np.abs(np.linalg.det(A)) > 1e-12
+    X = np.full((T, 3), np.nan)
+    good = parallax_ok & finite & solvable
+    if good.any():
+        X[good] = np.linalg.solve(A[good], b[good][:, :, None])[:, :, 0]
+    q = np.einsum("nji,nj->ni", R_WC, X[np.repeat(np.arange(T), count)] - p_WC)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(q[:, :2] / q[:, 2:3] - xy, axis=1)
+        bad = ~(q[:, 2] > 0) | ~(err <= tol)
+    good &= np.add.reduceat(bad.astype(int), first) == 0
+    for j in np.flatnonzero(good):
+        out[ids[int(tracks_k[j])]] = X[j]
+    return out
 
 
 def _residuals(T_C_W: np.ndarray, P_W: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -214,9 +254,10 @@ def verify(q_place: int, m_place: int, score: float, places, tracks, poses: Pose
     m, xq = m[mask.ravel() > 0], xq[mask.ravel() > 0]
     tol = cfg.ransac_px / f_px
     ids_m = places.track_ids[m_place][m[:, 1]]
+    poses.landmarks(ids_m, fm, lambda todo: triangulate_tracks(tracks, poses, camera, todo, tol, fm))
     pts, keep = [], []
     for i, tid in enumerate(ids_m):
-        p = poses.landmark((int(tid), fm), lambda: triangulate(tracks, poses, camera, int(tid), tol, fm))
+        p = poses.landmark_of(int(tid), fm)
         if p is not None:
             pts.append(p)
             keep.append(i)
