@@ -391,3 +391,19 @@ def test_a_loops_value_out_of_range_is_refused_at_load(circle_dataset_dir, tmp_p
     assert main(["run", str(ds), "--set", "loops.min_score=1.5", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "loops.min_score" in err[0] and not (tmp_path / "r").exists()
+
+
+def test_frames_find_the_rows_an_online_clock_offset_moved():
+    """A back-end estimating the clock offset writes each row at its frame's capture time
+    (frame time + td, td drifting to -23 ms as on the real hand-held slice): every frame finds
+    its own row; rows at the frames' times map one to one; a frame with no row within half the
+    frame spacing (before the estimate starts, or in a gap) has none."""
+    from vigraph.loops.verify import frame_rows
+    t_f = np.arange(50, dtype=np.int64) * 60_000_000
+    td = np.linspace(-1.5e6, -23e6, 50).astype(np.int64)
+    assert np.array_equal(frame_rows(t_f, t_f + td), np.arange(50))
+    assert np.array_equal(frame_rows(t_f, t_f), np.arange(50))
+    rows_t = np.r_[t_f[5:20], t_f[30:]]  # the estimate from frame 5, a gap at 20-29
+    got = frame_rows(t_f, rows_t)
+    assert np.array_equal(got[:5], np.full(5, -1)) and np.array_equal(got[20:30], np.full(10, -1))
+    assert np.array_equal(got[5:20], np.arange(15)) and np.array_equal(got[30:], np.arange(15, 35))

@@ -707,8 +707,9 @@ def corrected(traj: Trajectory, edges: list):
 def _pose_graph_edges(loops: list, tracks: FeatureTracks, traj: Trajectory) -> list:
     """The loops as pose-graph edges between the trajectory's rows: (query row, matched row,
     T_match_query, covariance)."""
-    row = lambda f: int(np.searchsorted(traj.t_ns, tracks.frame_t_ns[f]))
-    return [(row(lp.query), row(lp.match), lp.T_match_query, lp.cov) for lp in loops]
+    from .loops.verify import frame_rows
+    rows = frame_rows(tracks.frame_t_ns, traj.t_ns)  # an accepted loop's frames have rows
+    return [(int(rows[lp.query]), int(rows[lp.match]), lp.T_match_query, lp.cov) for lp in loops]
 
 
 def _loops_how(cfg: RunConfig, span_s: float) -> str:
@@ -817,10 +818,12 @@ def keyframe_loops(loops: list, keyframes: np.ndarray, t_frames: np.ndarray, tra
     poses over the few frames between (T_km_kq = T_km_m T_m_q T_q_kq; odometry over a frame or
     two adds nothing the loop's covariance would notice). Loops whose two keyframes coincide
     or that fall outside the trajectory are left out."""
+    from .loops.verify import frame_rows
     kf = np.asarray(keyframes, np.int64)
+    rows = frame_rows(t_frames, traj.t_ns)
 
     def row(f):
-        return int(np.searchsorted(traj.t_ns, t_frames[f]))
+        return int(rows[f]) if rows[f] >= 0 else len(traj.t_ns)  # none: left out below
 
     def T_W(f):
         return se3(traj.R_W_B[row(f)], traj.p_W[row(f)])

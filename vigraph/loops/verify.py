@@ -78,13 +78,34 @@ class Loop:
     pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
+def frame_rows(frame_t_ns: np.ndarray, row_t_ns: np.ndarray) -> np.ndarray:
+    """The trajectory row of each track frame (-1: none): the row nearest the frame's time,
+    within half the frames' median spacing. Not the row at the same time: a back-end that
+    estimates the clock offset online writes each row at its frame's capture time on the IMU
+    clock (the MSCKF: frame time + td; on the real hand-held slice td went to -23 ms and 396
+    of 400 frames found no row at their time, so no place)."""
+    f = np.asarray(frame_t_ns, np.int64)
+    r = np.asarray(row_t_ns, np.int64)
+    if not len(r) or not len(f):
+        return np.full(len(f), -1)
+    tol = 0.5 * float(np.median(np.diff(f))) if len(f) > 1 else 0.0
+    hi = np.clip(np.searchsorted(r, f), 1, len(r) - 1) if len(r) > 1 else np.zeros(len(f), int)
+    lo = np.maximum(hi - 1, 0)
+    near = np.where(np.abs(r[lo] - f) <= np.abs(r[hi] - f), lo, hi)
+    ok = np.abs(r[near] - f) <= tol
+    # one row for one frame: a second frame nearest the same row gets none
+    rows = np.where(ok, near, -1)
+    taken = rows >= 0
+    dup = np.zeros(len(f), bool)
+    dup[1:] = taken[1:] & (rows[1:] == rows[:-1])
+    return np.where(dup, -1, rows)
+
+
 class Poses:
     """The estimate's body poses by frame index (rows of a Trajectory at the tracks' frame times)."""
 
     def __init__(self, frame_t_ns: np.ndarray, traj, T_B_C: np.ndarray):
-        idx = np.searchsorted(traj.t_ns, frame_t_ns)
-        ok = (idx < len(traj.t_ns)) & (traj.t_ns[np.minimum(idx, len(traj.t_ns) - 1)] == frame_t_ns)
-        self.row = np.where(ok, idx, -1)
+        self.row = frame_rows(frame_t_ns, traj.t_ns)
         self.R, self.p = traj.R_W_B, traj.p_W
         self.T_B_C = np.asarray(T_B_C, float)
         path = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(traj.p_W, axis=0), axis=1))]
