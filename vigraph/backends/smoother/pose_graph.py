@@ -8,7 +8,9 @@ visual-inertial odometry drifts per metre, not per second) and a small one in ti
 still, the yaw still drifts): per axis sigma^2 = ROT_WALK_M^2 d + ROT_WALK_S^2 dt for the
 rotation, POS_WALK_M^2 d + POS_WALK_S^2 dt for the position (d the rows' distance, dt their
 spacing). Each accepted loop is a BetweenFactorPose3 from the matched row to the query row with
-T_match_query and LOOP_COV_SCALE times its covariance under a Huber loss (factors.loop_factor).
+T_match_query and LOOP_COV_SCALE times its covariance under a Huber loss (factors.loop_factor),
+times n more for each of the n loops of one query (they share its image points, and so their
+errors: covariance intersection with equal weights, the correlation being unknown).
 
 Both weights are measured (docs/loop_closure.md "Weights of the pose graph"): the MSCKF's and
 fixed-lag's relative-pose error over 10-30 s on the V1_03 and V2_02 replays and the 3-minute
@@ -17,13 +19,15 @@ truth have a NEES of 39-65 (median 20-32) where 6 is expected: the PnP covarianc
 KLT's errors as independent pixel noise and leaves out the estimate's own error near the match
 (with the true poses in its place the NEES is still 14.6). The earlier weights, 1e-2 m and 1e-3
 rad per sqrt(second) with the PnP covariance as it is, let two loops biased by one query's
-features pull a good odometry off (the V1_03 replay's MSCKF 0.0108 -> 0.0166 m; 0.0139 m now). The first row is held by a
+features pull a good odometry off (the V1_03 replay's MSCKF 0.0108 -> 0.0166 m; 0.0131 m now). The first row is held by a
 prior (the gauge). Levenberg-Marquardt from the estimate; each row's velocity is turned with its
 pose (v' = R' R^T v). The corrected trajectory carries no covariance: the pose graph's is not
 the back-end's.
 """
 
 from __future__ import annotations
+
+from collections import Counter
 
 import numpy as np
 
@@ -62,8 +66,12 @@ def corrected(traj, loops) -> tuple:
     for i in range(n - 1):
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, s_rot[i]), np.full(3, s_pos[i])])
         graph.add(gtsam.BetweenFactorPose3(i, i + 1, poses[i].between(poses[i + 1]), noise))
+    per_query = Counter(int(q) for q, _, _, _ in loops)
     for q, m, T, cov in loops:
-        graph.add(loop_factor(int(m), int(q), T, LOOP_COV_SCALE * np.asarray(cov)))
+        # the loops of one query share its image points and their errors: with the
+        # correlation unknown, covariance intersection's equal weights (n times each covariance)
+        scale = LOOP_COV_SCALE * per_query[int(q)]
+        graph.add(loop_factor(int(m), int(q), T, scale * np.asarray(cov)))
     before = graph.error(values)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams())
     out = opt.optimize()
