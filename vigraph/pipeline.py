@@ -763,9 +763,9 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
             return ds.image(r)
         except DatasetError:
             return None
-    search = find_loops(image_of, inp.tracks, inp.camera, out_b.trajectory, cfg.loops)
     odometry = out_b.trajectory
     how = _loops_how(cfg, (odometry.t_ns[-1] - odometry.t_ns[0]) * 1e-9 if len(odometry) else 0.0)
+    search = find_loops(image_of, inp.tracks, inp.camera, odometry, cfg.loops, merge=how == "merged")
     t = time.perf_counter()
     if not search.accepted:
         search.applied = "no loop accepted"

@@ -70,10 +70,11 @@ def _reason_kind(reason: str) -> str:
     return reason.split(":", 1)[0]
 
 
-def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, cfg) -> LoopSearch:
+def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, cfg, merge: bool = True) -> LoopSearch:
     """Loops of the recording (module docstring) on ``trajectory`` (a row per frame of
     ``tracks``, on the tracks' clock); ``image_of(f)`` gives frame f's grayscale image or None;
-    ``cfg`` the ``loops`` config section."""
+    ``cfg`` the ``loops`` config section; ``merge``: step 4 (only a back-end that solves again on
+    merged tracks needs it: 0.7 s of the 3-minute circle's 5 s of loops)."""
     out = LoopSearch(tracks=tracks)
     t = time.perf_counter()
     poses = Poses(tracks.frame_t_ns, trajectory, camera.T_B_C)
@@ -102,10 +103,11 @@ def find_loops(image_of, tracks: FeatureTracks, camera, trajectory: Trajectory, 
     for k, why in inconsistent(accepted, poses, tracks.frame_t_ns, cfg).items():
         accepted[k].accepted, accepted[k].reason = False, why
     out.timings["consistency_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    pairs = [lp.pairs for lp in out.accepted]
-    out.tracks, out.merge = merged(tracks, np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64))
-    out.timings["merge_s"] = time.perf_counter() - t
+    if merge:
+        t = time.perf_counter()
+        pairs = [lp.pairs for lp in out.accepted]
+        out.tracks, out.merge = merged(tracks, np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64))
+        out.timings["merge_s"] = time.perf_counter() - t
     return out
 
 

@@ -29,6 +29,8 @@ import numpy as np
 ORB_PATCH_PX = 31
 # Descriptors sampled to learn the vocabulary (k-means on bits costs O(samples x words)).
 VOCABULARY_SAMPLES = 10000
+# Descriptors given their words per matrix product (a 20,000 x 500 float32 block: 40 MB).
+WORDS_BLOCK = 20_000
 K_MEANS_ITERATIONS = 10
 
 
@@ -112,19 +114,23 @@ class Vocabulary:
 
     def words_of(self, desc: np.ndarray) -> np.ndarray:
         """The word (nearest centre in Hamming distance) of each descriptor."""
-        x = bits(desc)
-        # |x - c|_1 = |x| + |c| - 2 x.c for 0/1 vectors: one matrix product
-        d = x.sum(1, keepdims=True) + self._norm[None, :] - 2.0 * (x @ self.centres.T)
-        return np.argmin(d, axis=1)
+        out = np.zeros(len(desc), np.int64)
+        for a in range(0, len(desc), WORDS_BLOCK):  # blocks: a (block, K) distance matrix at a time
+            x = bits(desc[a:a + WORDS_BLOCK])
+            # |x - c|_1 = |x| + |c| - 2 x.c for 0/1 vectors: one matrix product
+            d = x.sum(1, keepdims=True) + self._norm[None, :] - 2.0 * (x @ self.centres.T)
+            out[a:a + WORDS_BLOCK] = np.argmin(d, axis=1)
+        return out
 
     def bags(self, descriptors: list) -> np.ndarray:
         """(P, K) tf-idf bags, L2-normalised (rows of zeros for places without descriptors);
         sets the idf from these places."""
         K = len(self.centres)
         counts = np.zeros((len(descriptors), K))
-        for i, d in enumerate(descriptors):
-            if len(d):
-                np.add.at(counts[i], self.words_of(d), 1.0)
+        sizes = [len(d) for d in descriptors]
+        if sum(sizes):  # every place's words in one matrix product (one per place: 1.2 s of 341)
+            words = self.words_of(np.concatenate([d for d in descriptors if len(d)]))
+            np.add.at(counts, (np.repeat(np.arange(len(descriptors)), sizes), words), 1.0)
         n_docs = max(1, int((counts.sum(1) > 0).sum()))
         df = (counts > 0).sum(0)
         self.idf = np.log(n_docs / np.maximum(df, 1))
