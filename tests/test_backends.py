@@ -115,6 +115,12 @@ def test_imu_only_through_the_cli_eval_and_compare(circle, tmp_path):
     assert "NEES pos (median)" in md and "NEES: each estimate aligned on its first pose" in md
     assert "## Initialisation against the ground truth" in md and "| msckf | ok (" in md
     assert "## Run time of each stage [s]" in md and "![Trajectories seen from above" in md
+    # the stage table's total is the run's own time, as its success line says (issue 44)
+    total = json.loads((tmp_path / "msckf" / "summary.json").read_text())["pipeline_s"]
+    lines = md.splitlines()
+    stage_rows = lines[lines.index("## Run time of each stage [s]"):]
+    row = next(r for r in stage_rows if r.startswith("| msckf |"))
+    assert float(row.rstrip(" |").split("|")[-1]) == pytest.approx(total, rel=1e-3)
     page = (tmp_path / "cmp" / "report.html").read_text()
     assert "`" not in page and "<code>" in page and "<figcaption>NEES over time" in page
 

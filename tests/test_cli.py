@@ -341,3 +341,14 @@ def test_a_ctrl_c_another_thread_takes_waits_until_the_workers_are_recorded():
     finally:
         signal.signal(signal.SIGINT, before)
     assert reached == [True]
+
+
+def test_the_success_line_gives_the_whole_runs_time_and_no_negative_zero():
+    """The headline is the run's time (summary.json pipeline_s), the back-end's beside it, and a
+    start a few ms before the first frame reads 0.0 s, not -0.0 s (issue 44)."""
+    from vigraph.cli import run_line
+    s = {"frames_processed": 400, "sequence_s": 20.0, "estimated_from_s": -0.02, "init_at_s": -0.04,
+         "failures_recovered": 0, "pipeline_s": 4.0, "wall_time_s": {"backend_s": 1.5}, "realtime_factor": 13.3}
+    line = run_line(s, "b+d")
+    assert "in 4.0 s (5.0x real time; the back-end 1.5 s)" in line
+    assert "-0.0" not in line and "from 0.0 s" in line and "initialised 0.0 s" in line

@@ -520,12 +520,21 @@ _OVERWRITE_HELP = ("replace a previous output of this same command (never an inp
                    "this command did not write)")
 
 
+def _secs(x: float) -> str:
+    """Seconds to one decimal, never '-0.0' (a start a few ms before the first frame)."""
+    v = round(float(x), 1)
+    return f"{0.0 if v == 0 else v:.1f}"
+
+
 def run_line(s: dict, branch: str) -> str:
     """A run's success line from its summary: what was estimated (from when, and what was not),
     how fast, where it initialised, and whether the camera was used at all."""
-    rate = f"{s['realtime_factor']:.1f}x real time" if s.get("realtime_factor") else "no time measured"
-    line = (f"{s['frames_processed']} frames, {s['sequence_s']:.1f} s of data from {s['estimated_from_s']:.1f} s in "
-            f"{s['wall_time_s']['backend_s']:.1f} s ({rate}), initialised {s['init_at_s']:.1f} s into the data "
+    # the whole run's time (loading, initialisation, back-end, loops, outputs), not the back-end's
+    total = s.get("pipeline_s") or 0.0
+    rate = f"{s['sequence_s'] / total:.1f}x real time" if total > 0 else "no time measured"
+    rate += f"; the back-end {s['wall_time_s']['backend_s']:.1f} s" if s.get("wall_time_s", {}).get("backend_s") else ""
+    line = (f"{s['frames_processed']} frames, {s['sequence_s']:.1f} s of data from {_secs(s['estimated_from_s'])} s in "
+            f"{total:.1f} s ({rate}), initialised {_secs(s['init_at_s'])} s into the data "
             f"({branch}), {s['failures_recovered']} failures recovered")
     skipped = s["estimated_from_s"] - s.get("requested_from_s", 0.0)
     no_imu = (s.get("streams") or {}).get("frames_without_imu", {})

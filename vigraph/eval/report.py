@@ -204,7 +204,8 @@ def run_tables(evals, runs: list) -> list[str]:
             continue
         run = Path(run)
         if (run / "summary.json").exists():
-            time_rows.append((ev.name, json.loads((run / "summary.json").read_text()).get("wall_time_s", {})))
+            summ = json.loads((run / "summary.json").read_text())
+            time_rows.append((ev.name, {**summ.get("wall_time_s", {}), "total": summ.get("pipeline_s")}))
         if gt is not None and gt.R_W_B is not None and (run / "init.json").exists():
             j = json.loads((run / "init.json").read_text())
             if j.get("status") != "ok":
@@ -226,21 +227,26 @@ def run_tables(evals, runs: list) -> list[str]:
                 "gravity direction error [deg] | accel bias error [m/s^2] | gyro bias error [rad/s] |",
                 "|---|---|---|---|---|---|---|---|", *init_rows, ""]
     if time_rows:
-        stages = [(k, name) for k, name in STAGES if k != "viz_s" or any(k in w for _, w in time_rows)]
+        stages = [(k, name) for k, name in STAGES if k not in OPTIONAL_STAGES or any(k in w for _, w in time_rows)]
         out += ["## Run time of each stage [s]", "",
                 "| run | " + " | ".join(name for _, name in stages) + " | total |",
                 "|---|" + "---|" * (len(stages) + 1)]
         for name, w in time_rows:
             cells = [w.get(k) for k, _ in stages]
-            out.append(f"| {name} | " + " | ".join(_fmt(c) for c in cells + [sum(c for c in cells if c is not None)]) + " |")
+            # the whole run's (summary.json pipeline_s: also the outputs and checks no stage holds),
+            # as the run's success line says; the stages' sum for a run folder without it
+            total = w.get("total") if w.get("total") is not None else sum(c for c in cells if c is not None)
+            out.append(f"| {name} | " + " | ".join(_fmt(c) for c in cells + [total]) + " |")
         out.append("")
     return out
 
 
-# summary.json's wall_time_s keys in the report's stage table (the Rerun recording's only when a
-# run has one: vigraph run --viz)
+# summary.json's wall_time_s keys in the report's stage table (the loops' and the Rerun
+# recording's only when a run has them: loops.enabled, vigraph run --viz)
 STAGES = (("load_s", "loading and tracking"), ("init_s", "initialisation"), ("offset_refinement_s", "offset refinement"),
-          ("backend_s", "back-end"), ("viz_s", "Rerun recording"))
+          ("backend_s", "back-end"), ("loops_s", "loop closure"), ("viz_s", "Rerun recording"))
+# columns only when a run has them
+OPTIONAL_STAGES = ("loops_s", "viz_s")
 
 
 def _html(title, md_lines, pngs) -> str:
