@@ -113,3 +113,17 @@ def test_failed_run_is_recorded_not_fatal(tmp_path):
     assert (tmp_path / "out" / "runs" / "nope_a_seed0" / "error.txt").exists()
     jobs = jobs_of(load_matrix(m), tmp_path / "out")
     assert len(jobs) == 1
+
+
+def test_a_workers_input_warning_is_one_line(capfd):
+    """A VigraphWarning raised in a worker (vigraph batch's runs) prints as the CLI's own:
+    ``vigraph: warning: ...``, without Python's file, line and source (issue 44)."""
+    import functools
+    import warnings
+    from vigraph.errors import VigraphWarning
+    from vigraph.process_pool import WorkerPool
+    with WorkerPool(1) as ex:
+        ex.submit(functools.partial(warnings.warn, "irregular frame spacing", VigraphWarning)).result()
+    err = capfd.readouterr().err
+    assert "vigraph: warning: irregular frame spacing" in err
+    assert "VigraphWarning" not in err and ".py:" not in err

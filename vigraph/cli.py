@@ -15,7 +15,7 @@ import warnings
 from pathlib import Path
 
 from . import __version__
-from .errors import VigraphError, VigraphWarning
+from .errors import VigraphError, show_warning
 
 # Heavy modules (numpy, scipy, the back-ends) are imported inside the commands, after main()
 # has taken over Ctrl-C: an interrupt during the imports is one line too.
@@ -699,12 +699,6 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
     io/atomic.py). ``exiting``: the process ends after it (:func:`entry`), so an interrupt leaves
     SIGINT ignored (a second Ctrl-C cannot break the exit); else the caller's handler is back."""
     import signal
-
-    def show_warning(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, VigraphWarning):
-            print(f"vigraph: warning: {message}", file=sys.stderr)
-        else:
-            print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")
 
     handler = signal.getsignal(signal.SIGINT)
     unraisable = sys.unraisablehook

@@ -104,3 +104,15 @@ class InitError(VigraphError):
 
 class VigraphWarning(UserWarning):
     """Something suspicious in the input that does not stop processing (e.g. IMU gaps)."""
+
+
+def show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """warnings.showwarning for the CLI and its worker processes: a VigraphWarning as one line
+    ``vigraph: warning: ...`` on stderr (no source file, line or code: it is about the input),
+    any other warning as Python prints it."""
+    import sys
+    import warnings
+    if issubclass(category, VigraphWarning):
+        print(f"vigraph: warning: {message}", file=sys.stderr)
+    else:
+        print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")

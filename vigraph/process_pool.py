@@ -83,6 +83,9 @@ def blas_share(processes: int) -> int:
 
 
 def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int) -> None:
+    import warnings
+    from .errors import show_warning
+    warnings.showwarning = show_warning  # one line, as the CLI's (a spawned child starts without it)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one is now discarded
     from threadpoolctl import threadpool_limits
