@@ -70,6 +70,15 @@ def test_user_errors_are_one_line_exit_2(tmp_path, args, message):
     assert "Traceback" not in r.stderr
 
 
+def test_an_invalid_yaml_config_is_one_line_naming_file_and_line(tmp_path, capsys):
+    """PyYAML's message spans several lines (context, a caret); the user's is one (issue 44)."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("smoother:\n  mode: batch\n   oops: [1, 2\n")
+    code = main(["run", str(tmp_path / "no-dataset"), "--config", str(bad), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith(f"vigraph: error: {bad}:3: invalid YAML: ")
+
+
 def test_bad_dataset_file_error_names_file_and_line(tmp_path, capsys):
     gt = tmp_path / "gt.txt"
     gt.write_text("1.0 0 0 0 0 0 0 1\n1.40363657975856E+018 0 0 0 0 0 0\n")

@@ -20,7 +20,7 @@ from typing import Annotated, Any, Literal, Optional
 import numpy as np
 import yaml
 
-from .errors import ConfigError
+from .errors import ConfigError, yaml_problem
 
 # A 3-vector in a config file (a list of three numbers in YAML).
 Vector3 = tuple[float, float, float]
@@ -948,7 +948,8 @@ def load_yaml_config(cls, path: str | Path) -> Any:
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: invalid YAML: {e}") from None
+        line, problem = yaml_problem(e)
+        raise ConfigError(f"{path}:{line}: invalid YAML: {problem}" if line else f"{path}: invalid YAML: {problem}") from None
     try:
         return from_dict(cls, data or {})
     except ConfigError as e:

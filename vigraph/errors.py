@@ -116,3 +116,12 @@ def show_warning(message, category, filename, lineno, file=None, line=None) -> N
         print(f"vigraph: warning: {message}", file=sys.stderr)
     else:
         print(warnings.formatwarning(message, category, filename, lineno, line), file=sys.stderr, end="")
+
+
+def yaml_problem(e: Exception) -> tuple:
+    """(1-based line or None, the problem in one line) of a yaml.YAMLError: PyYAML's message
+    spans several lines (the context, a caret drawing), a user's error is one."""
+    mark = getattr(e, "problem_mark", None)
+    line = mark.line + 1 if mark is not None else None
+    problem = getattr(e, "problem", None) or (str(e).splitlines() or ["unreadable"])[0]
+    return line, problem

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from ..errors import DatasetError
+from ..errors import DatasetError, yaml_problem
 from ..types import CameraModel, ImuNoise
 from .table import read_text
 
@@ -35,9 +35,7 @@ def load_yaml(path: Path, what: str) -> dict:
     try:
         doc = yaml.safe_load(body)
     except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        line = mark.line + 1 if mark is not None else None
-        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        line, problem = yaml_problem(e)
         raise DatasetError(f"invalid YAML: {problem}", path, line) from None
     if not isinstance(doc, dict):
         raise DatasetError("expected a YAML mapping of keys to values", path)
