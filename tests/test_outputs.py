@@ -129,12 +129,29 @@ def test_file_outputs(workspace, tmp_path, capsys):
     assert imu.read_bytes() == before
 
 
+def test_an_out_inside_the_dataset_is_refused_without_advice_to_remove_it(workspace, tmp_path, capsys):
+    """run/track/init with --out a folder or file of the dataset (--overwrite given): refused as
+    inside an input, the dataset untouched, no message telling the user to remove their data
+    (issue 44)."""
+    _, ds, _ = workspace
+    victim = tmp_path / "victim"
+    shutil.copytree(ds, victim)
+    before = _tree(victim)
+    for argv in (["run", str(victim), "--backend", "imu-only", "--out", str(victim / "mav0"), "--overwrite"],
+                 ["track", str(victim), "--out", str(victim / "mav0" / "imu0" / "data.csv"), "--overwrite"],
+                 ["init", str(victim), "--out", str(victim / "mav0" / "imu0" / "data.csv"), "--overwrite"]):
+        err = _refused(capsys, argv, "is inside an input of this command", "choose another --out")
+        assert "remove" not in err
+    assert _tree(victim) == before
+
+
 def test_batch_out_must_be_a_batch(workspace, tmp_path, capsys):
     _, ds, _ = workspace
     (tmp_path / "m.yaml").write_text(f"datasets: [{{name: d, path: {ds}}}]\nbackends: [{{name: i, backend: imu-only}}]\n")
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "keep.txt").write_text("x")
-    _refused(capsys, ["batch", str(tmp_path / "m.yaml"), "--out", str(mine)], "was not written by `vigraph batch`")
+    err = _refused(capsys, ["batch", str(tmp_path / "m.yaml"), "--out", str(mine)], "was not written by `vigraph batch`")
+    assert "--overwrite" not in err and "remove" not in err  # batch has no --overwrite (issue 44)
     assert sorted(p.name for p in mine.iterdir()) == ["keep.txt"]
     _refused(capsys, ["batch", str(tmp_path / "m.yaml"), "--out", str(tmp_path)], "contains an input")

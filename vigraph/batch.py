@@ -227,7 +227,7 @@ def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_a
     out = Path(out)
     jobs = jobs_of(matrix, out)
     inputs = [matrix_path, *{j.dataset_path for j in jobs if j.simulate is None}]
-    out = open_folder(out, "batch", ["datasets", "runs", "reports"], inputs)
+    out = open_folder(out, "batch", ["datasets", "runs", "reports"], inputs, continues=True)
     # simulate each (dataset, seed) once before fanning out the back-ends over it
     first_per_dataset = {}
     for j in jobs:

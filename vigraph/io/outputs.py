@@ -99,26 +99,27 @@ def write_marker(folder: str | Path, command: str, nested: Iterable[str] = ()) -
 
 
 def open_folder(target: str | Path, command: str, nested: Iterable[str], inputs: Iterable = (),
-                flag: str = "--out") -> Path:
+                flag: str = "--out", continues: bool = False) -> Path:
     """A folder that ``command`` fills output by output (the demo, a batch): checked as an
     output that may be continued (check_output with overwrite), created, and marked with its
-    ``nested`` outputs before anything is written into it."""
-    target = check_output(target, command, True, inputs, flag=flag)
+    ``nested`` outputs before anything is written into it; ``continues`` as :func:`check_output`'s."""
+    target = check_output(target, command, True, inputs, flag=flag, continues=continues)
     target.mkdir(parents=True, exist_ok=True)
     if read_marker(target) is None:
         write_marker(target, command, nested)
     return target
 
 
-def _folder_owner_error(folder: Path, command: str) -> str | None:
-    """Why the folder ``folder`` is not a previous output of ``command`` (None: it is)."""
+def _folder_owner_error(folder: Path, command: str, rule: str) -> str | None:
+    """Why the folder ``folder`` is not a previous output of ``command`` (None: it is); ``rule``
+    says what the command replaces (:func:`check_output`)."""
     marker = read_marker(folder)
     if marker is None:
-        return (f"{folder} was not written by `vigraph {command}` (it has no {MARKER}): --overwrite "
-                f"replaces only a previous output of the same command; remove it yourself or choose another path")
+        return (f"{folder} was not written by `vigraph {command}` (it has no {MARKER}): {rule}; "
+                f"choose another path")
     if marker.get("command") != command:
         return (f"{folder} is the output of `vigraph {marker.get('command')}`, not of `vigraph {command}`: "
-                f"--overwrite replaces only a previous output of the same command")
+                f"{rule}; choose another path")
     listed = set(marker["files"]) | {MARKER}
     nested = tuple(f for f in listed if f.endswith("/"))  # sub-outputs: checked by their own markers
     foreign = [f for f in _tree(folder) if f not in listed and not f.startswith(nested)]
@@ -185,7 +186,7 @@ def register_path(path: str | Path, command: str) -> None:
         pass
 
 
-def _path_owner_error(path: Path, command: str) -> str | None:
+def _path_owner_error(path: Path, command: str, rule: str) -> str | None:
     """Why the file (or bag folder) ``path`` is not a previous output of ``command``."""
     try:
         with _register() as reg:
@@ -193,22 +194,24 @@ def _path_owner_error(path: Path, command: str) -> str | None:
     except OSError:
         entry = None
     if entry is None or entry.get("command") != command:
-        return (f"{path} was not written by `vigraph {command}`: --overwrite replaces only a previous "
-                f"output of the same command; remove it yourself or choose another path")
+        return f"{path} was not written by `vigraph {command}`: {rule}; choose another path"
     if entry.get("fingerprint") != _fingerprint(path):
-        return (f"{path} has changed since `vigraph {command}` wrote it: refusing to replace it; "
-                f"remove it yourself or choose another path")
+        return f"{path} has changed since `vigraph {command}` wrote it: refusing to replace it; choose another path"
     return None
 
 
 # --- the check --------------------------------------------------------------------------
 
 def check_output(target: str | Path, command: str, overwrite: bool = False, inputs: Iterable = (),
-                 kind: str = "folder", flag: str = "--out") -> Path:
+                 kind: str = "folder", flag: str = "--out", continues: bool = False) -> Path:
     """The rule of the module docstring for ``target``, an output of ``vigraph command`` of
     ``kind`` 'folder' (marked, :func:`write_marker`) or 'file' (registered, :func:`register_path`;
-    a ROS 2 bag folder is one); returns ``target`` as a Path or raises VigraphError."""
+    a ROS 2 bag folder is one); returns ``target`` as a Path or raises VigraphError.
+    ``continues``: the command carries on its own previous output (vigraph batch: no
+    --overwrite to name). A refused target inside an input's folder says so: what is there may
+    be the user's data, and no message advises removing anything."""
     target = Path(target)
+    inputs = [i for i in inputs if i is not None]
     refuse_inputs(target, inputs, flag)
     if not target.exists() and not target.is_symlink():
         return target
@@ -225,7 +228,14 @@ def check_output(target: str | Path, command: str, overwrite: bool = False, inpu
     if not overwrite:
         raise VigraphError(f"{flag} {target} already exists and is not empty (choose another {flag}, or "
                            f"pass --overwrite to replace a previous output of `vigraph {command}`)")
-    why = _folder_owner_error(target, command) if kind == "folder" else _path_owner_error(target, command)
+    rule = ("it continues only a previous output of the same command" if continues
+            else "--overwrite replaces only a previous output of the same command")
+    why = (_folder_owner_error(target, command, rule) if kind == "folder"
+           else _path_owner_error(target, command, rule))
     if why:
+        holder = next((i for i in inputs if _is_within(_resolved(target), _resolved(i))), None)
+        if holder is not None:
+            raise VigraphError(f"{flag} {target} is inside an input of this command ({holder}) and was not "
+                               f"written by `vigraph {command}`: refusing to replace it; choose another {flag}")
         raise VigraphError(why)
     return target
