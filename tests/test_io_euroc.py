@@ -104,14 +104,17 @@ def test_malformed_imu_row_names_file_and_line(ds_dir, row, message):
 
 
 def test_duplicate_and_decreasing_timestamps(ds_dir):
+    """A repeated IMU stamp is merged with a warning as a sample 0.4 ms later is (issue 44: it
+    was an error); a decreasing one is an error naming its line."""
     csv = ds_dir / "mav0" / "imu0" / "data.csv"
     lines = csv.read_text().splitlines()
     dup = lines[:]
     dup[5] = lines[4]
     csv.write_text("\n".join(dup) + "\n")
-    with pytest.raises(DatasetError, match="duplicate timestamp") as e:
-        read_dataset(ds_dir)
-    assert e.value.line == 6
+    ds = read_dataset(ds_dir)
+    merged = [n for n in ds.warnings if "near-duplicate" in n]
+    assert len(merged) == 1 and "1 near-duplicate" in merged[0] and "line 6" in merged[0]
+    assert len(ds.imu) == len([x for x in lines if x.strip() and not x.startswith("#")]) - 1
     dec = lines[:]
     dec[5], dec[6] = lines[6], lines[5]
     csv.write_text("\n".join(dec) + "\n")

@@ -126,8 +126,8 @@ def condition_imu(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, rate_hz: f
 
     Consumer devices merge separate accelerometer and gyro streams: a sample is then followed
     microseconds later by another that repeats one sensor's reading beside the other's new one.
-    Policy: a run of samples closer than NEAR_DUPLICATE_PERIODS of the median interval is
-    merged into its last sample (which carries the newest reading of both sensors); the
+    Policy: a run of samples closer than NEAR_DUPLICATE_PERIODS of the median interval (a
+    repeated stamp among them) is merged into its last sample (which carries the newest reading of both sensors); the
     irregular intervals that remain are integrated as they are (every integrator uses each
     sample's own time)."""
     notes = []
@@ -139,8 +139,8 @@ def condition_imu(t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, rate_hz: f
         if close.size:
             keep = np.ones(len(t), bool)
             keep[close] = False  # the earlier sample of each close pair: the run's last stays
-            notes.append(f"{where}: {close.size} near-duplicate IMU sample(s) (less than "
-                         f"{NEAR_DUPLICATE_PERIODS * median * 1e-6:.2f} ms after the previous one, first at "
+            notes.append(f"{where}: {close.size} near-duplicate IMU sample(s) (at the same time as the previous "
+                         f"one or less than {NEAR_DUPLICATE_PERIODS * median * 1e-6:.2f} ms after it, first at "
                          f"{position(int(close[0]) + 1)}) merged into the later sample "
                          f"(merged accelerometer/gyro streams)")
             t, gyro, accel, row = t[keep], gyro[keep], accel[keep], row[keep]

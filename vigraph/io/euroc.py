@@ -54,9 +54,11 @@ def _mav0(root: Path) -> Path:
 
 def read_imu_csv(path: str | Path, rate_hz: float | None = None) -> tuple[ImuSamples, list[str]]:
     """IMU samples from imu0/data.csv and one warning each about gaps (> 3 sample periods) and
-    merged near-duplicates (:func:`condition_imu`)."""
+    merged near-duplicates, a repeated stamp among them (:func:`condition_imu`); a stamp earlier
+    than the row before is an error."""
     path = Path(path)
-    table = read_table(path, 7, what="IMU data file")
+    # a repeated stamp is a near-duplicate at 0 ms: merged as the others are (condition_imu)
+    table = read_table(path, 7, what="IMU data file", strictly_increasing=False)
     return condition_imu(table.ints[:, 0], table.floats[:, :3], table.floats[:, 3:6], rate_hz, str(path),
                          lambda row: f"line {table.line_of(row)}")
 
