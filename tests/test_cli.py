@@ -361,3 +361,18 @@ def test_the_success_line_gives_the_whole_runs_time_and_no_negative_zero():
     line = run_line(s, "b+d")
     assert "in 4.0 s (5.0x real time; the back-end 1.5 s)" in line
     assert "-0.0" not in line and "from 0.0 s" in line and "initialised 0.0 s" in line
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--backend", "msckf", "--mode", "batch"], "--mode batch is the smoother back-end's"),
+    (["--mode", "isam2", "--workers", "2"], "--workers is the batch's"),
+    (["--backend", "msckf", "--dask", "tcp://127.0.0.1:1"], "--dask is the batch's"),
+])
+def test_a_run_flag_without_effect_is_refused(tmp_path, capsys, flags, message):
+    """Options the chosen back-end or mode does not use: exit 2 in one line, nothing written
+    (they were silently ignored with exit 0; issue 44)."""
+    out = tmp_path / "o"
+    assert main(["run", str(tmp_path / "ds"), *flags, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("vigraph: error: ") and message in err[0]
+    assert not out.exists()

@@ -104,7 +104,7 @@ def test_smoother_recording_and_images(tmp_path):
     assert s["wall_time_s"]["viz_s"] > 0
     assert main(["compare", str(tmp_path / "r"), "--gt", str(sim), "--out", str(tmp_path / "rep")]) == 0
     md = (tmp_path / "rep" / "report.md").read_text()
-    assert "| back-end | Rerun recording | total |" in md
+    assert "| back-end | loop closure | Rerun recording | total |" in md
 
 
 def test_viz_targets_refused_before_any_work(circle_dataset_dir, tmp_path, capsys, monkeypatch):
@@ -157,5 +157,5 @@ def test_viz_without_rerun_sdk_says_how_to_install(circle_dataset_dir, tmp_path,
     monkeypatch.setitem(sys.modules, "rerun", None)  # as on an install without the extra
     assert main(["run", str(ds_dir), "--backend", "imu-only", "--out", str(tmp_path / "a"),
                  "--viz", str(tmp_path / "a.rrd")]) == 2
-    assert "--viz needs rerun-sdk: pip install 'vigraph[viz]'" in capsys.readouterr().err
+    assert "--viz needs rerun-sdk: the viz extra, pip install -e '.[viz]'" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()

@@ -453,11 +453,34 @@ def _eval_options(p):
 
 def _run_config(args):
     from .config import RunConfig
-    return _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode,
-                                     "smoother.batch_workers": args.workers, "smoother.batch_dask": args.dask,
-                                     "t0": args.t0,
-                                     "duration": args.duration, "calib": _path(args.calib),
-                                     "imu_calib": _path(args.imu_calib), **topics_of(args)})
+    cfg = _config(RunConfig, args, {"backend": args.backend, "smoother.mode": args.mode,
+                                    "smoother.batch_workers": args.workers, "smoother.batch_dask": args.dask,
+                                    "t0": args.t0,
+                                    "duration": args.duration, "calib": _path(args.calib),
+                                    "imu_calib": _path(args.imu_calib), **topics_of(args)})
+    _refuse_unused_run_flags(args, cfg)
+    return cfg
+
+
+def _refuse_unused_run_flags(args, cfg) -> None:
+    """A flag the run would not use is refused (exit 2), not ignored: --mode is the smoother
+    back-end's, --workers and --dask its batch's, and --dask needs dask installed (issue 44)."""
+    from .errors import ConfigError
+    smoother = cfg.backend == "smoother"
+    if getattr(args, "mode", None) and not smoother:
+        raise ConfigError(f"--mode {args.mode} is the smoother back-end's (isam2, fixed-lag, batch); "
+                          f"--backend {cfg.backend} has no mode")
+    batch = smoother and cfg.smoother.mode == "batch"
+    for flag, value in (("--workers", getattr(args, "workers", None)), ("--dask", getattr(args, "dask", None))):
+        if value is not None and not batch:
+            what = f"--backend {cfg.backend}" if not smoother else f"--mode {cfg.smoother.mode}"
+            raise ConfigError(f"{flag} is the batch's (the split solve's workers: --mode batch); "
+                              f"{what} does not use it")
+    if getattr(args, "dask", None):
+        try:
+            import dask.distributed  # noqa: F401
+        except ImportError:
+            raise ConfigError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
 
 
 def _path(p: str | None) -> str | None:
@@ -642,7 +665,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
     _calib_options(r)
-    r.add_argument("--viz", metavar="rerun|FILE.rrd", help="log the run to Rerun (pip install 'vigraph[viz]'): "
+    r.add_argument("--viz", metavar="rerun|FILE.rrd", help="log the run to Rerun (the viz extra: pip install -e '.[viz]'): "
                    "'rerun' spawns the viewer, FILE.rrd writes a recording to open with `rerun FILE.rrd` "
                    "(trajectories, keyframe covariances, features on the images, the filter's window, the "
                    "initialisation window, velocity, biases and NEES over time)")

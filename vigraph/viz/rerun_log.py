@@ -51,7 +51,7 @@ def _rerun():
     try:
         import rerun as rr
     except ImportError:
-        raise ConfigError("--viz needs rerun-sdk: pip install 'vigraph[viz]' (or pip install rerun-sdk)") from None
+        raise ConfigError("--viz needs rerun-sdk: the viz extra, pip install -e '.[viz]' in the source tree (or pip install rerun-sdk)") from None
     return rr
 
 
