@@ -35,6 +35,9 @@ def test_batch_local_pool_resumes_and_reports(tmp_path, capsys):
     res = run_batch(m, out, workers=1, progress=False)  # restarted: everything is skipped
     assert set(res["runs"].values()) == {"skipped (finished)"}
     assert (out / "runs" / "circle_msckf_seed0" / "summary.json").stat().st_mtime == stamp
+    # through the CLI the resumed batch says what it skipped (issue 44)
+    assert main(["batch", str(m), "--out", str(out)]) == 0
+    assert "batch: 4/4 runs finished (4 finished by an earlier batch into" in capsys.readouterr().out
 
 
 def test_batch_on_a_dask_local_cluster(tmp_path):

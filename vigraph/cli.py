@@ -358,10 +358,15 @@ def _batch_doc() -> str:
 def cmd_batch(args) -> int:
     """vigraph batch: datasets x back-ends x seeds from a MATRIX.yaml."""
     from .batch import run_batch
-    res = run_batch(args.matrix, args.out, workers=args.workers, dask_address=args.dask, progress=True)
+    import os
+    workers = args.workers if args.workers else (os.cpu_count() or 1)
+    res = run_batch(args.matrix, args.out, workers=workers, dask_address=args.dask, progress=True)
     runs = res["runs"]
     ok = sum(1 for v in runs.values() if v in ("ok", "skipped (finished)"))
-    print(f"batch: {ok}/{len(runs)} runs finished")
+    skipped = sum(1 for v in runs.values() if v == "skipped (finished)")
+    # a resumed batch says what it did not run again
+    again = f" ({skipped} finished by an earlier batch into {args.out}: skipped)" if skipped else ""
+    print(f"batch: {ok}/{len(runs)} runs finished{again}")
     for name, status in sorted(runs.items()):
         if status not in ("ok", "skipped (finished)"):
             print(f"  {name}: {status}")
@@ -613,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write rendered cam0 images instead of tracks.csv (camera.render)")
     s.add_argument("--preset", choices=tuple(SIM_PRESETS),
                    help="sensor flaws: clean (default) or realistic (noise, blur, jitter, JPEG, ...)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0, help="random seed of the noise, features and flaws (default 0)")
     s.add_argument("--out", required=True, help="output dataset folder")
     _config_options(s, "SimConfig", "camera.pixel_noise=1.0")
     s.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
@@ -641,7 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--out", required=True, help="tracks.csv to write")
     k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
     k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
-    k.add_argument("--max-features", dest="max_features", type=int, default=None)
+    k.add_argument("--max-features", dest="max_features", type=int, default=None,
+                   help="features tracked per frame (klt.max_features)")
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
     _config_options(k, "KltConfig", "fb_threshold_px=1.0")
     _calib_options(k, imu=False, topics=("image", "imu"))
@@ -702,13 +708,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description=_batch_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("matrix", help="MATRIX.yaml (the format above; an example: examples/batch_matrix.yaml)")
     b.add_argument("--out", required=True, help="output folder (re-running skips finished runs)")
-    b.add_argument("--workers", type=int, default=2, help="local processes (default 2)")
+    b.add_argument("--workers", type=_positive_int, default=None,
+                   help="runs at once on this many local processes (default one per core)")
     b.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     b.set_defaults(func=cmd_batch)
 
     d = sub.add_parser("demo", help="run the built-in simulated scenario end to end")
-    d.add_argument("--duration", type=float, default=30.0)
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--duration", type=float, default=30.0, help="seconds of the scenario to simulate (default 30)")
+    d.add_argument("--seed", type=int, default=0, help="the simulation's random seed (noise, features; default 0)")
     d.add_argument("--out", help="folder for the demo's outputs (default: a temporary folder)")
     d.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     d.set_defaults(func=cmd_demo)
