@@ -155,3 +155,12 @@ def test_batch_out_must_be_a_batch(workspace, tmp_path, capsys):
     assert "--overwrite" not in err and "remove" not in err  # batch has no --overwrite (issue 44)
     assert sorted(p.name for p in mine.iterdir()) == ["keep.txt"]
     _refused(capsys, ["batch", str(tmp_path / "m.yaml"), "--out", str(tmp_path)], "contains an input")
+
+
+def test_compare_labels_one_run_given_twice_apart(workspace, tmp_path):
+    """`compare run run`: two columns, not one label for both (issue 44)."""
+    import json
+    _, ds, run_dir = workspace
+    assert main(["compare", str(run_dir), str(run_dir), "--gt", str(ds), "--out", str(tmp_path / "c")]) == 0
+    m = json.loads((tmp_path / "c" / "metrics.json").read_text())
+    assert {"runs/r1", "runs/r1 (2)"} <= set(m), set(m)

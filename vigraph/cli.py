@@ -330,6 +330,11 @@ def cmd_compare(args) -> int:
     names = [_run_name(p) for p in paths]
     if len(set(names)) < len(names):  # e.g. several stamped_traj_estimate.txt: add the folder
         names = [f"{p.parent.name}/{n}" if names.count(n) > 1 else n for p, n in zip(paths, names)]
+    seen: dict = {}
+    for i, n in enumerate(names):  # still the same (one run given twice): numbered in order
+        seen[n] = seen.get(n, 0) + 1
+        if seen[n] > 1:
+            names[i] = f"{n} ({seen[n]})"
     evals, runs = [], []
     for p, n in zip(paths, names):  # a run with loops: its odometry beside it
         evals.append(_evaluate(load_estimate(p), gt, args, p, name=n))
