@@ -536,3 +536,12 @@ def test_a_warm_resolve_reaches_the_cold_solution():
     sig = np.sqrt(np.diag(cold.cov[:3, :3]))
     assert np.all(np.abs(warm.v_B0 - cold.v_B0) < 0.05 * sig)
     assert warm.residual == pytest.approx(cold.residual, rel=1e-3)
+
+
+def test_only_an_ok_window_is_drawn_green():
+    """residual.png's colours: ok green, every refusal another colour (issue 44: the third
+    verdict took tab10's green)."""
+    from vigraph.init.plots import verdict_colours
+    c = verdict_colours(["ok", "few_features", "ill_conditioned", "no_excitation", "high_residual"])
+    green = c["ok"]
+    assert all(c[v] != green for v in c if v != "ok")

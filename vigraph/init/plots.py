@@ -68,6 +68,17 @@ def plot_windows(results: list[InitResult], gt: Trajectory | None, out_dir: str 
     return paths
 
 
+def verdict_colours(verdicts) -> dict:
+    """A colour per window verdict: green is ok's alone, the refusals take tab10's other nine
+    in turn (tab10's third is green: 'ill_conditioned' was drawn as ok)."""
+    import matplotlib.pyplot as plt
+    others = [plt.cm.tab10(k) for k in range(10) if k != 2]
+    refused = [v for v in verdicts if v != "ok"]
+    colours = {v: others[i % len(others)] for i, v in enumerate(refused)}
+    colours["ok"] = plt.cm.tab10(2)
+    return colours
+
+
 def _residual_plot(results: list[InitResult], t0: int, out_dir: Path, max_residual: float | None) -> Path:
     """residual.png: each window's weighted RMS residual (about 1 when the noise model holds)
     at its start time, coloured by its verdict; windows refused before a solution (too few
@@ -77,7 +88,7 @@ def _residual_plot(results: list[InitResult], t0: int, out_dir: Path, max_residu
     from ..io.atomic import atomic_write
     fig, (ax, strip) = plt.subplots(2, 1, figsize=(8, 4.2), sharex=True, gridspec_kw={"height_ratios": [4, 1]})
     reasons = sorted({r.status for r in results}, key=lambda s: (s != "ok", s))
-    colours = {s: ("tab:green" if s == "ok" else plt.cm.tab10(i % 10)) for i, s in enumerate(reasons)}
+    colours = verdict_colours(reasons)
     unsolved = [s for s in reasons if not any(r.status == s and np.isfinite(r.residual) for r in results)]
     for s in reasons:
         rs = [r for r in results if r.status == s]
