@@ -164,3 +164,15 @@ def test_compare_labels_one_run_given_twice_apart(workspace, tmp_path):
     assert main(["compare", str(run_dir), str(run_dir), "--gt", str(ds), "--out", str(tmp_path / "c")]) == 0
     m = json.loads((tmp_path / "c" / "metrics.json").read_text())
     assert {"runs/r1", "runs/r1 (2)"} <= set(m), set(m)
+
+
+def test_an_rpe_length_beyond_the_path_is_said(workspace, tmp_path, capsys):
+    """--rpe-lengths longer than the path: one warning line, the entry's pairs 0 (it was a silent
+    null and an empty plot; issue 44)."""
+    import json
+    _, ds, run_dir = workspace
+    assert main(["eval", str(run_dir), "--gt", str(ds), "--rpe-lengths", "1,1000", "--out", str(tmp_path / "e")]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "rpe-lengths" in line]
+    assert len(err) == 1 and err[0].startswith("vigraph: warning: ") and "1000 m apart" in err[0]
+    rpe = json.loads((tmp_path / "e" / "metrics.json").read_text())["rpe"]
+    assert [r["pairs"] > 0 for r in rpe] == [True, False]

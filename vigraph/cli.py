@@ -314,7 +314,7 @@ def _odometry_eval(src: Path, gt, args, name: str):
     if f is None or not f.exists():
         return None
     from .io.tum import read_tum
-    return _evaluate(read_tum(f), gt, args, src, name=f"{name} (odometry)")
+    return _evaluate(read_tum(f), gt, args, src, name=f"{name} (odometry)", say_empty=False)
 
 
 def cmd_compare(args) -> int:
@@ -413,16 +413,26 @@ def _positive_int(text: str) -> int:
     return n
 
 
-def _evaluate(est, gt, args, src: Path, name: str):
+def _evaluate(est, gt, args, src: Path, name: str, say_empty: bool = True):
     """eval.evaluate with the command's options; an error names the estimate and the ground
-    truth it was compared with (a wrong-sequence ground truth is the usual cause)."""
+    truth it was compared with (a wrong-sequence ground truth is the usual cause);
+    ``say_empty``: warn of an RPE length no pair of poses spans (once per run: not again for its
+    odometry)."""
     from .errors import EvalError
     from .eval import evaluate
     from .eval.evaluate import segments_of
     try:
-        return evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name, segments=segments_of(src))
+        ev = evaluate(est, gt, args.align, args.first, _rpe_lengths(args), name=name, segments=segments_of(src))
     except EvalError as e:
         raise EvalError(f"{src} against the ground truth {args.gt}: {e}") from None
+    empty = [r["length_m"] for r in ev.metrics.get("rpe") or [] if not r.get("pairs")]
+    if empty and say_empty:  # a length longer than the path: said, not a silent null (issue 44)
+        from .errors import VigraphWarning
+        path_m = ev.metrics.get("path_length_m")
+        along = f"'s {path_m:.1f} m path" if isinstance(path_m, (int, float)) else ""
+        warnings.warn(f"{name}: no two poses {', '.join(f'{x:g}' for x in empty)} m apart along the ground "
+                      f"truth{along}: the RPE at that length is empty (--rpe-lengths)", VigraphWarning)
+    return ev
 
 
 def cmd_to_bag(args) -> int:

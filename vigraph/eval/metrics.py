@@ -123,7 +123,7 @@ def rpe_lengths(est: Trajectory, gt: Trajectory, lengths=None) -> list[dict]:
         if L <= 0:
             continue
         t, r = relative_errors(est, gt, rpe_pairs_length(gt.p_W, L))
-        out.append({"length_m": float(L), "translation": _stats(t),
+        out.append({"length_m": float(L), "pairs": int(len(t)), "translation": _stats(t),
                     "translation_pct": _stats(100 * t / L), "rotation_deg": _stats(r),
                     "rotation_deg_per_m": _stats(r / L), "errors_m": t.tolist()})
     return out

@@ -152,6 +152,10 @@ def rpe_boxplots(evals, path: Path) -> Path | None:
         ax.plot([], [], "s", color=c, label=ev.name)
     if _spread(medians):
         ax.set_yscale("log")
+    for k, r in enumerate(evals[0].metrics["rpe"]):
+        if not any(len(ev.metrics["rpe"][k]["errors_m"]) for ev in evals):  # longer than the path
+            ax.text(k, 0.5, "no pair of poses\nthat far apart", transform=ax.get_xaxis_transform(),
+                    ha="center", va="center", fontsize=8, color="0.4")
     ax.set_xticks(np.arange(len(lengths)))
     ax.set_xticklabels([f"{L:.1f}" for L in lengths])
     ax.set_xlabel("sub-trajectory length [m]")
