@@ -376,3 +376,16 @@ def test_a_run_flag_without_effect_is_refused(tmp_path, capsys, flags, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("vigraph: error: ") and message in err[0]
     assert not out.exists()
+
+
+def test_a_klt_key_on_a_tracks_dataset_is_said_to_do_nothing(tmp_path, capsys):
+    """--set klt.max_features=200 where cam0/tracks.csv is used: one warning line, the run goes
+    on (it was silently ignored; issue 44)."""
+    ds = tmp_path / "ds"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "2", "--out", str(ds)]) == 0
+    capsys.readouterr()
+    assert main(["run", str(ds), "--backend", "imu-only", "--set", "klt.max_features=200",
+                 "--out", str(tmp_path / "r")]) == 0
+    err = [x for x in capsys.readouterr().err.splitlines() if "klt." in x]
+    assert err == ["vigraph: warning: klt.max_features has no effect: the dataset's cam0/tracks.csv is used, "
+                   "the images are not tracked"]

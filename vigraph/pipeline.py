@@ -466,6 +466,12 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     out = check_output(out_dir, "run", overwrite, _inputs(dataset, cfg)) if out_dir is not None else None
     tracks = ds.tracks
     klt_stats = None
+    if tracks is not None and cfg.klt != type(cfg.klt)():
+        # the KLT does not run on pre-tracked features: a klt key set has no effect (issue 44)
+        changed = sorted(k for k, v in dataclasses.asdict(cfg.klt).items()
+                         if v != dataclasses.asdict(type(cfg.klt)())[k])
+        warnings.warn(f"klt.{', klt.'.join(changed)} has no effect: the dataset's cam0/tracks.csv is used, "
+                      f"the images are not tracked", VigraphWarning, stacklevel=2)
     if tracks is None and cfg.klt.stream:
         from .frontends.track_stream import can_stream, stream_dataset
         stream = stream_dataset(ds, cfg.klt, progress) if can_stream() else None
