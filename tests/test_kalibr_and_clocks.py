@@ -76,6 +76,18 @@ def test_bad_calibration_is_one_line_with_the_file(circle_dataset_dir, tmp_path,
     assert code == 2 and len(err) == 1 and "camchain.yaml" in err[0]
 
 
+def test_a_misspelt_camchain_key_is_named(circle_dataset_dir, tmp_path):
+    """'intrinsic:' for 'intrinsics:': the key and its likely meaning named (it said 'no camera
+    calibration'; issue 44); Kalibr's own other keys (rostopic, cam_overlaps) pass."""
+    p = camchain(tmp_path)
+    p.write_text(p.read_text().replace("intrinsics:", "intrinsic:") + "  rostopic: /cam0/image_raw\n  cam_overlaps: []\n")
+    with pytest.raises(DatasetError, match=r"unknown key 'intrinsic' in cam0 \(did you mean 'intrinsics'\?\)"):
+        read_dataset(circle_dataset_dir[0], calib=p)
+    ok = camchain(tmp_path)
+    ok.write_text(ok.read_text() + "  rostopic: /cam0/image_raw\n  cam_overlaps: []\n")
+    assert read_dataset(circle_dataset_dir[0], calib=ok).camera.fx == 400.0
+
+
 def test_init_search_recovers_a_15_ms_offset(offset_dataset):
     sim, d = offset_dataset
     cfg = with_values(RunConfig(backend="imu-only"), {"init.pixel_noise": sim.pixel_noise,

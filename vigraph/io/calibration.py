@@ -77,6 +77,18 @@ class Resolved:
         return [f"{k}: {v}" for k, v in self.sources.items()]
 
 
+def _refuse_misspelt(sec: dict, where: str, path: Path, keys: tuple[str, ...]) -> None:
+    """A key of ``sec`` that is none of ``keys`` but close to one ('intrinsic' for 'intrinsics')
+    is refused naming both: read as absent, it gave 'no camera calibration' without a word of
+    the key (issue 44). Kalibr's own other keys (rostopic, cam_overlaps) are far from all."""
+    import difflib
+    for k in sec:
+        if isinstance(k, str) and k not in keys:
+            near = difflib.get_close_matches(k, keys, n=1, cutoff=0.85)
+            if near:
+                raise DatasetError(f"unknown key '{k}' in {where} (did you mean '{near[0]}'?)", path)
+
+
 def _section(doc: dict, name: str, path: Path, keys: tuple[str, ...]) -> dict:
     """Section ``name`` of a Kalibr file, or its top level when that holds the ``keys`` itself;
     a file with neither (a misspelt section: 'camera0:' for 'cam0:') is refused, never read as
@@ -85,8 +97,10 @@ def _section(doc: dict, name: str, path: Path, keys: tuple[str, ...]) -> dict:
         sec = doc[name]
         if not isinstance(sec, dict):
             raise DatasetError(f"'{name}' must be a mapping", path)
+        _refuse_misspelt(sec, name, path, keys)
         return sec
     if any(k in doc for k in keys):
+        _refuse_misspelt(doc, "the top level", path, keys)
         return doc  # a file with the keys at the top level
     found = ", ".join(repr(k) for k in doc) or "nothing"
     raise DatasetError(f"no '{name}' section (the file holds {found}) and none of its keys at the top level "
