@@ -389,3 +389,13 @@ def test_a_klt_key_on_a_tracks_dataset_is_said_to_do_nothing(tmp_path, capsys):
     err = [x for x in capsys.readouterr().err.splitlines() if "klt." in x]
     assert err == ["vigraph: warning: klt.max_features has no effect: the dataset's cam0/tracks.csv is used, "
                    "the images are not tracked"]
+
+
+def test_the_success_line_counts_the_images_it_skipped():
+    """Corrupt or missing images: the line says how many went by without vision (it said
+    '399 frames' alone; issue 44)."""
+    from vigraph.cli import run_line
+    s = {"frames_processed": 399, "sequence_s": 20.0, "estimated_from_s": 0.0, "init_at_s": 0.0,
+         "failures_recovered": 0, "pipeline_s": 4.0, "wall_time_s": {"backend_s": 1.5},
+         "features": {"source": "KLT tracker", "bad_images": 3, "missing_images": 0}}
+    assert "(3 unreadable image(s) skipped: IMU only there)" in run_line(s, "b+d")

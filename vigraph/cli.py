@@ -579,6 +579,11 @@ def run_line(s: dict, branch: str) -> str:
     line = (f"{s['frames_processed']} frames, {s['sequence_s']:.1f} s of data from {_secs(s['estimated_from_s'])} s in "
             f"{total:.1f} s ({rate}), initialised {_secs(s['init_at_s'])} s into the data "
             f"({branch}), {s['failures_recovered']} failures recovered")
+    feats = s.get("features") if isinstance(s.get("features"), dict) else {}
+    unread = [f"{feats[k]} {what}" for k, what in (("bad_images", "unreadable"), ("missing_images", "missing"))
+              if feats.get(k)]
+    if unread:  # those frames went by without vision: the count above holds them
+        line += f" ({' and '.join(unread)} image(s) skipped: IMU only there)"
     skipped = s["estimated_from_s"] - s.get("requested_from_s", 0.0)
     no_imu = (s.get("streams") or {}).get("frames_without_imu", {})
     if skipped > 0.5:
