@@ -183,14 +183,16 @@ def nees_plot(evals, path: Path) -> Path | None:
             if key in n:
                 ax.semilogy(t, n[key], color=c, lw=0.8, label=ev.name)
     for ax, key in zip(axes, ("position", "orientation")):
-        ax.axhline(3, color="k", lw=0.8)
+        ax.axhline(3, color="k", lw=0.8, label="3: a consistent estimate's mean (3 dof)")
         ax.axhline(lo, color="k", ls="--", lw=0.8)
         ax.axhline(hi, color="k", ls="--", lw=0.8, label="95% bounds (3 dof)")
         ax.set_ylabel(f"NEES {key}")
         ax.grid(alpha=0.3, which="both")
-    axes[0].legend(fontsize=8)
+    # above the plots, not over them: a legend inside hid the first seconds (issue 44)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="upper center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
     axes[1].set_xlabel("time [s]")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.045 * ((len(labels) + 2) // 3)))
     return _save(fig, path)
 
 
