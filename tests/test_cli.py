@@ -399,3 +399,41 @@ def test_the_success_line_counts_the_images_it_skipped():
          "failures_recovered": 0, "pipeline_s": 4.0, "wall_time_s": {"backend_s": 1.5},
          "features": {"source": "KLT tracker", "bad_images": 3, "missing_images": 0}}
     assert "(3 unreadable image(s) skipped: IMU only there)" in run_line(s, "b+d")
+
+
+def _handles(pid: int, signum: int) -> bool:
+    """Whether process ``pid`` has a handler for ``signum`` (Linux /proc SigCgt)."""
+    try:
+        for line in open(f"/proc/{pid}/status"):
+            if line.startswith("SigCgt:"):
+                return bool(int(line.split()[1], 16) >> (signum - 1) & 1)
+    except OSError:
+        pass
+    return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the signal handler")
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_kill_is_taken_as_ctrl_c(tmp_path, signame):
+    """`kill PID` (SIGTERM) or a closed terminal (SIGHUP) mid-run: the clean-up Ctrl-C has, one
+    line, exit 128 + the signal, no output folder, no temporary left, no child process (issue
+    44: the process died at once, leaving its tracker and temporaries)."""
+    import signal
+    import time
+    ds = tmp_path / "ds"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "60", "--out", str(ds)]) == 0
+    out = tmp_path / "o"
+    p = subprocess.Popen([sys.executable, "-m", "vigraph.cli", "run", str(ds), "--backend", "msckf", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sig = getattr(signal, signame)
+    deadline = time.time() + 60
+    while not _handles(p.pid, sig) and p.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # into the run
+    if p.poll() is not None:
+        pytest.skip("the run ended before the signal")
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 128 + sig, err
+    assert err.strip().splitlines()[-1] == f"vigraph: terminated ({signame})"
+    assert not out.exists() and not [q for q in tmp_path.iterdir() if q.name not in ("ds",)]

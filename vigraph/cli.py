@@ -778,6 +778,10 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
         # __init__ so, during an import) as unhandled and ends the process by SIGINT (exit -2)
         # even though it was caught: a clean exec() clears that mark
         exec("None")
+        term = _termination(e)
+        if term is not None:
+            print(f"vigraph: terminated ({signal.Signals(term.signum).name})", file=sys.stderr)
+            return 128 + term.signum
         print("vigraph: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
@@ -787,13 +791,45 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
             signal.signal(signal.SIGINT, handler)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (``kill PID``, a closed terminal) taken as Ctrl-C is: the same clean-up
+    (workers stopped, half-written outputs removed), then exit 128 + the signal's number."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _terminate(signum, frame) -> None:
+    """The console command's SIGTERM and SIGHUP handler: one shot (a second signal must not
+    break the clean-up the first one starts), raised where the main thread is."""
+    import signal
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, signal.SIG_IGN)
+    raise Terminated(signum)
+
+
+def _termination(e: BaseException) -> Terminated | None:
+    """The Terminated in ``e``'s chain (a library may wrap the interrupt in its own error)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, Terminated):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
+
+
 def entry() -> None:
-    """The ``vigraph`` console command (and ``python -m vigraph.cli``). Interrupted, it ends at
-    once when the clean-up is done: the interpreter's own exit would run what the interrupt cut
-    short (a library's half-made import prints its allocator's leak report from a destructor
-    and exits 1)."""
+    """The ``vigraph`` console command (and ``python -m vigraph.cli``). SIGTERM and SIGHUP are
+    taken as Ctrl-C is (:class:`Terminated`). Interrupted, it ends at once when the clean-up is
+    done: the interpreter's own exit would run what the interrupt cut short (a library's
+    half-made import prints its allocator's leak report from a destructor and exits 1)."""
+    import signal
+    for s in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(s, _terminate)
     code = main(exiting=True)
-    if code == EXIT_INTERRUPTED:
+    if code in (EXIT_INTERRUPTED, 128 + signal.SIGTERM, 128 + signal.SIGHUP):
         import os
         sys.stdout.flush()
         sys.stderr.flush()

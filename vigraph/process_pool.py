@@ -86,6 +86,8 @@ def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_thre
     import warnings
     from .errors import show_warning
     warnings.showwarning = show_warning  # one line, as the CLI's (a spawned child starts without it)
+    for s in (signal.SIGTERM, signal.SIGHUP):  # a forked child has the parent's handler: it ends at once
+        signal.signal(s, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})  # a pending one is now discarded
     from threadpoolctl import threadpool_limits

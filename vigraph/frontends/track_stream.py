@@ -66,8 +66,13 @@ def stream_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> 
     return StreamedTracks(_Receiver(ds, cfg, progress), np.asarray(ds.frame_t_ns, np.int64))
 
 
-def _track_into(conn, ds, cfg: KltConfig | None) -> None:
-    """The child: every frame's (ids, uv) sent as it is tracked, then the tracker's stats."""
+def _track_into(conn, ds, cfg: KltConfig | None, parent_end=None) -> None:
+    """The child: every frame's (ids, uv) sent as it is tracked, then the tracker's stats.
+    ``parent_end``: the pipe's reading end, which the fork copied: closed first, so that a
+    parent gone (killed) breaks the pipe instead of leaving this child blocked in a write for
+    ever (issue 44: after `kill PID` the tracker stayed, blocked)."""
+    if parent_end is not None:
+        parent_end.close()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
@@ -113,7 +118,8 @@ class _Receiver:
         try:
             with warnings.catch_warnings():  # (Python 3.12+ warns of any fork beside threads: BLAS's too)
                 warnings.filterwarnings("ignore", r".*use of fork\(\) may lead to deadlocks", DeprecationWarning)
-                self.process = start_process(_track_into, (writer, ds, cfg), context="fork", blas_threads=1)
+                self.process = start_process(_track_into, (writer, ds, cfg, reader), context="fork",
+                                             blas_threads=1)
         finally:
             cv2.setNumThreads(threads)
         writer.close()
