@@ -120,7 +120,22 @@ def test_an_inverted_camchain_is_one_line(folder, tmp_path, capsys):
         assert main([*argv, "--calib", str(camchain)]) == 2
         line = _error_line(capsys)
         assert str(camchain) in line and "extrinsics are inverted" in line and "invert it" in line
+        assert "Kalibr's T_cam_imu" in line and "T_BS" not in line  # in the file's own words (issue 44)
     assert not (tmp_path / "r").exists() and not (tmp_path / "i.csv").exists()
+
+
+def test_an_inverted_asl_t_bs_is_said_in_asl_words(folder, tmp_path, capsys):
+    """cam0/sensor.yaml's T_BS inverted: the error names T_BS, not Kalibr's T_cam_imu (issue 44)."""
+    import re
+    ds, ref, _, _ = folder
+    f = ds / "mav0" / "cam0" / "sensor.yaml"
+    inv = np.linalg.inv(ref.camera.T_B_C)  # the body frame is the IMU's in the simulated set
+    text = re.sub(r"(T_BS:.*?data:\s*)\[[^\]]*\]", lambda m: m.group(1) + "[" + ", ".join(f"{x:.12g}" for x in inv.ravel()) + "]",
+                  f.read_text(), flags=re.S)
+    f.write_text(text)
+    assert main(["run", str(ds), "--out", str(tmp_path / "r")]) == 2
+    line = _error_line(capsys)
+    assert "extrinsics are inverted" in line and "T_BS" in line and "Kalibr" not in line
 
 
 def test_the_extrinsic_check_passes_the_right_rotation(circle_dataset_dir):

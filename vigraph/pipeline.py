@@ -400,9 +400,21 @@ def check_extrinsics(ds: Dataset, tracks: FeatureTracks) -> None:
     """Refuse a calibration whose camera-IMU rotation is inverted (the camera's rotations match
     the gyroscope's through its inverse: vigraph.init.extrinsic_check), naming the file that
     gave it."""
-    why = inverted_extrinsics_error(ds.imu, tracks, ds.camera)
+    why = inverted_extrinsics_error(ds.imu, tracks, ds.camera, _is_asl_file(ds.source_of("T_B_C")))
     if why:
         raise DatasetError(why, ds.source_of("T_B_C") or ds.root)
+
+
+def _is_asl_file(source) -> bool | None:
+    """Whether the calibration file ``source`` (Dataset.source_of: 'FILE' or 'FILE (with T_BS of
+    FILE2)') is an ASL sensor.yaml (T_BS) rather than a Kalibr file (None: no file, or
+    unreadable)."""
+    from .io.calibration import is_asl
+    from .io.sensor_yaml import load_yaml
+    try:
+        return is_asl(load_yaml(Path(source.split(" (", 1)[0]), "calibration file")) if source else None
+    except (DatasetError, OSError, TypeError):
+        return None
 
 
 def with_readout(ds: Dataset, cfg: RunConfig) -> Dataset:

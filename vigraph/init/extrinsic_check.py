@@ -91,9 +91,20 @@ def rotation_errors(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel)
     return float(e[0]), float(e[1]), len(errors)
 
 
-def inverted_extrinsics_error(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel) -> str | None:
+def _which_inverted(asl: bool | None) -> str:
+    """The inverted transform in the words of the file's own format."""
+    if asl:
+        return "its T_BS holds the body-to-camera transform where ASL's camera-to-body (sensor to body) belongs"
+    if asl is False:
+        return "the file holds T_imu_cam where Kalibr's T_cam_imu belongs"
+    return "the file holds T_imu_cam where T_cam_imu belongs (or, in an ASL sensor.yaml, a body-to-sensor T_BS)"
+
+
+def inverted_extrinsics_error(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel,
+                              asl: bool | None = None) -> str | None:
     """Why the calibration's R_B_C is inverted (one sentence), or None when the data does not
-    say so (module docstring)."""
+    say so (module docstring); ``asl``: the file that gave it is an ASL sensor.yaml (its T_BS
+    named), a Kalibr file (its T_cam_imu) or not known (both)."""
     r = rotation_errors(imu, tracks, camera)
     if r is None:
         return None
@@ -101,6 +112,5 @@ def inverted_extrinsics_error(imu: ImuSamples, tracks: FeatureTracks, camera: Ca
     if given > MIN_ERROR_DEG and inverted < INVERTED_RATIO * given:
         return (f"the camera-IMU extrinsics are inverted: the camera's rotations between {n} pairs of frames "
                 f"match the gyroscope's through the inverse of the given rotation ({inverted:.2f} deg median "
-                f"error, {given:.1f} deg as given) - the file holds T_imu_cam where T_cam_imu belongs (or a "
-                f"body-to-sensor T_BS); invert it")
+                f"error, {given:.1f} deg as given) - {_which_inverted(asl)}; invert it")
     return None
