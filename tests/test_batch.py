@@ -30,6 +30,8 @@ def test_batch_local_pool_resumes_and_reports(tmp_path, capsys):
     assert all((out / "runs" / r / "summary.json").exists() for r in runs)
     md = (out / "reports" / "circle" / "report.md").read_text()
     assert "Monte Carlo seeds" in md and "| isam2 | 2 |" in md and "| msckf | 2 |" in md
+    # each seed simulated its own dataset: the report's ground truth names them all (issue 44)
+    assert "circle_seed0, circle_seed1" in md and "each run's own: 2 datasets" in md
     stamp = (out / "runs" / "circle_msckf_seed0" / "summary.json").stat().st_mtime
     capsys.readouterr()
     res = run_batch(m, out, workers=1, progress=False)  # restarted: everything is skipped

@@ -239,6 +239,18 @@ def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_a
     return {"runs": results, "reports": reports}
 
 
+def _ground_truths(jobs) -> str:
+    """The report's ground-truth line for a dataset's jobs: its one path, or, when each seed
+    simulated its own (datasets/NAME_seedK), their folder and how many (one seed's path named
+    them all before; issue 44)."""
+    paths = sorted({str(j.dataset_path) for j in jobs})
+    if len(paths) == 1:
+        return paths[0]
+    parent = {str(Path(x).parent) for x in paths}
+    where = f"{parent.pop()}/" if len(parent) == 1 else ""
+    return f"each run's own: {len(paths)} datasets in {where}" + ", ".join(Path(x).name for x in paths)
+
+
 def _execute(jobs, workers, dask_address, progress) -> dict:
     if not jobs:
         return {}
@@ -302,6 +314,6 @@ def _reports(matrix, jobs, out: Path) -> list[str]:
             target = out / "reports" / name
             with atomic_directory(target, "batch", overwrite=True) as tmp:
                 md, _ = write_report(evals, tmp, title=f"vigraph batch: {name}",
-                                     gt_name=str(js[0].dataset_path), runs=runs)
+                                     gt_name=_ground_truths(js), runs=runs)
             made.append(str(target / Path(md).name))
     return made
