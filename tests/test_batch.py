@@ -132,3 +132,19 @@ def test_a_workers_input_warning_is_one_line(capfd):
     err = capfd.readouterr().err
     assert "vigraph: warning: irregular frame spacing" in err
     assert "VigraphWarning" not in err and ".py:" not in err
+
+
+def test_dask_missing_is_refused_before_the_output_folder(tmp_path, monkeypatch, capsys):
+    """--dask without dask installed: one line, exit 2, no output folder left holding only its
+    marker (issue 44)."""
+    import vigraph.batch as batch
+    from vigraph.errors import VigraphError
+
+    def no_dask():
+        raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')")
+    monkeypatch.setattr(batch, "_dask", no_dask)
+    m = tmp_path / "matrix.yaml"
+    m.write_text(MATRIX)
+    assert main(["batch", str(m), "--out", str(tmp_path / "b9"), "--dask", "tcp://127.0.0.1:1"]) == 2
+    assert "--dask needs the dask[distributed] package" in capsys.readouterr().err
+    assert not (tmp_path / "b9").exists()

@@ -227,6 +227,8 @@ def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_a
     out = Path(out)
     jobs = jobs_of(matrix, out)
     inputs = [matrix_path, *{j.dataset_path for j in jobs if j.simulate is None}]
+    if dask_address:
+        _dask()  # refused before the output folder is made (it was left holding only its marker)
     out = open_folder(out, "batch", ["datasets", "runs", "reports"], inputs, continues=True)
     # simulate each (dataset, seed) once before fanning out the back-ends over it
     first_per_dataset = {}
@@ -237,6 +239,15 @@ def run_batch(matrix_path: str | Path, out: str | Path, workers: int = 2, dask_a
         results.update(_execute(phase, workers, dask_address, progress))
     reports = _reports(matrix, jobs, out)
     return {"runs": results, "reports": reports}
+
+
+def _dask():
+    """(dask.distributed's Client, as_completed), or the one-line error without it."""
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
+    return Client, as_completed
 
 
 def _ground_truths(jobs) -> str:
@@ -255,10 +266,7 @@ def _execute(jobs, workers, dask_address, progress) -> dict:
     if not jobs:
         return {}
     if dask_address:
-        try:
-            from dask.distributed import Client, as_completed
-        except ImportError:
-            raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
+        Client, as_completed = _dask()
         client = Client(dask_address)
         try:
             futures = client.map(run_job, jobs, pure=False)
