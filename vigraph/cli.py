@@ -665,7 +665,8 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png, or ROS bag")
     k.add_argument("--out", required=True, help="tracks.csv to write")
     k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
-    k.add_argument("--viz-every", dest="viz_every", type=int, default=1, help="draw every N-th frame")
+    k.add_argument("--viz-every", dest="viz_every", type=_positive_int, default=10,
+                   help="draw every N-th frame (default 10: a PNG of every frame outweighed the images 5x)")
     k.add_argument("--max-features", dest="max_features", type=int, default=None,
                    help="features tracked per frame (klt.max_features)")
     k.add_argument("--clahe", action="store_true", default=None, help="equalise exposure (CLAHE) before tracking")
