@@ -401,6 +401,17 @@ def velocity_text(m: dict) -> str:
     return text + (f" ({pct['median']:.1f}% of the speed)" if pct["n"] else " (at rest: no share of the speed)")
 
 
+def _count(text: str) -> int:
+    """A whole number >= 1 (a count of processes, every N-th frame)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: at least 1")
+    return n
+
+
 def _positive_int(text: str) -> int:
     """--first N: a pose count >= 1 (0 would silently mean all poses)."""
     try:
@@ -665,7 +676,7 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png, or ROS bag")
     k.add_argument("--out", required=True, help="tracks.csv to write")
     k.add_argument("--viz", help="folder for PNG frames with the tracks drawn")
-    k.add_argument("--viz-every", dest="viz_every", type=_positive_int, default=10,
+    k.add_argument("--viz-every", dest="viz_every", type=_count, default=10,
                    help="draw every N-th frame (default 10: a PNG of every frame outweighed the images 5x)")
     k.add_argument("--max-features", dest="max_features", type=int, default=None,
                    help="features tracked per frame (klt.max_features)")
@@ -729,7 +740,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description=_batch_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("matrix", help="MATRIX.yaml (the format above; an example: examples/batch_matrix.yaml)")
     b.add_argument("--out", required=True, help="output folder (re-running skips finished runs)")
-    b.add_argument("--workers", type=_positive_int, default=None,
+    b.add_argument("--workers", type=_count, default=None,
                    help="runs at once on this many local processes (default one per core)")
     b.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     b.set_defaults(func=cmd_batch)
