@@ -30,7 +30,8 @@ def _measure(mode: str, bag: str, root: str) -> None:
     """Child process: one measurement, printed as JSON."""
     import resource
 
-    from vigraph.io.rosbag import open_bag, read_bag
+    from vigraph.io.dataset import read_bag
+    from vigraph.io.rosbag import open_bag
     mav0 = Path(root) / "mav0"
     cal = {"calib": mav0 / "cam0" / "sensor.yaml", "imu_calib": mav0 / "imu0" / "sensor.yaml"}
     import cv2  # noqa: F401 - the decoding's library, loaded in every mode

@@ -17,7 +17,8 @@ from vigraph.cli import main
 from vigraph.errors import DatasetError
 from vigraph.io.dataset import read_dataset
 from vigraph.io.images import decode_ros_image as decode_image
-from vigraph.io.rosbag import is_bag, read_bag
+from vigraph.io.dataset import read_bag
+from vigraph.io.rosbag import is_bag
 from vigraph.io.rosbag_write import write_bag
 from vigraph.io.table import read_table
 

@@ -41,6 +41,16 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
+def tangent_basis(b: np.ndarray) -> np.ndarray:
+    """(m, 2, 3): two unit vectors orthogonal to each unit vector b (m, 3), and to each other."""
+    e = np.zeros_like(b)
+    e[np.arange(len(b)), np.argmin(np.abs(b), axis=1)] = 1.0
+    u1 = cross(b, e)
+    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
+    u2 = cross(b, u1)
+    return np.stack([u1, u2], axis=1)
+
+
 def _rodrigues_coeffs(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """a = sin t / t, b = (1 - cos t) / t^2, c = (t - sin t) / t^3, Taylor-safe at 0."""
     theta = np.asarray(theta, dtype=float)

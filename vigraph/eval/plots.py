@@ -2,18 +2,27 @@
 NEES with chi-square bounds. Every function draws one or more Evaluations (overlaid), writes a
 PNG atomically and returns its path.
 
-One colour per back-end, in shades per Monte Carlo seed (runs named <label>_seed<N>: report.
-group_of); where the runs' errors differ by more than LOG_RATIO (a dead-reckoning baseline
+One colour per back-end, in shades per Monte Carlo seed (runs named <label>_seed<N>:
+:func:`group_of`, which the report's seed statistics share); where the runs' errors differ by more than LOG_RATIO (a dead-reckoning baseline
 beside filters) the error axes are logarithmic, and the top view is framed on the ground truth
 (a run that leaves it is said in the legend), so no run flattens the others."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from . import metrics as M
+
+SEED_RE = re.compile(r"^(.*?)[_-]?seed[_-]?\d+$")
+
+
+def group_of(name: str) -> str:
+    """Runs named <label>_seed<N> are Monte Carlo repetitions of <label>."""
+    m = SEED_RE.match(name)
+    return m.group(1) if m else name
 
 
 def _plt():
@@ -32,7 +41,6 @@ def colours(evals) -> list:
     """A colour per evaluation: one hue per group (back-end), a shade per run of the group (seed);
     a group of one run gets the hue's default colour."""
     plt = _plt()
-    from .report import group_of
     groups: dict[str, list[int]] = {}
     for i, ev in enumerate(evals):
         groups.setdefault(group_of(ev.name), []).append(i)

@@ -13,6 +13,7 @@ import numpy as np
 
 from ..io.atomic import write_json_atomic, write_text_atomic
 from . import plots
+from .plots import group_of
 
 # The median of a 3-dof chi-square: a consistent estimator's NEES median.
 NEES_MEDIAN_3DOF = 2.366
@@ -73,7 +74,6 @@ CAPTIONS = {"trajectory_top": "Trajectories seen from above, aligned to the grou
             "nees": "NEES over time with its 95% bounds (first-pose gauge)"}
 # Per-segment RPE error lists belong in plots, not in metrics.json.
 METRICS_DROP = ("errors_m",)
-SEED_RE = re.compile(r"^(.*?)[_-]?seed[_-]?\d+$")
 
 
 def _pct(x):
@@ -93,12 +93,6 @@ def _fmt(v) -> str:
     if not np.isfinite(v):
         return "-"
     return f"{v:.4g}"
-
-
-def group_of(name: str) -> str:
-    """Runs named <label>_seed<N> are Monte Carlo repetitions of <label>."""
-    m = SEED_RE.match(name)
-    return m.group(1) if m else name
 
 
 def seed_statistics(evals) -> list[tuple[str, int, dict]]:

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import cross, skew
+from ..geometry import skew, tangent_basis
 from .preintegration import Preintegrated
 from .window import Window
 
@@ -54,16 +54,6 @@ class Rows:
     rhs: np.ndarray
     U: np.ndarray
     Q: np.ndarray
-
-
-def tangent_basis(b: np.ndarray) -> np.ndarray:
-    """(m, 2, 3): two unit vectors orthogonal to each unit vector b (m, 3), and to each other."""
-    e = np.zeros_like(b)
-    e[np.arange(len(b)), np.argmin(np.abs(b), axis=1)] = 1.0
-    u1 = cross(b, e)
-    u1 /= np.linalg.norm(u1, axis=1, keepdims=True)
-    u2 = cross(b, u1)
-    return np.stack([u1, u2], axis=1)
 
 
 def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> Rows:

@@ -14,6 +14,7 @@ from functools import cached_property
 import numpy as np
 
 from ..camera import unproject
+from ..geometry import tangent_basis
 from ..types import CameraModel, FeatureTracks
 
 
@@ -51,7 +52,6 @@ class Window:
     def directions(self) -> np.ndarray:
         """U3 (m, 3, 3): the two tangents of every measured bearing and the bearing itself
         (computed once per window: the refinement's rows at every gyro bias use them)."""
-        from .linear_system import tangent_basis
         return np.concatenate([tangent_basis(self.bearing), self.bearing[:, None, :]], axis=1)
 
     def subset(self, keep: np.ndarray) -> "Window":

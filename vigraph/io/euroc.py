@@ -29,7 +29,7 @@ from ..errors import DatasetError
 from ..geometry import quat_wxyz_to_rot, quat_xyzw_to_rot
 from ..types import ImuSamples, Trajectory
 from .calibration import NEEDS_ALL, camera_file, imu_file, resolve
-from .dataset import Dataset, condition_imu, coverage_notes, frame_spacing_notes
+from .streams import Dataset, condition_imu, coverage_notes, frame_spacing_notes
 from .sensor_yaml import load_yaml, parse_transform
 from .table import read_table, read_text
 from .tracks import read_tracks

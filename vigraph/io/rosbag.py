@@ -45,7 +45,7 @@ BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 # When a bag has several topics of a kind, the first whose name holds one of these is read.
 PREFERRED = {"image": ("cam0", "left", "image_raw"), "IMU": ("imu0", "imu"),
              "ground-truth": ("groundtruth", "ground_truth", "vicon", "mocap", "leica", "gt")}
-TOPIC_KEYS = ("image_topic", "imu_topic", "gt_topic")  # read_bag's topic arguments, RunConfig's keys
+TOPIC_KEYS = ("image_topic", "imu_topic", "gt_topic")  # io.dataset.read_bag's topic arguments, RunConfig's keys
 
 
 def is_bag(path: str | Path) -> bool:
@@ -299,7 +299,7 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
     """The calibration of a bag (a bag holds none vigraph reads) from ``calib`` (a Kalibr
     camchain or an ASL cam0 sensor.yaml) and ``imu_calib`` (a Kalibr imu.yaml or an ASL imu0
     sensor.yaml), value by value (vigraph.io.calibration); an IMU rate the files do not give is
-    ``imu_rate`` (the bag's measured one), a camera rate missing stays 0 (read_bag measures it)."""
+    ``imu_rate`` (the bag's measured one), a camera rate missing stays 0 (read_dataset measures it)."""
     parts = [camera_file(calib)] if calib is not None else []
     if imu_calib is not None:
         parts.append(imu_file(imu_calib))
@@ -314,16 +314,6 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
                      f"or a camchain with the IMU noise keys, for {path}"})
 
 
-def read_bag(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
-             gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
-             warn: bool = True, needs: tuple[str, ...] = NEEDS_ALL, gravity: float = 9.81):
-    """A bag read as vigraph.io.dataset.read_dataset reads one (checked, its notes warned
-    about when ``warn``)."""
-    from .dataset import read_dataset
-    return read_dataset(path, warn=warn, calib=calib, imu_calib=imu_calib, gravity=gravity, needs=needs,
-                        topics={"image_topic": image_topic, "imu_topic": imu_topic, "gt_topic": gt_topic})
-
-
 def bag_source(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
                gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
                needs: tuple[str, ...] = NEEDS_ALL):
@@ -331,7 +321,7 @@ def bag_source(path: str | Path, image_topic: str | None = None, imu_topic: str 
     pipeline runs on both; vigraph.io.dataset.read_dataset checks and warns); images stay in
     the bag (:class:`BagImages`). Topics, times and calibration: module docstring; ``needs``
     the calibration values that must be determined."""
-    from .dataset import Dataset, condition_imu, coverage_notes, frame_spacing_notes
+    from .streams import Dataset, condition_imu, coverage_notes, frame_spacing_notes
     path = Path(path)
     reader = open_bag(path)
     try:
