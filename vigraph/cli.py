@@ -401,27 +401,20 @@ def velocity_text(m: dict) -> str:
     return text + (f" ({pct['median']:.1f}% of the speed)" if pct["n"] else " (at rest: no share of the speed)")
 
 
-def _count(text: str) -> int:
-    """A whole number >= 1 (a count of processes, every N-th frame)."""
+def _count(text: str, why: str = "at least 1") -> int:
+    """A whole number >= 1 (a count of processes, every N-th frame); ``why`` the refusal's words."""
     try:
         n = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
     if n < 1:
-        raise argparse.ArgumentTypeError(f"{n}: at least 1")
+        raise argparse.ArgumentTypeError(f"{n}: {why}")
     return n
 
 
 def _positive_int(text: str) -> int:
     """--first N: a pose count >= 1 (0 would silently mean all poses)."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{n}: align on at least the first pose (1); leave --first out "
-                                         "to align on all poses")
-    return n
+    return _count(text, "align on at least the first pose (1); leave --first out to align on all poses")
 
 
 def _evaluate(est, gt, args, src: Path, name: str, say_empty: bool = True):
@@ -790,7 +783,7 @@ def main(argv: list[str] | None = None, exiting: bool = False) -> int:
         # __init__ so, during an import) as unhandled and ends the process by SIGINT (exit -2)
         # even though it was caught: a clean exec() clears that mark
         exec("None")
-        term = _termination(e)
+        term = _in_chain(e, Terminated)
         if term is not None:
             print(f"vigraph: terminated ({signal.Signals(term.signum).name})", file=sys.stderr)
             return 128 + term.signum
@@ -821,11 +814,12 @@ def _terminate(signum, frame) -> None:
     raise Terminated(signum)
 
 
-def _termination(e: BaseException) -> Terminated | None:
-    """The Terminated in ``e``'s chain (a library may wrap the interrupt in its own error)."""
+def _in_chain(e: BaseException, kind: type):
+    """The first exception of type ``kind`` in ``e``'s chain of causes, or None (a library may
+    wrap an interrupt in its own error)."""
     seen = set()
     while e is not None and id(e) not in seen:
-        if isinstance(e, Terminated):
+        if isinstance(e, kind):
             return e
         seen.add(id(e))
         e = e.__cause__ or e.__context__
@@ -880,13 +874,7 @@ def threading_main() -> bool:
 def _interrupted(e: BaseException) -> bool:
     """A KeyboardInterrupt, or an error it caused (a library that turns it into its own: open3d
     raises ImportError when Ctrl-C hits its import)."""
-    seen = set()
-    while e is not None and id(e) not in seen:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return False
+    return _in_chain(e, KeyboardInterrupt) is not None
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -400,7 +400,7 @@ def check_extrinsics(ds: Dataset, tracks: FeatureTracks) -> None:
     """Refuse a calibration whose camera-IMU rotation is inverted (the camera's rotations match
     the gyroscope's through its inverse: vigraph.init.extrinsic_check), naming the file that
     gave it."""
-    why = inverted_extrinsics_error(ds.imu, tracks, ds.camera, _is_asl_file(ds.source_of("T_B_C")))
+    why = inverted_extrinsics_error(ds.imu, tracks, ds.camera, lambda: _is_asl_file(ds.source_of("T_B_C")))
     if why:
         raise DatasetError(why, ds.source_of("T_B_C") or ds.root)
 
@@ -480,8 +480,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     klt_stats = None
     if tracks is not None and cfg.klt != type(cfg.klt)():
         # the KLT does not run on pre-tracked features: a klt key set has no effect (issue 44)
-        changed = sorted(k for k, v in dataclasses.asdict(cfg.klt).items()
-                         if v != dataclasses.asdict(type(cfg.klt)())[k])
+        default = dataclasses.asdict(type(cfg.klt)())
+        changed = sorted(k for k, v in dataclasses.asdict(cfg.klt).items() if v != default[k])
         warnings.warn(f"klt.{', klt.'.join(changed)} has no effect: the dataset's cam0/tracks.csv is used, "
                       f"the images are not tracked", VigraphWarning, stacklevel=2)
     if tracks is None and cfg.klt.stream:
@@ -784,6 +784,9 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
     odometry = out_b.trajectory
     how = _loops_how(cfg, (odometry.t_ns[-1] - odometry.t_ns[0]) * 1e-9 if len(odometry) else 0.0)
     search = find_loops(image_of, inp.tracks, inp.camera, odometry, cfg.loops, merge=how == "merged")
+
+    def through_loops():  # the odometry through the accepted loops' pose graph
+        return corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
     t = time.perf_counter()
     if not search.accepted:
         search.applied = "no loop accepted"
@@ -793,7 +796,7 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         # from the odometry through the loops' pose graph: from the odometry itself, whose
         # drift the merged landmarks contradict, Levenberg-Marquardt stopped at its 50
         # iterations on the 10-minute circle (0.235 -> 0.172 m)
-        start, search.pose_graph = corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
+        start, search.pose_graph = through_loops()
         section = dataclasses.replace(inp.config, covariances=False, batch_segment_s=0.0,
                                       **_loop_closed_keyframes(cfg.loops.batch_keyframe_interval_s))
         out_b = spec.run(dataclasses.replace(inp, tracks=search.tracks, start=start, observer=None, config=section))
@@ -807,7 +810,7 @@ def close_loops(ds: Dataset, inp: BackendInput, out_b, spec, cfg: RunConfig):
         out_b = spec.run(dataclasses.replace(inp, loops=tuple(edges), observer=None, config=section))
         search.applied = "relative-pose factors, solved again"
     elif how.startswith("pose graph"):
-        fixed, search.pose_graph = corrected(odometry, _pose_graph_edges(search.accepted, inp.tracks, odometry))
+        fixed, search.pose_graph = through_loops()
         out_b = dataclasses.replace(out_b, trajectory=fixed)
         search.applied = "pose graph after the back-end" + how[len("pose graph"):]
     else:

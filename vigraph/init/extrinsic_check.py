@@ -101,10 +101,11 @@ def _which_inverted(asl: bool | None) -> str:
 
 
 def inverted_extrinsics_error(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel,
-                              asl: bool | None = None) -> str | None:
+                              asl=None) -> str | None:
     """Why the calibration's R_B_C is inverted (one sentence), or None when the data does not
-    say so (module docstring); ``asl``: the file that gave it is an ASL sensor.yaml (its T_BS
-    named), a Kalibr file (its T_cam_imu) or not known (both)."""
+    say so (module docstring); ``asl``: whether the file that gave it is an ASL sensor.yaml (its
+    T_BS named), a Kalibr file (its T_cam_imu) or not known (None: both), or a callable giving
+    that, asked only when the rotation is inverted (it may read the file)."""
     r = rotation_errors(imu, tracks, camera)
     if r is None:
         return None
@@ -112,5 +113,5 @@ def inverted_extrinsics_error(imu: ImuSamples, tracks: FeatureTracks, camera: Ca
     if given > MIN_ERROR_DEG and inverted < INVERTED_RATIO * given:
         return (f"the camera-IMU extrinsics are inverted: the camera's rotations between {n} pairs of frames "
                 f"match the gyroscope's through the inverse of the given rotation ({inverted:.2f} deg median "
-                f"error, {given:.1f} deg as given) - {_which_inverted(asl)}; invert it")
+                f"error, {given:.1f} deg as given) - {_which_inverted(asl() if callable(asl) else asl)}; invert it")
     return None
