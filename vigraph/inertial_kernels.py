@@ -57,7 +57,9 @@ def rotations_on_grid(R0, w_grid, w_mid, h):
     G = w_grid.shape[0]
     R = np.empty((G, 3, 3))
     R_mid = np.empty((max(G - 1, 0), 3, 3))
-    R[0] = R0
+    for i in range(3):  # element-wise: an array assignment compiles numba's shape-mismatch
+        for j in range(3):  # error message, ~4 s on the first run
+            R[0, i, j] = R0[i, j]
     step = np.empty((3, 3))
     w_q = np.empty(3)
     for k in range(G - 1):

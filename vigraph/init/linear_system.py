@@ -40,7 +40,9 @@ from .window import Window
 # A feature whose normal block has (min / max eigenvalue) below this has (nearly) parallel
 # rays: its depth is not determined, it is dropped.
 FEATURE_BLOCK_TOL = 1e-10
-# Relative ridge on the 3x3 feature blocks: only keeps an exactly singular block invertible.
+# Relative ridge on the 3x3 feature blocks (RIDGE x their trace + 1e-300 on the diagonal, in
+# kernels.py): only keeps an exactly singular block, a feature that lost its parallax
+# mid-iteration, invertible.
 RIDGE = 1e-15
 
 
@@ -60,18 +62,14 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
     """The bearing equations of the window for the preintegration ``pre``: u^T p_C = 0 for
     each direction u in U (m, c, 3) (default: the two tangents of each bearing); row r of
     observation i is row c * i + j."""
-    R_BC = win.T_B_C[:3, :3]
-    p_BC = win.T_B_C[:3, 3]
-    R_CB = R_BC.T
+    from .kernels import bearing_rows  # numba: compiled (or loaded) at the first window
+    R_CB = win.T_B_C[:3, :3].T
     Q = R_CB @ np.swapaxes(pre.R, 1, 2)  # (n, 3, 3)
     U = tangent_basis(win.bearing) if U is None else U  # (m, c, 3)
-    k = win.obs_frame
-    a = U @ Q[k]  # a = Q_k^T u, (m, c, 3)
-    dt = pre.dt[k][:, None, None]
-    Ma = a @ pre.M[k]  # M_k^T a
-    H = np.concatenate([-dt * a, -0.5 * dt * dt * a, Ma], axis=2)
-    rhs = (a @ pre.S[k][:, :, None])[:, :, 0] + U @ (R_CB @ p_BC)
-    return Rows(a.reshape(-1, 3), H.reshape(-1, 9), rhs.reshape(-1), U, Q)
+    c = np.ascontiguousarray
+    J, H, rhs = bearing_rows(c(U, float), c(Q), c(win.obs_frame), c(pre.dt, float), c(pre.S, float),
+                             c(pre.M, float), R_CB @ win.T_B_C[:3, 3])
+    return Rows(J, H, rhs, U, Q)
 
 
 def ratio_rows(win: Window, pre: Preintegrated, p: int, b_a_held: np.ndarray | None = None
@@ -93,11 +91,17 @@ def ratio_rows(win: Window, pre: Preintegrated, p: int, b_a_held: np.ndarray | N
     return A[:, :2], A[:, 2]
 
 
+def frame_positions(pre: Preintegrated, theta: np.ndarray) -> np.ndarray:
+    """P_k (n, 3) = dt_k V0 + dt_k^2/2 g + S_k - M_k b_A: the frames' positions in B0 for
+    theta = [V0, g, b_A]."""
+    return (pre.dt[:, None] * theta[0:3] + 0.5 * pre.dt[:, None] ** 2 * theta[3:6] + pre.S
+            - pre.M @ theta[6:9])
+
+
 def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A])."""
     k = win.obs_frame
-    P = (pre.dt[:, None] * theta[0:3] + 0.5 * pre.dt[:, None] ** 2 * theta[3:6] + pre.S
-         - pre.M @ theta[6:9])
+    P = frame_positions(pre, theta)
     R_CB = win.T_B_C[:3, :3].T
     d = F0[win.obs_feature] - P[k]
     return (d[:, None, :] @ pre.R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
@@ -153,34 +157,13 @@ def degenerate_features(J: np.ndarray, w: np.ndarray, starts: np.ndarray) -> np.
 
 
 def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: np.ndarray) -> Reduced:
-    """Eliminate the per-feature unknowns from the weighted rows (see module docstring)."""
-    Jw = J * w[:, None]
-    Hw = H * w[:, None]
-    rw = r * w
-    # every feature's [J H r]^T W [J H r] at once: A, B, c and its share of H^T W H, H^T W r
-    Gr = feature_grams(np.concatenate([Jw, Hw, rw[:, None]], axis=1), starts)
-    A, B, c = Gr[:, :3, :3], Gr[:, :3, 3:-1], Gr[:, :3, -1]
-    HH = Gr[:, 3:, 3:].sum(axis=0)
-    Ainv = np.linalg.inv(_ridged(A))
-    AinvB = Ainv @ B
-    N = HH[:-1, :-1] - np.einsum("fip,fiq->pq", B, AinvB)
-    n = HH[:-1, -1] - np.einsum("fip,fi->p", AinvB, c)
-    return Reduced(0.5 * (N + N.T), n, Ainv, B, c, Jw, Hw, rw)
-
-
-def features_given(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: np.ndarray,
-                   theta: np.ndarray) -> np.ndarray:
-    """F0 (N_f, 3) for known theta: each feature's weighted least squares J_f F0 = r_f - H_f theta
-    on its own (what ``reduce(...).features(theta)`` gives, without the Schur complement)."""
-    Jw = J * w[:, None]
-    G = feature_grams(np.concatenate([Jw, ((r - H @ theta) * w)[:, None]], axis=1), starts)
-    return np.linalg.solve(_ridged(G[:, :3, :3]), G[:, :3, 3:4])[:, :, 0]
-
-
-def _ridged(A: np.ndarray) -> np.ndarray:
-    """The feature blocks A (N_f, 3, 3) with RIDGE x their trace on the diagonal: a tiny relative
-    ridge keeps a feature that lost its parallax mid-iteration invertible."""
-    return A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
+    """Eliminate the per-feature unknowns from the weighted rows (see module docstring; compiled:
+    kernels.reduce_features)."""
+    from .kernels import reduce_features  # numba: compiled (or loaded) at the first solve
+    c = np.ascontiguousarray
+    H, w = c(H, float), c(w, float)
+    N, n, Ainv, B, cf = reduce_features(c(J, float), H, c(r, float), w, c(starts), RIDGE)
+    return Reduced(N, n, Ainv, B, cf, J * w[:, None], H * w[:, None], r * w)
 
 
 def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,
@@ -192,8 +175,7 @@ def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,
     [u^T Q_k [F0 - P_k]x, -u^T Q_k]."""
     k = win.obs_frame
     n = win.n_frames
-    P = (pre.dt[:, None] * theta[0:3] + 0.5 * pre.dt[:, None] ** 2 * theta[3:6] + pre.S
-         - pre.M @ theta[6:9])
+    P = frame_positions(pre, theta)
     X = skew(F0[win.obs_feature] - P[k])  # (m, 3, 3)
     a = rows.J.reshape(len(k), -1, 3)  # u^T Q_k, (m, c, 3)
     c = a.shape[1]

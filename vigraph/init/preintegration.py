@@ -101,21 +101,12 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     w_g, a_g = y_grid[:, :3] - b_g, y_grid[:, 3:]
     w_m, a_m = y_mid[:, :3] - b_g, y_mid[:, 3:]
     R, Rm = integrate_rotations(np.eye(3), w_g, w_m, h)  # at grid points and midpoints
-    # Simpson integration of f = R a (S) and f = R (M) together: 4 right-hand sides
-    def integrate_force(f0, fm, f1):  # (single integral, double integral) on the grid
-        dv = (h / 6.0).reshape((-1,) + (1,) * (f0.ndim - 1)) * (f0 + 4 * fm + f1)
-        v = np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dv, axis=0)])
-        hh = h.reshape((-1,) + (1,) * (f0.ndim - 1))
-        dp = hh * v[:-1] + hh * hh / 6.0 * (f0 + 2 * fm)
-        return v, np.concatenate([np.zeros((1,) + f0.shape[1:]), np.cumsum(dp, axis=0)])
-    f_grid = np.einsum("nij,nj->ni", R, a_g)
-    f_mid = np.einsum("nij,nj->ni", Rm, a_m)
-    V_all, S_all = integrate_force(f_grid[:-1], f_mid, f_grid[1:])
-    VM_all, M_all = integrate_force(R[:-1], Rm, R[1:])
     fi = np.searchsorted(grid, frame_t_ns)
+    # Simpson integration of f = R a (S) and f = R (M), compiled (kernels.integrate_forces)
+    from .kernels import integrate_forces  # numba: compiled (or loaded) at the first window
+    f_grid, V, S, VM, M = integrate_forces(R, Rm, np.ascontiguousarray(a_g), np.ascontiguousarray(a_m), h, fi)
     dt = (frame_t_ns - t0).astype(float) * 1e-9
-    return Preintegrated(dt, R[fi], S_all[fi], M_all[fi], grid, R, f_grid, b_g, fi,
-                         V_all[fi], VM_all[fi], Rm, a_m, w_g, w_m, h)
+    return Preintegrated(dt, R[fi], S, M, grid, R, f_grid, b_g, fi, V, VM, Rm, a_m, w_g, w_m, h)
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,27 +139,9 @@ def gyro_bias_jacobians(pre: Preintegrated) -> GyroBiasJacobians:
 
     on the grid by the same Simpson rule as S and M (VM at an interval's midpoint by the
     trapezoid over its first half)."""
-    h = pre.h
-    R, Rm = pre.grid_R, pre.mid_R
-    hh = h[:, None, None]
-    VM = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(hh / 6.0 * (R[:-1] + 4 * Rm + R[1:]), axis=0)])
-    VM_mid = VM[:-1] + hh / 4.0 * (R[:-1] + Rm)
-    f_mid = np.einsum("nij,nj->ni", Rm, pre.mid_a)
-
-    def double_integral(g0, gm, g1):
-        hx = h.reshape((-1,) + (1,) * (g0.ndim - 1))
-        v = np.concatenate([np.zeros((1,) + g0.shape[1:]), np.cumsum(hx / 6.0 * (g0 + 4 * gm + g1), axis=0)])
-        dp = hx * v[:-1] + hx * hx / 6.0 * (g0 + 2 * gm)
-        return np.concatenate([np.zeros((1,) + g0.shape[1:]), np.cumsum(dp, axis=0)])
-
-    # [x]x VM for x = f and the columns R e_i of R, on the grid and at the midpoints, in one go
-    x_grid = np.concatenate([pre.grid_f[:, None, :], np.swapaxes(R, 1, 2)], axis=1)  # (G, 4, 3)
-    x_mid = np.concatenate([f_mid[:, None, :], np.swapaxes(Rm, 1, 2)], axis=1)
-    g_grid = skew(x_grid) @ VM[:, None]
-    g_mid = skew(x_mid) @ VM_mid[:, None]
-    D = double_integral(g_grid[:-1], g_mid, g_grid[1:])[pre.frame_grid_index]  # (n, 4, 3, 3)
-    fi = pre.frame_grid_index
-    JR = -np.swapaxes(R[fi], 1, 2) @ VM[fi]
+    from .kernels import gyro_jacobians  # numba: compiled (or loaded) at the first refinement
+    JR, D = gyro_jacobians(pre.grid_R, pre.mid_R, pre.grid_f, np.ascontiguousarray(pre.mid_a), pre.h,
+                           pre.frame_grid_index)
     return GyroBiasJacobians(JR, D[:, 0], D[:, 1:])
 
 

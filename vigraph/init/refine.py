@@ -173,21 +173,11 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
     unknowns) and L maps their derivatives to those of e:
     de_c = 2 / (sigma D) (ds_c - (s_c / D) ((s / d) . ds + (1 + s_b / d) ds_b)).
     ``rows3``: the rows of ``pre`` if already built."""
+    from .kernels import angular_residuals as residuals  # numba: compiled at the first refinement
     rows3 = build_rows(win, pre, win.directions) if rows3 is None else rows3
-    m = len(win.obs_frame)
-    J3 = rows3.J.reshape(m, 3, 3)
-    s3 = ((J3 @ st.F0[win.obs_feature][:, :, None])[:, :, 0]
-          + rows3.H.reshape(m, 3, 9) @ st.theta() - rows3.rhs.reshape(m, 3))
-    d = np.maximum(np.linalg.norm(s3, axis=1), 1e-12)
-    D = np.maximum(d + s3[:, 2], 1e-12 * d)
-    k = 2.0 / (win.pixel_sigma_rad * D)
-    s = s3[:, :2]
-    gamma = s / D[:, None]
-    L = np.zeros((m, 2, 3))
-    L[:, :, :2] = np.eye(2) - gamma[:, :, None] * (s / d[:, None])[:, None, :]
-    L[:, :, 2] = -gamma * (1 + s3[:, 2] / d)[:, None]
-    L *= k[:, None, None]
-    return rows3, s * k[:, None], L
+    e, L = residuals(rows3.J, rows3.H, rows3.rhs, np.ascontiguousarray(st.F0, float), win.obs_feature,
+                     st.theta(), win.pixel_sigma_rad)
+    return rows3, e, L
 
 
 def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarray, jac=None) -> np.ndarray:
@@ -199,20 +189,19 @@ def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarra
 
     and e follows through L (angular_residuals) from s = U3 p_C. ``jac``: those of ``pre`` if
     already computed."""
+    from .kernels import gyro_rows  # numba: compiled at the first refinement with b_g free
     jac = gyro_bias_jacobians(pre) if jac is None else jac
-    k = win.obs_frame
-    R_BC, p_BC = win.T_B_C[:3, :3], win.T_B_C[:3, 3]
+    R_BC = np.ascontiguousarray(win.T_B_C[:3, :3])
     p_C = camera_points(win, pre, st.F0, st.theta())
-    y = p_C @ R_BC.T + p_BC  # R_k^T x
-    dP = (jac.JS - jac.JMb(st.b_a))[k]
-    d_body = skew(y) @ jac.JR[k] - np.swapaxes(pre.R[k], 1, 2) @ dP
-    X3 = rows3.U @ (R_BC.T @ d_body)
-    return through_L(L, X3)
+    dP = np.ascontiguousarray(jac.JS - jac.JMb(st.b_a))
+    return gyro_rows(np.ascontiguousarray(rows3.U, float), L, p_C, R_BC, win.T_B_C[:3, 3].copy(),
+                     jac.JR, dP, np.ascontiguousarray(pre.R), win.obs_frame)
 
 
 def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
-    """Map derivatives of s (m, 3, q) to derivatives of e (2m, q)."""
-    return (L @ X3).reshape(2 * len(L), -1)
+    """Map derivatives of s (m, 3, q) to derivatives of e (2m, q) (compiled: kernels.through_L)."""
+    from .kernels import through_L as kernel
+    return kernel(L, np.ascontiguousarray(X3, float))
 
 
 def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,

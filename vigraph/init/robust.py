@@ -36,7 +36,7 @@ from ..config import InitConfig
 from ..errors import InitError
 from ..geometry import cross
 from ..types import ImuSamples
-from .linear_system import build_rows, camera_points, features_given, row_starts
+from .linear_system import RIDGE, build_rows, camera_points, frame_positions, row_starts
 from .preintegration import preintegrate
 from .window import Window
 
@@ -132,18 +132,15 @@ def _test(win: Window, pre, rows, starts, w, theta: np.ndarray, thr: float) -> t
     """(inlier observations, sum of their e^2) of one hypothesis theta (threshold ``thr``
     sigmas). Each feature's F0 given theta is re-weighted least squares with Cauchy weights
     1 / (1 + (e / CAUCHY_SIGMA)^2): a plain fit lets one 30 px observation drag its feature so
-    far that its good observations fail the test and the whole feature is lost."""
-    wr = w
-    for _ in range(IRLS_STEPS):
-        F0 = features_given(rows.J, rows.H, rows.rhs, wr, starts, theta)
-        e = angular_errors(win, pre, theta, F0)
-        # the outliers keep a vanishing weight so that every feature's block stays invertible
-        wr = w * np.repeat(1.0 / (1.0 + (np.minimum(e, 1e6) / CAUCHY_SIGMA) ** 2) + 1e-6, 2)
-    inl = e < thr
-    F0 = features_given(rows.J, rows.H, rows.rhs, w * (np.repeat(inl, 2) + 1e-6), starts, theta)
-    e = angular_errors(win, pre, theta, F0)
-    inl = e < thr
-    return inl, float(np.sum(np.where(inl, e, 0.0) ** 2))
+    far that its good observations fail the test and the whole feature is lost. Compiled
+    (kernels.hypothesis_test; ``starts``: the features' first rows, row_starts)."""
+    from .kernels import hypothesis_test  # numba: compiled (or loaded) at the first hypothesis
+    R_CB = np.ascontiguousarray(win.T_B_C[:3, :3].T)
+    inl, cost = hypothesis_test(rows.J, rows.H, rows.rhs, w, starts // 2, win.bearing, win.obs_frame,
+                                theta, frame_positions(pre, theta), pre.R, R_CB,
+                                R_CB @ win.T_B_C[:3, 3], win.pixel_sigma_rad, thr, IRLS_STEPS,
+                                CAUCHY_SIGMA, RIDGE)
+    return inl, float(cost)
 
 
 def clean_window(win: Window, inliers: np.ndarray, min_track_length: int) -> Window:
