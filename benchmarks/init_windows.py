@@ -7,7 +7,7 @@ simulator's default noise, 0.5 px) and, with ``--dataset``, on a recorded datase
 tracks (e.g. the real slice tracked once by ``vigraph track``). Prints the median and 90th
 percentile wall time per window, the stage medians and the verdicts.
 
-    python benchmarks/init_windows.py [--sequences MH_03_medium V1_01_easy] [--windows 20]
+    python benchmarks/init_windows.py [--sequences MH_03_medium V1_01_easy] [--windows 20] [--set KEY=VALUE]
         [--dataset DS [--tracks tracks.csv] --calib camchain.yaml --imu-calib imu.yaml]
 
 (the real slice: ``vigraph track ../shared/data/real_handheld/dmvio_room_70-90s --out T`` once,
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vigraph.config import RunConfig, SimConfig
+from vigraph.config import RunConfig, SimConfig, apply_overrides
 from vigraph.frontends.sim import simulate
 from vigraph.init.driver import run_windows, window_starts
 from vigraph.io.dataset import read_dataset
@@ -59,6 +59,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sequences", nargs="*", default=["MH_03_medium", "V1_01_easy", "V2_02_medium"])
     ap.add_argument("--windows", type=int, default=20)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a SimConfig key of the replays, e.g. camera.outlier_rate=0.05 (repeatable)")
     ap.add_argument("--dataset", help="a recorded dataset with cam0/tracks.csv (or --tracks)")
     ap.add_argument("--tracks", help="the dataset's tracks (vigraph track's tracks.csv)")
     ap.add_argument("--calib")
@@ -69,8 +71,9 @@ def main():
     print("|---|---|---|---|" + "---|" * len(STAGES) + "---|")
     for seq in args.sequences:
         gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
-        res = simulate(f"replay:{gt}", SimConfig(duration=30), seed=1)
-        measure(f"{seq} (simulated tracks)", res.imu, res.tracks, res.camera, res.imu_noise, args.windows)
+        res = simulate(f"replay:{gt}", apply_overrides(SimConfig(duration=30), args.set), seed=1)
+        label = f"{seq} (simulated tracks{', ' + ', '.join(args.set) if args.set else ''})"
+        measure(label, res.imu, res.tracks, res.camera, res.imu_noise, args.windows)
     if args.dataset:
         ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, warn=False)
         tracks = read_tracks(args.tracks) if args.tracks else ds.tracks

@@ -78,9 +78,7 @@ def integrate_rotations(R0: np.ndarray, w_grid: np.ndarray, w_mid: np.ndarray,
     the midpoints): Magnus steps over each interval and over its first half (the rate at h/4
     from the quadratic through the three readings), compiled (inertial_kernels.rotations_on_grid)."""
     from .inertial_kernels import rotations_on_grid  # numba: loaded when first integrated
-    # contiguous and writable: a read-only view is another signature, compiled again (~0.5 s)
-    def c(a):
-        return np.require(a, float, ("C", "W"))
+    from .arrays import kernel_array as c
     return rotations_on_grid(c(R0), c(w_grid), c(w_mid), c(h))
 
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import kernel_array
 from ..geometry import skew, tangent_basis
 from .preintegration import Preintegrated
 from .window import Window
@@ -66,9 +67,9 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
     R_CB = win.T_B_C[:3, :3].T
     Q = R_CB @ np.swapaxes(pre.R, 1, 2)  # (n, 3, 3)
     U = tangent_basis(win.bearing) if U is None else U  # (m, c, 3)
-    c = np.ascontiguousarray
-    J, H, rhs = bearing_rows(c(U, float), c(Q), c(win.obs_frame), c(pre.dt, float), c(pre.S, float),
-                             c(pre.M, float), R_CB @ win.T_B_C[:3, 3])
+    c = kernel_array
+    J, H, rhs = bearing_rows(c(U), c(Q), c(win.obs_frame, np.int64), c(pre.dt), c(pre.S), c(pre.M),
+                             c(R_CB @ win.T_B_C[:3, 3]))
     return Rows(J, H, rhs, U, Q)
 
 
@@ -160,9 +161,9 @@ def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: n
     """Eliminate the per-feature unknowns from the weighted rows (see module docstring; compiled:
     kernels.reduce_features)."""
     from .kernels import reduce_features  # numba: compiled (or loaded) at the first solve
-    c = np.ascontiguousarray
-    H, w = c(H, float), c(w, float)
-    N, n, Ainv, B, cf = reduce_features(c(J, float), H, c(r, float), w, c(starts), RIDGE)
+    c = kernel_array
+    H, w = c(H), c(w)
+    N, n, Ainv, B, cf = reduce_features(c(J), H, c(r), w, c(starts, np.int64), RIDGE)
     return Reduced(N, n, Ainv, B, cf, J * w[:, None], H * w[:, None], r * w)
 
 

@@ -28,6 +28,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..arrays import kernel_array
 from ..errors import ImuError, InitError
 from ..geometry import skew
 from ..inertial import integrate_rotations, interp_readings
@@ -104,7 +105,8 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     fi = np.searchsorted(grid, frame_t_ns)
     # Simpson integration of f = R a (S) and f = R (M), compiled (kernels.integrate_forces)
     from .kernels import integrate_forces  # numba: compiled (or loaded) at the first window
-    f_grid, V, S, VM, M = integrate_forces(R, Rm, np.ascontiguousarray(a_g), np.ascontiguousarray(a_m), h, fi)
+    c = kernel_array
+    f_grid, V, S, VM, M = integrate_forces(c(R), c(Rm), c(a_g), c(a_m), c(h), c(fi, np.int64))
     dt = (frame_t_ns - t0).astype(float) * 1e-9
     return Preintegrated(dt, R[fi], S, M, grid, R, f_grid, b_g, fi, V, VM, Rm, a_m, w_g, w_m, h)
 
@@ -140,8 +142,9 @@ def gyro_bias_jacobians(pre: Preintegrated) -> GyroBiasJacobians:
     on the grid by the same Simpson rule as S and M (VM at an interval's midpoint by the
     trapezoid over its first half)."""
     from .kernels import gyro_jacobians  # numba: compiled (or loaded) at the first refinement
-    JR, D = gyro_jacobians(pre.grid_R, pre.mid_R, pre.grid_f, np.ascontiguousarray(pre.mid_a), pre.h,
-                           pre.frame_grid_index)
+    c = kernel_array
+    JR, D = gyro_jacobians(c(pre.grid_R), c(pre.mid_R), c(pre.grid_f), c(pre.mid_a), c(pre.h),
+                           c(pre.frame_grid_index, np.int64))
     return GyroBiasJacobians(JR, D[:, 0], D[:, 1:])
 
 

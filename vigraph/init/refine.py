@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..arrays import kernel_array
 from ..geometry import skew
 from ..types import ImuSamples
 from .linear_system import Reduced, build_rows, camera_points, reduce, row_starts
@@ -175,8 +176,9 @@ def angular_residuals(win: Window, pre: Preintegrated, st: State, rows3=None):
     ``rows3``: the rows of ``pre`` if already built."""
     from .kernels import angular_residuals as residuals  # numba: compiled at the first refinement
     rows3 = build_rows(win, pre, win.directions) if rows3 is None else rows3
-    e, L = residuals(rows3.J, rows3.H, rows3.rhs, np.ascontiguousarray(st.F0, float), win.obs_feature,
-                     st.theta(), win.pixel_sigma_rad)
+    c = kernel_array
+    e, L = residuals(c(rows3.J), c(rows3.H), c(rows3.rhs), c(st.F0), c(win.obs_feature, np.int64),
+                     c(st.theta()), win.pixel_sigma_rad)
     return rows3, e, L
 
 
@@ -191,17 +193,16 @@ def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarra
     already computed."""
     from .kernels import gyro_rows  # numba: compiled at the first refinement with b_g free
     jac = gyro_bias_jacobians(pre) if jac is None else jac
-    R_BC = np.ascontiguousarray(win.T_B_C[:3, :3])
+    c = kernel_array
     p_C = camera_points(win, pre, st.F0, st.theta())
-    dP = np.ascontiguousarray(jac.JS - jac.JMb(st.b_a))
-    return gyro_rows(np.ascontiguousarray(rows3.U, float), L, p_C, R_BC, win.T_B_C[:3, 3].copy(),
-                     jac.JR, dP, np.ascontiguousarray(pre.R), win.obs_frame)
+    return gyro_rows(c(rows3.U), c(L), c(p_C), c(win.T_B_C[:3, :3]), c(win.T_B_C[:3, 3]), c(jac.JR),
+                     c(jac.JS - jac.JMb(st.b_a)), c(pre.R), c(win.obs_frame, np.int64))
 
 
 def through_L(L: np.ndarray, X3: np.ndarray) -> np.ndarray:
     """Map derivatives of s (m, 3, q) to derivatives of e (2m, q) (compiled: kernels.through_L)."""
     from .kernels import through_L as kernel
-    return kernel(L, np.ascontiguousarray(X3, float))
+    return kernel(kernel_array(L), kernel_array(X3))
 
 
 def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,

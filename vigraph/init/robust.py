@@ -32,6 +32,7 @@ import time
 
 import numpy as np
 
+from ..arrays import kernel_array
 from ..config import InitConfig
 from ..errors import InitError
 from ..geometry import cross
@@ -135,10 +136,11 @@ def _test(win: Window, pre, rows, starts, w, theta: np.ndarray, thr: float) -> t
     far that its good observations fail the test and the whole feature is lost. Compiled
     (kernels.hypothesis_test; ``starts``: the features' first rows, row_starts)."""
     from .kernels import hypothesis_test  # numba: compiled (or loaded) at the first hypothesis
-    R_CB = np.ascontiguousarray(win.T_B_C[:3, :3].T)
-    inl, cost = hypothesis_test(rows.J, rows.H, rows.rhs, w, starts // 2, win.bearing, win.obs_frame,
-                                theta, frame_positions(pre, theta), pre.R, R_CB,
-                                R_CB @ win.T_B_C[:3, 3], win.pixel_sigma_rad, thr, IRLS_STEPS,
+    c = kernel_array
+    R_CB = c(win.T_B_C[:3, :3].T)
+    inl, cost = hypothesis_test(c(rows.J), c(rows.H), c(rows.rhs), c(w), c(starts // 2, np.int64), c(win.bearing),
+                                c(win.obs_frame, np.int64), c(theta), c(frame_positions(pre, theta)), c(pre.R),
+                                R_CB, c(R_CB @ win.T_B_C[:3, 3]), win.pixel_sigma_rad, thr, IRLS_STEPS,
                                 CAUCHY_SIGMA, RIDGE)
     return inl, float(cost)
 

@@ -117,7 +117,8 @@ def triangulate_features(R_WC, p_WC, z, mask, sigma, iterations, max_rho_rel):
             det = (JtJ[0, 0] * (JtJ[1, 1] * JtJ[2, 2] - JtJ[1, 2] * JtJ[2, 1])
                    - JtJ[0, 1] * (JtJ[1, 0] * JtJ[2, 2] - JtJ[1, 2] * JtJ[2, 0])
                    + JtJ[0, 2] * (JtJ[1, 0] * JtJ[2, 1] - JtJ[1, 1] * JtJ[2, 0]))
-            if not (np.isfinite(det) and np.all(np.isfinite(rhs)) and det > 1e-12 * scale ** 3):
+            finite = np.isfinite(det) and np.isfinite(rhs[0]) and np.isfinite(rhs[1]) and np.isfinite(rhs[2])
+            if not (finite and det > 1e-12 * scale ** 3):
                 failed = True
                 break
             _solve3(JtJ, rhs, det, d)
@@ -144,10 +145,15 @@ def interval_transition(R, a, h, gqg, Phi, Qd):
     out (F at the midpoint attitude R (3, 3) with the bias-corrected accelerometer a (3,)),
     Q_d = h / 2 (Phi diag(gqg) Phi^T + diag(gqg)) (gqg the diagonal of G Q_c G^T, 15), into
     the given arrays."""
-    Ra = R[:, 0] * a[0] + R[:, 1] * a[1] + R[:, 2] * a[2]
+    # scalar loops, no array expressions or products: those compile numba's broadcasting and
+    # BLAS bindings, seconds on a first run (issue 44 item 2)
+    Ra = np.empty(3)
+    for i in range(3):
+        Ra[i] = R[i, 0] * a[0] + R[i, 1] * a[1] + R[i, 2] * a[2]
     S = np.zeros((3, 3))   # [R a]x
     S[0, 1], S[0, 2], S[1, 0], S[1, 2], S[2, 0], S[2, 1] = -Ra[2], Ra[1], Ra[2], -Ra[0], -Ra[1], Ra[0]
-    SR = S @ R
+    SR = np.empty((3, 3))
+    _times_into(S, R, SR)
     Phi[:, :] = 0.0
     for i in range(15):
         Phi[i, i] = 1.0
@@ -176,13 +182,42 @@ def chain_transitions(R_mid, a, h, gqg):
     multiplied up: Phi = Phi_K ... Phi_1, Q <- Phi_k Q Phi_k^T + Q_d,k. Returns (Phi, Q) (15, 15)."""
     Phi_k = np.empty((15, 15))
     Qd_k = np.empty((15, 15))
-    Phi = np.eye(15)
+    Phi = np.zeros((15, 15))
     Q = np.zeros((15, 15))
+    T = np.empty((15, 15))
+    for i in range(15):
+        Phi[i, i] = 1.0
     for k in range(len(h)):
         interval_transition(R_mid[k], a[k], h[k], gqg, Phi_k, Qd_k)
-        Phi = Phi_k @ Phi
-        Q = Phi_k @ Q @ Phi_k.T + Qd_k
-    return Phi, 0.5 * (Q + Q.T)
+        _times_into(Phi_k, Phi, T)
+        for i in range(15):  # element-wise: an array assignment compiles numba's shape-mismatch
+            for j in range(15):  # error message, ~4 s on a first run
+                Phi[i, j] = T[i, j]
+        _times_into(Phi_k, Q, T)
+        for i in range(15):
+            for j in range(15):
+                s = 0.0
+                for l in range(15):
+                    s += T[i, l] * Phi_k[j, l]
+                Q[i, j] = s + Qd_k[i, j]
+    for i in range(15):
+        for j in range(i + 1, 15):
+            s = 0.5 * (Q[i, j] + Q[j, i])
+            Q[i, j] = s
+            Q[j, i] = s
+    return Phi, Q
+
+
+@njit(cache=True)
+def _times_into(A, B, out):
+    """out = A B (square, same size)."""
+    n = A.shape[0]
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for l in range(n):
+                s += A[i, l] * B[l, j]
+            out[i, j] = s
 
 
 @njit(cache=True, error_model="numpy")

@@ -43,7 +43,7 @@ def triangulate(R_WC: np.ndarray, p_WC: np.ndarray, z: np.ndarray, mask: np.ndar
     better than max_rho_rel (relative 1-sigma, sigma^2 (J^T J)^-1). Returns (p_W (T, 3), ok (T,),
     rms (T,) normalised residual per observation)."""
     from .kernels import triangulate_features  # numba: loaded at the first update
-    f64 = np.ascontiguousarray
+    from ...arrays import kernel_array as f64
     return triangulate_features(f64(R_WC, float), f64(p_WC, float), f64(z, float), f64(mask, bool),
                                 float(sigma), int(iterations), float(max_rho_rel))
 
@@ -58,8 +58,8 @@ def feature_jacobians(R_WC, p_WC, uv, mask, p_f, camera):
     (undistorting first would stretch it towards the image border)."""
     from ...camera import kernel_model
     from .kernels import measurement_jacobians
+    from ...arrays import kernel_array as c
     kind, k = kernel_model(camera)
-    c = np.ascontiguousarray
     return measurement_jacobians(kind, k, float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
                                  c(R_WC, float), c(p_WC, float), c(uv, float), c(mask, bool), c(p_f, float))
 
