@@ -313,128 +313,25 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
     t_start = time.perf_counter()
     timings: dict = {}
     notes: list[str] = []
-    n, nf = win.n_frames, win.n_features
-    b_a_prior = np.asarray(cfg.accel_bias_prior, float)
-    b_g_prior = np.asarray(cfg.gyro_bias_prior, float)
-    if nf == 0:
-        raise InitError("too_few_features", "no feature is observed in enough frames of the window")
-    need = min_frames(nf, cfg.gravity_known, False)
-    if n < need:
-        raise InitError("too_few_frames", f"{n} frames with {nf} feature(s): at least {need} needed "
-                        f"(gravity {'known' if cfg.gravity_known else 'unknown'}, Theorem 1)")
-    estimate_ba = cfg.estimate_accel_bias
-    if estimate_ba and n < min_frames(nf, cfg.gravity_known, True):
-        estimate_ba = False
-        notes.append(f"accel bias held at its prior: {n} frames are too few to estimate it")
-
-    t = time.perf_counter()
-    pre = preintegrate(imu, win.frame_t_ns, b_g_prior)
-    timings["preintegration"] = (time.perf_counter() - t) * 1e3
-    _check_excitation(pre, cfg, "")
-    rot = rotation_span_deg(pre)
-    if estimate_ba and rot < cfg.min_rotation_deg:
-        estimate_ba = False
-        notes.append(f"accel bias held at its prior: the window rotates only {rot:.1f} deg "
-                     f"(< {cfg.min_rotation_deg} deg), b_a is unobservable")
-    if rays_coplanar(win, pre):
-        raise InitError("degenerate_geometry", "all rays lie in one plane: features and camera "
-                        "poses are coplanar")
-
-    t = time.perf_counter()
-    rows = build_rows(win, pre)
-    w_unit = np.full(len(rows.rhs), 1.0 / win.pixel_sigma_rad)
-    bad = degenerate_features(rows.J, w_unit, row_starts(win))
-    if bad.any():
-        notes.append(f"{int(bad.sum())} feature(s) without parallax dropped")
-        win = win.subset(~bad)
-        nf = win.n_features
-        if nf == 0:
-            raise InitError("too_few_features", "no feature has parallax in the window")
-        rows = build_rows(win, pre)
-        w_unit = w_unit[: len(rows.rhs)]
-    n_unknowns = 3 * nf + 6 + 3 * estimate_ba - int(cfg.gravity_known)
-    if len(rows.rhs) < n_unknowns:
-        raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
-    model = _Model(cfg.gravity_known, gravity, estimate_ba, b_a_prior,
+    win, pre, rows, w_unit, estimate_ba = _checked_window(imu, win, cfg, timings, notes)
+    model = _Model(cfg.gravity_known, gravity, estimate_ba, np.asarray(cfg.accel_bias_prior, float),
                    cfg.accel_bias_prior_sigma if cfg.use_bias_priors else 0.0, cfg.rank_tol, cfg.linear_solver)
-    if warm is not None and cfg.refine:
-        t = time.perf_counter()
-        starts, sp = _warm_start(imu, win, warm, model, estimate_ba)
-        branch = warm.branch.removesuffix("+d")
-        timings["solve"] = (time.perf_counter() - t) * 1e3
-    else:
-        cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
-        w = w_unit
-        for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):
-            # iteratively re-weighted: 1 / (sigma |p_C|) from the last solution makes each row an
-            # angle, removing the pull of the algebraic residual towards a smaller scene
-            w = _distance_weights(win, pre, _best(win, pre, cands))
-            cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
-        timings["solve"] = (time.perf_counter() - t) * 1e3
-
-        b_g = b_g_prior
-        if cfg.estimate_gyro_bias and cfg.refine:
-            t = time.perf_counter()
-            b_g, iters = _gyro_bias(imu, win, w, model, n, nf, b_g_prior, cfg)
-            timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
-            timings["gyro_bias_iterations"] = iters
-            pre = preintegrate(imu, win.frame_t_ns, b_g)
-            _check_excitation(pre, cfg, " once the gyro bias is removed")
-            rows = build_rows(win, pre)
-            cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
-
-        if estimate_ba:
-            # the closed form with b_A free is ill-conditioned over a short window; the one with
-            # b_A at its prior is a second start for the refinement (the lower final cost wins)
-            try:
-                held, _ = _linear(win, pre, rows, w, dataclasses.replace(model, accel_bias=False))
-                cands = cands + held
-            except InitError:
-                pass
-        scored = sorted(((c, th, F0, cheirality_violations(win, pre, th, F0)) for c, th, F0 in cands),
-                        key=lambda s: s[3])
-        notes += [c.note for c, *_ in scored if c.note]
-        ok = [s for s in scored if s[3] <= cfg.max_cheirality_violations]
-        if not ok:
-            raise InitError("cheirality", f"every solution puts {100 * scored[0][3]:.0f}% of the "
-                            f"observations behind the camera")
-        branch = ok[0][0].branch
-        starts = []
-        for c, th, F0, _ in ok:
-            st = State(th[0:3].copy(), th[3:6].copy(), th[6:9].copy(), b_g.copy(), F0.copy())
-            if estimate_ba:
-                # b_A is weakly observable over a short window and the closed form's b_A carries
-                # its algebraic-error bias: start it at its prior
-                st.b_a = b_a_prior.copy()
-            starts.append(st)
-
     t = time.perf_counter()
+    if warm is not None and cfg.refine:
+        starts, sp = _warm_start(imu, win, warm, model, estimate_ba)
+        branch, closed = warm.branch.removesuffix("+d"), None
+    else:
+        starts, sp, branch, closed = _closed_form_starts(imu, win, pre, rows, w_unit, model, cfg, timings, notes)
+    timings["solve"] = (time.perf_counter() - t) * 1e3 - timings.get("gyro_bias", 0.0)
+
     use = cfg.use_bias_priors
     lay = Layout("sphere" if cfg.gravity_known else "free", estimate_ba,
                  cfg.estimate_gyro_bias and cfg.refine,
-                 (b_a_prior, cfg.accel_bias_prior_sigma if use else 0.0),
-                 (b_g_prior, cfg.gyro_bias_prior_sigma if use else 0.0))
-    if cfg.refine and warm is not None:  # from a solution: all unknowns free at once
-        ends = [gauss_newton(win, imu, starts[0], lay, gravity, cfg.max_iterations)]
-    elif cfg.refine:
-        ends = _refine_progressively(win, imu, starts, lay, cfg, gravity)
-    else:  # the closed form as it is: only linearised, for its covariance
-        ends = []
-        for st, (c, th, F0, _) in zip(starts, ok):
-            st.b_a = th[6:9].copy()
-            ends.append((st, linearize(win, imu, st, lay, gravity), 0))
-    refined = [(st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0))
-               for st, lin, iters in ends]
+                 (model.b_a_prior, cfg.accel_bias_prior_sigma if use else 0.0),
+                 (np.asarray(cfg.gyro_bias_prior, float), cfg.gyro_bias_prior_sigma if use else 0.0))
+    t = time.perf_counter()
+    st, lin, iters, rivals = _refined(imu, win, starts, closed, lay, cfg, gravity, warm is not None)
     timings["refine"] = (time.perf_counter() - t) * 1e3
-    refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
-    st, lin, iters, viol = refined[0]
-    if viol > cfg.max_cheirality_violations:
-        raise InitError("cheirality", f"the refined solution puts {100 * viol:.0f}% of the "
-                        f"observations behind the camera")
-    # another solution that fits as well (within the 95% chi-square of one degree of freedom)
-    # makes the window ambiguous; worse local minima are discarded
-    rivals = [r for r in refined[1:] if r[3] <= cfg.max_cheirality_violations
-              and r[1].cost - lin.cost < AMBIGUITY_CHI2]
 
     t = time.perf_counter()
     held = []
@@ -447,13 +344,140 @@ def _solve_window(imu: ImuSamples, win: Window, noise: ImuNoise, cfg: InitConfig
     cov_psi, cov_F0 = _covariance(win, lin, st, noise, held)
     timings["covariance"] = (time.perf_counter() - t) * 1e3
 
-    alternatives = _distinct(st, rivals, cov_psi, lay.gravity == "sphere")
-    if warm is not None:  # one start: the rivals are those of the solve it came from
-        alternatives = warm.alternatives
+    # one start from a warm solution: the rivals are those of the solve it came from
+    alternatives = warm.alternatives if warm is not None else _distinct(st, rivals, cov_psi, lay.gravity == "sphere")
     result = _assemble(win, st, lin, lay, cov_psi, cov_F0, cfg, branch + ("+d" if cfg.refine else ""),
                        sp, notes, alternatives, timings, t_start, iters)
     _quality_guards(result, cfg)
     return result
+
+
+def _checked_window(imu: ImuSamples, win: Window, cfg: InitConfig, timings: dict, notes: list):
+    """The guards before a solve (module docstring, steps 1-2): enough features and frames
+    (Theorem 1), excitation, rotation for b_A, rays not coplanar; the window preintegrated at
+    the gyro bias prior, its bearing rows, features without parallax dropped. Returns (window,
+    preintegration, rows, unit row weights, whether b_A is estimated); raises InitError."""
+    n, nf = win.n_frames, win.n_features
+    if nf == 0:
+        raise InitError("too_few_features", "no feature is observed in enough frames of the window")
+    need = min_frames(nf, cfg.gravity_known, False)
+    if n < need:
+        raise InitError("too_few_frames", f"{n} frames with {nf} feature(s): at least {need} needed "
+                        f"(gravity {'known' if cfg.gravity_known else 'unknown'}, Theorem 1)")
+    estimate_ba = cfg.estimate_accel_bias
+    if estimate_ba and n < min_frames(nf, cfg.gravity_known, True):
+        estimate_ba = False
+        notes.append(f"accel bias held at its prior: {n} frames are too few to estimate it")
+
+    t = time.perf_counter()
+    pre = preintegrate(imu, win.frame_t_ns, np.asarray(cfg.gyro_bias_prior, float))
+    timings["preintegration"] = (time.perf_counter() - t) * 1e3
+    _check_excitation(pre, cfg, "")
+    rot = rotation_span_deg(pre)
+    if estimate_ba and rot < cfg.min_rotation_deg:
+        estimate_ba = False
+        notes.append(f"accel bias held at its prior: the window rotates only {rot:.1f} deg "
+                     f"(< {cfg.min_rotation_deg} deg), b_a is unobservable")
+    if rays_coplanar(win, pre):
+        raise InitError("degenerate_geometry", "all rays lie in one plane: features and camera "
+                        "poses are coplanar")
+
+    rows = build_rows(win, pre)
+    w_unit = np.full(len(rows.rhs), 1.0 / win.pixel_sigma_rad)
+    bad = degenerate_features(rows.J, w_unit, row_starts(win))
+    if bad.any():
+        notes.append(f"{int(bad.sum())} feature(s) without parallax dropped")
+        win = win.subset(~bad)
+        if win.n_features == 0:
+            raise InitError("too_few_features", "no feature has parallax in the window")
+        rows = build_rows(win, pre)
+        w_unit = w_unit[: len(rows.rhs)]
+    n_unknowns = 3 * win.n_features + 6 + 3 * estimate_ba - int(cfg.gravity_known)
+    if len(rows.rhs) < n_unknowns:
+        raise InitError("too_few_features", f"{len(rows.rhs)} equations for {n_unknowns} unknowns")
+    return win, pre, rows, w_unit, estimate_ba
+
+
+def _closed_form_starts(imu: ImuSamples, win: Window, pre, rows, w_unit, model: _Model, cfg: InitConfig,
+                        timings: dict, notes: list):
+    """The refinement's starts from the closed form (module docstring, steps 3-6): the linear
+    solve, re-weighted by distance; the gyro bias from vision (and the solve again at it); with
+    b_A free, the solve with b_A held as a second start; candidates with too many points behind
+    the camera left out. Returns (starts, spectrum, branch, the candidates kept: (candidate,
+    theta, F0, behind-camera fraction))."""
+    cands, sp = _linear_with_fallback(win, pre, rows, w_unit, model, notes)
+    w = w_unit
+    for _ in range(cfg.reweight_passes if cfg.weight_by_distance else 0):
+        # iteratively re-weighted: 1 / (sigma |p_C|) from the last solution makes each row an
+        # angle, removing the pull of the algebraic residual towards a smaller scene
+        w = _distance_weights(win, pre, _best(win, pre, cands))
+        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
+
+    b_g = np.asarray(cfg.gyro_bias_prior, float)
+    if cfg.estimate_gyro_bias and cfg.refine:
+        t = time.perf_counter()
+        b_g, iters = _gyro_bias(imu, win, w, model, win.n_frames, win.n_features, b_g, cfg)
+        timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
+        timings["gyro_bias_iterations"] = iters
+        pre = preintegrate(imu, win.frame_t_ns, b_g)
+        _check_excitation(pre, cfg, " once the gyro bias is removed")
+        rows = build_rows(win, pre)
+        cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
+
+    if model.accel_bias:
+        # the closed form with b_A free is ill-conditioned over a short window; the one with
+        # b_A at its prior is a second start for the refinement (the lower final cost wins)
+        try:
+            held, _ = _linear(win, pre, rows, w, dataclasses.replace(model, accel_bias=False))
+            cands = cands + held
+        except InitError:
+            pass
+    scored = sorted(((c, th, F0, cheirality_violations(win, pre, th, F0)) for c, th, F0 in cands),
+                    key=lambda s: s[3])
+    notes += [c.note for c, *_ in scored if c.note]
+    ok = [s for s in scored if s[3] <= cfg.max_cheirality_violations]
+    if not ok:
+        raise InitError("cheirality", f"every solution puts {100 * scored[0][3]:.0f}% of the "
+                        f"observations behind the camera")
+    starts = []
+    for c, th, F0, _ in ok:
+        st = State(th[0:3].copy(), th[3:6].copy(), th[6:9].copy(), b_g.copy(), F0.copy())
+        if model.accel_bias:
+            # b_A is weakly observable over a short window and the closed form's b_A carries
+            # its algebraic-error bias: start it at its prior
+            st.b_a = model.b_a_prior.copy()
+        starts.append(st)
+    return starts, sp, ok[0][0].branch, ok
+
+
+def _refined(imu: ImuSamples, win: Window, starts: list, closed, lay: Layout, cfg: InitConfig,
+             gravity: float, from_warm: bool):
+    """The refinement (module docstring, step 7) of the ``starts``: from a warm solution all
+    unknowns at once; else progressively (_refine_progressively); without ``cfg.refine`` the
+    closed form itself (``closed``: its candidates), only linearised for its covariance. The
+    best end by cost among those with few points behind the camera. Returns (state,
+    linearisation, iterations, rivals: the other ends that fit as well, within AMBIGUITY_CHI2)."""
+    if cfg.refine and from_warm:
+        ends = [gauss_newton(win, imu, starts[0], lay, gravity, cfg.max_iterations)]
+    elif cfg.refine:
+        ends = _refine_progressively(win, imu, starts, lay, cfg, gravity)
+    else:
+        ends = []
+        for st, (c, th, F0, _) in zip(starts, closed):
+            st.b_a = th[6:9].copy()
+            ends.append((st, linearize(win, imu, st, lay, gravity), 0))
+    refined = [(st, lin, iters, cheirality_violations(win, lin.pre, st.theta(), st.F0))
+               for st, lin, iters in ends]
+    refined.sort(key=lambda r: (r[3] > cfg.max_cheirality_violations, r[1].cost))
+    st, lin, iters, viol = refined[0]
+    if viol > cfg.max_cheirality_violations:
+        raise InitError("cheirality", f"the refined solution puts {100 * viol:.0f}% of the "
+                        f"observations behind the camera")
+    # another solution that fits as well (within the 95% chi-square of one degree of freedom)
+    # makes the window ambiguous; worse local minima are discarded
+    rivals = [r for r in refined[1:] if r[3] <= cfg.max_cheirality_violations
+              and r[1].cost - lin.cost < AMBIGUITY_CHI2]
+    return st, lin, iters, rivals
 
 
 def _warm_start(imu: ImuSamples, win: Window, warm: InitResult, model: _Model, estimate_ba: bool):
