@@ -65,7 +65,7 @@ def test_a_restart_keeps_what_the_solver_knew(circle, monkeypatch, mode):
     loose priors (RESTART_SIGMAS, the previous recovery) knew it to 0.1 m/s; the keyframes before
     keep their smoothed estimates and covariances (a row on every frame), and the ATE stays within
     2x of the undisturbed run's (the restart cuts the tracks and the final relinearisation)."""
-    from vigraph.backends.smoother import runner
+    from vigraph.backends.smoother import factors, runner
     ds, res, clean = circle
     cls = runner.FixedLagSmoother if mode == "fixed-lag" else runner.Isam2Smoother
     _fail_update_at(monkeypatch, cls, 60, rebuild=False)
@@ -78,7 +78,7 @@ def test_a_restart_keeps_what_the_solver_knew(circle, monkeypatch, mode):
     assert np.all(np.isfinite(hit.trajectory.cov))
     row = int(np.searchsorted(hit.trajectory.t_ns, res.frame_t_ns[0] + 6_100_000_000))  # just after
     sig = {k: np.sqrt(np.diag(r.trajectory.cov[row])[6:]).max() for k, r in (("hit", hit), ("clean", clean[mode]))}
-    assert sig["hit"] < 2 * sig["clean"] and sig["hit"] < 0.5 * runner.RESTART_SIGMAS["vel"]
+    assert sig["hit"] < 2 * sig["clean"] and sig["hit"] < 0.5 * factors.RESTART_SIGMAS["vel"]
     assert ate(hit, res) < 2 * ate(clean[mode], res)
 
 
@@ -111,14 +111,14 @@ def test_one_refused_marginal_loses_only_its_own_rows(circle, monkeypatch, mode,
     batch's joint query and then its own): its rows go without a covariance ('nan' in
     states.csv) and summary.json covariance_gaps says when and why; every other row keeps its
     own, as the undisturbed run has it."""
-    from vigraph.backends.smoother import factors, runner
+    from vigraph.backends.smoother import batch_smoother, factors, incremental
     from vigraph.io.states import read_states
     ds, res, _ = circle
     cfg = run_cfg(pixel=res.pixel_noise, mode=mode)
     clean = run(ds, cfg)
     bad = 40 if mode == "isam2" else 81  # (the batch's keyframes are every frame)
-    key = runner.X(bad)
-    real = (runner.keyframe_covariance, factors.joint_covariances)
+    key = incremental.X(bad)
+    real = (incremental.keyframe_covariance, factors.joint_covariances)
 
     class Refusing:
         """A marginals object refusing ``key``."""
@@ -134,8 +134,9 @@ def test_one_refused_marginal_loses_only_its_own_rows(circle, monkeypatch, mode,
             if key in keys:
                 raise RuntimeError(INJECTED)
             return self.m.jointMarginalCovariance(keys)
-    monkeypatch.setattr(runner, "keyframe_covariance", lambda s, j, nav: real[0](Refusing(s), j, nav))
-    monkeypatch.setattr(runner, "joint_covariances", lambda m, js, missing=None: real[1](Refusing(m), js, missing))
+    monkeypatch.setattr(incremental, "keyframe_covariance", lambda s, j, nav: real[0](Refusing(s), j, nav))
+    for module in (incremental, batch_smoother):
+        monkeypatch.setattr(module, "joint_covariances", lambda m, js, missing=None: real[1](Refusing(m), js, missing))
     hit = run(ds, cfg, tmp_path / "run")
     gaps = hit.summary["covariance_gaps"]
     assert len(gaps) == 1 and INJECTED in gaps[0]["why"]

@@ -173,7 +173,7 @@ def test_run_cli_and_refusing_to_overwrite(tmp_path):
 
 
 def test_keyframe_policies(tmp_path):
-    from vigraph.backends.smoother.runner import select_keyframes
+    from vigraph.backends.smoother.incremental import select_keyframes
     from vigraph.config import SmootherConfig
     _, res = dataset(tmp_path, "msckf-circle", duration=3.0)
     n = res.tracks.n_frames
@@ -203,7 +203,7 @@ def test_isam2_horizon_marginalises_without_losing_accuracy(tmp_path):
     """iSAM2 with a horizon (isam2_horizon_s) marginalises the keyframes older than it: no
     failure, a covariance on every row, and the ATE of the unbounded solver (within 30%: the
     marginals' fixed linearisation; 0.0198 against 0.0199 m on 60 s with 20 s)."""
-    from vigraph.backends.smoother.runner import ISAM2_HORIZON_STEP_S
+    from vigraph.backends.smoother.isam2 import ISAM2_HORIZON_STEP_S
     assert ISAM2_HORIZON_STEP_S < 40.0 - 8.0
     ds, res = dataset(tmp_path, "msckf-circle", duration=40.0, seed=5)  # one marginalisation every 30 s
     runs = {h: run(ds, run_cfg(pixel=res.pixel_noise, isam2_horizon_s=h)) for h in (0.0, 8.0)}
@@ -248,11 +248,11 @@ def test_a_refused_marginal_is_retried_on_the_whole_graph(tmp_path, monkeypatch,
     fixed-lag: the same Gaussian eliminated in two orderings (rounding ~ cond * eps, cond < 1e8:
     1e-6; 4e-9 here). iSAM2: its Bayes tree keeps cached linear factors, which a fresh
     linearisation at its linearisation point reproduces only to a few % (4.6% here): 10%."""
-    from vigraph.backends.smoother import runner
+    from vigraph.backends.smoother import incremental
     ds, res = dataset(tmp_path, "msckf-circle", duration=10.0, seed=4)
     cfg = run_cfg(pixel=res.pixel_noise, mode=mode)
     clean = run(ds, cfg)
-    original = runner.keyframe_covariance
+    original = incremental.keyframe_covariance
     refused = set()
 
     def refusing(solver, j, nav):
@@ -261,7 +261,7 @@ def test_a_refused_marginal_is_retried_on_the_whole_graph(tmp_path, monkeypatch,
             raise RuntimeError("Indeterminate linear system detected (injected)")
         return original(solver, j, nav)
 
-    monkeypatch.setattr(runner, "keyframe_covariance", refusing)
+    monkeypatch.setattr(incremental, "keyframe_covariance", refusing)
     hit = run(ds, cfg)
     s = hit.summary["backend_stats"]
     assert refused and s["covariances_retried"] == len(refused) and s["covariance_failures"] == 0

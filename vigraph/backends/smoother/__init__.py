@@ -1,7 +1,8 @@
 """GTSAM smoother seeded by the closed form: IMU preintegration (CombinedImuFactor) and smart
 projection factors in iSAM2, an incremental fixed-lag smoother, or a batch Levenberg-Marquardt
-solve (runner.py: the strategies; factors.py: the factors; linear.py: the same factors
-linearised once, for graph-msckf). This package is the only place in vigraph that imports
+solve (runner.py: the back-end; isam2.py, fixed_lag.py, batch_smoother.py: the strategies, the
+first two on incremental.py's shared loop; factors.py: the factors; linear.py: the same
+factors linearised once, for graph-msckf). This package is the only place in vigraph that imports
 gtsam; importing it does not (the registration below loads runner.py when the back-end runs)."""
 
 from ..base import BackendInput, BackendOutput, register_backend

@@ -42,7 +42,7 @@ from ...standstill import at_rest
 from .calibration import C, CameraCalibration
 
 
-# Priors of a restart after a failure (relative to the last good state; runner.py): also the
+# Priors of a restart after a failure (relative to the last good state; incremental.py): also the
 # least information a bias has, which sets the bias random walks' floor below.
 RESTART_SIGMAS = dict(rot=0.01, pos=0.05, vel=0.1, ba=0.05, bg=0.005)
 # GTSAM's Cholesky (4.3) takes a frontal block as indeterminate when a pivot keeps less than
@@ -80,7 +80,7 @@ def bias_walks(noise: ImuNoise) -> tuple[dict, dict]:
 # its absolute information 1 / s_abs^2 of a diagonal ~1 / s_tie^2: it fails once
 # s_abs > 2^12 s_tie (0.2 m with EuRoC's accelerometer at 0.1 s keyframes). iSAM2 keeps the
 # position uncertainty of its horizon's boundary, fixed-lag that of the oldest keyframe its
-# window keeps, below GAUGE_MARGIN of that (runner.py, IncrementalSmoother._gauge_anchor).
+# window keeps, below GAUGE_MARGIN of that (incremental.py, IncrementalSmoother._gauge_anchor).
 GAUGE_MARGIN = 0.25
 # The information [1/rad^2, 1/m^2] of the gauge anchor's free directions (rotation, and the
 # position directions already below the cap): ~nothing, for a positive-definite noise model.
@@ -267,7 +267,7 @@ def joint_prior(keys: list, values, cov: np.ndarray):
     """One Gaussian prior on several variables at once - ``keys`` (Pose3, Vector or ConstantBias
     variables) at their ``values`` - with the joint covariance ``cov`` over their GTSAM tangents
     in that order (a Pose3's [rotation, translation], body frame): what a restarted solver is
-    told of a keyframe from the marginal of the graph it replaces (runner.py, a restart keeps
+    told of a keyframe from the marginal of the graph it replaces (incremental.py, a restart keeps
     the correlations the separate priors would drop). Error per block: Log(x0^-1 x) for a
     pose (Jacobian LogmapDerivative), x - x0 for the others (identity)."""
     kinds, means, dims = [], [], []
@@ -597,7 +597,7 @@ class KeyframeFactors:
         """The body pose (Pose3) that projects the world points ``points`` (n, 3) onto the
         measured pixels ``z`` (n, 2: :meth:`observations`' raw or undistorted) through the
         camera, by Levenberg-Marquardt from ``pose0`` with a Huber loss at the outlier threshold:
-        a keyframe's pose from vision where the IMU measured nothing (runner.py: the
+        a keyframe's pose from vision where the IMU measured nothing (incremental.py: the
         prediction across a gap). None when fewer than RESECTION_MIN_POINTS points are inliers of
         the result or it does not converge."""
         if len(points) < RESECTION_MIN_POINTS:

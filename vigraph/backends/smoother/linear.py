@@ -17,7 +17,7 @@ from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajector
 from ..graph_msckf.info_window import information_sqrt
 from ..seed import JOINT_BA, JOINT_BG, JOINT_POS, JOINT_TH, JOINT_VEL, Seed
 from .factors import KeyframeFactors, bias, pose, world_covariance
-from .runner import select_keyframes
+from .incremental import select_keyframes
 
 
 def joint_prior(seed: Seed, keys) -> tuple:
