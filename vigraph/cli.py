@@ -627,13 +627,18 @@ def _config_options(p, cls_name: str, example: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of every subcommand (back-end choices from the registry)."""
-    from .backends import backend_names, get_backend
-    from .config import SIM_PRESETS, STANDARD_GRAVITY, SmootherConfig, allowed_values
-    from .io.rosbag_write import GT_KINDS
     p = _Parser(prog="vigraph", description="Visual-inertial navigation research toolkit.")
     p.add_argument("--version", action="version", version=f"vigraph {__version__}")
     sub = p.add_subparsers(dest="command", parser_class=_Parser)
+    for add in (_add_simulate, _add_init, _add_track, _add_run, _add_to_bag, _add_eval, _add_compare,
+                _add_batch, _add_demo):
+        add(sub)
+    return p
 
+
+def _add_simulate(sub) -> None:
+    """`vigraph simulate`: a simulated dataset."""
+    from .config import SIM_PRESETS
     s = sub.add_parser("simulate", help="simulate a dataset in the ASL layout")
     s.add_argument("--scenario", required=True,
                    help="seed-random | msckf-circle | replay:<ground-truth file>")
@@ -648,6 +653,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     s.set_defaults(func=cmd_simulate)
 
+
+def _add_init(sub) -> None:
+    """`vigraph init`: the closed form on successive windows."""
+    from .config import STANDARD_GRAVITY
     i = sub.add_parser("init", help="closed-form initialisation on successive windows")
     i.add_argument("dataset", help="ASL dataset folder (images or mav0/cam0/tracks.csv) or ROS bag")
     i.add_argument("--out", required=True, help="init.csv to write")
@@ -665,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     i.set_defaults(func=cmd_init)
 
+
+def _add_track(sub) -> None:
+    """`vigraph track`: KLT tracks of cam0."""
     k = sub.add_parser("track", help="KLT feature tracking of cam0 images -> tracks.csv")
     k.add_argument("dataset", help="ASL dataset folder with mav0/cam0/data/*.png, or ROS bag")
     k.add_argument("--out", required=True, help="tracks.csv to write")
@@ -679,6 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
     k.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     k.set_defaults(func=cmd_track)
 
+
+def _add_run(sub) -> None:
+    """`vigraph run`: a dataset to a run folder."""
+    from .backends import backend_names, get_backend
+    from .config import SmootherConfig, allowed_values
     r = sub.add_parser("run", help="closed-form init + back-end on a dataset -> a run directory")
     r.add_argument("dataset", help="ASL dataset folder (images or mav0/cam0/tracks.csv) or ROS bag "
                    "(.bag, .db3, .mcap or a ROS 2 bag folder)")
@@ -703,6 +720,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP + " (--out and the --viz file)")
     r.set_defaults(func=cmd_run)
 
+
+def _add_to_bag(sub) -> None:
+    """`vigraph to-bag`: a dataset as a ROS bag."""
+    from .io.rosbag_write import GT_KINDS
     o = sub.add_parser("to-bag", help="write a dataset with images as a ROS bag (for systems that read bags)")
     o.add_argument("dataset", help="ASL dataset folder with cam0 images")
     o.add_argument("--out", required=True, help="NAME.bag (ROS 1) or a folder name (ROS 2 bag)")
@@ -719,16 +740,25 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     o.set_defaults(func=cmd_to_bag)
 
+
+def _add_eval(sub) -> None:
+    """`vigraph eval`: a run against ground truth."""
     e = sub.add_parser("eval", help="evaluate a run (or init.csv) against ground truth")
     e.add_argument("estimate", help="run directory, trajectory file (TUM/EuRoC csv) or init.csv")
     _eval_options(e)
     e.set_defaults(func=cmd_eval)
 
+
+def _add_compare(sub) -> None:
+    """`vigraph compare`: runs against ground truth, a report."""
     c = sub.add_parser("compare", help="compare runs against ground truth: Markdown + HTML report")
     c.add_argument("runs", nargs="+", help="run directories or trajectory files")
     _eval_options(c)
     c.set_defaults(func=cmd_compare)
 
+
+def _add_batch(sub) -> None:
+    """`vigraph batch`: a matrix of runs."""
     b = sub.add_parser("batch", help="datasets x back-ends x seeds from a MATRIX.yaml, then reports",
                        description=_batch_doc(), formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("matrix", help="MATRIX.yaml (the format above; an example: examples/batch_matrix.yaml)")
@@ -738,13 +768,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--dask", metavar="ADDRESS", help="an existing Dask scheduler, e.g. tcp://host:8786")
     b.set_defaults(func=cmd_batch)
 
+
+def _add_demo(sub) -> None:
+    """`vigraph demo`: the built-in scenario end to end."""
     d = sub.add_parser("demo", help="run the built-in simulated scenario end to end")
     d.add_argument("--duration", type=float, default=30.0, help="seconds of the scenario to simulate (default 30)")
     d.add_argument("--seed", type=int, default=0, help="the simulation's random seed (noise, features; default 0)")
     d.add_argument("--out", help="folder for the demo's outputs (default: a temporary folder)")
     d.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     d.set_defaults(func=cmd_demo)
-    return p
 
 
 def main(argv: list[str] | None = None, exiting: bool = False) -> int:

@@ -596,39 +596,13 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     """The run from its tracks on (a FeatureTracks, or the StreamedTracks of a tracker still
     running: vigraph.frontends.track_stream): initialisation, back-end, summary (with ``extra``'s
     entries)."""
-    auto = clock_auto(cfg)
     memory = {"load": _memory()}
-    t = time.perf_counter()
     bar = None
     if progress:
         from .progress import bar as make_bar
         bar = lambda it: make_bar(it, desc=f"{cfg.backend}")  # noqa: E731
-    # the automatic clock: initialised as with the offset fixed at 0, then tested; estimated
-    # (initialised again, searching it) only when the test tells it apart from 0
-    probe = None
-    if auto:
-        first, last = _time_range(ds, tracks, with_estimate(cfg, False))
-        inp, search = backend_input(ds, with_estimate(cfg, False), tracks, first, last, bar)
-        probe = probe_clock(ds, tracks, cfg, search, last)
-    cfg, clock = decide_clock(cfg, probe)
-    if not auto or cfg.camera.estimate_time_offset:
-        first, last = _time_range(ds, tracks, cfg)
-        # after a closed-form start the windows before the one that passed at 0 fail again: the
-        # estimating initialisation starts at that one (or the first the search span lets it)
-        closed = probe is not None and search.result.branch != "standstill"
-        start = max(first, search.frame if closed else first)
-        shared = 0  # windows of the first search the estimating one did not solve again
-        if closed and start == probe_start(ds, tracks, cfg, search):
-            # the clock's test searched the offset on these windows, as this would: its result
-            # (its first window being the first search's last)
-            est, shared = probe, int(start == search.frame)
-            inp = input_from(ds, cfg, tracks, est, last, bar)
-        else:
-            inp, est = backend_input(ds, cfg, tracks, start, last, bar)
-        if start > first:  # the windows solved in all
-            est = dataclasses.replace(est, tried=search.tried + est.tried - shared,
-                                      reasons=dict(Counter(search.reasons) + Counter(est.reasons)))
-        search = est
+    t = time.perf_counter()
+    cfg, clock, probe, inp, search, (first, last) = _initialise(ds, cfg, tracks, bar)
     init = search.result
     timings["init_s"] = time.perf_counter() - t
     waited_init = getattr(tracks, "waited_s", None)  # streamed: the initialisation's wait for frames
@@ -670,12 +644,69 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
                    odometry=odometry, loops=edges)
         timings["viz_s"] = time.perf_counter() - t
     traj = out_b.trajectory
-    duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
     start = int(tracks.frame_t_ns[0])  # the data's first frame (the times below count from it)
     t = time.perf_counter()
     diverged = divergence(traj, inp.imu, cfg.gravity, start)
     timings["divergence_check_s"] = time.perf_counter() - t
-    summary = {
+    summary = _run_summary(ds, cfg, spec, inp, out_b, init, search, probe, clock, offset, refined, warmup,
+                           (first, last), start, diverged, timings, started, memory, imu_noise, klt_stats, streamed)
+    if loops is not None:
+        summary["loops"] = loops.summary()
+    summary.update(extra)
+    blind = blind_stretches(tracks.frame_t_ns, tracks.frame_idx, inp.first_frame, inp.last_frame, start)
+    for b in blind:
+        warnings.warn(f"{b['kind']} for {b['length_s'] * 1e3:.0f} ms at {b['t_s']:.2f} s: {b['done']}", VigraphWarning,
+                      stacklevel=2)
+    summary["gaps"] = sorted(list(summary.get("gaps", [])) + blind, key=lambda g: g["t_s"])
+    t_f = inp.tracks.frame_t_ns
+    return RunResult(traj, init, summary, None, out_b.keyframes, cfg, odometry,
+                     None if loops is None else tuple((int(t_f[lp.query]), int(t_f[lp.match]), lp) for lp in loops.loops))
+
+
+def _initialise(ds: Dataset, cfg: RunConfig, tracks, bar):
+    """The initialisation and the back-end's input. With the automatic clock: initialised as with
+    the offset fixed at 0, then tested; estimated (initialised again, searching it) only when the
+    test tells it apart from 0. Returns (the configuration the clock decided, the clock's mode,
+    the test's search (None without it), the BackendInput, the initialisation's search, the
+    frame range (first, last))."""
+    probe = None
+    auto = clock_auto(cfg)
+    if auto:
+        first, last = _time_range(ds, tracks, with_estimate(cfg, False))
+        inp, search = backend_input(ds, with_estimate(cfg, False), tracks, first, last, bar)
+        probe = probe_clock(ds, tracks, cfg, search, last)
+    cfg, clock = decide_clock(cfg, probe)
+    if not auto or cfg.camera.estimate_time_offset:
+        first, last = _time_range(ds, tracks, cfg)
+        # after a closed-form start the windows before the one that passed at 0 fail again: the
+        # estimating initialisation starts at that one (or the first the search span lets it)
+        closed = probe is not None and search.result.branch != "standstill"
+        start = max(first, search.frame if closed else first)
+        shared = 0  # windows of the first search the estimating one did not solve again
+        if closed and start == probe_start(ds, tracks, cfg, search):
+            # the clock's test searched the offset on these windows, as this would: its result
+            # (its first window being the first search's last)
+            est, shared = probe, int(start == search.frame)
+            inp = input_from(ds, cfg, tracks, est, last, bar)
+        else:
+            inp, est = backend_input(ds, cfg, tracks, start, last, bar)
+        if start > first:  # the windows solved in all
+            est = dataclasses.replace(est, tried=search.tried + est.tried - shared,
+                                      reasons=dict(Counter(search.reasons) + Counter(est.reasons)))
+        search = est
+    return cfg, clock, probe, inp, search, (first, last)
+
+
+def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, probe, clock: str, offset: float,
+                 refined, warmup, frame_range, start: int, diverged, timings: dict, started: float, memory: dict,
+                 imu_noise: dict, klt_stats, streamed) -> dict:
+    """summary.json's entries of a run (docs/architecture.md "Run folder"): what ran, on what
+    frames, the initialisation, the clock, times, memory, the back-end's stats and the features'
+    source; ``start`` the data's first frame [ns], the times count from it."""
+    traj = out_b.trajectory
+    first, last = frame_range
+    duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
+    return {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend, **spec.settings(inp.config),
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
@@ -703,17 +734,6 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
             "rss_mb_by_frame": klt_stats.rss_mb_by_frame,
             "streamed": streamed},
     }
-    if loops is not None:
-        summary["loops"] = loops.summary()
-    summary.update(extra)
-    blind = blind_stretches(tracks.frame_t_ns, tracks.frame_idx, inp.first_frame, inp.last_frame, start)
-    for b in blind:
-        warnings.warn(f"{b['kind']} for {b['length_s'] * 1e3:.0f} ms at {b['t_s']:.2f} s: {b['done']}", VigraphWarning,
-                      stacklevel=2)
-    summary["gaps"] = sorted(list(summary.get("gaps", [])) + blind, key=lambda g: g["t_s"])
-    t_f = inp.tracks.frame_t_ns
-    return RunResult(traj, init, summary, None, out_b.keyframes, cfg, odometry,
-                     None if loops is None else tuple((int(t_f[lp.query]), int(t_f[lp.match]), lp) for lp in loops.loops))
 
 
 def corrected(traj: Trajectory, edges: list):
