@@ -121,10 +121,8 @@ def cmd_demo(args) -> int:
                   f"{e['gravity_direction_error_deg']['median']:.2f} deg, velocity error {velocity_text(e)}")
         ev = evaluate(res.trajectory, result.ground_truth, "posyaw", name=label)
         evals.append(ev)
-        a = ev.metrics["ate"]["translation"]
-        print(f"{label}: ATE rmse {a['rmse'] * 1000:.1f} mm over {ev.metrics['path_length_m']:.1f} m "
-              f"({ev.metrics['ate_pct_of_distance']:.3f}% of the distance), "
-              f"{res.summary['realtime_factor']:.1f}x real time -> {base / label}")
+        # in metres, as eval, compare and the report give it
+        print(f"{label}: {ate_text(ev.metrics)}, {res.summary['realtime_factor']:.1f}x real time -> {base / label}")
     with atomic_directory(base / "report", "compare", overwrite=True) as tmp:
         md, html_path = write_report(evals, tmp, title="vigraph demo: smoother versus MSCKF",
                                      gt_name=str(dataset),
