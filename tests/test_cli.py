@@ -1,6 +1,7 @@
 """The console script: subcommands, one-line errors with exit code 2, atomic outputs."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -437,3 +438,46 @@ def test_kill_is_taken_as_ctrl_c(tmp_path, signame):
     assert p.returncode == 128 + sig, err
     assert err.strip().splitlines()[-1] == f"vigraph: terminated ({signame})"
     assert not out.exists() and not [q for q in tmp_path.iterdir() if q.name not in ("ds",)]
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads processes from /proc (Linux)")
+def test_workers_end_with_a_parent_killed_outright(tmp_path):
+    """SIGKILL of a command (nothing of its own can clean up): its pool's workers and a child of
+    start_process (the tracker's way) see the parent gone and end within a few checks
+    (process_pool.PARENT_CHECK_S), instead of working on for nobody (issue 44: a killed render
+    left its workers)."""
+    import os
+    import signal
+    import time
+    from vigraph import process_pool
+    script = (
+        "import os, sys, time\n"
+        "from vigraph.process_pool import WorkerPool, start_process\n"
+        "if __name__ == '__main__':\n"
+        "    pool = WorkerPool(1).__enter__()\n"
+        "    fut = pool.submit(os.getpid)\n"
+        "    child = start_process(time.sleep, (600,))\n"
+        "    print(fut.result(), child.pid, flush=True)\n"
+        "    pool.submit(time.sleep, 600)\n"
+        "    time.sleep(600)\n")
+    (tmp_path / "parent.py").write_text(script)
+    p = subprocess.Popen([sys.executable, str(tmp_path / "parent.py")], stdout=subprocess.PIPE, text=True)
+    pids = [int(x) for x in p.stdout.readline().split()]
+    assert len(pids) == 2 and all(_alive(q) for q in pids)
+    p.send_signal(signal.SIGKILL)
+    p.wait(30)
+    deadline = time.time() + 10 * process_pool.PARENT_CHECK_S + 5
+    while any(_alive(q) for q in pids) and time.time() < deadline:
+        time.sleep(0.1)
+    left = [q for q in pids if _alive(q)]
+    for q in left:
+        os.kill(q, signal.SIGKILL)
+    assert not left
+
+
+def _alive(pid: int) -> bool:
+    """A live process (a zombie, waiting for its reaper, is not)."""
+    try:
+        return open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False

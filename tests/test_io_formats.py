@@ -182,3 +182,28 @@ def test_a_killed_runs_temporary_folder_goes_with_the_next_run(tmp_path):
         (tmp / "summary.json").write_text("{}")
     assert not stale.exists() and live.exists() and users.exists()
     assert (tmp_path / "run" / "summary.json").exists()
+
+
+def test_a_killed_writes_temporary_file_and_a_finished_swaps_old_output_go_later(tmp_path):
+    """The same for a file written by atomic_write (tracks.csv, init.csv: ``.<name>.<pid>.<x>.tmp``)
+    and for a replaced output's ``.<name>.old-<pid>`` (killed between its two renames): removed by
+    the next write of that target once the process is gone - the old output only when the new
+    one is in place (else it is all there is), another target's never."""
+    import subprocess
+    import sys
+    from vigraph.io.atomic import remove_stale, write_text_atomic
+    p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = int(p.stdout)
+    stale = tmp_path / f".tracks.csv.{dead}.abc123.tmp"
+    live = tmp_path / f".tracks.csv.{os.getpid()}.def456.tmp"
+    other = tmp_path / f".tracks.csv.5.{dead}.ghi789.tmp"  # the target "tracks.csv.5"'s
+    for f in (stale, live, other):
+        f.write_text("x")
+    write_text_atomic(tmp_path / "tracks.csv", "a,b\n")
+    assert not stale.exists() and live.exists() and other.exists()
+    assert (tmp_path / "tracks.csv").read_text() == "a,b\n"
+    old = tmp_path / f".run.old-{dead}"
+    old.mkdir()
+    assert remove_stale(tmp_path / "run") == [] and old.exists()  # the new output never arrived
+    (tmp_path / "run").mkdir()
+    assert remove_stale(tmp_path / "run") == [old] and not old.exists()

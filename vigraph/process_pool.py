@@ -82,9 +82,31 @@ def blas_share(processes: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, processes))
 
 
+# How often a worker checks that its parent is alive [s] (_exit_with_parent).
+PARENT_CHECK_S = 0.5
+
+
+def _exit_with_parent() -> None:
+    """End this worker when its parent is gone (killed outright, SIGKILL: no clean-up of its own
+    ran, and a pool's or a tracker's child would otherwise work on for nobody, issue 44 item 5):
+    a daemon thread that sees the process re-parented. What the worker had half-written in the
+    parent's temporary folder the next command to that output removes (io/atomic.py)."""
+    import os
+    import threading
+    import time
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_CHECK_S)
+        os._exit(1)
+    threading.Thread(target=watch, name="vigraph-parent-watch", daemon=True).start()
+
+
 def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int) -> None:
     import warnings
     from .errors import show_warning
+    _exit_with_parent()
     warnings.showwarning = show_warning  # one line, as the CLI's (a spawned child starts without it)
     for s in (signal.SIGTERM, signal.SIGHUP):  # a forked child has the parent's handler: it ends at once
         signal.signal(s, signal.SIG_DFL)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import shutil
 import tempfile
 from contextlib import contextmanager
@@ -32,7 +33,8 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
     """Open a temporary file next to ``path``; on success rename it onto ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    remove_stale(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; use the usual mode
         with os.fdopen(fd, mode, encoding=None if "b" in mode else encoding,
@@ -74,17 +76,24 @@ def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) ->
     write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
 
 
-def remove_stale_folders(target: Path) -> list[Path]:
-    """Remove the temporary siblings of ``target`` that a killed run left (the kernel's
-    out-of-memory killer, SIGKILL: no clean-up ran): named ``.<target>.<pid>.<random>.tmp`` by
-    :func:`atomic_directory`, of a process that is gone. Another live run's are kept."""
+def remove_stale(target: Path) -> list[Path]:
+    """Remove the temporary siblings of ``target`` that a killed command left (the kernel's
+    out-of-memory killer, SIGKILL: no clean-up ran): ``.<target>.<pid>.<random>.tmp``, a
+    folder of :func:`atomic_directory` or a file of :func:`atomic_write`, and a replaced
+    output's ``.<target>.old-<pid>`` once ``target`` is in place, each of a process that is
+    gone. Another live command's are kept; so is an old output whose replacement never
+    arrived (killed between the two renames: it is all there is)."""
     removed = []
     prefix = f".{target.name}."
-    for p in target.parent.glob(f".{glob.escape(target.name)}.*.tmp"):
-        pid = p.name[len(prefix):].split(".", 1)[0]
-        if p.is_dir() and not p.is_symlink() and pid.isdigit() and not _alive(int(pid)):
-            shutil.rmtree(p, ignore_errors=True)
-            removed.append(p)
+    for p in target.parent.glob(f".{glob.escape(target.name)}.*"):
+        m = re.fullmatch(r"(\d+)\.[^.]+\.tmp|old-(\d+)", p.name[len(prefix):])
+        if m is None or (m[2] and not target.exists()):
+            continue
+        pid = m[1] or m[2]
+        if p.is_symlink() or _alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        removed.append(p)
     return removed
 
 
@@ -109,11 +118,11 @@ def atomic_directory(target: str | Path, command: str, overwrite: bool = False,
     command) before the work and again before the swap; the old folder is removed only after
     the new one is in place. A run that ends by an exception (Ctrl-C, out of memory) removes its
     temporary folder; one killed outright leaves it, and the next run at ``target`` removes it
-    (:func:`remove_stale_folders`).
+    (:func:`remove_stale`).
     """
     target = check_output(target, command, overwrite, inputs)
     target.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_folders(target)
+    remove_stale(target)
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp"))
     try:
         os.chmod(tmp, 0o777 & ~_umask())
