@@ -102,7 +102,7 @@ def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
 
 
 def _solve(imu, tracks, camera, noise, cfg: InitConfig, frames: np.ndarray, gravity: float) -> InitResult:
-    win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features)
+    win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features, imu)
     return try_initialize(imu, win, noise, cfg, gravity)
 
 
@@ -147,7 +147,8 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
     seen: dict[float, float] = {}  # offset -> residual
 
     def window(d: float):
-        return make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features)
+        return make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length,
+                           cfg.max_features, imu)
 
     # one set of observations for every d: the inliers of the solution at 0 (a robust solve per d
     # would let the outlier test absorb the clock error, and rho(d) would not be one curve)

@@ -108,8 +108,9 @@ def hypothesis_test(J, H, rhs, w, obs_starts, bearing, obs_frame, theta, P, R, R
                     sigma, thr, irls_steps, cauchy, ridge):
     """robust._test of one hypothesis theta (9,) over the window's rows (J (2m, 3), H (2m, 9),
     rhs (2m,), unit weights w (2m,); observation i's rows 2i, 2i + 1; feature f's observations
-    obs_starts[f] to obs_starts[f + 1]); P (n, 3) the frames' positions and R (n, 3, 3) their
-    rotations under theta, R_CB and c_off = R_CB p_BC the camera. Per feature: ``irls_steps``
+    obs_starts[f] to obs_starts[f + 1]); P (q, 3) and R (q, 3, 3) the body positions under theta
+    and rotations the observations are seen from, observation i's at obs_frame[i]
+    (linear_system.observation_poses), R_CB and c_off = R_CB p_BC the camera. Per feature: ``irls_steps``
     Cauchy-reweighted fits of F0 (weights 1 / (1 + (e / cauchy)^2) + 1e-6), the observations
     within ``thr`` kept, F0 fitted once more to them, its errors tested again. Returns (inlier
     observations (m,), the sum of the inliers' e^2)."""

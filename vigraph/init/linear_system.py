@@ -35,7 +35,7 @@ import numpy as np
 
 from ..arrays import kernel_array
 from ..geometry import skew, tangent_basis
-from .preintegration import Preintegrated
+from .preintegration import Preintegrated, at_rows
 from .window import Window
 
 # A feature whose normal block has (min / max eigenvalue) below this has (nearly) parallel
@@ -65,11 +65,14 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
     observation i is row c * i + j."""
     from .kernels import bearing_rows  # numba: compiled (or loaded) at the first window
     R_CB = win.T_B_C[:3, :3].T
-    Q = R_CB @ np.swapaxes(pre.R, 1, 2)  # (n, 3, 3)
     U = tangent_basis(win.bearing) if U is None else U  # (m, c, 3)
+    rs = at_rows(win, pre)
+    if rs is None:
+        Q, at, dt, S, M = R_CB @ np.swapaxes(pre.R, 1, 2), win.obs_frame, pre.dt, pre.S, pre.M  # Q (n, 3, 3)
+    else:  # a rolling shutter: each observation at its row's time
+        Q, at, dt, S, M = R_CB @ np.swapaxes(rs.R, 1, 2), np.arange(len(U)), rs.dt, rs.S, rs.M
     c = kernel_array
-    J, H, rhs = bearing_rows(c(U), c(Q), c(win.obs_frame, np.int64), c(pre.dt), c(pre.S), c(pre.M),
-                             c(R_CB @ win.T_B_C[:3, 3]))
+    J, H, rhs = bearing_rows(c(U), c(Q), c(at, np.int64), c(dt), c(S), c(M), c(R_CB @ win.T_B_C[:3, 3]))
     return Rows(J, H, rhs, U, Q)
 
 
@@ -99,13 +102,24 @@ def frame_positions(pre: Preintegrated, theta: np.ndarray) -> np.ndarray:
             - pre.M @ theta[6:9])
 
 
+def observation_poses(win: Window, pre: Preintegrated, theta: np.ndarray):
+    """(P (q, 3), R (q, 3, 3), index (m,)): the body's positions and rotations in B0 the
+    observations are seen from, for theta = [V0, g, b_A], and each observation's row in them:
+    the frames' (q = n, index the observation's frame) or, with a rolling shutter, each
+    observation's own at its row's time (q = m, preintegration.at_rows)."""
+    rs = at_rows(win, pre)
+    if rs is None:
+        return frame_positions(pre, theta), pre.R, win.obs_frame
+    P = rs.dt[:, None] * theta[0:3] + 0.5 * rs.dt[:, None] ** 2 * theta[3:6] + rs.S - rs.M @ theta[6:9]
+    return P, rs.R, np.arange(len(rs.dt))
+
+
 def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A])."""
-    k = win.obs_frame
-    P = frame_positions(pre, theta)
+    P, R, k = observation_poses(win, pre, theta)
     R_CB = win.T_B_C[:3, :3].T
     d = F0[win.obs_feature] - P[k]
-    return (d[:, None, :] @ pre.R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
+    return (d[:, None, :] @ R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
 
 
 @dataclass(frozen=True, eq=False)

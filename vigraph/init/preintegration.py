@@ -30,7 +30,7 @@ import numpy as np
 
 from ..arrays import kernel_array
 from ..errors import ImuError, InitError
-from ..geometry import skew
+from ..geometry import skew, so3_exp
 from ..inertial import integrate_rotations, interp_readings
 from ..types import ImuNoise, ImuSamples
 
@@ -109,6 +109,41 @@ def preintegrate(imu: ImuSamples, frame_t_ns: np.ndarray, b_g=None) -> Preintegr
     f_grid, V, S, VM, M = integrate_forces(c(R), c(Rm), c(a_g), c(a_m), c(h), c(fi, np.int64))
     dt = (frame_t_ns - t0).astype(float) * 1e-9
     return Preintegrated(dt, R[fi], S, M, grid, R, f_grid, b_g, fi, V, VM, Rm, a_m, w_g, w_m, h)
+
+
+@dataclass(frozen=True, eq=False)
+class RowStates:
+    """The preintegrated quantities at each observation's own time t_k + d (a rolling shutter's
+    row delay d after its frame k, :func:`at_rows`): dt (m,), R (m, 3, 3), S (m, 3), M (m, 3, 3),
+    as Preintegrated's at the frames."""
+
+    dt: np.ndarray
+    R: np.ndarray
+    S: np.ndarray
+    M: np.ndarray
+
+
+def at_rows(win, pre: Preintegrated) -> RowStates | None:
+    """The window's observations at their rows' times (docs/closed_form.md "Rolling shutter"),
+    None for a global shutter (Window.obs_dt None). From frame k over the row delay d, with the
+    gyro w and the accelerometer a read halfway (Window.obs_imu) and the preintegration's b_g:
+
+        R = R_k Exp((w - b_g) d),   dt = dt_k + d,
+        S = S_k + d V_k + d^2/2 R_k a,   M = M_k + d VM_k + d^2/2 R_k
+
+    (S and M to second order in d: S'' = R a, M'' = R; d <= the readout, ~15-30 ms). The
+    closed form's rows keep their form, with the coefficients of V0, g and b_A taken at each
+    row's time: dt, dt^2 / 2 and M, so the readout is not read as a clock offset."""
+    if win.obs_dt is None:
+        return None
+    k = win.obs_frame
+    d = np.asarray(win.obs_dt, float)
+    Rk = pre.R[k]
+    R = Rk @ so3_exp((win.obs_imu[:, :3] - pre.b_g) * d[:, None])
+    f = np.einsum("mij,mj->mi", Rk, win.obs_imu[:, 3:])
+    S = pre.S[k] + d[:, None] * pre.V[k] + 0.5 * (d * d)[:, None] * f
+    M = pre.M[k] + d[:, None, None] * pre.VM[k] + 0.5 * (d * d)[:, None, None] * Rk
+    return RowStates(pre.dt[k] + d, R, S, M)
 
 
 @dataclass(frozen=True, eq=False)

@@ -37,7 +37,7 @@ from ..config import InitConfig
 from ..errors import InitError
 from ..geometry import cross
 from ..types import ImuSamples
-from .linear_system import RIDGE, build_rows, camera_points, frame_positions, row_starts
+from .linear_system import RIDGE, build_rows, camera_points, observation_poses, row_starts
 from .preintegration import preintegrate
 from .window import Window
 
@@ -138,10 +138,10 @@ def _test(win: Window, pre, rows, starts, w, theta: np.ndarray, thr: float) -> t
     from .kernels import hypothesis_test  # numba: compiled (or loaded) at the first hypothesis
     c = kernel_array
     R_CB = c(win.T_B_C[:3, :3].T)
+    P, R, at = observation_poses(win, pre, theta)
     inl, cost = hypothesis_test(c(rows.J), c(rows.H), c(rows.rhs), c(w), c(starts // 2, np.int64), c(win.bearing),
-                                c(win.obs_frame, np.int64), c(theta), c(frame_positions(pre, theta)), c(pre.R),
-                                R_CB, c(R_CB @ win.T_B_C[:3, 3]), win.pixel_sigma_rad, thr, IRLS_STEPS,
-                                CAUCHY_SIGMA, RIDGE)
+                                c(at, np.int64), c(theta), c(P), c(R), R_CB, c(R_CB @ win.T_B_C[:3, 3]),
+                                win.pixel_sigma_rad, thr, IRLS_STEPS, CAUCHY_SIGMA, RIDGE)
     return inl, float(cost)
 
 
@@ -155,5 +155,4 @@ def clean_window(win: Window, inliers: np.ndarray, min_track_length: int) -> Win
     keep_f = counts >= max(MIN_INLIER_OBS, min_track_length)
     m = m & keep_f[win.obs_feature]
     new_index = np.cumsum(keep_f) - 1
-    return Window(win.frame_t_ns, win.feature_ids[keep_f], new_index[win.obs_feature[m]], win.obs_frame[m],
-                  win.bearing[m], win.T_B_C, win.pixel_sigma_rad)
+    return win.observations(m, win.feature_ids[keep_f], new_index[win.obs_feature[m]])

@@ -15,7 +15,9 @@ import numpy as np
 
 from ..camera import unproject
 from ..geometry import tangent_basis
-from ..types import CameraModel, FeatureTracks
+from ..inertial import readings_at
+from ..rolling_shutter import row_times_s
+from ..types import CameraModel, FeatureTracks, ImuSamples
 
 
 @dataclass(frozen=True, eq=False)
@@ -32,6 +34,11 @@ class Window:
     bearing: np.ndarray
     T_B_C: np.ndarray
     pixel_sigma_rad: float
+    # rolling shutter (docs/closed_form.md "Rolling shutter"): each observation's row delay
+    # after its frame's time [s] (m,), and the IMU's raw reading [gyro, accel] (m, 6) halfway
+    # through it; None for a global shutter
+    obs_dt: np.ndarray | None = None
+    obs_imu: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -58,14 +65,22 @@ class Window:
         """The window restricted to the features where ``keep`` (N_f,) is true."""
         new_index = np.cumsum(keep) - 1
         m = keep[self.obs_feature]
-        return Window(self.frame_t_ns, self.feature_ids[keep], new_index[self.obs_feature[m]],
-                      self.obs_frame[m], self.bearing[m], self.T_B_C, self.pixel_sigma_rad)
+        return self.observations(m, self.feature_ids[keep], new_index[self.obs_feature[m]])
+
+    def observations(self, m: np.ndarray, feature_ids: np.ndarray, obs_feature: np.ndarray) -> "Window":
+        """The window with the observations where ``m`` (m,) is true, of the features
+        ``feature_ids`` (``obs_feature``: each kept observation's index into them)."""
+        rows = (None if self.obs_dt is None else self.obs_dt[m], None if self.obs_imu is None else self.obs_imu[m])
+        return Window(self.frame_t_ns, feature_ids, obs_feature, self.obs_frame[m], self.bearing[m], self.T_B_C,
+                      self.pixel_sigma_rad, *rows)
 
 
 def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
                 pixel_noise_px: float, min_track_length: int = 3,
-                max_features: int | None = None) -> Window:
-    """Collect the observations of ``frames`` (indices into tracks.frame_t_ns)."""
+                max_features: int | None = None, imu: ImuSamples | None = None) -> Window:
+    """Collect the observations of ``frames`` (indices into tracks.frame_t_ns). With a rolling
+    shutter (camera.readout_s > 0) and ``imu``: each observation's row delay and the IMU's
+    reading halfway through it (Window.obs_dt, obs_imu)."""
     if not pixel_noise_px > 0:
         from ..errors import ConfigError
         raise ConfigError(f"pixel_noise must be > 0 px (it weights the equations), got {pixel_noise_px}")
@@ -84,5 +99,9 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
     feat = np.searchsorted(ids, tid)
     bearing = unproject(camera, uv) if len(uv) else np.zeros((0, 3))
     f = 0.5 * (camera.fx + camera.fy)
-    return Window(tracks.frame_t_ns[frames], ids, feat, fr, bearing, camera.T_B_C,
-                  float(pixel_noise_px) / f)
+    frame_t_ns = tracks.frame_t_ns[frames]
+    obs_dt = obs_imu = None
+    if camera.readout_s > 0 and imu is not None:
+        obs_dt = row_times_s(camera, uv)
+        obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
+    return Window(frame_t_ns, ids, feat, fr, bearing, camera.T_B_C, float(pixel_noise_px) / f, obs_dt, obs_imu)
