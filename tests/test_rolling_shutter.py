@@ -254,11 +254,17 @@ def test_the_closed_form_sees_each_row_at_its_time():
     assert make_window(glob.tracks, glob.camera, frames, cfg.pixel_noise, 2, 100, glob.imu).obs_dt is None
 
 
-def test_the_clock_test_does_not_read_the_readout_as_an_offset(shutter_datasets):
-    """A synchronised rolling-shutter camera: the automatic clock's test (the closed form's offset
-    search on the initialisation window) finds no offset - it read the 14 ms readout as ~half of
-    it before the closed form modelled the rows (issue 44: 5.99 ms; 10 ms on a V1_03 replay)."""
-    r = run(shutter_datasets["rolling"][1], RunConfig(backend="msckf"))
+def test_the_clock_test_does_not_read_the_readout_as_an_offset(tmp_path):
+    """A synchronised rolling-shutter camera (14 ms readout) on a replay of V1_03's motion: the
+    automatic clock's test (the closed form's offset search on the initialisation window) finds
+    no offset - it read the readout as ~9 ms before the closed form modelled the rows (9.01 +-
+    0.24 ms on this replay; the issue's V1_02 rendering: 5.99 ms)."""
+    from conftest import shared_path
+    gt = shared_path("euroc", "groundtruth", "V1_03_difficult.txt")
+    d = tmp_path / "v103"
+    write_dataset(simulate(f"replay:{gt}", with_values(SimConfig(duration=10.0), {"camera.line_delay_us": LINE_DELAY_US}),
+                           seed=2), d)
+    r = run(d, RunConfig(backend="msckf"))
     clock = r.summary["time_offset_s"]
     assert clock["tested"] is not None and np.isfinite(clock["tested"])
     assert abs(clock["tested"]) < max(3 * clock["tested_sigma"], 1e-3)
