@@ -170,6 +170,23 @@ def test_split_batch_on_dask(short_circle):
     _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
 
 
+def test_the_warm_start_runs_its_chunks_on_dask_too(short_circle, monkeypatch):
+    """On Dask the warm start is cut into chunks as on local processes (one per Dask worker; it
+    ran in one piece there: issue 44, 12 s against 7 s on a 5-minute circle), and the solution
+    is the one the local pool's chunks reach."""
+    distributed = pytest.importorskip("dask.distributed")
+    ds, res, mono = short_circle
+    monkeypatch.setattr(warm_start, "WARM_CHUNK_MIN_S", 5.0)  # the 12 s sequence in 2 chunks
+    monkeypatch.setattr(warm_start, "WARM_OVERLAP_S", 4.0)
+    local = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0, batch_workers=2))
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as c:
+        on_dask = run(ds, run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0,
+                                  batch_dask=c.scheduler_address))
+    s = on_dask.summary["backend_stats"]
+    assert s["batch_warm_chunks"] == 2 and s["batch_workers"] == 2
+    _compare(local.trajectory, on_dask.trajectory, len(res.frame_t_ns))
+
+
 def test_summed_smart_factors_are_the_same_gaussian_in_fewer_wider_factors():
     """factors.linearize: runs of smart factors summed into one HessianFactor each give the
     graph's own linearisation (the same G and g), no factor spans more keyframes than allowed,

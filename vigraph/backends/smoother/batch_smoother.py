@@ -23,7 +23,7 @@ from .fixed_lag import FixedLagSmoother
 from .incremental import select_keyframes
 from .isam2 import Isam2Smoother
 from .results import MAX_MESSAGES, Record, SmootherResult, first_line
-from .segments import Covariances, SegmentedSolver, executor
+from .segments import Covariances, SegmentedSolver, chunk_workers, dask_worker_count, executor
 
 
 class BatchSmoother:
@@ -72,8 +72,10 @@ class BatchSmoother:
     def _split(self, keyframes: np.ndarray) -> int:
         """The workers of a split solve of ``keyframes`` (1: solved as one graph, or one worker)."""
         length = self._segment_length(keyframes)
-        if len(segment_bounds(len(keyframes), length)) <= 2 or self.cfg.batch_dask:
+        if len(segment_bounds(len(keyframes), length)) <= 2:
             return 1
+        if self.cfg.batch_dask:  # the warm start's chunks on the scheduler's workers too
+            return dask_worker_count(self.cfg.batch_dask)
         return max(1, self.cfg.batch_workers or os.cpu_count() or 1)
 
     def _segment_length(self, keyframes: np.ndarray) -> int:
@@ -101,11 +103,11 @@ class BatchSmoother:
             # minutes): freed before the solve, not held beside the bundle adjustment's
             return {int(keyframes[j]): x for j, x in warm.items()}
         from threadpoolctl import threadpool_limits
-        from ...process_pool import WorkerPool, blas_share
+        from ...process_pool import blas_share
         ends = [b for _, _, b in plan[1:]] + [None]
         # this process runs chunk 0 beside the workers: the cores' BLAS threads shared by all
         with threadpool_limits(blas_share(len(plan)), user_api="blas"), \
-                WorkerPool(len(plan) - 1, sharing=len(plan)) as pool:
+                chunk_workers(len(plan) - 1, self.cfg.batch_dask, len(plan)) as pool:
             futs = [pool.submit(warm_start.run_chunk, strategy, self.f.between(start, end or int(keyframes[-1])),
                                 self.cfg, s, warm_start.chunk_keyframes(keyframes, start, end))
                     for (start, s, _), end in zip(plan[1:], ends[1:])]

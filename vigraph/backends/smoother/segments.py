@@ -36,6 +36,7 @@ WorkerPool's initializer, or Dask's scatter); a task carries a segment's index a
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -390,18 +391,62 @@ def _gather(ex, futs) -> list:
 def executor(problem, workers: int = 1, dask: str | None = None, each=_identity):
     """Dask's workers at the scheduler ``dask``, else ``workers`` local processes, else here."""
     if dask:
-        try:
+        with _dask_errors(dask):
             return DaskExecutor(problem, dask, each)
-        except ImportError:
-            from ...errors import VigraphError
-            raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") \
-                from None
-        except OSError as e:  # no scheduler there
-            from ...errors import VigraphError
-            raise VigraphError(f"--dask {dask}: cannot reach the scheduler ({e})") from None
     if workers > 1:
         return PoolExecutor(problem, workers, each)
     return LocalExecutor(problem, each)
+
+
+@contextmanager
+def _dask_errors(address: str):
+    """Dask missing or its scheduler out of reach as the user's error (one line, exit 2)."""
+    from ...errors import VigraphError
+    try:
+        yield
+    except ImportError:
+        raise VigraphError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
+    except OSError as e:  # no scheduler there
+        raise VigraphError(f"--dask {address}: cannot reach the scheduler ({e})") from None
+
+
+def dask_worker_count(address: str) -> int:
+    """The workers of the Dask scheduler at ``address`` (at least 1)."""
+    with _dask_errors(address):
+        from dask.distributed import Client
+        with Client(address) as client:
+            return max(1, len(client.scheduler_info().get("workers", {})))
+
+
+class _DaskSubmit:
+    """submit(fn, *args) -> a future (its result()) on a Dask client's workers."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def submit(self, fn, *args):
+        """fn(*args) on a worker."""
+        return self.client.submit(fn, *args, pure=False)
+
+
+@contextmanager
+def chunk_workers(workers: int, dask: str | None, sharing: int):
+    """Where the warm start's chunks run beside the main process (warm_start.py): the Dask
+    scheduler at ``dask``, or ``workers`` local processes (vigraph.process_pool.WorkerPool,
+    the cores' BLAS threads shared by ``sharing`` processes). Yields an object whose
+    submit(fn, *args) returns a future."""
+    if dask:
+        with _dask_errors(dask):
+            from dask.distributed import Client
+            client = Client(dask)
+        try:
+            yield _DaskSubmit(client)
+        finally:
+            client.close()
+        return
+    from ...process_pool import WorkerPool
+    with WorkerPool(workers, sharing=sharing) as pool:
+        yield pool
 
 
 @dataclass
@@ -441,7 +486,9 @@ class SegmentedSolver:
             M, N = chain(reduced, self.st.boundary)
             steps = shared_steps(M, N)
             del M, N
-            res = self.ex.map(task_step, *self._args(values, lam), [steps] * K, [lam / LAMBDA_FACTOR] * K)
+            # each segment only its boundary's steps (all of them to each was K x the data sent)
+            mine = [{k: steps[k] for k in self.st.shared[s]} for s in range(K)]
+            res = self.ex.map(task_step, *self._args(values, lam), mine, [lam / LAMBDA_FACTOR] * K)
             new_error = float(sum(e for _, e, _ in res))
             iters += 1
             if new_error < error:
