@@ -16,7 +16,7 @@ from vigraph.config import InitConfig
 from vigraph.geometry import cross, skew, tangent_basis
 from vigraph.init import initializer as I
 from vigraph.init import refine, robust
-from vigraph.init.linear_system import RIDGE, build_rows, camera_points, reduce, row_starts
+from vigraph.init.linear_system import RIDGE, build_rows, camera_points, feature_grams, reduce, row_starts
 from vigraph.init.preintegration import gyro_bias_jacobians, preintegrate
 from vigraph.init.refine import State
 
@@ -48,15 +48,6 @@ def case():
 
 # --- the numpy reference (64559f1) ---------------------------------------------------------
 
-def ref_feature_grams(X, starts):
-    R = len(X)
-    counts = np.diff(np.append(starts, R))
-    feat = np.repeat(np.arange(len(starts)), counts)
-    P = np.zeros((len(starts), int(counts.max(initial=0)), X.shape[1]))
-    P[feat, np.arange(R) - starts[feat]] = X
-    return np.swapaxes(P, 1, 2) @ P
-
-
 def ref_ridged(A):
     return A + (RIDGE * np.trace(A, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
 
@@ -75,7 +66,7 @@ def ref_build_rows(win, pre, U=None):
 
 def ref_reduce(J, H, r, w, starts):
     Jw, Hw, rw = J * w[:, None], H * w[:, None], r * w
-    Gr = ref_feature_grams(np.concatenate([Jw, Hw, rw[:, None]], axis=1), starts)
+    Gr = feature_grams(np.concatenate([Jw, Hw, rw[:, None]], axis=1), starts)
     A, B, c = Gr[:, :3, :3], Gr[:, :3, 3:-1], Gr[:, :3, -1]
     HH = Gr[:, 3:, 3:].sum(axis=0)
     Ainv = np.linalg.inv(ref_ridged(A))
@@ -147,7 +138,7 @@ def ref_angular_errors(win, pre, theta, F0):
 
 
 def ref_features_given(J, H, r, w, starts, theta):
-    G = ref_feature_grams(np.concatenate([J * w[:, None], ((r - H @ theta) * w)[:, None]], axis=1), starts)
+    G = feature_grams(np.concatenate([J * w[:, None], ((r - H @ theta) * w)[:, None]], axis=1), starts)
     return np.linalg.solve(ref_ridged(G[:, :3, :3]), G[:, :3, 3:4])[:, :, 0]
 
 
