@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-# The register of file outputs (vigraph.io.outputs) of this test session, not the user's.
-os.environ["VIGRAPH_STATE_DIR"] = tempfile.mkdtemp(prefix="vigraph-test-state-")
+# The register of file outputs (vigraph.io.outputs) of this test session, not the user's;
+# removed when the session ends (a session's folder was left in the system's temporary folder).
+os.environ["VIGRAPH_STATE_DIR"] = _STATE_DIR = tempfile.mkdtemp(prefix="vigraph-test-state-")
+atexit.register(shutil.rmtree, _STATE_DIR, True)
 
 SHARED = Path(os.environ.get("VIGRAPH_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
