@@ -101,7 +101,7 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
     f = 0.5 * (camera.fx + camera.fy)
     frame_t_ns = tracks.frame_t_ns[frames]
     obs_dt = obs_imu = None
-    if camera.readout_s > 0 and imu is not None:
+    if camera.readout_s > 0 and imu is not None and len(uv):
         obs_dt = row_times_s(camera, uv)
         obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
     return Window(frame_t_ns, ids, feat, fr, bearing, camera.T_B_C, float(pixel_noise_px) / f, obs_dt, obs_imu)
