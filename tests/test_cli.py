@@ -450,21 +450,24 @@ def test_workers_end_with_a_parent_killed_outright(tmp_path):
     import signal
     import time
     from vigraph import process_pool
+    # the child is killed the moment it exists - its parent gone while it still starts (it
+    # must not take init, its new parent, for the one to watch)
     script = (
         "import os, sys, time\n"
         "from vigraph.process_pool import WorkerPool, start_process\n"
         "if __name__ == '__main__':\n"
         "    pool = WorkerPool(1).__enter__()\n"
         "    fut = pool.submit(os.getpid)\n"
-        "    child = start_process(time.sleep, (600,))\n"
-        "    print(fut.result(), child.pid, flush=True)\n"
+        "    worker = fut.result()\n"
         "    pool.submit(time.sleep, 600)\n"
+        "    child = start_process(time.sleep, (600,))\n"
+        "    print(worker, child.pid, flush=True)\n"
         "    time.sleep(600)\n")
     (tmp_path / "parent.py").write_text(script)
     p = subprocess.Popen([sys.executable, str(tmp_path / "parent.py")], stdout=subprocess.PIPE, text=True)
     pids = [int(x) for x in p.stdout.readline().split()]
-    assert len(pids) == 2 and all(_alive(q) for q in pids)
     p.send_signal(signal.SIGKILL)
+    assert len(pids) == 2
     p.wait(30)
     deadline = time.time() + 10 * process_pool.PARENT_CHECK_S + 5
     while any(_alive(q) for q in pids) and time.time() < deadline:

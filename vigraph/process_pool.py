@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import signal
 import sys
 import threading
@@ -86,15 +87,14 @@ def blas_share(processes: int) -> int:
 PARENT_CHECK_S = 0.5
 
 
-def _exit_with_parent() -> None:
-    """End this worker when its parent is gone (killed outright, SIGKILL: no clean-up of its own
-    ran, and a pool's or a tracker's child would otherwise work on for nobody, issue 44 item 5):
-    a daemon thread that sees the process re-parented. What the worker had half-written in the
-    parent's temporary folder the next command to that output removes (io/atomic.py)."""
-    import os
-    import threading
+def _exit_with_parent(parent: int) -> None:
+    """End this worker when its parent ``parent`` (the pid that started it, given: one read here
+    would be init's if the parent died while this process started) is gone - killed outright,
+    SIGKILL: no clean-up of its own ran, and a pool's or a tracker's child would otherwise work
+    on for nobody (issue 44 item 5): a daemon thread that sees the process re-parented. What the
+    worker had half-written in the parent's temporary folder the next command to that output
+    removes (io/atomic.py)."""
     import time
-    parent = os.getppid()
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -103,10 +103,10 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, name="vigraph-parent-watch", daemon=True).start()
 
 
-def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int) -> None:
+def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int, parent: int) -> None:
     import warnings
     from .errors import show_warning
-    _exit_with_parent()
+    _exit_with_parent(parent)
     warnings.showwarning = show_warning  # one line, as the CLI's (a spawned child starts without it)
     for s in (signal.SIGTERM, signal.SIGHUP):  # a forked child has the parent's handler: it ends at once
         signal.signal(s, signal.SIG_DFL)
@@ -118,8 +118,8 @@ def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_thre
         initializer(*initargs)
 
 
-def _run_child(target: Callable, args: tuple, blas_threads: int) -> None:
-    _ignore_sigint_then(None, (), blas_threads)
+def _run_child(target: Callable, args: tuple, blas_threads: int, parent: int) -> None:
+    _ignore_sigint_then(None, (), blas_threads, parent)
     target(*args)
 
 
@@ -127,7 +127,7 @@ def start_process(target: Callable, args: tuple = (), context: str = "spawn", bl
     """One worker process running ``target(*args)``, started as a pool's workers are: SIGINT
     blocked while it starts and ignored in it, ``blas_threads`` BLAS threads. Stop it with
     :func:`stop_process`."""
-    p = mp.get_context(context).Process(target=_run_child, args=(target, args, blas_threads), daemon=True)
+    p = mp.get_context(context).Process(target=_run_child, args=(target, args, blas_threads, os.getpid()), daemon=True)
     with sigint_blocked():
         p.start()
     return p
@@ -157,7 +157,8 @@ class WorkerPool:
         import os
         blas = blas_share(max(workers, sharing or 0))
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(context),
-                                        initializer=_ignore_sigint_then, initargs=(initializer, initargs, blas))
+                                        initializer=_ignore_sigint_then,
+                                        initargs=(initializer, initargs, blas, os.getpid()))
 
     def submit(self, fn, *args, **kwargs):
         """ProcessPoolExecutor.submit, workers started with SIGINT blocked."""
