@@ -103,10 +103,18 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="vigraph-parent-watch", daemon=True).start()
 
 
-def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int, parent: int) -> None:
+def _watched(context: str) -> int | None:
+    """The pid a new worker of ``context`` watches (this process: with fork and spawn its
+    parent); None under forkserver, whose children are the server's."""
+    return None if context == "forkserver" else os.getpid()
+
+
+def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_threads: int,
+                        parent: int | None) -> None:
     import warnings
     from .errors import show_warning
-    _exit_with_parent(parent)
+    if parent is not None:
+        _exit_with_parent(parent)
     warnings.showwarning = show_warning  # one line, as the CLI's (a spawned child starts without it)
     for s in (signal.SIGTERM, signal.SIGHUP):  # a forked child has the parent's handler: it ends at once
         signal.signal(s, signal.SIG_DFL)
@@ -118,7 +126,7 @@ def _ignore_sigint_then(initializer: Callable | None, initargs: tuple, blas_thre
         initializer(*initargs)
 
 
-def _run_child(target: Callable, args: tuple, blas_threads: int, parent: int) -> None:
+def _run_child(target: Callable, args: tuple, blas_threads: int, parent: int | None) -> None:
     _ignore_sigint_then(None, (), blas_threads, parent)
     target(*args)
 
@@ -127,7 +135,8 @@ def start_process(target: Callable, args: tuple = (), context: str = "spawn", bl
     """One worker process running ``target(*args)``, started as a pool's workers are: SIGINT
     blocked while it starts and ignored in it, ``blas_threads`` BLAS threads. Stop it with
     :func:`stop_process`."""
-    p = mp.get_context(context).Process(target=_run_child, args=(target, args, blas_threads, os.getpid()), daemon=True)
+    p = mp.get_context(context).Process(target=_run_child, args=(target, args, blas_threads, _watched(context)),
+                                        daemon=True)
     with sigint_blocked():
         p.start()
     return p
@@ -154,11 +163,10 @@ class WorkerPool:
 
     def __init__(self, workers: int, initializer: Callable | None = None, initargs: tuple = (),
                  context: str = "spawn", sharing: int | None = None):
-        import os
         blas = blas_share(max(workers, sharing or 0))
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context(context),
                                         initializer=_ignore_sigint_then,
-                                        initargs=(initializer, initargs, blas, os.getpid()))
+                                        initargs=(initializer, initargs, blas, _watched(context)))
 
     def submit(self, fn, *args, **kwargs):
         """ProcessPoolExecutor.submit, workers started with SIGINT blocked."""
