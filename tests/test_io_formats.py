@@ -187,11 +187,13 @@ def test_a_killed_runs_temporary_folder_goes_with_the_next_run(tmp_path):
 def test_a_killed_writes_temporary_file_and_a_finished_swaps_old_output_go_later(tmp_path):
     """The same for a file written by atomic_write (tracks.csv, init.csv: ``.<name>.<pid>.<x>.tmp``)
     and for a replaced output's ``.<name>.old-<pid>`` (killed between its two renames): removed by
-    the next write of that target once the process is gone - the old output only when the new
-    one is in place (else it is all there is), another target's never."""
+    the next command that claims that target (check_output, once - not on every write: a render
+    writes thousands of files to one folder) once the process is gone - the old output only
+    when the new one is in place (else it is all there is), another target's never."""
     import subprocess
     import sys
     from vigraph.io.atomic import remove_stale, write_text_atomic
+    from vigraph.io.outputs import check_output
     p = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     dead = int(p.stdout)
     stale = tmp_path / f".tracks.csv.{dead}.abc123.tmp"
@@ -199,6 +201,9 @@ def test_a_killed_writes_temporary_file_and_a_finished_swaps_old_output_go_later
     other = tmp_path / f".tracks.csv.5.{dead}.ghi789.tmp"  # the target "tracks.csv.5"'s
     for f in (stale, live, other):
         f.write_text("x")
+    write_text_atomic(tmp_path / "x.csv", "a,b\n")  # another file's write leaves them
+    assert stale.exists()
+    check_output(tmp_path / "tracks.csv", "track", kind="file")
     write_text_atomic(tmp_path / "tracks.csv", "a,b\n")
     assert not stale.exists() and live.exists() and other.exists()
     assert (tmp_path / "tracks.csv").read_text() == "a,b\n"

@@ -7,10 +7,8 @@ interrupted run never leaves a half-written file and never destroys what was the
 
 from __future__ import annotations
 
-import glob
 import json
 import os
-import re
 import shutil
 import tempfile
 from contextlib import contextmanager
@@ -19,7 +17,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .outputs import check_output, write_marker
+from .outputs import check_output, remove_stale, write_marker
 
 
 def _umask() -> int:
@@ -33,7 +31,6 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
     """Open a temporary file next to ``path``; on success rename it onto ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp")
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it private; use the usual mode
@@ -74,37 +71,6 @@ def jsonable(x: Any, drop: tuple[str, ...] = ()) -> Any:
 def write_json_atomic(path: str | Path, obj: Any, drop: tuple[str, ...] = ()) -> None:
     """``obj`` (through :func:`jsonable`) as indented JSON, written atomically."""
     write_text_atomic(path, json.dumps(jsonable(obj, drop), indent=2))
-
-
-def remove_stale(target: Path) -> list[Path]:
-    """Remove the temporary siblings of ``target`` that a killed command left (the kernel's
-    out-of-memory killer, SIGKILL: no clean-up ran): ``.<target>.<pid>.<random>.tmp``, a
-    folder of :func:`atomic_directory` or a file of :func:`atomic_write`, and a replaced
-    output's ``.<target>.old-<pid>`` once ``target`` is in place, each of a process that is
-    gone. Another live command's are kept; so is an old output whose replacement never
-    arrived (killed between the two renames: it is all there is)."""
-    removed = []
-    prefix = f".{target.name}."
-    for p in target.parent.glob(f".{glob.escape(target.name)}.*"):
-        m = re.fullmatch(r"(\d+)\.[^.]+\.tmp|old-(\d+)", p.name[len(prefix):])
-        if m is None or (m[2] and not target.exists()):
-            continue
-        pid = m[1] or m[2]
-        if p.is_symlink() or _alive(int(pid)):
-            continue
-        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-        removed.append(p)
-    return removed
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 @contextmanager

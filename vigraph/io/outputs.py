@@ -23,8 +23,11 @@ A refusal is one :class:`~vigraph.errors.VigraphError` line saying why (the CLI 
 from __future__ import annotations
 
 import contextlib
+import glob
 import json
 import os
+import re
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -202,6 +205,37 @@ def _path_owner_error(path: Path, command: str, rule: str) -> str | None:
 
 # --- the check --------------------------------------------------------------------------
 
+def remove_stale(target: Path) -> list[Path]:
+    """Remove the temporary siblings of ``target`` that a killed command left (the kernel's
+    out-of-memory killer, SIGKILL: no clean-up ran): ``.<target>.<pid>.<random>.tmp``, a
+    folder of atomic.atomic_directory or a file of atomic.atomic_write, and a replaced
+    output's ``.<target>.old-<pid>`` once ``target`` is in place, each of a process that is
+    gone. Another live command's are kept; so is an old output whose replacement never
+    arrived (killed between the two renames: it is all there is)."""
+    removed = []
+    prefix = f".{target.name}."
+    for p in target.parent.glob(f".{glob.escape(target.name)}.*"):
+        m = re.fullmatch(r"(\d+)\.[^.]+\.tmp|old-(\d+)", p.name[len(prefix):])
+        if m is None or (m[2] and not target.exists()):
+            continue
+        pid = m[1] or m[2]
+        if p.is_symlink() or _alive(int(pid)):
+            continue
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def check_output(target: str | Path, command: str, overwrite: bool = False, inputs: Iterable = (),
                  kind: str = "folder", flag: str = "--out", continues: bool = False) -> Path:
     """The rule of the module docstring for ``target``, an output of ``vigraph command`` of
@@ -213,6 +247,8 @@ def check_output(target: str | Path, command: str, overwrite: bool = False, inpu
     target = Path(target)
     inputs = [i for i in inputs if i is not None]
     refuse_inputs(target, inputs, flag)
+    if kind == "file":  # once per command's file (a folder's: atomic_directory), not per write
+        remove_stale(target)
     if not target.exists() and not target.is_symlink():
         return target
     if target.is_symlink():
