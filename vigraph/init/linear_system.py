@@ -125,16 +125,27 @@ def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.nda
 @dataclass(frozen=True, eq=False)
 class Reduced:
     """Reduced normal equations N theta = n (over the chosen columns) and what back-substitution
-    needs: Ainv (N_f, 3, 3), B (N_f, 3, p), c (N_f, 3); Jw, Hw, rw the weighted rows."""
+    needs: Ainv (N_f, 3, 3), B (N_f, 3, p), c (N_f, 3); the rows J, H and their weights w (the
+    weighted rows Jw, Hw made when asked: only the covariance does, once a solve)."""
 
     N: np.ndarray
     n: np.ndarray
     Ainv: np.ndarray
     B: np.ndarray
     c: np.ndarray
-    Jw: np.ndarray
-    Hw: np.ndarray
-    rw: np.ndarray
+    J: np.ndarray
+    H: np.ndarray
+    w: np.ndarray
+
+    @property
+    def Jw(self) -> np.ndarray:
+        """J with each row weighted."""
+        return self.J * self.w[:, None]
+
+    @property
+    def Hw(self) -> np.ndarray:
+        """H with each row weighted."""
+        return self.H * self.w[:, None]
 
     def features(self, theta: np.ndarray) -> np.ndarray:
         """F0 (N_f, 3) = A^-1 (c - B theta)."""
@@ -178,7 +189,7 @@ def reduce(J: np.ndarray, H: np.ndarray, r: np.ndarray, w: np.ndarray, starts: n
     c = kernel_array
     H, w = c(H), c(w)
     N, n, Ainv, B, cf = reduce_features(c(J), H, c(r), w, c(starts, np.int64), RIDGE)
-    return Reduced(N, n, Ainv, B, cf, J * w[:, None], H * w[:, None], r * w)
+    return Reduced(N, n, Ainv, B, cf, J, H, w)
 
 
 def nuisance_rows(win: Window, pre: Preintegrated, rows: Rows, F0: np.ndarray,

@@ -23,6 +23,7 @@ under noise.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -238,7 +239,7 @@ def linearize(win: Window, imu: ImuSamples, st: State, lay: Layout, G: float,
         N[sl, sl] += np.eye(3) / sigma ** 2
         n[sl] -= r_prior / sigma
         cost += float(r_prior @ r_prior)
-    red = Reduced(N, n, red.Ainv, red.B, red.c, red.Jw, red.Hw, red.rw)
+    red = dataclasses.replace(red, N=N, n=n)
     return Linearization(red, pre, rows3, e, L, Hpsi, T, cost)
 
 
