@@ -136,6 +136,9 @@ def at_rows(win, pre: Preintegrated) -> RowStates | None:
     row's time: dt, dt^2 / 2 and M, so the readout is not read as a clock offset."""
     if win.obs_dt is None:
         return None
+    for w, p, rs in _AT_ROWS:  # the rows, the points and the RANSAC's tests of one (window, b_g)
+        if w is win and p is pre:
+            return rs
     k = win.obs_frame
     d = np.asarray(win.obs_dt, float)
     Rk = pre.R[k]
@@ -143,7 +146,15 @@ def at_rows(win, pre: Preintegrated) -> RowStates | None:
     f = np.einsum("mij,mj->mi", Rk, win.obs_imu[:, 3:])
     S = pre.S[k] + d[:, None] * pre.V[k] + 0.5 * (d * d)[:, None] * f
     M = pre.M[k] + d[:, None, None] * pre.VM[k] + 0.5 * (d * d)[:, None, None] * Rk
-    return RowStates(pre.dt[k] + d, R, S, M)
+    rs = RowStates(pre.dt[k] + d, R, S, M)
+    _AT_ROWS.insert(0, (win, pre, rs))
+    del _AT_ROWS[4:]
+    return rs
+
+
+# The last few (window, preintegration) pairs' row states, by identity: a solve asks for them
+# from its rows, its points and every hypothesis of the RANSAC at one gyro bias.
+_AT_ROWS: list = []
 
 
 @dataclass(frozen=True, eq=False)
