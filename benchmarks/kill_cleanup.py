@@ -66,15 +66,11 @@ def attempt(cmd: list[str], out: Path, sig: int, delay: float) -> tuple[int | No
         code = None
     time.sleep(2.0)  # children given their time to go
     procs = session_processes(p.pid)
-    if sig == signal.SIGKILL:  # nothing ran its clean-up: the next command to --out must
-        for q in procs:
-            os.kill(q, signal.SIGKILL)
-        procs_after_kill = procs
-        subprocess.run(cmd + ["--overwrite"] if "--overwrite" not in cmd and "batch" not in cmd else cmd,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        return code, leftovers(out, tmp_before), procs_after_kill
     for q in procs:
         os.kill(q, signal.SIGKILL)
+    if sig == signal.SIGKILL:  # nothing ran its clean-up: the next command to --out must
+        again = cmd if cmd[1] == "batch" else cmd + ["--overwrite"]  # (batch resumes: no --overwrite)
+        subprocess.run(again, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     return code, leftovers(out, tmp_before), procs
 
 
