@@ -7,7 +7,7 @@ simulator's default noise, 0.5 px) and, with ``--dataset``, on a recorded datase
 tracks (e.g. the real slice tracked once by ``vigraph track``). Prints the median and 90th
 percentile wall time per window, the stage medians and the verdicts.
 
-    python benchmarks/init_windows.py [--sequences MH_03_medium V1_01_easy] [--windows 20] [--set KEY=VALUE]
+    python benchmarks/init_windows.py [--sequences MH_03_medium V1_01_easy] [--windows 20] [--seed 1] [--set KEY=VALUE]
         [--dataset DS [--tracks tracks.csv] --calib camchain.yaml --imu-calib imu.yaml]
 
 (the real slice: ``vigraph track ../shared/data/real_handheld/dmvio_room_70-90s --out T`` once,
@@ -59,6 +59,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sequences", nargs="*", default=["MH_03_medium", "V1_01_easy", "V2_02_medium"])
     ap.add_argument("--windows", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1, help="the replays' simulation seed (default 1)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a SimConfig key of the replays, e.g. camera.outlier_rate=0.05 (repeatable)")
     ap.add_argument("--dataset", help="a recorded dataset with cam0/tracks.csv (or --tracks)")
@@ -71,7 +72,7 @@ def main():
     print("|---|---|---|---|" + "---|" * len(STAGES) + "---|")
     for seq in args.sequences:
         gt = SHARED / "euroc" / "groundtruth" / f"{seq}.txt"
-        res = simulate(f"replay:{gt}", apply_overrides(SimConfig(duration=30), args.set), seed=1)
+        res = simulate(f"replay:{gt}", apply_overrides(SimConfig(duration=30), args.set), seed=args.seed)
         label = f"{seq} (simulated tracks{', ' + ', '.join(args.set) if args.set else ''})"
         measure(label, res.imu, res.tracks, res.camera, res.imu_noise, args.windows)
     if args.dataset:
