@@ -114,6 +114,19 @@ def test_every_backend_measures_at_the_rows_time(shutter_datasets, backend, extr
         assert off > 1.5 * max(on, gs)
 
 
+def test_isam2_under_a_rolling_shutter_relinearises_its_new_rigs(tmp_path):
+    """The circle whose iSAM2 diverged when a grown track's new rig factor was linearised at a
+    point up to 10 updates old (seed 8: 0.35 m, exit 3; docs/camera_model.md "Rolling shutter
+    in iSAM2"): relinearised every update it keeps the global shutter's error (0.60x here). (Not
+    asserted: that skip 10 still fails; a divergence's onset is chaotic in the last digits.)"""
+    d = tmp_path / "rolling8"
+    write_dataset(_sim(seed=8), d)
+    gs = tmp_path / "global8"
+    write_dataset(_sim(delay=0.0, seed=8), gs)
+    on = _ate(d, "smoother", **{"smoother.mode": "isam2"})
+    assert on < 2.0 * _ate(gs, "smoother", **{"smoother.mode": "isam2"}) + 0.002
+
+
 def _perturbed(ds, deg: float, m: float):
     """The dataset with its camera's T_B_C ``deg`` / ``m`` off (sim.calibrations.miscalibrated)."""
     import dataclasses

@@ -506,6 +506,7 @@ class SmootherConfig(_Section):
     isam2_horizon_s: NonNegative = 120.0
     relinearize_threshold: Positive = 0.01
     relinearize_skip: Count = 10
+    rolling_shutter_relinearize_skip: Count = 1
     batch_max_iterations: Count = 50
     covariances: bool = True
     use_init_priors: bool = True

@@ -456,7 +456,10 @@ class IncrementalSmoother:
                              ("c", 6, tied), ("e", 6, tied), ("d", 1, tied)):
                 m.insert((ch, np.full(n, t)))
             p.setRelinearizeThreshold(m)
-        p.relinearizeSkip = self.cfg.relinearize_skip
+        # a rolling shutter's grown tracks are new factors at every keyframe: relinearised sooner
+        # (config.SmootherConfig rolling_shutter_relinearize_skip)
+        rolling = self.f.proj.cam.readout_s > 0
+        p.relinearizeSkip = self.cfg.rolling_shutter_relinearize_skip if rolling else self.cfg.relinearize_skip
         return p
 
     # -- the strategy's part -------------------------------------------------------------------
