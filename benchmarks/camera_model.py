@@ -17,7 +17,7 @@ the offset itself (``camera.estimate_time_offset``), against the synchronised re
 
     python benchmarks/camera_model.py [--sequences V2_02_medium MH_03_medium] [--readouts-ms 0 15 30]
         [--cameras euroc handheld] [--backends msckf isam2 batch] [--duration 40] [--render]
-        [--extrinsics] [--offsets] [--speed]
+        [--extrinsics] [--offsets] [--speed] [--seed 1] [--set KEY=VALUE]
 
 ``--speed``: the MSCKF's back-end time with nothing modelled, the readout modelled, and all three
 estimated (median of 3 runs each), on a global-shutter replay and one with the largest readout.
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vigraph.config import SimConfig, with_values
+from vigraph.config import SimConfig, apply_overrides, with_values
 from vigraph.eval import evaluate
 from vigraph.frontends.sim import simulate, write_dataset
 from vigraph.frontends.sim.calibrations import extrinsics_error, miscalibrated
@@ -43,10 +43,11 @@ from filter_vs_smoother import config  # noqa: E402  (the benchmarks' shared bac
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 HEIGHT = {"euroc": 480, "handheld": 720}
+RUN_SET: list[str] = []  # --set KEY=VALUE: every run's configuration
 
 
-def dataset(seq: str, camera: str, readout_ms: float, duration: float, render: bool, root: Path) -> Path:
-    d = root / f"{seq}_{camera}_{readout_ms:g}"
+def dataset(seq: str, camera: str, readout_ms: float, duration: float, render: bool, root: Path, seed: int = 1) -> Path:
+    d = root / f"{seq}_{camera}_{readout_ms:g}_{seed}"
     if d.exists():  # made by another section of this run
         return d
     height = HEIGHT[camera]
@@ -54,7 +55,7 @@ def dataset(seq: str, camera: str, readout_ms: float, duration: float, render: b
     if render:
         values.update({"camera.render": True, "camera.exposure_ms": 0.0})
     sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / f'{seq}.txt'}",
-                   with_values(SimConfig(duration=duration), values), seed=1)
+                   with_values(SimConfig(duration=duration), values), seed=seed)
     write_dataset(sim, d)
     return d
 
@@ -63,7 +64,7 @@ def ate(d, label: str, readout_off: bool, **values) -> tuple[float, float, float
     """(ATE [m], ATE [% of the distance], back-end time [s], summary) of back-end ``label`` on the
     dataset ``d`` (a folder or a Dataset) with the configuration ``values``."""
     ds = read_dataset(d, warn=False) if isinstance(d, Path) else d
-    cfg = config(label, 0.5)
+    cfg = apply_overrides(config(label, 0.5), RUN_SET)
     values = {"camera.estimate_time_offset": False, **values}
     if readout_off:
         values["camera.readout_s"] = 0.0
@@ -83,7 +84,7 @@ def extrinsics_section(args, root: Path) -> None:
           "| estimated / true | estimate's error [deg, mm] | back-end time held -> estimated [s] |")
     print("|---|---|---|---|---|---|---|---|---|")
     for seq in args.sequences:
-        ds = read_dataset(dataset(seq, "euroc", 0.0, args.duration, args.render, root), warn=False)
+        ds = read_dataset(dataset(seq, "euroc", 0.0, args.duration, args.render, root, args.seed), warn=False)
         true = {b: ate(ds, b, False) for b in args.backends}
         for deg, m in ((0.5, 0.01), (1.0, 0.01), (2.0, 0.02)):
             bad = dataclasses.replace(ds, camera=miscalibrated(ds.camera, deg, m))
@@ -99,9 +100,9 @@ def offsets_section(args, root: Path) -> None:
           "| error [ms] | back-end time [s] |")
     print("|---|---|---|---|---|---|---|---|")
     for seq in args.sequences:
-        sync = dataset(seq, "euroc", 0.0, args.duration, args.render, root)
+        sync = dataset(seq, "euroc", 0.0, args.duration, args.render, root, args.seed)
         sim = simulate(f"replay:{SHARED / 'euroc' / 'groundtruth' / f'{seq}.txt'}",
-                       with_values(SimConfig(duration=args.duration), {"camera.time_offset_s": 0.015}), seed=1)
+                       with_values(SimConfig(duration=args.duration), {"camera.time_offset_s": 0.015}), seed=args.seed)
         off_d = root / f"{seq}_offset15"
         write_dataset(sim, off_d)
         for b in args.backends:
@@ -123,7 +124,7 @@ def speed_section(args, root: Path, repeats: int = 3) -> None:
                 ("all", {"camera.estimate_time_offset": True, "camera.estimate_extrinsics": True}))
     for seq in args.sequences:
         for ro in (0.0, max(args.readouts_ms)):
-            ds = read_dataset(dataset(seq, "euroc", ro, args.duration, args.render, root), warn=False)
+            ds = read_dataset(dataset(seq, "euroc", ro, args.duration, args.render, root, args.seed), warn=False)
             t, used, cal = {}, {}, {}
             for name, v in variants:
                 runs = [ate(ds, "msckf", False, **v) for _ in range(repeats)]
@@ -143,11 +144,15 @@ def main():
     ap.add_argument("--readouts-ms", nargs="*", type=float, default=[15.0, 30.0])
     ap.add_argument("--backends", nargs="*", default=["msckf", "isam2", "batch"])
     ap.add_argument("--duration", type=float, default=40.0)
+    ap.add_argument("--seed", type=int, default=1, help="the simulation's seed")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="every run's configuration (e.g. msckf.extrinsics_two_pass=false)")
     ap.add_argument("--render", action="store_true")
     ap.add_argument("--extrinsics", action="store_true", help="the extrinsics section only")
     ap.add_argument("--offsets", action="store_true", help="the time-offset section only")
     ap.add_argument("--speed", action="store_true", help="the MSCKF's cost of the models only")
     args = ap.parse_args()
+    RUN_SET.extend(args.set)
     if args.extrinsics or args.offsets or args.speed:
         with tempfile.TemporaryDirectory() as tmp:
             if args.extrinsics:
@@ -164,10 +169,10 @@ def main():
         root = Path(tmp)
         for seq in args.sequences:
             for cam in args.cameras:
-                gs = dataset(seq, cam, 0.0, args.duration, args.render, root)
+                gs = dataset(seq, cam, 0.0, args.duration, args.render, root, args.seed)
                 base = {b: ate(gs, b, False) for b in args.backends}
                 for ro in args.readouts_ms:
-                    rs = dataset(seq, cam, ro, args.duration, args.render, root)
+                    rs = dataset(seq, cam, ro, args.duration, args.render, root, args.seed)
                     for b in args.backends:
                         off, on = ate(rs, b, True), ate(rs, b, False)
                         print(f"| {seq} | {cam} | {ro:g} | {b} | {base[b][0]:.4f} | {off[0]:.4f} | {on[0]:.4f} | "

@@ -39,14 +39,14 @@ VARIANTS = [("off", False, False, 0), ("propagation", True, False, 0), ("propaga
             ("off, hybrid (max_slam 20)", False, False, 20)]
 
 
-def one(seed, fej, duration, fej_measurement=False, max_slam=0, extrinsics_off=None):
+def one(seed, fej, duration, fej_measurement=False, max_slam=0, extrinsics_off=None, **values):
     """One Monte Carlo run; ``extrinsics_off`` (deg, m): the calibration given that far off and the
-    extrinsics estimated."""
+    extrinsics estimated; ``values``: more configuration."""
     res = simulate("msckf-circle", SimConfig(duration=duration), seed=100 + seed)
     cfg = with_values(RunConfig(), {"backend": "msckf", "init.pixel_noise": res.pixel_noise,
                                     "msckf.pixel_noise": res.pixel_noise, "msckf.fej": fej,
                                     "msckf.fej_measurement": fej_measurement, "msckf.max_slam": max_slam,
-                                    "camera.estimate_extrinsics": extrinsics_off is not None})
+                                    "camera.estimate_extrinsics": extrinsics_off is not None, **values})
     with tempfile.TemporaryDirectory() as d:
         write_dataset(res, Path(d) / "ds")
         ds = read_dataset(Path(d) / "ds", warn=False)
@@ -100,10 +100,12 @@ def extrinsics_consistency(args):
     print("| extrinsics | runs | mean NEES position | mean NEES orientation | 95% bounds | ATE rmse [m] (median) "
           "| extrinsics error [deg, mm] (median) |")
     print("|---|---|---|---|---|---|---|")
-    for label, off in (("true, held", None), ("1 deg / 1 cm off, estimated", (1.0, 0.01))):
+    for label, off, values in (("true, held", None, {}),
+                               ("1 deg / 1 cm off, estimated (two passes, the default)", (1.0, 0.01), {}),
+                               ("1 deg / 1 cm off, estimated, one pass", (1.0, 0.01), {"msckf.extrinsics_two_pass": False})):
         P, O, ates, errs = [], [], [], []
         for s in range(args.runs):
-            ev, n, summ = one(s, False, args.duration, extrinsics_off=off)
+            ev, n, summ = one(s, False, args.duration, extrinsics_off=off, **values)
             P.append(n["position"])
             O.append(n["orientation"])
             ates.append(ev.metrics["ate"]["translation"]["rmse"])

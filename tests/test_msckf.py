@@ -333,6 +333,42 @@ def test_landmark_states_insert_before_the_clones_and_come_out_again(rng):
     np.testing.assert_allclose(st.P, before)
 
 
+def test_a_considered_state_is_never_corrected_and_keeps_its_covariance(rng):
+    """linear_update with ``consider`` (the Schmidt-Kalman filter, state.py): the gain on the
+    considered states is 0, and P becomes the Joseph form with that gain,
+    (I - K_s H) P (I - K_s H)^T + K_s R K_s^T; without ``consider`` the same call is the optimal
+    update (P - K H P), and both give the other states the same correction."""
+    from vigraph.backends.msckf.state import CovarianceState
+    A = rng.normal(size=(33, 33))
+    P0 = A @ A.T + 33 * np.eye(33)  # 21 core (15 IMU + 6 extrinsics) + one clone
+    H = rng.normal(size=(5, 33))
+    r = rng.normal(size=5)
+    sigma = 0.8
+    c = slice(15, 21)
+    st = CovarianceState(21)
+    st.P = P0.copy()
+    st.consider = c
+    dx = st.linear_update(H, r, None, sigma)
+    S = H @ P0 @ H.T + sigma ** 2 * np.eye(5)
+    K = P0 @ H.T @ np.linalg.inv(S)
+    Ks = K.copy()
+    Ks[c] = 0.0
+    IKH = np.eye(33) - Ks @ H
+    np.testing.assert_allclose(st.P, IKH @ P0 @ IKH.T + sigma ** 2 * Ks @ Ks.T, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(st.P[c, c], P0[c, c])
+    assert not np.any(dx[c])
+    np.testing.assert_allclose(dx, Ks @ r, rtol=1e-9, atol=1e-12)
+    opt = CovarianceState(21)
+    opt.P = P0.copy()
+    dx_opt = opt.linear_update(H, r, None, sigma)
+    np.testing.assert_allclose(opt.P, P0 - K @ H @ P0, rtol=1e-9, atol=1e-9)
+    keep = np.r_[0:15, 21:33]
+    np.testing.assert_allclose(dx[keep], dx_opt[keep], rtol=1e-12, atol=1e-15)
+    # the other states' covariance update is the optimal one (only the (c, c) block differs)
+    np.testing.assert_allclose(st.P[np.ix_(keep, keep)], opt.P[np.ix_(keep, keep)], rtol=1e-12, atol=1e-12)
+    assert not np.allclose(st.P[c, c], opt.P[c, c])
+
+
 def test_hybrid_filter_keeps_slam_features_and_is_more_accurate(tmp_path):
     """msckf.max_slam: long tracks become SLAM features, updated every frame; on the circle the
     trajectory is at least as accurate as the pure MSCKF's (docs/hybrid_msckf.md)."""

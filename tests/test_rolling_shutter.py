@@ -164,6 +164,36 @@ def test_the_msckf_estimates_the_extrinsics_online(tmp_path):
     assert ate_bad > 3 * ate_true and ate_est < 1.2 * ate_true + 0.001
 
 
+def test_the_msckf_estimates_the_extrinsics_in_two_passes(tmp_path):
+    """V1_01's slow motion leaves the extrinsics uncertain for seconds, and a filter keeps the
+    drift its uncertain extrinsics left (one pass: 1.9x the true calibration's ATE on this
+    replay, 2.7x on another seed). The first pass's extrinsics held as a considered state in a
+    second pass bring the ATE back to the true calibration's (docs/camera_model.md "Extrinsics
+    in two passes"), with the first pass's estimate and covariance reported."""
+    from conftest import shared_path
+    gt = shared_path("euroc", "groundtruth", "V1_01_easy.txt")
+    d = tmp_path / "v101"
+    write_dataset(simulate(f"replay:{gt}", SimConfig(duration=25.0), seed=3), d)
+    ds = read_dataset(d, warn=False)
+    bad = _perturbed(ds, 1.0, 0.01)
+
+    def go(dataset, estimate):
+        r = run(dataset, with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
+                                                                 "camera.estimate_extrinsics": estimate}))
+        ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
+        return ate, r.summary["backend_stats"].get("extrinsics")
+
+    ate_true, _ = go(ds, False)
+    ate_est, ext = go(bad, True)
+    assert ext["passes"] == 2 and ext["change_deg"] > 0.9
+    T = np.array(ext["T_B_C"])
+    C = np.array(ext["covariance"])
+    np.testing.assert_allclose(np.sqrt(np.diag(C)[3:]), ext["sigma_pos_m"])
+    assert extrinsics_error(T, ds.camera.T_B_C)[0] < 4 * np.linalg.norm(ext["sigma_rot_deg"])
+    assert np.all(np.abs(T[:3, 3] - ds.camera.T_B_C[:3, 3]) < 4 * np.array(ext["sigma_pos_m"]) + 1e-4)
+    assert ate_est < 1.3 * ate_true + 0.001
+
+
 def test_graph_msckf_is_the_ekf_with_a_rolling_shutter(shutter_datasets):
     """The MSCKF's factor-graph form runs the same loop (the row poses included): the same
     trajectory to rounding."""

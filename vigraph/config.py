@@ -541,7 +541,10 @@ class MsckfConfig(_Section):
     its window). ``slam_drift_px``: a SLAM feature's track drifts by this many pixels (1
     sigma) per frame, a random walk of the landmark (process noise of slam_drift_px x its
     distance / f metres per frame; 0 = a fixed landmark; docs/hybrid_msckf.md "The tracks'
-    drift")."""
+    drift"). ``extrinsics_two_pass``: with the run's ``camera.estimate_extrinsics``, a first
+    pass estimates the extrinsics over the whole recording and the run proper starts from them,
+    held as a considered (Schmidt) state with the first pass's covariance (false: one pass from
+    the given calibration; docs/camera_model.md "Extrinsics in two passes")."""
 
     n_max: Annotated[int, at_least(2, 'a feature needs two clones')] = 30
     pixel_noise: Positive = 1.0
@@ -560,6 +563,7 @@ class MsckfConfig(_Section):
     zupt_sigma: Positive = 0.01
     no_reuse: bool = False
     time_offset_sigma: Positive = 0.005
+    extrinsics_two_pass: bool = True
 
 
 @dataclass(frozen=True)

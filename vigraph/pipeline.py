@@ -225,8 +225,9 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
 
 def msckf_pass(inp: BackendInput, cfg: RunConfig, camera, **changes):
     """The MSCKF (cfg.msckf at the back-end's pixel noise) on ``inp`` with the camera section
-    ``camera``, for a calibration pass (``changes``: of the input, e.g. last_frame)."""
-    mcfg = cfg.msckf
+    ``camera``, for a calibration pass (``changes``: of the input, e.g. last_frame): one
+    pass, whatever msckf.extrinsics_two_pass says (the run's back-end's)."""
+    mcfg = dataclasses.replace(cfg.msckf, extrinsics_two_pass=False)
     px = getattr(inp.config, "pixel_noise", None)
     if px is not None:
         mcfg = dataclasses.replace(mcfg, pixel_noise=px)

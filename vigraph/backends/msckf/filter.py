@@ -41,6 +41,7 @@ r_fe - H_fe (x_hat - x_fe): position NEES 21-30.)
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
@@ -161,7 +162,7 @@ class Msckf:
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
                  cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
-                 extrinsics_sigma: tuple[float, float] | None = None):
+                 extrinsics_sigma: tuple[float, float] | None = None, extrinsics_held: np.ndarray | None = None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
@@ -179,6 +180,13 @@ class Msckf:
         if state is not None and self.base > N_IMU and getattr(state, "core", N_IMU) != self.base:
             raise ValueError("this filter state has no calibration variables (time offset, extrinsics)")
         self.state = CovarianceState(self.base) if state is None else state
+        # ``extrinsics_held`` (6, 6): the extrinsics start with this covariance (a first pass's,
+        # run_msckf) and are considered, never corrected: a Schmidt state (state.linear_update)
+        self.ext_held = extrinsics_held
+        if extrinsics_held is not None:
+            if self.EXT is None or not isinstance(self.state, CovarianceState):
+                raise ValueError("extrinsics held as considered states need them in a covariance-form state")
+            self.state.consider = self.EXT
         self.slam_ids: list[int] = []         # SLAM feature k: track id, error states base + 3k
         self.slam_f = np.zeros((0, 3))        # their world positions [m] (k, 3)
         self.td = 0.0
@@ -213,7 +221,8 @@ class Msckf:
                 P0[:N_IMU, :N_IMU], cross = seed.with_extrinsics(*self.ext_sigma0)
                 P0[:N_IMU, e:e + 6] = cross
                 P0[e:e + 6, :N_IMU] = cross.T
-                P0[e:e + 6, e:e + 6] = np.diag(extrinsics_variances(*self.ext_sigma0))
+                P0[e:e + 6, e:e + 6] = (np.diag(extrinsics_variances(*self.ext_sigma0)) if self.ext_held is None
+                                        else self.ext_held)
         self.state.start(P0)
 
     @property
@@ -626,15 +635,18 @@ def single_blas_thread():
 
 
 def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
-               extrinsics_sigma: tuple[float, float] | None = None) -> BackendOutput:
+               extrinsics_sigma: tuple[float, float] | None = None,
+               extrinsics_held: np.ndarray | None = None) -> BackendOutput:
     """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
     the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
     given): one state per camera frame at its capture time, with the covariance of [rotation,
     position, velocity]. ``time_offset_sigma`` [s]: estimate the camera-IMU time offset that
     remains in the frame times (prior sigma); ``extrinsics_sigma`` (rad, m): estimate the
-    camera-IMU extrinsics from the camera's (prior sigmas); both reported in the stats."""
+    camera-IMU extrinsics from the camera's (prior sigmas); both reported in the stats;
+    ``extrinsics_held`` (6, 6): instead, the extrinsics considered with this covariance and
+    never corrected (a Schmidt state; :func:`run_msckf`'s second pass)."""
     with single_blas_thread():
-        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma)
+        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma, extrinsics_held)
 
 
 def calibration_sigmas(inp: BackendInput) -> dict:
@@ -652,8 +664,42 @@ def calibration_sigmas(inp: BackendInput) -> dict:
 
 def run_msckf(inp: BackendInput) -> BackendOutput:
     """The ``msckf`` back-end: the EKF (covariance form) with ``inp.config`` (MsckfConfig);
-    the time offset and the extrinsics in its state as the run's ``camera`` section asks."""
-    return run_filter(inp, inp.config, **calibration_sigmas(inp))
+    the time offset and the extrinsics in its state as the run's ``camera`` section asks.
+    With the extrinsics estimated and ``extrinsics_two_pass``, the run is two passes
+    (:func:`second_pass`)."""
+    sigmas = calibration_sigmas(inp)
+    if "extrinsics_sigma" not in sigmas or not inp.config.extrinsics_two_pass:
+        return run_filter(inp, inp.config, **sigmas)
+    first = run_filter(dataclasses.replace(inp, observer=None), inp.config, **sigmas)
+    return second_pass(inp, sigmas, first)
+
+
+def second_pass(inp: BackendInput, sigmas: dict, first: BackendOutput) -> BackendOutput:
+    """The run again from the first pass's extrinsics, held (docs/camera_model.md "Extrinsics
+    in two passes"). A filter cannot revise its past: while the extrinsics are uncertain (the
+    first seconds, 1 deg / 2 cm) each camera update moves the body through them, and the drift
+    it leaves stays (V1_01 replay: 2.7x the true calibration's ATE with the estimate 0.03 deg /
+    2.8 mm off at the end). So the first pass estimates them over the whole recording and the
+    second starts there, with the first pass's final covariance C1 on them as a considered
+    (Schmidt) state: in every S, never corrected, C1 never reduced, so the data is not counted
+    twice. The seed was solved at other extrinsics (the given or a warm-up's): its error follows
+    theirs, so it is widened by J S J^T (its sensitivity J, the given prior S) where J is
+    still in it, and carries no cross-covariance with the held extrinsics. The stats report
+    the first pass's estimate (``passes`` 2)."""
+    ext = first.stats.extrinsics
+    C1 = np.array(ext["covariance"])
+    camera = dataclasses.replace(inp.camera, T_B_C=np.array(ext["T_B_C"]))
+    seed = inp.seed
+    J = seed.ext_jacobian
+    if J is not None:
+        S = np.diag(extrinsics_variances(*sigmas["extrinsics_sigma"]))
+        seed = dataclasses.replace(seed.with_added(J @ S @ J.T), ext_jacobian=np.zeros((15, 6)))
+    kw = {k: v for k, v in sigmas.items() if k != "extrinsics_sigma"}
+    s1 = np.sqrt(np.diag(C1))
+    out = run_filter(dataclasses.replace(inp, camera=camera, seed=seed), inp.config, **kw,
+                     extrinsics_sigma=(float(s1[:3].max()), float(s1[3:].max())), extrinsics_held=C1)
+    stats = dataclasses.replace(out.stats, extrinsics={**ext, "passes": 2})
+    return dataclasses.replace(out, stats=stats)
 
 
 def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
@@ -663,9 +709,12 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
     T[:3, :3], T[:3, 3] = f.R_BC, f.p_BC
     C = f.state.covariance()[f.EXT, f.EXT]
     ang = np.degrees(np.linalg.norm(so3_log(f.R_BC @ given[:3, :3].T)))
-    return {"T_B_C": T.tolist(), "sigma_rot_deg": np.degrees(np.sqrt(np.diag(C)[:3])).tolist(),
-            "sigma_pos_m": np.sqrt(np.diag(C)[3:]).tolist(), "change_deg": float(ang),
-            "change_m": float(np.linalg.norm(f.p_BC - given[:3, 3]))}
+    out = {"T_B_C": T.tolist(), "sigma_rot_deg": np.degrees(np.sqrt(np.diag(C)[:3])).tolist(),
+           "sigma_pos_m": np.sqrt(np.diag(C)[3:]).tolist(), "change_deg": float(ang),
+           "change_m": float(np.linalg.norm(f.p_BC - given[:3, 3]))}
+    if f.cfg.extrinsics_two_pass:  # the second pass's start (run_msckf): [dphi, dp_BC], rad and m
+        out["covariance"] = C.tolist()
+    return out
 
 
 class _ObservationBlocks:
@@ -692,9 +741,11 @@ class _ObservationBlocks:
         return self.ids[a:b], self.uv[a:b], self.z[a:b]
 
 
-def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma) -> BackendOutput:
+def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma,
+         extrinsics_held) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
-    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma)
+    f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma,
+              extrinsics_held)
     f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)

@@ -34,6 +34,9 @@ class CovarianceState:
     def __init__(self, core: int = N_IMU):
         self.core = int(core)
         self.P = np.zeros((self.core, self.core))
+        # states the updates consider but never correct (a Schmidt-Kalman filter; None = all
+        # corrected): a slice of the core, e.g. extrinsics a first pass estimated (filter.py)
+        self.consider: slice | None = None
 
     @property
     def dim(self) -> int:
@@ -127,7 +130,13 @@ class CovarianceState:
         against 8.3 s on the peer set with 50 SLAM features). Computed through S = L L^T:
         X = L^-1 (P H^T)^T, K H P = X^T X (a symmetric rank-m product: exactly symmetric, half a
         general product) and dx = K r = X^T L^-1 r. ``cols``: the state columns H covers (the
-        rest of H is zero; None = all). Returns the correction dx."""
+        rest of H is zero; None = all). Returns the correction dx.
+
+        With ``consider`` states c, their gain is 0 (Schmidt): K_s = D K, D zero on c. The
+        Joseph form with that gain, (I - K_s H) P (I - K_s H)^T + K_s R K_s^T =
+        P - D M - M D + D M D (M = K H P = X^T X), is P - M except on the block (c, c), which
+        keeps P_cc; and dx_c = 0. The other states' update is the optimal one, with the
+        considered states' uncertainty in S."""
         P = self.P
         PHt = P @ H.T if cols is None else P[:, cols] @ H.T
         S = (H @ PHt if cols is None else H @ PHt[cols]) + sigma ** 2 * np.eye(len(r))
@@ -135,8 +144,16 @@ class CovarianceState:
         # solve_triangular copied L each call, 30 us of a 3 x 3 one's 33)
         Lt = np.linalg.cholesky(S).T  # S is SPD
         X = dtrsm(1.0, Lt, PHt.T, side=0, lower=0, trans_a=1)
-        P -= X.T @ X
-        return X.T @ dtrtrs(Lt, r, lower=0, trans=1)[0]
+        dx = X.T @ dtrtrs(Lt, r, lower=0, trans=1)[0]
+        if self.consider is None:
+            P -= X.T @ X
+            return dx
+        M = X.T @ X
+        c = self.consider
+        M[c, c] = 0.0
+        P -= M
+        dx[c] = 0.0
+        return dx
 
     def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected
