@@ -2,10 +2,12 @@
 dataset (no images: the tracker does not hide the compile), with numba's kernel cache empty
 (a new NUMBA_CACHE_DIR each time: a fresh install) and then filled (the same folder again).
 
-    python benchmarks/first_run.py [--runs 3] [--backends smoother msckf] [--duration 20]
+    python benchmarks/first_run.py [--runs 3] [--backends smoother msckf] [--duration 20] [--after-demo]
 
 Prints per back-end the median wall time of the cold and the warm runs and their ratio, and
-the kernels each cold run compiled (the cache files it wrote).
+the kernels each cold run compiled (the cache files it wrote). ``--after-demo``: the new cache
+first filled by `vigraph demo`, as README.md's install command does (its "cold" run is then the
+first run after that set-up; "kernels compiled" the ones the demo did not).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ def main():
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--backends", nargs="*", default=["smoother", "msckf"])
     ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--after-demo", action="store_true", help="each new cache filled by `vigraph demo` first")
     args = ap.parse_args()
     vigraph = [shutil.which("vigraph") or str(Path(sys.executable).parent / "vigraph")]
     with tempfile.TemporaryDirectory(prefix="vigraph-first-run-") as tmp:
@@ -47,8 +50,12 @@ def main():
                 cache = tmp / f"cache-{backend}-{i}"
                 env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
                 out = tmp / f"run-{backend}-{i}"
+                before = 0
+                if args.after_demo:
+                    timed(vigraph + ["demo", "--out", str(tmp / f"demo-{backend}-{i}")], env)
+                    before = len(list(cache.rglob("*.nbi")))
                 cold.append(timed(vigraph + ["run", str(ds), "--backend", backend, "--out", str(out)], env))
-                kernels = len(list(cache.rglob("*.nbi")))
+                kernels = len(list(cache.rglob("*.nbi"))) - before
                 warm.append(timed(vigraph + ["run", str(ds), "--backend", backend, "--out", str(out),
                                              "--overwrite"], env))
             c, w = statistics.median(cold), statistics.median(warm)
