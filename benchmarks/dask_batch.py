@@ -6,7 +6,7 @@ circle of ``--duration`` s (tracks), and runs `vigraph run --mode batch` in turn
 (loops off: the batch alone). Prints the medians of the whole run, the warm start and the split
 solve, the Dask / local ratio and the largest position difference between the two.
 
-    python benchmarks/dask_batch.py [--duration 180] [--workers 2] [--runs 2]
+    python benchmarks/dask_batch.py [--duration 180] [--workers 2] [--runs 2] [--seed 0]
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ def main():
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--runs", type=int, default=2)
     ap.add_argument("--port", type=int, default=8799)
+    ap.add_argument("--seed", type=int, default=0, help="the simulation's seed")
     args = ap.parse_args()
     bin_dir = Path(sys.executable).parent
     vigraph, dask = shutil.which("vigraph") or str(bin_dir / "vigraph"), shutil.which("dask") or str(bin_dir / "dask")
@@ -44,7 +45,7 @@ def main():
         time.sleep(8)
         ds = work / "circle"
         subprocess.run([vigraph, "simulate", "--scenario", "msckf-circle", "--duration", str(args.duration),
-                        "--out", str(ds)], check=True, stdout=subprocess.DEVNULL)
+                        "--seed", str(args.seed), "--out", str(ds)], check=True, stdout=subprocess.DEVNULL)
         rows = {"local": [], "dask": []}
         for _ in range(args.runs):
             for name, extra in (("local", ["--workers", str(args.workers)]), ("dask", ["--dask", address])):

@@ -168,6 +168,33 @@ def test_split_batch_on_dask(short_circle):
                                 batch_dask=c.scheduler_address))
     assert split.summary["backend_stats"]["batch_workers"] == 2
     _compare(mono.trajectory, split.trajectory, len(res.frame_t_ns))
+    # the segments were kept on the workers (segments.WorkerSegments) and given back at the end
+    from vigraph.backends.smoother import segments
+    assert segments._HELD == {}
+
+
+def test_segments_kept_on_workers_solve_as_those_sent_with_each_task(short_circle, monkeypatch):
+    """WorkerSegments (a segment's values kept where it is solved; only steps, errors and R_s
+    travel) and MasterSegments (the values sent with every task) are the same iterations: the
+    same solution to rounding, on the same in-process executor."""
+    from vigraph.backends.smoother import segments
+    ds, res, mono = short_circle
+    cfg = run_cfg(pixel=res.pixel_noise, mode="batch", batch_segment_s=3.0, batch_workers=1)
+    sent = run(ds, cfg)
+
+    class Pinned(segments.LocalExecutor):
+        holds = True
+        addresses = ["here", "there"]
+
+        def map_on(self, fn, homes, *iterables):
+            return self.map(fn, *iterables)
+
+    monkeypatch.setattr(segments, "LocalExecutor", Pinned)
+    kept = run(ds, cfg)
+    assert segments._HELD == {}
+    assert kept.summary["backend_stats"]["batch_iterations"] == sent.summary["backend_stats"]["batch_iterations"]
+    np.testing.assert_allclose(kept.trajectory.p_W, sent.trajectory.p_W, atol=1e-9)
+    np.testing.assert_allclose(kept.trajectory.cov, sent.trajectory.cov, rtol=1e-6, atol=1e-12)
 
 
 def test_the_warm_start_runs_its_chunks_on_dask_too(short_circle, monkeypatch):

@@ -44,7 +44,7 @@ from scipy.linalg import cho_factor, cho_solve
 
 import gtsam
 
-from ...memory import peak_rss_mb
+from ...memory import peak_rss_mb, roomy_allocator, roomy_enter, roomy_exit
 from gtsam.symbol_shorthand import X
 
 from .factors import GAUGE_FREE_INFO, joint_covariances, linearize, marginals
@@ -310,8 +310,61 @@ def task_marginals(problem, s: int, kind: str, values, M: Info, N: Info, frames,
 
 
 def _measured(fn, problem, *args):
-    """fn's result and this worker's peak RSS [MB] so far."""
-    return fn(problem, *args), peak_rss_mb()
+    """fn's result and this worker's peak RSS [MB] so far (fn run with a plain process's
+    allocator: memory.roomy_allocator)."""
+    with roomy_allocator():
+        out = fn(problem, *args)
+    return out, peak_rss_mb()
+
+
+# Segments kept where they are solved (a Dask worker's memory, WorkerSegments): (solve, segment)
+# -> [its values, the last step's values or None]
+_HELD: dict = {}
+
+
+def held_put(problem, token: str, s: int, values) -> None:
+    """Keep segment s's ``values`` here for the solve ``token``; while any segment is kept, the
+    allocator stays roomy (memory.roomy_enter: trimmed after each task, the next one's heap
+    was faulted in again)."""
+    _HELD[(token, s)] = [values, None]
+    roomy_enter()
+
+
+def held_reduce(problem, token: str, s: int, kind: str, interior, shared, damped, lam: float):
+    """task_reduce at the segment's kept values."""
+    return task_reduce(problem, s, kind, _HELD[(token, s)][0], interior, shared, damped, lam)
+
+
+def held_step(problem, token: str, s: int, kind: str, interior, shared, damped, lam: float,
+              steps: dict, next_lam: float):
+    """task_step from the segment's kept values: (its error after the step, R_s there); the
+    new values kept beside the old until :func:`held_commit`."""
+    h = _HELD[(token, s)]
+    new, err, reduced = task_step(problem, s, kind, h[0], interior, shared, damped, lam, steps, next_lam)
+    h[1] = new
+    return err, reduced
+
+
+def held_commit(problem, token: str, s: int) -> None:
+    """The last step's values become the segment's (the step was kept)."""
+    h = _HELD[(token, s)]
+    h[0], h[1] = h[1], None
+
+
+def held_marginals(problem, token: str, s: int, kind: str, extra, M: Info, N: Info, frames, keys: list):
+    """task_marginals at the segment's kept values and ``extra`` (the messages' keys it does not
+    hold)."""
+    values = gtsam.Values(_HELD[(token, s)][0])
+    values.insert(extra)
+    return task_marginals(problem, s, kind, values, M, N, frames, keys)
+
+
+def held_take(problem, token: str, s: int, give: bool = True):
+    """The segment's values, no longer kept (None unless ``give``)."""
+    h = _HELD.pop((token, s), None)
+    if h is not None:
+        roomy_exit()
+    return h[0] if give and h is not None else None
 
 
 # ---------------------------------------------------------------- the master's side
@@ -323,6 +376,8 @@ def _identity(x):
 class LocalExecutor:
     """Runs the tasks here, one after the other (one worker). ``each`` wraps the loop over a
     pass's segments (a progress bar with the pass's ETA), as for the executors below."""
+
+    holds = False  # the segments' values stay with the solver (MasterSegments)
 
     def __init__(self, problem, each=_identity):
         self.each = each
@@ -340,7 +395,10 @@ class LocalExecutor:
 
 
 class PoolExecutor:
-    """``workers`` local processes (vigraph.process_pool), each given the problem once."""
+    """``workers`` local processes (vigraph.process_pool), each given the problem once; any
+    process takes any task, so the segments' values travel with their tasks (MasterSegments)."""
+
+    holds = False
 
     def __init__(self, problem, workers: int, each=_identity):
         from ...process_pool import WorkerPool
@@ -359,19 +417,55 @@ class PoolExecutor:
 
 
 class DaskExecutor:
-    """A Dask scheduler's workers (``address``); the problem scattered to each once."""
+    """A Dask scheduler's workers (``address``); the problem scattered to each once, and each
+    segment's values kept on one of them while it is solved (WorkerSegments)."""
+
+    holds = True
 
     def __init__(self, problem, address: str, each=_identity):
         from dask.distributed import Client
         self.each, self.worker_peak_rss_mb = each, 0.0
         self.client = Client(address)
-        self.workers = len(self.client.scheduler_info().get("workers", {}))
+        self.addresses = sorted(self.client.scheduler_info().get("workers", {}))
+        self.workers = len(self.addresses)
         self.ref = self.client.scatter(problem, broadcast=True)
 
-    def map(self, fn, *iterables) -> list:
-        """As LocalExecutor.map, on the scheduler's workers."""
-        futs = [self.client.submit(_measured, fn, self.ref, *args, pure=False) for args in zip(*iterables)]
+    def map_on(self, fn, homes: list, *iterables) -> list:
+        """fn(problem, *args) for each args, task i on the worker at ``homes[i]`` (where its
+        segment is kept), in order."""
+        futs = [self.client.submit(_measured, fn, self.ref, *args, workers=[home], allow_other_workers=False,
+                                   pure=False) for home, args in zip(homes, zip(*iterables))]
         return _gather(self, futs)
+
+    def map(self, fn, *iterables) -> list:
+        """As LocalExecutor.map, on the scheduler's workers, as a pool takes them: one task per
+        worker in flight, the next submitted as one finishes. Submitted all at once, the
+        scheduler placed them by its duration guesses (a new task's are unknown) and one
+        worker could be left with the longer half of the segments."""
+        from dask.distributed import as_completed
+        args = list(zip(*iterables))
+        index = {}  # a future's key -> its task's place
+        done = as_completed()
+
+        def submit(i):
+            f = self.client.submit(_measured, fn, self.ref, *args[i], pure=False)
+            index[f.key] = i
+            done.add(f)
+
+        ahead = min(max(1, self.workers), len(args))
+        for i in range(ahead):
+            submit(i)
+        out = [None] * len(args)
+        nxt = ahead
+        for _ in self.each(range(len(args))):
+            f = next(done)
+            if nxt < len(args):
+                submit(nxt)
+                nxt += 1
+            r, rss = f.result()
+            self.worker_peak_rss_mb = max(self.worker_peak_rss_mb, rss)
+            out[index[f.key]] = r
+        return out
 
     def close(self, exc=None) -> None:
         """Disconnect from the scheduler."""
@@ -418,6 +512,12 @@ def dask_worker_count(address: str) -> int:
             return max(1, len(client.scheduler_info().get("workers", {})))
 
 
+def _roomy(fn, *args):
+    """fn(*args) with a plain process's allocator (memory.roomy_allocator)."""
+    with roomy_allocator():
+        return fn(*args)
+
+
 class _DaskSubmit:
     """submit(fn, *args) -> a future (its result()) on a Dask client's workers."""
 
@@ -425,8 +525,8 @@ class _DaskSubmit:
         self.client = client
 
     def submit(self, fn, *args):
-        """fn(*args) on a worker."""
-        return self.client.submit(fn, *args, pure=False)
+        """fn(*args) on a worker (with a plain process's allocator: memory.roomy_allocator)."""
+        return self.client.submit(_roomy, fn, *args, pure=False)
 
 
 @contextmanager
@@ -458,6 +558,102 @@ class SegmentedResult:
     iterations: int
 
 
+class MasterSegments:
+    """The segments' values kept by the solver and sent with each task (an executor whose
+    processes take any task: the local pool, or here)."""
+
+    def __init__(self, solver, values):
+        self.sv, self.values, self._new = solver, values, None
+
+    def _sub(self, s: int):
+        st = self.sv.st
+        return self.values.extract(st.interior[s] + st.shared[s])
+
+    def _args(self, lam: float):
+        K, st = self.sv.p.segments, self.sv.st
+        return (range(K), [self.sv.kind] * K, [self._sub(s) for s in range(K)], st.interior, st.shared,
+                st.damped, [lam] * K)
+
+    def reduce(self, lam: float) -> tuple[list, list]:
+        """(R_s, error_s) of every segment at its values (step 1, damped by ``lam``)."""
+        out = self.sv.ex.map(task_reduce, *self._args(lam))
+        return [r for r, _ in out], [e for _, e in out]
+
+    def step(self, lam: float, steps: list, next_lam: float) -> tuple[list, list]:
+        """(error_s, R_s) after every segment's step (step 3) given its shared variables'
+        ``steps``; the new values kept until :meth:`commit`."""
+        K = self.sv.p.segments
+        res = self.sv.ex.map(task_step, *self._args(lam), steps, [next_lam] * K)
+        self._new = [new for new, _, _ in res]
+        return [e for _, e, _ in res], [r for _, _, r in res]
+
+    def commit(self) -> None:
+        """The last step kept: its values become the segments'."""
+        for new in self._new:
+            self.values.update(new)
+        self._new = None
+
+    def marginals(self, M: list, N: list, frames: list, keys: list) -> list:
+        """task_marginals of every segment at its values and the messages' keys."""
+        K, st = self.sv.p.segments, self.sv.st
+        subs = [self.values.extract(sorted(set(st.interior[s] + st.shared[s]) | set(M[s].keys) | set(N[s + 1].keys)))
+                for s in range(K)]
+        return self.sv.ex.map(task_marginals, range(K), [self.sv.kind] * K, subs, M[:K], N[1:], frames,
+                              [keys if s == 0 else [] for s in range(K)])
+
+    def close(self, keep: bool) -> None:
+        """Done (the solver's values are the segments' already)."""
+
+
+class WorkerSegments(MasterSegments):
+    """Each segment's values kept on one Dask worker from the start to the end of the solve
+    (the held_* tasks): an iteration sends a segment only its shared variables' steps and the
+    damping, and brings back its error and R_s, not its values both ways (0.66 MB of pickled
+    Values per 30 s segment, through the scheduler: a lab's cluster is where that multiplies).
+    Segment s lives on worker s mod n. :meth:`close` brings the values back once."""
+
+    def __init__(self, solver, values):
+        import uuid
+        super().__init__(solver, values)
+        ex, K = solver.ex, solver.p.segments
+        self.token = uuid.uuid4().hex
+        self.homes = [ex.addresses[s % len(ex.addresses)] for s in range(K)]
+        self._map(held_put, [self._sub(s) for s in range(K)])
+
+    def _map(self, fn, *iterables) -> list:
+        K = self.sv.p.segments
+        return self.sv.ex.map_on(fn, self.homes, [self.token] * K, range(K), *iterables)
+
+    def _held_args(self, lam: float):
+        K, st = self.sv.p.segments, self.sv.st
+        return [self.sv.kind] * K, st.interior, st.shared, st.damped, [lam] * K
+
+    def reduce(self, lam: float) -> tuple[list, list]:
+        out = self._map(held_reduce, *self._held_args(lam))
+        return [r for r, _ in out], [e for _, e in out]
+
+    def step(self, lam: float, steps: list, next_lam: float) -> tuple[list, list]:
+        res = self._map(held_step, *self._held_args(lam), steps, [next_lam] * self.sv.p.segments)
+        return [e for e, _ in res], [r for _, r in res]
+
+    def commit(self) -> None:
+        self._map(held_commit)
+
+    def marginals(self, M: list, N: list, frames: list, keys: list) -> list:
+        K, st = self.sv.p.segments, self.sv.st
+        extra = [self.values.extract(sorted((set(M[s].keys) | set(N[s + 1].keys)) - set(st.interior[s] + st.shared[s])))
+                 for s in range(K)]
+        return self._map(held_marginals, [self.sv.kind] * K, extra, M[:K], N[1:], frames,
+                         [keys if s == 0 else [] for s in range(K)])
+
+    def close(self, keep: bool) -> None:
+        """The segments no longer kept on the workers; ``keep``: their values into the solver's
+        (a segment's shared variables are the same in every segment that holds them)."""
+        for new in self._map(held_take, [keep] * self.sv.p.segments):
+            if keep and new is not None:
+                self.values.update(new)
+
+
 class SegmentedSolver:
     """Levenberg-Marquardt of ``problem``'s graph by segments (module docstring) on ``ex``."""
 
@@ -467,20 +663,31 @@ class SegmentedSolver:
         keys = ex.map(task_keys, range(K), [kind] * K)
         self.st = Structure.of(keys)
 
-    def _sub(self, values, s: int):
-        return values.extract(self.st.interior[s] + self.st.shared[s])
-
-    def _args(self, values, lam):
-        K, st = self.p.segments, self.st
-        return (range(K), [self.kind] * K, [self._sub(values, s) for s in range(K)], st.interior, st.shared,
-                st.damped, [lam] * K)
+    def _segments(self, values) -> MasterSegments:
+        """Where the segments' values are kept during a solve: on the workers when the executor
+        pins tasks to them (Dask), else here."""
+        return (WorkerSegments if self.ex.holds else MasterSegments)(self, values)
 
     def optimize(self, values, max_iterations: int) -> SegmentedResult:
-        """Levenberg-Marquardt from ``values`` (updated in place)."""
+        """Levenberg-Marquardt from ``values`` (updated in place: on a failure to the last kept
+        step, as far as the workers can still give it)."""
+        segs = self._segments(values)
+        try:
+            result = self._levenberg_marquardt(segs, max_iterations)
+        except BaseException:
+            try:
+                segs.close(keep=True)
+            except Exception:  # the workers' copies are lost with them: the start stays
+                pass
+            raise
+        segs.close(keep=True)
+        return result
+
+    def _levenberg_marquardt(self, segs: MasterSegments, max_iterations: int) -> SegmentedResult:
         K = self.p.segments
         lam = LAMBDA_INITIAL
-        out = self.ex.map(task_reduce, *self._args(values, lam))
-        reduced, error = [r for r, _ in out], float(sum(e for _, e in out))
+        reduced, errors = segs.reduce(lam)
+        error = float(sum(errors))
         before, iters = error, 0
         while iters < max_iterations:
             M, N = chain(reduced, self.st.boundary)
@@ -488,13 +695,12 @@ class SegmentedSolver:
             del M, N
             # each segment only its boundary's steps (all of them to each was K x the data sent)
             mine = [{k: steps[k] for k in self.st.shared[s]} for s in range(K)]
-            res = self.ex.map(task_step, *self._args(values, lam), mine, [lam / LAMBDA_FACTOR] * K)
-            new_error = float(sum(e for _, e, _ in res))
+            errors, candidates = segs.step(lam, mine, lam / LAMBDA_FACTOR)
+            new_error = float(sum(errors))
             iters += 1
             if new_error < error:
-                for new, _, _ in res:
-                    values.update(new)
-                reduced = [r for _, _, r in res]
+                segs.commit()
+                reduced = candidates
                 done = (error - new_error) < ABSOLUTE_TOL or (error - new_error) / max(error, 1e-300) < RELATIVE_TOL
                 error, lam = new_error, lam / LAMBDA_FACTOR
                 if done:
@@ -503,22 +709,22 @@ class SegmentedSolver:
                 lam *= LAMBDA_FACTOR
                 if lam > LAMBDA_UPPER:
                     break
-                out = self.ex.map(task_reduce, *self._args(values, lam))
-                reduced = [r for r, _ in out]
-        return SegmentedResult(values, before, error, iters)
+                reduced, _ = segs.reduce(lam)
+        return SegmentedResult(segs.values, before, error, iters)
 
     def marginals(self, values, keys: list) -> tuple[dict, dict]:
         """The whole graph's marginal covariances: (keyframe -> 9x9 GTSAM-tangent [pose,
         velocity], key -> covariance of ``keys``, keyframe -> why for those refused, the segments
         whose covariances are anchored: task_marginals)."""
         K = self.p.segments
-        out = self.ex.map(task_reduce, *self._args(values, 0.0))
-        M, N = chain([r for r, _ in out], self.st.boundary)
-        subs = [values.extract(sorted(set(self.st.interior[s] + self.st.shared[s]) | set(M[s].keys)
-                                      | set(N[s + 1].keys))) for s in range(K)]
-        frames = [range(self.p.bounds[s], self.p.bounds[s + 1]) for s in range(K)]
-        res = self.ex.map(task_marginals, range(K), [self.kind] * K, subs, M[:K], N[1:], frames,
-                          [keys if s == 0 else [] for s in range(K)])
+        segs = self._segments(values)
+        try:
+            reduced, _ = segs.reduce(0.0)
+            M, N = chain(reduced, self.st.boundary)
+            frames = [range(self.p.bounds[s], self.p.bounds[s + 1]) for s in range(K)]
+            res = segs.marginals(M, N, frames, keys)
+        finally:
+            segs.close(keep=False)
         covs, other, missing, anchored = {}, {}, {}, []
         for s, (c, o, m, a) in enumerate(res):
             covs.update(c)
