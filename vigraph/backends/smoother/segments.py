@@ -629,17 +629,21 @@ class WorkerSegments(MasterSegments):
         return [self.sv.kind] * K, st.interior, st.shared, st.damped, [lam] * K
 
     def reduce(self, lam: float) -> tuple[list, list]:
+        """As MasterSegments.reduce, at the values each worker keeps."""
         out = self._map(held_reduce, *self._held_args(lam))
         return [r for r, _ in out], [e for _, e in out]
 
     def step(self, lam: float, steps: list, next_lam: float) -> tuple[list, list]:
+        """As MasterSegments.step; the new values wait on the workers for :meth:`commit`."""
         res = self._map(held_step, *self._held_args(lam), steps, [next_lam] * self.sv.p.segments)
         return [e for e, _ in res], [r for _, r in res]
 
     def commit(self) -> None:
+        """As MasterSegments.commit, on the workers."""
         self._map(held_commit)
 
     def marginals(self, M: list, N: list, frames: list, keys: list) -> list:
+        """As MasterSegments.marginals; each worker is sent only the messages' keys it lacks."""
         K, st = self.sv.p.segments, self.sv.st
         extra = [self.values.extract(sorted((set(M[s].keys) | set(N[s + 1].keys)) - set(st.interior[s] + st.shared[s])))
                  for s in range(K)]
