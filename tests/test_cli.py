@@ -413,6 +413,27 @@ def _handles(pid: int, signum: int) -> bool:
     return False
 
 
+def test_a_dropped_termination_comes_back_as_itself():
+    """A SIGTERM's Terminated that lands in a C callback is dropped by the interpreter; the
+    unraisable hook brings it back in the main thread as itself, with its signal (it came back
+    as a plain KeyboardInterrupt: exit 130, "interrupted", on 2 of 25 SIGTERMs of a loaded run)."""
+    import signal
+    import time
+    import types
+    from vigraph.cli import Terminated, _interrupt_not_lost
+    hook = _interrupt_not_lost(lambda unraisable: None)
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        with pytest.raises(Terminated) as e:
+            hook(types.SimpleNamespace(exc_value=Terminated(signal.SIGTERM)))
+            for _ in range(500):  # the interrupt comes within ~10 ms
+                time.sleep(0.01)
+        assert e.value.signum == signal.SIGTERM
+        assert signal.getsignal(signal.SIGINT) is before
+    finally:
+        signal.signal(signal.SIGINT, before)
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the signal handler")
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
 def test_kill_is_taken_as_ctrl_c(tmp_path, signame):

@@ -879,8 +879,12 @@ def _interrupt_not_lost(previous):
     ignored" and the command would run on to exit 0. A bare helper thread (``threading.Thread``
     would wait in Python code for it to start, and the interrupt would land in this hook) raises
     it again in the main thread a moment later, once the callback has returned - were it dropped
-    again, this hook comes round again. Every other unraisable goes to ``previous``."""
+    again, this hook comes round again. A dropped :class:`Terminated` comes back as itself (the
+    SIGINT that brings it back raises it), so the command still ends as terminated, 128 + its
+    signal, not as interrupted (130: 2 of 25 SIGTERMs of a loaded run before). Every other
+    unraisable goes to ``previous``."""
     import _thread
+    import signal
     import time
 
     def again():
@@ -888,7 +892,15 @@ def _interrupt_not_lost(previous):
         _thread.interrupt_main()
 
     def hook(unraisable):
-        if isinstance(unraisable.exc_value, KeyboardInterrupt):
+        exc = unraisable.exc_value
+        if isinstance(exc, KeyboardInterrupt):
+            if isinstance(exc, Terminated) and threading_main():
+                before = signal.getsignal(signal.SIGINT)
+
+                def as_itself(signum, frame):
+                    signal.signal(signal.SIGINT, before)
+                    raise exc
+                signal.signal(signal.SIGINT, as_itself)
             _thread.start_new_thread(again, ())
         else:
             previous(unraisable)
