@@ -133,24 +133,28 @@ def _perturbed(ds, deg: float, m: float):
     return dataclasses.replace(ds, camera=miscalibrated(ds.camera, deg, m))
 
 
+def _extrinsics_replay(tmp_path, sequence: str):
+    """(a 25 s replay of EuRoC's ``sequence`` motion, the same with its calibration 1 deg / 1 cm
+    off, go(dataset, estimate) -> (the MSCKF's SE3 ATE on it, its extrinsics report))."""
+    from conftest import shared_path
+    gt = shared_path("euroc", "groundtruth", f"{sequence}.txt")
+    d = tmp_path / sequence
+    write_dataset(simulate(f"replay:{gt}", SimConfig(duration=25.0), seed=3), d)
+    ds = read_dataset(d, warn=False)
+
+    def go(dataset, estimate):
+        r = run(dataset, with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
+                                                                 "camera.estimate_extrinsics": estimate}))
+        ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
+        return ate, r.summary["backend_stats"].get("extrinsics")
+    return ds, _perturbed(ds, 1.0, 0.01), go
+
+
 def test_the_msckf_estimates_the_extrinsics_online(tmp_path):
     """A calibration 1 deg / 1 cm off, on a replay of EuRoC's V2_02 motion (rotation about every
     axis): estimated to well inside its prior, with a covariance that covers the error, and the
     ATE back to the true calibration's."""
-    from conftest import shared_path
-    gt = shared_path("euroc", "groundtruth", "V2_02_medium.txt")
-    d = tmp_path / "v202"
-    write_dataset(simulate(f"replay:{gt}", SimConfig(duration=25.0), seed=3), d)
-    ds = read_dataset(d, warn=False)
-    bad = _perturbed(ds, 1.0, 0.01)
-
-    def go(dataset, estimate):
-        cfg = with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
-                                                      "camera.estimate_extrinsics": estimate})
-        r = run(dataset, cfg)
-        ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
-        return ate, r.summary["backend_stats"].get("extrinsics")
-
+    ds, bad, go = _extrinsics_replay(tmp_path, "V2_02_medium")
     ate_true, _ = go(ds, False)
     ate_bad, _ = go(bad, False)
     ate_est, ext = go(bad, True)
@@ -170,18 +174,7 @@ def test_the_msckf_estimates_the_extrinsics_in_two_passes(tmp_path):
     replay, 2.7x on another seed). The first pass's extrinsics held as a considered state in a
     second pass bring the ATE back to the true calibration's (docs/camera_model.md "Extrinsics
     in two passes"), with the first pass's estimate and covariance reported."""
-    from conftest import shared_path
-    gt = shared_path("euroc", "groundtruth", "V1_01_easy.txt")
-    d = tmp_path / "v101"
-    write_dataset(simulate(f"replay:{gt}", SimConfig(duration=25.0), seed=3), d)
-    ds = read_dataset(d, warn=False)
-    bad = _perturbed(ds, 1.0, 0.01)
-
-    def go(dataset, estimate):
-        r = run(dataset, with_values(RunConfig(backend="msckf"), {"camera.estimate_time_offset": False,
-                                                                 "camera.estimate_extrinsics": estimate}))
-        ate = evaluate(r.trajectory, ds.ground_truth, method="se3").metrics["ate"]["translation"]["rmse"]
-        return ate, r.summary["backend_stats"].get("extrinsics")
+    ds, bad, go = _extrinsics_replay(tmp_path, "V1_01_easy")
 
     ate_true, _ = go(ds, False)
     ate_est, ext = go(bad, True)
