@@ -162,6 +162,33 @@ def test_two_image_topics_and_unset_stamps(euroc, tmp_path):
     assert len(read_bag(two, image_topic="/cam1/image_raw", warn=False, **_asl_calib(root)).frame_t_ns) == 4
 
 
+def test_a_bags_second_camera_is_read_from_its_camchain_topic(euroc, tmp_path):
+    """camera cam1 reads the camchain's cam1 section and its rostopic (issue 45); without a
+    topic to take it from, one error asking for --image-topic."""
+    import yaml
+    root, ds, _ = euroc
+    ds = _short_imu(ds)
+    two = write_bag(ds, tmp_path / "two.bag", frames=slice(0, 4), gt=None, topics={"image": "/cam0/image_raw"})
+    _add_topic(two, ds, "/cam1/image_raw")
+    c = ds.camera
+    section = {"camera_model": "pinhole", "intrinsics": [c.fx, c.fy, c.cx, c.cy], "distortion_model": "radtan",
+               "distortion_coeffs": c.coeffs.tolist(), "resolution": [c.width, c.height],
+               "T_cam_imu": np.linalg.inv(c.T_B_C).tolist()}
+    chain = {"cam0": {**section, "rostopic": "/cam0/image_raw"},
+             "cam1": {**section, "intrinsics": [c.fx + 1, c.fy, c.cx, c.cy], "rostopic": "/cam1/image_raw"}}
+    (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(chain))
+    imu = root / "mav0" / "imu0" / "sensor.yaml"
+    cam1 = read_dataset(two, calib=tmp_path / "camchain.yaml", imu_calib=imu, camera="cam1", warn=False)
+    assert len(cam1.frame_t_ns) == 3 and cam1.camera.fx == c.fx + 1 and "/cam1/image_raw" in cam1.frames_source
+    del chain["cam1"]["rostopic"]
+    (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(chain))
+    with pytest.raises(DatasetError, match="which topic holds cam1's images.*gives no cam1 rostopic: give --image-topic"):
+        read_dataset(two, calib=tmp_path / "camchain.yaml", imu_calib=imu, camera="cam1")
+    picked = read_dataset(two, calib=tmp_path / "camchain.yaml", imu_calib=imu, camera="cam1", warn=False,
+                          topics={"image_topic": "/cam1/image_raw"})
+    assert len(picked.frame_t_ns) == 3
+
+
 def _add_topic(bag_path: Path, ds, topic: str) -> None:
     """Rewrite a ROS 1 bag with a second camera topic of 3 frames."""
     from rosbags.rosbag1 import Reader, Writer

@@ -149,12 +149,12 @@ def cmd_init(args) -> int:
     if args.plot:
         check_output(args.plot, "init", args.overwrite, inputs, flag="--plot")
     ds = read_dataset(args.dataset, calib=args.calib, imu_calib=args.imu_calib, topics=topics_of(args),
-                      gravity=args.gravity)
+                      gravity=args.gravity, camera=_camera_of(args))
     ds = ds.shifted(args.time_offset if args.time_offset is not None else ds.time_offset_s or 0.0)
     tracks = ds.tracks
     if tracks is None:  # no tracks.csv: track the images
         if not ds.has_images:
-            raise DatasetError("no cam0/tracks.csv and no images to track", ds.root)
+            raise DatasetError(f"no {_camera_of(args)}/tracks.csv and no images to track", ds.root)
         from .frontends.klt import track_dataset
         tracks, _ = track_dataset(ds, progress=True)
     from .config import RunConfig
@@ -222,12 +222,12 @@ def cmd_track(args) -> int:
     if args.viz:
         check_output(args.viz, "track", args.overwrite, inputs, flag="--viz")
     ds = read_dataset(args.dataset, load_tracks=False, calib=args.calib, topics=topics_of(args),
-                      needs=("camera",))  # tracking reads the gyroscope, not its noise
-    tracks_csv = Path(ds.root) / "mav0" / "cam0" / "tracks.csv"
+                      needs=("camera",), camera=_camera_of(args))  # tracking reads the gyroscope, not its noise
+    tracks_csv = Path(ds.root) / "mav0" / _camera_of(args) / "tracks.csv"
     if not ds.has_images and tracks_csv.exists():
         from .errors import DatasetError
         raise DatasetError("no images to track: the dataset holds pre-tracked features "
-                           "(cam0/tracks.csv), which `vigraph run` reads as they are", tracks_csv)
+                           f"({tracks_csv.parent.name}/tracks.csv), which `vigraph run` reads as they are", tracks_csv)
     offset = ds.time_offset_s or 0.0  # the gyro prediction needs the frames on the IMU clock
     from .config import RunConfig
     from .pipeline import bridged
@@ -479,7 +479,8 @@ def _run_config(args):
                                     "smoother.batch_workers": args.workers, "smoother.batch_dask": args.dask,
                                     "t0": args.t0,
                                     "duration": args.duration, "calib": _path(args.calib),
-                                    "imu_calib": _path(args.imu_calib), **topics_of(args)})
+                                    "imu_calib": _path(args.imu_calib), **topics_of(args),
+                                    "cameras": [args.camera] if args.camera else None})
     _refuse_unused_run_flags(args, cfg)
     return cfg
 
@@ -505,17 +506,28 @@ def _refuse_unused_run_flags(args, cfg) -> None:
             raise ConfigError("--dask needs the dask[distributed] package (pip install 'dask[distributed]')") from None
 
 
+def _camera_of(args) -> str:
+    """The camera --camera names (default cam0), its name checked as the config checks it."""
+    from .config import RunConfig
+    name = getattr(args, "camera", None) or "cam0"
+    RunConfig(cameras=(name,))  # a ConfigError (exit 2) for a name that is not camN
+    return name
+
+
 def _path(p: str | None) -> str | None:
     return None if p is None else str(Path(p).resolve())
 
 
-def _calib_options(p, imu: bool = True, topics: tuple[str, ...] = ("image", "imu", "gt")) -> None:
+def _calib_options(p, imu: bool = True, topics: tuple[str, ...] = ("image", "imu", "gt"), run: bool = False) -> None:
     """--calib camchain.yaml and (``imu``) --imu-calib imu.yaml over the dataset's own sensor.yaml
-    files, value by value (vigraph.io.calibration), and the ``topics`` of a ROS bag the command
-    reads."""
+    files, value by value (vigraph.io.calibration), --camera (which camera is read; ``run``: the
+    RunConfig key it sets) and the ``topics`` of a ROS bag the command reads."""
     p.add_argument("--calib", metavar="CAMCHAIN", help="Kalibr camchain.yaml (T_cam_imu, intrinsics, distortion, "
                    "resolution, timeshift_cam_imu; what it gives replaces the folder's cam0/sensor.yaml values) "
                    "or an ASL cam0/sensor.yaml; a ROS bag needs one")
+    p.add_argument("--camera", metavar="NAME", help="which camera of the recording (default cam0): its folder "
+                   "mav0/NAME, the camchain's section NAME and, in a bag, that section's rostopic or --image-topic"
+                   + (" (cameras=[NAME])" if run else ""))
     if imu:
         p.add_argument("--imu-calib", dest="imu_calib", metavar="IMU_YAML", help="Kalibr imu.yaml (noise densities, "
                        "random walks, update_rate) or an ASL imu0/sensor.yaml, over the folder's imu0/sensor.yaml; "
@@ -710,7 +722,7 @@ def _add_run(sub) -> None:
     _config_options(r, "RunConfig", "smoother.pixel_noise=0.5 or klt.max_features=200")
     r.add_argument("--t0", type=float, help="start [s] from the beginning of the dataset")
     r.add_argument("--duration", type=float, help="seconds to process (default: all)")
-    _calib_options(r)
+    _calib_options(r, run=True)
     r.add_argument("--viz", metavar="rerun|FILE.rrd", help="log the run to Rerun (the viz extra: pip install -e '.[viz]'): "
                    "'rerun' spawns the viewer, FILE.rrd writes a recording to open with `rerun FILE.rrd` "
                    "(trajectories, keyframe covariances, features on the images, the filter's window, the "

@@ -12,6 +12,7 @@ a changed copy with :func:`with_values` (dotted keys) or ``dataclasses.replace``
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -761,7 +762,10 @@ class RunConfig(_Section):
     initialisation and every back-end; ``calib`` / ``imu_calib``: a Kalibr camchain.yaml / imu.yaml
     (or ASL sensor.yaml files) over the dataset's own, value by value (vigraph.io.calibration);
     ``image_topic`` / ``imu_topic`` / ``gt_topic``: the topics
-    of a ROS bag to read (None = found from the bag's message types). One section per
+    of a ROS bag to read (None = found from the bag's message types); ``cameras``: which of the
+    recording's cameras the run uses (cam0, cam1, ...: an ASL folder's mav0/camN, a camchain's
+    section camN; a bag's camera other than cam0 takes the camchain's rostopic or
+    ``image_topic``) - one camera so far (a rig of several: issue 45). One section per
     stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, ``loops`` (loop closure) and ``viz`` (what ``--viz`` logs)."""
 
@@ -776,6 +780,7 @@ class RunConfig(_Section):
     image_topic: Optional[str] = None
     imu_topic: Optional[str] = None
     gt_topic: Optional[str] = None
+    cameras: tuple[str, ...] = ("cam0",)
     camera: CameraRunConfig = field(default_factory=CameraRunConfig)
     imu: ImuRunConfig = field(default_factory=ImuRunConfig)
     klt: KltConfig = field(default_factory=KltConfig)
@@ -785,6 +790,16 @@ class RunConfig(_Section):
     graph_msckf: GraphMsckfConfig = field(default_factory=GraphMsckfConfig)
     loops: LoopsConfig = field(default_factory=LoopsConfig)
     viz: VizConfig = field(default_factory=VizConfig)
+
+    def _check(self) -> str | None:
+        bad = [c for c in self.cameras if not re.fullmatch(r"cam[0-9]+", c)]
+        if bad or not self.cameras:
+            return (f"cameras: {bad[0]!r} is not a camera's name (cam0, cam1, ...)" if bad
+                    else "cameras: name at least one camera (cam0, cam1, ...)")
+        if len(self.cameras) > 1:
+            return (f"cameras: {', '.join(self.cameras)} is a rig of {len(self.cameras)}; the back-ends take one "
+                    f"camera so far: name one")
+        return None
 
 
 # --- generic dataclass <-> dict ---------------------------------------------------------
@@ -843,6 +858,12 @@ def _coerce(value: Any, tp: Any, where: str, f: dataclasses.Field | None = None)
         if f is not None:
             _check_choice(value, _allowed(f, tp), where)
         return value
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:  # any length
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            value = [value]  # --set cameras=cam1
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_coerce(v, args[0], where) for v in value)
     if origin is tuple:
         n = len(args)
         if not isinstance(value, (list, tuple)) or len(value) != n:

@@ -469,7 +469,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     t = started = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
-                                                                   gravity=cfg.gravity)
+                                                                   gravity=cfg.gravity, camera=cfg.cameras[0])
     offset = camera_time_offset(ds, cfg)
     ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
     ds, imu_noise = noise_of_run(ds, cfg)

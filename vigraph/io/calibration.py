@@ -42,6 +42,10 @@ IMU_KEYS = ("gyroscope_noise_density", "accelerometer_noise_density", "gyroscope
 CAMERA_KEYS = ("T_cam_imu", "T_imu_cam", "camera_model", "intrinsics", "distortion_model", "distortion_coeffs",
                "resolution", "timeshift_cam_imu", "line_delay", *IMU_KEYS)
 NEEDS_ALL = ("camera", "imu_noise")
+# A camchain's T_cn_cnm1 (camera n from camera n-1) may disagree with the chain of its cameras'
+# T_cam_imu by at most this much (translation [m], rotation [deg]): Kalibr writes both from one
+# estimate, so a larger gap is an edited or mixed-up file (issue 45).
+CHAIN_TOL_M, CHAIN_TOL_DEG = 1e-3, 0.1
 
 
 @dataclass(frozen=True)
@@ -155,10 +159,12 @@ def _open(path: str | Path, label: str | None, what: str, missing: str) -> tuple
     return path, label or str(path), load_yaml(path, what)
 
 
-def camera_file(path: str | Path, label: str | None = None, asl: bool | None = None) -> Parts:
-    """The parts of a camera calibration file: an ASL cam0 sensor.yaml or a Kalibr camchain
-    (``asl``: which, None = found from the keys; ``label`` names it in the sources, default
-    its path)."""
+def camera_file(path: str | Path, label: str | None = None, asl: bool | None = None,
+                camera: str = "cam0") -> Parts:
+    """The parts of a camera calibration file: an ASL sensor.yaml (one camera's) or a Kalibr
+    camchain, whose section ``camera`` (cam0, cam1, ...) is read and whose chain is checked
+    (:func:`check_chain`) (``asl``: which, None = found from the keys; ``label`` names it in the
+    sources, default its path)."""
     path, label, doc = _open(path, label, "camera calibration file", "calibration file not found")
     if asl or (asl is None and is_asl(doc)):
         cam, res = _camera_of(doc, path, coeffs_key="distortion_coefficients")
@@ -167,15 +173,15 @@ def camera_file(path: str | Path, label: str | None = None, asl: bool | None = N
         rate = float(doc.get("rate_hz", 0.0) or 0.0) or None
         return Parts(label, camera=cam, resolution=res, T_body_cam=parse_transform(doc, "T_BS", path),
                      camera_rate_hz=rate, line_delay_s=_line_delay(doc, path))
-    sec = _section(doc, "cam0", path, CAMERA_KEYS)
+    check_chain(doc, path)
+    if camera != "cam0" and camera not in doc:  # only cam0 may be the file's top level
+        held = ", ".join(k for k in doc if isinstance(k, str) and k.startswith("cam")) or "no camera section"
+        raise DatasetError(f"no '{camera}' section (the file holds {held})", path)
+    sec = _section(doc, camera, path, CAMERA_KEYS + ("T_cn_cnm1",))
     if not any(k in sec for k in CAMERA_KEYS):
         raise DatasetError(f"the camera section holds none of the keys vigraph reads ({', '.join(CAMERA_KEYS[:8])}, "
                            f"the IMU noise keys): misspelt?", path)
-    T = None
-    if "T_cam_imu" in sec:
-        T = np.linalg.inv(parse_transform(sec, "T_cam_imu", path))
-    elif "T_imu_cam" in sec:
-        T = parse_transform(sec, "T_imu_cam", path)
+    T = _imu_from_camera(sec, path)
     cam, res = _camera_of(sec, path)
     offset = None
     if "timeshift_cam_imu" in sec:
@@ -185,6 +191,64 @@ def camera_file(path: str | Path, label: str | None = None, asl: bool | None = N
         offset = float(v)
     return Parts(label, camera=cam, resolution=res, T_B_C=T, time_offset_s=offset,
                  noise=_noise_of(sec, path, required=False), line_delay_s=_line_delay(sec, path))
+
+
+def camchain_cameras(doc: dict) -> list[str]:
+    """The camera sections of a Kalibr camchain, in order: cam0, cam1, ... as long as they run
+    on without a gap."""
+    names = []
+    while f"cam{len(names)}" in doc and isinstance(doc[f"cam{len(names)}"], dict):
+        names.append(f"cam{len(names)}")
+    return names
+
+
+def check_chain(doc: dict, path: Path) -> None:
+    """Refuse a camchain whose T_cn_cnm1 (camera n from camera n-1) disagrees with its cameras'
+    T_cam_imu, T_cn_imu inv(T_cnm1_imu), by more than CHAIN_TOL_M / CHAIN_TOL_DEG: a camera's
+    extrinsics read from one and its neighbour's from the other would put the rig together
+    wrong (the chain read the wrong way round is the mistake users of stereo readers report).
+    The error names the T_cn_cnm1 line."""
+    cams = camchain_cameras(doc)
+    for prev, name in zip(cams, cams[1:]):
+        sec = doc[name]
+        T_n, T_prev = _imu_from_camera(sec, path), _imu_from_camera(doc[prev], path)
+        if "T_cn_cnm1" not in sec or T_n is None or T_prev is None:
+            continue
+        T_chain = np.linalg.inv(T_n) @ T_prev
+        T_file = parse_transform(sec, "T_cn_cnm1", path)
+        D = np.linalg.inv(T_chain) @ T_file
+        dt = float(np.linalg.norm(D[:3, 3]))
+        dr = float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0))))
+        if dt > CHAIN_TOL_M or dr > CHAIN_TOL_DEG:
+            inverse = np.linalg.inv(T_chain) @ np.linalg.inv(T_file)
+            hint = (" (it is the inverse, T_cnm1_cn: Kalibr's T_cn_cnm1 maps camera n-1 into camera n)"
+                    if np.linalg.norm(inverse[:3, 3]) <= CHAIN_TOL_M
+                    and np.trace(inverse[:3, :3]) >= 1 + 2 * np.cos(np.radians(CHAIN_TOL_DEG)) else "")
+            raise DatasetError(f"{name}'s T_cn_cnm1 disagrees with T_cam_imu of {name} and {prev} by "
+                               f"{dt * 1e3:.1f} mm / {dr:.2f} deg (at most {CHAIN_TOL_M * 1e3:g} mm / "
+                               f"{CHAIN_TOL_DEG:g} deg){hint}", path, _key_line(path, name, "T_cn_cnm1"))
+
+
+def _imu_from_camera(sec: dict, path: Path) -> np.ndarray | None:
+    """A camchain section's T_imu_cam (the camera in the IMU frame: given, or T_cam_imu
+    inverted; None when it gives neither)."""
+    if "T_cam_imu" in sec:
+        return np.linalg.inv(parse_transform(sec, "T_cam_imu", path))
+    if "T_imu_cam" in sec:
+        return parse_transform(sec, "T_imu_cam", path)
+    return None
+
+
+def _key_line(path: Path, section: str, key: str) -> int | None:
+    """The 1-based line of ``key`` inside the top-level ``section`` of a YAML file (None if not
+    found): for an error that names where a value is."""
+    inside = False
+    for i, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+        if line and not line[0].isspace():
+            inside = line.split(":", 1)[0].strip() == section
+        elif inside and line.strip().split(":", 1)[0] == key:
+            return i
+    return None
 
 
 def _line_delay(doc: dict, path: Path) -> float | None:

@@ -25,13 +25,15 @@ from .streams import Dataset, condition_imu, coverage_notes, frame_spacing_notes
 
 def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, calib: str | Path | None = None,
                  imu_calib: str | Path | None = None, topics: dict | None = None,
-                 gravity: float = STANDARD_GRAVITY, needs: tuple[str, ...] = NEEDS_ALL) -> Dataset:
+                 gravity: float = STANDARD_GRAVITY, needs: tuple[str, ...] = NEEDS_ALL,
+                 camera: str = "cam0") -> Dataset:
     """Load a recording: an ASL dataset folder (EuRoC or TUM-VI) or a ROS bag (``topics`` maps
     image_topic / imu_topic / gt_topic to the topics to read, None = found from the bag), its
     calibration from the folder's sensor.yaml files and ``calib`` (a Kalibr camchain.yaml or an
     ASL cam0 sensor.yaml) / ``imu_calib`` (a Kalibr imu.yaml or an ASL imu0 sensor.yaml), value
     by value (vigraph.io.calibration); ``needs`` the values the caller uses ("camera",
-    "imu_noise"): only those must be determined.
+    "imu_noise"): only those must be determined. ``camera``: which of the recording's cameras
+    is read (cam0, cam1, ...: the folder mav0/<camera>, the camchain's section of that name).
 
     Raises DatasetError naming the file (and line) for anything missing or malformed, and for
     data in the wrong units or images of another size than the calibration's
@@ -42,13 +44,13 @@ def read_dataset(root: str | Path, load_tracks: bool = True, warn: bool = True, 
     from .rosbag import bag_source, is_bag
     topics = {k: v for k, v in (topics or {}).items() if v is not None}
     if is_bag(root):
-        ds = bag_source(root, calib=calib, imu_calib=imu_calib, needs=needs, **topics)
+        ds = bag_source(root, calib=calib, imu_calib=imu_calib, needs=needs, camera=camera, **topics)
     else:
         if topics:
             flag = "--" + next(iter(topics)).replace("_", "-")
             raise DatasetError(f"{flag} is for ROS bags; this is a dataset folder", root)
         from .euroc import read_folder
-        ds = read_folder(root, load_tracks, calib, imu_calib, needs)
+        ds = read_folder(root, load_tracks, calib, imu_calib, needs, camera)
     ds = _checked(ds, gravity)
     if warn:
         for n in ds.warnings:

@@ -185,54 +185,60 @@ def _body_imu(mav0: Path) -> np.ndarray:
 
 
 def read_folder(root: str | Path, load_tracks: bool = True, calib: str | Path | None = None,
-                imu_calib: str | Path | None = None, needs: tuple[str, ...] = NEEDS_ALL) -> Dataset:
+                imu_calib: str | Path | None = None, needs: tuple[str, ...] = NEEDS_ALL,
+                camera: str = "cam0") -> Dataset:
     """An ASL dataset folder as a :class:`~vigraph.io.dataset.Dataset` (the source behind
     vigraph.io.dataset.read_dataset, which checks and warns): its streams, tracks and ground
-    truth, its calibration from cam0/ and imu0/sensor.yaml (either may be absent) under
+    truth, its calibration from <camera>/ and imu0/sensor.yaml (either may be absent) under
     ``calib`` / ``imu_calib`` (vigraph.io.calibration), ``needs`` the values that must be
-    determined."""
+    determined. ``camera``: the camera folder read (cam0, cam1, ...; a camchain's section of
+    the same name)."""
     mav0 = _mav0(Path(root))
-    for sub in ("imu0", "cam0"):
-        if not (mav0 / sub).is_dir():
-            raise DatasetError(f"folder '{sub}' not found", mav0 / sub)
-    cam_yaml, imu_yaml = mav0 / "cam0" / "sensor.yaml", mav0 / "imu0" / "sensor.yaml"
+    if not (mav0 / "imu0").is_dir():
+        raise DatasetError("folder 'imu0' not found", mav0 / "imu0")
+    cam_dir = mav0 / camera
+    if not cam_dir.is_dir():
+        has = sorted(p.name for p in mav0.iterdir() if p.is_dir() and p.name.startswith("cam"))
+        raise DatasetError(f"folder '{camera}' not found" + (f" (the data has {', '.join(has)})"
+                                                              if has and camera != "cam0" else ""), cam_dir)
+    cam_yaml, imu_yaml = cam_dir / "sensor.yaml", mav0 / "imu0" / "sensor.yaml"
     parts = [camera_file(cam_yaml, asl=True)] if cam_yaml.exists() else []
     if imu_yaml.exists():
         parts.append(imu_file(imu_yaml, asl=True))
     if calib is not None:
-        parts.append(camera_file(calib))
+        parts.append(camera_file(calib, camera=camera))
     if imu_calib is not None:
         parts.append(imu_file(imu_calib))
     stated_rate = next((p.imu_rate_hz for p in reversed(parts) if p.imu_rate_hz), None)
     imu, notes = read_imu_csv(mav0 / "imu0" / "data.csv", stated_rate)
-    frame_t, names = read_frames_csv(mav0 / "cam0" / "data.csv")
+    frame_t, names = read_frames_csv(cam_dir / "data.csv")
     cal = resolve(parts, needs, _median_rate(imu.t_ns), _median_rate(frame_t), hints={
         "camera": f"{cam_yaml} not found and no --calib gives the intrinsics (a Kalibr camchain.yaml with "
-                  f"intrinsics and resolution, or an ASL cam0/sensor.yaml)",
+                  f"intrinsics and resolution, or an ASL {camera}/sensor.yaml)",
         "imu_noise": f"{imu_yaml} not found, and neither --imu-calib (a Kalibr imu.yaml or an ASL imu0/sensor.yaml) "
                      f"nor the camchain gives it"})
-    notes += frame_spacing_notes(mav0 / "cam0" / "data.csv", frame_t)
-    notes += coverage_notes(mav0 / "cam0" / "data.csv", frame_t, imu.t_ns)
-    img_dir = mav0 / "cam0" / "data"
+    notes += frame_spacing_notes(cam_dir / "data.csv", frame_t)
+    notes += coverage_notes(cam_dir / "data.csv", frame_t, imu.t_ns)
+    img_dir = cam_dir / "data"
     if img_dir.is_dir():
         present = {p.name for p in img_dir.iterdir()}
         paths = tuple(img_dir / n if n in present else None for n in names)
         missing = sum(p is None for p in paths)
         if missing:
-            notes.append(f"{img_dir}: {missing} of {len(paths)} images listed in cam0/data.csv "
+            notes.append(f"{img_dir}: {missing} of {len(paths)} images listed in {camera}/data.csv "
                          f"are missing; those frames are skipped by the image tracker")
     else:
         paths = tuple(None for _ in names)
     tracks = None
-    tracks_csv = mav0 / "cam0" / "tracks.csv"
+    tracks_csv = cam_dir / "tracks.csv"
     if load_tracks and tracks_csv.exists():
         tracks = read_tracks(tracks_csv, frame_t)
     if not img_dir.is_dir() and not tracks_csv.exists():
-        notes.append(f"{mav0 / 'cam0'}: neither images (data/) nor tracks.csv")
+        notes.append(f"{cam_dir}: neither images (data/) nor tracks.csv")
     gt, source = read_groundtruth_folder(mav0, _body_imu(mav0))
     return Dataset(mav0.parent, imu, cal.noise, cal.camera, frame_t, paths, tracks, gt, source, tuple(notes),
                    cal.time_offset_s, tuple(cal.summary()), imu_source=str(mav0 / "imu0" / "data.csv"),
-                   frames_source=str(mav0 / "cam0" / "data.csv"))
+                   frames_source=str(cam_dir / "data.csv"))
 
 
 def _median_rate(t: np.ndarray) -> float | None:

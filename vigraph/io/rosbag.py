@@ -294,13 +294,27 @@ def _median_rate(t: np.ndarray) -> float:
     return 1e9 / float(np.median(np.diff(t))) if len(t) > 1 else 0.0
 
 
+def _camchain_topic(calib, camera: str, path: Path) -> str:
+    """The image topic of camchain section ``camera`` (Kalibr's ``rostopic``), or a DatasetError
+    asking for --image-topic."""
+    from .calibration import is_asl
+    from .sensor_yaml import load_yaml
+    doc = load_yaml(Path(calib), "camera calibration file") if calib is not None else {}
+    sec = doc.get(camera) if not is_asl(doc) else None
+    topic = sec.get("rostopic") if isinstance(sec, dict) else None
+    if not isinstance(topic, str) or not topic:
+        given = f"{calib} gives no {camera} rostopic" if calib is not None else "no --calib names its topic"
+        raise DatasetError(f"which topic holds {camera}'s images? {given}: give --image-topic", path)
+    return topic
+
+
 def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path | None, imu_rate: float | None,
-                    needs: tuple[str, ...] = NEEDS_ALL):
+                    needs: tuple[str, ...] = NEEDS_ALL, camera_name: str = "cam0"):
     """The calibration of a bag (a bag holds none vigraph reads) from ``calib`` (a Kalibr
     camchain or an ASL cam0 sensor.yaml) and ``imu_calib`` (a Kalibr imu.yaml or an ASL imu0
     sensor.yaml), value by value (vigraph.io.calibration); an IMU rate the files do not give is
     ``imu_rate`` (the bag's measured one), a camera rate missing stays 0 (read_dataset measures it)."""
-    parts = [camera_file(calib)] if calib is not None else []
+    parts = [camera_file(calib, camera=camera_name)] if calib is not None else []
     if imu_calib is not None:
         parts.append(imu_file(imu_calib))
     camera = (f"{calib} gives no intrinsics, and a bag holds no camera calibration: the camchain must give the whole "
@@ -316,13 +330,17 @@ def bag_calibration(path: Path, calib: str | Path | None, imu_calib: str | Path 
 
 def bag_source(path: str | Path, image_topic: str | None = None, imu_topic: str | None = None,
                gt_topic: str | None = None, calib: str | Path | None = None, imu_calib: str | Path | None = None,
-               needs: tuple[str, ...] = NEEDS_ALL):
+               needs: tuple[str, ...] = NEEDS_ALL, camera: str = "cam0"):
     """A bag as a :class:`vigraph.io.dataset.Dataset` (the folder source's type: the same
     pipeline runs on both; vigraph.io.dataset.read_dataset checks and warns); images stay in
     the bag (:class:`BagImages`). Topics, times and calibration: module docstring; ``needs``
-    the calibration values that must be determined."""
+    the calibration values that must be determined. ``camera``: the camchain's section read
+    (cam0, cam1, ...); a camera other than cam0 takes its images from ``image_topic``, else from
+    the section's ``rostopic``."""
     from .streams import Dataset, condition_imu, coverage_notes, frame_spacing_notes
     path = Path(path)
+    if camera != "cam0" and image_topic is None:
+        image_topic = _camchain_topic(calib, camera, path)
     reader = open_bag(path)
     try:
         img_name, notes = find_topic(reader, path, image_topic, IMAGE_TYPES, "image", "--image-topic")
@@ -332,7 +350,7 @@ def bag_source(path: str | Path, image_topic: str | None = None, imu_topic: str 
         notes += more + gt_notes
         imu_msgs = read_topic(reader, path, imu_name, _imu_sample)
         t, values = imu_msgs.t_ns, np.array(imu_msgs.values, float).reshape(-1, 6)
-        cal = bag_calibration(path, calib, imu_calib, _median_rate(t), needs)
+        cal = bag_calibration(path, calib, imu_calib, _median_rate(t), needs, camera)
         camera, noise, offset = cal.camera, cal.noise, cal.time_offset_s
         imu, more = condition_imu(t, values[:, :3], values[:, 3:], noise.rate_hz if noise else None,
                                   f"{path} topic {imu_name}", lambda row: f"message {row + 1} in stamp order")
