@@ -127,3 +127,58 @@ def test_the_cameras_key_is_checked_as_the_config_reads_it():
     assert RunConfig().cameras == ("cam0",)
     with pytest.raises(ConfigError, match="name at least one camera"):
         apply_overrides(RunConfig(), ["cameras=[]"])
+
+
+def test_a_simulated_rig_sees_the_first_cameras_features_exactly(tmp_path):
+    """camera.cameras=2: cam1 11 cm right of cam0; noise-free, each of its observations is its
+    landmark projected through the calibration read back from cam1/sensor.yaml (to 1e-6 px),
+    under cam0's track id; cam0, the IMU and the truth are those of the one-camera simulation."""
+    from vigraph.camera import project
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    one = simulate("msckf-circle", SimConfig(duration=4.0, noise=False), seed=2)
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=4.0, noise=False), {"camera.cameras": 2}), seed=2)
+    np.testing.assert_array_equal(sim.tracks.uv, one.tracks.uv)
+    np.testing.assert_array_equal(sim.imu.accel, one.imu.accel)
+    write_dataset(sim, tmp_path / "ds")
+    cam1 = read_dataset(tmp_path / "ds", camera="cam1", warn=False)
+    np.testing.assert_allclose(np.linalg.inv(sim.camera.T_B_C) @ cam1.camera.T_B_C[:, 3], [0.11, 0, 0, 1], atol=1e-12)
+    gt, tr = sim.ground_truth, cam1.tracks
+    assert 0.8 * tr.n_observations < sim.tracks.n_observations and tr.n_observations > 0
+    for f in range(0, tr.n_frames, 7):
+        ids, uv = tr.at_frame(f)
+        assert set(ids) <= set(sim.tracks.at_frame(f)[0])
+        i = int(np.searchsorted(gt.t_ns, tr.frame_t_ns[f]))
+        p_B = (sim.world.landmarks[sim.track_landmark[ids]] - gt.p_W[i]) @ gt.R_W_B[i]
+        p_C = (p_B - cam1.camera.T_B_C[:3, 3]) @ cam1.camera.T_B_C[:3, :3]
+        np.testing.assert_allclose(project(cam1.camera, p_C), uv, atol=1e-6)
+
+
+def test_simulate_writes_a_rig_each_camera_of_which_runs(tmp_path):
+    """`vigraph simulate --cameras 2` writes cam1 beside cam0; a run on either camera alone
+    follows the circle (ATE of cam1 measured 0.005-0.018 m on seeds 0-3, cam0 0.003-0.016)."""
+    import json
+    ds = tmp_path / "rig"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "12", "--cameras", "2", "--seed", "5",
+                 "--out", str(ds)]) == 0
+    assert (ds / "mav0" / "cam1" / "tracks.csv").is_file() and not (ds / "mav0" / "cam2").exists()
+    ate = {}
+    for cam in ("cam0", "cam1"):
+        assert main(["run", str(ds), "--camera", cam, "--out", str(tmp_path / cam)]) == 0
+        assert main(["eval", str(tmp_path / cam), "--gt", str(ds), "--out", str(tmp_path / f"e{cam}")]) == 0
+        ate[cam] = json.loads((tmp_path / f"e{cam}" / "metrics.json").read_text())["ate"]["translation"]["rmse"]
+    assert ate["cam1"] < 0.05 and ate["cam0"] < 0.05, ate
+
+
+def test_a_rendered_rig_has_each_cameras_images(tmp_path):
+    """--render --cameras 2: cam1/data holds a frame for every cam0 frame, of the same size,
+    seen from 11 cm to the right (another image)."""
+    import cv2
+    ds = tmp_path / "rig"
+    assert main(["simulate", "--scenario", "msckf-circle", "--duration", "1", "--cameras", "2", "--render",
+                 "--out", str(ds)]) == 0
+    names = [line.split(",")[1] for line in (ds / "mav0" / "cam1" / "data.csv").read_text().splitlines()[1:]]
+    assert names == [line.split(",")[1] for line in (ds / "mav0" / "cam0" / "data.csv").read_text().splitlines()[1:]]
+    a = cv2.imread(str(ds / "mav0" / "cam0" / "data" / names[5]), cv2.IMREAD_GRAYSCALE)
+    b = cv2.imread(str(ds / "mav0" / "cam1" / "data" / names[5]), cv2.IMREAD_GRAYSCALE)
+    assert a.shape == b.shape and np.mean(np.abs(a.astype(int) - b)) > 5

@@ -52,7 +52,8 @@ def _config(cls, args, flags: dict):
 def _sim_config(args):
     from .config import SimConfig
     return _config(SimConfig, args, {"preset": args.preset, "duration": args.duration,
-                                     "camera.render": True if args.render else None})
+                                     "camera.render": True if args.render else None,
+                                     "camera.cameras": getattr(args, "cameras", None)})
 
 
 def cmd_simulate(args) -> int:
@@ -655,6 +656,8 @@ def _add_simulate(sub) -> None:
     s.add_argument("--duration", type=float, default=None, help="seconds (default 30)")
     s.add_argument("--render", action="store_true",
                    help="write rendered cam0 images instead of tracks.csv (camera.render)")
+    s.add_argument("--cameras", type=_count, default=None, help="cameras of the rig (camera.cameras, default 1): "
+                   "cam1, cam2, ... each camera.baseline_m (0.11) to the right of the one before")
     s.add_argument("--preset", choices=tuple(SIM_PRESETS),
                    help="sensor flaws: clean (default) or realistic (noise, blur, jitter, JPEG, ...)")
     s.add_argument("--seed", type=int, default=0, help="random seed of the noise, features and flaws (default 0)")

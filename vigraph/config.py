@@ -193,7 +193,13 @@ class CameraSimConfig(_Section):
     (shot and read noise, electrons), ``gain_jitter`` (exposure/gain changes: std of the
     per-frame log-gain walk), ``jpeg_quality`` (0 = PNG). ``aliased``: every surface the same
     texture at the same offset and brightness (perceptual aliasing for loop closure's tests: the
-    boxes look alike and a wall repeats every texture period)."""
+    boxes look alike and a wall repeats every texture period).
+
+    A rig (issue 45): ``cameras`` > 1 adds cam1, cam2, ... beside cam0, each ``baseline_m``
+    further along cam0's x axis (right of it, looking the same way, EuRoC's 11 cm by default),
+    with cam0's intrinsics and flaws, its frames at cam0's times; each sees cam0's features
+    where it can (a stereo match: the same track id, its own pixel noise), written to
+    camN/tracks.csv (or rendered to camN/data/)."""
 
     rate_hz: Optional[Positive] = None
     model: Literal["euroc", "tumvi", "pinhole", "ideal", "handheld"] = "euroc"
@@ -226,6 +232,8 @@ class CameraSimConfig(_Section):
     gain_jitter: NonNegative = 0.0
     jpeg_quality: Annotated[int, within(0, 100, why='0 = PNG, else the JPEG quality 1-100')] = 0
     aliased: bool = False
+    cameras: Count = 1
+    baseline_m: Positive = 0.11
 
 
 @dataclass(frozen=True)

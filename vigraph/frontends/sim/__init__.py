@@ -18,7 +18,7 @@ import numpy as np
 
 from ...config import SimConfig
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
-from .camera import SimTracks, simulate_tracks
+from .camera import SimTracks, matched_tracks, rig_camera, simulate_tracks
 from .imu import simulate_imu
 from .motion import SplineMotion
 from .scenarios import SCENARIOS, Scenario, build_scenario, with_boxes
@@ -34,7 +34,8 @@ class SimResult:
     ``frame_t_ns`` (camera clock: capture time minus ``time_offset_s``) and true capture times
     ``capture_t_ns`` (IMU clock), the simulated tracks with their landmarks, the ground truth,
     the world and motion; ``render_seed`` seeds the textures and the image sensor of a
-    rendered dataset (the images are made by write_dataset)."""
+    rendered dataset (the images are made by write_dataset); ``rig``: the other cameras of a
+    rig (camera.cameras > 1), (CameraModel, FeatureTracks) each, cam1 first."""
 
     scenario: str
     seed: int
@@ -56,6 +57,7 @@ class SimResult:
     capture_t_ns: np.ndarray | None = None
     time_offset_s: float = 0.0
     render_seed: int = 0
+    rig: tuple = ()
 
     def summary(self) -> dict:
         """Numbers worth printing about the dataset."""
@@ -99,7 +101,7 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     cfg = cfg or SimConfig()
     started = time.perf_counter()
     # independent streams, so e.g. changing the IMU noise does not move the landmarks
-    seqs = np.random.SeedSequence(seed).spawn(5)
+    seqs = np.random.SeedSequence(seed).spawn(5 + cfg.camera.cameras - 1)  # the first 5 as without a rig
     rng_world, rng_imu, rng_cam, rng_clock = (np.random.default_rng(s) for s in seqs[:4])
     sc: Scenario = build_scenario(scenario, cfg, rng_world)
     render_seed = int(seqs[4].generate_state(1)[0])  # textures, furniture, image sensor
@@ -124,10 +126,16 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     t = sc.motion.t_rel(imu_t)
     gt = Trajectory(imu_t, sc.motion.position(t), sc.motion.rotation(t), sc.motion.velocity(t),
                     b_g, b_a)
+    rig = []
+    for k in range(1, cfg.camera.cameras):
+        cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m)
+        tr = matched_tracks(sc.motion, cam_k, sc.world, capture_t, st, cfg.camera, sc.pixel_noise, sc.max_range,
+                            np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)
+        rig.append((cam_k, tr if offset == 0 else FeatureTracks(frame_t, tr.frame_idx, tr.track_id, tr.uv)))
     return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, tracks, gt, sc.world,
                      st.track_landmark, st.track_outlier, sc.motion,
                      sc.pixel_noise if cfg.noise else 0.0, cfg.imu.gravity, sc.notes,
-                     time.perf_counter() - started, capture_t, offset, render_seed)
+                     time.perf_counter() - started, capture_t, offset, render_seed, tuple(rig))
 
 
 def write_dataset(result: SimResult, out, overwrite: bool = False, progress: bool = False, inputs=()):

@@ -169,3 +169,49 @@ def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_
                            np.array(obs_uv, dtype=float).reshape(-1, 2))
     return SimTracks(tracks, np.array(track_landmark, dtype=np.int64),
                      np.array(track_outlier, dtype=bool))
+
+
+def rig_camera(cam: CameraModel, k: int, baseline_m: float) -> CameraModel:
+    """Camera k of a rig: ``cam`` moved k * ``baseline_m`` along its own x axis (to its right),
+    looking the same way, with the same intrinsics and flaws."""
+    import dataclasses
+    T_C0_Ck = np.eye(4)
+    T_C0_Ck[0, 3] = k * baseline_m
+    return dataclasses.replace(cam, T_B_C=cam.T_B_C @ T_C0_Ck)
+
+
+def matched_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
+                   first: SimTracks, cfg: CameraSimConfig, pixel_noise: float, max_range: float,
+                   rng: np.random.Generator, noisy: bool = True) -> FeatureTracks:
+    """What a stereo matcher finds of the first camera's tracks in another camera ``cam`` of the
+    rig (frames at the same times): every observation whose landmark ``cam`` sees (the rules of
+    :func:`visible_landmarks`, a rolling shutter's rows as in :func:`simulate_tracks`) under the
+    same track id, at its true pixel plus ``pixel_noise``; an outlier track has no match (a
+    drifting feature fails a left-right back-check)."""
+    occluder = Occluder(world) if cfg.occlusion else None
+    R_W_C, p_W_C = camera_poses(motion, cam, frame_t_ns)
+    sigma = pixel_noise if noisy else 0.0
+    obs_f, obs_id, obs_uv = [], [], []
+    for f in range(len(frame_t_ns)):
+        ids, _ = first.tracks.at_frame(f)
+        keep = ~first.track_outlier[ids]
+        ids = ids[keep]
+        if not len(ids):
+            continue
+        idx, uv = visible_landmarks(cam, R_W_C[f], p_W_C[f], world.landmarks, occluder, cfg.min_depth,
+                                    max_range, cfg.border_px, use_occlusion=occluder is not None)
+        if cam.readout_s > 0 and len(idx):
+            uv = rolling_shutter_pixels(motion, cam, int(frame_t_ns[f]), world.landmarks[idx], uv)
+        seen = dict(zip(idx.tolist(), uv))
+        for i in ids.tolist():
+            z = seen.get(int(first.track_landmark[i]))
+            if z is None:
+                continue
+            if sigma > 0:
+                z = z + rng.normal(0.0, sigma, 2)
+            if in_image(cam, z[None], cfg.border_px)[0]:
+                obs_f.append(f)
+                obs_id.append(i)
+                obs_uv.append(z)
+    return FeatureTracks(frame_t_ns, np.array(obs_f, dtype=np.int64), np.array(obs_id, dtype=np.int64),
+                         np.array(obs_uv, dtype=float).reshape(-1, 2))

@@ -36,9 +36,10 @@ class FrameJob:
 
 class FrameWriter:
     """Renders, exposes and writes frames of one SimResult into ``out_dir`` (one per process).
-    ``threads``: ray-casting and kernel threads (0: all cores)."""
+    ``threads``: ray-casting and kernel threads (0: all cores); ``camera_index``: which camera
+    of a rig (result.camera is that camera's; its sensor noise a stream of its own)."""
 
-    def __init__(self, result, out_dir, threads: int = 0):
+    def __init__(self, result, out_dir, threads: int = 0, camera_index: int = 0):
         from .render import Renderer, box_surfaces
         from .textures import make_textures
         if threads:
@@ -51,6 +52,7 @@ class FrameWriter:
         self.renderer = Renderer(result.world, result.camera, textures, surfaces, cfg.texel_m, cfg.supersample,
                                  threads)
         self.result = result
+        self.camera_index = camera_index
         self.out_dir = Path(out_dir)
         noisy = result.config.noise
         self.noisy = noisy
@@ -70,7 +72,8 @@ class FrameWriter:
                            self.renderer.near_depth(R[0], p[0]), cfg.blur_subframes)
         img, _ = render_frame(self.renderer, res.motion, job.capture_ns, self.exposure, n, self.line_delay,
                               depth=False)
-        rng = np.random.default_rng([res.render_seed, 3, job.index])
+        key = [res.render_seed, 3, job.index] + ([self.camera_index] if self.camera_index else [])
+        rng = np.random.default_rng(key)
         data, ext = encode_image(expose(img, cfg, job.log_gain, rng, self.noisy), self.quality)
         name = f"{job.stamp_ns}.{ext}"
         (self.out_dir / name).write_bytes(data)
@@ -80,9 +83,9 @@ class FrameWriter:
 _WORKER: FrameWriter | None = None
 
 
-def _start_worker(result, out_dir) -> None:
+def _start_worker(result, out_dir, camera_index: int = 0) -> None:
     global _WORKER
-    _WORKER = FrameWriter(result, out_dir, threads=1)
+    _WORKER = FrameWriter(result, out_dir, threads=1, camera_index=camera_index)
 
 
 def _work(job: FrameJob) -> tuple[int, str]:
@@ -94,10 +97,16 @@ def default_workers() -> int:
     return max(1, min(4, os.cpu_count() or 1))
 
 
-def render_images(result, out_dir, progress: bool = False, workers: int | None = None) -> list[tuple[int, str]]:
+def render_images(result, out_dir, progress: bool = False, workers: int | None = None,
+                  camera_index: int = 0) -> list[tuple[int, str]]:
     """Render, expose and write every frame of a SimResult whose config has camera.render into
     ``out_dir`` (cam0/data): <stamp>.png or .jpg, on ``workers`` processes (default: one per
-    core; in this process for short sequences). Returns [(stamp [ns], file name)] in order."""
+    core; in this process for short sequences). ``camera_index`` k > 0: camera k of the rig
+    (result.rig[k - 1]'s camera, the same scene and exposure, its own sensor noise). Returns
+    [(stamp [ns], file name)] in order."""
+    if camera_index:
+        import dataclasses
+        result = dataclasses.replace(result, camera=result.rig[camera_index - 1][0])
     from .sensor import gain_walk
 
     out_dir = Path(out_dir)
@@ -108,20 +117,20 @@ def render_images(result, out_dir, progress: bool = False, workers: int | None =
     jobs = [FrameJob(k, int(result.capture_t_ns[k]), int(result.frame_t_ns[k]), float(gains[k])) for k in range(n)]
     workers = default_workers() if workers is None else max(1, int(workers))
     if workers == 1 or n < MIN_FRAMES_FOR_WORKERS:
-        writer = FrameWriter(result, out_dir)
+        writer = FrameWriter(result, out_dir, camera_index=camera_index)
         it = jobs
         if progress:
             from ...progress import bar
-            it = bar(jobs, desc="rendering")
+            it = bar(jobs, desc="rendering" + (f" cam{camera_index}" if camera_index else ""))
         return [writer(job) for job in it]
     from ...process_pool import WorkerPool
     # spawn, not fork: the parent may already run open3d's and numba's thread pools; Ctrl-C
     # stops the workers with the command (vigraph/process_pool.py)
-    with _main_not_reimported(), WorkerPool(workers, _start_worker, (result, out_dir)) as pool:
+    with _main_not_reimported(), WorkerPool(workers, _start_worker, (result, out_dir, camera_index)) as pool:
         it = pool.map(_work, jobs, chunksize=8)
         if progress:
             from ...progress import bar
-            it = bar(it, desc="rendering", total=n)
+            it = bar(it, desc="rendering" + (f" cam{camera_index}" if camera_index else ""), total=n)
         return list(it)
 
 

@@ -2,6 +2,7 @@
 
     mav0/imu0/data.csv, sensor.yaml
     mav0/cam0/data.csv, sensor.yaml, tracks.csv, track_landmarks.csv (truth: track -> landmark)
+    mav0/cam1/...                               (a rig, camera.cameras > 1: the same, cam0's ids)
     mav0/state_groundtruth_estimate0/data.csv   (17 columns, true velocity and biases)
     mav0/landmarks.csv                          (#id, x, y, z in W)
     mav0/sim.yaml                               (scenario, seed, configuration, version)
@@ -40,6 +41,29 @@ def _write_rows(path: Path, header: str, t_ns: np.ndarray, values: np.ndarray, f
         fh.writelines(row % ((int(t),) + tuple(v)) for t, v in zip(t_ns, values))
 
 
+def _write_camera(result, folder: Path, camera, tracks, index: int, progress: bool) -> None:
+    """One camera of the dataset into ``folder`` (camN): sensor.yaml, data.csv and its rendered
+    images or its tracks (with cam0's track_landmarks.csv: the truth of every camera's ids)."""
+    render = result.config.camera.render
+    folder.joinpath("sensor.yaml").write_text(
+        camera_yaml_text(camera, comment=f"vigraph simulator ({result.scenario})"))
+    if render:
+        from .images import render_images
+        files = render_images(result, folder / "data", progress, camera_index=index)
+    else:
+        files = [(int(t), f"{t}.png") for t in result.frame_t_ns]
+    with open(folder / "data.csv", "w", encoding="utf-8", newline="\n") as fh:
+        fh.write("#timestamp [ns],filename\n")
+        fh.writelines(f"{t},{name}\n" for t, name in files)
+    if not render or result.config.camera.render_tracks:
+        write_tracks(folder / "tracks.csv", tracks)
+        if index == 0:
+            with open(folder / "track_landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
+                fh.write("#track_id,landmark_id,outlier\n")
+                fh.writelines(f"{i},{lm},{int(o)}\n" for i, (lm, o) in
+                              enumerate(zip(result.track_landmark, result.track_outlier)))
+
+
 def write_dataset(result, out: str | Path, overwrite: bool = False, progress: bool = False,
                   inputs=()) -> Path:
     """Write the dataset; returns the folder. The directory appears only when complete; an
@@ -56,25 +80,14 @@ def write_dataset(result, out: str | Path, overwrite: bool = False, progress: bo
                     np.hstack([imu.gyro, imu.accel]), "%.15g")
         (mav0 / "imu0" / "sensor.yaml").write_text(
             imu_yaml_text(result.imu_noise, comment=f"vigraph simulator ({result.scenario})"))
-        (mav0 / "cam0" / "sensor.yaml").write_text(
-            camera_yaml_text(result.camera, comment=f"vigraph simulator ({result.scenario})"))
+        _write_camera(result, mav0 / "cam0", result.camera, result.tracks, 0, progress)
         if render:
-            from .images import render_images
             from .render import box_surfaces, write_ply
-            files = render_images(result, mav0 / "cam0" / "data", progress)
             surf = box_surfaces(result.world, 1, np.random.default_rng(0))
             write_ply(mav0 / "scene.ply", surf.vertices, surf.triangles)
-        else:
-            files = [(int(t), f"{t}.png") for t in result.frame_t_ns]
-        with open(mav0 / "cam0" / "data.csv", "w", encoding="utf-8", newline="\n") as fh:
-            fh.write("#timestamp [ns],filename\n")
-            fh.writelines(f"{t},{name}\n" for t, name in files)
-        if not render or result.config.camera.render_tracks:
-            write_tracks(mav0 / "cam0" / "tracks.csv", result.tracks)
-            with open(mav0 / "cam0" / "track_landmarks.csv", "w", encoding="utf-8", newline="\n") as fh:
-                fh.write("#track_id,landmark_id,outlier\n")
-                fh.writelines(f"{i},{lm},{int(o)}\n" for i, (lm, o) in
-                              enumerate(zip(result.track_landmark, result.track_outlier)))
+        for k, (camera, tracks) in enumerate(result.rig, 1):
+            (mav0 / f"cam{k}").mkdir()
+            _write_camera(result, mav0 / f"cam{k}", camera, tracks, k, progress)
         gt = result.ground_truth
         q = rot_to_quat_wxyz(gt.R_W_B)
         _write_rows(mav0 / "state_groundtruth_estimate0" / "data.csv", GT_HEADER, gt.t_ns,
