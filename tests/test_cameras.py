@@ -170,9 +170,9 @@ def test_simulate_writes_a_rig_each_camera_of_which_runs(tmp_path):
     assert ate["cam1"] < 0.05 and ate["cam0"] < 0.05, ate
 
 
-def test_a_rendered_rig_has_each_cameras_images(tmp_path):
+def test_a_rendered_rig_has_each_cameras_images(tmp_path, capsys):
     """--render --cameras 2: cam1/data holds a frame for every cam0 frame, of the same size,
-    seen from 11 cm to the right (another image)."""
+    seen from 11 cm to the right (another image); a cam1 calibration of another size is refused."""
     import cv2
     ds = tmp_path / "rig"
     assert main(["simulate", "--scenario", "msckf-circle", "--duration", "1", "--cameras", "2", "--render",
@@ -182,3 +182,30 @@ def test_a_rendered_rig_has_each_cameras_images(tmp_path):
     a = cv2.imread(str(ds / "mav0" / "cam0" / "data" / names[5]), cv2.IMREAD_GRAYSCALE)
     b = cv2.imread(str(ds / "mav0" / "cam1" / "data" / names[5]), cv2.IMREAD_GRAYSCALE)
     assert a.shape == b.shape and np.mean(np.abs(a.astype(int) - b)) > 5
+    # a cam1 calibration for another size than its images: one line, exit 2, before any work
+    yml = ds / "mav0" / "cam1" / "sensor.yaml"
+    yml.write_text(yml.read_text().replace("resolution: [752, 480]", "resolution: [640, 480]"))
+    code = main(["run", str(ds), "--camera", "cam1", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "the images are 752x480, but the camera's calibration is for 640x480" in err[0]
+    assert "cam1" in err[0] and not (tmp_path / "r").exists()
+
+
+def test_every_back_end_reports_its_estimated_calibration_in_one_form(circle_dataset_dir, tmp_path):
+    """summary.json estimated_calibration: the extrinsics per camera and the clock, the same keys
+    for the MSCKF and the smoother; {} when the run estimated nothing."""
+    import json
+    forms = {}
+    for backend in ("msckf", "smoother"):
+        out = tmp_path / backend
+        assert main(["run", str(circle_dataset_dir[0]), "--backend", backend, "--out", str(out),
+                     "--set", "camera.estimate_extrinsics=true", "--set", "camera.estimate_time_offset=true"]) == 0
+        est = json.loads((out / "summary.json").read_text())["estimated_calibration"]
+        ext = est["cam0"]["extrinsics"]
+        assert np.asarray(ext["T_B_C"]).shape == (4, 4) and min(ext["sigma_rot_deg"] + ext["sigma_pos_m"]) > 0
+        assert est["time_offset_s"]["sigma"] > 0 and abs(est["time_offset_s"]["value"]) < 0.01
+        forms[backend] = (sorted(est), sorted(ext), sorted(est["time_offset_s"]))
+    assert forms["msckf"] == forms["smoother"]
+    assert main(["run", str(circle_dataset_dir[0]), "--backend", "msckf", "--out", str(tmp_path / "plain"),
+                 "--set", "camera.estimate_time_offset=false"]) == 0
+    assert json.loads((tmp_path / "plain" / "summary.json").read_text())["estimated_calibration"] == {}

@@ -318,6 +318,27 @@ def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, back
     return {"applied": applied, "estimated_by_init": init, **refined, **backend, "total": total}
 
 
+def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: InitSearch) -> dict:
+    """summary.json's ``estimated_calibration``: every calibration value the run estimated, the
+    same for every back-end (issue 45) - per camera its ``extrinsics`` (T_B_C row-major, 1-sigma
+    rotation [deg] and translation [m] per axis, the change from the given calibration), and the
+    ``time_offset_s`` (t_imu = t_cam + offset: the total applied to the frames and estimated,
+    its 1-sigma: the back-end's, else the initialisation's). Empty when nothing was estimated.
+    (The back-ends' own records stay in backend_stats: the MSCKF's ``extrinsics``, the
+    smoothers' ``calibration``.)"""
+    out: dict = {}
+    ext = stats.get("extrinsics") or (stats.get("calibration") or {}).get("extrinsics")
+    if cfg.camera.estimate_extrinsics and ext:
+        out[cfg.cameras[0]] = {"extrinsics": {k: ext[k] for k in ("T_B_C", "sigma_rot_deg", "sigma_pos_m", "change_deg",
+                                                                  "change_m") if k in ext}}
+    if clock.get("estimated_by_init") is not None or "backend_correction" in clock:
+        sigma = clock.get("backend_sigma")
+        if sigma is None and np.isfinite(search.time_offset_sigma_s):
+            sigma = float(search.time_offset_sigma_s)
+        out["time_offset_s"] = {"value": float(clock["total"]), "sigma": sigma}
+    return out
+
+
 def clock_auto(cfg: RunConfig) -> bool:
     """The automatic clock (``camera.estimate_time_offset`` None, the default): unless
     ``camera.time_offset_s`` fixes the offset, it is tested on the initialisation's window
@@ -707,6 +728,10 @@ def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, pr
     traj = out_b.trajectory
     first, last = frame_range
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
+    clock_summary = {"mode": clock, **time_offset_summary(offset, search, cfg, out_b.stats.summary().get("time_offset_s", {}),
+                                                          refined),
+                     **({} if probe is None else {"tested": probe.offset_found_s,  # NaN -> null in the file
+                                                  "tested_sigma": probe.time_offset_sigma_s})}
     return {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend, **spec.settings(inp.config),
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
@@ -714,10 +739,8 @@ def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, pr
         "requested_from_s": float(cfg.t0), "estimated_from_s": (int(traj.t_ns[0]) - start) * 1e-9,
         "init_at_s": (int(init.t0_ns) - start) * 1e-9, "camera_updates": out_b.stats.camera_updates,
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
-        "time_offset_s": {"mode": clock, **time_offset_summary(offset, search, cfg,
-                                                               out_b.stats.summary().get("time_offset_s", {}), refined),
-                          **({} if probe is None else {"tested": probe.offset_found_s,  # NaN -> null in the file
-                                                       "tested_sigma": probe.time_offset_sigma_s})},
+        "time_offset_s": clock_summary,
+        "estimated_calibration": estimated_calibration(cfg, out_b.stats.summary(), clock_summary, search),
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         **({} if warmup is None else {"extrinsics_warmup": warmup}),
         "sequence_s": float(duration), "wall_time_s": timings,
