@@ -209,3 +209,53 @@ def test_every_back_end_reports_its_estimated_calibration_in_one_form(circle_dat
     assert main(["run", str(circle_dataset_dir[0]), "--backend", "msckf", "--out", str(tmp_path / "plain"),
                  "--set", "camera.estimate_time_offset=false"]) == 0
     assert json.loads((tmp_path / "plain" / "summary.json").read_text())["estimated_calibration"] == {}
+
+
+@pytest.fixture(scope="module")
+def rendered_rig(tmp_path_factory):
+    """A 1 s rendered msckf-circle with two cameras, without sensor flaws or noise, and the
+    simulation behind it."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=1.0, noise=False),
+                                               {"camera.cameras": 2, "camera.render": True}), seed=3)
+    out = tmp_path_factory.mktemp("rig") / "ds"
+    write_dataset(sim, out)
+    return sim, out
+
+
+def test_stereo_matches_land_on_the_true_pixels_and_a_wrong_rig_is_refused(rendered_rig):
+    """Corners of cam0 found in cam1 (frontends/stereo.py) against the truth (the point on the
+    rendered surface at each corner, projected into cam1): most matched, to a fraction of a
+    pixel; with cam1's calibration pitched by 2 deg the epipolar gate refuses nearly all."""
+    import cv2
+
+    from vigraph.camera import project, unproject
+    from vigraph.frontends.klt import KltTracker
+    from vigraph.frontends.sim.images import FrameWriter
+    from vigraph.frontends.sim.render import render_frame
+    from vigraph.frontends.stereo import relative_pose, stereo_match
+    sim, ds = rendered_rig
+    cam0, cam1 = sim.camera, sim.rig[0][0]
+    k = 10
+    name = f"{int(sim.frame_t_ns[k])}.png"
+    img0 = cv2.imread(str(ds / "mav0" / "cam0" / "data" / name), cv2.IMREAD_GRAYSCALE)
+    img1 = cv2.imread(str(ds / "mav0" / "cam1" / "data" / name), cv2.IMREAD_GRAYSCALE)
+    uv0 = KltTracker(cam0)._detect(img0, 150).astype(float)
+    _, depth = render_frame(FrameWriter(sim, ds).renderer, sim.motion, int(sim.capture_t_ns[k]), depth=True)
+    px = np.round(uv0).astype(int)
+    d = depth[px[:, 1], px[:, 0]]
+    patch = np.stack([depth[np.clip(px[:, 1] + dy, 0, cam0.height - 1), np.clip(px[:, 0] + dx, 0, cam0.width - 1)]
+                      for dy in (-2, 0, 2) for dx in (-2, 0, 2)])
+    smooth = np.isfinite(d) & (np.ptp(patch, axis=0) < 0.02 * d)  # not on a depth edge
+    R, t = relative_pose(cam0, cam1)
+    truth = project(cam1, (unproject(cam0, uv0) * d[:, None]) @ R.T + t)
+    ok, uv1 = stereo_match(img0, img1, uv0, cam0, cam1)
+    assert len(uv0) > 80 and ok.mean() > 0.6, (len(uv0), ok.mean())
+    err = np.linalg.norm(uv1[ok & smooth] - truth[ok & smooth], axis=1)
+    assert np.median(err) < 0.2 and np.percentile(err, 90) < 0.6, (np.median(err), np.percentile(err, 90))
+    pitched = np.eye(4)
+    pitched[:3, :3] = so3_exp(np.radians([2.0, 0.0, 0.0]))
+    import dataclasses
+    wrong = dataclasses.replace(cam1, T_B_C=cam1.T_B_C @ pitched)
+    assert stereo_match(img0, img1, uv0, cam0, wrong)[0].mean() < 0.1
