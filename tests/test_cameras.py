@@ -111,7 +111,10 @@ def test_a_run_on_cam1_reads_cam1(two_camera_folder, tmp_path):
 @pytest.mark.parametrize("args,expect", [
     (["--camera", "cam2"], r"folder 'cam2' not found \(the data has cam0, cam1\)"),
     (["--camera", "left"], r"cameras: 'left' is not a camera's name"),
-    (["--set", "cameras=[cam0,cam1]"], r"a rig of 2; the back-ends take one camera so far"),
+    (["--backend", "msckf", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) runs on the smoother's "
+                                                            r"isam2 so far; --backend msckf takes one camera"),
+    (["--mode", "batch", "--set", "cameras=[cam0,cam1]"], r"--mode batch takes one camera"),
+    (["--set", "cameras=[cam1,cam1]"], r"names a camera twice"),
 ])
 def test_a_camera_the_data_lacks_is_one_line_and_exit_2(two_camera_folder, tmp_path, capsys, args, expect):
     code = main(["run", str(two_camera_folder), "--out", str(tmp_path / "r"), *args])
@@ -259,3 +262,46 @@ def test_stereo_matches_land_on_the_true_pixels_and_a_wrong_rig_is_refused(rende
     import dataclasses
     wrong = dataclasses.replace(cam1, T_B_C=cam1.T_B_C @ pitched)
     assert stereo_match(img0, img1, uv0, cam0, wrong)[0].mean() < 0.1
+
+
+@pytest.fixture(scope="module")
+def noise_free_rig(tmp_path_factory):
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path_factory.mktemp("nf") / "rig"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0, noise=False), {"camera.cameras": 2}),
+                           seed=2), d)
+    return d
+
+
+def _se3_ate(d, cameras) -> float:
+    from vigraph.config import RunConfig, with_values
+    from vigraph.eval import evaluate
+    from vigraph.io.dataset import read_ground_truth
+    from vigraph.pipeline import run
+    r = run(d, with_values(RunConfig(), {"cameras": cameras, "camera.estimate_time_offset": False}))
+    return evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"]
+
+
+def test_isam2_on_a_stereo_rig_is_exact_without_noise_and_uses_the_second_camera(noise_free_rig, tmp_path):
+    """cameras=[cam0, cam1] (the smoother's iSAM2 with rig factors): noise-free, the trajectory
+    to 5e-5 m (mono and stereo measured 3.5e-6 and 4.4e-6 m: the IMU's integration); cam1's
+    calibration moved 1 cm makes it a millimetre-level error, so cam1's observations are in the
+    factors with their own extrinsics."""
+    assert _se3_ate(noise_free_rig, ["cam0", "cam1"]) < 5e-5
+    wrong = tmp_path / "wrong"
+    shutil.copytree(noise_free_rig, wrong)
+    yml = wrong / "mav0" / "cam1" / "sensor.yaml"
+    from vigraph.io.sensor_yaml import camera_yaml_text
+    cam1 = read_dataset(noise_free_rig, camera="cam1", warn=False).camera
+    import dataclasses
+    T = cam1.T_B_C.copy()
+    T[:3, 3] += T[:3, :3] @ np.array([0.01, 0.0, 0.0])
+    yml.write_text(camera_yaml_text(dataclasses.replace(cam1, T_B_C=T)))
+    assert _se3_ate(wrong, ["cam0", "cam1"]) > 1e-3
+
+
+def test_a_rigs_camera_without_tracks_is_refused(rendered_rig, tmp_path, capsys):
+    code = main(["run", str(rendered_rig[1]), "--out", str(tmp_path / "r"), "--set", "cameras=[cam0,cam1]"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "cam1 has no tracks.csv" in err[0], err

@@ -773,7 +773,8 @@ class RunConfig(_Section):
     of a ROS bag to read (None = found from the bag's message types); ``cameras``: which of the
     recording's cameras the run uses (cam0, cam1, ...: an ASL folder's mav0/camN, a camchain's
     section camN; a bag's camera other than cam0 takes the camchain's rostopic or
-    ``image_topic``) - one camera so far (a rig of several: issue 45). One section per
+    ``image_topic``): the first is the run's (its clock, frames and initialisation), the others
+    join it as a rig (vigraph/rig.py; their tracks.csv; the smoother's isam2 so far). One section per
     stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, ``loops`` (loop closure) and ``viz`` (what ``--viz`` logs)."""
 
@@ -804,9 +805,12 @@ class RunConfig(_Section):
         if bad or not self.cameras:
             return (f"cameras: {bad[0]!r} is not a camera's name (cam0, cam1, ...)" if bad
                     else "cameras: name at least one camera (cam0, cam1, ...)")
-        if len(self.cameras) > 1:
-            return (f"cameras: {', '.join(self.cameras)} is a rig of {len(self.cameras)}; the back-ends take one "
-                    f"camera so far: name one")
+        if len(set(self.cameras)) < len(self.cameras):
+            return f"cameras: {', '.join(self.cameras)} names a camera twice"
+        if len(self.cameras) > 1 and (self.backend != "smoother" or self.smoother.mode != "isam2"):
+            what = f"--backend {self.backend}" if self.backend != "smoother" else f"--mode {self.smoother.mode}"
+            return (f"cameras: a rig of {len(self.cameras)} ({', '.join(self.cameras)}) runs on the smoother's isam2 "
+                    f"so far; {what} takes one camera: name one")
         return None
 
 

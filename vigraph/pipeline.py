@@ -115,8 +115,23 @@ def input_from(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, search: InitS
                        cfg.gravity,
                        getattr(cfg, spec.section) if spec.section else None,
                        {name: getattr(cfg, name) for name in spec.reads}, progress,
-                       seed_at=lambda tr, camera, first, end: seed_between(ds, cfg, tr, camera, first, end))
+                       seed_at=lambda tr, camera, first, end: seed_between(ds, cfg, tr, camera, first, end),
+                       rig=tuple((cam, tr.shifted(search.time_offset_s)) for cam, tr in ds.rig))
     return inp
+
+
+def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
+    """``ds`` (the first camera's) with the rig's other cameras of ``cfg.cameras`` read from
+    ``source`` and paired with its frames (vigraph/rig.py); what pairing left out warned about."""
+    import warnings
+
+    from .errors import VigraphWarning
+    from .rig import read_rig
+    rig, notes = read_rig(source, tuple(cfg.cameras[1:]), ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics_of(cfg),
+                          cfg.gravity)
+    for n in notes:
+        warnings.warn(n, VigraphWarning, stacklevel=2)
+    return dataclasses.replace(ds, rig=rig, warnings=tuple(ds.warnings) + tuple(notes))
 
 
 def seed_between(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, camera, first: int, last: int) -> tuple | None:
@@ -491,6 +506,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
                                                                    gravity=cfg.gravity, camera=cfg.cameras[0])
+    if len(cfg.cameras) > 1 and not ds.rig:
+        ds = with_rig(ds, dataset, cfg)
     offset = camera_time_offset(ds, cfg)
     ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
     ds, imu_noise = noise_of_run(ds, cfg)

@@ -56,6 +56,9 @@ class BackendInput:
     T_match_query 4x4, its 6x6 covariance [rotation, translation] in the query's body frame),
     both frames keyframes of this input's run: iSAM2 adds each when it reaches the query
     (pipeline.close_loops); empty for every other run.
+    rig : the other cameras of a rig (cameras beyond the first), each (CameraModel, FeatureTracks
+    on ``tracks``' frames: a stereo feature has the same id in every camera that sees it);
+    empty for one camera (vigraph/rig.py).
     """
 
     imu: ImuSamples
@@ -73,6 +76,7 @@ class BackendInput:
     seed_at: Callable[[FeatureTracks, CameraModel, int, int], tuple | None] | None = None
     start: Trajectory | None = None
     loops: tuple = ()
+    rig: tuple = ()
 
     def __post_init__(self):
         n = self.tracks.n_frames

@@ -40,6 +40,8 @@ class Dataset:
     calibration : which file gave each calibration value ('value: file' lines, io/calibration.py);
     imu_source, frames_source : where the IMU stream and the frame stamps came from (a file, a
     bag's topic: named in the checks' messages).
+    rig : the run's other cameras, (CameraModel, FeatureTracks on this camera's frames) each
+    (vigraph/rig.py; empty as read).
     ``camera`` and ``imu_noise`` are None only when the reading command did not need them
     (``vigraph track`` reads no IMU noise, ``vigraph to-bag`` no camera).
     """
@@ -59,6 +61,7 @@ class Dataset:
     images: Optional[object] = None
     imu_source: str = ""
     frames_source: str = ""
+    rig: tuple = ()
 
     def shifted(self, offset_s: float) -> "Dataset":
         """The dataset with its camera times moved onto the IMU clock: t_imu = t_cam +
@@ -66,7 +69,9 @@ class Dataset:
         if offset_s == 0:
             return self
         tracks = None if self.tracks is None else self.tracks.shifted(offset_s)
-        return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + int(round(offset_s * 1e9)), tracks=tracks)
+        rig = tuple((cam, tr.shifted(offset_s)) for cam, tr in self.rig)
+        return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + int(round(offset_s * 1e9)), tracks=tracks,
+                                   rig=rig)
 
     def source_of(self, value: str) -> str:
         """The file that gave the calibration ``value`` ('T_B_C', 'imu_noise', 'camera', ...:

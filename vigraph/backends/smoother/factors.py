@@ -19,6 +19,12 @@ observation enters) and T_B_C: a per-observation body_P_sensor. The smart factor
 SmartProjectionRigFactor over a rig of one camera per observation (the same smart factor,
 the landmark eliminated as before; a measurement is [pixel, R_B_S (9), p_B_S (3)]), the
 explicit landmarks' GenericProjectionFactor takes the observation's body_P_sensor.
+
+A rig of cameras (issue 45, vigraph/rig.py): every observation is a measurement
+[pixel, R_B_S, p_B_S] with its camera's T_B_Ci, in the rig factor as above, so a track seen by
+two cameras at one keyframe is two cameras of its factor (the baseline fixes its depth). All
+cameras' pixels are undistorted through their own models and expressed in the first camera's
+pinhole (Cal3_S2 with its f, c): one calibration for the whole CameraSet.
 """
 
 from __future__ import annotations
@@ -189,7 +195,7 @@ class Projection:
     """Builds smart factors and converts raw pixels for them (the camera ``cam``; noise and
     smart-factor settings from ``cfg``)."""
 
-    def __init__(self, cam: CameraModel, cfg: SmootherConfig, on_camera: bool = False):
+    def __init__(self, cam: CameraModel, cfg: SmootherConfig, on_camera: bool = False, rig: bool = False):
         self.cam = cam
         self.on_camera = on_camera  # the factors act on camera poses C(j) (calibration.py)
         self.noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_noise)
@@ -204,24 +210,25 @@ class Projection:
         self.body_P_sensor = gtsam.Pose3() if on_camera else gtsam.Pose3(cam.T_B_C)
         self._C_P_B = gtsam.Pose3(cam.T_B_C).inverse()
         c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
-        if cam.distortion == "radtan" and c[4] == 0.0:
+        if cam.distortion == "radtan" and c[4] == 0.0 and not rig:
             self.K = gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, c[0], c[1], c[2], c[3])
             self._cls = gtsam.SmartProjectionPoseFactorCal3DS2
             self._rig = (gtsam.SmartProjectionRigFactorPinholePoseCal3DS2, gtsam.CameraSetPinholePoseCal3DS2,
                          gtsam.PinholePoseCal3DS2)
             self.raw = True
-        else:  # equidistant, pinhole, and radtan with k3 (Cal3DS2 has no k3): undistorted pixels
+        else:  # equidistant, pinhole, radtan with k3 (Cal3DS2 has no k3), a rig: undistorted pixels
             self.K = gtsam.Cal3_S2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy)
             self._cls = gtsam.SmartProjectionPoseFactorCal3_S2
             self._rig = (gtsam.SmartProjectionRigFactorPinholePoseCal3_S2, gtsam.CameraSetPinholePoseCal3_S2,
                          gtsam.PinholePoseCal3_S2)
             self.raw = False
 
-    def pixels(self, uv: np.ndarray) -> np.ndarray:
-        """What the factors measure: raw pixels (Cal3DS2) or undistorted pixels (Cal3_S2)."""
+    def pixels(self, uv: np.ndarray, cam: CameraModel | None = None) -> np.ndarray:
+        """What the factors measure: raw pixels (Cal3DS2) or undistorted pixels (Cal3_S2); of a
+        rig's camera ``cam``, undistorted through its model into this camera's pinhole."""
         if self.raw:
             return np.asarray(uv, float)
-        xy = undistort_points(self.cam, uv)
+        xy = undistort_points(cam or self.cam, uv)
         return xy * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
 
     def factor(self, obs, gated: bool = False):
@@ -482,8 +489,9 @@ class KeyframeFactors:
     frame from the keyframe estimates. Shared by the smoothers and graph-msckf."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
-                 gravity: float, cfg: SmootherConfig, calib: CameraCalibration | None = None):
+                 gravity: float, cfg: SmootherConfig, calib: CameraCalibration | None = None, rig: tuple = ()):
         self._args = (imu, noise, camera, tracks, gravity, cfg, calib)
+        self.rig = tuple(rig)  # the other cameras: (CameraModel, FeatureTracks on these frames)
         self.imu = imu
         self.tracks = tracks
         self.cfg = cfg
@@ -492,10 +500,10 @@ class KeyframeFactors:
         self.gauge_cap_m = gauge_cap_m(noise, cfg.integration_sigma, cfg.keyframe_interval_s)
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps, noise, gravity, cfg.integration_sigma)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
-        self.proj = Projection(camera, cfg, on_camera=calib is not None)
+        self.proj = Projection(camera, cfg, on_camera=calib is not None, rig=bool(self.rig))
 
     def __reduce__(self):  # to a worker process: rebuilt there from its inputs (no GTSAM objects)
-        return KeyframeFactors, self._args
+        return KeyframeFactors, self._args + (self.rig,)
 
     def frames_only(self) -> "KeyframeFactors":
         """These factors with the tracks' frame times but none of their observations: what a
@@ -520,6 +528,30 @@ class KeyframeFactors:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
         ids, uv = self.tracks.at_frame(frame)
         return ids, self.proj.pixels(uv) if len(uv) else uv
+
+    def rig_observations(self, frame: int, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera frame ``frame``'s measurements from every camera of the rig: the first's
+        (``z``: :meth:`with_rows` of its :meth:`observations`) and the other cameras', each
+        [pixel, R_B_Ci (9), p_B_Ci (3)] (module docstring), as (track ids, measurements); the
+        first camera's alone without a rig."""
+        ids = self.tracks.at_frame(frame)[0]
+        if not self.rig:
+            return ids, z
+        first = z if z.ndim == 2 and z.shape[1] > 2 else self._on_camera(self.proj.cam, z)
+        all_ids, all_z = [ids], [first]
+        for cam, tracks in self.rig:
+            other, uv = tracks.at_frame(frame)
+            if len(other):
+                all_ids.append(other)
+                all_z.append(self._on_camera(cam, self.proj.pixels(uv, cam)))
+        return np.concatenate(all_ids), np.vstack(all_z)
+
+    @staticmethod
+    def _on_camera(cam: CameraModel, z: np.ndarray) -> np.ndarray:
+        """Pixels ``z`` (n, 2) as measurements of camera ``cam`` [pixel, R_B_C, p_B_C] (n, 14)."""
+        z = np.asarray(z, float).reshape(-1, 2)
+        n = len(z)
+        return np.hstack([z, np.tile(cam.T_B_C[:3, :3].reshape(1, 9), (n, 1)), np.tile(cam.T_B_C[:3, 3], (n, 1))])
 
     def with_rows(self, frame: int, z: np.ndarray, nav, b) -> np.ndarray:
         """The measurements of camera frame ``frame`` (its :meth:`observations` pixels ``z``):

@@ -108,7 +108,7 @@ class Isam2Smoother(IncrementalSmoother):
             if tr.obs[-1][0] < cut:
                 del self.tracks[tid]  # its factor is in the marginal now
             elif tr.obs[0][0] < cut and tr.factor is not None:
-                self.tracks[tid] = Track(obs=[tr.obs[-1]])
+                self.tracks[tid] = Track(obs=_last_keyframe(tr.obs))
             elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
         self._frozen = []  # no gate at the solution after a marginalisation (_polish)
@@ -117,15 +117,16 @@ class Isam2Smoother(IncrementalSmoother):
     def _track_factors(self, j, ids, z) -> list:
         cfg = self.cfg
         self._affected, self._new_segments, self._removed = {}, [], []
-        for tid, zz in zip(ids.tolist(), z):
+        for tid, zs in _by_track(ids, z):
             tr = self.tracks.setdefault(tid, Track())
             if cfg.max_factor_keyframes and tr.factor is not None and len(tr.obs) >= cfg.max_factor_keyframes:
                 # freeze this segment; the track continues in a new factor from its last keyframe
                 if cfg.isam2_final_iterations and not self._kept_from:  # (for the gate at the solution)
                     self._frozen.append(tr)
-                tr = self.tracks[tid] = Track(obs=[tr.obs[-1]])
-            tr.obs.append((j, zz))
-            if tr.factor is not None and len(zz) > 2:  # a rolling shutter's rig: the factor anew
+                tr = self.tracks[tid] = Track(obs=_last_keyframe(tr.obs))
+            tr.obs.extend((j, zz) for zz in zs)
+            zz = zs[-1]
+            if tr.factor is not None and len(zz) > 2:  # a rig (rolling shutter, cameras): the factor anew
                 self._removed.append(tr.slot)
                 tr.factor = self.f.smart_factor(tr.obs)
                 self._new_segments.append(tr)
@@ -259,3 +260,18 @@ class Isam2Smoother(IncrementalSmoother):
                 if j not in covs:  # (those marginalised have theirs)
                     self._covariance(covs, j, est[j][0])
             self._retry_covariances(covs)
+
+
+def _by_track(ids, z):
+    """The keyframe's measurements grouped by track id, in the order the ids first appear: one
+    each from one camera, one per camera that sees it from a rig (vigraph/rig.py)."""
+    groups: dict = {}
+    for tid, zz in zip(ids.tolist(), z):
+        groups.setdefault(tid, []).append(zz)
+    return groups.items()
+
+
+def _last_keyframe(obs: list) -> list:
+    """The observations [(keyframe, measurement)] of the last keyframe among ``obs`` (a rig's
+    cameras give one each): where a track goes on in a new factor."""
+    return [o for o in obs if o[0] == obs[-1][0]]

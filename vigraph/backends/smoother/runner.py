@@ -28,7 +28,7 @@ def run_smoother(inp: BackendInput) -> BackendOutput:
     cfg: SmootherConfig = inp.config
     seed = inp.seed if cfg.use_init_priors else naive_seed(inp.seed.state.t_ns)
     calib = calibration_of(inp)
-    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calib)
+    factors = KeyframeFactors(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, calib, inp.rig)
     for name, (stated, used) in factors.bias_walks_raised.items():
         warnings.warn(f"{name} {stated:.2g} raised to {used:.2g} in the smoother: below it GTSAM's Cholesky "
                       "can take a bias as undetermined, and the updates fail (factors.bias_walk_floor)",

@@ -1,0 +1,73 @@
+"""Mono against stereo (issue 45, docs/stereo.md): the same simulated rig (two cameras 11 cm
+apart, `camera.cameras=2`) run on cam0 alone and on cam0 + cam1, the smoother's iSAM2 (the
+back-end that takes a rig so far), through the CLI's pipeline and files. Per dataset: ATE
+(posyaw), the Sim3 scale error, the pipeline's wall time and real-time factor.
+
+    python benchmarks/stereo.py [--scenarios msckf-circle replay:V1_03_difficult] [--seeds 1 2 3]
+        [--duration 30] [--preset clean|realistic]
+
+(a replay: the shared EuRoC ground truth of that sequence, ../shared/data/euroc/groundtruth.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from vigraph.config import RunConfig, SimConfig, with_values
+from vigraph.eval import evaluate
+from vigraph.frontends.sim import simulate, write_dataset
+from vigraph.pipeline import run
+
+SHARED = Path(os.environ.get("VIGRAPH_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+
+
+def scenario_of(name: str) -> str:
+    if name.startswith("replay:") and not name.endswith(".txt"):
+        return f"replay:{SHARED / 'euroc' / 'groundtruth' / (name.split(':', 1)[1] + '.txt')}"
+    return name
+
+
+def one(d: Path, cameras: list[str]) -> dict:
+    cfg = with_values(RunConfig(), {"cameras": cameras})
+    t = time.perf_counter()
+    r = run(d, cfg)
+    wall = time.perf_counter() - t
+    from vigraph.io.dataset import read_ground_truth
+    m = evaluate(r.trajectory, read_ground_truth(d), "posyaw").metrics
+    seq = r.summary["sequence_s"]
+    return {"ate": m["ate"]["translation"]["rmse"], "scale": abs(m.get("scale_error_pct") or 0.0),
+            "wall": wall, "rt": seq / wall, "failures": r.summary["failures_recovered"]}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", nargs="*", default=["msckf-circle"])
+    ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3])
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--preset", default="clean")
+    args = ap.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="stereo-bench-"))
+    print("| data | seed | mono ATE [m] | stereo ATE [m] | stereo / mono | scale err mono / stereo [%] | "
+          "real time mono / stereo [x] |")
+    print("|---|---|---|---|---|---|---|")
+    ratios = []
+    for sc in args.scenarios:
+        for seed in args.seeds:
+            cfg = with_values(SimConfig(duration=args.duration), {"preset": args.preset, "camera.cameras": 2})
+            d = root / f"{sc.replace(':', '_')}_{seed}"
+            write_dataset(simulate(scenario_of(sc), cfg, seed=seed), d)
+            mono, stereo = one(d, ["cam0"]), one(d, ["cam0", "cam1"])
+            ratios.append(stereo["ate"] / mono["ate"])
+            print(f"| {sc} | {seed} | {mono['ate']:.4f} | {stereo['ate']:.4f} | {ratios[-1]:.2f}x | "
+                  f"{mono['scale']:.2f} / {stereo['scale']:.2f} | {mono['rt']:.1f} / {stereo['rt']:.1f} |", flush=True)
+    print(f"\nstereo / mono ATE: median {np.median(ratios):.2f}x, worst {max(ratios):.2f}x over {len(ratios)} runs")
+
+
+if __name__ == "__main__":
+    main()

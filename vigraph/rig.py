@@ -1,0 +1,76 @@
+"""A rig of cameras (issue 45): the run's first camera and the others, their frames paired.
+
+The run's clock and frames are the first camera's (``cameras[0]``). Each other camera is read
+as a recording of its own (its calibration, stamps and tracks.csv: vigraph.io.dataset) and its
+frames are paired with the first camera's by stamp, within PAIR_TOLERANCE of the first
+camera's frame interval: an observation of frame k of camera n is then one of the first
+camera's frame k (the same instant; one clock offset for the whole rig). A frame of camera n
+with no partner is left out (and counted); a stereo feature is one track id in every camera
+that sees it (the simulator's rigs, frontends/stereo.py's matches).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import DatasetError
+from .types import FeatureTracks
+
+# Two frames are one instant when their stamps differ by less than this share of the first
+# camera's frame interval (a hardware-synchronised pair differs by microseconds).
+PAIR_TOLERANCE = 0.1
+
+
+def paired_frames(t_first: np.ndarray, t_other: np.ndarray) -> np.ndarray:
+    """(len(t_other),) the first camera's frame index paired with each frame of the other
+    camera, -1 where none is within PAIR_TOLERANCE of the frame interval."""
+    t_first = np.asarray(t_first, np.int64)
+    t_other = np.asarray(t_other, np.int64)
+    if len(t_first) == 0 or len(t_other) == 0:
+        return np.full(len(t_other), -1, np.int64)
+    interval = float(np.median(np.diff(t_first))) if len(t_first) > 1 else 1e9
+    j = np.clip(np.searchsorted(t_first, t_other), 1, len(t_first) - 1) if len(t_first) > 1 else np.zeros(
+        len(t_other), np.int64)
+    if len(t_first) > 1:
+        j = np.where(np.abs(t_first[j - 1] - t_other) <= np.abs(t_first[j] - t_other), j - 1, j)
+    ok = np.abs(t_first[j] - t_other) < PAIR_TOLERANCE * interval
+    return np.where(ok, j, -1)
+
+
+def on_first_frames(t_first: np.ndarray, tracks: FeatureTracks) -> tuple[FeatureTracks, int]:
+    """(the other camera's ``tracks`` on the first camera's frames ``t_first``, how many of its
+    frames with observations had no partner and were left out)."""
+    pair = paired_frames(t_first, tracks.frame_t_ns)
+    used = np.bincount(tracks.frame_idx, minlength=tracks.n_frames) > 0
+    keep = pair[tracks.frame_idx] >= 0
+    moved = FeatureTracks(np.asarray(t_first, np.int64), pair[tracks.frame_idx[keep]], tracks.track_id[keep],
+                          tracks.uv[keep])
+    return moved, int(np.sum(used & (pair < 0)))
+
+
+def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, imu_calib=None, topics=None,
+             gravity: float = 9.81) -> tuple[tuple, list[str]]:
+    """((CameraModel, FeatureTracks on the first camera's frames) per camera of ``names`` (the
+    rig's cameras after the first), notes) from the recording ``source``. A camera must carry
+    its tracks.csv (matching another camera's images in the run: not yet); a camera none of whose
+    frames pairs with the first camera's is refused."""
+    from .io.dataset import read_dataset
+    rig, notes = [], []
+    for name in names:
+        ds = read_dataset(source, calib=calib, imu_calib=imu_calib, topics=topics, gravity=gravity,
+                          needs=("camera",), camera=name, warn=False)
+        if ds.tracks is None:
+            raise DatasetError(f"{name} has no tracks.csv: a rig's other cameras are read from their tracks so far "
+                               f"(`vigraph track --camera {name}` writes them)", ds.frames_source)
+        if ds.camera.readout_s > 0:
+            raise DatasetError(f"{name} has a rolling shutter: a rig of rolling-shutter cameras is not modelled yet",
+                               ds.source_of("readout_s") or ds.root)
+        tracks, unpaired = on_first_frames(t_first, ds.tracks)
+        if tracks.n_observations == 0:
+            raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
+                               f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
+        if unpaired:
+            notes.append(f"{ds.frames_source}: {unpaired} of {name}'s frames have no partner among the first "
+                         f"camera's and are left out")
+        rig.append((ds.camera, tracks))
+    return tuple(rig), notes
