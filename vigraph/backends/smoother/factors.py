@@ -20,11 +20,13 @@ SmartProjectionRigFactor over a rig of one camera per observation (the same smar
 the landmark eliminated as before; a measurement is [pixel, R_B_S (9), p_B_S (3)]), the
 explicit landmarks' GenericProjectionFactor takes the observation's body_P_sensor.
 
-A rig of cameras (issue 45, vigraph/rig.py): every observation is a measurement
-[pixel, R_B_S, p_B_S] with its camera's T_B_Ci, in the rig factor as above, so a track seen by
-two cameras at one keyframe is two cameras of its factor (the baseline fixes its depth). All
-cameras' pixels are undistorted through their own models and expressed in the first camera's
-pinhole (Cal3_S2 with its f, c): one calibration for the whole CameraSet.
+A rig of cameras (issue 45, vigraph/rig.py): SmartProjectionRigFactor over the rig's cameras
+(body_P_sensor T_B_Ci each), an observation [pixel, camera index] (3,), added to its track's
+factor in place as a single camera's is; a track seen by two cameras at one keyframe is two
+observations of its factor (the baseline fixes its depth). All cameras' pixels are undistorted
+through their own models and expressed in the first camera's pinhole (Cal3_S2 with its f, c):
+one calibration for the whole CameraSet. With a rolling shutter on the first camera every
+observation is [pixel, R_B_S, p_B_S] instead (the rig of one camera per observation above).
 """
 
 from __future__ import annotations
@@ -209,6 +211,7 @@ class Projection:
         self.gate = _smart_params(cfg, inlier_bound_px(cfg))  # the gate at the solution
         self.body_P_sensor = gtsam.Pose3() if on_camera else gtsam.Pose3(cam.T_B_C)
         self._C_P_B = gtsam.Pose3(cam.T_B_C).inverse()
+        self.rig_sensors: list = []  # a rig's cameras in the variable's frame (set_rig)
         c = list(cam.coeffs) + [0.0] * (5 - len(cam.coeffs))
         if cam.distortion == "radtan" and c[4] == 0.0 and not rig:
             self.K = gtsam.Cal3DS2(cam.fx, cam.fy, 0.0, cam.cx, cam.cy, c[0], c[1], c[2], c[3])
@@ -231,11 +234,27 @@ class Projection:
         xy = undistort_points(cam or self.cam, uv)
         return xy * [self.cam.fx, self.cam.fy] + [self.cam.cx, self.cam.cy]
 
+    def set_rig(self, cameras) -> None:
+        """The rig's cameras (CameraModel each, this camera first): observations [pixel, index]
+        (module docstring)."""
+        self.rig_sensors = [self._C_P_B.compose(gtsam.Pose3(c.T_B_C)) if self.on_camera else gtsam.Pose3(c.T_B_C)
+                            for c in cameras]
+
     def factor(self, obs, gated: bool = False):
-        """A smart factor from [(key, measurement)]: a pixel (2,), or with a rolling shutter
-        [pixel, R_B_S, p_B_S] (14,) (a rig of one camera per observation, module docstring);
-        ``gated``: its outlier rejection at the gate of the solution (inlier_bound_px)."""
+        """A smart factor from [(key, measurement)]: a pixel (2,), a rig's [pixel, camera index]
+        (3,), or with a rolling shutter [pixel, R_B_S, p_B_S] (14,) (a rig of one camera per
+        observation, module docstring); ``gated``: its outlier rejection at the gate of the
+        solution (inlier_bound_px)."""
         params = self.gate if gated else self.params
+        if len(obs[0][1]) == 3:
+            factor_cls, rig_cls, camera_cls = self._rig
+            rig = rig_cls()
+            for pose in self.rig_sensors:
+                rig.push_back(camera_cls(pose, self.K))
+            f = factor_cls(self.noise, rig, params)
+            for key, z in obs:
+                f.add(np.array([z[0], z[1]], float), key, int(z[2]))
+            return f
         if len(obs[0][1]) > 2:
             factor_cls, rig_cls, camera_cls = self._rig
             rig = rig_cls()
@@ -261,7 +280,10 @@ class Projection:
     def sensor(self, z: np.ndarray):
         """The pose of a rolling-shutter measurement's camera in the variable's frame: its
         body_P_sensor (sensor_pose), or on a camera pose C(j) the camera's own motion to the row,
-        T_C_B body_P_sensor (T_C_B from the calibration: the motion is a few mm)."""
+        T_C_B body_P_sensor (T_C_B from the calibration: the motion is a few mm); of a rig's
+        [pixel, index], that camera's."""
+        if len(z) == 3:
+            return self.rig_sensors[int(z[2])]
         return self._C_P_B.compose(sensor_pose(z)) if self.on_camera else sensor_pose(z)
 
 
@@ -501,6 +523,8 @@ class KeyframeFactors:
         self.stream = ImuStream(imu, self.params, cfg.imu_substeps, noise, gravity, cfg.integration_sigma)
         self.calib = calib  # the camera's calibration as variables (calibration.py), or None
         self.proj = Projection(camera, cfg, on_camera=calib is not None, rig=bool(self.rig))
+        if self.rig:
+            self.proj.set_rig([camera] + [cam for cam, _ in self.rig])
 
     def __reduce__(self):  # to a worker process: rebuilt there from its inputs (no GTSAM objects)
         return KeyframeFactors, self._args + (self.rig,)
@@ -537,20 +561,23 @@ class KeyframeFactors:
         ids = self.tracks.at_frame(frame)[0]
         if not self.rig:
             return ids, z
-        first = z if z.ndim == 2 and z.shape[1] > 2 else self._on_camera(self.proj.cam, z)
-        all_ids, all_z = [ids], [first]
-        for cam, tracks in self.rig:
+        rows = z.ndim == 2 and z.shape[1] > 2  # the first camera's rolling shutter: [pixel, R_B_S, p_B_S]
+        all_ids, all_z = [ids], [z if rows else self._on_camera(self.proj.cam, 0, z, False)]
+        for k, (cam, tracks) in enumerate(self.rig, 1):
             other, uv = tracks.at_frame(frame)
             if len(other):
                 all_ids.append(other)
-                all_z.append(self._on_camera(cam, self.proj.pixels(uv, cam)))
+                all_z.append(self._on_camera(cam, k, self.proj.pixels(uv, cam), rows))
         return np.concatenate(all_ids), np.vstack(all_z)
 
     @staticmethod
-    def _on_camera(cam: CameraModel, z: np.ndarray) -> np.ndarray:
-        """Pixels ``z`` (n, 2) as measurements of camera ``cam`` [pixel, R_B_C, p_B_C] (n, 14)."""
+    def _on_camera(cam: CameraModel, k: int, z: np.ndarray, rows: bool) -> np.ndarray:
+        """Pixels ``z`` (n, 2) as measurements of the rig's camera ``k`` (``cam``): [pixel, k]
+        (n, 3), or with ``rows`` [pixel, R_B_C, p_B_C] (n, 14)."""
         z = np.asarray(z, float).reshape(-1, 2)
         n = len(z)
+        if not rows:
+            return np.hstack([z, np.full((n, 1), float(k))])
         return np.hstack([z, np.tile(cam.T_B_C[:3, :3].reshape(1, 9), (n, 1)), np.tile(cam.T_B_C[:3, 3], (n, 1))])
 
     def with_rows(self, frame: int, z: np.ndarray, nav, b) -> np.ndarray:

@@ -126,13 +126,17 @@ class Isam2Smoother(IncrementalSmoother):
                 tr = self.tracks[tid] = Track(obs=_last_keyframe(tr.obs))
             tr.obs.extend((j, zz) for zz in zs)
             zz = zs[-1]
-            if tr.factor is not None and len(zz) > 2:  # a rig (rolling shutter, cameras): the factor anew
+            if tr.factor is not None and len(zz) > 3:  # a rolling shutter's rig: the factor anew
                 self._removed.append(tr.slot)
                 tr.factor = self.f.smart_factor(tr.obs)
                 self._new_segments.append(tr)
             elif tr.factor is not None:
                 key = self.f.pose_key(j)
-                tr.factor.add(gtsam.Point2(float(zz[0]), float(zz[1])), key)
+                for z1 in zs:  # (a rig's: the camera's index third)
+                    if len(z1) == 3:
+                        tr.factor.add(np.array([z1[0], z1[1]], float), key, int(z1[2]))
+                    else:
+                        tr.factor.add(gtsam.Point2(float(z1[0]), float(z1[1])), key)
                 self._affected[tr.slot] = {key}
             elif len(tr.obs) >= cfg.min_observations:
                 tr.factor = self.f.smart_factor(tr.obs)
