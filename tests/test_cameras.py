@@ -216,11 +216,11 @@ def test_every_back_end_reports_its_estimated_calibration_in_one_form(circle_dat
 
 @pytest.fixture(scope="module")
 def rendered_rig(tmp_path_factory):
-    """A 1 s rendered msckf-circle with two cameras, without sensor flaws or noise, and the
+    """A 3 s rendered msckf-circle with two cameras, without sensor flaws or noise, and the
     simulation behind it."""
     from vigraph.config import SimConfig, with_values
     from vigraph.frontends.sim import simulate, write_dataset
-    sim = simulate("msckf-circle", with_values(SimConfig(duration=1.0, noise=False),
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=3.0, noise=False),
                                                {"camera.cameras": 2, "camera.render": True}), seed=3)
     out = tmp_path_factory.mktemp("rig") / "ds"
     write_dataset(sim, out)
@@ -301,7 +301,22 @@ def test_isam2_on_a_stereo_rig_is_exact_without_noise_and_uses_the_second_camera
     assert _se3_ate(wrong, ["cam0", "cam1"]) > 1e-3
 
 
-def test_a_rigs_camera_without_tracks_is_refused(rendered_rig, tmp_path, capsys):
-    code = main(["run", str(rendered_rig[1]), "--out", str(tmp_path / "r"), "--set", "cameras=[cam0,cam1]"])
+def test_a_rig_from_images_matches_cam0s_tracks_into_cam1(rendered_rig, tmp_path):
+    """cameras=[cam0, cam1] on images alone: cam0 tracked, its features matched into cam1's
+    images (rig.matched_rig), the rig run; the summary counts cam1's observations in the
+    factors, and the trajectory follows the truth."""
+    import json
+    out = tmp_path / "r"
+    assert main(["run", str(rendered_rig[1]), "--out", str(out), "--set", "cameras=[cam0,cam1]"]) == 0
+    assert main(["eval", str(out), "--gt", str(rendered_rig[1]), "--out", str(tmp_path / "e")]) == 0
+    ate = json.loads((tmp_path / "e" / "metrics.json").read_text())["ate"]["translation"]["rmse"]
+    assert ate < 0.05, ate
+
+
+def test_a_rigs_camera_without_tracks_or_images_is_refused(rendered_rig, tmp_path, capsys):
+    bare = tmp_path / "bare"
+    shutil.copytree(rendered_rig[1], bare)
+    shutil.rmtree(bare / "mav0" / "cam1" / "data")
+    code = main(["run", str(bare), "--out", str(tmp_path / "r"), "--set", "cameras=[cam0,cam1]"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "cam1 has no tracks.csv" in err[0], err
+    assert code == 2 and len(err) == 1 and "cam1 has neither tracks.csv nor images" in err[0], err

@@ -523,7 +523,9 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         changed = sorted(k for k, v in dataclasses.asdict(cfg.klt).items() if v != default[k])
         warnings.warn(f"klt.{', klt.'.join(changed)} has no effect: the dataset's cam0/tracks.csv is used, "
                       f"the images are not tracked", VigraphWarning, stacklevel=2)
-    if tracks is None and cfg.klt.stream:
+    from .rig import ImageCamera, matched_rig
+    matching = any(isinstance(e, ImageCamera) for e in ds.rig)  # the rig's images need cam0's whole tracks
+    if tracks is None and cfg.klt.stream and not matching:
         from .frontends.track_stream import can_stream, stream_dataset
         stream = stream_dataset(ds, cfg.klt, progress) if can_stream() else None
         if stream is not None:  # no tracks.csv: tracked in a process of its own while estimating
@@ -538,6 +540,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     if tracks is None:  # no tracks.csv: track the images
         from .frontends.klt import track_dataset
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
+    if matching:
+        ds = dataclasses.replace(ds, rig=matched_rig(ds, tracks, ds.rig, cfg.klt, progress))
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
     return _segments(ds, gaps, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, out, progress, log, started)

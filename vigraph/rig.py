@@ -1,20 +1,23 @@
 """A rig of cameras (issue 45): the run's first camera and the others, their frames paired.
 
 The run's clock and frames are the first camera's (``cameras[0]``). Each other camera is read
-as a recording of its own (its calibration, stamps and tracks.csv: vigraph.io.dataset) and its
-frames are paired with the first camera's by stamp, within PAIR_TOLERANCE of the first
+as a recording of its own (its calibration, stamps and tracks.csv, or its images:
+vigraph.io.dataset) and its frames are paired with the first camera's by stamp, within PAIR_TOLERANCE of the first
 camera's frame interval: an observation of frame k of camera n is then one of the first
 camera's frame k (the same instant; one clock offset for the whole rig). A frame of camera n
 with no partner is left out (and counted); a stereo feature is one track id in every camera
-that sees it (the simulator's rigs, frontends/stereo.py's matches).
+that sees it (the simulator's rigs; for a camera with images only, the first camera's tracks
+found in its images, frontends/stereo.py: :func:`matched_rig`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .errors import DatasetError
-from .types import FeatureTracks
+from .types import CameraModel, FeatureTracks
 
 # Two frames are one instant when their stamps differ by less than this share of the first
 # camera's frame interval (a hardware-synchronised pair differs by microseconds).
@@ -48,23 +51,43 @@ def on_first_frames(t_first: np.ndarray, tracks: FeatureTracks) -> tuple[Feature
     return moved, int(np.sum(used & (pair < 0)))
 
 
+@dataclass(frozen=True, eq=False)
+class ImageCamera:
+    """A rig's camera known by its images only (no tracks.csv): ``camera``, the recording that
+    holds its images (``source``, a Dataset) and, per frame of the first camera, its paired
+    frame (``partner``, -1: none). :func:`matched_rig` finds the first camera's features in it."""
+
+    name: str
+    camera: CameraModel
+    source: object
+    partner: np.ndarray
+
+
 def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, imu_calib=None, topics=None,
              gravity: float = 9.81) -> tuple[tuple, list[str]]:
-    """((CameraModel, FeatureTracks on the first camera's frames) per camera of ``names`` (the
-    rig's cameras after the first), notes) from the recording ``source``. A camera must carry
-    its tracks.csv (matching another camera's images in the run: not yet); a camera none of whose
-    frames pairs with the first camera's is refused."""
+    """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
+    for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
+    the first); notes) from the recording ``source``. A camera with neither, or none of whose
+    frames pairs with the first camera's, is refused."""
     from .io.dataset import read_dataset
     rig, notes = [], []
     for name in names:
         ds = read_dataset(source, calib=calib, imu_calib=imu_calib, topics=topics, gravity=gravity,
                           needs=("camera",), camera=name, warn=False)
-        if ds.tracks is None:
-            raise DatasetError(f"{name} has no tracks.csv: a rig's other cameras are read from their tracks so far "
-                               f"(`vigraph track --camera {name}` writes them)", ds.frames_source)
         if ds.camera.readout_s > 0:
             raise DatasetError(f"{name} has a rolling shutter: a rig of rolling-shutter cameras is not modelled yet",
                                ds.source_of("readout_s") or ds.root)
+        if ds.tracks is None:
+            if not ds.has_images:
+                raise DatasetError(f"{name} has neither tracks.csv nor images", ds.frames_source)
+            partner = np.full(len(t_first), -1, np.int64)
+            pair = paired_frames(t_first, ds.frame_t_ns)
+            partner[pair[pair >= 0]] = np.flatnonzero(pair >= 0)
+            if not (partner >= 0).any():
+                raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
+                                   f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
+            rig.append(ImageCamera(name, ds.camera, ds, partner))
+            continue
         tracks, unpaired = on_first_frames(t_first, ds.tracks)
         if tracks.n_observations == 0:
             raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
@@ -74,3 +97,44 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
                          f"camera's and are left out")
         rig.append((ds.camera, tracks))
     return tuple(rig), notes
+
+
+def matched_rig(first, tracks: FeatureTracks, rig: tuple, klt, progress: bool = False) -> tuple:
+    """``rig`` with every :class:`ImageCamera` replaced by (its camera, the first camera's
+    ``tracks`` found in its images: frontends/stereo.py, each frame's observations matched into
+    the paired frame, the same track ids). ``first``: the first camera's Dataset (its images and
+    camera); ``klt``: the tracker's KltConfig (window, pyramid, border, CLAHE)."""
+    if not any(isinstance(e, ImageCamera) for e in rig):
+        return rig
+    import cv2
+
+    from .frontends.stereo import stereo_match
+    if not first.has_images:
+        raise DatasetError("the rig's other cameras are matched from the first camera's images, and it has none "
+                           "(only tracks.csv)", first.frames_source)
+    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
+    prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
+    out = []
+    for e in rig:
+        if not isinstance(e, ImageCamera):
+            out.append(e)
+            continue
+        frames = [f for f in range(tracks.n_frames) if e.partner[f] >= 0 and len(tracks.at_frame(f)[0])]
+        if progress:
+            from .progress import bar
+            frames = bar(frames, desc=f"matching {e.name}")
+        obs_f, obs_id, obs_uv = [], [], []
+        for f in frames:
+            a, b = first.image(f), e.source.image(int(e.partner[f]))
+            if a is None or b is None:
+                continue
+            ids, uv = tracks.at_frame(f)
+            ok, uv_b = stereo_match(prep(a), prep(b), uv, first.camera, e.camera, klt.win_size, klt.pyramid_levels,
+                                    epipolar_px=klt.ransac_threshold_px, border_px=klt.border_px)
+            obs_f.append(np.full(int(ok.sum()), f, np.int64))
+            obs_id.append(ids[ok])
+            obs_uv.append(uv_b[ok])
+        cat = (lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape))
+        out.append((e.camera, FeatureTracks(tracks.frame_t_ns, cat(obs_f, (0,)).astype(np.int64),
+                                            cat(obs_id, (0,)).astype(np.int64), cat(obs_uv, (0, 2)))))
+    return tuple(out)

@@ -69,7 +69,7 @@ class Dataset:
         if offset_s == 0:
             return self
         tracks = None if self.tracks is None else self.tracks.shifted(offset_s)
-        rig = tuple((cam, tr.shifted(offset_s)) for cam, tr in self.rig)
+        rig = tuple((e[0], e[1].shifted(offset_s)) if isinstance(e, tuple) else e for e in self.rig)
         return dataclasses.replace(self, frame_t_ns=self.frame_t_ns + int(round(offset_s * 1e9)), tracks=tracks,
                                    rig=rig)
 
