@@ -1,10 +1,10 @@
 """Mono against stereo (issue 45, docs/stereo.md): the same simulated rig (two cameras 11 cm
 apart, `camera.cameras=2`) run on cam0 alone and on cam0 + cam1, the smoother's iSAM2 (the
-back-end that takes a rig so far), through the CLI's pipeline and files. Per dataset: ATE
+modes that take a rig so far, ``--modes``), through the CLI's pipeline and files. Per dataset: ATE
 (posyaw), the Sim3 scale error, the pipeline's wall time and real-time factor.
 
     python benchmarks/stereo.py [--scenarios msckf-circle replay:V1_03_difficult] [--seeds 1 2 3]
-        [--duration 30] [--preset clean|realistic]
+        [--duration 30] [--preset clean|realistic] [--modes isam2 fixed-lag]
 
 (a replay: the shared EuRoC ground truth of that sequence, ../shared/data/euroc/groundtruth.)
 """
@@ -33,8 +33,8 @@ def scenario_of(name: str) -> str:
     return name
 
 
-def one(d: Path, cameras: list[str]) -> dict:
-    cfg = with_values(RunConfig(), {"cameras": cameras})
+def one(d: Path, cameras: list[str], mode: str) -> dict:
+    cfg = with_values(RunConfig(), {"cameras": cameras, "smoother.mode": mode})
     t = time.perf_counter()
     r = run(d, cfg)
     wall = time.perf_counter() - t
@@ -51,21 +51,23 @@ def main():
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--preset", default="clean")
+    ap.add_argument("--modes", nargs="*", default=["isam2"], help="smoother modes (isam2, fixed-lag)")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="stereo-bench-"))
-    print("| data | seed | mono ATE [m] | stereo ATE [m] | stereo / mono | scale err mono / stereo [%] | "
+    print("| data | mode | seed | mono ATE [m] | stereo ATE [m] | stereo / mono | scale err mono / stereo [%] | "
           "real time mono / stereo [x] |")
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     ratios = []
     for sc in args.scenarios:
         for seed in args.seeds:
             cfg = with_values(SimConfig(duration=args.duration), {"preset": args.preset, "camera.cameras": 2})
             d = root / f"{sc.replace(':', '_')}_{seed}"
             write_dataset(simulate(scenario_of(sc), cfg, seed=seed), d)
-            mono, stereo = one(d, ["cam0"]), one(d, ["cam0", "cam1"])
-            ratios.append(stereo["ate"] / mono["ate"])
-            print(f"| {sc} | {seed} | {mono['ate']:.4f} | {stereo['ate']:.4f} | {ratios[-1]:.2f}x | "
-                  f"{mono['scale']:.2f} / {stereo['scale']:.2f} | {mono['rt']:.1f} / {stereo['rt']:.1f} |", flush=True)
+            for mode in args.modes:
+                mono, stereo = one(d, ["cam0"], mode), one(d, ["cam0", "cam1"], mode)
+                ratios.append(stereo["ate"] / mono["ate"])
+                print(f"| {sc} | {mode} | {seed} | {mono['ate']:.4f} | {stereo['ate']:.4f} | {ratios[-1]:.2f}x | "
+                      f"{mono['scale']:.2f} / {stereo['scale']:.2f} | {mono['rt']:.1f} / {stereo['rt']:.1f} |", flush=True)
     print(f"\nstereo / mono ATE: median {np.median(ratios):.2f}x, worst {max(ratios):.2f}x over {len(ratios)} runs")
 
 

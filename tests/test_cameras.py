@@ -112,7 +112,7 @@ def test_a_run_on_cam1_reads_cam1(two_camera_folder, tmp_path):
     (["--camera", "cam2"], r"folder 'cam2' not found \(the data has cam0, cam1\)"),
     (["--camera", "left"], r"cameras: 'left' is not a camera's name"),
     (["--backend", "msckf", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) runs on the smoother's "
-                                                            r"isam2 so far; --backend msckf takes one camera"),
+                                                            r"isam2 and fixed-lag so far; --backend msckf takes one camera"),
     (["--mode", "batch", "--set", "cameras=[cam0,cam1]"], r"--mode batch takes one camera"),
     (["--set", "cameras=[cam1,cam1]"], r"names a camera twice"),
 ])
@@ -274,12 +274,13 @@ def noise_free_rig(tmp_path_factory):
     return d
 
 
-def _se3_ate(d, cameras) -> float:
+def _se3_ate(d, cameras, mode: str = "isam2") -> float:
     from vigraph.config import RunConfig, with_values
     from vigraph.eval import evaluate
     from vigraph.io.dataset import read_ground_truth
     from vigraph.pipeline import run
-    r = run(d, with_values(RunConfig(), {"cameras": cameras, "camera.estimate_time_offset": False}))
+    r = run(d, with_values(RunConfig(), {"cameras": cameras, "camera.estimate_time_offset": False,
+                                         "smoother.mode": mode}))
     return evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"]
 
 
@@ -299,6 +300,7 @@ def test_isam2_on_a_stereo_rig_is_exact_without_noise_and_uses_the_second_camera
     T[:3, 3] += T[:3, :3] @ np.array([0.01, 0.0, 0.0])
     yml.write_text(camera_yaml_text(dataclasses.replace(cam1, T_B_C=T)))
     assert _se3_ate(wrong, ["cam0", "cam1"]) > 1e-3
+    assert _se3_ate(noise_free_rig, ["cam0", "cam1"], "fixed-lag") < 5e-5  # its factors enter complete
 
 
 def test_a_rig_from_images_matches_cam0s_tracks_into_cam1(rendered_rig, tmp_path):

@@ -71,7 +71,7 @@ class FixedLagSmoother(IncrementalSmoother):
                 if ended:
                     del self.tracks[tid]
                 else:  # continues in a new factor from its last keyframe
-                    tr.obs = tr.obs[-1:]
+                    tr.obs = tr.last_keyframe()
         return out
 
     def _lag(self, j: int) -> float:

@@ -108,7 +108,7 @@ class Isam2Smoother(IncrementalSmoother):
             if tr.obs[-1][0] < cut:
                 del self.tracks[tid]  # its factor is in the marginal now
             elif tr.obs[0][0] < cut and tr.factor is not None:
-                self.tracks[tid] = Track(obs=_last_keyframe(tr.obs))
+                self.tracks[tid] = Track(obs=tr.last_keyframe())
             elif tr.obs[0][0] < cut:  # no factor yet: none may reach the marginalised
                 tr.obs = [o for o in tr.obs if o[0] >= cut]
         self._frozen = []  # no gate at the solution after a marginalisation (_polish)
@@ -123,7 +123,7 @@ class Isam2Smoother(IncrementalSmoother):
                 # freeze this segment; the track continues in a new factor from its last keyframe
                 if cfg.isam2_final_iterations and not self._kept_from:  # (for the gate at the solution)
                     self._frozen.append(tr)
-                tr = self.tracks[tid] = Track(obs=_last_keyframe(tr.obs))
+                tr = self.tracks[tid] = Track(obs=tr.last_keyframe())
             tr.obs.extend((j, zz) for zz in zs)
             zz = zs[-1]
             if tr.factor is not None and len(zz) > 3:  # a rolling shutter's rig: the factor anew
@@ -273,9 +273,3 @@ def _by_track(ids, z):
     for tid, zz in zip(ids.tolist(), z):
         groups.setdefault(tid, []).append(zz)
     return groups.items()
-
-
-def _last_keyframe(obs: list) -> list:
-    """The observations [(keyframe, measurement)] of the last keyframe among ``obs`` (a rig's
-    cameras give one each): where a track goes on in a new factor."""
-    return [o for o in obs if o[0] == obs[-1][0]]

@@ -86,6 +86,11 @@ class Track:
     factor: object = None
     slot: int = -1
 
+    def last_keyframe(self) -> list:
+        """The observations of its last keyframe (a rig's cameras give one each): where the
+        track goes on in a new factor."""
+        return [o for o in self.obs if o[0] == self.obs[-1][0]]
+
 
 @dataclass
 class Record:
