@@ -111,9 +111,9 @@ def test_a_run_on_cam1_reads_cam1(two_camera_folder, tmp_path):
 @pytest.mark.parametrize("args,expect", [
     (["--camera", "cam2"], r"folder 'cam2' not found \(the data has cam0, cam1\)"),
     (["--camera", "left"], r"cameras: 'left' is not a camera's name"),
-    (["--backend", "msckf", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) runs on the smoother's "
-                                                            r"isam2 and fixed-lag so far; --backend msckf takes one camera"),
-    (["--mode", "batch", "--set", "cameras=[cam0,cam1]"], r"--mode batch takes one camera"),
+    (["--backend", "msckf", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) runs on the smoother so "
+                                                            r"far \(isam2, fixed-lag, batch\); --backend msckf takes one"),
+    (["--backend", "graph-msckf", "--set", "cameras=[cam0,cam1]"], r"--backend graph-msckf takes one camera"),
     (["--set", "cameras=[cam1,cam1]"], r"names a camera twice"),
 ])
 def test_a_camera_the_data_lacks_is_one_line_and_exit_2(two_camera_folder, tmp_path, capsys, args, expect):
@@ -284,9 +284,9 @@ def _se3_ate(d, cameras, mode: str = "isam2") -> float:
     return evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"]
 
 
-def test_isam2_on_a_stereo_rig_is_exact_without_noise_and_uses_the_second_camera(noise_free_rig, tmp_path):
-    """cameras=[cam0, cam1] (the smoother's iSAM2 with rig factors): noise-free, the trajectory
-    to 5e-5 m (mono and stereo measured 3.5e-6 and 4.4e-6 m: the IMU's integration); cam1's
+def test_the_smoothers_on_a_stereo_rig_are_exact_without_noise_and_use_the_second_camera(noise_free_rig, tmp_path):
+    """cameras=[cam0, cam1] (the smoother's iSAM2, fixed-lag and batch with rig factors):
+    noise-free, the trajectory to 5e-5 m (mono and stereo measured 3.5e-6 and 4.4e-6 m: the IMU's integration); cam1's
     calibration moved 1 cm makes it a millimetre-level error, so cam1's observations are in the
     factors with their own extrinsics."""
     assert _se3_ate(noise_free_rig, ["cam0", "cam1"]) < 5e-5
@@ -301,6 +301,7 @@ def test_isam2_on_a_stereo_rig_is_exact_without_noise_and_uses_the_second_camera
     yml.write_text(camera_yaml_text(dataclasses.replace(cam1, T_B_C=T)))
     assert _se3_ate(wrong, ["cam0", "cam1"]) > 1e-3
     assert _se3_ate(noise_free_rig, ["cam0", "cam1"], "fixed-lag") < 5e-5  # its factors enter complete
+    assert _se3_ate(noise_free_rig, ["cam0", "cam1"], "batch") < 5e-5
 
 
 def test_a_rig_from_images_matches_cam0s_tracks_into_cam1(rendered_rig, tmp_path):

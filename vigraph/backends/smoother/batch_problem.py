@@ -53,10 +53,13 @@ class BatchProblem:
         J, T, Z, prev, zupt = [], [], [], {}, []
         for j, f in enumerate(self.keyframes):
             ids, z = factors.observations(int(f))
-            J.append(np.full(len(ids), j, np.int32))
-            T.append(np.asarray(ids, np.int64))
-            Z.append(np.asarray(factors.with_rows(int(f), z, *self.state(j)), float).reshape(len(ids), -1)
-                     if len(ids) else np.zeros((0, 2)))  # (a frame without features: a blackout)
+            # every camera's of a rig (factors.rig_observations; the first camera's alone without one)
+            ids_all, z_all = factors.rig_observations(int(f), factors.with_rows(int(f), z, *self.state(j))) \
+                if len(ids) else (ids, z)
+            J.append(np.full(len(ids_all), j, np.int32))
+            T.append(np.asarray(ids_all, np.int64))
+            Z.append(np.asarray(z_all, float).reshape(len(ids_all), -1)
+                     if len(ids_all) else np.zeros((0, 2)))  # (a frame without features: a blackout)
             if cfg.zupt and j > 0 and factors.at_rest(int(self.keyframes[j - 1]), int(f), self.state(j - 1)[1],
                                                       prev, ids, z):
                 zupt.append(j)

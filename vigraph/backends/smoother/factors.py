@@ -287,6 +287,12 @@ class Projection:
         return self._C_P_B.compose(sensor_pose(z)) if self.on_camera else sensor_pose(z)
 
 
+def _frames_between(tracks: FeatureTracks, first: int, last: int) -> FeatureTracks:
+    """``tracks`` with only frames [first, last]'s observations (the frame indices kept)."""
+    m = (tracks.frame_idx >= first) & (tracks.frame_idx <= last)
+    return FeatureTracks(tracks.frame_t_ns, tracks.frame_idx[m], tracks.track_id[m], tracks.uv[m])
+
+
 def sensor_pose(z: np.ndarray):
     """The body_P_sensor (Pose3) of a rolling-shutter measurement [pixel, R_B_S (9), p_B_S (3)]."""
     return gtsam.Pose3(gtsam.Rot3(np.asarray(z[2:11], float).reshape(3, 3)), np.asarray(z[11:14], float))
@@ -535,18 +541,17 @@ class KeyframeFactors:
         fraction of the bytes (a 30-minute recording's observations are 135 MB)."""
         imu, noise, camera, tracks, gravity, cfg, calib = self._args
         empty = FeatureTracks(tracks.frame_t_ns, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
-        return KeyframeFactors(imu, noise, camera, empty, gravity, cfg, calib)
+        return KeyframeFactors(imu, noise, camera, empty, gravity, cfg, calib, tuple((c, empty) for c, _ in self.rig))
 
     def between(self, first: int, last: int) -> "KeyframeFactors":
         """These factors with only camera frames [first, last]'s observations and the IMU's
         readings around them (IMU_MARGIN_S): what a worker running that stretch needs (the
         frame indices stay the whole sequence's)."""
         imu, noise, camera, tracks, gravity, cfg, calib = self._args
-        m = (tracks.frame_idx >= first) & (tracks.frame_idx <= last)
-        part = FeatureTracks(tracks.frame_t_ns, tracks.frame_idx[m], tracks.track_id[m], tracks.uv[m])
         margin = int(IMU_MARGIN_S * 1e9)
         near = imu.slice_time(int(tracks.frame_t_ns[first]) - margin, int(tracks.frame_t_ns[last]) + margin)
-        return KeyframeFactors(near, noise, camera, part, gravity, cfg, calib)
+        return KeyframeFactors(near, noise, camera, _frames_between(tracks, first, last), gravity, cfg, calib,
+                               tuple((c, _frames_between(tr, first, last)) for c, tr in self.rig))
 
     def observations(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """(track ids, measured pixels) of a camera frame (raw or undistorted: Projection)."""
