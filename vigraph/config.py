@@ -774,7 +774,7 @@ class RunConfig(_Section):
     recording's cameras the run uses (cam0, cam1, ...: an ASL folder's mav0/camN, a camchain's
     section camN; a bag's camera other than cam0 takes the camchain's rostopic or
     ``image_topic``): the first is the run's (its clock, frames and initialisation), the others
-    join it as a rig (vigraph/rig.py; their tracks.csv; the smoother's isam2 so far). One section per
+    join it as a rig (vigraph/rig.py: their tracks.csv or their images; the smoother so far). One section per
     stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, ``loops`` (loop closure) and ``viz`` (what ``--viz`` logs)."""
 
