@@ -101,40 +101,14 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
 
 def matched_rig(first, tracks: FeatureTracks, rig: tuple, klt, progress: bool = False) -> tuple:
     """``rig`` with every :class:`ImageCamera` replaced by (its camera, the first camera's
-    ``tracks`` found in its images: frontends/stereo.py, each frame's observations matched into
-    the paired frame, the same track ids). ``first``: the first camera's Dataset (its images and
-    camera); ``klt``: the tracker's KltConfig (window, pyramid, border, CLAHE)."""
+    ``tracks`` found in its images: frontends/stereo.matched_tracks, each frame's observations
+    matched into the paired frame, the same track ids). ``first``: the first camera's Dataset
+    (its images and camera); ``klt``: the tracker's KltConfig (window, pyramid, border, CLAHE)."""
     if not any(isinstance(e, ImageCamera) for e in rig):
         return rig
-    import cv2
-
-    from .frontends.stereo import stereo_match
+    from .frontends.stereo import matched_tracks
     if not first.has_images:
         raise DatasetError("the rig's other cameras are matched from the first camera's images, and it has none "
                            "(only tracks.csv)", first.frames_source)
-    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
-    prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
-    out = []
-    for e in rig:
-        if not isinstance(e, ImageCamera):
-            out.append(e)
-            continue
-        frames = [f for f in range(tracks.n_frames) if e.partner[f] >= 0 and len(tracks.at_frame(f)[0])]
-        if progress:
-            from .progress import bar
-            frames = bar(frames, desc=f"matching {e.name}")
-        obs_f, obs_id, obs_uv = [], [], []
-        for f in frames:
-            a, b = first.image(f), e.source.image(int(e.partner[f]))
-            if a is None or b is None:
-                continue
-            ids, uv = tracks.at_frame(f)
-            ok, uv_b = stereo_match(prep(a), prep(b), uv, first.camera, e.camera, klt.win_size, klt.pyramid_levels,
-                                    epipolar_px=klt.ransac_threshold_px, border_px=klt.border_px)
-            obs_f.append(np.full(int(ok.sum()), f, np.int64))
-            obs_id.append(ids[ok])
-            obs_uv.append(uv_b[ok])
-        cat = (lambda xs, shape: np.concatenate(xs) if xs else np.zeros(shape))
-        out.append((e.camera, FeatureTracks(tracks.frame_t_ns, cat(obs_f, (0,)).astype(np.int64),
-                                            cat(obs_id, (0,)).astype(np.int64), cat(obs_uv, (0, 2)))))
-    return tuple(out)
+    return tuple((e.camera, matched_tracks(first, tracks, e.source, e.camera, e.partner, klt, progress, e.name))
+                 if isinstance(e, ImageCamera) else e for e in rig)

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..camera import REFERENCE_WIDTH_PX, in_image, project, unproject
 from ..geometry import cross, skew
-from ..types import CameraModel
+from ..types import CameraModel, FeatureTracks
 
 # Where the seed puts every feature [m]: the far side of a room - near points are found by the
 # pyramid's coarse levels (their disparity is larger, up to f b / 0.5 m = 100 px at EuRoC's).
@@ -91,3 +91,34 @@ def _epipolar_ok(b_a: np.ndarray, b_b: np.ndarray, R: np.ndarray, t: np.ndarray,
     s_b = (tb - c * ta) / denom
     parallel = np.linalg.norm(cross(b_ab, b_b), axis=1) < tol_rad  # a point at infinity: depth not told
     return (off < tol_rad) & (parallel | ((s_a > 0) & (s_b > 0)))
+
+
+def matched_tracks(first, tracks: FeatureTracks, other, cam_b: CameraModel, partner: np.ndarray, klt,
+                   progress: bool = False, name: str = "") -> FeatureTracks:
+    """The first camera's ``tracks`` found in another camera's images (vigraph/rig.py): for each
+    frame f of ``first`` (its Dataset) with observations and a partner frame ``partner[f]`` of
+    ``other`` (that camera's Dataset, camera ``cam_b``), :func:`stereo_match` with the tracker's
+    KltConfig ``klt`` (window, pyramid, border, the RANSAC threshold as the epipolar one, CLAHE);
+    the matches under the same ids, on the first camera's frames."""
+    import cv2
+    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
+    prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
+    frames = [f for f in range(tracks.n_frames) if partner[f] >= 0 and len(tracks.at_frame(f)[0])]
+    if progress:
+        from ..progress import bar
+        frames = bar(frames, desc=f"matching {name}".strip())
+    obs_f, obs_id, obs_uv = [], [], []
+    for f in frames:
+        a, b = first.image(f), other.image(int(partner[f]))
+        if a is None or b is None:
+            continue
+        ids, uv = tracks.at_frame(f)
+        ok, uv_b = stereo_match(prep(a), prep(b), uv, first.camera, cam_b, klt.win_size, klt.pyramid_levels,
+                                epipolar_px=klt.ransac_threshold_px, border_px=klt.border_px)
+        obs_f.append(np.full(int(ok.sum()), f, np.int64))
+        obs_id.append(ids[ok])
+        obs_uv.append(uv_b[ok])
+    if not obs_f:
+        return FeatureTracks(tracks.frame_t_ns, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+    return FeatureTracks(tracks.frame_t_ns, np.concatenate(obs_f), np.concatenate(obs_id).astype(np.int64),
+                         np.concatenate(obs_uv))
