@@ -323,3 +323,21 @@ def test_a_rigs_camera_without_tracks_or_images_is_refused(rendered_rig, tmp_pat
     code = main(["run", str(bare), "--out", str(tmp_path / "r"), "--set", "cameras=[cam0,cam1]"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "cam1 has neither tracks.csv nor images" in err[0], err
+
+
+def test_frames_pair_by_stamp_within_a_tenth_of_a_frame_interval():
+    """rig.paired_frames: the nearest first-camera frame within 0.1 of its interval (50 ms
+    frames: 5 ms), else -1; rig.on_first_frames moves the observations and counts the frames
+    left out."""
+    from vigraph.rig import on_first_frames, paired_frames
+    from vigraph.types import FeatureTracks
+    t0 = np.arange(5, dtype=np.int64) * 50_000_000
+    t1 = np.array([0, 50_000_000 + 4_000_000, 100_000_000 + 6_000_000, 150_000_000 - 1, 400_000_000], np.int64)
+    np.testing.assert_array_equal(paired_frames(t0, t1), [0, 1, -1, 3, -1])
+    tracks = FeatureTracks(t1, np.array([0, 1, 2, 4]), np.array([7, 7, 7, 8]), np.ones((4, 2)))
+    moved, left_out = on_first_frames(t0, tracks)
+    np.testing.assert_array_equal(moved.frame_t_ns, t0)
+    np.testing.assert_array_equal(moved.frame_idx, [0, 1])
+    assert left_out == 2
+    twice = np.array([50_000_000 + 2_000_000, 50_000_000 - 1_000_000], np.int64)  # both near frame 1
+    np.testing.assert_array_equal(paired_frames(t0, twice), [-1, 1])

@@ -127,8 +127,9 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
 
     from .errors import VigraphWarning
     from .rig import read_rig
-    rig, notes = read_rig(source, tuple(cfg.cameras[1:]), ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics_of(cfg),
-                          cfg.gravity)
+    # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
+    topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
+    rig, notes = read_rig(source, tuple(cfg.cameras[1:]), ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
     return dataclasses.replace(ds, rig=rig, warnings=tuple(ds.warnings) + tuple(notes))

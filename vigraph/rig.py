@@ -26,7 +26,8 @@ PAIR_TOLERANCE = 0.1
 
 def paired_frames(t_first: np.ndarray, t_other: np.ndarray) -> np.ndarray:
     """(len(t_other),) the first camera's frame index paired with each frame of the other
-    camera, -1 where none is within PAIR_TOLERANCE of the frame interval."""
+    camera, -1 where none is within PAIR_TOLERANCE of the frame interval (or a nearer frame of
+    the other camera took it: the pairs are one-to-one)."""
     t_first = np.asarray(t_first, np.int64)
     t_other = np.asarray(t_other, np.int64)
     if len(t_first) == 0 or len(t_other) == 0:
@@ -36,8 +37,13 @@ def paired_frames(t_first: np.ndarray, t_other: np.ndarray) -> np.ndarray:
         len(t_other), np.int64)
     if len(t_first) > 1:
         j = np.where(np.abs(t_first[j - 1] - t_other) <= np.abs(t_first[j] - t_other), j - 1, j)
-    ok = np.abs(t_first[j] - t_other) < PAIR_TOLERANCE * interval
-    return np.where(ok, j, -1)
+    dt = np.abs(t_first[j] - t_other)
+    out = np.where(dt < PAIR_TOLERANCE * interval, j, -1)
+    # one-to-one: of two frames near the same first-camera frame, the nearer pairs
+    order = np.lexsort((dt, out))
+    dup = np.r_[False, (out[order][1:] == out[order][:-1]) & (out[order][1:] >= 0)]
+    out[order[dup]] = -1
+    return out
 
 
 def on_first_frames(t_first: np.ndarray, tracks: FeatureTracks) -> tuple[FeatureTracks, int]:
