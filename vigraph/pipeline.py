@@ -508,7 +508,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
                                                                    gravity=cfg.gravity, camera=cfg.cameras[0])
     if len(cfg.cameras) > 1 and not ds.rig:
-        ds = with_rig(ds, dataset, cfg)
+        ds = with_rig(ds, ds.root, cfg)
     offset = camera_time_offset(ds, cfg)
     ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
     ds, imu_noise = noise_of_run(ds, cfg)

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DatasetError
+from ..geometry import se3_inverse, so3_log
 from ..types import CameraModel, ImuNoise
 from .sensor_yaml import DISTORTION_ALIASES, as_float, as_vector, load_yaml, parse_transform
 
@@ -214,19 +215,21 @@ def check_chain(doc: dict, path: Path) -> None:
         T_n, T_prev = _imu_from_camera(sec, path), _imu_from_camera(doc[prev], path)
         if "T_cn_cnm1" not in sec or T_n is None or T_prev is None:
             continue
-        T_chain = np.linalg.inv(T_n) @ T_prev
+        T_chain = se3_inverse(T_n) @ T_prev
         T_file = parse_transform(sec, "T_cn_cnm1", path)
-        D = np.linalg.inv(T_chain) @ T_file
-        dt = float(np.linalg.norm(D[:3, 3]))
-        dr = float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0))))
+        dt, dr = _gap(T_chain, T_file)
         if dt > CHAIN_TOL_M or dr > CHAIN_TOL_DEG:
-            inverse = np.linalg.inv(T_chain) @ np.linalg.inv(T_file)
-            hint = (" (it is the inverse, T_cnm1_cn: Kalibr's T_cn_cnm1 maps camera n-1 into camera n)"
-                    if np.linalg.norm(inverse[:3, 3]) <= CHAIN_TOL_M
-                    and np.trace(inverse[:3, :3]) >= 1 + 2 * np.cos(np.radians(CHAIN_TOL_DEG)) else "")
+            inverted = max(np.array(_gap(T_chain, se3_inverse(T_file))) / (CHAIN_TOL_M, CHAIN_TOL_DEG)) <= 1
+            hint = " (it is the inverse, T_cnm1_cn: Kalibr's T_cn_cnm1 maps camera n-1 into camera n)" if inverted else ""
             raise DatasetError(f"{name}'s T_cn_cnm1 disagrees with T_cam_imu of {name} and {prev} by "
                                f"{dt * 1e3:.1f} mm / {dr:.2f} deg (at most {CHAIN_TOL_M * 1e3:g} mm / "
                                f"{CHAIN_TOL_DEG:g} deg){hint}", path, _key_line(path, name, "T_cn_cnm1"))
+
+
+def _gap(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation [m], rotation [deg]) between two rigid transforms."""
+    D = se3_inverse(T_a) @ T_b
+    return float(np.linalg.norm(D[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(D[:3, :3]))))
 
 
 def _imu_from_camera(sec: dict, path: Path) -> np.ndarray | None:

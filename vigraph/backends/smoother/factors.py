@@ -246,23 +246,15 @@ class Projection:
         observation, module docstring); ``gated``: its outlier rejection at the gate of the
         solution (inlier_bound_px)."""
         params = self.gate if gated else self.params
-        if len(obs[0][1]) == 3:
+        if len(obs[0][1]) > 2:
+            fixed = len(obs[0][1]) == 3  # the rig's cameras, or one camera per observation
             factor_cls, rig_cls, camera_cls = self._rig
             rig = rig_cls()
-            for pose in self.rig_sensors:
+            for pose in self.rig_sensors if fixed else (self.sensor(z) for _, z in obs):
                 rig.push_back(camera_cls(pose, self.K))
             f = factor_cls(self.noise, rig, params)
-            for key, z in obs:
-                f.add(np.array([z[0], z[1]], float), key, int(z[2]))
-            return f
-        if len(obs[0][1]) > 2:
-            factor_cls, rig_cls, camera_cls = self._rig
-            rig = rig_cls()
-            for _, z in obs:
-                rig.push_back(camera_cls(self.sensor(z), self.K))
-            f = factor_cls(self.noise, rig, params)
             for i, (key, z) in enumerate(obs):
-                f.add(np.array([z[0], z[1]], float), key, i)
+                f.add(np.array([z[0], z[1]], float), key, int(z[2]) if fixed else i)
             return f
         f = self._cls(self.noise, self.K, self.body_P_sensor, params)
         for key, z in obs:
@@ -558,12 +550,11 @@ class KeyframeFactors:
         ids, uv = self.tracks.at_frame(frame)
         return ids, self.proj.pixels(uv) if len(uv) else uv
 
-    def rig_observations(self, frame: int, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rig_observations(self, frame: int, ids: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Camera frame ``frame``'s measurements from every camera of the rig: the first's
-        (``z``: :meth:`with_rows` of its :meth:`observations`) and the other cameras', each
-        [pixel, R_B_Ci (9), p_B_Ci (3)] (module docstring), as (track ids, measurements); the
+        (``ids`` at ``z``: :meth:`with_rows` of its :meth:`observations`) and the other cameras',
+        in the form of :meth:`_on_camera` (module docstring), as (track ids, measurements); the
         first camera's alone without a rig."""
-        ids = self.tracks.at_frame(frame)[0]
         if not self.rig:
             return ids, z
         rows = z.ndim == 2 and z.shape[1] > 2  # the first camera's rolling shutter: [pixel, R_B_S, p_B_S]

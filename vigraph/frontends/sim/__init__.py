@@ -18,7 +18,7 @@ import numpy as np
 
 from ...config import SimConfig
 from ...types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, Trajectory
-from .camera import SimTracks, matched_tracks, rig_camera, simulate_tracks
+from .camera import SimTracks, rig_camera, rig_tracks, simulate_tracks
 from .imu import simulate_imu
 from .motion import SplineMotion
 from .scenarios import SCENARIOS, Scenario, build_scenario, with_boxes
@@ -129,7 +129,7 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     rig = []
     for k in range(1, cfg.camera.cameras):
         cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m)
-        tr = matched_tracks(sc.motion, cam_k, sc.world, capture_t, st, cfg.camera, sc.pixel_noise, sc.max_range,
+        tr = rig_tracks(sc.motion, cam_k, sc.world, capture_t, st, cfg.camera, sc.pixel_noise, sc.max_range,
                             np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)
         rig.append((cam_k, tr if offset == 0 else FeatureTracks(frame_t, tr.frame_idx, tr.track_id, tr.uv)))
     return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, tracks, gt, sc.world,

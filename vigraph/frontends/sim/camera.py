@@ -180,7 +180,7 @@ def rig_camera(cam: CameraModel, k: int, baseline_m: float) -> CameraModel:
     return dataclasses.replace(cam, T_B_C=cam.T_B_C @ T_C0_Ck)
 
 
-def matched_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
+def rig_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
                    first: SimTracks, cfg: CameraSimConfig, pixel_noise: float, max_range: float,
                    rng: np.random.Generator, noisy: bool = True) -> FeatureTracks:
     """What a stereo matcher finds of the first camera's tracks in another camera ``cam`` of the
