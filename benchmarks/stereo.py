@@ -1,10 +1,11 @@
 """Mono against stereo (issue 45, docs/stereo.md): the same simulated rig (two cameras 11 cm
-apart, `camera.cameras=2`) run on cam0 alone and on cam0 + cam1, the smoother's iSAM2 (the
-modes that take a rig so far, ``--modes``), through the CLI's pipeline and files. Per dataset: ATE
+apart, `camera.cameras=2`) run on cam0 alone and on cam0 + cam1 by each back-end of ``--modes``
+(the smoother's isam2, fixed-lag, batch; msckf (the hybrid, its default), msckf-pure
+(max_slam 0), graph-msckf), through the CLI's pipeline and files. Per dataset: ATE
 (posyaw), the Sim3 scale error, the pipeline's wall time and real-time factor.
 
     python benchmarks/stereo.py [--scenarios msckf-circle replay:V1_03_difficult] [--seeds 1 2 3]
-        [--duration 30] [--preset clean|realistic] [--modes isam2 fixed-lag]
+        [--duration 30] [--preset clean|realistic] [--modes isam2 fixed-lag msckf msckf-pure graph-msckf]
 
 (a replay: the shared EuRoC ground truth of that sequence, ../shared/data/euroc/groundtruth.)
 """
@@ -33,8 +34,14 @@ def scenario_of(name: str) -> str:
     return name
 
 
+# a mode's run configuration
+MODES = {"isam2": {"smoother.mode": "isam2"}, "fixed-lag": {"smoother.mode": "fixed-lag"},
+         "batch": {"smoother.mode": "batch"}, "msckf": {"backend": "msckf"},
+         "msckf-pure": {"backend": "msckf", "msckf.max_slam": 0}, "graph-msckf": {"backend": "graph-msckf"}}
+
+
 def one(d: Path, cameras: list[str], mode: str) -> dict:
-    cfg = with_values(RunConfig(), {"cameras": cameras, "smoother.mode": mode})
+    cfg = with_values(RunConfig(), {"cameras": cameras, **MODES[mode]})
     t = time.perf_counter()
     r = run(d, cfg)
     wall = time.perf_counter() - t
@@ -51,7 +58,7 @@ def main():
     ap.add_argument("--seeds", nargs="*", type=int, default=[1, 2, 3])
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--preset", default="clean")
-    ap.add_argument("--modes", nargs="*", default=["isam2"], help="smoother modes (isam2, fixed-lag)")
+    ap.add_argument("--modes", nargs="*", default=["isam2"], choices=sorted(MODES))
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="stereo-bench-"))
     print("| data | mode | seed | mono ATE [m] | stereo ATE [m] | stereo / mono | scale err mono / stereo [%] | "

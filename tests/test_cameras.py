@@ -111,9 +111,8 @@ def test_a_run_on_cam1_reads_cam1(two_camera_folder, tmp_path):
 @pytest.mark.parametrize("args,expect", [
     (["--camera", "cam2"], r"folder 'cam2' not found \(the data has cam0, cam1\)"),
     (["--camera", "left"], r"cameras: 'left' is not a camera's name"),
-    (["--backend", "msckf", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) runs on the smoother so "
-                                                            r"far \(isam2, fixed-lag, batch\); --backend msckf takes one"),
-    (["--backend", "graph-msckf", "--set", "cameras=[cam0,cam1]"], r"--backend graph-msckf takes one camera"),
+    (["--backend", "imu-only", "--set", "cameras=[cam0,cam1]"], r"a rig of 2 \(cam0, cam1\) with --backend imu-only, "
+                                                               r"which uses no camera"),
     (["--set", "cameras=[cam1,cam1]"], r"names a camera twice"),
 ])
 def test_a_camera_the_data_lacks_is_one_line_and_exit_2(two_camera_folder, tmp_path, capsys, args, expect):
@@ -274,14 +273,34 @@ def noise_free_rig(tmp_path_factory):
     return d
 
 
-def _se3_ate(d, cameras, mode: str = "isam2") -> float:
+def _rig_run(d, cameras, mode: str = "isam2", **keys):
+    """The pipeline's run on ``d`` with ``cameras``: the smoother in ``mode``, or the back-end
+    ``mode`` names (msckf, graph-msckf), and the run configuration's ``keys``."""
     from vigraph.config import RunConfig, with_values
+    from vigraph.pipeline import run
+    backend = {"backend": mode} if mode in ("msckf", "graph-msckf") else {"smoother.mode": mode}
+    return run(d, with_values(RunConfig(), {"cameras": cameras, "camera.estimate_time_offset": False, **backend,
+                                            **keys}))
+
+
+def _se3_ate(d, cameras, mode: str = "isam2") -> float:
     from vigraph.eval import evaluate
     from vigraph.io.dataset import read_ground_truth
-    from vigraph.pipeline import run
-    r = run(d, with_values(RunConfig(), {"cameras": cameras, "camera.estimate_time_offset": False,
-                                         "smoother.mode": mode}))
+    r = _rig_run(d, cameras, mode)
     return evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"]
+
+
+def _cam1_moved(d, tmp_path, metres: float):
+    """A copy of the rig ``d`` whose cam1 calibration says it is ``metres`` further along its x."""
+    import dataclasses
+    from vigraph.io.sensor_yaml import camera_yaml_text
+    wrong = tmp_path / "wrong"
+    shutil.copytree(d, wrong)
+    cam1 = read_dataset(d, camera="cam1", warn=False).camera
+    T = cam1.T_B_C.copy()
+    T[:3, 3] += T[:3, :3] @ np.array([metres, 0.0, 0.0])
+    (wrong / "mav0" / "cam1" / "sensor.yaml").write_text(camera_yaml_text(dataclasses.replace(cam1, T_B_C=T)))
+    return wrong
 
 
 def test_the_smoothers_on_a_stereo_rig_are_exact_without_noise_and_use_the_second_camera(noise_free_rig, tmp_path):
@@ -290,18 +309,44 @@ def test_the_smoothers_on_a_stereo_rig_are_exact_without_noise_and_use_the_secon
     calibration moved 1 cm makes it a millimetre-level error, so cam1's observations are in the
     factors with their own extrinsics."""
     assert _se3_ate(noise_free_rig, ["cam0", "cam1"]) < 5e-5
-    wrong = tmp_path / "wrong"
-    shutil.copytree(noise_free_rig, wrong)
-    yml = wrong / "mav0" / "cam1" / "sensor.yaml"
-    from vigraph.io.sensor_yaml import camera_yaml_text
-    cam1 = read_dataset(noise_free_rig, camera="cam1", warn=False).camera
-    import dataclasses
-    T = cam1.T_B_C.copy()
-    T[:3, 3] += T[:3, :3] @ np.array([0.01, 0.0, 0.0])
-    yml.write_text(camera_yaml_text(dataclasses.replace(cam1, T_B_C=T)))
-    assert _se3_ate(wrong, ["cam0", "cam1"]) > 1e-3
+    assert _se3_ate(_cam1_moved(noise_free_rig, tmp_path, 0.01), ["cam0", "cam1"]) > 1e-3
     assert _se3_ate(noise_free_rig, ["cam0", "cam1"], "fixed-lag") < 5e-5  # its factors enter complete
     assert _se3_ate(noise_free_rig, ["cam0", "cam1"], "batch") < 5e-5
+
+
+@pytest.mark.parametrize("mode", ["msckf", "graph-msckf"])
+def test_the_filters_on_a_stereo_rig_are_exact_without_noise_and_use_the_second_camera(noise_free_rig, tmp_path,
+                                                                                       mode):
+    """The MSCKF (its default, the hybrid) and graph-msckf (the smoother's factors as a filter)
+    on cameras=[cam0, cam1]: noise-free, the trajectory to 5e-5 m (measured 5e-9 and 3e-6 m); cam1's
+    calibration moved 1 cm is a millimetre-level error, so cam1's observations are in the
+    updates with their own extrinsics."""
+    assert _se3_ate(noise_free_rig, ["cam0", "cam1"], mode) < 5e-5
+    assert _se3_ate(_cam1_moved(noise_free_rig, tmp_path, 0.01), ["cam0", "cam1"], mode) > 1e-3
+
+
+@pytest.fixture(scope="module")
+def noisy_rig(tmp_path_factory):
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path_factory.mktemp("noisy") / "rig"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0), {"camera.cameras": 2}), seed=3), d)
+    return d
+
+
+@pytest.mark.parametrize("max_slam", [0, 20])
+def test_graph_msckf_equals_the_ekf_on_a_stereo_rig(noisy_rig, max_slam):
+    """graph_msckf.factors=msckf (the information form on a factor-graph window) against the EKF,
+    both on cam0 + cam1 with noise, the pure MSCKF and the hybrid: the same estimates to 1e-8
+    (algebraically equal; the rounding of two factorisations apart)."""
+    a = _rig_run(noisy_rig, ["cam0", "cam1"], "msckf", **{"msckf.max_slam": max_slam}).trajectory
+    b = _rig_run(noisy_rig, ["cam0", "cam1"], "graph-msckf", **{"msckf.max_slam": max_slam,
+                                                              "graph_msckf.factors": "msckf"}).trajectory
+    np.testing.assert_allclose(b.p_W, a.p_W, atol=1e-8)
+    np.testing.assert_allclose(b.v_W, a.v_W, atol=1e-8)
+    np.testing.assert_allclose(b.b_a, a.b_a, atol=1e-8)
+    mono = _rig_run(noisy_rig, ["cam0"], "msckf", **{"msckf.max_slam": max_slam}).trajectory
+    assert np.abs(mono.p_W - a.p_W).max() > 1e-4  # the second camera changed the estimate
 
 
 def test_a_rig_from_images_matches_cam0s_tracks_into_cam1(rendered_rig, tmp_path):

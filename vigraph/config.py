@@ -807,9 +807,9 @@ class RunConfig(_Section):
                     else "cameras: name at least one camera (cam0, cam1, ...)")
         if len(set(self.cameras)) < len(self.cameras):
             return f"cameras: {', '.join(self.cameras)} names a camera twice"
-        if len(self.cameras) > 1 and self.backend != "smoother":
-            return (f"cameras: a rig of {len(self.cameras)} ({', '.join(self.cameras)}) runs on the smoother so far "
-                    f"(isam2, fixed-lag, batch); --backend {self.backend} takes one camera: name one")
+        if len(self.cameras) > 1 and self.backend == "imu-only":
+            return (f"cameras: a rig of {len(self.cameras)} ({', '.join(self.cameras)}) with --backend imu-only, "
+                    f"which uses no camera: name one")
         return None
 
 

@@ -44,7 +44,7 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
     if gcfg.window < max(2, cfg.min_observations):
         raise ConfigError(f"graph_msckf.window {gcfg.window} must be at least smoother.min_observations "
                           f"({cfg.min_observations}): a track needs that many poses in the window")
-    lin = LinearizedKeyframes(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg)
+    lin = LinearizedKeyframes(inp.imu, inp.noise, inp.camera, inp.tracks, inp.gravity, cfg, inp.rig)
     t = inp.tracks.frame_t_ns
     kfs = lin.keyframes(inp.first_frame, inp.last_frame)
     win = InfoWindow()
@@ -52,21 +52,28 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
     poses: list[int] = []          # keyframes whose pose is in the window, oldest first
     update_ms = []
     n_smart = n_degenerate = n_zupt = 0
+    first_camera: dict = {}
     for j in inp.each(range(len(kfs))):
         started = time.perf_counter()
         f = int(kfs[j])
         ids, z = lin.observations(f)
+        # the previous keyframe's first-camera pixels of the tracks still open (on a rig a
+        # track's last measurement may be another camera's)
+        previous = ({tid: o[-1][1][:2] for tid, o in obs.items() if o[-1][0] == j - 1} if not inp.rig else
+                    {tid: px for tid, px in first_camera.items() if tid in obs and obs[tid][-1][0] == j - 1})
         zupt = gcfg.zupt and j > 0 and at_rest(
             inp.imu, int(t[kfs[j - 1]]), int(t[f]), *lin.bias(), inp.gravity,
-            {tid: o[-1][1][:2] for tid, o in obs.items() if o[-1][0] == j - 1}, ids, z, gcfg.zupt_disparity_px)
+            previous, ids, z, gcfg.zupt_disparity_px)
         n_zupt += int(bool(zupt))
         factors = lin.add_keyframe(j, kfs, inp.seed, gcfg.zupt_sigma if zupt else None)
         for key, dim in lin.variables(j):
             win.add_variable(key, dim)
         poses.append(j)
-        for tid, zz in zip(ids.tolist(), lin.measurements(f, z)):
+        first_camera = dict(zip(ids.tolist(), z))
+        all_ids, all_z = lin.measurements(f, ids, z)
+        for tid, zz in zip(all_ids.tolist(), all_z):
             obs.setdefault(tid, []).append((j, zz))
-        seen = set(ids.tolist())
+        seen = set(all_ids.tolist())
         leaving = poses[0] if len(poses) > gcfg.window else None
         use = [tid for tid, o in obs.items() if tid not in seen or (leaving is not None and o[0][0] == leaving)]
         for tid in use:

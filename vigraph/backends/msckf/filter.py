@@ -162,11 +162,22 @@ class Msckf:
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
                  cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
-                 extrinsics_sigma: tuple[float, float] | None = None, extrinsics_held: np.ndarray | None = None):
+                 extrinsics_sigma: tuple[float, float] | None = None, extrinsics_held: np.ndarray | None = None,
+                 rig: tuple = ()):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
         self.p_BC = camera.T_B_C[:3, 3]
+        # a rig (issue 45; docs/stereo.md): the other cameras' CameraModels, each held rigidly
+        # at T_C0_Ck from the first camera (whose pose the clones are): an observation of camera
+        # k is one of the pose (R_W_C R_C0Ck, p_W_C + R_W_C p_C0Ck), the same algebra as a
+        # rolling shutter's row (_jacobians)
+        self.rig = tuple(rig)
+        self.cams = (camera,) + self.rig
+        T0 = camera.T_B_C
+        rel = [np.linalg.solve(T0, c.T_B_C) for c in self.cams]
+        self._R_0k = np.array([T[:3, :3] for T in rel])
+        self._p_0k = np.array([T[:3, 3] for T in rel])
         self.prop = ImuPropagator(imu, noise, gravity)
         # the camera-IMU time offset t_d in the state (Li & Mourikis 2014): an image stamped t
         # was taken at t + t_d; t_d is what remains after the offset already applied
@@ -199,7 +210,7 @@ class Msckf:
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
-        self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max + 8))]  # by dof
+        self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max * len(self.cams) + 8))]  # by dof
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
@@ -275,9 +286,11 @@ class Msckf:
         self.clones.append(self._next_cid, R_WC, p_WC)
         self._next_cid += 1
 
-    def observe(self, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+    def observe(self, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None, rig_obs: tuple = ()):
         """Record (clone id, raw pixel u, v, undistorted normalised x, y) per track (``z``
-        computed here unless given: run_msckf undistorts all observations in one batch)."""
+        computed here unless given: run_msckf undistorts all observations in one batch). With a
+        rig, ``rig_obs`` holds (ids, uv, z) of each other camera in this frame, and every
+        observation is (clone id, u, v, x, y, row or -1, camera index)."""
         if z is None:
             z = undistort_points(self.cam, uv)
         cid = int(self.clones.cid[-1])
@@ -287,9 +300,17 @@ class Msckf:
             # observation carries its row in it
             self._row_motion[cid] = self.row_motion(uv)
             obs = np.hstack([obs, np.arange(len(uv))[:, None]])
-        for tid, o in zip(ids.tolist(), obs.tolist()):
-            if tid not in skip:
-                self.tracks.setdefault(tid, []).append((cid, *o))
+        parts = [(ids, obs)]
+        if self.rig:
+            def tagged(o, k, rows):
+                extra = [] if rows else [np.full((len(o), 1), -1.0)]
+                return np.hstack([o, *extra, np.full((len(o), 1), float(k))])
+            parts = [(ids, tagged(obs, 0, self.cam.readout_s > 0))]
+            parts += [(i_k, tagged(np.hstack([uv_k, z_k]), k, False)) for k, (i_k, uv_k, z_k) in enumerate(rig_obs, 1)]
+        for ids_k, obs_k in parts:
+            for tid, o in zip(ids_k.tolist(), obs_k.tolist()):
+                if tid not in skip:
+                    self.tracks.setdefault(tid, []).append((cid, *o))
 
     def row_motion(self, uv: np.ndarray):
         """(dR_C (k, 3, 3), dp_C (k, 3)): the camera's motion from the current time to each
@@ -300,10 +321,12 @@ class Msckf:
 
     def _stack(self, feats: list[list[tuple]]):
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
-        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2) and
-        ``rows``: with a rolling shutter (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each observation's
-        motion from its clone to its row (identity and 0 where padded; an observation's sixth
-        value is its row in its clone's ``_row_motion``), else None."""
+        mask (T, M), clone positions cl (T, M), raw pixels uv (T, M, 2), normalised z (T, M, 2),
+        ``rows``: with a rolling shutter or a rig (dR_C (T, M, 3, 3), dp_C (T, M, 3)), each
+        observation's camera from its clone: the motion to its row (an observation's sixth value
+        is its row in its clone's ``_row_motion``; -1 none) and, on a rig's camera k, T_C0_Ck
+        (identity and 0 where padded), else None; and ``cams`` (T, M) the observations' camera
+        indices on a rig, else None."""
         n = np.array([len(f) for f in feats])
         T, M = len(feats), int(n.max())
         flat = np.array([o for f in feats for o in f], float)
@@ -315,17 +338,23 @@ class Msckf:
         cl[t_i, m_i] = np.searchsorted(self.clones.cid, flat[:, 0].astype(np.int64))  # ids increase
         uv, z = np.zeros((T, M, 2)), np.zeros((T, M, 2))
         uv[t_i, m_i], z[t_i, m_i] = flat[:, 1:3], flat[:, 3:5]
-        rows = None
+        rows = cams = None
         if flat.shape[1] > 5:
             dR = np.broadcast_to(np.eye(3), (T, M, 3, 3)).copy()
             dp = np.zeros((T, M, 3))
             cids, row = flat[:, 0].astype(np.int64), flat[:, 5].astype(np.int64)
-            for c in np.unique(cids):
-                sel = cids == c
+            for c in np.unique(cids[row >= 0]):
+                sel = (cids == c) & (row >= 0)
                 R_c, p_c = self._row_motion[int(c)]
                 dR[t_i[sel], m_i[sel]], dp[t_i[sel], m_i[sel]] = R_c[row[sel]], p_c[row[sel]]
+            if self.rig:  # the rig's cameras are global-shutter (vigraph/rig.py): T_C0_Ck itself
+                k = flat[:, 6].astype(np.int64)
+                cams = np.zeros((T, M), np.int64)
+                cams[t_i, m_i] = k
+                on = k > 0
+                dR[t_i[on], m_i[on]], dp[t_i[on], m_i[on]] = self._R_0k[k[on]], self._p_0k[k[on]]
             rows = (dR, dp)
-        return mask, cl, uv, z, rows
+        return mask, cl, uv, z, rows, cams
 
     @staticmethod
     def _poses(R_WC: np.ndarray, p_WC: np.ndarray, rows):
@@ -333,15 +362,21 @@ class Msckf:
         row's time by ``rows`` (:meth:`_stack`'s) with a rolling shutter, else themselves."""
         return (R_WC, p_WC) if rows is None else row_poses(R_WC, p_WC, *rows)
 
-    def _jacobians(self, R_WC: np.ndarray, p_WC: np.ndarray, uv, mask, p_f, rows):
+    def _jacobians(self, R_WC: np.ndarray, p_WC: np.ndarray, uv, mask, p_f, rows, cams=None):
         """measurement.feature_jacobians on the clone poses (R_WC, p_WC) of the observations: at
-        the row poses (``rows``, as :meth:`_stack` gives them) with a rolling shutter, H_theta then
-        about the clone's centre, H_theta = J_h R_r^T [p_f - p_W_C]x = H_theta(row) -
-        H_p [p_r - p_W_C]x (module docstring)."""
+        the row poses (``rows``, as :meth:`_stack` gives them) with a rolling shutter or a rig's
+        cameras, H_theta then about the clone's centre, H_theta = J_h R_r^T [p_f - p_W_C]x =
+        H_theta(row) - H_p [p_r - p_W_C]x (module docstring); on a rig each observation projected
+        through its own camera (``cams``)."""
         if rows is None:
             return feature_jacobians(R_WC, p_WC, uv, mask, p_f, self.cam)
         R_r, p_r = row_poses(R_WC, p_WC, *rows)
-        r, Hc, Hf = feature_jacobians(R_r, p_r, uv, mask, p_f, self.cam)
+        if cams is None:
+            r, Hc, Hf = feature_jacobians(R_r, p_r, uv, mask, p_f, self.cam)
+        else:  # one pass per camera model; an observation's blocks are zero in the others'
+            parts = [feature_jacobians(R_r, p_r, uv, mask & (cams == k), p_f, cam)
+                     for k, cam in enumerate(self.cams) if (mask & (cams == k)).any()]
+            r, Hc, Hf = (sum(x[i] for x in parts) for i in range(3))
         Hc[..., :3] -= Hc[..., 3:] @ skew(p_r - p_WC)
         return r, Hc, Hf
 
@@ -372,7 +407,7 @@ class Msckf:
             return None
         tids = np.array([tid for tid, _ in feats])
         feats = [obs for _, obs in feats]
-        mask, cl, uv, z, rows = self._stack(feats)
+        mask, cl, uv, z, rows, cams = self._stack(feats)
         M = mask.shape[1]
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
         mask &= ~bad
@@ -389,10 +424,11 @@ class Msckf:
         tids = tids[sel]
         mask, cl, uv, p_f = mask[sel], cl[sel], uv[sel], p_f[sel]
         rows = None if rows is None else (rows[0][sel], rows[1][sel])
-        r, Hc, Hf = self._jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, rows)
+        cams = None if cams is None else cams[sel]
+        r, Hc, Hf = self._jacobians(R_WC[sel], p_WC[sel], uv, mask, p_f, rows, cams)
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
             R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
-            _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, rows)
+            _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, rows, cams)
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
@@ -462,8 +498,19 @@ class Msckf:
         if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
         last = int(self.clones.cid[-1])
-        prev = {tid: np.array(obs[-1][1:3]) for tid, obs in self.tracks.items() if obs and obs[-1][0] == last}
+        # the first camera's pixels in the newest clone (on a rig, its observation comes first)
+        prev = {tid: np.array(o[1:3]) for tid, obs in self.tracks.items()
+                for o in [self._first_camera_in(obs, last)] if o is not None}
         return tracks_at_rest(prev, ids, uv, self.cfg.zupt_disparity_px)
+
+    def _first_camera_in(self, obs: list, cid: int):
+        """A track's observation by the first camera in clone ``cid`` (None if none)."""
+        for o in reversed(obs):
+            if o[0] != cid:
+                return None
+            if not self.rig or o[6] == 0:
+                return o
+        return None
 
     def _zero_velocity_update(self):
         """v_W = 0 as a measurement (sigma ``zupt_sigma``), unless a 99% chi-square test says
@@ -476,18 +523,20 @@ class Msckf:
         self.stats.zupts += 1
 
     # -- one camera frame ---------------------------------------------------------------------
-    def process_frame(self, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None):
+    def process_frame(self, t_ns: int, ids: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None,
+                      rig_obs: tuple = ()):
         """One camera frame at t_ns [ns] with its tracks (ids, raw pixels uv (k, 2), optionally
-        their undistorted normalised coordinates z): ZUPT check, propagation, augmentation,
-        the update triggers of section 3.5 and the clone removal."""
+        their undistorted normalised coordinates z; a rig's other cameras' (ids, uv, z) in
+        ``rig_obs``): ZUPT check, propagation, augmentation, the update triggers of section 3.5
+        and the clone removal (a track ends when no camera sees it)."""
         t_ns = t_ns + int(round(self.td * 1e9))  # the capture time on the IMU clock
         still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
             self._zero_velocity_update()
         self.augment()
-        self.observe(ids, uv, z)
-        seen = set(ids.tolist())
+        self.observe(ids, uv, z, rig_obs)
+        seen = set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs))
         ended = [tid for tid in self.tracks if tid not in seen]
         users, positions = [], []
         if len(self.clones) > self.cfg.n_max:
@@ -522,8 +571,13 @@ class Msckf:
         free = self.cfg.max_slam - len(self.slam_ids)
         if free <= 0 or not users:
             return []
-        long = [tid for tid in users if len(self.tracks[tid]) >= self.cfg.slam_min_track]
-        return sorted(long, key=lambda tid: len(self.tracks[tid]), reverse=True)[:free]
+        seen = {tid: self._clones_seeing(self.tracks[tid]) for tid in users}
+        long = [tid for tid in users if seen[tid] >= self.cfg.slam_min_track]
+        return sorted(long, key=lambda tid: seen[tid], reverse=True)[:free]
+
+    def _clones_seeing(self, obs: list) -> int:
+        """How many clones a track's observations are in (on a rig a clone may hold several)."""
+        return len({o[0] for o in obs}) if self.rig else len(obs)
 
     def _promote(self, tid: int, obs: list) -> None:
         """Delayed initialisation of a SLAM feature from its track's observations (already used
@@ -534,12 +588,12 @@ class Msckf:
         Cov(f, x) = -R1^-1 Q1^T H_X P (the Q2 part is the MSCKF update already made)."""
         if len(obs) < 3:
             return
-        mask, cl, uv, z, rows = self._stack([obs])
+        mask, cl, uv, z, rows, cams = self._stack([obs])
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
         p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC, rows), z, mask, self.sigma_norm)
         if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
             return
-        r, Hc, Hf = self._jacobians(R_WC, p_WC, uv, mask, p_f, rows)
+        r, Hc, Hf = self._jacobians(R_WC, p_WC, uv, mask, p_f, rows, cams)
         M = cl.shape[1]
         # H_X on the track's clones only: columns (6 per clone seen), the rest of H_X is zero
         seen_by = np.unique(cl[0])
@@ -689,6 +743,9 @@ def second_pass(inp: BackendInput, sigmas: dict, first: BackendOutput) -> Backen
     ext = first.stats.extrinsics
     C1 = np.array(ext["covariance"])
     camera = dataclasses.replace(inp.camera, T_B_C=np.array(ext["T_B_C"]))
+    # a rig's other cameras move with the first (the filter holds them rigidly to it)
+    move = camera.T_B_C @ np.linalg.inv(inp.camera.T_B_C)
+    rig = tuple((dataclasses.replace(cam, T_B_C=move @ cam.T_B_C), tr) for cam, tr in inp.rig)
     seed = inp.seed
     J = seed.ext_jacobian
     if J is not None:
@@ -696,7 +753,7 @@ def second_pass(inp: BackendInput, sigmas: dict, first: BackendOutput) -> Backen
         seed = dataclasses.replace(seed.with_added(J @ S @ J.T), ext_jacobian=np.zeros((15, 6)))
     kw = {k: v for k, v in sigmas.items() if k != "extrinsics_sigma"}
     s1 = np.sqrt(np.diag(C1))
-    out = run_filter(dataclasses.replace(inp, camera=camera, seed=seed), inp.config, **kw,
+    out = run_filter(dataclasses.replace(inp, camera=camera, seed=seed, rig=rig), inp.config, **kw,
                      extrinsics_sigma=(float(s1[:3].max()), float(s1[3:].max())), extrinsics_held=C1)
     stats = dataclasses.replace(out.stats, extrinsics={**ext, "passes": 2})
     return dataclasses.replace(out, stats=stats)
@@ -745,21 +802,23 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsi
          extrinsics_held) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma,
-              extrinsics_held)
+              extrinsics_held, tuple(cam for cam, _ in inp.rig))
     f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
     started = time.perf_counter()
     block = _ObservationBlocks(tracks, inp.camera, last_frame)
+    rig_blocks = [_ObservationBlocks(tr, cam, last_frame) for cam, tr in inp.rig]  # on the first camera's frames
     for fr in inp.each(frames):
         ids, uv, z = block.at(fr)
+        rig_obs = tuple(b.at(fr) for b in rig_blocks)
         if fr == start_frame:
             f.augment()
-            f.observe(ids, uv, z)
+            f.observe(ids, uv, z, rig_obs)
         elif int(tracks.frame_t_ns[fr]) + int(round(f.td * 1e9)) > int(inp.imu.t_ns[-1]):
             break  # the estimated offset puts the last frames after the IMU's last sample
         else:
-            f.process_frame(int(tracks.frame_t_ns[fr]), ids, uv, z)
+            f.process_frame(int(tracks.frame_t_ns[fr]), ids, uv, z, rig_obs)
         rows.append(f.state_row())
         inp.observe(fr, *rows[-1][:3])
         windows.append(f.clones.cid.copy())  # clone k is row k: one clone per frame from the first

@@ -311,7 +311,7 @@ def scatter_w(W, clone_pos, mask, n_clones):
                 o = 6 * clone_pos[t, i]
                 for k in range(3):
                     for j in range(6):
-                        Wd[t, k, o + j] = W[t, k, i, j]
+                        Wd[t, k, o + j] += W[t, k, i, j]  # a rig: several per clone
     return Wd
 
 

@@ -44,8 +44,8 @@ class LinearizedKeyframes:
     estimate moved by a solved step. Keyframe j's variables are :meth:`variables`."""
 
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, tracks: FeatureTracks,
-                 gravity: float, cfg: SmootherConfig):
-        self.factors = KeyframeFactors(imu, noise, camera, tracks, gravity, cfg)
+                 gravity: float, cfg: SmootherConfig, rig: tuple = ()):
+        self.factors = KeyframeFactors(imu, noise, camera, tracks, gravity, cfg, rig=rig)
         self.cfg = cfg
         self.values = gtsam.Values()
         self.states: dict = {}      # keyframe index -> (NavState, ConstantBias), as solved
@@ -65,10 +65,11 @@ class LinearizedKeyframes:
         """(track ids, measured pixels) of a camera frame."""
         return self.factors.observations(frame)
 
-    def measurements(self, frame: int, z: np.ndarray) -> np.ndarray:
-        """The frame's pixels ``z`` as its factors measure them (KeyframeFactors.with_rows) at the
-        newest keyframe's prediction (after :meth:`add_keyframe`)."""
-        return self.factors.with_rows(frame, z, self._nav, self._b)
+    def measurements(self, frame: int, ids: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(track ids, measurements) of the frame: its pixels ``z`` of tracks ``ids`` as its factors
+        measure them (KeyframeFactors.with_rows) at the newest keyframe's prediction (after
+        :meth:`add_keyframe`), with a rig's other cameras' (KeyframeFactors.rig_observations)."""
+        return self.factors.rig_observations(frame, ids, self.factors.with_rows(frame, z, self._nav, self._b))
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
         """(b_g [rad/s], b_a [m/s^2]) of the newest keyframe."""
