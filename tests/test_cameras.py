@@ -386,3 +386,34 @@ def test_frames_pair_by_stamp_within_a_tenth_of_a_frame_interval():
     assert left_out == 2
     twice = np.array([50_000_000 + 2_000_000, 50_000_000 - 1_000_000], np.int64)  # both near frame 1
     np.testing.assert_array_equal(paired_frames(t0, twice), [-1, 1])
+
+
+@pytest.fixture(scope="module")
+def rolling_shutter_rig(tmp_path_factory):
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path_factory.mktemp("rs") / "rig"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0), {"camera.cameras": 2,
+                                                                                "camera.line_delay_us": 40.0}),
+                           seed=3), d)
+    return d
+
+
+@pytest.mark.parametrize("mode", ["isam2", "msckf"])
+def test_a_rig_of_rolling_shutter_cameras_models_each_cameras_rows(rolling_shutter_rig, tmp_path, mode):
+    """Both cameras with a 19 ms readout (40 us a row): each observation of cam1 at its own
+    row's pose (the smoother's [pixel, R_B_S, p_B_S] from cam1's extrinsics; the MSCKF's
+    clone moved by T_C0_C1 and then cam1's row motion). With cam1's readout left out of its
+    calibration the error grows tens of times (measured 20 s: 0.009 -> 0.66 m, 0.0065 -> 0.99 m),
+    so cam1's rows are in the model; modelled, the run is at the noise's level."""
+    modelled = _se3_ate(rolling_shutter_rig, ["cam0", "cam1"], mode)
+    global_cam1 = tmp_path / "gs1"
+    shutil.copytree(rolling_shutter_rig, global_cam1)
+    yml = global_cam1 / "mav0" / "cam1" / "sensor.yaml"
+    yml.write_text("".join(ln for ln in yml.read_text().splitlines(True) if not ln.startswith("line_delay")))
+    from vigraph.eval import evaluate
+    from vigraph.io.dataset import read_ground_truth
+    ignored = evaluate(_rig_run(global_cam1, ["cam0", "cam1"], mode).trajectory, read_ground_truth(rolling_shutter_rig),
+                       "se3").metrics["ate"]["translation"]["rmse"]
+    assert modelled < 0.03, modelled
+    assert ignored > 3 * modelled, (ignored, modelled)

@@ -138,3 +138,27 @@ def test_failed_initialisation_names_the_stated_imu_noise(copy, capsys):
                  "--set", "init.standstill=false"]) == 0
     s = json.loads((copy.parent / "r" / "summary.json").read_text())["imu_noise"]
     assert s["used"]["from"]["accel_noise_density"] == "measured"
+
+
+def test_a_white_noise_stated_as_zero_is_refused_and_a_zero_random_walk_runs(copy, tmp_path, capsys):
+    """imu0/sensor.yaml with gyroscope_noise_density 0 (no sensor's; every estimator weighs the
+    IMU by its inverse): one line naming the file, exit 2, nothing written. A random walk of 0
+    (a constant bias) is a statement a model can hold: graph-msckf's information form, which
+    needs the process noise invertible, floors it (model.process_noise_root) and stays with the
+    EKF, which takes it as given."""
+    yml = copy / "mav0" / "imu0" / "sensor.yaml"
+    text = yml.read_text()
+    import re
+    yml.write_text(re.sub(r"gyroscope_noise_density: .*", "gyroscope_noise_density: 0.0", text))
+    code = main(["run", str(copy), "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "imu0/sensor.yaml" in err[0] and "gyroscope_noise_density" in err[0], err
+    assert not (tmp_path / "r").exists()
+    yml.write_text(re.sub(r"(accelerometer|gyroscope)_random_walk: .*", r"\1_random_walk: 0.0", text))
+    out = {}
+    for name, args in (("ekf", ["--backend", "msckf"]),
+                       ("info", ["--backend", "graph-msckf", "--set", "graph_msckf.factors=msckf"])):
+        assert main(["run", str(copy), *args, "--set", "duration=6", "--out", str(tmp_path / name)]) == 0
+        out[name] = np.loadtxt(tmp_path / name / "trajectory.tum")
+    # the floor is a walk 1e6 times below the other noises: the two agree far below the noise
+    np.testing.assert_allclose(out["info"][:, 1:4], out["ekf"][:, 1:4], atol=1e-5)

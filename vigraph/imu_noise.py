@@ -178,6 +178,14 @@ def _auto_source(stated: float, estimate: NoiseEstimate, k: str) -> str:
     return "stated"
 
 
+def _ratio(stated: float, measured: float) -> float:
+    """stated / measured; 1 when both are 0 (noise-free readings stated as such), inf when only
+    the measured is."""
+    if measured > 0:
+        return stated / measured
+    return 1.0 if stated == 0 else float("inf")
+
+
 def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) -> tuple[ImuNoise, dict, list[str]]:
     """(the noise a run uses, summary.json's imu_noise, warnings) for ``mode`` (imu.noise):
     'stated' the calibration's; 'estimated' the estimate's densities (the random walks
@@ -204,8 +212,8 @@ def noise_to_use(stated: ImuNoise, estimate: NoiseEstimate | None, mode: str) ->
              "measured (a lower bound)": lambda k: getattr(estimate, k),
              "largest plausible": lambda k: PLAUSIBLE_NOISE[k][1]}
     used = dataclasses.replace(stated, **{k: value[source[k]](k) for k in DENSITIES})
-    ratio = {k: getattr(stated, k) / getattr(estimate, k) for k in DENSITIES}
-    far = [k for k, r in ratio.items() if max(r, 1 / r) >= WARN_RATIO]
+    ratio = {k: _ratio(getattr(stated, k), getattr(estimate, k)) for k in DENSITIES}
+    far = [k for k, r in ratio.items() if r == 0 or max(r, 1 / r) >= WARN_RATIO]  # a noise of 0 is infinitely far
     warnings = []
     if far:
         warnings.append("stated IMU noise differs from the noise measured in the readings: " + "; ".join(

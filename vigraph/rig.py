@@ -80,9 +80,6 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
     for name in names:
         ds = read_dataset(source, calib=calib, imu_calib=imu_calib, topics=topics, gravity=gravity,
                           needs=("camera",), camera=name, warn=False)
-        if ds.camera.readout_s > 0:
-            raise DatasetError(f"{name} has a rolling shutter: a rig of rolling-shutter cameras is not modelled yet",
-                               ds.source_of("readout_s") or ds.root)
         if ds.tracks is None:
             if not ds.has_images:
                 raise DatasetError(f"{name} has neither tracks.csv nor images", ds.frames_source)

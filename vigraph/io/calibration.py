@@ -120,7 +120,8 @@ def _noise_of(doc: dict, path: Path, required: bool) -> tuple | None:
     missing = [k for k in IMU_KEYS if k not in doc]
     if missing:
         raise DatasetError(f"missing key '{missing[0]}' (an IMU noise needs {', '.join(IMU_KEYS)})", path)
-    return tuple(as_float(doc, k, path) for k in IMU_KEYS)
+    # a white noise of 0 is no sensor's, and every estimator weighs the IMU by its inverse
+    return tuple(as_float(doc, k, path, positive=k.endswith("noise_density")) for k in IMU_KEYS)
 
 
 def _camera_of(doc: dict, path: Path, resolution_key: str = "resolution", coeffs_key: str = "distortion_coeffs"):

@@ -102,8 +102,9 @@ def read_imu_yaml(path: Path) -> tuple[ImuNoise, np.ndarray]:
     """(ImuNoise, T_Body_Imu 4x4) from imu0/sensor.yaml."""
     doc = load_yaml(path, "IMU sensor.yaml")
     noise = ImuNoise(
-        gyro_noise_density=as_float(doc, "gyroscope_noise_density", path),
-        accel_noise_density=as_float(doc, "accelerometer_noise_density", path),
+        # a white noise of 0 is no sensor's, and every estimator weighs the IMU by its inverse
+        gyro_noise_density=as_float(doc, "gyroscope_noise_density", path, positive=True),
+        accel_noise_density=as_float(doc, "accelerometer_noise_density", path, positive=True),
         gyro_random_walk=as_float(doc, "gyroscope_random_walk", path),
         accel_random_walk=as_float(doc, "accelerometer_random_walk", path),
         rate_hz=as_float(doc, "rate_hz", path, positive=True),

@@ -23,6 +23,23 @@ POSE_ROWS = np.r_[TH, POS]        # [dtheta, dp] in the IMU error state
 REST_ROWS = np.r_[3:12]           # [db_g, dv, db_a]
 
 
+# A process noise with a zero block (a random walk stated as 0: that bias constant) has no
+# information form; its eigenvalues are floored at this share of its largest, a walk a million
+# times slower than the other noises' sigmas: constant for any recording, and invertible.
+PROCESS_NOISE_FLOOR = 1e-12
+
+
+def process_noise_root(Qd: np.ndarray) -> np.ndarray:
+    """A square root L of the process noise, L L^T = Qd: its Cholesky factor, or when Qd is
+    singular V sqrt(max(lambda, PROCESS_NOISE_FLOOR lambda_max)) from its eigendecomposition."""
+    Q = 0.5 * (Qd + Qd.T)
+    try:
+        return np.linalg.cholesky(Q)
+    except np.linalg.LinAlgError:
+        lam, V = np.linalg.eigh(Q)
+        return V * np.sqrt(np.maximum(lam, PROCESS_NOISE_FLOOR * max(lam[-1], 1e-300)))
+
+
 class InformationState:
     """The filter's uncertainty as a factor-graph window (the state interface of
     vigraph.backends.msckf.state).
@@ -112,7 +129,7 @@ class InformationState:
             prev = [("c", self._tied), ("r", k)]
             self._tied = None
         w.add_variable(xn, N_IMU)
-        Lq = np.linalg.cholesky(0.5 * (Qd + Qd.T))
+        Lq = process_noise_root(Qd)
         w.add_jacobian(prev + [xn], np.linalg.solve(Lq, np.hstack([-Phi @ T, np.eye(N_IMU)])),
                        np.zeros(N_IMU))
         w.marginalize([key for key in prev if key[0] != "c"])

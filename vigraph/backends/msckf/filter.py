@@ -176,8 +176,8 @@ class Msckf:
         self.cams = (camera,) + self.rig
         T0 = camera.T_B_C
         rel = [np.linalg.solve(T0, c.T_B_C) for c in self.cams]
-        self._R_0k = np.array([T[:3, :3] for T in rel])
-        self._p_0k = np.array([T[:3, 3] for T in rel])
+        self._R_0k = np.array([np.eye(3)] + [T[:3, :3] for T in rel[1:]])
+        self._p_0k = np.array([np.zeros(3)] + [T[:3, 3] for T in rel[1:]])
         self.prop = ImuPropagator(imu, noise, gravity)
         # the camera-IMU time offset t_d in the state (Li & Mourikis 2014): an image stamped t
         # was taken at t + t_d; t_d is what remains after the offset already applied
@@ -301,23 +301,32 @@ class Msckf:
             self._row_motion[cid] = self.row_motion(uv)
             obs = np.hstack([obs, np.arange(len(uv))[:, None]])
         parts = [(ids, obs)]
-        if self.rig:
-            def tagged(o, k, rows):
-                extra = [] if rows else [np.full((len(o), 1), -1.0)]
-                return np.hstack([o, *extra, np.full((len(o), 1), float(k))])
-            parts = [(ids, tagged(obs, 0, self.cam.readout_s > 0))]
-            parts += [(i_k, tagged(np.hstack([uv_k, z_k]), k, False)) for k, (i_k, uv_k, z_k) in enumerate(rig_obs, 1)]
+        if self.rig:  # [.., row or -1, camera index]; a rolling-shutter camera's rows kept by (clone, camera)
+            def tagged(o, k):  # o: [u, v, x, y] or [u, v, x, y, row]
+                cols = [o] if o.shape[1] == 5 else [o, np.full((len(o), 1), -1.0)]
+                return np.hstack(cols + [np.full((len(o), 1), float(k))])
+            parts = [(ids, tagged(obs, 0))]
+            for k, (i_k, uv_k, z_k) in enumerate(rig_obs, 1):
+                o = np.hstack([uv_k, z_k])
+                if self.cams[k].readout_s > 0:
+                    self._row_motion[(cid, k)] = self.row_motion(uv_k, k)
+                    o = np.hstack([o, np.arange(len(uv_k))[:, None]])
+                parts.append((i_k, tagged(o, k)))
         for ids_k, obs_k in parts:
             for tid, o in zip(ids_k.tolist(), obs_k.tolist()):
                 if tid not in skip:
                     self.tracks.setdefault(tid, []).append((cid, *o))
 
-    def row_motion(self, uv: np.ndarray):
+    def row_motion(self, uv: np.ndarray, k: int = 0):
         """(dR_C (k, 3, 3), dp_C (k, 3)): the camera's motion from the current time to each
-        pixel's row time (vigraph.rolling_shutter), from the current state."""
-        dR_B, dp_B = body_motion(self.prop.imu, self.t, row_times_s(self.cam, uv), self.R, self.v,
+        pixel's row time (vigraph.rolling_shutter), from the current state; of the rig's camera
+        ``k`` (in its own frame, its extrinsics the first camera's times T_C0_Ck)."""
+        cam = self.cams[k]
+        dR_B, dp_B = body_motion(self.prop.imu, self.t, row_times_s(cam, uv), self.R, self.v,
                                  self.b_g, self.b_a, self.prop.g)
-        return camera_motion(self.cam, dR_B, dp_B, self.R_BC, self.p_BC)
+        if k == 0:
+            return camera_motion(cam, dR_B, dp_B, self.R_BC, self.p_BC)
+        return camera_motion(cam, dR_B, dp_B, self.R_BC @ self._R_0k[k], self.p_BC + self.R_BC @ self._p_0k[k])
 
     def _stack(self, feats: list[list[tuple]]):
         """The observations of tracks (lists of observe's tuples, their clones alive), padded:
@@ -343,16 +352,19 @@ class Msckf:
             dR = np.broadcast_to(np.eye(3), (T, M, 3, 3)).copy()
             dp = np.zeros((T, M, 3))
             cids, row = flat[:, 0].astype(np.int64), flat[:, 5].astype(np.int64)
-            for c in np.unique(cids[row >= 0]):
-                sel = (cids == c) & (row >= 0)
-                R_c, p_c = self._row_motion[int(c)]
+            k = flat[:, 6].astype(np.int64) if self.rig else np.zeros(len(flat), np.int64)
+            for c, kk in np.unique(np.c_[cids, k][row >= 0], axis=0):
+                sel = (cids == c) & (k == kk) & (row >= 0)
+                R_c, p_c = self._row_motion[int(c) if kk == 0 else (int(c), int(kk))]
                 dR[t_i[sel], m_i[sel]], dp[t_i[sel], m_i[sel]] = R_c[row[sel]], p_c[row[sel]]
-            if self.rig:  # the rig's cameras are global-shutter (vigraph/rig.py): T_C0_Ck itself
-                k = flat[:, 6].astype(np.int64)
+            if self.rig:  # camera k's pose from the clone's: T_C0_Ck, then its row's motion
                 cams = np.zeros((T, M), np.int64)
                 cams[t_i, m_i] = k
                 on = k > 0
-                dR[t_i[on], m_i[on]], dp[t_i[on], m_i[on]] = self._R_0k[k[on]], self._p_0k[k[on]]
+                R0k, p0k = self._R_0k[k[on]], self._p_0k[k[on]]
+                dR_k, dp_k = dR[t_i[on], m_i[on]], dp[t_i[on], m_i[on]]
+                dR[t_i[on], m_i[on]] = R0k @ dR_k
+                dp[t_i[on], m_i[on]] = p0k + (R0k @ dp_k[..., None])[..., 0]
             rows = (dR, dp)
         return mask, cl, uv, z, rows, cams
 
@@ -480,8 +492,8 @@ class Msckf:
         self.state.marginalize_clones(positions)
         gone = set(self.clones.cid[positions].tolist())
         self.clones.remove(positions)
-        for c in gone:
-            self._row_motion.pop(c, None)
+        for key in [key for key in self._row_motion if (key[0] if isinstance(key, tuple) else key) in gone]:
+            del self._row_motion[key]
         for tid in list(self.tracks):
             obs = [o for o in self.tracks[tid] if o[0] not in gone]
             if obs:

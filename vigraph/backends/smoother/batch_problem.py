@@ -54,7 +54,8 @@ class BatchProblem:
         for j, f in enumerate(self.keyframes):
             ids, z = factors.observations(int(f))
             # every camera's of a rig (factors.rig_observations; the first camera's alone without one)
-            ids_all, z_all = factors.rig_observations(int(f), ids, factors.with_rows(int(f), z, *self.state(j))) \
+            state = self.state(j)
+            ids_all, z_all = factors.rig_observations(int(f), ids, factors.with_rows(int(f), z, *state), *state) \
                 if len(ids) else (ids, z)
             J.append(np.full(len(ids_all), j, np.int32))
             T.append(np.asarray(ids_all, np.int64))

@@ -550,21 +550,33 @@ class KeyframeFactors:
         ids, uv = self.tracks.at_frame(frame)
         return ids, self.proj.pixels(uv) if len(uv) else uv
 
-    def rig_observations(self, frame: int, ids: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def rig_observations(self, frame: int, ids: np.ndarray, z: np.ndarray, nav=None, b=None
+                         ) -> tuple[np.ndarray, np.ndarray]:
         """Camera frame ``frame``'s measurements from every camera of the rig: the first's
         (``ids`` at ``z``: :meth:`with_rows` of its :meth:`observations`) and the other cameras',
         in the form of :meth:`_on_camera` (module docstring), as (track ids, measurements); the
-        first camera's alone without a rig."""
+        first camera's alone without a rig. When a camera of the rig has a rolling shutter,
+        every measurement is [pixel, R_B_S, p_B_S]: a rolling-shutter camera's at its rows'
+        poses from the keyframe's state (nav: NavState, b: ConstantBias), the others' fixed."""
         if not self.rig:
             return ids, z
-        rows = z.ndim == 2 and z.shape[1] > 2  # the first camera's rolling shutter: [pixel, R_B_S, p_B_S]
+        rows = self.rig_rows
+        if rows and z.shape[1] == 2:  # a global-shutter first camera among rolling-shutter ones
+            z = self._on_camera(self.proj.cam, 0, z, True)
         all_ids, all_z = [ids], [z if rows else self._on_camera(self.proj.cam, 0, z, False)]
         for k, (cam, tracks) in enumerate(self.rig, 1):
             other, uv = tracks.at_frame(frame)
             if len(other):
                 all_ids.append(other)
-                all_z.append(self._on_camera(cam, k, self.proj.pixels(uv, cam), rows))
+                zk = self.proj.pixels(uv, cam)
+                all_z.append(self._row_poses(cam, frame, uv, zk, nav, b) if rows and cam.readout_s > 0
+                             else self._on_camera(cam, k, zk, rows))
         return np.concatenate(all_ids), np.vstack(all_z)
+
+    @property
+    def rig_rows(self) -> bool:
+        """Whether a camera of the rig has a rolling shutter (its measurements then carry poses)."""
+        return any(c.readout_s > 0 for c in [self.proj.cam] + [cam for cam, _ in self.rig])
 
     @staticmethod
     def _on_camera(cam: CameraModel, k: int, z: np.ndarray, rows: bool) -> np.ndarray:
@@ -585,6 +597,11 @@ class KeyframeFactors:
         if cam.readout_s == 0 or not len(z):
             return z
         _, uv = self.tracks.at_frame(frame)
+        return self._row_poses(cam, frame, uv, z, nav, b)
+
+    def _row_poses(self, cam: CameraModel, frame: int, uv: np.ndarray, z: np.ndarray, nav, b) -> np.ndarray:
+        """[z, R_B_S, p_B_S] (n, 14): camera ``cam``'s pose in the body frame at the time of each
+        raw pixel ``uv``'s row (frame ``frame``, from the keyframe's state nav, b)."""
         R = nav.pose().rotation().matrix()
         dR, dp = body_motion(self.imu, int(self.tracks.frame_t_ns[frame]), row_times_s(cam, uv), R,
                              nav.velocity(), b.gyroscope(), b.accelerometer(), np.asarray(self.params.n_gravity))

@@ -159,7 +159,8 @@ class IncrementalSmoother:
                 self.record.zupts += 1
             prev = dict(zip(ids.tolist(), z))
             n_before = graph.size()
-            for factor in self._track_factors(j, *self.f.rig_observations(f, ids, self.f.with_rows(f, z, nav, b))):
+            measured = self.f.rig_observations(f, ids, self.f.with_rows(f, z, nav, b), nav, b)
+            for factor in self._track_factors(j, *measured):
                 graph.add(factor)
             self.record.vision_factors += graph.size() - n_before
             for factor in self._loop_factors(j):

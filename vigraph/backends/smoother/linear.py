@@ -69,7 +69,8 @@ class LinearizedKeyframes:
         """(track ids, measurements) of the frame: its pixels ``z`` of tracks ``ids`` as its factors
         measure them (KeyframeFactors.with_rows) at the newest keyframe's prediction (after
         :meth:`add_keyframe`), with a rig's other cameras' (KeyframeFactors.rig_observations)."""
-        return self.factors.rig_observations(frame, ids, self.factors.with_rows(frame, z, self._nav, self._b))
+        f, nav, b = self.factors, self._nav, self._b
+        return f.rig_observations(frame, ids, f.with_rows(frame, z, nav, b), nav, b)
 
     def bias(self) -> tuple[np.ndarray, np.ndarray]:
         """(b_g [rad/s], b_a [m/s^2]) of the newest keyframe."""
