@@ -417,3 +417,52 @@ def test_a_rig_of_rolling_shutter_cameras_models_each_cameras_rows(rolling_shutt
                        "se3").metrics["ate"]["translation"]["rmse"]
     assert modelled < 0.03, modelled
     assert ignored > 3 * modelled, (ignored, modelled)
+
+
+def _init_errors(sim, result):
+    """(velocity error [m/s], gravity direction error [deg]) of an InitResult against the truth."""
+    gt = sim.ground_truth
+    i = np.searchsorted(gt.t_ns, result.frame_t_ns[0])
+    R = gt.R_W_B[i]
+    v = np.linalg.norm(result.v_B0 - R.T @ gt.v_W[i])
+    g = R.T @ np.array([0.0, 0.0, -1.0])
+    return v, np.degrees(np.arccos(np.clip(result.g_B0 @ g / np.linalg.norm(result.g_B0), -1.0, 1.0)))
+
+
+def test_the_closed_form_on_a_rig_is_exact_without_noise():
+    """Every camera's observations in the closed form's window (window.make_window's rig: a
+    camera's bearing rotated into cam0's frame, its centre on the rows' right-hand side):
+    noise-free (IMU noise 1e-9) the velocity to 1e-6 m/s and gravity to 1e-4 deg, as mono."""
+    from vigraph.config import InitConfig, SimConfig, with_values
+    from vigraph.frontends.sim import simulate
+    from vigraph.init.driver import solve_start
+    exact = {"camera.pixel_noise": 0.0, "imu.gyro_noise_density": 1e-9, "imu.accel_noise_density": 1e-9,
+             "imu.gyro_random_walk": 0.0, "imu.accel_random_walk": 0.0, "camera.cameras": 2}
+    sim = simulate("msckf-circle", with_values(SimConfig(duration=4.0), exact), seed=2)
+    for rig in ((), sim.rig):
+        r = solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, InitConfig(), 10, rig=rig)
+        assert r.ok, r.message
+        v, g = _init_errors(sim, r)
+        assert v < 1e-6 and g < 1e-4, (len(rig), v, g)
+
+
+def test_a_stereo_start_needs_no_excitation(tmp_path):
+    """A slow, nearly straight walk (0.4 m/s, +-0.2 rad of yaw: the acceleration varies by
+    0.013 m/s^2 over the window): the monocular closed form refuses it (no_excitation: the scale
+    is unobservable); with cam1 the baseline gives the scale and P_k - S_k = dt V0 + dt^2/2 g gives
+    V0 and g (measured: 0.004 m/s and 1.0 deg with b_a estimated over 5 deg of rotation)."""
+    from vigraph.config import InitConfig, SimConfig, with_values
+    from vigraph.frontends.sim import simulate
+    from vigraph.init.driver import solve_start
+    t = np.arange(0, 14, 0.01)
+    p = np.c_[0.4 * t, 0.1 * np.sin(0.3 * t), 1.0 + 0.05 * np.sin(0.2 * t)]
+    yaw = 0.2 * np.sin(0.25 * t)
+    q = np.c_[np.zeros_like(t), np.zeros_like(t), np.sin(yaw / 2), np.cos(yaw / 2)]
+    np.savetxt(tmp_path / "gt.txt", np.c_[t + 100.0, p, q], fmt="%.9f")
+    sim = simulate(f"replay:{tmp_path / 'gt.txt'}", with_values(SimConfig(duration=4.0), {"camera.cameras": 2}), seed=1)
+    mono = solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, InitConfig(), 0)
+    assert mono.status == "no_excitation", mono.status
+    stereo = solve_start(sim.imu, sim.tracks, sim.camera, sim.imu_noise, InitConfig(), 0, rig=sim.rig)
+    assert stereo.ok, stereo.message
+    v, g = _init_errors(sim, stereo)
+    assert v < 0.02 and g < 2.0, (v, g)

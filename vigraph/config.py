@@ -289,7 +289,9 @@ class ReplayConfig(_Section):
     stands at the first pose for that long, then eases into the trajectory over ``ramp_s``
     (a C2 time warp: speed and rate grow smoothly from zero), as a real sequence starts.
     ``loop``: a ``duration`` longer than the ground truth replays it forth and back (the
-    vehicle slows to a stop over ``ramp_s`` at each end and turns back), for long recordings."""
+    vehicle slows to a stop over ``ramp_s`` at each end and turns back), for long recordings.
+    ``slow_s`` > 0: the first ``slow_s`` seconds are played at ``slow_rate`` times the speed,
+    rising to 1x over ``ramp_s`` (a weakly exciting start: accelerations scale by slow_rate^2)."""
 
     t0: NonNegative = 0.0
     rest_s: NonNegative = 0.0
@@ -301,6 +303,8 @@ class ReplayConfig(_Section):
     landmark_density: Positive = 4.0
     render_boxes: NonNegativeCount = 8
     box_clearance: NonNegative = 1.0
+    slow_s: NonNegative = 0.0
+    slow_rate: Annotated[float, within(0.01, 1.0, why='a time rate in (0, 1]: 1 is the motion as recorded')] = 0.3
 
 
 @dataclass(frozen=True)

@@ -98,7 +98,7 @@ def backend_input(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks | None = No
     span = cfg.camera.time_offset_search_s if cfg.camera.estimate_time_offset else 0.0
     search = start_of_sequence(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, first, last,
                                cfg.init_search_s, cfg.gravity, span, cfg.init_search_wall_s,
-                               progress=progress is not None)
+                               progress=progress is not None, rig=ds.rig)
     return input_from(ds, cfg, tracks, search, last, progress), search
 
 
@@ -377,7 +377,7 @@ def probe_clock(ds: Dataset, tracks: FeatureTracks, cfg: RunConfig, search: Init
     try:
         return first_initialization(ds.imu, tracks, ds.camera, ds.imu_noise, cfg.init, start, last,
                                     cfg.init_search_s, cfg.gravity, cfg.camera.time_offset_search_s,
-                                    cfg.init_search_wall_s, offset_auto=True, at_first=known)
+                                    cfg.init_search_wall_s, offset_auto=True, at_first=known, rig=ds.rig)
     except VigraphError:
         return None
 

@@ -61,9 +61,11 @@ def window_frames(start: int, cfg: InitConfig) -> np.ndarray:
 
 def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                 cfg: InitConfig, starts: list[int] | None = None, progress: bool = False,
-                gravity: float = STANDARD_GRAVITY, last: int | None = None) -> Iterator[InitResult]:
+                gravity: float = STANDARD_GRAVITY, last: int | None = None, rig: tuple = ()) -> Iterator[InitResult]:
     """Yield the InitResult of every window (see the module docstring; an ill-conditioned one
-    grown within frames [start, ``last``]: :func:`solve_start`), |g| = ``gravity``."""
+    grown within frames [start, ``last``]: :func:`solve_start`), |g| = ``gravity``; ``rig``: a
+    rig's other cameras, (CameraModel, FeatureTracks on these frames) each, whose observations
+    the windows take too (window.make_window)."""
     if starts is None:
         starts = window_starts(tracks.n_frames, cfg)
     it = starts
@@ -71,18 +73,19 @@ def run_windows(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
         from ..progress import bar
         it = bar(starts, desc="init windows")
     for s in it:
-        yield solve_start(imu, tracks, camera, noise, cfg, s, gravity, last)
+        yield solve_start(imu, tracks, camera, noise, cfg, s, gravity, last, rig)
 
 
 def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
-                cfg: InitConfig, start: int, gravity: float = STANDARD_GRAVITY, last: int | None = None) -> InitResult:
+                cfg: InitConfig, start: int, gravity: float = STANDARD_GRAVITY, last: int | None = None,
+                rig: tuple = ()) -> InitResult:
     """The window at frame ``start``, grown while it is ill-conditioned: solved again with the
     frames taken every 2, 3 .. (1 + ``cfg.grow_steps``) x ``cfg.frame_step`` (a longer span:
     more excitation and parallax; a large stated IMU noise needs it) as long as it fits in
     frames [start, ``last``]. The first grown window that passes is the result; if none does,
     the window as configured (its reason, the growth said in its message)."""
     last = tracks.n_frames - 1 if last is None else last
-    r = _solve(imu, tracks, camera, noise, cfg, window_frames(start, cfg), gravity)
+    r = _solve(imu, tracks, camera, noise, cfg, window_frames(start, cfg), gravity, rig)
     if r.status != "ill_conditioned":
         return r
     tried = []
@@ -90,7 +93,7 @@ def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
         frames = window_frames(start, dataclasses.replace(cfg, frame_step=cfg.frame_step * k))
         if frames[-1] > last:
             break
-        grown = _solve(imu, tracks, camera, noise, cfg, frames, gravity)
+        grown = _solve(imu, tracks, camera, noise, cfg, frames, gravity, rig)
         if grown.ok:
             return dataclasses.replace(grown, notes=(*grown.notes, f"window grown to frames every "
                                                                    f"{cfg.frame_step * k} (x{k}): ill-conditioned "
@@ -101,8 +104,9 @@ def solve_start(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noi
     return dataclasses.replace(r, message=f"{r.message} (grown {', '.join(tried)})")
 
 
-def _solve(imu, tracks, camera, noise, cfg: InitConfig, frames: np.ndarray, gravity: float) -> InitResult:
-    win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features, imu)
+def _solve(imu, tracks, camera, noise, cfg: InitConfig, frames: np.ndarray, gravity: float, rig: tuple = ()
+           ) -> InitResult:
+    win = make_window(tracks, camera, frames, cfg.pixel_noise, cfg.min_track_length, cfg.max_features, imu, rig)
     return try_initialize(imu, win, noise, cfg, gravity)
 
 
@@ -129,7 +133,7 @@ class InitSearch:
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                        cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
-                       at_zero: InitResult | None = None) -> tuple[float, InitResult, tuple, bool, float]:
+                       at_zero: InitResult | None = None, rig: tuple = ()) -> tuple[float, InitResult, tuple, bool, float]:
     """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is
@@ -148,7 +152,7 @@ def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMod
 
     def window(d: float):
         return make_window(tracks.shifted(d), camera, frames, cfg.pixel_noise, cfg.min_track_length,
-                           cfg.max_features, imu)
+                           cfg.max_features, imu, tuple((cam, tr.shifted(d)) for cam, tr in rig))
 
     # one set of observations for every d: the inliers of the solution at 0 (a robust solve per d
     # would let the outlier test absorb the clock error, and rho(d) would not be one curve)
@@ -220,7 +224,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
                          cfg: InitConfig, first: int, last: int, search_s: float,
                          gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
                          max_wall_s: float = float("inf"), progress: bool = False,
-                         offset_auto: bool = False, at_first: InitResult | None = None) -> InitSearch:
+                         offset_auto: bool = False, at_first: InitResult | None = None, rig: tuple = ()) -> InitSearch:
     """The closed form on the windows from frame ``first`` (every ``cfg.stride`` frames, inside
     [first, last]) until one passes its guards; windows starting more than ``search_s`` seconds
     after ``first`` are not tried, nor any after ``max_wall_s`` seconds of work. With
@@ -229,8 +233,9 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     next passing windows (up to OFFSET_EDGE_WINDOWS; the first is kept if none does
     better); with ``offset_auto`` an offset that is not significant (:func:`offset_decision`)
     gives the window's solution at 0 (the clocks taken as synchronised). ``at_first``: the
-    window at ``first`` already solved (not solved again). None passing is a VigraphError that
-    says why (the reasons of the windows tried) and what to do (errors.INIT_HINTS)."""
+    window at ``first`` already solved (not solved again); ``rig``: as :func:`run_windows`'s. None
+    passing is a VigraphError that says why (the reasons of the windows tried) and what to do
+    (errors.INIT_HINTS)."""
     started = time.perf_counter()
     t_limit = tracks.frame_t_ns[first] + int(search_s * 1e9)
     starts = [s for s in window_starts(tracks.n_frames, cfg, first, last) if tracks.frame_t_ns[s] <= t_limit]
@@ -240,7 +245,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
     edge, edge_windows = None, 0  # the first passing window whose offset lay on the span's edge
     known = at_first is not None and starts and starts[0] == first
     solved = run_windows(imu, tracks, camera, noise, cfg, starts[1:] if known else starts, progress,
-                         gravity=gravity, last=last)
+                         gravity=gravity, last=last, rig=rig)
     if known:
         solved = itertools.chain([at_first], solved)
     for tried, (s, r) in enumerate(zip(starts, solved), 1):
@@ -248,7 +253,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
             if offset_span_s > 0:
                 at_zero = r
                 d, r, curve, determined, sigma = search_time_offset(imu, tracks, camera, noise, cfg, s,
-                                                                    offset_span_s, gravity, r)
+                                                                    offset_span_s, gravity, r, rig)
                 found = InitSearch(r, s, tried, dict(reasons), d, curve, sigma, offset_found_s=d)
                 if not r.ok:  # the window fails at the offset found: its solution at 0 stands
                     found = dataclasses.replace(found, result=at_zero, time_offset_s=0.0)
@@ -278,7 +283,7 @@ def first_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraM
         f"(init.frames {cfg.frames} every {cfg.frame_step})")
     what = f"{tried} of {len(starts)} windows in {time.perf_counter() - started:.0f} s of work"
     hint = f": {INIT_HINTS.get(reasons.most_common(1)[0][0], '')}" if reasons else ""
-    cause = noise_diagnosis(imu, tracks, camera, noise, cfg, failed, gravity) if failed else ""
+    cause = noise_diagnosis(imu, tracks, camera, noise, cfg, failed, gravity, rig) if failed else ""
     if cause:
         hint = f": {cause}"
     searched = (min(int(tracks.frame_t_ns[min(last, tracks.n_frames - 1)]), t_limit) - int(tracks.frame_t_ns[first])) * 1e-9
@@ -299,7 +304,7 @@ _NOISE_NAMES = {"accel_noise_density": ("accelerometer noise density", "m/s^2/sq
 
 
 def noise_diagnosis(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
-                    cfg: InitConfig, failed: list[int], gravity: float = STANDARD_GRAVITY) -> str:
+                    cfg: InitConfig, failed: list[int], gravity: float = STANDARD_GRAVITY, rig: tuple = ()) -> str:
     """Whether the stated IMU noise is why no window passed, found by trying: when a stated
     density is NOISE_SUSPECT_RATIO or more from the datasheet's (DATASHEET_NOISE), up to
     NOISE_TEST_WINDOWS of the ``failed`` windows are solved again with the datasheet's noise;
@@ -310,7 +315,7 @@ def noise_diagnosis(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel,
         return ""
     datasheet = ImuNoise(**DATASHEET_NOISE, rate_hz=noise.rate_hz)
     pick = [failed[int(i)] for i in np.unique(np.linspace(0, len(failed) - 1, min(NOISE_TEST_WINDOWS, len(failed))).round())]
-    passed = sum(r.ok for r in run_windows(imu, tracks, camera, datasheet, cfg, pick, gravity=gravity))
+    passed = sum(r.ok for r in run_windows(imu, tracks, camera, datasheet, cfg, pick, gravity=gravity, rig=rig))
     if not passed:
         return ""
     k = max(suspect, key=lambda name: abs(np.log(suspect[name])))

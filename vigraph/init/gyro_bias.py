@@ -77,12 +77,13 @@ def gyro_bias_from_rotations(imu: ImuSamples, win: Window, b_g0: np.ndarray) -> 
     R_BC = win.T_B_C[:3, :3]
     pre = preintegrate(imu, win.frame_t_ns, b_g0)
     JR = gyro_bias_jacobians(pre).JR
-    in0 = np.flatnonzero(win.obs_frame == 0)
+    first = win.first_camera  # the rotation between two views of one camera (a rig's others left out)
+    in0 = np.flatnonzero((win.obs_frame == 0) & first)
     at0 = np.full(win.n_features, -1)
     at0[win.obs_feature[in0]] = in0  # each feature's observation in frame 0
     rows, rhs = [], []
     for k in range(win.n_frames - 1, 0, -1):
-        ik = np.flatnonzero(win.obs_frame == k)
+        ik = np.flatnonzero((win.obs_frame == k) & first)
         i0 = at0[win.obs_feature[ik]]
         i1 = ik[i0 >= 0]
         i0 = i0[i0 >= 0]

@@ -372,7 +372,7 @@ def _checked_window(imu: ImuSamples, win: Window, cfg: InitConfig, timings: dict
     t = time.perf_counter()
     pre = preintegrate(imu, win.frame_t_ns, np.asarray(cfg.gyro_bias_prior, float))
     timings["preintegration"] = (time.perf_counter() - t) * 1e3
-    _check_excitation(pre, cfg, "")
+    _check_excitation(pre, cfg, "", win)
     rot = rotation_span_deg(pre)
     if estimate_ba and rot < cfg.min_rotation_deg:
         estimate_ba = False
@@ -420,7 +420,7 @@ def _closed_form_starts(imu: ImuSamples, win: Window, pre, rows, w_unit, model: 
         timings["gyro_bias"] = (time.perf_counter() - t) * 1e3
         timings["gyro_bias_iterations"] = iters
         pre = preintegrate(imu, win.frame_t_ns, b_g)
-        _check_excitation(pre, cfg, " once the gyro bias is removed")
+        _check_excitation(pre, cfg, " once the gyro bias is removed", win)
         rows = build_rows(win, pre)
         cands, sp = _linear_with_fallback(win, pre, rows, w, model, notes)
 
@@ -580,7 +580,12 @@ def _best(win, pre, cands):
     return min(cands, key=lambda c: cheirality_violations(win, pre, c[1], c[2]))
 
 
-def _check_excitation(pre: Preintegrated, cfg: InitConfig, when: str) -> None:
+def _check_excitation(pre: Preintegrated, cfg: InitConfig, when: str, win: Window) -> None:
+    """InitError 'no_excitation' when the acceleration varies too little for the scale - unless
+    a rig's second camera sees the window's features: its baseline gives the scale, and
+    V0 and g follow from P_k - S_k = dt_k V0 + dt_k^2 / 2 g however the body accelerates."""
+    if win.obs_camera is not None and (win.obs_camera > 0).any():
+        return
     exc = excitation(pre)
     if exc < cfg.min_accel_excitation:
         raise InitError("no_excitation", f"acceleration varies by {exc:.3f} m/s^2 over the window"

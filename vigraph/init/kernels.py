@@ -84,7 +84,8 @@ def _feature_point(J, r, wr, lo, hi, ridge, F):
 @njit(cache=True, error_model="numpy")
 def _errors(F, lo, hi, bearing, obs_frame, P, R, R_CB, c_off, sigma, e):
     """e[lo:hi]: the angle between each measured bearing and the point F seen from its frame,
-    over sigma (robust.angular_errors; behind the camera: inf). p_C = R_CB R_k^T (F - P_k) - c_off."""
+    over sigma (robust.angular_errors; behind the camera: inf). p_C = R_CB R_k^T (F - P_k) - c_off[i]
+    (c_off (m, 3): robust.observation_offsets)."""
     d = np.empty(3)
     y = np.empty(3)
     for i in range(lo, hi):
@@ -93,9 +94,9 @@ def _errors(F, lo, hi, bearing, obs_frame, P, R, R_CB, c_off, sigma, e):
             d[a] = F[a] - P[k, a]
         for j in range(3):
             y[j] = R[k, 0, j] * d[0] + R[k, 1, j] * d[1] + R[k, 2, j] * d[2]
-        px = R_CB[0, 0] * y[0] + R_CB[0, 1] * y[1] + R_CB[0, 2] * y[2] - c_off[0]
-        py = R_CB[1, 0] * y[0] + R_CB[1, 1] * y[1] + R_CB[1, 2] * y[2] - c_off[1]
-        pz = R_CB[2, 0] * y[0] + R_CB[2, 1] * y[1] + R_CB[2, 2] * y[2] - c_off[2]
+        px = R_CB[0, 0] * y[0] + R_CB[0, 1] * y[1] + R_CB[0, 2] * y[2] - c_off[i, 0]
+        py = R_CB[1, 0] * y[0] + R_CB[1, 1] * y[1] + R_CB[1, 2] * y[2] - c_off[i, 1]
+        pz = R_CB[2, 0] * y[0] + R_CB[2, 1] * y[1] + R_CB[2, 2] * y[2] - c_off[i, 2]
         bx, by, bz = bearing[i, 0], bearing[i, 1], bearing[i, 2]
         cx, cy, cz = by * pz - bz * py, bz * px - bx * pz, bx * py - by * px
         dist = math.sqrt(px * px + py * py + pz * pz)
@@ -110,7 +111,8 @@ def hypothesis_test(J, H, rhs, w, obs_starts, bearing, obs_frame, theta, P, R, R
     rhs (2m,), unit weights w (2m,); observation i's rows 2i, 2i + 1; feature f's observations
     obs_starts[f] to obs_starts[f + 1]); P (q, 3) and R (q, 3, 3) the body positions under theta
     and rotations the observations are seen from, observation i's at obs_frame[i]
-    (linear_system.observation_poses), R_CB and c_off = R_CB p_BC the camera. Per feature: ``irls_steps``
+    (linear_system.observation_poses), R_CB and c_off (m, 3) = R_CB p_BC (plus a rig camera's
+    centre: robust.observation_offsets) the camera. Per feature: ``irls_steps``
     Cauchy-reweighted fits of F0 (weights 1 / (1 + (e / cauchy)^2) + 1e-6), the observations
     within ``thr`` kept, F0 fitted once more to them, its errors tested again. Returns (inlier
     observations (m,), the sum of the inliers' e^2)."""

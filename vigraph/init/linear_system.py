@@ -73,6 +73,8 @@ def build_rows(win: Window, pre: Preintegrated, U: np.ndarray | None = None) -> 
         Q, at, dt, S, M = R_CB @ np.swapaxes(rs.R, 1, 2), np.arange(len(U)), rs.dt, rs.S, rs.M
     c = kernel_array
     J, H, rhs = bearing_rows(c(U), c(Q), c(at, np.int64), c(dt), c(S), c(M), c(R_CB @ win.T_B_C[:3, 3]))
+    if win.obs_center is not None:  # a rig's camera: u'^T (p_C0 - c_k) = 0 (window.py)
+        rhs = rhs + np.einsum("mcj,mj->mc", U, win.obs_center).reshape(-1)
     return Rows(J, H, rhs, U, Q)
 
 
@@ -114,12 +116,16 @@ def observation_poses(win: Window, pre: Preintegrated, theta: np.ndarray):
     return P, rs.R, np.arange(len(rs.dt))
 
 
-def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A])."""
+def camera_points(win: Window, pre: Preintegrated, F0: np.ndarray, theta: np.ndarray,
+                  centred: bool = True) -> np.ndarray:
+    """p_C (m, 3) of every observation for the given unknowns (theta = [V0, g, b_A]): on a rig
+    the point from its own camera's centre, p_C0 - c_k, in the first camera's axes (window.py);
+    ``centred`` False: p_C0 itself."""
     P, R, k = observation_poses(win, pre, theta)
     R_CB = win.T_B_C[:3, :3].T
     d = F0[win.obs_feature] - P[k]
-    return (d[:, None, :] @ R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
+    p = (d[:, None, :] @ R[k])[:, 0] @ R_CB.T - R_CB @ win.T_B_C[:3, 3]
+    return p - win.obs_center if centred and win.obs_center is not None else p
 
 
 @dataclass(frozen=True, eq=False)

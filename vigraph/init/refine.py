@@ -195,7 +195,7 @@ def gyro_columns(win: Window, pre: Preintegrated, st: State, rows3, L: np.ndarra
     from .kernels import gyro_rows  # numba: compiled at the first refinement with b_g free
     jac = gyro_bias_jacobians(pre) if jac is None else jac
     c = kernel_array
-    p_C = camera_points(win, pre, st.F0, st.theta())
+    p_C = camera_points(win, pre, st.F0, st.theta(), centred=False)  # the kernel recovers R_k^T x from it
     return gyro_rows(c(rows3.U), c(L), c(p_C), c(win.T_B_C[:3, :3]), c(win.T_B_C[:3, 3]), c(jac.JR),
                      c(jac.JS - jac.JMb(st.b_a)), c(pre.R), c(win.obs_frame, np.int64))
 

@@ -140,9 +140,16 @@ def _test(win: Window, pre, rows, starts, w, theta: np.ndarray, thr: float) -> t
     R_CB = c(win.T_B_C[:3, :3].T)
     P, R, at = observation_poses(win, pre, theta)
     inl, cost = hypothesis_test(c(rows.J), c(rows.H), c(rows.rhs), c(w), c(starts // 2, np.int64), c(win.bearing),
-                                c(at, np.int64), c(theta), c(P), c(R), R_CB, c(R_CB @ win.T_B_C[:3, 3]),
+                                c(at, np.int64), c(theta), c(P), c(R), R_CB, c(observation_offsets(win)),
                                 win.pixel_sigma_rad, thr, IRLS_STEPS, CAUCHY_SIGMA, RIDGE)
     return inl, float(cost)
+
+
+def observation_offsets(win: Window) -> np.ndarray:
+    """(m, 3): each observation's R_CB p_BC, plus on a rig its camera's centre c_k (window.py):
+    p_C = R_CB R_k^T (F - P_k) - offset is then the point from its own camera."""
+    off = np.broadcast_to(win.T_B_C[:3, :3].T @ win.T_B_C[:3, 3], (len(win.obs_frame), 3))
+    return off + win.obs_center if win.obs_center is not None else off
 
 
 def clean_window(win: Window, inliers: np.ndarray, min_track_length: int) -> Window:

@@ -180,22 +180,23 @@ def _mean_covariance(t_ns: np.ndarray, x: np.ndarray) -> np.ndarray:
 def start_of_sequence(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                       cfg: InitConfig, first: int, last: int, search_s: float,
                       gravity: float = STANDARD_GRAVITY, offset_span_s: float = 0.0,
-                      max_wall_s: float = float("inf"), progress: bool = False) -> InitSearch:
+                      max_wall_s: float = float("inf"), progress: bool = False, rig: tuple = ()) -> InitSearch:
     """The state a run starts from: at rest from the IMU (``cfg.standstill`` and the sequence
     starts at rest), else the first closed-form window that passes (driver.first_initialization,
     with its arguments). The camera-IMU offset (``offset_span_s`` > 0) needs motion: after a
     rest it is searched on the first closed-form window after the rest, and the rest's frames
-    move to the clock it gives; none passing leaves it at 0, said in the result's notes."""
+    move to the clock it gives; none passing leaves it at 0, said in the result's notes. ``rig``:
+    a rig's other cameras for the closed form's windows (driver.run_windows)."""
     search = static_initialization(imu, tracks, camera, cfg, first, last, gravity) if cfg.standstill else None
     if search is None:
         return first_initialization(imu, tracks, camera, noise, cfg, first, last, search_s, gravity,
-                                    offset_span_s, max_wall_s, progress)
+                                    offset_span_s, max_wall_s, progress, rig=rig)
     if offset_span_s <= 0:
         return search
     rest_end = first + len(search.result.frame_t_ns) - 1
     try:
         moving = first_initialization(imu, tracks, camera, noise, cfg, rest_end, last, search_s, gravity,
-                                      offset_span_s, max_wall_s)
+                                      offset_span_s, max_wall_s, rig=rig)
     except VigraphError as e:
         note = f"time offset not estimated (no closed-form window after the rest: {e})"
         return dataclasses.replace(search, result=dataclasses.replace(search.result, notes=search.result.notes + (note,)))

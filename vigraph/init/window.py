@@ -4,6 +4,13 @@ A window is a list of camera frames (indices into FeatureTracks.frame_t_ns). A f
 part when it is observed in at least ``min_track_length`` of them (two views give its depth;
 more make it useful); the ``max_features`` longest such tracks are kept. Pixels are
 un-projected to unit bearings in the camera frame, so every camera model enters the same way.
+
+A rig (issue 45; docs/closed_form.md "A rig of cameras"): camera k's observations enter in the
+first camera's frame C0. Its point p_Ck = R_CkC0 (p_C0 - c_k), c_k = p_C0Ck its centre in C0,
+and a tangent u of its bearing b gives u^T p_Ck = 0 <=> (R_C0Ck u)^T (p_C0 - c_k) = 0: the
+bearing rotated into C0, b' = R_C0Ck b, with its tangents, and the constant u'^T c_k on the
+right-hand side of its rows (linear_system.build_rows). So every equation keeps the first
+camera's form; an observation's ``obs_center`` is c_k (0 for the first camera).
 """
 
 from __future__ import annotations
@@ -39,6 +46,10 @@ class Window:
     # through it; None for a global shutter
     obs_dt: np.ndarray | None = None
     obs_imu: np.ndarray | None = None
+    # a rig: each observation's camera (m,) (0 the first) and that camera's centre in the first
+    # camera's frame (m, 3) [m] (module docstring); None for one camera
+    obs_camera: np.ndarray | None = None
+    obs_center: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -70,21 +81,32 @@ class Window:
     def observations(self, m: np.ndarray, feature_ids: np.ndarray, obs_feature: np.ndarray) -> "Window":
         """The window with the observations where ``m`` (m,) is true, of the features
         ``feature_ids`` (``obs_feature``: each kept observation's index into them)."""
-        rows = (None if self.obs_dt is None else self.obs_dt[m], None if self.obs_imu is None else self.obs_imu[m])
+        def pick(a):
+            return None if a is None else a[m]
         return Window(self.frame_t_ns, feature_ids, obs_feature, self.obs_frame[m], self.bearing[m], self.T_B_C,
-                      self.pixel_sigma_rad, *rows)
+                      self.pixel_sigma_rad, pick(self.obs_dt), pick(self.obs_imu), pick(self.obs_camera),
+                      pick(self.obs_center))
+
+    @property
+    def first_camera(self) -> np.ndarray:
+        """(m,) bool: the observations of the first camera (all of them without a rig)."""
+        return np.ones(len(self.obs_frame), bool) if self.obs_camera is None else self.obs_camera == 0
 
 
 def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
                 pixel_noise_px: float, min_track_length: int = 3,
-                max_features: int | None = None, imu: ImuSamples | None = None) -> Window:
+                max_features: int | None = None, imu: ImuSamples | None = None, rig: tuple = ()) -> Window:
     """Collect the observations of ``frames`` (indices into tracks.frame_t_ns). With a rolling
     shutter (camera.readout_s > 0) and ``imu``: each observation's row delay and the IMU's
-    reading halfway through it (Window.obs_dt, obs_imu)."""
+    reading halfway through it (Window.obs_dt, obs_imu). ``rig``: the other cameras of a rig,
+    (CameraModel, FeatureTracks on these frames) each: their observations too, in the first
+    camera's frame (module docstring); a feature's count is over every camera's."""
     if not pixel_noise_px > 0:
         from ..errors import ConfigError
         raise ConfigError(f"pixel_noise must be > 0 px (it weights the equations), got {pixel_noise_px}")
     frames = np.asarray(frames, dtype=np.int64)
+    if rig:
+        return _rig_window(tracks, camera, frames, pixel_noise_px, min_track_length, max_features, imu, rig)
     tid, fr, uv = tracks.in_frames(frames)
     ids, counts = np.unique(tid, return_counts=True)
     good = counts >= max(2, min_track_length)
@@ -105,3 +127,49 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
         obs_dt = row_times_s(camera, uv)
         obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
     return Window(frame_t_ns, ids, feat, fr, bearing, camera.T_B_C, float(pixel_noise_px) / f, obs_dt, obs_imu)
+
+
+def _rig_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray, pixel_noise_px: float,
+                min_track_length: int, max_features: int | None, imu: ImuSamples | None, rig: tuple) -> Window:
+    """make_window over every camera of a rig (module docstring): the observations sorted by
+    feature, frame and camera; the features and their selection as make_window's, counted
+    over all the cameras' observations."""
+    cams = [camera] + [cam for cam, _ in rig]
+    parts = [tracks.in_frames(frames)] + [tr.in_frames(frames) for _, tr in rig]
+    tid = np.concatenate([p[0] for p in parts])
+    fr = np.concatenate([p[1] for p in parts])
+    uv = np.concatenate([p[2] for p in parts]).reshape(-1, 2)
+    k = np.concatenate([np.full(len(p[0]), i, np.int64) for i, p in enumerate(parts)])
+    ids, counts = np.unique(tid, return_counts=True)
+    good = counts >= max(2, min_track_length)
+    ids, counts = ids[good], counts[good]
+    if max_features is not None and len(ids) > max_features:
+        order = np.lexsort((ids, -counts))[:max_features]
+        ids = np.sort(ids[order])
+    keep = np.isin(tid, ids)
+    tid, fr, uv, k = tid[keep], fr[keep], uv[keep], k[keep]
+    order = np.lexsort((k, fr, tid))
+    tid, fr, uv, k = tid[order], fr[order], uv[order], k[order]
+    T0_inv = np.linalg.inv(camera.T_B_C)
+    bearing = np.zeros((len(uv), 3))
+    center = np.zeros((len(uv), 3))
+    obs_dt = np.zeros(len(uv)) if any(c.readout_s > 0 for c in cams) and imu is not None else None
+    for i, cam in enumerate(cams):
+        sel = k == i
+        if not sel.any():
+            continue
+        if i == 0:
+            bearing[sel] = unproject(cam, uv[sel])
+        else:
+            T_0k = T0_inv @ cam.T_B_C  # camera i in the first camera's frame
+            bearing[sel] = unproject(cam, uv[sel]) @ T_0k[:3, :3].T
+            center[sel] = T_0k[:3, 3]
+        if obs_dt is not None and cam.readout_s > 0:
+            obs_dt[sel] = row_times_s(cam, uv[sel])
+    frame_t_ns = tracks.frame_t_ns[frames]
+    obs_imu = None
+    if obs_dt is not None and len(uv):
+        obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
+    f = 0.5 * (camera.fx + camera.fy)
+    return Window(frame_t_ns, ids, np.searchsorted(ids, tid), fr, bearing, camera.T_B_C, float(pixel_noise_px) / f,
+                  obs_dt, obs_imu, k, center)

@@ -204,6 +204,10 @@ def replay(path: str, cfg: SimConfig, rng: np.random.Generator) -> Scenario:
         t_start = 0.0
         notes.append(f"the {leg:.1f} s of ground truth replayed forth and back to {duration:g} s")
     duration = min(duration, motion.t_end - t_start)
+    if rc.slow_s > 0:
+        motion = slowed_start(motion, t_start, duration, rc.slow_s, rc.slow_rate, rc.ramp_s, t_start_ns)
+        t_start = 0.0
+        notes.append(f"the first {rc.slow_s:g} s played at {rc.slow_rate:g}x speed, rising to 1x over {rc.ramp_s:g} s")
     if rc.rest_s > 0:
         motion = start_at_rest(motion, t_start, duration, rc.rest_s, rc.ramp_s, t_start_ns)
         duration, t_start_ns = motion.t_end, motion.t0_ns
@@ -239,6 +243,21 @@ def start_at_rest(motion: SplineMotion, t_start: float, duration: float, rest_s:
     total = rest_s + ramp_s / 2 + duration
     u = np.linspace(0.0, total, int(np.ceil(total / REST_SAMPLE_S)) + 1)
     tau = t_start + np.minimum(rest_warp(u, rest_s, ramp_s), duration)
+    return SplineMotion.interpolate(t_start_ns, u, motion.position(tau), motion.quaternion(tau))
+
+
+def slowed_start(motion: SplineMotion, t_start: float, duration: float, slow_s: float, rate: float, ramp_s: float,
+                 t_start_ns: int) -> SplineMotion:
+    """``motion`` from ``t_start`` [s] played for ``duration`` [s] of simulation time, the first
+    ``slow_s`` at ``rate`` times its speed and then rising to 1x by a smoothstep over ``ramp_s``
+    (a weakly exciting start: accelerations scale by rate^2, turn rates by rate; the time
+    rate's continuous ramp keeps the acceleration continuous). The new motion starts (t = 0) at
+    ``t_start_ns``."""
+    du = REST_SAMPLE_S
+    u = np.arange(0.0, duration + du / 2, du)
+    x = np.clip((u - slow_s) / max(ramp_s, 1e-9), 0.0, 1.0)
+    f = rate + (1.0 - rate) * x * x * (3 - 2 * x)
+    tau = t_start + np.r_[0.0, np.cumsum(0.5 * (f[1:] + f[:-1]) * du)]
     return SplineMotion.interpolate(t_start_ns, u, motion.position(tau), motion.quaternion(tau))
 
 
