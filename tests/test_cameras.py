@@ -100,12 +100,35 @@ def test_a_run_on_cam1_reads_cam1(two_camera_folder, tmp_path):
     """--camera cam1 reads mav0/cam1 (its sensor.yaml, stamps and tracks): on a copy of cam0 the
     trajectory is cam0's to the last bit; the summary names the camera's files."""
     a, b = tmp_path / "a", tmp_path / "b"
-    assert main(["run", str(two_camera_folder), "--backend", "msckf", "--out", str(a)]) == 0
+    assert main(["run", str(two_camera_folder), "--backend", "msckf", "--camera", "cam0", "--out", str(a)]) == 0
     assert main(["run", str(two_camera_folder), "--backend", "msckf", "--camera", "cam1", "--out", str(b)]) == 0
     assert (a / "trajectory.tum").read_bytes() == (b / "trajectory.tum").read_bytes()
     assert "mav0/cam1/sensor.yaml" in (b / "summary.json").read_text()
     ds = read_dataset(two_camera_folder, camera="cam1", warn=False)
     assert ds.frames_source.endswith("cam1/data.csv")
+
+
+def test_by_default_every_camera_joins_and_one_that_cannot_is_left_out(two_camera_folder, tmp_path, capsys):
+    """cameras left at its default (every camera the recording has): the folder's cam1 joins
+    the rig (summary.json ``cameras`` 2); ``--camera cam0`` is the monocular run; a cam1 that
+    cannot join (tracks.csv and images removed) is left out with one warning, the run goes on
+    monocular - where naming it (cameras=[cam0,cam1]) is an error."""
+    import json
+    assert main(["run", str(two_camera_folder), "--out", str(tmp_path / "all")]) == 0
+    assert json.loads((tmp_path / "all" / "summary.json").read_text())["cameras"] == 2
+    assert main(["run", str(two_camera_folder), "--camera", "cam0", "--out", str(tmp_path / "mono")]) == 0
+    assert json.loads((tmp_path / "mono" / "summary.json").read_text())["cameras"] == 1
+    bare = tmp_path / "bare"
+    shutil.copytree(two_camera_folder, bare)
+    (bare / "mav0" / "cam1" / "tracks.csv").unlink()
+    shutil.rmtree(bare / "mav0" / "cam1" / "data", ignore_errors=True)
+    capsys.readouterr()
+    assert main(["run", str(bare), "--out", str(tmp_path / "left")]) == 0
+    err = capsys.readouterr().err
+    assert "cam1 left out of the rig: " in err and "neither tracks.csv nor images" in err, err
+    summary = json.loads((tmp_path / "left" / "summary.json").read_text())
+    assert summary["cameras"] == 1
+    assert (tmp_path / "left" / "trajectory.tum").read_bytes() == (tmp_path / "mono" / "trajectory.tum").read_bytes()
 
 
 @pytest.mark.parametrize("args,expect", [
@@ -126,9 +149,10 @@ def test_a_camera_the_data_lacks_is_one_line_and_exit_2(two_camera_folder, tmp_p
 def test_the_cameras_key_is_checked_as_the_config_reads_it():
     from vigraph.config import RunConfig, apply_overrides
     assert apply_overrides(RunConfig(), ["cameras=cam1"]).cameras == ("cam1",)
-    assert RunConfig().cameras == ("cam0",)
-    with pytest.raises(ConfigError, match="name at least one camera"):
-        apply_overrides(RunConfig(), ["cameras=[]"])
+    assert RunConfig().cameras == () and RunConfig().every_camera and RunConfig().first_camera == "cam0"
+    assert apply_overrides(RunConfig(), ["cameras=[]"]).every_camera  # [] is the default: every camera
+    with pytest.raises(ConfigError, match="is not a camera's name"):
+        apply_overrides(RunConfig(), ["cameras=[cam0,left]"])
 
 
 def test_a_simulated_rig_sees_the_first_cameras_features_exactly(tmp_path):

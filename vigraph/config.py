@@ -778,7 +778,10 @@ class RunConfig(_Section):
     recording's cameras the run uses (cam0, cam1, ...: an ASL folder's mav0/camN, a camchain's
     section camN; a bag's camera other than cam0 takes the camchain's rostopic or
     ``image_topic``): the first is the run's (its clock, frames and initialisation), the others
-    join it as a rig (vigraph/rig.py: their tracks.csv or their images; the smoother so far). One section per
+    join it as a rig (vigraph/rig.py: their tracks.csv or their images). Empty (the default):
+    every camera the recording has, cam0 first (a folder's mav0/camN with a data.csv; a bag's
+    camchain sections), a camera that cannot join the rig left out with a warning; ``[cam0]``
+    the monocular run. One section per
     stage: ``camera`` (its clock), ``imu`` (the noise used), ``klt`` (the image tracker, when the dataset has no
     tracks.csv), ``init``, one per back-end, ``loops`` (loop closure) and ``viz`` (what ``--viz`` logs)."""
 
@@ -793,7 +796,7 @@ class RunConfig(_Section):
     image_topic: Optional[str] = None
     imu_topic: Optional[str] = None
     gt_topic: Optional[str] = None
-    cameras: tuple[str, ...] = ("cam0",)
+    cameras: tuple[str, ...] = ()
     camera: CameraRunConfig = field(default_factory=CameraRunConfig)
     imu: ImuRunConfig = field(default_factory=ImuRunConfig)
     klt: KltConfig = field(default_factory=KltConfig)
@@ -804,11 +807,20 @@ class RunConfig(_Section):
     loops: LoopsConfig = field(default_factory=LoopsConfig)
     viz: VizConfig = field(default_factory=VizConfig)
 
+    @property
+    def first_camera(self) -> str:
+        """The run's camera (its clock, frames and initialisation): the first of ``cameras``."""
+        return self.cameras[0] if self.cameras else "cam0"
+
+    @property
+    def every_camera(self) -> bool:
+        """``cameras`` left empty: every camera the recording has joins the rig."""
+        return not self.cameras
+
     def _check(self) -> str | None:
         bad = [c for c in self.cameras if not re.fullmatch(r"cam[0-9]+", c)]
-        if bad or not self.cameras:
-            return (f"cameras: {bad[0]!r} is not a camera's name (cam0, cam1, ...)" if bad
-                    else "cameras: name at least one camera (cam0, cam1, ...)")
+        if bad:
+            return f"cameras: {bad[0]!r} is not a camera's name (cam0, cam1, ...)"
         if len(set(self.cameras)) < len(self.cameras):
             return f"cameras: {', '.join(self.cameras)} names a camera twice"
         if len(self.cameras) > 1 and self.backend == "imu-only":

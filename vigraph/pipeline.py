@@ -121,15 +121,19 @@ def input_from(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, search: InitS
 
 
 def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
-    """``ds`` (the first camera's) with the rig's other cameras of ``cfg.cameras`` read from
-    ``source`` and paired with its frames (vigraph/rig.py); what pairing left out warned about."""
+    """``ds`` (the first camera's) with the rig's other cameras of ``cfg.cameras`` (with the
+    default, every camera the recording has: rig.recording_cameras, a camera that cannot join
+    left out) read from ``source`` and paired with its frames (vigraph/rig.py); what pairing
+    left out warned about."""
     import warnings
 
     from .errors import VigraphWarning
-    from .rig import read_rig
+    from .rig import read_rig, recording_cameras
     # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
     topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
-    rig, notes = read_rig(source, tuple(cfg.cameras[1:]), ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity)
+    names = recording_cameras(source, cfg.calib) if cfg.every_camera else tuple(cfg.cameras[1:])
+    rig, notes = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
+                          optional=cfg.every_camera, first_has_images=ds.has_images)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
     return dataclasses.replace(ds, rig=rig, warnings=tuple(ds.warnings) + tuple(notes))
@@ -345,7 +349,7 @@ def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: Init
     out: dict = {}
     ext = stats.get("extrinsics") or (stats.get("calibration") or {}).get("extrinsics")
     if cfg.camera.estimate_extrinsics and ext:
-        out[cfg.cameras[0]] = {"extrinsics": {k: ext[k] for k in ("T_B_C", "sigma_rot_deg", "sigma_pos_m", "change_deg",
+        out[cfg.first_camera] = {"extrinsics": {k: ext[k] for k in ("T_B_C", "sigma_rot_deg", "sigma_pos_m", "change_deg",
                                                                   "change_m") if k in ext}}
     if clock.get("estimated_by_init") is not None or "backend_correction" in clock:
         sigma = clock.get("backend_sigma")
@@ -506,8 +510,8 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     t = started = time.perf_counter()
     ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, calib=cfg.calib,
                                                                    imu_calib=cfg.imu_calib, topics=topics_of(cfg),
-                                                                   gravity=cfg.gravity, camera=cfg.cameras[0])
-    if len(cfg.cameras) > 1 and not ds.rig:
+                                                                   gravity=cfg.gravity, camera=cfg.first_camera)
+    if not ds.rig and (len(cfg.cameras) > 1 or (cfg.every_camera and cfg.backend != "imu-only")):
         ds = with_rig(ds, ds.root, cfg)
     offset = camera_time_offset(ds, cfg)
     ds = with_readout(ds.shifted(offset), cfg)  # every frame time on the IMU clock from here on
@@ -756,6 +760,7 @@ def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, pr
                                                   "tested_sigma": probe.time_offset_sigma_s})}
     return {
         "vigraph": __version__, "dataset": str(ds.root), "backend": cfg.backend, **spec.settings(inp.config),
+        "cameras": 1 + len(inp.rig),  # the first camera and the rig's others (cameras: the config's)
         "frames_processed": int(len(traj)), "frames_in_range": int(last - first + 1),
         "first_frame_t_ns": int(traj.t_ns[0]), "init_frame_t_ns": int(init.t0_ns),
         "requested_from_s": float(cfg.t0), "estimated_from_s": (int(traj.t_ns[0]) - start) * 1e-9,

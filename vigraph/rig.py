@@ -12,6 +12,7 @@ found in its images, frontends/stereo.py: :func:`matched_rig`).
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,37 +70,81 @@ class ImageCamera:
     partner: np.ndarray
 
 
+def recording_cameras(source, calib=None) -> tuple[str, ...]:
+    """The cameras a recording has beside cam0, in order: an ASL folder's mav0/camN (N >= 1)
+    with a data.csv; a bag's camchain sections (``calib``) after cam0 (none without one)."""
+    from pathlib import Path
+
+    from .io.calibration import camchain_cameras
+    from .io.rosbag import is_bag
+    from .io.sensor_yaml import load_yaml
+    if source is None or str(source) == "":
+        return ()
+    if is_bag(source):
+        if calib is None:
+            return ()
+        try:
+            return tuple(camchain_cameras(load_yaml(Path(calib), "camchain"))[1:])
+        except DatasetError:
+            return ()
+    root = Path(source)
+    mav0 = root / "mav0" if (root / "mav0").is_dir() else root
+    if not mav0.is_dir():
+        return ()
+    found = [p.name for p in mav0.iterdir() if p.is_dir() and re.fullmatch(r"cam[1-9][0-9]*", p.name)
+             and (p / "data.csv").is_file()]
+    return tuple(sorted(found, key=lambda n: int(n[3:])))
+
+
 def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, imu_calib=None, topics=None,
-             gravity: float = 9.81) -> tuple[tuple, list[str]]:
+             gravity: float = 9.81, optional: bool = False, first_has_images: bool = True) -> tuple[tuple, list[str]]:
     """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
     for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
     the first); notes) from the recording ``source``. A camera with neither, or none of whose
-    frames pairs with the first camera's, is refused."""
-    from .io.dataset import read_dataset
+    frames pairs with the first camera's, is refused; with ``optional`` (the cameras found, not
+    named: RunConfig.every_camera) it is left out with a note instead, as is one with images
+    only when the first camera has none to match from (``first_has_images``)."""
     rig, notes = [], []
     for name in names:
-        ds = read_dataset(source, calib=calib, imu_calib=imu_calib, topics=topics, gravity=gravity,
-                          needs=("camera",), camera=name, warn=False)
-        if ds.tracks is None:
-            if not ds.has_images:
-                raise DatasetError(f"{name} has neither tracks.csv nor images", ds.frames_source)
-            partner = np.full(len(t_first), -1, np.int64)
-            pair = paired_frames(t_first, ds.frame_t_ns)
-            partner[pair[pair >= 0]] = np.flatnonzero(pair >= 0)
-            if not (partner >= 0).any():
-                raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
-                                   f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
-            rig.append(ImageCamera(name, ds.camera, ds, partner))
+        try:
+            entry, note = _rig_camera(source, name, t_first, calib, imu_calib, topics, gravity)
+            if optional and isinstance(entry, ImageCamera) and not first_has_images:
+                raise DatasetError(f"{name} has images only, and the first camera none to match them from "
+                                   f"(only tracks.csv)", entry.source.frames_source)
+        except DatasetError as e:
+            if not optional:
+                raise
+            notes.append(f"{name} left out of the rig: {e}")
             continue
-        tracks, unpaired = on_first_frames(t_first, ds.tracks)
-        if tracks.n_observations == 0:
+        rig.append(entry)
+        notes += note
+    return tuple(rig), notes
+
+
+def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics, gravity: float):
+    """(the rig's entry for camera ``name``: read_rig's, its notes)."""
+    from .io.dataset import read_dataset
+    notes = []
+    ds = read_dataset(source, calib=calib, imu_calib=imu_calib, topics=topics, gravity=gravity,
+                      needs=("camera",), camera=name, warn=False)
+    if ds.tracks is None:
+        if not ds.has_images:
+            raise DatasetError(f"{name} has neither tracks.csv nor images", ds.frames_source)
+        partner = np.full(len(t_first), -1, np.int64)
+        pair = paired_frames(t_first, ds.frame_t_ns)
+        partner[pair[pair >= 0]] = np.flatnonzero(pair >= 0)
+        if not (partner >= 0).any():
             raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
                                f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
-        if unpaired:
-            notes.append(f"{ds.frames_source}: {unpaired} of {name}'s frames have no partner among the first "
-                         f"camera's and are left out")
-        rig.append((ds.camera, tracks))
-    return tuple(rig), notes
+        return ImageCamera(name, ds.camera, ds, partner), notes
+    tracks, unpaired = on_first_frames(t_first, ds.tracks)
+    if tracks.n_observations == 0:
+        raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
+                           f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
+    if unpaired:
+        notes.append(f"{ds.frames_source}: {unpaired} of {name}'s frames have no partner among the first "
+                     f"camera's and are left out")
+    return (ds.camera, tracks), notes
 
 
 def matched_rig(first, tracks: FeatureTracks, rig: tuple, klt, progress: bool = False) -> tuple:
