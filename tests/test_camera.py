@@ -99,3 +99,20 @@ def test_camera_model_validation():
         CameraModel(10, 10, 1, 1, 5, 5, "radtan", [0.1])
     with pytest.raises(ValueError, match="rotation"):
         CameraModel(10, 10, 1, 1, 5, 5, "none", [], T_B_C=np.diag([1.0, 2, 1, 1]))
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_intrinsics_jacobian_numeric(name, rng):
+    """d uv / d [fx, fy, cx, cy, coeffs] (camera.intrinsics_jacobian, the MSCKF's intrinsics
+    columns) against central differences of the projection."""
+    from vigraph.camera import intrinsics_jacobian, intrinsics_vector, with_intrinsics
+    cam = camera_model(name, 20.0)
+    P = np.column_stack([rng.uniform(-1, 1, (20, 2)), rng.uniform(2, 5, 20)])
+    J = intrinsics_jacobian(cam, P)
+    assert J.shape == (20, 2, 4 + len(cam.coeffs))
+    for j in range(J.shape[2]):
+        h = np.zeros(J.shape[2])
+        h[j] = 1e-6
+        num = (project(with_intrinsics(cam, h), P) - project(with_intrinsics(cam, -h), P)) / 2e-6
+        np.testing.assert_allclose(J[:, :, j], num, atol=1e-4 * max(1.0, np.abs(num).max()))
+    assert np.allclose(intrinsics_vector(with_intrinsics(cam, np.ones(J.shape[2]))), intrinsics_vector(cam) + 1)

@@ -383,6 +383,11 @@ def test_a_rig_from_images_matches_cam0s_tracks_into_cam1(rendered_rig, tmp_path
     assert main(["eval", str(out), "--gt", str(rendered_rig[1]), "--out", str(tmp_path / "e")]) == 0
     ate = json.loads((tmp_path / "e" / "metrics.json").read_text())["ate"]["translation"]["rmse"]
     assert ate < 0.05, ate
+    # the matches made in the tracker's stream (frontends/track_stream.py) are the serial pass's
+    serial = tmp_path / "serial"
+    assert main(["run", str(rendered_rig[1]), "--out", str(serial), "--set", "cameras=[cam0,cam1]",
+                 "--set", "klt.stream=false"]) == 0
+    assert (serial / "trajectory.tum").read_bytes() == (out / "trajectory.tum").read_bytes()
 
 
 def test_a_rigs_camera_without_tracks_or_images_is_refused(rendered_rig, tmp_path, capsys):
@@ -490,3 +495,49 @@ def test_a_stereo_start_needs_no_excitation(tmp_path):
     assert stereo.ok, stereo.message
     v, g = _init_errors(sim, stereo)
     assert v < 0.02 and g < 2.0, (v, g)
+
+
+@pytest.fixture(scope="module")
+def circle_30s(tmp_path_factory):
+    from vigraph.config import SimConfig
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path_factory.mktemp("intr") / "ds"
+    res = simulate("msckf-circle", SimConfig(duration=30.0), seed=3)
+    write_dataset(res, d)
+    return d, res
+
+
+def test_intrinsics_given_wrong_are_recovered_online(circle_30s, tmp_path):
+    """camera.estimate_intrinsics from a calibration with fx 1% long, fy 1% short, cx +3 px, cy
+    -3 px (the issue's): the MSCKF passes recover them (measured on 30 s: 0.01-0.09% and
+    0.00-0.17 px; the sigmas ~0.06% / 0.1-0.3 px, so the bounds are 3-4 of them), the run from
+    them is near the true calibration's (1.02-1.08x measured) where the wrong one as given is 9x; summary.json's estimated_calibration holds them per camera, with sigmas."""
+    import dataclasses
+    import json
+
+    from vigraph.camera import intrinsics_vector
+    from vigraph.config import RunConfig, with_values
+    from vigraph.eval import evaluate
+    d, res = circle_30s
+    ds = read_dataset(d, warn=False)
+    cam = ds.camera
+    bad = dataclasses.replace(ds, camera=dataclasses.replace(cam, fx=cam.fx * 1.01, fy=cam.fy * 0.99, cx=cam.cx + 3,
+                                                             cy=cam.cy - 3))
+    from vigraph.pipeline import run
+
+    def ate(data, **keys):
+        r = run(data, with_values(RunConfig(), {"backend": "msckf", **keys}), out_dir=tmp_path / str(len(keys)),
+                overwrite=True)
+        return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
+    true, _ = ate(ds)
+    wrong, _ = ate(bad, t0=0.0)
+    fixed, r = ate(bad, **{"camera.estimate_intrinsics": True})
+    assert wrong > 3 * true, (wrong, true)
+    assert fixed < 1.5 * true, (fixed, true)
+    found = r.summary["estimated_calibration"]["cam0"]["intrinsics"]
+    e = np.array(found["value"]) - intrinsics_vector(cam)
+    assert abs(e[0] / cam.fx) < 0.002 and abs(e[1] / cam.fy) < 0.002, e
+    assert np.all(np.abs(e[2:4]) < 0.6), e
+    assert found["names"][:4] == ["fx", "fy", "cx", "cy"] and len(found["sigma"]) == len(found["value"])
+    on_disk = json.loads((r.out_dir / "summary.json").read_text())
+    assert on_disk["intrinsics_pass"]["passes"] == 2

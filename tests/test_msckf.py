@@ -115,6 +115,36 @@ def test_null_space_projection(rng):
     np.testing.assert_allclose(TH.T @ rc, Hs.T @ rs, atol=1e-8)
 
 
+def test_intrinsics_information_is_the_stacked_projection(rng):
+    """measurement.intrinsics_information: the information over [clones, intrinsics] of the
+    features' projected rows A^T [H_X H_I], as if each feature's stacked rows were formed."""
+    from vigraph.backends.msckf.measurement import intrinsics_information, projected_intrinsics
+    T, M, n, d = 4, 6, 8, 5
+    Hc, Hf, r, cl, r0, Q, W, H0 = random_features(rng, T, M, n)
+    HI = rng.normal(size=(T, M, 2, d))
+    mask = np.ones((T, M), bool)
+    Lam, eta = information(Hc, W, r0, cl, mask, n)
+    L2, e2 = intrinsics_information(Lam, eta, Hc, W, r0, cl, mask, n, HI, Q)
+    rows, rhs = [], []
+    for t in range(T):
+        Hx = np.zeros((2 * M, 6 * n))
+        for m in range(M):
+            Hx[2 * m:2 * m + 2, 6 * cl[t, m]:6 * cl[t, m] + 6] = Hc[t, m]
+        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
+        A = Qc[:, 3:]
+        rows.append(A.T @ np.hstack([Hx, HI[t].reshape(2 * M, d)]))
+        rhs.append(A.T @ r[t].reshape(-1))
+    Hs, rs = np.vstack(rows), np.concatenate(rhs)
+    np.testing.assert_allclose(L2, Hs.T @ Hs, atol=1e-9)
+    np.testing.assert_allclose(e2, Hs.T @ rs, atol=1e-9)
+    P0 = projected_intrinsics(HI, Q)
+    for t in range(T):
+        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
+        A = Qc[:, 3:]
+        np.testing.assert_allclose(P0[t].T @ P0[t], HI[t].reshape(2 * M, d).T @ A @ A.T @ HI[t].reshape(2 * M, d),
+                                   atol=1e-9)
+
+
 def test_triangulation_exact_noise_free(rng):
     pf = np.array([1.0, 2.0, 6.0])
     M = 5

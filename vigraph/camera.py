@@ -124,3 +124,39 @@ def in_image(cam: CameraModel, uv: np.ndarray, border: float = 0.0) -> np.ndarra
         ok &= (uv[:, 0] >= border) & (uv[:, 0] <= cam.width - 1 - border)
         ok &= (uv[:, 1] >= border) & (uv[:, 1] <= cam.height - 1 - border)
     return ok
+
+
+def intrinsics_jacobian(cam: CameraModel, p_C: np.ndarray) -> np.ndarray:
+    """d uv / d [fx, fy, cx, cy, coeffs...] (N, 2, 4 + len(coeffs)) at camera-frame points p_C
+    (N, 3): u = fx x_d + cx, v = fy y_d + cy gives [x_d, 0, 1, 0] and [0, y_d, 0, 1]; every model
+    here is linear in its coefficients (x_d in k1 k2 p1 p2 k3, theta_d in k1..k4), so a
+    coefficient's column is the exact difference of two projections one step apart (no
+    truncation error; the step's rounding ~1e-9 px relative)."""
+    import dataclasses
+    P = np.asarray(p_C, float).reshape(-1, 3)
+    uv = project(cam, P)
+    n_c = len(cam.coeffs)
+    J = np.zeros((len(P), 2, 4 + n_c))
+    J[:, 0, 0] = (uv[:, 0] - cam.cx) / cam.fx
+    J[:, 1, 1] = (uv[:, 1] - cam.cy) / cam.fy
+    J[:, 0, 2] = 1.0
+    J[:, 1, 3] = 1.0
+    step = 1e-4
+    for j in range(n_c):
+        k = np.array(cam.coeffs, float)
+        k[j] += step
+        J[:, :, 4 + j] = (project(dataclasses.replace(cam, coeffs=k), P) - uv) / step
+    return J
+
+
+def with_intrinsics(cam: CameraModel, delta: np.ndarray) -> CameraModel:
+    """``cam`` with [fx, fy, cx, cy, coeffs...] moved by ``delta`` (intrinsics_jacobian's order)."""
+    import dataclasses
+    d = np.asarray(delta, float)
+    return dataclasses.replace(cam, fx=cam.fx + d[0], fy=cam.fy + d[1], cx=cam.cx + d[2], cy=cam.cy + d[3],
+                               coeffs=np.asarray(cam.coeffs, float) + d[4:])
+
+
+def intrinsics_vector(cam: CameraModel) -> np.ndarray:
+    """[fx, fy, cx, cy, coeffs...] of ``cam``."""
+    return np.r_[cam.fx, cam.fy, cam.cx, cam.cy, np.asarray(cam.coeffs, float)]

@@ -667,7 +667,11 @@ class CameraRunConfig(_Section):
     is solved again with the extrinsics an MSCKF pass over that much of the data found (a seed
     solved with extrinsics 1 deg off has its velocity several sigmas off, and no back-end
     recovers from that consistently; summary.json ``extrinsics_warmup``); 0: no pass, the seed
-    widened by its sensitivity to the extrinsics instead."""
+    widened by its sensitivity to the extrinsics instead. ``estimate_intrinsics``: every
+    camera's fx, fy, cx, cy and distortion coefficients in the MSCKF's state (OpenVINS's
+    calib_cam_intrinsics; docs/camera_model.md "Intrinsics online"), with prior sigmas
+    ``intrinsics_sigma_px`` (fx, fy, cx, cy) and ``distortion_sigma`` (each coefficient);
+    summary.json estimated_calibration.<camera>.intrinsics."""
 
     time_offset_s: Optional[float] = None
     readout_s: Optional[NonNegative] = None
@@ -678,6 +682,9 @@ class CameraRunConfig(_Section):
     estimate_time_offset: Optional[bool] = None
     time_offset_search_s: Annotated[float, within(0.0, 1.0, lo_open=True)] = 0.05
     max_gap_s: Positive = 3.0
+    estimate_intrinsics: bool = False
+    intrinsics_sigma_px: Positive = 5.0
+    distortion_sigma: Positive = 0.02
 
     @property
     def extrinsics_sigmas(self) -> tuple[float, float]:

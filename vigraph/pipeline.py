@@ -132,11 +132,11 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
     topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
     names = recording_cameras(source, cfg.calib) if cfg.every_camera else tuple(cfg.cameras[1:])
-    rig, notes = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
-                          optional=cfg.every_camera, first_has_images=ds.has_images)
+    rig, notes, kept = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
+                                optional=cfg.every_camera, first_has_images=ds.has_images)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
-    return dataclasses.replace(ds, rig=rig, warnings=tuple(ds.warnings) + tuple(notes))
+    return dataclasses.replace(ds, rig=rig, rig_names=kept, warnings=tuple(ds.warnings) + tuple(notes))
 
 
 def seed_between(ds: Dataset, cfg: RunConfig, tracks: FeatureTracks, camera, first: int, last: int) -> tuple | None:
@@ -192,9 +192,14 @@ def extrinsics_sensitivity(inp: BackendInput, cfg: RunConfig, init: InitResult) 
 def solve_again(inp: BackendInput, cfg: RunConfig, camera=None, tracks: FeatureTracks | None = None,
                 init_cfg=None) -> InitResult:
     """The closed form on the seed's window (``inp.first_frame``) again, with another camera,
-    tracks or init config than the input's."""
+    tracks or init config than the input's (a rig's other cameras moved to the clock of
+    ``tracks`` with them)."""
+    rig = inp.rig
+    if tracks is not None and rig:
+        shift = (int(tracks.frame_t_ns[0]) - int(inp.tracks.frame_t_ns[0])) * 1e-9
+        rig = tuple((cam, tr.shifted(shift)) for cam, tr in rig)
     return solve_start(inp.imu, inp.tracks if tracks is None else tracks, inp.camera if camera is None else camera,
-                       inp.noise, cfg.init if init_cfg is None else init_cfg, inp.first_frame, cfg.gravity)
+                       inp.noise, cfg.init if init_cfg is None else init_cfg, inp.first_frame, cfg.gravity, rig=rig)
 
 
 def _last_covered(tracks: FeatureTracks, imu, last: int) -> int:
@@ -253,6 +258,56 @@ def msckf_pass(inp: BackendInput, cfg: RunConfig, camera, **changes):
         mcfg = dataclasses.replace(mcfg, pixel_noise=px)
     return get_backend("msckf").run(dataclasses.replace(inp, config=mcfg, sections={"camera": camera}, progress=None,
                                                         observer=None, **changes))
+
+
+# MSCKF passes of camera.estimate_intrinsics: the second starts from the first's intrinsics
+# and a seed solved at them, so it linearises where the first ended (circle seed 6, the smoother
+# after it: 0.032 m after one pass, the true calibration's 0.023 m).
+INTRINSICS_PASSES = 2
+
+
+def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
+                         ) -> tuple[BackendInput, dict | None, InitResult]:
+    """``camera.estimate_intrinsics`` (docs/camera_model.md "Intrinsics online"): MSCKF passes
+    over the run with every camera's intrinsics in its state (INTRINSICS_PASSES, each from the
+    last one's intrinsics, its seed solved again at them); the run then goes on from the last -
+    its seed solved again with them (the closed form took the given ones: with fx 1% off the
+    seed's scale and velocity are off, and a one-pass MSCKF carried that: 0.26 m against 0.03 m on
+    the circle) and the back-end given the cameras as the passes estimated them (the smoothers'
+    smart factors hold a camera's calibration fixed). Returns (the input, summary.json's
+    ``intrinsics_pass`` or None, the init the seed comes from)."""
+    c = cfg.camera
+    if not c.estimate_intrinsics or cfg.backend == "imu-only":
+        return inp, None, init
+    from .camera import intrinsics_vector, with_intrinsics
+    plain = dataclasses.replace(c, estimate_intrinsics=True, estimate_extrinsics=False, estimate_time_offset=False)
+    sections = dict(inp.sections)
+    if "camera" in sections:  # the back-end takes them as given now
+        sections["camera"] = dataclasses.replace(sections["camera"], estimate_intrinsics=False)
+    out, info = inp, {"passes": 0, "seed": "as solved (at rest: the seed does not use the camera)"}
+    for _ in range(INTRINSICS_PASSES):
+        try:
+            found = msckf_pass(out, cfg, plain).stats.summary()["intrinsics"]
+        except VigraphError as e:
+            if info["passes"] == 0:
+                warnings.warn(f"camera.estimate_intrinsics: the intrinsics pass failed ({e}); the calibration's "
+                              f"are used", VigraphWarning, stacklevel=2)
+                return inp, {"failed": str(e)}, init
+            break
+        given = [out.camera] + [cam for cam, _ in out.rig]
+        cams = [with_intrinsics(g, np.array(e["value"]) - intrinsics_vector(g)) for g, e in zip(given, found)]
+        out = dataclasses.replace(out, camera=cams[0], rig=tuple((cam, tr) for cam, (_, tr) in zip(cams[1:], out.rig)),
+                                  sections=sections)
+        first = [inp.camera] + [cam for cam, _ in inp.rig]  # the change from the calibration given
+        found = [{**e, "change": (np.array(e["value"]) - intrinsics_vector(g)).tolist()} for e, g in zip(found, first)]
+        info.update(cameras=found, passes=info["passes"] + 1)
+        if init.branch != "standstill":
+            again = solve_again(out, cfg)
+            info["seed"] = "the closed form solved again at these intrinsics" if again.ok else (
+                f"as solved at the given intrinsics: the window fails at these ({again.status})")
+            if again.ok:
+                out, init = dataclasses.replace(out, seed=seed_from_init(again)), again
+    return out, info, init
 
 
 def calibrate_seed(inp: BackendInput, cfg: RunConfig, init: InitResult) -> tuple[BackendInput, dict | None, InitResult]:
@@ -529,11 +584,15 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         warnings.warn(f"klt.{', klt.'.join(changed)} has no effect: the dataset's cam0/tracks.csv is used, "
                       f"the images are not tracked", VigraphWarning, stacklevel=2)
     from .rig import ImageCamera, matched_rig
-    matching = any(isinstance(e, ImageCamera) for e in ds.rig)  # the rig's images need cam0's whole tracks
-    if tracks is None and cfg.klt.stream and not matching:
+    matched = tuple(e for e in ds.rig if isinstance(e, ImageCamera))  # the rig's cameras known by images
+    if tracks is None and cfg.klt.stream:
         from .frontends.track_stream import can_stream, stream_dataset
-        stream = stream_dataset(ds, cfg.klt, progress) if can_stream() else None
-        if stream is not None:  # no tracks.csv: tracked in a process of its own while estimating
+        stream = stream_dataset(ds, cfg.klt, progress, matched) if can_stream() else None
+        if stream is not None:  # no tracks.csv: tracked (and matched) in a process of its own while estimating
+            if matched:  # each image camera's matches: its view of the stream
+                views = iter(range(1, len(matched) + 1))
+                ds = dataclasses.replace(ds, rig=tuple((e.camera, stream.camera(next(views)))
+                                                       if isinstance(e, ImageCamera) else e for e in ds.rig))
             with stream:
                 timings["load_s"] = time.perf_counter() - t
                 try:
@@ -545,7 +604,7 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
     if tracks is None:  # no tracks.csv: track the images
         from .frontends.klt import track_dataset
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
-    if matching:
+    if matched:
         ds = dataclasses.replace(ds, rig=matched_rig(ds, tracks, ds.rig, cfg.klt, progress))
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
@@ -661,6 +720,10 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         inp, refined, init = refine_time_offset(inp, cfg, init)
         timings["offset_refinement_s"] = time.perf_counter() - t
     t = time.perf_counter()
+    inp, intrinsics, init = calibrate_intrinsics(inp, cfg, init)
+    if intrinsics is not None:
+        timings["intrinsics_pass_s"] = time.perf_counter() - t
+    t = time.perf_counter()
     inp, warmup, init = calibrate_seed(inp, cfg, init)
     if warmup is not None:
         timings["seed_calibration_s"] = time.perf_counter() - t
@@ -698,6 +761,11 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     timings["divergence_check_s"] = time.perf_counter() - t
     summary = _run_summary(ds, cfg, spec, inp, out_b, init, search, probe, clock, offset, refined, warmup,
                            (first, last), start, diverged, timings, started, memory, imu_noise, klt_stats, streamed)
+    if intrinsics is not None:
+        summary["intrinsics_pass"] = intrinsics
+        names = [cfg.first_camera, *(ds.rig_names or [f"camera{k}" for k in range(1, len(inp.rig) + 1)])]
+        for name, found in zip(names, intrinsics.get("cameras", [])):
+            summary["estimated_calibration"].setdefault(name, {})["intrinsics"] = found
     if loops is not None:
         summary["loops"] = loops.summary()
     summary.update(extra)

@@ -97,14 +97,15 @@ def recording_cameras(source, calib=None) -> tuple[str, ...]:
 
 
 def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, imu_calib=None, topics=None,
-             gravity: float = 9.81, optional: bool = False, first_has_images: bool = True) -> tuple[tuple, list[str]]:
+             gravity: float = 9.81, optional: bool = False, first_has_images: bool = True
+             ) -> tuple[tuple, list[str], tuple[str, ...]]:
     """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
     for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
-    the first); notes) from the recording ``source``. A camera with neither, or none of whose
+    the first); notes; the names of the cameras in the rig) from the recording ``source``. A camera with neither, or none of whose
     frames pairs with the first camera's, is refused; with ``optional`` (the cameras found, not
     named: RunConfig.every_camera) it is left out with a note instead, as is one with images
     only when the first camera has none to match from (``first_has_images``)."""
-    rig, notes = [], []
+    rig, notes, kept = [], [], []
     for name in names:
         try:
             entry, note = _rig_camera(source, name, t_first, calib, imu_calib, topics, gravity)
@@ -117,8 +118,9 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
             notes.append(f"{name} left out of the rig: {e}")
             continue
         rig.append(entry)
+        kept.append(name)
         notes += note
-    return tuple(rig), notes
+    return tuple(rig), notes, tuple(kept)
 
 
 def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics, gravity: float):

@@ -93,32 +93,55 @@ def _epipolar_ok(b_a: np.ndarray, b_b: np.ndarray, R: np.ndarray, t: np.ndarray,
     return (off < tol_rad) & (parallel | ((s_a > 0) & (s_b > 0)))
 
 
+class FrameMatcher:
+    """The first camera's features of one frame found in another camera's paired image
+    (:func:`stereo_match` with the tracker's KltConfig ``klt``: window, pyramid, border, the
+    RANSAC threshold as the epipolar one, CLAHE): ``first`` the first camera's Dataset,
+    ``other`` the other camera's, ``cam_b`` its camera, ``partner[f]`` its frame paired with
+    frame f (-1 none). Shared by :func:`matched_tracks` and the tracker's stream
+    (frontends/track_stream.py), so both give the same matches."""
+
+    def __init__(self, first, other, cam_b: CameraModel, partner: np.ndarray, klt):
+        import cv2
+        clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
+        self.prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
+        self.first, self.other, self.cam_b, self.partner, self.klt = first, other, cam_b, partner, klt
+
+    def __call__(self, f: int, ids: np.ndarray, uv: np.ndarray, image=None) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, uv in the other camera) of frame ``f``'s features ``ids`` at ``uv`` that are
+        matched (none without a partner frame or an image); ``image``: frame f's first-camera
+        image when the caller has it."""
+        none = (np.zeros(0, np.int64), np.zeros((0, 2)))
+        if self.partner[f] < 0 or not len(ids):
+            return none
+        a = self.first.image(f) if image is None else image
+        b = self.other.image(int(self.partner[f]))
+        if a is None or b is None:
+            return none
+        k = self.klt
+        ok, uv_b = stereo_match(self.prep(a), self.prep(b), uv, self.first.camera, self.cam_b, k.win_size,
+                                k.pyramid_levels, epipolar_px=k.ransac_threshold_px, border_px=k.border_px)
+        return np.asarray(ids, np.int64)[ok], uv_b[ok]
+
+
 def matched_tracks(first, tracks: FeatureTracks, other, cam_b: CameraModel, partner: np.ndarray, klt,
                    progress: bool = False, name: str = "") -> FeatureTracks:
     """The first camera's ``tracks`` found in another camera's images (vigraph/rig.py): for each
     frame f of ``first`` (its Dataset) with observations and a partner frame ``partner[f]`` of
-    ``other`` (that camera's Dataset, camera ``cam_b``), :func:`stereo_match` with the tracker's
-    KltConfig ``klt`` (window, pyramid, border, the RANSAC threshold as the epipolar one, CLAHE);
-    the matches under the same ids, on the first camera's frames."""
-    import cv2
-    clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
-    prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
+    ``other`` (that camera's Dataset, camera ``cam_b``), :class:`FrameMatcher`'s matches under
+    the same ids, on the first camera's frames."""
+    match = FrameMatcher(first, other, cam_b, partner, klt)
     frames = [f for f in range(tracks.n_frames) if partner[f] >= 0 and len(tracks.at_frame(f)[0])]
     if progress:
         from ..progress import bar
         frames = bar(frames, desc=f"matching {name}".strip())
     obs_f, obs_id, obs_uv = [], [], []
     for f in frames:
-        a, b = first.image(f), other.image(int(partner[f]))
-        if a is None or b is None:
-            continue
-        ids, uv = tracks.at_frame(f)
-        ok, uv_b = stereo_match(prep(a), prep(b), uv, first.camera, cam_b, klt.win_size, klt.pyramid_levels,
-                                epipolar_px=klt.ransac_threshold_px, border_px=klt.border_px)
-        obs_f.append(np.full(int(ok.sum()), f, np.int64))
-        obs_id.append(ids[ok])
-        obs_uv.append(uv_b[ok])
+        ids, uv = match(f, *tracks.at_frame(f))
+        obs_f.append(np.full(len(ids), f, np.int64))
+        obs_id.append(ids)
+        obs_uv.append(uv)
     if not obs_f:
         return FeatureTracks(tracks.frame_t_ns, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
     return FeatureTracks(tracks.frame_t_ns, np.concatenate(obs_f), np.concatenate(obs_id).astype(np.int64),
-                         np.concatenate(obs_uv))
+                         np.concatenate(obs_uv).reshape(-1, 2))

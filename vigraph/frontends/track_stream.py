@@ -20,6 +20,11 @@ one thread, the parent's estimate having the other core. (A fresh interpreter in
 SIGINT (a terminal's Ctrl-C is the parent's, which stops it: process_pool), uses one BLAS
 thread and ends when its pipe closes.
 
+A rig's cameras known by their images (vigraph/rig.py ``ImageCamera``) are matched in the
+child too, frame by frame as the first camera's tracks come (frontends/stereo.FrameMatcher,
+the matches rig.matched_rig would make): each frame's message carries them, and
+:meth:`StreamedTracks.camera` gives camera k's view of the same stream.
+
 A thread of the parent drains the pipe into memory (the child never waits for the parent); the
 child's warnings (unreadable images) are given again by the parent, in its main thread, at its
 next read; an error in the child (a bad image folder, a failure) is raised at the parent's next
@@ -57,28 +62,36 @@ def can_stream() -> bool:
     return sys.platform.startswith("linux") and cores >= 2 and not mp.current_process().daemon
 
 
-def stream_dataset(ds, cfg: KltConfig | None = None, progress: bool = False) -> "StreamedTracks":
+def stream_dataset(ds, cfg: KltConfig | None = None, progress: bool = False, matched: tuple = ()
+                   ) -> "StreamedTracks":
     """Start tracking ``ds``'s images (klt.track_dataset's tracks) in a child process; close the
     result (or use it as a context manager) to stop the child early. ``progress``: a read that
-    waits for more than BAR_AFTER_FRAMES frames shows a "tracking" bar on a terminal."""
+    waits for more than BAR_AFTER_FRAMES frames shows a "tracking" bar on a terminal.
+    ``matched``: a rig's ImageCameras, whose matches the child makes too (module docstring)."""
     if not ds.has_images:
         raise DatasetError("no images to track (cam0/data/ is missing or empty)", ds.root)
-    return StreamedTracks(_Receiver(ds, cfg, progress), np.asarray(ds.frame_t_ns, np.int64))
+    return StreamedTracks(_Receiver(ds, cfg, progress, matched), np.asarray(ds.frame_t_ns, np.int64))
 
 
-def _track_into(conn, ds, cfg: KltConfig | None, parent_end=None) -> None:
-    """The child: every frame's (ids, uv) sent as it is tracked, then the tracker's stats.
-    ``parent_end``: the pipe's reading end, which the fork copied: closed first, so that a
-    parent gone (killed) breaks the pipe instead of leaving this child blocked in a write for
-    ever (issue 44: after `kill PID` the tracker stayed, blocked)."""
+def _track_into(conn, ds, cfg: KltConfig | None, parent_end=None, matched: tuple = ()) -> None:
+    """The child: every frame's (ids, uv) sent as it is tracked, with the rig's ``matched``
+    cameras' matches, then the tracker's stats. ``parent_end``: the pipe's reading end, which
+    the fork copied: closed first, so that a parent gone (killed) breaks the pipe instead of
+    leaving this child blocked in a write for ever (issue 44: after `kill PID` the tracker
+    stayed, blocked)."""
     if parent_end is not None:
         parent_end.close()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             tr = KltTracker(ds.camera, cfg, ds.imu)
+            matchers = []
+            if matched:
+                from .stereo import FrameMatcher
+                matchers = [FrameMatcher(ds, e.source, e.camera, e.partner, cfg or KltConfig()) for e in matched]
             for f, ids, pts in each_frame(ds, tr, range(len(ds.frame_t_ns))):
-                conn.send(("frame", f, np.asarray(ids, np.int64), np.asarray(pts, float)))
+                ids, pts = np.asarray(ids, np.int64), np.asarray(pts, float)
+                conn.send(("frame", f, ids, pts, [m(f, ids, pts) for m in matchers]))
                 while caught:
                     w = caught.pop(0)
                     conn.send(("warning", w.category, str(w.message)))
@@ -97,20 +110,22 @@ def _track_into(conn, ds, cfg: KltConfig | None, parent_end=None) -> None:
 class _Receiver:
     """The child process and what it has sent so far (filled by a thread of the parent)."""
 
-    def __init__(self, ds, cfg: KltConfig | None, progress: bool = False):
+    def __init__(self, ds, cfg: KltConfig | None, progress: bool = False, matched: tuple = ()):
         import multiprocessing as mp
 
         import cv2
         self.n = len(ds.frame_t_ns)
         self.progress = progress
         self.frames: list[tuple[np.ndarray, np.ndarray]] = []
+        # a rig's matched cameras: their (ids, uv) per frame of the first camera, as ``frames``
+        self.cameras: list[list[tuple[np.ndarray, np.ndarray]]] = [self.frames] + [[] for _ in matched]
         self.stats: KltStats | None = None
         self.error: BaseException | None = None
         self.warnings: list = []
         self.waited_s = 0.0
         self.started = time.perf_counter()
         self.tracking_s: float | None = None
-        self._whole: FeatureTracks | None = None
+        self._whole: dict[int, FeatureTracks] = {}
         self.cond = threading.Condition()
         reader, writer = mp.get_context("fork").Pipe(duplex=False)
         threads = cv2.getNumThreads()
@@ -118,8 +133,8 @@ class _Receiver:
         try:
             with warnings.catch_warnings():  # (Python 3.12+ warns of any fork beside threads: BLAS's too)
                 warnings.filterwarnings("ignore", r".*use of fork\(\) may lead to deadlocks", DeprecationWarning)
-                self.process = start_process(_track_into, (writer, ds, cfg, reader), context="fork",
-                                             blas_threads=1)
+                self.process = start_process(_track_into, (writer, ds, cfg, reader, tuple(matched)),
+                                             context="fork", blas_threads=1)
         finally:
             cv2.setNumThreads(threads)
         writer.close()
@@ -136,9 +151,12 @@ class _Receiver:
             with self.cond:
                 kind = msg[0]
                 if kind == "frame":
-                    _, f, ids, uv = msg
-                    order = np.argsort(ids, kind="stable")  # at_frame's order: ids sorted
-                    self.frames.append((ids[order], uv[order]))
+                    _, f, ids, uv, rig = msg
+                    # the matched cameras first: a read's fast path (wait) sees the frame when the
+                    # first camera's list has it, without the lock
+                    for k, (i_k, uv_k) in reversed(list(enumerate([(ids, uv), *rig]))):
+                        order = np.argsort(i_k, kind="stable")  # at_frame's order: ids sorted
+                        self.cameras[k].append((i_k[order], uv_k[order].reshape(-1, 2)))
                 elif kind == "warning":
                     self.warnings.append(msg[1:])
                 elif kind == "done":
@@ -183,15 +201,16 @@ class _Receiver:
                 raise self.error
             raise IndexError(f"frame {frame} of {self.n}")
 
-    def whole(self, frame_t_ns: np.ndarray) -> FeatureTracks:
-        """Every frame's tracks as one FeatureTracks at the dataset's frame times (built once,
-        when the last frame is tracked)."""
-        if self._whole is None:
+    def whole(self, frame_t_ns: np.ndarray, camera: int = 0) -> FeatureTracks:
+        """Every frame's tracks (of the rig's matched ``camera``) as one FeatureTracks at the
+        dataset's frame times (built once, when the last frame is tracked)."""
+        if camera not in self._whole:
             self.wait(self.n - 1)
-            fi = np.concatenate([np.full(len(ids), f) for f, (ids, _) in enumerate(self.frames)])
-            self._whole = FeatureTracks(frame_t_ns, fi, np.concatenate([ids for ids, _ in self.frames]),
-                                        np.concatenate([uv for _, uv in self.frames]).reshape(-1, 2))
-        return self._whole
+            frames = self.cameras[camera]
+            fi = np.concatenate([np.full(len(ids), f, np.int64) for f, (ids, _) in enumerate(frames)])
+            self._whole[camera] = FeatureTracks(frame_t_ns, fi, np.concatenate([ids for ids, _ in frames]),
+                                                np.concatenate([uv for _, uv in frames]).reshape(-1, 2))
+        return self._whole[camera]
 
     def finish(self) -> KltStats:
         """The tracker's stats, once it has sent them (after its last frame)."""
@@ -215,13 +234,19 @@ class StreamedTracks:
     ``frame_t_ns`` (every frame's time, known before tracking), ``at_frame`` and ``in_frames``
     as soon as their frames are tracked, everything else once all are."""
 
-    def __init__(self, receiver: _Receiver, frame_t_ns: np.ndarray, offset_ns: int = 0):
+    def __init__(self, receiver: _Receiver, frame_t_ns: np.ndarray, offset_ns: int = 0, camera: int = 0):
         self._r = receiver
         self.frame_t_ns = frame_t_ns + offset_ns
         self.frame_t_ns.setflags(write=False)
         self._offset_ns = offset_ns
         self._base_t_ns = frame_t_ns
+        self._camera = camera  # 0: the tracked camera's; k: the rig's k-th matched camera's
         self._whole: FeatureTracks | None = None
+
+    def camera(self, k: int) -> "StreamedTracks":
+        """The rig's k-th matched camera's observations (stream_dataset's ``matched``, from 1) on
+        this stream's frames and clock: as this view, each frame once it is tracked and matched."""
+        return StreamedTracks(self._r, self._base_t_ns, self._offset_ns, k)
 
     @property
     def n_frames(self) -> int:
@@ -234,7 +259,7 @@ class StreamedTracks:
         if not 0 <= i < self.n_frames:
             raise IndexError(f"frame {i} of {self.n_frames}")
         self._r.wait(i)
-        return self._r.frames[i]
+        return self._r.cameras[self._camera][i]
 
     def in_frames(self, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """FeatureTracks.in_frames, once the last of ``frames`` is tracked."""
@@ -243,7 +268,7 @@ class StreamedTracks:
             return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
         self._r.wait(int(frames.max()))
         order = np.argsort(frames, kind="stable")  # stored order: by frame
-        got = [self._r.frames[int(frames[k])] for k in order]
+        got = [self._r.cameras[self._camera][int(frames[k])] for k in order]
         tid = np.concatenate([ids for ids, _ in got])
         pos = np.concatenate([np.full(len(ids), k) for k, (ids, _) in zip(order, got)]).astype(np.int64)
         uv = np.concatenate([uv for _, uv in got]).reshape(-1, 2)
@@ -252,7 +277,7 @@ class StreamedTracks:
     def complete(self) -> FeatureTracks:
         """All the tracks (once the last frame is tracked), on this view's clock."""
         if self._whole is None:
-            self._whole = self._r.whole(self._base_t_ns).shifted(self._offset_ns * 1e-9)
+            self._whole = self._r.whole(self._base_t_ns, self._camera).shifted(self._offset_ns * 1e-9)
         return self._whole
 
     @property
@@ -274,7 +299,7 @@ class StreamedTracks:
         """FeatureTracks.shifted: the same stream, its frame times moved by ``offset_s`` [s]."""
         if offset_s == 0:
             return self
-        return StreamedTracks(self._r, self._base_t_ns, self._offset_ns + int(round(offset_s * 1e9)))
+        return StreamedTracks(self._r, self._base_t_ns, self._offset_ns + int(round(offset_s * 1e9)), self._camera)
 
     def close(self) -> None:
         """Stop the tracker if it is still running."""

@@ -62,6 +62,7 @@ class Dataset:
     imu_source: str = ""
     frames_source: str = ""
     rig: tuple = ()
+    rig_names: tuple = ()  # the rig's other cameras' names (cam1, ...), as ``rig``
 
     def shifted(self, offset_s: float) -> "Dataset":
         """The dataset with its camera times moved onto the IMU clock: t_imu = t_cam +

@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import gammaincinv
 
-from ...camera import undistort_points
+from ...camera import intrinsics_jacobian, undistort_points, with_intrinsics
 from ...config import MsckfConfig
 from ...geometry import skew, so3_exp, so3_log
 from ...rolling_shutter import body_motion, camera_motion, row_poses, row_times_s
@@ -56,8 +56,8 @@ from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, extrinsics_variances
 from ...standstill import imu_at_rest, tracks_at_rest
-from .measurement import (covariance_factor, feature_jacobians, gate_statistics, project_features, projected_jacobian,
-                          triangulate)
+from .measurement import (covariance_factor, feature_jacobians, gate_statistics, project_features, projected_intrinsics,
+                          projected_jacobian, triangulate)
 from .propagation import BA, BG, N_IMU, OUTPUT_ROWS, POS, TH, VEL, ImuPropagator, output_covariance
 
 # Frames whose observations the filter reads and undistorts at once (_ObservationBlocks).
@@ -139,6 +139,7 @@ class MsckfStats(BackendStats):
     slam_features: int = 0
     slam_updates: int = 0
     slam_rejected_chi2: int = 0
+    intrinsics: list = field(default_factory=list)
 
 
 def chi2_ppf(p: float, dof) -> np.ndarray:
@@ -163,7 +164,7 @@ class Msckf:
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
                  cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
                  extrinsics_sigma: tuple[float, float] | None = None, extrinsics_held: np.ndarray | None = None,
-                 rig: tuple = ()):
+                 rig: tuple = (), intrinsics_sigma: tuple[float, float] | None = None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
@@ -173,7 +174,7 @@ class Msckf:
         # k is one of the pose (R_W_C R_C0Ck, p_W_C + R_W_C p_C0Ck), the same algebra as a
         # rolling shutter's row (_jacobians)
         self.rig = tuple(rig)
-        self.cams = (camera,) + self.rig
+        self.cams = [camera, *self.rig]  # their intrinsics move when estimated (_correct)
         T0 = camera.T_B_C
         rel = [np.linalg.solve(T0, c.T_B_C) for c in self.cams]
         self._R_0k = np.array([np.eye(3)] + [T[:3, :3] for T in rel[1:]])
@@ -187,7 +188,15 @@ class Msckf:
         self.ext_sigma0 = extrinsics_sigma
         n_td = int(time_offset_sigma is not None)
         self.EXT = slice(N_IMU + n_td, N_IMU + n_td + 6) if extrinsics_sigma is not None else None
-        self.base = N_IMU + n_td + 6 * (extrinsics_sigma is not None)  # IMU (+ t_d, T_B_C): the SLAM features follow
+        # every camera's intrinsics [fx, fy, cx, cy, coeffs] in the state (docs/camera_model.md
+        # "Intrinsics online"): (first column, size) per camera, after the extrinsics
+        self.intr_sigma0 = intrinsics_sigma
+        self.INTR: list[tuple[int, int]] = []
+        o = N_IMU + n_td + 6 * (extrinsics_sigma is not None)
+        for c in (self.cams if intrinsics_sigma is not None else ()):
+            self.INTR.append((o, 4 + len(c.coeffs)))
+            o += 4 + len(c.coeffs)
+        self.base = o  # IMU (+ t_d, T_B_C, intrinsics): the SLAM features follow
         if state is not None and self.base > N_IMU and getattr(state, "core", N_IMU) != self.base:
             raise ValueError("this filter state has no calibration variables (time offset, extrinsics)")
         self.state = CovarianceState(self.base) if state is None else state
@@ -234,6 +243,9 @@ class Msckf:
                 P0[e:e + 6, :N_IMU] = cross.T
                 P0[e:e + 6, e:e + 6] = (np.diag(extrinsics_variances(*self.ext_sigma0)) if self.ext_held is None
                                         else self.ext_held)
+            for (o, d), c in zip(self.INTR, self.cams):  # the given intrinsics, uncorrelated with the seed
+                s_px, s_k = self.intr_sigma0
+                P0[np.arange(o, o + d), np.arange(o, o + d)] = np.r_[np.full(4, s_px), np.full(d - 4, s_k)] ** 2
         self.state.start(P0)
 
     @property
@@ -403,7 +415,11 @@ class Msckf:
             if extra is not None:
                 self._correct(self.state.linear_update(*extra, self.sigma))
             return
-        self._correct(self.state.vision_update(*gated, self.sigma, extra))
+        *gated, intr = gated
+        if intr is None:
+            self._correct(self.state.vision_update(*gated, self.sigma, extra))
+        else:
+            self._correct(self.state.vision_update(*gated, self.sigma, extra, intr=intr))
         self.stats.updates += 1
         self.stats.features_used += len(gated[0])
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
@@ -421,6 +437,8 @@ class Msckf:
         feats = [obs for _, obs in feats]
         mask, cl, uv, z, rows, cams = self._stack(feats)
         M = mask.shape[1]
+        if self.INTR:  # the rays through the intrinsics as they are now
+            z = self._undistorted(uv, mask, cams)
         bad = ~np.all(np.isfinite(z), axis=2) & mask      # rays at or beyond 90 degrees
         mask &= ~bad
         z[~mask] = 0.0
@@ -441,6 +459,7 @@ class Msckf:
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
             R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
             _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, rows, cams)
+        HI = self._intrinsics_rows(R_WC[sel], p_WC[sel], rows, cams, mask, p_f) if self.INTR else None
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
@@ -454,11 +473,16 @@ class Msckf:
         # gate_statistics), the clone positions counted from there (padding is masked out)
         firsts = [int(cl[g][mask[g]].min()) for g in groups]
         c0 = min(firsts)
-        F_cc = covariance_factor(self.state.covariance(slice(self.core + 6 * c0, None)))
+        gate_cols = slice(self.core + 6 * c0, None)
+        if HI is not None:  # the intrinsics' columns last: H0 is still zero before a feature's first clone
+            gate_cols = np.r_[np.arange(self.core + 6 * c0, self.dim), self._intrinsics_cols()]
+        F_cc = covariance_factor(self.state.covariance(gate_cols))
         for group, first in zip(groups, firsts):
             Mb = int(last[group].max())
             H0 = projected_jacobian(Hc[group, :Mb], Q[group, :2 * Mb], W[group, :, :Mb], cl[group, :Mb] - c0,
                                     len(self.clones) - c0, mask[group, :Mb])
+            if HI is not None:
+                H0 = np.concatenate([H0, projected_intrinsics(HI[group, :Mb], Q[group, :2 * Mb])], axis=2)
             maha[group] = gate_statistics(H0, r0[group, :2 * Mb], F_cc, self.sigma, 6 * (first - c0))
         gate = maha < self._chi2[2 * nobs - 3]
         self.stats.features_rejected_chi2 += int((~gate).sum())
@@ -467,7 +491,39 @@ class Msckf:
         if not gate.any():
             return None
         g = np.flatnonzero(gate)
-        return r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g]
+        intr = None if HI is None else (HI[g], Q[g], self._intrinsics_cols())
+        return r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], intr
+
+    # -- the intrinsics in the state (docs/camera_model.md "Intrinsics online") -----------------
+    def _intrinsics_cols(self) -> np.ndarray:
+        """The state columns of every camera's intrinsics, in camera order."""
+        return np.concatenate([np.arange(o, o + d) for o, d in self.INTR])
+
+    def _undistorted(self, uv: np.ndarray, mask: np.ndarray, cams) -> np.ndarray:
+        """Normalised rays (T, M, 2) of the raw pixels ``uv`` through each observation's camera
+        as now estimated (0 where padded)."""
+        z = np.zeros(uv.shape)
+        cams = np.zeros(mask.shape, np.int64) if cams is None else cams  # None: the first camera's
+        for k, cam in enumerate(self.cams):
+            sel = mask & (cams == k)
+            if sel.any():
+                z[sel] = undistort_points(cam, uv[sel])
+        return z
+
+    def _intrinsics_rows(self, R_WC, p_WC, rows, cams, mask, p_f) -> np.ndarray:
+        """d uv / d intrinsics (T, M, 2, d) of each observation, on its own camera's columns
+        (camera.intrinsics_jacobian at the point in its camera, the poses of _jacobians)."""
+        R_r, p_r = self._poses(R_WC, p_WC, rows)
+        p_C = np.einsum("tmji,tmj->tmi", R_r, p_f[:, None, :] - p_r)  # R_r^T (p_f - p_r)
+        HI = np.zeros(mask.shape + (2, sum(d for _, d in self.INTR)))
+        cams = np.zeros(mask.shape, np.int64) if cams is None else cams  # None: the first camera's
+        o = 0
+        for k, (cam, (_, d)) in enumerate(zip(self.cams, self.INTR)):
+            sel = mask & (cams == k)
+            if sel.any():
+                HI[sel, :, o:o + d] = intrinsics_jacobian(cam, p_C[sel])
+            o += d
+        return HI
 
     def _correct(self, dx: np.ndarray):
         """Apply the correction dx (EKF layout) to the nominal state and the clones."""
@@ -482,6 +538,10 @@ class Msckf:
             e = self.EXT.start
             self.R_BC = so3_exp(dx[e:e + 3]) @ self.R_BC
             self.p_BC = self.p_BC + dx[e + 3:e + 6]
+        for k, (o, d) in enumerate(self.INTR):
+            self.cams[k] = with_intrinsics(self.cams[k], dx[o:o + d])
+        if self.INTR:
+            self.cam = self.cams[0]
         if len(self.slam_f):
             self.slam_f = self.slam_f + dx[self.base:self.core].reshape(-1, 3)
         if len(self.clones):
@@ -601,6 +661,8 @@ class Msckf:
         if len(obs) < 3:
             return
         mask, cl, uv, z, rows, cams = self._stack([obs])
+        if self.INTR:
+            z = self._undistorted(uv, mask, cams)
         R_WC, p_WC = self.clones.R[cl], self.clones.p[cl]
         p_f, ok, rms = triangulate(*self._poses(R_WC, p_WC, rows), z, mask, self.sigma_norm)
         if not ok[0] or rms[0] > 3 * self.sigma_norm or np.linalg.norm(p_f[0] - p_WC[0, 0]) > self.cfg.max_range:
@@ -615,6 +677,10 @@ class Msckf:
         for i in range(M):
             j = pos[int(cl[0, i])]
             Hx[2 * i:2 * i + 2, 6 * j:6 * j + 6] = Hc[0, i]
+        if self.INTR:  # the intrinsics' columns too
+            HI = self._intrinsics_rows(R_WC, p_WC, rows, cams, mask, p_f)
+            Hx = np.concatenate([Hx, HI[0].reshape(2 * M, -1)], axis=1)
+            cols = np.r_[cols, self._intrinsics_cols()]
         Q, R1 = np.linalg.qr(Hf[0].reshape(2 * M, 3))
         # the position from the track alone, Cov = s^2 (R1^T R1)^-1: promoted only when its
         # largest sigma is below slam_max_rel_sigma of its distance (XYZ is nearly linear only
@@ -652,14 +718,19 @@ class Msckf:
         if self.cam.readout_s > 0:  # this frame's rows: the motion from the newest clone (observe's)
             dR, dp = self._row_motion[int(self.clones.cid[-1])]
             rows = (dR[at[ks]][:, None], dp[at[ks]][:, None])
-        r, Hc, Hf = self._jacobians(np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3)),
-                                    uv[at[ks]][:, None, :], np.ones((T, 1), bool), self.slam_f[ks], rows)
+        R_T, p_T = np.broadcast_to(R_c, (T, 1, 3, 3)), np.broadcast_to(p_c, (T, 1, 3))
+        one = np.ones((T, 1), bool)
+        r, Hc, Hf = self._jacobians(R_T, p_T, uv[at[ks]][:, None, :], one, self.slam_f[ks], rows)
         cc = self.core + 6 * (len(self.clones) - 1)
         cols_c = np.arange(cc, cc + 6)
         fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
-        # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6, batched
-        cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6))], axis=1)     # (T, 9)
-        Hi = np.concatenate([Hf[:, 0], Hc[:, 0]], axis=2)                          # (T, 2, 9)
+        # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6 (and the
+        # intrinsics'), batched
+        icols = self._intrinsics_cols() if self.INTR else np.zeros(0, np.int64)
+        HI = self._intrinsics_rows(R_T, p_T, rows, None, one, self.slam_f[ks])[:, 0] if self.INTR else None
+        cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6)), np.broadcast_to(icols, (T, len(icols)))],
+                              axis=1)                                               # (T, 9 + d)
+        Hi = np.concatenate([Hf[:, 0], Hc[:, 0]] + ([HI] if HI is not None else []), axis=2)  # (T, 2, 9 + d)
         P = self.state.covariance()
         S = Hi @ P[cols[:, :, None], cols[:, None, :]] @ np.swapaxes(Hi, 1, 2) + self.sigma ** 2 * np.eye(2)
         d2 = np.einsum("ti,ti->t", r[:, 0], np.linalg.solve(S, r[:, 0, :, None])[..., 0])
@@ -672,8 +743,9 @@ class Msckf:
         # H on [the good features' 3 columns each, the clone's 6]: block-diagonal in the features
         H = np.zeros((n, 2, n, 3))
         H[np.arange(n), :, np.arange(n)] = Hf[good, 0]
-        H = np.concatenate([H.reshape(2 * n, 3 * n), Hc[good, 0].reshape(2 * n, 6)], axis=1)
-        return (H, r[good, 0].reshape(-1), np.r_[fcols[good].ravel(), cols_c]), lost
+        H = np.concatenate([H.reshape(2 * n, 3 * n), Hc[good, 0].reshape(2 * n, 6)]
+                           + ([HI[good].reshape(2 * n, -1)] if HI is not None else []), axis=1)
+        return (H, r[good, 0].reshape(-1), np.r_[fcols[good].ravel(), cols_c, icols]), lost
 
     def _drop_slam(self, lost: np.ndarray) -> None:
         """Marginalise the SLAM features of the mask ``lost``."""
@@ -702,7 +774,8 @@ def single_blas_thread():
 
 def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
                extrinsics_sigma: tuple[float, float] | None = None,
-               extrinsics_held: np.ndarray | None = None) -> BackendOutput:
+               extrinsics_held: np.ndarray | None = None,
+               intrinsics_sigma: tuple[float, float] | None = None) -> BackendOutput:
     """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
     the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
     given): one state per camera frame at its capture time, with the covariance of [rotation,
@@ -710,9 +783,11 @@ def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigm
     remains in the frame times (prior sigma); ``extrinsics_sigma`` (rad, m): estimate the
     camera-IMU extrinsics from the camera's (prior sigmas); both reported in the stats;
     ``extrinsics_held`` (6, 6): instead, the extrinsics considered with this covariance and
-    never corrected (a Schmidt state; :func:`run_msckf`'s second pass)."""
+    never corrected (a Schmidt state; :func:`run_msckf`'s second pass); ``intrinsics_sigma``
+    (px, coefficient): every camera's intrinsics estimated (prior sigmas of fx, fy, cx, cy and of
+    each distortion coefficient)."""
     with single_blas_thread():
-        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma, extrinsics_held)
+        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma, extrinsics_held, intrinsics_sigma)
 
 
 def calibration_sigmas(inp: BackendInput) -> dict:
@@ -725,6 +800,8 @@ def calibration_sigmas(inp: BackendInput) -> dict:
         out["time_offset_sigma"] = inp.config.time_offset_sigma
     if camera is not None and camera.estimate_extrinsics:
         out["extrinsics_sigma"] = camera.extrinsics_sigmas
+    if camera is not None and camera.estimate_intrinsics:
+        out["intrinsics_sigma"] = (camera.intrinsics_sigma_px, camera.distortion_sigma)
     return out
 
 
@@ -786,6 +863,20 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
     return out
 
 
+def intrinsics_summary(f: Msckf, given: list) -> list[dict]:
+    """Per camera of the rig (the first first): its estimated intrinsics [fx, fy, cx, cy,
+    coeffs...] (``value``), their 1-sigma and the change from the ``given`` cameras'."""
+    from ...camera import intrinsics_vector
+    P = f.state.covariance()
+    out = []
+    for cam, g, (o, d) in zip(f.cams, given, f.INTR):
+        v = intrinsics_vector(cam)
+        names = {"radtan": ["k1", "k2", "p1", "p2", "k3"], "equidistant": ["k1", "k2", "k3", "k4"]}.get(cam.distortion, [])
+        out.append({"names": ["fx", "fy", "cx", "cy"] + names[:d - 4], "value": v.tolist(),
+                    "sigma": np.sqrt(np.diag(P)[o:o + d]).tolist(), "change": (v - intrinsics_vector(g)).tolist()})
+    return out
+
+
 class _ObservationBlocks:
     """Each frame's (ids, raw uv, undistorted z) for the filter, read and undistorted
     UNDISTORT_BLOCK_FRAMES frames at a time (tracks.in_frames): a call per frame cost 0.27 s
@@ -811,10 +902,10 @@ class _ObservationBlocks:
 
 
 def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma,
-         extrinsics_held) -> BackendOutput:
+         extrinsics_held, intrinsics_sigma=None) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma,
-              extrinsics_held, tuple(cam for cam, _ in inp.rig))
+              extrinsics_held, tuple(cam for cam, _ in inp.rig), intrinsics_sigma)
     f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
@@ -843,11 +934,12 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsi
     if f.td_sigma0 is not None:
         td = {"backend_correction": f.td, "backend_sigma": float(np.sqrt(f.state.covariance()[TD, TD]))}
     ext = extrinsics_summary(f, inp.camera.T_B_C) if f.EXT is not None else {}
+    intr = intrinsics_summary(f, [inp.camera] + [cam for cam, _ in inp.rig]) if f.INTR else []
     stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
-                       extrinsics=ext,
+                       extrinsics=ext, intrinsics=intr,
                        slam_features=s.slam_promoted, slam_updates=s.slam_updates,
                        slam_rejected_chi2=s.slam_rejected_chi2, camera_updates=s.features_used + s.slam_updates)
     status = {tid: "rejected" for tid in s.rejected_ids} | {tid: "used" for tid in s.used_ids}

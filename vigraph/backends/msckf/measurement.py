@@ -183,3 +183,35 @@ def compress_information(Lam: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, 
     TH[:, used[piv]] = U
     rc = dtrtrs(U[:rank, :rank], eta[used][piv][:rank], lower=0, trans=1)[0]  # U_r^T rc = eta_r
     return TH, rc
+
+
+def intrinsics_information(Lam: np.ndarray, eta: np.ndarray, Hc: np.ndarray, W: np.ndarray, r0: np.ndarray,
+                           clone_pos: np.ndarray, mask: np.ndarray, n_clones: int, HI: np.ndarray,
+                           Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`information` (Lam (6 n, 6 n), eta) extended by the cameras' intrinsics columns:
+    H_I (T, M, 2, d) each observation's d uv / d intrinsics (zero where padded), projected as
+    H_X is, H0_I = H_I - Q V with V = Q^T H_I (T, 3, d). With H0_X = H_X - Q W:
+
+        H0_I^T H0_I = H_I^T H_I - V^T V,   H0_X^T H0_I = H_X^T H_I - W^T V,   H0_I^T r0 = H_I^T r0
+
+    (Q^T Q = I); returns the (6 n + d) square information over [clones, intrinsics] and its
+    vector."""
+    T, M = clone_pos.shape
+    d = HI.shape[3]
+    n6 = 6 * n_clones
+    HIs = HI.reshape(T, 2 * M, d)
+    V = np.einsum("tri,trd->tid", Q, HIs)
+    L_ii = np.einsum("trd,tre->de", HIs, HIs) - np.einsum("tid,tie->de", V, V)
+    L_ci = np.zeros((n_clones, 6, d))
+    np.add.at(L_ci, clone_pos[mask], np.einsum("tmak,tmad->tmkd", Hc, HI)[mask])
+    L_ci = L_ci.reshape(n6, d) - np.einsum("tik,tid->kd", dense_w(W, clone_pos, mask, n_clones), V)
+    out = np.zeros((n6 + d, n6 + d))
+    out[:n6, :n6], out[:n6, n6:], out[n6:, :n6], out[n6:, n6:] = Lam, L_ci, L_ci.T, L_ii
+    return out, np.r_[eta, np.einsum("trd,tr->d", HIs, r0)]
+
+
+def projected_intrinsics(HI: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """H0_I = H_I - Q Q^T H_I (T, 2M, d) of each feature (intrinsics_information's)."""
+    T, M, _, d = HI.shape
+    HIs = HI.reshape(T, 2 * M, d)
+    return HIs - Q @ (np.swapaxes(Q, 1, 2) @ HIs)

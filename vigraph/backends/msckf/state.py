@@ -23,7 +23,7 @@ import numpy as np
 from scipy.linalg.blas import dtrsm
 from scipy.linalg.lapack import dtrtrs
 
-from .measurement import compress_information, information
+from .measurement import compress_information, information, intrinsics_information
 from .propagation import N_IMU
 
 
@@ -155,16 +155,22 @@ class CovarianceState:
         dx[c] = 0.0
         return dx
 
-    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
+    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None, intr=None) -> np.ndarray:
         """The update with the gated features (measurement.py's arrays): their projected
         information (eq. 25-30), compressed, and the EKF update (linear_update) on the clones
         seen; ``extra`` rows (H, r, state columns; noise ``sigma``) stacked onto the compressed
-        ones (the SLAM features' of the same frame)."""
+        ones (the SLAM features' of the same frame); ``intr``: (H_I (T, M, 2, d), Q, the d state
+        columns) the cameras' intrinsics in the measurement (measurement.intrinsics_information)."""
         n_clones = (self.dim - self.core) // 6
         Lam, eta = information(Hc, W, r0, cl, mask, n_clones)
+        state_cols = self.core + np.arange(6 * n_clones)
+        if intr is not None:
+            HI, Q, icols = intr
+            Lam, eta = intrinsics_information(Lam, eta, Hc, W, r0, cl, mask, n_clones, HI, Q)
+            state_cols = np.r_[state_cols, icols]
         Hs, rr = compress_information(Lam, eta)
         used = np.flatnonzero(np.any(Hs != 0, axis=0))  # the clones seen (IMU columns are zero)
-        H, rr, cols = Hs[:, used], rr, self.core + used
+        H, rr, cols = Hs[:, used], rr, state_cols[used]
         if extra is not None:
             He, re, ce = extra
             allc = np.union1d(cols, ce)
