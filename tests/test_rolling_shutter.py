@@ -305,3 +305,32 @@ def test_the_clock_test_does_not_read_the_readout_as_an_offset(tmp_path):
     assert clock["tested"] is not None and np.isfinite(clock["tested"])
     assert abs(clock["tested"]) < max(3 * clock["tested_sigma"], 1e-3)
     assert "synchronised" in clock["mode"]
+
+
+def test_a_readout_given_30_percent_wrong_is_recovered_online(tmp_path):
+    """camera.estimate_readout: a 14.4 ms readout given as 18.7 ms (30% long) is recovered by the
+    MSCKF passes (measured on this circle: -0.38%, sigma 1.4%; the issue asks 5%), and the run
+    from it is the true readout's (0.0292 against 0.0291 m; 0.045 m with the wrong one)."""
+    import dataclasses
+
+    from vigraph.config import RunConfig, SimConfig, with_values
+    from vigraph.eval import evaluate
+    from vigraph.frontends.sim import simulate, write_dataset
+    from vigraph.io.dataset import read_dataset
+    from vigraph.pipeline import run
+    res = simulate("msckf-circle", with_values(SimConfig(duration=30.0), {"camera.line_delay_us": 30.0}), seed=3)
+    write_dataset(res, tmp_path / "ds")
+    ds = read_dataset(tmp_path / "ds", warn=False)
+    true = ds.camera.readout_s
+    bad = dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, readout_s=1.3 * true))
+
+    def ate(data, estimate):
+        r = run(data, with_values(RunConfig(), {"backend": "msckf", "camera.estimate_readout": estimate}))
+        return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
+    given, _ = ate(ds, False)
+    wrong, _ = ate(bad, False)
+    fixed, r = ate(bad, True)
+    found = r.summary["estimated_calibration"]["cam0"]["readout_s"]
+    assert abs(found["value"] - true) < 0.05 * true, (found, true)
+    assert found["sigma"] < 0.05 * true
+    assert wrong > 1.3 * given and fixed < 1.15 * given, (given, wrong, fixed)

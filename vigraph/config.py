@@ -671,7 +671,10 @@ class CameraRunConfig(_Section):
     camera's fx, fy, cx, cy and distortion coefficients in the MSCKF's state (OpenVINS's
     calib_cam_intrinsics; docs/camera_model.md "Intrinsics online"), with prior sigmas
     ``intrinsics_sigma_px`` (fx, fy, cx, cy) and ``distortion_sigma`` (each coefficient);
-    summary.json estimated_calibration.<camera>.intrinsics."""
+    summary.json estimated_calibration.<camera>.intrinsics. ``estimate_readout``: every
+    rolling-shutter camera's readout in the MSCKF's state (prior sigma ``readout_sigma_ms``;
+    .<camera>.readout_s). Either runs MSCKF passes before the run, whose estimate every back-end
+    then takes (docs/camera_model.md)."""
 
     time_offset_s: Optional[float] = None
     readout_s: Optional[NonNegative] = None
@@ -685,6 +688,8 @@ class CameraRunConfig(_Section):
     estimate_intrinsics: bool = False
     intrinsics_sigma_px: Positive = 5.0
     distortion_sigma: Positive = 0.02
+    estimate_readout: bool = False
+    readout_sigma_ms: Positive = 10.0
 
     @property
     def extrinsics_sigmas(self) -> tuple[float, float]:

@@ -277,30 +277,39 @@ def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
     smart factors hold a camera's calibration fixed). Returns (the input, summary.json's
     ``intrinsics_pass`` or None, the init the seed comes from)."""
     c = cfg.camera
-    if not c.estimate_intrinsics or cfg.backend == "imu-only":
+    readout = c.estimate_readout and any(cam.readout_s > 0 for cam in [inp.camera] + [cam for cam, _ in inp.rig])
+    if not (c.estimate_intrinsics or readout) or cfg.backend == "imu-only":
         return inp, None, init
     from .camera import intrinsics_vector, with_intrinsics
-    plain = dataclasses.replace(c, estimate_intrinsics=True, estimate_extrinsics=False, estimate_time_offset=False)
+    plain = dataclasses.replace(c, estimate_extrinsics=False, estimate_time_offset=False)
     sections = dict(inp.sections)
     if "camera" in sections:  # the back-end takes them as given now
-        sections["camera"] = dataclasses.replace(sections["camera"], estimate_intrinsics=False)
+        sections["camera"] = dataclasses.replace(sections["camera"], estimate_intrinsics=False, estimate_readout=False)
     out, info = inp, {"passes": 0, "seed": "as solved (at rest: the seed does not use the camera)"}
+    first = [inp.camera] + [cam for cam, _ in inp.rig]  # the calibration given
     for _ in range(INTRINSICS_PASSES):
         try:
-            found = msckf_pass(out, cfg, plain).stats.summary()["intrinsics"]
+            stats = msckf_pass(out, cfg, plain).stats.summary()
         except VigraphError as e:
             if info["passes"] == 0:
-                warnings.warn(f"camera.estimate_intrinsics: the intrinsics pass failed ({e}); the calibration's "
-                              f"are used", VigraphWarning, stacklevel=2)
+                warnings.warn(f"camera.estimate_intrinsics / estimate_readout: the calibration pass failed ({e}); "
+                              f"the calibration's values are used", VigraphWarning, stacklevel=2)
                 return inp, {"failed": str(e)}, init
             break
-        given = [out.camera] + [cam for cam, _ in out.rig]
-        cams = [with_intrinsics(g, np.array(e["value"]) - intrinsics_vector(g)) for g, e in zip(given, found)]
+        cams = [out.camera] + [cam for cam, _ in out.rig]
+        found = stats.get("intrinsics") or []
+        cams = [with_intrinsics(g, np.array(e["value"]) - intrinsics_vector(g)) for g, e in zip(cams, found)] + \
+            cams[len(found):]
+        for e in stats.get("readout") or []:
+            cams[e["camera"]] = dataclasses.replace(cams[e["camera"]], readout_s=e["value"])
         out = dataclasses.replace(out, camera=cams[0], rig=tuple((cam, tr) for cam, (_, tr) in zip(cams[1:], out.rig)),
                                   sections=sections)
-        first = [inp.camera] + [cam for cam, _ in inp.rig]  # the change from the calibration given
-        found = [{**e, "change": (np.array(e["value"]) - intrinsics_vector(g)).tolist()} for e, g in zip(found, first)]
-        info.update(cameras=found, passes=info["passes"] + 1)
+        if found:
+            info["cameras"] = [{**e, "change": (np.array(e["value"]) - intrinsics_vector(g)).tolist()}
+                               for e, g in zip(found, first)]
+        if stats.get("readout"):
+            info["readout"] = [{**e, "change": e["value"] - first[e["camera"]].readout_s} for e in stats["readout"]]
+        info["passes"] += 1
         if init.branch != "standstill":
             again = solve_again(out, cfg)
             info["seed"] = "the closed form solved again at these intrinsics" if again.ok else (
@@ -766,6 +775,9 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
         names = [cfg.first_camera, *(ds.rig_names or [f"camera{k}" for k in range(1, len(inp.rig) + 1)])]
         for name, found in zip(names, intrinsics.get("cameras", [])):
             summary["estimated_calibration"].setdefault(name, {})["intrinsics"] = found
+        for e in intrinsics.get("readout", []):
+            summary["estimated_calibration"].setdefault(names[e["camera"]], {})["readout_s"] = {
+                "value": e["value"], "sigma": e["sigma"], "change": e["change"]}
     if loops is not None:
         summary["loops"] = loops.summary()
     summary.update(extra)

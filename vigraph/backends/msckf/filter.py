@@ -140,6 +140,7 @@ class MsckfStats(BackendStats):
     slam_updates: int = 0
     slam_rejected_chi2: int = 0
     intrinsics: list = field(default_factory=list)
+    readout: list = field(default_factory=list)
 
 
 def chi2_ppf(p: float, dof) -> np.ndarray:
@@ -164,7 +165,8 @@ class Msckf:
     def __init__(self, imu: ImuSamples, noise: ImuNoise, camera: CameraModel, gravity: float,
                  cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
                  extrinsics_sigma: tuple[float, float] | None = None, extrinsics_held: np.ndarray | None = None,
-                 rig: tuple = (), intrinsics_sigma: tuple[float, float] | None = None):
+                 rig: tuple = (), intrinsics_sigma: tuple[float, float] | None = None,
+                 readout_sigma: float | None = None):
         self.cfg = cfg
         self.cam = camera
         self.R_BC = camera.T_B_C[:3, :3]
@@ -196,7 +198,18 @@ class Msckf:
         for c in (self.cams if intrinsics_sigma is not None else ()):
             self.INTR.append((o, 4 + len(c.coeffs)))
             o += 4 + len(c.coeffs)
-        self.base = o  # IMU (+ t_d, T_B_C, intrinsics): the SLAM features follow
+        # each rolling-shutter camera's readout [s] in the state (docs/camera_model.md "Readout
+        # online"): (state column, camera index); the clones' twists and the readout each row
+        # motion was computed with give its Jacobian and the residual's first-order correction
+        self.ro_sigma0 = readout_sigma
+        self.RO: list[tuple[int, int]] = []
+        for k, c in enumerate(self.cams if readout_sigma is not None else ()):
+            if c.readout_s > 0:
+                self.RO.append((o, k))
+                o += 1
+        self._twist: dict[int, np.ndarray] = {}
+        self._readout_at: dict = {}
+        self.base = o  # IMU (+ t_d, T_B_C, intrinsics, readouts): the SLAM features follow
         if state is not None and self.base > N_IMU and getattr(state, "core", N_IMU) != self.base:
             raise ValueError("this filter state has no calibration variables (time offset, extrinsics)")
         self.state = CovarianceState(self.base) if state is None else state
@@ -246,6 +259,8 @@ class Msckf:
             for (o, d), c in zip(self.INTR, self.cams):  # the given intrinsics, uncorrelated with the seed
                 s_px, s_k = self.intr_sigma0
                 P0[np.arange(o, o + d), np.arange(o, o + d)] = np.r_[np.full(4, s_px), np.full(d - 4, s_k)] ** 2
+            for col, _ in self.RO:
+                P0[col, col] = self.ro_sigma0 ** 2
         self.state.start(P0)
 
     @property
@@ -295,6 +310,9 @@ class Msckf:
             J[0:3, e:e + 3] = self.R
             J[3:6, e + 3:e + 6] = self.R
         self.state.augment(J)
+        if self.RO:  # the clone's twist [w_W, velocity of the first camera's centre]: a row's motion
+            w_W = self.R @ (self.prop.gyro_at(self.t) - self.b_g)
+            self._twist[self._next_cid] = np.r_[w_W, self.v + np.cross(w_W, self.R @ self.p_BC)]
         self.clones.append(self._next_cid, R_WC, p_WC)
         self._next_cid += 1
 
@@ -311,6 +329,7 @@ class Msckf:
         if self.cam.readout_s > 0:  # the camera's motion to each row's time, kept by clone; an
             # observation carries its row in it
             self._row_motion[cid] = self.row_motion(uv)
+            self._readout_at[(cid, 0)] = self.cam.readout_s
             obs = np.hstack([obs, np.arange(len(uv))[:, None]])
         parts = [(ids, obs)]
         if self.rig:  # [.., row or -1, camera index]; a rolling-shutter camera's rows kept by (clone, camera)
@@ -322,6 +341,7 @@ class Msckf:
                 o = np.hstack([uv_k, z_k])
                 if self.cams[k].readout_s > 0:
                     self._row_motion[(cid, k)] = self.row_motion(uv_k, k)
+                    self._readout_at[(cid, k)] = self.cams[k].readout_s
                     o = np.hstack([o, np.arange(len(uv_k))[:, None]])
                 parts.append((i_k, tagged(o, k)))
         for ids_k, obs_k in parts:
@@ -459,7 +479,10 @@ class Msckf:
         if self.cfg.fej and self.cfg.fej_measurement:  # Jacobians at the first estimates, residual kept (module docstring)
             R_fe, p_fe = self.clones.R_fe[cl], self.clones.p_fe[cl]
             _, Hc, Hf = self._jacobians(R_fe, p_fe, uv, mask, p_f, rows, cams)
-        HI = self._intrinsics_rows(R_WC[sel], p_WC[sel], rows, cams, mask, p_f) if self.INTR else None
+        HI = None
+        if self.INTR or self.RO:  # the calibration's columns: intrinsics, readouts
+            HI, shift = self._calibration_rows(R_WC[sel], p_WC[sel], rows, cams, mask, p_f, Hc, uv, cl)
+            r = r - shift  # the rows' motion was computed at an earlier readout: to first order
         r0, Q, W = project_features(r, Hc, Hf)
         # chi-square gate per feature: 2 m - 3 degrees of freedom (padded rows are zero and
         # the projector's 3 redundant directions carry no residual); S on each feature's own
@@ -475,7 +498,7 @@ class Msckf:
         c0 = min(firsts)
         gate_cols = slice(self.core + 6 * c0, None)
         if HI is not None:  # the intrinsics' columns last: H0 is still zero before a feature's first clone
-            gate_cols = np.r_[np.arange(self.core + 6 * c0, self.dim), self._intrinsics_cols()]
+            gate_cols = np.r_[np.arange(self.core + 6 * c0, self.dim), self._calibration_cols()]
         F_cc = covariance_factor(self.state.covariance(gate_cols))
         for group, first in zip(groups, firsts):
             Mb = int(last[group].max())
@@ -491,13 +514,47 @@ class Msckf:
         if not gate.any():
             return None
         g = np.flatnonzero(gate)
-        intr = None if HI is None else (HI[g], Q[g], self._intrinsics_cols())
+        intr = None if HI is None else (HI[g], Q[g], self._calibration_cols())
         return r[g], Hc[g], Hf[g], r0[g], W[g], cl[g], mask[g], intr
 
     # -- the intrinsics in the state (docs/camera_model.md "Intrinsics online") -----------------
-    def _intrinsics_cols(self) -> np.ndarray:
-        """The state columns of every camera's intrinsics, in camera order."""
-        return np.concatenate([np.arange(o, o + d) for o, d in self.INTR])
+    def _calibration_cols(self) -> np.ndarray:
+        """The state columns of every camera's intrinsics, in camera order, then the readouts'."""
+        return np.concatenate([np.arange(o, o + d) for o, d in self.INTR] + [np.array([c for c, _ in self.RO], int)])
+
+    def _calibration_rows(self, R_WC, p_WC, rows, cams, mask, p_f, Hc, uv, cl) -> tuple[np.ndarray, np.ndarray]:
+        """(d uv / d [intrinsics, readouts] (T, M, 2, d) on :meth:`_calibration_cols`, the residual's
+        correction (T, M, 2)): the intrinsics' rows (:meth:`_intrinsics_rows`) and the readouts'
+        (:meth:`_readout_rows`)."""
+        parts, shift = [], np.zeros(mask.shape + (2,))
+        if self.INTR:
+            parts.append(self._intrinsics_rows(R_WC, p_WC, rows, cams, mask, p_f))
+        if self.RO:
+            H_ro, shift = self._readout_rows(Hc, uv, cl, cams, mask)
+            parts.append(H_ro)
+        return np.concatenate(parts, axis=3), shift
+
+    def _readout_rows(self, Hc, uv, cl, cams, mask) -> tuple[np.ndarray, np.ndarray]:
+        """d uv / d readout (T, M, 2, n) of each rolling-shutter camera's observations: the row's
+        pose is the clone's moved by its twist over v / (height - 1) of the readout, so
+        H = Hc [w_W; v_C] v / (height - 1) (Hc about the clone); and the residual's correction
+        H (readout - readout_0) for row motions computed at readout_0 (docs/camera_model.md)."""
+        H = np.zeros(mask.shape + (2, len(self.RO)))
+        shift = np.zeros(mask.shape + (2,))
+        cids = self.clones.cid[cl]
+        kk = np.zeros(mask.shape, np.int64) if cams is None else cams
+        for j, (_, k) in enumerate(self.RO):
+            cam = self.cams[k]
+            sel = mask & (kk == k)
+            if not sel.any():
+                continue
+            tw = np.array([self._twist[int(c)] for c in cids[sel]])
+            frac = np.clip(uv[sel][:, 1], 0.0, cam.height - 1) / (cam.height - 1)
+            h = np.einsum("sak,sk->sa", Hc[sel], tw) * frac[:, None]
+            H[sel, :, j] = h
+            l0 = np.array([self._readout_at[(int(c), k)] for c in cids[sel]])
+            shift[sel] = h * (cam.readout_s - l0)[:, None]
+        return H, shift
 
     def _undistorted(self, uv: np.ndarray, mask: np.ndarray, cams) -> np.ndarray:
         """Normalised rays (T, M, 2) of the raw pixels ``uv`` through each observation's camera
@@ -540,7 +597,10 @@ class Msckf:
             self.p_BC = self.p_BC + dx[e + 3:e + 6]
         for k, (o, d) in enumerate(self.INTR):
             self.cams[k] = with_intrinsics(self.cams[k], dx[o:o + d])
-        if self.INTR:
+        for col, k in self.RO:  # (a readout stays positive: its rows' times)
+            self.cams[k] = dataclasses.replace(self.cams[k], readout_s=max(self.cams[k].readout_s + float(dx[col]),
+                                                                           1e-6))
+        if self.INTR or self.RO:
             self.cam = self.cams[0]
         if len(self.slam_f):
             self.slam_f = self.slam_f + dx[self.base:self.core].reshape(-1, 3)
@@ -554,6 +614,10 @@ class Msckf:
         self.clones.remove(positions)
         for key in [key for key in self._row_motion if (key[0] if isinstance(key, tuple) else key) in gone]:
             del self._row_motion[key]
+        for key in [key for key in self._readout_at if key[0] in gone]:
+            del self._readout_at[key]
+        for c in gone:
+            self._twist.pop(c, None)
         for tid in list(self.tracks):
             obs = [o for o in self.tracks[tid] if o[0] not in gone]
             if obs:
@@ -677,10 +741,11 @@ class Msckf:
         for i in range(M):
             j = pos[int(cl[0, i])]
             Hx[2 * i:2 * i + 2, 6 * j:6 * j + 6] = Hc[0, i]
-        if self.INTR:  # the intrinsics' columns too
-            HI = self._intrinsics_rows(R_WC, p_WC, rows, cams, mask, p_f)
+        if self.INTR or self.RO:  # the calibration's columns too
+            HI, shift = self._calibration_rows(R_WC, p_WC, rows, cams, mask, p_f, Hc, uv, cl)
+            r = r - shift
             Hx = np.concatenate([Hx, HI[0].reshape(2 * M, -1)], axis=1)
-            cols = np.r_[cols, self._intrinsics_cols()]
+            cols = np.r_[cols, self._calibration_cols()]
         Q, R1 = np.linalg.qr(Hf[0].reshape(2 * M, 3))
         # the position from the track alone, Cov = s^2 (R1^T R1)^-1: promoted only when its
         # largest sigma is below slam_max_rel_sigma of its distance (XYZ is nearly linear only
@@ -726,8 +791,13 @@ class Msckf:
         fcols = self.base + 3 * ks[:, None] + np.arange(3)                          # (T, 3)
         # each feature's 2 x 2 innovation covariance on its 3 columns and the clone's 6 (and the
         # intrinsics'), batched
-        icols = self._intrinsics_cols() if self.INTR else np.zeros(0, np.int64)
-        HI = self._intrinsics_rows(R_T, p_T, rows, None, one, self.slam_f[ks])[:, 0] if self.INTR else None
+        calib = bool(self.INTR or self.RO)
+        icols = self._calibration_cols() if calib else np.zeros(0, np.int64)
+        HI = None
+        if calib:  # this frame's rows were computed at the current readout: no correction
+            newest = np.full((T, 1), len(self.clones) - 1)
+            HI = self._calibration_rows(R_T, p_T, rows, None, one, self.slam_f[ks], Hc, uv[at[ks]][:, None, :],
+                                        newest)[0][:, 0]
         cols = np.concatenate([fcols, np.broadcast_to(cols_c, (T, 6)), np.broadcast_to(icols, (T, len(icols)))],
                               axis=1)                                               # (T, 9 + d)
         Hi = np.concatenate([Hf[:, 0], Hc[:, 0]] + ([HI] if HI is not None else []), axis=2)  # (T, 2, 9 + d)
@@ -775,7 +845,8 @@ def single_blas_thread():
 def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigma: float | None = None,
                extrinsics_sigma: tuple[float, float] | None = None,
                extrinsics_held: np.ndarray | None = None,
-               intrinsics_sigma: tuple[float, float] | None = None) -> BackendOutput:
+               intrinsics_sigma: tuple[float, float] | None = None,
+               readout_sigma: float | None = None) -> BackendOutput:
     """The filter loop from ``inp.first_frame`` (the seed's time) to ``inp.last_frame`` with
     the MSCKF settings ``cfg`` and the uncertainty in ``state`` (a CovarianceState unless
     given): one state per camera frame at its capture time, with the covariance of [rotation,
@@ -785,9 +856,11 @@ def run_filter(inp: BackendInput, cfg: MsckfConfig, state=None, time_offset_sigm
     ``extrinsics_held`` (6, 6): instead, the extrinsics considered with this covariance and
     never corrected (a Schmidt state; :func:`run_msckf`'s second pass); ``intrinsics_sigma``
     (px, coefficient): every camera's intrinsics estimated (prior sigmas of fx, fy, cx, cy and of
-    each distortion coefficient)."""
+    each distortion coefficient); ``readout_sigma`` [s]: every rolling-shutter camera's readout
+    estimated."""
     with single_blas_thread():
-        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma, extrinsics_held, intrinsics_sigma)
+        return _run(inp, cfg, state, time_offset_sigma, extrinsics_sigma, extrinsics_held, intrinsics_sigma,
+                    readout_sigma)
 
 
 def calibration_sigmas(inp: BackendInput) -> dict:
@@ -802,6 +875,8 @@ def calibration_sigmas(inp: BackendInput) -> dict:
         out["extrinsics_sigma"] = camera.extrinsics_sigmas
     if camera is not None and camera.estimate_intrinsics:
         out["intrinsics_sigma"] = (camera.intrinsics_sigma_px, camera.distortion_sigma)
+    if camera is not None and camera.estimate_readout:
+        out["readout_sigma"] = camera.readout_sigma_ms * 1e-3
     return out
 
 
@@ -902,10 +977,10 @@ class _ObservationBlocks:
 
 
 def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsics_sigma,
-         extrinsics_held, intrinsics_sigma=None) -> BackendOutput:
+         extrinsics_held, intrinsics_sigma=None, readout_sigma=None) -> BackendOutput:
     tracks, start_frame, last_frame = inp.tracks, inp.first_frame, inp.last_frame
     f = Msckf(inp.imu, inp.noise, inp.camera, inp.gravity, cfg, state, time_offset_sigma, extrinsics_sigma,
-              extrinsics_held, tuple(cam for cam, _ in inp.rig), intrinsics_sigma)
+              extrinsics_held, tuple(cam for cam, _ in inp.rig), intrinsics_sigma, readout_sigma)
     f.start(inp.seed)
     rows, windows = [], []
     frames = range(start_frame, last_frame + 1)
@@ -935,11 +1010,15 @@ def _run(inp: BackendInput, cfg: MsckfConfig, state, time_offset_sigma, extrinsi
         td = {"backend_correction": f.td, "backend_sigma": float(np.sqrt(f.state.covariance()[TD, TD]))}
     ext = extrinsics_summary(f, inp.camera.T_B_C) if f.EXT is not None else {}
     intr = intrinsics_summary(f, [inp.camera] + [cam for cam, _ in inp.rig]) if f.INTR else []
+    P_end = f.state.covariance()
+    readout = [{"camera": k, "value": f.cams[k].readout_s, "sigma": float(np.sqrt(P_end[col, col])),
+                "change": f.cams[k].readout_s - ([inp.camera] + [c for c, _ in inp.rig])[k].readout_s}
+               for col, k in f.RO]
     stats = MsckfStats(update_ms=tuple(s.update_ms), updates=s.updates, features_used=s.features_used,
                        features_rejected_chi2=s.features_rejected_chi2,
                        features_rejected_triangulation=s.features_rejected_triangulation,
                        zero_velocity_updates=s.zupts, filter_s=time.perf_counter() - started, time_offset_s=td,
-                       extrinsics=ext, intrinsics=intr,
+                       extrinsics=ext, intrinsics=intr, readout=readout,
                        slam_features=s.slam_promoted, slam_updates=s.slam_updates,
                        slam_rejected_chi2=s.slam_rejected_chi2, camera_updates=s.features_used + s.slam_updates)
     status = {tid: "rejected" for tid in s.rejected_ids} | {tid: "used" for tid in s.used_ids}
