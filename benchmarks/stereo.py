@@ -6,6 +6,11 @@ apart, `camera.cameras=2`) run on cam0 alone and on cam0 + cam1 by each back-end
 
     python benchmarks/stereo.py [--scenarios msckf-circle replay:V1_03_difficult] [--seeds 1 2 3]
         [--duration 30] [--preset clean|realistic] [--modes isam2 fixed-lag msckf msckf-pure graph-msckf]
+        [--render] [--keep DIR]
+
+``--render``: the rig's images rendered and the pipeline run on them (cam0 tracked, cam1 matched
+in the tracker's stream), its wall time the pipeline's; ``--keep DIR``: the simulated datasets
+written there and reused when they are (rendering 60 s of two cameras takes minutes).
 
 (a replay: the shared EuRoC ground truth of that sequence, ../shared/data/euroc/groundtruth.)
 """
@@ -59,17 +64,21 @@ def main():
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--preset", default="clean")
     ap.add_argument("--modes", nargs="*", default=["isam2"], choices=sorted(MODES))
+    ap.add_argument("--render", action="store_true", help="render the images and run from them")
+    ap.add_argument("--keep", default=None, help="a folder for the datasets, reused when present")
     args = ap.parse_args()
-    root = Path(tempfile.mkdtemp(prefix="stereo-bench-"))
+    root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="stereo-bench-"))
     print("| data | mode | seed | mono ATE [m] | stereo ATE [m] | stereo / mono | scale err mono / stereo [%] | "
           "real time mono / stereo [x] |")
     print("|---|---|---|---|---|---|---|---|")
     ratios = []
     for sc in args.scenarios:
         for seed in args.seeds:
-            cfg = with_values(SimConfig(duration=args.duration), {"preset": args.preset, "camera.cameras": 2})
-            d = root / f"{sc.replace(':', '_')}_{seed}"
-            write_dataset(simulate(scenario_of(sc), cfg, seed=seed), d)
+            cfg = with_values(SimConfig(duration=args.duration), {"preset": args.preset, "camera.cameras": 2,
+                                                                  "camera.render": args.render})
+            d = root / f"{sc.replace(':', '_')}_{seed}_{args.duration:g}s_{args.preset}{'_render' if args.render else ''}"
+            if not (d / "mav0").is_dir():
+                write_dataset(simulate(scenario_of(sc), cfg, seed=seed), d)
             for mode in args.modes:
                 mono, stereo = one(d, ["cam0"], mode), one(d, ["cam0", "cam1"], mode)
                 ratios.append(stereo["ate"] / mono["ate"])

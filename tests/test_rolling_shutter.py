@@ -324,8 +324,8 @@ def test_a_readout_given_30_percent_wrong_is_recovered_online(tmp_path):
     true = ds.camera.readout_s
     bad = dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, readout_s=1.3 * true))
 
-    def ate(data, estimate):
-        r = run(data, with_values(RunConfig(), {"backend": "msckf", "camera.estimate_readout": estimate}))
+    def ate(data, estimate, **keys):
+        r = run(data, with_values(RunConfig(), {"backend": "msckf", "camera.estimate_readout": estimate, **keys}))
         return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
     given, _ = ate(ds, False)
     wrong, _ = ate(bad, False)
@@ -334,3 +334,10 @@ def test_a_readout_given_30_percent_wrong_is_recovered_online(tmp_path):
     assert abs(found["value"] - true) < 0.05 * true, (found, true)
     assert found["sigma"] < 0.05 * true
     assert wrong > 1.3 * given and fixed < 1.15 * given, (given, wrong, fixed)
+    # with the clock estimated too the passes estimate both (a readout 30% long reads, on one
+    # window, as an offset of half its excess: on the V1_03 replay the window's search took
+    # -2.5 ms and the readout alone came out 23% off); the clock ends near 0
+    _, r = ate(bad, True, **{"camera.estimate_time_offset": True})
+    found = r.summary["estimated_calibration"]["cam0"]["readout_s"]
+    assert abs(found["value"] - true) < 0.05 * true, (found, true)
+    assert abs(r.summary["time_offset_s"]["total"]) < 1e-3, r.summary["time_offset_s"]

@@ -233,19 +233,26 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     info = {"refined_by_msckf": corr, "refined_sigma": sigma}
     if corr is None or sigma is None or sigma > REFINE_MAX_SIGMA_S or abs(corr) > cfg.camera.time_offset_search_s:
         return inp, {**info, "refined_by_msckf": None, "refinement": "not refined: the MSCKF's offset is not determined"}, init
-    tracks = inp.tracks.shifted(corr)
-    last = _last_covered(tracks, inp.imu, inp.last_frame)
+    moved = clock_moved(inp, corr)
     again = None
     if init is not None and init.branch != "standstill":
-        again = solve_again(inp, cfg, tracks=tracks)
+        again = solve_again(inp, cfg, tracks=moved.tracks)
     if again is not None and again.ok:
-        seed, init = seed_from_init(again), again
+        moved, init = dataclasses.replace(moved, seed=seed_from_init(again)), again
         info["seed"] = "the closed form solved again at the refined offset"
     else:
-        seed = dataclasses.replace(inp.seed, state=dataclasses.replace(
-            inp.seed.state, t_ns=int(tracks.frame_t_ns[inp.first_frame])))
         info["seed"] = "moved with its frame"
-    return dataclasses.replace(inp, tracks=tracks, seed=seed, last_frame=last), info, init
+    return moved, info, init
+
+
+def clock_moved(inp: BackendInput, corr: float) -> BackendInput:
+    """``inp`` with every camera's frame times moved by ``corr`` [s] (the first camera's tracks
+    and the rig's), the last frame the IMU still covers, and the seed moved with its frame."""
+    tracks = inp.tracks.shifted(corr)
+    seed = dataclasses.replace(inp.seed, state=dataclasses.replace(
+        inp.seed.state, t_ns=int(tracks.frame_t_ns[inp.first_frame])))
+    return dataclasses.replace(inp, tracks=tracks, rig=tuple((cam, tr.shifted(corr)) for cam, tr in inp.rig),
+                               seed=seed, last_frame=_last_covered(tracks, inp.imu, inp.last_frame))
 
 
 def msckf_pass(inp: BackendInput, cfg: RunConfig, camera, **changes):
@@ -281,7 +288,12 @@ def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
     if not (c.estimate_intrinsics or readout) or cfg.backend == "imu-only":
         return inp, None, init
     from .camera import intrinsics_vector, with_intrinsics
-    plain = dataclasses.replace(c, estimate_extrinsics=False, estimate_time_offset=False)
+    # a readout and a clock offset both move a frame's rows in time (the offset all alike, the
+    # readout by row): with the clock estimated the passes estimate it too - the automatic
+    # clock's window search alone took half of a readout given 30% long as an offset (-2.5 ms on
+    # the V1_03 replay) and the readout then came out 23% off
+    joint = bool(readout and c.estimate_time_offset)
+    plain = dataclasses.replace(c, estimate_extrinsics=False, estimate_time_offset=joint)
     sections = dict(inp.sections)
     if "camera" in sections:  # the back-end takes them as given now
         sections["camera"] = dataclasses.replace(sections["camera"], estimate_intrinsics=False, estimate_readout=False)
@@ -296,6 +308,13 @@ def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
                               f"the calibration's values are used", VigraphWarning, stacklevel=2)
                 return inp, {"failed": str(e)}, init
             break
+        if joint:
+            td = stats.get("time_offset_s", {})
+            corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
+            if corr is not None and sigma is not None and sigma <= REFINE_MAX_SIGMA_S \
+                    and abs(corr) <= c.time_offset_search_s:
+                out = clock_moved(out, corr)
+                info["clock_s"] = info.get("clock_s", 0.0) + corr
         cams = [out.camera] + [cam for cam, _ in out.rig]
         found = stats.get("intrinsics") or []
         cams = [with_intrinsics(g, np.array(e["value"]) - intrinsics_vector(g)) for g, e in zip(cams, found)] + \
@@ -732,6 +751,9 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     inp, intrinsics, init = calibrate_intrinsics(inp, cfg, init)
     if intrinsics is not None:
         timings["intrinsics_pass_s"] = time.perf_counter() - t
+        if intrinsics.get("clock_s"):  # the passes moved the clock: part of the total (time_offset_summary)
+            refined = dict(refined or {})
+            refined["refined_by_msckf"] = (refined.get("refined_by_msckf") or 0.0) + intrinsics["clock_s"]
     t = time.perf_counter()
     inp, warmup, init = calibrate_seed(inp, cfg, init)
     if warmup is not None:
