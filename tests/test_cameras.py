@@ -507,37 +507,50 @@ def circle_30s(tmp_path_factory):
     return d, res
 
 
+def _wrong_intrinsics(ds):
+    import dataclasses
+    cam = ds.camera
+    return dataclasses.replace(ds, camera=dataclasses.replace(cam, fx=cam.fx * 1.01, fy=cam.fy * 0.99, cx=cam.cx + 3,
+                                                              cy=cam.cy - 3))
+
+
+def _intrinsics_run(data, res, out=None, **keys):
+    from vigraph.config import RunConfig, with_values
+    from vigraph.eval import evaluate
+    from vigraph.pipeline import run
+    r = run(data, with_values(RunConfig(), {"backend": "msckf", **keys}), out_dir=out)
+    return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
+
+
 def test_intrinsics_given_wrong_are_recovered_online(circle_30s, tmp_path):
     """camera.estimate_intrinsics from a calibration with fx 1% long, fy 1% short, cx +3 px, cy
     -3 px (the issue's): the MSCKF passes recover them (measured on 30 s: 0.01-0.09% and
-    0.00-0.17 px; the sigmas ~0.06% / 0.1-0.3 px, so the bounds are 3-4 of them), the run from
-    them is near the true calibration's (1.02-1.08x measured) where the wrong one as given is 9x; summary.json's estimated_calibration holds them per camera, with sigmas."""
-    import dataclasses
+    0.00-0.17 px; the sigmas ~0.06% / 0.1-0.3 px, so the bounds are 3-4 of them); summary.json's
+    estimated_calibration holds them per camera, with sigmas."""
     import json
 
     from vigraph.camera import intrinsics_vector
-    from vigraph.config import RunConfig, with_values
-    from vigraph.eval import evaluate
     d, res = circle_30s
     ds = read_dataset(d, warn=False)
     cam = ds.camera
-    bad = dataclasses.replace(ds, camera=dataclasses.replace(cam, fx=cam.fx * 1.01, fy=cam.fy * 0.99, cx=cam.cx + 3,
-                                                             cy=cam.cy - 3))
-    from vigraph.pipeline import run
-
-    def ate(data, **keys):
-        r = run(data, with_values(RunConfig(), {"backend": "msckf", **keys}), out_dir=tmp_path / str(len(keys)),
-                overwrite=True)
-        return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
-    true, _ = ate(ds)
-    wrong, _ = ate(bad, t0=0.0)
-    fixed, r = ate(bad, **{"camera.estimate_intrinsics": True})
-    assert wrong > 3 * true, (wrong, true)
-    assert fixed < 1.5 * true, (fixed, true)
+    _, r = _intrinsics_run(_wrong_intrinsics(ds), res, tmp_path / "r", **{"camera.estimate_intrinsics": True})
     found = r.summary["estimated_calibration"]["cam0"]["intrinsics"]
     e = np.array(found["value"]) - intrinsics_vector(cam)
     assert abs(e[0] / cam.fx) < 0.002 and abs(e[1] / cam.fy) < 0.002, e
     assert np.all(np.abs(e[2:4]) < 0.6), e
     assert found["names"][:4] == ["fx", "fy", "cx", "cy"] and len(found["sigma"]) == len(found["value"])
-    on_disk = json.loads((r.out_dir / "summary.json").read_text())
+    on_disk = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert on_disk["intrinsics_pass"]["passes"] == 2
+
+
+@pytest.mark.slow
+def test_the_run_from_recovered_intrinsics_is_near_the_true_calibrations(circle_30s):
+    """The run from the intrinsics the passes found is near the true calibration's (1.02-1.08x
+    measured on this circle) where the wrong one as given is 9x."""
+    d, res = circle_30s
+    ds = read_dataset(d, warn=False)
+    true, _ = _intrinsics_run(ds, res)
+    wrong, _ = _intrinsics_run(_wrong_intrinsics(ds), res)
+    fixed, _ = _intrinsics_run(_wrong_intrinsics(ds), res, **{"camera.estimate_intrinsics": True})
+    assert wrong > 3 * true, (wrong, true)
+    assert fixed < 1.5 * true, (fixed, true)

@@ -307,37 +307,52 @@ def test_the_clock_test_does_not_read_the_readout_as_an_offset(tmp_path):
     assert "synchronised" in clock["mode"]
 
 
-def test_a_readout_given_30_percent_wrong_is_recovered_online(tmp_path):
-    """camera.estimate_readout: a 14.4 ms readout given as 18.7 ms (30% long) is recovered by the
-    MSCKF passes (measured on this circle: -0.38%, sigma 1.4%; the issue asks 5%), and the run
-    from it is the true readout's (0.0292 against 0.0291 m; 0.045 m with the wrong one)."""
+@pytest.fixture(scope="module")
+def readout_circle(tmp_path_factory):
+    """The circle (30 s, seed 3) with a 14.4 ms readout, and the same dataset with it given 30%
+    long (18.7 ms)."""
     import dataclasses
 
-    from vigraph.config import RunConfig, SimConfig, with_values
-    from vigraph.eval import evaluate
+    from vigraph.config import SimConfig, with_values
     from vigraph.frontends.sim import simulate, write_dataset
     from vigraph.io.dataset import read_dataset
-    from vigraph.pipeline import run
     res = simulate("msckf-circle", with_values(SimConfig(duration=30.0), {"camera.line_delay_us": 30.0}), seed=3)
-    write_dataset(res, tmp_path / "ds")
-    ds = read_dataset(tmp_path / "ds", warn=False)
-    true = ds.camera.readout_s
-    bad = dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, readout_s=1.3 * true))
+    d = tmp_path_factory.mktemp("readout") / "ds"
+    write_dataset(res, d)
+    ds = read_dataset(d, warn=False)
+    return res, ds, dataclasses.replace(ds, camera=dataclasses.replace(ds.camera, readout_s=1.3 * ds.camera.readout_s))
 
-    def ate(data, estimate, **keys):
-        r = run(data, with_values(RunConfig(), {"backend": "msckf", "camera.estimate_readout": estimate, **keys}))
-        return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
-    given, _ = ate(ds, False)
-    wrong, _ = ate(bad, False)
-    fixed, r = ate(bad, True)
+
+def _readout_run(data, res, estimate, **keys):
+    from vigraph.config import RunConfig, with_values
+    from vigraph.eval import evaluate
+    from vigraph.pipeline import run
+    r = run(data, with_values(RunConfig(), {"backend": "msckf", "camera.estimate_readout": estimate, **keys}))
+    return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
+
+
+@pytest.mark.parametrize("keys", [{}, {"camera.estimate_time_offset": True}])
+def test_a_readout_given_30_percent_wrong_is_recovered_online(readout_circle, keys):
+    """camera.estimate_readout: a 14.4 ms readout given as 18.7 ms (30% long) is recovered by the
+    MSCKF passes (measured on this circle: -0.38%, sigma 1.4%; the issue asks 5%). With the clock
+    estimated too the passes estimate both (a readout 30% long reads, on one window, as an offset
+    of half its excess: on the V1_03 replay the window's search took -2.5 ms and the readout
+    alone came out 23% off); the clock then ends near 0."""
+    res, ds, bad = readout_circle
+    true = ds.camera.readout_s
+    _, r = _readout_run(bad, res, True, **keys)
     found = r.summary["estimated_calibration"]["cam0"]["readout_s"]
     assert abs(found["value"] - true) < 0.05 * true, (found, true)
     assert found["sigma"] < 0.05 * true
-    assert wrong > 1.3 * given and fixed < 1.15 * given, (given, wrong, fixed)
-    # with the clock estimated too the passes estimate both (a readout 30% long reads, on one
-    # window, as an offset of half its excess: on the V1_03 replay the window's search took
-    # -2.5 ms and the readout alone came out 23% off); the clock ends near 0
-    _, r = ate(bad, True, **{"camera.estimate_time_offset": True})
-    found = r.summary["estimated_calibration"]["cam0"]["readout_s"]
-    assert abs(found["value"] - true) < 0.05 * true, (found, true)
     assert abs(r.summary["time_offset_s"]["total"]) < 1e-3, r.summary["time_offset_s"]
+
+
+@pytest.mark.slow
+def test_the_run_from_a_recovered_readout_is_the_true_readouts(readout_circle):
+    """The run from the readout the passes found is the true readout's (0.0292 against 0.0291 m
+    measured; 0.045 m with the wrong one as given)."""
+    res, ds, bad = readout_circle
+    given, _ = _readout_run(ds, res, False)
+    wrong, _ = _readout_run(bad, res, False)
+    fixed, _ = _readout_run(bad, res, True)
+    assert wrong > 1.3 * given and fixed < 1.15 * given, (given, wrong, fixed)
