@@ -432,8 +432,8 @@ def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: Init
     out: dict = {}
     ext = stats.get("extrinsics") or (stats.get("calibration") or {}).get("extrinsics")
     if cfg.camera.estimate_extrinsics and ext:
-        out[cfg.first_camera] = {"extrinsics": {k: ext[k] for k in ("T_B_C", "sigma_rot_deg", "sigma_pos_m", "change_deg",
-                                                                  "change_m") if k in ext}}
+        keys = ("T_B_C", "sigma_rot_deg", "sigma_pos_m", "change_deg", "change_m")
+        out[cfg.first_camera] = {"extrinsics": {k: ext[k] for k in keys if k in ext}}
     if clock.get("estimated_by_init") is not None or "backend_correction" in clock:
         sigma = clock.get("backend_sigma")
         if sigma is None and np.isfinite(search.time_offset_sigma_s):

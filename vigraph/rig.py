@@ -101,10 +101,11 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
              ) -> tuple[tuple, list[str], tuple[str, ...]]:
     """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
     for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
-    the first); notes; the names of the cameras in the rig) from the recording ``source``. A camera with neither, or none of whose
-    frames pairs with the first camera's, is refused; with ``optional`` (the cameras found, not
-    named: RunConfig.every_camera) it is left out with a note instead, as is one with images
-    only when the first camera has none to match from (``first_has_images``)."""
+    the first); notes; the names of the cameras in the rig) from the recording ``source``. A
+    camera with neither, or none of whose frames pairs with the first camera's, is refused; with
+    ``optional`` (the cameras found, not named: RunConfig.every_camera) it is left out with a
+    note instead, as is one with images only when the first camera has none to match from
+    (``first_has_images``)."""
     rig, notes, kept = [], [], []
     for name in names:
         try:

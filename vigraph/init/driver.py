@@ -133,7 +133,8 @@ class InitSearch:
 
 def search_time_offset(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, noise: ImuNoise,
                        cfg: InitConfig, start: int, span_s: float, gravity: float = STANDARD_GRAVITY,
-                       at_zero: InitResult | None = None, rig: tuple = ()) -> tuple[float, InitResult, tuple, bool, float]:
+                       at_zero: InitResult | None = None, rig: tuple = ()
+                       ) -> tuple[float, InitResult, tuple, bool, float]:
     """The camera-IMU time offset in [-span_s, span_s] [s] that best fits the window starting at
     frame ``start``: the refined closed form's weighted residual rho(d) at the frame times
     shifted by d is sqrt(noise^2 + (d * image motion)^2), so rho^2 is a parabola in d. It is

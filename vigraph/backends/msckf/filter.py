@@ -938,6 +938,10 @@ def extrinsics_summary(f: Msckf, given: np.ndarray) -> dict:
     return out
 
 
+# The distortion coefficients' names, in CameraModel.coeffs' order (vigraph/camera.py).
+COEFFICIENT_NAMES = {"radtan": ["k1", "k2", "p1", "p2", "k3"], "equidistant": ["k1", "k2", "k3", "k4"]}
+
+
 def intrinsics_summary(f: Msckf, given: list) -> list[dict]:
     """Per camera of the rig (the first first): its estimated intrinsics [fx, fy, cx, cy,
     coeffs...] (``value``), their 1-sigma and the change from the ``given`` cameras'."""
@@ -946,7 +950,7 @@ def intrinsics_summary(f: Msckf, given: list) -> list[dict]:
     out = []
     for cam, g, (o, d) in zip(f.cams, given, f.INTR):
         v = intrinsics_vector(cam)
-        names = {"radtan": ["k1", "k2", "p1", "p2", "k3"], "equidistant": ["k1", "k2", "k3", "k4"]}.get(cam.distortion, [])
+        names = COEFFICIENT_NAMES.get(cam.distortion, [])
         out.append({"names": ["fx", "fy", "cx", "cy"] + names[:d - 4], "value": v.tolist(),
                     "sigma": np.sqrt(np.diag(P)[o:o + d]).tolist(), "change": (v - intrinsics_vector(g)).tolist()})
     return out
