@@ -83,16 +83,23 @@ def random_features(rng, T, M, n):
     return Hc, Hf, r, cl, r0, Q, W, projected_jacobian(Hc, Q, W, cl, n)
 
 
+def stacked(Hc, Hf, cl, t: int, n: int):
+    """Feature t's stacked clone rows H_X (2M, 6 n) and the left null space A of its H_f
+    (eq. 25-26), formed in full: what the compact forms are tested against."""
+    M = cl.shape[1]
+    Hx = np.zeros((2 * M, 6 * n))
+    for m in range(M):
+        Hx[2 * m:2 * m + 2, 6 * cl[t, m]:6 * cl[t, m] + 6] = Hc[t, m]
+    Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
+    return Hx, Qc[:, 3:]
+
+
 def test_null_space_projection(rng):
     T, M, n = 4, 6, 8
     Hc, Hf, r, cl, r0, Q, W, H0 = random_features(rng, T, M, n)
     A_stack, r_stack = [], []
     for t in range(T):
-        Hx = np.zeros((2 * M, 6 * n))
-        for m in range(M):
-            Hx[2 * m:2 * m + 2, 6 * cl[t, m]:6 * cl[t, m] + 6] = Hc[t, m]
-        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
-        A = Qc[:, 3:]  # the left null space of eq. 25-26
+        Hx, A = stacked(Hc, Hf, cl, t, n)
         np.testing.assert_allclose(A.T @ Hf[t].reshape(2 * M, 3), 0, atol=1e-12)
         np.testing.assert_allclose(A.T @ A, np.eye(2 * M - 3), atol=1e-12)
         # the projector rows carry exactly A^T's information and residual term
@@ -127,11 +134,7 @@ def test_intrinsics_information_is_the_stacked_projection(rng):
     L2, e2 = intrinsics_information(Lam, eta, Hc, W, r0, cl, mask, n, HI, Q)
     rows, rhs = [], []
     for t in range(T):
-        Hx = np.zeros((2 * M, 6 * n))
-        for m in range(M):
-            Hx[2 * m:2 * m + 2, 6 * cl[t, m]:6 * cl[t, m] + 6] = Hc[t, m]
-        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
-        A = Qc[:, 3:]
+        Hx, A = stacked(Hc, Hf, cl, t, n)
         rows.append(A.T @ np.hstack([Hx, HI[t].reshape(2 * M, d)]))
         rhs.append(A.T @ r[t].reshape(-1))
     Hs, rs = np.vstack(rows), np.concatenate(rhs)
@@ -139,8 +142,7 @@ def test_intrinsics_information_is_the_stacked_projection(rng):
     np.testing.assert_allclose(e2, Hs.T @ rs, atol=1e-9)
     P0 = projected_intrinsics(HI, Q)
     for t in range(T):
-        Qc, _ = np.linalg.qr(Hf[t].reshape(2 * M, 3), mode="complete")
-        A = Qc[:, 3:]
+        _, A = stacked(Hc, Hf, cl, t, n)
         np.testing.assert_allclose(P0[t].T @ P0[t], HI[t].reshape(2 * M, d).T @ A @ A.T @ HI[t].reshape(2 * M, d),
                                    atol=1e-9)
 

@@ -229,9 +229,9 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     except VigraphError as e:
         return inp, {"refinement": f"not refined: the MSCKF pass failed ({e})"}, init
     td = out.stats.summary().get("time_offset_s", {})
-    corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
-    info = {"refined_by_msckf": corr, "refined_sigma": sigma}
-    if corr is None or sigma is None or sigma > REFINE_MAX_SIGMA_S or abs(corr) > cfg.camera.time_offset_search_s:
+    info = {"refined_by_msckf": td.get("backend_correction"), "refined_sigma": td.get("backend_sigma")}
+    corr = determined_correction(td, cfg)
+    if corr is None:
         return inp, {**info, "refined_by_msckf": None, "refinement": "not refined: the MSCKF's offset is not determined"}, init
     moved = clock_moved(inp, corr)
     again = None
@@ -243,6 +243,15 @@ def refine_time_offset(inp: BackendInput, cfg: RunConfig, init: InitResult | Non
     else:
         info["seed"] = "moved with its frame"
     return moved, info, init
+
+
+def determined_correction(td: dict, cfg: RunConfig) -> float | None:
+    """An MSCKF pass's clock correction (its stats' ``time_offset_s``) when it is determined: its
+    sigma below REFINE_MAX_SIGMA_S and the correction within the search span; else None."""
+    corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
+    if corr is None or sigma is None or sigma > REFINE_MAX_SIGMA_S or abs(corr) > cfg.camera.time_offset_search_s:
+        return None
+    return corr
 
 
 def clock_moved(inp: BackendInput, corr: float) -> BackendInput:
@@ -308,13 +317,10 @@ def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
                               f"the calibration's values are used", VigraphWarning, stacklevel=2)
                 return inp, {"failed": str(e)}, init
             break
-        if joint:
-            td = stats.get("time_offset_s", {})
-            corr, sigma = td.get("backend_correction"), td.get("backend_sigma")
-            if corr is not None and sigma is not None and sigma <= REFINE_MAX_SIGMA_S \
-                    and abs(corr) <= c.time_offset_search_s:
-                out = clock_moved(out, corr)
-                info["clock_s"] = info.get("clock_s", 0.0) + corr
+        corr = determined_correction(stats.get("time_offset_s", {}), cfg) if joint else None
+        if corr is not None:
+            out = clock_moved(out, corr)
+            info["clock_s"] = info.get("clock_s", 0.0) + corr
         cams = [out.camera] + [cam for cam, _ in out.rig]
         found = stats.get("intrinsics") or []
         cams = [with_intrinsics(g, np.array(e["value"]) - intrinsics_vector(g)) for g, e in zip(cams, found)] + \
@@ -331,8 +337,8 @@ def calibrate_intrinsics(inp: BackendInput, cfg: RunConfig, init: InitResult
         info["passes"] += 1
         if init.branch != "standstill":
             again = solve_again(out, cfg)
-            info["seed"] = "the closed form solved again at these intrinsics" if again.ok else (
-                f"as solved at the given intrinsics: the window fails at these ({again.status})")
+            info["seed"] = "the closed form solved again at this calibration" if again.ok else (
+                f"as solved before: the window fails at this calibration ({again.status})")
             if again.ok:
                 out, init = dataclasses.replace(out, seed=seed_from_init(again)), again
     return out, info, init
@@ -421,12 +427,15 @@ def time_offset_summary(applied: float, search: InitSearch, cfg: RunConfig, back
     return {"applied": applied, "estimated_by_init": init, **refined, **backend, "total": total}
 
 
-def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: InitSearch) -> dict:
+def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: InitSearch, passes: dict | None = None,
+                          names: tuple = ()) -> dict:
     """summary.json's ``estimated_calibration``: every calibration value the run estimated, the
     same for every back-end (issue 45) - per camera its ``extrinsics`` (T_B_C row-major, 1-sigma
     rotation [deg] and translation [m] per axis, the change from the given calibration), and the
     ``time_offset_s`` (t_imu = t_cam + offset: the total applied to the frames and estimated,
-    its 1-sigma: the back-end's, else the initialisation's). Empty when nothing was estimated.
+    its 1-sigma: the back-end's, else the initialisation's); the calibration passes' (``passes``:
+    :func:`calibrate_intrinsics`'s) per camera of ``names`` (the first camera's, then the rig's)
+    ``intrinsics`` and ``readout_s``. Empty when nothing was estimated.
     (The back-ends' own records stay in backend_stats: the MSCKF's ``extrinsics``, the
     smoothers' ``calibration``.)"""
     out: dict = {}
@@ -439,6 +448,10 @@ def estimated_calibration(cfg: RunConfig, stats: dict, clock: dict, search: Init
         if sigma is None and np.isfinite(search.time_offset_sigma_s):
             sigma = float(search.time_offset_sigma_s)
         out["time_offset_s"] = {"value": float(clock["total"]), "sigma": sigma}
+    for name, found in zip(names, (passes or {}).get("cameras", [])):
+        out.setdefault(name, {})["intrinsics"] = found
+    for e in (passes or {}).get("readout", []):
+        out.setdefault(names[e["camera"]], {})["readout_s"] = {k: e[k] for k in ("value", "sigma", "change")}
     return out
 
 
@@ -791,15 +804,8 @@ def _estimate(ds: Dataset, cfg: RunConfig, spec, tracks, klt_stats, offset: floa
     diverged = divergence(traj, inp.imu, cfg.gravity, start)
     timings["divergence_check_s"] = time.perf_counter() - t
     summary = _run_summary(ds, cfg, spec, inp, out_b, init, search, probe, clock, offset, refined, warmup,
-                           (first, last), start, diverged, timings, started, memory, imu_noise, klt_stats, streamed)
-    if intrinsics is not None:
-        summary["intrinsics_pass"] = intrinsics
-        names = [cfg.first_camera, *(ds.rig_names or [f"camera{k}" for k in range(1, len(inp.rig) + 1)])]
-        for name, found in zip(names, intrinsics.get("cameras", [])):
-            summary["estimated_calibration"].setdefault(name, {})["intrinsics"] = found
-        for e in intrinsics.get("readout", []):
-            summary["estimated_calibration"].setdefault(names[e["camera"]], {})["readout_s"] = {
-                "value": e["value"], "sigma": e["sigma"], "change": e["change"]}
+                           (first, last), start, diverged, timings, started, memory, imu_noise, klt_stats, streamed,
+                           intrinsics)
     if loops is not None:
         summary["loops"] = loops.summary()
     summary.update(extra)
@@ -849,10 +855,10 @@ def _initialise(ds: Dataset, cfg: RunConfig, tracks, bar):
 
 def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, probe, clock: str, offset: float,
                  refined, warmup, frame_range, start: int, diverged, timings: dict, started: float, memory: dict,
-                 imu_noise: dict, klt_stats, streamed) -> dict:
+                 imu_noise: dict, klt_stats, streamed, passes: dict | None = None) -> dict:
     """summary.json's entries of a run (docs/architecture.md "Run folder"): what ran, on what
     frames, the initialisation, the clock, times, memory, the back-end's stats and the features'
-    source; ``start`` the data's first frame [ns], the times count from it."""
+    source (``passes``: the calibration passes', calibrate_intrinsics); ``start`` the data's first frame [ns], the times count from it."""
     traj = out_b.trajectory
     first, last = frame_range
     duration = (traj.t_ns[-1] - traj.t_ns[0]) * 1e-9 if len(traj) > 1 else 0.0
@@ -869,7 +875,10 @@ def _run_summary(ds: Dataset, cfg: RunConfig, spec, inp, out_b, init, search, pr
         "init_at_s": (int(init.t0_ns) - start) * 1e-9, "camera_updates": out_b.stats.camera_updates,
         "init_windows_tried": search.tried, "init_failures": dict(search.reasons),
         "time_offset_s": clock_summary,
-        "estimated_calibration": estimated_calibration(cfg, out_b.stats.summary(), clock_summary, search),
+        "estimated_calibration": estimated_calibration(
+            cfg, out_b.stats.summary(), clock_summary, search, passes,
+            (cfg.first_camera, *(ds.rig_names or [f"camera{k}" for k in range(1, len(inp.rig) + 1)]))),
+        **({} if passes is None else {"intrinsics_pass": passes}),
         "calibration": dict(line.split(": ", 1) for line in ds.calibration),
         **({} if warmup is None else {"extrinsics_warmup": warmup}),
         "sequence_s": float(duration), "wall_time_s": timings,

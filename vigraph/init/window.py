@@ -108,12 +108,7 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
     if rig:
         return _rig_window(tracks, camera, frames, pixel_noise_px, min_track_length, max_features, imu, rig)
     tid, fr, uv = tracks.in_frames(frames)
-    ids, counts = np.unique(tid, return_counts=True)
-    good = counts >= max(2, min_track_length)
-    ids, counts = ids[good], counts[good]
-    if max_features is not None and len(ids) > max_features:
-        order = np.lexsort((ids, -counts))[:max_features]
-        ids = np.sort(ids[order])
+    ids = _chosen_features(tid, min_track_length, max_features)
     keep = np.isin(tid, ids)
     tid, fr, uv = tid[keep], fr[keep], uv[keep]
     order = np.lexsort((fr, tid))
@@ -125,8 +120,25 @@ def make_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray,
     obs_dt = obs_imu = None
     if camera.readout_s > 0 and imu is not None and len(uv):
         obs_dt = row_times_s(camera, uv)
-        obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
+        obs_imu = _halfway_readings(imu, frame_t_ns, fr, obs_dt)
     return Window(frame_t_ns, ids, feat, fr, bearing, camera.T_B_C, float(pixel_noise_px) / f, obs_dt, obs_imu)
+
+
+def _chosen_features(tid: np.ndarray, min_track_length: int, max_features: int | None) -> np.ndarray:
+    """The feature ids (sorted) a window keeps of its observations' ids ``tid``: those observed
+    at least max(2, ``min_track_length``) times, the ``max_features`` most observed of them."""
+    ids, counts = np.unique(tid, return_counts=True)
+    good = counts >= max(2, min_track_length)
+    ids, counts = ids[good], counts[good]
+    if max_features is not None and len(ids) > max_features:
+        order = np.lexsort((ids, -counts))[:max_features]
+        ids = np.sort(ids[order])
+    return ids
+
+
+def _halfway_readings(imu: ImuSamples, frame_t_ns: np.ndarray, fr: np.ndarray, obs_dt: np.ndarray) -> np.ndarray:
+    """The IMU's raw reading (m, 6) halfway through each observation's row delay (Window.obs_imu)."""
+    return readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
 
 
 def _rig_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray, pixel_noise_px: float,
@@ -140,12 +152,7 @@ def _rig_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray, 
     fr = np.concatenate([p[1] for p in parts])
     uv = np.concatenate([p[2] for p in parts]).reshape(-1, 2)
     k = np.concatenate([np.full(len(p[0]), i, np.int64) for i, p in enumerate(parts)])
-    ids, counts = np.unique(tid, return_counts=True)
-    good = counts >= max(2, min_track_length)
-    ids, counts = ids[good], counts[good]
-    if max_features is not None and len(ids) > max_features:
-        order = np.lexsort((ids, -counts))[:max_features]
-        ids = np.sort(ids[order])
+    ids = _chosen_features(tid, min_track_length, max_features)
     keep = np.isin(tid, ids)
     tid, fr, uv, k = tid[keep], fr[keep], uv[keep], k[keep]
     order = np.lexsort((k, fr, tid))
@@ -167,9 +174,7 @@ def _rig_window(tracks: FeatureTracks, camera: CameraModel, frames: np.ndarray, 
         if obs_dt is not None and cam.readout_s > 0:
             obs_dt[sel] = row_times_s(cam, uv[sel])
     frame_t_ns = tracks.frame_t_ns[frames]
-    obs_imu = None
-    if obs_dt is not None and len(uv):
-        obs_imu = readings_at(imu, frame_t_ns[fr] + np.round(0.5e9 * obs_dt).astype(np.int64))
+    obs_imu = _halfway_readings(imu, frame_t_ns, fr, obs_dt) if obs_dt is not None and len(uv) else None
     f = 0.5 * (camera.fx + camera.fy)
     return Window(frame_t_ns, ids, np.searchsorted(ids, tid), fr, bearing, camera.T_B_C, float(pixel_noise_px) / f,
                   obs_dt, obs_imu, k, center)

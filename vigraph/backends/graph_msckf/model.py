@@ -203,12 +203,16 @@ class InformationState:
         self.win.add_jacobians(factors)  # one re-triangularisation and one marginalisation
         self.win.marginalize(gone)
 
-    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None) -> np.ndarray:
+    def vision_update(self, r, Hc, Hf, r0, W, cl, mask, sigma: float, extra=None, intr=None) -> np.ndarray:
         """Each gated feature's observations ||H_X dx + H_f dp_f - r||^2 / s^2 with its landmark
         eliminated: QR with the landmark's 3 columns first (GTSAM's elimination of a landmark;
         the rows left are the Schur complement's square root - and the MSCKF's A^T [H_X r],
         eq. 25-26, since A spans the left null space of H_f), and the ``extra`` rows (H, r,
-        EKF-layout columns) as one more factor; the window solved once."""
+        EKF-layout columns) as one more factor; the window solved once. The cameras' intrinsics
+        (``intr``) are not variables of this window: the calibration passes that estimate them
+        are MSCKFs in covariance form (pipeline.calibrate_intrinsics)."""
+        if intr is not None:
+            raise ValueError("the information form holds no intrinsics: estimate them in the covariance form")
         M = self._map()
         rows, rhs = [], []
         for t_i in range(len(cl)):

@@ -329,7 +329,8 @@ class Msckf:
         if self.cam.readout_s > 0:  # the camera's motion to each row's time, kept by clone; an
             # observation carries its row in it
             self._row_motion[cid] = self.row_motion(uv)
-            self._readout_at[(cid, 0)] = self.cam.readout_s
+            if self.RO:  # the readout these rows were computed at (_readout_rows)
+                self._readout_at[(cid, 0)] = self.cam.readout_s
             obs = np.hstack([obs, np.arange(len(uv))[:, None]])
         parts = [(ids, obs)]
         if self.rig:  # [.., row or -1, camera index]; a rolling-shutter camera's rows kept by (clone, camera)
@@ -341,7 +342,8 @@ class Msckf:
                 o = np.hstack([uv_k, z_k])
                 if self.cams[k].readout_s > 0:
                     self._row_motion[(cid, k)] = self.row_motion(uv_k, k)
-                    self._readout_at[(cid, k)] = self.cams[k].readout_s
+                    if self.RO:
+                        self._readout_at[(cid, k)] = self.cams[k].readout_s
                     o = np.hstack([o, np.arange(len(uv_k))[:, None]])
                 parts.append((i_k, tagged(o, k)))
         for ids_k, obs_k in parts:
@@ -436,10 +438,7 @@ class Msckf:
                 self._correct(self.state.linear_update(*extra, self.sigma))
             return
         *gated, intr = gated
-        if intr is None:
-            self._correct(self.state.vision_update(*gated, self.sigma, extra))
-        else:
-            self._correct(self.state.vision_update(*gated, self.sigma, extra, intr=intr))
+        self._correct(self.state.vision_update(*gated, self.sigma, extra, intr=intr))
         self.stats.updates += 1
         self.stats.features_used += len(gated[0])
         self.stats.update_ms.append((time.perf_counter() - started) * 1e3)
