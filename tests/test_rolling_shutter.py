@@ -331,7 +331,7 @@ def _readout_run(data, res, estimate, **keys):
     return evaluate(r.trajectory, res.ground_truth, "posyaw").metrics["ate"]["translation"]["rmse"], r
 
 
-@pytest.mark.parametrize("keys", [{}, {"camera.estimate_time_offset": True}])
+@pytest.mark.parametrize("keys", [pytest.param({}, marks=pytest.mark.slow), {"camera.estimate_time_offset": True}])
 def test_a_readout_given_30_percent_wrong_is_recovered_online(readout_circle, keys):
     """camera.estimate_readout: a 14.4 ms readout given as 18.7 ms (30% long) is recovered by the
     MSCKF passes (measured on this circle: -0.38%, sigma 1.4%; the issue asks 5%). With the clock
