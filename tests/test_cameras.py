@@ -554,3 +554,79 @@ def test_the_run_from_recovered_intrinsics_is_near_the_true_calibrations(circle_
     fixed, _ = _intrinsics_run(_wrong_intrinsics(ds), res, **{"camera.estimate_intrinsics": True})
     assert wrong > 3 * true, (wrong, true)
     assert fixed < 1.5 * true, (fixed, true)
+
+
+def test_an_unsynchronised_rigs_frames_are_frames_of_their_own():
+    """rig.with_unpaired: a frame of another camera that pairs with none of the first camera's
+    is added to the timeline (only one with observations); two other cameras synchronised with
+    each other share it; a synchronised rig's timeline is the first camera's."""
+    from vigraph.rig import rig_only_frames, with_unpaired
+    from vigraph.types import FeatureTracks
+    ms = 1_000_000
+    t0 = np.arange(4, dtype=np.int64) * 50 * ms
+    first = FeatureTracks(t0, np.array([0, 1, 2, 3]), np.array([1, 1, 1, 1]), np.zeros((4, 2)))
+    cam1 = FeatureTracks(t0 + 25 * ms, np.array([0, 1, 2]), np.array([1, 1, 2]), np.ones((3, 2)))  # frame 3 unseen
+    cam2 = FeatureTracks(t0 + 25 * ms + 1000, np.array([0, 2]), np.array([1, 2]), np.ones((2, 2)))
+    merged, (m1, m2), added = with_unpaired(first, [cam1, cam2])
+    np.testing.assert_array_equal(merged.frame_t_ns, np.sort(np.r_[t0, t0[:3] + 25 * ms]))
+    assert added == [3, 0]
+    np.testing.assert_array_equal(merged.frame_idx, [0, 2, 4, 6])  # the first camera's frames moved
+    np.testing.assert_array_equal(m1.frame_idx, [1, 3, 5])
+    np.testing.assert_array_equal(m2.frame_idx, [1, 5])  # on cam1's added frames (within 5 ms)
+    np.testing.assert_array_equal(np.flatnonzero(rig_only_frames(merged, ((None, m1), (None, m2)))), [1, 3, 5])
+    synced = FeatureTracks(t0, np.array([0, 1]), np.array([1, 1]), np.ones((2, 2)))
+    same, (moved,), added = with_unpaired(first, [synced])
+    assert same is first and added == [0] and rig_only_frames(same, ((None, moved),)) is None
+
+
+@pytest.fixture(scope="module")
+def unsynchronised_rig(tmp_path_factory):
+    """The noise-free circle with cam1's frames 25 ms after cam0's (half a frame interval)."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path_factory.mktemp("unsync") / "rig"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0, noise=False),
+                                                       {"camera.cameras": 2, "camera.rig_offset_ms": 25.0}), seed=2), d)
+    return d
+
+
+def test_simulate_writes_an_unsynchronised_rig_at_its_own_stamps(unsynchronised_rig):
+    t0 = read_dataset(unsynchronised_rig, camera="cam0", warn=False).frame_t_ns
+    t1 = read_dataset(unsynchronised_rig, camera="cam1", warn=False).frame_t_ns
+    np.testing.assert_array_equal(t1, t0 + 25_000_000)
+
+
+@pytest.mark.parametrize("mode", ["isam2", "fixed-lag", "msckf", "graph-msckf"])
+def test_every_back_end_uses_an_unsynchronised_cameras_frames_as_its_own(unsynchronised_rig, tmp_path, mode):
+    """cam1's frames 25 ms after cam0's pair with none (rig.with_unpaired): each is a frame of
+    its own, seen by cam1 only. Noise-free, the trajectory to 5e-5 m (measured 1e-5 m for the
+    smoothers, 1e-9 m for the filters) with a pose at each of the 2x frames; cam1's calibration
+    moved 1 cm is a millimetre-level error, so its frames are in the estimate at their own
+    instants."""
+    r = _rig_run(unsynchronised_rig, [], mode)
+    assert len(r.trajectory.t_ns) > 1.9 * read_dataset(unsynchronised_rig, warn=False).tracks.n_frames - 10
+    assert _se3_ate(unsynchronised_rig, [], mode) < 5e-5
+    if mode in ("isam2", "msckf"):
+        assert _se3_ate(_cam1_moved(unsynchronised_rig, tmp_path, 0.01), [], mode) > 1e-3
+
+
+@pytest.mark.parametrize("mode", ["isam2", "msckf", "graph-msckf"])
+def test_a_rest_is_seen_between_the_first_cameras_frames_of_an_unsynchronised_rig(tmp_path, mode):
+    """A replay that stands still for 3 s: the zero-velocity tests compare the first camera's
+    frames with each other, not with cam1's frames of their own between them (which once
+    stopped every one of them): the unsynchronised rig's updates at least 0.8x the synchronised
+    rig's (measured 31/31, 57/60 and 30/30)."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    t = np.arange(0.0, 30.0, 0.01)
+    yaw = 0.5 * t + np.pi / 2
+    gt = np.c_[t + 1000.0, 1.5 * np.cos(0.5 * t), 1.5 * np.sin(0.5 * t), 1.2 + 0.2 * np.sin(0.9 * t),
+               np.zeros((len(t), 2)), np.sin(yaw / 2), np.cos(yaw / 2)]
+    np.savetxt(tmp_path / "gt.tum", gt, fmt="%.6f")
+    counts = []
+    for offset in (0.0, 25.0):
+        d = tmp_path / f"rest{offset:g}"
+        write_dataset(simulate(f"replay:{tmp_path / 'gt.tum'}", with_values(SimConfig(duration=8.0), {
+            "replay.rest_s": 3.0, "camera.cameras": 2, "camera.rig_offset_ms": offset}), seed=1), d)
+        counts.append(_rig_run(d, [], mode).summary["backend_stats"]["zero_velocity_updates"])
+    assert counts[0] > 10 and counts[1] >= 0.8 * counts[0], counts

@@ -128,12 +128,24 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     import warnings
 
     from .errors import VigraphWarning
-    from .rig import read_rig, recording_cameras
+    from .rig import PAIR_TOLERANCE, ImageCamera, read_rig, recording_cameras, with_unpaired
     # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
     topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
     names = recording_cameras(source, cfg.calib) if cfg.every_camera else tuple(cfg.cameras[1:])
+    own = ds.tracks is not None  # the first camera's tracks known: an unpaired frame is one of its own
     rig, notes, kept = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
-                                optional=cfg.every_camera, first_has_images=ds.has_images)
+                                optional=cfg.every_camera, first_has_images=ds.has_images, own_frames=own)
+    if own:
+        tracked = [k for k, e in enumerate(rig) if not isinstance(e, ImageCamera)]
+        first, moved, added = with_unpaired(ds.tracks, [rig[k][1] for k in tracked])
+        rig = list(rig)
+        for k, tr, n in zip(tracked, moved, added):
+            if n:
+                notes.append(f"{kept[k]}: {n} of its frames have no partner among the first camera's "
+                             f"(stamps within {PAIR_TOLERANCE:g} of a frame interval): each is a frame of its own")
+            rig[k] = (rig[k][0], tr)
+        rig = tuple(rig)
+        ds = dataclasses.replace(ds, tracks=first)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)
     return dataclasses.replace(ds, rig=rig, rig_names=kept, warnings=tuple(ds.warnings) + tuple(notes))

@@ -25,15 +25,17 @@ from .types import CameraModel, FeatureTracks
 PAIR_TOLERANCE = 0.1
 
 
-def paired_frames(t_first: np.ndarray, t_other: np.ndarray) -> np.ndarray:
+def paired_frames(t_first: np.ndarray, t_other: np.ndarray, interval: float | None = None) -> np.ndarray:
     """(len(t_other),) the first camera's frame index paired with each frame of the other
-    camera, -1 where none is within PAIR_TOLERANCE of the frame interval (or a nearer frame of
-    the other camera took it: the pairs are one-to-one)."""
+    camera, -1 where none is within PAIR_TOLERANCE of the frame interval (``interval`` [ns];
+    default: the median of ``t_first``'s) or a nearer frame of the other camera took it (the
+    pairs are one-to-one)."""
     t_first = np.asarray(t_first, np.int64)
     t_other = np.asarray(t_other, np.int64)
     if len(t_first) == 0 or len(t_other) == 0:
         return np.full(len(t_other), -1, np.int64)
-    interval = float(np.median(np.diff(t_first))) if len(t_first) > 1 else 1e9
+    if interval is None:
+        interval = float(np.median(np.diff(t_first))) if len(t_first) > 1 else 1e9
     j = np.clip(np.searchsorted(t_first, t_other), 1, len(t_first) - 1) if len(t_first) > 1 else np.zeros(
         len(t_other), np.int64)
     if len(t_first) > 1:
@@ -56,6 +58,47 @@ def on_first_frames(t_first: np.ndarray, tracks: FeatureTracks) -> tuple[Feature
     moved = FeatureTracks(np.asarray(t_first, np.int64), pair[tracks.frame_idx[keep]], tracks.track_id[keep],
                           tracks.uv[keep])
     return moved, int(np.sum(used & (pair < 0)))
+
+
+def with_unpaired(first: FeatureTracks, others: list[FeatureTracks]
+                  ) -> tuple[FeatureTracks, list[FeatureTracks], list[int]]:
+    """(the first camera's tracks, each other camera's, on one timeline: the first camera's
+    frames and, as frames of their own, the other cameras' frames with observations that pair
+    with none of them; how many frames of each other camera were added). An unsynchronised
+    rig's frames are then each their own instant, seen by the cameras that took them. The
+    cameras are taken in turn, each paired (PAIR_TOLERANCE of the first camera's frame
+    interval) with the timeline so far: two other cameras synchronised with each other share
+    their added frames. Nothing to add: the first camera's tracks come back as they are."""
+    t = np.asarray(first.frame_t_ns, np.int64)
+    interval = float(np.median(np.diff(t))) if len(t) > 1 else 1e9
+    added = []
+    for tr in others:
+        pair = paired_frames(t, tr.frame_t_ns, interval)
+        used = np.bincount(tr.frame_idx, minlength=tr.n_frames) > 0
+        added.append(int(np.sum(used & (pair < 0))))
+        t = np.union1d(t, tr.frame_t_ns[used & (pair < 0)])
+
+    def moved(tr: FeatureTracks) -> FeatureTracks:
+        pair = paired_frames(t, tr.frame_t_ns, interval)
+        keep = pair[tr.frame_idx] >= 0
+        return FeatureTracks(t, pair[tr.frame_idx[keep]], tr.track_id[keep], tr.uv[keep])
+    if len(t) > first.n_frames:
+        own = np.searchsorted(t, first.frame_t_ns)  # the first camera's frames are on the timeline
+        first = FeatureTracks(t, own[first.frame_idx], first.track_id, first.uv)
+    return first, [moved(tr) for tr in others], added
+
+
+def rig_only_frames(tracks: FeatureTracks, rig: tuple) -> np.ndarray | None:
+    """(F,) bool: the frames the rig's other cameras see and the first camera does not; None
+    when there are none (a monocular or synchronised run)."""
+    if not rig:
+        return None
+    own = np.bincount(tracks.frame_idx, minlength=tracks.n_frames) > 0
+    seen = np.zeros(tracks.n_frames, bool)
+    for _, tr in rig:
+        seen |= np.bincount(tr.frame_idx, minlength=tracks.n_frames) > 0
+    alone = seen & ~own
+    return alone if alone.any() else None
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,19 +140,20 @@ def recording_cameras(source, calib=None) -> tuple[str, ...]:
 
 
 def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, imu_calib=None, topics=None,
-             gravity: float = 9.81, optional: bool = False, first_has_images: bool = True
-             ) -> tuple[tuple, list[str], tuple[str, ...]]:
+             gravity: float = 9.81, optional: bool = False, first_has_images: bool = True,
+             own_frames: bool = False) -> tuple[tuple, list[str], tuple[str, ...]]:
     """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
     for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
     the first); notes; the names of the cameras in the rig) from the recording ``source``. A
     camera with neither, or none of whose frames pairs with the first camera's, is refused; with
     ``optional`` (the cameras found, not named: RunConfig.every_camera) it is left out with a
     note instead, as is one with images only when the first camera has none to match from
-    (``first_has_images``)."""
+    (``first_has_images``). ``own_frames``: a camera's tracks come on its own frames, paired
+    or not (for :func:`with_unpaired`: the first camera's tracks are known)."""
     rig, notes, kept = [], [], []
     for name in names:
         try:
-            entry, note = _rig_camera(source, name, t_first, calib, imu_calib, topics, gravity)
+            entry, note = _rig_camera(source, name, t_first, calib, imu_calib, topics, gravity, own_frames)
             if optional and isinstance(entry, ImageCamera) and not first_has_images:
                 raise DatasetError(f"{name} has images only, and the first camera none to match them from "
                                    f"(only tracks.csv)", entry.source.frames_source)
@@ -124,7 +168,8 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
     return tuple(rig), notes, tuple(kept)
 
 
-def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics, gravity: float):
+def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics, gravity: float,
+                own_frames: bool = False):
     """(the rig's entry for camera ``name``: read_rig's, its notes)."""
     from .io.dataset import read_dataset
     notes = []
@@ -140,6 +185,10 @@ def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics
             raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
                                f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
         return ImageCamera(name, ds.camera, ds, partner), notes
+    if own_frames:
+        if ds.tracks.n_observations == 0:
+            raise DatasetError(f"{name}'s tracks.csv has no observation", ds.frames_source)
+        return (ds.camera, ds.tracks), notes
     tracks, unpaired = on_first_frames(t_first, ds.tracks)
     if tracks.n_observations == 0:
         raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "

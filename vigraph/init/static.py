@@ -37,6 +37,7 @@ from ..config import STANDARD_GRAVITY, InitConfig
 from ..camera import REFERENCE_WIDTH_PX
 from ..standstill import REST_MIN_TRACKS, bin_means, imu_still, mean_variation
 from ..errors import VigraphError
+from ..rig import rig_only_frames
 from ..types import CameraModel, FeatureTracks, ImuNoise, ImuSamples, InitResult
 from .driver import InitSearch, first_initialization
 from .initializer import roll_pitch, roll_pitch_jacobian
@@ -55,10 +56,11 @@ class TrackDisparity:
     """The image's motion from frame ``first`` on: per frame, the median displacement [px] of
     its tracks from where each was first seen since ``first``, computed once per frame as the
     rest grows (the rest test asks for ever longer intervals). ``enough`` is False once a
-    frame has fewer than REST_MIN_TRACKS tracks: the image cannot tell, the IMU decides."""
+    frame has fewer than REST_MIN_TRACKS tracks: the image cannot tell, the IMU decides. The
+    frames of ``skip`` (a rig's frames of their own, rig.rig_only_frames) are passed over."""
 
-    def __init__(self, tracks: FeatureTracks, first: int):
-        self.tracks, self.next = tracks, first
+    def __init__(self, tracks: FeatureTracks, first: int, skip: np.ndarray | None = None):
+        self.tracks, self.next, self.skip = tracks, first, skip
         self.seen: dict[int, np.ndarray] = {}
         self.worst = 0.0  # the largest median so far
         self.enough = True
@@ -68,6 +70,8 @@ class TrackDisparity:
         while self.next <= last and self.enough:
             ids, uv = self.tracks.at_frame(self.next)
             self.next += 1
+            if self.skip is not None and self.skip[self.next - 1]:
+                continue
             if len(ids) < REST_MIN_TRACKS:
                 self.enough = False
                 break
@@ -77,13 +81,13 @@ class TrackDisparity:
 
 
 def rest_interval(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
-                  first: int, last: int) -> tuple[int, bool] | None:
+                  first: int, last: int, rig: tuple = ()) -> tuple[int, bool] | None:
     """(the last frame of the rest that starts at frame ``first``, whether the tracks were
     enough to judge it; module docstring), or None if the sequence does not start at rest for
-    ``standstill_s`` seconds."""
+    ``standstill_s`` seconds. ``rig``: the rig's other cameras (the first camera's image judges)."""
     t = tracks.frame_t_ns
     disparity = cfg.standstill_disparity_px * max(camera.width, camera.height) / REFERENCE_WIDTH_PX
-    image = TrackDisparity(tracks, first)
+    image = TrackDisparity(tracks, first, rig_only_frames(tracks, rig))
 
     def still(k: int) -> bool:
         if imu.gaps and imu.gap_overlap(int(t[first]), int(t[k])):  # filled-in readings say nothing
@@ -123,12 +127,13 @@ def _moved_off(imu: ImuSamples, t0: int, t_split: int, t1: int) -> bool:
 
 
 def static_initialization(imu: ImuSamples, tracks: FeatureTracks, camera: CameraModel, cfg: InitConfig,
-                          first: int, last: int, gravity: float = STANDARD_GRAVITY) -> InitSearch | None:
+                          first: int, last: int, gravity: float = STANDARD_GRAVITY, rig: tuple = ()
+                          ) -> InitSearch | None:
     """The InitSearch of a start at rest at frame ``first`` (module docstring), or None when the
     sequence does not start at rest. Its InitResult has branch 'standstill', the rest's frames as
     its window, no features."""
     started = time.perf_counter()
-    rest = rest_interval(imu, tracks, camera, cfg, first, last)
+    rest = rest_interval(imu, tracks, camera, cfg, first, last, rig)
     if rest is None:
         return None
     end, image_judged = rest
@@ -187,7 +192,7 @@ def start_of_sequence(imu: ImuSamples, tracks: FeatureTracks, camera: CameraMode
     rest it is searched on the first closed-form window after the rest, and the rest's frames
     move to the clock it gives; none passing leaves it at 0, said in the result's notes. ``rig``:
     a rig's other cameras for the closed form's windows (driver.run_windows)."""
-    search = static_initialization(imu, tracks, camera, cfg, first, last, gravity) if cfg.standstill else None
+    search = static_initialization(imu, tracks, camera, cfg, first, last, gravity, rig) if cfg.standstill else None
     if search is None:
         return first_initialization(imu, tracks, camera, noise, cfg, first, last, search_s, gravity,
                                     offset_span_s, max_wall_s, progress, rig=rig)

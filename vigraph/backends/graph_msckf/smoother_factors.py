@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 from ...config import GraphMsckfConfig, SmootherConfig
 from ...errors import ConfigError
+from ...rig import rig_only_frames
 from ..base import BackendInput, BackendOutput, BackendStats
 from ...standstill import at_rest
 from .info_window import InfoWindow
@@ -53,27 +54,35 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
     update_ms = []
     n_smart = n_degenerate = n_zupt = 0
     first_camera: dict = {}
+    first_j = 0  # the newest keyframe the first camera took (a rig's frame of its own it did not)
+    alone = rig_only_frames(inp.tracks, inp.rig)
+    seen_before, alone_before = set(), False
     for j in inp.each(range(len(kfs))):
         started = time.perf_counter()
         f = int(kfs[j])
         ids, z = lin.observations(f)
+        here_alone = alone is not None and bool(alone[f])
         # the previous keyframe's first-camera pixels of the tracks still open (on a rig a
         # track's last measurement may be another camera's)
         previous = ({tid: o[-1][1][:2] for tid, o in obs.items() if o[-1][0] == j - 1} if not inp.rig else
-                    {tid: px for tid, px in first_camera.items() if tid in obs and obs[tid][-1][0] == j - 1})
-        zupt = gcfg.zupt and j > 0 and at_rest(
-            inp.imu, int(t[kfs[j - 1]]), int(t[f]), *lin.bias(), inp.gravity,
+                    {tid: px for tid, px in first_camera.items() if tid in obs and obs[tid][-1][0] >= first_j})
+        zupt = gcfg.zupt and j > 0 and not here_alone and at_rest(
+            inp.imu, int(t[kfs[first_j]]), int(t[f]), *lin.bias(), inp.gravity,
             previous, ids, z, gcfg.zupt_disparity_px)
         n_zupt += int(bool(zupt))
         factors = lin.add_keyframe(j, kfs, inp.seed, gcfg.zupt_sigma if zupt else None)
         for key, dim in lin.variables(j):
             win.add_variable(key, dim)
         poses.append(j)
-        first_camera = dict(zip(ids.tolist(), z))
+        if not here_alone:
+            first_camera, first_j = dict(zip(ids.tolist(), z)), j
         all_ids, all_z = lin.measurements(f, ids, z)
         for tid, zz in zip(all_ids.tolist(), all_z):
             obs.setdefault(tid, []).append((j, zz))
         seen = set(all_ids.tolist())
+        # a track lives in either of a frame of its own and the first camera's next to it (as the MSCKF's)
+        seen, seen_before, alone_before = (seen | seen_before if here_alone or alone_before else seen), seen, \
+            here_alone
         leaving = poses[0] if len(poses) > gcfg.window else None
         use = [tid for tid, o in obs.items() if tid not in seen or (leaving is not None and o[0][0] == leaving)]
         for tid in use:

@@ -229,6 +229,8 @@ class Msckf:
         self.stats = FilterStats()
         self.clones = Clones()
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
+        self._first_cid = -1  # the newest clone the first camera took (process_frame)
+        self._seen_before, self._alone_before = set(), False  # the tracks the frame before saw; a frame of its own?
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
@@ -632,8 +634,8 @@ class Msckf:
             return False
         if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
-        last = int(self.clones.cid[-1])
-        # the first camera's pixels in the newest clone (on a rig, its observation comes first)
+        last = self._first_cid
+        # the first camera's pixels in the newest clone it took (on a rig, its observation comes first)
         prev = {tid: np.array(o[1:3]) for tid, obs in self.tracks.items()
                 for o in [self._first_camera_in(obs, last)] if o is not None}
         return tracks_at_rest(prev, ids, uv, self.cfg.zupt_disparity_px)
@@ -641,6 +643,8 @@ class Msckf:
     def _first_camera_in(self, obs: list, cid: int):
         """A track's observation by the first camera in clone ``cid`` (None if none)."""
         for o in reversed(obs):
+            if o[0] > cid:  # a newer clone's (a frame the first camera did not take)
+                continue
             if o[0] != cid:
                 return None
             if not self.rig or o[6] == 0:
@@ -665,13 +669,24 @@ class Msckf:
         ``rig_obs``): ZUPT check, propagation, augmentation, the update triggers of section 3.5
         and the clone removal (a track ends when no camera sees it)."""
         t_ns = t_ns + int(round(self.td * 1e9))  # the capture time on the IMU clock
-        still = self.cfg.zupt and self._standstill(t_ns, ids, uv)
+        # a frame of its own of an unsynchronised rig (the first camera took none here:
+        # rig.with_unpaired): it ends no track and measures no SLAM feature, neither does the
+        # first camera's frame after it for what that frame did not see (the tracks live in
+        # either of the two)
+        alone = not len(ids) and any(len(o[0]) for o in rig_obs)
+        still = self.cfg.zupt and not alone and self._standstill(t_ns, ids, uv)
         self.propagate(t_ns)
         if still:
             self._zero_velocity_update()
         self.augment()
         self.observe(ids, uv, z, rig_obs)
+        if not alone:
+            self._first_cid = int(self.clones.cid[-1])
         seen = set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs))
+        here = seen
+        if alone or self._alone_before:
+            seen = seen | self._seen_before
+        self._seen_before, self._alone_before = here, alone
         ended = [tid for tid in self.tracks if tid not in seen]
         users, positions = [], []
         if len(self.clones) > self.cfg.n_max:
@@ -681,7 +696,7 @@ class Msckf:
             users = [tid for tid, obs in self.tracks.items()
                      if tid in seen and any(o[0] in cids for o in obs)]
         promote = self._promotion_candidates(users)
-        slam_rows, lost = self._slam_measurements(ids, uv) if self.slam_ids else (None, None)
+        slam_rows, lost = self._slam_measurements(ids, uv) if self.slam_ids and not alone else (None, None)
         if ended or users or slam_rows is not None:  # both triggers and the SLAM features: one update
             self.update(ended + users, slam_rows)
         kept = {tid: self.tracks[tid] for tid in promote}

@@ -49,14 +49,14 @@ class BatchSmoother:
         tracks = self.f.tracks
         self.each = each  # the segmented solve's passes too
         cfg_b = replace(self.cfg, keyframe=self.cfg.batch_keyframe)
-        kfs = select_keyframes(tracks, first, last, cfg_b)
+        kfs = select_keyframes(tracks, first, last, cfg_b, self.f.rig)
         covered = int(np.searchsorted(tracks.frame_t_ns, self.f.imu.t_ns[0]))  # the IMU's first frame
         if first > covered:
-            before = select_keyframes(tracks, covered, first, cfg_b)
+            before = select_keyframes(tracks, covered, first, cfg_b, self.f.rig)
             kfs = np.concatenate([before[:-1], kfs])
         j0 = int(np.searchsorted(kfs, first))
         started = time.perf_counter()
-        warm_kfs = select_keyframes(tracks, first, last, self.cfg)
+        warm_kfs = select_keyframes(tracks, first, last, self.cfg, self.f.rig)
         if self.start is not None:
             warm = self._from_start(warm_kfs)
         else:

@@ -17,6 +17,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from ...config import SmootherConfig
 from ...memory import rss_mb
+from ...rig import rig_only_frames
 from ...types import FeatureTracks
 from ..seed import Seed
 from .calibration import E_KEY
@@ -55,25 +56,38 @@ def anchor_information(P: np.ndarray, cap: float) -> np.ndarray | None:
     return (U * add) @ U.T if add.any() else None
 
 
-def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig) -> np.ndarray:
+def select_keyframes(tracks: FeatureTracks, first: int, last: int, cfg: SmootherConfig, rig: tuple = ()
+                     ) -> np.ndarray:
     """Frame indices of the keyframes in [first, last] by the configured policy (the last
-    frame is always one)."""
+    frame is always one). ``rig``: the rig's other cameras, (CameraModel, FeatureTracks on these
+    frames) each. A frame seen by them and not by the first camera (an unsynchronised rig's
+    frame of its own: rig.with_unpaired) takes no part in the policy, whose parallax is the
+    first camera's; it is a keyframe when the frame before it is one (a keyframe's partner: the
+    rig's other view of that instant), and with ``every``."""
     t = tracks.frame_t_ns
+    alone = rig_only_frames(tracks, rig)
     if cfg.keyframe == "every":
         return np.arange(first, last + 1)
     out = [first]
+    anchor = first  # the policy's last keyframe (a partner does not move it)
     last_uv = dict(zip(*tracks.at_frame(first)))
     for f in range(first + 1, last + 1):
-        dt = (t[f] - t[out[-1]]) * 1e-9
+        if alone is not None and alone[f]:
+            if out[-1] == f - 1 and not alone[f - 1]:
+                out.append(f)
+            continue
+        dt = (t[f] - t[anchor]) * 1e-9
         if cfg.keyframe == "time":
             if dt >= cfg.keyframe_interval_s - 1e-6:
                 out.append(f)
+                anchor = f
             continue
         ids, uv = tracks.at_frame(f)
         common = [np.linalg.norm(u - last_uv[i]) for i, u in zip(ids.tolist(), uv) if i in last_uv]
         moved = np.median(common) if common else np.inf
         if moved >= cfg.keyframe_parallax_px or dt >= cfg.keyframe_interval_s:
             out.append(f)
+            anchor = f
             last_uv = dict(zip(ids.tolist(), uv))
     if out[-1] != last:
         out.append(last)
@@ -100,7 +114,7 @@ class IncrementalSmoother:
 
     def keyframes(self, first: int, last: int) -> np.ndarray:
         """The keyframes (frame indices) of the frame range."""
-        return select_keyframes(self.f.tracks, first, last, self.cfg)
+        return select_keyframes(self.f.tracks, first, last, self.cfg, self.f.rig)
 
     def run(self, seed: Seed, first: int, last: int, each=lambda x: x, observe=None) -> SmootherResult:
         """Smooth from frame ``first`` (the seed's) to ``last``; ``each`` wraps the keyframe
@@ -130,6 +144,9 @@ class IncrementalSmoother:
         est, covs = {}, {}
         self._est, self._covs = est, covs
         prev = {}  # track id -> pixel at the previous keyframe (the standstill test)
+        prev_f = None  # its frame (a rig's frame of its own, which the first camera did not take, is none)
+        alone = self.alone = rig_only_frames(self.f.tracks, self.f.rig)
+        self._seen_before, self._alone_before = set(), False  # the keyframe before's tracks (_track_factors)
         calib = self.f.calib
         self.calib_now = (calib.T_B_C, 0.0) if calib is not None else None  # (E, t_d) estimates
         for j in each(range(len(keyframes))):
@@ -154,10 +171,13 @@ class IncrementalSmoother:
                     calib.start(graph, values, *self.calib_now, e_prior=self._bare)
                 self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
             ids, z = self.f.observations(f)
-            if self.cfg.zupt and j > self.first_j and self.f.at_rest(int(keyframes[j - 1]), f, b, prev, ids, z):
+            if alone is not None and alone[f]:  # a partner the first camera did not take: no standstill test
+                pass
+            elif self.cfg.zupt and j > self.first_j and prev_f is not None and self.f.at_rest(prev_f, f, b, prev, ids, z):
                 graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
                 self.record.zupts += 1
-            prev = dict(zip(ids.tolist(), z))
+            if alone is None or not alone[f]:
+                prev, prev_f = dict(zip(ids.tolist(), z)), f
             n_before = graph.size()
             measured = self.f.rig_observations(f, ids, self.f.with_rows(f, z, nav, b), nav, b)
             for factor in self._track_factors(j, *measured):

@@ -54,7 +54,7 @@ class LinearizedKeyframes:
 
     def keyframes(self, first: int, last: int) -> np.ndarray:
         """The smoother's keyframes (frame indices) in [first, last]."""
-        return select_keyframes(self.factors.tracks, first, last, self.cfg)
+        return select_keyframes(self.factors.tracks, first, last, self.cfg, self.factors.rig)
 
     @staticmethod
     def variables(j: int) -> list[tuple]:

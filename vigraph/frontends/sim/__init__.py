@@ -96,6 +96,11 @@ def imu_noise_of(cfg: SimConfig) -> ImuNoise:
         rate_hz=ic.rate_hz)
 
 
+def rig_delay_ns(cfg, k: int) -> int:
+    """[ns] camera k of a rig captures after cam0 (CameraSimConfig.rig_offset_ms)."""
+    return int(round(k * cfg.rig_offset_ms * 1e6))
+
+
 def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimResult:
     """Simulate a scenario (see SCENARIOS). Same seed and config, same output."""
     cfg = cfg or SimConfig()
@@ -129,9 +134,10 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     rig = []
     for k in range(1, cfg.camera.cameras):
         cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m)
-        tr = rig_tracks(sc.motion, cam_k, sc.world, capture_t, st, cfg.camera, sc.pixel_noise, sc.max_range,
-                            np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)
-        rig.append((cam_k, tr if offset == 0 else FeatureTracks(frame_t, tr.frame_idx, tr.track_id, tr.uv)))
+        late = rig_delay_ns(cfg.camera, k)  # an unsynchronised camera's frames (0: cam0's instants)
+        tr = rig_tracks(sc.motion, cam_k, sc.world, capture_t + late, st, cfg.camera, sc.pixel_noise,
+                        sc.max_range, np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)
+        rig.append((cam_k, tr if offset == 0 else FeatureTracks(frame_t + late, tr.frame_idx, tr.track_id, tr.uv)))
     return SimResult(sc.name, seed, cfg, imu, noise, sc.camera, frame_t, tracks, gt, sc.world,
                      st.track_landmark, st.track_outlier, sc.motion,
                      sc.pixel_noise if cfg.noise else 0.0, cfg.imu.gravity, sc.notes,

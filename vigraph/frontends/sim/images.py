@@ -104,9 +104,13 @@ def render_images(result, out_dir, progress: bool = False, workers: int | None =
     core; in this process for short sequences). ``camera_index`` k > 0: camera k of the rig
     (result.rig[k - 1]'s camera, the same scene and exposure, its own sensor noise). Returns
     [(stamp [ns], file name)] in order."""
-    if camera_index:
+    if camera_index:  # its camera, and its instants (an unsynchronised rig's later by its delay)
         import dataclasses
-        result = dataclasses.replace(result, camera=result.rig[camera_index - 1][0])
+
+        from . import rig_delay_ns
+        late = rig_delay_ns(result.config.camera, camera_index)
+        result = dataclasses.replace(result, camera=result.rig[camera_index - 1][0],
+                                     capture_t_ns=result.capture_t_ns + late, frame_t_ns=result.frame_t_ns + late)
     from .sensor import gain_walk
 
     out_dir = Path(out_dir)

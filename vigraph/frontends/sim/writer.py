@@ -51,7 +51,7 @@ def _write_camera(result, folder: Path, camera, tracks, index: int, progress: bo
         from .images import render_images
         files = render_images(result, folder / "data", progress, camera_index=index)
     else:
-        files = [(int(t), f"{t}.png") for t in result.frame_t_ns]
+        files = [(int(t), f"{t}.png") for t in tracks.frame_t_ns]  # the camera's own stamps
     with open(folder / "data.csv", "w", encoding="utf-8", newline="\n") as fh:
         fh.write("#timestamp [ns],filename\n")
         fh.writelines(f"{t},{name}\n" for t, name in files)
