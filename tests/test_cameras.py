@@ -285,6 +285,22 @@ def test_stereo_matches_land_on_the_true_pixels_and_a_wrong_rig_is_refused(rende
     import dataclasses
     wrong = dataclasses.replace(cam1, T_B_C=cam1.T_B_C @ pitched)
     assert stereo_match(img0, img1, uv0, cam0, wrong)[0].mean() < 0.1
+    # cam1 of half the resolution (camera.rig_scale 0.5: 376 x 240), rendered at the same instant
+    import dataclasses
+
+    from vigraph.frontends.sim.camera import rig_camera
+    from vigraph.frontends.sim.images import FrameJob
+    half = rig_camera(cam0, 1, sim.config.camera.baseline_m, 0.5)
+    writer = FrameWriter(dataclasses.replace(sim, camera=half), ds.parent / "half")
+    (ds.parent / "half").mkdir(exist_ok=True)
+    _, file = writer(FrameJob(k, int(sim.capture_t_ns[k]), int(sim.frame_t_ns[k]), 0.0))
+    img_half = cv2.imread(str(ds.parent / "half" / file), cv2.IMREAD_GRAYSCALE)
+    assert img_half.shape == (half.height, half.width)
+    ok, uv1 = stereo_match(img0, img_half, uv0, cam0, half)
+    truth = project(half, (unproject(cam0, uv0) * d[:, None]) @ R.T + t)
+    err = np.linalg.norm(uv1[ok & smooth] - truth[ok & smooth], axis=1)  # in cam1's (half-size) pixels
+    assert ok.mean() > 0.5 and np.median(err) < 0.2 and np.percentile(err, 90) < 0.6, (
+        ok.mean(), np.median(err), np.percentile(err, 90))
 
 
 @pytest.fixture(scope="module")

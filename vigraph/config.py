@@ -198,9 +198,10 @@ class CameraSimConfig(_Section):
     A rig (issue 45): ``cameras`` > 1 adds cam1, cam2, ... beside cam0, each ``baseline_m``
     further along cam0's x axis (right of it, looking the same way, EuRoC's 11 cm by default),
     with cam0's intrinsics and flaws, its frames at cam0's times (``rig_offset_ms`` later: camera
-    k's k * rig_offset_ms, an unsynchronised rig on one clock); each sees cam0's features where
-    it can (a stereo match: the same track id, its own pixel noise), written to camN/tracks.csv
-    (or rendered to camN/data/)."""
+    k's k * rig_offset_ms, an unsynchronised rig on one clock) and its image ``rig_scale`` times
+    cam0's in each direction (focal lengths and principal point with it: 0.5 gives a 376 x 240
+    camera beside a 752 x 480 one); each sees cam0's features where it can (a stereo match: the
+    same track id, its own pixel noise), written to camN/tracks.csv (or rendered to camN/data/)."""
 
     rate_hz: Optional[Positive] = None
     model: Literal["euroc", "tumvi", "pinhole", "ideal", "handheld"] = "euroc"
@@ -236,6 +237,7 @@ class CameraSimConfig(_Section):
     cameras: Count = 1
     baseline_m: Positive = 0.11
     rig_offset_ms: NonNegative = 0.0
+    rig_scale: Positive = 1.0
 
 
 @dataclass(frozen=True)

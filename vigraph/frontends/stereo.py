@@ -59,6 +59,13 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
     odd = int(round(win_size * scale)) | 1
     levels = pyramid_levels + int(np.ceil(np.log2(max(scale, 1.0))))
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    # Lucas-Kanade needs two images of one size: camera b's of another resolution is resampled
+    # to a's (pixel centres kept: u_a-sized = (u_b + 0.5) / s - 0.5), its matches mapped back
+    s_b = np.array([img_b.shape[1] / img_a.shape[1], img_b.shape[0] / img_a.shape[0]])
+    resized = img_b.shape[:2] != img_a.shape[:2]
+    if resized:
+        img_b = cv2.resize(img_b, (img_a.shape[1], img_a.shape[0]), interpolation=cv2.INTER_LINEAR)
+        seed = (seed + 0.5) / s_b - 0.5
     p_a = uv_a.astype(np.float32).reshape(-1, 1, 2)
     p_b, st, _ = cv2.calcOpticalFlowPyrLK(img_a, img_b, p_a, seed.astype(np.float32).reshape(-1, 1, 2),
                                           winSize=(odd, odd), maxLevel=levels, criteria=crit,
@@ -66,6 +73,8 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
     back, st2, _ = cv2.calcOpticalFlowPyrLK(img_b, img_a, p_b, p_a.copy(), winSize=(odd, odd), maxLevel=1,
                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p_b, back = p_b.reshape(-1, 2).astype(float), back.reshape(-1, 2).astype(float)
+    if resized:
+        p_b = (p_b + 0.5) * s_b - 0.5
     ok = st.ravel().astype(bool) & st2.ravel().astype(bool) & in_image(cam_b, p_b, border_px * scale / 2)
     ok &= np.linalg.norm(back - uv_a, axis=1) < back_check_px * scale
     if ok.any():

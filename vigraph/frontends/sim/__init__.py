@@ -133,7 +133,7 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
                     b_g, b_a)
     rig = []
     for k in range(1, cfg.camera.cameras):
-        cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m)
+        cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m, cfg.camera.rig_scale)
         late = rig_delay_ns(cfg.camera, k)  # an unsynchronised camera's frames (0: cam0's instants)
         tr = rig_tracks(sc.motion, cam_k, sc.world, capture_t + late, st, cfg.camera, sc.pixel_noise,
                         sc.max_range, np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)

@@ -171,13 +171,20 @@ def simulate_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_
                      np.array(track_outlier, dtype=bool))
 
 
-def rig_camera(cam: CameraModel, k: int, baseline_m: float) -> CameraModel:
+def rig_camera(cam: CameraModel, k: int, baseline_m: float, scale: float = 1.0) -> CameraModel:
     """Camera k of a rig: ``cam`` moved k * ``baseline_m`` along its own x axis (to its right),
-    looking the same way, with the same intrinsics and flaws."""
+    looking the same way, with the same distortion and flaws; its image ``scale`` times cam's in
+    each direction (the pinhole's focal lengths and principal point with it: the same field of
+    view; 1 gives cam's intrinsics exactly)."""
     import dataclasses
     T_C0_Ck = np.eye(4)
     T_C0_Ck[0, 3] = k * baseline_m
-    return dataclasses.replace(cam, T_B_C=cam.T_B_C @ T_C0_Ck)
+    out = dataclasses.replace(cam, T_B_C=cam.T_B_C @ T_C0_Ck)
+    if scale == 1.0:
+        return out
+    return dataclasses.replace(out, width=max(1, int(round(cam.width * scale))),
+                               height=max(1, int(round(cam.height * scale))), fx=cam.fx * scale,
+                               fy=cam.fy * scale, cx=cam.cx * scale, cy=cam.cy * scale)
 
 
 def rig_tracks(motion: SplineMotion, cam: CameraModel, world: World, frame_t_ns: np.ndarray,
