@@ -594,6 +594,14 @@ def test_an_unsynchronised_rigs_frames_are_frames_of_their_own():
     same, (moved,), added = with_unpaired(first, [synced])
     assert same is first and added == [0] and rig_only_frames(same, ((None, moved),)) is None
 
+    class Stream:  # a tracker's stream (track_stream.StreamedTracks): its whole arrays wait for the tracker
+        n_frames = 4
+
+        @property
+        def frame_idx(self):
+            raise AssertionError("the whole stream was read (the run would wait for the tracker)")
+    assert rig_only_frames(Stream(), ((None, Stream()),)) is None  # its matched cameras: the first's frames
+
 
 @pytest.fixture(scope="module")
 def unsynchronised_rig(tmp_path_factory):

@@ -91,7 +91,9 @@ def with_unpaired(first: FeatureTracks, others: list[FeatureTracks]
 def rig_only_frames(tracks: FeatureTracks, rig: tuple) -> np.ndarray | None:
     """(F,) bool: the frames the rig's other cameras see and the first camera does not; None
     when there are none (a monocular or synchronised run)."""
-    if not rig:
+    if not rig or not all(isinstance(tr, FeatureTracks) for tr in [tracks] + [tr for _, tr in rig]):
+        # (a stream's: its matched cameras see the first camera's frames only, and reading
+        # the whole of it would wait for the tracker to finish)
         return None
     own = np.bincount(tracks.frame_idx, minlength=tracks.n_frames) > 0
     seen = np.zeros(tracks.n_frames, bool)

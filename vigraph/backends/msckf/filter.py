@@ -634,7 +634,7 @@ class Msckf:
             return False
         if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
-        last = self._first_cid
+        last = self._first_cid if self._alone_before else int(self.clones.cid[-1])
         # the first camera's pixels in the newest clone it took (on a rig, its observation comes first)
         prev = {tid: np.array(o[1:3]) for tid, obs in self.tracks.items()
                 for o in [self._first_camera_in(obs, last)] if o is not None}
@@ -680,7 +680,7 @@ class Msckf:
             self._zero_velocity_update()
         self.augment()
         self.observe(ids, uv, z, rig_obs)
-        if not alone:
+        if not alone:  # (the newest clone but after a frame of its own: _standstill)
             self._first_cid = int(self.clones.cid[-1])
         seen = set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs))
         here = seen
