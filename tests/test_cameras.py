@@ -654,3 +654,18 @@ def test_a_rest_is_seen_between_the_first_cameras_frames_of_an_unsynchronised_ri
             "replay.rest_s": 3.0, "camera.cameras": 2, "camera.rig_offset_ms": offset}), seed=1), d)
         counts.append(_rig_run(d, [], mode).summary["backend_stats"]["zero_velocity_updates"])
     assert counts[0] > 10 and counts[1] >= 0.8 * counts[0], counts
+
+
+@pytest.mark.parametrize("mode", ["isam2", "msckf"])
+def test_a_rig_camera_of_half_the_resolution_is_exact_without_noise(tmp_path, mode):
+    """camera.rig_scale 0.5: cam1 376 x 240 beside cam0's 752 x 480 (focal lengths and principal
+    point halved); each camera's pixels through its own model, the trajectory to 5e-5 m noise-free
+    (measured 1e-5 m)."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path / "half"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=6.0, noise=False),
+                                                       {"camera.cameras": 2, "camera.rig_scale": 0.5}), seed=2), d)
+    cam1 = read_dataset(d, camera="cam1", warn=False).camera
+    assert (cam1.width, cam1.height) == (376, 240)
+    assert _se3_ate(d, [], mode) < 5e-5
