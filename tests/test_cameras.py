@@ -285,22 +285,29 @@ def test_stereo_matches_land_on_the_true_pixels_and_a_wrong_rig_is_refused(rende
     import dataclasses
     wrong = dataclasses.replace(cam1, T_B_C=cam1.T_B_C @ pitched)
     assert stereo_match(img0, img1, uv0, cam0, wrong)[0].mean() < 0.1
-    # cam1 of half the resolution (camera.rig_scale 0.5: 376 x 240), rendered at the same instant
+
+    # cam1 of half the resolution (camera.rig_scale 0.5: 376 x 240), and a TUM-VI fisheye
+    # (camera.rig_model tumvi: 512 x 512, equidistant, 0.42x the focal length), rendered at the
+    # same instant: matched in their virtual views (stereo.virtual_view)
     import dataclasses
 
+    from vigraph.frontends.sim.calibrations import camera_model
     from vigraph.frontends.sim.camera import rig_camera
     from vigraph.frontends.sim.images import FrameJob
-    half = rig_camera(cam0, 1, sim.config.camera.baseline_m, 0.5)
-    writer = FrameWriter(dataclasses.replace(sim, camera=half), ds.parent / "half")
-    (ds.parent / "half").mkdir(exist_ok=True)
-    _, file = writer(FrameJob(k, int(sim.capture_t_ns[k]), int(sim.frame_t_ns[k]), 0.0))
-    img_half = cv2.imread(str(ds.parent / "half" / file), cv2.IMREAD_GRAYSCALE)
-    assert img_half.shape == (half.height, half.width)
-    ok, uv1 = stereo_match(img0, img_half, uv0, cam0, half)
-    truth = project(half, (unproject(cam0, uv0) * d[:, None]) @ R.T + t)
-    err = np.linalg.norm(uv1[ok & smooth] - truth[ok & smooth], axis=1)  # in cam1's (half-size) pixels
-    assert ok.mean() > 0.5 and np.median(err) < 0.2 and np.percentile(err, 90) < 0.6, (
-        ok.mean(), np.median(err), np.percentile(err, 90))
+    fisheye = dataclasses.replace(camera_model("tumvi", cam0.rate_hz), T_B_C=cam0.T_B_C)
+    for other in (rig_camera(cam0, 1, sim.config.camera.baseline_m, 0.5),
+                  rig_camera(fisheye, 1, sim.config.camera.baseline_m)):
+        folder = ds.parent / f"other{other.width}"
+        folder.mkdir(exist_ok=True)
+        _, file = FrameWriter(dataclasses.replace(sim, camera=other), folder)(
+            FrameJob(k, int(sim.capture_t_ns[k]), int(sim.frame_t_ns[k]), 0.0))
+        img = cv2.imread(str(folder / file), cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (other.height, other.width)
+        ok, uv1 = stereo_match(img0, img, uv0, cam0, other)
+        truth = project(other, (unproject(cam0, uv0) * d[:, None]) @ R.T + t)
+        err = np.linalg.norm(uv1[ok & smooth] - truth[ok & smooth], axis=1)  # in its own pixels
+        assert ok.mean() > 0.5 and np.median(err) < 0.2 and np.percentile(err, 90) < 0.6, (
+            other.width, ok.mean(), np.median(err), np.percentile(err, 90))
 
 
 @pytest.fixture(scope="module")
@@ -657,15 +664,18 @@ def test_a_rest_is_seen_between_the_first_cameras_frames_of_an_unsynchronised_ri
 
 
 @pytest.mark.parametrize("mode", ["isam2", "msckf"])
-def test_a_rig_camera_of_half_the_resolution_is_exact_without_noise(tmp_path, mode):
-    """camera.rig_scale 0.5: cam1 376 x 240 beside cam0's 752 x 480 (focal lengths and principal
-    point halved); each camera's pixels through its own model, the trajectory to 5e-5 m noise-free
-    (measured 1e-5 m)."""
+@pytest.mark.parametrize("keys,size", [({"camera.rig_scale": 0.5}, (376, 240)),
+                                       ({"camera.rig_model": "tumvi"}, (512, 512))])
+def test_a_rig_camera_of_another_resolution_or_model_is_exact_without_noise(tmp_path, mode, keys, size):
+    """cam1 376 x 240 beside cam0's 752 x 480 (camera.rig_scale 0.5: focal lengths and principal
+    point halved), or a TUM-VI fisheye (camera.rig_model tumvi: equidistant) beside EuRoC's
+    radial-tangential cam0: each camera's pixels through its own model, the trajectory to 5e-5 m
+    noise-free (measured 1e-5 m)."""
     from vigraph.config import SimConfig, with_values
     from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path / "half"
+    d = tmp_path / "rig"
     write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=6.0, noise=False),
-                                                       {"camera.cameras": 2, "camera.rig_scale": 0.5}), seed=2), d)
+                                                       {"camera.cameras": 2, **keys}), seed=2), d)
     cam1 = read_dataset(d, camera="cam1", warn=False).camera
-    assert (cam1.width, cam1.height) == (376, 240)
+    assert (cam1.width, cam1.height) == size
     assert _se3_ate(d, [], mode) < 5e-5

@@ -200,7 +200,9 @@ class CameraSimConfig(_Section):
     with cam0's intrinsics and flaws, its frames at cam0's times (``rig_offset_ms`` later: camera
     k's k * rig_offset_ms, an unsynchronised rig on one clock) and its image ``rig_scale`` times
     cam0's in each direction (focal lengths and principal point with it: 0.5 gives a 376 x 240
-    camera beside a 752 x 480 one); each sees cam0's features where it can (a stereo match: the
+    camera beside a 752 x 480 one), of the model ``rig_model`` if set (its intrinsics,
+    distortion and resolution: a TUM-VI fisheye beside a EuRoC camera; None: cam0's); each sees
+    cam0's features where it can (a stereo match: the
     same track id, its own pixel noise), written to camN/tracks.csv (or rendered to camN/data/)."""
 
     rate_hz: Optional[Positive] = None
@@ -238,6 +240,7 @@ class CameraSimConfig(_Section):
     baseline_m: Positive = 0.11
     rig_offset_ms: NonNegative = 0.0
     rig_scale: Positive = 1.0
+    rig_model: Optional[Literal["euroc", "tumvi", "pinhole", "handheld"]] = None
 
 
 @dataclass(frozen=True)

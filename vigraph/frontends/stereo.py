@@ -6,6 +6,8 @@ For each feature u0 of camera a (raw pixels):
    calibration, T_Cb_Ca = inv(T_B_Cb) T_B_Ca - the disparity a far point has, so Lucas-Kanade
    starts near any point's match and its pyramid covers the rest;
 2. pyramidal Lucas-Kanade from image a to image b (cv2.calcOpticalFlowPyrLK from the seed);
+   a camera b of another size, focal length or distortion model is matched in its virtual view
+   (camera a's model at b's pose, :func:`virtual_view`), the match taken back to b's pixels;
 3. back-check: tracking the match back from b to a must land within ``back_check_px`` of u0
    (0.5 px, as VINS-Fusion's), scaled like the tracker's thresholds for the image's size;
 4. epipolar gate: the match's ray b1 must lie within ``epipolar_px`` (over the focal length) of
@@ -38,12 +40,13 @@ def relative_pose(cam_a: CameraModel, cam_b: CameraModel) -> tuple[np.ndarray, n
 
 def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: CameraModel,
                  cam_b: CameraModel, win_size: int = 15, pyramid_levels: int = 3, back_check_px: float = 0.5,
-                 epipolar_px: float = 1.0, depth_m: float = NOMINAL_DEPTH_M, border_px: float = 8.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 epipolar_px: float = 1.0, depth_m: float = NOMINAL_DEPTH_M, border_px: float = 8.0,
+                 view=None) -> tuple[np.ndarray, np.ndarray]:
     """(matched (k,) bool, uv_b (k, 2) raw pixels in camera b; rows not matched hold NaN) of the
     features ``uv_a`` (k, 2) of camera a (module docstring). ``win_size``, ``pyramid_levels``,
     ``back_check_px``, ``epipolar_px`` and ``border_px`` are for a 752-pixel-wide image and scale
-    with it, as the tracker's (KltConfig)."""
+    with it, as the tracker's (KltConfig). ``view``: :func:`virtual_view`'s for the two cameras
+    (None: computed here)."""
     import cv2
     uv_a = np.asarray(uv_a, float).reshape(-1, 2)
     k = len(uv_a)
@@ -59,13 +62,14 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
     odd = int(round(win_size * scale)) | 1
     levels = pyramid_levels + int(np.ceil(np.log2(max(scale, 1.0))))
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
-    # Lucas-Kanade needs two images of one size: camera b's of another resolution is resampled
-    # to a's (pixel centres kept: u_a-sized = (u_b + 0.5) / s - 0.5), its matches mapped back
-    s_b = np.array([img_b.shape[1] / img_a.shape[1], img_b.shape[0] / img_a.shape[0]])
-    resized = img_b.shape[:2] != img_a.shape[:2]
-    if resized:
-        img_b = cv2.resize(img_b, (img_a.shape[1], img_a.shape[0]), interpolation=cv2.INTER_LINEAR)
-        seed = (seed + 0.5) / s_b - 0.5
+    # a camera b of another size, focal length or distortion model is matched in its virtual view
+    # (as camera a would see from b's pose: Lucas-Kanade takes two images of one size and patches
+    # of one scale), its matches taken back through the two models
+    view = virtual_view(cam_a, cam_b) if view is None else view
+    if view is not False:
+        img_b = cv2.remap(img_b, view[0], view[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        front = seed_C[:, 2] > 1e-6 if cam_a.distortion != "equidistant" else np.ones(k, bool)
+        seed = np.where(front[:, None], project(cam_a, np.where(front[:, None], seed_C, [0.0, 0.0, 1.0])), uv_a)
     p_a = uv_a.astype(np.float32).reshape(-1, 1, 2)
     p_b, st, _ = cv2.calcOpticalFlowPyrLK(img_a, img_b, p_a, seed.astype(np.float32).reshape(-1, 1, 2),
                                           winSize=(odd, odd), maxLevel=levels, criteria=crit,
@@ -73,8 +77,8 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
     back, st2, _ = cv2.calcOpticalFlowPyrLK(img_b, img_a, p_b, p_a.copy(), winSize=(odd, odd), maxLevel=1,
                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p_b, back = p_b.reshape(-1, 2).astype(float), back.reshape(-1, 2).astype(float)
-    if resized:
-        p_b = (p_b + 0.5) * s_b - 0.5
+    if view is not False:
+        p_b = project(cam_b, unproject(cam_a, p_b))
     ok = st.ravel().astype(bool) & st2.ravel().astype(bool) & in_image(cam_b, p_b, border_px * scale / 2)
     ok &= np.linalg.norm(back - uv_a, axis=1) < back_check_px * scale
     if ok.any():
@@ -83,6 +87,29 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
                                epipolar_px / (0.5 * (cam_b.fx + cam_b.fy)))
     out[ok] = p_b[ok]
     return ok, out
+
+
+# Cameras whose focal lengths differ by less than this share are matched image to image
+# (EuRoC's two: 0.2%); beyond it, or of another size or distortion model, in a virtual view.
+SAME_SCALE = 0.1
+
+
+def virtual_view(cam_a: CameraModel, cam_b: CameraModel):
+    """False when camera b's image can be matched against camera a's as it is (the same size and
+    distortion model, focal lengths within SAME_SCALE), else the cv2.remap maps (x, y; a's
+    size, float32) of b's virtual view: camera a's model at b's pose, pixel u of it sampled at
+    b's pixel project(b, unproject(a, u)) (rays b cannot see sampled off its image: black)."""
+    f_ratio = (cam_b.fx + cam_b.fy) / (cam_a.fx + cam_a.fy)
+    if ((cam_a.width, cam_a.height) == (cam_b.width, cam_b.height) and cam_a.distortion == cam_b.distortion
+            and abs(f_ratio - 1.0) < SAME_SCALE):
+        return False
+    u, v = np.meshgrid(np.arange(cam_a.width, dtype=float), np.arange(cam_a.height, dtype=float))
+    rays = unproject(cam_a, np.stack([u.ravel(), v.ravel()], axis=1))
+    if cam_b.distortion != "equidistant":
+        rays = np.where(rays[:, 2:] > 1e-6, rays, np.nan)  # behind a pinhole: nothing
+    uv_b = project(cam_b, rays)
+    uv_b = np.where(np.isfinite(uv_b), uv_b, -1e4).astype(np.float32)
+    return uv_b[:, 0].reshape(u.shape), uv_b[:, 1].reshape(u.shape)
 
 
 def _epipolar_ok(b_a: np.ndarray, b_b: np.ndarray, R: np.ndarray, t: np.ndarray, tol_rad: float) -> np.ndarray:
@@ -115,6 +142,7 @@ class FrameMatcher:
         clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)) if klt.clahe else None
         self.prep = (lambda img: clahe.apply(img)) if clahe is not None else (lambda img: img)
         self.first, self.other, self.cam_b, self.partner, self.klt = first, other, cam_b, partner, klt
+        self.view = virtual_view(first.camera, cam_b)  # once per pair of cameras
 
     def __call__(self, f: int, ids: np.ndarray, uv: np.ndarray, image=None) -> tuple[np.ndarray, np.ndarray]:
         """(ids, uv in the other camera) of frame ``f``'s features ``ids`` at ``uv`` that are
@@ -129,7 +157,8 @@ class FrameMatcher:
             return none
         k = self.klt
         ok, uv_b = stereo_match(self.prep(a), self.prep(b), uv, self.first.camera, self.cam_b, k.win_size,
-                                k.pyramid_levels, epipolar_px=k.ransac_threshold_px, border_px=k.border_px)
+                                k.pyramid_levels, epipolar_px=k.ransac_threshold_px, border_px=k.border_px,
+                                view=self.view)
         return np.asarray(ids, np.int64)[ok], uv_b[ok]
 
 

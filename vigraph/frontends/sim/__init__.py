@@ -132,8 +132,13 @@ def simulate(scenario: str, cfg: SimConfig | None = None, seed: int = 0) -> SimR
     gt = Trajectory(imu_t, sc.motion.position(t), sc.motion.rotation(t), sc.motion.velocity(t),
                     b_g, b_a)
     rig = []
+    like = sc.camera  # the rig's other cameras: cam0's model, or another's intrinsics at cam0's pose
+    if cfg.camera.rig_model:
+        from .calibrations import camera_model
+        other = camera_model(cfg.camera.rig_model, sc.camera.rate_hz)
+        like = dataclasses.replace(other, T_B_C=sc.camera.T_B_C, readout_s=sc.camera.readout_s)
     for k in range(1, cfg.camera.cameras):
-        cam_k = rig_camera(sc.camera, k, cfg.camera.baseline_m, cfg.camera.rig_scale)
+        cam_k = rig_camera(like, k, cfg.camera.baseline_m, cfg.camera.rig_scale)
         late = rig_delay_ns(cfg.camera, k)  # an unsynchronised camera's frames (0: cam0's instants)
         tr = rig_tracks(sc.motion, cam_k, sc.world, capture_t + late, st, cfg.camera, sc.pixel_noise,
                         sc.max_range, np.random.default_rng(seqs[4 + k]), noisy=cfg.noise)
