@@ -679,3 +679,23 @@ def test_a_rig_camera_of_another_resolution_or_model_is_exact_without_noise(tmp_
     cam1 = read_dataset(d, camera="cam1", warn=False).camera
     assert (cam1.width, cam1.height) == size
     assert _se3_ate(d, [], mode) < 5e-5
+
+
+@pytest.mark.slow
+def test_an_unsynchronised_camera_known_by_its_images_is_tracked_on_its_own(tmp_path):
+    """A rendered rig whose cam1 frames are 25 ms after cam0's (none pairs, no tracks.csv): cam1
+    is tracked on its own (rig.own_tracked: its own features, ids after cam0's), each of its
+    frames one of its own, a pose each; the MSCKF's estimate within 2 cm of the truth (noise-free
+    images, 3 s; measured 1.1 cm, on cam0 alone 2.8 cm)."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    d = tmp_path / "rig"
+    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=3.0, noise=False), {
+        "camera.cameras": 2, "camera.render": True, "camera.rig_offset_ms": 25.0}), seed=3), d)
+    with pytest.warns(Warning, match="cam1: none of its frames pairs with the first camera's: tracked on its own"):
+        r = _rig_run(d, [], "msckf")
+    n0 = len(read_dataset(d, warn=False).frame_t_ns)
+    assert len(r.trajectory.t_ns) > 1.9 * n0 - 10 and r.summary["cameras"] == 2
+    from vigraph.eval import evaluate
+    from vigraph.io.dataset import read_ground_truth
+    assert evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"] < 0.02

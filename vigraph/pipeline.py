@@ -636,9 +636,12 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         changed = sorted(k for k, v in dataclasses.asdict(cfg.klt).items() if v != default[k])
         warnings.warn(f"klt.{', klt.'.join(changed)} has no effect: the dataset's cam0/tracks.csv is used, "
                       f"the images are not tracked", VigraphWarning, stacklevel=2)
-    from .rig import ImageCamera, matched_rig
+    from .rig import ImageCamera, OwnImageCamera, matched_rig, own_tracked
     matched = tuple(e for e in ds.rig if isinstance(e, ImageCamera))  # the rig's cameras known by images
-    if tracks is None and cfg.klt.stream:
+    # an unsynchronised camera, tracked on its own, puts frames of its own on the timeline: the
+    # first camera's frames are then not the stream's
+    own = any(isinstance(e, OwnImageCamera) for e in ds.rig)
+    if tracks is None and cfg.klt.stream and not own:
         from .frontends.track_stream import can_stream, stream_dataset
         stream = stream_dataset(ds, cfg.klt, progress, matched) if can_stream() else None
         if stream is not None:  # no tracks.csv: tracked (and matched) in a process of its own while estimating
@@ -659,6 +662,12 @@ def _run(dataset, cfg: RunConfig, out_dir, overwrite: bool, progress: bool, log)
         tracks, klt_stats = track_dataset(ds, cfg.klt, progress=progress)
     if matched:
         ds = dataclasses.replace(ds, rig=matched_rig(ds, tracks, ds.rig, cfg.klt, progress))
+    if own:
+        rig, tracks, notes = own_tracked(ds.rig, tracks, offset, cfg.klt, progress)
+        for n in notes:
+            warnings.warn(n, VigraphWarning, stacklevel=2)
+        ds = dataclasses.replace(ds, rig=rig, tracks=tracks if ds.tracks is not None else None,
+                                 warnings=tuple(ds.warnings) + tuple(notes))
     check_extrinsics(ds, tracks)
     timings["load_s"] = time.perf_counter() - t
     return _segments(ds, gaps, cfg, spec, tracks, klt_stats, offset, imu_noise, timings, out, progress, log, started)

@@ -115,6 +115,45 @@ class ImageCamera:
     partner: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class OwnImageCamera:
+    """A rig's camera known by its images only, none of whose frames pairs with the first
+    camera's (an unsynchronised rig): ``camera`` and the recording that holds its images
+    (``source``, a Dataset). :func:`own_tracked` tracks it on its own (its features, ids of its
+    own), each of its frames then a frame of its own (:func:`with_unpaired`)."""
+
+    name: str
+    camera: CameraModel
+    source: object
+
+
+def own_tracked(rig: tuple, tracks: FeatureTracks, offset_s: float, klt, progress: bool = False
+                ) -> tuple[tuple, FeatureTracks, list[str]]:
+    """(``rig`` with each :class:`OwnImageCamera` replaced by (its camera, its own tracks: the
+    KLT over its images, ids after every id before them, moved by the run's clock offset
+    ``offset_s``), the first camera's ``tracks`` and every tracked camera's on one timeline
+    (:func:`with_unpaired`), notes). A rig without one comes back as it is."""
+    if not any(isinstance(e, OwnImageCamera) for e in rig):
+        return rig, tracks, []
+    from .frontends.klt import track_dataset
+    rig, notes = list(rig), []
+    next_id = int(max([tracks.track_id.max(initial=-1)] + [e[1].track_id.max(initial=-1) for e in rig
+                                                             if isinstance(e, tuple)])) + 1
+    for k, e in enumerate(rig):
+        if isinstance(e, OwnImageCamera):
+            own, _ = track_dataset(e.source, klt, progress)
+            own = FeatureTracks(own.frame_t_ns, own.frame_idx, own.track_id + next_id, own.uv).shifted(offset_s)
+            next_id = int(own.track_id.max(initial=next_id - 1)) + 1
+            rig[k] = (e.camera, own)
+            notes.append(f"{e.name}: none of its frames pairs with the first camera's: tracked on its own "
+                         f"({own.n_observations} observations), each frame one of its own")
+    tracked = [k for k, e in enumerate(rig) if isinstance(e, tuple)]
+    tracks, moved, _ = with_unpaired(tracks, [rig[k][1] for k in tracked])
+    for k, tr in zip(tracked, moved):
+        rig[k] = (rig[k][0], tr)
+    return tuple(rig), tracks, notes
+
+
 def recording_cameras(source, calib=None) -> tuple[str, ...]:
     """The cameras a recording has beside cam0, in order: an ASL folder's mav0/camN (N >= 1)
     with a data.csv; a bag's camchain sections (``calib``) after cam0 (none without one)."""
@@ -183,9 +222,8 @@ def _rig_camera(source, name: str, t_first: np.ndarray, calib, imu_calib, topics
         partner = np.full(len(t_first), -1, np.int64)
         pair = paired_frames(t_first, ds.frame_t_ns)
         partner[pair[pair >= 0]] = np.flatnonzero(pair >= 0)
-        if not (partner >= 0).any():
-            raise DatasetError(f"none of {name}'s frames has a partner among the first camera's (stamps within "
-                               f"{PAIR_TOLERANCE:g} of a frame interval)", ds.frames_source)
+        if not (partner >= 0).any():  # an unsynchronised camera: tracked on its own
+            return OwnImageCamera(name, ds.camera, ds), notes
         return ImageCamera(name, ds.camera, ds, partner), notes
     if own_frames:
         if ds.tracks.n_observations == 0:
