@@ -699,3 +699,27 @@ def test_an_unsynchronised_camera_known_by_its_images_is_tracked_on_its_own(tmp_
     from vigraph.eval import evaluate
     from vigraph.io.dataset import read_ground_truth
     assert evaluate(r.trajectory, read_ground_truth(d), "se3").metrics["ate"]["translation"]["rmse"] < 0.02
+
+
+def test_a_camera_whose_images_pair_with_none_joins_the_rig_with_its_own_tracks(rendered_rig, tmp_path):
+    """cam1's data.csv stamped 25 ms late (the images of the rendered rig, their stamps moved):
+    read_rig gives it as an OwnImageCamera, and own_tracked its own tracks on frames of their
+    own, ids after the first camera's."""
+    from vigraph.frontends.klt import track_dataset
+    from vigraph.rig import OwnImageCamera, own_tracked, read_rig
+    late = tmp_path / "late"
+    shutil.copytree(rendered_rig[1], late)
+    csv = late / "mav0" / "cam1" / "data.csv"
+    rows = csv.read_text().splitlines()
+    csv.write_text("\n".join([rows[0]] + [f"{int(r.split(',')[0]) + 25_000_000},{r.split(',')[1]}"
+                                          for r in rows[1:]]) + "\n")
+    first = read_dataset(late, warn=False)
+    rig, _, kept = read_rig(late, ("cam1",), first.frame_t_ns)
+    assert kept == ("cam1",) and isinstance(rig[0], OwnImageCamera)
+    from vigraph.config import KltConfig
+    tracks, _ = track_dataset(first, KltConfig())
+    rig, merged, notes = own_tracked(rig, tracks, 0.0, KltConfig())
+    cam1 = rig[0][1]
+    assert merged.n_frames == 2 * len(first.frame_t_ns)
+    assert cam1.n_observations > 1000 and cam1.track_id.min() > tracks.track_id.max() and "on its own" in notes[0]
+    np.testing.assert_array_equal(np.unique(cam1.frame_idx) % 2, 1)  # every other frame: cam1's own
