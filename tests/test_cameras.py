@@ -723,3 +723,31 @@ def test_a_camera_whose_images_pair_with_none_joins_the_rig_with_its_own_tracks(
     assert merged.n_frames == 2 * len(first.frame_t_ns)
     assert cam1.n_observations > 1000 and cam1.track_id.min() > tracks.track_id.max() and "on its own" in notes[0]
     np.testing.assert_array_equal(np.unique(cam1.frame_idx) % 2, 1)  # every other frame: cam1's own
+
+
+def test_the_msckf_window_of_an_unsynchronised_rig_spans_the_first_cameras_frames(unsynchronised_rig):
+    """msckf.n_max counts the first camera's frames: cam1's frames of their own come on top (up
+    to 2 n_max clones on a rig at half a frame), so the window spans the same time as a
+    synchronised rig's (at n_max clones in all, it was half: up to 1.57x the synchronised
+    rig's ATE)."""
+    from vigraph.backends.msckf.filter import Msckf
+    from vigraph.camera import undistort_points
+    from vigraph.config import MsckfConfig, RunConfig, with_values
+    from vigraph.pipeline import backend_input, with_rig
+    cfg = with_values(RunConfig(), {"backend": "msckf", "camera.estimate_time_offset": False})
+    ds = with_rig(read_dataset(unsynchronised_rig, warn=False), unsynchronised_rig, cfg)
+    inp, search = backend_input(ds, cfg)
+    (cam1, tr1), = ds.rig
+    f = Msckf(ds.imu, ds.imu_noise, ds.camera, 9.81, MsckfConfig(n_max=12), rig=(cam1,))
+    f.start(inp.seed)
+    f.augment()
+    f.observe(*ds.tracks.at_frame(search.frame), rig_obs=((np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2))),))
+    most = 0
+    for fr in range(search.frame + 1, inp.last_frame + 1):
+        ids1, uv1 = tr1.at_frame(fr)
+        f.process_frame(int(ds.tracks.frame_t_ns[fr]), *ds.tracks.at_frame(fr),
+                        rig_obs=((ids1, uv1, undistort_points(cam1, uv1)),))
+        own = len(f.clones) - len(f._alone_cids)
+        assert own <= 12
+        most = max(most, len(f.clones))
+    assert 22 <= most <= 25, most

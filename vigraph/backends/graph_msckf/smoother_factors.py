@@ -57,6 +57,7 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
     first_j = 0  # the newest keyframe the first camera took (a rig's frame of its own it did not)
     alone = rig_only_frames(inp.tracks, inp.rig)
     seen_before, alone_before = set(), False
+    alone_poses: set[int] = set()  # the window's keyframes of a rig's frames of their own
     for j in inp.each(range(len(kfs))):
         started = time.perf_counter()
         f = int(kfs[j])
@@ -74,6 +75,8 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         for key, dim in lin.variables(j):
             win.add_variable(key, dim)
         poses.append(j)
+        if here_alone:
+            alone_poses.add(j)
         if not here_alone:
             first_camera, first_j = dict(zip(ids.tolist(), z)), j
         all_ids, all_z = lin.measurements(f, ids, z)
@@ -83,7 +86,8 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         # a track lives in either of a frame of its own and the first camera's next to it (as the MSCKF's)
         seen, seen_before, alone_before = (seen | seen_before if here_alone or alone_before else seen), seen, \
             here_alone
-        leaving = poses[0] if len(poses) > gcfg.window else None
+        # the window is counted in the first camera's keyframes (a rig's frames of their own on top)
+        leaving = poses[0] if len(poses) - len(alone_poses) > gcfg.window else None
         use = [tid for tid, o in obs.items() if tid not in seen or (leaving is not None and o[0][0] == leaving)]
         for tid in use:
             o = obs.pop(tid)
@@ -104,6 +108,7 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         if leaving is not None:
             gone.append(lin.variables(leaving)[0][0])
             poses.pop(0)
+            alone_poses.discard(leaving)
         win.marginalize(gone)
         update_ms.append((time.perf_counter() - started) * 1e3)
     stats = GraphMsckfStats(update_ms=tuple(update_ms), keyframes=int(len(kfs)), smart_factors=n_smart,

@@ -230,11 +230,13 @@ class Msckf:
         self.clones = Clones()
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._first_cid = -1  # the newest clone the first camera took (process_frame)
+        self._alone_cids: set[int] = set()  # the clones of a rig's frames of their own (_window_full)
         self._seen_before, self._alone_before = set(), False  # the tracks the frame before saw; a frame of its own?
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
-        self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 2 * cfg.n_max * len(self.cams) + 8))]  # by dof
+        # by dof (a rig's frames of their own may double the clones: _window_full)
+        self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 4 * cfg.n_max * len(self.cams) + 8))]
 
     # -- state ------------------------------------------------------------------------------
     def start(self, seed: Seed):
@@ -613,6 +615,7 @@ class Msckf:
         self.state.marginalize_clones(positions)
         gone = set(self.clones.cid[positions].tolist())
         self.clones.remove(positions)
+        self._alone_cids -= gone
         for key in [key for key in self._row_motion if (key[0] if isinstance(key, tuple) else key) in gone]:
             del self._row_motion[key]
         for key in [key for key in self._readout_at if key[0] in gone]:
@@ -682,6 +685,8 @@ class Msckf:
         self.observe(ids, uv, z, rig_obs)
         if not alone:  # (the newest clone but after a frame of its own: _standstill)
             self._first_cid = int(self.clones.cid[-1])
+        else:
+            self._alone_cids.add(int(self.clones.cid[-1]))
         seen = set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs))
         here = seen
         if alone or self._alone_before:
@@ -689,9 +694,9 @@ class Msckf:
         self._seen_before, self._alone_before = here, alone
         ended = [tid for tid in self.tracks if tid not in seen]
         users, positions = [], []
-        if len(self.clones) > self.cfg.n_max:
-            n_rm = max(1, self.cfg.n_max // 3)
-            positions = list(range(1, 1 + 2 * n_rm, 2))[:n_rm]  # evenly spaced from the second-oldest
+        if len(self.clones) - len(self._alone_cids) > self.cfg.n_max:  # the window is counted in
+            # the first camera's frames: a rig's frames of their own come on top (the same span of time)
+            positions = self._clones_to_remove(max(1, self.cfg.n_max // 3))
             cids = set(self.clones.cid[positions].tolist())
             users = [tid for tid, obs in self.tracks.items()
                      if tid in seen and any(o[0] in cids for o in obs)]
@@ -712,6 +717,17 @@ class Msckf:
             self._promote(tid, obs)
         if positions:
             self.remove_clones(positions)
+
+    def _clones_to_remove(self, n_rm: int) -> list[int]:
+        """The positions of the clones a full window drops: ``n_rm`` of the first camera's,
+        evenly spaced from the second-oldest (every other one), each with the frame of its own
+        that follows it (a rig's: rig.with_unpaired)."""
+        if not self._alone_cids:
+            return list(range(1, 1 + 2 * n_rm, 2))[:n_rm]
+        cid = self.clones.cid.tolist()
+        own = [i for i, c in enumerate(cid) if c not in self._alone_cids]
+        picked = own[1:1 + 2 * n_rm:2][:n_rm]
+        return sorted(set(picked) | {i + 1 for i in picked if i + 1 < len(cid) and cid[i + 1] in self._alone_cids})
 
     # -- SLAM features (the hybrid filter, docs/hybrid_msckf.md) ---------------------------------
     def _promotion_candidates(self, users: list[int]) -> list[int]:
