@@ -723,6 +723,14 @@ def test_a_camera_whose_images_pair_with_none_joins_the_rig_with_its_own_tracks(
     assert merged.n_frames == 2 * len(first.frame_t_ns)
     assert cam1.n_observations > 1000 and cam1.track_id.min() > tracks.track_id.max() and "on its own" in notes[0]
     np.testing.assert_array_equal(np.unique(cam1.frame_idx) % 2, 1)  # every other frame: cam1's own
+    # the first camera's tracks known up front (its tracks.csv): the rig read around the camera
+    # tracked on its own (pipeline.with_rig once took its entry for a pair of tracks)
+    from vigraph.config import RunConfig
+    from vigraph.io.tracks import write_tracks
+    from vigraph.pipeline import with_rig
+    write_tracks(late / "mav0" / "cam0" / "tracks.csv", tracks)
+    ds = with_rig(read_dataset(late, warn=False), late, RunConfig())
+    assert isinstance(ds.rig[0], OwnImageCamera) and ds.tracks.n_frames == len(first.frame_t_ns)
 
 
 def test_the_msckf_window_of_an_unsynchronised_rig_spans_the_first_cameras_frames(unsynchronised_rig):

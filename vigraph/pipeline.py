@@ -128,7 +128,7 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     import warnings
 
     from .errors import VigraphWarning
-    from .rig import PAIR_TOLERANCE, ImageCamera, read_rig, recording_cameras, with_unpaired
+    from .rig import PAIR_TOLERANCE, read_rig, recording_cameras, with_unpaired
     # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
     topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
     names = recording_cameras(source, cfg.calib) if cfg.every_camera else tuple(cfg.cameras[1:])
@@ -136,7 +136,7 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     rig, notes, kept = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
                                 optional=cfg.every_camera, first_has_images=ds.has_images, own_frames=own)
     if own:
-        tracked = [k for k, e in enumerate(rig) if not isinstance(e, ImageCamera)]
+        tracked = [k for k, e in enumerate(rig) if isinstance(e, tuple)]  # (not known by images only)
         first, moved, added = with_unpaired(ds.tracks, [rig[k][1] for k in tracked])
         rig = list(rig)
         for k, tr, n in zip(tracked, moved, added):

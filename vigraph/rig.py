@@ -5,9 +5,12 @@ as a recording of its own (its calibration, stamps and tracks.csv, or its images
 vigraph.io.dataset) and its frames are paired with the first camera's by stamp, within PAIR_TOLERANCE of the first
 camera's frame interval: an observation of frame k of camera n is then one of the first
 camera's frame k (the same instant; one clock offset for the whole rig). A frame of camera n
-with no partner is left out (and counted); a stereo feature is one track id in every camera
-that sees it (the simulator's rigs; for a camera with images only, the first camera's tracks
-found in its images, frontends/stereo.py: :func:`matched_rig`).
+with no partner is a frame of its own on the run's timeline (:func:`with_unpaired`; for a
+camera with images only, when none of its frames pairs, the camera tracked on its own:
+:func:`own_tracked`; when some do, its unpaired frames are left out and counted). A stereo
+feature is one track id in every camera that sees it (the simulator's rigs; for a camera with
+images only, the first camera's tracks found in its images, frontends/stereo.py:
+:func:`matched_rig`).
 """
 
 from __future__ import annotations
@@ -184,13 +187,15 @@ def read_rig(source, names: tuple[str, ...], t_first: np.ndarray, calib=None, im
              gravity: float = 9.81, optional: bool = False, first_has_images: bool = True,
              own_frames: bool = False) -> tuple[tuple, list[str], tuple[str, ...]]:
     """((CameraModel, FeatureTracks on the first camera's frames), or an :class:`ImageCamera`
-    for a camera with images and no tracks.csv, per camera of ``names`` (the rig's cameras after
-    the first); notes; the names of the cameras in the rig) from the recording ``source``. A
-    camera with neither, or none of whose frames pairs with the first camera's, is refused; with
-    ``optional`` (the cameras found, not named: RunConfig.every_camera) it is left out with a
-    note instead, as is one with images only when the first camera has none to match from
-    (``first_has_images``). ``own_frames``: a camera's tracks come on its own frames, paired
-    or not (for :func:`with_unpaired`: the first camera's tracks are known)."""
+    for a camera with images and no tracks.csv (an :class:`OwnImageCamera` when none of its
+    frames pairs with the first camera's), per camera of ``names`` (the rig's cameras after the
+    first); notes; the names of the cameras in the rig) from the recording ``source``. A camera
+    with neither, or with tracks none of whose frames pairs, is refused; with ``optional`` (the
+    cameras found, not named: RunConfig.every_camera) it is left out with a note instead, as is
+    one with images to match only when the first camera has none to match from
+    (``first_has_images``). ``own_frames``: a camera's tracks come on its own frames, paired or
+    not, and are not refused for pairing with none (for :func:`with_unpaired`: the first
+    camera's tracks are known)."""
     rig, notes, kept = [], [], []
     for name in names:
         try:

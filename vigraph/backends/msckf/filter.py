@@ -230,12 +230,12 @@ class Msckf:
         self.clones = Clones()
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._first_cid = -1  # the newest clone the first camera took (process_frame)
-        self._alone_cids: set[int] = set()  # the clones of a rig's frames of their own (_window_full)
+        self._alone_cids: set[int] = set()  # the clones of a rig's frames of their own (process_frame's window)
         self._seen_before, self._alone_before = set(), False  # the tracks the frame before saw; a frame of its own?
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
-        # by dof (a rig's frames of their own may double the clones: _window_full)
+        # by dof (a rig's frames of their own may double the clones: process_frame's window)
         self._chi2 = np.r_[np.inf, chi2_ppf(cfg.chi2_prob, np.arange(1, 4 * cfg.n_max * len(self.cams) + 8))]
 
     # -- state ------------------------------------------------------------------------------
