@@ -106,6 +106,23 @@ def rig_only_frames(tracks: FeatureTracks, rig: tuple) -> np.ndarray | None:
     return alone if alone.any() else None
 
 
+class StillSeen:
+    """The tracks that count as seen in each frame, in order, when asking which ended: on an
+    unsynchronised rig a track lives in either of a frame of its own (rig.with_unpaired) and the
+    first camera's frame next to it, so when either of the two is a frame of its own the frame
+    before's tracks count too. Without such frames, a frame's own tracks."""
+
+    def __init__(self):
+        self.before, self.alone_before = set(), False
+
+    def __call__(self, seen: set, alone: bool) -> set:
+        """The tracks that count as seen in this frame, which sees ``seen`` (``alone``: a frame
+        of its own)."""
+        out = seen | self.before if alone or self.alone_before else seen
+        self.before, self.alone_before = seen, alone
+        return out
+
+
 @dataclass(frozen=True, eq=False)
 class ImageCamera:
     """A rig's camera known by its images only (no tracks.csv): ``camera``, the recording that

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 from ...config import GraphMsckfConfig, SmootherConfig
 from ...errors import ConfigError
-from ...rig import rig_only_frames
+from ...rig import StillSeen, rig_only_frames
 from ..base import BackendInput, BackendOutput, BackendStats
 from ...standstill import at_rest
 from .info_window import InfoWindow
@@ -56,7 +56,7 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
     first_camera: dict = {}
     first_j = 0  # the newest keyframe the first camera took (a rig's frame of its own it did not)
     alone = rig_only_frames(inp.tracks, inp.rig)
-    seen_before, alone_before = set(), False
+    still_seen = StillSeen()
     alone_poses: set[int] = set()  # the window's keyframes of a rig's frames of their own
     for j in inp.each(range(len(kfs))):
         started = time.perf_counter()
@@ -77,15 +77,12 @@ def run_with_smoother_factors(inp: BackendInput, gcfg: GraphMsckfConfig, cfg: Sm
         poses.append(j)
         if here_alone:
             alone_poses.add(j)
-        if not here_alone:
+        else:
             first_camera, first_j = dict(zip(ids.tolist(), z)), j
         all_ids, all_z = lin.measurements(f, ids, z)
         for tid, zz in zip(all_ids.tolist(), all_z):
             obs.setdefault(tid, []).append((j, zz))
-        seen = set(all_ids.tolist())
-        # a track lives in either of a frame of its own and the first camera's next to it (as the MSCKF's)
-        seen, seen_before, alone_before = (seen | seen_before if here_alone or alone_before else seen), seen, \
-            here_alone
+        seen = still_seen(set(all_ids.tolist()), here_alone)
         # the window is counted in the first camera's keyframes (a rig's frames of their own on top)
         leaving = poses[0] if len(poses) - len(alone_poses) > gcfg.window else None
         use = [tid for tid, o in obs.items() if tid not in seen or (leaving is not None and o[0][0] == leaving)]

@@ -55,6 +55,7 @@ from ...rolling_shutter import body_motion, camera_motion, row_poses, row_times_
 from ...types import CameraModel, ImuNoise, ImuSamples, Trajectory
 from ..base import BackendInput, BackendOutput, BackendStats
 from ..seed import Seed, extrinsics_variances
+from ...rig import StillSeen
 from ...standstill import imu_at_rest, tracks_at_rest
 from .measurement import (covariance_factor, feature_jacobians, gate_statistics, project_features, projected_intrinsics,
                           projected_jacobian, triangulate)
@@ -231,7 +232,7 @@ class Msckf:
         self.tracks: dict[int, list] = {}  # track id -> [(clone id, u, v [px], x, y normalised)]
         self._first_cid = -1  # the newest clone the first camera took (process_frame)
         self._alone_cids: set[int] = set()  # the clones of a rig's frames of their own (process_frame's window)
-        self._seen_before, self._alone_before = set(), False  # the tracks the frame before saw; a frame of its own?
+        self._still_seen = StillSeen()  # a frame's tracks for the ended ones (a rig's frames of their own)
         self._next_cid = 0
         self._consumed: set[int] = set()  # tracks already used in an update (no_reuse)
         self._row_motion: dict[int, tuple] = {}  # clone id -> its observations' (dR_C, dp_C)
@@ -637,7 +638,7 @@ class Msckf:
             return False
         if not imu_at_rest(self.prop.imu, self.t, t_ns, self.b_g, self.b_a, np.linalg.norm(self.prop.g)):
             return False
-        last = self._first_cid if self._alone_before else int(self.clones.cid[-1])
+        last = self._first_cid if self._still_seen.alone_before else int(self.clones.cid[-1])
         # the first camera's pixels in the newest clone it took (on a rig, its observation comes first)
         prev = {tid: np.array(o[1:3]) for tid, obs in self.tracks.items()
                 for o in [self._first_camera_in(obs, last)] if o is not None}
@@ -687,11 +688,7 @@ class Msckf:
             self._first_cid = int(self.clones.cid[-1])
         else:
             self._alone_cids.add(int(self.clones.cid[-1]))
-        seen = set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs))
-        here = seen
-        if alone or self._alone_before:
-            seen = seen | self._seen_before
-        self._seen_before, self._alone_before = here, alone
+        seen = self._still_seen(set(ids.tolist()).union(*(o[0].tolist() for o in rig_obs)), alone)
         ended = [tid for tid in self.tracks if tid not in seen]
         users, positions = [], []
         if len(self.clones) - len(self._alone_cids) > self.cfg.n_max:  # the window is counted in

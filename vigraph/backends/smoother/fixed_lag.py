@@ -55,11 +55,7 @@ class FixedLagSmoother(IncrementalSmoother):
         cfg = self.cfg
         t_now = self.t[self.kfs[j]]
         horizon = t_now - (self._lag(j) - 2 * cfg.keyframe_interval_s) * 1e9
-        seen = here = set(ids.tolist())
-        alone = self.alone is not None and bool(self.alone[self.kfs[j]])
-        if alone or self._alone_before:  # a track lives in either of a frame of its own and its partner
-            seen = seen | self._seen_before
-        self._seen_before, self._alone_before = here, alone
+        seen = self.still_seen(set(ids.tolist()), self.alone is not None and bool(self.alone[self.kfs[j]]))
         out = []
         for tid, zz in zip(ids.tolist(), z):
             self.tracks.setdefault(tid, Track()).obs.append((j, zz))

@@ -17,7 +17,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from ...config import SmootherConfig
 from ...memory import rss_mb
-from ...rig import rig_only_frames
+from ...rig import StillSeen, rig_only_frames
 from ...types import FeatureTracks
 from ..seed import Seed
 from .calibration import E_KEY
@@ -146,7 +146,7 @@ class IncrementalSmoother:
         prev = {}  # track id -> pixel at the previous keyframe (the standstill test)
         prev_f = None  # its frame (a rig's frame of its own, which the first camera did not take, is none)
         alone = self.alone = rig_only_frames(self.f.tracks, self.f.rig)
-        self._seen_before, self._alone_before = set(), False  # the keyframe before's tracks (_track_factors)
+        self.still_seen = StillSeen()  # which tracks ended (_track_factors; a rig's frames of their own)
         calib = self.f.calib
         self.calib_now = (calib.T_B_C, 0.0) if calib is not None else None  # (E, t_d) estimates
         for j in each(range(len(keyframes))):
@@ -171,12 +171,12 @@ class IncrementalSmoother:
                     calib.start(graph, values, *self.calib_now, e_prior=self._bare)
                 self.f.camera(graph, values, j, f, nav, b, *self.calib_now)
             ids, z = self.f.observations(f)
-            if alone is not None and alone[f]:  # a partner the first camera did not take: no standstill test
-                pass
-            elif self.cfg.zupt and j > self.first_j and prev_f is not None and self.f.at_rest(prev_f, f, b, prev, ids, z):
+            taken = alone is None or not alone[f]  # by the first camera (not a rig's frame of its own)
+            if taken and self.cfg.zupt and j > self.first_j and prev_f is not None and \
+                    self.f.at_rest(prev_f, f, b, prev, ids, z):
                 graph.add(self.f.zero_velocity(j, self.cfg.zupt_sigma))
                 self.record.zupts += 1
-            if alone is None or not alone[f]:
+            if taken:
                 prev, prev_f = dict(zip(ids.tolist(), z)), f
             n_before = graph.size()
             measured = self.f.rig_observations(f, ids, self.f.with_rows(f, z, nav, b), nav, b)
