@@ -47,6 +47,16 @@ def rig_camchain(tmp_path, T_cn_cnm1: np.ndarray | None = None):
     return p
 
 
+def _rig_dataset(d, duration: float, seed: int, noise: bool = True, keys: dict | None = None,
+                 scenario: str = "msckf-circle"):
+    """A simulated rig of two cameras (and the SimConfig ``keys``) written to ``d``; returns ``d``."""
+    from vigraph.config import SimConfig, with_values
+    from vigraph.frontends.sim import simulate, write_dataset
+    cfg = with_values(SimConfig(duration=duration, noise=noise), {"camera.cameras": 2, **(keys or {})})
+    write_dataset(simulate(scenario, cfg, seed=seed), d)
+    return d
+
+
 def chain() -> np.ndarray:
     """cam1 from cam0, as Kalibr writes T_cn_cnm1."""
     return np.linalg.inv(T_IMU_CAM1) @ T_IMU_CAM0
@@ -312,12 +322,7 @@ def test_stereo_matches_land_on_the_true_pixels_and_a_wrong_rig_is_refused(rende
 
 @pytest.fixture(scope="module")
 def noise_free_rig(tmp_path_factory):
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path_factory.mktemp("nf") / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0, noise=False), {"camera.cameras": 2}),
-                           seed=2), d)
-    return d
+    return _rig_dataset(tmp_path_factory.mktemp("nf") / "rig", 8.0, 2, noise=False)
 
 
 def _rig_run(d, cameras, mode: str = "isam2", **keys):
@@ -374,11 +379,7 @@ def test_the_filters_on_a_stereo_rig_are_exact_without_noise_and_use_the_second_
 
 @pytest.fixture(scope="module")
 def noisy_rig(tmp_path_factory):
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path_factory.mktemp("noisy") / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0), {"camera.cameras": 2}), seed=3), d)
-    return d
+    return _rig_dataset(tmp_path_factory.mktemp("noisy") / "rig", 8.0, 3)
 
 
 @pytest.mark.parametrize("max_slam", [0, 20])
@@ -442,13 +443,7 @@ def test_frames_pair_by_stamp_within_a_tenth_of_a_frame_interval():
 
 @pytest.fixture(scope="module")
 def rolling_shutter_rig(tmp_path_factory):
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path_factory.mktemp("rs") / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0), {"camera.cameras": 2,
-                                                                                "camera.line_delay_us": 40.0}),
-                           seed=3), d)
-    return d
+    return _rig_dataset(tmp_path_factory.mktemp("rs") / "rig", 8.0, 3, keys={"camera.line_delay_us": 40.0})
 
 
 @pytest.mark.parametrize("mode", ["isam2", "msckf"])
@@ -613,12 +608,8 @@ def test_an_unsynchronised_rigs_frames_are_frames_of_their_own():
 @pytest.fixture(scope="module")
 def unsynchronised_rig(tmp_path_factory):
     """The noise-free circle with cam1's frames 25 ms after cam0's (half a frame interval)."""
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path_factory.mktemp("unsync") / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=8.0, noise=False),
-                                                       {"camera.cameras": 2, "camera.rig_offset_ms": 25.0}), seed=2), d)
-    return d
+    return _rig_dataset(tmp_path_factory.mktemp("unsync") / "rig", 8.0, 2, noise=False,
+                        keys={"camera.rig_offset_ms": 25.0})
 
 
 def test_simulate_writes_an_unsynchronised_rig_at_its_own_stamps(unsynchronised_rig):
@@ -647,8 +638,6 @@ def test_a_rest_is_seen_between_the_first_cameras_frames_of_an_unsynchronised_ri
     frames with each other, not with cam1's frames of their own between them (which once
     stopped every one of them): the unsynchronised rig's updates at least 0.8x the synchronised
     rig's (measured 31/31, 57/60 and 30/30)."""
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
     t = np.arange(0.0, 30.0, 0.01)
     yaw = 0.5 * t + np.pi / 2
     gt = np.c_[t + 1000.0, 1.5 * np.cos(0.5 * t), 1.5 * np.sin(0.5 * t), 1.2 + 0.2 * np.sin(0.9 * t),
@@ -656,9 +645,8 @@ def test_a_rest_is_seen_between_the_first_cameras_frames_of_an_unsynchronised_ri
     np.savetxt(tmp_path / "gt.tum", gt, fmt="%.6f")
     counts = []
     for offset in (0.0, 25.0):
-        d = tmp_path / f"rest{offset:g}"
-        write_dataset(simulate(f"replay:{tmp_path / 'gt.tum'}", with_values(SimConfig(duration=8.0), {
-            "replay.rest_s": 3.0, "camera.cameras": 2, "camera.rig_offset_ms": offset}), seed=1), d)
+        d = _rig_dataset(tmp_path / f"rest{offset:g}", 8.0, 1, scenario=f"replay:{tmp_path / 'gt.tum'}",
+                         keys={"replay.rest_s": 3.0, "camera.rig_offset_ms": offset})
         counts.append(_rig_run(d, [], mode).summary["backend_stats"]["zero_velocity_updates"])
     assert counts[0] > 10 and counts[1] >= 0.8 * counts[0], counts
 
@@ -671,11 +659,7 @@ def test_a_rig_camera_of_another_resolution_or_model_is_exact_without_noise(tmp_
     point halved), or a TUM-VI fisheye (camera.rig_model tumvi: equidistant) beside EuRoC's
     radial-tangential cam0: each camera's pixels through its own model, the trajectory to 5e-5 m
     noise-free (measured 1e-5 m)."""
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=6.0, noise=False),
-                                                       {"camera.cameras": 2, **keys}), seed=2), d)
+    d = _rig_dataset(tmp_path / "rig", 6.0, 2, noise=False, keys=keys)
     cam1 = read_dataset(d, camera="cam1", warn=False).camera
     assert (cam1.width, cam1.height) == size
     assert _se3_ate(d, [], mode) < 5e-5
@@ -687,11 +671,7 @@ def test_an_unsynchronised_camera_known_by_its_images_is_tracked_on_its_own(tmp_
     is tracked on its own (rig.own_tracked: its own features, ids after cam0's), each of its
     frames one of its own, a pose each; the MSCKF's estimate within 2 cm of the truth (noise-free
     images, 3 s; measured 1.1 cm, on cam0 alone 2.8 cm)."""
-    from vigraph.config import SimConfig, with_values
-    from vigraph.frontends.sim import simulate, write_dataset
-    d = tmp_path / "rig"
-    write_dataset(simulate("msckf-circle", with_values(SimConfig(duration=3.0, noise=False), {
-        "camera.cameras": 2, "camera.render": True, "camera.rig_offset_ms": 25.0}), seed=3), d)
+    d = _rig_dataset(tmp_path / "rig", 3.0, 3, noise=False, keys={"camera.render": True, "camera.rig_offset_ms": 25.0})
     with pytest.warns(Warning, match="cam1: none of its frames pairs with the first camera's: tracked on its own"):
         r = _rig_run(d, [], "msckf")
     n0 = len(read_dataset(d, warn=False).frame_t_ns)

@@ -128,7 +128,7 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     import warnings
 
     from .errors import VigraphWarning
-    from .rig import PAIR_TOLERANCE, read_rig, recording_cameras, with_unpaired
+    from .rig import PAIR_TOLERANCE, on_one_timeline, read_rig, recording_cameras
     # (a bag's --image-topic is the first camera's: the others take their camchain section's rostopic)
     topics = {k: v for k, v in topics_of(cfg).items() if k != "image_topic"}
     names = recording_cameras(source, cfg.calib) if cfg.every_camera else tuple(cfg.cameras[1:])
@@ -136,15 +136,9 @@ def with_rig(ds: Dataset, source, cfg: RunConfig) -> Dataset:
     rig, notes, kept = read_rig(source, names, ds.frame_t_ns, cfg.calib, cfg.imu_calib, topics, cfg.gravity,
                                 optional=cfg.every_camera, first_has_images=ds.has_images, own_frames=own)
     if own:
-        tracked = [k for k, e in enumerate(rig) if isinstance(e, tuple)]  # (not known by images only)
-        first, moved, added = with_unpaired(ds.tracks, [rig[k][1] for k in tracked])
-        rig = list(rig)
-        for k, tr, n in zip(tracked, moved, added):
-            if n:
-                notes.append(f"{kept[k]}: {n} of its frames have no partner among the first camera's "
-                             f"(stamps within {PAIR_TOLERANCE:g} of a frame interval): each is a frame of its own")
-            rig[k] = (rig[k][0], tr)
-        rig = tuple(rig)
+        rig, first, added = on_one_timeline(rig, ds.tracks)
+        notes += [f"{kept[k]}: {n} of its frames have no partner among the first camera's (stamps within "
+                  f"{PAIR_TOLERANCE:g} of a frame interval): each is a frame of its own" for k, n in added.items() if n]
         ds = dataclasses.replace(ds, tracks=first)
     for n in notes:
         warnings.warn(n, VigraphWarning, stacklevel=2)

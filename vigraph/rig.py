@@ -167,11 +167,20 @@ def own_tracked(rig: tuple, tracks: FeatureTracks, offset_s: float, klt, progres
             rig[k] = (e.camera, own)
             notes.append(f"{e.name}: none of its frames pairs with the first camera's: tracked on its own "
                          f"({own.n_observations} observations), each frame one of its own")
+    rig, tracks, _ = on_one_timeline(tuple(rig), tracks)
+    return rig, tracks, notes
+
+
+def on_one_timeline(rig: tuple, tracks: FeatureTracks) -> tuple[tuple, FeatureTracks, dict[int, int]]:
+    """(``rig`` with each camera read from its tracks (a (CameraModel, FeatureTracks) pair) on
+    the timeline :func:`with_unpaired` makes with the first camera's ``tracks``, those tracks on
+    it, {rig index: frames of that camera added}); the other entries as they are."""
     tracked = [k for k, e in enumerate(rig) if isinstance(e, tuple)]
-    tracks, moved, _ = with_unpaired(tracks, [rig[k][1] for k in tracked])
+    tracks, moved, added = with_unpaired(tracks, [rig[k][1] for k in tracked])
+    rig = list(rig)
     for k, tr in zip(tracked, moved):
         rig[k] = (rig[k][0], tr)
-    return tuple(rig), tracks, notes
+    return tuple(rig), tracks, dict(zip(tracked, added))
 
 
 def recording_cameras(source, calib=None) -> tuple[str, ...]:

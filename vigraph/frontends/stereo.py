@@ -56,20 +56,19 @@ def stereo_match(img_a: np.ndarray, img_b: np.ndarray, uv_a: np.ndarray, cam_a: 
     R, t = relative_pose(cam_a, cam_b)
     rays_a = unproject(cam_a, uv_a)
     seed_C = (rays_a * depth_m) @ R.T + t
-    front = seed_C[:, 2] > 1e-6 if cam_b.distortion != "equidistant" else np.ones(k, bool)
-    seed = np.where(front[:, None], project(cam_b, np.where(front[:, None], seed_C, [0.0, 0.0, 1.0])), uv_a)
-    scale = max(cam_a.width, cam_a.height) / REFERENCE_WIDTH_PX
-    odd = int(round(win_size * scale)) | 1
-    levels = pyramid_levels + int(np.ceil(np.log2(max(scale, 1.0))))
-    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     # a camera b of another size, focal length or distortion model is matched in its virtual view
     # (as camera a would see from b's pose: Lucas-Kanade takes two images of one size and patches
     # of one scale), its matches taken back through the two models
     view = virtual_view(cam_a, cam_b) if view is None else view
+    seen_by = cam_b if view is False else cam_a  # the model of the image matched in
+    front = seed_C[:, 2] > 1e-6 if seen_by.distortion != "equidistant" else np.ones(k, bool)
+    seed = np.where(front[:, None], project(seen_by, np.where(front[:, None], seed_C, [0.0, 0.0, 1.0])), uv_a)
+    scale = max(cam_a.width, cam_a.height) / REFERENCE_WIDTH_PX
+    odd = int(round(win_size * scale)) | 1
+    levels = pyramid_levels + int(np.ceil(np.log2(max(scale, 1.0))))
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     if view is not False:
         img_b = cv2.remap(img_b, view[0], view[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-        front = seed_C[:, 2] > 1e-6 if cam_a.distortion != "equidistant" else np.ones(k, bool)
-        seed = np.where(front[:, None], project(cam_a, np.where(front[:, None], seed_C, [0.0, 0.0, 1.0])), uv_a)
     p_a = uv_a.astype(np.float32).reshape(-1, 1, 2)
     p_b, st, _ = cv2.calcOpticalFlowPyrLK(img_a, img_b, p_a, seed.astype(np.float32).reshape(-1, 1, 2),
                                           winSize=(odd, odd), maxLevel=levels, criteria=crit,
